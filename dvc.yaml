@@ -1,0 +1,19 @@
+# The flexid stage graph. Each stage is `flexid <stage>`; `dvc repro` runs what is out of date.
+stages:
+  simulate:
+    desc: Exudyn flexible arm → raw logs (MCAP, Motive CSV) + ground truth
+    cmd: flexid simulate --params params.yaml --out datasets/raw --metrics reports/metrics/simulate.json --plots reports/plots
+    deps:
+      - pipeline/sim
+      - pipeline/stages/simulate.py
+      - pipeline/params.py
+    params:
+      - seed
+      - simulate
+    outs:
+      - datasets/raw
+      - reports/plots/simulate_circle.png:
+          cache: false
+    metrics:
+      - reports/metrics/simulate.json:
+          cache: false

@@ -1,0 +1,78 @@
+# Small parameters for the end-to-end test (tests/test_pipeline_e2e.py): seconds, not minutes.
+# flexid parameters. Every stage reads its own section(s); a typo'd key, a wrong type or an out-of-range
+# value stops the stage with the key path before any work is done. Units are SI and are in the key names.
+# Change one value for an experiment with `dvc exp run -S simulate.joint_delay_s=[0,0.02,0.05]`.
+
+seed: 0                        # every random choice (excitations, sensor noise, dropouts) derives from this
+
+simulate:
+  step_s: 0.004                # solver step; results agree to ~5 digits from 0.5 to 5 ms (flexid bench simulate)
+  newton_tolerance: 1.0e-6
+  joint_delay_s: [0.0, 0.0, 0.0]   # pure transport delay on each joint's command, inside the rig
+  # "sane" uses the rig below. "seed_table1" puts the seed's Table 1 over it (link 1 radius 0.0005 m,
+  # drive springs 23, 1.6e-4, 0.71e-4 N·m/rad): not physical, the arm collapses, and the stage says so.
+  rig_preset: sane
+  rig:
+    shoulder_height_m: 0.5
+    gravity_m_s2: 9.81
+    tip_mass_kg: 0.1           # the seed adds "a weight at the tip" without a value
+    links:
+      - name: link1
+        material: stainless steel
+        length_m: 0.44
+        radius_m: 0.005        # seed Table 1: 0.0005 m (a 1 mm bar cannot carry the elbow motor; 5 mm meant)
+        youngs_modulus_pa: 193.0e9
+        shear_modulus_pa: 74.0e9
+        density_kg_m3: 8000
+        elements: 2
+      - name: link2
+        material: aluminium
+        length_m: 0.44
+        radius_m: 0.004        # seed Table 1: 0.004 m
+        youngs_modulus_pa: 69.0e9
+        shear_modulus_pa: 26.0e9
+        density_kg_m3: 2700
+        elements: 2
+    joints:
+      names: [joint1, joint2, joint3]
+      gear_ratio: [100, 100, 100]                            # CSF-40/17/14-100 harmonic drives
+      motor_inertia_kg_m2: [0.60e-3, 0.037e-3, 0.0084e-3]    # seed Table 1 (V850, T511, V404 servo motors)
+      drive_input_inertia_kg_m2: [4.50e-4, 0.079e-4, 0.033e-4]  # seed Table 1
+      # seed Table 1: 23, 1.6e-4 and 0.71e-4 N·m/rad. The last two cannot hold the arm against gravity;
+      # catalogue harmonic drives of these sizes are 1e3-2e4 N·m/rad (and the lag comes from the servo)
+      drive_stiffness_nm_per_rad: [2.0e4, 8.0e3, 4.0e3]
+      drive_damping_nms_per_rad: [10.0, 2.0, 0.5]
+      position_gain_per_s: [3.45, 3.45, 3.45]                # P loop: tip lag ≈ 1/Kv = 0.29 s, the seed's lead
+      velocity_loop_bandwidth_rad_s: [60, 60, 60]
+      motor_mass_kg: [4.0, 0.95, 0.4]                        # seed Table 1
+      rated_motor_torque_nm: [1.96, 0.34, 0.13]              # seed Table 1, motor side
+  sensors:
+    command_rate_hz: 100       # the seed's dSPACE loop, 0.01 s
+    encoder_rate_hz: 100
+    encoder_pulses_per_rev: 1000   # on the motor shaft, behind the 1:100 reduction
+    strain_rate_hz: 250
+    gauge_factor: 2.1          # KGF-2-120 foil gauges
+    bridge_excitation_v: 2.0
+    strain_noise: 2.0e-6
+    gauge_position_from_root_m: 0.03
+    tracker_rate_hz: 120
+    tracker_clock_offset_s: 0.0137  # the tracker's clock runs this far ahead of the rig's
+    tracker_noise_m: 1.0e-4
+    tracker_dropouts_per_s: 0.1
+    tracker_dropout_duration_s: [0.05, 0.25]
+    start_time_unix_s: 1767268800.0
+  circle:                      # seed 001: r 0.15 m, centre (Y, Z) = (0, 0.80) m
+    radius_m: 0.15
+    centre_yz_m: [0.0, 0.80]
+    plane_x_m: 0.45
+    period_s: 3.0
+    revolutions: 1
+    settle_s: 1.0
+    ramp_s: 0.5
+  excitation:
+    count: 1
+    kind: smooth_random        # or multisine
+    duration_s: 4.0
+    bandwidth_hz: 1.0
+    amplitude_rad: [0.3, 0.2, 0.3]
+    settle_s: 1.0

@@ -1,0 +1,111 @@
+"""The `flexid` command: one subcommand per pipeline stage, plus benchmarks.
+
+Every stage reads params.yaml (validated before any work), writes its outputs atomically and exits
+non-zero with one clear message when its input or parameters are wrong.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from pipeline import __version__, config
+from pipeline.errors import FlexidError
+
+STAGE_HELP = {
+    "simulate": "run the simulated flexible arm (Exudyn) and write raw logs (MCAP, Motive CSV, ground truth)",
+    "bench": "benchmarks that print ratios measured side by side",
+}
+
+
+def _add_simulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help=STAGE_HELP["simulate"],
+        description=(
+            "Simulate the seed-001 rig: a 2-link, 3-DOF arm with flexible links (geometrically exact beams), "
+            "compliant harmonic drives and P position loops, following the seed's circle and identification "
+            "excitations. Writes one folder per episode under --out with rig.mcap (ROS 2 JointState, strain, "
+            "PoseStamped), tracker.csv (Motive export) and the ground truth (true delays and parameters) that "
+            "only tests and reports read. Parameters: the `simulate` section of params.yaml."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file")
+    p.add_argument("--out", type=Path, default=config.RAW_DIR, help="folder for the raw logs (replaced)")
+    p.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "simulate.json", help="metrics JSON")
+    p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for plots")
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import simulate
+
+        simulate.main(args.params, args.out, args.metrics, args.plots)
+
+    p.set_defaults(func=run)
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bench", help=STAGE_HELP["bench"], description="Benchmarks that print measured ratios."
+    )
+    bench_sub = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    s = bench_sub.add_parser(
+        "simulate",
+        help="real-time factor of the arm, and wall time against elements per link and step size",
+        description=(
+            "Times the default arm model on a circle segment, then the same segment with other numbers of "
+            "beam elements per link and other step sizes, and prints each wall time as a ratio to the default."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    s.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file (its simulate section)")
+    s.add_argument("--duration", type=float, default=4.0, help="simulated seconds per run")
+    s.add_argument("--elements", type=int, nargs="+", default=[1, 2, 4, 8], help="beam elements per link")
+    s.add_argument("--steps-ms", type=float, nargs="+", default=[0.5, 1.0, 2.0, 5.0], help="step sizes")
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.bench import simulate as bench_simulate
+
+        bench_simulate.main(args.params, args.duration, args.elements, args.steps_ms)
+
+    s.set_defaults(func=run)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="flexid",
+        description=(
+            "flexid: system identification of flexible and teleoperated manipulators. Each subcommand is a "
+            "stage of the DVC pipeline (run them all with `dvc repro`); `flexid STAGE --help` explains one."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"flexid {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="STAGE")
+    _add_simulate(sub)
+    _add_bench(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from pipeline import logs
+
+    logs.setup(args.verbose)
+    try:
+        args.func(args)
+    except FlexidError as error:
+        logging.getLogger("flexid").debug("details", exc_info=True)
+        print(f"flexid {args.command}: error: {error}", file=sys.stderr)
+        return error.exit_code
+    except KeyboardInterrupt:
+        print("flexid: interrupted; no output was left half-written", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

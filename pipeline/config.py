@@ -1,0 +1,8 @@
+"""Default paths, in one place: the CLI's defaults and dvc.yaml's outs agree through this module."""
+
+from pathlib import Path
+
+PARAMS = Path("params.yaml")
+RAW_DIR = Path("datasets/raw")
+METRICS_DIR = Path("reports/metrics")
+PLOTS_DIR = Path("reports/plots")

@@ -1,0 +1,235 @@
+"""The typed schema of params.yaml.
+
+Every stage loads its parameters through `load_params`, which refuses an unknown key, a wrong type or an
+out-of-range value with the key path (e.g. ``simulate.rig.links.0.radius_m``) before any work is done.
+Units are in the names (``_m``, ``_s``, ``_hz``, ``_nm_per_rad``) and everything is SI.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from pipeline.errors import ParamsError
+
+N_JOINTS = 3
+
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+PerJoint = Annotated[list[float], Field(min_length=N_JOINTS, max_length=N_JOINTS)]
+
+
+class Strict(BaseModel):
+    """Unknown keys are errors, and ints are not silently taken for strings (or the reverse)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _all_positive(values: list[float]) -> list[float]:
+    if any(v <= 0 for v in values):
+        raise ValueError(f"every value must be > 0, got {values}")
+    return values
+
+
+def _all_non_negative(values: list[float]) -> list[float]:
+    if any(v < 0 for v in values):
+        raise ValueError(f"every value must be >= 0, got {values}")
+    return values
+
+
+class LinkParams(Strict):
+    """One flexible link: a solid round bar modelled with geometrically exact 3-D beam elements."""
+
+    name: str
+    material: str
+    length_m: Positive
+    radius_m: Positive
+    youngs_modulus_pa: Positive
+    shear_modulus_pa: Positive
+    density_kg_m3: Positive
+    elements: Annotated[int, Field(ge=1, le=64)] = 4
+    # structural damping proportional to stiffness (Rayleigh beta), in seconds
+    stiffness_damping_s: NonNegative = 2e-4
+    shear_correction: Annotated[float, Field(gt=0, le=1)] = 0.9
+
+
+class JointParams(Strict):
+    """Per-joint drive train: motor rotor, harmonic drive (a torsional spring) and the servo loop."""
+
+    names: Annotated[list[str], Field(min_length=N_JOINTS, max_length=N_JOINTS)] = [
+        "joint1",
+        "joint2",
+        "joint3",
+    ]
+    gear_ratio: PerJoint
+    motor_inertia_kg_m2: PerJoint
+    drive_input_inertia_kg_m2: PerJoint
+    drive_stiffness_nm_per_rad: PerJoint
+    drive_damping_nms_per_rad: PerJoint
+    position_gain_per_s: PerJoint
+    velocity_loop_bandwidth_rad_s: PerJoint
+    motor_mass_kg: PerJoint
+    rated_motor_torque_nm: PerJoint
+
+    _positive = field_validator(
+        "gear_ratio",
+        "motor_inertia_kg_m2",
+        "drive_stiffness_nm_per_rad",
+        "position_gain_per_s",
+        "velocity_loop_bandwidth_rad_s",
+        "rated_motor_torque_nm",
+    )(_all_positive)
+    _non_negative = field_validator(
+        "drive_input_inertia_kg_m2", "drive_damping_nms_per_rad", "motor_mass_kg"
+    )(_all_non_negative)
+
+
+class RigParams(Strict):
+    shoulder_height_m: Positive = 0.5
+    gravity_m_s2: NonNegative = 9.81
+    tip_mass_kg: NonNegative = 0.1
+    links: Annotated[list[LinkParams], Field(min_length=2, max_length=2)]
+    joints: JointParams
+
+
+class SensorParams(Strict):
+    command_rate_hz: Positive = 100.0
+    encoder_rate_hz: Positive = 100.0
+    encoder_pulses_per_rev: Annotated[int, Field(ge=1)] = 1000
+    strain_rate_hz: Positive = 500.0
+    gauge_factor: Positive = 2.1
+    bridge_excitation_v: Positive = 2.0
+    strain_noise: NonNegative = 2e-6
+    gauge_position_from_root_m: NonNegative = 0.03
+    tracker_rate_hz: Positive = 120.0
+    tracker_clock_offset_s: float = 0.0137
+    tracker_noise_m: NonNegative = 1e-4
+    tracker_dropouts_per_s: NonNegative = 0.1
+    tracker_dropout_duration_s: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.05, 0.25]
+    start_time_unix_s: NonNegative = 1767268800.0  # 2026-01-01T12:00:00Z: where the rig's clock starts
+
+    @field_validator("tracker_dropout_duration_s")
+    @classmethod
+    def _ordered(cls, value: list[float]) -> list[float]:
+        if not 0 < value[0] <= value[1]:
+            raise ValueError(f"needs 0 < min <= max, got {value}")
+        return value
+
+
+class CircleParams(Strict):
+    """The seed's circle: radius 0.15 m, centre (Y, Z) = (0, 0.80) m, in the vertical plane x = plane_x_m."""
+
+    radius_m: Positive = 0.15
+    centre_yz_m: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 0.80]
+    plane_x_m: Positive = 0.45
+    period_s: Positive = 5.0
+    revolutions: Annotated[float, Field(gt=0)] = 2.0
+    settle_s: NonNegative = 1.0
+    ramp_s: NonNegative = 0.5
+
+
+class ExcitationParams(Strict):
+    """Identification episodes: joint motions around the circle's centre pose."""
+
+    count: Annotated[int, Field(ge=0, le=100)] = 2
+    kind: Literal["smooth_random", "multisine"] = "smooth_random"
+    duration_s: Positive = 20.0
+    bandwidth_hz: Positive = 1.0
+    amplitude_rad: PerJoint = [0.3, 0.2, 0.3]
+    settle_s: NonNegative = 1.0
+
+    _positive = field_validator("amplitude_rad")(_all_positive)
+
+
+class SimulateParams(Strict):
+    step_s: Annotated[float, Field(gt=0, le=0.01)] = 0.002
+    newton_tolerance: Annotated[float, Field(gt=0, le=1e-2)] = 1e-6
+    # a pure transport delay applied to each joint's command inside the rig, seconds
+    joint_delay_s: PerJoint = [0.0, 0.0, 0.0]
+    # "sane": the values below; "seed_table1": the seed's Table 1 as printed (link 1 radius 0.5 mm,
+    # drive springs 23, 1.6e-4 and 0.71e-4 N·m/rad), which is not physical and is refused
+    rig_preset: Literal["sane", "seed_table1"] = "sane"
+    rig: RigParams
+    sensors: SensorParams = SensorParams()
+    circle: CircleParams = CircleParams()
+    excitation: ExcitationParams = ExcitationParams()
+
+    @field_validator("joint_delay_s")
+    @classmethod
+    def _delays(cls, value: list[float]) -> list[float]:
+        if any(not 0 <= v <= 2.0 for v in value):
+            raise ValueError(f"each delay must be within [0, 2] s, got {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _rates(self) -> SimulateParams:
+        fastest = max(self.sensors.strain_rate_hz, self.sensors.encoder_rate_hz, self.sensors.command_rate_hz)
+        if fastest * self.step_s > 1.0 + 1e-9:
+            raise ValueError(
+                f"step_s={self.step_s} is longer than the fastest sensor period (1/{fastest} s); "
+                "lower simulate.step_s or the sensor rates"
+            )
+        return self
+
+
+class Params(Strict):
+    seed: Annotated[int, Field(ge=0)] = 0
+    simulate: SimulateParams
+
+
+# The seed's Table 1 as printed. Applied by rig_preset: seed_table1; the rig then collapses under gravity.
+SEED_TABLE1_OVERRIDES = {
+    "link_radius_m": [0.0005, 0.004],
+    "drive_stiffness_nm_per_rad": [23.0, 1.6e-4, 0.71e-4],
+}
+
+
+def effective_rig(sim: SimulateParams) -> RigParams:
+    """The rig the simulation builds: the params' rig, or the seed's Table 1 values put over it."""
+    if sim.rig_preset == "sane":
+        return sim.rig
+    links = [
+        link.model_copy(update={"radius_m": radius})
+        for link, radius in zip(sim.rig.links, SEED_TABLE1_OVERRIDES["link_radius_m"], strict=True)
+    ]
+    joints = sim.rig.joints.model_copy(
+        update={"drive_stiffness_nm_per_rad": SEED_TABLE1_OVERRIDES["drive_stiffness_nm_per_rad"]}
+    )
+    return sim.rig.model_copy(update={"links": links, "joints": joints})
+
+
+def _format_errors(source: str, error: ValidationError) -> str:
+    lines = [f"{source}: invalid parameters"]
+    for item in error.errors():
+        path = ".".join(str(part) for part in item["loc"]) or "(top level)"
+        message = item["msg"]
+        if item["type"] == "extra_forbidden":
+            message = "unknown key (check its spelling and section)"
+        lines.append(f"  {path}: {message} (got {item.get('input')!r})")
+    return "\n".join(lines)
+
+
+def parse_params(raw: dict, source: str = "params") -> Params:
+    try:
+        return Params.model_validate(raw)
+    except ValidationError as error:
+        raise ParamsError(_format_errors(source, error)) from None
+
+
+def load_params(path: Path | str = "params.yaml") -> Params:
+    """Read and validate params.yaml; raises ParamsError naming the file and every bad key path."""
+    path = Path(path)
+    if not path.is_file():
+        raise ParamsError(f"{path}: parameter file not found")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ParamsError(f"{path}: not valid YAML: {error}") from None
+    if not isinstance(raw, dict):
+        raise ParamsError(
+            f"{path}: expected a mapping of sections at the top level, got {type(raw).__name__}"
+        )
+    return parse_params(raw, str(path))

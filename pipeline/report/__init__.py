@@ -1,0 +1,1 @@
+"""Reports for people: plots, model cards and dataset cards."""

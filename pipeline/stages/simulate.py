@@ -1,0 +1,191 @@
+"""Stage `simulate`: run the Exudyn flexible arm through the circle and the identification excitations and
+write each episode's raw logs (MCAP, Motive CSV, ground truth) under datasets/raw/<episode>/."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import __version__, config
+from pipeline.fsutil import atomic_dir, write_json
+from pipeline.params import Params, effective_rig, load_params
+from pipeline.sim import analysis, flexarm, rawlog, sensors, trajectories
+
+log = logging.getLogger("flexid.simulate")
+
+
+def episodes(params: Params) -> list[trajectories.Trajectory]:
+    sim = params.simulate
+    rig = effective_rig(sim)
+    rate = sim.sensors.command_rate_hz
+    plan = [trajectories.circle(rig, sim.circle, rate, "circle_00")]
+    for k in range(sim.excitation.count):
+        rng = np.random.default_rng([params.seed, 1, k])
+        name = f"{'random' if sim.excitation.kind == 'smooth_random' else 'multisine'}_{k:02d}"
+        plan.append(trajectories.excitation(rig, sim.circle, sim.excitation, rate, rng, name))
+    return plan
+
+
+def _interp_rows(time_s: np.ndarray, source_t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(time_s, source_t, values[:, k]) for k in range(values.shape[1])], axis=1)
+
+
+def run(params: Params, out_dir: Path, metrics_path: Path, plots_dir: Path) -> dict:
+    sim = params.simulate
+    rig = effective_rig(sim)
+    for warning in flexarm.check_physical(rig):
+        log.warning(warning)
+    plan = episodes(params)
+    expected_lag = (1.0 / np.asarray(rig.joints.position_gain_per_s)).tolist()
+    total_sim = sum(t.duration_s for t in plan)
+    log.info(
+        "simulating %d episodes (%.1f s of rig time) at %.1f ms steps, joint delays %s s",
+        len(plan),
+        total_sim,
+        sim.step_s * 1e3,
+        sim.joint_delay_s,
+    )
+    metrics: dict = {"episodes": {}, "expected_tip_lag_s": expected_lag, "rig_preset": sim.rig_preset}
+    wall_total = 0.0
+    circle_plot = None
+    bar_format = "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} sim-s [{elapsed}<{remaining}]"
+    progress_bar = tqdm(total=total_sim, desc="simulate", bar_format=bar_format, leave=False, mininterval=0.5)
+    with atomic_dir(out_dir) as staging, progress_bar as bar:
+        for index, trajectory in enumerate(plan):
+            done = bar.n
+
+            def progress(t: float, start: float = done) -> None:
+                bar.update(max(0.0, start + t - bar.n))
+
+            result = flexarm.simulate_episode(
+                rig,
+                trajectory,
+                sim.step_s,
+                sim.joint_delay_s,
+                sim.sensors.gauge_position_from_root_m,
+                sim.newton_tolerance,
+                progress,
+            )
+            wall_total += result.wall_s
+            rng = np.random.default_rng([params.seed, 2, index])
+            streams = sensors.sample_rig(result, rig, sim.sensors, rng)
+            episode_dir = staging / trajectory.name
+            episode_dir.mkdir()
+            metadata = {
+                "rig": "flexid simulated 2-link 3-DOF flexible arm (Exudyn)",
+                "episode": trajectory.name,
+                "kind": trajectory.kind,
+                "joint_names": ",".join(rig.joints.names),
+                "gauge_names": ",".join(streams.strain_bridge.names),
+                "gauge_factor": repr(sim.sensors.gauge_factor),
+                "bridge_excitation_v": repr(sim.sensors.bridge_excitation_v),
+                "encoder_pulses_per_rev": str(sim.sensors.encoder_pulses_per_rev),
+                "gear_ratio": ",".join(repr(n) for n in rig.joints.gear_ratio),
+                "flexid_version": __version__,
+            }
+            n_messages = rawlog.write_mcap(
+                episode_dir / "rig.mcap", streams, sim.sensors.start_time_unix_s, metadata
+            )
+            rawlog.write_motive_csv(
+                episode_dir / "tracker.csv",
+                streams.tracker,
+                sim.sensors.tracker_rate_hz,
+                f"flexid_{trajectory.name}",
+                sim.sensors.start_time_unix_s,
+            )
+            signals = {
+                "time_s": result.time_s,
+                "command_rad": result.command_rad,
+                "command_applied_rad": result.command_applied_rad,
+                "motor_angle_rad": result.motor_angle_rad,
+                "link_angle_rad": result.link_angle_rad,
+                "motor_torque_nm": result.motor_torque_nm,
+                "tip_position_m": result.tip_position_m,
+                "curvature_per_m": result.curvature_per_m,
+                "strain": sensors.surface_strain(result.curvature_per_m, rig),
+            }
+            entry = {
+                "kind": trajectory.kind,
+                "duration_s": round(trajectory.duration_s, 6),
+                "steps": int(result.steps),
+                "messages": n_messages,
+                "static_tip_sag_mm": round(float(-result.static_tip_displacement_m[2]) * 1e3, 4),
+                "static_tip_displacement_mm": np.round(result.static_tip_displacement_m * 1e3, 4).tolist(),
+                "peak_servo_torque_of_rated": np.round(
+                    np.max(np.abs(result.motor_torque_nm), axis=0)
+                    / (np.asarray(rig.joints.rated_motor_torque_nm) * np.asarray(rig.joints.gear_ratio)),
+                    4,
+                ).tolist(),
+                "tracker_frames": len(streams.tracker.frame),
+                "tracker_valid_fraction": round(float(streams.tracker.valid.mean()), 4),
+            }
+            if trajectory.tip_target_m is not None:
+                target = _interp_rows(result.time_s, trajectory.time_s, trajectory.tip_target_m)
+                signals["tip_target_m"] = target
+                lag = analysis.response_lag_s(result.time_s, target[:, 1:], result.tip_position_m[:, 1:])
+                entry["tip_lag_s"] = round(lag, 4)
+                entry["tip_rms_error_mm"] = round(
+                    analysis.tracking_rms_m(target, result.tip_position_m) * 1e3, 3
+                )
+                if circle_plot is None:
+                    circle_plot = (result.time_s, target, result.tip_position_m, streams.tracker, lag)
+            summary = {
+                "episode": trajectory.name,
+                "kind": trajectory.kind,
+                "joint_names": list(rig.joints.names),
+                "joint_delay_s": list(sim.joint_delay_s),
+                "tracker_clock_offset_s": sim.sensors.tracker_clock_offset_s,
+                "expected_tip_lag_s": expected_lag,
+                "static_tip_displacement_m": result.static_tip_displacement_m.tolist(),
+                "step_s": sim.step_s,
+                "seed": params.seed,
+                "rig_preset": sim.rig_preset,
+                "rig": rig.model_dump(),
+                "sensors": sim.sensors.model_dump(),
+                "flexid_version": __version__,
+            }
+            rawlog.write_ground_truth(episode_dir, summary, signals)
+            if result.warnings:
+                entry["warnings"] = result.warnings
+            metrics["episodes"][trajectory.name] = entry
+            log.info(
+                "%s: %.1f s simulated in %.1f s (real-time factor %.1f), %d messages%s",
+                trajectory.name,
+                trajectory.duration_s,
+                result.wall_s,
+                result.realtime_factor,
+                n_messages,
+                f", tip lag {entry['tip_lag_s']:.3f} s" if "tip_lag_s" in entry else "",
+            )
+    log.info("wrote %s; total real-time factor %.1f", out_dir, total_sim / max(wall_total, 1e-9))
+    write_json(metrics_path, metrics)
+    if circle_plot is not None:
+        from pipeline.report import plots
+
+        time_s, target, tip, tracker, lag = circle_plot
+        plots.circle_tracking(
+            plots_dir / "simulate_circle.png",
+            time_s,
+            target,
+            tip,
+            tracker.rig_time_s,
+            tracker.position_m,
+            lag,
+            float(np.mean(expected_lag)),
+        )
+    return metrics
+
+
+def main(
+    params_path: Path = config.PARAMS,
+    out_dir: Path = config.RAW_DIR,
+    metrics_path: Path | None = None,
+    plots_dir: Path = config.PLOTS_DIR,
+) -> dict:
+    params = load_params(params_path)
+    return run(
+        params, Path(out_dir), Path(metrics_path or config.METRICS_DIR / "simulate.json"), Path(plots_dir)
+    )

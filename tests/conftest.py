@@ -1,0 +1,60 @@
+"""Shared fixtures. Tests run offline (HF_HUB_OFFLINE=1) and read the real recordings in ../shared/ in place."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import pytest
+import yaml
+
+from pipeline.params import Params, parse_params
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return REPO
+
+
+@pytest.fixture(scope="session")
+def default_raw() -> dict:
+    return yaml.safe_load((REPO / "params.yaml").read_text())
+
+
+@pytest.fixture(scope="session")
+def default_params(default_raw) -> Params:
+    return parse_params(default_raw, "params.yaml")
+
+
+@pytest.fixture(scope="session")
+def smoke_raw() -> dict:
+    return yaml.safe_load((REPO / "params.smoke.yaml").read_text())
+
+
+@pytest.fixture(scope="session")
+def smoke_params(smoke_raw) -> Params:
+    return parse_params(smoke_raw, "params.smoke.yaml")
+
+
+def with_updates(raw: dict, updates: dict[str, object]) -> dict:
+    """A deep copy of raw params with dotted keys set (`simulate.rig.tip_mass_kg`, list indices as digits)."""
+    import copy
+
+    out = copy.deepcopy(raw)
+    for dotted, value in updates.items():
+        node = out
+        parts = dotted.split(".")
+        for part in parts[:-1]:
+            node = node[int(part)] if isinstance(node, list) else node[part]
+        last = parts[-1]
+        if isinstance(node, list):
+            node[int(last)] = value
+        else:
+            node[last] = value
+    return out

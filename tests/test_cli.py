@@ -1,0 +1,61 @@
+"""The command line explains itself and refuses bad input with a clear message and a non-zero exit."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipeline import __version__
+from pipeline.cli import build_parser, main
+
+
+@pytest.mark.parametrize(
+    "argv", [["--help"], ["simulate", "--help"], ["bench", "--help"], ["bench", "simulate", "--help"]]
+)
+def test_help(argv, capsys):
+    with pytest.raises(SystemExit) as caught:
+        build_parser().parse_args(argv)
+    assert caught.value.code == 0
+    out = capsys.readouterr().out
+    assert "usage: flexid" in out
+    assert len(out.splitlines()) > 5
+
+
+def test_version():
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "--version"], capture_output=True, text=True, check=True
+    )
+    assert proc.stdout.strip() == f"flexid {__version__}"
+
+
+def test_console_script_is_installed():
+    script = Path(sys.executable).parent / "flexid"  # the venv's console script, active or not
+    proc = subprocess.run([str(script), "--help"], capture_output=True, text=True, check=False)
+    assert proc.returncode == 0 and "simulate" in proc.stdout
+
+
+def test_seed_table1_is_refused_on_the_command_line(tmp_path, repo_root, capsys):
+    params = tmp_path / "params.yaml"
+    params.write_text(
+        (repo_root / "params.yaml").read_text().replace("rig_preset: sane", "rig_preset: seed_table1")
+    )
+    code = main(
+        [
+            "simulate",
+            "--params",
+            str(params),
+            "--out",
+            str(tmp_path / "raw"),
+            "--metrics",
+            str(tmp_path / "m.json"),
+            "--plots",
+            str(tmp_path / "p"),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "the arm collapses" in err and "drive_stiffness_nm_per_rad[1]" in err
+    assert not (tmp_path / "raw").exists()

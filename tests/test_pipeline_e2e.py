@@ -1,0 +1,70 @@
+"""End to end: `dvc repro` on small parameters in a fresh git + DVC repository, then a no-op second run,
+then `dvc exp run -S` changing one parameter."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+BIN = Path(sys.executable).parent
+
+
+def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = {
+        **os.environ,
+        "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}",
+        "DVC_NO_ANALYTICS": "1",
+        "GIT_AUTHOR_NAME": "flexid-test",
+        "GIT_AUTHOR_EMAIL": "test@flexid.invalid",
+        "GIT_COMMITTER_NAME": "flexid-test",
+        "GIT_COMMITTER_EMAIL": "test@flexid.invalid",
+    }
+    proc = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, check=False, timeout=600)
+    assert proc.returncode == 0, f"{' '.join(args)} failed:\n{proc.stdout}\n{proc.stderr}"
+    return proc
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory, repo_root) -> Path:
+    root = tmp_path_factory.mktemp("project")
+    shutil.copytree(repo_root / "pipeline", root / "pipeline", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(repo_root / "dvc.yaml", root / "dvc.yaml")
+    shutil.copy(repo_root / "params.smoke.yaml", root / "params.yaml")
+    _run(["git", "init", "-q", "-b", "main"], root)
+    _run([str(BIN / "dvc"), "init", "-q"], root)
+    _run([str(BIN / "dvc"), "config", "core.analytics", "false"], root)
+    _run(["git", "add", "-A"], root)
+    _run(["git", "commit", "-q", "-m", "flexid smoke project"], root)
+    return root
+
+
+def test_repro_runs_the_graph_then_has_nothing_to_do(project):
+    first = _run([str(BIN / "dvc"), "repro"], project)
+    assert "Running stage 'simulate'" in first.stdout
+    metrics = json.loads((project / "reports/metrics/simulate.json").read_text())
+    assert set(metrics["episodes"]) == {"circle_00", "random_00"}
+    assert (project / "datasets/raw/circle_00/rig.mcap").is_file()
+    assert (project / "reports/plots/simulate_circle.png").is_file()
+    assert (project / "dvc.lock").is_file()
+    shown = _run([str(BIN / "dvc"), "metrics", "show", "--json"], project)
+    assert "tip_lag_s" in shown.stdout
+
+    second = _run([str(BIN / "dvc"), "repro"], project)
+    assert "Running stage" not in second.stdout
+    assert "up to date" in second.stdout.lower()
+
+
+def test_exp_run_sets_a_parameter(project):
+    _run(["git", "add", "-A"], project)
+    _run(["git", "commit", "-q", "-m", "baseline results"], project)
+    _run([str(BIN / "dvc"), "exp", "run", "-S", "simulate.joint_delay_s=[0.0,0.02,0.05]"], project)
+    truth = json.loads((project / "datasets/raw/circle_00/ground_truth.json").read_text())
+    assert truth["joint_delay_s"] == [0.0, 0.02, 0.05]
