@@ -6,7 +6,7 @@
 seed: 0                        # every random choice (excitations, sensor noise, dropouts) derives from this
 
 simulate:
-  step_s: 0.004                # solver step; results agree to ~5 digits from 0.5 to 5 ms (flexid bench simulate)
+  step_s: 0.004                # solver step; the tip moves < 1 mm between 0.5 and 5 ms steps (flexid bench simulate)
   newton_tolerance: 1.0e-6
   joint_delay_s: [0.0, 0.0, 0.0]   # pure transport delay on each joint's command, inside the rig
   # "sane" uses the rig below. "seed_table1" puts the seed's Table 1 over it (link 1 radius 0.0005 m,

@@ -59,3 +59,14 @@ def test_seed_table1_is_refused_on_the_command_line(tmp_path, repo_root, capsys)
     assert code == 2
     assert "the arm collapses" in err and "drive_stiffness_nm_per_rad[1]" in err
     assert not (tmp_path / "raw").exists()
+
+
+def test_bench_simulate_prints_ratios_side_by_side(repo_root, capsys):
+    from pipeline.bench import simulate as bench_simulate
+
+    rows = bench_simulate.main(repo_root / "params.smoke.yaml", 0.8, [1], [2.0])
+    out = capsys.readouterr().out
+    assert [r["config"] for r in rows] == ["default", "1 el/link", "step 2 ms"]
+    assert rows[0]["wall_ratio_to_default"] == 1.0 and rows[0]["max_tip_difference_mm"] == 0.0
+    assert all(r["wall_s"] > 0 and r["realtime_factor"] > 0 for r in rows)
+    assert "wall / default" in out and "tip diff mm" in out
