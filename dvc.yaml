@@ -17,3 +17,19 @@ stages:
     metrics:
       - reports/metrics/simulate.json:
           cache: false
+  ingest:
+    desc: raw logs → one LeRobot v3 dataset on one time base (datasets/flexarm)
+    cmd: flexid ingest --params params.yaml --out datasets/flexarm --metrics reports/metrics/ingest.json
+    deps:
+      - ${ingest.episodes_dir}        # the raw logs: the simulate stage's, or a real rig's (params.yaml)
+      - pipeline/sources
+      - pipeline/lerobot_io
+      - pipeline/stages/ingest.py
+      - pipeline/params.py
+    params:
+      - ingest
+    outs:
+      - datasets/flexarm
+    metrics:
+      - reports/metrics/ingest.json:
+          cache: false

@@ -75,3 +75,50 @@ simulate:
     bandwidth_hz: 1.0
     amplitude_rad: [0.3, 0.2, 0.3]
     settle_s: 1.0
+
+ingest:
+  fps: 100                     # one time base: the seed rig's 0.01 s
+  repo_id: flexid/flexarm
+  robot_type: flexid_flexarm
+  task: follow the commanded joint trajectory
+  episodes_dir: datasets/raw   # one sub-folder per recorded run; a real rig's logs go here (or point elsewhere)
+  reference: action            # episode time starts at the first command
+  max_gap_s: 0.05              # longer gaps are flagged invalid (<feature>_valid), never interpolated across
+  clock_jump_s: 0.5
+  anti_alias: true
+  streams:                     # `flexid ingest --inspect FILE` lists what a file holds
+    - feature: action          # commanded joint angles
+      file: rig.mcap
+      format: mcap
+      topic: /joint_commands
+      field: position
+      unit: rad
+    - feature: observation.state   # motor-side encoder angles
+      file: rig.mcap
+      format: mcap
+      topic: /joint_states
+      field: position
+      unit: rad
+    - feature: observation.torque  # servo torque at the link side
+      file: rig.mcap
+      format: mcap
+      topic: /joint_states
+      field: effort
+      unit: N·m
+    - feature: observation.strain  # quarter bridges on the link roots
+      file: rig.mcap
+      format: mcap
+      topic: /strain_gauges
+      field: data
+      time: log                # Float64MultiArray has no header
+      unit: V
+      bridge: {gauge_factor: 2.1, excitation_v: 2.0}
+      names: [link1_torsion, link1_bending_out_of_plane, link1_bending_in_plane,
+              link2_torsion, link2_bending_out_of_plane, link2_bending_in_plane]
+    - feature: observation.tip_position   # motion capture, on its own clock
+      file: tracker.csv
+      format: motive_csv
+      rigid_body: tip
+      field: position
+      names: [x, y, z]
+      clock_offset_s: -0.0137  # the tracker's clock runs 13.7 ms ahead of the rig's (align estimates it)

@@ -16,6 +16,8 @@ from pipeline.errors import FlexidError
 
 STAGE_HELP = {
     "simulate": "run the simulated flexible arm (Exudyn) and write raw logs (MCAP, Motive CSV, ground truth)",
+    "ingest": "raw logs (bags, MCAP, Motive CSV, CSV, .mat, video, LeRobot) → one LeRobot v3 dataset",
+    "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
 }
 
@@ -46,6 +48,61 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_ingest(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "ingest",
+        help=STAGE_HELP["ingest"],
+        description=(
+            "Read every episode folder under ingest.episodes_dir (or someone else's LeRobot dataset), map each "
+            "declared stream (topic/field/column, unit, clock offset) onto one fixed-rate time base (low-pass "
+            "before decimation, linear interpolation, never across a gap longer than ingest.max_gap_s: such "
+            "frames are flagged in <feature>_valid) and write a LeRobot v3 dataset with provenance in "
+            "meta/flexid.json. `--inspect FILE` lists what a file holds, to help write the mapping."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file (its ingest section)")
+    p.add_argument("--out", type=Path, default=config.DATASET_DIR, help="dataset folder (replaced)")
+    p.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "ingest.json", help="metrics JSON")
+    p.add_argument("--inspect", type=Path, metavar="FILE", help="list topics/columns/fields of FILE and exit")
+
+    def run(args: argparse.Namespace) -> None:
+        if args.inspect is not None:
+            from pipeline.sources import registry
+
+            print("\n".join(registry.inspect(args.inspect)))
+            return
+        from pipeline.stages import ingest
+
+        ingest.main(args.params, args.out, args.metrics)
+
+    p.set_defaults(func=run)
+
+
+def _add_publish(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "publish",
+        help=STAGE_HELP["publish"],
+        description=(
+            "Push a LeRobot dataset folder to the Hugging Face Hub with lerobot's push_to_hub and its dataset card. "
+            "Needs network and a token; --dry-run lists the files and prints the card without any network."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("path", type=Path, help="dataset folder, e.g. datasets/flexarm")
+    p.add_argument("--repo-id", required=True, help="Hub repository, OWNER/NAME")
+    p.add_argument("--dry-run", action="store_true", help="show what would be uploaded; upload nothing")
+    p.add_argument("--private", action="store_true", help="create the repository as private")
+    p.add_argument("--license", default="apache-2.0", help="licence written in the card")
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import publish
+
+        print("\n".join(publish.main(args.path, args.repo_id, args.dry_run, args.private, args.license)))
+
+    p.set_defaults(func=run)
+
+
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench", help=STAGE_HELP["bench"], description="Benchmarks that print measured ratios."
@@ -72,6 +129,29 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     s.set_defaults(func=run)
 
+    i = bench_sub.add_parser(
+        "ingest",
+        help="ingest throughput against plain mcap/rosbags iteration, and frames/s written to LeRobot",
+        description=(
+            "Reads one MCAP topic and one ROS 1 bag topic with flexid's readers and with the plain libraries "
+            "(raw iteration, then decoding) and prints messages/s and the ratio; then runs ingest on the smoke "
+            "rig's raw logs and prints frames/s read and written."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    i.add_argument("--mcap", type=Path, default=config.RAW_DIR / "circle_00" / "rig.mcap", help="an MCAP file")
+    i.add_argument("--bag", type=Path, default=Path("../shared/data/real/ros1_tiago/arm_jointstate.bag"),
+                   help="a ROS 1 bag with /arm_right_controller/state")
+    i.add_argument("--params", type=Path, default=Path("params.smoke.yaml"), help="params for the write test")
+    i.add_argument("--repeat", type=int, default=3, help="best of this many runs")
+
+    def run_ingest(args: argparse.Namespace) -> None:
+        from pipeline.bench import ingest as bench_ingest
+
+        bench_ingest.main(args.mcap, args.bag, args.params, args.repeat)
+
+    i.set_defaults(func=run_ingest)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -85,6 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="STAGE")
     _add_simulate(sub)
+    _add_ingest(sub)
+    _add_publish(sub)
     _add_bench(sub)
     return parser
 

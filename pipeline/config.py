@@ -4,5 +4,6 @@ from pathlib import Path
 
 PARAMS = Path("params.yaml")
 RAW_DIR = Path("datasets/raw")
+DATASET_DIR = Path("datasets/flexarm")
 METRICS_DIR = Path("reports/metrics")
 PLOTS_DIR = Path("reports/plots")

@@ -17,3 +17,7 @@ class PhysicsError(FlexidError):
 
 class SimulationError(FlexidError):
     """The solver failed, or the simulated rig left the physically plausible range."""
+
+
+class IngestError(FlexidError):
+    """A raw log is missing, truncated, corrupt, or does not hold what its mapping says."""

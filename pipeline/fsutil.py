@@ -60,3 +60,21 @@ def sha256_file(path: Path, chunk_bytes: int = 1 << 20) -> str:
         while block := handle.read(chunk_bytes):
             digest.update(block)
     return digest.hexdigest()
+
+
+@contextlib.contextmanager
+def atomic_new_dir(final: Path) -> Iterator[Path]:
+    """Like atomic_dir, but the yielded path does not exist yet (for writers that insist on creating it)."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.parent / f".{final.name}.tmp-{os.getpid()}-{os.urandom(4).hex()}"
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if not tmp.is_dir():
+        raise RuntimeError(f"{tmp} was not created")
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)

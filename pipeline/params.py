@@ -175,9 +175,106 @@ class SimulateParams(Strict):
         return self
 
 
+class BridgeParams(Strict):
+    """Strain-gauge bridge: volts to strain, ε = 4·V / (active_arms · GF · V_ex)."""
+
+    gauge_factor: Positive
+    excitation_v: Positive
+    active_arms: Annotated[int, Field(ge=1, le=4)] = 1
+
+
+class EncoderParams(Strict):
+    """Incremental encoder on the motor shaft: counts to link-side radians."""
+
+    pulses_per_rev: Annotated[int, Field(ge=1)]
+    gear_ratio: Positive = 1.0
+    quadrature: Literal[1, 2, 4] = 1
+
+
+SourceFormat = Literal["ros", "mcap", "motive_csv", "csv", "mat", "video", "lerobot"]
+
+
+class StreamSpec(Strict):
+    """Where one dataset feature comes from: a file (relative to the episode folder), a topic or column,
+    its unit and its clock offset. `flexid ingest --inspect FILE` lists what a file holds."""
+
+    feature: Annotated[str, Field(pattern=r"^(action|observation\.[A-Za-z0-9_.]+)$")]
+    file: str
+    format: SourceFormat
+    topic: str | None = None  # ros, mcap
+    typestore: str | None = None  # ros: message definitions for bags that carry none (rosbags Stores name)
+    field: str | None = None  # dotted message field; csv/mat column or field; motive: position/rotation
+    columns: list[str] | None = None  # csv: the value columns
+    time: str = "header"  # ros/mcap: header or log; csv/mat: the time column/field
+    time_scale: Positive = 1.0  # multiply the time column by this to get seconds
+    rate_hz: Positive | None = None  # for a source without a time column
+    rigid_body: str | None = None  # motive_csv
+    time_origin: Literal["capture_start", "zero"] = "capture_start"  # motive_csv
+    names: list[str] | None = None
+    select: list[int] | None = None  # keep these channels (0-based) of a wider field
+    transpose: bool = False  # mat arrays stored channels × samples
+    unit: str = "1"  # declared unit of the source; converted to SI (deg → rad, mm → m, ...)
+    bridge: BridgeParams | None = None  # unit V: a strain-gauge bridge
+    encoder: EncoderParams | None = None  # unit counts: an incremental encoder
+    clock_offset_s: float = 0.0  # added to the source's clock to put it on the episode's clock
+
+    @model_validator(mode="after")
+    def _complete(self) -> StreamSpec:
+        needs = {
+            "ros": ("topic", "field"),
+            "mcap": ("topic", "field"),
+            "motive_csv": ("rigid_body", "field"),
+            "mat": ("field",),
+            "lerobot": ("field",),
+        }.get(self.format, ())
+        missing = [name for name in needs if getattr(self, name) is None]
+        if self.format == "csv" and not self.columns:
+            missing.append("columns")
+        if missing:
+            raise ValueError(f"format {self.format} needs {', '.join(missing)}")
+        if self.unit == "V" and self.bridge is None:
+            raise ValueError("unit V needs a bridge (gauge_factor, excitation_v) to become strain")
+        if self.unit == "counts" and self.encoder is None:
+            raise ValueError("unit counts needs an encoder (pulses_per_rev, gear_ratio) to become radians")
+        if self.format in ("csv", "mat") and self.time == "header" and self.rate_hz is None:
+            raise ValueError("csv and mat sources need `time` (the time column or field) or `rate_hz`")
+        if self.format in ("ros", "mcap") and self.time not in ("header", "log"):
+            raise ValueError("time must be header or log for ros sources")
+        return self
+
+
+class IngestParams(Strict):
+    fps: Annotated[int, Field(ge=1, le=10000)] = 100
+    repo_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+/[A-Za-z0-9_.-]+$")] = "flexid/flexarm"
+    robot_type: str = "flexid_flexarm"
+    task: str = "follow the commanded joint trajectory"
+    # every sub-folder of episodes_dir is one recorded run (one episode), in name order; `episodes` picks some
+    episodes_dir: str = "datasets/raw"
+    episodes: list[str] | None = None
+    reference: str = "action"  # the feature whose clock starts the episode (frame times are k/fps after it)
+    max_gap_s: Positive = 0.05  # longer gaps are marked invalid, not interpolated across
+    clock_jump_s: Positive = 0.5  # a disagreement between a source's two clocks beyond this is an error
+    anti_alias: bool = True
+    streams: Annotated[list[StreamSpec], Field(min_length=1)]
+
+    @model_validator(mode="after")
+    def _features(self) -> IngestParams:
+        features = [s.feature for s in self.streams]
+        duplicated = sorted({f for f in features if features.count(f) > 1})
+        if duplicated:
+            raise ValueError(f"features mapped twice: {duplicated}")
+        if self.reference not in features:
+            raise ValueError(f"reference {self.reference!r} is not one of the mapped features {features}")
+        formats = {s.format for s in self.streams}
+        if "lerobot" in formats and formats != {"lerobot"}:
+            raise ValueError("a lerobot source brings its own episodes: map every feature from it")
+        return self
+
+
 class Params(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
     simulate: SimulateParams
+    ingest: IngestParams | None = None
 
 
 # The seed's Table 1 as printed. Applied by rig_preset: seed_table1; the rig then collapses under gravity.

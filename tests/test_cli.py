@@ -70,3 +70,13 @@ def test_bench_simulate_prints_ratios_side_by_side(repo_root, capsys):
     assert rows[0]["wall_ratio_to_default"] == 1.0 and rows[0]["max_tip_difference_mm"] == 0.0
     assert all(r["wall_s"] > 0 and r["realtime_factor"] > 0 for r in rows)
     assert "wall / default" in out and "tip diff mm" in out
+
+
+def test_bench_ingest_readers_count_the_same_messages(repo_root):
+    from pipeline.bench import ingest as bench_ingest
+    from tests.ingest_helpers import real
+
+    rows = bench_ingest.ros1_rows(real("ros1_tiago", "arm_jointstate.bag"), "/arm_right_controller/state",
+                                  "actual.positions", repeat=1)
+    assert [r["messages"] for r in rows] == [2206, 2206, 2206]
+    assert all(r["s"] > 0 for r in rows)

@@ -1,0 +1,89 @@
+"""Write a LeRobot v3 dataset with lerobot's own API: `LeRobotDataset.create`, `add_frame`,
+`save_episode`, `finalize`, plus flexid's provenance in `meta/flexid.json`. The dataset is built in a
+temporary folder and renamed into place only when complete."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.fsutil import atomic_new_dir
+
+PROVENANCE_FILE = "flexid.json"
+
+
+@dataclass
+class Episode:
+    """One episode's frames: feature name → array of (n_frames, ...) in the feature's dtype."""
+
+    name: str
+    frames: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(next(iter(self.frames.values())))
+
+
+def offline_environment() -> None:
+    """lerobot reads HF_HUB_OFFLINE when it is imported: set it (and a writable HF_HOME) before that."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("HF_HOME", str(Path.home() / ".cache" / "flexid" / "hf-home"))
+
+
+def write(
+    root: Path,
+    repo_id: str,
+    fps: int,
+    features: dict[str, dict],
+    episodes: Iterable[Episode],
+    task: str,
+    robot_type: str,
+    provenance: dict,
+    progress=None,
+) -> dict:
+    """Write every episode; returns {'frames', 'episodes', 'write_s'}."""
+    offline_environment()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    import datasets
+
+    datasets.disable_progress_bars()
+    use_videos = any(f["dtype"] == "video" for f in features.values())
+    frames_written = 0
+    count = 0
+    start = time.perf_counter()
+    with atomic_new_dir(root) as tmp:
+        dataset = LeRobotDataset.create(
+            repo_id, fps, features, root=tmp, robot_type=robot_type, use_videos=use_videos
+        )
+        for episode in episodes:
+            n = len(episode)
+            for i in range(n):
+                frame = {name: values[i] for name, values in episode.frames.items()}
+                frame["task"] = task
+                dataset.add_frame(frame)
+            dataset.save_episode()
+            frames_written += n
+            count += 1
+            if progress is not None:
+                progress(episode.name, n)
+        dataset.finalize()
+        (tmp / "meta" / PROVENANCE_FILE).write_text(json.dumps(provenance, indent=2) + "\n")
+    return {"frames": frames_written, "episodes": count, "write_s": time.perf_counter() - start}
+
+
+def float_feature(names: list[str]) -> dict:
+    return {"dtype": "float32", "shape": (len(names),), "names": list(names)}
+
+
+def valid_feature() -> dict:
+    return {"dtype": "bool", "shape": (1,), "names": None}
+
+
+def video_feature(height: int, width: int) -> dict:
+    return {"dtype": "video", "shape": (height, width, 3), "names": ["height", "width", "channels"]}

@@ -1,0 +1,108 @@
+"""Bare MCAP files of ROS 2 messages through mcap's reader with mcap-ros2-support's decoder (CRCs checked)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import IngestError
+from pipeline.params import StreamSpec
+from pipeline.sources import messages
+from pipeline.sources.stream import Stream
+
+
+def _reader(handle):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    return make_reader(handle, validate_crcs=True, decoder_factories=[DecoderFactory()])
+
+
+def _check_file(path: Path) -> None:
+    if not path.is_file():
+        raise IngestError(f"{path}: file not found")
+    if path.stat().st_size == 0:
+        raise IngestError(f"{path}: empty file")
+
+
+def read(spec: StreamSpec, path: Path) -> list[Stream]:
+    _check_file(path)
+    where = f"{path} {spec.topic}"
+    rows, stamps, log_times, names = [], [], [], None
+    with open(path, "rb") as handle:
+        try:
+            reader = _reader(handle)
+            summary = reader.get_summary()
+            if summary is None:
+                raise IngestError(
+                    f"{path}: MCAP file has no summary (truncated: the recording was not closed)"
+                )
+            topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+            if spec.topic not in topics:
+                raise IngestError(f"{path}: topic {spec.topic!r} not found; the file has {sorted(topics)}")
+            for _, _, message, decoded in reader.iter_decoded_messages(topics=[spec.topic]):
+                row, default_names = messages.to_row(
+                    messages.resolve(decoded, spec.field, where), spec.field, where
+                )
+                if names is None:
+                    names = messages.own_names(decoded, len(row)) or default_names
+                rows.append(row)
+                log_times.append(message.log_time * 1e-9)
+                stamps.append(messages.header_time_s(decoded) if spec.time == "header" else None)
+        except IngestError:
+            raise
+        except Exception as error:  # mcap raises InvalidMagic, CRC and record errors; the decoder its own
+            raise IngestError(
+                f"{path}: not a readable MCAP file (truncated or corrupt?): {type(error).__name__}: {error}"
+            ) from None
+    if not rows:
+        raise IngestError(f"{where}: the topic has no messages")
+    log_s = np.array(log_times)
+    if spec.time == "header":
+        if any(s is None for s in stamps):
+            raise IngestError(f"{where}: messages have no header stamp; set time: log for this stream")
+        time_s, second = np.array(stamps), log_s
+    else:
+        time_s, second = log_s, None
+    values = messages.rows_to_arrays(rows, where, spec.field)
+    return [
+        Stream(
+            spec.feature,
+            str(path),
+            f"{spec.topic}.{spec.field}",
+            time_s,
+            values,
+            names or [],
+            spec.unit,
+            second_clock_s=second,
+        )
+    ]
+
+
+def metadata(path: Path) -> dict[str, dict[str, str]]:
+    _check_file(path)
+    with open(path, "rb") as handle:
+        return {record.name: dict(record.metadata) for record in _reader(handle).iter_metadata()}
+
+
+def inspect(path: Path) -> list[str]:
+    _check_file(path)
+    with open(path, "rb") as handle:
+        try:
+            summary = _reader(handle).get_summary()
+        except Exception as error:
+            raise IngestError(f"{path}: not a readable MCAP file: {type(error).__name__}: {error}") from None
+    if summary is None or summary.statistics is None:
+        raise IngestError(f"{path}: MCAP file has no summary (truncated?)")
+    stats = summary.statistics
+    span = (stats.message_end_time - stats.message_start_time) * 1e-9
+    lines = [f"{path}: MCAP, {stats.message_count} messages over {span:.3f} s"]
+    for channel_id, channel in sorted(summary.channels.items(), key=lambda kv: kv[1].topic):
+        count = stats.channel_message_counts.get(channel_id, 0)
+        rate = count / span if span > 0 else float("nan")
+        schema = summary.schemas[channel.schema_id].name
+        lines.append(f"  {channel.topic:<40} {schema:<50} {count:>8} msgs  {rate:8.2f} Hz")
+    for name, values in metadata(path).items():
+        lines.append(f"  metadata {name}: {values}")
+    return lines

@@ -1,0 +1,82 @@
+"""Field access into decoded ROS messages (rosbags' dataclasses and mcap-ros2's dynamic objects alike).
+
+A field is a dotted path (`desired.positions`, `wrench.force`, `pose.position`). What it reaches becomes a
+row of floats: a number, a numeric array, or a message whose fields are all numbers (a Vector3 gives x, y,
+z). Channel names come from the message's own `name`/`joint_names` list when it has one of the right length.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import IngestError
+
+
+def _fields_of(obj: Any) -> list[str]:
+    if hasattr(obj, "__dataclass_fields__"):
+        return [f for f in obj.__dataclass_fields__ if not f.startswith("_")]
+    slots = getattr(obj, "__slots__", None)
+    if slots:
+        return [s for s in slots if not s.startswith("_")]
+    return [k for k in vars(obj) if not k.startswith("_")] if hasattr(obj, "__dict__") else []
+
+
+def resolve(message: Any, path: str, where: str) -> Any:
+    node = message
+    for part in path.split("."):
+        if not hasattr(node, part):
+            raise IngestError(
+                f"{where}: field {path!r} not found: {type(node).__name__} has {_fields_of(node)}"
+            )
+        node = getattr(node, part)
+    return node
+
+
+def to_row(value: Any, path: str, where: str) -> tuple[np.ndarray, list[str]]:
+    if isinstance(value, int | float | np.number):
+        return np.array([float(value)]), [path]
+    if isinstance(value, np.ndarray | list | tuple):
+        try:
+            row = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise IngestError(
+                f"{where}: field {path!r} holds {type(value).__name__} of non-numbers"
+            ) from None
+        if row.size == 0:
+            raise IngestError(
+                f"{where}: field {path!r} is empty in this message (the driver did not fill it)"
+            )
+        return row.ravel(), [f"{path}[{i}]" for i in range(row.size)]
+    leaves = _fields_of(value)
+    if leaves and all(isinstance(getattr(value, f), int | float | np.number) for f in leaves):
+        return np.array([float(getattr(value, f)) for f in leaves]), [f"{path}.{f}" for f in leaves]
+    raise IngestError(
+        f"{where}: field {path!r} is a {type(value).__name__}, not numbers; pick one of {leaves}"
+    )
+
+
+def own_names(message: Any, width: int) -> list[str] | None:
+    for attribute in ("name", "joint_names"):
+        names = getattr(message, attribute, None)
+        if isinstance(names, list | tuple) and len(names) == width and all(isinstance(n, str) for n in names):
+            return list(names)
+    return None
+
+
+def header_time_s(message: Any) -> float | None:
+    header = getattr(message, "header", None)
+    stamp = getattr(header, "stamp", None)
+    if stamp is None:
+        return None
+    sec = getattr(stamp, "sec", getattr(stamp, "secs", None))
+    nanosec = getattr(stamp, "nanosec", getattr(stamp, "nsecs", 0))
+    return None if sec is None else float(sec) + float(nanosec) * 1e-9
+
+
+def rows_to_arrays(rows: list[np.ndarray], where: str, path: str) -> np.ndarray:
+    widths = {len(r) for r in rows}
+    if len(widths) > 1:
+        raise IngestError(f"{where}: field {path!r} changes width between messages ({sorted(widths)})")
+    return np.vstack(rows) if rows else np.zeros((0, 0))

@@ -1,0 +1,144 @@
+"""ROS 1 bags and ROS 2 bags (SQLite3 or MCAP storage) through rosbags' AnyReader and its typestores.
+
+A ROS 2 bag folder is read through the storage files its metadata.yaml lists, not the folder: given the
+folder, rosbags 0.11.9 numbers topics in metadata.yaml's order, and where the storage numbers them
+differently (rosbag2's own test bags do) every query matches nothing and it silently yields no messages.
+Given the .db3/.mcap files it uses the storage's own numbering and reads them all.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from pipeline.errors import IngestError
+from pipeline.params import StreamSpec
+from pipeline.sources import messages
+from pipeline.sources.stream import Stream
+
+
+def storage_files(path: Path) -> list[Path]:
+    """The files to open for `path`: itself, or the storage files of a ROS 2 bag folder."""
+    if not path.is_dir():
+        return [path]
+    metadata = path / "metadata.yaml"
+    if not metadata.is_file():
+        raise IngestError(f"{path}: a folder without metadata.yaml is not a ROS 2 bag")
+    try:
+        info = yaml.safe_load(metadata.read_text())["rosbag2_bagfile_information"]
+        files = [path / name for name in info["relative_file_paths"]]
+    except (yaml.YAMLError, KeyError, TypeError) as error:
+        raise IngestError(f"{metadata}: not a rosbag2 metadata file: {error}") from None
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise IngestError(f"{path}: storage file(s) listed in metadata.yaml are missing: {missing}")
+    return files
+
+
+def _typestore(name: str | None, path: Path):
+    if name is None:
+        return None
+    from rosbags.typesys import Stores, get_typestore
+
+    try:
+        return get_typestore(Stores[name])
+    except KeyError:
+        raise IngestError(
+            f"{path}: unknown typestore {name!r}; use one of {[s.name for s in Stores]}"
+        ) from None
+
+
+def _open(path: Path, typestore: str | None = None):
+    from rosbags.highlevel import AnyReader
+
+    if not path.exists():
+        raise IngestError(f"{path}: file not found")
+    if path.is_file() and path.stat().st_size == 0:
+        raise IngestError(f"{path}: empty file")
+    try:
+        reader = AnyReader(storage_files(path), default_typestore=_typestore(typestore, path))
+        reader.open()
+    except IngestError:
+        raise
+    except Exception as error:  # rosbags raises its own ReaderError, or struct/zlib errors on garbage
+        raise IngestError(
+            f"{path}: not a readable ROS bag (truncated or corrupt?): {type(error).__name__}: {error}"
+        ) from None
+    return reader
+
+
+def read(spec: StreamSpec, path: Path) -> list[Stream]:
+    where = f"{path} {spec.topic}"
+    reader = _open(path, spec.typestore)
+    try:
+        connections = [c for c in reader.connections if c.topic == spec.topic]
+        if not connections:
+            topics = sorted({f"{c.topic} ({c.msgtype})" for c in reader.connections})
+            raise IngestError(f"{path}: topic {spec.topic!r} not found; the bag has {topics}")
+        rows, stamps, log_times, names = [], [], [], None
+        try:
+            for connection, log_ns, raw in reader.messages(connections=connections):
+                try:
+                    message = reader.deserialize(raw, connection.msgtype)
+                except Exception as error:
+                    raise IngestError(
+                        f"{where}: cannot decode {connection.msgtype} ({error}): the message definition in use "
+                        "(the bag's own, or rosbags' typestore where the bag carries none) does not match the "
+                        "bytes; the bag is corrupt, or it needs `typestore` (e.g. ROS2_FOXY) in the stream's mapping"
+                    ) from None
+                row, default_names = messages.to_row(
+                    messages.resolve(message, spec.field, where), spec.field, where
+                )
+                if names is None:
+                    names = messages.own_names(message, len(row)) or default_names
+                rows.append(row)
+                log_times.append(log_ns * 1e-9)
+                stamps.append(messages.header_time_s(message) if spec.time == "header" else None)
+        except IngestError:
+            raise
+        except Exception as error:
+            raise IngestError(
+                f"{where}: cannot read messages (truncated or corrupt?): {type(error).__name__}: {error}"
+            ) from None
+    finally:
+        reader.close()
+    if not rows:
+        raise IngestError(f"{where}: the topic has no messages")
+    log_s = np.array(log_times)
+    if spec.time == "header":
+        if any(s is None for s in stamps):
+            raise IngestError(f"{where}: messages have no header stamp; set time: log for this stream")
+        time_s, second = np.array(stamps), log_s
+    else:
+        time_s, second = log_s, None
+    values = messages.rows_to_arrays(rows, where, spec.field)
+    return [
+        Stream(
+            spec.feature,
+            str(path),
+            f"{spec.topic}.{spec.field}",
+            time_s,
+            values,
+            names or [],
+            spec.unit,
+            second_clock_s=second,
+        )
+    ]
+
+
+def inspect(path: Path) -> list[str]:
+    reader = _open(path)
+    try:
+        span = (reader.end_time - reader.start_time) * 1e-9
+        lines = [
+            f"{path}: ROS bag, {reader.message_count} messages over {span:.3f} s "
+            f"(from {reader.start_time * 1e-9:.3f} to {reader.end_time * 1e-9:.3f} s since the epoch)"
+        ]
+        for c in sorted(reader.connections, key=lambda c: c.topic):
+            rate = c.msgcount / span if span > 0 else float("nan")
+            lines.append(f"  {c.topic:<40} {c.msgtype:<50} {c.msgcount:>8} msgs  {rate:8.2f} Hz")
+        return lines
+    finally:
+        reader.close()
