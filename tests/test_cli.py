@@ -76,7 +76,8 @@ def test_bench_ingest_readers_count_the_same_messages(repo_root):
     from pipeline.bench import ingest as bench_ingest
     from tests.ingest_helpers import real
 
-    rows = bench_ingest.ros1_rows(real("ros1_tiago", "arm_jointstate.bag"), "/arm_right_controller/state",
-                                  "actual.positions", repeat=1)
+    rows = bench_ingest.ros1_rows(
+        real("ros1_tiago", "arm_jointstate.bag"), "/arm_right_controller/state", "actual.positions", repeat=1
+    )
     assert [r["messages"] for r in rows] == [2206, 2206, 2206]
     assert all(r["s"] > 0 for r in rows)
