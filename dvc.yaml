@@ -33,3 +33,25 @@ stages:
     metrics:
       - reports/metrics/ingest.json:
           cache: false
+  align:
+    desc: per-joint delays (wave prior + cross-correlation), tracker clock offset, lead sweep → aligned dataset
+    cmd: flexid align --params params.yaml --dataset datasets/flexarm --out datasets/flexarm-aligned --metrics reports/metrics/align.json --plots reports/plots
+    deps:
+      - datasets/flexarm
+      - pipeline/align
+      - pipeline/stages/align.py
+      - pipeline/lerobot_io
+      - pipeline/params.py
+    params:
+      - seed
+      - align
+      - simulate.rig
+    outs:
+      - datasets/flexarm-aligned
+      - reports/plots/align_xcorr.png:
+          cache: false
+      - reports/plots/align_lead_sweep.png:
+          cache: false
+    metrics:
+      - reports/metrics/align.json:
+          cache: false

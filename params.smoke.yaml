@@ -122,3 +122,23 @@ ingest:
       field: position
       names: [x, y, z]
       clock_offset_s: -0.0137  # the tracker's clock runs 13.7 ms ahead of the rig's (align estimates it)
+align:
+  repo_id: flexid/flexarm-aligned
+  reference: action            # what was commanded
+  joint_response: observation.state   # each joint's encoder, channel by channel
+  tip_response: observation.tip_position   # the tracked tip, against the rigid FK of the commands
+  max_lag_s: 1.0
+  min_lag_s: -0.1              # room below zero, so a zero delay is not at the window's edge
+  min_peak_corr: 0.5           # weaker peaks are 'no reliable estimate'
+  max_ci_s: 0.05               # so are wider 95 % intervals
+  ambiguity_ratio: 0.9         # a second peak this high (a periodic signal) is 'ambiguous'
+  prewhiten: false             # true: whiten by the command's AR fit (Box–Jenkins), for coloured signals
+  ar_order: 8
+  bootstrap: 200
+  block_s: 1.0
+  clock_offset_max_s: 0.1
+  lead_sweep:                  # the seed's Table 3, with a quick least-squares forward model
+    offsets_s: [-0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03]
+    include_s: [0.28, 0.29, 0.30]
+    poly_degree: 3
+    split: [0.7, 0.15, 0.15]   # the seed's random split

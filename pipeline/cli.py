@@ -17,6 +17,7 @@ from pipeline.errors import FlexidError
 STAGE_HELP = {
     "simulate": "run the simulated flexible arm (Exudyn) and write raw logs (MCAP, Motive CSV, ground truth)",
     "ingest": "raw logs (bags, MCAP, Motive CSV, CSV, .mat, video, LeRobot) → one LeRobot v3 dataset",
+    "align": "per-joint delays (wave prior + cross-correlation), tracker clock offset, lead sweep, aligned dataset",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
 }
@@ -75,6 +76,33 @@ def _add_ingest(sub: argparse._SubParsersAction) -> None:
         from pipeline.stages import ingest
 
         ingest.main(args.params, args.out, args.metrics)
+
+    p.set_defaults(func=run)
+
+
+def _add_align(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "align",
+        help=STAGE_HELP["align"],
+        description=(
+            "Measure each joint's delay between the command and its sensor by FFT cross-correlation (with a "
+            "95 % block-bootstrap interval, or 'no reliable estimate' and why), beside the wave-propagation "
+            "prior from the links' material and geometry; the tip's delay; the tracker's clock offset against "
+            "the encoders; the seed's lead sweep; and write the aligned dataset (each response advanced by its "
+            "delay). Parameters: the align section (and simulate.rig for the links)."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file")
+    p.add_argument("--dataset", type=Path, default=config.DATASET_DIR, help="the ingested dataset")
+    p.add_argument("--out", type=Path, default=config.ALIGNED_DIR, help="aligned dataset folder (replaced)")
+    p.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "align.json", help="metrics JSON")
+    p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for plots")
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import align
+
+        align.main(args.params, args.dataset, args.out, args.metrics, args.plots)
 
     p.set_defaults(func=run)
 
@@ -139,9 +167,15 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    i.add_argument("--mcap", type=Path, default=config.RAW_DIR / "circle_00" / "rig.mcap", help="an MCAP file")
-    i.add_argument("--bag", type=Path, default=Path("../shared/data/real/ros1_tiago/arm_jointstate.bag"),
-                   help="a ROS 1 bag with /arm_right_controller/state")
+    i.add_argument(
+        "--mcap", type=Path, default=config.RAW_DIR / "circle_00" / "rig.mcap", help="an MCAP file"
+    )
+    i.add_argument(
+        "--bag",
+        type=Path,
+        default=Path("../shared/data/real/ros1_tiago/arm_jointstate.bag"),
+        help="a ROS 1 bag with /arm_right_controller/state",
+    )
     i.add_argument("--params", type=Path, default=Path("params.smoke.yaml"), help="params for the write test")
     i.add_argument("--repeat", type=int, default=3, help="best of this many runs")
 
@@ -151,6 +185,29 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         bench_ingest.main(args.mcap, args.bag, args.params, args.repeat)
 
     i.set_defaults(func=run_ingest)
+
+    a = bench_sub.add_parser(
+        "align",
+        help="FFT cross-correlation against direct numpy.correlate by length; accuracy against injected delays",
+        description=(
+            "Times numpy.correlate (direct, O(n²)) and scipy's FFT correlation on the same signals for growing "
+            "lengths and prints the ratio and their largest difference, then the delay estimator's error and its "
+            "interval's coverage on signals with known injected delays."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    a.add_argument(
+        "--lengths", type=int, nargs="+", default=[1000, 4000, 16000, 64000], help="samples per signal"
+    )
+    a.add_argument("--repeat", type=int, default=3, help="best of this many runs")
+    a.add_argument("--trials", type=int, default=20, help="random signals per injected delay")
+
+    def run_align(args: argparse.Namespace) -> None:
+        from pipeline.bench import align as bench_align
+
+        bench_align.main(args.lengths, args.repeat, args.trials)
+
+    a.set_defaults(func=run_align)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -166,6 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="STAGE")
     _add_simulate(sub)
     _add_ingest(sub)
+    _add_align(sub)
     _add_publish(sub)
     _add_bench(sub)
     return parser

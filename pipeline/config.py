@@ -5,5 +5,6 @@ from pathlib import Path
 PARAMS = Path("params.yaml")
 RAW_DIR = Path("datasets/raw")
 DATASET_DIR = Path("datasets/flexarm")
+ALIGNED_DIR = Path("datasets/flexarm-aligned")
 METRICS_DIR = Path("reports/metrics")
 PLOTS_DIR = Path("reports/plots")

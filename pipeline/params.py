@@ -271,10 +271,52 @@ class IngestParams(Strict):
         return self
 
 
+class LeadSweepParams(Strict):
+    offsets_s: list[float] = [-0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03]  # around the measured tip delay
+    include_s: list[float] = [0.28, 0.29, 0.30]  # the seed's candidates
+    poly_degree: Annotated[int, Field(ge=1, le=5)] = 3
+    split: Annotated[list[float], Field(min_length=3, max_length=3)] = [0.7, 0.15, 0.15]
+
+    @field_validator("split")
+    @classmethod
+    def _fractions(cls, value: list[float]) -> list[float]:
+        if any(v <= 0 for v in value) or abs(sum(value) - 1) > 1e-9:
+            raise ValueError(f"train/val/test fractions must be > 0 and sum to 1, got {value}")
+        return value
+
+
+class AlignParams(Strict):
+    repo_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+/[A-Za-z0-9_.-]+$")] = "flexid/flexarm-aligned"
+    reference: str = "action"  # what was commanded
+    joint_response: str = "observation.state"  # what each joint's sensor saw, channel by channel
+    tip_response: str | None = "observation.tip_position"  # the tracked tip, against the rigid FK of commands
+    max_lag_s: Positive = 1.0
+    min_lag_s: float = -0.1  # room below zero so that a zero delay is not at the window's edge
+    min_peak_corr: Annotated[float, Field(gt=0, le=1)] = 0.5
+    max_ci_s: Positive = 0.05
+    ambiguity_ratio: Annotated[float, Field(gt=0, le=1)] = 0.9
+    # whiten both series by the reference's AR fit (Box–Jenkins): a sharper peak for coloured signals; through
+    # a slow lag the whitened correlation is the impulse response, whose peak is low (a lag of 1/Kv = 0.29 s
+    # at 100 Hz peaks near 0.13), so it is then refused by min_peak_corr
+    prewhiten: bool = False
+    ar_order: Annotated[int, Field(ge=1, le=64)] = 8
+    bootstrap: Annotated[int, Field(ge=20, le=10000)] = 200
+    block_s: Positive = 1.0
+    clock_offset_max_s: Positive = 0.1
+    lead_sweep: LeadSweepParams = LeadSweepParams()
+
+    @model_validator(mode="after")
+    def _window(self) -> AlignParams:
+        if self.min_lag_s >= self.max_lag_s:
+            raise ValueError(f"min_lag_s {self.min_lag_s} must be below max_lag_s {self.max_lag_s}")
+        return self
+
+
 class Params(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
     simulate: SimulateParams
     ingest: IngestParams | None = None
+    align: AlignParams | None = None
 
 
 # The seed's Table 1 as printed. Applied by rig_preset: seed_table1; the rig then collapses under gravity.

@@ -48,7 +48,8 @@ def project(tmp_path_factory, repo_root) -> Path:
 
 def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     first = _run([str(BIN / "dvc"), "repro"], project)
-    assert "Running stage 'simulate'" in first.stdout and "Running stage 'ingest'" in first.stdout
+    for stage in ("simulate", "ingest", "align"):
+        assert f"Running stage '{stage}'" in first.stdout
     metrics = json.loads((project / "reports/metrics/simulate.json").read_text())
     assert set(metrics["episodes"]) == {"circle_00", "random_00"}
     assert (project / "datasets/raw/circle_00/rig.mcap").is_file()
@@ -56,6 +57,9 @@ def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     assert (project / "dvc.lock").is_file()
     ingested = json.loads((project / "reports/metrics/ingest.json").read_text())
     assert ingested["episodes"] == 2 and (project / "datasets/flexarm/meta/flexid.json").is_file()
+    aligned = json.loads((project / "reports/metrics/align.json").read_text())
+    assert set(aligned["joints"]) == {"joint1", "joint2", "joint3"}
+    assert (project / "datasets/flexarm-aligned/meta/info.json").is_file()
     shown = _run([str(BIN / "dvc"), "metrics", "show", "--json"], project)
     assert "tip_lag_s" in shown.stdout
 

@@ -87,8 +87,16 @@ def write_rate(params_path: Path, min_frames: int = 5000) -> dict:
         repeats = max(1, -(-min_frames // read_frames))
         episodes = prepared * repeats
         features, flagged = ingest.build_features(episodes)
-        written = writer.write(root / "ds", section.repo_id, section.fps, features,
-                               ingest.episodes_for_writer(episodes, flagged), section.task, section.robot_type, {})
+        written = writer.write(
+            root / "ds",
+            section.repo_id,
+            section.fps,
+            features,
+            ingest.episodes_for_writer(episodes, flagged),
+            section.task,
+            section.robot_type,
+            {},
+        )
     return {"read_frames": read_frames, "read_s": read_s, **written}
 
 
@@ -96,7 +104,9 @@ def main(mcap: Path, bag: Path, params_path: Path, repeat: int = 3) -> dict:
     rows = mcap_rows(mcap, "/joint_states", "position", repeat) + ros1_rows(
         bag, "/arm_right_controller/state", "actual.positions", repeat
     )
-    print(f"flexid bench ingest (best of {repeat}); ratio = flexid time / plain library time on the same file")
+    print(
+        f"flexid bench ingest (best of {repeat}); ratio = flexid time / plain library time on the same file"
+    )
     print(f"{'case':<72}{'messages':>9}{'msgs/s':>11}{'ratio':>8}")
     for group in (rows[:3], rows[3:]):
         base = group[0]["s"]

@@ -87,3 +87,7 @@ def valid_feature() -> dict:
 
 def video_feature(height: int, width: int) -> dict:
     return {"dtype": "video", "shape": (height, width, 3), "names": ["height", "width", "channels"]}
+
+
+# columns lerobot adds to every dataset itself
+LEROBOT_DEFAULTS = frozenset({"timestamp", "frame_index", "episode_index", "index", "task_index"})

@@ -54,3 +54,56 @@ def circle_tracking(
     ax_time.grid(alpha=0.3)
     save(fig, path)
     plt.close(fig)
+
+
+def correlation_curves(path: Path, joints: dict, tip, priors: dict) -> None:
+    """Normalised cross-correlation against lag for each joint (and the tip), with the estimate marked."""
+    plt = _pyplot()
+    panels = list(joints.items()) + ([("tip", tip)] if tip is not None else [])
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
+    for ax, (name, estimate) in zip(axes[0], panels, strict=True):
+        if len(estimate.corr):
+            ax.plot(estimate.lags_s, estimate.corr, lw=1.2)
+        if estimate.delay_s is not None:
+            ax.axvline(estimate.delay_s, color="C1", lw=1, label=f"peak {estimate.delay_s:.4f} s")
+        if estimate.ci_s is not None:
+            ax.axvspan(*estimate.ci_s, color="C1", alpha=0.25, label="95 % interval")
+        if name in priors:
+            ax.axvline(
+                priors[name].prior_s,
+                color="C2",
+                ls="--",
+                lw=1,
+                label=f"wave prior {priors[name].prior_s:.4f} s",
+            )
+        title = name if estimate.reason is None else f"{name}: no reliable estimate"
+        ax.set(title=title, xlabel="lag (s)", ylabel="normalised correlation")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    save(fig, path)
+    plt.close(fig)
+
+
+def lead_sweep(path: Path, sweep: dict) -> None:
+    """The seed's Table 3 as a picture: MSE of a quick forward model per candidate lead."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, marker in (("train_mse", "o"), ("val_mse", "s"), ("test_mse", "^")):
+        ax.semilogy(sweep["leads_s"], sweep[key], marker=marker, lw=1, label=key.replace("_mse", ""))
+    ax.axvline(
+        sweep["best_lead_s"], color="k", ls=":", lw=1, label=f"best (validation) {sweep['best_lead_s']:.3f} s"
+    )
+    if sweep.get("xcorr_tip_delay_s") is not None:
+        ax.axvline(
+            sweep["xcorr_tip_delay_s"],
+            color="C3",
+            ls="--",
+            lw=1,
+            label=f"cross-correlation {sweep['xcorr_tip_delay_s']:.3f} s",
+        )
+    ax.set(xlabel="lead of the response (s)", ylabel="MSE (m²)", title="lead sweep (seed Table 3)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    save(fig, path)
+    plt.close(fig)

@@ -1,0 +1,225 @@
+"""Delay between a reference (what was commanded) and a response (what a sensor saw), by normalised
+cross-correlation, with a block-bootstrap confidence interval and an explicit 'no reliable estimate'.
+
+How, and why written here rather than called: scipy.signal.correlate (FFT) does the correlation, but no
+library offers the rest that a delay *measurement* needs: per-lag normalisation over the overlapping valid
+samples (so tracker dropouts are masked, not zeroed in), sub-sample peak interpolation, a confidence
+interval that respects autocorrelation (moving-block bootstrap), and refusing to answer when the peak is
+weak, at the window's edge, or ambiguous because the signal is periodic. MATLAB's finddelay returns 0 in
+those cases; this returns the reason instead.
+
+Each lag's value is a true Pearson coefficient over the samples that overlap and are valid (means and
+energies per lag, not of the whole series: removing one straight line from each signal separately biases
+a slow signal's delay by milliseconds). The series is cut into blocks; for each block the six sums behind
+the coefficient are computed for every lag in the window, using response samples beyond the block's end so
+that no lag mixes two blocks. The point estimate pools all blocks; a bootstrap replicate pools a
+multinomial resample of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import signal
+
+
+@dataclass
+class DelayEstimate:
+    delay_s: float | None
+    ci_s: tuple[float, float] | None
+    peak_corr: float | None
+    reason: str | None
+    lags_s: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    corr: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    second_peak_corr: float | None = None
+
+    @property
+    def reliable(self) -> bool:
+        return self.reason is None
+
+    def to_json(self) -> dict:
+        out = {
+            "delay_s": None if self.delay_s is None else round(self.delay_s, 6),
+            "ci_s": None if self.ci_s is None else [round(self.ci_s[0], 6), round(self.ci_s[1], 6)],
+            "peak_corr": None if self.peak_corr is None else round(self.peak_corr, 4),
+        }
+        if self.reason is not None:
+            out["no_reliable_estimate"] = self.reason
+        if self.second_peak_corr is not None:
+            out["second_peak_corr"] = round(self.second_peak_corr, 4)
+        return out
+
+
+@dataclass(frozen=True)
+class Settings:
+    window_s: tuple[float, float] = (0.0, 1.0)
+    min_peak_corr: float = 0.5
+    max_ci_s: float = 0.05
+    ambiguity_ratio: float = 0.9
+    detrend: str = "mean"  # "mean": per-lag means over the overlap (Pearson); "linear": also a fitted line
+    prewhiten: bool = False
+    ar_order: int = 8
+    bootstrap: int = 200
+    block_s: float = 1.0
+    seed: int = 0
+
+
+def _detrend(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Remove a straight line fitted to the valid samples; invalid samples become 0 (masked anyway)."""
+    n = np.arange(len(x), dtype=float)
+    out = np.zeros(len(x))
+    if valid.sum() >= 2:
+        slope, intercept = np.polyfit(n[valid], x[valid], 1)
+        out[valid] = x[valid] - (slope * n[valid] + intercept)
+    return out
+
+
+def _whitening_filter(x: np.ndarray, order: int) -> np.ndarray:
+    """AR(order) least-squares fit to the reference: the FIR filter [1, -a1, ..., -ap] that whitens it."""
+    if len(x) <= 3 * order:
+        return np.array([1.0])
+    lagged = np.column_stack([x[order - k - 1 : len(x) - k - 1] for k in range(order)])
+    coefficients, *_ = np.linalg.lstsq(lagged, x[order:], rcond=None)
+    return np.concatenate([[1.0], -coefficients])
+
+
+def _block_terms(x, y, mx, my, lags, block):
+    """Per-block sums for each lag, shape (n_blocks, 6, n_lags): Σxy, Σx, Σy, Σx², Σy², n over the overlap
+    of valid samples, so that each lag's correlation is a true Pearson coefficient of what overlaps."""
+    n = len(x)
+    lo, hi = int(lags[0]), int(lags[-1])
+    rows = []
+    for start in range(0, n, block):
+        stop = min(start + block, n)
+        if stop - start < max(4, block // 4):
+            continue
+        a, b = max(0, start + lo), min(n, stop + hi)
+        xs, ms = x[start:stop] * mx[start:stop], mx[start:stop]
+        ys, ns = y[a:b] * my[a:b], my[a:b]
+        # correlate(u, v)[j] = sum_n u[n + j] v[n]; full_lags turns j into the lag relative to the block start
+        pairs = ((ys, xs), (ns, xs), (ys, ms), (ns, xs * xs), (ys * ys, ms), (ns, ms))  # masks are 0/1
+        full_lags = signal.correlation_lags(len(ys), len(xs), mode="full") + (a - start)
+        pick = np.searchsorted(full_lags, lags)
+        inside = (pick < len(full_lags)) & (full_lags[np.clip(pick, 0, len(full_lags) - 1)] == lags)
+        row = np.zeros((6, len(lags)))
+        for i, (u, v) in enumerate(pairs):
+            row[i, inside] = signal.correlate(u, v, mode="full", method="fft")[pick[inside]]
+        rows.append(row)
+    return np.array(rows)
+
+
+def _corr(sums: np.ndarray) -> np.ndarray:
+    """Pearson correlation per lag from pooled sums (6, n_lags)."""
+    sxy, sx, sy, sxx, syy, count = sums
+    with np.errstate(invalid="ignore", divide="ignore"):
+        count = np.where(count > 1, count, np.nan)
+        cov = sxy - sx * sy / count
+        var = (sxx - sx * sx / count) * (syy - sy * sy / count)
+        r = cov / np.sqrt(np.clip(var, 0, None))
+    return np.nan_to_num(r, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def _subsample_peak(corr: np.ndarray, k: int) -> float:
+    if k <= 0 or k >= len(corr) - 1:
+        return float(k)
+    left, mid, right = corr[k - 1], corr[k], corr[k + 1]
+    curvature = left - 2 * mid + right
+    if curvature >= 0:
+        return float(k)
+    return float(k + 0.5 * (left - right) / curvature)
+
+
+def _local_maxima(corr: np.ndarray) -> np.ndarray:
+    peaks, _ = signal.find_peaks(corr)
+    return peaks
+
+
+def estimate(
+    pairs: list[tuple[np.ndarray, np.ndarray]],
+    dt_s: float,
+    settings: Settings = Settings(),
+    valid: list[tuple[np.ndarray, np.ndarray]] | None = None,
+) -> DelayEstimate:
+    """Delay d such that response(t) ≈ reference(t − d), from one or more episodes (and axes) at once.
+
+    `pairs` are (reference, response) series sampled every dt_s; `valid` optional masks of the same
+    shapes. Episodes and axes are pooled: their correlation terms add before normalisation.
+    """
+    lo = int(np.floor(settings.window_s[0] / dt_s))
+    hi = int(np.ceil(settings.window_s[1] / dt_s))
+    lags = np.arange(lo, hi + 1)
+    block = max(round(settings.block_s / dt_s), hi - lo + 4)  # a block is never shorter than the window
+    terms = []
+    moving = False
+    for index, (x, y) in enumerate(pairs):
+        x, y = np.asarray(x, dtype=float).ravel(), np.asarray(y, dtype=float).ravel()
+        mx, my = (np.ones(len(x), bool), np.ones(len(y), bool)) if valid is None else valid[index]
+        mx, my = np.asarray(mx, bool).ravel() & np.isfinite(x), np.asarray(my, bool).ravel() & np.isfinite(y)
+        x, y = np.where(mx, np.nan_to_num(x), 0.0), np.where(my, np.nan_to_num(y), 0.0)
+        if settings.detrend == "linear":
+            x, y = _detrend(x, mx), _detrend(y, my)
+        if np.std(x[mx]) > 1e-12 * max(1.0, np.abs(x).max()) and np.std(y[my]) > 1e-12 * max(
+            1.0, np.abs(y).max()
+        ):
+            moving = True
+        if settings.prewhiten:
+            fir = _whitening_filter(x[mx] if mx.all() else x, settings.ar_order)
+            x, y = signal.lfilter(fir, [1.0], x), signal.lfilter(fir, [1.0], y)
+            edge = len(fir)
+            mx, my = mx.copy(), my.copy()
+            mx[:edge], my[:edge] = False, False
+        terms.append(_block_terms(x, y, mx.astype(float), my.astype(float), lags, block))
+    lags_s = lags * dt_s
+    if not moving:
+        return DelayEstimate(
+            None, None, None, "the reference or the response does not move (no variance)", lags_s
+        )
+    blocks = np.concatenate([t for t in terms if len(t)])
+    corr = _corr(blocks.sum(axis=0))
+    k = int(np.argmax(corr))
+    peak = float(corr[k])
+    delay = (lo + _subsample_peak(corr, k)) * dt_s
+    result = DelayEstimate(delay, None, peak, None, lags_s, corr)
+
+    peaks = _local_maxima(corr)
+    others = [p for p in peaks if abs(p - k) > 2]
+    if others:
+        second = max(others, key=lambda p: corr[p])
+        result.second_peak_corr = float(corr[second])
+    if k == 0 or k == len(corr) - 1:
+        result.reason = (
+            f"the correlation peaks at the edge of the search window [{settings.window_s[0]:g}, "
+            f"{settings.window_s[1]:g}] s; widen it (align.max_lag_s) or check the pairing"
+        )
+        return result
+    if peak < settings.min_peak_corr:
+        result.reason = f"peak correlation {peak:.3f} is below {settings.min_peak_corr:g}: no clear delay"
+        return result
+    if result.second_peak_corr is not None and result.second_peak_corr >= settings.ambiguity_ratio * peak:
+        second_lag = lags_s[max(others, key=lambda p: corr[p])]
+        result.reason = (
+            f"ambiguous: peaks at {delay:.4f} s ({peak:.3f}) and {second_lag:.4f} s ({result.second_peak_corr:.3f}); "
+            f"a periodic signal (period ≈ {abs(second_lag - delay):.3f} s) cannot tell them apart: narrow the "
+            "window below the period or add an aperiodic excitation"
+        )
+        return result
+
+    rng = np.random.default_rng(settings.seed)
+    n_blocks = len(blocks)
+    boots = []
+    for _ in range(settings.bootstrap):
+        weights = rng.multinomial(n_blocks, np.full(n_blocks, 1.0 / n_blocks)).astype(float)
+        c = _corr(np.tensordot(weights, blocks, axes=1))
+        kb = int(np.argmax(c))
+        boots.append((lo + _subsample_peak(c, kb)) * dt_s)
+    low, high = np.percentile(boots, [2.5, 97.5]) if boots else (delay, delay)
+    result.ci_s = (float(low), float(high))
+    if high - low > settings.max_ci_s:
+        result.reason = f"95 % interval [{low:.4f}, {high:.4f}] s is wider than {settings.max_ci_s:g} s"
+    return result
+
+
+def direct_correlation(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The naive O(n²) cross-correlation (numpy.correlate), for the benchmark and as a test oracle."""
+    return np.correlate(y, x, mode="full")

@@ -1,0 +1,313 @@
+"""Stage `align`: per-joint delays (wave-propagation prior beside the cross-correlation measurement), the
+tip's delay, the tracker's clock offset, the seed's lead sweep, and the aligned dataset the fit stage
+trains on (each response advanced by its own delay)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import __version__
+from pipeline.align import lead_sweep, wave, xcorr
+from pipeline.errors import FlexidError, ParamsError
+from pipeline.fsutil import write_json
+from pipeline.lerobot_io import reader, writer
+from pipeline.params import AlignParams, Params, load_params
+from pipeline.sim import kinematics
+
+log = logging.getLogger("flexid.align")
+
+
+def settings_for(align: AlignParams, window_s: tuple[float, float], seed: int) -> xcorr.Settings:
+    return xcorr.Settings(
+        window_s=window_s,
+        min_peak_corr=align.min_peak_corr,
+        max_ci_s=align.max_ci_s,
+        ambiguity_ratio=align.ambiguity_ratio,
+        prewhiten=align.prewhiten,
+        ar_order=align.ar_order,
+        bootstrap=align.bootstrap,
+        block_s=align.block_s,
+        seed=seed,
+    )
+
+
+def _valid_of(cols: dict, feature: str, part: slice, n: int) -> np.ndarray:
+    key = f"{feature}_valid"
+    return cols[key][part].ravel().astype(bool) if key in cols else np.ones(n, dtype=bool)
+
+
+def joint_delays(cols, parts, names, align: AlignParams, fps: float, seed: int, priors=None) -> dict:
+    """One estimate per channel of `joint_response` against the same channel of `reference`."""
+    out = {}
+    for j, name in enumerate(names):
+        pairs, masks = [], []
+        for part in parts:
+            x, y = cols[align.reference][part][:, j], cols[align.joint_response][part][:, j]
+            n = len(x)
+            pairs.append((x, y))
+            masks.append(
+                (_valid_of(cols, align.reference, part, n), _valid_of(cols, align.joint_response, part, n))
+            )
+        low = align.min_lag_s
+        entry: dict = {
+            "reference": f"{align.reference}[{name}]",
+            "response": f"{align.joint_response}[{name}]",
+        }
+        if priors is not None and name in priors:
+            entry["prior"] = priors[name].to_json()
+            entry["prior_s"] = entry["prior"]["prior_s"]
+            if not priors[name].quasi_static:
+                low = max(low, priors[name].prior_s)
+        estimate = xcorr.estimate(pairs, 1 / fps, settings_for(align, (low, align.max_lag_s), seed), masks)
+        entry.update(estimate.to_json())
+        entry["_estimate"] = estimate
+        out[name] = entry
+    return out
+
+
+def tip_and_clock(cols, parts, align: AlignParams, params: Params, fps: float) -> tuple[dict, dict]:
+    """The tip's delay (rigid FK of the commands against the tracker) and the tracker's clock offset
+    (rigid FK of the encoders against the tracker), each pooled over the moving axes."""
+    rig = params.simulate.rig
+    lengths = (rig.links[0].length_m, rig.links[1].length_m)
+    tip, results = align.tip_response, {}
+    for label, source, window in (
+        ("tip", align.reference, (align.min_lag_s, align.max_lag_s)),
+        ("clock", align.joint_response, (-align.clock_offset_max_s, align.clock_offset_max_s)),
+    ):
+        pairs, masks, axes = [], [], []
+        for part in parts:
+            fk = kinematics.forward(cols[source][part], lengths, rig.shoulder_height_m)
+            measured = cols[tip][part]
+            valid = _valid_of(cols, tip, part, len(measured))
+            for k, axis in enumerate("xyz"):
+                if np.ptp(fk[:, k]) > 1e-3:  # an axis the motion does not move carries no timing
+                    pairs.append((fk[:, k], measured[:, k]))
+                    masks.append((np.ones(len(fk), bool), valid))
+                    axes.append(axis)
+        estimate = xcorr.estimate(pairs, 1 / fps, settings_for(align, window, params.seed), masks)
+        results[label] = {**estimate.to_json(), "axes": sorted(set(axes)), "_estimate": estimate}
+    tip_entry = {"reference": f"rigid FK of {align.reference}", "response": tip, **results["tip"]}
+    clock = results["clock"]
+    assumed = None
+    if params.ingest is not None:
+        for spec in params.ingest.streams:
+            if spec.feature == tip:
+                assumed = spec.clock_offset_s
+    clock_entry = {
+        "reference": f"rigid FK of {align.joint_response} (encoders)",
+        "response": tip,
+        "residual_lag_s": clock["delay_s"],
+        "ci_s": clock["ci_s"],
+        "peak_corr": clock["peak_corr"],
+        "assumed_by_ingest_s": assumed,
+        "_estimate": clock["_estimate"],
+    }
+    if "no_reliable_estimate" in clock:
+        clock_entry["no_reliable_estimate"] = clock["no_reliable_estimate"]
+    elif assumed is not None:
+        # the tracker's samples lag the encoders by the residual: ingest should have added that much less
+        clock_entry["estimated_offset_s"] = round(assumed - clock["delay_s"], 6)
+    return tip_entry, clock_entry
+
+
+def advance_episode(values: np.ndarray, delays_frames: np.ndarray) -> np.ndarray:
+    """Each column advanced by its own (sub-sample) number of frames: column k at t + delay_k."""
+    out = np.empty_like(values, dtype=float)
+    n = len(values)
+    for k in range(values.shape[1]):
+        out[:, k] = np.interp(np.arange(n) + delays_frames[k], np.arange(n), values[:, k])
+    return out
+
+
+def aligned_episodes(dataset_cols, parts, features, delays: dict[str, np.ndarray], fps: float):
+    """Responses advanced by their delays; every episode loses the frames its largest advance runs past."""
+    largest = max((float(np.max(d)) for d in delays.values()), default=0.0)
+    cut = int(np.ceil(max(largest, 0.0) * fps + 1e-9))
+    for index, part in enumerate(parts):
+        frames = {}
+        n = part.stop - part.start
+        keep = n - cut
+        if keep < 2:
+            raise FlexidError(f"episode {index}: {n} frames cannot be advanced by {largest:.3f} s")
+        for name, feature in features.items():
+            if feature["dtype"] not in ("float32", "bool"):
+                continue
+            values = dataset_cols[name][part].reshape(n, -1)
+            base = name[: -len("_valid")] if name.endswith("_valid") else name
+            if base in delays:
+                frames_delay = delays[base] * fps
+                if feature["dtype"] == "bool":
+                    # a shifted frame is valid only if both frames it is interpolated from are
+                    shifted = advance_episode(
+                        values.astype(float), np.full(values.shape[1], frames_delay.max())
+                    )
+                    values = shifted >= 1.0 - 1e-9
+                else:
+                    values = advance_episode(values, frames_delay)
+            frames[name] = values[:keep].astype(np.float32 if feature["dtype"] == "float32" else bool)
+        yield writer.Episode(f"episode_{index:03d}", frames)
+
+
+def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, plots_dir: Path) -> dict:
+    if params.align is None:
+        raise ParamsError("params: the align section is missing")
+    align = params.align
+    dataset = reader.open_dataset(dataset_dir)
+    provenance = reader.provenance(dataset_dir)
+    fps = float(dataset.fps)
+    for feature in (align.reference, align.joint_response):
+        if feature not in dataset.features:
+            raise FlexidError(
+                f"{dataset_dir}: feature {feature!r} not in the dataset (align.reference / joint_response)"
+            )
+    names = dataset.features[align.joint_response]["names"]
+    if dataset.features[align.reference]["names"] != names:
+        raise FlexidError(
+            f"{dataset_dir}: {align.reference} and {align.joint_response} name different channels"
+        )
+    float_features = [k for k, f in dataset.features.items() if f["dtype"] in ("float32", "bool")]
+    cols = reader.columns(dataset, float_features)
+    parts = reader.episode_slices(dataset)
+
+    links = params.simulate.rig.links
+    priors = {}
+    for j, name in enumerate(names):
+        path = wave.ARM_PATHS.get(name)
+        if path is not None:
+            frequency = wave.dominant_frequency_hz([cols[align.reference][p][:, j] for p in parts], fps)
+            priors[name] = wave.prior(name, path, links, frequency)
+    joints = joint_delays(cols, parts, names, align, fps, params.seed, priors)
+    for name, entry in joints.items():
+        if "no_reliable_estimate" in entry:
+            log.warning("%s: no reliable estimate: %s", name, entry["no_reliable_estimate"])
+        else:
+            log.info(
+                "%s: delay %.4f s [%.4f, %.4f], peak correlation %.3f (prior %.4f s)",
+                name,
+                entry["delay_s"],
+                *entry["ci_s"],
+                entry["peak_corr"],
+                entry.get("prior_s", float("nan")),
+            )
+
+    tip_entry = clock_entry = sweep = None
+    if align.tip_response is not None and align.tip_response in dataset.features:
+        tip_entry, clock_entry = tip_and_clock(cols, parts, align, params, fps)
+        log.info(
+            "tip: %s; tracker clock: %s",
+            {k: v for k, v in tip_entry.items() if not k.startswith("_")},
+            {k: v for k, v in clock_entry.items() if not k.startswith("_")},
+        )
+        centre = tip_entry["delay_s"] if tip_entry["delay_s"] is not None else 0.0
+        leads = sorted(
+            {round(centre + o, 4) for o in align.lead_sweep.offsets_s} | set(align.lead_sweep.include_s)
+        )
+        episodes = [
+            (
+                cols[align.reference][p],
+                cols[align.tip_response][p],
+                _valid_of(cols, align.tip_response, p, p.stop - p.start),
+            )
+            for p in parts
+        ]
+        sweep = lead_sweep.sweep(
+            episodes, fps, leads, align.lead_sweep.poly_degree, tuple(align.lead_sweep.split), params.seed
+        )
+        sweep["xcorr_tip_delay_s"] = tip_entry["delay_s"]
+        log.info(
+            "lead sweep: best validation MSE at %.3f s (cross-correlation: %s s)",
+            sweep["best_lead_s"],
+            tip_entry["delay_s"],
+        )
+
+    # what the aligned dataset applies: reliable delays only; the rest stay where they are, and say so
+    applied = {
+        align.joint_response: np.array(
+            [j["delay_s"] if "no_reliable_estimate" not in j else 0.0 for j in joints.values()]
+        )
+    }
+    if tip_entry is not None and "no_reliable_estimate" not in tip_entry:
+        applied[align.tip_response] = np.array([tip_entry["delay_s"]] * 3)
+    features = {
+        k: v for k, v in dataset.features.items() if k in float_features and k not in writer.LEROBOT_DEFAULTS
+    }
+    aligned_provenance = {
+        "created_by": f"flexid {__version__} align",
+        "repo_id": align.repo_id,
+        "fps": fps,
+        "source_dataset": str(dataset_dir),
+        "source_provenance": provenance,
+        "advanced_by_s": {k: v.round(6).tolist() for k, v in applied.items()},
+        "note": "each response feature is advanced by its delay (value at t + delay), by linear interpolation; "
+        "episodes lose the frames the largest advance runs past",
+    }
+    episodes_out = list(aligned_episodes(cols, parts, features, applied, fps))
+    written = writer.write(
+        out_dir,
+        align.repo_id,
+        int(fps),
+        {k: _writer_feature(v) for k, v in features.items()},
+        episodes_out,
+        provenance.get("params", {}).get("task", "aligned"),
+        dataset.meta.robot_type or "unknown",
+        aligned_provenance,
+    )
+    log.info("wrote %s: %d frames", out_dir, written["frames"])
+
+    metrics = {
+        "fps": fps,
+        "method": "FFT cross-correlation as a Pearson coefficient per lag over the valid overlap (means removed per lag)"
+        + (", pre-whitened" if align.prewhiten else "")
+        + f", parabolic sub-sample peak, {align.bootstrap}-replicate "
+        f"moving-block bootstrap ({align.block_s:g} s blocks) for the 95 % interval",
+        "joints": {k: _public(v) for k, v in joints.items()},
+        "notes": [
+            "seed eq. 10 uses E for torsional waves: the torsional speed is sqrt(G/ρ) (sqrt(E/ρ) is the bar speed)",
+            "seed eq. 11, sqrt(EI/(ρA)), has units m²/s: bending waves are dispersive, c_p = sqrt(ω)(EI/ρA)^¼, "
+            "c_g = 2 c_p; priors here are group delays at each joint's dominant command frequency",
+        ],
+    }
+    if any(p.quasi_static for p in priors.values()):
+        metrics["notes"].append(
+            "at these frequencies a bending wavelength is far longer than the links: they move quasi-statically, so "
+            "the wave prior is not a delay the data can show; the measured lag is the servo's"
+        )
+    if tip_entry is not None:
+        metrics["tip"] = _public(tip_entry)
+        metrics["tracker_clock_offset"] = _public(clock_entry)
+        metrics["lead_sweep"] = sweep
+    metrics["aligned_dataset"] = {
+        "path": str(out_dir),
+        "frames": written["frames"],
+        "advanced_by_s": aligned_provenance["advanced_by_s"],
+    }
+    write_json(metrics_path, metrics)
+    from pipeline.report import plots
+
+    plots.correlation_curves(
+        plots_dir / "align_xcorr.png",
+        {k: v["_estimate"] for k, v in joints.items()},
+        None if tip_entry is None else tip_entry["_estimate"],
+        priors,
+    )
+    if sweep is not None:
+        plots.lead_sweep(plots_dir / "align_lead_sweep.png", sweep)
+    return metrics
+
+
+def _public(entry: dict) -> dict:
+    return {k: v for k, v in entry.items() if not k.startswith("_")}
+
+
+def _writer_feature(feature: dict) -> dict:
+    return {"dtype": feature["dtype"], "shape": tuple(feature["shape"]), "names": feature.get("names")}
+
+
+def main(params_path: Path, dataset_dir: Path, out_dir: Path, metrics_path: Path, plots_dir: Path) -> dict:
+    return run(
+        load_params(params_path), Path(dataset_dir), Path(out_dir), Path(metrics_path), Path(plots_dir)
+    )

@@ -1,0 +1,219 @@
+"""Delays on the simulated rig (injected, then recovered), the tracker's clock offset, and the per-joint
+delays of real recordings (KUKA KR300, TIAGo, SO-101)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.align import xcorr
+from pipeline.lerobot_io import reader
+from pipeline.params import AlignParams, ExcitationParams
+from pipeline.sim import flexarm, sensors, trajectories
+from pipeline.stages import align, ingest, simulate
+from tests.ingest_helpers import REAL, ingest_params
+
+pytestmark = pytest.mark.slow
+
+
+def test_injected_joint_delays_are_recovered_within_2_ms(default_params):
+    """Encoders against commands, on a 20 s excitation: the estimate moves by exactly what was injected."""
+    sim = default_params.simulate
+    excitation = ExcitationParams(
+        duration_s=20.0, bandwidth_hz=1.0, amplitude_rad=[0.25, 0.2, 0.25], settle_s=1.0
+    )
+    traj = trajectories.excitation(sim.rig, sim.circle, excitation, 100.0, np.random.default_rng(3), "random")
+    injected = np.array([0.013, 0.047, 0.1])
+    found = []
+    for delays in (np.zeros(3), injected):
+        result = flexarm.simulate_episode(sim.rig, traj, sim.step_s, delays)
+        streams = sensors.sample_rig(result, sim.rig, sim.sensors, np.random.default_rng(0))
+        found.append(
+            [
+                xcorr.estimate(
+                    [(streams.command.values[:, j], streams.encoders.values[:, j])],
+                    0.01,
+                    xcorr.Settings(window_s=(-0.1, 1.0)),
+                )
+                for j in range(3)
+            ]
+        )
+    for j in range(3):
+        base, moved = found[0][j], found[1][j]
+        assert base.reliable and moved.reliable
+        assert abs((moved.delay_s - base.delay_s) - injected[j]) < 0.002, f"joint {j + 1}"
+        # the servo's own lag comes first: a first-order loop of 1/Kv = 0.29 s on this excitation
+        assert 0.1 < base.delay_s < 0.35
+
+
+@pytest.fixture(scope="module")
+def smoke_chain(tmp_path_factory, smoke_params):
+    root = tmp_path_factory.mktemp("align_chain")
+    simulate.run(smoke_params, root / "raw", root / "s.json", root / "p")
+    params = smoke_params.model_copy(
+        update={"ingest": smoke_params.ingest.model_copy(update={"episodes_dir": str(root / "raw")})}
+    )
+    return root, params
+
+
+def _with_tracker_offset(params, offset_s):
+    streams = [
+        s.model_copy(update={"clock_offset_s": offset_s}) if s.feature == "observation.tip_position" else s
+        for s in params.ingest.streams
+    ]
+    return params.model_copy(update={"ingest": params.ingest.model_copy(update={"streams": streams})})
+
+
+@pytest.mark.parametrize("assumed_s", [-0.0137, 0.0])
+def test_tracker_clock_offset_is_recovered_within_one_frame(smoke_chain, tmp_path, assumed_s):
+    root, params = smoke_chain
+    params = _with_tracker_offset(params, assumed_s)
+    ingest.run(params, tmp_path / "ds", tmp_path / "i.json")
+    metrics = align.run(
+        params, tmp_path / "ds", tmp_path / "aligned", tmp_path / "align.json", tmp_path / "plots"
+    )
+    clock = metrics["tracker_clock_offset"]
+    truth = json.loads((root / "raw" / "circle_00" / "ground_truth.json").read_text())[
+        "tracker_clock_offset_s"
+    ]
+    frame = 1 / params.simulate.sensors.tracker_rate_hz
+    assert clock["assumed_by_ingest_s"] == assumed_s
+    # ingest adds clock_offset_s to tracker time; the true value is minus the tracker's lead
+    assert abs(clock["estimated_offset_s"] - (-truth)) < frame
+    assert abs(clock["residual_lag_s"] - (assumed_s + truth)) < frame
+
+
+def test_align_stage_outputs(smoke_chain, tmp_path):
+    _root, params = smoke_chain
+    ingest.run(params, tmp_path / "ds", tmp_path / "i.json")
+    metrics = align.run(
+        params, tmp_path / "ds", tmp_path / "aligned", tmp_path / "align.json", tmp_path / "plots"
+    )
+    on_disk = json.loads((tmp_path / "align.json").read_text())
+    for name in ("joint1", "joint2", "joint3"):
+        entry = on_disk["joints"][name]
+        assert {"prior_s", "delay_s", "ci_s", "peak_corr"} <= set(entry)
+        assert entry["ci_s"][0] <= entry["delay_s"] <= entry["ci_s"][1]
+        assert entry["prior"]["seed_prior_s"] is not None and entry["prior"]["quasi_static"] is True
+    sweep = on_disk["lead_sweep"]
+    assert {0.28, 0.29, 0.30} <= set(sweep["leads_s"]) and len(sweep["val_mse"]) == len(sweep["leads_s"])
+    assert sweep["best_lead_s"] in sweep["leads_s"]
+    assert max(sweep["val_mse"]) > 1.05 * min(sweep["val_mse"])  # the lead matters to the model
+    assert (tmp_path / "plots" / "align_xcorr.png").stat().st_size > 10_000
+    assert (tmp_path / "plots" / "align_lead_sweep.png").stat().st_size > 10_000
+    # the aligned dataset: each response advanced by its delay
+    source, aligned = reader.open_dataset(tmp_path / "ds"), reader.open_dataset(tmp_path / "aligned")
+    delays = metrics["aligned_dataset"]["advanced_by_s"]["observation.state"]
+    s_cols = reader.columns(source, ["observation.state", "action"])
+    a_cols = reader.columns(aligned, ["observation.state", "action"])
+    s_part, a_part = reader.episode_slices(source)[0], reader.episode_slices(aligned)[0]
+    fps = source.fps
+    for j in range(3):
+        original = s_cols["observation.state"][s_part][:, j]
+        expected = np.interp(
+            np.arange(a_part.stop - a_part.start) + delays[j] * fps, np.arange(len(original)), original
+        )
+        np.testing.assert_allclose(a_cols["observation.state"][a_part][:, j], expected, atol=1e-6)
+    np.testing.assert_allclose(
+        a_cols["action"][a_part], s_cols["action"][s_part][: a_part.stop - a_part.start]
+    )
+    # after alignment the commands and the advanced encoders line up, pooled as the delay was: delay ~0.
+    # (One episode alone need not: a servo lag is no pure delay, its apparent delay depends on the spectrum.)
+    pooled = [
+        (a_cols["action"][p][:, 1], a_cols["observation.state"][p][:, 1])
+        for p in reader.episode_slices(aligned)
+    ]
+    again = xcorr.estimate(pooled, 1 / fps, xcorr.Settings(window_s=(-0.2, 0.5)))
+    assert abs(again.delay_s) < 0.005
+
+
+def _real_delays(default_raw, tmp_path, streams, **section):
+    params = ingest_params(default_raw, streams, **section)
+    ingest.run(params, tmp_path / "ds", tmp_path / "m.json")
+    dataset = reader.open_dataset(tmp_path / "ds")
+    cols = reader.columns(dataset, ["action", "observation.state"])
+    names = dataset.features["observation.state"]["names"]
+    return align.joint_delays(
+        cols,
+        reader.episode_slices(dataset),
+        names,
+        AlignParams(max_lag_s=0.5, tip_response=None),
+        dataset.fps,
+        0,
+    )
+
+
+def test_kuka_kr300_reference_against_link_side_encoders(default_raw, tmp_path):
+    axes = [f"A{i}" for i in range(1, 7)]
+    common = {
+        "file": "recorded_FF_A_08ms.mat",
+        "format": "mat",
+        "time": "rec.time_cont",
+        "transpose": True,
+        "unit": "deg",
+        "names": axes,
+    }
+    delays = _real_delays(
+        default_raw,
+        tmp_path,
+        [
+            {"feature": "action", "field": "rec.ref_pos_deg", **common},
+            {"feature": "observation.state", "field": "rec.act_pos_se_deg", **common},
+        ],
+        fps=250,
+        episodes_dir=str(REAL),
+        episodes=["kuka_kr300"],
+    )
+    for axis in ("A1", "A2", "A3"):
+        entry = delays[axis]
+        assert "no_reliable_estimate" not in entry, entry
+        assert abs(entry["delay_s"]) < 0.012 and entry["ci_s"][1] - entry["ci_s"][0] < 0.01
+        assert entry["peak_corr"] > 0.99
+    for axis in ("A4", "A5", "A6"):  # this recording has no link-side encoder on the wrist axes (all zeros)
+        assert "does not move" in delays[axis]["no_reliable_estimate"]
+
+
+def test_tiago_desired_against_actual(default_raw, tmp_path):
+    bag = {
+        "file": "arm_jointstate.bag",
+        "format": "ros",
+        "topic": "/arm_right_controller/state",
+        "unit": "rad",
+    }
+    delays = _real_delays(
+        default_raw,
+        tmp_path,
+        [
+            {"feature": "action", "field": "desired.positions", **bag},
+            {"feature": "observation.state", "field": "actual.positions", **bag},
+        ],
+        fps=50,
+        episodes_dir=str(REAL),
+        episodes=["ros1_tiago"],
+    )
+    for joint, expected in [(1, 0.045), (2, 0.048), (3, 0.045), (4, 0.045), (5, 0.118), (6, 0.119)]:
+        entry = delays[f"arm_right_{joint}_joint"]
+        assert "no_reliable_estimate" not in entry
+        assert entry["delay_s"] == pytest.approx(expected, abs=0.006)
+        assert entry["ci_s"][0] <= entry["delay_s"] <= entry["ci_s"][1]
+    assert "peak correlation" in delays["arm_right_7_joint"]["no_reliable_estimate"]  # the wrist barely moves
+
+
+def test_so101_leader_to_follower(default_raw, tmp_path):
+    root = str(REAL / "lerobot_v30_so101")
+    delays = _real_delays(
+        default_raw,
+        tmp_path,
+        [
+            {"feature": "action", "file": root, "format": "lerobot", "field": "action"},
+            {"feature": "observation.state", "file": root, "format": "lerobot", "field": "observation.state"},
+        ],
+        fps=30,
+    )
+    reliable = {k: v for k, v in delays.items() if "no_reliable_estimate" not in v}
+    assert {"shoulder_pan.pos", "shoulder_lift.pos", "wrist_roll.pos"} <= set(reliable)
+    for entry in reliable.values():
+        assert 0.1 < entry["delay_s"] < 0.2  # the follower trails the leader by ~4 frames at 30 fps
+    assert "wider than" in delays["wrist_flex.pos"]["no_reliable_estimate"]
