@@ -55,3 +55,25 @@ stages:
     metrics:
       - reports/metrics/align.json:
           cache: false
+  fit:
+    desc: Levenberg–Marquardt forward and inverse networks (with and without alignment) → models/
+    cmd: flexid fit --params params.yaml --aligned datasets/flexarm-aligned --unaligned datasets/flexarm --models models --metrics reports/metrics/fit.json --plots reports/plots
+    deps:
+      - datasets/flexarm-aligned
+      - datasets/flexarm
+      - pipeline/nn
+      - pipeline/stages/fit.py
+      - pipeline/params.py
+    params:
+      - seed
+      - fit
+    outs:
+      - models/forward
+      - models/inverse
+      - reports/plots/fit_training.png:
+          cache: false
+      - reports/plots/fit_predictions.png:
+          cache: false
+    metrics:
+      - reports/metrics/fit.json:
+          cache: false

@@ -143,3 +143,30 @@ align:
     include_s: [0.28, 0.29, 0.30]
     poly_degree: 3
     split: [0.7, 0.15, 0.15]   # the seed's random split
+
+fit:
+  # "default": the network and trainlm settings below. "seed": the seed's ten hidden layers and its
+  # trainlm settings (5000 epochs, min gradient 1e-15, 1000 validation failures, mu max 1e60)
+  preset: default
+  network:
+    hidden: [20]               # one hidden layer; the seed's ten-layer network is fitted beside it
+    activation: logsig         # sigmoid hidden layers, linear output, scaling to [-1, 1]
+    taps: [0, 5, 10, 20, 40]   # NARX input history in frames (0.4 s): a servo lag is a filter, not a delay
+  lm:                          # MATLAB trainlm's defaults, but epochs (trainlm: 1000), to keep the pipeline within minutes
+    epochs: 400
+    goal: 0.0
+    min_grad: 1.0e-7
+    mu: 1.0e-3
+    mu_dec: 0.1
+    mu_inc: 10.0
+    mu_max: 1.0e10
+    max_fail: 6
+    time_s: 3600               # a safety net only: a fit stopped by the clock is not reproducible
+    chunk_rows: 4096
+  split: random                # the seed's 70/15/15 random split for the exported models; contiguous beside it
+  fractions: [0.7, 0.15, 0.15]
+  dual_input_inverse: false    # the seed's proposal: desired tip and measured motor angles as inputs
+  compare_unaligned: true
+  compare_static: true         # the seed's static map (taps [0]) beside the NARX default
+  compare_seed_network: true
+  seed_network_epochs: 60       # the ten-layer network is slow (about 3 epochs/s here)

@@ -18,6 +18,7 @@ STAGE_HELP = {
     "simulate": "run the simulated flexible arm (Exudyn) and write raw logs (MCAP, Motive CSV, ground truth)",
     "ingest": "raw logs (bags, MCAP, Motive CSV, CSV, .mat, video, LeRobot) → one LeRobot v3 dataset",
     "align": "per-joint delays (wave prior + cross-correlation), tracker clock offset, lead sweep, aligned dataset",
+    "fit": "Levenberg–Marquardt forward (joints → tip) and inverse (tip → commands) networks → models/",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
 }
@@ -103,6 +104,38 @@ def _add_align(sub: argparse._SubParsersAction) -> None:
         from pipeline.stages import align
 
         align.main(args.params, args.dataset, args.out, args.metrics, args.plots)
+
+    p.set_defaults(func=run)
+
+
+def _add_fit(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "fit",
+        help=STAGE_HELP["fit"],
+        description=(
+            "Train the seed's forward model (commanded joint angles → tip position) and inverse model (desired "
+            "tip → motor commands) with a Levenberg–Marquardt trainer that follows MATLAB's trainlm (μ schedule, "
+            "every stopping rule, best-validation weights restored), on the aligned dataset; the same fits on "
+            "the unaligned dataset, on random and contiguous splits, and the seed's ten-layer network are "
+            "reported beside them. Writes models/forward and models/inverse (safetensors + config)."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file")
+    p.add_argument("--aligned", type=Path, default=config.ALIGNED_DIR, help="the aligned dataset")
+    p.add_argument(
+        "--unaligned", type=Path, default=config.DATASET_DIR, help="the unaligned dataset (comparison)"
+    )
+    p.add_argument(
+        "--models", type=Path, default=config.MODELS_DIR, help="folder for models/forward, models/inverse"
+    )
+    p.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "fit.json", help="metrics JSON")
+    p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for plots")
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import fit
+
+        fit.main(args.params, args.aligned, args.unaligned, args.models, args.metrics, args.plots)
 
     p.set_defaults(func=run)
 
@@ -209,6 +242,28 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     a.set_defaults(func=run_align)
 
+    f = bench_sub.add_parser(
+        "fit",
+        help="Levenberg–Marquardt against Adam: MSE at equal wall-clock time, and time to a given MSE",
+        description=(
+            "Trains the same network on the same data (the forward model of the aligned dataset, or a synthetic "
+            "function if there is none) with the LM trainer and with Adam for the same wall-clock time, and prints "
+            "the training MSE each reached at equal times and the time each needed to reach given MSEs, as ratios."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    f.add_argument("--dataset", type=Path, default=config.ALIGNED_DIR, help="aligned dataset (optional)")
+    f.add_argument("--seconds", type=float, default=20.0, help="wall-clock budget of each optimiser")
+    f.add_argument("--hidden", type=int, nargs="+", default=[20], help="hidden layer sizes")
+    f.add_argument("--taps", type=int, nargs="+", default=[0, 5, 10, 20, 40], help="input taps (frames)")
+
+    def run_fit(args: argparse.Namespace) -> None:
+        from pipeline.bench import fit as bench_fit
+
+        bench_fit.main(args.dataset, args.seconds, args.hidden, args.taps)
+
+    f.set_defaults(func=run_fit)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -224,6 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate(sub)
     _add_ingest(sub)
     _add_align(sub)
+    _add_fit(sub)
     _add_publish(sub)
     _add_bench(sub)
     return parser

@@ -312,11 +312,67 @@ class AlignParams(Strict):
         return self
 
 
+class LMParams(Strict):
+    """trainlm's settings; the defaults are MATLAB's."""
+
+    epochs: Annotated[int, Field(ge=1)] = 1000
+    goal: NonNegative = 0.0
+    min_grad: NonNegative = 1e-7
+    mu: Positive = 1e-3
+    mu_dec: Annotated[float, Field(gt=0, lt=1)] = 0.1
+    mu_inc: Annotated[float, Field(gt=1)] = 10.0
+    mu_max: Positive = 1e10
+    max_fail: Annotated[int, Field(ge=1)] = 6
+    time_s: Positive = 120.0
+    chunk_rows: Annotated[int, Field(ge=1)] = 4096
+
+
+class NetworkParams(Strict):
+    hidden: Annotated[list[Annotated[int, Field(ge=1, le=1024)]], Field(min_length=1, max_length=20)] = [20]
+    activation: Literal["logsig", "tansig"] = "logsig"
+    taps: Annotated[list[Annotated[int, Field(ge=0, le=100)]], Field(min_length=1)] = [
+        0
+    ]  # NARX input history
+
+
+# The seed's settings (DESIGN.md): ten hidden layers, and trainlm stopped at 5000 epochs, gradient 1e-15,
+# 1000 validation failures, mu 1e60.
+SEED_NETWORK = {"hidden": [10] * 10}
+SEED_LM = {"epochs": 5000, "min_grad": 1e-15, "max_fail": 1000, "mu_max": 1e60}
+
+
+class FitParams(Strict):
+    preset: Literal["default", "seed"] = "default"  # seed: the seed's network and trainlm settings
+    network: NetworkParams = NetworkParams()
+    lm: LMParams = LMParams()
+    split: Literal["random", "contiguous"] = "random"  # the split of the exported models
+    fractions: Annotated[list[float], Field(min_length=3, max_length=3)] = [0.7, 0.15, 0.15]
+    dual_input_inverse: bool = False  # the seed's proposal: desired tip and measured motor angles in
+    compare_unaligned: bool = True  # also fit on the unaligned dataset, to show what alignment buys
+    compare_static: bool = True  # also fit without input taps (the seed's static map)
+    compare_seed_network: bool = True  # also fit the seed's ten-layer network, epoch-capped
+    # an epoch cap, not a time cap: a fit stopped by the clock is not reproducible
+    seed_network_epochs: Annotated[int, Field(ge=1)] = 60
+
+    @field_validator("fractions")
+    @classmethod
+    def _fractions(cls, value: list[float]) -> list[float]:
+        if any(v <= 0 for v in value) or abs(sum(value) - 1) > 1e-9:
+            raise ValueError(f"train/val/test fractions must be > 0 and sum to 1, got {value}")
+        return value
+
+    def effective(self) -> tuple[NetworkParams, LMParams]:
+        if self.preset == "default":
+            return self.network, self.lm
+        return self.network.model_copy(update=SEED_NETWORK), self.lm.model_copy(update=SEED_LM)
+
+
 class Params(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
     simulate: SimulateParams
     ingest: IngestParams | None = None
     align: AlignParams | None = None
+    fit: FitParams | None = None
 
 
 # The seed's Table 1 as printed. Applied by rig_preset: seed_table1; the rig then collapses under gravity.

@@ -81,3 +81,12 @@ def test_bench_ingest_readers_count_the_same_messages(repo_root):
     )
     assert [r["messages"] for r in rows] == [2206, 2206, 2206]
     assert all(r["s"] > 0 for r in rows)
+
+
+def test_bench_fit_lm_against_adam_prints_ratios(capsys):
+    from pipeline.bench import fit as bench_fit
+
+    result = bench_fit.main(None, 1.0, [6], [0])
+    out = capsys.readouterr().out
+    assert "Adam / LM" in out and "synthetic" in out
+    assert result["lm"][-1][1] < result["lm"][0][1] and result["adam"][-1][1] < result["adam"][0][1]

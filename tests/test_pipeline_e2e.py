@@ -48,7 +48,7 @@ def project(tmp_path_factory, repo_root) -> Path:
 
 def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     first = _run([str(BIN / "dvc"), "repro"], project)
-    for stage in ("simulate", "ingest", "align"):
+    for stage in ("simulate", "ingest", "align", "fit"):
         assert f"Running stage '{stage}'" in first.stdout
     metrics = json.loads((project / "reports/metrics/simulate.json").read_text())
     assert set(metrics["episodes"]) == {"circle_00", "random_00"}
@@ -60,6 +60,9 @@ def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     aligned = json.loads((project / "reports/metrics/align.json").read_text())
     assert set(aligned["joints"]) == {"joint1", "joint2", "joint3"}
     assert (project / "datasets/flexarm-aligned/meta/info.json").is_file()
+    fitted = json.loads((project / "reports/metrics/fit.json").read_text())
+    assert set(fitted["models"]) == {"forward", "inverse"}
+    assert (project / "models/forward/model.safetensors").is_file()
     shown = _run([str(BIN / "dvc"), "metrics", "show", "--json"], project)
     assert "tip_lag_s" in shown.stdout
 

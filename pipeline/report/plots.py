@@ -107,3 +107,49 @@ def lead_sweep(path: Path, sweep: dict) -> None:
     ax.legend(fontsize=8)
     save(fig, path)
     plt.close(fig)
+
+
+def training_curves(path: Path, curves: dict[str, dict]) -> None:
+    """Training, validation and test MSE (scaled units) per epoch, as trainlm's performance plot."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(curves), figsize=(6 * len(curves), 4), squeeze=False)
+    for ax, (kind, history) in zip(axes[0], curves.items(), strict=True):
+        for key in ("train", "val", "test"):
+            ax.semilogy(history[key], lw=1.2, label=key)
+        best = int(np.nanargmin(history["val"])) if np.isfinite(history["val"]).any() else None
+        if best is not None:
+            ax.axvline(best, color="k", ls=":", lw=1, label=f"best validation (epoch {best})")
+        ax.set(title=f"{kind} model: Levenberg–Marquardt", xlabel="epoch", ylabel="MSE (scaled units)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    save(fig, path)
+    plt.close(fig)
+
+
+def fit_predictions(path: Path, fitted: dict) -> None:
+    """Test rows: predicted against measured, per output channel."""
+    import torch
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(fitted), 3, figsize=(13, 3.8 * len(fitted)), squeeze=False)
+    for row, (kind, (model, (x, y, parts))) in enumerate(fitted.items()):
+        test = parts[2]
+        with torch.no_grad():
+            predicted = model.net(torch.from_numpy(x[test])).numpy()
+        unit, scale = ("mm", 1e3) if kind == "forward" else ("mrad", 1e3)
+        for k in range(min(3, y.shape[1])):
+            ax = axes[row][k]
+            ax.plot(y[test, k] * scale, predicted[:, k] * scale, ".", ms=2, alpha=0.5)
+            low, high = np.min(y[test, k]) * scale, np.max(y[test, k]) * scale
+            ax.plot([low, high], [low, high], "k--", lw=0.8)
+            rmse = float(np.sqrt(np.mean((predicted[:, k] - y[test, k]) ** 2)) * scale)
+            ax.set(
+                title=f"{kind} output {k}: test RMSE {rmse:.2f} {unit}",
+                xlabel=f"measured ({unit})",
+                ylabel=f"predicted ({unit})",
+            )
+            ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save(fig, path)
+    plt.close(fig)

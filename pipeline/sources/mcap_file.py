@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
 from pipeline.sources import messages
@@ -29,7 +27,7 @@ def _check_file(path: Path) -> None:
 def read(spec: StreamSpec, path: Path) -> list[Stream]:
     _check_file(path)
     where = f"{path} {spec.topic}"
-    rows, stamps, log_times, names = [], [], [], None
+    gathered = messages.TopicRows(spec, where)
     with open(path, "rb") as handle:
         try:
             reader = _reader(handle)
@@ -42,42 +40,14 @@ def read(spec: StreamSpec, path: Path) -> list[Stream]:
             if spec.topic not in topics:
                 raise IngestError(f"{path}: topic {spec.topic!r} not found; the file has {sorted(topics)}")
             for _, _, message, decoded in reader.iter_decoded_messages(topics=[spec.topic]):
-                row, default_names = messages.to_row(
-                    messages.resolve(decoded, spec.field, where), spec.field, where
-                )
-                if names is None:
-                    names = messages.own_names(decoded, len(row)) or default_names
-                rows.append(row)
-                log_times.append(message.log_time * 1e-9)
-                stamps.append(messages.header_time_s(decoded) if spec.time == "header" else None)
+                gathered.add(decoded, message.log_time * 1e-9)
         except IngestError:
             raise
         except Exception as error:  # mcap raises InvalidMagic, CRC and record errors; the decoder its own
             raise IngestError(
                 f"{path}: not a readable MCAP file (truncated or corrupt?): {type(error).__name__}: {error}"
             ) from None
-    if not rows:
-        raise IngestError(f"{where}: the topic has no messages")
-    log_s = np.array(log_times)
-    if spec.time == "header":
-        if any(s is None for s in stamps):
-            raise IngestError(f"{where}: messages have no header stamp; set time: log for this stream")
-        time_s, second = np.array(stamps), log_s
-    else:
-        time_s, second = log_s, None
-    values = messages.rows_to_arrays(rows, where, spec.field)
-    return [
-        Stream(
-            spec.feature,
-            str(path),
-            f"{spec.topic}.{spec.field}",
-            time_s,
-            values,
-            names or [],
-            spec.unit,
-            second_clock_s=second,
-        )
-    ]
+    return [gathered.stream(path)]
 
 
 def metadata(path: Path) -> dict[str, dict[str, str]]:

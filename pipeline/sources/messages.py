@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import IngestError
+from pipeline.sources.stream import Stream
 
 
 def _fields_of(obj: Any) -> list[str]:
@@ -80,3 +81,50 @@ def rows_to_arrays(rows: list[np.ndarray], where: str, path: str) -> np.ndarray:
     if len(widths) > 1:
         raise IngestError(f"{where}: field {path!r} changes width between messages ({sorted(widths)})")
     return np.vstack(rows) if rows else np.zeros((0, 0))
+
+
+class TopicRows:
+    """One field of one topic, gathered message by message with both clocks (header stamp and log time),
+    then turned into a Stream: the part the ROS bag and MCAP readers share."""
+
+    def __init__(self, spec, where: str):
+        self.spec, self.where = spec, where
+        self.rows: list[np.ndarray] = []
+        self.stamps: list[float | None] = []
+        self.log_times: list[float] = []
+        self.names: list[str] | None = None
+
+    def add(self, message: Any, log_time_s: float) -> None:
+        row, default_names = to_row(
+            resolve(message, self.spec.field, self.where), self.spec.field, self.where
+        )
+        if self.names is None:
+            self.names = own_names(message, len(row)) or default_names
+        self.rows.append(row)
+        self.log_times.append(log_time_s)
+        self.stamps.append(header_time_s(message) if self.spec.time == "header" else None)
+
+    def stream(self, path) -> Stream:
+        if not self.rows:
+            raise IngestError(f"{self.where}: the topic has no messages")
+        log_s = np.array(self.log_times)
+        if self.spec.time == "header":
+            if any(s is None for s in self.stamps):
+                raise IngestError(
+                    f"{self.where}: messages have no header stamp; set time: log for this stream"
+                )
+            time_s, second = np.array(self.stamps), log_s
+        else:
+            time_s, second = log_s, None
+        values = rows_to_arrays(self.rows, self.where, self.spec.field)
+        label = f"{self.spec.topic}.{self.spec.field}"
+        return Stream(
+            self.spec.feature,
+            str(path),
+            label,
+            time_s,
+            values,
+            self.names or [],
+            self.spec.unit,
+            second_clock_s=second,
+        )

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import yaml
 
 from pipeline.errors import IngestError
@@ -77,7 +76,7 @@ def read(spec: StreamSpec, path: Path) -> list[Stream]:
         if not connections:
             topics = sorted({f"{c.topic} ({c.msgtype})" for c in reader.connections})
             raise IngestError(f"{path}: topic {spec.topic!r} not found; the bag has {topics}")
-        rows, stamps, log_times, names = [], [], [], None
+        gathered = messages.TopicRows(spec, where)
         try:
             for connection, log_ns, raw in reader.messages(connections=connections):
                 try:
@@ -88,14 +87,7 @@ def read(spec: StreamSpec, path: Path) -> list[Stream]:
                         "(the bag's own, or rosbags' typestore where the bag carries none) does not match the "
                         "bytes; the bag is corrupt, or it needs `typestore` (e.g. ROS2_FOXY) in the stream's mapping"
                     ) from None
-                row, default_names = messages.to_row(
-                    messages.resolve(message, spec.field, where), spec.field, where
-                )
-                if names is None:
-                    names = messages.own_names(message, len(row)) or default_names
-                rows.append(row)
-                log_times.append(log_ns * 1e-9)
-                stamps.append(messages.header_time_s(message) if spec.time == "header" else None)
+                gathered.add(message, log_ns * 1e-9)
         except IngestError:
             raise
         except Exception as error:
@@ -104,28 +96,7 @@ def read(spec: StreamSpec, path: Path) -> list[Stream]:
             ) from None
     finally:
         reader.close()
-    if not rows:
-        raise IngestError(f"{where}: the topic has no messages")
-    log_s = np.array(log_times)
-    if spec.time == "header":
-        if any(s is None for s in stamps):
-            raise IngestError(f"{where}: messages have no header stamp; set time: log for this stream")
-        time_s, second = np.array(stamps), log_s
-    else:
-        time_s, second = log_s, None
-    values = messages.rows_to_arrays(rows, where, spec.field)
-    return [
-        Stream(
-            spec.feature,
-            str(path),
-            f"{spec.topic}.{spec.field}",
-            time_s,
-            values,
-            names or [],
-            spec.unit,
-            second_clock_s=second,
-        )
-    ]
+    return [gathered.stream(path)]
 
 
 def inspect(path: Path) -> list[str]:

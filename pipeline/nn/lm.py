@@ -1,0 +1,199 @@
+"""A Levenberg–Marquardt trainer for small torch networks that behaves like MATLAB's trainlm.
+
+Why it is written here: torch's optimisers are first-order (or L-BFGS) and minimise a scalar loss; the
+well-kept least-squares solvers (scipy.optimize.least_squares, torchmin) do Levenberg–Marquardt but have no
+notion of a validation set, so none stops early on validation failures and returns the best-validation
+weights, and none follows trainlm's μ schedule and stopping rules, which the seed's results depend on.
+
+What it does, per epoch:
+- the Jacobian J of the residuals e = f(x) − y with respect to every parameter, by torch.func (vmap over
+  samples of jacrev), accumulated as JᵀJ and Jᵀe over chunks of rows, so memory is chunk × outputs ×
+  parameters + parameters², not samples × parameters (100k samples × 10k parameters fits in a few GB);
+- the step (JᵀJ + μI)·Δ = −Jᵀe, solved by Cholesky, falling back to a least-squares solve when the damped
+  matrix is not numerically positive definite;
+- μ divided by `mu_dec` (× 0.1) after a step that lowers the training MSE, multiplied by `mu_inc` (× 10)
+  and the step retried after one that does not;
+- trainlm's stopping rules: `epochs`, `goal` (training MSE), `min_grad` (norm of the MSE's gradient,
+  2·Jᵀe/N), `mu_max`, `max_fail` successive epochs without a new best validation MSE, and `time_s`;
+- on stopping, the weights of the best validation epoch are restored (trainlm returns that network).
+
+Everything runs in float64 on the CPU; with torch's deterministic algorithms the same seed gives the same
+weights.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+from torch.func import functional_call, jacrev, vmap
+
+
+@dataclass(frozen=True)
+class LMConfig:
+    epochs: int = 1000
+    goal: float = 0.0
+    min_grad: float = 1e-7
+    mu: float = 1e-3
+    mu_dec: float = 0.1
+    mu_inc: float = 10.0
+    mu_max: float = 1e10
+    max_fail: int = 6
+    time_s: float = math.inf
+    chunk_rows: int = 4096  # samples per Jacobian chunk
+
+
+@dataclass
+class LMResult:
+    stop_reason: str
+    epochs: int
+    best_epoch: int
+    history: dict[str, list[float]] = field(default_factory=dict)
+
+
+def _params(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {name: p.detach() for name, p in model.named_parameters()}
+
+
+def _flat(params: dict[str, torch.Tensor]) -> torch.Tensor:
+    return torch.cat([p.reshape(-1) for p in params.values()])
+
+
+def _unflat(vector: torch.Tensor, like: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    out, offset = {}, 0
+    for name, p in like.items():
+        out[name] = vector[offset : offset + p.numel()].reshape(p.shape)
+        offset += p.numel()
+    return out
+
+
+def _load(model: torch.nn.Module, vector: torch.Tensor) -> None:
+    with torch.no_grad():
+        torch.nn.utils.vector_to_parameters(vector, model.parameters())
+
+
+class _Problem:
+    """Residuals and their Jacobian products for one data set, in chunks."""
+
+    def __init__(self, model: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, chunk_rows: int):
+        self.model, self.x, self.y, self.chunk = model, x, y, max(1, chunk_rows)
+
+        def single(params, xi):
+            return functional_call(model, params, (xi.unsqueeze(0),)).squeeze(0)
+
+        self._jac = vmap(jacrev(single), in_dims=(None, 0))
+
+    def sse(self, params: dict[str, torch.Tensor]) -> float:
+        with torch.no_grad():
+            total = 0.0
+            for start in range(0, len(self.x), self.chunk):
+                e = (
+                    functional_call(self.model, params, (self.x[start : start + self.chunk],))
+                    - self.y[start : start + self.chunk]
+                )
+                total += float(torch.sum(e * e))
+        return total
+
+    def normal_equations(self, params: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, float]:
+        n_params = sum(p.numel() for p in params.values())
+        jtj = torch.zeros(n_params, n_params, dtype=self.x.dtype)
+        jte = torch.zeros(n_params, dtype=self.x.dtype)
+        sse = 0.0
+        for start in range(0, len(self.x), self.chunk):
+            xs, ys = self.x[start : start + self.chunk], self.y[start : start + self.chunk]
+            with torch.no_grad():
+                e = (functional_call(self.model, params, (xs,)) - ys).reshape(-1)
+            jac = self._jac(params, xs)  # name -> (rows, outputs, *shape)
+            j = torch.cat([jac[name].reshape(len(xs) * ys.shape[1], -1) for name in params], dim=1)
+            jtj += j.T @ j
+            jte += j.T @ e
+            sse += float(e @ e)
+        return jtj, jte, sse
+
+    @property
+    def n_residuals(self) -> int:
+        return self.y.numel()
+
+
+def _solve(jtj: torch.Tensor, jte: torch.Tensor, mu: float) -> torch.Tensor:
+    damped = jtj + mu * torch.eye(len(jtj), dtype=jtj.dtype)
+    factor, info = torch.linalg.cholesky_ex(damped)
+    if int(info) == 0:
+        return -torch.cholesky_solve(jte.unsqueeze(1), factor).squeeze(1)
+    return -torch.linalg.lstsq(damped, jte.unsqueeze(1)).solution.squeeze(1)
+
+
+def train(
+    model: torch.nn.Module,
+    train_xy: tuple[torch.Tensor, torch.Tensor],
+    val_xy: tuple[torch.Tensor, torch.Tensor] | None,
+    config: LMConfig = LMConfig(),
+    test_xy: tuple[torch.Tensor, torch.Tensor] | None = None,
+    progress=None,
+) -> LMResult:
+    """Train `model` in place; returns why it stopped, the epochs run and the per-epoch history (MSE)."""
+    problem = _Problem(model, *train_xy, config.chunk_rows)
+    val = _Problem(model, *val_xy, config.chunk_rows) if val_xy is not None and len(val_xy[0]) else None
+    test = _Problem(model, *test_xy, config.chunk_rows) if test_xy is not None and len(test_xy[0]) else None
+    like = _params(model)
+    w = _flat(like).clone()
+    mu = config.mu
+    history: dict[str, list[float]] = {"train": [], "val": [], "test": [], "mu": [], "gradient": []}
+    start = time.perf_counter()
+    jtj, jte, sse = problem.normal_equations(like)
+    perf = sse / problem.n_residuals
+    best_w, best_val, best_epoch, fails = w.clone(), math.inf, 0, 0
+
+    def record(epoch_perf: float, params) -> float:
+        history["train"].append(epoch_perf)
+        v = val.sse(params) / val.n_residuals if val is not None else math.nan
+        history["val"].append(v)
+        history["test"].append(test.sse(params) / test.n_residuals if test is not None else math.nan)
+        history["mu"].append(mu)
+        history["gradient"].append(float(torch.linalg.norm(2 * jte / problem.n_residuals)))
+        return v
+
+    val_perf = record(perf, like)
+    if val is not None:
+        best_val = val_perf
+    reason, epoch = "maximum epochs reached", 0
+    for epoch in range(1, config.epochs + 1):
+        gradient = history["gradient"][-1]
+        if perf <= config.goal:
+            reason = "performance goal met"
+            break
+        if gradient < config.min_grad:
+            reason = "minimum gradient reached"
+            break
+        if time.perf_counter() - start > config.time_s:
+            reason = "time limit reached"
+            break
+        stepped = False
+        while mu <= config.mu_max:
+            candidate = w + _solve(jtj, jte, mu)
+            candidate_perf = problem.sse(_unflat(candidate, like)) / problem.n_residuals
+            if candidate_perf < perf:
+                w, perf, mu, stepped = candidate, candidate_perf, mu * config.mu_dec, True
+                break
+            mu *= config.mu_inc
+        if not stepped:
+            reason = "maximum mu reached"
+            epoch -= 1
+            break
+        params = _unflat(w, like)
+        jtj, jte, sse = problem.normal_equations(params)
+        perf = sse / problem.n_residuals
+        val_perf = record(perf, params)
+        if progress is not None:
+            progress(epoch, perf, val_perf)
+        if val is None or val_perf < best_val:
+            best_w, best_val, best_epoch, fails = w.clone(), val_perf, epoch, 0
+        else:
+            fails += 1
+            if fails >= config.max_fail:
+                reason = "validation stop (maximum validation failures)"
+                break
+    _load(model, best_w if val is not None else w)
+    return LMResult(reason, epoch, best_epoch if val is not None else epoch, history)

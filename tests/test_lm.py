@@ -1,0 +1,147 @@
+"""The Levenberg–Marquardt trainer: a known least-squares solution, every stopping rule, best-validation
+weights restored, and the same seed giving the same weights."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.nn import lm, models
+from pipeline.nn.fitting import fit, seeded
+
+
+def _linear_problem(n=200, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((n, 3))
+    w_true = np.array([[1.5, -0.5], [0.25, 2.0], [-1.0, 0.75]])
+    y = x @ w_true + np.array([0.3, -0.2]) + 0.01 * rng.standard_normal((n, 2))
+    return torch.from_numpy(x), torch.from_numpy(y)
+
+
+def test_reaches_the_least_squares_solution_of_a_linear_model():
+    x, y = _linear_problem()
+    seeded(0)
+    model = torch.nn.Linear(3, 2).double()
+    result = lm.train(model, (x, y), None, lm.LMConfig(epochs=50, min_grad=1e-12))
+    design = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype)], dim=1)
+    solution = torch.linalg.lstsq(design, y).solution
+    np.testing.assert_allclose(model.weight.detach().numpy(), solution[:3].T.numpy(), atol=1e-8)
+    np.testing.assert_allclose(model.bias.detach().numpy(), solution[3].numpy(), atol=1e-8)
+    assert result.epochs < 50  # a linear problem converges in a few steps, then the gradient vanishes
+
+
+def _nonlinear(n=300, seed=1):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, (n, 2))
+    y = np.column_stack([np.sin(2 * x[:, 0]) * x[:, 1], x[:, 0] ** 2 - x[:, 1]])
+    return x, y
+
+
+@pytest.mark.parametrize(
+    ("config", "reason"),
+    [
+        (lm.LMConfig(epochs=3), "maximum epochs reached"),
+        (lm.LMConfig(goal=10.0), "performance goal met"),
+        (lm.LMConfig(min_grad=1e6), "minimum gradient reached"),
+        (lm.LMConfig(time_s=0.0), "time limit reached"),
+    ],
+)
+def test_each_stopping_rule_triggers(config, reason):
+    x, y = _nonlinear()
+    seeded(0)
+    core = models.mlp(2, [8], 2)
+    result = lm.train(core, (torch.from_numpy(x), torch.from_numpy(y)), None, config)
+    assert result.stop_reason == reason
+    if reason == "maximum epochs reached":
+        assert result.epochs == 3 and len(result.history["train"]) == 4  # the initial evaluation + 3 epochs
+    if reason in ("performance goal met", "minimum gradient reached", "time limit reached"):
+        assert result.epochs == 1 and len(result.history["train"]) == 1
+
+
+def test_maximum_mu_stops_at_a_minimum():
+    """At the exact solution of a linear problem no step lowers the error: μ climbs by ×10 past mu_max."""
+    x, y = _linear_problem()
+    seeded(0)
+    result = lm.train(
+        torch.nn.Linear(3, 2).double(), (x, y), None, lm.LMConfig(epochs=500, min_grad=0.0, mu_max=1e6)
+    )
+    assert result.stop_reason == "maximum mu reached"
+    assert result.epochs < 500
+
+
+def test_validation_stop_restores_the_best_validation_weights():
+    """Training data and validation data from different functions: validation gets worse as training
+    improves, so it stops after max_fail epochs and hands back the best-validation weights."""
+    x, y = _nonlinear(400)
+    rng = np.random.default_rng(3)
+    xv = rng.uniform(-1, 1, (100, 2))
+    yv = -np.column_stack(
+        [np.sin(2 * xv[:, 0]) * xv[:, 1], xv[:, 0] ** 2 - xv[:, 1]]
+    )  # the opposite function
+    seeded(0)
+    core = models.mlp(2, [10], 2)
+    config = lm.LMConfig(epochs=200, max_fail=4)
+    result = lm.train(
+        core, (torch.from_numpy(x), torch.from_numpy(y)), (torch.from_numpy(xv), torch.from_numpy(yv)), config
+    )
+    assert result.stop_reason.startswith("validation stop")
+    history = result.history["val"]
+    assert result.epochs - result.best_epoch == config.max_fail
+    assert history[result.best_epoch] == min(history)
+    with torch.no_grad():
+        final_val = float(torch.mean((core(torch.from_numpy(xv)) - torch.from_numpy(yv)) ** 2))
+    assert final_val == pytest.approx(history[result.best_epoch], rel=1e-12)
+    assert final_val < history[-1]
+
+
+def test_mu_schedule_follows_trainlm():
+    x, y = _nonlinear()
+    seeded(0)
+    result = lm.train(
+        models.mlp(2, [6], 2), (torch.from_numpy(x), torch.from_numpy(y)), None, lm.LMConfig(epochs=5)
+    )
+    mu = result.history["mu"]
+    # every recorded μ is the initial 1e-3 times a power of ten: ×0.1 after a good step, ×10 per failed try
+    exponents = [math.log10(m / 1e-3) for m in mu]
+    assert all(abs(e - round(e)) < 1e-9 for e in exponents)
+    assert mu[1] == pytest.approx(1e-4) or mu[1] > 1e-3
+
+
+def test_training_error_never_increases():
+    x, y = _nonlinear()
+    seeded(0)
+    result = lm.train(
+        models.mlp(2, [8], 2), (torch.from_numpy(x), torch.from_numpy(y)), None, lm.LMConfig(epochs=40)
+    )
+    train = result.history["train"]
+    assert all(b < a for a, b in itertools.pairwise(train))
+    assert train[-1] < 1e-2 * train[0]
+
+
+def test_chunked_normal_equations_equal_the_whole_jacobian():
+    x, y = _nonlinear(257)
+    seeded(0)
+    core = models.mlp(2, [5], 2)
+    params = {n: p.detach() for n, p in core.named_parameters()}
+    whole = lm._Problem(core, torch.from_numpy(x), torch.from_numpy(y), 10_000).normal_equations(params)
+    chunked = lm._Problem(core, torch.from_numpy(x), torch.from_numpy(y), 16).normal_equations(params)
+    np.testing.assert_allclose(chunked[0].numpy(), whole[0].numpy(), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(chunked[1].numpy(), whole[1].numpy(), rtol=1e-10, atol=1e-12)
+
+
+def test_same_seed_same_weights_and_scaling_round_trip():
+    x, y = _nonlinear()
+    y = y * np.array([1e-3, 50.0]) + np.array([0.8, -3.0])  # physical units far from [-1, 1]
+    parts = [np.arange(0, 200), np.arange(200, 250), np.arange(250, 300)]
+    a = fit(x, y, parts, [6], "logsig", lm.LMConfig(epochs=20), seed=5)
+    b = fit(x, y, parts, [6], "logsig", lm.LMConfig(epochs=20), seed=5)
+    for pa, pb in zip(a.net.state_dict().values(), b.net.state_dict().values(), strict=True):
+        assert torch.equal(pa, pb)
+    c = fit(x, y, parts, [6], "logsig", lm.LMConfig(epochs=20), seed=6)
+    assert not torch.equal(a.net.core[0].weight, c.net.core[0].weight)
+    # errors are reported in physical units: the second output's scale is 5e4 times the first's
+    assert a.mse["test"][1] > 100 * a.mse["test"][0]
