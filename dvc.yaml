@@ -77,3 +77,37 @@ stages:
     metrics:
       - reports/metrics/fit.json:
           cache: false
+  teleop-sim:
+    desc: the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)
+    cmd: flexid teleop-sim --params params.yaml --out datasets/teleop --metrics reports/metrics/teleop.json
+    deps:
+      - pipeline/sim/iiwa.py
+      - pipeline/sim/network.py
+      - pipeline/sim/teleop.py
+      - pipeline/stages/teleop_sim.py
+      - pipeline/assets
+      - pipeline/params.py
+    params:
+      - seed
+      - teleop
+    outs:
+      - datasets/teleop
+    metrics:
+      - reports/metrics/teleop.json:
+          cache: false
+  fit-delay:
+    desc: the GRU delay estimator against last-observed, EWMA (SRTT) and RLS baselines → models/delay_rnn
+    cmd: flexid fit-delay --params params.yaml --dataset datasets/teleop --models models --metrics reports/metrics/delay_rnn.json
+    deps:
+      - datasets/teleop
+      - pipeline/nn/delay_rnn.py
+      - pipeline/stages/fit_delay.py
+      - pipeline/params.py
+    params:
+      - seed
+      - fit_delay
+    outs:
+      - models/delay_rnn
+    metrics:
+      - reports/metrics/delay_rnn.json:
+          cache: false

@@ -170,3 +170,24 @@ fit:
   compare_static: true         # the seed's static map (taps [0]) beside the NARX default
   compare_seed_network: true
   seed_network_epochs: 60       # the ten-layer network is slow (about 3 epochs/s here)
+
+teleop:                        # seed 000: the iiwa 7 R800 behind a network channel
+  repo_id: flexid/teleop
+  fps: 100                     # encoders at 100 Hz (physics 1 kHz, control and packets 500 Hz)
+  tasks: [hold, contour, press_turn]
+  regimes: [constant, variable, burst]   # 50 ms; 20–200 ms correlated; alternating 10/300 ms spells
+  episodes_per_case: 3
+  duration_s: 6.6               # the contour: 0.5 s approach, a 0.2 s ramp, then 3 m at 0.5 m/s
+  loss: 0.01                   # packet loss, each way (the seed's future work)
+  randomise: 0.1               # mass, inertia and friction ±10 %
+
+fit_delay:
+  window: 50                   # 0.5 s of packet timing and force error at 100 Hz
+  hidden: 32
+  epochs: 20
+  lr: 3.0e-3
+  batch: 256
+  test_every: 3                # every third episode of each task and regime is held back
+  ewma_alpha: 0.125            # TCP's smoothed RTT
+  rls_order: 3
+  rls_forgetting: 0.99

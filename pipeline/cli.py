@@ -19,6 +19,8 @@ STAGE_HELP = {
     "ingest": "raw logs (bags, MCAP, Motive CSV, CSV, .mat, video, LeRobot) → one LeRobot v3 dataset",
     "align": "per-joint delays (wave prior + cross-correlation), tracker clock offset, lead sweep, aligned dataset",
     "fit": "Levenberg–Marquardt forward (joints → tip) and inverse (tip → commands) networks → models/",
+    "teleop-sim": "the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)",
+    "fit-delay": "the GRU delay estimator on the teleop logs, against last-observed, EWMA and RLS baselines",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
 }
@@ -138,6 +140,51 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
         fit.main(args.params, args.aligned, args.unaligned, args.models, args.metrics, args.plots)
 
     p.set_defaults(func=run)
+
+
+def _add_teleop(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "teleop-sim",
+        help=STAGE_HELP["teleop-sim"],
+        description=(
+            "Run the KUKA LBR iiwa 7 R800 (pinocchio, 1 kHz, friction, torque limits, contact with a wall or a "
+            "compliant block, ±10 % randomised) behind a network channel each way (constant 50 ms, variable "
+            "20–200 ms, burst 10/300 ms; packet loss and reordering), operated by a scripted operator for the "
+            "seed's tasks, and write the logs at 100 Hz as datasets/teleop. Parameters: the teleop section."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file")
+    p.add_argument("--out", type=Path, default=config.TELEOP_DIR, help="dataset folder (replaced)")
+    p.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "teleop.json", help="metrics JSON")
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import teleop_sim
+
+        teleop_sim.main(args.params, args.out, args.metrics)
+
+    p.set_defaults(func=run)
+    d = sub.add_parser(
+        "fit-delay",
+        help=STAGE_HELP["fit-delay"],
+        description=(
+            "Train a GRU that reads a window of packet timing and force errors and predicts the current one-way "
+            "delay, on the teleop logs; compare it on held-back episodes with the last observed delay, TCP's "
+            "smoothed estimate and recursive least squares (MAE per regime). Parameters: fit_delay."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    d.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file")
+    d.add_argument("--dataset", type=Path, default=config.TELEOP_DIR, help="the teleop dataset")
+    d.add_argument("--models", type=Path, default=config.MODELS_DIR, help="folder for models/delay_rnn")
+    d.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "delay_rnn.json", help="metrics JSON")
+
+    def run_delay(args: argparse.Namespace) -> None:
+        from pipeline.stages import fit_delay
+
+        fit_delay.main(args.params, args.dataset, args.models, args.metrics)
+
+    d.set_defaults(func=run_delay)
 
 
 def _add_publish(sub: argparse._SubParsersAction) -> None:
@@ -264,6 +311,21 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     f.set_defaults(func=run_fit)
 
+    t = bench_sub.add_parser(
+        "teleop",
+        help="environment steps/s beside bare pinocchio aba calls/s, and delay GRU inference time per step",
+        description="Times bare pinocchio aba, the teleoperation environment, and the delay GRU, side by side.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    t.add_argument("--steps", type=int, default=2000, help="environment steps (2 ms each)")
+
+    def run_teleop(args: argparse.Namespace) -> None:
+        from pipeline.bench import teleop as bench_teleop
+
+        bench_teleop.main(args.steps)
+
+    t.set_defaults(func=run_teleop)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -280,6 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_ingest(sub)
     _add_align(sub)
     _add_fit(sub)
+    _add_teleop(sub)
     _add_publish(sub)
     _add_bench(sub)
     return parser

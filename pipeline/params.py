@@ -367,12 +367,47 @@ class FitParams(Strict):
         return self.network.model_copy(update=SEED_NETWORK), self.lm.model_copy(update=SEED_LM)
 
 
+class TeleopParams(Strict):
+    """The simulated iiwa 7 R800 behind a network channel (seed 000)."""
+
+    repo_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+/[A-Za-z0-9_.-]+$")] = "flexid/teleop"
+    fps: Annotated[int, Field(ge=1, le=500)] = 100  # encoders at 100 Hz, as in the seed
+    tasks: Annotated[list[Literal["hold", "contour", "press_turn"]], Field(min_length=1)] = [
+        "hold",
+        "contour",
+        "press_turn",
+    ]
+    regimes: Annotated[list[Literal["constant", "variable", "burst"]], Field(min_length=1)] = [
+        "constant",
+        "variable",
+        "burst",
+    ]
+    episodes_per_case: Annotated[int, Field(ge=1, le=1000)] = 3
+    duration_s: Annotated[float, Field(gt=1.0, le=600)] = 6.6
+    loss: Annotated[float, Field(ge=0, lt=1)] = 0.01  # packet loss probability, each way
+    randomise: Annotated[float, Field(ge=0, le=0.5)] = 0.1  # mass, inertia and friction ± this fraction
+
+
+class FitDelayParams(Strict):
+    window: Annotated[int, Field(ge=2, le=1000)] = 50  # frames of history the GRU reads (0.5 s at 100 Hz)
+    hidden: Annotated[int, Field(ge=1, le=1024)] = 32
+    epochs: Annotated[int, Field(ge=1)] = 20
+    lr: Positive = 3e-3
+    batch: Annotated[int, Field(ge=1)] = 256
+    test_every: Annotated[int, Field(ge=2)] = 3  # every third episode of each case is held back for testing
+    ewma_alpha: Annotated[float, Field(gt=0, le=1)] = 0.125
+    rls_order: Annotated[int, Field(ge=1, le=20)] = 3
+    rls_forgetting: Annotated[float, Field(gt=0, le=1)] = 0.99
+
+
 class Params(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
     simulate: SimulateParams
     ingest: IngestParams | None = None
     align: AlignParams | None = None
     fit: FitParams | None = None
+    teleop: TeleopParams | None = None
+    fit_delay: FitDelayParams | None = None
 
 
 # The seed's Table 1 as printed. Applied by rig_preset: seed_table1; the rig then collapses under gravity.

@@ -90,3 +90,12 @@ def test_bench_fit_lm_against_adam_prints_ratios(capsys):
     out = capsys.readouterr().out
     assert "Adam / LM" in out and "synthetic" in out
     assert result["lm"][-1][1] < result["lm"][0][1] and result["adam"][-1][1] < result["adam"][0][1]
+
+
+def test_bench_teleop_prints_the_overhead_ratio(capsys):
+    from pipeline.bench import teleop as bench_teleop
+
+    result = bench_teleop.main(steps=100)
+    out = capsys.readouterr().out
+    assert "aba calls" in out and "ms per inference" in out
+    assert result["aba_per_s"] > result["env_steps_per_s"] > 0

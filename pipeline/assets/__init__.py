@@ -1,0 +1,1 @@
+"""Data files the code needs: the iiwa 7 R800 URDF."""

@@ -1,0 +1,162 @@
+"""The KUKA LBR iiwa 7 R800 in pinocchio: forward dynamics (aba) at 1 kHz with viscous and Coulomb joint
+friction and torque limits, inverse dynamics (rnea) for the feedforward, and contact at the flange with a
+wall and a compliant block modelled as spring-dampers. Mass, inertia and friction can be randomised (±10 %).
+
+The URDF (`pipeline/assets/iiwa7_r800.urdf`) carries the published parameters and cites them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+
+import numpy as np
+
+N_JOINTS = 7
+URDF = "iiwa7_r800.urdf"
+FLANGE = "iiwa_flange"
+# joint friction at the output, of the order identified for the iiwa (Stürz et al. 2017): N·m·s/rad, N·m
+VISCOUS_NMS = np.array([0.8, 0.8, 0.5, 0.5, 0.3, 0.15, 0.15])
+COULOMB_NM = np.array([1.0, 1.0, 0.6, 0.6, 0.4, 0.2, 0.2])
+# motor rotor inertia reflected through the harmonic drives (kg·m²), pinocchio's `armature`: it dominates the
+# wrist's tiny link inertia, and without it explicit 1 kHz integration of the wrist's friction diverges
+ARMATURE_KG_M2 = np.array([0.4, 0.4, 0.3, 0.3, 0.2, 0.1, 0.1])
+
+
+def urdf_path() -> str:
+    return str(resources.files("pipeline.assets").joinpath(URDF))
+
+
+def load_model():
+    import pinocchio as pin
+
+    return pin.buildModelFromUrdf(urdf_path())
+
+
+@dataclass(frozen=True)
+class Contact:
+    """A planar spring-damper surface: force k·δ + c·δ̇ along `normal` when the flange is δ past the plane.
+    `torsion_nm_per_rad` resists turning about the normal while in contact (a compliant block pressed and
+    turned); `friction` is a viscous tangential drag (N·s/m)."""
+
+    point_m: tuple[float, float, float]
+    normal: tuple[float, float, float]  # pointing out of the surface, toward the robot
+    stiffness_n_per_m: float
+    damping_ns_per_m: float
+    friction_ns_per_m: float = 5.0
+    torsion_nm_per_rad: float = 0.0
+
+
+WALL = Contact((0.6, 0.0, 0.0), (-1.0, 0.0, 0.0), 5000.0, 40.0)
+BLOCK = Contact((0.0, 0.0, 0.35), (0.0, 0.0, 1.0), 2000.0, 30.0, 5.0, 2.0)
+
+
+class Iiwa:
+    """One (possibly randomised) iiwa: call `step` with joint torques; it integrates 1 ms (semi-implicit Euler)."""
+
+    def __init__(
+        self,
+        rng: np.random.Generator | None = None,
+        randomise: float = 0.0,
+        contact: Contact | None = None,
+        dt_s: float = 1e-3,
+    ):
+        import pinocchio as pin
+
+        self.pin = pin
+        self.model = load_model()
+        self.model.armature = ARMATURE_KG_M2.copy()
+        self.scale = {"mass": np.ones(N_JOINTS), "friction": np.ones(N_JOINTS)}
+        if randomise > 0:
+            if rng is None:
+                raise ValueError("randomise needs a seeded rng")
+            for i in range(1, self.model.njoints):
+                s = 1 + rng.uniform(-randomise, randomise)
+                inertia = self.model.inertias[i]
+                self.model.inertias[i] = pin.Inertia(inertia.mass * s, inertia.lever, inertia.inertia * s)
+                self.scale["mass"][i - 1] = s
+            self.scale["friction"] = 1 + rng.uniform(-randomise, randomise, N_JOINTS)
+        self.data = self.model.createData()
+        self.flange = self.model.getFrameId(FLANGE)
+        self.viscous = VISCOUS_NMS * self.scale["friction"]
+        self.coulomb = COULOMB_NM * self.scale["friction"]
+        self.tau_max = np.asarray(self.model.effortLimit, dtype=float)
+        self.dt = dt_s
+        self.contact = contact
+        self.q = np.zeros(N_JOINTS)
+        self.qd = np.zeros(N_JOINTS)
+        self.force_world = np.zeros(3)
+        self.contact_angle0: float | None = None
+
+    # --------------------------------------------------------------------------------------- kinematics
+    def flange_pose(self, q: np.ndarray | None = None):
+        pin = self.pin
+        q = self.q if q is None else q
+        pin.forwardKinematics(self.model, self.data, q)
+        pin.updateFramePlacement(self.model, self.data, self.flange)
+        return self.data.oMf[self.flange]
+
+    def jacobian(self, q: np.ndarray | None = None) -> np.ndarray:
+        pin = self.pin
+        q = self.q if q is None else q
+        return pin.computeFrameJacobian(self.model, self.data, q, self.flange, pin.LOCAL_WORLD_ALIGNED)
+
+    def inverse_kinematics(self, target_m: np.ndarray, q0: np.ndarray, iterations: int = 100) -> np.ndarray:
+        """Damped least squares on the flange position (orientation free), from q0."""
+        q = np.array(q0, dtype=float)
+        for _ in range(iterations):
+            error = target_m - self.flange_pose(q).translation
+            if np.linalg.norm(error) < 1e-6:
+                break
+            jac = self.jacobian(q)[:3]
+            q = q + jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(3), error)
+        return q
+
+    # ----------------------------------------------------------------------------------------- dynamics
+    def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        return self.pin.rnea(self.model, self.data, q, qd, qdd)
+
+    def friction(self, qd: np.ndarray) -> np.ndarray:
+        return self.viscous * qd + self.coulomb * np.tanh(qd / 1e-2)  # a smooth Coulomb term
+
+    def contact_wrench(self) -> tuple[np.ndarray, np.ndarray]:
+        """(force on the flange in the world, torque about the normal), both zero off the surface."""
+        contact = self.contact
+        if contact is None:
+            return np.zeros(3), np.zeros(3)
+        pose = self.flange_pose()
+        normal = np.asarray(contact.normal)
+        depth = float(np.dot(np.asarray(contact.point_m) - pose.translation, normal))
+        if depth <= 0:
+            self.contact_angle0 = None
+            return np.zeros(3), np.zeros(3)
+        velocity = self.jacobian()[:3] @ self.qd
+        normal_speed = -float(np.dot(velocity, normal))
+        magnitude = max(0.0, contact.stiffness_n_per_m * depth + contact.damping_ns_per_m * normal_speed)
+        tangential = velocity + normal_speed * normal
+        force = magnitude * normal - contact.friction_ns_per_m * tangential
+        torque = np.zeros(3)
+        if contact.torsion_nm_per_rad > 0:
+            angle = float(self.q[6])
+            if self.contact_angle0 is None:
+                self.contact_angle0 = angle
+            torque = -contact.torsion_nm_per_rad * (angle - self.contact_angle0) * normal
+        return force, torque
+
+    def step(self, tau: np.ndarray) -> np.ndarray:
+        """Apply joint torques for one step; returns the torques actually applied (after the limits)."""
+        pin = self.pin
+        applied = np.clip(tau, -self.tau_max, self.tau_max)
+        force, torque = self.contact_wrench()
+        self.force_world = force
+        jac = self.jacobian()
+        external = jac[:3].T @ force + jac[3:].T @ torque
+        qdd = pin.aba(self.model, self.data, self.q, self.qd, applied - self.friction(self.qd) + external)
+        self.qd = self.qd + self.dt * qdd
+        self.q = pin.integrate(self.model, self.q, self.qd * self.dt)
+        return applied
+
+    def mass_matrix(self, q: np.ndarray | None = None) -> np.ndarray:
+        q = self.q if q is None else q
+        matrix = self.pin.crba(self.model, self.data, q)
+        return np.triu(matrix) + np.triu(matrix, 1).T

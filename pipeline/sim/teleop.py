@@ -1,0 +1,251 @@
+"""Seed-000's teleoperation world: a scripted operator, a network channel each way, and the simulated iiwa
+under inverse-dynamics feedforward plus PD, with an optional per-joint torque correction (the DQN's action).
+
+Tasks: `hold` (press 5 N on a wall at one point), `contour` (follow 3 m of contour on the wall at 0.5 m/s,
+circles of 0.16 m radius, while pressing 5 N), `press_turn` (press a compliant block with 5 N and turn the wrist by 60°). The operator
+sends joint targets (position, velocity, acceleration, by inverse kinematics of the task's path) at 500 Hz;
+the robot runs 1 kHz physics, controls at 500 Hz from the newest command packet it has, and sends its
+state and force back at 500 Hz.
+
+Where the seed is loose: its cost compares the force the operator feels with the true force, which a
+torque correction at the robot cannot change. Here the force error is the contact force against the
+task's desired force, which the correction can change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+from pipeline.sim import iiwa, network
+
+TASKS = ("hold", "contour", "press_turn")
+CONTROL_HZ = 500
+PHYSICS_HZ = 1000
+DESIRED_FORCE_N = 5.0
+TORQUE_LEVELS_NM = np.array([-0.5, -0.25, 0.0, 0.25, 0.5])
+SAFETY_GATE_NM = 2.0
+Q_HOME = np.array([0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0])
+
+
+@dataclass(frozen=True)
+class TeleopConfig:
+    task: str = "hold"
+    regime: str = "variable"
+    duration_s: float = 6.6  # contour: 0.5 s approach, a 0.2 s ramp, then 3 m at 0.5 m/s
+    loss: float = 0.01
+    randomise: float = 0.1
+    force_weight: float = 1.0  # the seed's cost: force error² + λ1 joint error² + λ2 correction²
+    joint_weight: float = 100.0
+    torque_weight: float = 0.01
+    natural_frequency_rad_s: float = 25.0  # PD bandwidth per joint, from the mass matrix's diagonal
+
+
+CONTOUR_RADIUS_M = 0.16
+CONTOUR_SPEED_M_S = 0.5
+CONTOUR_START_S = 0.5
+
+
+def contour_arc_m(t: np.ndarray) -> np.ndarray:
+    """Distance along the contour: 0 until the approach ends, then 0.5 m/s after a 0.2 s speed ramp."""
+    moving = np.clip(t - CONTOUR_START_S, 0, None)
+    ramp = 0.2
+    return CONTOUR_SPEED_M_S * np.where(moving < ramp, moving**2 / (2 * ramp), moving - ramp / 2)
+
+
+def task_path(
+    task: str, duration_s: float, rate_hz: float, start_m: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Desired flange positions (n, 3) and wrist angle offsets (n,) at rate_hz."""
+    t = np.arange(round(duration_s * rate_hz) + 1) / rate_hz
+    ramp = np.clip(t / 0.5, 0, 1) ** 2 * (3 - 2 * np.clip(t / 0.5, 0, 1))
+    path = np.repeat(start_m[None, :], len(t), axis=0)
+    turn = np.zeros(len(t))
+    if task in ("hold", "contour"):
+        push = DESIRED_FORCE_N / iiwa.WALL.stiffness_n_per_m
+        surface_x = iiwa.WALL.point_m[0]
+        path[:, 0] = start_m[0] + (surface_x + push - start_m[0]) * ramp
+        if task == "contour":
+            # circles of 0.16 m radius on the wall at 0.5 m/s along the arc, after the approach: 3 m in 6 s
+            arc = contour_arc_m(t)
+            angle = arc / CONTOUR_RADIUS_M
+            path[:, 1] = start_m[1] + CONTOUR_RADIUS_M * np.sin(angle)
+            path[:, 2] = start_m[2] + CONTOUR_RADIUS_M * (1 - np.cos(angle))
+    elif task == "press_turn":
+        push = DESIRED_FORCE_N / iiwa.BLOCK.stiffness_n_per_m
+        surface_z = iiwa.BLOCK.point_m[2]
+        path[:, 2] = start_m[2] + (surface_z - push - start_m[2]) * ramp
+        turn = np.deg2rad(60) * np.clip((t - 0.8) / max(duration_s - 1.2, 1e-6), 0, 1)
+    else:
+        raise ValueError(f"unknown task {task!r}; use one of {TASKS}")
+    return path, turn
+
+
+def start_position(task: str) -> np.ndarray:
+    return np.array([0.55, 0.0, 0.55]) if task in ("hold", "contour") else np.array([0.5, 0.0, 0.40])
+
+
+class Operator:
+    """The scripted operator. It follows the task's path and, like a person, closes the force loop through
+    the delayed force feedback: it pushes the target further into the surface by an integral of the force
+    error it perceives (gain low enough to stay stable with a 600 ms round trip). Joint targets come from
+    inverse kinematics of the nominal robot, online, warm-started from the previous target."""
+
+    def __init__(self, robot: iiwa.Iiwa, task: str, duration_s: float, contact: iiwa.Contact):
+        self.robot, self.contact = robot, contact
+        self.path, self.turn = task_path(task, duration_s, CONTROL_HZ, start_position(task))
+        self.q = robot.inverse_kinematics(self.path[0], Q_HOME, iterations=300)
+        self.history = [self.q.copy(), self.q.copy(), self.q.copy()]
+        self.depth_m = 0.0
+        self.gain_m_per_ns = 3e-4
+
+    def command(self, k: int, perceived_force: np.ndarray, in_contact_phase: bool) -> np.ndarray:
+        k = min(k, len(self.path) - 1)
+        normal = np.asarray(self.contact.normal)
+        if in_contact_phase:
+            # the surface pushes the flange along its normal: that component is the pressing force
+            error = DESIRED_FORCE_N - float(np.dot(perceived_force, normal))
+            self.depth_m = float(np.clip(self.depth_m + self.gain_m_per_ns * error / CONTROL_HZ, -0.05, 0.05))
+        target = self.path[k] - self.depth_m * normal
+        q = self.robot.inverse_kinematics(target, self.history[-1], iterations=4)
+        q_cmd = q.copy()
+        q_cmd[6] += self.turn[k]
+        self.history = [*self.history[1:], q]
+        dt = 1.0 / CONTROL_HZ
+        h = self.history
+        qd = (h[2] - h[1]) / dt
+        qdd = (h[2] - 2 * h[1] + h[0]) / dt**2
+        if k > 0:
+            qd[6] += (self.turn[k] - self.turn[k - 1]) / dt
+        return np.concatenate([q_cmd, qd, np.clip(qdd, -50, 50)])
+
+    def plan(self) -> np.ndarray:
+        """Joint targets of the path without force feedback (the nominal trajectory for the joint error)."""
+        rows, q = [], self.q.copy()
+        for k in range(len(self.path)):
+            q = self.robot.inverse_kinematics(self.path[k], q, iterations=4)
+            target = q.copy()
+            target[6] += self.turn[k]
+            rows.append(target)
+        return np.array(rows)
+
+
+class Teleop:
+    """One episode of the world, advanced one control period (2 ms) at a time."""
+
+    def __init__(self, config: TeleopConfig, rng: np.random.Generator):
+        if config.task not in TASKS:
+            raise ValueError(f"unknown task {config.task!r}; use one of {TASKS}")
+        self.config = config
+        contact = iiwa.BLOCK if config.task == "press_turn" else iiwa.WALL
+        self.robot = iiwa.Iiwa(rng, config.randomise, contact)
+        self.nominal = iiwa.Iiwa(None, 0.0, None)  # the controller's model: the nominal robot
+        self.operator = Operator(self.nominal, config.task, config.duration_s, contact)
+        self.nominal_q = self.operator.plan()
+        dt = 1.0 / CONTROL_HZ
+        self.forward_delay = network.delay_trace(config.regime, config.duration_s + 1.0, dt, rng)
+        self.backward_delay = network.delay_trace(config.regime, config.duration_s + 1.0, dt, rng)
+        self.to_robot = network.Channel(self.forward_delay, dt, config.loss, rng)
+        self.to_operator = network.Channel(self.backward_delay, dt, config.loss, rng)
+        self.robot.q = self.operator.q.copy()
+        self.robot.qd = np.zeros(iiwa.N_JOINTS)
+        diag = np.diag(self.nominal.mass_matrix(self.robot.q))
+        w = config.natural_frequency_rad_s
+        self.kp, self.kd = diag * w * w, diag * 2 * w
+        self.k = 0
+        self.command = np.concatenate([self.operator.q, np.zeros(14)])
+        self.last_correction = np.zeros(iiwa.N_JOINTS)
+        self.applied = np.zeros(iiwa.N_JOINTS)
+        self.observed_delay = float(self.forward_delay[0])
+        self.packet_age = 0.0
+        self.feedback_force = np.zeros(3)
+
+    @property
+    def time_s(self) -> float:
+        return self.k / CONTROL_HZ
+
+    @property
+    def steps(self) -> int:
+        return round(self.config.duration_s * CONTROL_HZ)
+
+    def desired_force(self) -> np.ndarray:
+        normal = np.asarray(self.robot.contact.normal)
+        return DESIRED_FORCE_N * normal if self.time_s > 0.6 else np.zeros(3)  # force on the flange
+
+    def step(self, correction_nm: np.ndarray) -> dict:
+        t = self.time_s
+        self.to_robot.send(t, self.operator.command(self.k, self.feedback_force, t > 0.6))
+        packet = self.to_robot.receive(t)
+        if packet is not None:
+            self.command = packet.payload
+            self.observed_delay = packet.arrival_s - packet.send_s
+            self.packet_age = t - packet.send_s
+        q_cmd, qd_cmd, qdd_cmd = np.split(self.command, 3)
+        correction = np.clip(correction_nm, -SAFETY_GATE_NM, SAFETY_GATE_NM)
+        robot = self.robot
+        for _ in range(PHYSICS_HZ // CONTROL_HZ):
+            feedforward = self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
+            tau = feedforward + self.kp * (q_cmd - robot.q) + self.kd * (qd_cmd - robot.qd) + correction
+            self.applied = robot.step(tau)
+        self.to_operator.send(t, robot.force_world.copy())
+        back = self.to_operator.receive(t)
+        if back is not None:
+            self.feedback_force = back.payload
+        self.last_correction = correction
+        self.k += 1
+        q_des = self.nominal_q[min(self.k, len(self.nominal_q) - 1)]
+        force_error = robot.force_world - self.desired_force()
+        c = self.config
+        cost = (
+            c.force_weight * float(force_error @ force_error)
+            + c.joint_weight * float(np.sum((robot.q - q_des) ** 2))
+            + c.torque_weight * float(correction @ correction)
+        )
+        return {
+            "cost": cost,
+            "force_error_n": float(np.linalg.norm(force_error)),
+            "joint_error_rad": float(np.linalg.norm(robot.q - q_des)),
+            "true_delay_s": self.to_robot.delay_at(t),
+            "unstable": bool(
+                np.any(~np.isfinite(robot.q))
+                or np.any(np.abs(robot.qd) > 10.0)
+                or np.linalg.norm(robot.force_world) > 500.0
+            ),
+        }
+
+
+class TeleopEnv(gym.Env):
+    """Gymnasium environment of the seed's tasks. Action: a per-joint torque correction from
+    {-0.5, -0.25, 0, 0.25, 0.5} N·m (MultiDiscrete). Observation: q, q̇, contact force, the delay estimate
+    (the last observed one-way delay) and the last corrections. Reward: the seed's negative cost."""
+
+    metadata: ClassVar[dict] = {"render_modes": []}
+
+    def __init__(self, config: TeleopConfig | None = None):
+        super().__init__()
+        self.config = config or TeleopConfig()
+        self.action_space = gym.spaces.MultiDiscrete([len(TORQUE_LEVELS_NM)] * iiwa.N_JOINTS)
+        high = np.full(7 + 7 + 3 + 1 + 7, np.inf, dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-high, high, dtype=np.float32)
+        self.world: Teleop | None = None
+
+    def _observation(self) -> np.ndarray:
+        w = self.world
+        return np.concatenate(
+            [w.robot.q, w.robot.qd, w.robot.force_world, [w.observed_delay], w.last_correction]
+        ).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.world = Teleop(self.config, self.np_random)
+        return self._observation(), {"true_delay_s": float(self.world.forward_delay[0])}
+
+    def step(self, action):
+        correction = TORQUE_LEVELS_NM[np.asarray(action, dtype=int)]
+        info = self.world.step(correction)
+        terminated = info["unstable"]
+        truncated = self.world.k >= self.world.steps
+        return self._observation(), -info["cost"], terminated, truncated, info

@@ -1,0 +1,139 @@
+"""Stage `teleop-sim`: the simulated iiwa 7 R800 under the seed's delay regimes, operated by the scripted
+operator for each task, logged at the encoders' rate into a LeRobot v3 dataset (datasets/teleop)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import __version__
+from pipeline.errors import ParamsError
+from pipeline.fsutil import write_json
+from pipeline.lerobot_io import writer
+from pipeline.params import Params, load_params
+from pipeline.sim import iiwa, teleop
+
+log = logging.getLogger("flexid.teleop")
+JOINTS = [f"iiwa_joint_{i}" for i in range(1, 8)]
+
+
+def record(config: teleop.TeleopConfig, rng: np.random.Generator, fps: int) -> tuple[dict, dict]:
+    world = teleop.Teleop(config, rng)
+    every = teleop.CONTROL_HZ // fps
+    rows: dict[str, list] = {
+        k: [] for k in ("q", "qd", "force", "torque", "command", "delay", "observed", "age", "force_error")
+    }
+    summary = {"force_error_n": [], "joint_error_rad": [], "unstable": False}
+    for k in range(world.steps):
+        info = world.step(np.zeros(iiwa.N_JOINTS))
+        summary["force_error_n"].append(info["force_error_n"])
+        summary["joint_error_rad"].append(info["joint_error_rad"])
+        if info["unstable"]:
+            summary["unstable"] = True
+            break
+        if k % every == 0:
+            rows["q"].append(world.robot.q.copy())
+            rows["qd"].append(world.robot.qd.copy())
+            rows["force"].append(world.robot.force_world.copy())
+            rows["torque"].append(world.applied.copy())
+            rows["command"].append(world.command[:7].copy())
+            rows["delay"].append([info["true_delay_s"]])
+            rows["observed"].append([world.observed_delay])
+            rows["age"].append([world.packet_age])
+            rows["force_error"].append([info["force_error_n"]])
+    frames = {
+        "action": np.array(rows["command"]),
+        "observation.state": np.array(rows["q"]),
+        "observation.velocity": np.array(rows["qd"]),
+        "observation.force": np.array(rows["force"]),
+        "observation.torque": np.array(rows["torque"]),
+        "observation.delay": np.array(rows["delay"]),
+        "observation.delay_observed": np.array(rows["observed"]),
+        "observation.packet_age": np.array(rows["age"]),
+        "observation.force_error": np.array(rows["force_error"]),
+    }
+    stats = {
+        "force_rms_error_n": float(np.sqrt(np.mean(np.square(summary["force_error_n"])))),
+        "joint_rms_error_rad": float(np.sqrt(np.mean(np.square(summary["joint_error_rad"])))),
+        "unstable": summary["unstable"],
+        "packets_sent": world.to_robot.sent,
+        "packets_lost": world.to_robot.lost,
+        "packets_reordered": world.to_robot.reordered,
+        "mass_scale": world.robot.scale["mass"].round(4).tolist(),
+    }
+    return {k: v.astype(np.float32) for k, v in frames.items()}, stats
+
+
+FEATURES = {
+    "action": writer.float_feature(JOINTS),
+    "observation.state": writer.float_feature(JOINTS),
+    "observation.velocity": writer.float_feature(JOINTS),
+    "observation.force": writer.float_feature(["fx", "fy", "fz"]),
+    "observation.torque": writer.float_feature(JOINTS),
+    "observation.delay": writer.float_feature(["forward_delay_s"]),
+    "observation.delay_observed": writer.float_feature(["newest_packet_delay_s"]),
+    "observation.packet_age": writer.float_feature(["newest_packet_age_s"]),
+    "observation.force_error": writer.float_feature(["force_error_n"]),
+}
+
+
+def run(params: Params, out_dir: Path, metrics_path: Path) -> dict:
+    if params.teleop is None:
+        raise ParamsError("params: the teleop section is missing")
+    section = params.teleop
+    cases = [
+        (task, regime, k)
+        for task in section.tasks
+        for regime in section.regimes
+        for k in range(section.episodes_per_case)
+    ]
+    episodes, metrics = [], {"episodes": {}, "fps": section.fps}
+    for index, (task, regime, k) in enumerate(tqdm(cases, desc="teleop-sim", unit="episode", leave=False)):
+        config = teleop.TeleopConfig(
+            task=task,
+            regime=regime,
+            duration_s=section.duration_s,
+            loss=section.loss,
+            randomise=section.randomise,
+        )
+        frames, stats = record(config, np.random.default_rng([params.seed, 6, index]), section.fps)
+        name = f"{task}_{regime}_{k:02d}"
+        episodes.append(writer.Episode(name, frames))
+        metrics["episodes"][name] = {"task": task, "regime": regime, **stats}
+        log.info(
+            "%s: force RMS error %.2f N, joint RMS error %.4f rad%s",
+            name,
+            stats["force_rms_error_n"],
+            stats["joint_rms_error_rad"],
+            " (UNSTABLE)" if stats["unstable"] else "",
+        )
+    provenance = {
+        "created_by": f"flexid {__version__} teleop-sim",
+        "repo_id": section.repo_id,
+        "fps": section.fps,
+        "robot": "KUKA LBR iiwa 7 R800 (pipeline/assets/iiwa7_r800.urdf), pinocchio aba at 1 kHz",
+        "episodes": [
+            {"index": i, "name": e.name, **metrics["episodes"][e.name]} for i, e in enumerate(episodes)
+        ],
+        "params": section.model_dump(),
+        "seed": params.seed,
+    }
+    writer.write(
+        out_dir,
+        section.repo_id,
+        section.fps,
+        FEATURES,
+        episodes,
+        "teleoperate the iiwa under network delay",
+        "kuka_iiwa7_r800",
+        provenance,
+    )
+    write_json(metrics_path, metrics)
+    return metrics
+
+
+def main(params_path: Path, out_dir: Path, metrics_path: Path) -> dict:
+    return run(load_params(params_path), Path(out_dir), Path(metrics_path))
