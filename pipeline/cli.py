@@ -26,22 +26,35 @@ STAGE_HELP = {
 }
 
 
+def _stage_parser(sub, name: str, description: str, metrics_file: str, params_help: str = "parameter file"):
+    """A stage's subcommand with the arguments every stage has: its parameter file and its metrics JSON."""
+    parser = sub.add_parser(
+        name,
+        help=STAGE_HELP[name],
+        description=description,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--params", type=Path, default=config.PARAMS, help=params_help)
+    parser.add_argument(
+        "--metrics", type=Path, default=config.METRICS_DIR / metrics_file, help="metrics JSON"
+    )
+    return parser
+
+
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = _stage_parser(
+        sub,
         "simulate",
-        help=STAGE_HELP["simulate"],
-        description=(
+        (
             "Simulate the seed-001 rig: a 2-link, 3-DOF arm with flexible links (geometrically exact beams), "
             "compliant harmonic drives and P position loops, following the seed's circle and identification "
             "excitations. Writes one folder per episode under --out with rig.mcap (ROS 2 JointState, strain, "
             "PoseStamped), tracker.csv (Motive export) and the ground truth (true delays and parameters) that "
             "only tests and reports read. Parameters: the `simulate` section of params.yaml."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "simulate.json",
     )
-    p.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file")
     p.add_argument("--out", type=Path, default=config.RAW_DIR, help="folder for the raw logs (replaced)")
-    p.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "simulate.json", help="metrics JSON")
     p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for plots")
 
     def run(args: argparse.Namespace) -> None:
@@ -53,21 +66,20 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_ingest(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = _stage_parser(
+        sub,
         "ingest",
-        help=STAGE_HELP["ingest"],
-        description=(
+        (
             "Read every episode folder under ingest.episodes_dir (or someone else's LeRobot dataset), map each "
             "declared stream (topic/field/column, unit, clock offset) onto one fixed-rate time base (low-pass "
             "before decimation, linear interpolation, never across a gap longer than ingest.max_gap_s: such "
             "frames are flagged in <feature>_valid) and write a LeRobot v3 dataset with provenance in "
             "meta/flexid.json. `--inspect FILE` lists what a file holds, to help write the mapping."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "ingest.json",
+        params_help="parameter file (its ingest section)",
     )
-    p.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file (its ingest section)")
     p.add_argument("--out", type=Path, default=config.DATASET_DIR, help="dataset folder (replaced)")
-    p.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "ingest.json", help="metrics JSON")
     p.add_argument("--inspect", type=Path, metavar="FILE", help="list topics/columns/fields of FILE and exit")
 
     def run(args: argparse.Namespace) -> None:
@@ -84,22 +96,20 @@ def _add_ingest(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_align(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = _stage_parser(
+        sub,
         "align",
-        help=STAGE_HELP["align"],
-        description=(
+        (
             "Measure each joint's delay between the command and its sensor by FFT cross-correlation (with a "
             "95 % block-bootstrap interval, or 'no reliable estimate' and why), beside the wave-propagation "
             "prior from the links' material and geometry; the tip's delay; the tracker's clock offset against "
             "the encoders; the seed's lead sweep; and write the aligned dataset (each response advanced by its "
             "delay). Parameters: the align section (and simulate.rig for the links)."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "align.json",
     )
-    p.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file")
     p.add_argument("--dataset", type=Path, default=config.DATASET_DIR, help="the ingested dataset")
     p.add_argument("--out", type=Path, default=config.ALIGNED_DIR, help="aligned dataset folder (replaced)")
-    p.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "align.json", help="metrics JSON")
     p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for plots")
 
     def run(args: argparse.Namespace) -> None:
@@ -111,19 +121,18 @@ def _add_align(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_fit(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = _stage_parser(
+        sub,
         "fit",
-        help=STAGE_HELP["fit"],
-        description=(
+        (
             "Train the seed's forward model (commanded joint angles → tip position) and inverse model (desired "
             "tip → motor commands) with a Levenberg–Marquardt trainer that follows MATLAB's trainlm (μ schedule, "
             "every stopping rule, best-validation weights restored), on the aligned dataset; the same fits on "
             "the unaligned dataset, on random and contiguous splits, and the seed's ten-layer network are "
             "reported beside them. Writes models/forward and models/inverse (safetensors + config)."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "fit.json",
     )
-    p.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file")
     p.add_argument("--aligned", type=Path, default=config.ALIGNED_DIR, help="the aligned dataset")
     p.add_argument(
         "--unaligned", type=Path, default=config.DATASET_DIR, help="the unaligned dataset (comparison)"
@@ -131,7 +140,6 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--models", type=Path, default=config.MODELS_DIR, help="folder for models/forward, models/inverse"
     )
-    p.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "fit.json", help="metrics JSON")
     p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for plots")
 
     def run(args: argparse.Namespace) -> None:
@@ -143,20 +151,18 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_teleop(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = _stage_parser(
+        sub,
         "teleop-sim",
-        help=STAGE_HELP["teleop-sim"],
-        description=(
+        (
             "Run the KUKA LBR iiwa 7 R800 (pinocchio, 1 kHz, friction, torque limits, contact with a wall or a "
             "compliant block, ±10 % randomised) behind a network channel each way (constant 50 ms, variable "
             "20–200 ms, burst 10/300 ms; packet loss and reordering), operated by a scripted operator for the "
             "seed's tasks, and write the logs at 100 Hz as datasets/teleop. Parameters: the teleop section."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "teleop.json",
     )
-    p.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file")
     p.add_argument("--out", type=Path, default=config.TELEOP_DIR, help="dataset folder (replaced)")
-    p.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "teleop.json", help="metrics JSON")
 
     def run(args: argparse.Namespace) -> None:
         from pipeline.stages import teleop_sim
@@ -164,20 +170,18 @@ def _add_teleop(sub: argparse._SubParsersAction) -> None:
         teleop_sim.main(args.params, args.out, args.metrics)
 
     p.set_defaults(func=run)
-    d = sub.add_parser(
+    d = _stage_parser(
+        sub,
         "fit-delay",
-        help=STAGE_HELP["fit-delay"],
-        description=(
+        (
             "Train a GRU that reads a window of packet timing and force errors and predicts the current one-way "
             "delay, on the teleop logs; compare it on held-back episodes with the last observed delay, TCP's "
             "smoothed estimate and recursive least squares (MAE per regime). Parameters: fit_delay."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "delay_rnn.json",
     )
-    d.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file")
     d.add_argument("--dataset", type=Path, default=config.TELEOP_DIR, help="the teleop dataset")
     d.add_argument("--models", type=Path, default=config.MODELS_DIR, help="folder for models/delay_rnn")
-    d.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "delay_rnn.json", help="metrics JSON")
 
     def run_delay(args: argparse.Namespace) -> None:
         from pipeline.stages import fit_delay

@@ -99,3 +99,9 @@ def test_bench_teleop_prints_the_overhead_ratio(capsys):
     out = capsys.readouterr().out
     assert "aba calls" in out and "ms per inference" in out
     assert result["aba_per_s"] > result["env_steps_per_s"] > 0
+
+
+@pytest.mark.parametrize("stage", ["simulate", "ingest", "align", "fit", "teleop-sim", "fit-delay"])
+def test_every_stage_takes_its_params_and_metrics(stage):
+    args = build_parser().parse_args([stage, "--params", "p.yaml", "--metrics", "m.json"])
+    assert str(args.params) == "p.yaml" and str(args.metrics) == "m.json" and callable(args.func)
