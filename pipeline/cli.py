@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -352,7 +353,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _pin_hash_seed() -> None:
+    """Run with PYTHONHASHSEED=0, re-executing once if needed. lerobot writes meta/stats.json in the order of
+    a set of feature names, which follows the interpreter's hash seed: without this, the same params give the
+    same values but different bytes, and every DVC hash downstream changes."""
+    if os.environ.get("PYTHONHASHSEED") != "0":
+        os.environ["PYTHONHASHSEED"] = "0"
+        os.execv(sys.executable, [sys.executable, "-m", "pipeline.cli", *sys.argv[1:]])
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # the console script; calls from Python (tests) pass their arguments and are not re-run
+        _pin_hash_seed()
     parser = build_parser()
     args = parser.parse_args(argv)
     from pipeline import logs

@@ -105,3 +105,51 @@ def test_bench_teleop_prints_the_overhead_ratio(capsys):
 def test_every_stage_takes_its_params_and_metrics(stage):
     args = build_parser().parse_args([stage, "--params", "p.yaml", "--metrics", "m.json"])
     assert str(args.params) == "p.yaml" and str(args.metrics) == "m.json" and callable(args.func)
+
+
+def test_outputs_do_not_depend_on_the_interpreter_hash_seed(tmp_path, repo_root):
+    """lerobot orders meta/stats.json by a set; the CLI pins the hash seed so the bytes repeat."""
+    import os
+
+    script = Path(sys.executable).parent / "flexid"
+    raw = tmp_path / "raw"
+    params = repo_root / "params.smoke.yaml"
+    subprocess.run(
+        [
+            str(script),
+            "simulate",
+            "--params",
+            str(params),
+            "--out",
+            str(raw),
+            "--metrics",
+            str(tmp_path / "s.json"),
+            "--plots",
+            str(tmp_path / "p"),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    text = params.read_text().replace("episodes_dir: datasets/raw", f"episodes_dir: {raw}")
+    (tmp_path / "params.yaml").write_text(text)
+    outputs = []
+    for hash_seed in ("1", "2"):
+        out = tmp_path / f"ds{hash_seed}"
+        env = {**os.environ, "PYTHONHASHSEED": hash_seed, "HF_HUB_OFFLINE": "1"}
+        subprocess.run(
+            [
+                str(script),
+                "ingest",
+                "--params",
+                str(tmp_path / "params.yaml"),
+                "--out",
+                str(out),
+                "--metrics",
+                str(tmp_path / f"i{hash_seed}.json"),
+            ],
+            check=True,
+            capture_output=True,
+            env=env,
+        )
+        outputs.append((out / "meta" / "stats.json").read_bytes())
+    assert outputs[0] == outputs[1]
