@@ -22,6 +22,12 @@ NonNegative = Annotated[float, Field(ge=0)]
 PerJoint = Annotated[list[float], Field(min_length=N_JOINTS, max_length=N_JOINTS)]
 
 
+def _split_fractions(values: list[float]) -> list[float]:
+    if any(v <= 0 for v in values) or abs(sum(values) - 1) > 1e-9:
+        raise ValueError(f"train/val/test fractions must be > 0 and sum to 1, got {values}")
+    return values
+
+
 class Strict(BaseModel):
     """Unknown keys are errors, and ints are not silently taken for strings (or the reverse)."""
 
@@ -277,12 +283,7 @@ class LeadSweepParams(Strict):
     poly_degree: Annotated[int, Field(ge=1, le=5)] = 3
     split: Annotated[list[float], Field(min_length=3, max_length=3)] = [0.7, 0.15, 0.15]
 
-    @field_validator("split")
-    @classmethod
-    def _fractions(cls, value: list[float]) -> list[float]:
-        if any(v <= 0 for v in value) or abs(sum(value) - 1) > 1e-9:
-            raise ValueError(f"train/val/test fractions must be > 0 and sum to 1, got {value}")
-        return value
+    _fractions = field_validator("split")(_split_fractions)
 
 
 class AlignParams(Strict):
@@ -354,12 +355,7 @@ class FitParams(Strict):
     # an epoch cap, not a time cap: a fit stopped by the clock is not reproducible
     seed_network_epochs: Annotated[int, Field(ge=1)] = 60
 
-    @field_validator("fractions")
-    @classmethod
-    def _fractions(cls, value: list[float]) -> list[float]:
-        if any(v <= 0 for v in value) or abs(sum(value) - 1) > 1e-9:
-            raise ValueError(f"train/val/test fractions must be > 0 and sum to 1, got {value}")
-        return value
+    _fractions = field_validator("fractions")(_split_fractions)
 
     def effective(self) -> tuple[NetworkParams, LMParams]:
         if self.preset == "default":

@@ -12,6 +12,7 @@ import pytest
 
 from pipeline.params import parse_params
 from pipeline.sim import rawlog, sensors
+from pipeline.sources import units
 from pipeline.stages import simulate
 from tests.conftest import with_updates
 
@@ -86,7 +87,7 @@ def test_mcap_topics_rates_and_units(smoke_run, smoke_params):
     assert np.all(np.abs(positions - true_motor) <= resolution * (1 + 1e-6))
     # strain: bridge volts back to strain with the metadata's gauge factor and excitation
     volts = np.array([m.data for _, m in topics[rawlog.TOPIC_STRAIN]])
-    strain = sensors.bridge_volts_to_strain(volts, sim.sensors.gauge_factor, sim.sensors.bridge_excitation_v)
+    strain = units.bridge_to_strain(volts, sim.sensors.gauge_factor, sim.sensors.bridge_excitation_v)
     t_strain = np.arange(len(volts)) / sim.sensors.strain_rate_hz
     true_strain = np.stack([np.interp(t_strain, truth["time_s"], truth["strain"][:, k]) for k in range(6)], 1)
     assert np.std(strain - true_strain) == pytest.approx(sim.sensors.strain_noise, rel=0.2)

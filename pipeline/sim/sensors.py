@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.params import RigParams, SensorParams
 from pipeline.sim.flexarm import SimResult
+from pipeline.sources import units
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,7 @@ class RigStreams:
 
 def encoder_resolution_rad(sensors: SensorParams, gear_ratio: float) -> float:
     """One encoder count at the link side: a motor revolution is 2π/N at the output."""
-    return 2 * math.pi / (sensors.encoder_pulses_per_rev * gear_ratio)
+    return float(units.counts_to_rad(1.0, sensors.encoder_pulses_per_rev, gear_ratio))
 
 
 def gauge_names(rig: RigParams) -> tuple[str, ...]:
@@ -67,15 +68,11 @@ def surface_strain(curvature_per_m: np.ndarray, rig: RigParams) -> np.ndarray:
 
 
 def strain_to_bridge_volts(strain: np.ndarray, sensors: SensorParams) -> np.ndarray:
-    """Quarter bridge, small strain: V_out = V_ex · GF · ε / 4."""
+    """Quarter bridge, small strain: V_out = V_ex · GF · ε / 4 (the inverse of units.bridge_to_strain)."""
     return sensors.bridge_excitation_v * sensors.gauge_factor * strain / 4.0
 
 
-def bridge_volts_to_strain(volts: np.ndarray, gauge_factor: float, excitation_v: float) -> np.ndarray:
-    return 4.0 * volts / (gauge_factor * excitation_v)
-
-
-def _sample(time_s: np.ndarray, values: np.ndarray, at_s: np.ndarray) -> np.ndarray:
+def sample_columns(time_s: np.ndarray, values: np.ndarray, at_s: np.ndarray) -> np.ndarray:
     flat = values.reshape(len(time_s), -1)
     return np.stack([np.interp(at_s, time_s, flat[:, k]) for k in range(flat.shape[1])], axis=-1)
 
@@ -104,18 +101,18 @@ def sample_rig(
     joint_names = tuple(rig.joints.names)
 
     t_cmd = _grid(duration, sensors.command_rate_hz)
-    command = Stream(t_cmd, _sample(result.time_s, result.command_rad, t_cmd), joint_names)
+    command = Stream(t_cmd, sample_columns(result.time_s, result.command_rad, t_cmd), joint_names)
 
     t_enc = _grid(duration, sensors.encoder_rate_hz)
     resolution = np.array([encoder_resolution_rad(sensors, n) for n in rig.joints.gear_ratio])
-    motor = _sample(result.time_s, result.motor_angle_rad, t_enc)
+    motor = sample_columns(result.time_s, result.motor_angle_rad, t_enc)
     counts = np.floor(motor / resolution + 1e-9)  # an incremental counter changes on each edge
     encoders = Stream(t_enc, counts * resolution, joint_names)
-    effort = Stream(t_enc, _sample(result.time_s, result.motor_torque_nm, t_enc), joint_names)
+    effort = Stream(t_enc, sample_columns(result.time_s, result.motor_torque_nm, t_enc), joint_names)
 
     t_strain = _grid(duration, sensors.strain_rate_hz)
     strain = surface_strain(result.curvature_per_m, rig)
-    strain = _sample(result.time_s, strain, t_strain) + sensors.strain_noise * rng.standard_normal(
+    strain = sample_columns(result.time_s, strain, t_strain) + sensors.strain_noise * rng.standard_normal(
         (len(t_strain), strain.shape[1])
     )
     bridge = Stream(t_strain, strain_to_bridge_volts(strain, sensors), gauge_names(rig))
@@ -127,9 +124,9 @@ def sample_rig(
     frames = np.arange(first, last + 1)
     tracker_time = frames / sensors.tracker_rate_hz
     rig_time = tracker_time - offset
-    position = _sample(result.time_s, result.tip_position_m, rig_time)
+    position = sample_columns(result.time_s, result.tip_position_m, rig_time)
     position += sensors.tracker_noise_m * rng.standard_normal(position.shape)
-    rotation = _sample(result.time_s, result.tip_rotation, rig_time).reshape(-1, 3, 3)
+    rotation = sample_columns(result.time_s, result.tip_rotation, rig_time).reshape(-1, 3, 3)
     u, _, vt = np.linalg.svd(rotation)  # interpolated matrices are re-orthonormalised
     quaternion = Rotation.from_matrix(u @ vt).as_quat()
     error = np.abs(sensors.tracker_noise_m * rng.standard_normal(len(frames)))

@@ -7,7 +7,7 @@ from pathlib import Path
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
 from pipeline.sources import messages
-from pipeline.sources.stream import Stream
+from pipeline.sources.stream import Stream, require_file
 
 
 def _reader(handle):
@@ -17,15 +17,8 @@ def _reader(handle):
     return make_reader(handle, validate_crcs=True, decoder_factories=[DecoderFactory()])
 
 
-def _check_file(path: Path) -> None:
-    if not path.is_file():
-        raise IngestError(f"{path}: file not found")
-    if path.stat().st_size == 0:
-        raise IngestError(f"{path}: empty file")
-
-
 def read(spec: StreamSpec, path: Path) -> list[Stream]:
-    _check_file(path)
+    require_file(path)
     where = f"{path} {spec.topic}"
     gathered = messages.TopicRows(spec, where)
     with open(path, "rb") as handle:
@@ -51,13 +44,13 @@ def read(spec: StreamSpec, path: Path) -> list[Stream]:
 
 
 def metadata(path: Path) -> dict[str, dict[str, str]]:
-    _check_file(path)
+    require_file(path)
     with open(path, "rb") as handle:
         return {record.name: dict(record.metadata) for record in _reader(handle).iter_metadata()}
 
 
 def inspect(path: Path) -> list[str]:
-    _check_file(path)
+    require_file(path)
     with open(path, "rb") as handle:
         try:
             summary = _reader(handle).get_summary()

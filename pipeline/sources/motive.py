@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
-from pipeline.sources.stream import Stream
+from pipeline.sources.stream import Stream, require_file
 
 HEADER_ROWS = 7
 LENGTH_UNITS = {"Meters": ("m", 1.0), "Centimeters": ("cm", 1e-2), "Millimeters": ("mm", 1e-3)}
@@ -61,10 +61,7 @@ def parse_capture_start(text: str, path: Path) -> float:
 
 
 def load(path: Path) -> MotiveTake:
-    if not path.is_file():
-        raise IngestError(f"{path}: file not found")
-    if path.stat().st_size == 0:
-        raise IngestError(f"{path}: empty file")
+    require_file(path)
     try:
         with open(path, newline="", encoding="utf-8-sig") as handle:
             rows = list(csv.reader(handle))

@@ -15,7 +15,7 @@ import yaml
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
 from pipeline.sources import messages
-from pipeline.sources.stream import Stream
+from pipeline.sources.stream import Stream, require_file
 
 
 def storage_files(path: Path) -> list[Path]:
@@ -52,10 +52,7 @@ def _typestore(name: str | None, path: Path):
 def _open(path: Path, typestore: str | None = None):
     from rosbags.highlevel import AnyReader
 
-    if not path.exists():
-        raise IngestError(f"{path}: file not found")
-    if path.is_file() and path.stat().st_size == 0:
-        raise IngestError(f"{path}: empty file")
+    require_file(path, folder_ok=True)  # a ROS 2 bag is a folder
     try:
         reader = AnyReader(storage_files(path), default_typestore=_typestore(typestore, path))
         reader.open()

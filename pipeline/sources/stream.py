@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import IngestError
+
+
+def require_file(path: Path, folder_ok: bool = False) -> None:
+    """Refuse a missing or empty input before any reader library sees it (their own errors are obscure)."""
+    if not (path.exists() if folder_ok else path.is_file()):
+        raise IngestError(f"{path}: file not found")
+    if path.is_file() and path.stat().st_size == 0:
+        raise IngestError(f"{path}: empty file")
 
 
 @dataclass

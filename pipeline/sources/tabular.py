@@ -10,7 +10,7 @@ import numpy as np
 
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
-from pipeline.sources.stream import Stream
+from pipeline.sources.stream import Stream, require_file
 
 
 def _times(spec: StreamSpec, column: np.ndarray | None, n: int) -> np.ndarray:
@@ -20,10 +20,7 @@ def _times(spec: StreamSpec, column: np.ndarray | None, n: int) -> np.ndarray:
 
 
 def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
-    if not path.is_file():
-        raise IngestError(f"{path}: file not found")
-    if path.stat().st_size == 0:
-        raise IngestError(f"{path}: empty file")
+    require_file(path)
     try:
         with open(path, newline="", encoding="utf-8-sig") as handle:
             rows = [r for r in csv.reader(handle) if r]
@@ -72,10 +69,7 @@ def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
 def _load_mat(path: Path) -> dict:
     import scipy.io
 
-    if not path.is_file():
-        raise IngestError(f"{path}: file not found")
-    if path.stat().st_size == 0:
-        raise IngestError(f"{path}: empty file")
+    require_file(path)
     try:
         return scipy.io.loadmat(str(path), squeeze_me=True, struct_as_record=False)
     except NotImplementedError:
@@ -153,8 +147,7 @@ def inspect_mat(path: Path) -> list[str]:
 
 
 def inspect_csv(path: Path) -> list[str]:
-    if not path.is_file():
-        raise IngestError(f"{path}: file not found")
+    require_file(path)
     with open(path, newline="", encoding="utf-8-sig") as handle:
         rows = [r for r in csv.reader(handle) if r]
     if not rows:

@@ -9,7 +9,7 @@ import numpy as np
 
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
-from pipeline.sources.stream import Stream
+from pipeline.sources.stream import Stream, require_file
 
 
 @dataclass
@@ -20,10 +20,7 @@ class VideoStream(Stream):
 def _capture(path: Path):
     import cv2
 
-    if not path.is_file():
-        raise IngestError(f"{path}: file not found")
-    if path.stat().st_size == 0:
-        raise IngestError(f"{path}: empty file")
+    require_file(path)
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
         raise IngestError(f"{path}: OpenCV cannot open this video (corrupt or unknown codec)")

@@ -133,6 +133,7 @@ def run(
     exported = {}
     curves = {}
     seed_network, seed_lm = fit.model_copy(update={"preset": "seed"}).effective()
+    unaligned = load_episodes(unaligned_dir)[0] if fit.compare_unaligned else None
     for kind in ("forward", "inverse"):
         entry: dict = {"aligned": {}}
         for scheme in ("random", "contiguous"):
@@ -142,7 +143,6 @@ def run(
                 exported[kind] = (fitted, summary, arrays)
                 curves[kind] = fitted.result.history
         if fit.compare_unaligned:
-            unaligned, _ = load_episodes(unaligned_dir)
             entry["unaligned"] = {
                 fit.split: one_fit(unaligned, kind, fit, network, lm_params, fit.split, params.seed)[1]
             }

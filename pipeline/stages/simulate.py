@@ -29,10 +29,6 @@ def episodes(params: Params) -> list[trajectories.Trajectory]:
     return plan
 
 
-def _interp_rows(time_s: np.ndarray, source_t: np.ndarray, values: np.ndarray) -> np.ndarray:
-    return np.stack([np.interp(time_s, source_t, values[:, k]) for k in range(values.shape[1])], axis=1)
-
-
 def run(params: Params, out_dir: Path, metrics_path: Path, plots_dir: Path) -> dict:
     sim = params.simulate
     rig = effective_rig(sim)
@@ -123,7 +119,7 @@ def run(params: Params, out_dir: Path, metrics_path: Path, plots_dir: Path) -> d
                 "tracker_valid_fraction": round(float(streams.tracker.valid.mean()), 4),
             }
             if trajectory.tip_target_m is not None:
-                target = _interp_rows(result.time_s, trajectory.time_s, trajectory.tip_target_m)
+                target = sensors.sample_columns(trajectory.time_s, trajectory.tip_target_m, result.time_s)
                 signals["tip_target_m"] = target
                 lag = analysis.response_lag_s(result.time_s, target[:, 1:], result.tip_position_m[:, 1:])
                 entry["tip_lag_s"] = round(lag, 4)
