@@ -57,7 +57,7 @@ def write_bench(name: str, results: dict[str, Any], out_dir: Path | str = BENCH_
     path = Path(out_dir) / f"{name}.json"
     payload = {
         "bench": name,
-        "measured_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "measured_utc": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "machine": machine(),
         "results": results,
     }
