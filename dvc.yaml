@@ -111,3 +111,28 @@ stages:
     metrics:
       - reports/metrics/delay_rnn.json:
           cache: false
+  export:
+    desc: validated artifacts (ONNX + torch.export, metadata, checksums) after the gate (held-back agreement, seed Table 4 closed loop)
+    cmd: flexid export --params params.yaml --models models --aligned datasets/flexarm-aligned --teleop datasets/teleop --out models/export --metrics reports/metrics/export.json
+    deps:
+      - models/forward
+      - models/inverse
+      - models/delay_rnn
+      - datasets/flexarm-aligned
+      - datasets/teleop
+      - pipeline/artifacts
+      - pipeline/stages/export.py
+      - pipeline/sim
+      - pipeline/nn
+      - pipeline/params.py
+    params:
+      - seed
+      - export
+      - simulate
+      - fit
+      - fit_delay
+    outs:
+      - models/export
+    metrics:
+      - reports/metrics/export.json:
+          cache: false

@@ -188,3 +188,13 @@ fit_delay:
   ewma_alpha: 0.125            # TCP's smoothed RTT
   rls_order: 3
   rls_forgetting: 0.99
+
+export:
+  models: [forward, inverse, delay_rnn]
+  held_back_rows: 256
+  example_rows: 16
+  closed_loop:                 # the smoke network (40 epochs, one revolution) is far from the default's
+    radius_error_max_mm: 8.0
+    centre_error_max_mm: 12.0
+    rms_path_error_max_mm: 12.0
+    beat_rigid_ik: true

@@ -191,3 +191,20 @@ fit_delay:
   ewma_alpha: 0.125            # TCP's smoothed RTT
   rls_order: 3
   rls_forgetting: 0.99
+
+export:                        # validated artifacts (ONNX + torch.export) in models/export/<model>/
+  models: [forward, inverse, delay_rnn]
+  opset: 20
+  held_back_rows: 2048         # held-back rows (windows) for the numerical check
+  example_rows: 32             # kept in examples.npz for a runtime's self-test
+  tolerance:                   # largest |exported − in-memory| output on held-back inputs
+    forward_m: 1.0e-6          # 1 µm (float64); the tracker's noise is 100 µm
+    inverse_rad: 1.0e-6        # 1 µrad (float64); one encoder count is 63 µrad
+    delay_s: 1.0e-5            # 10 µs (float32) against the 2 ms control period
+    hidden: 1.0e-4             # the GRU's state (float32, in [-1, 1])
+  closed_loop:                 # seed Table 4: the inverse model drives the simulated arm along the circle
+    enabled: true
+    radius_error_max_mm: 1.0   # the seed's network: 1.0 mm (rigid IK 6.7 mm)
+    centre_error_max_mm: 6.9   # the seed's network: 6.9 mm (rigid IK 24.7 mm)
+    rms_path_error_max_mm: 3.0
+    beat_rigid_ik: true        # and a smaller RMS path error than rigid IK on the same arm

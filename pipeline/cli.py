@@ -22,6 +22,7 @@ STAGE_HELP = {
     "fit": "Levenberg–Marquardt forward (joints → tip) and inverse (tip → commands) networks → models/",
     "teleop-sim": "the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)",
     "fit-delay": "the GRU delay estimator on the teleop logs, against last-observed, EWMA and RLS baselines",
+    "export": "validated controller artifacts (ONNX + torch.export, metadata, checksums) → models/export/",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
 }
@@ -192,6 +193,42 @@ def _add_teleop(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=run_delay)
 
 
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = _stage_parser(
+        sub,
+        "export",
+        (
+            "Export the fitted models (export.models: forward, inverse, delay_rnn) as files a controller loads "
+            "without flexid: an ONNX graph (checked by onnx.checker, run by onnxruntime) and a torch.export "
+            "program each, with the scaling inside, fixed named inputs and outputs, the GRU's hidden state as an "
+            "explicit input and output, metadata.json (units, delays and lead assumed, dataset sha256, params, "
+            "code version, validation) and SHA256SUMS. The gate: exported and in-memory outputs agree on "
+            "held-back data within export.tolerance, and the inverse model drives the simulated arm along the "
+            "seed's circle (Table 4) within export.closed_loop; a model failing a check is not exported and the "
+            "stage fails naming the check and by how much. models/export/flexid_artifact.py loads an artifact "
+            "without flexid."
+        ),
+        "export.json",
+    )
+    p.add_argument("--models", type=Path, default=config.MODELS_DIR, help="folder holding the model folders")
+    p.add_argument(
+        "--aligned", type=Path, default=config.ALIGNED_DIR, help="the dataset forward/inverse were fitted on"
+    )
+    p.add_argument(
+        "--teleop", type=Path, default=config.TELEOP_DIR, help="the dataset the delay GRU was fitted on"
+    )
+    p.add_argument(
+        "--out", type=Path, default=config.MODELS_DIR / "export", help="artifact folder (replaced)"
+    )
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import export
+
+        export.main(args.params, args.models, args.aligned, args.teleop, args.out, args.metrics)
+
+    p.set_defaults(func=run)
+
+
 def _add_publish(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "publish",
@@ -348,6 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_align(sub)
     _add_fit(sub)
     _add_teleop(sub)
+    _add_export(sub)
     _add_publish(sub)
     _add_bench(sub)
     return parser

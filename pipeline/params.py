@@ -396,6 +396,42 @@ class FitDelayParams(Strict):
     rls_forgetting: Annotated[float, Field(gt=0, le=1)] = 0.99
 
 
+class ExportToleranceParams(Strict):
+    """Largest |exported − in-memory| output allowed on held-back inputs, per output, in its unit."""
+
+    forward_m: Positive = 1e-6  # 1 µm (float64 network); the tracker's noise is 100 µm
+    inverse_rad: Positive = 1e-6  # 1 µrad (float64 network); one encoder count is 63 µrad
+    delay_s: Positive = 1e-5  # 10 µs (float32 GRU) against a 2 ms control period
+    hidden: Positive = 1e-4  # the GRU's state (float32, values in [-1, 1])
+
+
+class ExportClosedLoopParams(Strict):
+    """The seed's Table 4 as a gate: the inverse model drives the simulated arm along the circle."""
+
+    enabled: bool = True
+    radius_error_max_mm: Positive = 1.0  # the seed's network: 1.0 mm (rigid IK 6.7 mm)
+    centre_error_max_mm: Positive = 6.9  # the seed's network: 6.9 mm (rigid IK 24.7 mm)
+    rms_path_error_max_mm: Positive = 3.0
+    beat_rigid_ik: bool = True  # the model's RMS path error must also be below rigid IK's on the same arm
+
+
+class ExportParams(Strict):
+    """Stage `export`: which model folders become validated artifacts, and the gate's thresholds."""
+
+    models: Annotated[list[Literal["forward", "inverse", "delay_rnn"]], Field(min_length=1)] = [
+        "forward",
+        "inverse",
+        "delay_rnn",
+    ]
+    opset: Annotated[int, Field(ge=18, le=23)] = 20  # ONNX opset of the dynamo exporter
+    held_back_rows: Annotated[int, Field(ge=8, le=100_000)] = 2048  # rows (windows) for the numerical check
+    example_rows: Annotated[int, Field(ge=1, le=1024)] = (
+        32  # rows kept in examples.npz for a runtime's self-test
+    )
+    tolerance: ExportToleranceParams = ExportToleranceParams()
+    closed_loop: ExportClosedLoopParams = ExportClosedLoopParams()
+
+
 class Params(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
     simulate: SimulateParams
@@ -404,6 +440,7 @@ class Params(Strict):
     fit: FitParams | None = None
     teleop: TeleopParams | None = None
     fit_delay: FitDelayParams | None = None
+    export: ExportParams | None = None
 
 
 # The seed's Table 1 as printed. Applied by rig_preset: seed_table1; the rig then collapses under gravity.

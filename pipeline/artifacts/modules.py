@@ -1,0 +1,309 @@
+"""What is exported: a torch module with fixed, named, documented inputs and outputs, built from a model folder.
+
+Three shapes of controller cover the project's models:
+- a feedforward map (the forward and inverse networks): one input tensor (batch, n_in) of raw physical values,
+  one output (batch, n_out); the [-1, 1] scaling is inside the module (`pipeline.nn.models.ScaledNet`);
+- a recurrent estimator stepped by the runtime (the GRU delay estimator): inputs (features (batch, k), hidden
+  state (layers, batch, h)) → (estimate (batch,), next hidden state); the feature scaling is inside;
+- a Q-network policy (the DQN): observation (batch, n_obs) → (Q values (batch, branches, levels), the greedy
+  level index per branch, and the correction it stands for, in N·m).
+
+Each comes with an `Exportable`: the module, an example input (batch 2: a batch of 1 would let torch.export
+specialise the batch dimension), and the tensors' specification that goes into the artifact's metadata.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from pipeline.errors import FlexidError
+
+BATCH = "batch"
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """One named input or output: dtype, shape (ints, or "batch" for the free leading dimension), unit,
+    the meaning of each column where the last axis has named columns, and a sentence."""
+
+    name: str
+    dtype: str
+    shape: tuple[int | str, ...]
+    unit: str
+    description: str
+    columns: tuple[str, ...] | None = None
+
+    def as_dict(self) -> dict:
+        out = {
+            "name": self.name,
+            "dtype": self.dtype,
+            "shape": list(self.shape),
+            "unit": self.unit,
+            "description": self.description,
+        }
+        if self.columns is not None:
+            out["columns"] = list(self.columns)
+        return out
+
+
+@dataclass
+class Exportable:
+    """A module ready for torch.export and ONNX, with its tensors described."""
+
+    name: str
+    kind: str  # "feedforward", "recurrent_step" or "q_policy"
+    module: nn.Module
+    inputs: list[TensorSpec]
+    outputs: list[TensorSpec]
+    example: tuple[torch.Tensor, ...]
+    description: str
+    # recurrent models: which output feeds which input at the next step
+    state: dict[str, str] = field(default_factory=dict)
+    assumptions: dict = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+
+    def numpy_inputs(self, *arrays: np.ndarray) -> dict[str, np.ndarray]:
+        return {
+            spec.name: np.ascontiguousarray(a, dtype=spec.dtype)
+            for spec, a in zip(self.inputs, arrays, strict=True)
+        }
+
+
+def _tapped_columns(features: Sequence[str], names: Sequence[str], taps: Sequence[int]) -> tuple[str, ...]:
+    """Column labels in the order `pipeline.nn.data.tapped` builds rows: tap by tap, then channel."""
+    feature = "+".join(features)
+    return tuple(f"{feature}.{n}[t-{k}]" if k else f"{feature}.{n}[t]" for k in taps for n in names)
+
+
+def feedforward(folder: Path, name: str) -> Exportable:
+    """A network saved by the fit stage (`pipeline.nn.export.load`: raw inputs → raw outputs, scaling inside).
+
+    Reads from config.json: architecture.inputs/input_names/outputs/output_names/taps/n_inputs/n_outputs,
+    units.inputs/outputs, delays_s. The module's dtype (float64 today) becomes the artifact's dtype."""
+    from pipeline.nn import export as nn_export
+
+    net, config = nn_export.load(folder)
+    arch = config["architecture"]
+    dtype = next(net.parameters()).dtype
+    dtype_name = str(dtype).removeprefix("torch.")
+    units = config.get("units", {})
+    taps = arch.get("taps", [0])
+    input_columns = _tapped_columns(arch["inputs"], arch["input_names"], taps)
+    if len(input_columns) != arch["n_inputs"]:
+        raise FlexidError(
+            f"{folder}/config.json: architecture.n_inputs is {arch['n_inputs']} but inputs × input_names × taps "
+            f"give {len(input_columns)} columns"
+        )
+    output_columns = tuple(f"{'+'.join(arch['outputs'])}.{n}" for n in arch["output_names"])
+    inputs = [
+        TensorSpec(
+            "inputs",
+            dtype_name,
+            (BATCH, arch["n_inputs"]),
+            units.get("inputs", "SI"),
+            f"{', '.join(arch['inputs'])} at the input taps {taps} (frames of the training dataset), raw values",
+            input_columns,
+        )
+    ]
+    outputs = [
+        TensorSpec(
+            "outputs",
+            dtype_name,
+            (BATCH, arch["n_outputs"]),
+            units.get("outputs", "SI"),
+            f"{', '.join(arch['outputs'])}, raw values (the scaling is inside the graph)",
+            output_columns,
+        )
+    ]
+    example = (
+        torch.as_tensor(
+            np.stack([net.x_scaler.low.numpy(), (net.x_scaler.low + net.x_scaler.span).numpy()]), dtype=dtype
+        ),
+    )
+    assumptions = {
+        "taps_frames": list(taps),
+        "delays_s": config.get("delays_s", {}),
+        "input_range": {
+            "low": net.x_scaler.low.tolist(),
+            "high": (net.x_scaler.low + net.x_scaler.span).tolist(),
+            "note": "the training rows' min/max; outside it the network extrapolates",
+        },
+    }
+    if config.get("kind") == "inverse":
+        tip = config.get("delays_s", {}).get("observation.tip_position")
+        assumptions["lead_s"] = tip
+        assumptions["usage"] = (
+            "feedforward controller: the command at t is outputs(inputs built from the desired tip at "
+            "t + lead_s − tap/fps), as the aligned training rows paired command(t) with tip(t + delay)"
+        )
+    return Exportable(
+        name,
+        "feedforward",
+        net,
+        inputs,
+        outputs,
+        example,
+        f"{config.get('kind', name)} model: {', '.join(arch['inputs'])} → {', '.join(arch['outputs'])}",
+        assumptions=assumptions,
+        config=config,
+    )
+
+
+class GRUStep(nn.Module):
+    """One step of the delay GRU with its hidden state in and out: the runtime carries the state.
+
+    The trained module reads a window of `window` frames from a zero state; stepping this module `window`
+    times from a zero state gives exactly its output. A runtime that keeps stepping without resetting runs the
+    GRU over a longer history than it was trained on: the gate reports both on held-back episodes."""
+
+    def __init__(self, gru: nn.GRU, head: nn.Linear, feature_scale: Sequence[float], output_divisor: float):
+        super().__init__()
+        self.gru, self.head = gru, head
+        self.register_buffer("feature_scale", torch.tensor(list(feature_scale), dtype=torch.float32))
+        self.output_divisor = float(output_divisor)
+
+    def forward(self, features: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out, next_hidden = self.gru((features * self.feature_scale).unsqueeze(1), hidden)
+        return self.head(out[:, -1]).squeeze(-1) / self.output_divisor, next_hidden
+
+
+def delay_gru(folder: Path, name: str, frame_period_s: float) -> Exportable:
+    """The GRU delay estimator saved by the fit-delay stage (`pipeline.nn.delay_rnn.DelayGRU` weights).
+
+    Reads from config.json: architecture.hidden/window/features/feature_scale; the output divisor (10: the
+    head predicts tenths of seconds) is DelayGRU's."""
+    from safetensors.torch import load_file
+
+    from pipeline.nn import delay_rnn
+
+    config = json.loads((Path(folder) / "config.json").read_text())
+    arch = config["architecture"]
+    model = delay_rnn.DelayGRU(arch["hidden"])
+    model.load_state_dict(load_file(str(Path(folder) / "model.safetensors")))
+    model.eval()
+    step = GRUStep(model.gru, model.head, arch["feature_scale"], 10.0).eval()
+    layers, hidden = model.gru.num_layers, model.gru.hidden_size
+    feature_units = {
+        "observation.delay_observed": "s",
+        "observation.packet_age": "s",
+        "observation.force_error": "N",
+    }
+    inputs = [
+        TensorSpec(
+            "features",
+            "float32",
+            (BATCH, len(arch["features"])),
+            ", ".join(feature_units.get(f, "SI") for f in arch["features"]),
+            "this frame's raw features (the scaling is inside the graph)",
+            tuple(arch["features"]),
+        ),
+        TensorSpec(
+            "hidden",
+            "float32",
+            (layers, BATCH, hidden),
+            "1",
+            "the GRU state from the previous step (zeros at the start of a window)",
+        ),
+    ]
+    outputs = [
+        TensorSpec("delay_s", "float32", (BATCH,), "s", "the estimated current one-way delay"),
+        TensorSpec(
+            "next_hidden", "float32", (layers, BATCH, hidden), "1", "feed back as `hidden` at the next frame"
+        ),
+    ]
+    example = (torch.zeros(2, len(arch["features"])), torch.zeros(layers, 2, hidden))
+    assumptions = {
+        "frame_period_s": frame_period_s,
+        "window_frames": arch["window"],
+        "state": (
+            f"trained on windows of {arch['window']} frames from a zero state: to reproduce the trained model "
+            f"exactly, reset `hidden` to zeros and step {arch['window']} frames; stepping on without reset is "
+            "measured in validation.continuous"
+        ),
+    }
+    return Exportable(
+        name,
+        "recurrent_step",
+        step,
+        inputs,
+        outputs,
+        example,
+        "GRU delay estimator, one frame per call, hidden state explicit",
+        state={"next_hidden": "hidden"},
+        assumptions=assumptions,
+        config=config,
+    )
+
+
+class GreedyQPolicy(nn.Module):
+    """A branching Q-network's greedy policy: one branch per joint, `levels` actions per branch.
+
+    `q_network(obs)` must return Q values shaped (batch, branches, levels). Outputs: the Q values, the greedy
+    level's index per branch (int64), and the correction it stands for (N·m), clipped to ±gate_nm: the
+    safety gate is part of the graph, so a runtime cannot send past it."""
+
+    def __init__(self, q_network: nn.Module, levels_nm: Sequence[float], gate_nm: float):
+        super().__init__()
+        self.q_network = q_network
+        self.register_buffer("levels_nm", torch.tensor(list(levels_nm), dtype=torch.float32))
+        self.gate_nm = float(gate_nm)
+
+    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q = self.q_network(observation)
+        index = torch.argmax(q, dim=-1)
+        correction = torch.clamp(self.levels_nm[index], -self.gate_nm, self.gate_nm)
+        return q, index, correction
+
+
+def q_policy(
+    q_network: nn.Module,
+    name: str,
+    n_observation: int,
+    n_branches: int,
+    levels_nm: Sequence[float],
+    gate_nm: float,
+    observation_columns: Sequence[str] | None = None,
+    config: dict | None = None,
+    control_period_s: float = 0.002,
+) -> Exportable:
+    """The DQN's greedy policy as an artifact (built from whatever module the finetune stage saves)."""
+    policy = GreedyQPolicy(q_network.eval(), levels_nm, gate_nm).eval()
+    inputs = [
+        TensorSpec(
+            "observation",
+            "float32",
+            (BATCH, n_observation),
+            "SI",
+            "the policy's observation, as the environment builds it",
+            tuple(observation_columns) if observation_columns else None,
+        )
+    ]
+    outputs = [
+        TensorSpec("q_values", "float32", (BATCH, n_branches, len(levels_nm)), "1", "Q value of each level"),
+        TensorSpec("action_index", "int64", (BATCH, n_branches), "1", "the greedy level per branch (joint)"),
+        TensorSpec(
+            "correction_nm",
+            "float32",
+            (BATCH, n_branches),
+            "N·m",
+            f"levels {list(levels_nm)} clipped to ±{gate_nm}",
+        ),
+    ]
+    return Exportable(
+        name,
+        "q_policy",
+        policy,
+        inputs,
+        outputs,
+        (torch.zeros(2, n_observation),),
+        "DQN greedy policy: observation → per-joint torque correction through the safety gate",
+        assumptions={"control_period_s": control_period_s, "levels_nm": list(levels_nm), "gate_nm": gate_nm},
+        config=config or {},
+    )

@@ -1,0 +1,376 @@
+"""Stage `export`: the fitted models as validated artifacts a controller loads without flexid.
+
+For each model in `export.models`: build the exportable module (`pipeline.artifacts.modules`), export it as
+ONNX and as a `torch.export` program, run the gate (numerical agreement on held-back data; for the inverse
+model also the seed's Table 4 closed loop on the simulated arm), and only when every model passes, write
+`models/export/<model>/` (and the metrics). A failed check stops the stage and names it and by how much.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.artifacts import closed_loop, gate, modules, writer
+from pipeline.artifacts import metadata as meta
+from pipeline.artifacts.standalone import ArtifactError, verify
+from pipeline.errors import FlexidError, ParamsError
+from pipeline.fsutil import atomic_dir, write_json
+from pipeline.lerobot_io import reader
+from pipeline.nn import data
+from pipeline.nn import export as nn_export
+from pipeline.params import Params, load_params
+
+log = logging.getLogger("flexid.export")
+
+TOLERANCE_KEY = {"forward": "forward_m", "inverse": "inverse_rad"}
+RUNTIME_FILE = "flexid_artifact.py"
+SCHEMA_FILE = "metadata.schema.json"
+
+
+def _spread(n: int, k: int) -> np.ndarray:
+    """k indices spread evenly over range(n) (all of them if k ≥ n): a deterministic subsample."""
+    return np.arange(n) if k >= n else np.unique(np.linspace(0, n - 1, k).round().astype(int))
+
+
+def _check_dataset(dataset_dir: Path, config: dict, folder: Path) -> None:
+    expected = config.get("dataset", {}).get("sha256")
+    actual = nn_export.dataset_hash(dataset_dir)
+    if expected != actual:
+        raise FlexidError(
+            f"{folder}/config.json: dataset.sha256 {str(expected)[:12]}… is not the hash of {dataset_dir} "
+            f"({actual[:12]}…): the held-back rows would not be the ones the model never saw; re-run fit"
+        )
+
+
+def held_back_rows(dataset_dir: Path, config: dict, folder: Path) -> tuple[np.ndarray, str]:
+    """The test rows of the model's own split, rebuilt from its config (inputs, outputs, taps, split).
+
+    Assumes today's fit stage: rows from `pipeline.nn.data.rows` (invalid tip frames dropped) and the split
+    of `pipeline.nn.data.split` with config.split's scheme, fractions and seed."""
+    _check_dataset(dataset_dir, config, folder)
+    arch, split = config["architecture"], config.get("split")
+    if not split:
+        raise FlexidError(f"{folder}/config.json: no split recorded; cannot tell which rows were held back")
+    dataset = reader.open_dataset(dataset_dir)
+    names = [*arch["inputs"], *arch["outputs"]]
+    valid = "observation.tip_position_valid" if "observation.tip_position_valid" in dataset.features else None
+    cols = reader.columns(dataset, names + ([valid] if valid else []))
+    episodes = [{k: v[part] for k, v in cols.items()} for part in reader.episode_slices(dataset)]
+    x, _, episode = data.rows(episodes, arch["inputs"], arch["outputs"], arch["taps"], valid)
+    test = data.split(len(x), tuple(split["fractions"]), split["scheme"], episode, split["seed"])[2]
+    if len(test) == 0:
+        raise FlexidError(f"{folder}: the recorded split holds back no rows")
+    return x[
+        test
+    ], f"test rows of {dataset_dir} ({split['scheme']} split {split['fractions']}, seed {split['seed']})"
+
+
+def delay_episodes(
+    dataset_dir: Path, params: Params, config: dict, folder: Path
+) -> list[dict[str, np.ndarray]]:
+    """The held-back teleop episodes (every `fit_delay.test_every`-th), raw features and the true delay."""
+    _check_dataset(dataset_dir, config, folder)
+    if params.fit_delay is None:
+        raise ParamsError("params: the fit_delay section is missing; it says which episodes were held back")
+    features = config["architecture"]["features"]
+    dataset = reader.open_dataset(dataset_dir)
+    cols = reader.columns(dataset, [*features, "observation.delay"])
+    every = params.fit_delay.test_every
+    out = []
+    for index, part in enumerate(reader.episode_slices(dataset)):
+        if index % every == every - 1:
+            n = part.stop - part.start
+            out.append(
+                {
+                    "features": np.column_stack([cols[f][part].reshape(n, -1) for f in features]).astype(
+                        np.float32
+                    ),
+                    "delay_s": cols["observation.delay"][part].reshape(-1).astype(float),
+                }
+            )
+    if not out:
+        raise FlexidError(f"{dataset_dir}: no held-back episodes (fit_delay.test_every {every})")
+    return out
+
+
+def _formats(exportable: modules.Exportable, opset: int):
+    import onnx
+
+    log.info("%s: torch.export and ONNX (opset %d)", exportable.name, opset)
+    program = writer.torch_program(exportable)
+    proto = writer.onnx_model(exportable, opset)
+    try:
+        onnx.checker.check_model(proto, full_check=True)
+    except onnx.checker.ValidationError as error:
+        raise FlexidError(
+            f"{exportable.name}: the exported ONNX graph does not pass onnx.checker: {error}"
+        ) from None
+    return (
+        program,
+        proto,
+        {"onnxruntime": gate.onnx_runner(proto), "torch_export": gate.program_runner(program)},
+    )
+
+
+def gate_feedforward(name: str, models_dir: Path, aligned_dir: Path, params: Params) -> dict:
+    cfg = params.export
+    folder = models_dir / name
+    exportable = modules.feedforward(folder, name)
+    program, proto, runners = _formats(exportable, cfg.opset)
+    rows, source = held_back_rows(aligned_dir, exportable.config, folder)
+    rows = rows[_spread(len(rows), cfg.held_back_rows)]
+    tolerance = {"outputs": getattr(cfg.tolerance, TOLERANCE_KEY[exportable.config.get("kind", name)])}
+    checks, reference = gate.agreement(exportable, runners, [rows], tolerance, source)
+    results: dict = {"held_back_rows": len(rows)}
+    if exportable.config.get("kind") == "inverse" and cfg.closed_loop.enabled:
+        fps = float(reader.provenance(aligned_dir).get("fps") or 100)
+        onnx_run = runners["onnxruntime"]
+        table = closed_loop.table4(
+            params, lambda x: onnx_run(np.ascontiguousarray(x))[0], exportable.config, fps
+        )
+        results["closed_loop"] = table
+        limits, nn, ik = cfg.closed_loop, table["inverse_model"], table["rigid_ik"]
+        checks += [
+            gate.check(
+                "closed_loop.radius_error",
+                nn["radius_error_mm"],
+                limits.radius_error_max_mm,
+                "mm",
+                f"fitted radius {nn['radius_m']} m against {params.simulate.circle.radius_m} m (rigid IK: {ik['radius_error_mm']} mm)",
+            ),
+            gate.check(
+                "closed_loop.centre_error",
+                nn["centre_error_mm"],
+                limits.centre_error_max_mm,
+                "mm",
+                f"fitted centre {nn['centre_yz_m']} (rigid IK: {ik['centre_error_mm']} mm)",
+            ),
+            gate.check(
+                "closed_loop.rms_path_error",
+                nn["rms_path_error_mm"],
+                limits.rms_path_error_max_mm,
+                "mm",
+                f"distance of the tracked tip from the desired circle (rigid IK: {ik['rms_path_error_mm']} mm)",
+            ),
+        ]
+        if limits.beat_rigid_ik:
+            checks.append(
+                gate.check(
+                    "closed_loop.rms_path_error_vs_rigid_ik",
+                    nn["rms_path_error_mm"],
+                    ik["rms_path_error_mm"],
+                    "mm",
+                    "the inverse model must follow the circle better than rigid IK on the same arm",
+                )
+            )
+    pick = _spread(len(rows), cfg.example_rows)
+    examples = {"input.inputs": rows[pick], "output.outputs": reference[0][pick]}
+    period = 1.0 / params.simulate.sensors.encoder_rate_hz
+    return {
+        "exportable": exportable,
+        "program": program,
+        "proto": proto,
+        "checks": checks,
+        "results": results,
+        "data": source,
+        "examples": examples,
+        "tolerance": tolerance,
+        "period": period,
+        "folder": folder,
+    }
+
+
+def gate_delay(name: str, models_dir: Path, teleop_dir: Path, params: Params) -> dict:
+    import torch
+
+    from pipeline.nn import delay_rnn
+
+    cfg = params.export
+    folder = models_dir / name
+    fps = float(reader.provenance(teleop_dir).get("fps") or (params.teleop.fps if params.teleop else 100))
+    exportable = modules.delay_gru(folder, name, 1.0 / fps)
+    program, proto, runners = _formats(exportable, cfg.opset)
+    window = exportable.config["architecture"]["window"]
+    episodes = delay_episodes(teleop_dir, params, exportable.config, folder)
+    source = f"held-back episodes of {teleop_dir} (every {params.fit_delay.test_every}th)"
+    # the trained model on its windows, and the step artifact over the same windows from a zero state
+    windows_raw = np.concatenate(
+        [
+            np.lib.stride_tricks.sliding_window_view(e["features"], (window, e["features"].shape[1]))[:, 0]
+            for e in episodes
+        ]
+    )
+    windows_raw = windows_raw[_spread(len(windows_raw), cfg.held_back_rows)]
+    trained = exportable.module  # GRUStep shares the trained GRU's weights
+    gru_model = delay_rnn.DelayGRU(trained.gru.hidden_size)
+    gru_model.gru, gru_model.head = trained.gru, trained.head
+    windowed = delay_rnn.predict(
+        gru_model.eval(),
+        windows_raw.astype(float) * np.asarray(exportable.config["architecture"]["feature_scale"]),
+    )
+    hidden0 = np.zeros((trained.gru.num_layers, len(windows_raw), trained.gru.hidden_size), np.float32)
+    tolerance = {"delay_s": cfg.tolerance.delay_s, "next_hidden": cfg.tolerance.hidden}
+    checks = []
+    for fmt, run in runners.items():
+        stepped, _ = gate.step_through(run, windows_raw, hidden0)
+        error = float(np.max(np.abs(stepped[:, -1] - windowed)))
+        checks.append(
+            gate.check(
+                f"{fmt}.delay_s.window_max_abs_error",
+                error,
+                cfg.tolerance.delay_s,
+                "s",
+                f"{window} steps from a zero state against the trained windowed model, {len(windows_raw)} held-back windows",
+            )
+        )
+    # one step from the states the in-memory module reaches half-way through each window
+    with torch.no_grad():
+        _, mid_state = trained.gru(
+            torch.from_numpy(windows_raw[:, : window // 2] * trained.feature_scale.numpy())
+        )
+    step_inputs = [windows_raw[:, window // 2], mid_state.numpy()]
+    step_checks, reference = gate.agreement(
+        exportable, runners, step_inputs, tolerance, "held-back frames, mid-window states"
+    )
+    checks += step_checks
+    # what a runtime that never resets gets: the step artifact run through each whole episode
+    onnx_run = runners["onnxruntime"]
+    continuous, windowed_err = [], []
+    for e in episodes:
+        h = np.zeros((trained.gru.num_layers, 1, trained.gru.hidden_size), np.float32)
+        est, _ = gate.step_through(onnx_run, e["features"][None], h)
+        continuous.append(np.abs(est[0, window - 1 :] - e["delay_s"][window - 1 :]))
+        w = delay_rnn.windows(e["features"].astype(float), window)
+        windowed_err.append(np.abs(delay_rnn.predict(gru_model, w) - e["delay_s"][window - 1 :]))
+    results = {
+        "held_back_windows": len(windows_raw),
+        "held_back_episodes": len(episodes),
+        "mae_ms": {
+            "windowed_from_zero_state": round(float(np.mean(np.concatenate(windowed_err))) * 1e3, 3),
+            "continuous_stepping": round(float(np.mean(np.concatenate(continuous))) * 1e3, 3),
+            "note": "the same held-back frames; continuous: the step artifact never reset over each episode",
+        },
+    }
+    pick = _spread(len(step_inputs[0]), cfg.example_rows)
+    examples = {
+        "input.features": step_inputs[0][pick],
+        "input.hidden": np.ascontiguousarray(step_inputs[1][:, pick]),
+        "output.delay_s": reference[0][pick],
+        "output.next_hidden": np.ascontiguousarray(reference[1][:, pick]),
+    }
+    return {
+        "exportable": exportable,
+        "program": program,
+        "proto": proto,
+        "checks": checks,
+        "results": results,
+        "data": source,
+        "examples": examples,
+        "tolerance": tolerance,
+        "period": 0.002,  # the teleoperation control period (seed 000: 500 Hz)
+        "folder": folder,
+    }
+
+
+def run(
+    params: Params, models_dir: Path, aligned_dir: Path, teleop_dir: Path, out_dir: Path, metrics_path: Path
+) -> dict:
+    if params.export is None:
+        raise ParamsError("params: the export section is missing")
+    cfg = params.export
+    gated = {}
+    for name in cfg.models:
+        folder = models_dir / name
+        if not (folder / "config.json").is_file():
+            raise FlexidError(
+                f"{folder}: no model folder (config.json missing); run the stage that writes it"
+            )
+        if name in ("forward", "inverse"):
+            gated[name] = gate_feedforward(name, models_dir, aligned_dir, params)
+        else:
+            gated[name] = gate_delay(name, models_dir, teleop_dir, params)
+        for c in gated[name]["checks"]:
+            log.info("%s: %s %s %s (threshold %s)", name, c.name, c.value, c.unit, c.threshold)
+    failures = []
+    for name, g in gated.items():
+        try:
+            gate.require(name, g["checks"])
+        except gate.GateError as error:
+            failures.append(str(error))
+    if failures:
+        raise gate.GateError("\n".join(failures))
+    params_record = {"seed": params.seed, "export": cfg.model_dump()}
+    metrics: dict = {"models": {}}
+    with atomic_dir(out_dir) as staging:
+        for name, g in gated.items():
+            section = "fit_delay" if name == "delay_rnn" else "fit"
+            record = {
+                **params_record,
+                section: getattr(params, section).model_dump() if getattr(params, section) else None,
+            }
+            if name == "inverse" and cfg.closed_loop.enabled:
+                record["simulate"] = params.simulate.model_dump()
+            validation = meta.Validation(
+                passed=True, checks=g["checks"], data=g["data"], results=g["results"]
+            )
+            target = staging / name
+            target.mkdir()
+            written = writer.write(
+                target,
+                g["exportable"],
+                g["program"],
+                g["proto"],
+                g["examples"],
+                f"held-back inputs ({g['data']}) and the in-memory model's outputs",
+                g["tolerance"],
+                validation,
+                writer.training_record(g["folder"], g["exportable"].config),
+                record,
+                g["period"],
+            )
+            try:
+                verify(target)
+            except ArtifactError as error:
+                raise FlexidError(f"{name}: the artifact just written does not verify: {error}") from None
+            metrics["models"][name] = {
+                "kind": written.kind,
+                "inputs": {t.name: t.shape for t in written.inputs},
+                "outputs": {t.name: t.shape for t in written.outputs},
+                "checks": {
+                    c.name: {"value": c.value, "threshold": c.threshold, "unit": c.unit} for c in g["checks"]
+                },
+                **g["results"],
+                "files_bytes": {n: (target / n).stat().st_size for n in written.files},
+            }
+        shutil.copy(
+            Path(__file__).resolve().parents[1] / "artifacts" / "standalone.py", staging / RUNTIME_FILE
+        )
+        (staging / SCHEMA_FILE).write_text(json.dumps(meta.schema(), indent=2) + "\n")
+    if "inverse" in metrics["models"] and "closed_loop" in metrics["models"]["inverse"]:
+        metrics["closed_loop"] = metrics["models"]["inverse"].pop("closed_loop")
+    write_json(metrics_path, metrics)
+    log.info("wrote %s (%s)", out_dir, ", ".join(gated))
+    return metrics
+
+
+def main(
+    params_path: Path,
+    models_dir: Path,
+    aligned_dir: Path,
+    teleop_dir: Path,
+    out_dir: Path,
+    metrics_path: Path,
+) -> dict:
+    return run(
+        load_params(params_path),
+        Path(models_dir),
+        Path(aligned_dir),
+        Path(teleop_dir),
+        Path(out_dir),
+        Path(metrics_path),
+    )
