@@ -1,0 +1,316 @@
+"""The export stage on the smoke rig: every model round-trips through ONNX and torch.export, the metadata
+follows its schema, a tampered file and a perturbed model are refused, and an artifact runs in a process
+where `import pipeline` fails."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from pipeline.artifacts import closed_loop, gate, modules, writer
+from pipeline.artifacts import metadata as meta
+from pipeline.artifacts.standalone import Artifact, ArtifactError, verify
+from pipeline.nn import delay_rnn
+from pipeline.nn import export as nn_export
+from pipeline.stages import align, export, fit, fit_delay, ingest, simulate, teleop_sim
+
+pytestmark = pytest.mark.slow
+
+MODELS = ("forward", "inverse", "delay_rnn")
+BACKENDS = ("onnxruntime", "torch")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, smoke_params):
+    root = tmp_path_factory.mktemp("export")
+    simulate.run(smoke_params, root / "raw", root / "s.json", root / "p")
+    params = smoke_params.model_copy(
+        update={
+            "ingest": smoke_params.ingest.model_copy(update={"episodes_dir": str(root / "raw")}),
+            "fit": smoke_params.fit.model_copy(
+                update={"compare_unaligned": False, "compare_static": False, "compare_seed_network": False}
+            ),
+        }
+    )
+    ingest.run(params, root / "ds", root / "i.json")
+    align.run(params, root / "ds", root / "aligned", root / "a.json", root / "p")
+    fit.run(params, root / "aligned", root / "ds", root / "models", root / "f.json", root / "p")
+    teleop_sim.run(params, root / "teleop", root / "t.json")
+    fit_delay.run(params, root / "teleop", root / "models", root / "d.json")
+    metrics = export.run(
+        params, root / "models", root / "aligned", root / "teleop", root / "export", root / "export.json"
+    )
+    return root, params, metrics
+
+
+def _inputs(folder: Path) -> dict[str, np.ndarray]:
+    examples = np.load(folder / "examples.npz")
+    return {k.removeprefix("input."): examples[k] for k in examples.files if k.startswith("input.")}
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", ["forward", "inverse"])
+def test_feedforward_round_trip(exported, name, backend):
+    root, params, _ = exported
+    artifact = Artifact(root / "export" / name, backend)
+    net, _ = nn_export.load(root / "models" / name)
+    x = _inputs(root / "export" / name)["inputs"]
+    # also rows far from the examples: the scaling must be inside the graph, not only near the training range
+    x = np.vstack([x, x * 1.5 - 0.1])
+    expected = nn_export.predict(net, x).numpy()
+    got = artifact.run(inputs=x)["outputs"]
+    assert got.dtype == np.float64 and got.shape == expected.shape
+    tolerance = (
+        params.export.tolerance.inverse_rad if name == "inverse" else params.export.tolerance.forward_m
+    )
+    np.testing.assert_allclose(got, expected, rtol=0, atol=tolerance)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_delay_gru_round_trip_with_explicit_state(exported, backend):
+    root, params, _ = exported
+    artifact = Artifact(root / "export" / "delay_rnn", backend)
+    config = json.loads((root / "models" / "delay_rnn" / "config.json").read_text())
+    window = config["architecture"]["window"]
+    model = delay_rnn.DelayGRU(config["architecture"]["hidden"])
+    model.load_state_dict(load_file(str(root / "models" / "delay_rnn" / "model.safetensors")))
+    rng = np.random.default_rng(0)
+    raw = np.column_stack([rng.uniform(0.01, 0.3, 80), rng.uniform(0, 0.3, 80), rng.normal(0, 3, 80)]).astype(
+        np.float32
+    )
+    expected = delay_rnn.predict(model.eval(), delay_rnn.windows(raw.astype(float), window))
+    # the runtime's loop: reset at each window start, step `window` frames, carry the state by hand
+    got = []
+    for start in range(len(raw) - window + 1):
+        hidden = np.zeros((1, 1, config["architecture"]["hidden"]), np.float32)
+        for t in range(start, start + window):
+            out = artifact.run(features=raw[t : t + 1], hidden=hidden)
+            hidden = out["next_hidden"]
+        got.append(float(out["delay_s"][0]))
+    np.testing.assert_allclose(got, expected, rtol=0, atol=params.export.tolerance.delay_s)
+    # the state matters: stepping from a non-zero state gives a different estimate
+    moved = artifact.run(
+        features=raw[:1], hidden=np.full((1, 1, config["architecture"]["hidden"]), 0.5, np.float32)
+    )
+    fresh = artifact.run(
+        features=raw[:1], hidden=np.zeros((1, 1, config["architecture"]["hidden"]), np.float32)
+    )
+    assert abs(float(moved["delay_s"][0] - fresh["delay_s"][0])) > 100 * params.export.tolerance.delay_s
+
+
+def test_metadata_follows_its_schema(exported):
+    root, params, _ = exported
+    schema = json.loads((root / "export" / export.SCHEMA_FILE).read_text())
+    assert schema == meta.schema()
+    for name in MODELS:
+        folder = root / "export" / name
+        raw = json.loads((folder / "metadata.json").read_text())
+        data = meta.ArtifactMetadata.model_validate(raw)
+        assert set(schema["required"]) <= set(raw)
+        assert data.validation.passed and all(c.passed for c in data.validation.checks)
+        assert all(t.unit for t in [*data.inputs, *data.outputs])
+        assert data.files == {
+            n: writer.sha256_file(folder / n) for n in ("model.onnx", "model.pt2", "examples.npz")
+        }
+        assert len(data.code.source_sha256) == 64 and data.params["seed"] == params.seed
+        dataset = root / ("teleop" if name == "delay_rnn" else "aligned")
+        assert data.training.dataset_sha256 == nn_export.dataset_hash(dataset)
+    inverse = meta.ArtifactMetadata.model_validate_json((root / "export/inverse/metadata.json").read_text())
+    config = json.loads((root / "models/inverse/config.json").read_text())
+    assert inverse.assumptions["lead_s"] == config["delays_s"]["observation.tip_position"]
+    assert inverse.assumptions["taps_frames"] == config["architecture"]["taps"]
+    assert inverse.inputs[0].unit == "m" and inverse.outputs[0].unit == "rad"
+    assert inverse.control_period_s == pytest.approx(1 / params.simulate.sensors.encoder_rate_hz)
+    gru = meta.ArtifactMetadata.model_validate_json((root / "export/delay_rnn/metadata.json").read_text())
+    assert gru.state == {"next_hidden": "hidden"} and gru.control_period_s == 0.002
+    # the schema refuses what a runtime could not use: a missing unit, an unknown dtype, an unknown key
+    for broken in (
+        {**raw, "inputs": [{k: v for k, v in raw["inputs"][0].items() if k != "unit"}]},
+        {**raw, "outputs": [{**raw["outputs"][0], "dtype": "float16"}]},
+        {**raw, "surprise": 1},
+        {k: v for k, v in raw.items() if k != "training"},
+    ):
+        with pytest.raises(ValueError):
+            meta.ArtifactMetadata.model_validate(broken)
+
+
+@pytest.mark.parametrize("victim", ["model.onnx", "model.pt2", "examples.npz", "metadata.json"])
+def test_tampered_file_is_refused(exported, tmp_path, victim):
+    root, _, _ = exported
+    folder = tmp_path / "inverse"
+    shutil.copytree(root / "export" / "inverse", folder)
+    verify(folder)  # the untouched copy verifies
+    blob = bytearray((folder / victim).read_bytes())
+    blob[len(blob) // 2] ^= 0x01
+    (folder / victim).write_bytes(bytes(blob))
+    with pytest.raises(ArtifactError, match=victim.replace(".", r"\.")):
+        Artifact(folder, "onnxruntime")
+
+
+def test_checksums_cover_every_file(exported, tmp_path):
+    root, _, _ = exported
+    folder = tmp_path / "forward"
+    shutil.copytree(root / "export" / "forward", folder)
+    (folder / "model.onnx").unlink()
+    with pytest.raises(ArtifactError, match="missing"):
+        verify(folder)
+    check = subprocess.run(
+        ["sha256sum", "-c", "SHA256SUMS"], cwd=root / "export" / "forward", capture_output=True, text=True
+    )
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_artifact_runs_in_a_process_without_pipeline(exported, backend, tmp_path):
+    root, _, _ = exported
+    runtime = tmp_path / "flexid_artifact.py"
+    shutil.copy(root / "export" / export.RUNTIME_FILE, runtime)
+    folders = [str(root / "export" / name) for name in MODELS]
+    # -I: no PYTHONPATH, no user site; and `import pipeline` is made to fail outright
+    code = (
+        "import json, runpy, sys; sys.modules['pipeline'] = None; "
+        f"runtime = runpy.run_path({str(runtime)!r}); "
+        f"print(json.dumps([runtime['self_test'](f, {backend!r}) for f in {folders!r}]))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-I", "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    reports = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert [r["artifact"] for r in reports] == list(MODELS)
+    for report in reports:
+        assert report["ok"] and not report["pipeline_imported"] and report["rows"] > 0, report
+        assert report["backend"] == backend
+    # the script's own command line, as a user runs it, exits 0 on a good artifact
+    cli = subprocess.run(
+        [sys.executable, "-I", str(runtime), folders[1], "--backend", backend],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert cli.returncode == 0 and json.loads(cli.stdout)["ok"], cli.stderr[-2000:]
+
+
+def _perturb_output_offset(folder: Path, joint: int, offset_rad: float) -> None:
+    """Shift one output of a saved ScaledNet by a constant: the network's command is off by offset_rad."""
+    state = load_file(str(folder / "model.safetensors"))
+    state["y_scaler.low"] = state["y_scaler.low"].clone()
+    state["y_scaler.low"][joint] += offset_rad
+    save_file(state, str(folder / "model.safetensors"))
+
+
+def test_perturbed_inverse_model_is_refused_by_the_closed_loop(exported, tmp_path):
+    root, params, metrics = exported
+    models = tmp_path / "models"
+    shutil.copytree(root / "models" / "inverse", models / "inverse")
+    # 50 mrad on the base yaw swings the circle sideways by about 50 mrad × 0.45 m ≈ 22 mm: over the smoke
+    # params' 12 mm centre threshold, which the unperturbed model meets
+    _perturb_output_offset(models / "inverse", 0, 0.05)
+    only_inverse = params.model_copy(
+        update={"export": params.export.model_copy(update={"models": ["inverse"]})}
+    )
+    out = tmp_path / "export"
+    with pytest.raises(gate.GateError) as refused:
+        export.run(only_inverse, models, root / "aligned", root / "teleop", out, tmp_path / "export.json")
+    message = str(refused.value)
+    assert "inverse is not exported" in message and "closed_loop.centre_error" in message and "by " in message
+    assert not out.exists() and not (tmp_path / "export.json").exists()
+    # the unperturbed model passed the same check with room to spare
+    passed = metrics["closed_loop"]["inverse_model"]["centre_error_mm"]
+    assert passed < params.export.closed_loop.centre_error_max_mm
+
+
+def test_numerical_gate_refuses_an_export_that_differs(exported):
+    root, params, _ = exported
+    exportable = modules.feedforward(root / "models" / "forward", "forward")
+    x = _inputs(root / "export" / "forward")["inputs"]
+    exact = gate.program_runner(writer.torch_program(exportable))
+
+    def off_by_10_um(*arrays):  # a runtime whose output is 10 µm off: ten times the 1 µm tolerance
+        return [a + 1e-5 for a in exact(*arrays)]
+
+    checks, _ = gate.agreement(
+        exportable,
+        {"exact": exact, "shifted": off_by_10_um},
+        [x],
+        {"outputs": params.export.tolerance.forward_m},
+        "rows",
+    )
+    assert [c.passed for c in checks] == [True, False]
+    with pytest.raises(gate.GateError, match=r"shifted\.outputs\.max_abs_error: 1e-05 m > threshold 1e-06 m"):
+        gate.require("forward", checks)
+
+
+def test_closed_loop_table_in_the_metrics(exported):
+    _, params, metrics = exported
+    table = metrics["closed_loop"]
+    for row in ("inverse_model", "rigid_ik"):
+        entry = table[row]
+        assert entry["frames"] > 100
+        assert entry["radius_error_mm"] == pytest.approx(
+            abs(entry["radius_m"] - params.simulate.circle.radius_m) * 1e3, abs=2e-3
+        )
+    # rigid IK on the flexible arm sags and lags: its path is measurably off the circle, the model's less so
+    assert table["rigid_ik"]["rms_path_error_mm"] > 2.0
+    assert table["inverse_model"]["rms_path_error_mm"] < table["rigid_ik"]["rms_path_error_mm"]
+    assert table["seed_table4"]["inverse_model"]["radius_error_mm"] == 1.0
+
+
+def test_circle_fit_recovers_a_noisy_partial_circle():
+    rng = np.random.default_rng(3)
+    phase = np.concatenate([rng.uniform(0, 2 * np.pi, 400), np.full(300, 0.3)])  # a dwell, as a lagging arm
+    noise_m = 1e-3
+    yz = np.column_stack([0.01 + 0.15 * np.cos(phase), 0.8 + 0.15 * np.sin(phase)])
+    yz += noise_m * rng.standard_normal(yz.shape)
+    circle = closed_loop.fit_circle(yz)
+    # the geometric fit's error is of order noise / sqrt(n) (≈ 0.04 mm); 0.3 mm is a wide margin
+    assert circle.radius_m == pytest.approx(0.15, abs=3e-4)
+    assert np.hypot(circle.centre_yz_m[0] - 0.01, circle.centre_yz_m[1] - 0.8) < 3e-4
+
+
+def test_q_policy_round_trip_and_gate(tmp_path):
+    torch.manual_seed(0)
+    n_obs, branches, levels = 25, 7, (-0.5, -0.25, 0.0, 0.25, 0.5)
+
+    class BranchingQ(
+        torch.nn.Module
+    ):  # the shape the finetune stage's network has: (batch, branches, levels)
+        def __init__(self):
+            super().__init__()
+            self.body = torch.nn.Sequential(torch.nn.Linear(n_obs, 32), torch.nn.ReLU())
+            self.heads = torch.nn.Linear(32, branches * len(levels))
+
+        def forward(self, obs):
+            return self.heads(self.body(obs)).reshape(-1, branches, len(levels))
+
+    exportable = modules.q_policy(BranchingQ(), "dqn", n_obs, branches, levels, gate_nm=0.3)
+    program = writer.torch_program(exportable)
+    runners = {
+        "onnxruntime": gate.onnx_runner(writer.onnx_model(exportable, 20)),
+        "torch_export": gate.program_runner(program),
+    }
+    obs = np.random.default_rng(1).normal(size=(64, n_obs)).astype(np.float32)
+    checks, reference = gate.agreement(
+        exportable,
+        runners,
+        [obs],
+        {"q_values": 1e-5, "action_index": 0, "correction_nm": 1e-6},
+        "random observations",
+    )
+    assert all(c.passed for c in checks), checks
+    q, index, correction = reference
+    np.testing.assert_array_equal(index, q.argmax(-1))
+    # the gate is in the graph: ±0.5 N·m levels come out as ±0.3, the others unchanged
+    allowed = np.array([-0.3, -0.25, 0.0, 0.25, 0.3])
+    assert np.max(np.abs(correction)) <= 0.3 + 1e-7
+    assert np.all(np.min(np.abs(correction[..., None] - allowed), axis=-1) < 1e-6)
+    assert np.any(np.abs(correction) > 0.29)  # some greedy levels were ±0.5 and were clipped
