@@ -368,6 +368,30 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     t.set_defaults(func=run_teleop)
 
+    e = bench_sub.add_parser(
+        "export",
+        help="per-call latency of each exported artifact in onnxruntime and torch against its control period",
+        description=(
+            "Loads each artifact under --artifacts (checksums verified), and times single-sample calls in "
+            "onnxruntime, in the torch.export program and in the eager in-memory module, one thread each; prints "
+            "the median and p99 per call beside the control period (2 ms teleoperation, the encoder period for "
+            "the arm) and writes reports/bench/export.json."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    e.add_argument("--artifacts", type=Path, default=config.MODELS_DIR / "export", help="artifact folders")
+    e.add_argument(
+        "--models", type=Path, default=config.MODELS_DIR, help="model folders (for the eager module)"
+    )
+    e.add_argument("--calls", type=int, default=2000, help="timed calls per artifact and runtime")
+
+    def run_export(args: argparse.Namespace) -> None:
+        from pipeline.bench import export as bench_export
+
+        bench_export.main(args.artifacts, args.models, args.calls)
+
+    e.set_defaults(func=run_export)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
