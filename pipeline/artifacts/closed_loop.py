@@ -128,7 +128,7 @@ def _run_arm(params: Params, trajectory: trajectories.Trajectory, rng_index: int
     return np.column_stack([tracker.rig_time_s[keep], tracker.position_m[keep]])
 
 
-def summarise(tip: np.ndarray, params: Params) -> dict:
+def summarise(tip: np.ndarray, params: Params, desired: Callable[[np.ndarray], np.ndarray]) -> dict:
     """Fitted circle, its errors against the desired circle, and the RMS path error, over the motion.
 
     The window runs from the start of the motion (the end of the first settle) to the end of the episode, so
@@ -139,6 +139,8 @@ def summarise(tip: np.ndarray, params: Params) -> dict:
     fitted = fit_circle(points[keep, 1:])
     centre = np.asarray(circle.centre_yz_m)
     errors = path_error_m(points[keep], centre, circle.radius_m, circle.plane_x_m)
+    # time-synchronous: the tip against where the target was at that instant (a lag counts here, not above)
+    tracking = np.linalg.norm(points[keep] - desired(t[keep]), axis=1)
     return {
         "centre_yz_m": [round(v, 6) for v in fitted.centre_yz_m],
         "radius_m": round(fitted.radius_m, 6),
@@ -146,6 +148,7 @@ def summarise(tip: np.ndarray, params: Params) -> dict:
         "centre_error_mm": round(float(np.hypot(*(np.asarray(fitted.centre_yz_m) - centre))) * 1e3, 3),
         "rms_path_error_mm": round(float(np.sqrt(np.mean(errors**2))) * 1e3, 3),
         "max_path_error_mm": round(float(np.max(errors)) * 1e3, 3),
+        "rms_tracking_error_mm": round(float(np.sqrt(np.mean(tracking**2))) * 1e3, 3),
         "frames": int(keep.sum()),
     }
 
@@ -177,10 +180,17 @@ def table4(
         )
     return {
         "desired": {"centre_yz_m": list(circle.centre_yz_m), "radius_m": circle.radius_m},
-        "inverse_model": summarise(tip_nn, params),
-        "rigid_ik": summarise(tip_ik, params),
+        "inverse_model": summarise(tip_nn, params, desired),
+        "rigid_ik": summarise(tip_ik, params, desired),
         "lead_s": np.asarray(config.get("delays_s", {}).get(TIP, [0.0])).reshape(-1).tolist(),
         "taps_frames": list(config["architecture"]["taps"]),
         "tip_measured_by": "the simulated tracker (noise, dropouts), valid frames from the end of the first settle",
         "seed_table4": seed,
+        "note": (
+            "path error: distance of each tracked tip position from the desired circle (timing ignored); "
+            "tracking error: distance from the target at the same instant (rigid IK's servo lag counts). "
+            "Seed centre errors here are Euclidean in (Y, Z); the seed's 6.9 / 24.7 mm are the Z offsets alone. "
+            "The desired circle is the one the simulate stage also drives with rigid IK (episode circle_00, part "
+            "of the fit's training data as the measured tip, not as this desired path)"
+        ),
     }

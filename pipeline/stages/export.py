@@ -133,6 +133,7 @@ def gate_feedforward(name: str, models_dir: Path, aligned_dir: Path, params: Par
         table = closed_loop.table4(
             params, lambda x: onnx_run(np.ascontiguousarray(x))[0], exportable.config, fps
         )
+        table["inverse_model_run_by"] = "the exported ONNX graph in onnxruntime"
         results["closed_loop"] = table
         limits, nn, ik = cfg.closed_loop, table["inverse_model"], table["rigid_ik"]
         checks += [
