@@ -277,40 +277,81 @@ def test_circle_fit_recovers_a_noisy_partial_circle():
     assert np.hypot(circle.centre_yz_m[0] - 0.01, circle.centre_yz_m[1] - 0.8) < 3e-4
 
 
-def test_q_policy_round_trip_and_gate(tmp_path):
-    torch.manual_seed(0)
-    n_obs, branches, levels = 25, 7, (-0.5, -0.25, 0.0, 0.25, 0.5)
+class _BranchingQ(torch.nn.Module):
+    """The shape the finetune stage's network has: observation (batch, n) → Q values (batch, branches, levels)."""
 
-    class BranchingQ(
-        torch.nn.Module
-    ):  # the shape the finetune stage's network has: (batch, branches, levels)
-        def __init__(self):
-            super().__init__()
-            self.body = torch.nn.Sequential(torch.nn.Linear(n_obs, 32), torch.nn.ReLU())
-            self.heads = torch.nn.Linear(32, branches * len(levels))
+    def __init__(self, n_obs: int, branches: int, levels: int, dtype=torch.float32):
+        super().__init__()
+        self.body = torch.nn.Sequential(torch.nn.Linear(n_obs, 32, dtype=dtype), torch.nn.ReLU())
+        self.heads = torch.nn.Linear(32, branches * levels, dtype=dtype)
+        self.branches, self.levels = branches, levels
 
-        def forward(self, obs):
-            return self.heads(self.body(obs)).reshape(-1, branches, len(levels))
+    def forward(self, obs):
+        return self.heads(self.body(obs)).reshape(-1, self.branches, self.levels)
 
-    exportable = modules.q_policy(BranchingQ(), "dqn", n_obs, branches, levels, gate_nm=0.3)
-    program = writer.torch_program(exportable)
-    runners = {
+
+def _runners(exportable):
+    return {
         "onnxruntime": gate.onnx_runner(writer.onnx_model(exportable, 20)),
-        "torch_export": gate.program_runner(program),
+        "torch_export": gate.program_runner(writer.torch_program(exportable)),
     }
-    obs = np.random.default_rng(1).normal(size=(64, n_obs)).astype(np.float32)
-    checks, reference = gate.agreement(
+
+
+def test_q_policy_returns_match_in_the_environment():
+    from pipeline.sim.teleop import TORQUE_LEVELS_NM, TeleopConfig, TeleopEnv
+
+    torch.manual_seed(0)
+    env = TeleopEnv(TeleopConfig(task="hold", regime="variable", duration_s=0.2))
+    n_obs, branches = env.observation_space.shape[0], len(env.action_space.nvec)
+    net = _BranchingQ(n_obs, branches, len(TORQUE_LEVELS_NM))
+    exportable = modules.q_policy(net, "dqn", n_obs, branches, TORQUE_LEVELS_NM.tolist(), gate_nm=2.0)
+    runners = _runners(exportable)
+
+    def policy(run):
+        return lambda obs: run(obs[None].astype(np.float32))[1][0]
+
+    def in_memory(obs):
+        return gate.in_memory(exportable, [obs[None]])[1][0]
+
+    checks, results = gate.return_agreement(
+        lambda: TeleopEnv(TeleopConfig(task="hold", regime="variable", duration_s=0.2)),
+        {k: policy(r) for k, r in runners.items()},
+        in_memory,
+        seeds=[0, 1],
+        tolerance=1e-9,
+    )
+    assert all(c.passed for c in checks), checks
+    # the returns are a real signal: a policy that always pushes +0.5 N·m on every joint scores differently
+    pushing = gate.episode_returns(
+        lambda: TeleopEnv(TeleopConfig(task="hold", regime="variable", duration_s=0.2)),
+        lambda obs: np.full(branches, len(TORQUE_LEVELS_NM) - 1),
+        [0],
+    )
+    assert abs(pushing[0] - results["in_memory"][0]) > 1e-6
+
+
+def test_q_policy_increment_gate_in_the_graph():
+    torch.manual_seed(1)
+    n_obs, branches, levels = 25, 7, (-0.5, -0.25, 0.0, 0.25, 0.5)
+    net = _BranchingQ(n_obs, branches, len(levels), torch.float64)
+    exportable = modules.q_policy(
+        net, "dqn", n_obs, branches, levels, gate_nm=2.0, incremental=True, dtype="float64"
+    )
+    assert exportable.state == {"next_correction_nm": "correction_nm"}
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(64, n_obs))
+    previous = rng.uniform(-2.0, 2.0, size=(64, branches))
+    previous[:8] = 2.0  # at the gate already: a positive increment must not pass it
+    checks, (q, index, correction) = gate.agreement(
         exportable,
-        runners,
-        [obs],
-        {"q_values": 1e-5, "action_index": 0, "correction_nm": 1e-6},
+        _runners(exportable),
+        [obs, previous],
+        {"q_values": 1e-12, "action_index": 0, "next_correction_nm": 1e-12},
         "random observations",
     )
     assert all(c.passed for c in checks), checks
-    q, index, correction = reference
     np.testing.assert_array_equal(index, q.argmax(-1))
-    # the gate is in the graph: ±0.5 N·m levels come out as ±0.3, the others unchanged
-    allowed = np.array([-0.3, -0.25, 0.0, 0.25, 0.3])
-    assert np.max(np.abs(correction)) <= 0.3 + 1e-7
-    assert np.all(np.min(np.abs(correction[..., None] - allowed), axis=-1) < 1e-6)
-    assert np.any(np.abs(correction) > 0.29)  # some greedy levels were ±0.5 and were clipped
+    expected = np.clip(previous + np.asarray(levels)[index], -2.0, 2.0)
+    np.testing.assert_allclose(correction, expected, rtol=0, atol=1e-12)
+    assert np.max(np.abs(correction)) <= 2.0
+    assert np.any((previous[:8] + np.asarray(levels)[index[:8]]) > 2.0)  # the clip was exercised

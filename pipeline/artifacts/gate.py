@@ -127,3 +127,46 @@ def step_through(
         estimate, hidden = run(np.ascontiguousarray(features[:, t]), hidden)
         estimates.append(estimate)
     return np.stack(estimates, axis=1), hidden
+
+
+def episode_returns(
+    make_env: Callable[[], object], act: Callable[[np.ndarray], np.ndarray], seeds: Sequence[int]
+) -> list[float]:
+    """Undiscounted return of a policy (observation → action) in a gymnasium environment, one episode per seed."""
+    returns = []
+    for seed in seeds:
+        env = make_env()
+        observation, _ = env.reset(seed=int(seed))
+        total, done = 0.0, False
+        while not done:
+            observation, reward, terminated, truncated, _ = env.step(act(observation))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+def return_agreement(
+    make_env: Callable[[], object],
+    policies: dict[str, Callable[[np.ndarray], np.ndarray]],
+    reference: Callable[[np.ndarray], np.ndarray],
+    seeds: Sequence[int],
+    tolerance: float,
+) -> tuple[list[Check], dict]:
+    """Each exported policy's returns against the in-memory policy's, episode by episode on the same seeds."""
+    expected = episode_returns(make_env, reference, seeds)
+    checks, results = [], {"seeds": list(seeds), "in_memory": expected}
+    for name, act in policies.items():
+        got = episode_returns(make_env, act, seeds)
+        results[name] = got
+        worst = float(np.max(np.abs(np.subtract(got, expected))))
+        checks.append(
+            check(
+                f"{name}.return_max_abs_difference",
+                worst,
+                tolerance,
+                "1",
+                f"episode returns on seeds {list(seeds)}",
+            )
+        )
+    return checks, results

@@ -246,20 +246,36 @@ class GreedyQPolicy(nn.Module):
     """A branching Q-network's greedy policy: one branch per joint, `levels` actions per branch.
 
     `q_network(obs)` must return Q values shaped (batch, branches, levels). Outputs: the Q values, the greedy
-    level's index per branch (int64), and the correction it stands for (N·m), clipped to ±gate_nm: the
-    safety gate is part of the graph, so a runtime cannot send past it."""
+    level's index per branch (int64), and the correction it stands for (N·m) through the safety gate, which
+    is part of the graph so that a runtime cannot send past it. Absolute levels (this class): the
+    correction is the level clipped to ±gate_nm. Increments (IncrementalQPolicy, the finetune stage's
+    choice): the graph also takes the correction in force and returns clip(previous + level, ±gate_nm),
+    which the runtime feeds back at the next decision (as the recurrent state of a GRU)."""
 
-    def __init__(self, q_network: nn.Module, levels_nm: Sequence[float], gate_nm: float):
+    def __init__(self, q_network: nn.Module, levels_nm: Sequence[float], gate_nm: float, dtype: torch.dtype):
         super().__init__()
         self.q_network = q_network
-        self.register_buffer("levels_nm", torch.tensor(list(levels_nm), dtype=torch.float32))
+        self.register_buffer("levels_nm", torch.tensor(list(levels_nm), dtype=dtype))
         self.gate_nm = float(gate_nm)
 
-    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _greedy(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         q = self.q_network(observation)
         index = torch.argmax(q, dim=-1)
-        correction = torch.clamp(self.levels_nm[index], -self.gate_nm, self.gate_nm)
-        return q, index, correction
+        return q, index, self.levels_nm[index]
+
+    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q, index, level = self._greedy(observation)
+        return q, index, torch.clamp(level, -self.gate_nm, self.gate_nm)
+
+
+class IncrementalQPolicy(GreedyQPolicy):
+    """GreedyQPolicy whose levels are increments of the correction in force (an explicit input)."""
+
+    def forward(
+        self, observation: torch.Tensor, correction_nm: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q, index, level = self._greedy(observation)
+        return q, index, torch.clamp(correction_nm + level, -self.gate_nm, self.gate_nm)
 
 
 def q_policy(
@@ -269,31 +285,49 @@ def q_policy(
     n_branches: int,
     levels_nm: Sequence[float],
     gate_nm: float,
+    incremental: bool = False,
+    dtype: str = "float32",
     observation_columns: Sequence[str] | None = None,
     config: dict | None = None,
     control_period_s: float = 0.002,
 ) -> Exportable:
-    """The DQN's greedy policy as an artifact (built from whatever module the finetune stage saves)."""
-    policy = GreedyQPolicy(q_network.eval(), levels_nm, gate_nm).eval()
+    """The DQN's greedy policy as an artifact, from the module the finetune stage trains (any module mapping
+    (batch, n_observation) to Q values (batch, n_branches, levels))."""
+    torch_dtype = getattr(torch, dtype)
+    kind = IncrementalQPolicy if incremental else GreedyQPolicy
+    policy = kind(q_network.eval(), levels_nm, gate_nm, torch_dtype).eval()
     inputs = [
         TensorSpec(
             "observation",
-            "float32",
+            dtype,
             (BATCH, n_observation),
             "SI",
             "the policy's observation, as the environment builds it",
             tuple(observation_columns) if observation_columns else None,
         )
     ]
+    example: tuple[torch.Tensor, ...] = (torch.zeros(2, n_observation, dtype=torch_dtype),)
+    if incremental:
+        inputs.append(
+            TensorSpec(
+                "correction_nm",
+                dtype,
+                (BATCH, n_branches),
+                "N·m",
+                "the correction in force (zeros at the start)",
+            )
+        )
+        example += (torch.zeros(2, n_branches, dtype=torch_dtype),)
+    rule = "clip(correction_nm + level, ±gate)" if incremental else "the level clipped to ±gate"
     outputs = [
-        TensorSpec("q_values", "float32", (BATCH, n_branches, len(levels_nm)), "1", "Q value of each level"),
+        TensorSpec("q_values", dtype, (BATCH, n_branches, len(levels_nm)), "1", "Q value of each level"),
         TensorSpec("action_index", "int64", (BATCH, n_branches), "1", "the greedy level per branch (joint)"),
         TensorSpec(
-            "correction_nm",
-            "float32",
+            "next_correction_nm",
+            dtype,
             (BATCH, n_branches),
             "N·m",
-            f"levels {list(levels_nm)} clipped to ±{gate_nm}",
+            f"{rule}, levels {list(levels_nm)}, gate {gate_nm}",
         ),
     ]
     return Exportable(
@@ -302,8 +336,14 @@ def q_policy(
         policy,
         inputs,
         outputs,
-        (torch.zeros(2, n_observation),),
+        example,
         "DQN greedy policy: observation → per-joint torque correction through the safety gate",
-        assumptions={"control_period_s": control_period_s, "levels_nm": list(levels_nm), "gate_nm": gate_nm},
+        state={"next_correction_nm": "correction_nm"} if incremental else {},
+        assumptions={
+            "control_period_s": control_period_s,
+            "levels_nm": list(levels_nm),
+            "gate_nm": gate_nm,
+            "incremental": incremental,
+        },
         config=config or {},
     )
