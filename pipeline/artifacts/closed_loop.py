@@ -79,6 +79,11 @@ def feedforward_commands(
             f"closed loop: the inverse model reads {inputs}; the feedforward run supports a model of the desired "
             f"tip ({TIP!r}) only (a model that reads measured signals needs the simulator stepped in the loop)"
         )
+    if arch.get("output_taps"):
+        raise FlexidError(
+            "closed loop: the inverse model reads its own past outputs (output taps "
+            f"{arch['output_taps']}); the feedforward run supports input taps only"
+        )
     lead = np.asarray(config.get("delays_s", {}).get(TIP, [0.0, 0.0, 0.0]), dtype=float).reshape(-1)
     if lead.size == 1:
         lead = np.repeat(lead, 3)

@@ -82,6 +82,13 @@ def _tapped_columns(features: Sequence[str], names: Sequence[str], taps: Sequenc
     return tuple(f"{feature}.{n}[t-{k}]" if k else f"{feature}.{n}[t]" for k in taps for n in names)
 
 
+def _unit(value: str | dict) -> str:
+    """config.units.inputs as one unit ("m") or per feature ({"observation.tip_position": "m", ...})."""
+    if isinstance(value, dict):
+        return ", ".join(dict.fromkeys(str(v) for v in value.values()))
+    return str(value)
+
+
 def feedforward(folder: Path, name: str) -> Exportable:
     """A network saved by the fit stage (`pipeline.nn.export.load`: raw inputs → raw outputs, scaling inside).
 
@@ -93,9 +100,12 @@ def feedforward(folder: Path, name: str) -> Exportable:
     arch = config["architecture"]
     dtype = next(net.parameters()).dtype
     dtype_name = str(dtype).removeprefix("torch.")
-    units = config.get("units", {})
+    units = {k: _unit(v) for k, v in config.get("units", {}).items()}
     taps = arch.get("taps", [0])
-    input_columns = _tapped_columns(arch["inputs"], arch["input_names"], taps)
+    # the fit stage names its regressors (NARX rows hold past outputs too); else rebuild today's layout
+    input_columns = tuple(
+        arch.get("regressors") or _tapped_columns(arch["inputs"], arch["input_names"], taps)
+    )
     if len(input_columns) != arch["n_inputs"]:
         raise FlexidError(
             f"{folder}/config.json: architecture.n_inputs is {arch['n_inputs']} but inputs × input_names × taps "
@@ -129,6 +139,7 @@ def feedforward(folder: Path, name: str) -> Exportable:
     )
     assumptions = {
         "taps_frames": list(taps),
+        "output_taps_frames": list(arch.get("output_taps", [])),
         "delays_s": config.get("delays_s", {}),
         "input_range": {
             "low": net.x_scaler.low.tolist(),
