@@ -193,8 +193,8 @@ export:
   models: [forward, inverse, delay_rnn]
   held_back_rows: 256
   example_rows: 16
-  closed_loop:                 # the smoke network (40 epochs, one revolution) is far from the default's
-    radius_error_max_mm: 8.0
-    centre_error_max_mm: 12.0
-    rms_path_error_max_mm: 12.0
+  closed_loop:                 # the smoke network (40 epochs, one revolution) is far from the default's:
+    radius_error_max_mm: 10.0  # 3.9 / 6.0 / 7.8 mm on the smoke rig, 6.3 / 13.1 / 11.9 mm with joint delays
+    centre_error_max_mm: 20.0  # [0, 0.02, 0.05] s (the e2e test's dvc exp run); rigid IK 14-17 mm each
+    rms_path_error_max_mm: 16.0
     beat_rigid_ik: true

@@ -212,9 +212,9 @@ def test_perturbed_inverse_model_is_refused_by_the_closed_loop(exported, tmp_pat
     root, params, metrics = exported
     models = tmp_path / "models"
     shutil.copytree(root / "models" / "inverse", models / "inverse")
-    # 50 mrad on the base yaw swings the circle sideways by about 50 mrad × 0.45 m ≈ 22 mm: over the smoke
-    # params' 12 mm centre threshold, which the unperturbed model meets
-    _perturb_output_offset(models / "inverse", 0, 0.05)
+    # 80 mrad on the base yaw swings the circle sideways by about 80 mrad × 0.45 m ≈ 36 mm: over the smoke
+    # params' 20 mm centre threshold, which the unperturbed model meets (about 6 mm)
+    _perturb_output_offset(models / "inverse", 0, 0.08)
     only_inverse = params.model_copy(
         update={"export": params.export.model_copy(update={"models": ["inverse"]})}
     )

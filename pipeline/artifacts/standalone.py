@@ -52,6 +52,8 @@ def verify(folder: Path | str) -> dict:
         digest, _, name = line.partition("  ")
         if len(digest) != 64 or not name:
             raise ArtifactError(f"{sums_path}: line {number} is not '<sha256>  <file>'")
+        if Path(name).name != name:
+            raise ArtifactError(f"{sums_path}: line {number} names {name!r}, outside the artifact folder")
         listed[name] = digest
     if METADATA not in listed:
         raise ArtifactError(f"{sums_path}: does not list {METADATA}")
