@@ -184,45 +184,123 @@ class SimulateParams(Strict):
 class BridgeParams(Strict):
     """Strain-gauge bridge: volts to strain, ε = 4·V / (active_arms · GF · V_ex)."""
 
-    gauge_factor: Positive
-    excitation_v: Positive
-    active_arms: Annotated[int, Field(ge=1, le=4)] = 1
+    gauge_factor: Positive = Field(description="the gauges' gauge factor")
+    excitation_v: Positive = Field(description="the bridge's excitation voltage, V")
+    active_arms: Annotated[int, Field(ge=1, le=4)] = Field(
+        1, description="active gauges in the bridge (1 quarter, 2 half, 4 full bridge)"
+    )
 
 
 class EncoderParams(Strict):
     """Incremental encoder on the motor shaft: counts to link-side radians."""
 
-    pulses_per_rev: Annotated[int, Field(ge=1)]
-    gear_ratio: Positive = 1.0
-    quadrature: Literal[1, 2, 4] = 1
+    pulses_per_rev: Annotated[int, Field(ge=1)] = Field(description="encoder lines per motor revolution")
+    gear_ratio: Positive = Field(1.0, description="motor revolutions per link revolution")
+    quadrature: Literal[1, 2, 4] = Field(1, description="counts per line (4 for x4 quadrature decoding)")
 
 
 SourceFormat = Literal["ros", "mcap", "motive_csv", "csv", "mat", "video", "lerobot"]
+SOURCE_FORMATS: tuple[str, ...] = SourceFormat.__args__
+EPISODE_PLACEHOLDER = "{episode}"
+
+
+def _key(default, formats: str | tuple[str, ...], doc: str, **kwargs):
+    """A stream key with the formats it applies to and what it means: the README's stream-key table is
+    generated from these (`flexid ingest --keys`), so the documentation cannot fall behind the schema."""
+    formats = SOURCE_FORMATS if formats == "all" else formats
+    return Field(default, description=doc, json_schema_extra={"formats": list(formats)}, **kwargs)
 
 
 class StreamSpec(Strict):
     """Where one dataset feature comes from: a file (relative to the episode folder), a topic or column,
-    its unit and its clock offset. `flexid ingest --inspect FILE` lists what a file holds."""
+    its unit and its clock offset. `flexid ingest --inspect FILE` lists what a file holds; `flexid ingest
+    --keys` prints every key of this schema, by format (the README's stream-key table)."""
 
-    feature: Annotated[str, Field(pattern=r"^(action|observation\.[A-Za-z0-9_.]+)$")]
-    file: str
-    format: SourceFormat
-    topic: str | None = None  # ros, mcap
-    typestore: str | None = None  # ros: message definitions for bags that carry none (rosbags Stores name)
-    field: str | None = None  # dotted message field; csv/mat column or field; motive: position/rotation
-    columns: list[str] | None = None  # csv: the value columns
-    time: str = "header"  # ros/mcap: header or log; csv/mat: the time column/field
-    time_scale: Positive = 1.0  # multiply the time column by this to get seconds
-    rate_hz: Positive | None = None  # for a source without a time column
-    rigid_body: str | None = None  # motive_csv
-    time_origin: Literal["capture_start", "zero"] = "capture_start"  # motive_csv
-    names: list[str] | None = None
-    select: list[int] | None = None  # keep these channels (0-based) of a wider field
-    transpose: bool = False  # mat arrays stored channels × samples
-    unit: str = "1"  # declared unit of the source; converted to SI (deg → rad, mm → m, ...)
-    bridge: BridgeParams | None = None  # unit V: a strain-gauge bridge
-    encoder: EncoderParams | None = None  # unit counts: an incremental encoder
-    clock_offset_s: float = 0.0  # added to the source's clock to put it on the episode's clock
+    feature: Annotated[str, Field(pattern=r"^(action|observation\.[A-Za-z0-9_.]+)$")] = _key(
+        ..., "all", "the dataset feature: `action` or `observation.<name>`"
+    )
+    file: str | None = _key(
+        None,
+        "all",
+        "the file, relative to each episode folder; `{episode}` is replaced by the episode folder's name, "
+        "and a glob (`*.mat`) must match exactly one file; lerobot: the dataset folder (or any file in it)",
+    )
+    files: dict[str, str] | None = _key(
+        None,
+        ("ros", "mcap", "motive_csv", "csv", "mat", "video"),
+        "per-episode files: episode folder name → file (relative to that folder), for episodes whose files "
+        "have different names; episodes not listed use `file`",
+    )
+    format: SourceFormat = _key(..., "all", f"the reader: one of {', '.join(SOURCE_FORMATS)}")
+    topic: str | None = _key(None, ("ros", "mcap"), "the topic (required)")
+    typestore: str | None = _key(
+        None,
+        ("ros",),
+        "message definitions for bags that carry none: a rosbags Stores name (e.g. `ros2_humble`)",
+    )
+    field: str | None = _key(
+        None,
+        ("ros", "mcap", "motive_csv", "mat", "lerobot"),
+        "ros/mcap: the dotted message field (required); mat: the dotted variable/struct field (required); "
+        "motive_csv: `position` or `rotation` (required); lerobot: the source dataset's feature (required)",
+    )
+    columns: list[str] | None = _key(None, ("csv",), "the value columns, by header name (required)")
+    time: str = _key(
+        "header",
+        ("ros", "mcap", "csv", "mat"),
+        "ros/mcap: `header` (the message's stamp) or `log` (the bag's receive time); csv/mat: the time "
+        "column or field (this or `rate_hz` is required)",
+    )
+    time_scale: Positive = _key(
+        1.0, ("csv", "mat"), "multiply the time column by this to get seconds (0.001 for ms)"
+    )
+    rate_hz: Positive | None = _key(
+        None, ("csv", "mat"), "the sample rate, for a source without a time column (sample k at k/rate_hz)"
+    )
+    rigid_body: str | None = _key(
+        None,
+        ("motive_csv",),
+        "the rigid body's name (required); for a take with markers only, the marker's name",
+    )
+    time_origin: Literal["capture_start", "zero"] = _key(
+        "capture_start",
+        ("motive_csv",),
+        "`capture_start`: times from the take's Capture Start Time (a wall clock); `zero`: from 0",
+    )
+    names: list[str] | None = _key(
+        None,
+        "all",
+        "one name per channel (after `select`); align compares action and observation.state by these",
+    )
+    select: list[int] | None = _key(
+        None, "all", "keep these channels (0-based) of a wider field, in this order"
+    )
+    transpose: bool = _key(
+        False,
+        ("mat",),
+        "the field is stored channels × samples (`--inspect` says which); true turns it to samples × channels",
+    )
+    unit: str = _key(
+        "1",
+        "all",
+        "the unit of scale·raw + offset, converted to SI: deg → rad, mm → m, mV → V, mA → A, ... "
+        "(`counts` needs `encoder`; `bridge` turns V into strain)",
+    )
+    scale: float = _key(
+        1.0,
+        "all",
+        "a sensor gain: the value in `unit` is scale·raw + offset, applied before the unit conversion",
+    )
+    offset: float = _key(0.0, "all", "a sensor offset, in `unit` (see `scale`)")
+    bridge: BridgeParams | None = _key(
+        None, "all", "unit V or mV from a strain-gauge bridge: converted to strain (keys below)"
+    )
+    encoder: EncoderParams | None = _key(
+        None, "all", "unit counts from an incremental encoder: converted to radians (keys below)"
+    )
+    clock_offset_s: float = _key(
+        0.0, "all", "seconds added to the source's clock to put it on the episode's clock"
+    )
 
     @model_validator(mode="after")
     def _complete(self) -> StreamSpec:
@@ -231,15 +309,19 @@ class StreamSpec(Strict):
             "mcap": ("topic", "field"),
             "motive_csv": ("rigid_body", "field"),
             "mat": ("field",),
-            "lerobot": ("field",),
+            "lerobot": ("field", "file"),
         }.get(self.format, ())
         missing = [name for name in needs if getattr(self, name) is None]
         if self.format == "csv" and not self.columns:
             missing.append("columns")
+        if self.file is None and self.files is None and self.format != "lerobot":
+            missing.append("file (or files)")
         if missing:
             raise ValueError(f"format {self.format} needs {', '.join(missing)}")
-        if self.unit == "V" and self.bridge is None:
-            raise ValueError("unit V needs a bridge (gauge_factor, excitation_v) to become strain")
+        if self.format == "lerobot" and self.files is not None:
+            raise ValueError("a lerobot source is one dataset folder: give `file`, not `files`")
+        if self.bridge is not None and self.unit not in ("V", "mV"):
+            raise ValueError(f"a bridge converts volts to strain: declare unit V or mV, not {self.unit!r}")
         if self.unit == "counts" and self.encoder is None:
             raise ValueError("unit counts needs an encoder (pulses_per_rev, gear_ratio) to become radians")
         if self.format in ("csv", "mat") and self.time == "header" and self.rate_hz is None:
@@ -247,6 +329,18 @@ class StreamSpec(Strict):
         if self.format in ("ros", "mcap") and self.time not in ("header", "log"):
             raise ValueError("time must be header or log for ros sources")
         return self
+
+    def file_for(self, episode: str) -> str:
+        """The file of this stream in one episode folder: its `files` entry, else `file` with `{episode}`
+        replaced by the folder's name (a glob in it is resolved by the reader's caller)."""
+        if self.files is not None and episode in self.files:
+            return self.files[episode]
+        if self.file is None:
+            raise ValueError(
+                f"{self.feature}: episode {episode!r} is not in `files` ({sorted(self.files or {})}) and "
+                "there is no `file` for the others"
+            )
+        return self.file.replace(EPISODE_PLACEHOLDER, episode)
 
 
 class IngestParams(Strict):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 from pathlib import Path
 
 from pipeline.errors import IngestError
@@ -23,6 +24,25 @@ VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".webm"}
 def read_stream(spec: StreamSpec, path: Path) -> Stream:
     streams = READERS[spec.format](spec, path)
     return streams[0]
+
+
+def episode_file(spec: StreamSpec, folder: Path) -> Path:
+    """The file a stream reads in one episode folder: `files[episode]`, else `file` with `{episode}` put in;
+    a glob pattern must match exactly one file (two matches would make the choice silent)."""
+    try:
+        name = spec.file_for(folder.name)
+    except ValueError as error:
+        raise IngestError(f"{folder}: {error}") from None
+    if not glob.has_magic(name):
+        return folder / name
+    matches = sorted(folder.glob(name))
+    if len(matches) != 1:
+        found = [m.name for m in matches] if matches else "nothing"
+        raise IngestError(
+            f"{folder}: {spec.feature}: the pattern {name!r} must match exactly one file, it matches {found}; "
+            "name the file, or give ingest.streams[].files per episode"
+        )
+    return matches[0]
 
 
 def guess_format(path: Path) -> str:

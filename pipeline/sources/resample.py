@@ -46,7 +46,10 @@ def _lowpass(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Zero-phase low-pass of one contiguous segment; returns (times, filtered values) on a uniform grid."""
     n = len(time_s)
-    uniform_t = time_s[0] + np.arange(int(np.floor((time_s[-1] - time_s[0]) * rate_hz)) + 1) / rate_hz
+    # the span in samples is a whole number for a clean log, but 1/median(dt) makes it 9999.9999…: without
+    # the tolerance the grid lost the last sample, and the frame on it was flagged invalid (a false warning)
+    steps = int(np.floor((time_s[-1] - time_s[0]) * rate_hz + FRAME_TOLERANCE))
+    uniform_t = np.minimum(time_s[0] + np.arange(steps + 1) / rate_hz, time_s[-1])
     if len(uniform_t) < 2:
         return time_s, values
     on_grid = np.stack([np.interp(uniform_t, time_s, values[:, k]) for k in range(values.shape[1])], axis=1)

@@ -128,21 +128,75 @@ def read_mat(spec: StreamSpec, path: Path) -> list[Stream]:
     return [Stream(spec.feature, str(path), spec.field, time_s, values, names, spec.unit)]
 
 
+def _time_axis(array: np.ndarray) -> tuple[int, float] | None:
+    """(samples, rate in Hz) when `array` looks like a time field: 1-D, increasing, nearly uniform steps."""
+    if array.ndim != 1 or len(array) < 3 or array.dtype.kind not in "fiu":
+        return None
+    step = np.diff(array.astype(float))
+    if not np.all(step > 0):
+        return None
+    median = float(np.median(step))
+    if np.max(np.abs(step - median)) > 0.05 * median:
+        return None
+    return len(array), 1.0 / median
+
+
+def _orientation(shape: tuple[int, ...], samples: int | None) -> str:
+    if len(shape) != 2:
+        return ""
+    rows, cols = shape
+    if samples is not None and rows == samples and cols != samples:
+        return f"samples × channels ({cols} channels)"
+    if samples is not None and cols == samples and rows != samples:
+        return f"channels × samples ({rows} channels): transpose: true"
+    if samples is None and rows != cols:
+        if rows > cols:
+            return f"samples × channels? ({cols} channels; no time field, the longer side taken as time)"
+        return f"channels × samples? ({rows} channels): transpose: true (no time field; the longer side)"
+    return ""
+
+
 def inspect_mat(path: Path) -> list[str]:
+    """Every field with its dtype and shape; the time fields found, with their sample rate; and each 2-D
+    field's orientation against them (samples × channels, or channels × samples needing `transpose`)."""
     mat = _load_mat(path)
-    lines = [f"{path}: MATLAB file"]
+    fields: list[tuple[str, np.ndarray]] = []
 
     def walk(node, name):
-        fields = getattr(node, "_fieldnames", None)
-        if fields is not None:
-            for f in fields:
+        names = getattr(node, "_fieldnames", None)
+        if names is not None:
+            for f in names:
                 walk(getattr(node, f), f"{name}.{f}")
             return
-        array = np.asarray(node)
-        lines.append(f"  {name:<40} {array.dtype!s:<10} {array.shape}")
+        fields.append((name, np.asarray(node)))
 
     for key in sorted(k for k in mat if not k.startswith("__")):
         walk(mat[key], key)
+    times = {name: axis for name, array in fields if (axis := _time_axis(array)) is not None}
+    # the time field: one named like a time whose length most 2-D fields share, else any increasing one
+    lengths = [n for _, a in fields if a.ndim == 2 for n in a.shape]
+    # integer steps are a sample counter (rec.time_disc: 0, 1, 2, ...), not seconds: listed, never chosen
+    counters = sorted(n for n, a in fields if n in times and a.dtype.kind in "iu")
+    seconds = [n for n in times if n not in counters]
+    # the time field: one named like a time whose length most 2-D fields share, else any increasing one
+    lengths = [n for _, a in fields if a.ndim == 2 for n in a.shape]
+    ranked = sorted(seconds, key=lambda n: ("time" not in n.lower(), -lengths.count(times[n][0]), n))
+    samples = times[ranked[0]][0] if ranked else (times[counters[0]][0] if counters else None)
+    lines = [f"{path}: MATLAB file"]
+    for name in ranked:
+        n, rate = times[name]
+        lines.append(
+            f"  time field {name}: {n} samples, {rate:.6g} Hz if in seconds (time: {name}; else time_scale)"
+        )
+    for name in counters:
+        lines.append(
+            f"  counter field {name}: {times[name][0]} samples (a sample index, not seconds: rate_hz)"
+        )
+    if not times:
+        lines.append("  no time field (1-D, increasing, uniform steps): give rate_hz")
+    for name, array in fields:
+        hint = _orientation(array.shape, samples) if array.dtype.kind in "fiub" else ""
+        lines.append(f"  {name:<40} {array.dtype!s:<10} {str(array.shape):<12} {hint}".rstrip())
     return lines
 
 

@@ -27,6 +27,30 @@ SCALE = {
     "rad/s": ("rad/s", 1.0),
     "deg/s": ("rad/s", math.pi / 180.0),
     "1": ("1", 1.0),
+    # plain electrical quantities (a motor's voltage and current, a DAQ channel); a strain-gauge bridge's
+    # volts become strain only with the stream's `bridge` settings
+    "V": ("V", 1.0),
+    "mV": ("V", 1e-3),
+    "µV": ("V", 1e-6),
+    "uV": ("V", 1e-6),
+    "kV": ("V", 1e3),
+    "A": ("A", 1.0),
+    "mA": ("A", 1e-3),
+    "µA": ("A", 1e-6),
+    "uA": ("A", 1e-6),
+    "W": ("W", 1.0),
+    "kW": ("W", 1e3),
+    "ohm": ("ohm", 1.0),
+    "Hz": ("Hz", 1.0),
+    "kN": ("N", 1e3),
+    "kPa": ("Pa", 1e3),
+    "Pa": ("Pa", 1.0),
+    "bar": ("Pa", 1e5),
+    "g": ("kg", 1e-3),
+    "kg": ("kg", 1.0),
+    "ms": ("s", 1e-3),
+    "mm/s": ("m/s", 1e-3),
+    "rpm": ("rad/s", 2 * math.pi / 60.0),
 }
 # beyond these magnitudes a value cannot be in the SI unit it claims (a joint does not turn 160 times)
 PLAUSIBLE = {"rad": 1000.0, "m": 100.0, "strain": 0.1}
@@ -35,7 +59,7 @@ PLAUSIBLE = {"rad": 1000.0, "m": 100.0, "strain": 0.1}
 def to_si(values: np.ndarray, unit: str, where: str) -> tuple[np.ndarray, str]:
     if unit not in SCALE:
         raise IngestError(
-            f"{where}: unknown unit {unit!r}; use one of {sorted(SCALE)} (or counts/V with a conversion)"
+            f"{where}: unknown unit {unit!r}; use one of {sorted(SCALE)} (or counts with an encoder)"
         )
     si, factor = SCALE[unit]
     return values * factor, si

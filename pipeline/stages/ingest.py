@@ -42,20 +42,25 @@ def to_si(stream: Stream, spec: StreamSpec) -> Stream:
     where = f"{stream.label} ({spec.feature})"
     if isinstance(stream, VideoStream):
         return stream
-    if stream.unit == "V":
+    # scale and offset first: `unit` is the unit of scale·raw + offset (a sensor's gain and zero)
+    raw = (
+        stream.values * spec.scale + spec.offset if (spec.scale, spec.offset) != (1.0, 0.0) else stream.values
+    )
+    if spec.bridge is not None:
+        volts, _ = units.to_si(raw, stream.unit, where)
         values, unit = (
             units.bridge_to_strain(
-                stream.values, spec.bridge.gauge_factor, spec.bridge.excitation_v, spec.bridge.active_arms
+                volts, spec.bridge.gauge_factor, spec.bridge.excitation_v, spec.bridge.active_arms
             ),
             "strain",
         )
     elif stream.unit == "counts":
         values = units.counts_to_rad(
-            stream.values, spec.encoder.pulses_per_rev, spec.encoder.gear_ratio, spec.encoder.quadrature
+            raw, spec.encoder.pulses_per_rev, spec.encoder.gear_ratio, spec.encoder.quadrature
         )
         unit = "rad"
     else:
-        values, unit = units.to_si(stream.values, stream.unit, where)
+        values, unit = units.to_si(raw, stream.unit, where)
     units.check_plausible(values, unit, where)
     if spec.select is not None and spec.format != "mat":
         if max(spec.select) >= values.shape[1]:
@@ -155,7 +160,7 @@ def read_episodes(ingest: IngestParams) -> tuple[list[Prepared], list[str]]:
             prepared.append(prepare_episode(name, streams, ingest.streams, ingest))
         return prepared, notes
     for folder in tqdm(_episode_folders(ingest), desc="ingest: read", unit="episode", leave=False):
-        streams = [registry.read_stream(spec, folder / spec.file) for spec in ingest.streams]
+        streams = [registry.read_stream(spec, registry.episode_file(spec, folder)) for spec in ingest.streams]
         prepared.append(prepare_episode(folder.name, streams, ingest.streams, ingest))
     return prepared, notes
 
@@ -205,9 +210,15 @@ def run(params: Params, out_dir: Path, metrics_path: Path) -> dict:
     for episode in prepared:
         for feature, entry in episode.report.items():
             if entry["invalid_frames"]:
+                gaps = entry.get("gaps", [])
+                where = (
+                    f"{len(gaps)} gap(s) over {ingest.max_gap_s} s or marked by the source, the first "
+                    f"{gaps[0][0]:.3f}–{gaps[0][1]:.3f} s after the episode's start"
+                    if gaps
+                    else "no gap: frames outside the stream's samples"
+                )
                 warnings.append(
-                    f"{episode.name} {feature}: {entry['invalid_frames']} frame(s) invalid (gaps over "
-                    f"{ingest.max_gap_s} s or marked by the source)"
+                    f"{episode.name} {feature}: {entry['invalid_frames']} frame(s) invalid ({where})"
                 )
             if entry.get("short_gaps_interpolated"):
                 warnings.append(
