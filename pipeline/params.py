@@ -492,7 +492,8 @@ class FitDelayParams(Strict):
 
 class Params(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
-    simulate: SimulateParams
+    # the simulated rig; the params of a real rig need none (align then computes no wave prior)
+    simulate: SimulateParams | None = None
     ingest: IngestParams | None = None
     align: AlignParams | None = None
     fit: FitParams | None = None
@@ -507,8 +508,10 @@ SEED_TABLE1_OVERRIDES = {
 }
 
 
-def effective_rig(sim: SimulateParams) -> RigParams:
+def effective_rig(sim: SimulateParams | None) -> RigParams:
     """The rig the simulation builds: the params' rig, or the seed's Table 1 values put over it."""
+    if sim is None:
+        raise ParamsError("params: the simulate section is missing (the simulated rig needs it)")
     if sim.rig_preset == "sane":
         return sim.rig
     links = [

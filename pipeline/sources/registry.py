@@ -53,6 +53,12 @@ def guess_format(path: Path) -> str:
             return "ros"
         raise IngestError(f"{path}: a folder that is neither a LeRobot dataset nor a ROS 2 bag")
     suffix = path.suffix.lower()
+    if (
+        suffix == ".parquet"
+        or path.name == "info.json"
+        or (path.suffix == ".jsonl" and path.parent.name == "meta")
+    ):
+        return "lerobot"  # a file of a LeRobot dataset: inspected as the dataset it belongs to
     if suffix in (".bag", ".db3"):
         return "ros"
     if suffix == ".mcap":

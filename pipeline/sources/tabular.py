@@ -196,7 +196,7 @@ def inspect_mat(path: Path) -> list[str]:
         lines.append("  no time field (1-D, increasing, uniform steps): give rate_hz")
     for name, array in fields:
         hint = _orientation(array.shape, samples) if array.dtype.kind in "fiub" else ""
-        lines.append(f"  {name:<40} {array.dtype!s:<10} {str(array.shape):<12} {hint}".rstrip())
+        lines.append(f"  {name:<40} {array.dtype!s:<10} {array.shape!s:<12} {hint}".rstrip())
     return lines
 
 

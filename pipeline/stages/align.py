@@ -167,17 +167,20 @@ def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, pl
     names = dataset.features[align.joint_response]["names"]
     if dataset.features[align.reference]["names"] != names:
         raise FlexidError(
-            f"{dataset_dir}: {align.reference} and {align.joint_response} name different channels"
+            f"{dataset_dir}: {align.reference} and {align.joint_response} name different channels: "
+            f"{align.reference} has {dataset.features[align.reference]['names']}, {align.joint_response} "
+            f"{names}; align pairs them channel by channel, by name: give both streams the same "
+            "`names:` in ingest.streams (one per channel, in the same order) and run ingest again"
         )
     float_features = [k for k, f in dataset.features.items() if f["dtype"] in ("float32", "bool")]
     cols = reader.columns(dataset, float_features)
     parts = reader.episode_slices(dataset)
 
-    links = params.simulate.rig.links
+    links = params.simulate.rig.links if params.simulate is not None else None
     priors = {}
     for j, name in enumerate(names):
         path = wave.ARM_PATHS.get(name)
-        if path is not None:
+        if path is not None and links is not None:
             frequency = wave.dominant_frequency_hz([cols[align.reference][p][:, j] for p in parts], fps)
             priors[name] = wave.prior(name, path, links, frequency)
     joints = joint_delays(cols, parts, names, align, fps, params.seed, priors)
@@ -186,16 +189,23 @@ def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, pl
             log.warning("%s: no reliable estimate: %s", name, entry["no_reliable_estimate"])
         else:
             log.info(
-                "%s: delay %.4f s [%.4f, %.4f], peak correlation %.3f (prior %.4f s)",
+                "%s: delay %.4f s [%.4f, %.4f], peak correlation %.3f (%s)",
                 name,
                 entry["delay_s"],
                 *entry["ci_s"],
                 entry["peak_corr"],
-                entry.get("prior_s", float("nan")),
+                f"wave prior {entry['prior_s']:.4f} s"
+                if "prior_s" in entry
+                else "no wave prior: no link geometry for this joint (simulate.rig describes joint1-3 of "
+                "the simulated arm)",
             )
 
     tip_entry = clock_entry = sweep = None
-    if align.tip_response is not None and align.tip_response in dataset.features:
+    if align.tip_response is not None and align.tip_response in dataset.features and params.simulate is None:
+        log.warning(
+            "%s: no tip delay: rigid forward kinematics needs simulate.rig's links", align.tip_response
+        )
+    elif align.tip_response is not None and align.tip_response in dataset.features:
         tip_entry, clock_entry = tip_and_clock(cols, parts, align, params, fps)
         log.info(
             "tip: %s; tracker clock: %s",
