@@ -75,15 +75,26 @@ def _add_ingest(sub: argparse._SubParsersAction) -> None:
             "declared stream (topic/field/column, unit, clock offset) onto one fixed-rate time base (low-pass "
             "before decimation, linear interpolation, never across a gap longer than ingest.max_gap_s: such "
             "frames are flagged in <feature>_valid) and write a LeRobot v3 dataset with provenance in "
-            "meta/flexid.json. `--inspect FILE` lists what a file holds, to help write the mapping."
+            "meta/flexid.json. `--inspect FILE` lists what a file holds (a .mat's time fields, rate and "
+            "orientation; a LeRobot dataset from any of its files), to help write the mapping. Every key of "
+            "ingest.streams[], by format: README.md, section 'Stream keys' (the same table: --keys). A first "
+            "real rig, step by step: README.md, 'Your own rig in ten minutes'."
         ),
         "ingest.json",
         params_help="parameter file (its ingest section)",
     )
     p.add_argument("--out", type=Path, default=config.DATASET_DIR, help="dataset folder (replaced)")
     p.add_argument("--inspect", type=Path, metavar="FILE", help="list topics/columns/fields of FILE and exit")
+    p.add_argument(
+        "--keys", action="store_true", help="print every stream key, by format (the README's table) and exit"
+    )
 
     def run(args: argparse.Namespace) -> None:
+        if args.keys:
+            from pipeline.sources.keys import stream_keys_table
+
+            print(stream_keys_table())
+            return
         if args.inspect is not None:
             from pipeline.sources import registry
 

@@ -19,7 +19,8 @@ def episode_signals(index: int, frames: int) -> tuple[np.ndarray, np.ndarray]:
     """The leader's command and the follower's state: the follower trails by 3 frames (0.1 s at 30 fps)."""
     k = np.arange(frames + 3)
     leader = np.stack(
-        [np.sin(2 * np.pi * (0.3 + 0.05 * index) * k / FPS + j) * (10 + j) for j in range(len(JOINTS))], axis=1
+        [np.sin(2 * np.pi * (0.3 + 0.05 * index) * k / FPS + j) * (10 + j) for j in range(len(JOINTS))],
+        axis=1,
     )
     return leader[3:].astype(np.float32), leader[:-3].astype(np.float32)
 
@@ -65,7 +66,9 @@ def write_v21(root: Path, lengths: list[int], present: list[int] | None = None) 
         },
     }
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
-    (root / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": "follow the leader"}) + "\n")
+    (root / "meta" / "tasks.jsonl").write_text(
+        json.dumps({"task_index": 0, "task": "follow the leader"}) + "\n"
+    )
     episodes, stats = [], []
     start = 0
     for index, frames in enumerate(lengths):

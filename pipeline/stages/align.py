@@ -196,8 +196,9 @@ def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, pl
                 entry["peak_corr"],
                 f"wave prior {entry['prior_s']:.4f} s"
                 if "prior_s" in entry
-                else "no wave prior: no link geometry for this joint (simulate.rig describes joint1-3 of "
-                "the simulated arm)",
+                else "no wave prior: the params give no rig geometry (simulate.rig)"
+                if links is None
+                else f"no wave prior: computed only for simulate.rig's {', '.join(wave.ARM_PATHS)}",
             )
 
     tip_entry = clock_entry = sweep = None

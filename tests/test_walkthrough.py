@@ -1,0 +1,79 @@
+"""README "Your own rig in ten minutes", run as written: its params block is saved as the file it names and
+its `flexid` commands run one by one, from a folder beside ../shared like a clean clone's."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.conftest import REPO, SHARED
+
+SECTION = "## Your own rig in ten minutes"
+
+
+def walkthrough() -> tuple[str, str, list[list[str]]]:
+    """(params file name, its text, the commands) parsed from the README's section."""
+    text = (REPO / "README.md").read_text()
+    assert SECTION in text
+    section = text.split(SECTION, 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```(\w+)\n(.*?)```", section, flags=re.DOTALL)
+    yaml_blocks = [body for lang, body in blocks if lang == "yaml"]
+    assert len(yaml_blocks) == 1, "the walkthrough has one params file"
+    name = re.search(r"Save the mapping as `([\w.]+)`", section).group(1)
+    commands = []
+    for lang, body in blocks:
+        if lang != "bash":
+            continue
+        for line in body.splitlines():
+            line = line.split("  #", 1)[0].strip()
+            if line:
+                commands.append(shlex.split(line))
+    return name, yaml_blocks[0], commands
+
+
+def test_walkthrough_runs_as_written(tmp_path):
+    name, params_text, commands = walkthrough()
+    assert [c[:2] for c in commands] == [["flexid", "ingest"], ["flexid", "ingest"], ["flexid", "align"]]
+    assert commands[0][2] == "--inspect"
+    clone = tmp_path / "clone"  # ../shared from here is the shared data, as from a clone of the project
+    clone.mkdir()
+    (tmp_path / "shared").symlink_to(SHARED)
+    (clone / name).write_text(params_text)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1", "MPLBACKEND": "Agg"}
+    outputs = []
+    for command in commands:
+        done = subprocess.run(
+            [sys.executable, "-m", "pipeline.cli", *command[1:]],
+            cwd=clone,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert done.returncode == 0, f"{shlex.join(command)} failed:\n{done.stderr[-3000:]}"
+        outputs.append(done.stdout + done.stderr)
+
+    inspect = outputs[0]
+    assert "time field rec.time_cont: 2501 samples, 250 Hz" in inspect
+    assert re.search(r"rec\.act_pos_se_deg .*channels × samples \(6 channels\): transpose: true", inspect)
+
+    ingest = json.loads((clone / "my_rig" / "ingest.json").read_text())
+    assert ingest["frames"] == 2501 and ingest["warnings"] == []
+    align = json.loads((clone / "my_rig" / "align.json").read_text())
+    joints = align["joints"]
+    for axis in ("A1", "A2", "A3"):
+        entry = joints[axis]
+        assert "no_reliable_estimate" not in entry, entry
+        assert abs(entry["delay_s"]) < 0.012 and entry["ci_s"][1] - entry["ci_s"][0] < 0.01
+    for axis in ("A4", "A5", "A6"):  # the wrist axes' link-side encoders are all zeros in this log
+        assert "does not move" in joints[axis]["no_reliable_estimate"]
+    assert "no wave prior: the params give no rig geometry" in outputs[2]
+    assert "nan" not in outputs[2]
+    assert (clone / "my_rig" / "aligned" / "meta" / "info.json").is_file()
+    assert (clone / "my_rig" / "plots" / "align_xcorr.png").is_file()
+    assert Path(clone / "my_rig" / "dataset" / "meta" / "flexid.json").is_file()
