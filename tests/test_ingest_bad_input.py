@@ -297,8 +297,8 @@ def test_bad_mapping_is_a_params_error_with_its_key_path(default_raw):
         )
     with pytest.raises(ParamsError, match=r"ingest\.streams\.0\.feature: String should match pattern"):
         ingest_params(default_raw, [{**TIAGO, "feature": "state"}])
-    with pytest.raises(ParamsError, match=r"unit V needs a bridge"):
-        ingest_params(default_raw, [{**TIAGO, "unit": "V"}])
+    with pytest.raises(ParamsError, match=r"a bridge converts volts to strain: declare unit V or mV"):
+        ingest_params(default_raw, [{**TIAGO, "bridge": {"gauge_factor": 2.1, "excitation_v": 2.0}}])
 
 
 def test_cli_exit_code_and_message(tmp_path, default_raw):
