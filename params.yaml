@@ -86,7 +86,7 @@ ingest:
   max_gap_s: 0.05              # longer gaps are flagged invalid (<feature>_valid), never interpolated across
   clock_jump_s: 0.5
   anti_alias: true
-  streams:                     # `flexid ingest --inspect FILE` lists what a file holds
+  streams:                     # `flexid ingest --inspect FILE` lists what a file holds; --keys every key
     - feature: action          # commanded joint angles
       file: rig.mcap
       format: mcap

@@ -36,8 +36,8 @@ def _tree(root) -> dict[str, str]:
     }
 
 
-def _ingest(default_raw, tmp_path, root):
-    params = ingest_params(default_raw, _streams(root), fps=FPS)
+def _ingest(default_raw, tmp_path, root, file=None):
+    params = ingest_params(default_raw, _streams(file or root), fps=FPS)
     metrics = ingest.run(params, tmp_path / "ds", tmp_path / "ingest.json")
     return metrics, reader.open_dataset(tmp_path / "ds")
 
@@ -66,7 +66,9 @@ def test_partial_v21_copy_is_converted_with_the_episodes_present(default_raw, tm
 def test_complete_v21_dataset(default_raw, tmp_path):
     lengths = [45, 30]
     root = write_v21(tmp_path / "src" / "full", lengths)
-    metrics, dataset = _ingest(default_raw, tmp_path, root)
+    metrics, dataset = _ingest(
+        default_raw, tmp_path, root, file=root / "meta" / "info.json"
+    )  # any of its files
     assert list(metrics["per_episode"]) == ["episode_000", "episode_001"]
     assert len(dataset) == sum(lengths)
     notes = json.loads((tmp_path / "ds" / "meta" / "flexid.json").read_text())["notes"]
