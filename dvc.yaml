@@ -78,12 +78,14 @@ stages:
       - reports/metrics/fit.json:
           cache: false
   teleop-sim:
-    desc: the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)
+    desc: the simulated iiwa 7 R800 under network delay (synthetic regimes and real round-trip traces) → teleop logs (datasets/teleop, LeRobot v3)
     cmd: flexid teleop-sim --params params.yaml --out datasets/teleop --metrics reports/metrics/teleop.json
     deps:
       - pipeline/sim/iiwa.py
       - pipeline/sim/network.py
+      - pipeline/sim/rtt_traces.py
       - pipeline/sim/teleop.py
+      - pipeline/delay
       - pipeline/stages/teleop_sim.py
       - pipeline/assets
       - pipeline/params.py
@@ -96,15 +98,19 @@ stages:
       - reports/metrics/teleop.json:
           cache: false
   fit-delay:
-    desc: the GRU delay estimator against last-observed, EWMA (SRTT) and RLS baselines → models/delay_rnn
-    cmd: flexid fit-delay --params params.yaml --dataset datasets/teleop --models models --metrics reports/metrics/delay_rnn.json
+    # the real traces (teleop.trace_dir, outside the repository) are not a DVC dependency; their sha256 is in the metrics
+    desc: the delay estimator (a GRU correcting the best baseline) against tuned baselines and the Bayes-optimal bound → models/delay_rnn
+    cmd: flexid fit-delay --params params.yaml --models models --metrics reports/metrics/delay_rnn.json
     deps:
-      - datasets/teleop
+      - pipeline/delay
       - pipeline/nn/delay_rnn.py
+      - pipeline/sim/network.py
+      - pipeline/sim/rtt_traces.py
       - pipeline/stages/fit_delay.py
       - pipeline/params.py
     params:
       - seed
+      - teleop
       - fit_delay
     outs:
       - models/delay_rnn

@@ -177,14 +177,30 @@ teleop:                        # seed 000: the iiwa 7 R800 behind a network chan
   duration_s: 2.0
   loss: 0.01                   # packet loss, each way (the seed's future work)
   randomise: 0.1               # mass, inertia and friction ±10 %
+  clock_offset_s: 0.03         # each end's clock: offset within ±30 ms, drift within ±50 ppm
+  clock_drift_ppm: 50.0
+  variable_mean_s: 0.11        # Ornstein–Uhlenbeck: 110 ms ± 10 ms, correlation time 0.7 s
+  variable_sigma_s: 0.01
+  variable_correlation_s: 0.7
+  trace_dir: ../shared/data/real/network_rtt
+  traces: []                   # the smoke project has no ../shared
 
 fit_delay:
-  window: 50                   # 0.5 s of packet timing and force error at 100 Hz
-  hidden: 32
+  regimes: [constant, burst]
+  train_episodes: 4
+  test_episodes: 3
+  train_traces: []
+  test_traces: []
+  episodes_per_trace: 2
+  train_episodes_per_trace: 2
+  warmup_s: 0.5
+  hidden: 8
   epochs: 2
-  lr: 3.0e-3
-  batch: 256
-  test_every: 3                # every third episode of each task and regime is held back
-  ewma_alpha: 0.125            # TCP's smoothed RTT
-  rls_order: 3
-  rls_forgetting: 0.99
+  lr: 1.0e-2
+  batch_episodes: 4
+  seeds: [0, 1]
+  srtt_alphas: [0.125, 0.5]
+  median_windows: [15]
+  rls_orders: [1]
+  rls_forgettings: [0.999]
+  bootstrap: 50

@@ -175,19 +175,35 @@ teleop:                        # seed 000: the iiwa 7 R800 behind a network chan
   repo_id: flexid/teleop
   fps: 100                     # encoders at 100 Hz (physics 1 kHz, control and packets 500 Hz)
   tasks: [hold, contour, press_turn]
-  regimes: [constant, variable, burst]   # 50 ms; 20–200 ms correlated; alternating 10/300 ms spells
+  regimes: [constant, variable, burst, trace]   # 50 ms; 110 ± 10 ms OU; 10/300 ms spells; real traces
   episodes_per_case: 3
   duration_s: 6.6               # the contour: 0.5 s approach, a 0.2 s ramp, then 3 m at 0.5 m/s
   loss: 0.01                   # packet loss, each way (the seed's future work)
   randomise: 0.1               # mass, inertia and friction ±10 %
+  clock_offset_s: 0.03         # each end's clock: offset within ±30 ms, drift within ±50 ppm
+  clock_drift_ppm: 50.0
+  variable_mean_s: 0.11        # Ornstein–Uhlenbeck: the seed's band centre; σ and τ from the real traces
+  variable_sigma_s: 0.01       # (pipeline/sim/network.py says how)
+  variable_correlation_s: 0.7
+  trace_dir: ../shared/data/real/network_rtt
+  traces: ["003", "005", "006", "010", "023", "036"]   # the trace regime's episodes take these in turn
 
 fit_delay:
-  window: 50                   # 0.5 s of packet timing and force error at 100 Hz
-  hidden: 32
-  epochs: 20
-  lr: 3.0e-3
-  batch: 256
-  test_every: 3                # every third episode of each task and regime is held back
-  ewma_alpha: 0.125            # TCP's smoothed RTT
-  rls_order: 3
-  rls_forgetting: 0.99
+  regimes: [constant, variable, burst]
+  train_episodes: 16           # per synthetic regime
+  test_episodes: 24            # per synthetic regime, fresh seeds
+  train_traces: ["005", "006", "023"]   # Wi-Fi+fibre, 4G 64 KB, Spain–Argentina
+  test_traces: ["003", "010", "036"]    # 4G 1 KB, Wi-Fi repeater, moving robot on Wi-Fi: unseen networks
+  episodes_per_trace: 24       # non-overlapping windows spread over each trace (test)
+  train_episodes_per_trace: 16 # the same, on each training trace
+  warmup_s: 1.0                # link time before scoring starts
+  hidden: 16
+  epochs: 60
+  lr: 1.0e-2
+  batch_episodes: 32
+  seeds: [0, 1, 2]             # the GRU is trained once per seed; the metrics give the spread
+  srtt_alphas: [0.03125, 0.0625, 0.125, 0.25, 0.5, 1.0]
+  median_windows: [15, 127, 1023]   # odd: a median of an odd count
+  rls_orders: [1, 3]
+  rls_forgettings: [0.99, 0.999]
+  bootstrap: 400               # resamples of the test episodes for the 95 % intervals

@@ -21,7 +21,7 @@ STAGE_HELP = {
     "align": "per-joint delays (wave prior + cross-correlation), tracker clock offset, lead sweep, aligned dataset",
     "fit": "Levenberg–Marquardt forward (joints → tip) and inverse (tip → commands) networks → models/",
     "teleop-sim": "the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)",
-    "fit-delay": "the GRU delay estimator on the teleop logs, against last-observed, EWMA and RLS baselines",
+    "fit-delay": "the delay estimator (GRU over the best baseline) against tuned baselines and the Bayes bound",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
 }
@@ -175,19 +175,21 @@ def _add_teleop(sub: argparse._SubParsersAction) -> None:
         sub,
         "fit-delay",
         (
-            "Train a GRU that reads a window of packet timing and force errors and predicts the current one-way "
-            "delay, on the teleop logs; compare it on held-back episodes with the last observed delay, TCP's "
-            "smoothed estimate and recursive least squares (MAE per regime). Parameters: fit_delay."
+            "Simulate the link packet by packet as the operator station sees it (unsynchronised clocks, losses, "
+            "reordering) under the synthetic regimes and replayed real round-trip traces; tune last-observed, "
+            "RFC 6298 SRTT, packet-age-aware, sliding-median and horizon-RLS baselines on training episodes; train "
+            "a GRU that corrects the best of them (several seeds); score all on held-out episodes and held-out "
+            "traces (MAE, p95, bootstrap intervals, ratio to the Bayes-optimal bound). Parameters: fit_delay and "
+            "the channel in teleop."
         ),
         "delay_rnn.json",
     )
-    d.add_argument("--dataset", type=Path, default=config.TELEOP_DIR, help="the teleop dataset")
     d.add_argument("--models", type=Path, default=config.MODELS_DIR, help="folder for models/delay_rnn")
 
     def run_delay(args: argparse.Namespace) -> None:
         from pipeline.stages import fit_delay
 
-        fit_delay.main(args.params, args.dataset, args.models, args.metrics)
+        fit_delay.main(args.params, args.models, args.metrics)
 
     d.set_defaults(func=run_delay)
 

@@ -363,8 +363,11 @@ class FitParams(Strict):
         return self.network.model_copy(update=SEED_NETWORK), self.lm.model_copy(update=SEED_LM)
 
 
+TraceName = Literal["003", "005", "006", "010", "023", "036"]
+
+
 class TeleopParams(Strict):
-    """The simulated iiwa 7 R800 behind a network channel (seed 000)."""
+    """The simulated iiwa 7 R800 behind a network channel (seed 000), and the channel itself."""
 
     repo_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+/[A-Za-z0-9_.-]+$")] = "flexid/teleop"
     fps: Annotated[int, Field(ge=1, le=500)] = 100  # encoders at 100 Hz, as in the seed
@@ -373,27 +376,84 @@ class TeleopParams(Strict):
         "contour",
         "press_turn",
     ]
-    regimes: Annotated[list[Literal["constant", "variable", "burst"]], Field(min_length=1)] = [
+    regimes: Annotated[list[Literal["constant", "variable", "burst", "trace"]], Field(min_length=1)] = [
         "constant",
         "variable",
         "burst",
+        "trace",
     ]
     episodes_per_case: Annotated[int, Field(ge=1, le=1000)] = 3
     duration_s: Annotated[float, Field(gt=1.0, le=600)] = 6.6
     loss: Annotated[float, Field(ge=0, lt=1)] = 0.01  # packet loss probability, each way
     randomise: Annotated[float, Field(ge=0, le=0.5)] = 0.1  # mass, inertia and friction ± this fraction
+    # the two ends' clocks: offset uniform in ±clock_offset_s, drift uniform in ±clock_drift_ppm, each end
+    clock_offset_s: Annotated[float, Field(ge=0, le=10)] = 0.03
+    clock_drift_ppm: Annotated[float, Field(ge=0, le=1000)] = 50.0
+    # the variable regime (Ornstein–Uhlenbeck; see pipeline/sim/network.py for why these values)
+    variable_mean_s: Positive = 0.11
+    variable_sigma_s: Positive = 0.01
+    variable_correlation_s: Positive = 0.7
+    # the trace regime: real round-trip traces (../shared/data/real/network_rtt), replayed in turn
+    trace_dir: str = "../shared/data/real/network_rtt"
+    traces: list[TraceName] = ["003", "005", "006", "010", "023", "036"]
+
+    @model_validator(mode="after")
+    def _traces_for_trace_regime(self) -> TeleopParams:
+        if "trace" in self.regimes and not self.traces:
+            raise ValueError("the trace regime needs at least one trace in teleop.traces")
+        return self
 
 
 class FitDelayParams(Strict):
-    window: Annotated[int, Field(ge=2, le=1000)] = 50  # frames of history the GRU reads (0.5 s at 100 Hz)
-    hidden: Annotated[int, Field(ge=1, le=1024)] = 32
+    """The delay estimator: episodes of the link (the teleop section's channel), baselines tuned on the
+    training episodes, the GRU trained on the same, all scored on held-out episodes and held-out traces."""
+
+    regimes: list[Literal["constant", "variable", "burst"]] = ["constant", "variable", "burst"]
+    train_episodes: Annotated[int, Field(ge=1, le=10000)] = 16  # per synthetic regime
+    test_episodes: Annotated[int, Field(ge=2, le=10000)] = 24  # per synthetic regime, fresh seeds
+    train_traces: list[TraceName] = ["005", "006", "023"]
+    test_traces: list[TraceName] = ["003", "010", "036"]
+    episodes_per_trace: Annotated[int, Field(ge=2, le=10000)] = 24  # test traces: non-overlapping windows
+    train_episodes_per_trace: Annotated[int, Field(ge=1, le=10000)] = 16  # training traces: the same
+    warmup_s: NonNegative = 1.0  # link time before scoring starts (every estimator has seen samples)
+    hidden: Annotated[int, Field(ge=1, le=1024)] = 16
     epochs: Annotated[int, Field(ge=1)] = 20
-    lr: Positive = 3e-3
-    batch: Annotated[int, Field(ge=1)] = 256
-    test_every: Annotated[int, Field(ge=2)] = 3  # every third episode of each case is held back for testing
-    ewma_alpha: Annotated[float, Field(gt=0, le=1)] = 0.125
-    rls_order: Annotated[int, Field(ge=1, le=20)] = 3
-    rls_forgetting: Annotated[float, Field(gt=0, le=1)] = 0.99
+    lr: Positive = 1e-2
+    batch_episodes: Annotated[int, Field(ge=1)] = 32
+    seeds: Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1)] = [0, 1, 2]
+    srtt_alphas: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [
+        0.03125,
+        0.0625,
+        0.125,
+        0.25,
+        0.5,
+        1.0,
+    ]
+    median_windows: Annotated[list[Annotated[int, Field(ge=1, le=10001)]], Field(min_length=1)] = [
+        15,
+        127,
+        1023,
+    ]
+    rls_orders: Annotated[list[Annotated[int, Field(ge=1, le=20)]], Field(min_length=1)] = [1, 3]
+    rls_forgettings: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [0.99, 0.999]
+    bootstrap: Annotated[int, Field(ge=10, le=100000)] = 400
+
+    @model_validator(mode="after")
+    def _disjoint_traces(self) -> FitDelayParams:
+        if any(w % 2 == 0 for w in self.median_windows):
+            raise ValueError(
+                f"median_windows must be odd (a median of an odd count), got {self.median_windows}"
+            )
+        shared = set(self.train_traces) & set(self.test_traces)
+        if shared:
+            raise ValueError(
+                f"train_traces and test_traces must not share a trace (split by trace): {sorted(shared)}"
+            )
+        if self.test_traces and not self.train_traces:
+            raise ValueError(
+                "test_traces need train_traces (baselines and the GRU are tuned on training traces)"
+            )
+        return self
 
 
 class Params(Strict):

@@ -59,19 +59,24 @@ def test_gravity_compensation_holds_still_and_contact_pushes_back():
     assert force == pytest.approx(np.array([-5.0, 0.0, 0.0]), abs=0.05)  # k = 5000 N/m, along the normal
 
 
-@pytest.mark.parametrize("regime", network.REGIMES)
+@pytest.mark.parametrize("regime", network.SYNTHETIC_REGIMES)
 def test_delay_regimes(regime):
-    d = network.delay_trace(regime, 60.0, 0.002, np.random.default_rng(1))
+    d = network.delay_trace(regime, 600.0, 0.002, np.random.default_rng(1))
     if regime == "constant":
         assert np.all(d == 0.05)
     elif regime == "variable":
-        assert d.min() >= 0.02 and d.max() <= 0.2 and np.ptp(d) > 0.1
-        lag = int(0.1 / 0.002)  # correlated: 100 ms apart, delays are close
-        assert np.corrcoef(d[:-lag], d[lag:])[0, 1] > 0.7
+        # OU around 110 ms, σ 10 ms, τ 0.7 s: over 600 s (~860 correlation times) the mean is within
+        # 3 standard errors (σ·sqrt(2τ/T) ≈ 0.5 ms) and the lag-τ correlation near e^(−1)
+        assert np.mean(d) == pytest.approx(0.11, abs=0.0015)
+        assert np.std(d) == pytest.approx(0.01, rel=0.1)
+        lag = int(0.7 / 0.002)
+        assert np.corrcoef(d[:-lag], d[lag:])[0, 1] == pytest.approx(np.exp(-1), abs=0.08)
+        # the point of the chosen σ and τ: a FIFO path of 2 ms packets reorders under 1 %
+        assert network.reorder_fraction(d, 0.002) < 0.01
     else:
         assert set(np.unique(d)) == {0.01, 0.3}
         switches = np.count_nonzero(np.diff(d))
-        assert 20 < switches < 120  # spells of 0.3-1.5 s over a minute
+        assert 200 < switches < 1200  # spells of 0.3-1.5 s over ten minutes
 
 
 def test_channel_loss_reordering_and_newest_packet():
@@ -95,7 +100,7 @@ def test_environment_passes_gymnasium_checks_and_steps():
     env = teleop.TeleopEnv(teleop.TeleopConfig(task="hold", regime="variable", duration_s=1.2))
     check_env(env, skip_render_check=True)
     obs, info = env.reset(seed=0)
-    assert obs.shape == (25,) and 0.02 <= info["true_delay_s"] <= 0.2
+    assert obs.shape == (25,) and 0.05 <= info["true_delay_s"] <= 0.17
     total, steps = 0.0, 0
     truncated = terminated = False
     while not (truncated or terminated):

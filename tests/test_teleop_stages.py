@@ -1,5 +1,6 @@
-"""teleop-sim writes a LeRobot dataset that loads offline; fit-delay trains the GRU and compares it with
-the baselines on held-back episodes, per regime."""
+"""teleop-sim writes a LeRobot dataset that loads offline, with the station's view of the link; fit-delay
+tunes the baselines, trains the GRU over several seeds and scores everything on held-out episodes and a
+held-out real trace, with bootstrap intervals and the ratio to the bound."""
 
 from __future__ import annotations
 
@@ -9,54 +10,94 @@ import numpy as np
 import pytest
 
 from pipeline.lerobot_io import reader
-from pipeline.nn import delay_rnn
+from pipeline.params import parse_params
 from pipeline.stages import fit_delay, teleop_sim
 
+from .conftest import SHARED, with_updates
+
 pytestmark = pytest.mark.slow
+TRACES = str(SHARED / "data" / "real" / "network_rtt")
 
 
 @pytest.fixture(scope="module")
-def teleop_run(tmp_path_factory, smoke_params):
+def teleop_run(tmp_path_factory, smoke_raw):
     root = tmp_path_factory.mktemp("teleop")
-    metrics = teleop_sim.run(smoke_params, root / "teleop", root / "teleop.json")
-    delay = fit_delay.run(smoke_params, root / "teleop", root / "models", root / "delay_rnn.json")
-    return root, metrics, delay
+    raw = with_updates(
+        smoke_raw,
+        {
+            "teleop.regimes": ["constant", "burst", "trace"],
+            "teleop.tasks": ["hold"],
+            "teleop.episodes_per_case": 2,
+            "teleop.trace_dir": TRACES,
+            "teleop.traces": ["036"],
+            "fit_delay.train_traces": ["023"],
+            "fit_delay.test_traces": ["036"],
+        },
+    )
+    params = parse_params(raw, "params.smoke.yaml + traces")
+    metrics = teleop_sim.run(params, root / "teleop", root / "teleop.json")
+    delay = fit_delay.run(params, root / "models", root / "delay_rnn.json")
+    return root, params, metrics, delay
 
 
-def test_teleop_dataset_loads_offline(teleop_run, smoke_params):
-    root, metrics, _ = teleop_run
-    section = smoke_params.teleop
+def test_teleop_dataset_loads_offline(teleop_run):
+    root, params, metrics, _ = teleop_run
+    section = params.teleop
     dataset = reader.open_dataset(root / "teleop")
     assert dataset.fps == section.fps
     assert dataset.num_episodes == len(section.tasks) * len(section.regimes) * section.episodes_per_case
     assert dataset.features["observation.state"]["names"][0] == "iiwa_joint_1"
     cols = reader.columns(dataset, ["observation.delay", "observation.delay_observed", "observation.force"])
-    levels = np.unique(cols["observation.delay"].astype(float).round(4))  # constant and burst regimes only
-    assert all(np.isclose(levels[:, None], [0.01, 0.05, 0.3], atol=1e-6).any(axis=1))
-    assert np.all(cols["observation.delay_observed"] > 0)
+    parts = reader.episode_slices(dataset)
+    names = [e["name"] for e in reader.provenance(root / "teleop")["episodes"]]
+    for name, part in zip(names, parts, strict=True):
+        delay = cols["observation.delay"][part].astype(float).reshape(-1)
+        observed = cols["observation.delay_observed"][part].astype(float).reshape(-1)
+        if "constant" in name:
+            np.testing.assert_allclose(delay, 0.05, atol=1e-6)
+            # the station's round-trip sample: both ways, 100 ms, once the first reply is in
+            np.testing.assert_allclose(observed[observed > 0], 0.1, atol=1e-5)
+        elif "burst" in name:
+            assert set(np.unique(delay.round(4))) <= {0.01, 0.3}
+        else:  # the trace regime: half of 036's round trips, a few ms
+            assert metrics["episodes"][name]["trace"] == "036"
+            assert 0.001 < np.median(delay) < 0.01
     assert np.max(np.linalg.norm(cols["observation.force"], axis=1)) > 2.0  # contact happened
     assert all(not e["unstable"] for e in metrics["episodes"].values())
 
 
-def test_delay_rnn_metrics_and_model(teleop_run, smoke_params):
-    root, _, _delay = teleop_run
+def test_delay_metrics_cover_every_group_with_intervals_and_the_bound(teleop_run):
+    root, params, _, _ = teleop_run
     on_disk = json.loads((root / "delay_rnn.json").read_text())
-    assert set(on_disk["mae_ms"]) == set(smoke_params.teleop.regimes)
-    for by_method in on_disk["mae_ms"].values():
-        assert set(by_method) == {"rnn", "last_observed", "ewma_srtt", "rls_ar"}
-        assert all(np.isfinite(v) and v >= 0 for v in by_method.values())
-    # a constant delay is observed exactly: the last observed delay is right to the millisecond
-    assert on_disk["mae_ms"]["constant"]["last_observed"] < 1.0
+    assert set(on_disk["groups"]) == {"constant", "burst", "trace_036"}
+    assert on_disk["seed_mae_ms"] == 7.0
+    assert on_disk["traces"]["036"]["split"] == "test" and on_disk["traces"]["023"]["split"] == "train"
+    expected = {"last", "srtt_rfc6298", "srtt_tuned", "age_aware", "median", "rls"}
+    expected |= {f"gru_seed{s}" for s in params.fit_delay.seeds}
+    for group, entry in on_disk["groups"].items():
+        names = set(entry["estimators"])
+        assert expected <= names
+        assert ("bound" in names) == (group != "trace_036")  # no bound is known for a real trace
+        for row in entry["estimators"].values():
+            low, high = row["mae_ci95_ms"]
+            assert low <= row["mae_ms"] <= high or np.isclose(low, high)
+            assert row["p95_ms"] >= 0
+        assert entry["best_baseline"] in expected
+    # a constant delay is observed exactly, the bound is exact, and the GRU adds next to nothing
+    constant = on_disk["groups"]["constant"]["estimators"]
+    assert constant["last"]["mae_ms"] < 0.01 and constant["bound"]["mae_ms"] == 0.0
+    assert constant["gru_seed0"]["mae_ms"] < 1.0
+    # in the burst regime the packet age is worth a lot, and the bound is below every baseline
+    burst = on_disk["groups"]["burst"]["estimators"]
+    assert burst["age_aware"]["mae_ms"] < burst["last"]["mae_ms"]
+    assert all(burst["bound"]["mae_ms"] < burst[n]["mae_ms"] for n in expected if not n.startswith("gru"))
     config = json.loads((root / "models" / "delay_rnn" / "config.json").read_text())
-    assert config["architecture"]["window"] == smoke_params.fit_delay.window
+    assert config["architecture"]["hidden"] == params.fit_delay.hidden
     assert (root / "models" / "delay_rnn" / "model.safetensors").is_file()
 
 
-def test_baselines_on_a_known_series():
-    observed = np.concatenate([np.full(50, 0.05), np.full(50, 0.3)])
-    np.testing.assert_allclose(delay_rnn.ewma(observed, 0.125)[:50], 0.05)
-    smoothed = delay_rnn.ewma(observed, 0.125)
-    assert 0.05 < smoothed[55] < 0.3 and smoothed[-1] == pytest.approx(0.3, abs=0.01)
-    ramp = 0.01 * np.arange(200)  # an AR model learns a ramp: the forecast runs one step ahead
-    forecast = delay_rnn.rls_ar(ramp, order=2, forgetting=1.0)
-    np.testing.assert_allclose(forecast[100:150], ramp[101:151], atol=1e-4)
+def test_fit_delay_is_deterministic(teleop_run, tmp_path):
+    root, params, _, _ = teleop_run
+    again = fit_delay.run(params, tmp_path / "models", tmp_path / "delay_rnn.json")
+    first = json.loads((root / "delay_rnn.json").read_text())
+    assert again["mae_ms"] == first["mae_ms"]

@@ -20,7 +20,8 @@ from typing import ClassVar
 import gymnasium as gym
 import numpy as np
 
-from pipeline.sim import iiwa, network
+from pipeline.delay import baselines, episodes, link
+from pipeline.sim import iiwa, network, rtt_traces
 
 TASKS = ("hold", "contour", "press_turn")
 CONTROL_HZ = 500
@@ -42,6 +43,22 @@ class TeleopConfig:
     joint_weight: float = 100.0
     torque_weight: float = 0.01
     natural_frequency_rad_s: float = 25.0  # PD bandwidth per joint, from the mass matrix's diagonal
+    # the channel (pipeline.sim.network): the ends' clocks, the variable regime's shape, the trace regime
+    clock_offset_s: float = 0.03
+    clock_drift_ppm: float = 50.0
+    variable_mean_s: float = 0.11
+    variable_sigma_s: float = 0.01
+    variable_correlation_s: float = 0.7
+    trace: str | None = None  # the trace regime: which real trace (e.g. "036") ...
+    trace_start_s: float = 0.0  # ... from where in it
+    trace_dir: str = "../shared/data/real/network_rtt"
+
+    def shape(self) -> network.RegimeShape:
+        return network.RegimeShape(
+            variable_mean_s=self.variable_mean_s,
+            variable_sigma_s=self.variable_sigma_s,
+            variable_correlation_s=self.variable_correlation_s,
+        )
 
 
 CONTOUR_RADIUS_M = 0.16
@@ -136,7 +153,12 @@ class Operator:
 class Teleop:
     """One episode of the world, advanced one control period (2 ms) at a time."""
 
-    def __init__(self, config: TeleopConfig, rng: np.random.Generator):
+    def __init__(
+        self,
+        config: TeleopConfig,
+        rng: np.random.Generator,
+        estimator: baselines.OnlineEstimator | None = None,
+    ):
         if config.task not in TASKS:
             raise ValueError(f"unknown task {config.task!r}; use one of {TASKS}")
         self.config = config
@@ -146,10 +168,30 @@ class Teleop:
         self.operator = Operator(self.nominal, config.task, config.duration_s, contact)
         self.nominal_q = self.operator.plan()
         dt = 1.0 / CONTROL_HZ
-        self.forward_delay = network.delay_trace(config.regime, config.duration_s + 1.0, dt, rng)
-        self.backward_delay = network.delay_trace(config.regime, config.duration_s + 1.0, dt, rng)
-        self.to_robot = network.Channel(self.forward_delay, dt, config.loss, rng)
-        self.to_operator = network.Channel(self.backward_delay, dt, config.loss, rng)
+        self.forward_delay, self.backward_delay = self._delays(config, rng, dt)
+        n_all = len(self.forward_delay)
+        lost_forward = rng.random(n_all) < config.loss
+        lost_backward = rng.random(n_all) < config.loss
+        # the two ends' clocks: neither knows the other's offset or drift
+        self.station_clock = network.Clock.draw(rng, config.clock_offset_s, config.clock_drift_ppm)
+        self.robot_clock = network.Clock.draw(rng, config.clock_offset_s, config.clock_drift_ppm)
+        self.to_robot = network.Channel(self.forward_delay, dt, config.loss, rng, lost=lost_forward)
+        self.to_operator = network.Channel(self.backward_delay, dt, config.loss, rng, lost=lost_backward)
+        # what the operator station sees of the link, tick by tick (the same delays and losses as the
+        # channels that carry the payloads; the send schedule does not depend on the robot)
+        self.station = link.simulate(
+            self.forward_delay,
+            self.backward_delay,
+            dt,
+            self.station_clock,
+            self.robot_clock,
+            lost_forward,
+            lost_backward,
+            self.steps + 1,
+        )
+        self.estimator = estimator
+        if estimator is not None:
+            estimator.reset()
         self.robot.q = self.operator.q.copy()
         self.robot.qd = np.zeros(iiwa.N_JOINTS)
         diag = np.diag(self.nominal.mass_matrix(self.robot.q))
@@ -159,9 +201,23 @@ class Teleop:
         self.command = np.concatenate([self.operator.q, np.zeros(14)])
         self.last_correction = np.zeros(iiwa.N_JOINTS)
         self.applied = np.zeros(iiwa.N_JOINTS)
-        self.observed_delay = float(self.forward_delay[0])
-        self.packet_age = 0.0
+        self.station_tick: baselines.StationTick | None = None
+        self.observed_delay = 0.0  # the newest round-trip sample (s), 0 until the first reply
+        self.packet_age = 0.0  # now − send stamp of the newest echoed command, station clock (s)
+        self.delay_estimate_s = 0.0  # the estimator's round trip (s), else the newest sample
         self.feedback_force = np.zeros(3)
+
+    @staticmethod
+    def _delays(config: TeleopConfig, rng: np.random.Generator, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if config.regime == "trace":
+            if config.trace is None:
+                raise ValueError("the trace regime needs TeleopConfig.trace (e.g. '036')")
+            trace = rtt_traces.load(config.trace_dir, config.trace)
+            one_way = episodes.trace_delays(trace, config.trace_start_s, config.duration_s + 1.0, dt)
+            return one_way, one_way.copy()
+        n_all = round((config.duration_s + 2.0) / dt) + 1
+        forward, backward, _ = episodes.synthetic_delays(config.regime, n_all, dt, rng, config.shape())
+        return forward, backward
 
     @property
     def time_s(self) -> float:
@@ -175,14 +231,25 @@ class Teleop:
         normal = np.asarray(self.robot.contact.normal)
         return DESIRED_FORCE_N * normal if self.time_s > 0.6 else np.zeros(3)  # force on the flange
 
+    def _observe_link(self) -> None:
+        """The station's view after this tick's replies: the newest round-trip sample, the echoed command's
+        age, and the estimator's round trip (all station-computable; `pipeline.delay.link`)."""
+        k = min(self.k, len(self.station) - 1)
+        tick = baselines.StationTick.from_log(self.station.observed(), k)
+        self.station_tick = tick
+        if not np.isnan(tick.rtt_s):
+            self.observed_delay = tick.rtt_s
+            self.packet_age = tick.age_s
+        estimate = self.estimator.update(tick) if self.estimator is not None else tick.rtt_s
+        if not np.isnan(estimate):
+            self.delay_estimate_s = float(estimate)
+
     def step(self, correction_nm: np.ndarray) -> dict:
         t = self.time_s
         self.to_robot.send(t, self.operator.command(self.k, self.feedback_force, t > 0.6))
         packet = self.to_robot.receive(t)
         if packet is not None:
             self.command = packet.payload
-            self.observed_delay = packet.arrival_s - packet.send_s
-            self.packet_age = t - packet.send_s
         q_cmd, qd_cmd, qdd_cmd = np.split(self.command, 3)
         correction = np.clip(correction_nm, -SAFETY_GATE_NM, SAFETY_GATE_NM)
         robot = self.robot
@@ -194,6 +261,7 @@ class Teleop:
         back = self.to_operator.receive(t)
         if back is not None:
             self.feedback_force = back.payload
+        self._observe_link()
         self.last_correction = correction
         self.k += 1
         q_des = self.nominal_q[min(self.k, len(self.nominal_q) - 1)]
@@ -220,13 +288,18 @@ class Teleop:
 class TeleopEnv(gym.Env):
     """Gymnasium environment of the seed's tasks. Action: a per-joint torque correction from
     {-0.5, -0.25, 0, 0.25, 0.5} N·m (MultiDiscrete). Observation: q, q̇, contact force, the delay estimate
-    (the last observed one-way delay) and the last corrections. Reward: the seed's negative cost."""
+    (the round trip of the command sent now, s, from `estimator` if given, else the newest round-trip
+    sample the station has; no synchronised clocks assumed) and the last corrections. Reward: the seed's
+    negative cost."""
 
     metadata: ClassVar[dict] = {"render_modes": []}
 
-    def __init__(self, config: TeleopConfig | None = None):
+    def __init__(
+        self, config: TeleopConfig | None = None, estimator: baselines.OnlineEstimator | None = None
+    ):
         super().__init__()
         self.config = config or TeleopConfig()
+        self.estimator = estimator
         self.action_space = gym.spaces.MultiDiscrete([len(TORQUE_LEVELS_NM)] * iiwa.N_JOINTS)
         high = np.full(7 + 7 + 3 + 1 + 7, np.inf, dtype=np.float32)
         self.observation_space = gym.spaces.Box(-high, high, dtype=np.float32)
@@ -235,12 +308,12 @@ class TeleopEnv(gym.Env):
     def _observation(self) -> np.ndarray:
         w = self.world
         return np.concatenate(
-            [w.robot.q, w.robot.qd, w.robot.force_world, [w.observed_delay], w.last_correction]
+            [w.robot.q, w.robot.qd, w.robot.force_world, [w.delay_estimate_s], w.last_correction]
         ).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.world = Teleop(self.config, self.np_random)
+        self.world = Teleop(self.config, self.np_random, self.estimator)
         return self._observation(), {"true_delay_s": float(self.world.forward_delay[0])}
 
     def step(self, action):

@@ -1,5 +1,8 @@
-"""Stage `teleop-sim`: the simulated iiwa 7 R800 under the seed's delay regimes, operated by the scripted
-operator for each task, logged at the encoders' rate into a LeRobot v3 dataset (datasets/teleop)."""
+"""Stage `teleop-sim`: the simulated iiwa 7 R800 under the delay regimes (the seed's constant, variable and
+burst, and replays of real round-trip traces), operated by the scripted operator for each task, logged at
+the encoders' rate into a LeRobot v3 dataset (datasets/teleop). The delay columns are what the operator
+station observes (round-trip samples, packet age: no synchronised clocks), beside the true forward delay
+(ground truth, for tests and reports only)."""
 
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ from pipeline.errors import ParamsError
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import writer
 from pipeline.params import Params, load_params
-from pipeline.sim import iiwa, teleop
+from pipeline.sim import iiwa, rtt_traces, teleop
 
 log = logging.getLogger("flexid.teleop")
 JOINTS = [f"iiwa_joint_{i}" for i in range(1, 8)]
@@ -41,7 +44,7 @@ def record(config: teleop.TeleopConfig, rng: np.random.Generator, fps: int) -> t
             rows["torque"].append(world.applied.copy())
             rows["command"].append(world.command[:7].copy())
             rows["delay"].append([info["true_delay_s"]])
-            rows["observed"].append([world.observed_delay])
+            rows["observed"].append([world.observed_delay])  # station-side: newest round-trip sample
             rows["age"].append([world.packet_age])
             rows["force_error"].append([info["force_error_n"]])
     frames = {
@@ -62,6 +65,8 @@ def record(config: teleop.TeleopConfig, rng: np.random.Generator, fps: int) -> t
         "packets_sent": world.to_robot.sent,
         "packets_lost": world.to_robot.lost,
         "packets_reordered": world.to_robot.reordered,
+        "trace": config.trace,
+        "trace_start_s": config.trace_start_s if config.trace else None,
         "mass_scale": world.robot.scale["mass"].round(4).tolist(),
     }
     return {k: v.astype(np.float32) for k, v in frames.items()}, stats
@@ -74,8 +79,8 @@ FEATURES = {
     "observation.force": writer.float_feature(["fx", "fy", "fz"]),
     "observation.torque": writer.float_feature(JOINTS),
     "observation.delay": writer.float_feature(["forward_delay_s"]),
-    "observation.delay_observed": writer.float_feature(["newest_packet_delay_s"]),
-    "observation.packet_age": writer.float_feature(["newest_packet_age_s"]),
+    "observation.delay_observed": writer.float_feature(["newest_round_trip_s"]),
+    "observation.packet_age": writer.float_feature(["newest_echo_age_s"]),
     "observation.force_error": writer.float_feature(["force_error_n"]),
 }
 
@@ -91,16 +96,37 @@ def run(params: Params, out_dir: Path, metrics_path: Path) -> dict:
         for k in range(section.episodes_per_case)
     ]
     episodes, metrics = [], {"episodes": {}, "fps": section.fps}
+    traces = (
+        {name: rtt_traces.load(Path(section.trace_dir), name) for name in section.traces}
+        if "trace" in section.regimes
+        else {}
+    )
     for index, (task, regime, k) in enumerate(tqdm(cases, desc="teleop-sim", unit="episode", leave=False)):
+        trace, start_s = None, 0.0
+        if regime == "trace":
+            # the trace episodes take the traces in turn, each from a seeded point of the trace
+            t_index = (section.tasks.index(task) * section.episodes_per_case + k) % len(section.traces)
+            trace = section.traces[t_index]
+            pick = np.random.default_rng([params.seed, 6, 1000 + index])
+            room = traces[trace].send_s[-1] - section.duration_s - float(traces[trace].rtt_s.max()) - 2.0
+            start_s = float(pick.uniform(0, max(room, 0.0)))
         config = teleop.TeleopConfig(
             task=task,
             regime=regime,
             duration_s=section.duration_s,
             loss=section.loss,
             randomise=section.randomise,
+            clock_offset_s=section.clock_offset_s,
+            clock_drift_ppm=section.clock_drift_ppm,
+            variable_mean_s=section.variable_mean_s,
+            variable_sigma_s=section.variable_sigma_s,
+            variable_correlation_s=section.variable_correlation_s,
+            trace=trace,
+            trace_start_s=start_s,
+            trace_dir=section.trace_dir,
         )
         frames, stats = record(config, np.random.default_rng([params.seed, 6, index]), section.fps)
-        name = f"{task}_{regime}_{k:02d}"
+        name = f"{task}_{regime}_{k:02d}" + (f"_{trace}" if trace else "")
         episodes.append(writer.Episode(name, frames))
         metrics["episodes"][name] = {"task": task, "regime": regime, **stats}
         log.info(

@@ -1,0 +1,194 @@
+"""The delay estimator's parts: the station's view of the link with unsynchronised clocks, the baselines
+(batch and online), the Bayes-optimal bound, the real-trace replay, and the GRU's zero correction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.delay import baselines, episodes, link, oracle
+from pipeline.errors import IngestError
+from pipeline.nn import delay_rnn
+from pipeline.sim import network, rtt_traces
+
+from .conftest import SHARED
+
+DT = 0.002
+TRACES = SHARED / "data" / "real" / "network_rtt"
+SPEC = episodes.LinkSpec(DT, 3.0, 0.5, 0.02, 0.03, 50.0, network.RegimeShape())
+
+
+def constant_log(
+    station: network.Clock, robot: network.Clock, ticks: int = 2000, loss: float = 0.0
+) -> link.StationLog:
+    n_all = ticks + 500
+    f = np.full(n_all, 0.04)
+    b = np.full(n_all, 0.06)
+    rng = np.random.default_rng(0)
+    return link.simulate(f, b, DT, station, robot, rng.random(n_all) < loss, rng.random(n_all) < loss, ticks)
+
+
+def test_the_oracle_closed_form_mae_on_a_long_ou_trace():
+    sigma, tau = 0.01, 0.7
+    d = network.ou_path(2_000_000, DT, 0.11, sigma, tau, np.random.default_rng(3))  # 4000 s, ~5700 τ
+    lag = round(tau / DT)
+    observed, truth = d[:-lag], d[lag:]
+    mae = np.mean(np.abs(oracle.ou_conditional_mean(observed, lag * DT, 0.11, tau) - truth))
+    closed = float(oracle.ou_mae(lag * DT, sigma, tau))
+    assert mae == pytest.approx(closed, rel=0.05)
+    # and the closed form separates the oracle from the last value (21 % worse at Δ = τ): not any predictor fits
+    assert np.mean(np.abs(observed - truth)) > 1.1 * closed
+
+
+def test_the_burst_posterior_table_matches_simulated_spells():
+    shape = network.RegimeShape()
+    table = oracle.level_table(150, 750, 300)
+    assert np.all(table[:, 0] == 1.0)
+    assert table[0, 149] == 1.0 and table[10, 100] == 1.0  # no spell ends before 150 ticks
+    d, age = network.burst_path(1_000_000, DT, np.random.default_rng(4), shape)
+    for a, h in ((300, 200), (600, 100), (100, 300)):
+        at = np.flatnonzero(age[:-h] == a)
+        same = np.mean(d[at + h] == d[at])
+        se = np.sqrt(table[a, h] * (1 - table[a, h]) / len(at)) + 1e-3
+        assert abs(same - table[a, h]) < 4 * se, (a, h, same, table[a, h])
+
+
+def test_clock_offset_and_drift_reach_the_apparent_delays_but_not_the_round_trip():
+    synced = constant_log(network.Clock(), network.Clock())
+    skewed = constant_log(network.Clock(0.0, 0.0), network.Clock(0.03, 50.0))
+    seen = skewed.echo_seq >= 0
+    t_arrival = skewed.echo_seq[seen] * DT + 0.04
+    # T2 − T1 carries the robot clock's offset and its drift times the time of arrival
+    np.testing.assert_allclose(
+        (skewed.fwd_apparent_s - synced.fwd_apparent_s)[seen], 0.03 + 50e-6 * t_arrival, atol=1e-9
+    )
+    # a receiver that assumed synchronised clocks takes T2 − T1 for the forward delay: 30 ms wrong
+    naive_error = np.nanmean(np.abs(skewed.fwd_apparent_s - skewed.true_forward_s))
+    assert naive_error > 0.025
+    # the round trip needs no synchronised clocks: equal to the truth within ppm × hold (nanoseconds)
+    np.testing.assert_allclose(skewed.rtt_s[200:], 0.1, atol=1e-6)
+    np.testing.assert_allclose(skewed.rtt_s[200:], skewed.target_rtt_s[200:], atol=1e-6)
+    # a station clock running fast stretches the round trip it measures by exactly its drift
+    fast = constant_log(network.Clock(0.0, 100.0), network.Clock())
+    np.testing.assert_allclose(fast.rtt_s[200:], 0.1 * (1 + 100e-6), atol=3e-7)
+
+
+def test_no_estimator_reads_the_truth():
+    ep = episodes.synthetic("burst", SPEC, np.random.default_rng(5), "burst")
+    obs = ep.log.observed()
+    assert not {"target_rtt_s", "true_forward_s", "true_backward_s"} & set(obs)
+    choices = [c for cs in baselines.grid([0.25], [15], [2], [0.99]).values() for c in cs]
+    before = {c.label(): c.run(obs, DT) for c in choices}
+    # scramble the truth in the log: nothing the estimators return may change
+    ep.log.target_rtt_s[:] = 9.0
+    ep.log.true_forward_s[:] = 9.0
+    ep.log.true_backward_s[:] = 9.0
+    for c in choices:
+        np.testing.assert_array_equal(c.run(ep.log.observed(), DT), before[c.label()])
+    base = before["age_aware"]
+    x = delay_rnn.features(ep.log.observed(), base, DT)
+    assert np.all(np.isfinite(x))
+
+
+def test_srtt_is_updated_once_per_sample_with_its_alpha():
+    # samples every 5 ticks: 50 ms then 300 ms; SRTT after n samples of 300 is 300 − 250·(1 − α)^n
+    n = 400
+    new = np.zeros(n, dtype=bool)
+    new[::5] = True
+    rtt = np.where(np.arange(n) < 100, 0.05, 0.3)
+    obs = {"rtt_s": rtt, "new": new}
+    for alpha in (0.125, 0.25):
+        out = baselines.srtt(obs, alpha)
+        samples_of_300 = np.cumsum(new & (rtt == 0.3))
+        expected = np.where(np.arange(n) < 100, 0.05, 0.3 - 0.25 * (1 - alpha) ** samples_of_300)
+        np.testing.assert_allclose(out, expected, rtol=1e-12)
+    # the two αs differ by far more than the tolerance: the test would catch a wrong α
+    assert abs(baselines.srtt(obs, 0.125)[110] - baselines.srtt(obs, 0.25)[110]) > 0.02
+    # per sample, not per tick: a sample held for 5 ticks is one update, not five
+    assert baselines.srtt(obs, 0.125)[104] == pytest.approx(0.3 - 0.25 * 0.875)
+
+
+@pytest.mark.parametrize("regime", ["burst", "variable"])
+def test_online_baselines_equal_the_batch_ones(regime):
+    ep = episodes.synthetic(regime, SPEC, np.random.default_rng(6), regime)
+    obs = ep.log.observed()
+    choices = [c for cs in baselines.grid([0.25], [15], [2], [0.99]).values() for c in cs]
+    for c in choices:
+        batch = c.run(obs, DT)
+        est = c.online(DT)
+        est.reset()
+        online = np.array([est.update(baselines.StationTick.from_log(obs, k)) for k in range(len(ep.log))])
+        np.testing.assert_allclose(online, batch, rtol=1e-9, atol=1e-12, err_msg=c.label())
+
+
+def test_rls_learns_the_horizon_of_a_ramp():
+    # a delay rising 1 ms per 10 ms: the round trip of the command sent now is ahead of the newest sample by
+    # about one round trip's worth of ramp; RLS at the true horizon learns that, the last value cannot
+    n_all = 3000
+    f = 0.05 + 0.1 * np.arange(n_all) * DT
+    log = link.simulate(
+        f, f.copy(), DT, network.Clock(), network.Clock(), np.zeros(n_all, bool), np.zeros(n_all, bool), 2000
+    )
+    obs = log.observed()
+    late = slice(1500, 2000)
+    rls_err = np.mean(np.abs(baselines.rls(obs, 2, 0.999)[late] - log.target_rtt_s[late]))
+    last_err = np.mean(np.abs(baselines.last(obs)[late] - log.target_rtt_s[late]))
+    assert last_err > 0.02 and rls_err < 0.05 * last_err
+
+
+def test_age_aware_bounds_the_round_trip_of_an_unanswered_command():
+    ep = episodes.synthetic("burst", SPEC, np.random.default_rng(7), "burst")
+    obs = ep.log.observed()
+    est = baselines.age_aware(obs, DT)
+    m = ep.scored
+    assert np.mean(np.abs(est - ep.log.target_rtt_s)[m]) < np.mean(
+        np.abs(obs["rtt_s"] - ep.log.target_rtt_s)[m]
+    )
+
+
+def test_gru_correction_is_zero_on_a_constant_delay_and_online_equals_batch():
+    torch.manual_seed(0)
+    model = delay_rnn.DelayGRU(8).double().eval()
+    log = constant_log(network.Clock(0.01, 0.0), network.Clock(-0.02, 0.0), ticks=1000)
+    obs = log.observed()
+    base = baselines.age_aware(obs, DT)
+    x = delay_rnn.features(obs, base, DT)
+    est = delay_rnn.predict(model, x[None], base[None])[0]
+    ok = ~np.isnan(base)
+    # no bias anywhere: zero inputs give a zero correction (to rounding; a bias would show at the % level)
+    np.testing.assert_allclose(est[ok], base[ok], rtol=1e-12)
+    # on a varying delay the correction is not zero, and the online form reproduces the batch one
+    ep = episodes.synthetic("burst", SPEC, np.random.default_rng(8), "burst")
+    obs = ep.log.observed()
+    base = baselines.age_aware(obs, DT)
+    batch = delay_rnn.predict(model, delay_rnn.features(obs, base, DT)[None], base[None])[0]
+    online = delay_rnn.GRUDelayEstimator(model, baselines.AgeAware(DT), DT)
+    online.reset()
+    values = np.array([online.update(baselines.StationTick.from_log(obs, k)) for k in range(len(ep.log))])
+    np.testing.assert_allclose(values, batch, rtol=1e-9, equal_nan=True)
+    assert np.nanmax(np.abs(batch - base)) > 1e-4
+
+
+def test_real_traces_load_describe_and_replay_without_reordering():
+    described = {name: rtt_traces.describe(rtt_traces.load(TRACES, name)) for name in ("003", "023", "036")}
+    # the README's description: 003 uncorrelated, 023 correlated, 036 heavy-tailed around 4.9 ms
+    assert abs(described["003"]["lag1_correlation"]) < 0.05
+    assert described["023"]["lag1_correlation"] == pytest.approx(0.55, abs=0.02)
+    assert described["036"]["rtt_ms"]["median"] == pytest.approx(4.92, abs=0.05)
+    assert described["036"]["rtt_ms"]["max"] > 1000 * described["036"]["rtt_ms"]["median"]
+    trace = rtt_traces.load(TRACES, "036")
+    d = rtt_traces.one_way_delay(trace, 0.0, 200.0, DT)
+    assert np.all(d[1:] + DT >= d[:-1] - 1e-12)  # FIFO: a later packet never overtakes an earlier one
+    assert d[0] == pytest.approx(trace.rtt_s[0] / 2)
+    # a stall drains at one second per second
+    k = int(np.argmax(d))
+    assert d[k + 10] == pytest.approx(d[k] - 10 * DT)
+
+
+def test_a_bad_trace_is_named_with_its_line(tmp_path):
+    (tmp_path / "tyrell_roundtrip036.csv").write_text("4.9\n5.1\nabc\n")
+    with pytest.raises(IngestError, match=r"tyrell_roundtrip036.csv, line 3: round trip 'abc'"):
+        rtt_traces.load(tmp_path, "036")
+    with pytest.raises(IngestError, match="not found"):
+        rtt_traces.load(tmp_path, "005")
