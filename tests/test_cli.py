@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import subprocess
 import sys
 from pathlib import Path
@@ -92,13 +94,15 @@ def test_bench_fit_lm_against_adam_prints_ratios(capsys):
     assert result["lm"][-1][1] < result["lm"][0][1] and result["adam"][-1][1] < result["adam"][0][1]
 
 
-def test_bench_teleop_prints_the_overhead_ratio(capsys):
+def test_bench_teleop_prints_the_overhead_ratio_and_writes_it(capsys, tmp_path):
     from pipeline.bench import teleop as bench_teleop
 
-    result = bench_teleop.main(steps=100)
+    result = bench_teleop.main(steps=100, model_dir=None, out_dir=tmp_path)
     out = capsys.readouterr().out
-    assert "aba calls" in out and "ms per inference" in out
-    assert result["aba_per_s"] > result["env_steps_per_s"] > 0
+    assert "aba calls" in out and "ms per tick" in out
+    assert result["aba_calls_per_s"] > result["env_steps_per_s"] > 0
+    written = json.loads((tmp_path / "teleop.json").read_text())
+    assert written["results"]["control_period_ms"] == 2.0 and written["machine"]["cores"] >= 1
 
 
 @pytest.mark.parametrize("stage", ["simulate", "ingest", "align", "fit", "teleop-sim", "fit-delay"])

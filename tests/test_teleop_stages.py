@@ -101,3 +101,19 @@ def test_fit_delay_is_deterministic(teleop_run, tmp_path):
     again = fit_delay.run(params, tmp_path / "models", tmp_path / "delay_rnn.json")
     first = json.loads((root / "delay_rnn.json").read_text())
     assert again["mae_ms"] == first["mae_ms"]
+
+
+def test_the_trained_estimator_drives_the_environment(teleop_run):
+    from pipeline.nn import delay_rnn
+    from pipeline.sim import teleop
+
+    root, *_ = teleop_run
+    estimator = delay_rnn.load_estimator(root / "models" / "delay_rnn")
+    env = teleop.TeleopEnv(
+        teleop.TeleopConfig(task="hold", regime="constant", duration_s=1.2), estimator=estimator
+    )
+    env.reset(seed=0)
+    for _ in range(200):
+        obs, *_ = env.step(np.full(7, 2))
+    # 50 ms each way: the estimated round trip is 100 ms (the GRU adds nothing to a constant delay)
+    assert obs[17] == pytest.approx(0.1, abs=1e-3)

@@ -121,9 +121,10 @@ def burst_predict(
     path at command e+1 (the first unanswered one) and at k, and the backward path at the robot ticks that
     answer e+1 and k; given the levels and spell ages at the newest echo e and the newest reply m, and the
     fact that e+1 has not come back by now (censoring: the information the packet age carries). A
-    combination under which e+1 would have been back keeps weight 2·loss (e+1 or its reply lost).
-    Approximations: one censoring constraint (not e+2 … k as well), and after an unseen switch of the
-    backward path the new spell's age is taken as half the interval it happened in."""
+    combination under which e+1 and the n − 1 commands after it would have been back keeps weight
+    (2·loss)^n (each lost one way or the other). Approximations: the levels of e+2 … k are taken as e+1's
+    for the censoring, and after an unseen switch of the backward path the new spell's age is taken as
+    half the interval it happened in."""
     dt = log.period_s
     k = np.arange(len(log))
     have = log.echo_seq >= 0
@@ -161,9 +162,12 @@ def burst_predict(
                 b1 = b_m if b1_same else b_other
                 w_b1 = pb1_same if b1_same else 1 - pb1_same
                 age_b1 = a_b + h_b1 if b1_same else h_b1 // 2
-                # the censoring: e+1's reply, sent at robot tick r1, has not arrived by tick k
-                back_by_now = r1 * dt + b1 <= k * dt + 1e-12
-                w_c = np.where(back_by_now & (h_k1 >= 0), 2 * loss, 1.0)
+                # the censoring: e+1's reply, sent at robot tick r1, has not arrived by tick k, nor (under
+                # the same levels) have the commands after it that would be back by now: each of those
+                # n had to be lost one way or the other, probability (2·loss)^n
+                overdue_ticks = np.floor((k * dt - (r1 * dt + b1)) / dt + 1e-9)
+                back_by_now = (overdue_ticks >= 0) & (h_k1 >= 0)
+                w_c = np.where(back_by_now, (2 * loss) ** np.maximum(overdue_ticks + 1, 1), 1.0)
                 h2 = rk - r1
                 chained = p_same(age_b1, h2)  # B_k given B1 (r_k after r1)
                 direct = p_same(a_b, rk - m)  # B_k given b at m (r_k before r1)

@@ -198,3 +198,16 @@ def load(model_dir) -> tuple[DelayGRU, dict]:
     model = DelayGRU(config["architecture"]["hidden"]).double()
     model.load_state_dict(load_file(str(Path(model_dir) / "model.safetensors")))
     return model.eval(), config
+
+
+def load_estimator(model_dir) -> GRUDelayEstimator:
+    """The trained estimator, ready for a controller: `TeleopEnv(config, estimator=load_estimator(path))`,
+    or `est.reset()` then `est.update(tick)` once per 2 ms tick → round trip of the command sent now (s)."""
+    from pipeline.delay.baselines import Choice
+
+    model, config = load(model_dir)
+    arch = config["architecture"]
+    base = Choice(arch["base"]["name"], tuple(arch["base"]["params"].items())).online(
+        arch["control_period_s"]
+    )
+    return GRUDelayEstimator(model, base, arch["control_period_s"])
