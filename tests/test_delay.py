@@ -181,9 +181,9 @@ def test_real_traces_load_describe_and_replay_without_reordering():
     d = rtt_traces.one_way_delay(trace, 0.0, 200.0, DT)
     assert np.all(d[1:] + DT >= d[:-1] - 1e-12)  # FIFO: a later packet never overtakes an earlier one
     assert d[0] == pytest.approx(trace.rtt_s[0] / 2)
-    # a stall drains at one second per second
-    k = int(np.argmax(d))
-    assert d[k + 10] == pytest.approx(d[k] - 10 * DT)
+    # a stall drains at one second per second (from the last tick at the stall's peak on)
+    k = len(d) - 1 - int(np.argmax(d[::-1]))
+    np.testing.assert_allclose(np.diff(d[k + 1 : k + 50]), -DT, atol=1e-9)
 
 
 def test_a_bad_trace_is_named_with_its_line(tmp_path):
