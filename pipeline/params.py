@@ -7,8 +7,10 @@ Units are in the names (``_m``, ``_s``, ``_hz``, ``_nm_per_rad``) and everything
 
 from __future__ import annotations
 
+import itertools
+import re
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -20,6 +22,11 @@ N_JOINTS = 3
 Positive = Annotated[float, Field(gt=0)]
 NonNegative = Annotated[float, Field(ge=0)]
 PerJoint = Annotated[list[float], Field(min_length=N_JOINTS, max_length=N_JOINTS)]
+# bounds on sizes that decide how long a stage runs: beyond them it cannot finish in bounded time or memory
+Rate = Annotated[float, Field(gt=0, le=10000)]  # a sensor or logger rate, Hz
+Duration = Annotated[float, Field(gt=0, le=3600)]  # one episode's length, s
+Settle = Annotated[float, Field(ge=0, le=60)]  # a hold before or after motion, s
+Epochs = Annotated[int, Field(ge=1, le=100000)]
 
 
 def _split_fractions(values: list[float]) -> list[float]:
@@ -29,9 +36,11 @@ def _split_fractions(values: list[float]) -> list[float]:
 
 
 class Strict(BaseModel):
-    """Unknown keys are errors, and ints are not silently taken for strings (or the reverse)."""
+    """Unknown keys are errors; no type is coerced into another (the string "100" is not a number, "yes" is
+    not a bool, 2.0 is not an int; an int is taken where a float is expected); NaN and ±inf are refused
+    everywhere (no key takes them)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 def _all_positive(values: list[float]) -> list[float]:
@@ -102,18 +111,18 @@ class RigParams(Strict):
 
 
 class SensorParams(Strict):
-    command_rate_hz: Positive = 100.0
-    encoder_rate_hz: Positive = 100.0
-    encoder_pulses_per_rev: Annotated[int, Field(ge=1)] = 1000
-    strain_rate_hz: Positive = 500.0
+    command_rate_hz: Rate = 100.0
+    encoder_rate_hz: Rate = 100.0
+    encoder_pulses_per_rev: Annotated[int, Field(ge=1, le=10**9)] = 1000
+    strain_rate_hz: Rate = 500.0
     gauge_factor: Positive = 2.1
     bridge_excitation_v: Positive = 2.0
     strain_noise: NonNegative = 2e-6
     gauge_position_from_root_m: NonNegative = 0.03
-    tracker_rate_hz: Positive = 120.0
+    tracker_rate_hz: Annotated[float, Field(gt=0, le=2000)] = 120.0  # motion capture runs at up to ~1 kHz
     tracker_clock_offset_s: float = 0.0137
     tracker_noise_m: NonNegative = 1e-4
-    tracker_dropouts_per_s: NonNegative = 0.1
+    tracker_dropouts_per_s: Annotated[float, Field(ge=0, le=100)] = 0.1
     tracker_dropout_duration_s: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.05, 0.25]
     start_time_unix_s: NonNegative = 1767268800.0  # 2026-01-01T12:00:00Z: where the rig's clock starts
 
@@ -131,10 +140,10 @@ class CircleParams(Strict):
     radius_m: Positive = 0.15
     centre_yz_m: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 0.80]
     plane_x_m: Positive = 0.45
-    period_s: Positive = 5.0
-    revolutions: Annotated[float, Field(gt=0)] = 2.0
-    settle_s: NonNegative = 1.0
-    ramp_s: NonNegative = 0.5
+    period_s: Annotated[float, Field(gt=0, le=600)] = 5.0
+    revolutions: Annotated[float, Field(gt=0, le=100)] = 2.0
+    settle_s: Settle = 1.0
+    ramp_s: Settle = 0.5
 
 
 class ExcitationParams(Strict):
@@ -142,16 +151,19 @@ class ExcitationParams(Strict):
 
     count: Annotated[int, Field(ge=0, le=100)] = 2
     kind: Literal["smooth_random", "multisine"] = "smooth_random"
-    duration_s: Positive = 20.0
-    bandwidth_hz: Positive = 1.0
+    duration_s: Duration = 20.0
+    bandwidth_hz: Annotated[float, Field(gt=0, le=100)] = 1.0
     amplitude_rad: PerJoint = [0.3, 0.2, 0.3]
-    settle_s: NonNegative = 1.0
+    settle_s: Settle = 1.0
 
     _positive = field_validator("amplitude_rad")(_all_positive)
 
 
+MAX_SIMULATION_STEPS = 2e6
+
+
 class SimulateParams(Strict):
-    step_s: Annotated[float, Field(gt=0, le=0.01)] = 0.002
+    step_s: Annotated[float, Field(ge=1e-5, le=0.01)] = 0.002
     newton_tolerance: Annotated[float, Field(gt=0, le=1e-2)] = 1e-6
     # a pure transport delay applied to each joint's command inside the rig, seconds
     joint_delay_s: PerJoint = [0.0, 0.0, 0.0]
@@ -177,6 +189,16 @@ class SimulateParams(Strict):
             raise ValueError(
                 f"step_s={self.step_s} is longer than the fastest sensor period (1/{fastest} s); "
                 "lower simulate.step_s or the sensor rates"
+            )
+        circle = self.circle
+        rig_s = 2 * (circle.settle_s + circle.ramp_s) + circle.period_s * circle.revolutions
+        rig_s += self.excitation.count * (self.excitation.duration_s + 2 * self.excitation.settle_s)
+        steps = rig_s / self.step_s
+        if steps > MAX_SIMULATION_STEPS:
+            raise ValueError(
+                f"about {rig_s:.0f} s of rig time at step_s={self.step_s} is {steps:.3g} solver steps (the default "
+                f"is ~3e4, about a minute); more than {MAX_SIMULATION_STEPS:.0e} steps cannot run in bounded "
+                "time: shorten the episodes, fewer excitations, or a longer step"
             )
         return self
 
@@ -210,14 +232,15 @@ class StreamSpec(Strict):
     topic: str | None = None  # ros, mcap
     typestore: str | None = None  # ros: message definitions for bags that carry none (rosbags Stores name)
     field: str | None = None  # dotted message field; csv/mat column or field; motive: position/rotation
-    columns: list[str] | None = None  # csv: the value columns
+    columns: Annotated[list[str], Field(min_length=1)] | None = None  # csv: the value columns
     time: str = "header"  # ros/mcap: header or log; csv/mat: the time column/field
-    time_scale: Positive = 1.0  # multiply the time column by this to get seconds
-    rate_hz: Positive | None = None  # for a source without a time column
+    time_scale: Annotated[float, Field(gt=0, le=1e6)] = 1.0  # multiply the time column by this to get seconds
+    rate_hz: Annotated[float, Field(gt=0, le=1e6)] | None = None  # for a source without a time column
     rigid_body: str | None = None  # motive_csv
     time_origin: Literal["capture_start", "zero"] = "capture_start"  # motive_csv
-    names: list[str] | None = None
-    select: list[int] | None = None  # keep these channels (0-based) of a wider field
+    names: Annotated[list[str], Field(min_length=1)] | None = None
+    # keep these channels (0-based) of a wider field
+    select: Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1)] | None = None
     transpose: bool = False  # mat arrays stored channels × samples
     unit: str = "1"  # declared unit of the source; converted to SI (deg → rad, mm → m, ...)
     bridge: BridgeParams | None = None  # unit V: a strain-gauge bridge
@@ -256,10 +279,14 @@ class IngestParams(Strict):
     task: str = "follow the commanded joint trajectory"
     # every sub-folder of episodes_dir is one recorded run (one episode), in name order; `episodes` picks some
     episodes_dir: str = "datasets/raw"
-    episodes: list[str] | None = None
+    episodes: Annotated[list[str], Field(min_length=1)] | None = None
     reference: str = "action"  # the feature whose clock starts the episode (frame times are k/fps after it)
-    max_gap_s: Positive = 0.05  # longer gaps are marked invalid, not interpolated across
-    clock_jump_s: Positive = 0.5  # a disagreement between a source's two clocks beyond this is an error
+    max_gap_s: Annotated[float, Field(gt=0, le=3600)] = (
+        0.05  # longer gaps are marked invalid, not interpolated
+    )
+    # a disagreement between a source's two clocks beyond this is an error; in a source with one clock, a step
+    # forward longer than this cannot be told from a clock jump, and is an error too
+    clock_jump_s: Annotated[float, Field(gt=0, le=3600)] = 0.5
     anti_alias: bool = True
     streams: Annotated[list[StreamSpec], Field(min_length=1)]
 
@@ -316,24 +343,41 @@ class AlignParams(Strict):
 class LMParams(Strict):
     """trainlm's settings; the defaults are MATLAB's."""
 
-    epochs: Annotated[int, Field(ge=1)] = 1000
+    epochs: Epochs = 1000
     goal: NonNegative = 0.0
     min_grad: NonNegative = 1e-7
     mu: Positive = 1e-3
     mu_dec: Annotated[float, Field(gt=0, lt=1)] = 0.1
     mu_inc: Annotated[float, Field(gt=1)] = 10.0
     mu_max: Positive = 1e10
-    max_fail: Annotated[int, Field(ge=1)] = 6
-    time_s: Positive = 120.0
-    chunk_rows: Annotated[int, Field(ge=1)] = 4096
+    max_fail: Annotated[int, Field(ge=1, le=100000)] = 6
+    time_s: Annotated[float, Field(gt=0, le=86400)] = 120.0
+    chunk_rows: Annotated[int, Field(ge=1, le=10**6)] = 4096
+
+
+MAX_LM_WEIGHTS = 16000
 
 
 class NetworkParams(Strict):
     hidden: Annotated[list[Annotated[int, Field(ge=1, le=1024)]], Field(min_length=1, max_length=20)] = [20]
     activation: Literal["logsig", "tansig"] = "logsig"
-    taps: Annotated[list[Annotated[int, Field(ge=0, le=100)]], Field(min_length=1)] = [
+    taps: Annotated[list[Annotated[int, Field(ge=0, le=100)]], Field(min_length=1, max_length=101)] = [
         0
     ]  # NARX input history
+
+    @model_validator(mode="after")
+    def _bounded(self) -> NetworkParams:
+        # Levenberg–Marquardt holds JᵀJ, weights × weights float64: bound it before any work. Three channels in
+        # and out per tap is the smallest problem fit solves, so this is a lower estimate.
+        sizes = [3 * len(self.taps), *self.hidden, 3]
+        weights = sum((a + 1) * b for a, b in itertools.pairwise(sizes))
+        if weights > MAX_LM_WEIGHTS:
+            raise ValueError(
+                f"hidden {self.hidden} with {len(self.taps)} taps is at least {weights:,d} weights: "
+                f"Levenberg–Marquardt's JᵀJ alone would need {weights**2 * 8 / 1e9:,.1f} GB; at most "
+                f"{MAX_LM_WEIGHTS:,d} weights ({MAX_LM_WEIGHTS**2 * 8 / 1e9:.1f} GB)"
+            )
+        return self
 
 
 # The seed's settings (DESIGN.md): ten hidden layers, and trainlm stopped at 5000 epochs, gradient 1e-15,
@@ -353,7 +397,7 @@ class FitParams(Strict):
     compare_static: bool = True  # also fit without input taps (the seed's static map)
     compare_seed_network: bool = True  # also fit the seed's ten-layer network, epoch-capped
     # an epoch cap, not a time cap: a fit stopped by the clock is not reproducible
-    seed_network_epochs: Annotated[int, Field(ge=1)] = 60
+    seed_network_epochs: Epochs = 60
 
     _fractions = field_validator("fractions")(_split_fractions)
 
@@ -361,6 +405,9 @@ class FitParams(Strict):
         if self.preset == "default":
             return self.network, self.lm
         return self.network.model_copy(update=SEED_NETWORK), self.lm.model_copy(update=SEED_LM)
+
+
+MAX_TELEOP_RIG_S = 7200.0
 
 
 class TeleopParams(Strict):
@@ -383,13 +430,24 @@ class TeleopParams(Strict):
     loss: Annotated[float, Field(ge=0, lt=1)] = 0.01  # packet loss probability, each way
     randomise: Annotated[float, Field(ge=0, le=0.5)] = 0.1  # mass, inertia and friction ± this fraction
 
+    @model_validator(mode="after")
+    def _bounded(self) -> TeleopParams:
+        rig_s = len(self.tasks) * len(self.regimes) * self.episodes_per_case * self.duration_s
+        if rig_s > MAX_TELEOP_RIG_S:
+            raise ValueError(
+                f"{len(self.tasks)} tasks × {len(self.regimes)} regimes × {self.episodes_per_case} episodes × "
+                f"{self.duration_s} s is {rig_s:.0f} s of 1 kHz simulation (the default is 178 s); at most "
+                f"{MAX_TELEOP_RIG_S:.0f} s"
+            )
+        return self
+
 
 class FitDelayParams(Strict):
     window: Annotated[int, Field(ge=2, le=1000)] = 50  # frames of history the GRU reads (0.5 s at 100 Hz)
     hidden: Annotated[int, Field(ge=1, le=1024)] = 32
-    epochs: Annotated[int, Field(ge=1)] = 20
-    lr: Positive = 3e-3
-    batch: Annotated[int, Field(ge=1)] = 256
+    epochs: Annotated[int, Field(ge=1, le=10000)] = 20
+    lr: Annotated[float, Field(gt=0, le=10)] = 3e-3
+    batch: Annotated[int, Field(ge=1, le=65536)] = 256
     test_every: Annotated[int, Field(ge=2)] = 3  # every third episode of each case is held back for testing
     ewma_alpha: Annotated[float, Field(gt=0, le=1)] = 0.125
     rls_order: Annotated[int, Field(ge=1, le=20)] = 3
@@ -397,7 +455,7 @@ class FitDelayParams(Strict):
 
 
 class Params(Strict):
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0  # numpy and torch take 32-bit seeds
     simulate: SimulateParams
     ingest: IngestParams | None = None
     align: AlignParams | None = None
@@ -445,15 +503,142 @@ def parse_params(raw: dict, source: str = "params") -> Params:
         raise ParamsError(_format_errors(source, error)) from None
 
 
-def load_params(path: Path | str = "params.yaml") -> Params:
-    """Read and validate params.yaml; raises ParamsError naming the file and every bad key path."""
+# A params file is a few kB; beyond these it is not one (or it is an alias bomb: a few lines that expand into
+# billions of nodes, which PyYAML builds lazily and pydantic would then walk).
+MAX_PARAMS_BYTES = 1 << 20
+MAX_YAML_NODES = 200_000
+
+_FLOAT_TAG = "tag:yaml.org,2002:float"
+_INT_TAG = "tag:yaml.org,2002:int"
+_BOOL_TAG = "tag:yaml.org,2002:bool"
+
+
+class _ParamsLoader(yaml.SafeLoader):
+    """PyYAML's SafeLoader with YAML 1.2 core-schema scalars, and refusals for duplicate keys and for
+    documents that expand beyond MAX_YAML_NODES.
+
+    PyYAML implements YAML 1.1, where `2.0e4` (no dot-less exponent sign) is a string, `yes`/`no`/`on`/`off`
+    are bools, `1_000` and `1:30` are ints and `010` is octal; dvc (ruamel.yaml) reads the same file as YAML 1.2.
+    These resolvers make both read the same values: floats and ints as the 1.2 core schema writes them, and
+    only true/false as bools (anything else stays a string, and a string where a number is expected is refused).
+    """
+
+    yaml_implicit_resolvers: ClassVar[dict] = {
+        first: [(tag, regexp) for tag, regexp in resolvers if tag not in (_FLOAT_TAG, _INT_TAG, _BOOL_TAG)]
+        for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+    }
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            try:
+                duplicate = key in seen
+            except TypeError:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"unhashable key {key!r}", key_node.start_mark
+                ) from None
+            if duplicate:
+                raise yaml.constructor.ConstructorError(
+                    None,
+                    None,
+                    f"duplicate key {key!r} (first at line {seen[key].line + 1}); the last would silently win",
+                    key_node.start_mark,
+                )
+            seen[key] = key_node.start_mark
+        return super().construct_mapping(node, deep=deep)
+
+    def get_single_data(self):
+        node = self.get_single_node()
+        if node is None:
+            return None
+        _check_expansion(node)
+        return self.construct_document(node)
+
+
+_ParamsLoader.add_implicit_resolver(
+    _BOOL_TAG, re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF")
+)
+_ParamsLoader.add_implicit_resolver(_INT_TAG, re.compile(r"^[-+]?[0-9]+$"), list("-+0123456789"))
+# decimal, as YAML 1.2 reads `010` (PyYAML's own constructor takes a leading 0 for octal)
+_ParamsLoader.add_constructor(_INT_TAG, lambda loader, node: int(loader.construct_scalar(node), 10))
+_ParamsLoader.add_implicit_resolver(
+    _FLOAT_TAG,
+    re.compile(
+        r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?"
+        r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$"
+    ),
+    list("-+0123456789."),
+)
+
+
+def _check_expansion(root) -> None:
+    """Count the nodes the document expands to, aliases followed (memoised, so the count itself is cheap)."""
+    sizes: dict[int, int] = {}
+
+    def size(node) -> int:
+        key = id(node)
+        if key in sizes:
+            return sizes[key]
+        sizes[key] = MAX_YAML_NODES + 1  # a recursive alias counts as unbounded
+        if isinstance(node, yaml.MappingNode):
+            total = 1 + sum(size(k) + size(v) for k, v in node.value)
+        elif isinstance(node, yaml.SequenceNode):
+            total = 1 + sum(size(item) for item in node.value)
+        else:
+            total = 1
+        sizes[key] = min(total, MAX_YAML_NODES + 1)
+        return sizes[key]
+
+    if size(root) > MAX_YAML_NODES:
+        raise yaml.constructor.ConstructorError(
+            None,
+            None,
+            f"the document expands to more than {MAX_YAML_NODES:,d} values through its aliases (an alias bomb?)",
+            root.start_mark,
+        )
+
+
+def _yaml_error_line(error: yaml.YAMLError) -> str:
+    """PyYAML's multi-line message as one line: what is wrong, and where."""
+    problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+    mark = getattr(error, "problem_mark", None) or getattr(error, "context_mark", None)
+    if mark is None and isinstance(error, yaml.reader.ReaderError):
+        return f"character {error.character!r} at byte {error.position} is not allowed in YAML"
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    return f"{problem}{where}"
+
+
+def read_yaml(path: Path | str) -> object:
+    """A params file as Python values, read as YAML 1.2 would be (see _ParamsLoader); ParamsError naming the
+    file for a binary, non-UTF-8, oversized or malformed file, a duplicate key or an alias bomb."""
     path = Path(path)
     if not path.is_file():
         raise ParamsError(f"{path}: parameter file not found")
+    size = path.stat().st_size
+    if size > MAX_PARAMS_BYTES:
+        raise ParamsError(f"{path}: {size:,d} bytes is not a parameter file (at most {MAX_PARAMS_BYTES:,d})")
+    data = path.read_bytes()
     try:
-        raw = yaml.safe_load(path.read_text())
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise ParamsError(
+            f"{path}: not a UTF-8 text file (byte {error.start}: {data[error.start : error.start + 1]!r})"
+        ) from None
+    if "\x00" in text:
+        raise ParamsError(f"{path}: a binary file (NUL byte at {text.index(chr(0))}), not YAML")
+    try:
+        return yaml.load(text, Loader=_ParamsLoader)
     except yaml.YAMLError as error:
-        raise ParamsError(f"{path}: not valid YAML: {error}") from None
+        raise ParamsError(f"{path}: not valid YAML: {_yaml_error_line(error)}") from None
+    except RecursionError:
+        raise ParamsError(f"{path}: not valid YAML: nested too deeply") from None
+
+
+def load_params(path: Path | str = "params.yaml") -> Params:
+    """Read and validate params.yaml; raises ParamsError naming the file and every bad key path."""
+    path = Path(path)
+    raw = read_yaml(path)
     if not isinstance(raw, dict):
         raise ParamsError(
             f"{path}: expected a mapping of sections at the top level, got {type(raw).__name__}"

@@ -9,9 +9,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import pytest
-import yaml
 
-from pipeline.params import Params, parse_params
+from pipeline.params import Params, parse_params, read_yaml
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -24,7 +23,7 @@ def repo_root() -> Path:
 
 @pytest.fixture(scope="session")
 def default_raw() -> dict:
-    return yaml.safe_load((REPO / "params.yaml").read_text())
+    return read_yaml(REPO / "params.yaml")
 
 
 @pytest.fixture(scope="session")
@@ -34,7 +33,7 @@ def default_params(default_raw) -> Params:
 
 @pytest.fixture(scope="session")
 def smoke_raw() -> dict:
-    return yaml.safe_load((REPO / "params.smoke.yaml").read_text())
+    return read_yaml(REPO / "params.smoke.yaml")
 
 
 @pytest.fixture(scope="session")
