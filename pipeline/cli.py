@@ -368,16 +368,26 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from pipeline import logs
+    from pipeline.fsutil import interrupt_on_sigterm
+    from pipeline.lerobot_io.writer import offline_environment
 
     logs.setup(args.verbose)
+    interrupt_on_sigterm()  # SIGTERM unwinds like Ctrl-C: temporary outputs are removed
+    if args.command != "publish":
+        offline_environment()  # no stage but publish reaches the network, whatever the environment says
     try:
         args.func(args)
     except FlexidError as error:
         logging.getLogger("flexid").debug("details", exc_info=True)
         print(f"flexid {args.command}: error: {error}", file=sys.stderr)
         return error.exit_code
-    except KeyboardInterrupt:
-        print("flexid: interrupted; no output was left half-written", file=sys.stderr)
+    except KeyboardInterrupt as interrupt:
+        what = str(interrupt) or "SIGINT"
+        print(
+            f"flexid {args.command}: interrupted ({what}); every output is the previous one or the new one "
+            "complete, and temporary folders were removed",
+            file=sys.stderr,
+        )
         return 130
     return 0
 

@@ -19,8 +19,9 @@ def provenance(root: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def open_dataset(root: Path, repo_id: str | None = None, video_backend: str = "pyav"):
-    offline_environment()
+def open_dataset(root: Path, repo_id: str | None = None, video_backend: str = "pyav", network: bool = False):
+    """The dataset through LeRobotDataset; offline unless `network` (publish alone asks for it)."""
+    offline_environment(network)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)

@@ -29,9 +29,13 @@ class Episode:
         return len(next(iter(self.frames.values())))
 
 
-def offline_environment() -> None:
-    """lerobot reads HF_HUB_OFFLINE when it is imported: set it (and a writable HF_HOME) before that."""
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+def offline_environment(network: bool = False) -> None:
+    """lerobot and huggingface_hub read HF_HUB_OFFLINE when they are imported: set it (and a writable HF_HOME)
+    before that. Offline is forced, not defaulted: no stage but publish (`network=True`) may reach the
+    network, whatever the environment says."""
+    if not network:
+        os.environ["HF_HUB_OFFLINE"] = "1"
+        os.environ["HF_DATASETS_OFFLINE"] = "1"
     os.environ.setdefault("HF_HOME", str(Path.home() / ".cache" / "flexid" / "hf-home"))
 
 
@@ -57,7 +61,9 @@ def write(
     frames_written = 0
     count = 0
     start = time.perf_counter()
-    with atomic_new_dir(root) as tmp:
+    # the stage that writes (provenance's "flexid <version> <stage>") names the output's marker
+    stage = str(provenance.get("created_by", "")).split()[-1] if provenance.get("created_by") else None
+    with atomic_new_dir(root, stage) as tmp:
         dataset = LeRobotDataset.create(
             repo_id, fps, features, root=tmp, robot_type=robot_type, use_videos=use_videos
         )

@@ -23,13 +23,18 @@ def dataset_hash(root: Path) -> str:
     return digest.hexdigest()
 
 
-def save(folder: Path, net: models.ScaledNet, config: dict, metrics: dict) -> None:
+def write_folder(folder: Path, net: models.ScaledNet, config: dict, metrics: dict) -> None:
+    """Write a model's files into an existing (temporary) folder; `save`, or fsutil.atomic_dirs for several."""
     from safetensors.torch import save_file
 
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(folder / "model.safetensors"))
+    (folder / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+
+
+def save(folder: Path, net: models.ScaledNet, config: dict, metrics: dict) -> None:
     with atomic_dir(folder) as tmp:
-        save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp / "model.safetensors"))
-        (tmp / "config.json").write_text(json.dumps(config, indent=2) + "\n")
-        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        write_folder(tmp, net, config, metrics)
 
 
 def load(folder: Path) -> tuple[models.ScaledNet, dict]:

@@ -13,11 +13,13 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import IngestError
+from pipeline.lerobot_io.writer import offline_environment
 from pipeline.params import StreamSpec
 from pipeline.sources.stream import Stream
 
 
 def _metadata(root: Path):
+    offline_environment()  # before lerobot (and huggingface_hub) are imported: they read it then
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     if not (root / "meta" / "info.json").is_file():
@@ -30,6 +32,7 @@ def _metadata(root: Path):
 
 def _table(root: Path, meta) -> tuple[dict[str, np.ndarray], str]:
     """All frames as numpy columns, through lerobot when it opens the dataset, else the parquet files."""
+    offline_environment()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     try:

@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from pipeline import __version__
 from pipeline.errors import FlexidError, ParamsError
-from pipeline.fsutil import write_json
+from pipeline.fsutil import atomic_dirs, write_json
 from pipeline.lerobot_io import reader
 from pipeline.nn import data, export, fitting, lm
 from pipeline.params import FitParams, LMParams, Params, load_params
@@ -160,7 +160,8 @@ def run(
 
     delays = provenance.get("advanced_by_s", {})
     dataset_sha = export.dataset_hash(aligned_dir)
-    for kind, (fitted, summary, _) in exported.items():
+    configs = {}
+    for kind, (fitted, _, _) in exported.items():
         inputs, outputs = problem(kind, fit.dual_input_inverse)
         config = {
             "kind": kind,
@@ -197,7 +198,11 @@ def run(
             "split": {"scheme": fit.split, "fractions": fit.fractions, "seed": params.seed},
             "stop_reason": fitted.result.stop_reason,
         }
-        export.save(models_dir / kind, fitted.net, config, summary)
+        configs[kind] = config
+    # both models are replaced together (never a new forward beside an old inverse)
+    with atomic_dirs([models_dir / kind for kind in exported], stage="fit") as folders:
+        for folder, (kind, (fitted, summary, _)) in zip(folders, exported.items(), strict=True):
+            export.write_folder(folder, fitted.net, configs[kind], summary)
     write_json(metrics_path, metrics)
     from pipeline.report import plots
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline import __version__
+from pipeline import __version__, fsutil
 from pipeline.errors import IngestError, ParamsError
 from pipeline.fsutil import sha256_file, write_json
 from pipeline.lerobot_io import writer
@@ -199,6 +199,7 @@ def run(params: Params, out_dir: Path, metrics_path: Path) -> dict:
     if params.ingest is None:
         raise ParamsError("params: the ingest section is missing")
     ingest = params.ingest
+    fsutil.check_output(out_dir, "ingest")  # before any work: --out . or a folder that is not ours
     prepared, notes = read_episodes(ingest)
     features, flagged = build_features(prepared)
     warnings = list(notes)

@@ -10,8 +10,10 @@ import os
 from pathlib import Path
 
 from pipeline.errors import FlexidError
+from pipeline.fsutil import MARKER
 
 IGNORED = ("images/",)  # lerobot's push leaves temporary PNG frames out
+LOCAL_ONLY = (MARKER,)  # flexid's own bookkeeping, not part of the dataset
 
 
 def _card(dataset, license_id: str, tags: list[str]):
@@ -26,7 +28,12 @@ def upload_plan(root: Path) -> list[tuple[str, int]]:
     files = []
     for path in sorted(root.rglob("*")):
         relative = path.relative_to(root).as_posix()
-        if path.is_file() and not relative.startswith(IGNORED) and not relative.startswith(".cache"):
+        if (
+            path.is_file()
+            and not relative.startswith(IGNORED)
+            and not relative.startswith(".cache")
+            and relative not in LOCAL_ONLY
+        ):
             files.append((relative, path.stat().st_size))
     return files
 
@@ -39,9 +46,7 @@ def main(path: Path, repo_id: str, dry_run: bool, private: bool, license_id: str
         raise FlexidError(f"{root}: not a LeRobot dataset (meta/info.json missing)")
     if not dry_run and os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false", "False"):
         raise FlexidError("publish needs the network, but HF_HUB_OFFLINE is set: unset it (or use --dry-run)")
-    if dry_run:
-        os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    dataset = open_dataset(root, repo_id)
+    dataset = open_dataset(root, repo_id, network=not dry_run)  # a dry run stays offline
     tags = ["flexid", "system-identification"]
     lines = []
     if dry_run:

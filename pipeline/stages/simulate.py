@@ -49,7 +49,7 @@ def run(params: Params, out_dir: Path, metrics_path: Path, plots_dir: Path) -> d
     circle_plot = None
     bar_format = "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} sim-s [{elapsed}<{remaining}]"
     progress_bar = tqdm(total=total_sim, desc="simulate", bar_format=bar_format, leave=False, mininterval=0.5)
-    with atomic_dir(out_dir) as staging, progress_bar as bar:
+    with atomic_dir(out_dir, stage="simulate") as staging, progress_bar as bar:
         for index, trajectory in enumerate(plan):
             done = bar.n
 
