@@ -181,6 +181,14 @@ def test_motive_truncated_mid_row(default_raw, tmp_path):
         default_raw,
         tmp_path,
         [MOTIVE],
+        r"take\.csv: the last row does not end with a newline: the file was cut inside it",
+    )
+    # cut at 70 % and then completed with a newline: the cut row has fewer cells than the header
+    _episode(tmp_path, "take.csv", text[: int(len(text) * 0.7)] + "\n")
+    _refused(
+        default_raw,
+        tmp_path,
+        [MOTIVE],
         r"take\.csv: row \d+ has \d+ cells, the header 26 \(truncated file\?\)",
     )
 

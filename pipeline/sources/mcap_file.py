@@ -32,7 +32,10 @@ def read(spec: StreamSpec, path: Path) -> list[Stream]:
             topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
             if spec.topic not in topics:
                 raise IngestError(f"{path}: topic {spec.topic!r} not found; the file has {sorted(topics)}")
-            for _, _, message, decoded in reader.iter_decoded_messages(topics=[spec.topic]):
+            # in the file's order: sorting by log time would hide a log clock that went backwards
+            for _, _, message, decoded in reader.iter_decoded_messages(
+                topics=[spec.topic], log_time_order=False
+            ):
                 gathered.add(decoded, message.log_time * 1e-9)
         except IngestError:
             raise

@@ -108,6 +108,13 @@ class TopicRows:
         if not self.rows:
             raise IngestError(f"{self.where}: the topic has no messages")
         log_s = np.array(self.log_times)
+        back = np.flatnonzero(np.diff(log_s) < 0)
+        if back.size:
+            i = int(back[0]) + 1
+            raise IngestError(
+                f"{self.where}: the log time goes backwards at message {i} (of {len(log_s)}, in the file's order): "
+                f"{log_s[i]:.6f} s after {log_s[i - 1]:.6f} s; the recorder's clock was reset or the file is damaged"
+            )
         if self.spec.time == "header":
             if any(s is None for s in self.stamps):
                 raise IngestError(

@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
-from pipeline.sources.stream import Stream, require_file
+from pipeline.sources.stream import Stream, parse_number, require_complete_text, require_file
 
 HEADER_ROWS = 7
 LENGTH_UNITS = {"Meters": ("m", 1.0), "Centimeters": ("cm", 1e-2), "Millimeters": ("mm", 1e-3)}
@@ -62,6 +62,7 @@ def parse_capture_start(text: str, path: Path) -> float:
 
 def load(path: Path) -> MotiveTake:
     require_file(path)
+    require_complete_text(path)
     try:
         with open(path, newline="", encoding="utf-8-sig") as handle:
             rows = list(csv.reader(handle))
@@ -130,8 +131,10 @@ def read(spec: StreamSpec, path: Path) -> list[Stream]:
     frames, times, values, blank = [], [], [], []
     for number, row in enumerate(take.rows, start=HEADER_ROWS + 1):
         try:
+            if not row[0].isdigit():
+                raise ValueError(row[0])
             frames.append(int(row[0]))
-            times.append(float(row[1]))
+            times.append(parse_number(row[1]))
         except ValueError:
             raise IngestError(
                 f"{path}: row {number}: frame {row[0]!r} / time {row[1]!r} are not numbers"
@@ -142,7 +145,7 @@ def read(spec: StreamSpec, path: Path) -> list[Stream]:
             values.append([np.nan] * len(cells))
             continue
         try:
-            values.append([float(c) for c in cells])
+            values.append([parse_number(c) for c in cells])
         except ValueError:
             raise IngestError(f"{path}: row {number}: a {quantity} cell is not a number: {cells}") from None
         blank.append(False)
@@ -179,7 +182,32 @@ def read(spec: StreamSpec, path: Path) -> list[Stream]:
         second_clock_s=frame[keep] / rate + origin,
     )
     stream.notes.append(f"{int(occluded.sum())} occluded frame(s) of {len(frames)}")
+    stream.warnings.extend(_frame_count(take, frame))
     return [stream]
+
+
+def _frame_count(take: MotiveTake, frame: np.ndarray) -> list[str]:
+    """The header's exported frame count against the rows: more rows than it says is a damaged file; fewer is
+    a take cut at a row boundary (or an export of a range), stated, since the rows that are there are whole."""
+    key = next((k for k in ("Total Exported Frames", "Total Frames in Take") if k in take.metadata), None)
+    if key is None:
+        return []
+    try:
+        declared = int(take.metadata[key])
+    except ValueError:
+        raise IngestError(
+            f"{take.path}: metadata {key} = {take.metadata[key]!r} is not a whole number"
+        ) from None
+    rows = len(take.rows)
+    if rows > declared:
+        raise IngestError(
+            f"{take.path}: {rows} frame rows but the header's {key} is {declared}: a damaged file"
+        )
+    if rows < declared:
+        return [
+            f"{rows} frame rows of the {declared} the header's {key} declares ({100 * rows / declared:.1f} %): a truncated file or an exported range"
+        ]
+    return []
 
 
 def inspect(path: Path) -> list[str]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,6 +17,36 @@ def require_file(path: Path, folder_ok: bool = False) -> None:
         raise IngestError(f"{path}: file not found")
     if path.is_file() and path.stat().st_size == 0:
         raise IngestError(f"{path}: empty file")
+
+
+# a number as a logger writes it (NaN and inf spelt out pass here and are refused by check_stream, with the
+# sample named); Python's float() also takes `1_000` and ` 1 `, which no logger writes
+_NUMBER = re.compile(
+    r"[-+]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?|nan|NaN|NAN|inf|Inf|INF|infinity|Infinity)"
+)
+
+
+def parse_number(cell: str) -> float:
+    """A text cell as a float, stricter than float(): raises ValueError for anything but a plain decimal number
+    or a spelt-out NaN/inf (`1_000`, `0x10`, `1e`, ` 1` are refused)."""
+    if _NUMBER.fullmatch(cell) is None:
+        raise ValueError(cell)
+    return float(cell)
+
+
+def require_complete_text(path: Path) -> None:
+    """A text log cut inside its last row ends without a newline: `-0.123` cut to `-0.` still parses."""
+    with open(path, "rb") as handle:
+        handle.seek(0, 2)
+        if handle.tell() == 0:
+            return
+        handle.seek(-1, 2)
+        last = handle.read(1)
+    if last not in (b"\n", b"\r"):
+        raise IngestError(
+            f"{path}: the last row does not end with a newline: the file was cut inside it (truncated "
+            "copy or recording?); if the row is complete, add the newline"
+        )
 
 
 @dataclass
@@ -39,6 +70,7 @@ class Stream:
     gaps_s: list[tuple[float, float]] = field(default_factory=list)
     second_clock_s: np.ndarray | None = None
     notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)  # stated in ingest.json (pipeline.sources.checks)
 
     @property
     def label(self) -> str:

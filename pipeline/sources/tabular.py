@@ -10,7 +10,7 @@ import numpy as np
 
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
-from pipeline.sources.stream import Stream, require_file
+from pipeline.sources.stream import Stream, parse_number, require_complete_text, require_file
 
 
 def _times(spec: StreamSpec, column: np.ndarray | None, n: int) -> np.ndarray:
@@ -21,6 +21,7 @@ def _times(spec: StreamSpec, column: np.ndarray | None, n: int) -> np.ndarray:
 
 def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
     require_file(path)
+    require_complete_text(path)
     try:
         with open(path, newline="", encoding="utf-8-sig") as handle:
             rows = [r for r in csv.reader(handle) if r]
@@ -46,7 +47,7 @@ def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
         for j, i in enumerate(index):
             cell = row[i].strip()
             try:
-                table[number - 2, j] = float(cell) if cell else np.nan
+                table[number - 2, j] = parse_number(cell) if cell else np.nan
             except ValueError:
                 raise IngestError(
                     f"{path}: row {number}, column {header[i]!r}: {cell!r} is not a number"

@@ -15,7 +15,7 @@ from pipeline.errors import IngestError, ParamsError
 from pipeline.fsutil import sha256_file, write_json
 from pipeline.lerobot_io import writer
 from pipeline.params import IngestParams, Params, StreamSpec, load_params
-from pipeline.sources import lerobot_input, registry, resample, units
+from pipeline.sources import checks, lerobot_input, registry, resample, units
 from pipeline.sources.stream import Stream, check_stream
 from pipeline.sources.video import VideoStream
 
@@ -64,6 +64,10 @@ def to_si(stream: Stream, spec: StreamSpec) -> Stream:
         stream.names = (
             [stream.names[i] for i in spec.select] if len(stream.names) > max(spec.select) else stream.names
         )
+    if len(stream.names) != values.shape[1]:
+        stream.names = [f"{spec.feature}[{i}]" for i in range(values.shape[1])]
+    stream.values, stream.unit = values, unit
+    stream.warnings.extend(checks.check_values(stream, spec.unit))
     if spec.names is not None:
         if len(spec.names) != values.shape[1]:
             raise IngestError(f"{where}: {len(spec.names)} names given for {values.shape[1]} channels")
@@ -90,6 +94,9 @@ def prepare_episode(
     by_feature = {}
     for stream, spec in zip(streams, specs, strict=True):
         check_stream(stream, ingest.clock_jump_s)
+        checks.check_one_clock(stream, ingest.clock_jump_s)
+        if not isinstance(stream, VideoStream):
+            checks.check_rate(stream, ingest.fps)
         by_feature[spec.feature] = to_si(stream, spec)
     reference = by_feature[ingest.reference]
     origin = float(reference.shifted()[0])
@@ -99,6 +106,7 @@ def prepare_episode(
         raise IngestError(f"episode {name}: {error}") from None
     if len(grid) < 2:
         raise IngestError(f"episode {name}: the streams overlap for less than two frames")
+    checks.check_frames(name, len(grid), ingest.fps)
     values, valid, names, report = {}, {}, {}, {}
     for feature, stream in by_feature.items():
         entry = {
@@ -121,6 +129,7 @@ def prepare_episode(
             entry["short_gaps_interpolated"] = out.short_gaps
         entry["invalid_frames"] = int((~valid[feature]).sum())
         entry["notes"] = stream.notes
+        entry["warnings"] = stream.warnings
         names[feature] = stream.names
         report[feature] = entry
     sources = sorted({s.source for s in by_feature.values()})
@@ -153,6 +162,8 @@ def read_episodes(ingest: IngestParams) -> tuple[list[Prepared], list[str]]:
         names, episodes, notes = lerobot_input.read_all(ingest.streams, root)
         for name, streams in zip(names, episodes, strict=True):
             prepared.append(prepare_episode(name, streams, ingest.streams, ingest))
+        if not prepared:
+            raise IngestError(f"{root}: the dataset holds no episodes (zero rows)")
         return prepared, notes
     for folder in tqdm(_episode_folders(ingest), desc="ingest: read", unit="episode", leave=False):
         streams = [registry.read_stream(spec, folder / spec.file) for spec in ingest.streams]
@@ -210,6 +221,8 @@ def run(params: Params, out_dir: Path, metrics_path: Path) -> dict:
                     f"{episode.name} {feature}: {entry['invalid_frames']} frame(s) invalid (gaps over "
                     f"{ingest.max_gap_s} s or marked by the source)"
                 )
+            for warning in entry.get("warnings", []):
+                warnings.append(f"{episode.name} {feature} ({entry['source']}): {warning}")
             if entry.get("short_gaps_interpolated"):
                 warnings.append(
                     f"{episode.name} {feature}: {entry['short_gaps_interpolated']} short gap(s) "
