@@ -12,6 +12,7 @@ What is refused and what is only stated (the choice is tested by tests/test_corr
 | speeds beyond a manipulator's (degrees declared as radians, mm as m) | yes | |
 | positions that never leave a few mm of the origin (metres declared as mm) | yes | |
 | angles that never leave ±2π degrees (radians declared as degrees?) | | yes |
+| declared radians beyond two turns (degrees declared as radians, or a motor-side angle) | | yes |
 | unit `1` (not declared) for a feature with a physical unit | | yes |
 | a lone sample far off both neighbours (an unchecked bag's byte flip) | yes | |
 | time going backwards in the file's order, log time included | yes (stream.check_stream, readers) | |
@@ -36,6 +37,7 @@ MAX_FRAMES_PER_EPISODE = 1_000_000  # 2.8 h at 100 fps: beyond it, a clock jump 
 MAX_RATE_HZ = 50_000.0
 MAX_INTERPOLATION = 20  # frames between two samples
 MAX_SPEED = {"rad": 1047.0, "m": 20.0}  # per second: 10,000 rpm; a thrown ball
+MAX_PLAIN_TURNS = 2  # declared radians beyond two turns: stated (degrees as radians, or a motor-side angle)
 MIN_POSITION_SPAN_M = 0.01  # a tracked or computed position that never leaves a centimetre of the origin
 SPIKE_FACTOR = 20.0  # a lone sample this many times the stream's 99th-percentile step off both neighbours
 SPIKE_FLOOR = {"rad": 0.05, "m": 0.01}  # and at least this far (encoder and tracker noise stay far below)
@@ -169,6 +171,13 @@ def check_magnitude(stream: Stream, declared_unit: str) -> list[str]:
             raise IngestError(
                 f"{_where(stream)}: positions never leave {peak:.3g} m of the origin; a manipulator's tip is "
                 "further out: are they metres declared (or labelled by the take's header) as millimetres?"
+            )
+    if declared_unit == "rad" and stream.unit == "rad":
+        peak = float(np.max(np.abs(v)))
+        if peak > MAX_PLAIN_TURNS * 2 * np.pi:
+            warnings.append(
+                f"angles up to {peak:.3g} rad ({peak / (2 * np.pi):.2g} turns): if these are degrees, declare "
+                "unit: deg (a motor-side angle may turn this far: then this is only a note)"
             )
     if declared_unit == "deg" and stream.unit == "rad":
         peak_deg = float(np.degrees(np.max(np.abs(v))))
