@@ -8,8 +8,8 @@ Every stage writes into a temporary sibling of its output and swaps it in at the
   as one: `atomic_dirs`);
 - SIGINT and SIGTERM are held back during the swap (delivered right after it), and `interrupt_on_sigterm`
   turns SIGTERM into the same clean unwinding as Ctrl-C, so a temporary folder is removed on either;
-- a lock beside the output (`.<name>.lock`, flock: released by the kernel however the process ends) makes a
-  second concurrent run fail with a clear message instead of racing the first;
+- a lock beside the output (`.<name>.lock`, flock: released by the kernel however the process ends, the file
+  removed on release) makes a second concurrent run fail with a clear message instead of racing the first;
 - temporary and set-aside folders a killed run left behind are removed by the next run, under the lock;
 - every output folder carries a marker file (`.flexid-output`) naming the stage that wrote it, and a folder
   without it (or with another stage's) is never replaced: `--out .` or `--out datasets` are refused, as are
@@ -119,35 +119,53 @@ def umask() -> int:
     return current
 
 
-@contextlib.contextmanager
-def output_lock(finals: Sequence[Path]) -> Iterator[None]:
-    """Hold `.<name>.lock` beside each output (in name order, so two runs cannot deadlock)."""
-    handles = []
-    try:
-        for final in sorted({Path(f).resolve() for f in finals}):
-            final.parent.mkdir(parents=True, exist_ok=True)
-            path = _lock_path(final)
-            handle = open(path, "a+")  # noqa: SIM115 (held open for the lock's lifetime)
-            handles.append(handle)
-            try:
-                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError as error:
-                if error.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                    raise
-                handle.seek(0)
-                owner = handle.read().strip() or "another process"
-                raise OutputError(
-                    f"{final}: another flexid run ({owner}) is writing this output (lock {path}); wait for it "
-                    "to finish or stop it, then run again"
-                ) from None
+def _acquire(final: Path):
+    """Open and flock `.<name>.lock`; the file is removed on release, so the path is re-checked after the lock
+    is taken (a file unlinked by the previous holder in the meantime is not the lock any more)."""
+    path = _lock_path(final)
+    while True:
+        handle = open(path, "a+")  # noqa: SIM115 (held open for the lock's lifetime)
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as error:
+            if error.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                handle.close()
+                raise
+            handle.seek(0)
+            owner = handle.read().strip() or "another process"
+            handle.close()
+            raise OutputError(
+                f"{final}: another flexid run ({owner}) is writing this output (lock {path}); wait for it "
+                "to finish or stop it, then run again"
+            ) from None
+        try:
+            same = os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
             handle.seek(0)
             handle.truncate()
             handle.write(f"pid {os.getpid()}\n")
             handle.flush()
+            return path, handle
+        handle.close()
+
+
+@contextlib.contextmanager
+def output_lock(finals: Sequence[Path]) -> Iterator[None]:
+    """Hold `.<name>.lock` beside each output (in name order, so two runs cannot deadlock); flock is released
+    by the kernel however the process ends, and the file is removed on a normal release."""
+    held = []
+    try:
+        for final in sorted({Path(f).resolve() for f in finals}):
+            final.parent.mkdir(parents=True, exist_ok=True)
+            held.append(_acquire(final))
         yield
     finally:
-        for handle in reversed(handles):
-            handle.close()  # releases the flock
+        for path, handle in reversed(held):
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()  # while still holding it: a waiting opener re-checks the path
+            handle.close()
 
 
 def _recover(final: Path) -> list[str]:

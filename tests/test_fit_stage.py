@@ -32,7 +32,12 @@ def test_model_folders(fitted):
     root, params, _ = fitted
     for kind in ("forward", "inverse"):
         folder = root / "models" / kind
-        assert {p.name for p in folder.iterdir()} == {"model.safetensors", "config.json", "metrics.json"}
+        assert {p.name for p in folder.iterdir()} == {
+            "model.safetensors",
+            "config.json",
+            "metrics.json",
+            ".flexid-output",  # fsutil's marker: this folder is fit's output
+        }
         config = json.loads((folder / "config.json").read_text())
         assert config["kind"] == kind and config["architecture"]["taps"] == params.fit.network.taps
         assert config["delays_s"]["observation.state"] and len(config["dataset"]["sha256"]) == 64

@@ -166,6 +166,7 @@ def test_a_second_concurrent_run_fails_clearly(tmp_path):
         assert _state(final) == "old"
     _run(tmp_path, "SIGINT", "never", [final])  # the lock is gone with its holder
     assert _state(final) == "new"
+    assert not list(tmp_path.glob(".*.lock"))  # and its file with it
 
 
 def _cli_ingest(cwd: Path, out: str, params: Path) -> subprocess.CompletedProcess:

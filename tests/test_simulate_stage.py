@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline import fsutil
 from pipeline.params import parse_params
 from pipeline.sim import rawlog, sensors
 from pipeline.sources import units
@@ -41,8 +42,8 @@ def _read_mcap(path: Path) -> dict[str, list]:
 def test_episodes_and_files(smoke_run, smoke_params):
     root, metrics = smoke_run
     names = sorted(p.name for p in (root / "raw").iterdir())
-    assert names == ["circle_00", "random_00"]
-    for name in names:
+    assert names == [".flexid-output", "circle_00", "random_00"]  # fsutil's marker: simulate's output
+    for name in names[1:]:
         assert {p.name for p in (root / "raw" / name).iterdir()} == {
             "rig.mcap",
             "tracker.csv",
@@ -187,6 +188,7 @@ def test_failure_leaves_nothing_half_written(smoke_params, tmp_path, monkeypatch
     out = tmp_path / "raw"
     out.mkdir()
     (out / "previous_run").mkdir()  # an earlier complete output must survive a failed run
+    (out / ".flexid-output").write_text(fsutil.marker_text("simulate"))  # ... and it is simulate's output
 
     calls = {"n": 0}
     real = rawlog.write_mcap
@@ -200,7 +202,7 @@ def test_failure_leaves_nothing_half_written(smoke_params, tmp_path, monkeypatch
     monkeypatch.setattr(rawlog, "write_mcap", fail_on_second)
     with pytest.raises(OSError, match="disk full"):
         simulate.run(smoke_params, out, tmp_path / "m.json", tmp_path / "plots")
-    assert [p.name for p in out.iterdir()] == ["previous_run"]
+    assert sorted(p.name for p in out.iterdir()) == [".flexid-output", "previous_run"]
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
     assert not (tmp_path / "m.json").exists()
 
