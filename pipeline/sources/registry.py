@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 from pathlib import Path
 
 from pipeline.errors import IngestError
@@ -25,6 +26,25 @@ def read_stream(spec: StreamSpec, path: Path) -> Stream:
     return streams[0]
 
 
+def episode_file(spec: StreamSpec, folder: Path) -> Path:
+    """The file a stream reads in one episode folder: `files[episode]`, else `file` with `{episode}` put in;
+    a glob pattern must match exactly one file (two matches would make the choice silent)."""
+    try:
+        name = spec.file_for(folder.name)
+    except ValueError as error:
+        raise IngestError(f"{folder}: {error}") from None
+    if not glob.has_magic(name):
+        return folder / name
+    matches = sorted(folder.glob(name))
+    if len(matches) != 1:
+        found = [m.name for m in matches] if matches else "nothing"
+        raise IngestError(
+            f"{folder}: {spec.feature}: the pattern {name!r} must match exactly one file, it matches {found}; "
+            "name the file, or give ingest.streams[].files per episode"
+        )
+    return matches[0]
+
+
 def guess_format(path: Path) -> str:
     if path.is_dir():
         if (path / "meta" / "info.json").is_file():
@@ -33,6 +53,12 @@ def guess_format(path: Path) -> str:
             return "ros"
         raise IngestError(f"{path}: a folder that is neither a LeRobot dataset nor a ROS 2 bag")
     suffix = path.suffix.lower()
+    if (
+        suffix == ".parquet"
+        or path.name == "info.json"
+        or (path.suffix == ".jsonl" and path.parent.name == "meta")
+    ):
+        return "lerobot"  # a file of a LeRobot dataset: inspected as the dataset it belongs to
     if suffix in (".bag", ".db3"):
         return "ros"
     if suffix == ".mcap":
