@@ -480,6 +480,14 @@ CASES = [
     ),
     Case(
         "csv",
+        "a unit that contradicts the feature",
+        _csv(lambda t, q: _csv_text(t, q), spec={**KUKA_CSV, "feature": "observation.tip_position"}),
+        F
+        + r"log\.csv \[q1,q2,q3\] \(observation\.tip_position\): observation\.tip_position holds m, but the "
+        r"stream's unit 'deg' is rad",
+    ),
+    Case(
+        "csv",
         "a flipped byte: one sample off",
         _csv(lambda t, q: _csv_text(t, _with(q, (400, 1), q[400, 1] + 125.5))),
         F + r"log\.csv \[q1,q2,q3\] \(action\): sample 400 .*channel q2 jumps by \+2\.19",
@@ -900,7 +908,7 @@ def test_corpus_counts():
         entry = counts.setdefault(case.format, {"refused": 0, "warned": 0})
         entry["warned" if case.warn else "refused"] += 1
     assert counts == {
-        "csv": {"refused": 12, "warned": 3},
+        "csv": {"refused": 13, "warned": 3},
         "mat": {"refused": 8, "warned": 1},
         "motive_csv": {"refused": 12, "warned": 1},
         "ros": {"refused": 6, "warned": 1},

@@ -42,15 +42,16 @@ MIN_POSITION_SPAN_M = 0.01  # a tracked or computed position that never leaves a
 SPIKE_FACTOR = 20.0  # a lone sample this many times the stream's 99th-percentile step off both neighbours
 SPIKE_FLOOR = {"rad": 0.05, "m": 0.01}  # and at least this far (encoder and tracker noise stay far below)
 # features whose physical quantity DESIGN.md fixes (observation.<stream> of other names are free)
+# (joint positions: rad for a revolute joint, m for a prismatic one)
 FEATURE_UNITS = {
-    "action": "rad",
-    "observation.state": "rad",
-    "observation.link_angle": "rad",
-    "observation.tip_position": "m",
-    "observation.strain": "strain",
-    "observation.force": "N",
-    "observation.torque": "N·m",
-    "observation.delay": "s",
+    "action": ("rad", "m"),
+    "observation.state": ("rad", "m"),
+    "observation.link_angle": ("rad",),
+    "observation.tip_position": ("m",),
+    "observation.strain": ("strain",),
+    "observation.force": ("N",),
+    "observation.torque": ("N·m",),
+    "observation.delay": ("s",),
 }
 
 
@@ -191,16 +192,16 @@ def check_magnitude(stream: Stream, declared_unit: str) -> list[str]:
 def check_declared_unit(stream: Stream, declared_unit: str) -> list[str]:
     """A feature with a physical unit, mapped from a source whose unit was not declared."""
     expected = FEATURE_UNITS.get(stream.feature)
-    if expected is None or stream.unit == expected:
+    if expected is None or stream.unit in expected:
         return []
     if stream.unit == "1" and declared_unit == "1":
         return [
-            f"no unit declared (unit '1'): stored as read, not converted to {expected} and not checked; "
-            "declare the source's unit in params.yaml (ingest.streams[].unit)"
+            f"no unit declared (unit '1'): stored as read, not converted to {' or '.join(expected)} and not "
+            "checked; declare the source's unit in params.yaml (ingest.streams[].unit)"
         ]
     raise IngestError(
-        f"{_where(stream)}: {stream.feature} holds {expected}, but the stream's unit {declared_unit!r} is "
-        f"{stream.unit}; map another feature name, or declare the right unit"
+        f"{_where(stream)}: {stream.feature} holds {' or '.join(expected)}, but the stream's unit "
+        f"{declared_unit!r} is {stream.unit}; map another feature name, or declare the right unit"
     )
 
 
