@@ -590,7 +590,13 @@ def _format_errors(source: str, error: ValidationError) -> str:
         message = item["msg"]
         if item["type"] == "extra_forbidden":
             message = "unknown key (check its spelling and section)"
-        lines.append(f"  {path}: {message} (got {item.get('input')!r})")
+        got = item.get("input")
+        if isinstance(got, dict):  # a whole section: its key path says which; the error says what is wrong
+            lines.append(f"  {path}: {message}")
+            continue
+        shown = repr(got)
+        shown = shown if len(shown) <= 120 else shown[:117] + "..."
+        lines.append(f"  {path}: {message} (got {shown})")
     return "\n".join(lines)
 
 
