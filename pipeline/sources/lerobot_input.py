@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import IngestError
+from pipeline.lerobot_io.writer import offline_environment
 from pipeline.params import StreamSpec
 from pipeline.sources.stream import Stream
 
@@ -62,6 +63,8 @@ def convert_v21(root: Path, work: Path) -> tuple[Path, list[int], list[str]]:
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
+
+    offline_environment()  # the converter's module imports huggingface_hub, which reads it then
     from lerobot.datasets.v30.convert_dataset_v21_to_v30 import convert_dataset
 
     info = _info(root)
@@ -151,6 +154,7 @@ def convert_v21(root: Path, work: Path) -> tuple[Path, list[int], list[str]]:
 
 
 def _metadata(root: Path):
+    offline_environment()  # before lerobot (and huggingface_hub) are imported: they read it then
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     if not (root / "meta" / "info.json").is_file():
@@ -163,6 +167,7 @@ def _metadata(root: Path):
 
 def _table(root: Path, meta) -> tuple[dict[str, np.ndarray], str]:
     """All frames as numpy columns, through lerobot when it opens the dataset, else the parquet files."""
+    offline_environment()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     try:
