@@ -119,15 +119,16 @@ stages:
           cache: false
   export:
     desc: validated artifacts (ONNX + torch.export, metadata, checksums) after the gate (held-back agreement, seed Table 4 closed loop)
-    cmd: flexid export --params params.yaml --models models --aligned datasets/flexarm-aligned --teleop datasets/teleop --out models/export --metrics reports/metrics/export.json
+    cmd: flexid export --params params.yaml --models models --aligned datasets/flexarm-aligned --out models/export --metrics reports/metrics/export.json
     deps:
       - models/forward
       - models/inverse
       - models/delay_rnn
       - datasets/flexarm-aligned
-      - datasets/teleop
       - pipeline/artifacts
+      - pipeline/delay
       - pipeline/stages/export.py
+      - pipeline/stages/fit_delay.py
       - pipeline/sim
       - pipeline/nn
       - pipeline/params.py
@@ -136,6 +137,7 @@ stages:
       - export
       - simulate
       - fit
+      - teleop
       - fit_delay
     outs:
       - models/export

@@ -228,16 +228,13 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
         "--aligned", type=Path, default=config.ALIGNED_DIR, help="the dataset forward/inverse were fitted on"
     )
     p.add_argument(
-        "--teleop", type=Path, default=config.TELEOP_DIR, help="the dataset the delay GRU was fitted on"
-    )
-    p.add_argument(
         "--out", type=Path, default=config.MODELS_DIR / "export", help="artifact folder (replaced)"
     )
 
     def run(args: argparse.Namespace) -> None:
         from pipeline.stages import export
 
-        export.main(args.params, args.models, args.aligned, args.teleop, args.out, args.metrics)
+        export.main(args.params, args.models, args.aligned, args.out, args.metrics)
 
     p.set_defaults(func=run)
 

@@ -20,7 +20,7 @@ from pipeline.artifacts import metadata as meta
 from pipeline.artifacts.standalone import Artifact, ArtifactError, verify
 from pipeline.nn import delay_rnn
 from pipeline.nn import export as nn_export
-from pipeline.stages import align, export, fit, fit_delay, ingest, simulate, teleop_sim
+from pipeline.stages import align, export, fit, fit_delay, ingest, simulate
 
 pytestmark = pytest.mark.slow
 
@@ -43,11 +43,8 @@ def exported(tmp_path_factory, smoke_params):
     ingest.run(params, root / "ds", root / "i.json")
     align.run(params, root / "ds", root / "aligned", root / "a.json", root / "p")
     fit.run(params, root / "aligned", root / "ds", root / "models", root / "f.json", root / "p")
-    teleop_sim.run(params, root / "teleop", root / "t.json")
-    fit_delay.run(params, root / "teleop", root / "models", root / "d.json")
-    metrics = export.run(
-        params, root / "models", root / "aligned", root / "teleop", root / "export", root / "export.json"
-    )
+    fit_delay.run(params, root / "models", root / "d.json")
+    metrics = export.run(params, root / "models", root / "aligned", root / "export", root / "export.json")
     return root, params, metrics
 
 
@@ -76,34 +73,34 @@ def test_feedforward_round_trip(exported, name, backend):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_delay_gru_round_trip_with_explicit_state(exported, backend):
+    from pipeline.delay import baselines
+
     root, params, _ = exported
     artifact = Artifact(root / "export" / "delay_rnn", backend)
-    config = json.loads((root / "models" / "delay_rnn" / "config.json").read_text())
-    window = config["architecture"]["window"]
-    model = delay_rnn.DelayGRU(config["architecture"]["hidden"])
-    model.load_state_dict(load_file(str(root / "models" / "delay_rnn" / "model.safetensors")))
-    rng = np.random.default_rng(0)
-    raw = np.column_stack([rng.uniform(0.01, 0.3, 80), rng.uniform(0, 0.3, 80), rng.normal(0, 3, 80)]).astype(
-        np.float32
+    model, config = delay_rnn.load(root / "models" / "delay_rnn")
+    base = config["architecture"]["base"]
+    _, test, _ = fit_delay.build_episodes(params)
+    x, b, _, _ = fit_delay.gru_inputs(test[:1], baselines.Choice(base["name"], tuple(base["params"].items())))
+    steps = x[0, :: delay_rnn.STEP_TICKS][:60]
+    base_s = np.nan_to_num(b[0, :: delay_rnn.STEP_TICKS][:60], nan=0.1)
+    with torch.no_grad():
+        expected, _ = model(torch.from_numpy(steps[None]))
+    # the runtime's loop: zeros at the episode's start, one call per GRU step, the state carried by hand
+    hidden = np.zeros((1, 1, config["architecture"]["hidden"]), np.float32)
+    got, delays = [], []
+    for t in range(len(steps)):
+        out = artifact.run(features=steps[t : t + 1], base_s=base_s[t : t + 1], hidden=hidden)
+        hidden = out["next_hidden"]
+        got.append(float(out["correction"][0]))
+        delays.append(float(out["delay_s"][0]))
+    np.testing.assert_allclose(got, expected.numpy()[0], rtol=0, atol=params.export.tolerance.hidden)
+    np.testing.assert_allclose(
+        delays, base_s * (1 + expected.numpy()[0]), rtol=0, atol=params.export.tolerance.delay_s
     )
-    expected = delay_rnn.predict(model.eval(), delay_rnn.windows(raw.astype(float), window))
-    # the runtime's loop: reset at each window start, step `window` frames, carry the state by hand
-    got = []
-    for start in range(len(raw) - window + 1):
-        hidden = np.zeros((1, 1, config["architecture"]["hidden"]), np.float32)
-        for t in range(start, start + window):
-            out = artifact.run(features=raw[t : t + 1], hidden=hidden)
-            hidden = out["next_hidden"]
-        got.append(float(out["delay_s"][0]))
-    np.testing.assert_allclose(got, expected, rtol=0, atol=params.export.tolerance.delay_s)
-    # the state matters: stepping from a non-zero state gives a different estimate
-    moved = artifact.run(
-        features=raw[:1], hidden=np.full((1, 1, config["architecture"]["hidden"]), 0.5, np.float32)
-    )
-    fresh = artifact.run(
-        features=raw[:1], hidden=np.zeros((1, 1, config["architecture"]["hidden"]), np.float32)
-    )
-    assert abs(float(moved["delay_s"][0] - fresh["delay_s"][0])) > 100 * params.export.tolerance.delay_s
+    # the state matters: the same features from a non-zero state give a different correction
+    moved = artifact.run(features=steps[:1], base_s=base_s[:1], hidden=np.full_like(hidden, 0.5))
+    fresh = artifact.run(features=steps[:1], base_s=base_s[:1], hidden=np.zeros_like(hidden))
+    assert abs(float(moved["correction"][0] - fresh["correction"][0])) > 100 * params.export.tolerance.hidden
 
 
 def test_metadata_follows_its_schema(exported):
@@ -121,8 +118,10 @@ def test_metadata_follows_its_schema(exported):
             n: writer.sha256_file(folder / n) for n in ("model.onnx", "model.pt2", "examples.npz")
         }
         assert len(data.code.source_sha256) == 64 and data.params["seed"] == params.seed
-        dataset = root / ("teleop" if name == "delay_rnn" else "aligned")
-        assert data.training.dataset_sha256 == nn_export.dataset_hash(dataset)
+        if name == "delay_rnn":  # trained on episodes fit-delay generates from params: no dataset file
+            assert data.training.dataset_sha256 is None and data.params["fit_delay"] is not None
+        else:
+            assert data.training.dataset_sha256 == nn_export.dataset_hash(root / "aligned")
     inverse = meta.ArtifactMetadata.model_validate_json((root / "export/inverse/metadata.json").read_text())
     config = json.loads((root / "models/inverse/config.json").read_text())
     assert inverse.assumptions["lead_s"] == config["delays_s"]["observation.tip_position"]
@@ -220,7 +219,7 @@ def test_perturbed_inverse_model_is_refused_by_the_closed_loop(exported, tmp_pat
     )
     out = tmp_path / "export"
     with pytest.raises(gate.GateError) as refused:
-        export.run(only_inverse, models, root / "aligned", root / "teleop", out, tmp_path / "export.json")
+        export.run(only_inverse, models, root / "aligned", out, tmp_path / "export.json")
     message = str(refused.value)
     assert "inverse is not exported" in message and "closed_loop.centre_error" in message and "by " in message
     assert not out.exists() and not (tmp_path / "export.json").exists()

@@ -14,7 +14,7 @@ specialise the batch dimension), and the tensors' specification that goes into t
 
 from __future__ import annotations
 
-import json
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -170,74 +170,90 @@ def feedforward(folder: Path, name: str) -> Exportable:
 class GRUStep(nn.Module):
     """One step of the delay GRU with its hidden state in and out: the runtime carries the state.
 
-    The trained module reads a window of `window` frames from a zero state; stepping this module `window`
-    times from a zero state gives exactly its output. A runtime that keeps stepping without resetting runs the
-    GRU over a longer history than it was trained on: the gate reports both on held-back episodes."""
+    The fit-delay stage's estimator is base · (1 + g): a baseline's estimate (the best tuned one, named in
+    the model's config) corrected by the GRU's relative output g. The graph takes the four relative features
+    before compression (`pipeline.nn.delay_rnn.features` without its last step) and compresses them itself
+    (sign · log1p|x|, non-finite → 0, as `delay_rnn._compress`), takes the base estimate, and returns the
+    estimate in seconds, g, and the next state. The runtime calls it every `step_ticks` control ticks and
+    holds g in between, as `GRUDelayEstimator` does; stepping from a zero state at an episode's start gives
+    exactly the trained model over that episode."""
 
-    def __init__(self, gru: nn.GRU, head: nn.Linear, feature_scale: Sequence[float], output_divisor: float):
+    def __init__(self, gru: nn.GRU, head: nn.Linear):
         super().__init__()
         self.gru, self.head = gru, head
-        self.register_buffer("feature_scale", torch.tensor(list(feature_scale), dtype=torch.float32))
-        self.output_divisor = float(output_divisor)
 
-    def forward(self, features: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out, next_hidden = self.gru((features * self.feature_scale).unsqueeze(1), hidden)
-        return self.head(out[:, -1]).squeeze(-1) / self.output_divisor, next_hidden
+    def forward(
+        self, features: torch.Tensor, base_s: torch.Tensor, hidden: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        out, next_hidden = self.gru(features.unsqueeze(1), hidden)
+        correction = self.head(out[:, -1]).squeeze(-1)
+        return base_s * (1.0 + correction), correction, next_hidden
 
 
-def delay_gru(folder: Path, name: str, frame_period_s: float) -> Exportable:
-    """The GRU delay estimator saved by the fit-delay stage (`pipeline.nn.delay_rnn.DelayGRU` weights).
+def delay_gru(folder: Path, name: str) -> Exportable:
+    """The GRU delay estimator saved by the fit-delay stage (`pipeline.nn.delay_rnn.load`).
 
-    Reads from config.json: architecture.hidden/window/features/feature_scale; the output divisor (10: the
-    head predicts tenths of seconds) is DelayGRU's."""
-    from safetensors.torch import load_file
-
+    Reads from config.json: architecture.hidden/features/base/control_period_s; the step rate is
+    `pipeline.nn.delay_rnn.STEP_TICKS` control ticks."""
     from pipeline.nn import delay_rnn
 
-    config = json.loads((Path(folder) / "config.json").read_text())
+    model, config = delay_rnn.load(folder)
     arch = config["architecture"]
-    model = delay_rnn.DelayGRU(arch["hidden"])
-    model.load_state_dict(load_file(str(Path(folder) / "model.safetensors")))
-    model.eval()
-    step = GRUStep(model.gru, model.head, arch["feature_scale"], 10.0).eval()
+    # float32: onnxruntime 1.31's GRU kernel has no float64 ("GRU operator does not support double yet"); the
+    # gate measures the float32 graph against the trained float64 model over whole held-back episodes
+    single = copy.deepcopy(model).float()
+    step = GRUStep(single.gru, single.head).eval()
     layers, hidden = model.gru.num_layers, model.gru.hidden_size
-    feature_units = {
-        "observation.delay_observed": "s",
-        "observation.packet_age": "s",
-        "observation.force_error": "N",
-    }
+    dtype = "float32"
+    n = len(arch["features"])
     inputs = [
         TensorSpec(
             "features",
-            "float32",
-            (BATCH, len(arch["features"])),
-            ", ".join(feature_units.get(f, "SI") for f in arch["features"]),
-            "this frame's raw features (the scaling is inside the graph)",
+            dtype,
+            (BATCH, n),
+            "1",
+            "this step's features as pipeline.nn.delay_rnn.features computes them (relative to base_s, "
+            "compressed by sign·log1p|x|, non-finite → 0)",
             tuple(arch["features"]),
         ),
         TensorSpec(
+            "base_s", dtype, (BATCH,), "s", f"the base estimator's estimate now ({arch['base']['name']})"
+        ),
+        TensorSpec(
             "hidden",
-            "float32",
+            dtype,
             (layers, BATCH, hidden),
             "1",
-            "the GRU state from the previous step (zeros at the start of a window)",
+            "the GRU state from the previous step (zeros at the start)",
         ),
     ]
     outputs = [
-        TensorSpec("delay_s", "float32", (BATCH,), "s", "the estimated current one-way delay"),
+        TensorSpec("delay_s", dtype, (BATCH,), "s", "base_s · (1 + correction): the estimated round trip"),
         TensorSpec(
-            "next_hidden", "float32", (layers, BATCH, hidden), "1", "feed back as `hidden` at the next frame"
+            "correction",
+            dtype,
+            (BATCH,),
+            "1",
+            "the GRU's relative correction g (hold it until the next step)",
+        ),
+        TensorSpec(
+            "next_hidden", dtype, (layers, BATCH, hidden), "1", "feed back as `hidden` at the next step"
         ),
     ]
-    example = (torch.zeros(2, len(arch["features"])), torch.zeros(layers, 2, hidden))
+    torch_dtype = getattr(torch, dtype)
+    example = (
+        torch.zeros(2, n, dtype=torch_dtype),
+        torch.full((2,), 0.1, dtype=torch_dtype),
+        torch.zeros(layers, 2, hidden, dtype=torch_dtype),
+    )
+    period = float(arch.get("control_period_s", 0.002))
     assumptions = {
-        "frame_period_s": frame_period_s,
-        "window_frames": arch["window"],
-        "state": (
-            f"trained on windows of {arch['window']} frames from a zero state: to reproduce the trained model "
-            f"exactly, reset `hidden` to zeros and step {arch['window']} frames; stepping on without reset is "
-            "measured in validation.continuous"
-        ),
+        "control_period_s": period,
+        "step_ticks": delay_rnn.STEP_TICKS,
+        "base": arch["base"],
+        "output": arch.get("output"),
+        "state": "reset hidden to zeros at an episode's start; call every step_ticks control ticks, hold g between",
+        "precision": "float32 graph of a float64-trained GRU (onnxruntime's GRU has no float64 kernel)",
     }
     return Exportable(
         name,
@@ -246,7 +262,7 @@ def delay_gru(folder: Path, name: str, frame_period_s: float) -> Exportable:
         inputs,
         outputs,
         example,
-        "GRU delay estimator, one frame per call, hidden state explicit",
+        "GRU delay estimator (a correction to the best baseline), one step per call, hidden state explicit",
         state={"next_hidden": "hidden"},
         assumptions=assumptions,
         config=config,

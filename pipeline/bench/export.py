@@ -64,7 +64,7 @@ def _eager(folder: Path, name: str, models_dir: Path, metadata: dict):
     if metadata["kind"] == "feedforward":
         return modules.feedforward(source, name).module
     if metadata["kind"] == "recurrent_step":
-        return modules.delay_gru(source, name, metadata["assumptions"]["frame_period_s"]).module
+        return modules.delay_gru(source, name).module
     return None
 
 

@@ -70,34 +70,6 @@ def held_back_rows(dataset_dir: Path, config: dict, folder: Path) -> tuple[np.nd
     ], f"test rows of {dataset_dir} ({split['scheme']} split {split['fractions']}, seed {split['seed']})"
 
 
-def delay_episodes(
-    dataset_dir: Path, params: Params, config: dict, folder: Path
-) -> list[dict[str, np.ndarray]]:
-    """The held-back teleop episodes (every `fit_delay.test_every`-th), raw features and the true delay."""
-    _check_dataset(dataset_dir, config, folder)
-    if params.fit_delay is None:
-        raise ParamsError("params: the fit_delay section is missing; it says which episodes were held back")
-    features = config["architecture"]["features"]
-    dataset = reader.open_dataset(dataset_dir)
-    cols = reader.columns(dataset, [*features, "observation.delay"])
-    every = params.fit_delay.test_every
-    out = []
-    for index, part in enumerate(reader.episode_slices(dataset)):
-        if index % every == every - 1:
-            n = part.stop - part.start
-            out.append(
-                {
-                    "features": np.column_stack([cols[f][part].reshape(n, -1) for f in features]).astype(
-                        np.float32
-                    ),
-                    "delay_s": cols["observation.delay"][part].reshape(-1).astype(float),
-                }
-            )
-    if not out:
-        raise FlexidError(f"{dataset_dir}: no held-back episodes (fit_delay.test_every {every})")
-    return out
-
-
 def _formats(exportable: modules.Exportable, opset: int):
     import onnx
 
@@ -186,83 +158,95 @@ def gate_feedforward(name: str, models_dir: Path, aligned_dir: Path, params: Par
     }
 
 
-def gate_delay(name: str, models_dir: Path, teleop_dir: Path, params: Params) -> dict:
+def gate_delay(name: str, models_dir: Path, params: Params) -> dict:
+    """The delay GRU on held-back episodes: the fit-delay stage's own test episodes (fresh seeds and the test
+    traces, rebuilt from params by `pipeline.stages.fit_delay.build_episodes`), features and base estimates
+    as it computes them (`fit_delay.gru_inputs`)."""
     import torch
 
+    from pipeline.delay import baselines
     from pipeline.nn import delay_rnn
+    from pipeline.stages import fit_delay
 
     cfg = params.export
     folder = models_dir / name
-    fps = float(reader.provenance(teleop_dir).get("fps") or (params.teleop.fps if params.teleop else 100))
-    exportable = modules.delay_gru(folder, name, 1.0 / fps)
+    if params.teleop is None or params.fit_delay is None:
+        raise ParamsError("params: the teleop and fit_delay sections say which episodes were held back")
+    exportable = modules.delay_gru(folder, name)
+    model, config = delay_rnn.load(folder)
     program, proto, runners = _formats(exportable, cfg.opset)
-    window = exportable.config["architecture"]["window"]
-    episodes = delay_episodes(teleop_dir, params, exportable.config, folder)
-    source = f"held-back episodes of {teleop_dir} (every {params.fit_delay.test_every}th)"
-    # the trained model on its windows, and the step artifact over the same windows from a zero state
-    windows_raw = np.concatenate(
-        [
-            np.lib.stride_tricks.sliding_window_view(e["features"], (window, e["features"].shape[1]))[:, 0]
-            for e in episodes
-        ]
-    )
-    windows_raw = windows_raw[_spread(len(windows_raw), cfg.held_back_rows)]
-    trained = exportable.module  # GRUStep shares the trained GRU's weights
-    gru_model = delay_rnn.DelayGRU(trained.gru.hidden_size)
-    gru_model.gru, gru_model.head = trained.gru, trained.head
-    windowed = delay_rnn.predict(
-        gru_model.eval(),
-        windows_raw.astype(float) * np.asarray(exportable.config["architecture"]["feature_scale"]),
-    )
-    hidden0 = np.zeros((trained.gru.num_layers, len(windows_raw), trained.gru.hidden_size), np.float32)
-    tolerance = {"delay_s": cfg.tolerance.delay_s, "next_hidden": cfg.tolerance.hidden}
+    _, test, _ = fit_delay.build_episodes(params)
+    test = [test[i] for i in _spread(len(test), max(2, cfg.held_back_rows // 128))]
+    base = config["architecture"]["base"]
+    choice = baselines.Choice(base["name"], tuple((k, v) for k, v in base["params"].items()))
+    x, b, target_ratio, scored = fit_delay.gru_inputs(test, choice)
+    source = f"{len(test)} of fit-delay's held-back episodes (test seeds and test traces)"
+    steps = x[:, :: delay_rnn.STEP_TICKS]
+    base_steps = np.nan_to_num(b[:, :: delay_rnn.STEP_TICKS], nan=0.0)
+    with torch.no_grad():
+        g, _ = model(torch.from_numpy(steps))
+    g = g.numpy()
+    hidden0 = np.zeros((model.gru.num_layers, len(test), model.gru.hidden_size))
+    tolerance = {
+        "delay_s": cfg.tolerance.delay_s,
+        "correction": cfg.tolerance.hidden,
+        "next_hidden": cfg.tolerance.hidden,
+    }
     checks = []
+    estimates = {}
     for fmt, run in runners.items():
-        stepped, _ = gate.step_through(run, windows_raw, hidden0)
-        error = float(np.max(np.abs(stepped[:, -1] - windowed)))
+        hidden = hidden0
+        outs, corrections = [], []
+        for t in range(steps.shape[1]):
+            delay, correction, hidden = run(
+                np.ascontiguousarray(steps[:, t], np.float32),
+                np.ascontiguousarray(base_steps[:, t], np.float32),
+                np.ascontiguousarray(hidden, np.float32),
+            )
+            outs.append(delay)
+            corrections.append(correction)
+        estimates[fmt] = np.stack(outs, axis=1)
+        error = float(np.max(np.abs(np.stack(corrections, axis=1) - g)))
         checks.append(
             gate.check(
-                f"{fmt}.delay_s.window_max_abs_error",
+                f"{fmt}.correction.episode_max_abs_error",
                 error,
-                cfg.tolerance.delay_s,
-                "s",
-                f"{window} steps from a zero state against the trained windowed model, {len(windows_raw)} held-back windows",
+                cfg.tolerance.hidden,
+                "1",
+                f"stepped through each whole episode from a zero state against the trained model, {len(test)} episodes × {steps.shape[1]} steps",
             )
         )
-    # one step from the states the in-memory module reaches half-way through each window
+    # one step from the states the in-memory model reaches half-way through each episode
+    half = steps.shape[1] // 2
     with torch.no_grad():
-        _, mid_state = trained.gru(
-            torch.from_numpy(windows_raw[:, : window // 2] * trained.feature_scale.numpy())
-        )
-    step_inputs = [windows_raw[:, window // 2], mid_state.numpy()]
+        _, mid_state = model(torch.from_numpy(steps[:, :half]))
+    step_inputs = [steps[:, half], base_steps[:, half], mid_state.numpy()]
     step_checks, reference = gate.agreement(
-        exportable, runners, step_inputs, tolerance, "held-back frames, mid-window states"
+        exportable, runners, step_inputs, tolerance, "held-back steps, mid-episode states"
     )
     checks += step_checks
-    # what a runtime that never resets gets: the step artifact run through each whole episode
-    onnx_run = runners["onnxruntime"]
-    continuous, windowed_err = [], []
-    for e in episodes:
-        h = np.zeros((trained.gru.num_layers, 1, trained.gru.hidden_size), np.float32)
-        est, _ = gate.step_through(onnx_run, e["features"][None], h)
-        continuous.append(np.abs(est[0, window - 1 :] - e["delay_s"][window - 1 :]))
-        w = delay_rnn.windows(e["features"].astype(float), window)
-        windowed_err.append(np.abs(delay_rnn.predict(gru_model, w) - e["delay_s"][window - 1 :]))
+    with np.errstate(invalid="ignore"):
+        truth = b * (1.0 + target_ratio)
+        held = np.repeat(estimates["onnxruntime"], delay_rnn.STEP_TICKS, axis=1)[:, : x.shape[1]]
+        error_s = np.abs(held - truth)[scored]
+        base_error_s = np.abs(b - truth)[scored]
     results = {
-        "held_back_windows": len(windows_raw),
-        "held_back_episodes": len(episodes),
+        "held_back_episodes": len(test),
         "mae_ms": {
-            "windowed_from_zero_state": round(float(np.mean(np.concatenate(windowed_err))) * 1e3, 3),
-            "continuous_stepping": round(float(np.mean(np.concatenate(continuous))) * 1e3, 3),
-            "note": "the same held-back frames; continuous: the step artifact never reset over each episode",
+            "artifact_onnxruntime": round(float(np.nanmean(error_s)) * 1e3, 3),
+            "base_alone": round(float(np.nanmean(base_error_s)) * 1e3, 3),
+            "base": base,
+            "note": "round-trip estimate against the target on the scored ticks of the same held-back episodes",
         },
     }
-    pick = _spread(len(step_inputs[0]), cfg.example_rows)
+    pick = _spread(len(test), cfg.example_rows)
     examples = {
         "input.features": step_inputs[0][pick],
-        "input.hidden": np.ascontiguousarray(step_inputs[1][:, pick]),
+        "input.base_s": step_inputs[1][pick],
+        "input.hidden": np.ascontiguousarray(step_inputs[2][:, pick]),
         "output.delay_s": reference[0][pick],
-        "output.next_hidden": np.ascontiguousarray(reference[1][:, pick]),
+        "output.correction": reference[1][pick],
+        "output.next_hidden": np.ascontiguousarray(reference[2][:, pick]),
     }
     return {
         "exportable": exportable,
@@ -273,14 +257,12 @@ def gate_delay(name: str, models_dir: Path, teleop_dir: Path, params: Params) ->
         "data": source,
         "examples": examples,
         "tolerance": tolerance,
-        "period": 0.002,  # the teleoperation control period (seed 000: 500 Hz)
+        "period": float(config["architecture"].get("control_period_s", 0.002)),
         "folder": folder,
     }
 
 
-def run(
-    params: Params, models_dir: Path, aligned_dir: Path, teleop_dir: Path, out_dir: Path, metrics_path: Path
-) -> dict:
+def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metrics_path: Path) -> dict:
     if params.export is None:
         raise ParamsError("params: the export section is missing")
     cfg = params.export
@@ -294,7 +276,7 @@ def run(
         if name in ("forward", "inverse"):
             gated[name] = gate_feedforward(name, models_dir, aligned_dir, params)
         else:
-            gated[name] = gate_delay(name, models_dir, teleop_dir, params)
+            gated[name] = gate_delay(name, models_dir, params)
         for c in gated[name]["checks"]:
             log.info("%s: %s %s %s (threshold %s)", name, c.name, c.value, c.unit, c.threshold)
     failures = []
@@ -359,19 +341,7 @@ def run(
     return metrics
 
 
-def main(
-    params_path: Path,
-    models_dir: Path,
-    aligned_dir: Path,
-    teleop_dir: Path,
-    out_dir: Path,
-    metrics_path: Path,
-) -> dict:
+def main(params_path: Path, models_dir: Path, aligned_dir: Path, out_dir: Path, metrics_path: Path) -> dict:
     return run(
-        load_params(params_path),
-        Path(models_dir),
-        Path(aligned_dir),
-        Path(teleop_dir),
-        Path(out_dir),
-        Path(metrics_path),
+        load_params(params_path), Path(models_dir), Path(aligned_dir), Path(out_dir), Path(metrics_path)
     )
