@@ -216,8 +216,8 @@ export:                        # validated artifacts (ONNX + torch.export) in mo
   tolerance:                   # largest |exported − in-memory| output on held-back inputs
     forward_m: 1.0e-6          # 1 µm (float64); the tracker's noise is 100 µm
     inverse_rad: 1.0e-6        # 1 µrad (float64); one encoder count is 63 µrad
-    delay_s: 1.0e-5            # 10 µs (float32) against the 2 ms control period
-    hidden: 1.0e-4             # the GRU's state (float32, in [-1, 1])
+    delay_s: 1.0e-5            # 10 µs against the 2 ms control period
+    hidden: 1.0e-4             # the GRU's state and relative correction (dimensionless; a float32 graph)
   closed_loop:                 # seed Table 4: the inverse model drives the simulated arm along the circle
     enabled: true
     radius_error_max_mm: 1.0   # the seed's network: 1.0 mm (rigid IK 6.7 mm)

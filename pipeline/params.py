@@ -612,8 +612,8 @@ class ExportToleranceParams(Strict):
 
     forward_m: Positive = 1e-6  # 1 µm (float64 network); the tracker's noise is 100 µm
     inverse_rad: Positive = 1e-6  # 1 µrad (float64 network); one encoder count is 63 µrad
-    delay_s: Positive = 1e-5  # 10 µs (float32 GRU) against a 2 ms control period
-    hidden: Positive = 1e-4  # the GRU's state (float32, values in [-1, 1])
+    delay_s: Positive = 1e-5  # 10 µs against a 2 ms control period
+    hidden: Positive = 1e-4  # the GRU's state and relative correction (dimensionless; a float32 graph)
 
 
 class ExportClosedLoopParams(Strict):
