@@ -109,7 +109,7 @@ def run(artifacts_dir: Path, models_dir: Path, calls: int) -> dict:
         metadata = artifact.metadata
         eager = _eager(folder, name, Path(models_dir), metadata)
         if eager is not None:
-            tensors = [torch.from_numpy(feed[s["name"]]) for s in metadata["inputs"]]
+            tensors = [torch.from_numpy(feed[s["name"]].astype(s["dtype"])) for s in metadata["inputs"]]
 
             def call(m=eager, t=tensors):
                 with torch.no_grad():
