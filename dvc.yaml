@@ -56,7 +56,7 @@ stages:
       - reports/metrics/align.json:
           cache: false
   fit:
-    desc: Levenberg–Marquardt forward and inverse networks (with and without alignment) → models/
+    desc: networks by feature name (forward, inverse; by episode, LOEO interval, baselines beside) → models/
     cmd: flexid fit --params params.yaml --aligned datasets/flexarm-aligned --unaligned datasets/flexarm --models models --metrics reports/metrics/fit.json --plots reports/plots
     deps:
       - datasets/flexarm-aligned
@@ -76,6 +76,26 @@ stages:
           cache: false
     metrics:
       - reports/metrics/fit.json:
+          cache: false
+  real:
+    desc: public real recordings (DaISy, KUKA KR300, TIAGo, SO-101) through ingest, align, fit → real.json
+    cmd: flexid real --params params.yaml --metrics reports/metrics/real.json
+    deps:
+      - ${real.root}
+      - pipeline/nn
+      - pipeline/stages/real.py
+      - pipeline/stages/fit.py
+      - pipeline/stages/ingest.py
+      - pipeline/stages/align.py
+      - pipeline/sources
+      - pipeline/align
+      - pipeline/params.py
+    params:
+      - seed
+      - real
+      - fit
+    metrics:
+      - reports/metrics/real.json:
           cache: false
   teleop-sim:
     desc: the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)

@@ -146,10 +146,22 @@ fit:
   # "default": the network and trainlm settings below. "seed": the seed's ten hidden layers and its
   # trainlm settings (5000 epochs, min gradient 1e-15, 1000 validation failures, mu max 1e60)
   preset: default
+  # Models by feature name (and channel: names from meta/info.json, or indices): any number of inputs and
+  # outputs, units from meta/flexid.json. input_taps [0] and no output_taps: the static map; more input
+  # taps: a time-delay network; output_taps (frames, >= 1): NARX. training: series_parallel (LM on
+  # measured past outputs) or free_run (then also Adam on the simulation error over short horizons).
+  models:
+    - name: forward            # commanded joint angles -> tracked tip (m)
+      inputs: [{feature: action}]
+      outputs: [{feature: observation.tip_position}]
+      input_taps: [0, 5, 10, 20, 40]   # 0.4 s of command history: a servo lag is a filter, not a delay
+    - name: inverse            # desired tip -> joint commands (rad)
+      inputs: [{feature: observation.tip_position}]
+      outputs: [{feature: action}]
+      input_taps: [0, 5, 10, 20, 40]
   network:
-    hidden: [20]               # one hidden layer; the seed's ten-layer network is fitted beside it
+    hidden: [20]               # one hidden layer
     activation: logsig         # sigmoid hidden layers, linear output, scaling to [-1, 1]
-    taps: [0, 5, 10, 20, 40]   # NARX input history in frames (0.4 s): a servo lag is a filter, not a delay
   lm:                          # MATLAB trainlm's defaults, but epochs (trainlm: 1000), to keep the pipeline within minutes
     epochs: 40
     goal: 0.0
@@ -161,13 +173,43 @@ fit:
     max_fail: 6
     time_s: 3600               # a safety net only: a fit stopped by the clock is not reproducible
     chunk_rows: 4096
-  split: random                # the seed's 70/15/15 random split for the exported models; contiguous beside it
+  free_run:                    # for models with training: free_run
+    horizon_frames: 50
+    epochs: 5
+    lr: 1.0e-3
+    max_fail: 10
+  # auto: by episode (train/val/test episodes disjoint) with >= 3 episodes, else contiguous blocks
+  # separated by the model's memory. The frame-random split leaks neighbouring frames: comparison only.
+  split: auto
   fractions: [0.7, 0.15, 0.15]
-  dual_input_inverse: false    # the seed's proposal: desired tip and measured motor angles as inputs
-  compare_unaligned: true
-  compare_static: true         # the seed's static map (taps [0]) beside the NARX default
-  compare_seed_network: true
+  loeo: true                   # headline: leave-one-episode-out, mean and 95 % interval over folds
+  loeo_max_folds: 100
+  compare_unaligned: true      # paired per fold: what alignment buys
+  compare_static: false        # the seed's static map (taps [0]) beside, paired per fold (costs a fit per fold)
+  compare_seed_network: false  # the seed's ten-layer network, epoch-capped, paired per fold (slow)
+  compare_random_split: false  # the seed's frame-random split, labelled as leaking
   seed_network_epochs: 3       # the ten-layer network is slow (about 3 epochs/s here)
+  anchors:                     # the field's tools on the same split: SysIdentPy NARX (FROLS) and N4SID
+    sysidentpy: true
+    sysidentpy_degree: 2
+    sysidentpy_ylag: 2
+    sysidentpy_xlag: 2
+    sysidentpy_terms: 10
+    n4sid: true
+    n4sid_order: 6
+    n4sid_block_rows: 10
+
+evaluate:                      # `flexid evaluate`: a saved model on any dataset with the same features
+  model: models/forward
+  dataset: datasets/flexarm-aligned
+  episodes: all                # or a list of episode indices
+
+real:                          # stage `real`: public real recordings -> reports/metrics/real.json
+  root: ../shared/data/real
+  max_lag_s: 0.1               # KUKA delay window: the transmission's lag is a few ms
+  kuka_taps: [0, 5, 10, 20]    # reference history in frames at 250 Hz (80 ms)
+  fractions: [0.6, 0.2, 0.2]   # KUKA: contiguous blocks, separated by the model's memory
+
 teleop:                        # seed 000: the iiwa 7 R800 behind a network channel
   repo_id: flexid/teleop
   fps: 100                     # encoders at 100 Hz (physics 1 kHz, control and packets 500 Hz)

@@ -19,7 +19,9 @@ STAGE_HELP = {
     "simulate": "run the simulated flexible arm (Exudyn) and write raw logs (MCAP, Motive CSV, ground truth)",
     "ingest": "raw logs (bags, MCAP, Motive CSV, CSV, .mat, video, LeRobot) → one LeRobot v3 dataset",
     "align": "per-joint delays (wave prior + cross-correlation), tracker clock offset, lead sweep, aligned dataset",
-    "fit": "Levenberg–Marquardt forward (joints → tip) and inverse (tip → commands) networks → models/",
+    "fit": "networks by feature name (static, time-delay, NARX) by Levenberg–Marquardt, baselines beside → models/",
+    "evaluate": "apply a saved model to any dataset with the same features (one-step, free-run, baselines)",
+    "real": "the public real recordings (DaISy, KUKA KR300, TIAGo, SO-101): delays and models → real.json",
     "teleop-sim": "the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)",
     "fit-delay": "the GRU delay estimator on the teleop logs, against last-observed, EWMA and RLS baselines",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
@@ -126,11 +128,13 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
         sub,
         "fit",
         (
-            "Train the seed's forward model (commanded joint angles → tip position) and inverse model (desired "
-            "tip → motor commands) with a Levenberg–Marquardt trainer that follows MATLAB's trainlm (μ schedule, "
-            "every stopping rule, best-validation weights restored), on the aligned dataset; the same fits on "
-            "the unaligned dataset, on random and contiguous splits, and the seed's ten-layer network are "
-            "reported beside them. Writes models/forward and models/inverse (safetensors + config)."
+            "Train the models fit.models names by feature (and channel): inputs and outputs of any name and "
+            "unit, input taps (a time-delay network) and output taps (NARX), with a Levenberg–Marquardt trainer "
+            "that follows MATLAB's trainlm (and optionally Adam on the free-run error). Scores are on episodes "
+            "the model never saw (or blocks separated by its memory), one-step and free-run, with a "
+            "leave-one-episode-out interval, beside the trivial predictor, a linear ARX/FIR with the same taps "
+            "and the anchors (SysIdentPy, N4SID). Default: the seed's forward (commands → tip) and inverse "
+            "(tip → commands) models. Writes models/<name> (safetensors + config)."
         ),
         "fit.json",
     )
@@ -149,6 +153,49 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
         fit.main(args.params, args.aligned, args.unaligned, args.models, args.metrics, args.plots)
 
     p.set_defaults(func=run)
+
+    e = sub.add_parser(
+        "evaluate",
+        help=STAGE_HELP["evaluate"],
+        description=(
+            "Run a model folder written by `flexid fit` on any dataset with the same features (and units): "
+            "one-step and free-run scores per output channel in the shape of fit.json, the trivial and linear "
+            "baselines trained with the model beside it, and a warning counting the rows whose inputs are "
+            "outside the training range. --model/--dataset override the params' evaluate section."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    e.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file (its evaluate section)")
+    e.add_argument("--model", type=Path, default=None, help="model folder (default: evaluate.model)")
+    e.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: evaluate.dataset)")
+    e.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "evaluate.json", help="metrics JSON")
+
+    def run_evaluate(args: argparse.Namespace) -> None:
+        from pipeline.stages import evaluate
+
+        evaluate.main(args.params, args.model, args.dataset, args.metrics)
+
+    e.set_defaults(func=run_evaluate)
+
+    r = _stage_parser(
+        sub,
+        "real",
+        (
+            "Run flexid's ingest, align and fit on the public real recordings under real.root: the DaISy robot "
+            "arm (ARX(n, n) for n = 2..10, the anchors SysIdentPy and N4SID, flexid's NARX, one-step and "
+            "free-run), the KUKA KR300 (command → link and motor → link delays per axis, reference → link "
+            "models against 'link = reference' and ARX), TIAGo and SO-101 delays, and the refusals. Writes "
+            "reports/metrics/real.json. Parameters: the real section (and fit for the network settings)."
+        ),
+        "real.json",
+    )
+
+    def run_real(args: argparse.Namespace) -> None:
+        from pipeline.stages import real
+
+        real.main(args.params, args.metrics)
+
+    r.set_defaults(func=run_real)
 
 
 def _add_teleop(sub: argparse._SubParsersAction) -> None:

@@ -331,9 +331,6 @@ class LMParams(Strict):
 class NetworkParams(Strict):
     hidden: Annotated[list[Annotated[int, Field(ge=1, le=1024)]], Field(min_length=1, max_length=20)] = [20]
     activation: Literal["logsig", "tansig"] = "logsig"
-    taps: Annotated[list[Annotated[int, Field(ge=0, le=100)]], Field(min_length=1)] = [
-        0
-    ]  # NARX input history
 
 
 # The seed's settings (DESIGN.md): ten hidden layers, and trainlm stopped at 5000 epochs, gradient 1e-15,
@@ -341,26 +338,128 @@ class NetworkParams(Strict):
 SEED_NETWORK = {"hidden": [10] * 10}
 SEED_LM = {"epochs": 5000, "min_grad": 1e-15, "max_fail": 1000, "mu_max": 1e60}
 
+Tap = Annotated[int, Field(ge=0, le=1000)]
+
+
+class SignalParams(Strict):
+    """One dataset feature, all its channels or some (by name from meta/info.json, or by index)."""
+
+    feature: Annotated[str, Field(min_length=1)]
+    channels: list[str | int] | None = None
+
+
+class FreeRunParams(Strict):
+    """Training on the simulation error: Adam over windows of `horizon_frames` in which the network is fed
+    its own past outputs, started from the series-parallel (LM) solution; validation-stopped."""
+
+    horizon_frames: Annotated[int, Field(ge=2, le=10000)] = 50
+    epochs: Annotated[int, Field(ge=1)] = 100
+    lr: Positive = 1e-3
+    max_fail: Annotated[int, Field(ge=1)] = 10
+
+
+class ModelSpecParams(Strict):
+    """A model by feature names: y(t) = f(u(t − k) for k in input_taps, y(t − k) for k in output_taps).
+
+    No output taps and input taps [0]: the static map; more input taps: a time-delay network (FIR-like);
+    output taps: NARX. Forward and inverse models are two such specifications."""
+
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+$")]
+    inputs: Annotated[list[SignalParams], Field(min_length=1)]
+    outputs: Annotated[list[SignalParams], Field(min_length=1)]
+    input_taps: Annotated[list[Tap], Field(min_length=1)] = [0]
+    output_taps: list[Annotated[int, Field(ge=1, le=1000)]] = []
+    training: Literal["series_parallel", "free_run"] = "series_parallel"  # free_run: also tune on it
+
+    @field_validator("input_taps", "output_taps")
+    @classmethod
+    def _distinct(cls, taps: list[int]) -> list[int]:
+        if len(set(taps)) != len(taps):
+            raise ValueError(f"taps must be distinct, got {taps}")
+        return sorted(taps)
+
+    @model_validator(mode="after")
+    def _free_run_needs_feedback(self) -> ModelSpecParams:
+        if self.training == "free_run" and not self.output_taps:
+            raise ValueError(f"model {self.name!r}: training free_run needs output_taps (a NARX)")
+        return self
+
+
+def _default_models() -> list[ModelSpecParams]:
+    taps = [0, 5, 10, 20, 40]
+    return [
+        ModelSpecParams(
+            name="forward",
+            inputs=[SignalParams(feature="action")],
+            outputs=[SignalParams(feature="observation.tip_position")],
+            input_taps=taps,
+        ),
+        ModelSpecParams(
+            name="inverse",
+            inputs=[SignalParams(feature="observation.tip_position")],
+            outputs=[SignalParams(feature="action")],
+            input_taps=taps,
+        ),
+    ]
+
+
+class AnchorParams(Strict):
+    """The field's reference tools on the same rows: SysIdentPy's polynomial NARX (FROLS) and N4SID."""
+
+    sysidentpy: bool = True
+    sysidentpy_degree: Annotated[int, Field(ge=1, le=3)] = 2
+    sysidentpy_ylag: Annotated[int, Field(ge=1, le=50)] = 2
+    sysidentpy_xlag: Annotated[int, Field(ge=1, le=100)] = 2
+    sysidentpy_terms: Annotated[int, Field(ge=1, le=200)] = 10
+    n4sid: bool = True
+    n4sid_order: Annotated[int, Field(ge=1, le=50)] = 6
+    n4sid_block_rows: Annotated[int, Field(ge=2, le=200)] = 10
+
 
 class FitParams(Strict):
     preset: Literal["default", "seed"] = "default"  # seed: the seed's network and trainlm settings
+    models: Annotated[list[ModelSpecParams], Field(min_length=1)] = _default_models()
     network: NetworkParams = NetworkParams()
     lm: LMParams = LMParams()
-    split: Literal["random", "contiguous"] = "random"  # the split of the exported models
+    free_run: FreeRunParams = FreeRunParams()
+    # the split of the exported models: auto = by episode where there are >= 3 episodes, else contiguous
+    # blocks per episode separated by a gap of the model's memory. The frame-random split leaks
+    # neighbouring frames and is only ever a labelled comparison (compare_random_split), never exported.
+    split: Literal["auto", "episode", "blocks"] = "auto"
     fractions: Annotated[list[float], Field(min_length=3, max_length=3)] = [0.7, 0.15, 0.15]
-    dual_input_inverse: bool = False  # the seed's proposal: desired tip and measured motor angles in
+    loeo: bool = True  # leave-one-episode-out headline: mean and 95 % interval over folds
+    loeo_max_folds: Annotated[int, Field(ge=2, le=1000)] = 100
     compare_unaligned: bool = True  # also fit on the unaligned dataset, to show what alignment buys
-    compare_static: bool = True  # also fit without input taps (the seed's static map)
-    compare_seed_network: bool = True  # also fit the seed's ten-layer network, epoch-capped
+    compare_static: bool = False  # also fit without taps (the seed's static map), paired per fold
+    compare_seed_network: bool = False  # also fit the seed's ten-layer network, epoch-capped
+    compare_random_split: bool = False  # also the frame-random split, labelled as leaking
     # an epoch cap, not a time cap: a fit stopped by the clock is not reproducible
     seed_network_epochs: Annotated[int, Field(ge=1)] = 60
+    anchors: AnchorParams = AnchorParams()
 
     _fractions = field_validator("fractions")(_split_fractions)
+
+    @field_validator("models")
+    @classmethod
+    def _unique_names(cls, models: list[ModelSpecParams]) -> list[ModelSpecParams]:
+        names = [m.name for m in models]
+        if len(set(names)) != len(names):
+            raise ValueError(f"model names must be distinct, got {names}")
+        return models
 
     def effective(self) -> tuple[NetworkParams, LMParams]:
         if self.preset == "default":
             return self.network, self.lm
         return self.network.model_copy(update=SEED_NETWORK), self.lm.model_copy(update=SEED_LM)
+
+
+class EvaluateParams(Strict):
+    """`flexid evaluate`: a saved model on another dataset with the same features."""
+
+    model: Annotated[str, Field(min_length=1)] = "models/forward"
+    dataset: Annotated[str, Field(min_length=1)] = "datasets/flexarm-aligned"
+    # which episodes to score: all (a dataset the model never saw) or the trained model's test episodes
+    episodes: Literal["all"] | list[Annotated[int, Field(ge=0)]] = "all"
 
 
 class TeleopParams(Strict):
@@ -396,12 +495,25 @@ class FitDelayParams(Strict):
     rls_forgetting: Annotated[float, Field(gt=0, le=1)] = 0.99
 
 
+class RealParams(Strict):
+    """Stage `real`: the public real recordings (DaISy, KUKA KR300, TIAGo, SO-101) through ingest, align, fit."""
+
+    root: Annotated[str, Field(min_length=1)] = "../shared/data/real"
+    max_lag_s: Positive = 0.1  # KUKA delay window (the transmission's lag is a few ms)
+    kuka_taps: Annotated[list[Tap], Field(min_length=1)] = [0, 5, 10, 20]  # frames at 250 Hz
+    fractions: Annotated[list[float], Field(min_length=3, max_length=3)] = [0.6, 0.2, 0.2]
+
+    _fractions = field_validator("fractions")(_split_fractions)
+
+
 class Params(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
     simulate: SimulateParams
     ingest: IngestParams | None = None
     align: AlignParams | None = None
     fit: FitParams | None = None
+    evaluate: EvaluateParams | None = None
+    real: RealParams | None = None
     teleop: TeleopParams | None = None
     fit_delay: FitDelayParams | None = None
 

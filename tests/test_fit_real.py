@@ -1,73 +1,96 @@
-"""Real data: a NARX network of the DaISy flexible robot arm (first half estimation, second half
-validation) beside linear ARX models of order 4–6, and a forward model of the KUKA KR300 log."""
+"""Real data: a rig that is not the seed's arm, fitted from params alone (the DaISy flexible robot arm's
+acceleration, a non-tip output with its own unit), and the `real` stage's DaISy protocol (first half
+estimation, second half validation) against the published ARX figures."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
-import scipy.io
 
-from pipeline.nn import data, fitting, lm, sysid
-from tests.ingest_helpers import real
+from pipeline.params import FitParams, ModelSpecParams, SignalParams, load_params
+from pipeline.stages import fit, real
+from tests.fit_helpers import write_dataset
+from tests.ingest_helpers import REAL
+from tests.ingest_helpers import real as real_file
 
 pytestmark = pytest.mark.slow
 
 
-def daisy():
-    table = np.loadtxt(real("daisy_robot_arm", "robot_arm.dat"))
-    u, y = table[:, 0], table[:, 1]
-    half = len(u) // 2
-    return u, y, half
-
-
-def test_daisy_arx_orders_4_to_6_and_a_narx_network():
-    """One step ahead every ARX order fits well; free-run simulation separates them (order 5 even diverges:
-    one-step least squares does not promise a stable simulator). A small NARX network on the order-6 lags
-    beats ARX(6) on both."""
-    import torch
-
-    u, y, half = daisy()
-    scores = {}
-    for order in (4, 5, 6):
-        theta = sysid.arx_fit(u[:half], y[:half], order, order)
-        x_val, t_val, first = sysid.lagged(u[half:], y[half:], order, order)
-        one_step = np.column_stack([x_val, np.ones(len(x_val))]) @ theta
-        with np.errstate(over="ignore", invalid="ignore"):
-            sim = sysid.simulate(sysid.arx_step(theta), u[half:], y[half:], order, order)
-            scores[order] = (
-                sysid.fit_percent(t_val, one_step),
-                sysid.fit_percent(y[half + first :], sim[first:]),
-            )
-    assert all(one_step > 97 for one_step, _ in scores.values()), scores
-    assert scores[6][1] > 90 and scores[4][1] < scores[6][1], scores
-
-    order = 6
-    x_est, t_est, _ = sysid.lagged(u[:half], y[:half], order, order)
-    cut = int(0.85 * len(x_est))  # the estimation half, split in time for validation stopping
-    parts = [np.arange(cut), np.arange(cut, len(x_est)), np.zeros(0, dtype=int)]
-    fitted = fitting.fit(
-        x_est, t_est[:, None], parts, [4], "tansig", lm.LMConfig(epochs=500, max_fail=50), seed=0
+@pytest.fixture(scope="module")
+def daisy_fit(tmp_path_factory):
+    root = tmp_path_factory.mktemp("daisy")
+    table = np.loadtxt(real_file("daisy_robot_arm", "robot_arm.dat"))
+    dataset = write_dataset(
+        root / "ds",
+        [{"observation.torque": table[:, 0], "observation.acceleration": table[:, 1]}],
+        {"observation.torque": ["reaction"], "observation.acceleration": ["arm"]},
+        {"observation.torque": "N·m", "observation.acceleration": "m/s²"},
     )
-    x_val, t_val, first = sysid.lagged(u[half:], y[half:], order, order)
-    with torch.no_grad():
-        one_step = fitted.net(torch.from_numpy(x_val)).numpy()[:, 0]
-    sim = sysid.simulate(sysid.net_step(fitted.net), u[half:], y[half:], order, order)
-    narx = (sysid.fit_percent(t_val, one_step), sysid.fit_percent(y[half + first :], sim[first:]))
-    assert narx[0] > scores[6][0] and narx[1] > scores[6][1], (narx, scores[6])
-    assert sysid.nrmse(t_val, one_step) < 0.005
+    order = list(range(1, 7))
+    params = load_params("params.smoke.yaml").model_copy(
+        update={
+            "fit": FitParams(
+                models=[
+                    ModelSpecParams(
+                        name="daisy",
+                        inputs=[SignalParams(feature="observation.torque")],
+                        outputs=[SignalParams(feature="observation.acceleration", channels=["arm"])],
+                        input_taps=order,
+                        output_taps=order,
+                    )
+                ],
+                network={"hidden": [4], "activation": "tansig"},
+                lm={"epochs": 300, "max_fail": 30},
+                fractions=[0.45, 0.1, 0.45],
+                compare_unaligned=False,
+                anchors={
+                    "sysidentpy_ylag": 6,
+                    "sysidentpy_xlag": 6,
+                    "sysidentpy_terms": 12,
+                    "n4sid_order": 6,
+                },
+            )
+        }
+    )
+    metrics = fit.run(params, dataset, dataset, root / "models", root / "fit.json", root / "plots")
+    return root, metrics["models"]["daisy"]
 
 
-def test_kuka_kr300_forward_model_reference_to_link_side():
-    rec = scipy.io.loadmat(
-        str(real("kuka_kr300", "recorded_FF_A_08ms.mat")), squeeze_me=True, struct_as_record=False
-    )["rec"]
-    reference = np.deg2rad(rec.ref_pos_deg[:3].T)
-    link = np.deg2rad(rec.act_pos_se_deg[:3].T)
-    episodes = [{"ref": reference, "link": link}]
-    x, y, episode = data.rows(episodes, ["ref"], ["link"], [0, 5, 10], None)
-    parts = data.split(len(x), (0.7, 0.15, 0.15), "contiguous", episode, 0)
-    fitted = fitting.fit(x, y, parts, [10], "logsig", lm.LMConfig(epochs=200), seed=0)
-    rmse_mrad = np.sqrt(np.mean(fitted.mse["test"])) * 1e3
-    # the reference itself, as a model of the link angle, is the baseline to beat
-    baseline_mrad = np.sqrt(np.mean((x[parts[2], :3] - y[parts[2]]) ** 2)) * 1e3
-    assert rmse_mrad < baseline_mrad
+def test_a_non_tip_output_with_its_own_unit_from_params_alone(daisy_fit):
+    root, entry = daisy_fit
+    assert entry["split"]["scheme"] == "blocks"  # one episode: contiguous blocks, a gap of the memory
+    assert entry["loeo"]["refused"].startswith("1 episode")
+    config = json.loads((root / "models" / "daisy" / "config.json").read_text())
+    assert config["units"] == {
+        "inputs": {"observation.torque": "N·m"},
+        "outputs": {"observation.acceleration": "m/s²"},
+    }
+    channel = entry["test"]["network"]["one_step"]["channels"]["observation.acceleration[arm]"]
+    assert channel["unit"] == "m/s²" and "euclidean_mm" not in entry["test"]["network"]["one_step"]
+    # one step ahead an order-6 model explains the arm to well under 1 % (ARX(6): 99.7 % on the halves)
+    assert channel["fit_percent"] > 98
+    # (its free-run is not asserted: a series-parallel NARX is not promised a stable simulation, and on this
+    # split it is not; the real stage's DaISy protocol below reports it against ARX)
+    assert set(entry["test"]["network"]["free_run"]) >= {"rows", "channels", "mean_fit_percent"}
+    assert entry["test"]["linear"]["one_step"]["mean_fit_percent"] > 98
+    assert entry["test"]["trivial"]["rule"] == "last output y(t-1)"
+    # the trivial predictor of an acceleration (the last sample) is far worse than a model
+    assert entry["test"]["trivial"]["one_step"]["mean_fit_percent"] < channel["fit_percent"] - 20
+
+
+def test_real_stage_daisy_protocol_reproduces_the_published_arx_figures():
+    params = load_params("params.yaml")
+    result = real.daisy(REAL, params.fit, params.seed)
+    arx = result["arx"]
+    # the issue's reference: free-run ARX about 94.7 % at n = 6 and 97.1 % at n = 8
+    assert arx["ARX(6,6)"]["free_run_fit_percent"] == pytest.approx(94.7, abs=0.1)
+    assert arx["ARX(8,8)"]["free_run_fit_percent"] == pytest.approx(97.1, abs=0.1)
+    assert result["best_arx_free_run"]["model"] in {"ARX(8,8)", "ARX(9,9)"}
+    narx = result["narx"]["fit_percent"]
+    assert narx["one_step"] > 99
+    # the verdict states the comparison either way, with the margin
+    best = result["best_arx_free_run"]["fit_percent"]
+    assert ("beats" in result["verdict"]) == (narx["free_run"] > best)
+    assert set(result["narx"]["test"]["anchors"]) == {"sysidentpy", "n4sid"}

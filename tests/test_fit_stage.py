@@ -1,5 +1,6 @@
-"""The fit stage on the smoke rig: exported models give the same outputs as the trained ones, carry their
-delays and dataset hash, and the metrics are complete and reproducible."""
+"""The fit stage on the smoke rig (two episodes: contiguous blocks separated by the model's memory):
+exported models reproduce the stage's own test scores after a reload, carry their units, delays and
+dataset hash, the baselines sit beside every network, and the same params give the same weights."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
-from pipeline.nn import data, export
+from pipeline.nn import data, evaluation, export
+from pipeline.nn import spec as specs
 from pipeline.stages import align, fit, ingest, simulate
 
 pytestmark = pytest.mark.slow
@@ -28,72 +29,72 @@ def fitted(tmp_path_factory, smoke_params):
     return root, params, metrics
 
 
-def test_model_folders(fitted):
+def test_model_folders_carry_units_delays_and_the_dataset(fitted):
     root, params, _ = fitted
-    for kind in ("forward", "inverse"):
-        folder = root / "models" / kind
+    for model in params.fit.models:
+        folder = root / "models" / model.name
         assert {p.name for p in folder.iterdir()} == {"model.safetensors", "config.json", "metrics.json"}
         config = json.loads((folder / "config.json").read_text())
-        assert config["kind"] == kind and config["architecture"]["taps"] == params.fit.network.taps
+        assert config["name"] == model.name and config["architecture"]["taps"] == model.input_taps
         assert config["delays_s"]["observation.state"] and len(config["dataset"]["sha256"]) == 64
         assert config["dataset"]["sha256"] == export.dataset_hash(root / "aligned")
         assert config["trainer"]["mu_dec"] == 0.1 and config["stop_reason"]
+        assert config["split"]["scheme"] == "blocks"  # two episodes: never the frame-random split
+    forward = json.loads((root / "models" / "forward" / "config.json").read_text())
+    assert forward["units"] == {"inputs": {"action": "rad"}, "outputs": {"observation.tip_position": "m"}}
 
 
-def test_exported_model_gives_the_same_outputs(fitted):
-    root, params, _ = fitted
-    episodes, _ = fit.load_episodes(root / "aligned")
-    for kind in ("forward", "inverse"):
-        net, config = export.load(root / "models" / kind)
-        inputs, outputs = fit.problem(kind, params.fit.dual_input_inverse)
-        x, y, _ = data.rows(
-            episodes, inputs, outputs, config["architecture"]["taps"], "observation.tip_position_valid"
+def test_a_reloaded_model_reproduces_the_stage_test_scores(fitted):
+    """The reloaded module, run on rows rebuilt from the dataset and the saved config alone, gives the test
+    scores the stage recorded from the model it had in memory (not the same function twice)."""
+    root, params, metrics = fitted
+    for model in params.fit.models:
+        net, config = export.load(root / "models" / model.name)
+        spec = specs.from_config(config)
+        dataset = fit.load_dataset(root / "aligned", spec.features)
+        episodes = specs.episodes_for(spec, dataset.episodes)
+        rows = specs.rows(spec, episodes)
+        split = data.make(
+            "blocks", rows, dataset.lengths, tuple(params.fit.fractions), spec.memory, params.seed
         )
-        predicted = export.predict(net, x).numpy()
-        saved = json.loads((root / "models" / kind / "metrics.json").read_text())
-        # refit is not needed: the error of the reloaded model over all rows matches the recorded splits
-        overall = np.mean((predicted - y) ** 2)
-        recorded = [saved[f"{s}_mse"] for s in ("train", "val", "test")]
-        assert min(recorded) * 0.5 <= overall <= max(recorded) * 2
-        with torch.no_grad():
-            again = net(torch.from_numpy(x)).numpy()
-        np.testing.assert_array_equal(predicted, again)
+        test = split.parts[2]
+        again = evaluation.scores(spec, rows.y[test], evaluation.network_predictor(net)(rows.x[test]))
+        recorded = metrics["models"][model.name]["test"]["network"]["one_step"]
+        assert again["rows"] == recorded["rows"]
+        for name, channel in recorded["channels"].items():
+            assert again["channels"][name]["rmse"] == pytest.approx(channel["rmse"], rel=1e-9)
 
 
-def test_metrics_compare_alignment_splits_and_the_seed_network(fitted):
-    _, params, metrics = fitted
-    for kind, unit in (("forward", "mm"), ("inverse", "mrad")):
-        entry = metrics["models"][kind]
-        assert set(entry["aligned"]) == {"random", "contiguous"}
-        assert params.fit.split in entry["unaligned"]
-        assert entry["seed_network"]["hidden"] == [10] * 10 and entry["static_map"]["taps"] == [0]
-        for summary in (entry["aligned"]["random"], entry["aligned"]["contiguous"]):
-            assert summary[f"test_rmse_{unit}"] > 0 and summary["rows"]["train"] > summary["rows"]["test"]
+def test_baselines_and_errors_in_the_outputs_units(fitted):
+    _, _, metrics = fitted
+    forward = metrics["models"]["forward"]
+    assert forward["spec"]["structure"] == "time-delay network"
+    assert set(forward["test"]) >= {"network", "linear", "trivial", "anchors", "network_loses_to"}
+    assert forward["test"]["trivial"]["rule"] == "training mean"
+    tip = forward["test"]["network"]["one_step"]["euclidean_mm"]["observation.tip_position"]
+    channels = forward["test"]["network"]["one_step"]["channels"]
+    assert {c["unit"] for c in channels.values()} == {"m"}
+    # the Euclidean RMS error is the root of the sum of the per-axis mean squares (mm against m)
+    per_axis = np.sqrt(sum(c["rmse"] ** 2 for c in channels.values())) * 1e3
+    assert tip["rms"] == pytest.approx(per_axis, rel=1e-9)
+    assert metrics["models"]["forward"]["loeo"]["refused"].startswith("2 episode")
+    assert "unaligned" in metrics["models"]["forward"]["paired"]
+    inverse = metrics["models"]["inverse"]["test"]["network"]["one_step"]["channels"]
+    assert {c["unit"] for c in inverse.values()} == {"rad"}
 
 
 def test_same_params_same_weights(fitted, tmp_path):
     root, params, metrics = fitted
-    # fit again into another folder: identical metrics and identical weights
     again = fit.run(
-        params.model_copy(
-            update={
-                "fit": params.fit.model_copy(
-                    update={
-                        "compare_unaligned": False,
-                        "compare_static": False,
-                        "compare_seed_network": False,
-                    }
-                )
-            }
-        ),
+        params.model_copy(update={"fit": params.fit.model_copy(update={"compare_unaligned": False})}),
         root / "aligned",
         root / "ds",
         tmp_path / "models",
         tmp_path / "fit.json",
         tmp_path / "p",
     )
-    for kind in ("forward", "inverse"):
-        assert again["models"][kind]["aligned"] == metrics["models"][kind]["aligned"]
-        a = (root / "models" / kind / "model.safetensors").read_bytes()
-        b = (tmp_path / "models" / kind / "model.safetensors").read_bytes()
+    for model in params.fit.models:
+        assert again["models"][model.name]["test"] == metrics["models"][model.name]["test"]
+        a = (root / "models" / model.name / "model.safetensors").read_bytes()
+        b = (tmp_path / "models" / model.name / "model.safetensors").read_bytes()
         assert a == b

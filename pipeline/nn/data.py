@@ -1,56 +1,135 @@
-"""Turning dataset episodes into training rows: optional input taps (NARX history), invalid frames dropped,
-and the seed's random 70/15/15 split beside a contiguous one (the honest split for time series)."""
+"""Honest splits of regression rows for time series.
+
+- by episode: train, validation and test episodes are disjoint (the default where there are >= 3);
+- blocks: for datasets of one or two episodes, each episode's first part trains, the next validates, the
+  last tests, and the first `memory` frames of each later block are dropped, so no validation or test row
+  reads a frame that a training row also reads (the gap is at least the model's memory);
+- random over frames: the seed's split, kept only as a labelled comparison: with taps, almost every test
+  frame has a training frame one step away, so it measures interpolation, not prediction.
+
+A split also lists its test segments (episode, first frame, end frame): the stretches a free-run
+simulation runs over, started from the measured outputs of the first `memory` frames."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
+from pipeline.errors import FlexidError
+from pipeline.nn.spec import Rows
 
-def tapped(x: np.ndarray, taps: list[int]) -> tuple[np.ndarray, int]:
-    """Rows [x(t − k) for k in taps] for every t with a full history; returns (rows, first usable t)."""
-    first = max(taps)
-    rows = [x[first - k : len(x) - k] for k in taps]
-    return np.concatenate(rows, axis=1), first
-
-
-def rows(
-    episodes: list[dict[str, np.ndarray]],
-    inputs: list[str],
-    outputs: list[str],
-    taps: list[int],
-    valid: str | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Stack episodes into (X, Y, episode index per row); rows whose `valid` flag is False are dropped."""
-    xs, ys, which = [], [], []
-    for index, episode in enumerate(episodes):
-        x = np.concatenate([episode[name].reshape(len(episode[name]), -1) for name in inputs], axis=1)
-        y = np.concatenate([episode[name].reshape(len(episode[name]), -1) for name in outputs], axis=1)
-        x, first = tapped(x, taps)
-        y = y[first:]
-        keep = np.ones(len(y), bool) if valid is None else episode[valid].reshape(-1)[first:].astype(bool)
-        xs.append(x[keep])
-        ys.append(y[keep])
-        which.append(np.full(int(keep.sum()), index))
-    return np.vstack(xs), np.vstack(ys), np.concatenate(which)
+LEAK_LABEL = (
+    "frame-random: neighbouring frames of one trajectory land in train and test (leaks; comparison only)"
+)
 
 
-def split(
-    n: int, fractions: tuple[float, float, float], scheme: str, episode: np.ndarray, seed: int
-) -> list[np.ndarray]:
-    """Index arrays for train, validation and test.
+@dataclass
+class Split:
+    scheme: str
+    parts: list[np.ndarray]  # row indices: train, val, test
+    segments: list[tuple[int, int, int]]  # test stretches (episode, lo, hi) for free-run simulation
+    episodes: dict[str, list[int]] = field(default_factory=dict)
+    label: str = ""
+    train_segments: list[tuple[int, int, int]] = field(default_factory=list)  # for series-based anchors
 
-    random: a seeded permutation of all rows (the seed's way; neighbouring frames of one trajectory land
-    in different sets, which flatters the test error). contiguous: within each episode, the first 70 % of
-    its rows train, the next 15 % validate, the last 15 % test.
-    """
+    def describe(self) -> dict:
+        return {
+            "scheme": self.scheme,
+            "label": self.label,
+            "rows": {k: len(p) for k, p in zip(("train", "val", "test"), self.parts, strict=True)},
+            "episodes": self.episodes,
+        }
+
+
+def _episode_counts(n: int, fractions: tuple[float, float, float]) -> tuple[int, int]:
+    n_test = max(1, round(fractions[2] * n))
+    n_val = max(1, round(fractions[1] * n))
+    if n - n_test - n_val < 1:
+        raise FlexidError(f"a split by episode needs at least 3 episodes, got {n}")
+    return n_val, n_test
+
+
+def by_episode(
+    rows: Rows,
+    lengths: list[int],
+    val: list[int],
+    test: list[int],
+) -> Split:
+    """Rows of the `val` and `test` episodes validate and test; every other episode trains."""
+    train = [e for e in range(len(lengths)) if e not in val and e not in test]
+    parts = [np.flatnonzero(np.isin(rows.episode, group)) for group in (train, val, test)]
+    return Split(
+        "episode",
+        parts,
+        [(e, 0, lengths[e]) for e in test],
+        {"train": train, "val": list(val), "test": list(test)},
+        "train, validation and test episodes disjoint",
+        [(e, 0, lengths[e]) for e in train],
+    )
+
+
+def episode_split(rows: Rows, lengths: list[int], fractions: tuple[float, float, float], seed: int) -> Split:
+    """A seeded draw of the validation and test episodes in the proportions of `fractions`."""
+    n_val, n_test = _episode_counts(len(lengths), fractions)
+    order = np.random.default_rng(seed).permutation(len(lengths)).tolist()
+    return by_episode(rows, lengths, sorted(order[:n_val]), sorted(order[n_val : n_val + n_test]))
+
+
+def loeo_folds(n_episodes: int, max_folds: int) -> list[tuple[list[int], list[int]]]:
+    """Leave-one-episode-out: fold k tests episode k and validates on the next one (cyclically)."""
+    if n_episodes < 3:
+        raise FlexidError(f"leave-one-episode-out needs at least 3 episodes, got {n_episodes}")
+    return [([(k + 1) % n_episodes], [k]) for k in range(min(n_episodes, max_folds))]
+
+
+def blocks(rows: Rows, lengths: list[int], fractions: tuple[float, float, float], memory: int) -> Split:
+    """Contiguous blocks per episode, separated by a gap of `memory` frames."""
+    train, val, test, segments, train_segments = [], [], [], [], []
+    for e, length in enumerate(lengths):
+        a = int(fractions[0] * length)
+        b = int((fractions[0] + fractions[1]) * length)
+        mine = rows.episode == e
+        t = rows.t
+        train.append(np.flatnonzero(mine & (t < a)))
+        val.append(np.flatnonzero(mine & (t >= a + memory) & (t < b)))
+        test.append(np.flatnonzero(mine & (t >= b + memory)))
+        segments.append((e, b, length))
+        train_segments.append((e, 0, a))
+    parts = [np.concatenate(p) for p in (train, val, test)]
+    if any(len(p) == 0 for p in parts):
+        raise FlexidError(
+            f"the contiguous split leaves an empty part ({[len(p) for p in parts]} rows): episodes of "
+            f"{lengths} frames are too short for a gap of {memory} frames"
+        )
+    return Split(
+        "blocks",
+        parts,
+        segments,
+        {"all": list(range(len(lengths)))},
+        f"contiguous blocks per episode {list(fractions)}, separated by a gap of {memory} frames (the memory)",
+        train_segments,
+    )
+
+
+def random_frames(rows: Rows, fractions: tuple[float, float, float], seed: int) -> Split:
+    n = len(rows.x)
+    order = np.random.default_rng(seed).permutation(n)
+    a, b = int(fractions[0] * n), int((fractions[0] + fractions[1]) * n)
+    parts = [np.sort(order[:a]), np.sort(order[a:b]), np.sort(order[b:])]
+    return Split("random", parts, [], {}, LEAK_LABEL)
+
+
+def make(
+    scheme: str, rows: Rows, lengths: list[int], fractions: tuple[float, float, float], memory: int, seed: int
+) -> Split:
+    """The split `scheme` names; `auto` is by episode where there are at least 3 episodes, else blocks."""
+    if scheme == "auto":
+        scheme = "episode" if len(lengths) >= 3 else "blocks"
+    if scheme == "episode":
+        return episode_split(rows, lengths, fractions, seed)
+    if scheme == "blocks":
+        return blocks(rows, lengths, fractions, memory)
     if scheme == "random":
-        order = np.random.default_rng(seed).permutation(n)
-        a, b = int(fractions[0] * n), int((fractions[0] + fractions[1]) * n)
-        return [np.sort(order[:a]), np.sort(order[a:b]), np.sort(order[b:])]
-    parts: list[list[np.ndarray]] = [[], [], []]
-    for e in np.unique(episode):
-        idx = np.flatnonzero(episode == e)
-        a, b = int(fractions[0] * len(idx)), int((fractions[0] + fractions[1]) * len(idx))
-        for k, piece in enumerate((idx[:a], idx[a:b], idx[b:])):
-            parts[k].append(piece)
-    return [np.concatenate(p) for p in parts]
+        return random_frames(rows, fractions, seed)
+    raise FlexidError(f"unknown split scheme {scheme!r}")

@@ -1,14 +1,19 @@
-"""Stage `fit`: the seed-001 forward model (commanded joint angles → tip position) and inverse model
-(desired tip position → motor commands), trained by Levenberg–Marquardt on the aligned dataset, measured
-beside the same fits on the unaligned dataset (what alignment buys), on both split schemes, and beside the
-seed's ten-layer network."""
+"""Stage `fit`: the models `fit.models` names (by default the seed-001 forward model, commanded joint angles
+→ tip position, and inverse model, desired tip → commands), each a specification by feature name: static
+map, time-delay network or NARX, trained by Levenberg–Marquardt (and, for a NARX, optionally tuned on its
+free-run error).
+
+Every number is measured on rows the model never saw: by default a split by episode (or, for one or two
+episodes, contiguous blocks separated by the model's memory), with a leave-one-episode-out headline (mean
+and 95 % interval over folds). Beside every network, on the same rows: the trivial predictor, a linear
+ARX/FIR with the same taps, and the anchors (SysIdentPy, N4SID). Comparisons (aligned vs unaligned, taps vs
+static map, the seed's ten-layer network, the frame-random split) are paired on the same rows when asked."""
 
 from __future__ import annotations
 
-import functools
 import logging
-import operator
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,13 +23,11 @@ from pipeline import __version__
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import reader
-from pipeline.nn import data, export, fitting, lm
-from pipeline.params import FitParams, LMParams, Params, load_params
+from pipeline.nn import baselines, data, evaluation, export, fitting, lm
+from pipeline.nn import spec as specs
+from pipeline.params import FitParams, LMParams, ModelSpecParams, NetworkParams, Params, load_params
 
 log = logging.getLogger("flexid.fit")
-
-STATE, ACTION, TIP = "observation.state", "action", "observation.tip_position"
-UNITS = {"forward": ("mm", 1e3), "inverse": ("mrad", 1e3)}
 
 
 def lm_config(params: LMParams) -> lm.LMConfig:
@@ -42,71 +45,372 @@ def lm_config(params: LMParams) -> lm.LMConfig:
     )
 
 
-def load_episodes(root: Path) -> tuple[list[dict[str, np.ndarray]], dict]:
+@dataclass
+class Dataset:
+    root: Path
+    episodes: list[dict[str, np.ndarray]]
+    features: dict
+    provenance: dict
+
+    @property
+    def lengths(self) -> list[int]:
+        return [len(next(iter(e.values()))) for e in self.episodes]
+
+
+def load_dataset(root: Path, wanted: list[str]) -> Dataset:
+    """The columns of `wanted` features (and their `_valid` flags), episode by episode."""
     dataset = reader.open_dataset(root)
-    for feature in (ACTION, TIP):
-        if feature not in dataset.features:
-            raise FlexidError(
-                f"{root}: feature {feature!r} missing; the fit stage needs commands and the tracked tip"
-            )
-    names = [k for k in dataset.features if k in (ACTION, STATE, TIP, f"{TIP}_valid")]
+    missing = [f for f in wanted if f not in dataset.features]
+    if missing:
+        available = sorted(k for k in dataset.features if not k.endswith("_valid"))
+        raise FlexidError(f"{root}: feature(s) {missing} missing; the dataset has {available}")
+    names = [k for k in dataset.features if k in wanted or k in {f"{w}_valid" for w in wanted}]
     cols = reader.columns(dataset, names)
     episodes = [{k: v[part] for k, v in cols.items()} for part in reader.episode_slices(dataset)]
-    return episodes, dataset.features
+    return Dataset(Path(root), episodes, dict(dataset.features), reader.provenance(root))
 
 
-def problem(kind: str, dual: bool) -> tuple[list[str], list[str]]:
-    if kind == "forward":
-        return [ACTION], [TIP]
-    return ([TIP, STATE] if dual else [TIP]), [ACTION]
+def _restrict(rows: specs.Rows, keys: set[tuple[int, int]]) -> specs.Rows:
+    keep = np.array([(int(e), int(t)) in keys for e, t in zip(rows.episode, rows.t, strict=True)], bool)
+    return specs.Rows(rows.x[keep], rows.y[keep], rows.episode[keep], rows.t[keep])
 
 
-def one_fit(episodes, kind, fit: FitParams, network, lm_params, scheme, seed):
-    inputs, outputs = problem(kind, fit.dual_input_inverse)
-    x, y, episode = data.rows(
-        episodes, inputs, outputs, network.taps, f"{TIP}_valid" if f"{TIP}_valid" in episodes[0] else None
-    )
-    parts = data.split(len(x), tuple(fit.fractions), scheme, episode, seed)
-    bar = tqdm(
-        total=lm_params.epochs, desc=f"fit {kind} ({scheme})", unit="epoch", leave=False, mininterval=1.0
-    )
+def _keys(rows: specs.Rows) -> set[tuple[int, int]]:
+    return set(zip(rows.episode.tolist(), rows.t.tolist(), strict=True))
+
+
+@dataclass
+class Variant:
+    """One model to fit on a split: a resolved specification, its episodes, rows, network and trainer."""
+
+    label: str
+    spec: specs.Spec
+    episodes: list[specs.Episode]
+    rows: specs.Rows
+    network: NetworkParams
+    lm: LMParams
+
+
+def train(variant: Variant, split: data.Split, fit: FitParams, seed: int, desc: str) -> fitting.Fitted:
+    bar = tqdm(total=variant.lm.epochs, desc=desc, unit="epoch", leave=False, mininterval=1.0)
 
     def progress(epoch, perf, val):
         bar.update(1)
         bar.set_postfix(mse=f"{perf:.2e}", val=f"{val:.2e}", refresh=False)
 
-    start = time.perf_counter()
     fitted = fitting.fit(
-        x, y, parts, network.hidden, network.activation, lm_config(lm_params), seed, progress
+        variant.rows.x,
+        variant.rows.y,
+        split.parts,
+        variant.network.hidden,
+        variant.network.activation,
+        lm_config(variant.lm),
+        seed,
+        progress,
     )
     bar.close()
-    unit, scale = UNITS[kind]
-    summary = {
-        "inputs": inputs,
-        "outputs": outputs,
-        "rows": {"train": len(parts[0]), "val": len(parts[1]), "test": len(parts[2])},
+    if variant.spec.training == "free_run":
+        fitted.free_run = fitting.tune_free_run(
+            fitted.net, variant.spec, variant.episodes, split, fit.free_run, seed
+        )
+    return fitted
+
+
+def assess(variant: Variant, split: data.Split, predict: evaluation.Predictor) -> dict:
+    """One-step and free-run scores of a predictor at the split's test rows."""
+    test = split.parts[2]
+    y = variant.rows.y[test]
+    one = predict(variant.rows.x[test])
+    free = evaluation.free_run(variant.spec, predict, variant.episodes, split, variant.rows)
+    return {
+        "one_step": evaluation.scores(variant.spec, y, one),
+        "free_run": evaluation.scores(variant.spec, y, free),
+    }
+
+
+def network_summary(fitted: fitting.Fitted, epochs: int) -> dict:
+    out = {
         "hidden": fitted.hidden,
-        "taps": network.taps,
+        "activation": fitted.activation,
         "parameters": sum(p.numel() for p in fitted.net.core.parameters()),
+        "trainer": "Levenberg–Marquardt (series-parallel: measured past outputs as inputs)",
         "stop_reason": fitted.result.stop_reason,
         "epochs": fitted.result.epochs,
+        "epoch_limit": epochs,
         "best_epoch": fitted.result.best_epoch,
+        "validation_stop_before_limit": fitted.result.stop_reason.startswith("validation stop"),
     }
-    for split_name, mse in fitted.mse.items():
-        summary[f"{split_name}_mse"] = float(np.mean(mse)) if mse else None
-        summary[f"{split_name}_rmse_{unit}"] = float(np.sqrt(np.mean(mse)) * scale) if mse else None
+    if fitted.free_run is not None:
+        out["free_run_tuning"] = fitted.free_run
+    return out
+
+
+def losses(entry: dict) -> list[str]:
+    """Where the network's test score is worse than a baseline's, per mode (the metric: the headline)."""
+    notes = []
+    net = entry["network"]
+    others = {"linear": entry["linear"], "trivial": entry["trivial"]}
+    others.update({k: v for k, v in entry.get("anchors", {}).items() if "one_step" in v})
+    for mode in ("one_step", "free_run"):
+        mine = evaluation.headline(net[mode])
+        for name, other in others.items():
+            theirs = evaluation.headline(other[mode])
+            if mine is None and theirs is not None:
+                notes.append(f"{mode}: the network diverged where {name} did not")
+            elif mine is not None and theirs is not None and theirs < mine:
+                notes.append(f"{mode}: {name} {theirs:.4g} < network {mine:.4g}")
+    return notes
+
+
+def score_all(
+    variant: Variant, split: data.Split, fitted: fitting.Fitted, anchors, with_anchors: bool
+) -> dict:
+    entry = {"network": assess(variant, split, evaluation.network_predictor(fitted.net))}
+    entry["linear"] = {"method": "least squares on the same regressors (ARX/FIR)"}
+    entry["linear"].update(assess(variant, split, baselines.linear(variant.rows, split)))
+    rule, trivial = baselines.trivial(variant.spec, variant.rows, split)
+    entry["trivial"] = {"rule": rule, **assess(variant, split, trivial)}
+    if with_anchors:
+        entry["anchors"] = baselines.anchors_for(variant.spec, variant.episodes, variant.rows, split, anchors)
+    entry["network_loses_to"] = losses(entry)
+    return entry
+
+
+def _range(fitted: fitting.Fitted, x: np.ndarray) -> dict:
+    scaler = fitted.net.x_scaler
+    low = scaler.low.numpy()
+    return evaluation.out_of_range(low, low + scaler.span.numpy(), x)
+
+
+def _headline(entry: dict, mode: str = "free_run") -> float | None:
+    return evaluation.headline(entry["network"][mode])
+
+
+def run_model(
+    model: ModelSpecParams,
+    aligned: Dataset,
+    unaligned: Dataset | None,
+    fit: FitParams,
+    seed: int,
+) -> tuple[dict, tuple]:
+    network, lm_params = fit.effective()
+    spec = specs.resolve(model, aligned.features, aligned.provenance, aligned.root)
+    variants = [
+        Variant("network", spec, specs.episodes_for(spec, aligned.episodes), None, network, lm_params)
+    ]
+    if unaligned is not None:
+        u_spec = specs.resolve(model, unaligned.features, unaligned.provenance, unaligned.root)
+        variants.append(
+            Variant(
+                "unaligned", u_spec, specs.episodes_for(u_spec, unaligned.episodes), None, network, lm_params
+            )
+        )
+    if fit.compare_static and spec.structure != "static map":
+        static = specs.Spec(spec.name, spec.inputs, spec.outputs, [0], [], "series_parallel", spec.features)
+        variants.append(Variant("static_map", static, variants[0].episodes, None, network, lm_params))
+    if fit.compare_seed_network and fit.preset == "default":
+        seed_network, seed_lm = fit.model_copy(update={"preset": "seed"}).effective()
+        capped = seed_lm.model_copy(update={"epochs": min(seed_lm.epochs, fit.seed_network_epochs)})
+        static = specs.Spec(spec.name, spec.inputs, spec.outputs, [0], [], "series_parallel", spec.features)
+        variants.append(Variant("seed_network", static, variants[0].episodes, None, seed_network, capped))
+    # the same rows for every variant: the longest memory, and only frames every variant can use
+    start = max(v.spec.memory for v in variants)
+    all_rows = [specs.rows(v.spec, v.episodes, start) for v in variants]
+    keys = set.intersection(*(_keys(r) for r in all_rows))
+    for v, r in zip(variants, all_rows, strict=True):
+        v.rows = _restrict(r, keys)
+    main = variants[0]
+    lengths = [len(e.y) for e in main.episodes]
+    split = data.make(fit.split, main.rows, lengths, tuple(fit.fractions), start, seed)
     log.info(
-        "%s %s %s: test RMSE %.3f %s (%s after %d epochs, %.1f s)",
-        kind,
-        scheme,
-        fitted.hidden,
-        summary[f"test_rmse_{unit}"],
-        unit,
-        fitted.result.stop_reason,
-        fitted.result.epochs,
-        time.perf_counter() - start,
+        "%s (%s, %d regressors): %s split, rows %s",
+        spec.name,
+        spec.structure,
+        spec.n_regressors,
+        split.scheme,
+        split.describe()["rows"],
     )
-    return fitted, summary, (x, y, parts)
+    started = time.perf_counter()
+    fitted = train(main, split, fit, seed, f"fit {spec.name} ({split.scheme})")
+    entry: dict = {
+        "spec": spec.describe(),
+        "split": split.describe(),
+        "network": network_summary(fitted, lm_params.epochs),
+        "test": score_all(main, split, fitted, fit.anchors, True),
+        "range": {"test": _range(fitted, main.rows.x[split.parts[2]])},
+    }
+    entry["fit_s"] = round(time.perf_counter() - started, 1)
+    if not entry["network"]["validation_stop_before_limit"]:
+        entry["network"]["why_no_validation_stop"] = (
+            f"stopped by '{fitted.result.stop_reason}' before the validation error rose {lm_params.max_fail} "
+            "epochs in a row"
+        )
+    if entry["range"]["test"]["rows_outside"]:
+        log.warning(
+            "%s: %d of %d test rows have inputs outside the training range: the model extrapolates there",
+            spec.name,
+            entry["range"]["test"]["rows_outside"],
+            entry["range"]["test"]["rows"],
+        )
+    log.info(
+        "%s: test free-run %s (network) vs %s (linear) vs %s (trivial)",
+        spec.name,
+        _headline(entry["test"]),
+        evaluation.headline(entry["test"]["linear"]["free_run"]),
+        evaluation.headline(entry["test"]["trivial"]["free_run"]),
+    )
+    if fit.loeo and len(lengths) >= 3:
+        entry["loeo"] = loeo(variants, lengths, fit, seed)
+    elif fit.loeo:
+        entry["loeo"] = {"refused": f"{len(lengths)} episode(s): leave-one-episode-out needs at least 3"}
+        entry["paired"] = paired_single(variants, split, fit, seed)
+    if fit.compare_random_split:
+        leaky = data.random_frames(main.rows, tuple(fit.fractions), seed)
+        leaky_fit = train(main, leaky, fit, seed, f"fit {spec.name} (frame-random)")
+        test = leaky.parts[2]
+        entry["random_split"] = {
+            "label": data.LEAK_LABEL,
+            "split": leaky.describe(),
+            "network": network_summary(leaky_fit, lm_params.epochs),
+            "one_step": evaluation.scores(
+                spec, main.rows.y[test], evaluation.network_predictor(leaky_fit.net)(main.rows.x[test])
+            ),
+        }
+    return entry, (fitted, main, split)
+
+
+def _fold_scores(variants: list[Variant], split_for, folds, fit: FitParams, seed: int) -> dict:
+    per_fold = []
+    for k, (val, test) in enumerate(tqdm(folds, desc="leave-one-episode-out", unit="fold", leave=False)):
+        row: dict = {"val": val, "test": test}
+        for v in variants:
+            split = split_for(v, val, test)
+            fitted = train(v, split, fit, seed, f"fold {k} {v.label}")
+            scored = {"network": assess(v, split, evaluation.network_predictor(fitted.net))}
+            if v.label == "network":
+                scored["linear"] = assess(v, split, baselines.linear(v.rows, split))
+                scored["trivial"] = assess(v, split, baselines.trivial(v.spec, v.rows, split)[1])
+            row[v.label] = {
+                name: {mode: evaluation.headline(s[mode]) for mode in ("one_step", "free_run")}
+                for name, s in scored.items()
+            }
+            row[v.label]["stop_reason"] = fitted.result.stop_reason
+            row[v.label]["epochs"] = fitted.result.epochs
+            row[v.label]["test_rows_outside_range"] = _range(fitted, v.rows.x[split.parts[2]])["rows_outside"]
+        per_fold.append(row)
+    return per_fold
+
+
+def _intervals(per_fold: list[dict], labels: list[str]) -> tuple[dict, dict]:
+    summary: dict = {}
+    for mode in ("one_step", "free_run"):
+        summary[mode] = {"network": evaluation.interval([f["network"]["network"][mode] for f in per_fold])}
+        for name in ("linear", "trivial"):
+            summary[mode][name] = evaluation.interval([f["network"][name][mode] for f in per_fold])
+        for label in labels[1:]:
+            summary[mode][label] = evaluation.interval([f[label]["network"][mode] for f in per_fold])
+    paired: dict = {}
+    for mode in ("one_step", "free_run"):
+        mine = [f["network"]["network"][mode] for f in per_fold]
+        comparisons = {
+            f"network_minus_{n}": [f["network"][n][mode] for f in per_fold] for n in ("linear", "trivial")
+        }
+        comparisons.update(
+            {f"network_minus_{label}": [f[label]["network"][mode] for f in per_fold] for label in labels[1:]}
+        )
+        paired[mode] = {}
+        for name, other in comparisons.items():
+            diffs = [a - b for a, b in zip(mine, other, strict=True) if a is not None and b is not None]
+            paired[mode][name] = evaluation.interval(diffs)
+    stops = [f["network"]["stop_reason"] for f in per_fold]
+    summary["validation_stops"] = (
+        f"{sum(s.startswith('validation stop') for s in stops)} of {len(stops)} folds"
+    )
+    return summary, paired
+
+
+def loeo(variants: list[Variant], lengths: list[int], fit: FitParams, seed: int) -> dict:
+    folds = data.loeo_folds(len(lengths), fit.loeo_max_folds)
+
+    def split_for(v, val, test):
+        return data.by_episode(v.rows, lengths, val, test)
+
+    per_fold = _fold_scores(variants, split_for, folds, fit, seed)
+    summary, paired = _intervals(per_fold, [v.label for v in variants])
+    return {
+        "metric": "free-run and one-step test error per fold: Euclidean RMS (mm) for position outputs, else "
+        "the mean RMSE over channels (outputs' units); lower is better",
+        "folds": len(folds),
+        "summary": summary,
+        "paired_differences": {
+            "note": "per fold, network minus the other on the same test rows; an interval below zero: the "
+            "network (aligned, with its taps) is better",
+            **paired,
+        },
+        "per_fold": per_fold,
+    }
+
+
+def paired_single(variants: list[Variant], split: data.Split, fit: FitParams, seed: int) -> dict:
+    """Without enough episodes for folds: every variant on the one honest split, the same rows."""
+    out = {}
+    for v in variants[1:]:
+        fitted = train(v, split, fit, seed, f"fit {v.label}")
+        out[v.label] = assess(v, split, evaluation.network_predictor(fitted.net))
+    return out
+
+
+def model_config(
+    fitted: fitting.Fitted, main: Variant, split: data.Split, fit: FitParams, params: Params, aligned: Dataset
+) -> dict:
+    spec = main.spec
+    network, lm_params = fit.effective()
+    return {
+        "name": spec.name,
+        "kind": spec.name,
+        "created_by": f"flexid {__version__} fit",
+        "architecture": {
+            "type": "mlp",
+            "structure": spec.structure,
+            "hidden": fitted.hidden,
+            "activation": fitted.activation,
+            "output": "linear",
+            "inputs": list(dict.fromkeys(c.feature for c in spec.inputs)),
+            "input_names": [c.name for c in spec.inputs],
+            "input_columns": [specs._column_dict(c) for c in spec.inputs],
+            "outputs": list(dict.fromkeys(c.feature for c in spec.outputs)),
+            "output_names": [c.name for c in spec.outputs],
+            "output_columns": [specs._column_dict(c) for c in spec.outputs],
+            "taps": spec.input_taps,
+            "output_taps": spec.output_taps,
+            "regressors": spec.regressor_names(),
+            "n_inputs": int(fitted.net.x_scaler.low.numel()),
+            "n_outputs": int(fitted.net.y_scaler.low.numel()),
+        },
+        "regressor_layout": "one row = [u(t-k) for k in taps] + [y(t-k) for k in output_taps], each block all "
+        "input (output) columns in order; the module maps a raw row to raw outputs y(t)",
+        "scaling": "inputs and outputs mapped to [-1, 1] by the training rows' min/max (buffers x_scaler, y_scaler)",
+        "units": {
+            "inputs": {c.feature: c.unit for c in spec.inputs},
+            "outputs": {c.feature: c.unit for c in spec.outputs},
+        },
+        "training": spec.training,
+        "delays_s": aligned.provenance.get("advanced_by_s", {}),
+        "dataset": {
+            "path": str(aligned.root),
+            "repo_id": aligned.provenance.get("repo_id"),
+            "sha256": export.dataset_hash(aligned.root),
+        },
+        "trainer": {"name": "Levenberg–Marquardt (trainlm)", **lm_params.model_dump()},
+        "network_params": network.model_dump(),
+        "split": {**split.describe(), "fractions": fit.fractions, "seed": params.seed},
+        "stop_reason": fitted.result.stop_reason,
+        # the baselines trained on the same rows, so that `flexid evaluate` can show them beside the model
+        "baselines": {
+            "linear_theta": baselines.linear_theta(main.rows, split).tolist(),
+            "train_output_mean": main.rows.y[split.parts[0]].mean(axis=0).tolist(),
+        },
+    }
 
 
 def run(
@@ -120,89 +424,33 @@ def run(
     if params.fit is None:
         raise ParamsError("params: the fit section is missing")
     fit = params.fit
+    wanted = list(dict.fromkeys(s.feature for m in fit.models for s in m.inputs + m.outputs))
+    aligned = load_dataset(aligned_dir, wanted)
+    unaligned = load_dataset(unaligned_dir, wanted) if fit.compare_unaligned else None
     network, lm_params = fit.effective()
-    aligned, features = load_episodes(aligned_dir)
-    provenance = reader.provenance(aligned_dir)
     metrics: dict = {
         "preset": fit.preset,
         "network": network.model_dump(),
         "lm": lm_params.model_dump(),
+        "dataset": {"path": str(aligned_dir), "episodes": len(aligned.episodes), "frames": aligned.lengths},
         "exported_split": fit.split,
         "models": {},
     }
     exported = {}
-    curves = {}
-    seed_network, seed_lm = fit.model_copy(update={"preset": "seed"}).effective()
-    unaligned = load_episodes(unaligned_dir)[0] if fit.compare_unaligned else None
-    for kind in ("forward", "inverse"):
-        entry: dict = {"aligned": {}}
-        for scheme in ("random", "contiguous"):
-            fitted, summary, arrays = one_fit(aligned, kind, fit, network, lm_params, scheme, params.seed)
-            entry["aligned"][scheme] = summary
-            if scheme == fit.split:
-                exported[kind] = (fitted, summary, arrays)
-                curves[kind] = fitted.result.history
-        if fit.compare_unaligned:
-            entry["unaligned"] = {
-                fit.split: one_fit(unaligned, kind, fit, network, lm_params, fit.split, params.seed)[1]
-            }
-        if fit.compare_static and network.taps != [0]:
-            static = network.model_copy(update={"taps": [0]})
-            entry["static_map"] = one_fit(aligned, kind, fit, static, lm_params, fit.split, params.seed)[1]
-        if fit.compare_seed_network and fit.preset == "default":
-            # the seed's ten-layer network with the seed's own trainlm settings, inputs as the seed's (no taps)
-            static = seed_network.model_copy(update={"taps": [0]})
-            capped = seed_lm.model_copy(update={"epochs": min(seed_lm.epochs, fit.seed_network_epochs)})
-            _, seed_summary, _ = one_fit(aligned, kind, fit, static, capped, fit.split, params.seed)
-            seed_summary["epochs_capped_at"] = capped.epochs
-            entry["seed_network"] = seed_summary
-        metrics["models"][kind] = entry
-
-    delays = provenance.get("advanced_by_s", {})
-    dataset_sha = export.dataset_hash(aligned_dir)
-    for kind, (fitted, summary, _) in exported.items():
-        inputs, outputs = problem(kind, fit.dual_input_inverse)
-        config = {
-            "kind": kind,
-            "created_by": f"flexid {__version__} fit",
-            "architecture": {
-                "type": "mlp",
-                "hidden": fitted.hidden,
-                "activation": fitted.activation,
-                "output": "linear",
-                "inputs": inputs,
-                "input_names": functools.reduce(
-                    operator.iadd, (list(features[f]["names"]) for f in inputs), []
-                ),
-                "outputs": outputs,
-                "output_names": functools.reduce(
-                    operator.iadd, (list(features[f]["names"]) for f in outputs), []
-                ),
-                "taps": network.taps,
-                "n_inputs": int(fitted.net.x_scaler.low.numel()),
-                "n_outputs": int(fitted.net.y_scaler.low.numel()),
-            },
-            "scaling": "inputs and outputs mapped to [-1, 1] by the training rows' min/max (buffers x_scaler, y_scaler)",
-            "units": {
-                "inputs": "rad" if kind == "forward" else "m",
-                "outputs": "m" if kind == "forward" else "rad",
-            },
-            "delays_s": delays,
-            "dataset": {
-                "path": str(aligned_dir),
-                "repo_id": provenance.get("repo_id"),
-                "sha256": dataset_sha,
-            },
-            "trainer": {"name": "Levenberg–Marquardt (trainlm)", **lm_params.model_dump()},
-            "split": {"scheme": fit.split, "fractions": fit.fractions, "seed": params.seed},
-            "stop_reason": fitted.result.stop_reason,
-        }
-        export.save(models_dir / kind, fitted.net, config, summary)
+    for model in fit.models:
+        entry, (fitted, main, split) = run_model(model, aligned, unaligned, fit, params.seed)
+        metrics["models"][model.name] = entry
+        exported[model.name] = (fitted, main, split)
+        config = model_config(fitted, main, split, fit, params, aligned)
+        summary = {k: entry[k] for k in ("spec", "split", "network", "test", "range")}
+        export.save(models_dir / model.name, fitted.net, config, summary)
     write_json(metrics_path, metrics)
-    from pipeline.report import plots
+    from pipeline.report import fit_plots, plots
 
-    plots.training_curves(plots_dir / "fit_training.png", curves)
-    plots.fit_predictions(plots_dir / "fit_predictions.png", {k: (v[0], v[2]) for k, v in exported.items()})
+    plots.training_curves(
+        plots_dir / "fit_training.png", {k: v[0].result.history for k, v in exported.items()}
+    )
+    fit_plots.predictions(plots_dir / "fit_predictions.png", exported)
     return metrics
 
 

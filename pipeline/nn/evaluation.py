@@ -1,0 +1,131 @@
+"""Scoring a model on held-out rows: one-step-ahead prediction and free-run simulation, fit % per output
+channel, RMSE in the output's own unit, the Euclidean error where the outputs are a position, inputs
+outside the training range, and intervals over folds.
+
+A predictor is any function (rows of regressors, raw units) → outputs (raw units): a network, a linear
+model, a trivial rule. Free-run feeds the predictor its own past outputs wherever the model has output
+taps; without output taps one-step and free-run are the same prediction."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from pipeline.nn.data import Split
+from pipeline.nn.spec import Episode, Rows, Spec, regressors
+
+Predictor = Callable[[np.ndarray], np.ndarray]
+
+
+def network_predictor(net: torch.nn.Module) -> Predictor:
+    def predict(x: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return net(torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float64)).numpy()
+
+    return predict
+
+
+def free_run(spec: Spec, predict: Predictor, episodes: list[Episode], split: Split, rows: Rows) -> np.ndarray:
+    """Simulated outputs at the split's test rows: each test segment starts from the measured outputs of
+    its first `memory` frames, then every output tap reads the model's own earlier output. Inputs are the
+    recorded ones (ingest holds the last valid value through a gap); only valid rows are scored."""
+    test = split.parts[2]
+    if not spec.output_taps:
+        return predict(rows.x[test])
+    out = np.full((len(test), len(spec.outputs)), np.nan)
+    where = {(int(rows.episode[i]), int(rows.t[i])): n for n, i in enumerate(test)}
+    for e, lo, hi in split.segments:
+        ep = episodes[e]
+        y_hat = ep.y.copy()
+        start = lo + spec.memory
+        with np.errstate(all="ignore"):
+            for t in range(start, hi):
+                y_hat[t] = predict(regressors(spec, ep.u, y_hat, np.array([t])))[0]
+                if not np.all(np.isfinite(y_hat[t])):
+                    y_hat[t:] = np.nan  # diverged: the rest of the segment scores as failed
+                    break
+        for t in range(start, hi):
+            n = where.get((e, t))
+            if n is not None:
+                out[n] = y_hat[t]
+    return out
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+def scores(spec: Spec, y: np.ndarray, y_hat: np.ndarray) -> dict:
+    """Per output channel: fit % = 100 (1 − ‖y − ŷ‖ / ‖y − ȳ‖) and RMSE in its unit; per position feature
+    (outputs in m): the Euclidean error's mean and RMS in mm."""
+    if len(y) == 0:
+        return {"rows": 0}
+    bad = ~np.all(np.isfinite(y_hat), axis=1)
+    channels = {}
+    for j, c in enumerate(spec.outputs):
+        if bad.any():
+            channels[f"{c.feature}[{c.name}]"] = {"fit_percent": None, "rmse": None, "unit": c.unit}
+            continue
+        error = y[:, j] - y_hat[:, j]
+        spread = np.linalg.norm(y[:, j] - y[:, j].mean())
+        channels[f"{c.feature}[{c.name}]"] = {
+            "fit_percent": _finite(100 * (1 - np.linalg.norm(error) / spread)) if spread > 0 else None,
+            "rmse": _finite(np.sqrt(np.mean(error**2))),
+            "unit": c.unit,
+        }
+    out: dict = {"rows": len(y), "diverged": bool(bad.any()), "channels": channels}
+    fits = [v["fit_percent"] for v in channels.values()]
+    out["mean_fit_percent"] = None if any(f is None for f in fits) else float(np.mean(fits))
+    for feature, cols in spec.position_groups().items():
+        if bad.any():
+            out.setdefault("euclidean_mm", {})[feature] = None
+            continue
+        distance_mm = np.linalg.norm(y[:, cols] - y_hat[:, cols], axis=1) * 1e3
+        out.setdefault("euclidean_mm", {})[feature] = {
+            "mean": float(np.mean(distance_mm)),
+            "rms": float(np.sqrt(np.mean(distance_mm**2))),
+            "p95": float(np.percentile(distance_mm, 95)),
+        }
+    return out
+
+
+def headline(score: dict) -> float | None:
+    """The one number per evaluation that folds are compared on: the Euclidean RMS error (mm) where the
+    outputs are a position, else the mean RMSE over channels (the outputs' units)."""
+    if score.get("rows", 0) == 0:
+        return None
+    if score.get("euclidean_mm"):
+        first = next(iter(score["euclidean_mm"].values()))
+        return None if first is None else first["rms"]
+    rmse = [c["rmse"] for c in score["channels"].values()]
+    return None if any(r is None for r in rmse) else float(np.mean(rmse))
+
+
+def out_of_range(low: np.ndarray, high: np.ndarray, x: np.ndarray) -> dict:
+    """Rows with any regressor outside the training rows' [min, max] (the scaler's range): the model
+    extrapolates there, and a sigmoid network's answer is not to be trusted."""
+    outside = (x < low) | (x > high)
+    rows = outside.any(axis=1)
+    return {
+        "rows_outside": int(rows.sum()),
+        "rows": len(x),
+        "fraction": float(rows.mean()) if len(x) else 0.0,
+        "regressors_outside": int(outside.any(axis=0).sum()),
+    }
+
+
+def interval(values: list[float]) -> dict:
+    """Mean and the 95 % Student-t interval of the mean over folds (n − 1 degrees of freedom)."""
+    from scipy import stats
+
+    v = np.asarray([x for x in values if x is not None], dtype=float)
+    if len(v) < 2:
+        return {"mean": float(v.mean()) if len(v) else None, "ci95": None, "folds": len(v)}
+    half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
+    return {
+        "mean": float(v.mean()),
+        "ci95": [float(v.mean() - half), float(v.mean() + half)],
+        "folds": len(v),
+    }

@@ -1,0 +1,357 @@
+"""Stage `real`: the public real recordings in `real.root` (../shared/data/real) through flexid's own ingest,
+align and fit code, into reports/metrics/real.json, so the README's real-data numbers come from `dvc repro`.
+
+- DaISy robot arm (96-009): first half estimation, second half validation; ARX(n, n) for n = 2..10 by
+  least squares, the anchors (SysIdentPy, N4SID) and flexid's NARX, one-step and free-run.
+- KUKA KR300 R2500 (recording FF A 08 ms): command → link-side and motor-side → link-side delays per axis
+  (axes whose link-side encoder does not move are refused), and reference → link models on a contiguous
+  split (blocks separated by the model's memory) against "link = reference" and ARX, with the share of
+  test rows outside the training range.
+- TIAGo desired → actual and SO-101 leader → follower delays with their intervals.
+- Refusals stated: what the recordings lack (SO-101 videos, the ROS 2 SQLite3 fixture's definitions).
+
+The recordings' stream mappings are part of this module (they describe those files, not a choice); the
+settings that are choices live in params.yaml's `real` section."""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import __version__
+from pipeline.errors import FlexidError, ParamsError
+from pipeline.fsutil import write_json
+from pipeline.lerobot_io import reader
+from pipeline.nn import data, sysid
+from pipeline.nn import spec as specs
+from pipeline.params import (
+    AlignParams,
+    FitParams,
+    IngestParams,
+    ModelSpecParams,
+    Params,
+    SignalParams,
+    load_params,
+)
+from pipeline.stages import fit as fit_stage
+
+log = logging.getLogger("flexid.real")
+
+KUKA_AXES = [f"A{i}" for i in range(1, 7)]
+KUKA_COMMON = {
+    "file": "recorded_FF_A_08ms.mat",
+    "format": "mat",
+    "time": "rec.time_cont",
+    "transpose": True,
+    "unit": "deg",
+    "names": KUKA_AXES,
+}
+KUKA_STREAMS = [
+    {"feature": "action", "field": "rec.ref_pos_deg", **KUKA_COMMON},
+    {"feature": "observation.state", "field": "rec.act_pos_mot_deg", **KUKA_COMMON},
+    {"feature": "observation.link_angle", "field": "rec.act_pos_se_deg", **KUKA_COMMON},
+]
+TIAGO_BAG = {
+    "file": "arm_jointstate.bag",
+    "format": "ros",
+    "topic": "/arm_right_controller/state",
+    "unit": "rad",
+}
+TIAGO_STREAMS = [
+    {"feature": "action", "field": "desired.positions", **TIAGO_BAG},
+    {"feature": "observation.state", "field": "actual.positions", **TIAGO_BAG},
+]
+
+
+def _ingest(
+    params: Params, out: Path, streams: list[dict], **section
+) -> tuple[dict, list[slice], dict, float]:
+    from pipeline.stages import ingest
+
+    section = {"repo_id": f"real/{out.name}", **section}
+    run_params = params.model_copy(update={"ingest": IngestParams(streams=streams, **section)})
+    ingest.run(run_params, out, out.parent / f"{out.name}.ingest.json")
+    dataset = reader.open_dataset(out)
+    cols = reader.columns(dataset, [k for k in dataset.features if k.startswith(("action", "observation."))])
+    return cols, reader.episode_slices(dataset), dict(dataset.features), float(dataset.fps)
+
+
+def _delays(cols, parts, names, reference, response, fps, seed, max_lag_s) -> dict:
+    from pipeline.stages import align
+
+    settings = AlignParams(
+        reference=reference, joint_response=response, max_lag_s=max_lag_s, tip_response=None
+    )
+    out = {}
+    for name, entry in align.joint_delays(cols, parts, names, settings, fps, seed).items():
+        clean = {k: v for k, v in entry.items() if not k.startswith("_")}
+        # no reliable estimate: the delay is null (align may already say so), never a number beside a refusal
+        if clean.get("no_reliable_estimate"):
+            clean["delay_s"] = None
+        if clean.get("delay_s") is not None:
+            clean["delay_ms"] = round(clean["delay_s"] * 1e3, 3)
+        out[name] = clean
+    return out
+
+
+def daisy(root: Path, fit: FitParams, seed: int) -> dict:
+    path = root / "daisy_robot_arm" / "robot_arm.dat"
+    if not path.is_file():
+        raise FlexidError(f"{path}: the DaISy recording is missing")
+    table = np.loadtxt(path)  # two whitespace columns: reaction torque (input), arm acceleration (output)
+    u, y = table[:, 0], table[:, 1]
+    half = len(u) // 2
+    arx = {}
+    for n in range(2, 11):
+        theta = sysid.arx_fit(u[:half], y[:half], n, n)
+        x_val, t_val, first = sysid.lagged(u[half:], y[half:], n, n)
+        one = np.column_stack([x_val, np.ones(len(x_val))]) @ theta
+        with np.errstate(all="ignore"):
+            sim = sysid.simulate(sysid.arx_step(theta), u[half:], y[half:], n, n)
+        free = sysid.fit_percent(y[half + first :], sim[first:])
+        arx[f"ARX({n},{n})"] = {
+            "one_step_fit_percent": round(sysid.fit_percent(t_val, one), 3),
+            "free_run_fit_percent": round(free, 3) if np.isfinite(free) else None,
+        }
+    # flexid's NARX by the same specification mechanism as `fit`, on one episode split in time: the first
+    # half trains (its last 15 % validates, for the LM stop), the second half is the test segment
+    order = 6
+    model = ModelSpecParams(
+        name="daisy_narx",
+        inputs=[SignalParams(feature="observation.torque")],
+        outputs=[SignalParams(feature="observation.acceleration")],
+        input_taps=list(range(1, order + 1)),
+        output_taps=list(range(1, order + 1)),
+    )
+    features = {
+        "observation.torque": {"shape": [1], "names": ["reaction_torque"]},
+        "observation.acceleration": {"shape": [1], "names": ["arm_acceleration"]},
+    }
+    provenance = {
+        "units": {
+            "observation.torque": "unknown (DaISy: not stated)",
+            "observation.acceleration": "unknown (DaISy: not stated)",
+        }
+    }
+    spec = specs.resolve(model, features, provenance, path)
+    episodes = specs.episodes_for(
+        spec, [{"observation.torque": u[:, None], "observation.acceleration": y[:, None]}]
+    )
+    rows = specs.rows(spec, episodes)
+    cut = int(0.85 * half)
+    parts = [
+        np.flatnonzero(rows.t < cut),
+        np.flatnonzero((rows.t >= cut + spec.memory) & (rows.t < half)),
+        np.flatnonzero(rows.t >= half + spec.memory),
+    ]
+    split = data.Split(
+        "halves",
+        parts,
+        [(0, half, len(u))],
+        {"all": [0]},
+        "first half estimation, second half validation",
+        [(0, 0, half)],
+    )
+    network, lm_params = fit.effective()
+    variant = fit_stage.Variant(
+        "network",
+        spec,
+        episodes,
+        rows,
+        network.model_copy(update={"hidden": [4], "activation": "tansig"}),
+        lm_params.model_copy(update={"epochs": 500, "max_fail": 50}),
+    )
+    fitted = fit_stage.train(variant, split, fit, seed, "real: DaISy NARX")
+    # the anchors get the NARX's orders: SysIdentPy lags 1..6 (degree 2, 2n terms), N4SID of order 6
+    anchors = fit.anchors.model_copy(
+        update={
+            "sysidentpy_ylag": order,
+            "sysidentpy_xlag": order,
+            "sysidentpy_terms": 2 * order,
+            "n4sid_order": order,
+        }
+    )
+    entry = fit_stage.score_all(variant, split, fitted, anchors, True)
+    narx = {mode: entry["network"][mode]["mean_fit_percent"] for mode in ("one_step", "free_run")}
+    best_name = max(arx, key=lambda k: arx[k]["free_run_fit_percent"] or -np.inf)
+    best = arx[best_name]["free_run_fit_percent"]
+    verdict = (
+        f"flexid's NARX free-run {narx['free_run']:.2f} % beats the best ARX ({best_name}, {best:.2f} %)"
+        if narx["free_run"] is not None and narx["free_run"] > best
+        else f"flexid's NARX free-run {narx['free_run']} % does not beat the best ARX ({best_name}, {best:.2f} %)"
+        f" by {None if narx['free_run'] is None else round(best - narx['free_run'], 2)} points"
+    )
+    return {
+        "protocol": "first half (512 samples) estimation, second half validation; fit % = 100 (1 − ‖y − ŷ‖/‖y − ȳ‖)",
+        "units": "DaISy states torque and acceleration without units: the errors are in the file's units",
+        "arx": arx,
+        "best_arx_free_run": {"model": best_name, "fit_percent": best},
+        "narx": {
+            "spec": spec.describe(),
+            "network": fit_stage.network_summary(fitted, 500),
+            "fit_percent": narx,
+            "test": entry,
+        },
+        "verdict": verdict,
+    }
+
+
+def kuka(root: Path, params: Params, work: Path, real) -> dict:
+    folder = root / "kuka_kr300"
+    cols, parts, features, fps = _ingest(
+        params, work / "kuka", KUKA_STREAMS, fps=250, episodes_dir=str(root), episodes=["kuka_kr300"]
+    )
+    names = features["action"]["names"]
+    moving = [
+        name for j, name in enumerate(names) if float(np.ptp(cols["observation.link_angle"][:, j])) > 1e-9
+    ]
+    refused = {
+        name: "no link-side encoder on this axis in the recording (rec.act_pos_se_deg is constant)"
+        for name in names
+        if name not in moving
+    }
+    command = _delays(
+        cols, parts, names, "action", "observation.link_angle", fps, params.seed, real.max_lag_s
+    )
+    motor = _delays(
+        cols, parts, names, "observation.state", "observation.link_angle", fps, params.seed, real.max_lag_s
+    )
+    for name in refused:
+        for table in (command, motor):
+            table[name] = {"delay_s": None, "no_reliable_estimate": refused[name]}
+    lags = [motor[n]["delay_s"] for n in moving if motor[n].get("delay_s") is not None]
+    # reference → link models, per the specification mechanism, on the axes that have a link encoder
+    model = ModelSpecParams(
+        name="kuka_reference_to_link",
+        inputs=[SignalParams(feature="action", channels=moving)],
+        outputs=[SignalParams(feature="observation.link_angle", channels=moving)],
+        input_taps=real.kuka_taps,
+    )
+    provenance = reader.provenance(work / "kuka")
+    spec = specs.resolve(model, features, provenance, folder)
+    episodes = specs.episodes_for(spec, [{k: v[p] for k, v in cols.items()} for p in parts])
+    rows = specs.rows(spec, episodes)
+    split = data.blocks(rows, [len(e.y) for e in episodes], tuple(real.fractions), spec.memory)
+    fit = params.fit or FitParams()
+    network, lm_params = fit.effective()
+    variant = fit_stage.Variant("network", spec, episodes, rows, network, lm_params)
+    fitted = fit_stage.train(variant, split, fit, params.seed, "real: KUKA reference → link")
+    entry = fit_stage.score_all(variant, split, fitted, fit.anchors, False)
+    coverage = fit_stage._range(fitted, rows.x[split.parts[2]])
+    return {
+        "recording": str(folder / KUKA_COMMON["file"]),
+        "fps": fps,
+        "axes_with_link_encoder": moving,
+        "refused_axes": refused,
+        "command_to_link": command,
+        "motor_to_link": motor,
+        "transmission_lag_ms": {
+            "per_axis": {n: motor[n].get("delay_ms") for n in moving},
+            "spread_ms": round((max(lags) - min(lags)) * 1e3, 3) if lags else None,
+            "note": "the motor-side to link-side lag is the transmission's; it should agree across axes",
+        },
+        "reference_to_link": {
+            "spec": spec.describe(),
+            "split": split.describe(),
+            "network": fit_stage.network_summary(fitted, lm_params.epochs),
+            "test": entry,
+            "range_coverage": {
+                **coverage,
+                "note": "test rows (the last block of the trajectory) with a reference outside the training "
+                "block's range: the network extrapolates there, the linear model and 'link = reference' do not",
+            },
+        },
+    }
+
+
+def tiago(root: Path, params: Params, work: Path, real) -> dict:
+    cols, parts, features, fps = _ingest(
+        params, work / "tiago", TIAGO_STREAMS, fps=50, episodes_dir=str(root), episodes=["ros1_tiago"]
+    )
+    names = features["observation.state"]["names"]
+    return {
+        "recording": str(root / "ros1_tiago" / TIAGO_BAG["file"]),
+        "fps": fps,
+        "desired_to_actual": _delays(
+            cols, parts, names, "action", "observation.state", fps, params.seed, 0.5
+        ),
+    }
+
+
+def so101(root: Path, params: Params, work: Path, real) -> dict:
+    folder = str(root / "lerobot_v30_so101")
+    streams = [
+        {"feature": "action", "file": folder, "format": "lerobot", "field": "action"},
+        {"feature": "observation.state", "file": folder, "format": "lerobot", "field": "observation.state"},
+    ]
+    cols, parts, features, fps = _ingest(params, work / "so101", streams, fps=30)
+    names = features["observation.state"]["names"]
+    return {
+        "recording": folder,
+        "fps": fps,
+        "episodes": len(parts),
+        "leader_to_follower": _delays(
+            cols, parts, names, "action", "observation.state", fps, params.seed, 0.5
+        ),
+        "refused": "the dataset's videos were not checked in: LeRobot refuses to open it offline, so flexid reads "
+        "its tabular data only (action, observation.state); no image feature is used",
+    }
+
+
+def sqlite3_refusal(root: Path, params: Params, work: Path) -> str:
+    streams = [
+        {
+            "feature": "observation.level",
+            "file": ".",
+            "format": "ros",
+            "topic": "/rosout",
+            "field": "level",
+            "time": "log",
+        }
+    ]
+    try:
+        _ingest(
+            params,
+            work / "sqlite3",
+            streams,
+            fps=10,
+            episodes_dir=str(root / "ros2_fixtures"),
+            episodes=["talker_sqlite3"],
+            reference="observation.level",
+        )
+    except FlexidError as error:
+        return f"refused by ingest: {error}"
+    return "ingested (no refusal)"
+
+
+def run(params: Params, metrics_path: Path) -> dict:
+    if params.real is None:
+        raise ParamsError("params: the real section is missing")
+    real = params.real
+    root = Path(real.root)
+    if not root.is_dir():
+        raise FlexidError(f"{root}: the real recordings folder is missing (params real.root)")
+    fit = params.fit or FitParams()
+    with tempfile.TemporaryDirectory(prefix="flexid-real-") as tmp:
+        work = Path(tmp)
+        metrics: dict = {"created_by": f"flexid {__version__} real", "root": str(root)}
+        log.info("DaISy robot arm: ARX(2..10), anchors, NARX")
+        metrics["daisy_robot_arm"] = daisy(root, fit, params.seed)
+        log.info("KUKA KR300: delays per axis and reference → link models")
+        metrics["kuka_kr300"] = kuka(root, params, work, real)
+        log.info("TIAGo and SO-101: delays")
+        metrics["tiago"] = tiago(root, params, work, real)
+        metrics["so101"] = so101(root, params, work, real)
+        metrics["refusals"] = {
+            "so101_videos": metrics["so101"]["refused"],
+            "ros2_sqlite3_fixture": sqlite3_refusal(root, params, work),
+        }
+    write_json(metrics_path, metrics)
+    return metrics
+
+
+def main(params_path: Path, metrics_path: Path) -> dict:
+    return run(load_params(params_path), Path(metrics_path))
