@@ -165,7 +165,7 @@ fit:
     hidden: [10]               # one hidden layer of 10 (193 weights for 15 regressors and 3 outputs)
     activation: logsig         # sigmoid hidden layers, linear output, scaling to [-1, 1]
   lm:                          # MATLAB trainlm's defaults, but epochs (trainlm: 1000), to keep the pipeline within minutes
-    epochs: 400
+    epochs: 100                # validation-stopped folds take 20-100; the cap keeps the stage within budget
     goal: 0.0
     min_grad: 1.0e-7
     mu: 1.0e-3
@@ -185,7 +185,7 @@ fit:
   split: auto
   fractions: [0.7, 0.15, 0.15]
   loeo: true                   # headline: leave-one-episode-out, mean and 95 % interval over folds
-  loeo_max_folds: 100
+  loeo_max_folds: 5            # folds 0-4 (episode k tested, k+1 validates); more folds: a tighter interval, more time
   compare_unaligned: true      # paired per fold: what alignment buys
   compare_static: false        # the seed's static map (taps [0]) beside, paired per fold (costs a fit per fold)
   compare_seed_network: false  # the seed's ten-layer network, epoch-capped, paired per fold (slow)

@@ -9,17 +9,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.nn import data, fitting, lm, models
+from pipeline.nn import fitting, lm, models
 
 
 def _data(dataset: Path | None, taps: list[int]):
     if dataset is not None and (dataset / "meta" / "info.json").is_file():
-        from pipeline.stages.fit import load_episodes, problem
+        from pipeline.nn import spec
+        from pipeline.params import ModelSpecParams, SignalParams
+        from pipeline.stages.fit import load_dataset
 
-        episodes, _ = load_episodes(dataset)
-        inputs, outputs = problem("forward", False)
-        x, y, _ = data.rows(episodes, inputs, outputs, taps, "observation.tip_position_valid")
-        return x, y, f"forward model of {dataset} (taps {taps})"
+        model = ModelSpecParams(
+            name="forward",
+            inputs=[SignalParams(feature="action")],
+            outputs=[SignalParams(feature="observation.tip_position")],
+            input_taps=taps,
+        )
+        loaded = load_dataset(dataset, ["action", "observation.tip_position"])
+        resolved = spec.resolve(model, loaded.features, loaded.provenance, dataset)
+        rows = spec.rows(resolved, spec.episodes_for(resolved, loaded.episodes))
+        return rows.x, rows.y, f"forward model of {dataset} (taps {taps})"
     rng = np.random.default_rng(0)
     x = rng.uniform(-1, 1, (4000, 3))
     y = np.column_stack([np.sin(2 * x[:, 0]) * x[:, 1], x[:, 2] ** 2, np.cos(x[:, 0] + x[:, 1])])

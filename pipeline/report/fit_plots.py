@@ -31,7 +31,7 @@ def predictions(path: Path, exported: dict) -> None:
             low, high = float(np.min(y[:, k])), float(np.max(y[:, k]))
             ax.plot([low, high], [low, high], "k--", lw=0.8)
             ax.set(
-                title=f"{name}: {column.feature}[{column.name}] (test, {variant.spec.structure})",
+                title=f"{name}: {column.name} (held-out, free-run)",
                 xlabel=f"measured ({column.unit})",
                 ylabel=f"predicted ({column.unit})",
             )

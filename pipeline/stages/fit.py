@@ -219,9 +219,10 @@ def run_model(
     keys = set.intersection(*(_keys(r) for r in all_rows))
     for v, r in zip(variants, all_rows, strict=True):
         v.rows = _restrict(r, keys)
-    main = variants[0]
+    # the exported model depends on its own specification only, never on which comparisons are switched on
+    main = Variant("network", spec, variants[0].episodes, specs.rows(spec, variants[0].episodes), network, lm_params)
     lengths = [len(e.y) for e in main.episodes]
-    split = data.make(fit.split, main.rows, lengths, tuple(fit.fractions), start, seed)
+    split = data.make(fit.split, main.rows, lengths, tuple(fit.fractions), spec.memory, seed)
     log.info(
         "%s (%s, %d regressors): %s split, rows %s",
         spec.name,
@@ -263,7 +264,8 @@ def run_model(
         entry["loeo"] = loeo(variants, lengths, fit, seed)
     elif fit.loeo:
         entry["loeo"] = {"refused": f"{len(lengths)} episode(s): leave-one-episode-out needs at least 3"}
-        entry["paired"] = paired_single(variants, split, fit, seed)
+        shared = data.make(fit.split, variants[0].rows, lengths, tuple(fit.fractions), start, seed)
+        entry["paired"] = paired_single(variants, shared, fit, seed)
     if fit.compare_random_split:
         leaky = data.random_frames(main.rows, tuple(fit.fractions), seed)
         leaky_fit = train(main, leaky, fit, seed, f"fit {spec.name} (frame-random)")
@@ -352,12 +354,27 @@ def loeo(variants: list[Variant], lengths: list[int], fit: FitParams, seed: int)
 
 
 def paired_single(variants: list[Variant], split: data.Split, fit: FitParams, seed: int) -> dict:
-    """Without enough episodes for folds: every variant on the one honest split, the same rows."""
-    out = {}
-    for v in variants[1:]:
+    """Without enough episodes for folds: every variant on the one honest split, on the same rows (a single
+    split has no interval: the differences are one draw)."""
+    if len(variants) < 2:
+        return {}
+    out: dict = {}
+    for v in variants:
         fitted = train(v, split, fit, seed, f"fit {v.label}")
         out[v.label] = assess(v, split, evaluation.network_predictor(fitted.net))
+    out["differences"] = {
+        mode: {
+            f"network_minus_{v.label}": _difference(out["network"][mode], out[v.label][mode])
+            for v in variants[1:]
+        }
+        for mode in ("one_step", "free_run")
+    }
     return out
+
+
+def _difference(a: dict, b: dict) -> float | None:
+    x, y = evaluation.headline(a), evaluation.headline(b)
+    return None if x is None or y is None else x - y
 
 
 def model_config(
