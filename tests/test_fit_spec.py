@@ -134,6 +134,9 @@ def narx_models(tmp_path_factory):
     models = [
         ModelSpecParams(name="narx", input_taps=[1, 2], output_taps=[1, 2], **signals),
         ModelSpecParams(name="tdnn", input_taps=list(range(1, 21)), **signals),
+        ModelSpecParams(
+            name="narx_free", input_taps=[1, 2], output_taps=[1, 2], training="free_run", **signals
+        ),
     ]
     params = base.model_copy(
         update={
@@ -171,6 +174,16 @@ def test_a_narx_simulates_a_known_nonlinear_system_better_than_a_time_delay_netw
     assert config["units"] == {"inputs": {"observation.force": "N"}, "outputs": {"observation.position": "m"}}
     assert config["architecture"]["output_taps"] == [1, 2] and config["architecture"]["taps"] == [1, 2]
     assert narx["test"]["network"]["free_run"]["channels"]["observation.position[carriage]"]["unit"] == "m"
+
+
+def test_free_run_training_tunes_a_narx_on_its_simulation_error(narx_models):
+    _, metrics = narx_models
+    entry = metrics["models"]["narx_free"]
+    tuning = entry["network"]["free_run_tuning"]
+    assert tuning["optimiser"] == "Adam" and tuning["windows"]["train"] > 10
+    # the best-validation weights are kept: never worse on the validation windows than where LM left it
+    assert tuning["val_mse_scaled"]["after"] <= tuning["val_mse_scaled"]["before"]
+    assert entry["test"]["network"]["free_run"]["mean_fit_percent"] > 99.0
 
 
 def test_evaluate_on_datasets_the_model_never_saw(narx_models, tmp_path, caplog):

@@ -121,7 +121,7 @@ def tune_free_run(net: models.ScaledNet, spec, episodes, split, params, seed: in
         optimiser.step()
         with torch.no_grad():
             v = float(loss(val_w))
-        history.append([float(value), v])
+        history.append([float(value.detach()), v])
         if v < best:
             best, fails = v, 0
             best_state = {k: t.clone() for k, t in net.state_dict().items()}

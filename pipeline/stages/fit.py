@@ -220,7 +220,9 @@ def run_model(
     for v, r in zip(variants, all_rows, strict=True):
         v.rows = _restrict(r, keys)
     # the exported model depends on its own specification only, never on which comparisons are switched on
-    main = Variant("network", spec, variants[0].episodes, specs.rows(spec, variants[0].episodes), network, lm_params)
+    main = Variant(
+        "network", spec, variants[0].episodes, specs.rows(spec, variants[0].episodes), network, lm_params
+    )
     lengths = [len(e.y) for e in main.episodes]
     split = data.make(fit.split, main.rows, lengths, tuple(fit.fractions), spec.memory, seed)
     log.info(
