@@ -78,7 +78,19 @@ def test_baselines_and_errors_in_the_outputs_units(fitted):
     per_axis = np.sqrt(sum(c["rmse"] ** 2 for c in channels.values())) * 1e3
     assert tip["rms"] == pytest.approx(per_axis, rel=1e-9)
     assert metrics["models"]["forward"]["loeo"]["refused"].startswith("2 episode")
-    assert "unaligned" in metrics["models"]["forward"]["paired"]
+    paired = metrics["models"]["forward"]["paired"]
+    # the smoke params switch every comparison on: each on the same rows, with its difference
+    assert {"network", "unaligned", "static_map", "seed_network"} <= set(paired)
+    assert {r["rows"] for r in (paired[k]["free_run"] for k in ("network", "unaligned", "static_map"))} == {
+        paired["network"]["free_run"]["rows"]
+    }
+    assert set(paired["differences"]["free_run"]) == {
+        "network_minus_unaligned",
+        "network_minus_static_map",
+        "network_minus_seed_network",
+    }
+    leaky = metrics["models"]["forward"]["random_split"]
+    assert "leaks" in leaky["label"] and leaky["split"]["scheme"] == "random"
     inverse = metrics["models"]["inverse"]["test"]["network"]["one_step"]["channels"]
     assert {c["unit"] for c in inverse.values()} == {"rad"}
 
