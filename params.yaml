@@ -199,7 +199,7 @@ fit:
     sysidentpy_terms: 10
     n4sid: true
     n4sid_order: 6
-    n4sid_block_rows: 10
+    n4sid_block_rows: 20       # 10 gives an unstable A on DaISy (|eigenvalue| 1.05 at order 6); 20 a stable one
 
 evaluate:                      # `flexid evaluate`: a saved model on any dataset with the same features
   model: models/forward

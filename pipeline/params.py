@@ -507,7 +507,7 @@ class AnchorParams(Strict):
     sysidentpy_terms: Annotated[int, Field(ge=1, le=200)] = 10
     n4sid: bool = True
     n4sid_order: Annotated[int, Field(ge=1, le=50)] = 6
-    n4sid_block_rows: Annotated[int, Field(ge=2, le=200)] = 10
+    n4sid_block_rows: Annotated[int, Field(ge=2, le=200)] = 20
 
 
 class FitParams(Strict):
