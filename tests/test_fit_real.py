@@ -94,3 +94,23 @@ def test_real_stage_daisy_protocol_reproduces_the_published_arx_figures():
     best = result["best_arx_free_run"]["fit_percent"]
     assert ("beats" in result["verdict"]) == (narx["free_run"] > best)
     assert set(result["narx"]["test"]["anchors"]) == {"sysidentpy", "n4sid"}
+
+
+def test_real_stage_kuka_delays_per_axis_refusals_and_the_reference_baseline(tmp_path):
+    params = load_params("params.yaml")
+    result = real.kuka(REAL, params, tmp_path, params.real)
+    assert result["axes_with_link_encoder"] == ["A1", "A2", "A3"]
+    for axis in ("A4", "A5", "A6"):
+        assert result["command_to_link"][axis]["delay_s"] is None
+        assert "no link-side encoder" in result["refused_axes"][axis]
+    # the transmission's lag (motor side to link side) is a few ms and agrees across axes within 0.5 ms
+    lag = result["transmission_lag_ms"]
+    assert all(2.0 < v < 4.5 for v in lag["per_axis"].values()) and lag["spread_ms"] < 0.5
+    models = result["reference_to_link"]
+    assert models["split"]["scheme"] == "blocks"
+    assert models["test"]["trivial"]["rule"] == "output = input u(t-0)"  # "link = reference"
+    # the range coverage is stated: the last block of this trajectory leaves the first blocks' range
+    assert models["range_coverage"]["rows_outside"] > 0
+    # the network's losses to the baselines are listed, not hidden
+    losses = models["test"]["network_loses_to"]
+    assert all(("trivial" in n or "linear" in n) for n in losses)
