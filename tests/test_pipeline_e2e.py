@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import SHARED
+
 pytestmark = pytest.mark.slow
 
 BIN = Path(sys.executable).parent
@@ -35,6 +37,9 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def project(tmp_path_factory, repo_root) -> Path:
     root = tmp_path_factory.mktemp("project")
+    # the `real` stage reads ../shared/data/real, as from a clone of the project beside the shared data
+    if not (root.parent / "shared").exists():
+        (root.parent / "shared").symlink_to(SHARED)
     shutil.copytree(repo_root / "pipeline", root / "pipeline", ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(repo_root / "dvc.yaml", root / "dvc.yaml")
     shutil.copy(repo_root / "params.smoke.yaml", root / "params.yaml")
