@@ -206,6 +206,10 @@ evaluate:                      # `flexid evaluate`: a saved model on any dataset
 
 real:                          # stage `real`: public real recordings -> reports/metrics/real.json
   root: ../shared/data/real
+  daisy_order: 6               # DaISy NARX: input and output taps 1..6 (the anchors get the same orders)
+  daisy_hidden: [4]            # tansig units
+  daisy_epochs: 500
+  daisy_max_fail: 50
   max_lag_s: 0.1               # KUKA delay window: the transmission's lag is a few ms
   kuka_taps: [0, 5, 10, 20]    # reference history in frames at 250 Hz (80 ms)
   fractions: [0.6, 0.2, 0.2]   # KUKA: contiguous blocks, separated by the model's memory

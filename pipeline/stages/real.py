@@ -33,6 +33,7 @@ from pipeline.params import (
     IngestParams,
     ModelSpecParams,
     Params,
+    RealParams,
     SignalParams,
     load_params,
 )
@@ -97,7 +98,8 @@ def _delays(cols, parts, names, reference, response, fps, seed, max_lag_s) -> di
     return out
 
 
-def daisy(root: Path, fit: FitParams, seed: int) -> dict:
+def daisy(root: Path, fit: FitParams, seed: int, real: RealParams | None = None) -> dict:
+    real = real or RealParams()
     path = root / "daisy_robot_arm" / "robot_arm.dat"
     if not path.is_file():
         raise FlexidError(f"{path}: the DaISy recording is missing")
@@ -118,7 +120,7 @@ def daisy(root: Path, fit: FitParams, seed: int) -> dict:
         }
     # flexid's NARX by the same specification mechanism as `fit`, on one episode split in time: the first
     # half trains (its last 15 % validates, for the LM stop), the second half is the test segment
-    order = 6
+    order = real.daisy_order
     model = ModelSpecParams(
         name="daisy_narx",
         inputs=[SignalParams(feature="observation.torque")],
@@ -161,8 +163,8 @@ def daisy(root: Path, fit: FitParams, seed: int) -> dict:
         spec,
         episodes,
         rows,
-        network.model_copy(update={"hidden": [4], "activation": "tansig"}),
-        lm_params.model_copy(update={"epochs": 500, "max_fail": 50}),
+        network.model_copy(update={"hidden": real.daisy_hidden, "activation": "tansig"}),
+        lm_params.model_copy(update={"epochs": real.daisy_epochs, "max_fail": real.daisy_max_fail}),
     )
     fitted = fit_stage.train(variant, split, fit, seed, "real: DaISy NARX")
     # the anchors get the NARX's orders: SysIdentPy lags 1..6 (degree 2, 2n terms), N4SID of order 6
@@ -191,7 +193,7 @@ def daisy(root: Path, fit: FitParams, seed: int) -> dict:
         "best_arx_free_run": {"model": best_name, "fit_percent": best},
         "narx": {
             "spec": spec.describe(),
-            "network": fit_stage.network_summary(fitted, 500),
+            "network": fit_stage.network_summary(fitted, real.daisy_epochs),
             "fit_percent": narx,
             "test": entry,
         },
@@ -339,7 +341,7 @@ def run(params: Params, metrics_path: Path) -> dict:
         work = Path(tmp)
         metrics: dict = {"created_by": f"flexid {__version__} real", "root": str(root)}
         log.info("DaISy robot arm: ARX(2..10), anchors, NARX")
-        metrics["daisy_robot_arm"] = daisy(root, fit, params.seed)
+        metrics["daisy_robot_arm"] = daisy(root, fit, params.seed, real)
         log.info("KUKA KR300: delays per axis and reference → link models")
         metrics["kuka_kr300"] = kuka(root, params, work, real)
         log.info("TIAGo and SO-101: delays")
