@@ -33,7 +33,12 @@ def test_model_folders_carry_units_delays_and_the_dataset(fitted):
     root, params, _ = fitted
     for model in params.fit.models:
         folder = root / "models" / model.name
-        assert {p.name for p in folder.iterdir()} == {"model.safetensors", "config.json", "metrics.json"}
+        assert {p.name for p in folder.iterdir()} == {
+            "model.safetensors",
+            "config.json",
+            "metrics.json",
+            ".flexid-output",  # fsutil's marker: this folder is fit's output
+        }
         config = json.loads((folder / "config.json").read_text())
         assert config["name"] == model.name and config["architecture"]["taps"] == model.input_taps
         assert config["delays_s"]["observation.state"] and len(config["dataset"]["sha256"]) == 64

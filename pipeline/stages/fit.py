@@ -21,11 +21,19 @@ from tqdm import tqdm
 
 from pipeline import __version__
 from pipeline.errors import FlexidError, ParamsError
-from pipeline.fsutil import write_json
+from pipeline.fsutil import atomic_dirs, write_json
 from pipeline.lerobot_io import reader
 from pipeline.nn import baselines, data, evaluation, export, fitting, lm
 from pipeline.nn import spec as specs
-from pipeline.params import FitParams, LMParams, ModelSpecParams, NetworkParams, Params, load_params
+from pipeline.params import (
+    MAX_LM_WEIGHTS,
+    FitParams,
+    LMParams,
+    ModelSpecParams,
+    NetworkParams,
+    Params,
+    load_params,
+)
 
 log = logging.getLogger("flexid.fit")
 
@@ -195,6 +203,12 @@ def run_model(
 ) -> tuple[dict, tuple]:
     network, lm_params = fit.effective()
     spec = specs.resolve(model, aligned.features, aligned.provenance, aligned.root)
+    weights = network.weights(spec.n_regressors, len(spec.outputs))
+    if weights > MAX_LM_WEIGHTS:
+        raise ParamsError(
+            f"fit.models {model.name!r}: {spec.n_regressors} regressors, hidden {network.hidden} and "
+            f"{len(spec.outputs)} outputs are {weights:,d} weights; Levenberg–Marquardt allows {MAX_LM_WEIGHTS:,d}"
+        )
     variants = [
         Variant("network", spec, specs.episodes_for(spec, aligned.episodes), None, network, lm_params)
     ]
@@ -456,13 +470,18 @@ def run(
         "models": {},
     }
     exported = {}
+    configs = {}
     for model in fit.models:
         entry, (fitted, main, split) = run_model(model, aligned, unaligned, fit, params.seed)
         metrics["models"][model.name] = entry
         exported[model.name] = (fitted, main, split)
-        config = model_config(fitted, main, split, fit, params, aligned)
-        summary = {k: entry[k] for k in ("spec", "split", "network", "test", "range")}
-        export.save(models_dir / model.name, fitted.net, config, summary)
+        configs[model.name] = model_config(fitted, main, split, fit, params, aligned)
+    # every model is replaced together (never a new forward beside an old inverse)
+    with atomic_dirs([models_dir / name for name in exported], stage="fit") as folders:
+        for folder, (name, (fitted, _, _)) in zip(folders, exported.items(), strict=True):
+            entry = metrics["models"][name]
+            summary = {k: entry[k] for k in ("spec", "split", "network", "test", "range")}
+            export.write_folder(folder, fitted.net, configs[name], summary)
     write_json(metrics_path, metrics)
     from pipeline.report import fit_plots, plots
 
