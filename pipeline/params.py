@@ -461,6 +461,19 @@ class NetworkParams(Strict):
         sizes = [n_in, *self.hidden, n_out]
         return sum((a + 1) * b for a, b in itertools.pairwise(sizes))
 
+    @model_validator(mode="after")
+    def _bounded(self) -> NetworkParams:
+        # Levenberg–Marquardt holds JᵀJ, weights × weights float64: the hidden layers alone (one input, one
+        # output) must fit the bound; fit.models checks each model's real size
+        weights = self.weights(1, 1)
+        if weights > MAX_LM_WEIGHTS:
+            raise ValueError(
+                f"hidden {self.hidden} is at least {weights:,d} weights: Levenberg–Marquardt's JᵀJ alone would "
+                f"need {weights**2 * 8 / 1e9:,.1f} GB; at most {MAX_LM_WEIGHTS:,d} weights "
+                f"({MAX_LM_WEIGHTS**2 * 8 / 1e9:.1f} GB)"
+            )
+        return self
+
 
 # The seed's settings (DESIGN.md): ten hidden layers, and trainlm stopped at 5000 epochs, gradient 1e-15,
 # 1000 validation failures, mu 1e60.

@@ -204,3 +204,17 @@ def test_evaluate_on_datasets_the_model_never_saw(narx_models, tmp_path, caplog)
         far["test"]["network"]["free_run"]["mean_fit_percent"]
         < good["test"]["network"]["free_run"]["mean_fit_percent"]
     )
+
+
+def test_a_model_too_large_for_levenberg_marquardt_is_refused_before_any_work():
+    from pydantic import ValidationError
+
+    wide = ModelSpecParams(
+        name="wide",
+        inputs=[SignalParams(feature="action", channels=[0, 1, 2])],
+        outputs=[SignalParams(feature="observation.tip_position", channels=[0, 1, 2])],
+        input_taps=list(range(200)),
+    )
+    with pytest.raises(ValidationError, match=r"model 'wide'.*GB"):
+        FitParams(models=[wide], network={"hidden": [40]})
+    FitParams(models=[wide.model_copy(update={"input_taps": [0, 1]})], network={"hidden": [40]})
