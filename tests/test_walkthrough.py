@@ -38,7 +38,13 @@ def walkthrough() -> tuple[str, str, list[list[str]]]:
 
 def test_walkthrough_runs_as_written(tmp_path):
     name, params_text, commands = walkthrough()
-    assert [c[:2] for c in commands] == [["flexid", "ingest"], ["flexid", "ingest"], ["flexid", "align"]]
+    assert [c[:2] for c in commands] == [
+        ["flexid", "ingest"],
+        ["flexid", "ingest"],
+        ["flexid", "align"],
+        ["flexid", "fit"],
+        ["flexid", "evaluate"],
+    ]
     assert commands[0][2] == "--inspect"
     clone = tmp_path / "clone"  # ../shared from here is the shared data, as from a clone of the project
     clone.mkdir()
@@ -77,3 +83,14 @@ def test_walkthrough_runs_as_written(tmp_path):
     assert (clone / "my_rig" / "aligned" / "meta" / "info.json").is_file()
     assert (clone / "my_rig" / "plots" / "align_xcorr.png").is_file()
     assert Path(clone / "my_rig" / "dataset" / "meta" / "flexid.json").is_file()
+
+    fit = json.loads((clone / "my_rig" / "fit.json").read_text())
+    model = fit["models"]["reference_to_link"]
+    assert model["split"]["scheme"] == "blocks"
+    config = json.loads((clone / "my_rig" / "models" / "reference_to_link" / "config.json").read_text())
+    assert config["units"]["outputs"] == {"observation.state": "rad"}  # the unit the dataset declares
+    # the last block of the trajectory visits angles the first blocks never reached: the fit says so
+    assert model["range"]["test"]["rows_outside"] > 0 and "outside the training range" in outputs[3]
+    evaluation = json.loads((clone / "my_rig" / "evaluate.json").read_text())
+    assert evaluation["range_warning"] is True and "outside the training range" in outputs[4]
+    assert evaluation["range"]["test"]["rows"] == 2501 - max(model["spec"]["input_taps"])
