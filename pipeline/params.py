@@ -749,7 +749,9 @@ class ExportClosedLoopParams(Strict):
 class ExportParams(Strict):
     """Stage `export`: which model folders become validated artifacts, and the gate's thresholds."""
 
-    models: Annotated[list[Literal["forward", "inverse", "delay_rnn"]], Field(min_length=1)] = [
+    # folders under --models: fit's networks by their `name` (any of fit.models; the one reading the
+    # desired tip and giving the commands also drives the closed loop), and delay_rnn (fit-delay)
+    models: Annotated[list[Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+$")]], Field(min_length=1)] = [
         "forward",
         "inverse",
         "delay_rnn",
@@ -761,6 +763,14 @@ class ExportParams(Strict):
     )
     tolerance: ExportToleranceParams = ExportToleranceParams()
     closed_loop: ExportClosedLoopParams = ExportClosedLoopParams()
+
+    @field_validator("models")
+    @classmethod
+    def _unique_models(cls, models: list[str]) -> list[str]:
+        repeated = sorted({m for m in models if models.count(m) > 1})
+        if repeated:
+            raise ValueError(f"export.models names {repeated} more than once")
+        return models
 
 
 class RealParams(Strict):

@@ -18,6 +18,8 @@ from safetensors.torch import load_file, save_file
 from pipeline.artifacts import closed_loop, gate, modules, writer
 from pipeline.artifacts import metadata as meta
 from pipeline.artifacts.standalone import Artifact, ArtifactError, verify
+from pipeline.errors import FlexidError
+from pipeline.fsutil import MARKER, OutputError
 from pipeline.nn import delay_rnn
 from pipeline.nn import export as nn_export
 from pipeline.stages import align, export, fit, fit_delay, ingest, simulate
@@ -210,18 +212,22 @@ def _perturb_output_offset(folder: Path, joint: int, offset_rad: float) -> None:
 def test_perturbed_inverse_model_is_refused_by_the_closed_loop(exported, tmp_path):
     root, params, metrics = exported
     models = tmp_path / "models"
-    shutil.copytree(root / "models" / "inverse", models / "inverse")
+    # fit names models freely: the inverse model under another name is still the one the closed loop drives
+    # (its role is read from its features, desired tip → commands)
+    shutil.copytree(root / "models" / "inverse", models / "ik_net")
+    config = json.loads((models / "ik_net" / "config.json").read_text())
+    (models / "ik_net" / "config.json").write_text(json.dumps({**config, "name": "ik_net", "kind": "ik_net"}))
     # 80 mrad on the base yaw swings the circle sideways by about 80 mrad × 0.45 m ≈ 36 mm: over the smoke
     # params' 20 mm centre threshold, which the unperturbed model meets (about 6 mm)
-    _perturb_output_offset(models / "inverse", 0, 0.08)
+    _perturb_output_offset(models / "ik_net", 0, 0.08)
     only_inverse = params.model_copy(
-        update={"export": params.export.model_copy(update={"models": ["inverse"]})}
+        update={"export": params.export.model_copy(update={"models": ["ik_net"]})}
     )
     out = tmp_path / "export"
     with pytest.raises(gate.GateError) as refused:
         export.run(only_inverse, models, root / "aligned", out, tmp_path / "export.json")
     message = str(refused.value)
-    assert "inverse is not exported" in message and "closed_loop.centre_error" in message and "by " in message
+    assert "ik_net is not exported" in message and "closed_loop.centre_error" in message and "by " in message
     assert not out.exists() and not (tmp_path / "export.json").exists()
     # the unperturbed model passed the same check with room to spare
     passed = metrics["closed_loop"]["inverse_model"]["centre_error_mm"]
@@ -262,6 +268,57 @@ def test_closed_loop_table_in_the_metrics(exported):
     assert table["rigid_ik"]["rms_path_error_mm"] > 2.0
     assert table["inverse_model"]["rms_path_error_mm"] < table["rigid_ik"]["rms_path_error_mm"]
     assert table["seed_table4"]["inverse_model"]["radius_error_mm"] == 1.0
+
+
+@pytest.mark.parametrize("name", ["forward", "inverse"])
+def test_held_back_rows_are_the_rows_fit_tested_on(exported, name):
+    """The gate's rows are fit's test rows: the in-memory network scores exactly fit's recorded test error on
+    them, and for a split by episode they come from the test episodes only."""
+    from pipeline.nn import evaluation
+    from pipeline.nn import spec as specs
+
+    root, _, _ = exported
+    folder = root / "models" / name
+    net, config = nn_export.load(folder)
+    rows, source = export.held_back_rows(root / "aligned", config, folder)
+    split = config["split"]
+    assert len(rows.x) == split["rows"]["test"] > 0
+    if split["scheme"] == "episode":
+        assert set(rows.episode.tolist()) == set(split["episodes"]["test"])
+        assert not set(rows.episode.tolist()) & set(split["episodes"]["train"])
+        assert "test episodes" in source
+    spec = specs.from_config(config)
+    mine = evaluation.headline(evaluation.scores(spec, rows.y, nn_export.predict(net, rows.x).numpy()))
+    recorded = evaluation.headline(
+        json.loads((folder / "metrics.json").read_text())["test"]["network"]["one_step"]
+    )
+    # another row set (one row more or less, a training row) moves an RMS over a few hundred rows by far more
+    assert mine == pytest.approx(recorded, rel=1e-9)
+
+
+def test_held_back_rows_refuse_a_split_that_does_not_rebuild(exported, tmp_path):
+    root, _, _ = exported
+    config = json.loads((root / "models" / "forward" / "config.json").read_text())
+    split = config["split"]
+    wrong = {**config, "split": {**split, "rows": {**split["rows"], "test": split["rows"]["test"] + 1}}}
+    with pytest.raises(FlexidError, match=r"split\.rows\.test is \d+ but"):
+        export.held_back_rows(root / "aligned", wrong, tmp_path)
+    with pytest.raises(FlexidError, match="no split recorded"):
+        export.held_back_rows(root / "aligned", {k: v for k, v in config.items() if k != "split"}, tmp_path)
+
+
+def test_export_output_carries_its_marker_and_a_foreign_folder_is_refused(exported, tmp_path):
+    root, params, _ = exported
+    marker = json.loads((root / "export" / MARKER).read_text())
+    assert marker["stage"] == "export"
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("not a flexid output")
+    # refused before any work (no model is gated) and left as it was
+    with pytest.raises(OutputError, match="not a flexid output"):
+        export.run(params, tmp_path / "no-models", root / "aligned", foreign, tmp_path / "export.json")
+    assert (foreign / "notes.txt").read_text() == "not a flexid output"
+    assert not (tmp_path / "export.json").exists()
 
 
 def test_circle_fit_recovers_a_noisy_partial_circle():

@@ -82,11 +82,33 @@ def _tapped_columns(features: Sequence[str], names: Sequence[str], taps: Sequenc
     return tuple(f"{feature}.{n}[t-{k}]" if k else f"{feature}.{n}[t]" for k in taps for n in names)
 
 
+TIP = "observation.tip_position"
+COMMAND = "action"
+
+
 def _unit(value: str | dict) -> str:
-    """config.units.inputs as one unit ("m") or per feature ({"observation.tip_position": "m", ...})."""
+    """config.units.inputs as one unit ("m") or per feature ({"observation.tip_position": "m", ...}, as the fit
+    stage writes): one unit where every feature has the same, else "feature: unit" for each."""
     if isinstance(value, dict):
-        return ", ".join(dict.fromkeys(str(v) for v in value.values()))
+        distinct = list(dict.fromkeys(str(v) for v in value.values()))
+        if len(distinct) == 1:
+            return distinct[0]
+        return "; ".join(f"{feature}: {unit}" for feature, unit in value.items())
     return str(value)
+
+
+def is_inverse(config: dict) -> bool:
+    """Whether a fit model is the inverse model (seed 001's feedforward controller): desired tip → commands.
+
+    The fit stage names models freely (`fit.models[].name`, written as config `name` and `kind`), so the role
+    is read from the features the model maps, not from its name."""
+    arch = config.get("architecture", {})
+    return list(arch.get("inputs", [])) == [TIP] and list(arch.get("outputs", [])) == [COMMAND]
+
+
+def is_network(config: dict) -> bool:
+    """Whether a model folder holds a fit network (`pipeline.nn.export.load` rebuilds it)."""
+    return config.get("architecture", {}).get("type") == "mlp"
 
 
 def feedforward(folder: Path, name: str) -> Exportable:
@@ -111,7 +133,10 @@ def feedforward(folder: Path, name: str) -> Exportable:
             f"{folder}/config.json: architecture.n_inputs is {arch['n_inputs']} but inputs × input_names × taps "
             f"give {len(input_columns)} columns"
         )
-    output_columns = tuple(f"{'+'.join(arch['outputs'])}.{n}" for n in arch["output_names"])
+    if arch.get("output_columns"):  # the fit stage: feature and channel name per output column
+        output_columns = tuple(f"{c['feature']}.{c['name']}" for c in arch["output_columns"])
+    else:
+        output_columns = tuple(f"{'+'.join(arch['outputs'])}.{n}" for n in arch["output_names"])
     inputs = [
         TensorSpec(
             "inputs",
@@ -147,8 +172,8 @@ def feedforward(folder: Path, name: str) -> Exportable:
             "note": "the training rows' min/max; outside it the network extrapolates",
         },
     }
-    if config.get("kind") == "inverse":
-        tip = config.get("delays_s", {}).get("observation.tip_position")
+    if is_inverse(config):
+        tip = config.get("delays_s", {}).get(TIP)
         assumptions["lead_s"] = tip
         assumptions["usage"] = (
             "feedforward controller: the command at t is outputs(inputs built from the desired tip at "
@@ -161,7 +186,8 @@ def feedforward(folder: Path, name: str) -> Exportable:
         inputs,
         outputs,
         example,
-        f"{config.get('kind', name)} model: {', '.join(arch['inputs'])} → {', '.join(arch['outputs'])}",
+        f"{config.get('name', config.get('kind', name))} model: {', '.join(arch['inputs'])} → "
+        f"{', '.join(arch['outputs'])}",
         assumptions=assumptions,
         config=config,
     )

@@ -19,15 +19,17 @@ from pipeline.artifacts import closed_loop, gate, modules, writer
 from pipeline.artifacts import metadata as meta
 from pipeline.artifacts.standalone import ArtifactError, verify
 from pipeline.errors import FlexidError, ParamsError
-from pipeline.fsutil import atomic_dir, write_json
+from pipeline.fsutil import atomic_dir, check_output, write_json
 from pipeline.lerobot_io import reader
 from pipeline.nn import data
 from pipeline.nn import export as nn_export
+from pipeline.nn import spec as specs
 from pipeline.params import Params, load_params
 
 log = logging.getLogger("flexid.export")
 
-TOLERANCE_KEY = {"forward": "forward_m", "inverse": "inverse_rad"}
+TOLERANCE_KEY = {"m": "forward_m", "rad": "inverse_rad"}  # by output unit
+STAGE = "export"
 RUNTIME_FILE = "flexid_artifact.py"
 SCHEMA_FILE = "metadata.schema.json"
 
@@ -47,27 +49,77 @@ def _check_dataset(dataset_dir: Path, config: dict, folder: Path) -> None:
         )
 
 
-def held_back_rows(dataset_dir: Path, config: dict, folder: Path) -> tuple[np.ndarray, str]:
-    """The test rows of the model's own split, rebuilt from its config (inputs, outputs, taps, split).
+def held_back_rows(dataset_dir: Path, config: dict, folder: Path) -> tuple[specs.Rows, str]:
+    """The test rows of the model's own split, rebuilt from its config.json as the fit stage built them.
 
-    Assumes today's fit stage: rows from `pipeline.nn.data.rows` (invalid tip frames dropped) and the split
-    of `pipeline.nn.data.split` with config.split's scheme, fractions and seed."""
+    Rows: `pipeline.nn.spec.rows` of the model's specification (`spec.from_config`: features, channels,
+    input and output taps; a row is kept only where its target and every tapped frame are valid). Test rows:
+    for a split by episode, every row of `split.episodes.test`; for contiguous blocks, `data.blocks` with
+    the recorded fractions and the model's memory as the gap; for the frame-random split, `data.random_frames`
+    with the recorded seed. The count must equal `split.rows.test`, or the rows are not the ones fit held back."""
+    from pipeline.stages import fit as fit_stage
+
     _check_dataset(dataset_dir, config, folder)
-    arch, split = config["architecture"], config.get("split")
-    if not split:
+    split = config.get("split")
+    if not split or "scheme" not in split:
         raise FlexidError(f"{folder}/config.json: no split recorded; cannot tell which rows were held back")
-    dataset = reader.open_dataset(dataset_dir)
-    names = [*arch["inputs"], *arch["outputs"]]
-    valid = "observation.tip_position_valid" if "observation.tip_position_valid" in dataset.features else None
-    cols = reader.columns(dataset, names + ([valid] if valid else []))
-    episodes = [{k: v[part] for k, v in cols.items()} for part in reader.episode_slices(dataset)]
-    x, _, episode = data.rows(episodes, arch["inputs"], arch["outputs"], arch["taps"], valid)
-    test = data.split(len(x), tuple(split["fractions"]), split["scheme"], episode, split["seed"])[2]
+    try:
+        spec = specs.from_config(config)
+    except KeyError as error:
+        raise FlexidError(
+            f"{folder}/config.json: architecture.{error.args[0]} missing: not a model of the fit stage "
+            "(features by name); re-run fit"
+        ) from None
+    dataset = fit_stage.load_dataset(dataset_dir, spec.features)
+    episodes = specs.episodes_for(spec, dataset.episodes)
+    rows = specs.rows(spec, episodes)
+    scheme, fractions = split["scheme"], tuple(split["fractions"])
+    if scheme == "episode":
+        held = split.get("episodes", {}).get("test")
+        if not held:
+            raise FlexidError(f"{folder}/config.json: split.episodes.test missing or empty")
+        if max(held) >= len(episodes):
+            raise FlexidError(
+                f"{folder}/config.json: split.episodes.test names episode {max(held)} but {dataset_dir} has "
+                f"{len(episodes)} episodes"
+            )
+        test = np.flatnonzero(np.isin(rows.episode, held))
+        source = f"rows of the test episodes {held} of {dataset_dir} (split by episode)"
+    elif scheme == "blocks":
+        test = data.blocks(rows, [len(e.y) for e in episodes], fractions, spec.memory).parts[2]
+        source = (
+            f"last blocks of the episodes of {dataset_dir} (contiguous split {list(fractions)}, "
+            f"gap {spec.memory} frames)"
+        )
+    elif scheme == "random":
+        test = data.random_frames(rows, fractions, split["seed"]).parts[2]
+        source = f"test rows of {dataset_dir} (frame-random split, seed {split['seed']}: {data.LEAK_LABEL})"
+    else:
+        raise FlexidError(f"{folder}/config.json: split.scheme {scheme!r} is not one the fit stage writes")
+    recorded = split.get("rows", {}).get("test")
+    if recorded is not None and recorded != len(test):
+        raise FlexidError(
+            f"{folder}/config.json: split.rows.test is {recorded} but the {scheme} split of {dataset_dir} "
+            f"rebuilt from it gives {len(test)} rows: not the rows the model was tested on; re-run fit"
+        )
     if len(test) == 0:
         raise FlexidError(f"{folder}: the recorded split holds back no rows")
-    return x[
-        test
-    ], f"test rows of {dataset_dir} ({split['scheme']} split {split['fractions']}, seed {split['seed']})"
+    return specs.Rows(rows.x[test], rows.y[test], rows.episode[test], rows.t[test]), source
+
+
+def tolerance_key(config: dict, folder: Path) -> str:
+    """The numerical tolerance for a network, by the unit of its outputs (m: forward_m, rad: inverse_rad)."""
+    units = {c.get("unit") for c in config["architecture"].get("output_columns", [])}
+    if not units:
+        value = config.get("units", {}).get("outputs")
+        units = set(value.values()) if isinstance(value, dict) else {value}
+    keys = {TOLERANCE_KEY.get(u) for u in units}
+    if None in keys or len(keys) != 1:
+        raise FlexidError(
+            f"{folder}/config.json: outputs in {sorted(map(str, units))}; export.tolerance has a tolerance for "
+            f"outputs all in one of {sorted(TOLERANCE_KEY)}"
+        )
+    return keys.pop()
 
 
 def _formats(exportable: modules.Exportable, opset: int):
@@ -94,12 +146,12 @@ def gate_feedforward(name: str, models_dir: Path, aligned_dir: Path, params: Par
     folder = models_dir / name
     exportable = modules.feedforward(folder, name)
     program, proto, runners = _formats(exportable, cfg.opset)
-    rows, source = held_back_rows(aligned_dir, exportable.config, folder)
-    rows = rows[_spread(len(rows), cfg.held_back_rows)]
-    tolerance = {"outputs": getattr(cfg.tolerance, TOLERANCE_KEY[exportable.config.get("kind", name)])}
+    held, source = held_back_rows(aligned_dir, exportable.config, folder)
+    rows = held.x[_spread(len(held.x), cfg.held_back_rows)]
+    tolerance = {"outputs": getattr(cfg.tolerance, tolerance_key(exportable.config, folder))}
     checks, reference = gate.agreement(exportable, runners, [rows], tolerance, source)
     results: dict = {"held_back_rows": len(rows)}
-    if exportable.config.get("kind") == "inverse" and cfg.closed_loop.enabled:
+    if modules.is_inverse(exportable.config) and cfg.closed_loop.enabled:
         fps = float(reader.provenance(aligned_dir).get("fps") or 100)
         onnx_run = runners["onnxruntime"]
         table = closed_loop.table4(
@@ -266,6 +318,7 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
     if params.export is None:
         raise ParamsError("params: the export section is missing")
     cfg = params.export
+    check_output(out_dir, STAGE)  # before any work: a folder that is not ours is refused at once
     gated = {}
     for name in cfg.models:
         folder = models_dir / name
@@ -273,12 +326,22 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
             raise FlexidError(
                 f"{folder}: no model folder (config.json missing); run the stage that writes it"
             )
-        if name in ("forward", "inverse"):
+        config = json.loads((folder / "config.json").read_text())
+        if modules.is_network(config):
             gated[name] = gate_feedforward(name, models_dir, aligned_dir, params)
-        else:
+        elif config.get("kind") == "delay_rnn":
             gated[name] = gate_delay(name, models_dir, params)
+        else:
+            raise FlexidError(
+                f"{folder}/config.json: kind {config.get('kind')!r}, architecture.type "
+                f"{config.get('architecture', {}).get('type')!r}: neither a fit network nor the delay GRU"
+            )
         for c in gated[name]["checks"]:
             log.info("%s: %s %s %s (threshold %s)", name, c.name, c.value, c.unit, c.threshold)
+    # one closed-loop table in the metrics: one model may play the seed's inverse model
+    driven = [n for n, g in gated.items() if "closed_loop" in g["results"]]
+    if len(driven) > 1:
+        raise FlexidError(f"export.models: {driven} all map the desired tip to commands; export one of them")
     failures = []
     for name, g in gated.items():
         try:
@@ -289,14 +352,14 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
         raise gate.GateError("\n".join(failures))
     params_record = {"seed": params.seed, "export": cfg.model_dump()}
     metrics: dict = {"models": {}}
-    with atomic_dir(out_dir) as staging:
+    with atomic_dir(out_dir, stage=STAGE) as staging:
         for name, g in gated.items():
-            section = "fit_delay" if name == "delay_rnn" else "fit"
+            section = "fit" if modules.is_network(g["exportable"].config) else "fit_delay"
             record = {
                 **params_record,
                 section: getattr(params, section).model_dump() if getattr(params, section) else None,
             }
-            if name == "inverse" and cfg.closed_loop.enabled:
+            if "closed_loop" in g["results"]:
                 record["simulate"] = params.simulate.model_dump()
             validation = meta.Validation(
                 passed=True, checks=g["checks"], data=g["data"], results=g["results"]
@@ -334,8 +397,8 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
             Path(__file__).resolve().parents[1] / "artifacts" / "standalone.py", staging / RUNTIME_FILE
         )
         (staging / SCHEMA_FILE).write_text(json.dumps(meta.schema(), indent=2) + "\n")
-    if "inverse" in metrics["models"] and "closed_loop" in metrics["models"]["inverse"]:
-        metrics["closed_loop"] = metrics["models"]["inverse"].pop("closed_loop")
+    if driven:
+        metrics["closed_loop"] = {"model": driven[0], **metrics["models"][driven[0]].pop("closed_loop")}
     write_json(metrics_path, metrics)
     log.info("wrote %s (%s)", out_dir, ", ".join(gated))
     return metrics
