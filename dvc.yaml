@@ -111,3 +111,29 @@ stages:
     metrics:
       - reports/metrics/delay_rnn.json:
           cache: false
+  finetune:
+    desc: residual branching dueling double DQN in the simulated teleop loop, against no compensation, Smith predictor, shifted feedforward and the zero-delay floor → models/dqn
+    cmd: flexid finetune --params params.yaml --models models --metrics reports/metrics/finetune.json --plots reports/plots --delay-model models/delay_rnn
+    deps:
+      - models/delay_rnn
+      - pipeline/rl
+      - pipeline/sim/iiwa.py
+      - pipeline/sim/network.py
+      - pipeline/sim/teleop.py
+      - pipeline/nn/delay_rnn.py
+      - pipeline/stages/finetune.py
+      - pipeline/assets
+      - pipeline/params.py
+    params:
+      - seed
+      - finetune
+      - teleop.fps
+    outs:
+      - models/dqn
+      - reports/plots/finetune_learning.png:
+          cache: false
+      - reports/plots/finetune_force_error.png:
+          cache: false
+    metrics:
+      - reports/metrics/finetune.json:
+          cache: false

@@ -188,3 +188,14 @@ fit_delay:
   ewma_alpha: 0.125            # TCP's smoothed RTT
   rls_order: 3
   rls_forgetting: 0.99
+
+finetune:                      # only what differs from the schema's defaults
+  tasks: [hold]
+  regimes: [constant, burst]
+  trials: 2
+  eval_duration_s: 1.0
+  train_duration_s: 0.5
+  pretrain_episodes: 2
+  finetune_episodes: 2
+  learning_starts: 64
+  replay: 1000

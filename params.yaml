@@ -191,3 +191,29 @@ fit_delay:
   ewma_alpha: 0.125            # TCP's smoothed RTT
   rls_order: 3
   rls_forgetting: 0.99
+
+finetune:                      # seed 000's DQN (stage finetune)
+  tasks: [hold, contour, press_turn]
+  regimes: [constant, variable, burst]
+  trials: 6                    # per controller, task and regime, on randomised robots never trained on
+  eval_duration_s: 2.0         # shorter than teleop-sim's 6.6 s: 270 evaluation episodes must fit the budget
+  train_duration_s: 2.0
+  pretrain_episodes: 16        # nominal robot (the seed: 100 k episodes; here a few minutes of CPU)
+  finetune_episodes: 16        # randomised ±10 % (mass, inertia, friction), gate on
+  randomise: 0.1
+  loss: 0.01
+  action_every: 5              # a decision every 10 ms, the delay estimator's 100 Hz
+  levels_nm: [-0.5, -0.25, 0.0, 0.25, 0.5]   # increments of the correction (the seed's Δτ)
+  gate_nm: 2.0                 # the seed's safety gate on the accumulated correction
+  hidden: [64, 64]
+  lr: 1.0e-3
+  gamma: 0.95                  # 20 decisions (0.2 s) of horizon
+  replay: 100000
+  batch: 64
+  learning_starts: 500
+  train_every: 2               # decisions per gradient update
+  target_every: 250
+  epsilon_pretrain: [0.5, 0.05]
+  epsilon_finetune: [0.2, 0.05]
+  epsilon_decay_fraction: 0.5
+  reward_scale: 1.0

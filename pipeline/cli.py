@@ -22,6 +22,7 @@ STAGE_HELP = {
     "fit": "Levenberg–Marquardt forward (joints → tip) and inverse (tip → commands) networks → models/",
     "teleop-sim": "the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)",
     "fit-delay": "the GRU delay estimator on the teleop logs, against last-observed, EWMA and RLS baselines",
+    "finetune": "train the residual DQN (branching dueling double-Q) in the simulated teleop loop; compare controllers",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
 }
@@ -192,6 +193,38 @@ def _add_teleop(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=run_delay)
 
 
+def _add_finetune(sub: argparse._SubParsersAction) -> None:
+    p = _stage_parser(
+        sub,
+        "finetune",
+        (
+            "Train seed 000's residual policy, a branching dueling double DQN that adds gated torque-correction "
+            "increments (±2 N·m gate) to the rnea feedforward on the delay-shifted command: pre-train on the "
+            "nominal iiwa, fine-tune on randomised ones (±10 %). Then run five controllers (no compensation, "
+            "Smith predictor at the operator, shifted feedforward, flexid, the zero-delay floor) on the same "
+            "seeded trials with unseen robots, per regime and task: force and joint RMS error, energy, "
+            "stability, 95 % intervals, the share of the no-compensation → floor gap closed, and a paired "
+            "test of flexid against the Smith predictor. Parameters: finetune (and teleop.fps)."
+        ),
+        "finetune.json",
+    )
+    p.add_argument("--models", type=Path, default=config.MODELS_DIR, help="folder for models/dqn")
+    p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for the plots")
+    p.add_argument(
+        "--delay-model",
+        type=Path,
+        default=config.MODELS_DIR / "delay_rnn",
+        help="the fit-delay GRU (models/delay_rnn)",
+    )
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import finetune
+
+        finetune.main(args.params, args.models, args.metrics, args.plots, args.delay_model)
+
+    p.set_defaults(func=run)
+
+
 def _add_publish(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "publish",
@@ -331,6 +364,30 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     t.set_defaults(func=run_teleop)
 
+    ft = bench_sub.add_parser(
+        "finetune",
+        help="DQN training throughput: env steps/s, gradient updates/s, 1 vs 2 vector environments",
+        description=(
+            "Times the finetune environment (one decision = 5 control periods, with the delay GRU), the "
+            "learner's gradient updates (batch 64), and gymnasium's vector environments with 1 and 2 "
+            "environments (sync and async), side by side; writes reports/bench/finetune.json."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ft.add_argument(
+        "--params", type=Path, default=config.PARAMS, help="parameter file (its finetune section)"
+    )
+    ft.add_argument("--delay-model", type=Path, default=config.MODELS_DIR / "delay_rnn", help="the delay GRU")
+    ft.add_argument("--decisions", type=int, default=400, help="decisions per environment timing")
+    ft.add_argument("--updates", type=int, default=500, help="gradient updates timed")
+
+    def run_finetune(args: argparse.Namespace) -> None:
+        from pipeline.bench import finetune as bench_finetune
+
+        bench_finetune.main(args.params, args.delay_model, args.decisions, args.updates)
+
+    ft.set_defaults(func=run_finetune)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -348,6 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_align(sub)
     _add_fit(sub)
     _add_teleop(sub)
+    _add_finetune(sub)
     _add_publish(sub)
     _add_bench(sub)
     return parser

@@ -396,6 +396,61 @@ class FitDelayParams(Strict):
     rls_forgetting: Annotated[float, Field(gt=0, le=1)] = 0.99
 
 
+class FinetuneParams(Strict):
+    """Stage `finetune` (seed 000's DQN): pre-train on the nominal iiwa, fine-tune on randomised ones, then
+    evaluate five controllers on seeded trials with robots the policy never trained on."""
+
+    tasks: Annotated[list[Literal["hold", "contour", "press_turn"]], Field(min_length=1)] = [
+        "hold",
+        "contour",
+        "press_turn",
+    ]
+    regimes: Annotated[list[Literal["constant", "variable", "burst"]], Field(min_length=1)] = [
+        "constant",
+        "variable",
+        "burst",
+    ]
+    trials: Annotated[int, Field(ge=2, le=1000)] = 6  # seeded trials per controller, task and regime
+    eval_duration_s: Annotated[float, Field(gt=0.7, le=60)] = 2.0
+    train_duration_s: Annotated[float, Field(gt=0.1, le=60)] = 2.0
+    pretrain_episodes: Annotated[int, Field(ge=1)] = 16  # nominal robot
+    finetune_episodes: Annotated[int, Field(ge=1)] = 16  # randomised robots
+    randomise: Annotated[float, Field(ge=0, le=0.5)] = 0.1  # mass, inertia, friction ± this fraction
+    loss: Annotated[float, Field(ge=0, lt=1)] = 0.01  # packet loss each way
+    action_every: Annotated[int, Field(ge=1, le=50)] = 5  # control periods per decision (100 Hz)
+    levels_nm: Annotated[list[float], Field(min_length=2)] = [-0.5, -0.25, 0.0, 0.25, 0.5]
+    gate_nm: Annotated[float, Field(gt=0, le=2.0)] = 2.0  # the seed's ±2 N·m, at most
+    hidden: Annotated[list[Annotated[int, Field(ge=1, le=4096)]], Field(min_length=1)] = [64, 64]
+    lr: Positive = 1e-3
+    gamma: Annotated[float, Field(ge=0, lt=1)] = 0.95
+    replay: Annotated[int, Field(ge=64)] = 100_000
+    batch: Annotated[int, Field(ge=1)] = 64
+    learning_starts: Annotated[int, Field(ge=1)] = 500  # decisions before the first update
+    train_every: Annotated[int, Field(ge=1)] = 2  # decisions per gradient update
+    target_every: Annotated[int, Field(ge=1)] = 250  # updates between target-network copies
+    epsilon_pretrain: Annotated[
+        list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=2, max_length=2)
+    ] = [
+        0.5,
+        0.05,
+    ]
+    epsilon_finetune: Annotated[
+        list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=2, max_length=2)
+    ] = [
+        0.2,
+        0.05,
+    ]
+    epsilon_decay_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5  # of each phase's decisions
+    reward_scale: Positive = 1.0
+
+    @field_validator("levels_nm")
+    @classmethod
+    def _levels_include_zero(cls, values: list[float]) -> list[float]:
+        if 0.0 not in values or sorted(values) != values:
+            raise ValueError(f"levels must be increasing and include 0 (the baseline's action), got {values}")
+        return values
+
+
 class Params(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
     simulate: SimulateParams
@@ -404,6 +459,7 @@ class Params(Strict):
     fit: FitParams | None = None
     teleop: TeleopParams | None = None
     fit_delay: FitDelayParams | None = None
+    finetune: FinetuneParams | None = None
 
 
 # The seed's Table 1 as printed. Applied by rig_preset: seed_table1; the rig then collapses under gravity.

@@ -101,7 +101,9 @@ def test_bench_teleop_prints_the_overhead_ratio(capsys):
     assert result["aba_per_s"] > result["env_steps_per_s"] > 0
 
 
-@pytest.mark.parametrize("stage", ["simulate", "ingest", "align", "fit", "teleop-sim", "fit-delay"])
+@pytest.mark.parametrize(
+    "stage", ["simulate", "ingest", "align", "fit", "teleop-sim", "fit-delay", "finetune"]
+)
 def test_every_stage_takes_its_params_and_metrics(stage):
     args = build_parser().parse_args([stage, "--params", "p.yaml", "--metrics", "m.json"])
     assert str(args.params) == "p.yaml" and str(args.metrics) == "m.json" and callable(args.func)

@@ -153,3 +153,38 @@ def fit_predictions(path: Path, fitted: dict) -> None:
     fig.tight_layout()
     save(fig, path)
     plt.close(fig)
+
+
+def finetune_learning(path: Path, curves: list[dict]) -> None:
+    """The DQN's learning curves: return per episode (pre-training, then fine-tuning) and the mean TD loss."""
+    plt = _pyplot()
+    fig, (ax_return, ax_loss) = plt.subplots(1, 2, figsize=(12, 4))
+    x = np.arange(len(curves))
+    for phase, colour in (("pretrain", "C0"), ("finetune", "C1")):
+        index = [i for i, row in enumerate(curves) if row["phase"] == phase]
+        label = "pre-training (nominal robot)" if phase == "pretrain" else "fine-tuning (randomised ±10 %)"
+        ax_return.plot(x[index], [curves[i]["return"] for i in index], "o-", ms=3, color=colour, label=label)
+        losses = [(i, curves[i]["td_loss"]) for i in index if curves[i]["td_loss"] is not None]
+        if losses:
+            ax_loss.semilogy(*zip(*losses, strict=True), "o-", ms=3, color=colour, label=label)
+    ax_return.set(xlabel="episode", ylabel="return (−Σ cost per decision)", title="episode return")
+    ax_loss.set(xlabel="episode", ylabel="mean Huber TD loss", title="TD loss")
+    for ax in (ax_return, ax_loss):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    save(fig, path)
+    plt.close(fig)
+
+
+def force_error_traces(path: Path, time_s: np.ndarray, traces: dict[str, np.ndarray], title: str) -> None:
+    """Force error over time, one line per controller (seed 000's Figure 1)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    for i, (name, force_error_n) in enumerate(traces.items()):
+        style = {"color": "k", "ls": "--", "lw": 1.0} if name == "floor" else {"color": f"C{i}", "lw": 1.0}
+        ax.plot(time_s[: len(force_error_n)], force_error_n, label=name, **style)
+    ax.set(xlabel="time (s)", ylabel="|contact force − desired| (N)", title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    save(fig, path)
+    plt.close(fig)

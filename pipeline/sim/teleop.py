@@ -26,6 +26,9 @@ TASKS = ("hold", "contour", "press_turn")
 CONTROL_HZ = 500
 PHYSICS_HZ = 1000
 DESIRED_FORCE_N = 5.0
+# The seed's five action levels are *increments* of the correction (its "corrective torque increments"
+# Δτ(t), with τ(t-1) in the state, and a ±2 N·m gate that 0.5 N·m absolute levels could never reach): the
+# correction is c(t) = gate(c(t-1) + Δτ(t)), and the gate clips the accumulated correction per joint.
 TORQUE_LEVELS_NM = np.array([-0.5, -0.25, 0.0, 0.25, 0.5])
 SAFETY_GATE_NM = 2.0
 Q_HOME = np.array([0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0])
@@ -42,6 +45,41 @@ class TeleopConfig:
     joint_weight: float = 100.0
     torque_weight: float = 0.01
     natural_frequency_rad_s: float = 25.0  # PD bandwidth per joint, from the mass matrix's diagonal
+    zero_delay: bool = False  # no network at all (no delay, no loss): the floor a compensator aims at
+
+
+class SafetyGate:
+    """The safety gate on the learned correction: c(t) = clip(c(t-1) + Δτ(t), -limit, +limit) per joint.
+    Every joint-step whose sum lay beyond the limit is a clip; `clips` counts them per joint and
+    `clipped_nm` sums the torque removed, so a report can say how often the gate acted."""
+
+    def __init__(self, limit_nm: float = SAFETY_GATE_NM, n_joints: int = iiwa.N_JOINTS):
+        if not limit_nm > 0:
+            raise ValueError(f"the safety gate's limit must be > 0 N·m, got {limit_nm}")
+        self.limit_nm = float(limit_nm)
+        self.correction_nm = np.zeros(n_joints)
+        self.clips = np.zeros(n_joints, dtype=int)
+        self.clipped_nm = 0.0
+        self.steps = 0
+
+    def apply(self, increment_nm: np.ndarray) -> np.ndarray:
+        wanted = self.correction_nm + np.asarray(increment_nm, dtype=float)
+        passed = np.clip(wanted, -self.limit_nm, self.limit_nm)
+        over = passed != wanted
+        self.clips += over
+        self.clipped_nm += float(np.sum(np.abs(wanted - passed)))
+        self.steps += 1
+        self.correction_nm = passed
+        return passed.copy()
+
+
+def shift_command(command: np.ndarray, shift_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The command (q, q̇, q̈) moved forward by shift_s along its own second-order Taylor expansion: where the
+    operator's target is now if the packet is shift_s old (the seed's delay-shifted desired trajectory)."""
+    q, qd, qdd = np.split(np.asarray(command, dtype=float), 3)
+    if shift_s == 0.0:
+        return q, qd, qdd
+    return q + qd * shift_s + 0.5 * qdd * shift_s**2, qd + qdd * shift_s, qdd
 
 
 CONTOUR_RADIUS_M = 0.16
@@ -148,8 +186,15 @@ class Teleop:
         dt = 1.0 / CONTROL_HZ
         self.forward_delay = network.delay_trace(config.regime, config.duration_s + 1.0, dt, rng)
         self.backward_delay = network.delay_trace(config.regime, config.duration_s + 1.0, dt, rng)
-        self.to_robot = network.Channel(self.forward_delay, dt, config.loss, rng)
-        self.to_operator = network.Channel(self.backward_delay, dt, config.loss, rng)
+        loss = config.loss
+        if config.zero_delay:  # the traces were still drawn, so the rest of the rng stream is the same
+            self.forward_delay, self.backward_delay, loss = (
+                0 * self.forward_delay,
+                0 * self.backward_delay,
+                0.0,
+            )
+        self.to_robot = network.Channel(self.forward_delay, dt, loss, rng)
+        self.to_operator = network.Channel(self.backward_delay, dt, loss, rng)
         self.robot.q = self.operator.q.copy()
         self.robot.qd = np.zeros(iiwa.N_JOINTS)
         diag = np.diag(self.nominal.mass_matrix(self.robot.q))
@@ -162,6 +207,12 @@ class Teleop:
         self.observed_delay = float(self.forward_delay[0])
         self.packet_age = 0.0
         self.feedback_force = np.zeros(3)
+        self.feedback_age_s = 0.0  # how old the newest force packet at the operator is (from its stamp)
+        self.perceived_force = np.zeros(3)  # what the operator reacts to: the feedback, or a predictor's
+        self.smith = None  # an operator-side predictor with perceive(sent, feedback, age) (pipeline.rl.smith)
+        self.target = self.command[:7].copy()  # the joint target the robot tracked in the last step
+        self.energy_nm2s = 0.0  # ∫|τ|² dt of the applied joint torques
+        self.saturated = False  # a torque limit cut the commanded torque
 
     @property
     def time_s(self) -> float:
@@ -175,25 +226,45 @@ class Teleop:
         normal = np.asarray(self.robot.contact.normal)
         return DESIRED_FORCE_N * normal if self.time_s > 0.6 else np.zeros(3)  # force on the flange
 
-    def step(self, correction_nm: np.ndarray) -> dict:
+    def control_torque(
+        self, robot: iiwa.Iiwa, q_cmd: np.ndarray, qd_cmd: np.ndarray, qdd_cmd: np.ndarray
+    ) -> np.ndarray:
+        """The robot's controller: rnea feedforward of the nominal model on the target, plus PD."""
+        feedforward = self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
+        return feedforward + self.kp * (q_cmd - robot.q) + self.kd * (qd_cmd - robot.qd)
+
+    def step(self, correction_nm: np.ndarray, shift_s: float = 0.0) -> dict:
+        """One control period. correction_nm: the (already gated) torque correction, within the gate's limit;
+        shift_s: move the newest command forward by this much (the delay estimate), 0 for none."""
+        correction = np.asarray(correction_nm, dtype=float)
+        if np.any(np.abs(correction) > SAFETY_GATE_NM + 1e-12):
+            raise ValueError(f"correction {correction} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate")
         t = self.time_s
-        self.to_robot.send(t, self.operator.command(self.k, self.feedback_force, t > 0.6))
+        sent = self.operator.command(self.k, self.perceived_force, t > 0.6)
+        self.to_robot.send(t, sent)
         packet = self.to_robot.receive(t)
         if packet is not None:
             self.command = packet.payload
             self.observed_delay = packet.arrival_s - packet.send_s
             self.packet_age = t - packet.send_s
-        q_cmd, qd_cmd, qdd_cmd = np.split(self.command, 3)
-        correction = np.clip(correction_nm, -SAFETY_GATE_NM, SAFETY_GATE_NM)
+        q_cmd, qd_cmd, qdd_cmd = shift_command(self.command, shift_s)
+        self.target = q_cmd
         robot = self.robot
+        dt_physics = 1.0 / PHYSICS_HZ
         for _ in range(PHYSICS_HZ // CONTROL_HZ):
-            feedforward = self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
-            tau = feedforward + self.kp * (q_cmd - robot.q) + self.kd * (qd_cmd - robot.qd) + correction
+            tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd) + correction
             self.applied = robot.step(tau)
+            self.energy_nm2s += dt_physics * float(self.applied @ self.applied)
+            self.saturated = self.saturated or bool(np.any(self.applied != tau))
         self.to_operator.send(t, robot.force_world.copy())
         back = self.to_operator.receive(t)
         if back is not None:
             self.feedback_force = back.payload
+            self.feedback_age_s = t - back.send_s
+        if self.smith is None:
+            self.perceived_force = self.feedback_force
+        else:
+            self.perceived_force = self.smith.perceive(sent, self.feedback_force, self.feedback_age_s)
         self.last_correction = correction
         self.k += 1
         q_des = self.nominal_q[min(self.k, len(self.nominal_q) - 1)]
@@ -218,9 +289,11 @@ class Teleop:
 
 
 class TeleopEnv(gym.Env):
-    """Gymnasium environment of the seed's tasks. Action: a per-joint torque correction from
-    {-0.5, -0.25, 0, 0.25, 0.5} N·m (MultiDiscrete). Observation: q, q̇, contact force, the delay estimate
-    (the last observed one-way delay) and the last corrections. Reward: the seed's negative cost."""
+    """Gymnasium environment of the seed's tasks, one control period a step. Action: a per-joint increment of
+    the torque correction from {-0.5, -0.25, 0, 0.25, 0.5} N·m (MultiDiscrete), through the ±2 N·m safety
+    gate. Observation: q, q̇, contact force, the last observed one-way delay and the last corrections.
+    Reward: the seed's negative cost. The DQN trains in `pipeline.rl.env.FinetuneEnv` (the delay
+    estimator's estimate, the delay-shifted feedforward, decisions at 100 Hz) over the same world."""
 
     metadata: ClassVar[dict] = {"render_modes": []}
 
@@ -241,11 +314,13 @@ class TeleopEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.world = Teleop(self.config, self.np_random)
+        self.gate = SafetyGate()
         return self._observation(), {"true_delay_s": float(self.world.forward_delay[0])}
 
     def step(self, action):
-        correction = TORQUE_LEVELS_NM[np.asarray(action, dtype=int)]
+        correction = self.gate.apply(TORQUE_LEVELS_NM[np.asarray(action, dtype=int)])
         info = self.world.step(correction)
+        info["gate_clips"] = int(self.gate.clips.sum())
         terminated = info["unstable"]
         truncated = self.world.k >= self.world.steps
         return self._observation(), -info["cost"], terminated, truncated, info

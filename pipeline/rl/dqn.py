@@ -1,0 +1,167 @@
+"""A branching dueling double DQN (Tavakoli, Pardo & Kormushev, "Action Branching Architectures for Deep
+Reinforcement Learning", AAAI 2018): a shared body, a state-value head, one advantage head per joint over the
+torque levels, Q_d(s, a) = V(s) + A_d(s, a) − mean_a A_d(s, a), and a TD target per branch with double-Q
+(the online network picks each branch's next action, the target network values it).
+
+Written here rather than taken from a library: stable-baselines3's DQN takes one discrete action, and the
+joint product 5^7 = 78 125 actions is too large; tianshou 2.0.1 has a branching DQN, but installing it
+into the project's lock downgrades deepdiff (8.6.2 → 7.0.1), pandas (3.1.2 → 2.3.3) and filelock
+(4.4.1 → 3.32.7) (`pip install --dry-run tianshou==2.0.1`), and the project only adds packages. The
+network, the replay buffer and the update are small; they run in float64 on the CPU, seeded, so the same
+seed gives the same policy bit for bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+DTYPE = torch.float64
+
+
+class BranchingDuelingQNet(nn.Module):
+    def __init__(self, obs_dim: int, branches: int, levels: int, hidden: tuple[int, ...] = (128, 128)):
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = obs_dim
+        for size in hidden:
+            layers += [nn.Linear(width, size, dtype=DTYPE), nn.ReLU()]
+            width = size
+        self.body = nn.Sequential(*layers)
+        self.value = nn.Linear(width, 1, dtype=DTYPE)
+        self.advantage = nn.Linear(width, branches * levels, dtype=DTYPE)
+        self.branches, self.levels = branches, levels
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """(batch, obs_dim) → Q (batch, branches, levels)."""
+        h = self.body(obs)
+        advantage = self.advantage(h).view(-1, self.branches, self.levels)
+        return dueling(self.value(h), advantage)
+
+
+def dueling(value: torch.Tensor, advantage: torch.Tensor) -> torch.Tensor:
+    """Q_d(s, a) = V(s) + A_d(s, a) − mean_a A_d(s, a); value (batch, 1), advantage (batch, D, A)."""
+    return value.unsqueeze(-1) + advantage - advantage.mean(dim=-1, keepdim=True)
+
+
+def td_targets(
+    reward: torch.Tensor,
+    done: torch.Tensor,
+    gamma: float,
+    next_q_online: torch.Tensor,
+    next_q_target: torch.Tensor,
+) -> torch.Tensor:
+    """Per-branch double-Q targets y_d = r + γ (1 − done) Q_d^target(s', argmax_a Q_d^online(s', a)).
+    reward, done: (batch,); next_q_*: (batch, D, A) → (batch, D)."""
+    choice = next_q_online.argmax(dim=-1, keepdim=True)
+    next_value = next_q_target.gather(-1, choice).squeeze(-1)
+    return reward.unsqueeze(-1) + gamma * (1.0 - done.unsqueeze(-1)) * next_value
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions (float64 observations, int actions per branch), sampled uniformly with
+    its own seeded generator."""
+
+    def __init__(self, capacity: int, obs_dim: int, branches: int, rng: np.random.Generator):
+        self.capacity, self.rng = capacity, rng
+        self.obs = np.zeros((capacity, obs_dim))
+        self.next_obs = np.zeros((capacity, obs_dim))
+        self.action = np.zeros((capacity, branches), dtype=np.int64)
+        self.reward = np.zeros(capacity)
+        self.done = np.zeros(capacity)
+        self.size = self.cursor = 0
+
+    def add(self, obs, action, reward: float, next_obs, done: bool) -> None:
+        i = self.cursor
+        self.obs[i], self.action[i], self.reward[i], self.next_obs[i], self.done[i] = (
+            obs,
+            action,
+            reward,
+            next_obs,
+            float(done),
+        )
+        self.cursor = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch: int) -> dict[str, torch.Tensor]:
+        index = self.rng.integers(0, self.size, batch)
+        return {
+            "obs": torch.from_numpy(self.obs[index]),
+            "action": torch.from_numpy(self.action[index]),
+            "reward": torch.from_numpy(self.reward[index]),
+            "next_obs": torch.from_numpy(self.next_obs[index]),
+            "done": torch.from_numpy(self.done[index]),
+        }
+
+
+@dataclass(frozen=True)
+class EpsilonSchedule:
+    """ε decays linearly from `start` to `end` over `decay_steps` decisions, then stays at `end`."""
+
+    start: float
+    end: float
+    decay_steps: int
+
+    def __call__(self, step: int) -> float:
+        if self.decay_steps <= 0:
+            return self.end
+        fraction = min(step / self.decay_steps, 1.0)
+        return self.start + fraction * (self.end - self.start)
+
+
+class BranchingDQN:
+    """The learner: online and target networks, Adam, Huber loss averaged over branches."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        branches: int,
+        levels: int,
+        hidden: tuple[int, ...],
+        lr: float,
+        gamma: float,
+        target_every: int,
+        seed: int,
+    ):
+        torch.manual_seed(seed)
+        self.online = BranchingDuelingQNet(obs_dim, branches, levels, hidden)
+        self.target = BranchingDuelingQNet(obs_dim, branches, levels, hidden)
+        self.target.load_state_dict(self.online.state_dict())
+        self.optimiser = torch.optim.Adam(self.online.parameters(), lr=lr)
+        self.gamma, self.target_every, self.updates = gamma, target_every, 0
+        self.branches, self.levels = branches, levels
+
+    def greedy(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            q = self.online(torch.from_numpy(np.asarray(obs, dtype=np.float64)[None]))
+        return q[0].argmax(dim=-1).numpy()
+
+    def act(self, obs: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
+        """ε-greedy per branch: each joint explores on its own with probability ε."""
+        action = self.greedy(obs)
+        explore = rng.random(self.branches) < epsilon
+        random = rng.integers(0, self.levels, self.branches)
+        return np.where(explore, random, action)
+
+    def update(self, batch: dict[str, torch.Tensor]) -> float:
+        with torch.no_grad():
+            targets = td_targets(
+                batch["reward"],
+                batch["done"],
+                self.gamma,
+                self.online(batch["next_obs"]),
+                self.target(batch["next_obs"]),
+            )
+        q = self.online(batch["obs"]).gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
+        loss = nn.functional.smooth_l1_loss(q, targets)
+        self.optimiser.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.online.parameters(), 10.0)
+        self.optimiser.step()
+        self.updates += 1
+        if self.updates % self.target_every == 0:
+            self.target.load_state_dict(self.online.state_dict())
+        return float(loss.detach())

@@ -1,0 +1,115 @@
+"""The evaluation: every controller on the same seeded trials (robot, delays and losses drawn from one seed
+per trial, never a training seed), per-cell statistics with 95 % intervals, the fraction of the
+no-compensation → floor gap each controller closes, and the paired test of flexid against the Smith
+predictor."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy import stats
+
+from pipeline.rl.env import CONTROLLERS, USES_ESTIMATE, FinetuneEnv
+from pipeline.sim import iiwa, teleop
+
+METRICS = ("force_rms_n", "joint_rms_rad", "energy_nm2s", "render_rms_n")
+EVAL_PHASE = 2
+
+
+def run_trial(
+    env: FinetuneEnv,
+    policy: Callable[[np.ndarray], np.ndarray],
+    rng: np.random.Generator,
+    task: str,
+    regime: str,
+) -> tuple[dict, dict]:
+    """One episode; returns (its metrics, its per-period traces)."""
+    obs, _ = env.reset(options={"task": task, "regime": regime, "rng": rng})
+    done = terminated = False
+    info: dict = {}
+    while not done:
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        done = terminated or truncated
+    trace = {k: np.asarray(v) for k, v in env.trace.items()}
+    world = env.world
+    duration_s = world.steps / teleop.CONTROL_HZ
+    row = {
+        "force_rms_n": float(np.sqrt(np.mean(trace["force_error_n"] ** 2))),
+        "joint_rms_rad": float(np.sqrt(np.mean(trace["joint_error_rad"] ** 2))),
+        "energy_nm2s": world.energy_nm2s,
+        "render_rms_n": float(np.sqrt(np.mean(trace["render_error_n"] ** 2))),
+        "diverged": bool(terminated),
+        "saturated": bool(world.saturated),
+        "time_to_event_s": env.first_event_s if env.first_event_s is not None else duration_s,
+        "gate_clips": int(info.get("gate_clips", 0)),
+        "gate_clip_fraction": int(info.get("gate_clips", 0)) / max(1, env.gate.steps * iiwa.N_JOINTS),
+    }
+    if env.controller in USES_ESTIMATE:
+        error_s = np.abs(trace["estimate_s"] - trace["true_delay_s"])
+        warm = np.arange(len(error_s)) / teleop.CONTROL_HZ >= getattr(env.estimator, "warmup_s", 0.0)
+        row["delay_estimate_mae_ms"] = float(np.mean(error_s) * 1e3)
+        row["delay_estimate_mae_after_warmup_ms"] = (
+            float(np.mean(error_s[warm]) * 1e3) if warm.any() else None
+        )
+    return row, trace
+
+
+def interval(values: list[float]) -> dict:
+    """Mean with a two-sided 95 % Student-t interval over trials."""
+    x = np.asarray(values, dtype=float)
+    mean = float(np.mean(x))
+    half = float(stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else None
+    return {"mean": mean, "ci95": [mean - half, mean + half] if half is not None else None}
+
+
+def cell_summary(rows: dict[str, list[dict]]) -> dict:
+    """rows[controller] = the trials of one (regime, task) cell, in the same seed order for every controller."""
+    out: dict = {"controllers": {}}
+    for name, trials in rows.items():
+        summary = {m: interval([t[m] for t in trials]) for m in METRICS}
+        summary["diverged_fraction"] = float(np.mean([t["diverged"] for t in trials]))
+        summary["saturated_fraction"] = float(np.mean([t["saturated"] for t in trials]))
+        summary["time_to_event_s"] = interval([t["time_to_event_s"] for t in trials])
+        summary["gate_clips"] = int(sum(t["gate_clips"] for t in trials))
+        if "delay_estimate_mae_ms" in trials[0]:
+            for key in ("delay_estimate_mae_ms", "delay_estimate_mae_after_warmup_ms"):
+                values = [t[key] for t in trials if t[key] is not None]
+                summary[key] = float(np.mean(values)) if values else None
+        out["controllers"][name] = summary
+    out["gap_closed"] = gap_closed({n: out["controllers"][n] for n in rows})
+    # is there a gap at all? no_comp − floor on the same seeds (its interval above 0: delay costs force error)
+    out["no_comp_minus_floor"] = paired(rows["no_comp"], rows["floor"])
+    if "flexid" in rows and "smith" in rows:
+        out["flexid_vs_smith"] = paired(rows["flexid"], rows["smith"])
+    return out
+
+
+def gap_closed(summary: dict) -> dict:
+    """Per metric, (no_comp − controller) / (no_comp − floor) of the cell means: 1 reaches the floor, 0 does
+    nothing, < 0 is worse than no compensation. None where the floor is not below no compensation."""
+    out: dict = {}
+    for metric in ("force_rms_n", "joint_rms_rad"):
+        base, floor = summary["no_comp"][metric]["mean"], summary["floor"][metric]["mean"]
+        gap = base - floor
+        out[metric] = {
+            name: (float((base - summary[name][metric]["mean"]) / gap) if gap > 0 else None)
+            for name in CONTROLLERS
+            if name in summary and name not in ("no_comp", "floor")
+        }
+    return out
+
+
+def paired(a: list[dict], b: list[dict], metric: str = "force_rms_n") -> dict:
+    """Paired t-test of a against b on the same seeds: mean difference a − b with its 95 % interval, the
+    relative change of the means, and the two-sided p-value."""
+    x = np.array([t[metric] for t in a])
+    y = np.array([t[metric] for t in b])
+    diff = x - y
+    result = {"metric": metric, "n": len(diff), "difference": interval(diff.tolist())}
+    result["relative_change"] = float(np.mean(x) / np.mean(y) - 1) if np.mean(y) > 0 else None
+    if len(diff) > 1 and np.std(diff) > 0:
+        result["p_value"] = float(stats.ttest_rel(x, y).pvalue)
+    else:
+        result["p_value"] = None
+    return result
