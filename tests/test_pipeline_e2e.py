@@ -48,7 +48,7 @@ def project(tmp_path_factory, repo_root) -> Path:
 
 def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     first = _run([str(BIN / "dvc"), "repro"], project)
-    for stage in ("simulate", "ingest", "align", "fit", "teleop-sim", "fit-delay"):
+    for stage in ("simulate", "ingest", "align", "fit", "teleop-sim", "fit-delay", "finetune"):
         assert f"Running stage '{stage}'" in first.stdout
     metrics = json.loads((project / "reports/metrics/simulate.json").read_text())
     assert set(metrics["episodes"]) == {"circle_00", "random_00"}
@@ -66,6 +66,9 @@ def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     delay = json.loads((project / "reports/metrics/delay_rnn.json").read_text())
     assert set(delay["mae_ms"]) == {"constant", "burst"}
     assert (project / "datasets/teleop/meta/info.json").is_file()
+    tuned = json.loads((project / "reports/metrics/finetune.json").read_text())
+    assert set(tuned["per_regime"]) == {"constant", "burst"}
+    assert (project / "models/dqn/model.safetensors").is_file()
     shown = _run([str(BIN / "dvc"), "metrics", "show", "--json"], project)
     assert "tip_lag_s" in shown.stdout
 

@@ -15,6 +15,7 @@ from pipeline.sim import iiwa, teleop
 
 METRICS = ("force_rms_n", "joint_rms_rad", "energy_nm2s", "render_rms_n")
 EVAL_PHASE = 2
+GAP_METRICS = ("force_rms_n", "joint_rms_rad")
 
 
 def run_trial(
@@ -77,23 +78,29 @@ def cell_summary(rows: dict[str, list[dict]]) -> dict:
                 values = [t[key] for t in trials if t[key] is not None]
                 summary[key] = float(np.mean(values)) if values else None
         out["controllers"][name] = summary
-    out["gap_closed"] = gap_closed({n: out["controllers"][n] for n in rows})
-    # is there a gap at all? no_comp − floor on the same seeds (its interval above 0: delay costs force error)
-    out["no_comp_minus_floor"] = paired(rows["no_comp"], rows["floor"])
+    # is there a gap at all? no_comp − floor on the same seeds; a fraction of a gap whose interval reaches 0 is
+    # noise over noise, so it is not reported
+    out["no_comp_minus_floor"] = {m: paired(rows["no_comp"], rows["floor"], m) for m in GAP_METRICS}
+    significant = {
+        m: bool(d["difference"]["ci95"] is not None and d["difference"]["ci95"][0] > 0)
+        for m, d in out["no_comp_minus_floor"].items()
+    }
+    out["gap_closed"] = gap_closed({n: out["controllers"][n] for n in rows}, significant)
     if "flexid" in rows and "smith" in rows:
         out["flexid_vs_smith"] = paired(rows["flexid"], rows["smith"])
     return out
 
 
-def gap_closed(summary: dict) -> dict:
+def gap_closed(summary: dict, significant: dict[str, bool]) -> dict:
     """Per metric, (no_comp − controller) / (no_comp − floor) of the cell means: 1 reaches the floor, 0 does
-    nothing, < 0 is worse than no compensation. None where the floor is not below no compensation."""
+    nothing, < 0 is worse than no compensation, > 1 beats the floor (which has no corrections). None where
+    the paired no_comp − floor interval is not above zero (no gap to close)."""
     out: dict = {}
-    for metric in ("force_rms_n", "joint_rms_rad"):
+    for metric in GAP_METRICS:
         base, floor = summary["no_comp"][metric]["mean"], summary["floor"][metric]["mean"]
         gap = base - floor
         out[metric] = {
-            name: (float((base - summary[name][metric]["mean"]) / gap) if gap > 0 else None)
+            name: (float((base - summary[name][metric]["mean"]) / gap) if significant[metric] else None)
             for name in CONTROLLERS
             if name in summary and name not in ("no_comp", "floor")
         }

@@ -18,7 +18,7 @@ from pipeline.errors import ParamsError
 from pipeline.fsutil import atomic_dir, write_json
 from pipeline.params import Params, load_params
 from pipeline.report import plots
-from pipeline.rl import evaluate, train
+from pipeline.rl import evaluate, table, train
 from pipeline.rl.env import CONTROLLERS, OBS_DIM
 from pipeline.rl.estimator import GruDelayEstimator
 from pipeline.sim import iiwa, teleop
@@ -200,6 +200,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path, plots_dir: Path, d
         f"force error under {figure_regime} delay, {figure_task}, trial 0 (seed 000's Figure 1)",
     )
     write_json(metrics_path, metrics)
+    log.info("the table (python -m pipeline.rl.table %s):\n%s", metrics_path, table.markdown(metrics))
     log.info("finetune done in %.0f s (training %.0f s)", time.perf_counter() - started, trained_s)
     return metrics
 
