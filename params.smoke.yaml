@@ -193,7 +193,7 @@ finetune:                      # only what differs from the schema's defaults
   tasks: [hold]
   regimes: [constant, burst]
   trials: 2
-  eval_duration_s: 1.0
+  eval_duration_s: 1.2
   train_duration_s: 0.5
   pretrain_episodes: 2
   finetune_episodes: 2

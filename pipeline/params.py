@@ -411,7 +411,7 @@ class FinetuneParams(Strict):
         "burst",
     ]
     trials: Annotated[int, Field(ge=2, le=1000)] = 6  # seeded trials per controller, task and regime
-    eval_duration_s: Annotated[float, Field(gt=0.7, le=60)] = 2.0
+    eval_duration_s: Annotated[float, Field(gt=1.0, le=60)] = 2.0  # E_f of the contact phase is from 1 s on
     train_duration_s: Annotated[float, Field(gt=0.1, le=60)] = 2.0
     pretrain_episodes: Annotated[int, Field(ge=1)] = 16  # nominal robot
     finetune_episodes: Annotated[int, Field(ge=1)] = 16  # randomised robots

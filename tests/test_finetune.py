@@ -23,7 +23,7 @@ TINY = FinetuneParams(
     tasks=["hold"],
     regimes=["constant"],
     trials=2,
-    eval_duration_s=0.8,
+    eval_duration_s=1.1,
     train_duration_s=0.3,
     pretrain_episodes=2,
     finetune_episodes=1,
@@ -232,7 +232,8 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
         assert summary["energy_nm2s"]["mean"] > 0
     assert set(cell["gap_closed"]["force_rms_n"]) == {"smith", "shifted_ff", "flexid"}
     assert cell["flexid_vs_smith"]["n"] == TINY.trials
-    assert on_disk["flexid_vs_smith"]["constant"]["flexid_beats_smith"] in (True, False)
+    for metric in ("force_rms_n", "force_rms_contact_n"):
+        assert on_disk["flexid_vs_smith"]["constant"][metric]["flexid_beats_smith"] in (True, False)
     assert metrics["training"]["updates"] > 0
     for name in ("model.safetensors", "config.json", "curves.json"):
         assert (tmp_path / "models" / "dqn" / name).is_file()

@@ -13,9 +13,12 @@ from scipy import stats
 from pipeline.rl.env import CONTROLLERS, USES_ESTIMATE, FinetuneEnv
 from pipeline.sim import iiwa, teleop
 
-METRICS = ("force_rms_n", "joint_rms_rad", "energy_nm2s", "render_rms_n")
+METRICS = ("force_rms_n", "force_rms_contact_n", "joint_rms_rad", "energy_nm2s", "render_rms_n")
+# the approach ends at 0.5 s and the desired force starts at 0.6 s; from 1 s on, the contact is made in every
+# controller and what is left is tracking under delay (the whole-episode E_f is dominated by the approach)
+CONTACT_FROM_S = 1.0
 EVAL_PHASE = 2
-GAP_METRICS = ("force_rms_n", "joint_rms_rad")
+GAP_METRICS = ("force_rms_n", "force_rms_contact_n", "joint_rms_rad")
 
 
 def run_trial(
@@ -35,8 +38,12 @@ def run_trial(
     trace = {k: np.asarray(v) for k, v in env.trace.items()}
     world = env.world
     duration_s = world.steps / teleop.CONTROL_HZ
+    contact = np.arange(1, len(trace["force_error_n"]) + 1) / teleop.CONTROL_HZ >= CONTACT_FROM_S
     row = {
         "force_rms_n": float(np.sqrt(np.mean(trace["force_error_n"] ** 2))),
+        "force_rms_contact_n": float(np.sqrt(np.mean(trace["force_error_n"][contact] ** 2)))
+        if contact.any()
+        else None,
         "joint_rms_rad": float(np.sqrt(np.mean(trace["joint_error_rad"] ** 2))),
         "energy_nm2s": world.energy_nm2s,
         "render_rms_n": float(np.sqrt(np.mean(trace["render_error_n"] ** 2))),
@@ -68,6 +75,8 @@ def cell_summary(rows: dict[str, list[dict]]) -> dict:
     """rows[controller] = the trials of one (regime, task) cell, in the same seed order for every controller."""
     out: dict = {"controllers": {}}
     for name, trials in rows.items():
+        if any(t["force_rms_contact_n"] is None for t in trials):
+            raise ValueError(f"episodes shorter than {CONTACT_FROM_S} s have no contact phase to measure")
         summary = {m: interval([t[m] for t in trials]) for m in METRICS}
         summary["diverged_fraction"] = float(np.mean([t["diverged"] for t in trials]))
         summary["saturated_fraction"] = float(np.mean([t["saturated"] for t in trials]))
@@ -88,6 +97,7 @@ def cell_summary(rows: dict[str, list[dict]]) -> dict:
     out["gap_closed"] = gap_closed({n: out["controllers"][n] for n in rows}, significant)
     if "flexid" in rows and "smith" in rows:
         out["flexid_vs_smith"] = paired(rows["flexid"], rows["smith"])
+        out["flexid_vs_smith_contact"] = paired(rows["flexid"], rows["smith"], "force_rms_contact_n")
     return out
 
 

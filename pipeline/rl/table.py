@@ -22,25 +22,37 @@ def _fraction(name: str, value: float | None) -> str:
     return "no gap" if value is None else f"{value:+.2f}"
 
 
+def _change(test: dict) -> str:
+    d, p = test["difference"], test["p_value"]
+    ci = f" [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]" if d["ci95"] else ""
+    return (
+        f"{d['mean']:+.3f} N{ci} ({100 * (test['relative_change'] or 0):+.1f} %, p = "
+        + ("n/a" if p is None else f"{p:.3g}")
+        + ")"
+    )
+
+
 def markdown(metrics: dict) -> str:
     lines = []
     for regime, block in metrics["per_regime"].items():
         gap = block["gap_closed"]["force_rms_n"]
         gap_q = block["gap_closed"]["joint_rms_rad"]
+        gap_c = block["gap_closed"]["force_rms_contact_n"]
         floor_gap = block["no_comp_minus_floor"]["force_rms_n"]["difference"]
         lines += [
             f"### {regime} ({block['flexid_vs_smith']['n']} trials per controller, all tasks)",
             "",
-            "| controller | E_f (N) | E_q (rad) | energy (N·m²·s) | rendered E_f (N) | diverged | saturated "
-            "| time to either (s) | gap closed E_f | gap closed E_q |",
+            "| controller | E_f (N) | E_f from 1 s (N) | E_q (rad) | energy (N·m²·s) | rendered E_f (N) | diverged "
+            "| saturated | time to either (s) | gap closed E_f / E_f from 1 s / E_q |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, s in block["controllers"].items():
-            closed = [_fraction(name, g.get(name)) for g in (gap, gap_q)]
+            closed = " / ".join(_fraction(name, g.get(name)) for g in (gap, gap_c, gap_q))
             lines.append(
-                f"| {name} | {_cell(s['force_rms_n'], 3)} | {_cell(s['joint_rms_rad'], 4)} | "
+                f"| {name} | {_cell(s['force_rms_n'], 3)} | {_cell(s['force_rms_contact_n'], 3)} | "
+                f"{_cell(s['joint_rms_rad'], 4)} | "
                 f"{_cell(s['energy_nm2s'], 0)} | {_cell(s['render_rms_n'], 3)} | {s['diverged_fraction']:.2f} | "
-                f"{s['saturated_fraction']:.2f} | {_cell(s['time_to_event_s'], 2)} | {closed[0]} | {closed[1]} |"
+                f"{s['saturated_fraction']:.2f} | {_cell(s['time_to_event_s'], 2)} | {closed} |"
             )
         test = block["flexid_vs_smith"]
         d = test["difference"]
@@ -51,6 +63,7 @@ def markdown(metrics: dict) -> str:
             + (f" [{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "")
             + f" ({100 * (test['relative_change'] or 0):+.1f} %), paired t-test p = "
             + ("n/a" if test["p_value"] is None else f"{test['p_value']:.3g}")
+            + f"; from 1 s on: {_change(block['flexid_vs_smith_contact'])}"
             + f"; no_comp − floor: {floor_gap['mean']:+.3f} N"
             + (f" [{floor_gap['ci95'][0]:+.3f}, {floor_gap['ci95'][1]:+.3f}]" if floor_gap["ci95"] else ""),
             "",

@@ -117,16 +117,22 @@ def run(params: Params, models_dir: Path, metrics_path: Path, plots_dir: Path, d
     cells, per_regime = _summarise(rows, cfg.regimes, cfg.tasks)
     verdict = {}
     for regime in cfg.regimes:
+        verdict[regime] = {}
+        for key, metric in (
+            ("flexid_vs_smith", "force_rms_n"),
+            ("flexid_vs_smith_contact", "force_rms_contact_n"),
+        ):
+            test = per_regime[regime][key]
+            verdict[regime][metric] = {
+                "flexid": per_regime[regime]["controllers"]["flexid"][metric]["mean"],
+                "smith": per_regime[regime]["controllers"]["smith"][metric]["mean"],
+                "relative_change": test["relative_change"],
+                "p_value": test["p_value"],
+                "flexid_beats_smith": bool(
+                    test["difference"]["ci95"] is not None and test["difference"]["ci95"][1] < 0
+                ),
+            }
         test = per_regime[regime]["flexid_vs_smith"]
-        verdict[regime] = {
-            "flexid_force_rms_n": per_regime[regime]["controllers"]["flexid"]["force_rms_n"]["mean"],
-            "smith_force_rms_n": per_regime[regime]["controllers"]["smith"]["force_rms_n"]["mean"],
-            "relative_change": test["relative_change"],
-            "p_value": test["p_value"],
-            "flexid_beats_smith": bool(
-                test["difference"]["ci95"] is not None and test["difference"]["ci95"][1] < 0
-            ),
-        }
         log.info(
             "%s: E_f no-comp %.3f, smith %.3f, shifted-ff %.3f, flexid %.3f, floor %.3f N; flexid vs smith %+.1f %% (p=%s)",
             regime,
@@ -139,12 +145,14 @@ def run(params: Params, models_dir: Path, metrics_path: Path, plots_dir: Path, d
         "controllers": list(CONTROLLERS),
         "definitions": {
             "force_rms_n": "RMS over the episode of |contact force − desired force| at the robot (N)",
+            "force_rms_contact_n": "the same from 1 s on: the contact made, tracking under delay (N)",
             "render_rms_n": "RMS of |force the operator feels − contact force now| (the seed's E_f, N)",
             "joint_rms_rad": "RMS of |q − nominal planned q| (rad)",
             "energy_nm2s": "∫|τ|² dt of the applied joint torques (N·m²·s)",
             "time_to_event_s": "time to divergence or torque saturation; the episode's length when neither",
             "gap_closed": "(no_comp − controller) / (no_comp − floor), cell means",
             "flexid_vs_smith": "paired t-test on force_rms_n over the same seeds: flexid − smith",
+            "flexid_vs_smith_contact": "the same on force_rms_contact_n",
         },
         "trials_per_cell": cfg.trials,
         "eval_duration_s": cfg.eval_duration_s,
