@@ -15,7 +15,7 @@ from pipeline.nn import delay_rnn
 from pipeline.params import FinetuneParams
 from pipeline.rl import dqn, train
 from pipeline.rl.env import OBS_DIM, FinetuneEnv
-from pipeline.rl.estimator import GruDelayEstimator, LastObservedDelay
+from pipeline.rl.estimator import LastObserved, load_delay_estimator
 from pipeline.rl.smith import SmithPredictor
 from pipeline.sim import teleop
 
@@ -114,11 +114,11 @@ def test_an_update_moves_each_branch_toward_its_own_target():
 
 
 # ----------------------------------------------------------------------------------- the Smith predictor
-def _perceived(config: teleop.TeleopConfig, smith_forward_s: float | None) -> np.ndarray:
+def _perceived(config: teleop.TeleopConfig, smith_round_trip_s: float | None) -> np.ndarray:
     world = teleop.Teleop(config, np.random.default_rng(1))
-    if smith_forward_s is not None:
+    if smith_round_trip_s is not None:
         world.smith = SmithPredictor(world)
-        world.smith.forward_delay_s = smith_forward_s
+        world.smith.round_trip_s = smith_round_trip_s
     out = []
     for _ in range(world.steps):
         world.step(np.zeros(7))
@@ -131,61 +131,51 @@ def test_smith_predictor_reproduces_the_undelayed_response_with_an_exact_model_a
     config = teleop.TeleopConfig(task="hold", regime="constant", duration_s=1.2, loss=0.0, randomise=0.0)
     floor = _perceived(replace(config, zero_delay=True), None)
     assert np.max(np.linalg.norm(floor, axis=1)) > 2.0  # the contact happened
-    exact = _perceived(config, 0.05)
+    exact = _perceived(config, 0.1)  # the round trip: 50 ms each way
     np.testing.assert_allclose(exact, floor, rtol=0, atol=1e-9)
     # the effect it removes is of newtons: without the predictor, or with a 10 ms wrong delay, it is not exact
     assert np.max(np.abs(_perceived(config, None) - floor)) > 0.5
-    assert np.max(np.abs(_perceived(config, 0.04) - floor)) > 0.1
+    assert np.max(np.abs(_perceived(config, 0.09) - floor)) > 0.1
 
 
 # ----------------------------------------------------------------------------------- the estimator
-def _write_gru(folder, hidden: int = 8, window: int = 10) -> None:
+def _write_gru(folder, hidden: int = 4) -> None:
+    """A delay_rnn model in fit-delay's format (an untrained GRU over the last-observed baseline)."""
     from safetensors.torch import save_file
 
     torch.manual_seed(0)
-    model = delay_rnn.DelayGRU(hidden)
+    model = delay_rnn.DelayGRU(hidden).double()
     folder.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(folder / "model.safetensors"))
-    config = {
-        "kind": "delay_rnn",
-        "architecture": {"hidden": hidden, "window": window, "features": list(delay_rnn.FEATURES)},
+    arch = {
+        "hidden": hidden,
+        "base": {"name": "last", "params": {}},
+        "control_period_s": 1 / teleop.CONTROL_HZ,
     }
-    (folder / "config.json").write_text(json.dumps(config))
+    (folder / "config.json").write_text(json.dumps({"kind": "delay_rnn", "architecture": arch}))
 
 
-def test_gru_adapter_reads_the_frames_fit_delay_trained_on(tmp_path):
+def test_delay_estimator_adapter_loads_fit_delays_model_and_names_a_missing_one(tmp_path):
     _write_gru(tmp_path / "delay_rnn")
-    estimator = GruDelayEstimator(tmp_path / "delay_rnn", fps=100)
-    rng = np.random.default_rng(0)
-    ticks = 200
-    stream = np.column_stack(
-        [rng.uniform(0.02, 0.2, ticks), rng.uniform(0, 0.3, ticks), rng.uniform(0, 3, ticks)]
+    estimator = load_delay_estimator(tmp_path / "delay_rnn")
+    world = teleop.Teleop(
+        teleop.TeleopConfig(task="hold", regime="constant", duration_s=0.4),
+        np.random.default_rng(0),
+        estimator,
     )
-    estimates = [
-        estimator.update(dict(zip(("delay_observed_s", "packet_age_s", "force_error_n"), row, strict=True)))
-        for row in stream
-    ]
-    # teleop-sim logs a frame every 5 control periods (k % 5 == 0): the same frames, through delay_rnn's API
-    frames = stream[::5]
-    model = estimator.model
-    expected = delay_rnn.predict(model, delay_rnn.windows(frames, 10))
-    got = np.array(estimates)[::5][9:]  # the estimate made at each frame, once a full window exists
-    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6)
-    assert estimates[46] == estimates[45]  # held between frames
-    estimator.reset()
-    assert estimator.frames == []
-
-
-def test_gru_adapter_names_a_missing_model(tmp_path):
-    with pytest.raises(FlexidError, match=r"model\.safetensors|config\.json"):
-        GruDelayEstimator(tmp_path / "nowhere", fps=100)
+    for _ in range(world.steps):
+        world.step(np.zeros(7))
+    # a constant delay observed every tick: the bias-free GRU adds nothing to the base, the round trip
+    assert world.delay_estimate_s == pytest.approx(0.1, abs=0.006)
+    with pytest.raises(FlexidError, match="delay estimator"):
+        load_delay_estimator(tmp_path / "nowhere")
 
 
 # ----------------------------------------------------------------------------------- env and training
 def test_finetune_env_passes_gymnasium_checks():
     from gymnasium.utils.env_checker import check_env
 
-    env = train.make_env(TINY, LastObservedDelay(), TINY.train_duration_s)
+    env = train.make_env(TINY, LastObserved(), TINY.train_duration_s)
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=0)
     assert obs.shape == (OBS_DIM,) and obs.dtype == np.float64
@@ -193,7 +183,7 @@ def test_finetune_env_passes_gymnasium_checks():
 
 def test_same_seed_gives_the_same_policy_bit_for_bit():
     def weights(seed: int) -> dict[str, torch.Tensor]:
-        agent, curves = train.train(TINY, seed, LastObservedDelay())
+        agent, curves = train.train(TINY, seed, LastObserved())
         assert agent.updates > 0 and len(curves) == 3
         return agent.online.state_dict()
 
@@ -204,14 +194,19 @@ def test_same_seed_gives_the_same_policy_bit_for_bit():
 
 def test_floor_and_no_comp_share_the_robot_and_differ_only_by_the_network():
     envs = {
-        c: FinetuneEnv(teleop.TeleopConfig(duration_s=0.3), LastObservedDelay(), controller=c)
+        c: FinetuneEnv(teleop.TeleopConfig(duration_s=0.3), LastObserved(), controller=c)
         for c in ("no_comp", "floor")
     }
     for env in envs.values():
         env.reset(options={"rng": np.random.default_rng(5)})
     a, b = envs["no_comp"].world, envs["floor"].world
     np.testing.assert_array_equal(a.robot.scale["mass"], b.robot.scale["mass"])
-    assert np.all(b.forward_delay == 0) and np.all(a.forward_delay > 0) and b.to_robot.loss == 0.0
+    assert (
+        np.all(b.forward_delay == 0)
+        and np.all(a.forward_delay > 0)
+        and not b.to_robot.lost_mask.any()
+        and a.to_robot.lost_mask.any()
+    )
 
 
 # ----------------------------------------------------------------------------------- the stage

@@ -17,14 +17,14 @@ from pipeline.bench.record import write_bench
 from pipeline.params import load_params
 from pipeline.rl import dqn, train
 from pipeline.rl.env import OBS_DIM
-from pipeline.rl.estimator import GruDelayEstimator
+from pipeline.rl.estimator import load_delay_estimator
 from pipeline.sim import iiwa, teleop
 
 
 def make_env(params_path: Path, delay_model: Path, duration_s: float) -> gym.Env:
     """One finetune environment (module level, so AsyncVectorEnv can pickle it into a worker)."""
     params = load_params(params_path)
-    estimator = GruDelayEstimator(delay_model, params.teleop.fps)
+    estimator = load_delay_estimator(delay_model)
     return train.make_env(params.finetune, estimator, duration_s)
 
 

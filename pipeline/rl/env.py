@@ -19,7 +19,7 @@ from typing import ClassVar
 import gymnasium as gym
 import numpy as np
 
-from pipeline.rl.estimator import DelayEstimator
+from pipeline.rl.estimator import OnlineEstimator
 from pipeline.rl.smith import SmithPredictor
 from pipeline.sim import iiwa, teleop
 
@@ -33,7 +33,7 @@ REWARD_FLOOR = (
 
 class FinetuneEnv(gym.Env):
     """Observation (float64, each part scaled to order one): q, q̇, 10·(target − q), 0.1·(contact force −
-    desired force), 10·delay estimate (s), correction / gate. Action: per joint, the index of the increment
+    desired force), 10·round-trip estimate (s), correction / gate. Action: per joint, the index of the increment
     in `levels_nm`. Reward: −reward_scale × the seed's cost averaged over the decision's control periods."""
 
     metadata: ClassVar[dict] = {"render_modes": []}
@@ -41,7 +41,7 @@ class FinetuneEnv(gym.Env):
     def __init__(
         self,
         config: teleop.TeleopConfig,
-        estimator: DelayEstimator,
+        estimator: OnlineEstimator,
         controller: str = "flexid",
         action_every: int = 5,
         levels_nm: np.ndarray | list[float] = teleop.TORQUE_LEVELS_NM,
@@ -77,11 +77,11 @@ class FinetuneEnv(gym.Env):
             zero_delay=self.controller == "floor",
         )
         rng = options.get("rng", self.np_random)
-        self.world = teleop.Teleop(config, rng)
+        # only the controllers that use an estimate run the estimator (the GRU is a fair share of a period)
+        self.world = teleop.Teleop(config, rng, self.estimator if self.controller in USES_ESTIMATE else None)
         if self.controller == "smith":
             self.world.smith = SmithPredictor(self.world)
         self.gate = teleop.SafetyGate(self.gate_nm)
-        self.estimator.reset()
         self.estimate_s = 0.0
         self.first_event_s: float | None = None
         self.trace: dict[str, list[float]] = {
@@ -116,33 +116,27 @@ class FinetuneEnv(gym.Env):
     # ------------------------------------------------------------------------------------------ inside
     def _tick(self, correction: np.ndarray) -> dict:
         w = self.world
-        shift_s = self.estimate_s if self.controller in ("shifted_ff", "flexid") else 0.0
+        # the station's round-trip estimate; the command at the robot is about half a round trip old (one
+        # way cannot be observed without synchronised clocks)
+        shift_s = 0.5 * self.estimate_s if self.controller in ("shifted_ff", "flexid") else 0.0
         if w.smith is not None:
-            w.smith.forward_delay_s = self.estimate_s
+            w.smith.round_trip_s = self.estimate_s
+        k = w.k
         info = w.step(correction, shift_s)
-        # the estimate for the next period, from what the robot measured in this one (the controllers that
-        # use no estimate skip the GRU: it is most of a period's cost)
         if self.controller in USES_ESTIMATE:
-            self.estimate_s = max(
-                0.0,
-                self.estimator.update(
-                    {
-                        "delay_observed_s": w.observed_delay,
-                        "packet_age_s": w.packet_age,
-                        "force_error_n": info["force_error_n"],
-                    }
-                ),
-            )
+            self.estimate_s = max(0.0, w.delay_estimate_s)  # for the next period
         if self.first_event_s is None and (info["unstable"] or w.saturated):
             self.first_event_s = w.time_s
         if self.record:
+            forward = float(w.forward_delay[min(k, len(w.forward_delay) - 1)])
+            back = min(k + round(forward * teleop.CONTROL_HZ), len(w.backward_delay) - 1)
             self.trace["force_error_n"].append(info["force_error_n"])
             self.trace["joint_error_rad"].append(info["joint_error_rad"])
             self.trace["render_error_n"].append(
                 float(np.linalg.norm(w.perceived_force - w.robot.force_world))
             )
             self.trace["estimate_s"].append(self.estimate_s)
-            self.trace["true_delay_s"].append(info["true_delay_s"])
+            self.trace["true_delay_s"].append(forward + float(w.backward_delay[back]))  # round trip, ±2 ms
         return info
 
     def _observation(self) -> np.ndarray:

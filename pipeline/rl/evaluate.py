@@ -17,6 +17,7 @@ METRICS = ("force_rms_n", "force_rms_contact_n", "joint_rms_rad", "energy_nm2s",
 # the approach ends at 0.5 s and the desired force starts at 0.6 s; from 1 s on, the contact is made in every
 # controller and what is left is tracking under delay (the whole-episode E_f is dominated by the approach)
 CONTACT_FROM_S = 1.0
+WARMUP_S = 0.5  # the estimator's first round trips are not yet observed
 EVAL_PHASE = 2
 GAP_METRICS = ("force_rms_n", "force_rms_contact_n", "joint_rms_rad")
 
@@ -55,7 +56,7 @@ def run_trial(
     }
     if env.controller in USES_ESTIMATE:
         error_s = np.abs(trace["estimate_s"] - trace["true_delay_s"])
-        warm = np.arange(len(error_s)) / teleop.CONTROL_HZ >= getattr(env.estimator, "warmup_s", 0.0)
+        warm = np.arange(len(error_s)) / teleop.CONTROL_HZ >= WARMUP_S
         row["delay_estimate_mae_ms"] = float(np.mean(error_s) * 1e3)
         row["delay_estimate_mae_after_warmup_ms"] = (
             float(np.mean(error_s[warm]) * 1e3) if warm.any() else None

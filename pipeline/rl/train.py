@@ -11,7 +11,7 @@ import numpy as np
 from pipeline.params import FinetuneParams
 from pipeline.rl.dqn import BranchingDQN, EpsilonSchedule, ReplayBuffer
 from pipeline.rl.env import OBS_DIM, FinetuneEnv
-from pipeline.rl.estimator import DelayEstimator
+from pipeline.rl.estimator import OnlineEstimator
 from pipeline.sim import iiwa, teleop
 
 log = logging.getLogger("flexid.finetune")
@@ -26,7 +26,7 @@ def episode_case(cfg: FinetuneParams, index: int) -> tuple[str, str]:
     return task, regime
 
 
-def make_env(cfg: FinetuneParams, estimator: DelayEstimator, duration_s: float, **kwargs) -> FinetuneEnv:
+def make_env(cfg: FinetuneParams, estimator: OnlineEstimator, duration_s: float, **kwargs) -> FinetuneEnv:
     config = teleop.TeleopConfig(
         task=cfg.tasks[0],
         regime=cfg.regimes[0],
@@ -48,7 +48,7 @@ def make_env(cfg: FinetuneParams, estimator: DelayEstimator, duration_s: float, 
 def train(
     cfg: FinetuneParams,
     seed: int,
-    estimator: DelayEstimator,
+    estimator: OnlineEstimator,
     progress: Callable[[str, dict], None] | None = None,
 ) -> tuple[BranchingDQN, list[dict]]:
     """Returns the learner and one learning-curve row per episode (phase, return, mean TD loss, ε, clips)."""

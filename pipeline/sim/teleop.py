@@ -20,7 +20,8 @@ from typing import ClassVar
 import gymnasium as gym
 import numpy as np
 
-from pipeline.sim import iiwa, network
+from pipeline.delay import baselines, episodes, link
+from pipeline.sim import iiwa, network, rtt_traces
 
 TASKS = ("hold", "contour", "press_turn")
 CONTROL_HZ = 500
@@ -45,41 +46,23 @@ class TeleopConfig:
     joint_weight: float = 100.0
     torque_weight: float = 0.01
     natural_frequency_rad_s: float = 25.0  # PD bandwidth per joint, from the mass matrix's diagonal
+    # the channel (pipeline.sim.network): the ends' clocks, the variable regime's shape, the trace regime
+    clock_offset_s: float = 0.03
+    clock_drift_ppm: float = 50.0
+    variable_mean_s: float = 0.11
+    variable_sigma_s: float = 0.01
+    variable_correlation_s: float = 0.7
+    trace: str | None = None  # the trace regime: which real trace (e.g. "036") ...
+    trace_start_s: float = 0.0  # ... from where in it
+    trace_dir: str = "../shared/data/real/network_rtt"
     zero_delay: bool = False  # no network at all (no delay, no loss): the floor a compensator aims at
 
-
-class SafetyGate:
-    """The safety gate on the learned correction: c(t) = clip(c(t-1) + Δτ(t), -limit, +limit) per joint.
-    Every joint-step whose sum lay beyond the limit is a clip; `clips` counts them per joint and
-    `clipped_nm` sums the torque removed, so a report can say how often the gate acted."""
-
-    def __init__(self, limit_nm: float = SAFETY_GATE_NM, n_joints: int = iiwa.N_JOINTS):
-        if not limit_nm > 0:
-            raise ValueError(f"the safety gate's limit must be > 0 N·m, got {limit_nm}")
-        self.limit_nm = float(limit_nm)
-        self.correction_nm = np.zeros(n_joints)
-        self.clips = np.zeros(n_joints, dtype=int)
-        self.clipped_nm = 0.0
-        self.steps = 0
-
-    def apply(self, increment_nm: np.ndarray) -> np.ndarray:
-        wanted = self.correction_nm + np.asarray(increment_nm, dtype=float)
-        passed = np.clip(wanted, -self.limit_nm, self.limit_nm)
-        over = passed != wanted
-        self.clips += over
-        self.clipped_nm += float(np.sum(np.abs(wanted - passed)))
-        self.steps += 1
-        self.correction_nm = passed
-        return passed.copy()
-
-
-def shift_command(command: np.ndarray, shift_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The command (q, q̇, q̈) moved forward by shift_s along its own second-order Taylor expansion: where the
-    operator's target is now if the packet is shift_s old (the seed's delay-shifted desired trajectory)."""
-    q, qd, qdd = np.split(np.asarray(command, dtype=float), 3)
-    if shift_s == 0.0:
-        return q, qd, qdd
-    return q + qd * shift_s + 0.5 * qdd * shift_s**2, qd + qdd * shift_s, qdd
+    def shape(self) -> network.RegimeShape:
+        return network.RegimeShape(
+            variable_mean_s=self.variable_mean_s,
+            variable_sigma_s=self.variable_sigma_s,
+            variable_correlation_s=self.variable_correlation_s,
+        )
 
 
 CONTOUR_RADIUS_M = 0.16
@@ -171,10 +154,49 @@ class Operator:
         return np.array(rows)
 
 
+class SafetyGate:
+    """The safety gate on the learned correction: c(t) = clip(c(t-1) + Δτ(t), -limit, +limit) per joint.
+    Every joint-step whose sum lay beyond the limit is a clip; `clips` counts them per joint and
+    `clipped_nm` sums the torque removed, so a report can say how often the gate acted."""
+
+    def __init__(self, limit_nm: float = SAFETY_GATE_NM, n_joints: int = iiwa.N_JOINTS):
+        if not limit_nm > 0:
+            raise ValueError(f"the safety gate's limit must be > 0 N·m, got {limit_nm}")
+        self.limit_nm = float(limit_nm)
+        self.correction_nm = np.zeros(n_joints)
+        self.clips = np.zeros(n_joints, dtype=int)
+        self.clipped_nm = 0.0
+        self.steps = 0
+
+    def apply(self, increment_nm: np.ndarray) -> np.ndarray:
+        wanted = self.correction_nm + np.asarray(increment_nm, dtype=float)
+        passed = np.clip(wanted, -self.limit_nm, self.limit_nm)
+        over = passed != wanted
+        self.clips += over
+        self.clipped_nm += float(np.sum(np.abs(wanted - passed)))
+        self.steps += 1
+        self.correction_nm = passed
+        return passed.copy()
+
+
+def shift_command(command: np.ndarray, shift_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The command (q, q̇, q̈) moved forward by shift_s along its own second-order Taylor expansion: where the
+    operator's target is now if the packet is shift_s old (the seed's delay-shifted desired trajectory)."""
+    q, qd, qdd = np.split(np.asarray(command, dtype=float), 3)
+    if shift_s == 0.0:
+        return q, qd, qdd
+    return q + qd * shift_s + 0.5 * qdd * shift_s**2, qd + qdd * shift_s, qdd
+
+
 class Teleop:
     """One episode of the world, advanced one control period (2 ms) at a time."""
 
-    def __init__(self, config: TeleopConfig, rng: np.random.Generator):
+    def __init__(
+        self,
+        config: TeleopConfig,
+        rng: np.random.Generator,
+        estimator: baselines.OnlineEstimator | None = None,
+    ):
         if config.task not in TASKS:
             raise ValueError(f"unknown task {config.task!r}; use one of {TASKS}")
         self.config = config
@@ -184,17 +206,33 @@ class Teleop:
         self.operator = Operator(self.nominal, config.task, config.duration_s, contact)
         self.nominal_q = self.operator.plan()
         dt = 1.0 / CONTROL_HZ
-        self.forward_delay = network.delay_trace(config.regime, config.duration_s + 1.0, dt, rng)
-        self.backward_delay = network.delay_trace(config.regime, config.duration_s + 1.0, dt, rng)
-        loss = config.loss
-        if config.zero_delay:  # the traces were still drawn, so the rest of the rng stream is the same
-            self.forward_delay, self.backward_delay, loss = (
-                0 * self.forward_delay,
-                0 * self.backward_delay,
-                0.0,
-            )
-        self.to_robot = network.Channel(self.forward_delay, dt, loss, rng)
-        self.to_operator = network.Channel(self.backward_delay, dt, loss, rng)
+        self.forward_delay, self.backward_delay = self._delays(config, rng, dt)
+        n_all = len(self.forward_delay)
+        lost_forward = rng.random(n_all) < config.loss
+        lost_backward = rng.random(n_all) < config.loss
+        if config.zero_delay:  # everything was still drawn, so the rest of the rng stream is the same
+            self.forward_delay, self.backward_delay = 0 * self.forward_delay, 0 * self.backward_delay
+            lost_forward, lost_backward = np.zeros_like(lost_forward), np.zeros_like(lost_backward)
+        # the two ends' clocks: neither knows the other's offset or drift
+        self.station_clock = network.Clock.draw(rng, config.clock_offset_s, config.clock_drift_ppm)
+        self.robot_clock = network.Clock.draw(rng, config.clock_offset_s, config.clock_drift_ppm)
+        self.to_robot = network.Channel(self.forward_delay, dt, config.loss, rng, lost=lost_forward)
+        self.to_operator = network.Channel(self.backward_delay, dt, config.loss, rng, lost=lost_backward)
+        # what the operator station sees of the link, tick by tick (the same delays and losses as the
+        # channels that carry the payloads; the send schedule does not depend on the robot)
+        self.station = link.simulate(
+            self.forward_delay,
+            self.backward_delay,
+            dt,
+            self.station_clock,
+            self.robot_clock,
+            lost_forward,
+            lost_backward,
+            self.steps + 1,
+        )
+        self.estimator = estimator
+        if estimator is not None:
+            estimator.reset()
         self.robot.q = self.operator.q.copy()
         self.robot.qd = np.zeros(iiwa.N_JOINTS)
         diag = np.diag(self.nominal.mass_matrix(self.robot.q))
@@ -204,15 +242,28 @@ class Teleop:
         self.command = np.concatenate([self.operator.q, np.zeros(14)])
         self.last_correction = np.zeros(iiwa.N_JOINTS)
         self.applied = np.zeros(iiwa.N_JOINTS)
-        self.observed_delay = float(self.forward_delay[0])
-        self.packet_age = 0.0
+        self.station_tick: baselines.StationTick | None = None
+        self.observed_delay = 0.0  # the newest round-trip sample (s), 0 until the first reply
+        self.packet_age = 0.0  # now − send stamp of the newest echoed command, station clock (s)
+        self.delay_estimate_s = 0.0  # the estimator's round trip (s), else the newest sample
         self.feedback_force = np.zeros(3)
-        self.feedback_age_s = 0.0  # how old the newest force packet at the operator is (from its stamp)
         self.perceived_force = np.zeros(3)  # what the operator reacts to: the feedback, or a predictor's
-        self.smith = None  # an operator-side predictor with perceive(sent, feedback, age) (pipeline.rl.smith)
+        self.smith = None  # an operator-side predictor with perceive(sent, feedback) (pipeline.rl.smith)
         self.target = self.command[:7].copy()  # the joint target the robot tracked in the last step
         self.energy_nm2s = 0.0  # ∫|τ|² dt of the applied joint torques
         self.saturated = False  # a torque limit cut the commanded torque
+
+    @staticmethod
+    def _delays(config: TeleopConfig, rng: np.random.Generator, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if config.regime == "trace":
+            if config.trace is None:
+                raise ValueError("the trace regime needs TeleopConfig.trace (e.g. '036')")
+            trace = rtt_traces.load(config.trace_dir, config.trace)
+            one_way = episodes.trace_delays(trace, config.trace_start_s, config.duration_s + 1.0, dt)
+            return one_way, one_way.copy()
+        n_all = round((config.duration_s + 2.0) / dt) + 1
+        forward, backward, _ = episodes.synthetic_delays(config.regime, n_all, dt, rng, config.shape())
+        return forward, backward
 
     @property
     def time_s(self) -> float:
@@ -226,6 +277,19 @@ class Teleop:
         normal = np.asarray(self.robot.contact.normal)
         return DESIRED_FORCE_N * normal if self.time_s > 0.6 else np.zeros(3)  # force on the flange
 
+    def _observe_link(self) -> None:
+        """The station's view after this tick's replies: the newest round-trip sample, the echoed command's
+        age, and the estimator's round trip (all station-computable; `pipeline.delay.link`)."""
+        k = min(self.k, len(self.station) - 1)
+        tick = baselines.StationTick.from_log(self.station.observed(), k)
+        self.station_tick = tick
+        if not np.isnan(tick.rtt_s):
+            self.observed_delay = tick.rtt_s
+            self.packet_age = tick.age_s
+        estimate = self.estimator.update(tick) if self.estimator is not None else tick.rtt_s
+        if not np.isnan(estimate):
+            self.delay_estimate_s = float(estimate)
+
     def control_torque(
         self, robot: iiwa.Iiwa, q_cmd: np.ndarray, qd_cmd: np.ndarray, qdd_cmd: np.ndarray
     ) -> np.ndarray:
@@ -235,7 +299,7 @@ class Teleop:
 
     def step(self, correction_nm: np.ndarray, shift_s: float = 0.0) -> dict:
         """One control period. correction_nm: the (already gated) torque correction, within the gate's limit;
-        shift_s: move the newest command forward by this much (the delay estimate), 0 for none."""
+        shift_s: move the newest command forward by this much (a delay estimate), 0 for none."""
         correction = np.asarray(correction_nm, dtype=float)
         if np.any(np.abs(correction) > SAFETY_GATE_NM + 1e-12):
             raise ValueError(f"correction {correction} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate")
@@ -245,8 +309,6 @@ class Teleop:
         packet = self.to_robot.receive(t)
         if packet is not None:
             self.command = packet.payload
-            self.observed_delay = packet.arrival_s - packet.send_s
-            self.packet_age = t - packet.send_s
         q_cmd, qd_cmd, qdd_cmd = shift_command(self.command, shift_s)
         self.target = q_cmd
         robot = self.robot
@@ -260,11 +322,11 @@ class Teleop:
         back = self.to_operator.receive(t)
         if back is not None:
             self.feedback_force = back.payload
-            self.feedback_age_s = t - back.send_s
         if self.smith is None:
             self.perceived_force = self.feedback_force
         else:
-            self.perceived_force = self.smith.perceive(sent, self.feedback_force, self.feedback_age_s)
+            self.perceived_force = self.smith.perceive(sent, self.feedback_force)
+        self._observe_link()
         self.last_correction = correction
         self.k += 1
         q_des = self.nominal_q[min(self.k, len(self.nominal_q) - 1)]
@@ -291,15 +353,19 @@ class Teleop:
 class TeleopEnv(gym.Env):
     """Gymnasium environment of the seed's tasks, one control period a step. Action: a per-joint increment of
     the torque correction from {-0.5, -0.25, 0, 0.25, 0.5} N·m (MultiDiscrete), through the ±2 N·m safety
-    gate. Observation: q, q̇, contact force, the last observed one-way delay and the last corrections.
-    Reward: the seed's negative cost. The DQN trains in `pipeline.rl.env.FinetuneEnv` (the delay
-    estimator's estimate, the delay-shifted feedforward, decisions at 100 Hz) over the same world."""
+    gate (`SafetyGate`); the DQN trains in `pipeline.rl.env.FinetuneEnv` over the same world. Observation: q, q̇, contact force, the delay estimate
+    (the round trip of the command sent now, s, from `estimator` if given, else the newest round-trip
+    sample the station has; no synchronised clocks assumed) and the last corrections. Reward: the seed's
+    negative cost."""
 
     metadata: ClassVar[dict] = {"render_modes": []}
 
-    def __init__(self, config: TeleopConfig | None = None):
+    def __init__(
+        self, config: TeleopConfig | None = None, estimator: baselines.OnlineEstimator | None = None
+    ):
         super().__init__()
         self.config = config or TeleopConfig()
+        self.estimator = estimator
         self.action_space = gym.spaces.MultiDiscrete([len(TORQUE_LEVELS_NM)] * iiwa.N_JOINTS)
         high = np.full(7 + 7 + 3 + 1 + 7, np.inf, dtype=np.float32)
         self.observation_space = gym.spaces.Box(-high, high, dtype=np.float32)
@@ -308,12 +374,12 @@ class TeleopEnv(gym.Env):
     def _observation(self) -> np.ndarray:
         w = self.world
         return np.concatenate(
-            [w.robot.q, w.robot.qd, w.robot.force_world, [w.observed_delay], w.last_correction]
+            [w.robot.q, w.robot.qd, w.robot.force_world, [w.delay_estimate_s], w.last_correction]
         ).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.world = Teleop(self.config, self.np_random)
+        self.world = Teleop(self.config, self.np_random, self.estimator)
         self.gate = SafetyGate()
         return self._observation(), {"true_delay_s": float(self.world.forward_delay[0])}
 

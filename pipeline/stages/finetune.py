@@ -20,7 +20,7 @@ from pipeline.params import Params, load_params
 from pipeline.report import plots
 from pipeline.rl import evaluate, table, train
 from pipeline.rl.env import CONTROLLERS, OBS_DIM
-from pipeline.rl.estimator import GruDelayEstimator
+from pipeline.rl.estimator import load_delay_estimator
 from pipeline.sim import iiwa, teleop
 
 log = logging.getLogger("flexid.finetune")
@@ -59,15 +59,11 @@ def _summarise(
 def run(params: Params, models_dir: Path, metrics_path: Path, plots_dir: Path, delay_model: Path) -> dict:
     if params.finetune is None:
         raise ParamsError("params: the finetune section is missing")
-    if params.teleop is None:
-        raise ParamsError(
-            "params: the teleop section is missing (its fps is the delay estimator's frame rate)"
-        )
     cfg, seed = params.finetune, params.seed
     import torch
 
     torch.use_deterministic_algorithms(True)
-    estimator = GruDelayEstimator(delay_model, params.teleop.fps)
+    estimator = load_delay_estimator(delay_model)
     started = time.perf_counter()
 
     total = cfg.pretrain_episodes + cfg.finetune_episodes
