@@ -260,3 +260,13 @@ export:
     centre_error_max_mm: 20.0  # [0, 0.02, 0.05] s (the e2e test's dvc exp run); rigid IK 14-17 mm each
     rms_path_error_max_mm: 16.0
     beat_rigid_ik: true
+finetune:                      # only what differs from the schema's defaults
+  tasks: [hold]
+  regimes: [constant, burst]
+  trials: 2
+  eval_duration_s: 1.2
+  train_duration_s: 0.5
+  pretrain_episodes: 2
+  finetune_episodes: 2
+  learning_starts: 64
+  replay: 1000

@@ -269,3 +269,28 @@ export:                        # validated artifacts (ONNX + torch.export) in mo
     centre_error_max_mm: 6.9   # the seed's network: 6.9 mm (rigid IK 24.7 mm)
     rms_path_error_max_mm: 3.0
     beat_rigid_ik: true        # and a smaller RMS path error than rigid IK on the same arm
+finetune:                      # seed 000's DQN (stage finetune)
+  tasks: [hold, contour, press_turn]
+  regimes: [constant, variable, burst]
+  trials: 6                    # per controller, task and regime, on randomised robots never trained on
+  eval_duration_s: 2.0         # shorter than teleop-sim's 6.6 s: 270 evaluation episodes must fit the budget
+  train_duration_s: 2.0
+  pretrain_episodes: 16        # nominal robot (the seed: 100 k episodes; here a few minutes of CPU)
+  finetune_episodes: 16        # randomised ±10 % (mass, inertia, friction), gate on
+  randomise: 0.1
+  loss: 0.01
+  action_every: 5              # a decision every 10 ms, the delay estimator's 100 Hz
+  levels_nm: [-0.5, -0.25, 0.0, 0.25, 0.5]   # increments of the correction (the seed's Δτ)
+  gate_nm: 2.0                 # the seed's safety gate on the accumulated correction
+  hidden: [64, 64]
+  lr: 1.0e-3
+  gamma: 0.95                  # 20 decisions (0.2 s) of horizon
+  replay: 100000
+  batch: 64
+  learning_starts: 500
+  train_every: 2               # decisions per gradient update
+  target_every: 250
+  epsilon_pretrain: [0.5, 0.05]
+  epsilon_finetune: [0.2, 0.05]
+  epsilon_decay_fraction: 0.5
+  reward_scale: 1.0
