@@ -138,14 +138,16 @@ stages:
       - reports/metrics/delay_rnn.json:
           cache: false
   export:
-    desc: validated artifacts (ONNX + torch.export, metadata, checksums) after the gate (held-back agreement, seed Table 4 closed loop)
+    desc: validated artifacts (ONNX + torch.export, metadata, checksums) after the gate (held-back agreement, seed Table 4 closed loop, DQN returns in its environment)
     cmd: flexid export --params params.yaml --models models --aligned datasets/flexarm-aligned --out models/export --metrics reports/metrics/export.json
     deps:
       - models/forward
       - models/inverse
       - models/delay_rnn
+      - models/dqn
       - datasets/flexarm-aligned
       - pipeline/artifacts
+      - pipeline/rl
       - pipeline/delay
       - pipeline/stages/export.py
       - pipeline/stages/fit_delay.py
@@ -159,6 +161,7 @@ stages:
       - fit
       - teleop
       - fit_delay
+      - finetune
     outs:
       - models/export
     metrics:

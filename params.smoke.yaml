@@ -252,7 +252,7 @@ fit_delay:
   bootstrap: 50
 
 export:
-  models: [forward, inverse, delay_rnn]
+  models: [forward, inverse, delay_rnn, dqn]
   held_back_rows: 256
   example_rows: 16
   closed_loop:                 # the smoke network (40 epochs, one revolution) is far from the default's:
@@ -260,6 +260,10 @@ export:
     centre_error_max_mm: 20.0  # [0, 0.02, 0.05] s (the e2e test's dvc exp run); rigid IK 14-17 mm each
     rms_path_error_max_mm: 16.0
     beat_rigid_ik: true
+  dqn:
+    regime: burst              # one of the smoke finetune's regimes
+    task: hold
+    seeds: [0, 1]
 finetune:                      # only what differs from the schema's defaults
   tasks: [hold]
   regimes: [constant, burst]

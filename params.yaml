@@ -254,7 +254,7 @@ fit_delay:
   bootstrap: 400               # resamples of the test episodes for the 95 % intervals
 
 export:                        # validated artifacts (ONNX + torch.export) in models/export/<model>/
-  models: [forward, inverse, delay_rnn]
+  models: [forward, inverse, delay_rnn, dqn]
   opset: 20
   held_back_rows: 2048         # held-back rows (windows) for the numerical check
   example_rows: 32             # kept in examples.npz for a runtime's self-test
@@ -269,6 +269,12 @@ export:                        # validated artifacts (ONNX + torch.export) in mo
     centre_error_max_mm: 6.9   # the seed's network: 6.9 mm (rigid IK 24.7 mm)
     rms_path_error_max_mm: 3.0
     beat_rigid_ik: true        # and a smaller RMS path error than rigid IK on the same arm
+  dqn:                         # the DQN policy in its environment (one regime): exported return = in-memory
+    regime: variable
+    task: contour
+    seeds: [0, 1, 2]           # env.reset seeds (finetune trains on other streams)
+    return_abs: 1.0e-9
+    q_values: 1.0e-9           # float64 graph
 finetune:                      # seed 000's DQN (stage finetune)
   tasks: [hold, contour, press_turn]
   regimes: [constant, variable, burst]

@@ -746,15 +746,32 @@ class ExportClosedLoopParams(Strict):
     beat_rigid_ik: bool = True  # the model's RMS path error must also be below rigid IK's on the same arm
 
 
+class ExportDQNParams(Strict):
+    """The DQN policy's gate: the exported policy in its environment (one regime) on the same seeds as the
+    in-memory policy; returns must match, and Q values and corrections agree on the observations met there."""
+
+    regime: Literal["constant", "variable", "burst"] = "variable"
+    task: Literal["hold", "contour", "press_turn"] = "contour"
+    # env.reset(seed=...) seeds: a stream the finetune stage never trains on ([seed, 14, phase, episode])
+    seeds: Annotated[list[Annotated[int, Field(ge=0, le=2**32 - 1)]], Field(min_length=1, max_length=64)] = [
+        0,
+        1,
+        2,
+    ]
+    return_abs: Positive = 1e-9  # same actions give the same episode, so the returns are equal to rounding
+    q_values: Positive = 1e-9  # float64 graph: Q values and corrections (N·m) to rounding
+
+
 class ExportParams(Strict):
     """Stage `export`: which model folders become validated artifacts, and the gate's thresholds."""
 
     # folders under --models: fit's networks by their `name` (any of fit.models; the one reading the
-    # desired tip and giving the commands also drives the closed loop), and delay_rnn (fit-delay)
+    # desired tip and giving the commands also drives the closed loop), delay_rnn (fit-delay), dqn (finetune)
     models: Annotated[list[Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+$")]], Field(min_length=1)] = [
         "forward",
         "inverse",
         "delay_rnn",
+        "dqn",
     ]
     opset: Annotated[int, Field(ge=18, le=23)] = 20  # ONNX opset of the dynamo exporter
     held_back_rows: Annotated[int, Field(ge=8, le=100_000)] = 2048  # rows (windows) for the numerical check
@@ -763,6 +780,7 @@ class ExportParams(Strict):
     )
     tolerance: ExportToleranceParams = ExportToleranceParams()
     closed_loop: ExportClosedLoopParams = ExportClosedLoopParams()
+    dqn: ExportDQNParams = ExportDQNParams()
 
     @field_validator("models")
     @classmethod

@@ -4,6 +4,7 @@ where `import pipeline` fails."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -22,11 +23,11 @@ from pipeline.errors import FlexidError
 from pipeline.fsutil import MARKER, OutputError
 from pipeline.nn import delay_rnn
 from pipeline.nn import export as nn_export
-from pipeline.stages import align, export, fit, fit_delay, ingest, simulate
+from pipeline.stages import align, export, finetune, fit, fit_delay, ingest, simulate
 
 pytestmark = pytest.mark.slow
 
-MODELS = ("forward", "inverse", "delay_rnn")
+MODELS = ("forward", "inverse", "delay_rnn", "dqn")
 BACKENDS = ("onnxruntime", "torch")
 
 
@@ -46,6 +47,7 @@ def exported(tmp_path_factory, smoke_params):
     align.run(params, root / "ds", root / "aligned", root / "a.json", root / "p")
     fit.run(params, root / "aligned", root / "ds", root / "models", root / "f.json", root / "p")
     fit_delay.run(params, root / "models", root / "d.json")
+    finetune.run(params, root / "models", root / "ft.json", root / "p", root / "models" / "delay_rnn")
     metrics = export.run(params, root / "models", root / "aligned", root / "export", root / "export.json")
     return root, params, metrics
 
@@ -105,6 +107,67 @@ def test_delay_gru_round_trip_with_explicit_state(exported, backend):
     assert abs(float(moved["correction"][0] - fresh["correction"][0])) > 100 * params.export.tolerance.hidden
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_dqn_round_trip_and_returns_on_the_same_seeds(exported, backend):
+    """The trained DQN from models/dqn: the artifact gives the in-memory network's Q values, greedy action and
+    gated correction, and, run in its environment on the same seeds, the same return."""
+    from pipeline.rl import train
+    from pipeline.rl.dqn import BranchingDuelingQNet
+    from pipeline.rl.estimator import load_delay_estimator
+
+    root, params, metrics = exported
+    config = json.loads((root / "models" / "dqn" / "config.json").read_text())
+    a = config["architecture"]
+    net = BranchingDuelingQNet(a["obs_dim"], a["branches"], len(a["levels_nm"]), tuple(a["hidden"]))
+    net.load_state_dict(load_file(str(root / "models" / "dqn" / "model.safetensors")))
+    artifact = Artifact(root / "export" / "dqn", backend)
+    gate_nm = config["gate_nm"]
+    # observations far from the examples too, and corrections near the gate: the clip must be in the graph
+    obs = _inputs(root / "export" / "dqn")["observation"]
+    obs = np.vstack([obs, 3.0 * obs + 0.5])
+    correction = np.tile(np.linspace(-gate_nm, gate_nm, a["branches"]), (len(obs), 1))
+    out = artifact.run(observation=obs, correction_nm=correction)
+    with torch.no_grad():
+        q = net(torch.from_numpy(obs)).numpy()
+    np.testing.assert_allclose(out["q_values"], q, rtol=0, atol=params.export.dqn.q_values)
+    np.testing.assert_array_equal(out["action_index"], q.argmax(-1))
+    levels = np.asarray(a["levels_nm"])[q.argmax(-1)]
+    np.testing.assert_allclose(
+        out["next_correction_nm"], np.clip(correction + levels, -gate_nm, gate_nm), rtol=0, atol=1e-12
+    )
+    assert (
+        np.abs(out["next_correction_nm"]).max() <= gate_nm and (np.abs(correction + levels) > gate_nm).any()
+    )
+
+    estimator = load_delay_estimator(root / "models" / "delay_rnn")
+    ft = params.finetune
+
+    def make_env():
+        env = train.make_env(ft, estimator, ft.eval_duration_s, controller="flexid")
+        env.config = dataclasses.replace(env.config, regime="constant", task="hold")
+        return env
+
+    def in_memory(o):
+        with torch.no_grad():
+            return net(torch.from_numpy(o[None]))[0].argmax(-1).numpy()
+
+    def exported_policy(o):
+        c = o[None, -a["branches"] :] * gate_nm
+        return artifact.run(observation=o[None], correction_nm=c)["action_index"][0]
+
+    seeds = [5, 6]  # not the stage's export.dqn seeds: a second draw
+    expected = gate.episode_returns(make_env, in_memory, seeds)
+    assert gate.episode_returns(make_env, exported_policy, seeds) == expected
+    # the check can fail: a policy that always holds the correction (the zero increment) scores differently
+    zero = int(np.flatnonzero(np.asarray(a["levels_nm"]) == 0.0)[0])
+    held = gate.episode_returns(make_env, lambda o: np.full(a["branches"], zero), seeds)
+    assert max(abs(x - y) for x, y in zip(held, expected, strict=True)) > 1e-6
+    # the stage's own check, on its regime and seeds, is in the metrics
+    dqn = metrics["models"]["dqn"]
+    assert dqn["returns"]["in_memory"] == dqn["returns"]["onnxruntime"] == dqn["returns"]["torch_export"]
+    assert dqn["environment"]["regime"] == params.export.dqn.regime
+
+
 def test_metadata_follows_its_schema(exported):
     root, params, _ = exported
     schema = json.loads((root / "export" / export.SCHEMA_FILE).read_text())
@@ -122,6 +185,8 @@ def test_metadata_follows_its_schema(exported):
         assert len(data.code.source_sha256) == 64 and data.params["seed"] == params.seed
         if name == "delay_rnn":  # trained on episodes fit-delay generates from params: no dataset file
             assert data.training.dataset_sha256 is None and data.params["fit_delay"] is not None
+        elif name == "dqn":  # trained in the simulated teleop loop: no dataset file either
+            assert data.training.dataset_sha256 is None and data.params["finetune"] is not None
         else:
             assert data.training.dataset_sha256 == nn_export.dataset_hash(root / "aligned")
     inverse = meta.ArtifactMetadata.model_validate_json((root / "export/inverse/metadata.json").read_text())

@@ -400,3 +400,44 @@ def q_policy(
         },
         config=config or {},
     )
+
+
+def dqn_policy(folder: Path, name: str) -> Exportable:
+    """The finetune stage's DQN (`models/dqn`: `pipeline.rl.dqn.BranchingDuelingQNet` weights in float64,
+    config.json) as its greedy policy with the safety gate in the graph; the correction is an increment:
+    next correction = clip(correction + level, ±gate), as `FinetuneEnv` applies it through `SafetyGate`.
+
+    Reads from config.json: architecture.obs_dim/branches/levels_nm/hidden, gate_nm,
+    decision_every_control_periods and control_hz (the policy's period: one decision every so many ticks)."""
+    import json
+
+    from safetensors.torch import load_file
+
+    from pipeline.rl.dqn import BranchingDuelingQNet
+
+    folder = Path(folder)
+    config = json.loads((folder / "config.json").read_text())
+    try:
+        a = config["architecture"]
+        net = BranchingDuelingQNet(a["obs_dim"], a["branches"], len(a["levels_nm"]), tuple(a["hidden"]))
+        gate_nm = float(config["gate_nm"])
+        period = int(config["decision_every_control_periods"]) / float(config["control_hz"])
+    except KeyError as error:
+        raise FlexidError(f"{folder}/config.json: {error.args[0]} missing; re-run finetune") from None
+    try:
+        net.load_state_dict(load_file(str(folder / "model.safetensors")))
+    except (OSError, RuntimeError) as error:
+        raise FlexidError(f"{folder}/model.safetensors: {error}") from None
+    return q_policy(
+        net.eval(),
+        name,
+        a["obs_dim"],
+        a["branches"],
+        a["levels_nm"],
+        gate_nm,
+        incremental=True,
+        dtype=a.get("dtype", "float64"),
+        observation_columns=None,
+        config=config,
+        control_period_s=period,
+    )

@@ -65,6 +65,8 @@ def _eager(folder: Path, name: str, models_dir: Path, metadata: dict):
         return modules.feedforward(source, name).module
     if metadata["kind"] == "recurrent_step":
         return modules.delay_gru(source, name).module
+    if metadata["kind"] == "q_policy":
+        return modules.dqn_policy(source, name).module
     return None
 
 
