@@ -199,3 +199,68 @@ def test_lead_sweep_finds_the_lead_it_was_built_with():
     )
     assert result["best_lead_s"] == pytest.approx(0.29)
     assert result["val_mse"][2] < 0.1 * min(result["val_mse"][0], result["val_mse"][4])
+
+
+def drifting_offset_pair(seed: int, drift: float, n: int = 3000, delay_s: float = 0.137):
+    """A robot-like reference (an out-and-back slow move plus band-limited motion) and its response delayed
+    by 13.7 samples, whose sensor offset drifts linearly by `drift` (in units of the slow move) over the record."""
+    rng = np.random.default_rng(seed)
+    source = band_limited(rng, n + 400, 1.0)
+    t_source = np.arange(len(source)) * DT - 2.0
+    t = np.arange(n) * DT
+
+    def move(at):
+        return 0.1 * np.interp(at, t_source, source) + np.interp(at, [0, t[-1] / 2, t[-1]], [0, 1, 0])
+
+    return move(t), move(t - delay_s) + drift * t / t[-1]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_drifting_offset_is_flagged_and_the_interval_widened_to_cover_the_parts(seed):
+    """A 1 % offset drift moves the whole-record peak by ~27 ms (to 0.164 s), far outside its bootstrap
+    interval (±7 ms), while every quarter of the record still says 0.137 s (within 1 ms): the check flags it
+    and widens the interval down to the quarters' estimates."""
+    x, y = drifting_offset_pair(seed, 0.01)
+    estimate = xcorr.estimate([(x, y)], DT, xcorr.Settings(window_s=(-0.1, 0.5)))
+    assert estimate.reliable, estimate.reason
+    low, high = estimate.bootstrap_ci_s
+    assert estimate.delay_s - 0.137 > 0.015 and low > 0.137  # the bias the bootstrap cannot see
+    check = estimate.consistency
+    assert check["non_stationary"] and check["windows"] == 4
+    assert all(abs(d - 0.137) < 0.001 for d in check["window_delay_s"])
+    assert estimate.ci_s[0] == min(check["window_delay_s"]) and estimate.ci_s[1] == high
+    assert check["spread_ms"] == pytest.approx((estimate.delay_s - min(check["window_delay_s"])) * 1e3, abs=0.01)
+    public = estimate.to_json()
+    assert public["consistency"]["non_stationary"] and public["bootstrap_ci_s"] == [round(low, 6), round(high, 6)]
+    # the same record without the drift: stationary, the interval is the bootstrap's
+    still = xcorr.estimate([drifting_offset_pair(seed, 0.0)], DT, xcorr.Settings(window_s=(-0.1, 0.5)))
+    assert not still.consistency["non_stationary"] and still.ci_s == still.bootstrap_ci_s
+    assert abs(still.delay_s - 0.137) < 0.0005
+
+
+def test_stationary_records_are_rarely_flagged():
+    """Bonferroni-corrected windows: of 20 stationary records (the property test's range), at most two are
+    flagged (the expected rate is below 5 %; one in 60 was flagged when this was written)."""
+    rng = np.random.default_rng(123)
+    flagged = 0
+    for _ in range(20):
+        x, y = delayed_pair(rng, int(rng.integers(2000, 4000)), float(rng.uniform(0, 0.6)), 0.02)
+        estimate = xcorr.estimate([(x, y)], DT, xcorr.Settings(window_s=(-0.1, 1.0), bootstrap=100))
+        flagged += estimate.consistency["non_stationary"]
+    assert flagged <= 2
+
+
+@pytest.mark.parametrize("samples", [13.7, 6.1, 21.3])
+def test_fractional_delays_are_recovered_within_half_a_ms(samples):
+    """Off-grid delays of a band-limited signal (exact by interpolation): within 0.5 ms (0.05 sample)."""
+    x, y = delayed_pair(np.random.default_rng(int(samples * 10)), 3000, samples * DT, 0.01)
+    estimate = xcorr.estimate([(x, y)], DT, xcorr.Settings(window_s=(-0.1, 1.0), bootstrap=50))
+    assert abs(estimate.delay_s - samples * DT) < 0.0005
+
+
+def test_a_refused_estimate_carries_no_number():
+    rng = np.random.default_rng(5)
+    estimate = xcorr.estimate([(rng.standard_normal(3000), rng.standard_normal(3000))], DT)
+    public = estimate.to_json()
+    assert public["delay_s"] is None and public["ci_s"] is None and "no_reliable_estimate" in public
+    assert estimate.peak_lag_s is not None  # kept for the plot only

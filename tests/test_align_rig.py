@@ -18,18 +18,21 @@ from tests.ingest_helpers import REAL, ingest_params
 pytestmark = pytest.mark.slow
 
 
-def test_injected_joint_delays_are_recovered_within_2_ms(default_params):
-    """Encoders against commands, on a 20 s excitation: the estimate moves by exactly what was injected."""
+def test_injected_fractional_joint_delays_are_recovered_within_half_a_ms(default_params):
+    """Encoders against commands, on a 20 s excitation: the estimate moves by what was injected, 13.7, 6.1 and
+    21.3 samples at 100 Hz (off the 10 ms sample grid and, for 137 and 213 ms, off the 2 ms solver grid).
+    A delay held at the solver step would be 1 ms off (0.1 sample); a whole-sample estimator 3–4 ms off."""
     sim = default_params.simulate
     excitation = ExcitationParams(
         duration_s=20.0, bandwidth_hz=1.0, amplitude_rad=[0.25, 0.2, 0.25], settle_s=1.0
     )
     traj = trajectories.excitation(sim.rig, sim.circle, excitation, 100.0, np.random.default_rng(3), "random")
-    injected = np.array([0.013, 0.047, 0.1])
-    found = []
+    injected = np.array([0.137, 0.061, 0.213])
+    encoders, found = [], []
     for delays in (np.zeros(3), injected):
         result = flexarm.simulate_episode(sim.rig, traj, sim.step_s, delays)
         streams = sensors.sample_rig(result, sim.rig, sim.sensors, np.random.default_rng(0))
+        encoders.append(streams.encoders.values)
         found.append(
             [
                 xcorr.estimate(
@@ -41,10 +44,17 @@ def test_injected_joint_delays_are_recovered_within_2_ms(default_params):
             ]
         )
     for j in range(3):
+        # the delayed rig's encoders are the undelayed rig's, shifted by exactly the injected delay
+        pure = xcorr.estimate(
+            [(encoders[0][:, j], encoders[1][:, j])], 0.01, xcorr.Settings(window_s=(-0.1, 0.4))
+        )
+        assert pure.reliable and abs(pure.delay_s - injected[j]) < 0.0005, f"joint {j + 1}: {pure.delay_s}"
         base, moved = found[0][j], found[1][j]
         assert base.reliable and moved.reliable
-        assert abs((moved.delay_s - base.delay_s) - injected[j]) < 0.002, f"joint {j + 1}"
-        # the servo's own lag comes first: a first-order loop of 1/Kv = 0.29 s on this excitation
+        # against the commands the servo's lag comes first, and its estimate depends on which samples overlap
+        # (bootstrap sd ~10 ms); the shift still moves it by the injected delay
+        assert abs((moved.delay_s - base.delay_s) - injected[j]) < 0.0015, f"joint {j + 1}"
+        # the servo's own lag: a first-order loop of 1/Kv = 0.29 s on this excitation
         assert 0.1 < base.delay_s < 0.35
 
 

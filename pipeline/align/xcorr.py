@@ -21,11 +21,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import signal
+from scipy import interpolate, signal, stats
 
 
 @dataclass
 class DelayEstimate:
+    """`delay_s` and `ci_s` are None whenever `reason` says why there is no reliable estimate; the lag at
+    which the (refused) correlation peaked stays in `peak_lag_s` for plots only, never in a metric."""
+
     delay_s: float | None
     ci_s: tuple[float, float] | None
     peak_corr: float | None
@@ -33,10 +36,20 @@ class DelayEstimate:
     lags_s: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     corr: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     second_peak_corr: float | None = None
+    peak_lag_s: float | None = None
+    bootstrap_ci_s: tuple[float, float] | None = None  # before the sub-window check widened it
+    consistency: dict | None = None
 
     @property
     def reliable(self) -> bool:
         return self.reason is None
+
+    def refuse(self, reason: str) -> DelayEstimate:
+        """No reliable estimate: the reason, and no number that could be mistaken for one."""
+        self.reason = reason
+        self.delay_s = None
+        self.ci_s = None
+        return self
 
     def to_json(self) -> dict:
         out = {
@@ -48,6 +61,10 @@ class DelayEstimate:
             out["no_reliable_estimate"] = self.reason
         if self.second_peak_corr is not None:
             out["second_peak_corr"] = round(self.second_peak_corr, 4)
+        if self.consistency is not None:
+            out["consistency"] = self.consistency
+            if self.consistency.get("non_stationary") and self.bootstrap_ci_s is not None:
+                out["bootstrap_ci_s"] = [round(self.bootstrap_ci_s[0], 6), round(self.bootstrap_ci_s[1], 6)]
         return out
 
 
@@ -63,6 +80,12 @@ class Settings:
     bootstrap: int = 200
     block_s: float = 1.0
     seed: int = 0
+    # sub-window consistency check: this many equal parts of each record (fewer when a part would hold
+    # fewer than MIN_BLOCKS_PER_WINDOW bootstrap blocks, never fewer than the two halves); 0 turns it off
+    windows: int = 4
+
+
+MIN_BLOCKS_PER_WINDOW = 5
 
 
 def _detrend(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -86,10 +109,11 @@ def _whitening_filter(x: np.ndarray, order: int) -> np.ndarray:
 
 def _block_terms(x, y, mx, my, lags, block):
     """Per-block sums for each lag, shape (n_blocks, 6, n_lags): Σxy, Σx, Σy, Σx², Σy², n over the overlap
-    of valid samples, so that each lag's correlation is a true Pearson coefficient of what overlaps."""
+    of valid samples, so that each lag's correlation is a true Pearson coefficient of what overlaps; and
+    each block's centre as a fraction of the record (which sub-window it belongs to)."""
     n = len(x)
     lo, hi = int(lags[0]), int(lags[-1])
-    rows = []
+    rows, centres = [], []
     for start in range(0, n, block):
         stop = min(start + block, n)
         if stop - start < max(4, block // 4):
@@ -106,7 +130,8 @@ def _block_terms(x, y, mx, my, lags, block):
         for i, (u, v) in enumerate(pairs):
             row[i, inside] = signal.correlate(u, v, mode="full", method="fft")[pick[inside]]
         rows.append(row)
-    return np.array(rows)
+        centres.append(0.5 * (start + stop) / n)
+    return np.array(rows), np.array(centres)
 
 
 def _corr(sums: np.ndarray) -> np.ndarray:
@@ -120,14 +145,93 @@ def _corr(sums: np.ndarray) -> np.ndarray:
     return np.nan_to_num(r, nan=0.0, posinf=0.0, neginf=0.0)
 
 
+SPLINE_HALF_WIDTH = 4  # samples either side of the integer peak that the interpolating spline passes through
+
+
 def _subsample_peak(corr: np.ndarray, k: int) -> float:
+    """The maximum of a cubic interpolating spline (scipy CubicSpline) through the correlation around its
+    integer peak. A three-point parabola is biased towards whole lags (a correlation peak is not a
+    parabola: at 0.3–0.7 samples off the grid it errs by up to ~0.1 sample on a band-limited signal); the
+    spline's error falls with the fourth power of the sample spacing relative to the peak's width."""
     if k <= 0 or k >= len(corr) - 1:
         return float(k)
-    left, mid, right = corr[k - 1], corr[k], corr[k + 1]
-    curvature = left - 2 * mid + right
-    if curvature >= 0:
+    lo, hi = max(0, k - SPLINE_HALF_WIDTH), min(len(corr), k + SPLINE_HALF_WIDTH + 1)
+    if hi - lo < 4:
+        left, mid, right = corr[k - 1], corr[k], corr[k + 1]
+        curvature = left - 2 * mid + right
+        return float(k) if curvature >= 0 else float(k + 0.5 * (left - right) / curvature)
+    spline = interpolate.CubicSpline(np.arange(lo, hi), corr[lo:hi])
+    roots = spline.derivative().roots(extrapolate=False)
+    roots = roots[(roots >= k - 1) & (roots <= k + 1)]
+    if len(roots) == 0:
         return float(k)
-    return float(k + 0.5 * (left - right) / curvature)
+    return float(roots[np.argmax(spline(roots))])
+
+
+def _peak_s(corr: np.ndarray, lo: int, dt_s: float) -> float:
+    return (lo + _subsample_peak(corr, int(np.argmax(corr)))) * dt_s
+
+
+def _bootstrap(blocks: np.ndarray, lo: int, dt_s: float, replicates: int, rng) -> np.ndarray:
+    """Delays of `replicates` moving-block bootstrap resamples (multinomial weights over the blocks)."""
+    n_blocks = len(blocks)
+    out = np.empty(replicates)
+    for r in range(replicates):
+        weights = rng.multinomial(n_blocks, np.full(n_blocks, 1.0 / n_blocks)).astype(float)
+        out[r] = _peak_s(_corr(np.tensordot(weights, blocks, axes=1)), lo, dt_s)
+    return out
+
+
+def consistency_check(
+    blocks: np.ndarray,
+    centres: np.ndarray,
+    whole_s: float,
+    whole_ci_s: tuple[float, float],
+    lo: int,
+    dt_s: float,
+    settings: Settings,
+    rng,
+) -> dict | None:
+    """Estimate the delay on equal sub-windows of the record(s) (window w pools the w-th part of every
+    episode) and test each against the whole-record estimate.
+
+    The block bootstrap of the whole record sees sampling noise only: a drifting offset or a changing delay
+    moves the whole-record peak to where no part of the record puts it (KUKA A3: −7.7 ms over the record,
+    −2.9 and −3.0 ms on its halves). A window disagrees when |d_w − d| exceeds z·σ_w, σ_w its own bootstrap
+    scale (half its 16–84 % range) and z the two-sided 95 % point Bonferroni-corrected for the number of windows (σ_w
+    alone, not sqrt(σ_w² − σ²) of nested estimates: conservative, so a stationary record is rarely flagged),
+    and only a window whose estimate also lies outside the whole record's bootstrap interval counts: one
+    inside it is already covered.
+    """
+    windows = settings.windows
+    while windows > 2 and len(blocks) < MIN_BLOCKS_PER_WINDOW * windows:
+        windows -= 1
+    if settings.windows < 2 or len(blocks) < 2 * 2:
+        return None
+    which = np.minimum((centres * windows).astype(int), windows - 1)
+    delays, sds = [], []
+    for w in range(windows):
+        part = blocks[which == w]
+        if len(part) < 2:
+            return None
+        delays.append(_peak_s(_corr(part.sum(axis=0)), lo, dt_s))
+        boots = _bootstrap(part, lo, dt_s, max(50, settings.bootstrap // 2), rng)
+        # a robust scale (half the 16–84 % range): a resample of a few blocks now and then jumps to
+        # another peak, and one such jump would inflate a standard deviation several-fold
+        sds.append(float(np.diff(np.percentile(boots, [16, 84]))[0] / 2))
+    delays, sds = np.array(delays), np.maximum(np.array(sds), 0.01 * dt_s)
+    z_crit = float(stats.norm.ppf(1 - 0.05 / (2 * windows)))
+    z = np.abs(delays - whole_s) / sds
+    outside = (delays < whole_ci_s[0]) | (delays > whole_ci_s[1])
+    return {
+        "windows": windows,
+        "window_delay_s": [round(float(d), 6) for d in delays],
+        "window_scale_s": [round(float(v), 6) for v in sds],
+        "spread_ms": round(float(np.ptp(np.append(delays, whole_s)) * 1e3), 3),
+        "max_z": round(float(z.max()), 3),
+        "z_crit": round(z_crit, 3),
+        "non_stationary": bool(np.any((z > z_crit) & outside)),
+    }
 
 
 def _local_maxima(corr: np.ndarray) -> np.ndarray:
@@ -175,12 +279,13 @@ def estimate(
         return DelayEstimate(
             None, None, None, "the reference or the response does not move (no variance)", lags_s
         )
-    blocks = np.concatenate([t for t in terms if len(t)])
+    blocks = np.concatenate([t[0] for t in terms if len(t[0])])
+    centres = np.concatenate([t[1] for t in terms if len(t[0])])
     corr = _corr(blocks.sum(axis=0))
     k = int(np.argmax(corr))
     peak = float(corr[k])
     delay = (lo + _subsample_peak(corr, k)) * dt_s
-    result = DelayEstimate(delay, None, peak, None, lags_s, corr)
+    result = DelayEstimate(delay, None, peak, None, lags_s, corr, peak_lag_s=delay)
 
     peaks = _local_maxima(corr)
     others = [p for p in peaks if abs(p - k) > 2]
@@ -188,35 +293,32 @@ def estimate(
         second = max(others, key=lambda p: corr[p])
         result.second_peak_corr = float(corr[second])
     if k == 0 or k == len(corr) - 1:
-        result.reason = (
+        return result.refuse(
             f"the correlation peaks at the edge of the search window [{settings.window_s[0]:g}, "
             f"{settings.window_s[1]:g}] s; widen it (align.max_lag_s) or check the pairing"
         )
-        return result
     if peak < settings.min_peak_corr:
-        result.reason = f"peak correlation {peak:.3f} is below {settings.min_peak_corr:g}: no clear delay"
-        return result
+        return result.refuse(f"peak correlation {peak:.3f} is below {settings.min_peak_corr:g}: no clear delay")
     if result.second_peak_corr is not None and result.second_peak_corr >= settings.ambiguity_ratio * peak:
         second_lag = lags_s[max(others, key=lambda p: corr[p])]
-        result.reason = (
+        return result.refuse(
             f"ambiguous: peaks at {delay:.4f} s ({peak:.3f}) and {second_lag:.4f} s ({result.second_peak_corr:.3f}); "
             f"a periodic signal (period ≈ {abs(second_lag - delay):.3f} s) cannot tell them apart: narrow the "
             "window below the period or add an aperiodic excitation"
         )
-        return result
 
     rng = np.random.default_rng(settings.seed)
-    n_blocks = len(blocks)
-    boots = []
-    for _ in range(settings.bootstrap):
-        weights = rng.multinomial(n_blocks, np.full(n_blocks, 1.0 / n_blocks)).astype(float)
-        c = _corr(np.tensordot(weights, blocks, axes=1))
-        kb = int(np.argmax(c))
-        boots.append((lo + _subsample_peak(c, kb)) * dt_s)
-    low, high = np.percentile(boots, [2.5, 97.5]) if boots else (delay, delay)
-    result.ci_s = (float(low), float(high))
+    boots = _bootstrap(blocks, lo, dt_s, settings.bootstrap, rng)
+    low, high = (float(v) for v in np.percentile(boots, [2.5, 97.5]))
+    result.ci_s = result.bootstrap_ci_s = (low, high)
+    result.consistency = consistency_check(blocks, centres, delay, (low, high), lo, dt_s, settings, rng)
+    if result.consistency is not None and result.consistency["non_stationary"]:
+        # the interval has to cover what each part of the record says, not only the sampling noise
+        parts = result.consistency["window_delay_s"]
+        low, high = min(low, *parts), max(high, *parts)
+        result.ci_s = (low, high)
     if high - low > settings.max_ci_s:
-        result.reason = f"95 % interval [{low:.4f}, {high:.4f}] s is wider than {settings.max_ci_s:g} s"
+        return result.refuse(f"95 % interval [{low:.4f}, {high:.4f}] s is wider than {settings.max_ci_s:g} s")
     return result
 
 

@@ -145,7 +145,7 @@ class SimResult:
     """What the simulated rig did, sampled at every solver step. Angles are absolute (q0 added back)."""
 
     time_s: np.ndarray
-    command_rad: np.ndarray  # the command as issued by the controller (zero-order hold, not delayed)
+    command_rad: np.ndarray  # the controller's set-points, interpolated between samples (not delayed)
     command_applied_rad: np.ndarray  # the command the servo saw (after the transport delay)
     motor_angle_rad: np.ndarray  # motor side, link units (rotor angle)
     link_angle_rad: np.ndarray  # link side of each joint, relative to its (deformed) carrier
@@ -461,9 +461,17 @@ class FlexArm:
         static = self.solve_static(tolerance)
 
         def held_command(t: float | np.ndarray, delay: np.ndarray) -> np.ndarray:
-            index = np.floor((np.asarray(t)[..., None] - delay) * rate + 1e-9).astype(int)
-            index = np.clip(index, 0, n_cmd - 1)
-            return command[index, np.arange(3)]
+            """The set-point the servo tracks at time t: the controller's samples interpolated linearly
+            (the drive's fine interpolation, as industrial servo drives do between set-point packets),
+            read `delay` seconds in the past. Interpolating the command history makes any transport delay
+            exact: holding each sample instead would move a delay that falls between two solver steps to
+            the next step (an odd number of ms at 2 ms steps is 1 ms off)."""
+            at = (np.asarray(t, dtype=float)[..., None] - delay) * rate  # fractional sample index
+            index = np.clip(np.floor(at).astype(int), 0, n_cmd - 1)
+            following = np.clip(index + 1, 0, n_cmd - 1)
+            weight = np.clip(at - index, 0.0, 1.0)
+            columns = np.arange(3)
+            return (1.0 - weight) * command[index, columns] + weight * command[following, columns]
 
         springs = self.servo_springs
         q0 = self.q0

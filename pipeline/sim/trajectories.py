@@ -1,7 +1,7 @@
 """Commanded trajectories: the seed's circle through rigid inverse kinematics, and identification
 excitations (smooth band-limited random motions or multisines) around the circle's centre pose.
 
-Each returns the command sampled at the controller's rate; the rig holds each sample (zero-order hold).
+Each returns the command sampled at the controller's rate; the drive interpolates linearly between samples.
 """
 
 from __future__ import annotations
