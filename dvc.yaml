@@ -9,6 +9,7 @@ stages:
       - pipeline/params.py
     params:
       - seed
+      - rig
       - simulate
     outs:
       - datasets/raw
@@ -45,7 +46,8 @@ stages:
     params:
       - seed
       - align
-      - simulate.rig
+      - rig                            # the arm's geometry (forward kinematics, wave priors), not the simulation
+      - ingest.streams                 # the clock offsets ingest assumed
     outs:
       - datasets/flexarm-aligned
       - reports/plots/align_xcorr.png:

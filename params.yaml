@@ -4,34 +4,37 @@
 
 seed: 0                        # every random choice (excitations, sensor noise, dropouts) derives from this
 
+rig:                           # the arm as built: simulate builds its model from it, align reads it for the
+                               # forward kinematics and the wave priors (a real rig puts its own here)
+  shoulder_height_m: 0.5
+  links:
+    - name: link1
+      material: stainless steel
+      length_m: 0.44
+      radius_m: 0.005        # seed Table 1: 0.0005 m (a 1 mm bar cannot carry the elbow motor; 5 mm meant)
+      youngs_modulus_pa: 193.0e9
+      shear_modulus_pa: 74.0e9
+      density_kg_m3: 8000
+      elements: 4
+    - name: link2
+      material: aluminium
+      length_m: 0.44
+      radius_m: 0.004        # seed Table 1: 0.004 m
+      youngs_modulus_pa: 69.0e9
+      shear_modulus_pa: 26.0e9
+      density_kg_m3: 2700
+      elements: 4
+
 simulate:
   step_s: 0.002                # solver step; the tip moves < 1 mm between 0.5 and 5 ms steps (flexid bench simulate)
   newton_tolerance: 1.0e-6
   joint_delay_s: [0.0, 0.0, 0.0]   # pure transport delay on each joint's command, inside the rig
-  # "sane" uses the rig below. "seed_table1" puts the seed's Table 1 over it (link 1 radius 0.0005 m,
+  # "sane" uses `rig` and the rig below. "seed_table1" puts the seed's Table 1 over them (link 1 radius 0.0005 m,
   # drive springs 23, 1.6e-4, 0.71e-4 N·m/rad): not physical, the arm collapses, and the stage says so.
   rig_preset: sane
   rig:
-    shoulder_height_m: 0.5
     gravity_m_s2: 9.81
     tip_mass_kg: 0.1           # the seed adds "a weight at the tip" without a value
-    links:
-      - name: link1
-        material: stainless steel
-        length_m: 0.44
-        radius_m: 0.005        # seed Table 1: 0.0005 m (a 1 mm bar cannot carry the elbow motor; 5 mm meant)
-        youngs_modulus_pa: 193.0e9
-        shear_modulus_pa: 74.0e9
-        density_kg_m3: 8000
-        elements: 4
-      - name: link2
-        material: aluminium
-        length_m: 0.44
-        radius_m: 0.004        # seed Table 1: 0.004 m
-        youngs_modulus_pa: 69.0e9
-        shear_modulus_pa: 26.0e9
-        density_kg_m3: 2700
-        elements: 4
     joints:
       names: [joint1, joint2, joint3]
       gear_ratio: [100, 100, 100]                            # CSF-40/17/14-100 harmonic drives
@@ -120,8 +123,7 @@ ingest:
       format: motive_csv
       rigid_body: tip
       field: position
-      names: [x, y, z]
-      clock_offset_s: -0.0137  # the tracker's clock runs 13.7 ms ahead of the rig's (align estimates it)
+      names: [x, y, z]         # its clock offset is unknown, as on a real rig: align estimates it and applies it
 
 align:
   repo_id: flexid/flexarm-aligned
@@ -138,11 +140,14 @@ align:
   bootstrap: 200
   block_s: 1.0
   clock_offset_max_s: 0.1
+  consistency_windows: 4       # estimate on 4 equal parts too; parts that disagree flag the joint non-stationary
   lead_sweep:                  # the seed's Table 3, with a quick least-squares forward model
-    offsets_s: [-0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03]
-    include_s: [0.28, 0.29, 0.30]
+    range_s: [0.0, 0.6]        # a grid that does not presuppose the answer ...
+    step_s: 0.01
+    include_s: [0.28, 0.29, 0.30]   # ... and the seed's candidates
     poly_degree: 3
     split: [0.7, 0.15, 0.15]   # the seed's random split
+    bootstrap: 1000            # paired intervals of the best lead against its neighbours
 
 fit:
   # "default": the network and trainlm settings below. "seed": the seed's ten hidden layers and its

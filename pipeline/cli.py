@@ -105,7 +105,7 @@ def _add_align(sub: argparse._SubParsersAction) -> None:
             "95 % block-bootstrap interval, or 'no reliable estimate' and why), beside the wave-propagation "
             "prior from the links' material and geometry; the tip's delay; the tracker's clock offset against "
             "the encoders; the seed's lead sweep; and write the aligned dataset (each response advanced by its "
-            "delay). Parameters: the align section (and simulate.rig for the links)."
+            "delay). Parameters: the align section (and rig for the geometry)."
         ),
         "align.json",
     )

@@ -1,7 +1,7 @@
 """The typed schema of params.yaml.
 
 Every stage loads its parameters through `load_params`, which refuses an unknown key, a wrong type or an
-out-of-range value with the key path (e.g. ``simulate.rig.links.0.radius_m``) before any work is done.
+out-of-range value with the key path (e.g. ``rig.links.0.radius_m``) before any work is done.
 Units are in the names (``_m``, ``_s``, ``_hz``, ``_nm_per_rad``) and everything is SI.
 """
 
@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -93,7 +94,28 @@ class JointParams(Strict):
     )(_all_non_negative)
 
 
+class RigGeometryParams(Strict):
+    """The arm as built (params.yaml `rig`): the shoulder's height and each link's length, section and
+    material. `simulate` builds its model from it and `align` reads it for the forward kinematics and the
+    wave priors, so a real rig describes its own here and needs no `simulate` section. (A link's `elements`,
+    damping and shear correction are the simulator's and are ignored by `align`.)"""
+
+    shoulder_height_m: Positive = 0.5
+    links: Annotated[list[LinkParams], Field(min_length=2, max_length=2)]
+
+
+class SimRigParams(Strict):
+    """What only the simulated rig needs beyond its geometry (`simulate.rig`): loads and drive trains."""
+
+    gravity_m_s2: NonNegative = 9.81
+    tip_mass_kg: NonNegative = 0.1
+    joints: JointParams
+
+
 class RigParams(Strict):
+    """The simulator's whole rig: `rig` (geometry) and `simulate.rig` (loads, drives), put together by
+    `effective_rig`."""
+
     shoulder_height_m: Positive = 0.5
     gravity_m_s2: NonNegative = 9.81
     tip_mass_kg: NonNegative = 0.1
@@ -158,7 +180,7 @@ class SimulateParams(Strict):
     # "sane": the values below; "seed_table1": the seed's Table 1 as printed (link 1 radius 0.5 mm,
     # drive springs 23, 1.6e-4 and 0.71e-4 N·m/rad), which is not physical and is refused
     rig_preset: Literal["sane", "seed_table1"] = "sane"
-    rig: RigParams
+    rig: SimRigParams
     sensors: SensorParams = SensorParams()
     circle: CircleParams = CircleParams()
     excitation: ExcitationParams = ExcitationParams()
@@ -278,12 +300,37 @@ class IngestParams(Strict):
 
 
 class LeadSweepParams(Strict):
-    offsets_s: list[float] = [-0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03]  # around the measured tip delay
+    """A grid of leads that does not presuppose the answer: `range_s` every `step_s`, plus the seed's
+    candidates (`include_s`)."""
+
+    range_s: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 0.6]
+    step_s: Annotated[float, Field(gt=0, le=1)] = 0.01
     include_s: list[float] = [0.28, 0.29, 0.30]  # the seed's candidates
     poly_degree: Annotated[int, Field(ge=1, le=5)] = 3
     split: Annotated[list[float], Field(min_length=3, max_length=3)] = [0.7, 0.15, 0.15]
+    bootstrap: Annotated[int, Field(ge=20, le=100000)] = (
+        1000  # replicates for the best-vs-neighbour intervals
+    )
 
     _fractions = field_validator("split")(_split_fractions)
+
+    @field_validator("range_s")
+    @classmethod
+    def _range(cls, value: list[float]) -> list[float]:
+        if not 0 <= value[0] < value[1] <= 5.0:
+            raise ValueError(f"needs 0 <= low < high <= 5 s, got {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _grid_size(self) -> LeadSweepParams:
+        if (self.range_s[1] - self.range_s[0]) / self.step_s > 2000:
+            raise ValueError(f"range_s {self.range_s} every {self.step_s} s is over 2000 leads")
+        return self
+
+    def leads_s(self) -> list[float]:
+        count = int(np.floor((self.range_s[1] - self.range_s[0]) / self.step_s + 1e-9)) + 1
+        grid = self.range_s[0] + self.step_s * np.arange(count)
+        return sorted({round(float(v), 6) for v in grid} | {round(float(v), 6) for v in self.include_s})
 
 
 class AlignParams(Strict):
@@ -304,7 +351,18 @@ class AlignParams(Strict):
     bootstrap: Annotated[int, Field(ge=20, le=10000)] = 200
     block_s: Positive = 1.0
     clock_offset_max_s: Positive = 0.1
+    # sub-window consistency check: estimate on this many equal parts of the records (fewer if a part would
+    # hold under five bootstrap blocks, never fewer than the halves) and flag a joint whose parts disagree
+    # with the whole beyond the bootstrap interval as non-stationary, widening its interval; 0 turns it off
+    consistency_windows: Annotated[int, Field(ge=0, le=20)] = 4
     lead_sweep: LeadSweepParams = LeadSweepParams()
+
+    @field_validator("consistency_windows")
+    @classmethod
+    def _windows(cls, value: int) -> int:
+        if value == 1:
+            raise ValueError("one window is the whole record: use 0 (off) or at least 2")
+        return value
 
     @model_validator(mode="after")
     def _window(self) -> AlignParams:
@@ -398,12 +456,19 @@ class FitDelayParams(Strict):
 
 class Params(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
-    simulate: SimulateParams
+    rig: RigGeometryParams | None = None  # the arm's geometry: read by simulate and align
+    simulate: SimulateParams | None = None  # the simulated rig (a real rig has none)
     ingest: IngestParams | None = None
     align: AlignParams | None = None
     fit: FitParams | None = None
     teleop: TeleopParams | None = None
     fit_delay: FitDelayParams | None = None
+
+    @model_validator(mode="after")
+    def _rig_for_simulate(self) -> Params:
+        if self.simulate is not None and self.rig is None:
+            raise ValueError("simulate needs the rig section (the arm's geometry: shoulder_height_m, links)")
+        return self
 
 
 # The seed's Table 1 as printed. Applied by rig_preset: seed_table1; the rig then collapses under gravity.
@@ -413,18 +478,29 @@ SEED_TABLE1_OVERRIDES = {
 }
 
 
-def effective_rig(sim: SimulateParams) -> RigParams:
-    """The rig the simulation builds: the params' rig, or the seed's Table 1 values put over it."""
+def effective_rig(params: Params) -> RigParams:
+    """The rig the simulation builds: the geometry (`rig`) with the simulated loads and drives
+    (`simulate.rig`), or with the seed's Table 1 values put over them (`simulate.rig_preset`)."""
+    if params.simulate is None or params.rig is None:
+        raise ParamsError("params: the simulated rig needs the rig and simulate sections")
+    sim = params.simulate
+    rig = RigParams(
+        shoulder_height_m=params.rig.shoulder_height_m,
+        gravity_m_s2=sim.rig.gravity_m_s2,
+        tip_mass_kg=sim.rig.tip_mass_kg,
+        links=params.rig.links,
+        joints=sim.rig.joints,
+    )
     if sim.rig_preset == "sane":
-        return sim.rig
+        return rig
     links = [
         link.model_copy(update={"radius_m": radius})
-        for link, radius in zip(sim.rig.links, SEED_TABLE1_OVERRIDES["link_radius_m"], strict=True)
+        for link, radius in zip(rig.links, SEED_TABLE1_OVERRIDES["link_radius_m"], strict=True)
     ]
-    joints = sim.rig.joints.model_copy(
+    joints = rig.joints.model_copy(
         update={"drive_stiffness_nm_per_rad": SEED_TABLE1_OVERRIDES["drive_stiffness_nm_per_rad"]}
     )
-    return sim.rig.model_copy(update={"links": links, "joints": joints})
+    return rig.model_copy(update={"links": links, "joints": joints})
 
 
 def _format_errors(source: str, error: ValidationError) -> str:
@@ -445,8 +521,31 @@ def parse_params(raw: dict, source: str = "params") -> Params:
         raise ParamsError(_format_errors(source, error)) from None
 
 
-def load_params(path: Path | str = "params.yaml") -> Params:
-    """Read and validate params.yaml; raises ParamsError naming the file and every bad key path."""
+OVERLAY_KEY = "overlay_of"  # a parameter file that names another holds only what differs from it
+
+
+def merge_overlay(base: object, overlay: object) -> object:
+    """`overlay` put over `base`: mappings merge key by key, lists of mappings of the same length merge item
+    by item (so `links: [{elements: 2}, {elements: 2}]` changes one key of each link), anything else is
+    replaced. Neither argument is modified."""
+    if isinstance(base, dict) and isinstance(overlay, dict):
+        out = dict(base)
+        for key, value in overlay.items():
+            out[key] = merge_overlay(base[key], value) if key in base else value
+        return out
+    if (
+        isinstance(base, list)
+        and isinstance(overlay, list)
+        and len(base) == len(overlay)
+        and all(isinstance(item, dict) for item in base + overlay)
+    ):
+        return [merge_overlay(b, o) for b, o in zip(base, overlay, strict=True)]
+    return overlay
+
+
+def load_raw(path: Path | str, _seen: tuple[Path, ...] = ()) -> dict:
+    """The parameter mapping of one file; a file with `overlay_of: OTHER.yaml` (relative to itself) is that
+    file with these values put over it (`merge_overlay`), so a small variant cannot drift from its base."""
     path = Path(path)
     if not path.is_file():
         raise ParamsError(f"{path}: parameter file not found")
@@ -458,4 +557,18 @@ def load_params(path: Path | str = "params.yaml") -> Params:
         raise ParamsError(
             f"{path}: expected a mapping of sections at the top level, got {type(raw).__name__}"
         )
-    return parse_params(raw, str(path))
+    if OVERLAY_KEY in raw:
+        base_name = raw.pop(OVERLAY_KEY)
+        if not isinstance(base_name, str):
+            raise ParamsError(f"{path}: {OVERLAY_KEY} must be a file name, got {base_name!r}")
+        base_path = path.parent / base_name
+        if base_path.resolve() in _seen or base_path.resolve() == path.resolve():
+            raise ParamsError(f"{path}: {OVERLAY_KEY}: {base_name} overlays itself (a cycle)")
+        raw = merge_overlay(load_raw(base_path, (*_seen, path.resolve())), raw)
+    return raw
+
+
+def load_params(path: Path | str = "params.yaml") -> Params:
+    """Read and validate params.yaml (or an overlay of it); raises ParamsError naming the file and every
+    bad key path."""
+    return parse_params(load_raw(path), str(path))

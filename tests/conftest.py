@@ -11,7 +11,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import pytest
 import yaml
 
-from pipeline.params import Params, parse_params
+from pipeline.params import Params, load_raw, parse_params
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -34,7 +34,7 @@ def default_params(default_raw) -> Params:
 
 @pytest.fixture(scope="session")
 def smoke_raw() -> dict:
-    return yaml.safe_load((REPO / "params.smoke.yaml").read_text())
+    return load_raw(REPO / "params.smoke.yaml")  # an overlay of params.yaml, merged
 
 
 @pytest.fixture(scope="session")

@@ -11,7 +11,7 @@ REAL = SHARED / "data" / "real"
 
 
 def ingest_params(base_raw: dict, streams: list[dict], **ingest) -> Params:
-    raw = {"seed": base_raw["seed"], "simulate": base_raw["simulate"]}
+    raw = {"seed": base_raw["seed"], "rig": base_raw["rig"]}  # a real rig: geometry, no simulate section
     raw["ingest"] = {"streams": streams, **ingest}
     return parse_params(raw, "test params")
 

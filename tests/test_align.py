@@ -228,10 +228,16 @@ def test_a_drifting_offset_is_flagged_and_the_interval_widened_to_cover_the_part
     check = estimate.consistency
     assert check["non_stationary"] and check["windows"] == 4
     assert all(abs(d - 0.137) < 0.001 for d in check["window_delay_s"])
+    assert check["disagreeing_windows"] == [0, 1, 2, 3]
     assert estimate.ci_s[0] == min(check["window_delay_s"]) and estimate.ci_s[1] == high
-    assert check["spread_ms"] == pytest.approx((estimate.delay_s - min(check["window_delay_s"])) * 1e3, abs=0.01)
+    assert check["spread_ms"] == pytest.approx(
+        (estimate.delay_s - min(check["window_delay_s"])) * 1e3, abs=0.01
+    )
     public = estimate.to_json()
-    assert public["consistency"]["non_stationary"] and public["bootstrap_ci_s"] == [round(low, 6), round(high, 6)]
+    assert public["consistency"]["non_stationary"] and public["bootstrap_ci_s"] == [
+        round(low, 6),
+        round(high, 6),
+    ]
     # the same record without the drift: stationary, the interval is the bootstrap's
     still = xcorr.estimate([drifting_offset_pair(seed, 0.0)], DT, xcorr.Settings(window_s=(-0.1, 0.5)))
     assert not still.consistency["non_stationary"] and still.ci_s == still.bootstrap_ci_s

@@ -10,7 +10,7 @@ import pytest
 
 from pipeline.align import xcorr
 from pipeline.lerobot_io import reader
-from pipeline.params import AlignParams, ExcitationParams
+from pipeline.params import AlignParams, ExcitationParams, effective_rig
 from pipeline.sim import flexarm, sensors, trajectories
 from pipeline.stages import align, ingest, simulate
 from tests.ingest_helpers import REAL, ingest_params
@@ -23,15 +23,16 @@ def test_injected_fractional_joint_delays_are_recovered_within_half_a_ms(default
     21.3 samples at 100 Hz (off the 10 ms sample grid and, for 137 and 213 ms, off the 2 ms solver grid).
     A delay held at the solver step would be 1 ms off (0.1 sample); a whole-sample estimator 3–4 ms off."""
     sim = default_params.simulate
+    rig = effective_rig(default_params)
     excitation = ExcitationParams(
         duration_s=20.0, bandwidth_hz=1.0, amplitude_rad=[0.25, 0.2, 0.25], settle_s=1.0
     )
-    traj = trajectories.excitation(sim.rig, sim.circle, excitation, 100.0, np.random.default_rng(3), "random")
+    traj = trajectories.excitation(rig, sim.circle, excitation, 100.0, np.random.default_rng(3), "random")
     injected = np.array([0.137, 0.061, 0.213])
     encoders, found = [], []
     for delays in (np.zeros(3), injected):
-        result = flexarm.simulate_episode(sim.rig, traj, sim.step_s, delays)
-        streams = sensors.sample_rig(result, sim.rig, sim.sensors, np.random.default_rng(0))
+        result = flexarm.simulate_episode(rig, traj, sim.step_s, delays)
+        streams = sensors.sample_rig(result, rig, sim.sensors, np.random.default_rng(0))
         encoders.append(streams.encoders.values)
         found.append(
             [
@@ -76,8 +77,12 @@ def _with_tracker_offset(params, offset_s):
     return params.model_copy(update={"ingest": params.ingest.model_copy(update={"streams": streams})})
 
 
-@pytest.mark.parametrize("assumed_s", [-0.0137, 0.0])
-def test_tracker_clock_offset_is_recovered_within_one_frame(smoke_chain, tmp_path, assumed_s):
+@pytest.mark.parametrize("assumed_s", [0.0, -0.0137])
+def test_tracker_clock_offset_is_recovered_within_a_millisecond(smoke_chain, tmp_path, assumed_s):
+    """params.yaml tells ingest nothing about the tracker's clock (assumed 0, as for a real rig); align
+    measures the offset and the tip is put on the encoders' clock by the estimate. The effect is 13.7 ms
+    (1.6 tracker frames); the bound is 1 ms: a wrong sign, or a lag quantised to a frame (8.3 ms at 120 Hz,
+    10 ms at 100 Hz), fails it, and so does an estimator that only finds the peak's integer lag."""
     root, params = smoke_chain
     params = _with_tracker_offset(params, assumed_s)
     ingest.run(params, tmp_path / "ds", tmp_path / "i.json")
@@ -88,11 +93,19 @@ def test_tracker_clock_offset_is_recovered_within_one_frame(smoke_chain, tmp_pat
     truth = json.loads((root / "raw" / "circle_00" / "ground_truth.json").read_text())[
         "tracker_clock_offset_s"
     ]
-    frame = 1 / params.simulate.sensors.tracker_rate_hz
     assert clock["assumed_by_ingest_s"] == assumed_s
     # ingest adds clock_offset_s to tracker time; the true value is minus the tracker's lead
-    assert abs(clock["estimated_offset_s"] - (-truth)) < frame
-    assert abs(clock["residual_lag_s"] - (assumed_s + truth)) < frame
+    assert abs(clock["estimated_offset_s"] - (-truth)) < 0.001
+    assert abs(clock["residual_lag_s"] - (assumed_s + truth)) < 0.001
+    # its interval holds the truth (to the same millisecond) and, when ingest assumed nothing, excludes zero
+    assert clock["ci_s"][0] - 0.001 <= assumed_s + truth <= clock["ci_s"][1] + 0.001
+    assert clock["ci_s"][0] > 0.005 or assumed_s != 0.0
+    # the aligned dataset applies the estimate: the tip's advance is the clock residual plus the tip's delay
+    # (on these short smoke episodes the tip's own delay may be refused: then the clock alone is applied)
+    advanced = metrics["aligned_dataset"]["advanced_by_s"]["observation.tip_position"][0]
+    assert advanced == pytest.approx(clock["residual_lag_s"] + (metrics["tip"]["delay_s"] or 0.0), abs=2e-6)
+    # the tip's delay is measured on the encoders' clock: the same whatever ingest assumed
+    assert metrics["tip"]["response"].endswith("(advanced by the tracker clock estimate)")
 
 
 def test_align_stage_outputs(smoke_chain, tmp_path):
@@ -105,12 +118,27 @@ def test_align_stage_outputs(smoke_chain, tmp_path):
     for name in ("joint1", "joint2", "joint3"):
         entry = on_disk["joints"][name]
         assert {"prior_s", "delay_s", "ci_s", "peak_corr"} <= set(entry)
-        assert entry["ci_s"][0] <= entry["delay_s"] <= entry["ci_s"][1]
+        if entry["delay_s"] is not None:
+            assert entry["ci_s"][0] <= entry["delay_s"] <= entry["ci_s"][1]
         assert entry["prior"]["seed_prior_s"] is not None and entry["prior"]["quasi_static"] is True
     sweep = on_disk["lead_sweep"]
+    # the grid does not presuppose the answer: 0 to 0.6 s every 10 ms, with the seed's candidates
+    assert sweep["leads_s"][0] == 0.0 and sweep["leads_s"][-1] == 0.6 and len(sweep["leads_s"]) == 61
     assert {0.28, 0.29, 0.30} <= set(sweep["leads_s"]) and len(sweep["val_mse"]) == len(sweep["leads_s"])
     assert sweep["best_lead_s"] in sweep["leads_s"]
-    assert max(sweep["val_mse"]) > 1.05 * min(sweep["val_mse"])  # the lead matters to the model
+    # the servo lags the commands by ~1/Kv = 0.29 s: a lead of 0 or 0.6 s is far worse than the best
+    assert min(sweep["val_mse"][0], sweep["val_mse"][-1]) > 2 * min(sweep["val_mse"])
+    assert 0.15 < sweep["best_lead_s"] < 0.4
+    for neighbour in sweep["best_vs_neighbours"].values():  # paired, on the same rows: never below the best
+        assert (
+            neighbour["val_mse_minus_best"] >= 0 and neighbour["ci95"][0] <= neighbour["val_mse_minus_best"]
+        )
+    assert sweep["best_distinguishable"] == all(
+        v["ci95"][0] > 0 for v in sweep["best_vs_neighbours"].values()
+    )
+    # a refused joint carries no delay, and the aligned dataset does not move it
+    for name, entry in on_disk["joints"].items():
+        assert ("no_reliable_estimate" in entry) == (entry["delay_s"] is None), name
     assert (tmp_path / "plots" / "align_xcorr.png").stat().st_size > 10_000
     assert (tmp_path / "plots" / "align_lead_sweep.png").stat().st_size > 10_000
     # the aligned dataset: each response advanced by its delay
@@ -120,10 +148,12 @@ def test_align_stage_outputs(smoke_chain, tmp_path):
     a_cols = reader.columns(aligned, ["observation.state", "action"])
     s_part, a_part = reader.episode_slices(source)[0], reader.episode_slices(aligned)[0]
     fps = source.fps
+    assert any(d is not None for d in delays), "the smoke rig should give at least one joint a delay"
     for j in range(3):
         original = s_cols["observation.state"][s_part][:, j]
+        advance_frames = 0.0 if delays[j] is None else delays[j] * fps  # null: not moved
         expected = np.interp(
-            np.arange(a_part.stop - a_part.start) + delays[j] * fps, np.arange(len(original)), original
+            np.arange(a_part.stop - a_part.start) + advance_frames, np.arange(len(original)), original
         )
         np.testing.assert_allclose(a_cols["observation.state"][a_part][:, j], expected, atol=1e-6)
     np.testing.assert_allclose(
@@ -131,8 +161,9 @@ def test_align_stage_outputs(smoke_chain, tmp_path):
     )
     # after alignment the commands and the advanced encoders line up, pooled as the delay was: delay ~0.
     # (One episode alone need not: a servo lag is no pure delay, its apparent delay depends on the spectrum.)
+    j = next(k for k, d in enumerate(delays) if d is not None)
     pooled = [
-        (a_cols["action"][p][:, 1], a_cols["observation.state"][p][:, 1])
+        (a_cols["action"][p][:, j], a_cols["observation.state"][p][:, j])
         for p in reader.episode_slices(aligned)
     ]
     again = xcorr.estimate(pooled, 1 / fps, xcorr.Settings(window_s=(-0.2, 0.5)))
@@ -181,6 +212,17 @@ def test_kuka_kr300_reference_against_link_side_encoders(default_raw, tmp_path):
         assert "no_reliable_estimate" not in entry, entry
         assert abs(entry["delay_s"]) < 0.012 and entry["ci_s"][1] - entry["ci_s"][0] < 0.01
         assert entry["peak_corr"] > 0.99
+    # the link side's offset drifts over this 10 s run: over the whole record A3 reads −7.7 ms, on each half
+    # −2.9 ms, and the block bootstrap's [−10.6, −6.3] ms excludes both halves; the sub-window check flags
+    # it and widens the interval to cover them
+    a3 = delays["A3"]
+    assert a3["consistency"]["windows"] == 2 and a3["consistency"]["non_stationary"]
+    halves = a3["consistency"]["window_delay_s"]
+    assert all(-0.004 < h < -0.002 for h in halves) and a3["delay_s"] < -0.006
+    assert a3["bootstrap_ci_s"][1] < min(halves)  # what the bootstrap alone would have claimed
+    assert a3["ci_s"][0] <= min(halves) and max(halves) <= a3["ci_s"][1]
+    assert a3["consistency"]["spread_ms"] > 4.0
+    assert not delays["A2"]["consistency"]["non_stationary"]  # A2's halves agree (−0.2, −1.4 ms) within it
     for axis in ("A4", "A5", "A6"):  # this recording has no link-side encoder on the wrist axes (all zeros)
         assert "does not move" in delays[axis]["no_reliable_estimate"]
 
@@ -205,7 +247,7 @@ def test_tiago_desired_against_actual(default_raw, tmp_path):
     )
     for joint, expected in [(1, 0.045), (2, 0.048), (3, 0.045), (4, 0.045), (5, 0.118), (6, 0.119)]:
         entry = delays[f"arm_right_{joint}_joint"]
-        assert "no_reliable_estimate" not in entry
+        assert "no_reliable_estimate" not in entry, {k: v for k, v in entry.items() if k != "_estimate"}
         assert entry["delay_s"] == pytest.approx(expected, abs=0.006)
         assert entry["ci_s"][0] <= entry["delay_s"] <= entry["ci_s"][1]
     assert "peak correlation" in delays["arm_right_7_joint"]["no_reliable_estimate"]  # the wrist barely moves

@@ -11,6 +11,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
+
+from pipeline.params import load_raw
 
 pytestmark = pytest.mark.slow
 
@@ -37,7 +40,10 @@ def project(tmp_path_factory, repo_root) -> Path:
     root = tmp_path_factory.mktemp("project")
     shutil.copytree(repo_root / "pipeline", root / "pipeline", ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(repo_root / "dvc.yaml", root / "dvc.yaml")
-    shutil.copy(repo_root / "params.smoke.yaml", root / "params.yaml")
+    # DVC tracks the values in params.yaml itself: the smoke overlay, merged over the defaults
+    (root / "params.yaml").write_text(
+        yaml.safe_dump(load_raw(repo_root / "params.smoke.yaml"), sort_keys=False)
+    )
     _run(["git", "init", "-q", "-b", "main"], root)
     _run([str(BIN / "dvc"), "init", "-q"], root)
     _run([str(BIN / "dvc"), "config", "core.analytics", "false"], root)

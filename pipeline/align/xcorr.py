@@ -212,25 +212,38 @@ def consistency_check(
     delays, sds = [], []
     for w in range(windows):
         part = blocks[which == w]
+        delays.append(None)
+        sds.append(None)
         if len(part) < 2:
-            return None
-        delays.append(_peak_s(_corr(part.sum(axis=0)), lo, dt_s))
+            continue
+        corr = _corr(part.sum(axis=0))
+        k = int(np.argmax(corr))
+        if k == 0 or k == len(corr) - 1 or corr[k] < settings.min_peak_corr:
+            continue  # this part alone has no estimate (it barely moves, or peaks at the edge)
         boots = _bootstrap(part, lo, dt_s, max(50, settings.bootstrap // 2), rng)
+        low, q16, q84, high = np.percentile(boots, [2.5, 16, 84, 97.5])
+        if high - low > settings.max_ci_s:
+            continue  # too uncertain on its own to say anything against the whole
+        delays[w] = _peak_s(corr, lo, dt_s)
         # a robust scale (half the 16–84 % range): a resample of a few blocks now and then jumps to
         # another peak, and one such jump would inflate a standard deviation several-fold
-        sds.append(float(np.diff(np.percentile(boots, [16, 84]))[0] / 2))
-    delays, sds = np.array(delays), np.maximum(np.array(sds), 0.01 * dt_s)
+        sds[w] = max(float(q84 - q16) / 2, 0.01 * dt_s)
+    usable = [w for w in range(windows) if delays[w] is not None]
     z_crit = float(stats.norm.ppf(1 - 0.05 / (2 * windows)))
-    z = np.abs(delays - whole_s) / sds
-    outside = (delays < whole_ci_s[0]) | (delays > whole_ci_s[1])
+    z = {w: abs(delays[w] - whole_s) / sds[w] for w in usable}
+    disagreeing = [w for w in usable if z[w] > z_crit and not whole_ci_s[0] <= delays[w] <= whole_ci_s[1]]
+    known = [delays[w] for w in usable]
     return {
         "windows": windows,
-        "window_delay_s": [round(float(d), 6) for d in delays],
-        "window_scale_s": [round(float(v), 6) for v in sds],
-        "spread_ms": round(float(np.ptp(np.append(delays, whole_s)) * 1e3), 3),
-        "max_z": round(float(z.max()), 3),
+        "window_delay_s": [None if d is None else round(float(d), 6) for d in delays],
+        "window_scale_s": [None if v is None else round(float(v), 6) for v in sds],
+        "spread_ms": round(float(np.ptp([*known, whole_s]) * 1e3), 3),
+        "max_z": round(float(max(z.values(), default=0.0)), 3),
         "z_crit": round(z_crit, 3),
-        "non_stationary": bool(np.any((z > z_crit) & outside)),
+        "disagreeing_windows": disagreeing,
+        "non_stationary": bool(disagreeing),
+        "note": "a window is null where it alone has no reliable estimate (too still, too short or too "
+        "uncertain); it then carries no evidence either way",
     }
 
 
@@ -298,7 +311,9 @@ def estimate(
             f"{settings.window_s[1]:g}] s; widen it (align.max_lag_s) or check the pairing"
         )
     if peak < settings.min_peak_corr:
-        return result.refuse(f"peak correlation {peak:.3f} is below {settings.min_peak_corr:g}: no clear delay")
+        return result.refuse(
+            f"peak correlation {peak:.3f} is below {settings.min_peak_corr:g}: no clear delay"
+        )
     if result.second_peak_corr is not None and result.second_peak_corr >= settings.ambiguity_ratio * peak:
         second_lag = lags_s[max(others, key=lambda p: corr[p])]
         return result.refuse(
@@ -313,8 +328,9 @@ def estimate(
     result.ci_s = result.bootstrap_ci_s = (low, high)
     result.consistency = consistency_check(blocks, centres, delay, (low, high), lo, dt_s, settings, rng)
     if result.consistency is not None and result.consistency["non_stationary"]:
-        # the interval has to cover what each part of the record says, not only the sampling noise
-        parts = result.consistency["window_delay_s"]
+        # the interval has to cover what the disagreeing parts of the record say, not only the sampling
+        # noise (a part that agrees within its own scale, however far off, carries no evidence)
+        parts = [result.consistency["window_delay_s"][w] for w in result.consistency["disagreeing_windows"]]
         low, high = min(low, *parts), max(high, *parts)
         result.ci_s = (low, high)
     if high - low > settings.max_ci_s:

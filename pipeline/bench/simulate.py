@@ -14,7 +14,7 @@ from pipeline.sim import flexarm, trajectories
 def _segment(params_path: Path, duration_s: float):
     params = load_params(params_path)
     sim = params.simulate
-    rig = effective_rig(sim)
+    rig = effective_rig(params)
     circle = CircleParams(**{**sim.circle.model_dump(), "settle_s": 0.2, "ramp_s": 0.3, "revolutions": 1.0})
     full = trajectories.circle(rig, circle, sim.sensors.command_rate_hz)
     keep = full.time_s <= duration_s

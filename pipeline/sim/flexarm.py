@@ -92,7 +92,7 @@ def horizontal_link_sag_m(rig: RigParams) -> np.ndarray:
     return np.array([sag1, sag2])
 
 
-def check_physical(rig: RigParams, key: str = "simulate.rig") -> list[str]:
+def check_physical(rig: RigParams, key: str = "simulate.rig", links_key: str = "rig.links") -> list[str]:
     """Refuse a rig that would collapse under gravity, naming the parameter and the reason.
 
     Returns warnings for values that are physical but outside the usual range.
@@ -122,7 +122,7 @@ def check_physical(rig: RigParams, key: str = "simulate.rig") -> list[str]:
     for i, link in enumerate(rig.links):
         if sag[i] > COLLAPSE_LINK_SAG_FRACTION * link.length_m:
             problems.append(
-                f"{key}.links[{i}].radius_m = {link.radius_m:.3g} m: a {link.material} bar this thin would "
+                f"{links_key}[{i}].radius_m = {link.radius_m:.3g} m: a {link.material} bar this thin would "
                 f"sag {sag[i]:.3g} m under its payload held horizontally ({link.length_m} m long), so the arm "
                 "collapses; a steel or aluminium link of this rig needs a radius of 4–10 mm"
             )
@@ -440,7 +440,7 @@ class FlexArm:
         if np.linalg.norm(displacement) > COLLAPSE_TIP_SAG_M:
             raise PhysicsError(
                 f"the arm collapses under gravity: the tip sags {np.linalg.norm(displacement):.3f} m from the "
-                "rigid pose in the static solve; check the link radii and drive stiffnesses in simulate.rig"
+                "rigid pose in the static solve; check the link radii (rig.links) and drive stiffnesses (simulate.rig.joints)"
             )
         return displacement
 

@@ -14,7 +14,7 @@ from pipeline.align import lead_sweep, wave, xcorr
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import reader, writer
-from pipeline.params import AlignParams, Params, load_params
+from pipeline.params import AlignParams, Params, RigGeometryParams, load_params
 from pipeline.sim import kinematics
 
 log = logging.getLogger("flexid.align")
@@ -31,6 +31,7 @@ def settings_for(align: AlignParams, window_s: tuple[float, float], seed: int) -
         bootstrap=align.bootstrap,
         block_s=align.block_s,
         seed=seed,
+        windows=align.consistency_windows,
     )
 
 
@@ -68,31 +69,49 @@ def joint_delays(cols, parts, names, align: AlignParams, fps: float, seed: int, 
     return out
 
 
+def _fk_pairs(cols, parts, source, tip, geometry: RigGeometryParams, tip_shift_s: float, fps: float):
+    """(rigid FK of `source`, tracked tip) pairs per moving axis and episode; the tip advanced by
+    `tip_shift_s` (the tracker's estimated clock lag) when that is known."""
+    lengths = (geometry.links[0].length_m, geometry.links[1].length_m)
+    pairs, masks, axes = [], [], []
+    for part in parts:
+        fk = kinematics.forward(cols[source][part], lengths, geometry.shoulder_height_m)
+        measured = cols[tip][part]
+        valid = _valid_of(cols, tip, part, len(measured))
+        if tip_shift_s:
+            measured, valid = shift_episode(measured, valid, tip_shift_s * fps)
+        for k, axis in enumerate("xyz"):
+            if np.ptp(fk[:, k]) > 1e-3:  # an axis the motion does not move carries no timing
+                pairs.append((fk[:, k], measured[:, k]))
+                masks.append((np.ones(len(fk), bool), valid))
+                axes.append(axis)
+    return pairs, masks, sorted(set(axes))
+
+
+def shift_episode(values: np.ndarray, valid: np.ndarray, frames: float) -> tuple[np.ndarray, np.ndarray]:
+    """values(t + frames) by linear interpolation; past the end (or between invalid frames) invalid."""
+    n = len(values)
+    shifted = advance_episode(np.nan_to_num(values), np.full(values.shape[1], frames))
+    both = advance_episode(valid[:, None].astype(float), np.array([frames]))[:, 0] >= 1.0 - 1e-9
+    inside = np.arange(n) + frames <= n - 1
+    return shifted, both & inside
+
+
 def tip_and_clock(cols, parts, align: AlignParams, params: Params, fps: float) -> tuple[dict, dict]:
-    """The tip's delay (rigid FK of the commands against the tracker) and the tracker's clock offset
-    (rigid FK of the encoders against the tracker), each pooled over the moving axes."""
-    rig = params.simulate.rig
-    lengths = (rig.links[0].length_m, rig.links[1].length_m)
-    tip, results = align.tip_response, {}
-    for label, source, window in (
-        ("tip", align.reference, (align.min_lag_s, align.max_lag_s)),
-        ("clock", align.joint_response, (-align.clock_offset_max_s, align.clock_offset_max_s)),
-    ):
-        pairs, masks, axes = [], [], []
-        for part in parts:
-            fk = kinematics.forward(cols[source][part], lengths, rig.shoulder_height_m)
-            measured = cols[tip][part]
-            valid = _valid_of(cols, tip, part, len(measured))
-            for k, axis in enumerate("xyz"):
-                if np.ptp(fk[:, k]) > 1e-3:  # an axis the motion does not move carries no timing
-                    pairs.append((fk[:, k], measured[:, k]))
-                    masks.append((np.ones(len(fk), bool), valid))
-                    axes.append(axis)
-        estimate = xcorr.estimate(pairs, 1 / fps, settings_for(align, window, params.seed), masks)
-        results[label] = {**estimate.to_json(), "axes": sorted(set(axes)), "_estimate": estimate}
-    tip_entry = {"reference": f"rigid FK of {align.reference}", "response": tip, **results["tip"]}
-    clock = results["clock"]
-    assumed = None
+    """The tracker's clock offset (rigid FK of the encoders against the tracker), then the tip's delay (rigid
+    FK of the commands against the tracker put on the encoders' clock by that estimate), each pooled over
+    the moving axes. Nothing here knows the true offset: ingest assumes what params.yaml says (for the
+    simulated rig, nothing), and this measures what is left."""
+    if params.rig is None:
+        raise ParamsError(
+            "params: align.tip_response needs the rig section (shoulder_height_m, links) for the forward "
+            "kinematics; add it or set align.tip_response: null"
+        )
+    tip = align.tip_response
+    pairs, masks, axes = _fk_pairs(cols, parts, align.joint_response, tip, params.rig, 0.0, fps)
+    window = (-align.clock_offset_max_s, align.clock_offset_max_s)
+    clock = xcorr.estimate(pairs, 1 / fps, settings_for(align, window, params.seed), masks)
+    assumed = 0.0
     if params.ingest is not None:
         for spec in params.ingest.streams:
             if spec.feature == tip:
@@ -100,17 +119,36 @@ def tip_and_clock(cols, parts, align: AlignParams, params: Params, fps: float) -
     clock_entry = {
         "reference": f"rigid FK of {align.joint_response} (encoders)",
         "response": tip,
-        "residual_lag_s": clock["delay_s"],
-        "ci_s": clock["ci_s"],
-        "peak_corr": clock["peak_corr"],
+        "residual_lag_s": clock.to_json()["delay_s"],
+        "ci_s": clock.to_json()["ci_s"],
+        "peak_corr": clock.to_json()["peak_corr"],
         "assumed_by_ingest_s": assumed,
-        "_estimate": clock["_estimate"],
+        "axes": axes,
+        "_estimate": clock,
     }
-    if "no_reliable_estimate" in clock:
-        clock_entry["no_reliable_estimate"] = clock["no_reliable_estimate"]
-    elif assumed is not None:
+    if clock.reliable:
         # the tracker's samples lag the encoders by the residual: ingest should have added that much less
-        clock_entry["estimated_offset_s"] = round(assumed - clock["delay_s"], 6)
+        clock_entry["estimated_offset_s"] = round(assumed - clock.delay_s, 6)
+        clock_entry["applied"] = (
+            "the tip is advanced by residual_lag_s before its delay is measured, and in the aligned dataset"
+        )
+    else:
+        clock_entry["no_reliable_estimate"] = clock.reason
+    shift = clock.delay_s if clock.reliable else 0.0
+    pairs, masks, axes = _fk_pairs(cols, parts, align.reference, tip, params.rig, shift, fps)
+    estimate = xcorr.estimate(
+        pairs, 1 / fps, settings_for(align, (align.min_lag_s, align.max_lag_s), params.seed), masks
+    )
+    tip_entry = {
+        "reference": f"rigid FK of {align.reference}",
+        "response": f"{tip}, on the encoders' clock (advanced by the tracker clock estimate)"
+        if clock.reliable
+        else f"{tip} (tracker clock not estimated: its offset is inside this delay)",
+        **estimate.to_json(),
+        "axes": axes,
+        "_estimate": estimate,
+        "_clock_shift_s": shift,
+    }
     return tip_entry, clock_entry
 
 
@@ -125,7 +163,8 @@ def advance_episode(values: np.ndarray, delays_frames: np.ndarray) -> np.ndarray
 
 def aligned_episodes(dataset_cols, parts, features, delays: dict[str, np.ndarray], fps: float):
     """Responses advanced by their delays; every episode loses the frames its largest advance runs past."""
-    largest = max((float(np.max(d)) for d in delays.values()), default=0.0)
+    largest = max((float(np.nanmax(np.asarray(d, dtype=float))) for d in delays.values()), default=0.0)
+    largest = 0.0 if not np.isfinite(largest) else largest
     cut = int(np.ceil(max(largest, 0.0) * fps + 1e-9))
     for index, part in enumerate(parts):
         frames = {}
@@ -139,7 +178,7 @@ def aligned_episodes(dataset_cols, parts, features, delays: dict[str, np.ndarray
             values = dataset_cols[name][part].reshape(n, -1)
             base = name[: -len("_valid")] if name.endswith("_valid") else name
             if base in delays:
-                frames_delay = delays[base] * fps
+                frames_delay = np.nan_to_num(np.asarray(delays[base], dtype=float)) * fps
                 if feature["dtype"] == "bool":
                     # a shifted frame is valid only if both frames it is interpolated from are
                     shifted = advance_episode(
@@ -173,26 +212,36 @@ def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, pl
     cols = reader.columns(dataset, float_features)
     parts = reader.episode_slices(dataset)
 
-    links = params.simulate.rig.links
     priors = {}
+    if params.rig is None:
+        log.info("no rig section: no wave-propagation priors (they need the links' material and geometry)")
+    links = params.rig.links if params.rig is not None else []
     for j, name in enumerate(names):
         path = wave.ARM_PATHS.get(name)
-        if path is not None:
+        if path is not None and links:
             frequency = wave.dominant_frequency_hz([cols[align.reference][p][:, j] for p in parts], fps)
             priors[name] = wave.prior(name, path, links, frequency)
     joints = joint_delays(cols, parts, names, align, fps, params.seed, priors)
     for name, entry in joints.items():
         if "no_reliable_estimate" in entry:
             log.warning("%s: no reliable estimate: %s", name, entry["no_reliable_estimate"])
-        else:
-            log.info(
-                "%s: delay %.4f s [%.4f, %.4f], peak correlation %.3f (prior %.4f s)",
+            continue
+        if entry.get("consistency", {}).get("non_stationary"):
+            log.warning(
+                "%s: non-stationary: its %d sub-windows disagree with the whole record by up to %.2f ms; "
+                "the interval is widened to cover them",
                 name,
-                entry["delay_s"],
-                *entry["ci_s"],
-                entry["peak_corr"],
-                entry.get("prior_s", float("nan")),
+                entry["consistency"]["windows"],
+                entry["consistency"]["spread_ms"],
             )
+        log.info(
+            "%s: delay %.4f s [%.4f, %.4f], peak correlation %.3f (prior %.4f s)",
+            name,
+            entry["delay_s"],
+            *entry["ci_s"],
+            entry["peak_corr"],
+            entry.get("prior_s", float("nan")),
+        )
 
     tip_entry = clock_entry = sweep = None
     if align.tip_response is not None and align.tip_response in dataset.features:
@@ -202,36 +251,47 @@ def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, pl
             {k: v for k, v in tip_entry.items() if not k.startswith("_")},
             {k: v for k, v in clock_entry.items() if not k.startswith("_")},
         )
-        centre = tip_entry["delay_s"] if tip_entry["delay_s"] is not None else 0.0
-        leads = sorted(
-            {round(centre + o, 4) for o in align.lead_sweep.offsets_s} | set(align.lead_sweep.include_s)
-        )
-        episodes = [
-            (
-                cols[align.reference][p],
-                cols[align.tip_response][p],
-                _valid_of(cols, align.tip_response, p, p.stop - p.start),
-            )
-            for p in parts
-        ]
+        clock_shift = tip_entry["_clock_shift_s"]
+        episodes = []
+        for p in parts:
+            tip_values = cols[align.tip_response][p]
+            tip_valid = _valid_of(cols, align.tip_response, p, p.stop - p.start)
+            if clock_shift:
+                tip_values, tip_valid = shift_episode(tip_values, tip_valid, clock_shift * fps)
+            episodes.append((cols[align.reference][p], tip_values, tip_valid))
         sweep = lead_sweep.sweep(
-            episodes, fps, leads, align.lead_sweep.poly_degree, tuple(align.lead_sweep.split), params.seed
+            episodes,
+            fps,
+            align.lead_sweep.leads_s(),
+            align.lead_sweep.poly_degree,
+            tuple(align.lead_sweep.split),
+            params.seed,
+            align.block_s,
+            align.lead_sweep.bootstrap,
         )
         sweep["xcorr_tip_delay_s"] = tip_entry["delay_s"]
         log.info(
-            "lead sweep: best validation MSE at %.3f s (cross-correlation: %s s)",
+            "lead sweep: best validation MSE at %.3f s of %d leads in [%g, %g] s, %s from its neighbours "
+            "(cross-correlation: %s s)",
             sweep["best_lead_s"],
+            len(sweep["leads_s"]),
+            sweep["leads_s"][0],
+            sweep["leads_s"][-1],
+            "distinguishable" if sweep["best_distinguishable"] else "not distinguishable",
             tip_entry["delay_s"],
         )
 
-    # what the aligned dataset applies: reliable delays only; the rest stay where they are, and say so
-    applied = {
-        align.joint_response: np.array(
-            [j["delay_s"] if "no_reliable_estimate" not in j else 0.0 for j in joints.values()]
-        )
+    # what the aligned dataset applies: reliable delays only; a channel without one stays where it is and
+    # its advance is null (not 0: zero would read as a measured 'no delay')
+    applied: dict[str, list[float | None]] = {
+        align.joint_response: [j["delay_s"] for j in joints.values()]  # None where refused
     }
-    if tip_entry is not None and "no_reliable_estimate" not in tip_entry:
-        applied[align.tip_response] = np.array([tip_entry["delay_s"]] * 3)
+    if tip_entry is not None:
+        clock_s = tip_entry["_clock_shift_s"]
+        tip_delay = tip_entry["delay_s"]
+        if clock_s or tip_delay is not None:
+            total = clock_s + (tip_delay or 0.0)
+            applied[align.tip_response] = [total] * 3
     features = {
         k: v for k, v in dataset.features.items() if k in float_features and k not in writer.LEROBOT_DEFAULTS
     }
@@ -241,9 +301,10 @@ def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, pl
         "fps": fps,
         "source_dataset": str(dataset_dir),
         "source_provenance": provenance,
-        "advanced_by_s": {k: v.round(6).tolist() for k, v in applied.items()},
+        "advanced_by_s": {k: [None if v is None else round(v, 6) for v in vs] for k, vs in applied.items()},
         "note": "each response feature is advanced by its delay (value at t + delay), by linear interpolation; "
-        "episodes lose the frames the largest advance runs past",
+        "null: no reliable estimate, not advanced; the tip's advance is the tracker clock estimate plus the "
+        "tip's delay; episodes lose the frames the largest advance runs past",
     }
     episodes_out = list(aligned_episodes(cols, parts, features, applied, fps))
     written = writer.write(
@@ -262,8 +323,10 @@ def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, pl
         "fps": fps,
         "method": "FFT cross-correlation as a Pearson coefficient per lag over the valid overlap (means removed per lag)"
         + (", pre-whitened" if align.prewhiten else "")
-        + f", parabolic sub-sample peak, {align.bootstrap}-replicate "
-        f"moving-block bootstrap ({align.block_s:g} s blocks) for the 95 % interval",
+        + f", cubic-spline sub-sample peak, {align.bootstrap}-replicate "
+        f"moving-block bootstrap ({align.block_s:g} s blocks) for the 95 % interval, widened to cover the "
+        f"estimates of {align.consistency_windows} equal sub-windows where they disagree beyond it "
+        "(consistency.non_stationary); delay_s is null wherever there is no reliable estimate",
         "joints": {k: _public(v) for k, v in joints.items()},
         "notes": [
             "seed eq. 10 uses E for torsional waves: the torsional speed is sqrt(G/ρ) (sqrt(E/ρ) is the bar speed)",

@@ -10,6 +10,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import __version__, config
+from pipeline.errors import ParamsError
 from pipeline.fsutil import atomic_dir, write_json
 from pipeline.params import Params, effective_rig, load_params
 from pipeline.sim import analysis, flexarm, rawlog, sensors, trajectories
@@ -19,7 +20,7 @@ log = logging.getLogger("flexid.simulate")
 
 def episodes(params: Params) -> list[trajectories.Trajectory]:
     sim = params.simulate
-    rig = effective_rig(sim)
+    rig = effective_rig(params)
     rate = sim.sensors.command_rate_hz
     plan = [trajectories.circle(rig, sim.circle, rate, "circle_00")]
     for k in range(sim.excitation.count):
@@ -30,8 +31,10 @@ def episodes(params: Params) -> list[trajectories.Trajectory]:
 
 
 def run(params: Params, out_dir: Path, metrics_path: Path, plots_dir: Path) -> dict:
+    if params.simulate is None:
+        raise ParamsError("params: the simulate section is missing")
     sim = params.simulate
-    rig = effective_rig(sim)
+    rig = effective_rig(params)
     for warning in flexarm.check_physical(rig):
         log.warning(warning)
     plan = episodes(params)
