@@ -47,8 +47,31 @@ def atomic_file(final: Path, mode: str = "w") -> Iterator[Any]:
     os.replace(tmp, final)
 
 
-def write_json(path: Path, payload: Any) -> None:
-    """Write JSON atomically, pretty-printed and with a trailing newline (diff-friendly for DVC metrics)."""
+METRIC_SIGNIFICANT_DIGITS = 6
+
+
+def round_significant(payload: Any, digits: int = METRIC_SIGNIFICANT_DIGITS) -> Any:
+    """Every float in `payload` (nested dicts, lists, tuples) rounded to `digits` significant digits.
+
+    A metric carries far fewer digits than a float64 prints: written in full, the 11th digit of a BLAS
+    reduction (which differs between CPUs and thread counts) changes the file's bytes and DVC's hashes
+    although no number a reader could use has moved. Non-finite floats, ints and bools pass through."""
+    if isinstance(payload, bool) or not isinstance(payload, float | dict | list | tuple):
+        return payload
+    if isinstance(payload, float):
+        if payload == 0.0 or payload != payload or payload in (float("inf"), float("-inf")):
+            return payload
+        return float(f"{payload:.{digits}g}")
+    if isinstance(payload, dict):
+        return {key: round_significant(value, digits) for key, value in payload.items()}
+    return [round_significant(value, digits) for value in payload]
+
+
+def write_json(path: Path, payload: Any, significant_digits: int | None = METRIC_SIGNIFICANT_DIGITS) -> None:
+    """Write JSON atomically, pretty-printed and with a trailing newline (diff-friendly for DVC metrics),
+    floats at `significant_digits` (None: as Python prints them)."""
+    if significant_digits is not None:
+        payload = round_significant(payload, significant_digits)
     with atomic_file(path) as handle:
         json.dump(payload, handle, indent=2, sort_keys=False)
         handle.write("\n")

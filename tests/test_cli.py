@@ -61,10 +61,14 @@ def test_seed_table1_is_refused_on_the_command_line(tmp_path, repo_root, capsys)
     assert not (tmp_path / "raw").exists()
 
 
-def test_bench_simulate_prints_ratios_side_by_side(repo_root, capsys):
+def test_bench_simulate_prints_ratios_side_by_side(repo_root, capsys, tmp_path):
+    import json
+
     from pipeline.bench import simulate as bench_simulate
 
-    rows = bench_simulate.main(repo_root / "params.smoke.yaml", 0.8, [1], [2.0])
+    rows = bench_simulate.main(repo_root / "params.smoke.yaml", 0.8, [1], [2.0], out_dir=tmp_path)
+    written = json.loads((tmp_path / "simulate.json").read_text())
+    assert written["machine"]["cpu_model"] and len(written["results"]["rows"]) == len(rows)
     out = capsys.readouterr().out
     assert [r["config"] for r in rows] == ["default", "1 el/link", "step 2 ms"]
     assert rows[0]["wall_ratio_to_default"] == 1.0 and rows[0]["max_tip_difference_mm"] == 0.0

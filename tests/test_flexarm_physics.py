@@ -15,29 +15,7 @@ from tests.conftest import with_updates
 pytestmark = pytest.mark.slow
 
 
-def hand_sag_m(rig) -> float:
-    """Tip sag with link 1 vertical and link 2 horizontal, by hand.
-
-    Link 2 is a cantilever with a tip weight and its own weight; the moment it puts on the elbow also
-    rotates joint 3 (servo spring and drive spring in series), joint 2 (same moment, link 1 is vertical)
-    and bends link 1 under an end moment (rotation M·L1/EI1). Each rotation drops the tip by angle × L2.
-    """
-    g = rig.gravity_m_s2
-    link1, link2 = rig.links
-    i1 = math.pi * link1.radius_m**4 / 4
-    i2 = math.pi * link2.radius_m**4 / 4
-    w2 = link2.density_kg_m3 * math.pi * link2.radius_m**2 * g
-    l2 = link2.length_m
-    beam = rig.tip_mass_kg * g * l2**3 / (3 * link2.youngs_modulus_pa * i2) + w2 * l2**4 / (
-        8 * link2.youngs_modulus_pa * i2
-    )
-    moment = rig.tip_mass_kg * g * l2 + w2 * l2**2 / 2
-    servo_k, _ = flexarm.servo_gains(rig)
-    drive_k = np.asarray(rig.joints.drive_stiffness_nm_per_rad)
-    compliance = sum(1 / servo_k[j] + 1 / drive_k[j] for j in (1, 2)) + link1.length_m / (
-        link1.youngs_modulus_pa * i1
-    )
-    return beam + moment * compliance * l2
+hand_sag_m = analysis.hand_static_sag_m
 
 
 def test_static_sag_matches_hand_calculation(default_params):

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.fsutil import sha256_file
+from pipeline.fsutil import round_significant, sha256_file
 from pipeline.lerobot_io import reader
 from pipeline.stages import ingest, simulate
 
@@ -19,8 +19,19 @@ pytestmark = pytest.mark.slow
 def sim_dataset(tmp_path_factory, smoke_params):
     root = tmp_path_factory.mktemp("ingest_sim")
     simulate.run(smoke_params, root / "raw", root / "simulate.json", root / "plots")
+    # params.yaml gives ingest no tracker offset (align estimates it); this test hands ingest the true
+    # offset (a test may read the truth) to check that ingest applies a declared one
+    true_offset = -smoke_params.simulate.sensors.tracker_clock_offset_s
+    streams = [
+        s.model_copy(update={"clock_offset_s": true_offset}) if s.feature == "observation.tip_position" else s
+        for s in smoke_params.ingest.streams
+    ]
     params = smoke_params.model_copy(
-        update={"ingest": smoke_params.ingest.model_copy(update={"episodes_dir": str(root / "raw")})}
+        update={
+            "ingest": smoke_params.ingest.model_copy(
+                update={"episodes_dir": str(root / "raw"), "streams": streams}
+            )
+        }
     )
     metrics = ingest.run(params, root / "flexarm", root / "ingest.json")
     return root, params, metrics
@@ -37,7 +48,9 @@ def test_dataset_loads_offline_with_the_declared_features(sim_dataset):
     frame = dataset[0]
     assert frame["task"] == params.ingest.task
     assert metrics["frames"] == len(dataset)
-    assert json.loads((root / "ingest.json").read_text()) == json.loads(json.dumps(metrics))
+    assert json.loads((root / "ingest.json").read_text()) == round_significant(
+        json.loads(json.dumps(metrics))
+    )
 
 
 def test_values_match_the_sources_within_the_resampling_error(sim_dataset, smoke_params):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import FlexidError
+from pipeline.params import effective_rig
 from pipeline.sim import kinematics, trajectories
 
 LENGTHS = (0.44, 0.44)
@@ -31,9 +32,9 @@ def test_unreachable_target_is_refused():
 
 
 def test_circle_command_traces_the_seed_circle(default_params):
-    sim = default_params.simulate
-    traj = trajectories.circle(sim.rig, sim.circle, 100.0)
-    tip = kinematics.forward(traj.command_rad, LENGTHS, sim.rig.shoulder_height_m)
+    sim, rig = default_params.simulate, effective_rig(default_params)
+    traj = trajectories.circle(rig, sim.circle, 100.0)
+    tip = kinematics.forward(traj.command_rad, LENGTHS, rig.shoulder_height_m)
     np.testing.assert_allclose(tip, traj.tip_target_m, atol=1e-9)
     yz = tip[:, 1:] - np.array(sim.circle.centre_yz_m)
     np.testing.assert_allclose(np.hypot(yz[:, 0], yz[:, 1]), 0.15, atol=1e-9)
@@ -45,10 +46,10 @@ def test_circle_command_traces_the_seed_circle(default_params):
 
 
 def test_excitation_is_band_limited_and_bounded(default_params):
-    sim = default_params.simulate
+    sim, rig = default_params.simulate, effective_rig(default_params)
     rng = np.random.default_rng(0)
-    traj = trajectories.excitation(sim.rig, sim.circle, sim.excitation, 100.0, rng, "random_00")
-    centre = trajectories.centre_pose(sim.rig, sim.circle)
+    traj = trajectories.excitation(rig, sim.circle, sim.excitation, 100.0, rng, "random_00")
+    centre = trajectories.centre_pose(rig, sim.circle)
     excursion = np.max(np.abs(traj.command_rad - centre), axis=0)
     np.testing.assert_allclose(excursion, sim.excitation.amplitude_rad, rtol=1e-9)
     np.testing.assert_allclose(traj.command_rad[0], centre, atol=1e-12)
@@ -56,5 +57,5 @@ def test_excitation_is_band_limited_and_bounded(default_params):
     freqs = np.fft.rfftfreq(len(traj.time_s), 0.01)
     above = spectrum[freqs > 3 * sim.excitation.bandwidth_hz].sum() / spectrum.sum()
     assert above < 1e-3
-    again = trajectories.excitation(sim.rig, sim.circle, sim.excitation, 100.0, np.random.default_rng(0), "x")
+    again = trajectories.excitation(rig, sim.circle, sim.excitation, 100.0, np.random.default_rng(0), "x")
     np.testing.assert_array_equal(again.command_rad, traj.command_rad)

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.fsutil import round_significant
 from pipeline.params import parse_params
 from pipeline.sim import rawlog, sensors
 from pipeline.sources import units
@@ -51,7 +52,7 @@ def test_episodes_and_files(smoke_run, smoke_params):
         }
     assert (root / "plots" / "simulate_circle.png").stat().st_size > 10_000
     on_disk = json.loads((root / "metrics.json").read_text())
-    assert on_disk == json.loads(json.dumps(metrics))
+    assert on_disk == round_significant(json.loads(json.dumps(metrics)))  # written at 6 significant digits
     assert not list((root).glob(".*tmp-*")), "a temporary folder was left behind"
 
 
@@ -212,3 +213,13 @@ def test_tip_lag_metric_tracks_the_servo_gain(smoke_run, smoke_params):
     kv = smoke_params.simulate.rig.joints.position_gain_per_s[0]
     assert circle["tip_lag_s"] == pytest.approx(math.atan(omega / kv) / omega, rel=0.08)
     assert 5 < circle["static_tip_sag_mm"] < 40
+
+
+def test_static_sag_of_the_reference_pose_is_recorded(smoke_run):
+    """simulate.json holds the sag the README quotes (one fixed pose; each episode's sag depends on its
+    start pose), beside the hand calculation (a cantilever with springs in series) it must agree with."""
+    _root, metrics = smoke_run
+    sag = metrics["static_sag_reference_pose"]
+    assert sag["pose_rad"] == [0.0, round(math.pi / 2, 6), round(-math.pi / 2, 6)]
+    assert sag["tip_sag_mm"] == pytest.approx(sag["hand_calculation_mm"], rel=0.03)
+    assert sag["tip_sag_mm"] > 5.0  # well above solver noise

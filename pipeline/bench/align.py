@@ -1,14 +1,19 @@
 """`flexid bench align`: the FFT cross-correlation against direct numpy.correlate over growing lengths
-(time ratio per length, same correlation), and the estimator's accuracy against injected delays."""
+(time ratio per length, same correlation), the estimator's accuracy against injected delays (synthetic,
+and fractional delays injected into the simulated rig), and the committed align.json's tracker clock
+offset against the simulator's ground truth (a report: the pipeline itself never reads the truth)."""
 
 from __future__ import annotations
 
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy import signal
 
 from pipeline.align import xcorr
+from pipeline.bench.record import BENCH_DIR, write_bench
 
 DT = 0.01
 
@@ -78,7 +83,76 @@ def accuracy_rows(delays_s: list[float], trials: int) -> list[dict]:
     return rows
 
 
-def main(lengths: list[int], repeat: int, trials: int) -> dict:
+def fractional_rows(params_path: Path, delays_s: list[float], duration_s: float = 20.0) -> dict:
+    """Fractional delays injected into the simulated rig (`simulate.joint_delay_s`), recovered from its
+    encoders: against the undelayed run's encoders (a pure delay) and against the commands (the servo's lag
+    first, then the delay)."""
+    from pipeline.params import ExcitationParams, effective_rig, load_params
+    from pipeline.sim import flexarm, sensors, trajectories
+
+    params = load_params(params_path)
+    sim, rig = params.simulate, effective_rig(params)
+    excitation = ExcitationParams(
+        duration_s=duration_s, bandwidth_hz=1.0, amplitude_rad=[0.25, 0.2, 0.25], settle_s=1.0
+    )
+    traj = trajectories.excitation(rig, sim.circle, excitation, 100.0, np.random.default_rng(3), "bench")
+    runs = []
+    for delays in (np.zeros(3), np.asarray(delays_s)):
+        result = flexarm.simulate_episode(rig, traj, sim.step_s, delays)
+        runs.append(sensors.sample_rig(result, rig, sim.sensors, np.random.default_rng(0)))
+    dt = 1 / sim.sensors.encoder_rate_hz
+    rows = []
+    for j, injected in enumerate(delays_s):
+        pure = xcorr.estimate(
+            [(runs[0].encoders.values[:, j], runs[1].encoders.values[:, j])],
+            dt,
+            xcorr.Settings(window_s=(-0.1, 0.4)),
+        )
+        against = [
+            xcorr.estimate(
+                [(run.command.values[:, j], run.encoders.values[:, j])],
+                dt,
+                xcorr.Settings(window_s=(-0.1, 1.0)),
+            )
+            for run in runs
+        ]
+        rows.append(
+            {
+                "joint": j + 1,
+                "injected_s": injected,
+                "injected_samples": injected / dt,
+                "encoders_vs_undelayed_error_ms": (pure.delay_s - injected) * 1e3,
+                "commands_shift_error_ms": (against[1].delay_s - against[0].delay_s - injected) * 1e3,
+            }
+        )
+    return {"step_s": sim.step_s, "duration_s": duration_s, "rows": rows}
+
+
+def clock_against_truth(align_json: Path, raw_dir: Path) -> dict | None:
+    """The committed align.json's tracker clock estimate against the simulator's ground truth."""
+    truth_files = sorted(raw_dir.glob("*/ground_truth.json"))
+    if not align_json.is_file() or not truth_files:
+        return None
+    clock = json.loads(align_json.read_text()).get("tracker_clock_offset", {})
+    truth_s = json.loads(truth_files[0].read_text())["tracker_clock_offset_s"]
+    if clock.get("estimated_offset_s") is None:
+        return {"truth_s": truth_s, "estimated_offset_s": None}
+    return {
+        "align_json": str(align_json),
+        "truth_tracker_lead_s": truth_s,
+        "estimated_offset_s": clock["estimated_offset_s"],
+        "ci_s": clock.get("ci_s"),
+        "error_ms": (clock["estimated_offset_s"] + truth_s) * 1e3,
+    }
+
+
+def main(
+    lengths: list[int],
+    repeat: int,
+    trials: int,
+    params_path: Path | None = Path("params.yaml"),
+    out_dir: Path | str = BENCH_DIR,
+) -> dict:
     speed = speed_rows(lengths, repeat)
     print(
         "flexid bench align: cross-correlation of n samples, direct numpy.correlate against FFT (scipy), best of",
@@ -90,7 +164,7 @@ def main(lengths: list[int], repeat: int, trials: int) -> dict:
             f"{r['n']:>8}{r['direct_s']:>12.5f}{r['fft_s']:>12.5f}{r['ratio']:>14.1f}{r['max_abs_difference']:>12.2e}"
             f"{r['estimate_with_bootstrap_s']:>15.4f}"
         )
-    accuracy = accuracy_rows([0.0123, 0.0567, 0.1, 0.2905, 0.5], trials)
+    accuracy = accuracy_rows([0.0123, 0.0567, 0.1, 0.137, 0.2905, 0.5], trials)
     print(
         f"accuracy at 100 Hz on 30 s band-limited (1 Hz) signals with 1 % noise, {trials} trials per delay:"
     )
@@ -99,4 +173,21 @@ def main(lengths: list[int], repeat: int, trials: int) -> dict:
         print(
             f"{r['delay_s']:>10.4f}{r['mean_error_ms']:>15.3f}{r['max_abs_error_ms']:>16.3f}{r['ci_coverage']:>16.0%}"
         )
-    return {"speed": speed, "accuracy": accuracy}
+    results: dict = {"speed": speed, "accuracy": accuracy}
+    if params_path is not None:
+        fractional = fractional_rows(Path(params_path), [0.137, 0.061, 0.213])
+        print("fractional delays injected into the simulated rig (13.7, 6.1, 21.3 samples at 100 Hz):")
+        print(f"{'joint':>6}{'samples':>9}{'vs undelayed ms':>17}{'vs commands ms':>16}")
+        for r in fractional["rows"]:
+            print(
+                f"{r['joint']:>6}{r['injected_samples']:>9.1f}{r['encoders_vs_undelayed_error_ms']:>17.3f}"
+                f"{r['commands_shift_error_ms']:>16.3f}"
+            )
+        results["fractional_simulated"] = fractional
+    clock = clock_against_truth(Path("reports/metrics/align.json"), Path("datasets/raw"))
+    if clock is not None:
+        print(f"tracker clock: align.json {clock}")
+        results["tracker_clock_vs_truth"] = clock
+    path = write_bench("align", results, out_dir)
+    print(f"wrote {path}")
+    return results

@@ -7,6 +7,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from pipeline.bench.record import BENCH_DIR, write_bench
 from pipeline.params import StreamSpec
 
 
@@ -100,7 +101,7 @@ def write_rate(params_path: Path, min_frames: int = 5000) -> dict:
     return {"read_frames": read_frames, "read_s": read_s, **written}
 
 
-def main(mcap: Path, bag: Path, params_path: Path, repeat: int = 3) -> dict:
+def main(mcap: Path, bag: Path, params_path: Path, repeat: int = 3, out_dir: Path | str = BENCH_DIR) -> dict:
     rows = mcap_rows(mcap, "/joint_states", "position", repeat) + ros1_rows(
         bag, "/arm_right_controller/state", "actual.positions", repeat
     )
@@ -118,4 +119,13 @@ def main(mcap: Path, bag: Path, params_path: Path, repeat: int = 3) -> dict:
         f"({written['read_frames']} frames); LeRobot create/add_frame/save_episode/finalize: "
         f"{written['frames'] / written['write_s']:,.0f} frames/s ({written['frames']} frames, {written['episodes']} episodes)"
     )
+    for group in (rows[:3], rows[3:]):
+        for r in group:
+            r["messages_per_s"] = r["messages"] / r["s"]
+            r["ratio_to_plain_raw"] = r["s"] / group[0]["s"]
+    written["read_frames_per_s"] = written["read_frames"] / written["read_s"]
+    written["write_frames_per_s"] = written["frames"] / written["write_s"]
+    results = {"mcap": str(mcap), "bag": str(bag), "params": str(params_path), "repeat": repeat}
+    path = write_bench("ingest", {**results, "rows": rows, "write": written}, out_dir)
+    print(f"wrote {path}")
     return {"rows": rows, "write": written}

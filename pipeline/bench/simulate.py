@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.bench.record import BENCH_DIR, write_bench
 from pipeline.params import CircleParams, effective_rig, load_params
 from pipeline.sim import flexarm, trajectories
 
@@ -22,7 +23,13 @@ def _segment(params_path: Path, duration_s: float):
     return sim, rig, segment
 
 
-def main(params_path: Path, duration_s: float, elements: list[int], steps_ms: list[float]) -> list[dict]:
+def main(
+    params_path: Path,
+    duration_s: float,
+    elements: list[int],
+    steps_ms: list[float],
+    out_dir: Path | str = BENCH_DIR,
+) -> list[dict]:
     sim, rig, segment = _segment(params_path, duration_s)
     default_elements = tuple(link.elements for link in rig.links)
     configs = [("default", default_elements, sim.step_s)]
@@ -64,4 +71,15 @@ def main(params_path: Path, duration_s: float, elements: list[int], steps_ms: li
             f"{r['config']:<16}{r['elements']!s:>10}{r['step_ms']:>9.2g}{r['wall_s']:>9.2f}"
             f"{r['realtime_factor']:>13.2f}{r['wall_ratio_to_default']:>16.2f}{r['max_tip_difference_mm']:>13.3f}"
         )
+    path = write_bench(
+        "simulate",
+        {
+            "params": str(params_path),
+            "segment_s": segment.duration_s,
+            "default": {"elements": list(default_elements), "step_ms": sim.step_s * 1e3},
+            "rows": rows,
+        },
+        out_dir,
+    )
+    print(f"wrote {path}")
     return rows

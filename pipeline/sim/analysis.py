@@ -7,7 +7,12 @@ periodic ambiguity, belongs to the align stage.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from pipeline.params import RigParams
+from pipeline.sim.flexarm import servo_gains
 
 
 def response_lag_s(
@@ -38,3 +43,32 @@ def response_lag_s(
 
 def tracking_rms_m(target: np.ndarray, actual: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((np.asarray(actual) - np.asarray(target)) ** 2, axis=-1))))
+
+
+# link 1 vertical, link 2 horizontal: the pose of the README's static sag and of the hand calculation
+REFERENCE_POSE_RAD = (0.0, math.pi / 2, -math.pi / 2)
+
+
+def hand_static_sag_m(rig: RigParams) -> float:
+    """Tip sag with link 1 vertical and link 2 horizontal, by hand.
+
+    Link 2 is a cantilever with a tip weight and its own weight; the moment it puts on the elbow also
+    rotates joint 3 (servo spring and drive spring in series), joint 2 (same moment, link 1 is vertical)
+    and bends link 1 under an end moment (rotation M·L1/EI1). Each rotation drops the tip by angle × L2.
+    """
+    g = rig.gravity_m_s2
+    link1, link2 = rig.links
+    i1 = math.pi * link1.radius_m**4 / 4
+    i2 = math.pi * link2.radius_m**4 / 4
+    w2 = link2.density_kg_m3 * math.pi * link2.radius_m**2 * g
+    l2 = link2.length_m
+    beam = rig.tip_mass_kg * g * l2**3 / (3 * link2.youngs_modulus_pa * i2) + w2 * l2**4 / (
+        8 * link2.youngs_modulus_pa * i2
+    )
+    moment = rig.tip_mass_kg * g * l2 + w2 * l2**2 / 2
+    servo_k, _ = servo_gains(rig)
+    drive_k = np.asarray(rig.joints.drive_stiffness_nm_per_rad)
+    compliance = sum(1 / servo_k[j] + 1 / drive_k[j] for j in (1, 2)) + link1.length_m / (
+        link1.youngs_modulus_pa * i1
+    )
+    return beam + moment * compliance * l2

@@ -48,6 +48,22 @@ def run(params: Params, out_dir: Path, metrics_path: Path, plots_dir: Path) -> d
         sim.joint_delay_s,
     )
     metrics: dict = {"episodes": {}, "expected_tip_lag_s": expected_lag, "rig_preset": sim.rig_preset}
+    # the static sag at one fixed pose (each episode's sag depends on where it starts), beside the hand
+    # calculation of the same pose: the number the README quotes
+    reference = flexarm.FlexArm(rig, np.asarray(analysis.REFERENCE_POSE_RAD)).solve_static(
+        sim.newton_tolerance
+    )
+    metrics["static_sag_reference_pose"] = {
+        "pose_rad": [round(q, 6) for q in analysis.REFERENCE_POSE_RAD],
+        "pose": "link 1 vertical, link 2 horizontal",
+        "tip_sag_mm": round(float(-reference[2]) * 1e3, 4),
+        "hand_calculation_mm": round(analysis.hand_static_sag_m(rig) * 1e3, 4),
+    }
+    log.info(
+        "static tip sag at the reference pose: %.2f mm (hand calculation %.2f mm)",
+        metrics["static_sag_reference_pose"]["tip_sag_mm"],
+        metrics["static_sag_reference_pose"]["hand_calculation_mm"],
+    )
     wall_total = 0.0
     circle_plot = None
     bar_format = "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} sim-s [{elapsed}<{remaining}]"
