@@ -19,44 +19,54 @@ pytestmark = pytest.mark.slow
 
 
 def test_injected_fractional_joint_delays_are_recovered_within_half_a_ms(default_params):
-    """Encoders against commands, on a 20 s excitation: the estimate moves by what was injected, 13.7, 6.1 and
-    21.3 samples at 100 Hz (off the 10 ms sample grid and, for 137 and 213 ms, off the 2 ms solver grid).
-    A delay held at the solver step would be 1 ms off (0.1 sample); a whole-sample estimator 3–4 ms off."""
+    """Delays of 13.7, 6.1 and 21.3 samples at 100 Hz (off the 10 ms sample grid and, for 137 and 213 ms, off
+    the 2 ms solver grid), each put on all three joints: the rig's encoders are the undelayed rig's shifted
+    by exactly that, recovered within 0.2 ms. A delay held at the solver step would be 1 ms off (0.1
+    sample), a whole-sample estimator 3–4 ms off.
+
+    Then the three delays on one joint each, as in the issue: the joints are coupled (joint 3's motion
+    loads joint 2), so a different delay per joint is no longer a pure shift of each joint's response; against
+    the commands the estimate moves by the injected delay within 1.5 ms (0.9 ms measured, beside a servo lag
+    whose own bootstrap interval is ±10 ms)."""
     sim = default_params.simulate
     rig = effective_rig(default_params)
     excitation = ExcitationParams(
         duration_s=20.0, bandwidth_hz=1.0, amplitude_rad=[0.25, 0.2, 0.25], settle_s=1.0
     )
     traj = trajectories.excitation(rig, sim.circle, excitation, 100.0, np.random.default_rng(3), "random")
-    injected = np.array([0.137, 0.061, 0.213])
-    encoders, found = [], []
-    for delays in (np.zeros(3), injected):
-        result = flexarm.simulate_episode(rig, traj, sim.step_s, delays)
-        streams = sensors.sample_rig(result, rig, sim.sensors, np.random.default_rng(0))
-        encoders.append(streams.encoders.values)
-        found.append(
-            [
-                xcorr.estimate(
-                    [(streams.command.values[:, j], streams.encoders.values[:, j])],
-                    0.01,
-                    xcorr.Settings(window_s=(-0.1, 1.0)),
-                )
-                for j in range(3)
-            ]
-        )
+    fractional = [0.137, 0.061, 0.213]
+
+    def streams(delays):
+        result = flexarm.simulate_episode(rig, traj, sim.step_s, np.asarray(delays))
+        return sensors.sample_rig(result, rig, sim.sensors, np.random.default_rng(0))
+
+    base = streams([0.0, 0.0, 0.0])
+    for delay in fractional:
+        moved = streams([delay] * 3)
+        for j in range(3):
+            pure = xcorr.estimate(
+                [(base.encoders.values[:, j], moved.encoders.values[:, j])],
+                0.01,
+                xcorr.Settings(window_s=(-0.1, 0.4)),
+            )
+            assert pure.reliable and abs(pure.delay_s - delay) < 0.0002, (
+                f"{delay} s, joint {j + 1}: {pure.delay_s}"
+            )
+
+    per_joint = streams(fractional)
     for j in range(3):
-        # the delayed rig's encoders are the undelayed rig's, shifted by exactly the injected delay
-        pure = xcorr.estimate(
-            [(encoders[0][:, j], encoders[1][:, j])], 0.01, xcorr.Settings(window_s=(-0.1, 0.4))
-        )
-        assert pure.reliable and abs(pure.delay_s - injected[j]) < 0.0005, f"joint {j + 1}: {pure.delay_s}"
-        base, moved = found[0][j], found[1][j]
-        assert base.reliable and moved.reliable
-        # against the commands the servo's lag comes first, and its estimate depends on which samples overlap
-        # (bootstrap sd ~10 ms); the shift still moves it by the injected delay
-        assert abs((moved.delay_s - base.delay_s) - injected[j]) < 0.0015, f"joint {j + 1}"
+        found = [
+            xcorr.estimate(
+                [(run.command.values[:, j], run.encoders.values[:, j])],
+                0.01,
+                xcorr.Settings(window_s=(-0.1, 1.0)),
+            )
+            for run in (base, per_joint)
+        ]
+        assert found[0].reliable and found[1].reliable
+        assert abs((found[1].delay_s - found[0].delay_s) - fractional[j]) < 0.0015, f"joint {j + 1}"
         # the servo's own lag: a first-order loop of 1/Kv = 0.29 s on this excitation
-        assert 0.1 < base.delay_s < 0.35
+        assert 0.1 < found[0].delay_s < 0.35
 
 
 @pytest.fixture(scope="module")
@@ -269,3 +279,32 @@ def test_so101_leader_to_follower(default_raw, tmp_path):
     for entry in reliable.values():
         assert 0.1 < entry["delay_s"] < 0.2  # the follower trails the leader by ~4 frames at 30 fps
     assert "wider than" in delays["wrist_flex.pos"]["no_reliable_estimate"]
+
+
+def test_ingest_and_align_need_no_ground_truth(smoke_chain, tmp_path):
+    """The default stages after simulate, on the smoke rig's logs with every ground-truth file removed: they
+    succeed, and give the same numbers as with the files there (so nothing read them)."""
+    import shutil
+
+    root, params = smoke_chain
+    bare = tmp_path / "raw"
+    shutil.copytree(root / "raw", bare, ignore=shutil.ignore_patterns("ground_truth.*"))
+    assert not list(bare.glob("*/ground_truth.*")) and list(bare.glob("*/rig.mcap"))
+    without = params.model_copy(
+        update={"ingest": params.ingest.model_copy(update={"episodes_dir": str(bare)})}
+    )
+    results = []
+    for label, p in (("with", params), ("without", without)):
+        ingest.run(p, tmp_path / label / "ds", tmp_path / label / "i.json")
+        results.append(
+            align.run(
+                p,
+                tmp_path / label / "ds",
+                tmp_path / label / "aligned",
+                tmp_path / label / "align.json",
+                tmp_path / label / "plots",
+            )
+        )
+    keep = ("joints", "tip", "tracker_clock_offset", "lead_sweep")
+    assert {k: results[0][k] for k in keep} == {k: results[1][k] for k in keep}
+    assert results[1]["tracker_clock_offset"]["estimated_offset_s"] is not None

@@ -85,8 +85,9 @@ def accuracy_rows(delays_s: list[float], trials: int) -> list[dict]:
 
 def fractional_rows(params_path: Path, delays_s: list[float], duration_s: float = 20.0) -> dict:
     """Fractional delays injected into the simulated rig (`simulate.joint_delay_s`), recovered from its
-    encoders: against the undelayed run's encoders (a pure delay) and against the commands (the servo's lag
-    first, then the delay)."""
+    encoders. Each delay on all three joints: against the undelayed run's encoders (a pure shift, so this
+    measures the injection and the estimator). Then one delay per joint: against the commands (the servo's
+    lag first), where the joints' coupling makes a different delay per joint no pure shift of each response."""
     from pipeline.params import ExcitationParams, effective_rig, load_params
     from pipeline.sim import flexarm, sensors, trajectories
 
@@ -96,36 +97,60 @@ def fractional_rows(params_path: Path, delays_s: list[float], duration_s: float 
         duration_s=duration_s, bandwidth_hz=1.0, amplitude_rad=[0.25, 0.2, 0.25], settle_s=1.0
     )
     traj = trajectories.excitation(rig, sim.circle, excitation, 100.0, np.random.default_rng(3), "bench")
-    runs = []
-    for delays in (np.zeros(3), np.asarray(delays_s)):
-        result = flexarm.simulate_episode(rig, traj, sim.step_s, delays)
-        runs.append(sensors.sample_rig(result, rig, sim.sensors, np.random.default_rng(0)))
     dt = 1 / sim.sensors.encoder_rate_hz
-    rows = []
+
+    def run(delays):
+        result = flexarm.simulate_episode(rig, traj, sim.step_s, np.asarray(delays, dtype=float))
+        return sensors.sample_rig(result, rig, sim.sensors, np.random.default_rng(0))
+
+    base = run([0.0, 0.0, 0.0])
+    uniform = []
+    for delay in delays_s:
+        moved = run([delay] * 3)
+        for j in range(3):
+            pure = xcorr.estimate(
+                [(base.encoders.values[:, j], moved.encoders.values[:, j])],
+                dt,
+                xcorr.Settings(window_s=(-0.1, 0.4)),
+            )
+            uniform.append(
+                {
+                    "injected_s": delay,
+                    "injected_samples": delay / dt,
+                    "joint": j + 1,
+                    "error_ms": (pure.delay_s - delay) * 1e3,
+                }
+            )
+    per_joint_run = run(delays_s)
+    per_joint = []
     for j, injected in enumerate(delays_s):
+        against = [
+            xcorr.estimate(
+                [(r.command.values[:, j], r.encoders.values[:, j])], dt, xcorr.Settings(window_s=(-0.1, 1.0))
+            )
+            for r in (base, per_joint_run)
+        ]
         pure = xcorr.estimate(
-            [(runs[0].encoders.values[:, j], runs[1].encoders.values[:, j])],
+            [(base.encoders.values[:, j], per_joint_run.encoders.values[:, j])],
             dt,
             xcorr.Settings(window_s=(-0.1, 0.4)),
         )
-        against = [
-            xcorr.estimate(
-                [(run.command.values[:, j], run.encoders.values[:, j])],
-                dt,
-                xcorr.Settings(window_s=(-0.1, 1.0)),
-            )
-            for run in runs
-        ]
-        rows.append(
+        per_joint.append(
             {
                 "joint": j + 1,
                 "injected_s": injected,
                 "injected_samples": injected / dt,
-                "encoders_vs_undelayed_error_ms": (pure.delay_s - injected) * 1e3,
                 "commands_shift_error_ms": (against[1].delay_s - against[0].delay_s - injected) * 1e3,
+                "encoders_vs_undelayed_error_ms": (pure.delay_s - injected) * 1e3,
             }
         )
-    return {"step_s": sim.step_s, "duration_s": duration_s, "rows": rows}
+    return {
+        "step_s": sim.step_s,
+        "duration_s": duration_s,
+        "same_delay_on_all_joints": uniform,
+        "max_abs_error_ms_same_delay": max(abs(r["error_ms"]) for r in uniform),
+        "one_delay_per_joint": per_joint,
+    }
 
 
 def clock_against_truth(align_json: Path, raw_dir: Path) -> dict | None:
@@ -177,11 +202,15 @@ def main(
     if params_path is not None:
         fractional = fractional_rows(Path(params_path), [0.137, 0.061, 0.213])
         print("fractional delays injected into the simulated rig (13.7, 6.1, 21.3 samples at 100 Hz):")
-        print(f"{'joint':>6}{'samples':>9}{'vs undelayed ms':>17}{'vs commands ms':>16}")
-        for r in fractional["rows"]:
+        print("  same delay on all joints, encoders against the undelayed run's: errors (ms)")
+        for r in fractional["same_delay_on_all_joints"]:
+            print(f"    {r['injected_samples']:>5.1f} samples, joint {r['joint']}: {r['error_ms']:+.4f}")
+        print("  one delay per joint (coupled joints: no pure shift): errors (ms)")
+        print(f"{'joint':>8}{'samples':>9}{'vs undelayed':>14}{'vs commands':>13}")
+        for r in fractional["one_delay_per_joint"]:
             print(
-                f"{r['joint']:>6}{r['injected_samples']:>9.1f}{r['encoders_vs_undelayed_error_ms']:>17.3f}"
-                f"{r['commands_shift_error_ms']:>16.3f}"
+                f"{r['joint']:>8}{r['injected_samples']:>9.1f}{r['encoders_vs_undelayed_error_ms']:>14.3f}"
+                f"{r['commands_shift_error_ms']:>13.3f}"
             )
         results["fractional_simulated"] = fractional
     clock = clock_against_truth(Path("reports/metrics/align.json"), Path("datasets/raw"))
