@@ -206,19 +206,20 @@ def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, pl
     names = dataset.features[align.joint_response]["names"]
     if dataset.features[align.reference]["names"] != names:
         raise FlexidError(
-            f"{dataset_dir}: {align.reference} and {align.joint_response} name different channels"
+            f"{dataset_dir}: {align.reference} and {align.joint_response} name different channels: "
+            f"{align.reference} has {dataset.features[align.reference]['names']}, {align.joint_response} "
+            f"{names}; align pairs them channel by channel, by name: give both streams the same "
+            "`names:` in ingest.streams (one per channel, in the same order) and run ingest again"
         )
     float_features = [k for k, f in dataset.features.items() if f["dtype"] in ("float32", "bool")]
     cols = reader.columns(dataset, float_features)
     parts = reader.episode_slices(dataset)
 
     priors = {}
-    if params.rig is None:
-        log.info("no rig section: no wave-propagation priors (they need the links' material and geometry)")
-    links = params.rig.links if params.rig is not None else []
+    links = params.rig.links if params.rig is not None else None
     for j, name in enumerate(names):
         path = wave.ARM_PATHS.get(name)
-        if path is not None and links:
+        if path is not None and links is not None:
             frequency = wave.dominant_frequency_hz([cols[align.reference][p][:, j] for p in parts], fps)
             priors[name] = wave.prior(name, path, links, frequency)
     joints = joint_delays(cols, parts, names, align, fps, params.seed, priors)
@@ -235,16 +236,24 @@ def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, pl
                 entry["consistency"]["spread_ms"],
             )
         log.info(
-            "%s: delay %.4f s [%.4f, %.4f], peak correlation %.3f (prior %.4f s)",
+            "%s: delay %.4f s [%.4f, %.4f], peak correlation %.3f (%s)",
             name,
             entry["delay_s"],
             *entry["ci_s"],
             entry["peak_corr"],
-            entry.get("prior_s", float("nan")),
+            f"wave prior {entry['prior_s']:.4f} s"
+            if "prior_s" in entry
+            else "no wave prior: the params give no rig geometry (the rig section)"
+            if links is None
+            else f"no wave prior: computed only for the rig section's {', '.join(wave.ARM_PATHS)}",
         )
 
     tip_entry = clock_entry = sweep = None
-    if align.tip_response is not None and align.tip_response in dataset.features:
+    if align.tip_response is not None and align.tip_response in dataset.features and params.rig is None:
+        log.warning(
+            "%s: no tip delay: rigid forward kinematics needs the rig section's links", align.tip_response
+        )
+    elif align.tip_response is not None and align.tip_response in dataset.features:
         tip_entry, clock_entry = tip_and_clock(cols, parts, align, params, fps)
         log.info(
             "tip: %s; tracker clock: %s",
