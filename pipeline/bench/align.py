@@ -153,6 +153,54 @@ def fractional_rows(params_path: Path, delays_s: list[float], duration_s: float 
     }
 
 
+def kuka_rows(real_dir: Path) -> dict | None:
+    """The real KUKA KR300 recording (reference link angles against the link-side encoders, 10 s at 250 Hz):
+    A1–A3 with their bootstrap and widened intervals and the sub-window check, as the README's walkthrough
+    maps it. None when the shared recordings are not there."""
+    import tempfile
+
+    from pipeline.lerobot_io import reader
+    from pipeline.params import AlignParams, parse_params
+    from pipeline.stages import align, ingest
+
+    if not (real_dir / "kuka_kr300" / "recorded_FF_A_08ms.mat").is_file():
+        return None
+    axes = [f"A{i}" for i in range(1, 7)]
+    common = {"file": "recorded_FF_A_08ms.mat", "format": "mat", "time": "rec.time_cont", "transpose": True}
+    streams = [
+        {"feature": "action", "field": "rec.ref_pos_deg", "unit": "deg", "names": axes, **common},
+        {
+            "feature": "observation.state",
+            "field": "rec.act_pos_se_deg",
+            "unit": "deg",
+            "names": axes,
+            **common,
+        },
+    ]
+    params = parse_params(
+        {
+            "ingest": {
+                "fps": 250,
+                "episodes_dir": str(real_dir),
+                "episodes": ["kuka_kr300"],
+                "streams": streams,
+            }
+        }
+    )
+    settings = AlignParams(max_lag_s=0.5, tip_response=None)
+    with tempfile.TemporaryDirectory() as tmp:
+        ingest.run(params, Path(tmp) / "ds", Path(tmp) / "i.json")
+        dataset = reader.open_dataset(Path(tmp) / "ds")
+        cols = reader.columns(dataset, ["action", "observation.state"])
+        delays = align.joint_delays(cols, reader.episode_slices(dataset), axes, settings, dataset.fps, 0)
+    keep = ("delay_s", "ci_s", "bootstrap_ci_s", "peak_corr", "consistency", "no_reliable_estimate")
+    return {
+        "recording": str(real_dir / "kuka_kr300" / "recorded_FF_A_08ms.mat"),
+        "align": "align defaults, max_lag_s 0.5 (the README walkthrough)",
+        "joints": {a: {k: v for k, v in delays[a].items() if k in keep} for a in ("A1", "A2", "A3")},
+    }
+
+
 def clock_against_truth(align_json: Path, raw_dir: Path) -> dict | None:
     """The committed align.json's tracker clock estimate against the simulator's ground truth."""
     truth_files = sorted(raw_dir.glob("*/ground_truth.json"))
@@ -166,7 +214,7 @@ def clock_against_truth(align_json: Path, raw_dir: Path) -> dict | None:
         "align_json": str(align_json),
         "truth_tracker_lead_s": truth_s,
         "estimated_offset_s": clock["estimated_offset_s"],
-        "ci_s": clock.get("ci_s"),
+        "residual_lag_ci_s": clock.get("ci_s"),
         "error_ms": (clock["estimated_offset_s"] + truth_s) * 1e3,
     }
 
@@ -213,6 +261,11 @@ def main(
                 f"{r['commands_shift_error_ms']:>13.3f}"
             )
         results["fractional_simulated"] = fractional
+    kuka = kuka_rows(Path("../shared/data/real"))
+    if kuka is not None:
+        for axis, entry in kuka["joints"].items():
+            print(f"KUKA {axis}: {entry}")
+        results["kuka_kr300"] = kuka
     clock = clock_against_truth(Path("reports/metrics/align.json"), Path("datasets/raw"))
     if clock is not None:
         print(f"tracker clock: align.json {clock}")
