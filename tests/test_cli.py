@@ -134,8 +134,13 @@ def test_outputs_do_not_depend_on_the_interpreter_hash_seed(tmp_path, repo_root)
         check=True,
         capture_output=True,
     )
-    text = params.read_text().replace("episodes_dir: datasets/raw", f"episodes_dir: {raw}")
-    (tmp_path / "params.yaml").write_text(text)
+    import yaml
+
+    from pipeline.params import load_raw
+
+    merged = load_raw(params)  # the smoke overlay over params.yaml
+    merged["ingest"]["episodes_dir"] = str(raw)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(merged, sort_keys=False))
     outputs = []
     for hash_seed in ("1", "2"):
         out = tmp_path / f"ds{hash_seed}"
