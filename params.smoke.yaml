@@ -28,6 +28,23 @@ teleop:
   tasks: [hold, contour]
   regimes: [constant, burst]
   duration_s: 2.0
+  traces: []
 
 fit_delay:
+  regimes: [constant, burst]
+  train_episodes: 4
+  test_episodes: 3
+  train_traces: []
+  test_traces: []
+  episodes_per_trace: 2
+  train_episodes_per_trace: 2
+  warmup_s: 0.5
+  hidden: 8
   epochs: 2
+  batch_episodes: 4
+  seeds: [0, 1]
+  srtt_alphas: [0.125, 0.5]
+  median_windows: [15]
+  rls_orders: [1]
+  rls_forgettings: [0.999]
+  bootstrap: 50
