@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from pipeline.fsutil import round_significant
 from pipeline.lerobot_io import reader
 from pipeline.params import parse_params
 from pipeline.stages import fit_delay, teleop_sim
@@ -100,7 +101,7 @@ def test_fit_delay_is_deterministic(teleop_run, tmp_path):
     root, params, _, _ = teleop_run
     again = fit_delay.run(params, tmp_path / "models", tmp_path / "delay_rnn.json")
     first = json.loads((root / "delay_rnn.json").read_text())
-    assert again["mae_ms"] == first["mae_ms"]
+    assert round_significant(again["mae_ms"]) == first["mae_ms"]  # the file holds 6 significant digits
 
 
 def test_the_trained_estimator_drives_the_environment(teleop_run):
