@@ -20,8 +20,16 @@ simulate:
     duration_s: 4.0
 
 fit:
+  network:
+    hidden: [20]
   lm:
     epochs: 40
+  free_run:
+    epochs: 5
+  loeo_max_folds: 100
+  compare_static: true
+  compare_seed_network: true
+  compare_random_split: true
   seed_network_epochs: 3
 
 teleop:
