@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import FlexidError
+from pipeline.fsutil import round_significant
 from pipeline.nn import data
 from pipeline.nn import spec as specs
 from pipeline.params import FitParams, ModelSpecParams, SignalParams, load_params
@@ -199,7 +200,8 @@ def test_evaluate_on_datasets_the_model_never_saw(narx_models, tmp_path, caplog)
     # twice the training amplitude: most rows read an input the network never saw, and it says so
     assert far["range_warning"] and far["range"]["test"]["fraction"] > 0.3
     assert "outside the training range" in caplog.text
-    assert json.loads((tmp_path / "e2.json").read_text())["range"] == far["range"]
+    # the file holds 6 significant digits (fsutil.write_json)
+    assert json.loads((tmp_path / "e2.json").read_text())["range"] == round_significant(far["range"])
     assert (
         far["test"]["network"]["free_run"]["mean_fit_percent"]
         < good["test"]["network"]["free_run"]["mean_fit_percent"]
