@@ -56,3 +56,14 @@ fit_delay:
   rls_orders: [1]
   rls_forgettings: [0.999]
   bootstrap: 50
+
+finetune:                      # only what differs from the schema's defaults
+  tasks: [hold]
+  regimes: [constant, burst]
+  trials: 2
+  eval_duration_s: 1.2
+  train_duration_s: 0.5
+  pretrain_episodes: 2
+  finetune_episodes: 2
+  learning_starts: 64
+  replay: 1000
