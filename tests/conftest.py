@@ -10,7 +10,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import pytest
 
-from pipeline.params import Params, parse_params, read_yaml
+from pipeline.params import Params, load_raw, parse_params, read_yaml
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -33,7 +33,7 @@ def default_params(default_raw) -> Params:
 
 @pytest.fixture(scope="session")
 def smoke_raw() -> dict:
-    return read_yaml(REPO / "params.smoke.yaml")
+    return load_raw(REPO / "params.smoke.yaml")  # an overlay of params.yaml, merged
 
 
 @pytest.fixture(scope="session")

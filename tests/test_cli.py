@@ -62,10 +62,14 @@ def test_seed_table1_is_refused_on_the_command_line(tmp_path, repo_root, capsys)
     assert not (tmp_path / "raw").exists()
 
 
-def test_bench_simulate_prints_ratios_side_by_side(repo_root, capsys):
+def test_bench_simulate_prints_ratios_side_by_side(repo_root, capsys, tmp_path):
+    import json
+
     from pipeline.bench import simulate as bench_simulate
 
-    rows = bench_simulate.main(repo_root / "params.smoke.yaml", 0.8, [1], [2.0])
+    rows = bench_simulate.main(repo_root / "params.smoke.yaml", 0.8, [1], [2.0], out_dir=tmp_path)
+    written = json.loads((tmp_path / "simulate.json").read_text())
+    assert written["machine"]["cpu_model"] and len(written["results"]["rows"]) == len(rows)
     out = capsys.readouterr().out
     assert [r["config"] for r in rows] == ["default", "1 el/link", "step 2 ms"]
     assert rows[0]["wall_ratio_to_default"] == 1.0 and rows[0]["max_tip_difference_mm"] == 0.0
@@ -135,8 +139,13 @@ def test_outputs_do_not_depend_on_the_interpreter_hash_seed(tmp_path, repo_root)
         check=True,
         capture_output=True,
     )
-    text = params.read_text().replace("episodes_dir: datasets/raw", f"episodes_dir: {raw}")
-    (tmp_path / "params.yaml").write_text(text)
+    import yaml
+
+    from pipeline.params import load_raw
+
+    merged = load_raw(params)  # the smoke overlay over params.yaml
+    merged["ingest"]["episodes_dir"] = str(raw)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(merged, sort_keys=False))
     outputs = []
     for hash_seed in ("1", "2"):
         out = tmp_path / f"ds{hash_seed}"

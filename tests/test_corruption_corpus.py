@@ -871,7 +871,9 @@ _BASE: dict = {}
 
 @pytest.fixture(scope="module", autouse=True)
 def _base(default_raw):
-    _BASE.update({"seed": default_raw["seed"], "simulate": default_raw["simulate"]})
+    _BASE.update(
+        {"seed": default_raw["seed"], "rig": default_raw["rig"], "simulate": default_raw["simulate"]}
+    )
 
 
 def _left_behind(tmp: Path) -> list[str]:
@@ -924,6 +926,7 @@ def test_cli_refusal_is_one_line_without_traceback(tmp_path, sim_raw, default_ra
 
     raw = {
         "seed": default_raw["seed"],
+        "rig": default_raw["rig"],
         "simulate": default_raw["simulate"],
         "ingest": {
             "streams": streams,

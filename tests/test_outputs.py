@@ -198,8 +198,12 @@ def csv_params(tmp_path) -> Path:
     episode.mkdir(parents=True)
     rows = "\n".join(f"{k / 100:.2f},{0.001 * k:.4f}" for k in range(50))
     (episode / "log.csv").write_text("t,q\n" + rows + "\n")
-    smoke = (REPO / "params.smoke.yaml").read_text()
-    head = smoke[: smoke.index("\ningest:")]
+    import yaml
+
+    from pipeline.params import load_raw
+
+    smoke = load_raw(REPO / "params.smoke.yaml")  # the smoke overlay, merged over params.yaml
+    head = yaml.safe_dump({k: smoke[k] for k in ("seed", "rig", "simulate")}, sort_keys=False)
     params = tmp_path / "params.yaml"
     params.write_text(
         head
