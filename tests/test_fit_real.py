@@ -88,6 +88,9 @@ def test_real_stage_daisy_protocol_reproduces_the_published_arx_figures():
     assert arx["ARX(6,6)"]["free_run_fit_percent"] == pytest.approx(94.7, abs=0.1)
     assert arx["ARX(8,8)"]["free_run_fit_percent"] == pytest.approx(97.1, abs=0.1)
     assert result["best_arx_free_run"]["model"] in {"ARX(8,8)", "ARX(9,9)"}
+    # ARX(5,5) is unstable on the validation half: its simulation is reported as diverged, not as a number
+    assert arx["ARX(5,5)"]["free_run_diverged"] and arx["ARX(5,5)"]["free_run_fit_percent"] is None
+    assert not arx["ARX(8,8)"]["free_run_diverged"]
     narx = result["narx"]["fit_percent"]
     assert narx["one_step"] > 99
     # the verdict states the comparison either way, with the margin

@@ -114,9 +114,14 @@ def daisy(root: Path, fit: FitParams, seed: int, real: RealParams | None = None)
         with np.errstate(all="ignore"):
             sim = sysid.simulate(sysid.arx_step(theta), u[half:], y[half:], n, n)
         free = sysid.fit_percent(y[half + first :], sim[first:])
+        # an unstable model's simulation may stay finite while it grows without bound (ARX(5,5) reaches
+        # 1e19 here): beyond a thousand times the recording's own range it has diverged, and a fit % of
+        # -3e38 would be a number without meaning
+        diverged = not np.all(np.isfinite(sim[first:])) or np.max(np.abs(sim[first:])) > 1e3 * np.ptp(y)
         arx[f"ARX({n},{n})"] = {
             "one_step_fit_percent": round(sysid.fit_percent(t_val, one), 3),
-            "free_run_fit_percent": round(free, 3) if np.isfinite(free) else None,
+            "free_run_fit_percent": None if diverged else round(free, 3),
+            "free_run_diverged": bool(diverged),
         }
     # flexid's NARX by the same specification mechanism as `fit`, on one episode split in time: the first
     # half trains (its last 15 % validates, for the LM stop), the second half is the test segment
