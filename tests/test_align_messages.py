@@ -61,8 +61,8 @@ def test_no_wave_prior_is_said_not_printed_as_nan(tmp_path, caplog, default_raw)
     assert metrics["joints"]["a"]["delay_s"] == pytest.approx(0.05, abs=0.011)  # 5 frames at 100 fps
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="flexid.align"):
-        _align(tmp_path, {"simulate": default_raw["simulate"]})  # geometry, but not for joints named a, b
+        _align(tmp_path, {"rig": default_raw["rig"]})  # geometry, but not for joints named a, b
     lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith(("a:", "b:"))]
     assert lines and all(
-        "no wave prior: computed only for simulate.rig's joint1, joint2, joint3" in x for x in lines
+        "no wave prior: computed only for the rig section's joint1, joint2, joint3" in x for x in lines
     )

@@ -80,7 +80,7 @@ def test_no_stage_but_publish_reaches_the_network(tmp_path, default_raw):
             "unit": "deg",
         },
     ]
-    raw = {"seed": 0, "simulate": default_raw["simulate"], "ingest": {"fps": 30, "streams": streams}}
+    raw = {"seed": 0, "rig": default_raw["rig"], "ingest": {"fps": 30, "streams": streams}}  # a real rig
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump(raw, allow_unicode=True))
 
