@@ -159,6 +159,7 @@ stages:
     params:
       - seed
       - export
+      - rig                            # the arm the closed loop simulates (with simulate's loads and drives)
       - simulate
       - fit
       - teleop

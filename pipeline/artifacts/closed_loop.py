@@ -118,7 +118,7 @@ def _desired_function(params: Params) -> Callable[[np.ndarray], np.ndarray]:
 def _run_arm(params: Params, trajectory: trajectories.Trajectory, rng_index: int) -> np.ndarray:
     """Simulate the arm on a command sequence; return the tracked tip (valid tracker frames) as (t, xyz)."""
     sim = params.simulate
-    rig = effective_rig(sim)
+    rig = effective_rig(params)
     result = flexarm.simulate_episode(
         rig,
         trajectory,
@@ -163,7 +163,7 @@ def table4(
 ) -> dict:
     """Run the inverse model and rigid IK on the same arm along the seed's circle; the seed's Table 4."""
     sim = params.simulate
-    rig = effective_rig(sim)
+    rig = effective_rig(params)
     ik = trajectories.circle(rig, sim.circle, sim.sensors.command_rate_hz, "circle_ik")
     desired = _desired_function(params)
     command = feedforward_commands(inverse_model, config, desired, ik.time_s, fps)

@@ -469,6 +469,7 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
             }
             if "closed_loop" in g["results"]:
                 record["simulate"] = params.simulate.model_dump()
+                record["rig"] = params.rig.model_dump() if params.rig else None
             validation = meta.Validation(
                 passed=True, checks=g["checks"], data=g["data"], results=g["results"]
             )
