@@ -77,7 +77,7 @@ def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     assert set(delay["mae_ms"]) == {"constant", "burst"}
     assert (project / "datasets/teleop/meta/info.json").is_file()
     exported = json.loads((project / "reports/metrics/export.json").read_text())
-    assert set(exported["models"]) == {"forward", "inverse", "delay_rnn"} and "closed_loop" in exported
+    assert set(exported["models"]) == {"forward", "inverse", "delay_rnn", "dqn"} and "closed_loop" in exported
     assert (project / "models/export/inverse/model.onnx").is_file()
     tuned = json.loads((project / "reports/metrics/finetune.json").read_text())
     assert set(tuned["per_regime"]) == {"constant", "burst"}
