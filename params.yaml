@@ -194,7 +194,7 @@ fit:
   compare_unaligned: true      # paired per fold: what alignment buys
   compare_static: false        # the seed's static map (taps [0]) beside, paired per fold (costs a fit per fold)
   compare_seed_network: false  # the seed's ten-layer network, epoch-capped, paired per fold (slow)
-  compare_random_split: false  # the seed's frame-random split, labelled as leaking
+  compare_random_split: true   # the seed's frame-random split beside, labelled as leaking (never exported)
   seed_network_epochs: 60      # the ten-layer network is slow (about 3 epochs/s here)
   anchors:                     # the field's tools on the same split: SysIdentPy NARX (FROLS) and N4SID
     sysidentpy: true
