@@ -260,9 +260,9 @@ fit_delay:
 
 finetune:                      # seed 000's DQN (stage finetune)
   tasks: [hold, contour, press_turn]
-  regimes: [constant, variable, burst]
+  regimes: [constant, variable, burst, trace]   # trace: fit_delay.test_traces, evaluation only
   trials: 6                    # per controller, task and regime, on randomised robots never trained on
-  eval_duration_s: 2.0         # shorter than teleop-sim's 6.6 s: 270 evaluation episodes must fit the budget
+  eval_duration_s: 2.0         # shorter than teleop-sim's 6.6 s: 360 evaluation episodes must fit the budget
   train_duration_s: 2.0
   pretrain_episodes: 16        # nominal robot (the seed: 100 k episodes; here a few minutes of CPU)
   finetune_episodes: 16        # randomised ±10 % (mass, inertia, friction), gate on

@@ -809,10 +809,13 @@ class FinetuneParams(Strict):
         "contour",
         "press_turn",
     ]
-    regimes: Annotated[list[Literal["constant", "variable", "burst"]], Field(min_length=1)] = [
+    # trace: fit-delay's held-out test traces (fit_delay.test_traces) replayed, evaluation only; the policy
+    # trains on the synthetic regimes listed here
+    regimes: Annotated[list[Literal["constant", "variable", "burst", "trace"]], Field(min_length=1)] = [
         "constant",
         "variable",
         "burst",
+        "trace",
     ]
     trials: Annotated[int, Field(ge=2, le=1000)] = 6  # seeded trials per controller, task and regime
     eval_duration_s: Annotated[float, Field(gt=1.0, le=60)] = 2.0  # E_f of the contact phase is from 1 s on
@@ -847,6 +850,19 @@ class FinetuneParams(Strict):
     epsilon_decay_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5  # of each phase's decisions
     reward_scale: Positive = 1.0
 
+    @property
+    def train_regimes(self) -> list[str]:
+        """The synthetic regimes the policy trains on (the real traces are kept for the evaluation)."""
+        return [r for r in self.regimes if r != "trace"]
+
+    @model_validator(mode="after")
+    def _a_synthetic_regime_to_train_on(self) -> FinetuneParams:
+        if not self.train_regimes:
+            raise ValueError(
+                "finetune.regimes needs a synthetic regime (constant, variable, burst) to train on"
+            )
+        return self
+
     @field_validator("levels_nm")
     @classmethod
     def _levels_include_zero(cls, values: list[float]) -> list[float]:
@@ -867,6 +883,13 @@ class Params(Strict):
     teleop: TeleopParams | None = None
     fit_delay: FitDelayParams | None = None
     finetune: FinetuneParams | None = None
+
+    @model_validator(mode="after")
+    def _test_traces_for_finetune(self) -> Params:
+        trace = self.finetune is not None and "trace" in self.finetune.regimes
+        if trace and (self.fit_delay is None or not self.fit_delay.test_traces):
+            raise ValueError("finetune's trace regime replays fit_delay.test_traces: give at least one")
+        return self
 
     @model_validator(mode="after")
     def _rig_for_simulate(self) -> Params:

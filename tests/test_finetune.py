@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import FlexidError
+from pipeline.errors import FlexidError, ParamsError
 from pipeline.nn import delay_rnn
-from pipeline.params import FinetuneParams
+from pipeline.params import FinetuneParams, parse_params
 from pipeline.rl import dqn, train
 from pipeline.rl.env import OBS_DIM, FinetuneEnv
 from pipeline.rl.estimator import LastObserved, load_delay_estimator
 from pipeline.rl.smith import SmithPredictor
 from pipeline.sim import teleop
+from tests.conftest import with_updates
 
 TINY = FinetuneParams(
     tasks=["hold"],
@@ -209,26 +210,77 @@ def test_floor_and_no_comp_share_the_robot_and_differ_only_by_the_network():
     )
 
 
+def test_a_trace_trial_replays_the_real_round_trips():
+    from pipeline.rl import evaluate
+    from pipeline.sim import rtt_traces
+
+    trace = rtt_traces.load(teleop.TeleopConfig.trace_dir, "010")  # a 4G link: round trips near 1 s
+    start_s = 1000.0
+    env = FinetuneEnv(teleop.TeleopConfig(duration_s=1.1), LastObserved(), controller="no_comp", record=True)
+    row, recorded = evaluate.run_trial(
+        env,
+        lambda obs: np.full(7, env.zero_action),
+        np.random.default_rng(2),
+        "hold",
+        "trace",
+        "010",
+        start_s,
+    )
+    world = env.world
+    one_way = rtt_traces.one_way_delay(trace, start_s, 1.1, 1 / teleop.CONTROL_HZ)
+    # both directions take half the measured round trip of the trace window, tick by tick
+    np.testing.assert_allclose(world.forward_delay[: len(one_way)], one_way, atol=1e-12)
+    np.testing.assert_allclose(world.backward_delay[: len(one_way)], one_way, atol=1e-12)
+    # a command's round trip is the probe's that is in flight when it is sent (the next sample to arrive),
+    # within the 2 ms tick, against round trips of about 1 s that no synthetic regime (≤ 0.3 s) reaches
+    t_s = start_s + np.arange(len(recorded["true_delay_s"])) / teleop.CONTROL_HZ
+    k = np.searchsorted(trace.send_s, t_s, side="right")
+    expected_s = trace.rtt_s[np.minimum(k, len(trace.rtt_s) - 1)]
+    assert np.mean(recorded["true_delay_s"]) > 0.5
+    assert np.median(np.abs(recorded["true_delay_s"] - expected_s)) < 2 / teleop.CONTROL_HZ
+    assert row["force_rms_n"] > 0
+
+
+def test_the_trace_regime_needs_fit_delays_test_traces_and_a_synthetic_regime_to_train_on(smoke_raw):
+    raw = with_updates(smoke_raw, {"finetune.regimes": ["constant", "trace"]})
+    with pytest.raises(ParamsError, match="test_traces"):
+        parse_params(raw, "params.smoke.yaml")  # the smoke overlay's fit-delay has no test traces
+    traces = {"fit_delay.test_traces": ["036"], "fit_delay.train_traces": ["005"]}
+    parse_params(with_updates(raw, traces), "params.smoke.yaml")
+    with pytest.raises(ParamsError, match="synthetic regime"):
+        parse_params(with_updates(raw, {"finetune.regimes": ["trace"]}), "params.smoke.yaml")
+
+
 # ----------------------------------------------------------------------------------- the stage
 def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params):
     from pipeline.stages import finetune
 
     _write_gru(tmp_path / "delay_rnn")
-    params = smoke_params.model_copy(update={"finetune": TINY})
+    tiny = TINY.model_copy(update={"regimes": ["constant", "trace"]})
+    fit_delay = smoke_params.fit_delay.model_copy(update={"test_traces": ["003", "036"]})
+    params = smoke_params.model_copy(update={"finetune": tiny, "fit_delay": fit_delay})
     metrics = finetune.run(
         params, tmp_path / "models", tmp_path / "finetune.json", tmp_path / "plots", tmp_path / "delay_rnn"
     )
     on_disk = json.loads((tmp_path / "finetune.json").read_text())
     assert on_disk["controllers"] == ["no_comp", "smith", "shifted_ff", "flexid", "floor"]
-    cell = on_disk["cells"]["constant"]["hold"]
-    for name, summary in cell["controllers"].items():
-        low, high = summary["force_rms_n"]["ci95"]
-        assert low <= summary["force_rms_n"]["mean"] <= high, name
-        assert summary["energy_nm2s"]["mean"] > 0
-    assert set(cell["gap_closed"]["force_rms_n"]) == {"smith", "shifted_ff", "flexid"}
-    assert cell["flexid_vs_smith"]["n"] == TINY.trials
-    for metric in ("force_rms_n", "force_rms_contact_n"):
-        assert on_disk["flexid_vs_smith"]["constant"][metric]["flexid_beats_smith"] in (True, False)
+    assert set(on_disk["per_regime"]) == set(on_disk["cells"]) == {"constant", "trace"}
+    for regime in ("constant", "trace"):
+        cell = on_disk["cells"][regime]["hold"]
+        for name, summary in cell["controllers"].items():
+            low, high = summary["force_rms_n"]["ci95"]
+            assert low <= summary["force_rms_n"]["mean"] <= high, name
+            assert summary["energy_nm2s"]["mean"] > 0
+        assert set(cell["gap_closed"]["force_rms_n"]) == {"smith", "shifted_ff", "flexid"}
+        assert cell["flexid_vs_smith"]["n"] == TINY.trials
+        for metric in ("force_rms_n", "force_rms_contact_n"):
+            assert on_disk["flexid_vs_smith"][regime][metric]["flexid_beats_smith"] in (True, False)
+    # the trace trials take fit-delay's test traces in turn, from seeded points
+    trials = on_disk["trace_trials"]["trace"]["hold"]
+    assert [t["trace"] for t in trials] == ["003", "036"] and trials[0]["start_s"] > 0
+    # the trace regime is evaluation only: the policy trained on the synthetic regime
+    curves = json.loads((tmp_path / "models" / "dqn" / "curves.json").read_text())
+    assert {row["regime"] for row in curves} == {"constant"}
     assert metrics["training"]["updates"] > 0
     for name in ("model.safetensors", "config.json", "curves.json"):
         assert (tmp_path / "models" / "dqn" / name).is_file()

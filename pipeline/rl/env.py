@@ -65,8 +65,9 @@ class FinetuneEnv(gym.Env):
 
     # ---------------------------------------------------------------------------------------------- gym
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """options: ``task``, ``regime`` and ``randomise`` override the config for this episode; ``rng`` (a
-        numpy Generator) replaces the seeded one, so callers can use their own seed sequences."""
+        """options: ``task``, ``regime``, ``randomise``, ``trace`` and ``trace_start_s`` override the config
+        for this episode; ``rng`` (a numpy Generator) replaces the seeded one, so callers can use their own
+        seed sequences."""
         super().reset(seed=seed)
         options = options or {}
         config = replace(
@@ -74,6 +75,8 @@ class FinetuneEnv(gym.Env):
             task=options.get("task", self.config.task),
             regime=options.get("regime", self.config.regime),
             randomise=options.get("randomise", self.config.randomise),
+            trace=options.get("trace", self.config.trace),
+            trace_start_s=options.get("trace_start_s", self.config.trace_start_s),
             zero_delay=self.controller == "floor",
         )
         rng = options.get("rng", self.np_random)

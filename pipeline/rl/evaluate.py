@@ -28,9 +28,13 @@ def run_trial(
     rng: np.random.Generator,
     task: str,
     regime: str,
+    trace: str | None = None,
+    trace_start_s: float = 0.0,
 ) -> tuple[dict, dict]:
-    """One episode; returns (its metrics, its per-period traces)."""
-    obs, _ = env.reset(options={"task": task, "regime": regime, "rng": rng})
+    """One episode (under the trace regime, real trace `trace` from `trace_start_s` on); returns (its metrics,
+    its per-period traces)."""
+    options = {"task": task, "regime": regime, "rng": rng, "trace": trace, "trace_start_s": trace_start_s}
+    obs, _ = env.reset(options=options)
     done = terminated = False
     info: dict = {}
     while not done:

@@ -20,19 +20,28 @@ PHASES = {"pretrain": 0, "finetune": 1}  # evaluation trials use phase 2: robots
 
 
 def episode_case(cfg: FinetuneParams, index: int) -> tuple[str, str]:
-    """Episode `index` of a phase cycles through the tasks, then the regimes."""
+    """Episode `index` of a phase cycles through the tasks, then the synthetic regimes (the real traces are
+    held out for the evaluation, as fit-delay holds out its test traces)."""
+    regimes = cfg.train_regimes
     task = cfg.tasks[index % len(cfg.tasks)]
-    regime = cfg.regimes[(index // len(cfg.tasks)) % len(cfg.regimes)]
+    regime = regimes[(index // len(cfg.tasks)) % len(regimes)]
     return task, regime
 
 
-def make_env(cfg: FinetuneParams, estimator: OnlineEstimator, duration_s: float, **kwargs) -> FinetuneEnv:
+def make_env(
+    cfg: FinetuneParams,
+    estimator: OnlineEstimator,
+    duration_s: float,
+    trace_dir: str = teleop.TeleopConfig.trace_dir,
+    **kwargs,
+) -> FinetuneEnv:
     config = teleop.TeleopConfig(
         task=cfg.tasks[0],
-        regime=cfg.regimes[0],
+        regime=cfg.train_regimes[0],
         duration_s=duration_s,
         loss=cfg.loss,
         randomise=cfg.randomise,
+        trace_dir=trace_dir,
     )
     return FinetuneEnv(
         config,

@@ -21,7 +21,7 @@ from pipeline.report import plots
 from pipeline.rl import evaluate, table, train
 from pipeline.rl.env import CONTROLLERS, OBS_DIM
 from pipeline.rl.estimator import load_delay_estimator
-from pipeline.sim import iiwa, teleop
+from pipeline.sim import iiwa, rtt_traces, teleop
 
 log = logging.getLogger("flexid.finetune")
 
@@ -78,9 +78,14 @@ def run(params: Params, models_dir: Path, metrics_path: Path, plots_dir: Path, d
     trained_s = time.perf_counter() - started
     log.info("trained %d episodes, %d updates in %.0f s", total, agent.updates, trained_s)
 
+    trace_dir = params.teleop.trace_dir if params.teleop is not None else teleop.TeleopConfig.trace_dir
     envs = {
-        c: train.make_env(cfg, estimator, cfg.eval_duration_s, controller=c, record=True) for c in CONTROLLERS
+        c: train.make_env(cfg, estimator, cfg.eval_duration_s, trace_dir, controller=c, record=True)
+        for c in CONTROLLERS
     }
+    # the trace regime replays fit-delay's held-out test traces (never seen by the estimator's training)
+    test_traces = params.fit_delay.test_traces if "trace" in cfg.regimes and params.fit_delay else []
+    traces = {name: rtt_traces.load(Path(trace_dir), name) for name in test_traces}
 
     def zero(obs: np.ndarray) -> np.ndarray:
         return np.full(iiwa.N_JOINTS, envs["flexid"].zero_action)
@@ -96,10 +101,21 @@ def run(params: Params, models_dir: Path, metrics_path: Path, plots_dir: Path, d
         for ti, t in enumerate(cfg.tasks)
         for k in range(cfg.trials)
     ]
+    trial_traces: dict = {r: {t: [] for t in cfg.tasks} for r in cfg.regimes}
     for ri, regime, ti, task, k in tqdm(cases, desc="finetune: evaluate", unit="trial", leave=False):
+        name, start_s = None, 0.0
+        if regime == "trace":
+            # as teleop-sim: the trials take the traces in turn, each from a seeded point of the trace
+            name = test_traces[(ti * cfg.trials + k) % len(test_traces)]
+            pick = np.random.default_rng([seed, train.STREAM, evaluate.EVAL_PHASE, 1000 + ri, ti, k])
+            room = traces[name].send_s[-1] - cfg.eval_duration_s - float(traces[name].rtt_s.max()) - 2.0
+            start_s = float(pick.uniform(0, max(room, 0.0)))
+            trial_traces[regime][task].append({"trace": name, "start_s": start_s})
         for controller in CONTROLLERS:
             rng = np.random.default_rng([seed, train.STREAM, evaluate.EVAL_PHASE, ri, ti, k])
-            row, trace = evaluate.run_trial(envs[controller], policies[controller], rng, task, regime)
+            row, trace = evaluate.run_trial(
+                envs[controller], policies[controller], rng, task, regime, name, start_s
+            )
             rows[regime][task][controller].append(row)
             if (task, regime, k) == (figure_task, figure_regime, 0):
                 figure[controller] = trace["force_error_n"]
@@ -151,6 +167,9 @@ def run(params: Params, models_dir: Path, metrics_path: Path, plots_dir: Path, d
             "flexid_vs_smith_contact": "the same on force_rms_contact_n",
         },
         "trials_per_cell": cfg.trials,
+        "trace_trials": {r: v for r, v in trial_traces.items() if r == "trace"},
+        "trace_regime": "fit_delay.test_traces replayed (both ways half the measured round trip); "
+        "evaluation only, the policy trains on the synthetic regimes",
         "eval_duration_s": cfg.eval_duration_s,
         "per_regime": per_regime,
         "cells": cells,
