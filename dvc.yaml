@@ -157,6 +157,8 @@ stages:
     params:
       - seed
       - finetune
+      - fit_delay.test_traces   # the trace regime replays these (from teleop.trace_dir, outside the repository)
+      - teleop.trace_dir
     outs:
       - models/dqn
       - reports/plots/finetune_learning.png:
