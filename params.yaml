@@ -194,7 +194,7 @@ fit:
   compare_unaligned: true      # paired per fold: what alignment buys
   compare_static: false        # the seed's static map (taps [0]) beside, paired per fold (costs a fit per fold)
   compare_seed_network: false  # the seed's ten-layer network, epoch-capped, paired per fold (slow)
-  compare_random_split: false  # the seed's frame-random split, labelled as leaking
+  compare_random_split: true   # the seed's frame-random split beside, labelled as leaking (never exported)
   seed_network_epochs: 60      # the ten-layer network is slow (about 3 epochs/s here)
   anchors:                     # the field's tools on the same split: SysIdentPy NARX (FROLS) and N4SID
     sysidentpy: true
@@ -282,9 +282,9 @@ export:                        # validated artifacts (ONNX + torch.export) in mo
     q_values: 1.0e-9           # float64 graph
 finetune:                      # seed 000's DQN (stage finetune)
   tasks: [hold, contour, press_turn]
-  regimes: [constant, variable, burst]
+  regimes: [constant, variable, burst, trace]   # trace: fit_delay.test_traces, evaluation only
   trials: 6                    # per controller, task and regime, on randomised robots never trained on
-  eval_duration_s: 2.0         # shorter than teleop-sim's 6.6 s: 270 evaluation episodes must fit the budget
+  eval_duration_s: 2.0         # shorter than teleop-sim's 6.6 s: 360 evaluation episodes must fit the budget
   train_duration_s: 2.0
   pretrain_episodes: 16        # nominal robot (the seed: 100 k episodes; here a few minutes of CPU)
   finetune_episodes: 16        # randomised ±10 % (mass, inertia, friction), gate on
