@@ -139,6 +139,37 @@ stages:
     metrics:
       - reports/metrics/delay_rnn.json:
           cache: false
+  export:
+    desc: validated artifacts (ONNX + torch.export, metadata, checksums) after the gate (held-back agreement, seed Table 4 closed loop, DQN returns in its environment)
+    cmd: flexid export --params params.yaml --models models --aligned datasets/flexarm-aligned --out models/export --metrics reports/metrics/export.json
+    deps:
+      - models/forward
+      - models/inverse
+      - models/delay_rnn
+      - models/dqn
+      - datasets/flexarm-aligned
+      - pipeline/artifacts
+      - pipeline/rl
+      - pipeline/delay
+      - pipeline/stages/export.py
+      - pipeline/stages/fit_delay.py
+      - pipeline/sim
+      - pipeline/nn
+      - pipeline/params.py
+    params:
+      - seed
+      - export
+      - rig                            # the arm the closed loop simulates (with simulate's loads and drives)
+      - simulate
+      - fit
+      - teleop
+      - fit_delay
+      - finetune
+    outs:
+      - models/export
+    metrics:
+      - reports/metrics/export.json:
+          cache: false
   finetune:
     desc: residual branching dueling double DQN in the simulated teleop loop, against no compensation, Smith predictor, shifted feedforward and the zero-delay floor → models/dqn
     cmd: flexid finetune --params params.yaml --models models --metrics reports/metrics/finetune.json --plots reports/plots --delay-model models/delay_rnn

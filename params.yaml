@@ -258,6 +258,28 @@ fit_delay:
   rls_forgettings: [0.99, 0.999]
   bootstrap: 400               # resamples of the test episodes for the 95 % intervals
 
+export:                        # validated artifacts (ONNX + torch.export) in models/export/<model>/
+  models: [forward, inverse, delay_rnn, dqn]
+  opset: 20
+  held_back_rows: 2048         # held-back rows (windows) for the numerical check
+  example_rows: 32             # kept in examples.npz for a runtime's self-test
+  tolerance:                   # largest |exported − in-memory| output on held-back inputs
+    forward_m: 1.0e-6          # 1 µm (float64); the tracker's noise is 100 µm
+    inverse_rad: 1.0e-6        # 1 µrad (float64); one encoder count is 63 µrad
+    delay_s: 1.0e-5            # 10 µs against the 2 ms control period
+    hidden: 1.0e-4             # the GRU's state and relative correction (dimensionless; a float32 graph)
+  closed_loop:                 # seed Table 4: the inverse model drives the simulated arm along the circle
+    enabled: true
+    radius_error_max_mm: 1.0   # the seed's network: 1.0 mm (rigid IK 6.7 mm)
+    centre_error_max_mm: 6.9   # the seed's network: 6.9 mm (rigid IK 24.7 mm)
+    rms_path_error_max_mm: 3.0
+    beat_rigid_ik: true        # and a smaller RMS path error than rigid IK on the same arm
+  dqn:                         # the DQN policy in its environment (one regime): exported return = in-memory
+    regime: variable
+    task: contour
+    seeds: [0, 1, 2]           # env.reset seeds (finetune trains on other streams)
+    return_abs: 1.0e-9
+    q_values: 1.0e-9           # float64 graph
 finetune:                      # seed 000's DQN (stage finetune)
   tasks: [hold, contour, press_turn]
   regimes: [constant, variable, burst, trace]   # trace: fit_delay.test_traces, evaluation only

@@ -24,6 +24,7 @@ STAGE_HELP = {
     "real": "the public real recordings (DaISy, KUKA KR300, TIAGo, SO-101): delays and models → real.json",
     "teleop-sim": "the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)",
     "fit-delay": "the delay estimator (GRU over the best baseline) against tuned baselines and the Bayes bound",
+    "export": "validated controller artifacts (ONNX + torch.export, metadata, checksums) → models/export/",
     "finetune": "train the residual DQN (branching dueling double-Q) in the simulated teleop loop; compare controllers",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
@@ -253,6 +254,39 @@ def _add_teleop(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=run_delay)
 
 
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = _stage_parser(
+        sub,
+        "export",
+        (
+            "Export the fitted models (export.models: forward, inverse, delay_rnn) as files a controller loads "
+            "without flexid: an ONNX graph (checked by onnx.checker, run by onnxruntime) and a torch.export "
+            "program each, with the scaling inside, fixed named inputs and outputs, the GRU's hidden state as an "
+            "explicit input and output, metadata.json (units, delays and lead assumed, dataset sha256, params, "
+            "code version, validation) and SHA256SUMS. The gate: exported and in-memory outputs agree on "
+            "held-back data within export.tolerance, and the inverse model drives the simulated arm along the "
+            "seed's circle (Table 4) within export.closed_loop; a model failing a check is not exported and the "
+            "stage fails naming the check and by how much. models/export/flexid_artifact.py loads an artifact "
+            "without flexid."
+        ),
+        "export.json",
+    )
+    p.add_argument("--models", type=Path, default=config.MODELS_DIR, help="folder holding the model folders")
+    p.add_argument(
+        "--aligned", type=Path, default=config.ALIGNED_DIR, help="the dataset forward/inverse were fitted on"
+    )
+    p.add_argument(
+        "--out", type=Path, default=config.MODELS_DIR / "export", help="artifact folder (replaced)"
+    )
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import export
+
+        export.main(args.params, args.models, args.aligned, args.out, args.metrics)
+
+    p.set_defaults(func=run)
+
+
 def _add_finetune(sub: argparse._SubParsersAction) -> None:
     p = _stage_parser(
         sub,
@@ -424,6 +458,30 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     t.set_defaults(func=run_teleop)
 
+    e = bench_sub.add_parser(
+        "export",
+        help="per-call latency of each exported artifact in onnxruntime and torch against its control period",
+        description=(
+            "Loads each artifact under --artifacts (checksums verified), and times single-sample calls in "
+            "onnxruntime, in the torch.export program and in the eager in-memory module, one thread each; prints "
+            "the median and p99 per call beside the control period (2 ms teleoperation, the encoder period for "
+            "the arm) and writes reports/bench/export.json."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    e.add_argument("--artifacts", type=Path, default=config.MODELS_DIR / "export", help="artifact folders")
+    e.add_argument(
+        "--models", type=Path, default=config.MODELS_DIR, help="model folders (for the eager module)"
+    )
+    e.add_argument("--calls", type=int, default=2000, help="timed calls per artifact and runtime")
+
+    def run_export(args: argparse.Namespace) -> None:
+        from pipeline.bench import export as bench_export
+
+        bench_export.main(args.artifacts, args.models, args.calls)
+
+    e.set_defaults(func=run_export)
+
     ft = bench_sub.add_parser(
         "finetune",
         help="DQN training throughput: env steps/s, gradient updates/s, 1 vs 2 vector environments",
@@ -465,6 +523,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_align(sub)
     _add_fit(sub)
     _add_teleop(sub)
+    _add_export(sub)
     _add_finetune(sub)
     _add_publish(sub)
     _add_bench(sub)
