@@ -27,6 +27,17 @@ setup() {
     touch "$VENV/.flexid-lock-$LOCK_HASH"
 }
 
+ensure_chromium() {
+    # the report's HTML is checked in headless Chromium (Debian's package; no browser download at run time)
+    command -v chromium >/dev/null || command -v chromium-browser >/dev/null && return
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "==> installing Debian's chromium (the report test renders the HTML report in it)"
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+    else
+        echo "warning: chromium is missing; install it (sudo apt-get install chromium) or the report test fails" >&2
+    fi
+}
+
 activate() {
     # shellcheck disable=SC1091
     source "$VENV/bin/activate"
@@ -41,13 +52,13 @@ cmd=${1:-help}
 shift || true
 case "$cmd" in
     pipeline)
-        setup; activate
+        setup; ensure_chromium; activate
         [ -d .git ] || { echo "error: dvc repro needs a git checkout (clone the repository)" >&2; exit 1; }
         dvc repro "$@"
         echo "==> done: datasets/ and models/ hold the outputs, reports/ the metrics and plots"
         ;;
     test)
-        setup; activate
+        setup; ensure_chromium; activate
         python -m pytest "$@"
         ;;
     lint)

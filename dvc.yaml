@@ -111,3 +111,30 @@ stages:
     metrics:
       - reports/metrics/delay_rnn.json:
           cache: false
+  report:
+    desc: model cards, dataset cards and the run report (Markdown + self-contained HTML) from the run's files
+    # it also reads dvc.lock for the stage graph as run (not a dep: dvc writes it as stages finish)
+    cmd: flexid report --metrics-dir reports/metrics --models models --datasets datasets/flexarm datasets/flexarm-aligned datasets/teleop --bench reports/bench --cards reports/cards --out reports/report.md --html reports/report.html
+    deps:
+      - pipeline/report
+      - pipeline/stages/report.py
+      - reports/metrics/simulate.json
+      - reports/metrics/ingest.json
+      - reports/metrics/align.json
+      - reports/metrics/fit.json
+      - reports/metrics/teleop.json
+      - reports/metrics/delay_rnn.json
+      - reports/bench
+      - models/forward
+      - models/inverse
+      - models/delay_rnn
+      - datasets/flexarm
+      - datasets/flexarm-aligned
+      - datasets/teleop
+    outs:
+      - reports/cards:
+          cache: false
+      - reports/report.md:
+          cache: false
+      - reports/report.html:
+          cache: false

@@ -22,6 +22,7 @@ STAGE_HELP = {
     "fit": "Levenberg–Marquardt forward (joints → tip) and inverse (tip → commands) networks → models/",
     "teleop-sim": "the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)",
     "fit-delay": "the GRU delay estimator on the teleop logs, against last-observed, EWMA and RLS baselines",
+    "report": "model cards, dataset cards and the run report (Markdown and self-contained HTML) from the run's files",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
 }
@@ -192,6 +193,53 @@ def _add_teleop(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=run_delay)
 
 
+def _add_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "report",
+        help=STAGE_HELP["report"],
+        description=(
+            "Write a model card for each model folder and a dataset card for each dataset (Hugging Face card "
+            "format, the cards `publish` uploads), and the run report (reports/report.md and a self-contained "
+            "reports/report.html: the stage graph, delays, lead sweep, fits, teleoperation, real data, each "
+            "beside the seed's number, and what the seeds claim that this run does not support). Every number "
+            "is read from the metrics, bench and model files; a missing one reads 'not measured'."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--metrics-dir", type=Path, default=config.METRICS_DIR, help="the metrics files to report")
+    p.add_argument("--models", type=Path, default=config.MODELS_DIR, help="folder of model folders")
+    p.add_argument(
+        "--datasets",
+        type=Path,
+        nargs="*",
+        default=[config.DATASET_DIR, config.ALIGNED_DIR, config.TELEOP_DIR],
+        help="LeRobot dataset folders to write cards for",
+    )
+    p.add_argument("--bench", type=Path, default=Path("reports/bench"), help="folder of benchmark files")
+    p.add_argument("--lock", type=Path, default=Path("dvc.lock"), help="dvc.lock of the run")
+    p.add_argument(
+        "--cards", type=Path, default=Path("reports/cards"), help="folder for the cards (replaced)"
+    )
+    p.add_argument("--out", type=Path, default=Path("reports/report.md"), help="the Markdown report")
+    p.add_argument("--html", type=Path, default=Path("reports/report.html"), help="the HTML report")
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import report
+
+        report.run(
+            args.metrics_dir,
+            args.models,
+            args.datasets,
+            args.bench,
+            args.lock,
+            args.cards,
+            args.out,
+            args.html,
+        )
+
+    p.set_defaults(func=run)
+
+
 def _add_publish(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "publish",
@@ -348,6 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_align(sub)
     _add_fit(sub)
     _add_teleop(sub)
+    _add_report(sub)
     _add_publish(sub)
     _add_bench(sub)
     return parser

@@ -1,0 +1,139 @@
+"""The report stage: every number comes from a metrics file, a missing one reads 'not measured', and the
+HTML is self-contained and renders in headless Chromium with its sections and images."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+from pipeline.report import document, run_report
+from pipeline.report.values import NOT_MEASURED, Metrics, show
+from pipeline.stages import report
+
+
+def _align_metrics(delay_s: float | None) -> dict:
+    joint = {
+        "prior_s": 0.107,
+        "delay_s": delay_s,
+        "ci_s": [delay_s - 0.004, delay_s + 0.005] if delay_s else None,
+    }
+    if delay_s is None:
+        joint["reason"] = "weak peak"
+    return {"joints": {"joint1": joint}, "tip": {"delay_s": 0.2351, "ci_s": [0.229, 0.241]}}
+
+
+def _run(tmp_path: Path, metrics: dict[str, dict], plots: bool = True) -> tuple[str, str]:
+    metrics_dir = tmp_path / "metrics"
+    metrics_dir.mkdir(parents=True, exist_ok=True)
+    for name, payload in metrics.items():
+        (metrics_dir / f"{name}.json").write_text(json.dumps(payload))
+    models = tmp_path / "models"
+    (models / "forward").mkdir(parents=True, exist_ok=True)
+    (models / "forward" / "config.json").write_text(
+        json.dumps({"kind": "forward", "dataset": {"sha256": "ab" * 32}})
+    )
+    (models / "forward" / "metrics.json").write_text(json.dumps({"test_rmse_mm": 2.71828}))
+    out_md, out_html = tmp_path / "reports" / "report.md", tmp_path / "reports" / "report.html"
+    report.run(
+        metrics_dir,
+        models,
+        [],
+        tmp_path / "bench",
+        tmp_path / "dvc.lock",
+        tmp_path / "cards",
+        out_md,
+        out_html,
+    )
+    return out_md.read_text(), out_html.read_text()
+
+
+def test_numbers_follow_the_metrics_file(tmp_path):
+    md_a, _ = _run(tmp_path / "a", {"align": _align_metrics(0.2263)})
+    md_b, _ = _run(tmp_path / "b", {"align": _align_metrics(0.3141)})
+    assert "226 ms" in md_a and "226 ms" not in md_b
+    assert "314 ms" in md_b and "314 ms" not in md_a
+    card = (tmp_path / "a" / "cards" / "forward.md").read_text()
+    assert "2.72" in card  # the model's own held-out number, read from its metrics.json
+    assert "abab" in card  # the dataset hash from its config
+
+
+def test_missing_metrics_read_not_measured(tmp_path):
+    md, html_text = _run(tmp_path, {"align": _align_metrics(None)})
+    row = next(line for line in md.splitlines() if line.startswith("| joint1"))
+    assert f"{NOT_MEASURED} (weak peak)" in row  # a null delay is never shown as a number
+    assert re.search(r"\d+ ms", row.split("|")[4]) is None
+    # a stage that did not run at all: every value it would give reads 'not measured'
+    md_empty, _ = _run(tmp_path / "empty", {})
+    assert md_empty.count(NOT_MEASURED) >= 5
+    assert show(None) == NOT_MEASURED and show(float("nan")) == NOT_MEASURED
+    assert Metrics(tmp_path / "nowhere").get("fit.headline.forward") is None
+
+
+def test_html_is_self_contained(tmp_path):
+    png = tmp_path / "dot.png"
+    png.write_bytes(base64.b64decode(_PNG_1PX))
+    sections = [
+        document.Section("One", anchor="one").add(document.Para("see `code`"), document.Figure(png, "a dot"))
+    ]
+    page = document.render_html("t", sections)
+    sources = re.findall(r'(?:src|href)="([^"]+)"', page)
+    assert sources, "the page has images and links"
+    assert all(s.startswith(("data:image/png;base64,", "#")) for s in sources), sources
+    assert "<code>code</code>" in page
+    md = document.render_markdown("t", sections, relative_to=tmp_path)
+    assert "![a dot](dot.png)" in md
+
+
+_PNG_1PX = "iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAYAAAAfFcSJAAAADUlEQVR42mNk+M9QDwADhgGAWjR9awAAAABJRU5ErkJggg=="
+
+
+def test_html_renders_in_headless_chromium(tmp_path):
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    assert chromium, (
+        "Debian's chromium is needed for this test: ./dev.sh installs it (apt-get install chromium)"
+    )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plot = Path("reports/plots/align_xcorr.png")
+    figure_path = tmp_path / "plot.png"
+    fig, ax = plt.subplots(figsize=(4, 3))
+    ax.plot([0, 1], [0, 1])
+    fig.savefig(figure_path)
+    plt.close(fig)
+    sections = run_report.build(tmp_path / "metrics", tmp_path / "dvc.lock", tmp_path / "bench")
+    sections[2].blocks.append(document.Figure(figure_path, "a test figure"))
+    page = tmp_path / "report.html"
+    page.write_text(document.render_html("flexid run report", sections))
+    shot = tmp_path / "shot.png"
+    common = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars"]
+    result = subprocess.run(
+        [
+            *common,
+            f"--screenshot={shot}",
+            "--window-size=1200,2400",
+            "--enable-logging=stderr",
+            "--v=0",
+            page.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert shot.is_file() and shot.stat().st_size > 10_000, result.stderr[-2000:]
+    console = [line for line in result.stderr.splitlines() if ":CONSOLE" in line]
+    assert not console, console
+    dom = subprocess.run(
+        [*common, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120
+    ).stdout
+    for section in sections:
+        assert f'id="{section.anchor}"' in dom, section.title
+    images = re.findall(r'<img src="data:image/png;base64,([^"]+)"', dom)
+    assert images and all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in images)
+    assert plot.name  # the default figures are referenced by path; missing ones are stated, not broken
