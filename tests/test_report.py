@@ -62,7 +62,7 @@ def test_numbers_follow_the_metrics_file(tmp_path):
 
 
 def test_missing_metrics_read_not_measured(tmp_path):
-    md, html_text = _run(tmp_path, {"align": _align_metrics(None)})
+    md, _ = _run(tmp_path, {"align": _align_metrics(None)})
     row = next(line for line in md.splitlines() if line.startswith("| joint1"))
     assert f"{NOT_MEASURED} (weak peak)" in row  # a null delay is never shown as a number
     assert re.search(r"\d+ ms", row.split("|")[4]) is None
