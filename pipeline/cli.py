@@ -21,7 +21,7 @@ STAGE_HELP = {
     "align": "per-joint delays (wave prior + cross-correlation), tracker clock offset, lead sweep, aligned dataset",
     "fit": "Levenberg–Marquardt forward (joints → tip) and inverse (tip → commands) networks → models/",
     "teleop-sim": "the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)",
-    "fit-delay": "the GRU delay estimator on the teleop logs, against last-observed, EWMA and RLS baselines",
+    "fit-delay": "the delay estimator (GRU over the best baseline) against tuned baselines and the Bayes bound",
     "report": "model cards, dataset cards and the run report (Markdown and self-contained HTML) from the run's files",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
@@ -76,15 +76,26 @@ def _add_ingest(sub: argparse._SubParsersAction) -> None:
             "declared stream (topic/field/column, unit, clock offset) onto one fixed-rate time base (low-pass "
             "before decimation, linear interpolation, never across a gap longer than ingest.max_gap_s: such "
             "frames are flagged in <feature>_valid) and write a LeRobot v3 dataset with provenance in "
-            "meta/flexid.json. `--inspect FILE` lists what a file holds, to help write the mapping."
+            "meta/flexid.json. `--inspect FILE` lists what a file holds (a .mat's time fields, rate and "
+            "orientation; a LeRobot dataset from any of its files), to help write the mapping. Every key of "
+            "ingest.streams[], by format: README.md, section 'Stream keys' (the same table: --keys). A first "
+            "real rig, step by step: README.md, 'Your own rig in ten minutes'."
         ),
         "ingest.json",
         params_help="parameter file (its ingest section)",
     )
     p.add_argument("--out", type=Path, default=config.DATASET_DIR, help="dataset folder (replaced)")
     p.add_argument("--inspect", type=Path, metavar="FILE", help="list topics/columns/fields of FILE and exit")
+    p.add_argument(
+        "--keys", action="store_true", help="print every stream key, by format (the README's table) and exit"
+    )
 
     def run(args: argparse.Namespace) -> None:
+        if args.keys:
+            from pipeline.sources.keys import stream_keys_table
+
+            print(stream_keys_table())
+            return
         if args.inspect is not None:
             from pipeline.sources import registry
 
@@ -176,19 +187,21 @@ def _add_teleop(sub: argparse._SubParsersAction) -> None:
         sub,
         "fit-delay",
         (
-            "Train a GRU that reads a window of packet timing and force errors and predicts the current one-way "
-            "delay, on the teleop logs; compare it on held-back episodes with the last observed delay, TCP's "
-            "smoothed estimate and recursive least squares (MAE per regime). Parameters: fit_delay."
+            "Simulate the link packet by packet as the operator station sees it (unsynchronised clocks, losses, "
+            "reordering) under the synthetic regimes and replayed real round-trip traces; tune last-observed, "
+            "RFC 6298 SRTT, packet-age-aware, sliding-median and horizon-RLS baselines on training episodes; train "
+            "a GRU that corrects the best of them (several seeds); score all on held-out episodes and held-out "
+            "traces (MAE, p95, bootstrap intervals, ratio to the Bayes-optimal bound). Parameters: fit_delay and "
+            "the channel in teleop."
         ),
         "delay_rnn.json",
     )
-    d.add_argument("--dataset", type=Path, default=config.TELEOP_DIR, help="the teleop dataset")
     d.add_argument("--models", type=Path, default=config.MODELS_DIR, help="folder for models/delay_rnn")
 
     def run_delay(args: argparse.Namespace) -> None:
         from pipeline.stages import fit_delay
 
-        fit_delay.main(args.params, args.dataset, args.models, args.metrics)
+        fit_delay.main(args.params, args.models, args.metrics)
 
     d.set_defaults(func=run_delay)
 
