@@ -143,6 +143,54 @@ def lead_sweep(m: Metrics) -> Section:
     return section
 
 
+def delay_estimator(m: Metrics) -> Section:
+    section = Section("The network-delay estimator (seed 000's RNN)", anchor="delay")
+    groups = m.get("delay_rnn.groups") or {}
+    rows = []
+    for name, group in groups.items():
+        best = group.get("best_baseline")
+        estimators = group.get("estimators") or {}
+        base = estimators.get(best) or {}
+        gru = estimators.get("gru_seed0") or {}
+        rows.append(
+            [
+                name,
+                show(best),
+                f"{show(base.get('mae_ms'), 'ms')} {show(base.get('mae_ci95_ms'))}",
+                f"{show(gru.get('mae_ms'), 'ms')} {show(gru.get('mae_ci95_ms'))}",
+                show((group.get("gru_over_seeds") or {}).get("mae_ms_mean"), "ms"),
+                show(group.get("bound_mae_ms"), "ms") if not name.startswith("trace") else "none known",
+                show(gru.get("ratio_to_best_baseline")),
+                show(gru.get("ratio_to_bound")),
+                show(group.get("gru_beats_best_baseline_every_seed")),
+            ]
+        )
+    section.add(
+        Para(f"Target: {show(m.get('delay_rnn.target')).rstrip('.')}."),
+        Table(
+            [
+                "regime / test trace",
+                "best baseline",
+                "its MAE [95 %]",
+                "GRU MAE [95 %] (seed 0)",
+                "GRU mean over seeds",
+                "bound (Bayes)",
+                "GRU / best",
+                "GRU / bound",
+                "GRU beats best, every seed",
+            ],
+            rows or [[NOT_MEASURED] * 9],
+            "Held-out MAE of the delay estimate, bootstrap intervals over episodes",
+        ),
+        Para(
+            f"Seed 000 reports an RNN MAE of {SEED_000['delay_rnn_mae_ms']} ms without saying what it predicts or "
+            "on which network; the table above is on held-out episodes and, for the traces, on networks not seen "
+            "in training."
+        ),
+    )
+    return section
+
+
 def claims_not_supported(m: Metrics) -> Section:
     section = Section("What the seeds claim that this run does not support", anchor="claims")
     section.add(Para("The seeds' own inconsistencies, from their printed numbers:"))
@@ -188,6 +236,7 @@ def build(
 ) -> list[Section]:
     m = Metrics(metrics_dir)
     sections = [stage_graph(lock_path), simulated_rig(m), delays(m), lead_sweep(m)]
+    sections += [delay_estimator(m)]
     sections += extra or []
     sections += [claims_not_supported(m), benchmarks(bench_dir)]
     sections.append(
