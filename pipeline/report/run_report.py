@@ -191,6 +191,247 @@ def delay_estimator(m: Metrics) -> Section:
     return section
 
 
+def _mean_ci(node: dict | None, unit: str) -> str:
+    node = node or {}
+    return f"{show(node.get('mean'), unit)} {show(node.get('ci95'))}" if node else NOT_MEASURED
+
+
+def fits(m: Metrics) -> Section:
+    section = Section("Fits on held-out episodes (seed 001's networks)", anchor="fits")
+    models = m.get("fit.models") or {}
+    rows, paired = [], []
+    for name, model in models.items():
+        loeo = (model.get("loeo") or {}) if isinstance(model, dict) else {}
+        summary = (loeo.get("summary") or {}).get("free_run") or {}
+        output_units = {o.get("unit") for o in ((model.get("spec") or {}).get("outputs") or [])}
+        unit = next(iter(output_units)) if len(output_units) == 1 else ""
+        if unit == "m" and "Euclidean" in str(loeo.get("metric", "")):
+            unit = "mm"  # a position's error is reported as the Euclidean distance in mm
+        rows.append(
+            [
+                name,
+                show((model.get("spec") or {}).get("structure")),
+                show(loeo.get("folds")),
+                _mean_ci(summary.get("network"), unit),
+                _mean_ci(summary.get("linear"), unit),
+                _mean_ci(summary.get("trivial"), unit),
+                _mean_ci(summary.get("unaligned"), unit),
+            ]
+        )
+        differences = ((loeo.get("paired_differences") or {}).get("free_run")) or {}
+        for other, diff in differences.items():
+            paired.append([name, other.replace("_", " "), _mean_ci(diff, unit)])
+        losses = ((model.get("test") or {}).get("network_loses_to")) or []
+        for loss in losses:
+            section.add(Para(f"{name}: the network loses to a baseline: {loss}."))
+    section.add(
+        Para(
+            f"Metric: {show(m.get('fit.models.forward.loeo.metric'))}. Leave-one-episode-out folds; mean and 95 % "
+            "interval over folds. The frame-random split, which leaks neighbouring frames into the test set, is "
+            "not used for any number here."
+        ),
+        Table(
+            [
+                "model",
+                "structure",
+                "folds",
+                "network",
+                "linear (same regressors)",
+                "trivial",
+                "network on unaligned data",
+            ],
+            rows or [[NOT_MEASURED] * 7],
+            "Free-run test error by leave-one-episode-out",
+        ),
+        Table(
+            ["model", "paired difference", "mean [95 %] (below zero: the network is better)"],
+            paired or [[NOT_MEASURED] * 3],
+        ),
+        Para(
+            f"Seed 001's Table 3 at its best lead: forward test MSE {SEED_001['forward_test_mse']['0.29']} and "
+            f"inverse {SEED_001['inverse_test_mse']['0.29']} (units not stated; on a random 70/15/15 split of one "
+            "recording, where test frames neighbour training frames)."
+        ),
+        Figure(Path("reports/plots/fit_predictions.png"), "Predicted against measured on held-out data"),
+        Figure(Path("reports/plots/fit_training.png"), "Training and validation error by epoch"),
+    )
+    return section
+
+
+def closed_loop(m: Metrics) -> Section:
+    section = Section("The closed loop on the seed's circle (seed 001's Table 4)", anchor="circle")
+    rows = []
+    for key, label in (
+        ("inverse_model", "inverse model (exported ONNX)"),
+        ("rigid_ik", "rigid inverse kinematics"),
+        ("desired", "desired"),
+    ):
+        here = m.get(f"export.closed_loop.{key}") or {}
+        seed = SEED_001["circle"][
+            "network" if key == "inverse_model" else "inverse_kinematics" if key == "rigid_ik" else "desired"
+        ]
+        rows.append(
+            [
+                label,
+                show(here.get("centre_yz_m"), "m", digits=4),
+                show(here.get("radius_m"), "m", digits=4),
+                show(here.get("radius_error_mm"), "mm"),
+                show(here.get("centre_error_mm"), "mm"),
+                show(here.get("rms_path_error_mm"), "mm"),
+                show(seed["centre_yz_m"], "m", digits=4),
+                show(seed["radius_m"], "m", digits=4),
+            ]
+        )
+    section.add(
+        Table(
+            [
+                "controller",
+                "centre (Y, Z)",
+                "radius",
+                "radius error",
+                "centre error",
+                "RMS path error",
+                "seed: centre",
+                "seed: radius",
+            ],
+            rows,
+            "Circle fitted to the tracked tip path, this run against the seed's Table 4",
+        ),
+        Para(show(m.get("export.closed_loop.note"))),
+    )
+    return section
+
+
+def teleoperation(m: Metrics) -> Section:
+    section = Section("Teleoperation under delay (seed 000's table)", anchor="teleop")
+    labels = {
+        "no_comp": "no compensation",
+        "smith": "Smith predictor",
+        "shifted_ff": "shifted feedforward",
+        "flexid": "flexid (feedforward + DQN)",
+        "floor": "zero-delay floor",
+    }
+    for regime, block in (m.get("finetune.per_regime") or {}).items():
+        rows = []
+        for name, c in (block.get("controllers") or {}).items():
+            rows.append(
+                [
+                    labels.get(name, name),
+                    _mean_ci(c.get("force_rms_n"), "N"),
+                    _mean_ci(c.get("joint_rms_rad"), "rad"),
+                    _mean_ci(c.get("energy_nm2s"), "N·m²·s"),
+                    show(c.get("diverged_fraction")),
+                    show(c.get("saturated_fraction")),
+                ]
+            )
+        seed = SEED_000["dqn"].get(regime)
+        if seed:
+            rows.append(
+                [
+                    "seed 000's DQN (claimed)",
+                    show(seed["force_rms_n"], "N"),
+                    show(seed["joint_rms_rad"], "rad"),
+                    show(seed["energy"], "N²·m²·s"),
+                    "-",
+                    "-",
+                ]
+            )
+        if regime == "variable":
+            smith = SEED_000["smith_variable"]
+            rows.append(
+                [
+                    "seed 000's Smith (claimed)",
+                    show(smith["force_rms_n"], "N"),
+                    show(smith["joint_rms_rad"], "rad"),
+                    show(smith["energy"], "N²·m²·s"),
+                    "-",
+                    "-",
+                ]
+            )
+        versus = block.get("flexid_vs_smith") or {}
+        section.add(
+            Table(
+                ["controller", "force error E_f", "joint error E_q", "energy", "diverged", "saturated"],
+                rows,
+                f"{regime} delay: mean [95 %] over seeded trials on randomised robots never trained on",
+            ),
+            Para(
+                f"flexid − Smith ({show(versus.get('metric'))}, paired over the same seeds): "
+                f"{show((versus.get('difference') or {}).get('mean'))} {show((versus.get('difference') or {}).get('ci95'))}, "
+                f"p = {show(versus.get('p_value'))}."
+            ),
+        )
+    for item in m.get("finetune.seed_inconsistencies") or []:
+        section.add(Para("Seed 000: " + str(item)))
+    section.add(
+        Figure(
+            Path("reports/plots/finetune_force_error.png"),
+            "Force error over time under variable delay (seed 000's Figure 1)",
+        )
+    )
+    return section
+
+
+def real_data(m: Metrics) -> Section:
+    section = Section("Real recordings (../shared/data/real)", anchor="real")
+    arx = m.get("real.daisy_robot_arm.arx") or {}
+    rows = [
+        [name, show(v.get("one_step_fit_percent"), "%"), show(v.get("free_run_fit_percent"), "%")]
+        for name, v in arx.items()
+    ]
+    rows.append(
+        [
+            "flexid NARX",
+            show(m.get("real.daisy_robot_arm.narx.fit_percent.one_step"), "%"),
+            show(m.get("real.daisy_robot_arm.narx.fit_percent.free_run"), "%"),
+        ]
+    )
+    section.add(
+        Table(
+            ["DaISy robot arm model", "one-step fit", "free-run fit"],
+            rows,
+            "DaISy: first half estimation, second half validation",
+        ),
+        Para(show(m.get("real.daisy_robot_arm.verdict"))),
+    )
+    kuka_rows = []
+    for axis, motor in (m.get("real.kuka_kr300.motor_to_link") or {}).items():
+        command = (m.get("real.kuka_kr300.command_to_link") or {}).get(axis) or {}
+        kuka_rows.append(
+            [
+                axis,
+                show(motor.get("delay_s"), "ms", 1e3)
+                if motor.get("delay_s") is not None
+                else f"{NOT_MEASURED}: {motor.get('no_reliable_estimate', '')}",
+                show(motor.get("ci_s"), "ms", 1e3),
+                show(command.get("delay_s"), "ms", 1e3),
+                show(command.get("ci_s"), "ms", 1e3),
+            ]
+        )
+    section.add(
+        Table(
+            ["KUKA KR300 axis", "motor → link", "95 %", "command → link", "95 %"],
+            kuka_rows or [[NOT_MEASURED] * 5],
+        )
+    )
+    for key, title in (("tiago", "TIAGo desired → actual"), ("so101", "SO-101 leader → follower")):
+        block = m.get(f"real.{key}") or {}
+        pairs = next((v for v in block.values() if isinstance(v, dict)), {})
+        delay_rows = [
+            [
+                joint,
+                show(d.get("delay_s"), "ms", 1e3) if d.get("delay_s") is not None else NOT_MEASURED,
+                show(d.get("ci_s"), "ms", 1e3),
+            ]
+            for joint, d in pairs.items()
+            if isinstance(d, dict)
+        ]
+        section.add(Table([title, "delay", "95 %"], delay_rows or [[NOT_MEASURED] * 3]))
+    for name, reason in (m.get("real.refusals") or {}).items():
+        section.add(Para(f"Refused: {name}: {reason}"))
+    return section
+
+
 def claims_not_supported(m: Metrics) -> Section:
     section = Section("What the seeds claim that this run does not support", anchor="claims")
     section.add(Para("The seeds' own inconsistencies, from their printed numbers:"))
@@ -236,7 +477,7 @@ def build(
 ) -> list[Section]:
     m = Metrics(metrics_dir)
     sections = [stage_graph(lock_path), simulated_rig(m), delays(m), lead_sweep(m)]
-    sections += [delay_estimator(m)]
+    sections += [fits(m), closed_loop(m), delay_estimator(m), teleoperation(m), real_data(m)]
     sections += extra or []
     sections += [claims_not_supported(m), benchmarks(bench_dir)]
     sections.append(
