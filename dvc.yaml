@@ -9,6 +9,7 @@ stages:
       - pipeline/params.py
     params:
       - seed
+      - rig
       - simulate
     outs:
       - datasets/raw
@@ -45,7 +46,8 @@ stages:
     params:
       - seed
       - align
-      - simulate.rig
+      - rig                            # the arm's geometry (forward kinematics, wave priors), not the simulation
+      - ingest.streams                 # the clock offsets ingest assumed
     outs:
       - datasets/flexarm-aligned
       - reports/plots/align_xcorr.png:
@@ -56,7 +58,7 @@ stages:
       - reports/metrics/align.json:
           cache: false
   fit:
-    desc: Levenberg–Marquardt forward and inverse networks (with and without alignment) → models/
+    desc: networks by feature name (forward, inverse; by episode, LOEO interval, baselines beside) → models/
     cmd: flexid fit --params params.yaml --aligned datasets/flexarm-aligned --unaligned datasets/flexarm --models models --metrics reports/metrics/fit.json --plots reports/plots
     deps:
       - datasets/flexarm-aligned
@@ -76,6 +78,26 @@ stages:
           cache: false
     metrics:
       - reports/metrics/fit.json:
+          cache: false
+  real:
+    desc: public real recordings (DaISy, KUKA KR300, TIAGo, SO-101) through ingest, align, fit → real.json
+    cmd: flexid real --params params.yaml --metrics reports/metrics/real.json
+    deps:
+      - ${real.root}
+      - pipeline/nn
+      - pipeline/stages/real.py
+      - pipeline/stages/fit.py
+      - pipeline/stages/ingest.py
+      - pipeline/stages/align.py
+      - pipeline/sources
+      - pipeline/align
+      - pipeline/params.py
+    params:
+      - seed
+      - real
+      - fit
+    metrics:
+      - reports/metrics/real.json:
           cache: false
   teleop-sim:
     desc: the simulated iiwa 7 R800 under network delay (synthetic regimes and real round-trip traces) → teleop logs (datasets/teleop, LeRobot v3)
@@ -117,9 +139,36 @@ stages:
     metrics:
       - reports/metrics/delay_rnn.json:
           cache: false
+  finetune:
+    desc: residual branching dueling double DQN in the simulated teleop loop, against no compensation, Smith predictor, shifted feedforward and the zero-delay floor → models/dqn
+    cmd: flexid finetune --params params.yaml --models models --metrics reports/metrics/finetune.json --plots reports/plots --delay-model models/delay_rnn
+    deps:
+      - models/delay_rnn
+      - pipeline/rl
+      - pipeline/sim/iiwa.py
+      - pipeline/sim/network.py
+      - pipeline/sim/teleop.py
+      - pipeline/nn/delay_rnn.py
+      - pipeline/delay
+      - pipeline/sim/rtt_traces.py
+      - pipeline/stages/finetune.py
+      - pipeline/assets
+      - pipeline/params.py
+    params:
+      - seed
+      - finetune
+    outs:
+      - models/dqn
+      - reports/plots/finetune_learning.png:
+          cache: false
+      - reports/plots/finetune_force_error.png:
+          cache: false
+    metrics:
+      - reports/metrics/finetune.json:
+          cache: false
   report:
     desc: model cards, dataset cards and the run report (Markdown + self-contained HTML) from the run's files
-    # it also reads dvc.lock for the stage graph as run (not a dep: dvc writes it as stages finish)
+    # it also reads dvc.lock for the stage graph as run (not a dep: dvc writes it as the stages finish)
     cmd: flexid report --metrics-dir reports/metrics --models models --datasets datasets/flexarm datasets/flexarm-aligned datasets/teleop --bench reports/bench --cards reports/cards --out reports/report.md --html reports/report.html
     deps:
       - pipeline/report
@@ -128,12 +177,15 @@ stages:
       - reports/metrics/ingest.json
       - reports/metrics/align.json
       - reports/metrics/fit.json
+      - reports/metrics/real.json
       - reports/metrics/teleop.json
       - reports/metrics/delay_rnn.json
+      - reports/metrics/finetune.json
       - reports/bench
       - models/forward
       - models/inverse
       - models/delay_rnn
+      - models/dqn
       - datasets/flexarm
       - datasets/flexarm-aligned
       - datasets/teleop

@@ -4,34 +4,37 @@
 
 seed: 0                        # every random choice (excitations, sensor noise, dropouts) derives from this
 
+rig:                           # the arm as built: simulate builds its model from it, align reads it for the
+                               # forward kinematics and the wave priors (a real rig puts its own here)
+  shoulder_height_m: 0.5
+  links:
+    - name: link1
+      material: stainless steel
+      length_m: 0.44
+      radius_m: 0.005        # seed Table 1: 0.0005 m (a 1 mm bar cannot carry the elbow motor; 5 mm meant)
+      youngs_modulus_pa: 193.0e9
+      shear_modulus_pa: 74.0e9
+      density_kg_m3: 8000
+      elements: 4
+    - name: link2
+      material: aluminium
+      length_m: 0.44
+      radius_m: 0.004        # seed Table 1: 0.004 m
+      youngs_modulus_pa: 69.0e9
+      shear_modulus_pa: 26.0e9
+      density_kg_m3: 2700
+      elements: 4
+
 simulate:
   step_s: 0.002                # solver step; the tip moves < 1 mm between 0.5 and 5 ms steps (flexid bench simulate)
   newton_tolerance: 1.0e-6
   joint_delay_s: [0.0, 0.0, 0.0]   # pure transport delay on each joint's command, inside the rig
-  # "sane" uses the rig below. "seed_table1" puts the seed's Table 1 over it (link 1 radius 0.0005 m,
+  # "sane" uses `rig` and the rig below. "seed_table1" puts the seed's Table 1 over them (link 1 radius 0.0005 m,
   # drive springs 23, 1.6e-4, 0.71e-4 N·m/rad): not physical, the arm collapses, and the stage says so.
   rig_preset: sane
   rig:
-    shoulder_height_m: 0.5
     gravity_m_s2: 9.81
     tip_mass_kg: 0.1           # the seed adds "a weight at the tip" without a value
-    links:
-      - name: link1
-        material: stainless steel
-        length_m: 0.44
-        radius_m: 0.005        # seed Table 1: 0.0005 m (a 1 mm bar cannot carry the elbow motor; 5 mm meant)
-        youngs_modulus_pa: 193.0e9
-        shear_modulus_pa: 74.0e9
-        density_kg_m3: 8000
-        elements: 4
-      - name: link2
-        material: aluminium
-        length_m: 0.44
-        radius_m: 0.004        # seed Table 1: 0.004 m
-        youngs_modulus_pa: 69.0e9
-        shear_modulus_pa: 26.0e9
-        density_kg_m3: 2700
-        elements: 4
     joints:
       names: [joint1, joint2, joint3]
       gear_ratio: [100, 100, 100]                            # CSF-40/17/14-100 harmonic drives
@@ -69,9 +72,9 @@ simulate:
     settle_s: 1.0
     ramp_s: 0.5
   excitation:
-    count: 2
+    count: 9                   # with the circle, 10 episodes: enough for leave-one-episode-out intervals
     kind: smooth_random        # or multisine
-    duration_s: 20.0
+    duration_s: 10.0
     bandwidth_hz: 1.0
     amplitude_rad: [0.3, 0.2, 0.3]
     settle_s: 1.0
@@ -120,8 +123,7 @@ ingest:
       format: motive_csv
       rigid_body: tip
       field: position
-      names: [x, y, z]
-      clock_offset_s: -0.0137  # the tracker's clock runs 13.7 ms ahead of the rig's (align estimates it)
+      names: [x, y, z]         # its clock offset is unknown, as on a real rig: align estimates it and applies it
 
 align:
   repo_id: flexid/flexarm-aligned
@@ -138,22 +140,37 @@ align:
   bootstrap: 200
   block_s: 1.0
   clock_offset_max_s: 0.1
+  consistency_windows: 4       # estimate on 4 equal parts too; parts that disagree flag the joint non-stationary
   lead_sweep:                  # the seed's Table 3, with a quick least-squares forward model
-    offsets_s: [-0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03]
-    include_s: [0.28, 0.29, 0.30]
+    range_s: [0.0, 0.6]        # a grid that does not presuppose the answer ...
+    step_s: 0.01
+    include_s: [0.28, 0.29, 0.30]   # ... and the seed's candidates
     poly_degree: 3
     split: [0.7, 0.15, 0.15]   # the seed's random split
+    bootstrap: 1000            # paired intervals of the best lead against its neighbours
 
 fit:
   # "default": the network and trainlm settings below. "seed": the seed's ten hidden layers and its
   # trainlm settings (5000 epochs, min gradient 1e-15, 1000 validation failures, mu max 1e60)
   preset: default
+  # Models by feature name (and channel: names from meta/info.json, or indices): any number of inputs and
+  # outputs, units from meta/flexid.json. input_taps [0] and no output_taps: the static map; more input
+  # taps: a time-delay network; output_taps (frames, >= 1): NARX. training: series_parallel (LM on
+  # measured past outputs) or free_run (then also Adam on the simulation error over short horizons).
+  models:
+    - name: forward            # commanded joint angles -> tracked tip (m)
+      inputs: [{feature: action}]
+      outputs: [{feature: observation.tip_position}]
+      input_taps: [0, 5, 10, 20, 40]   # 0.4 s of command history: a servo lag is a filter, not a delay
+    - name: inverse            # desired tip -> joint commands (rad)
+      inputs: [{feature: observation.tip_position}]
+      outputs: [{feature: action}]
+      input_taps: [0, 5, 10, 20, 40]
   network:
-    hidden: [20]               # one hidden layer; the seed's ten-layer network is fitted beside it
+    hidden: [10]               # one hidden layer of 10 (193 weights for 15 regressors and 3 outputs)
     activation: logsig         # sigmoid hidden layers, linear output, scaling to [-1, 1]
-    taps: [0, 5, 10, 20, 40]   # NARX input history in frames (0.4 s): a servo lag is a filter, not a delay
   lm:                          # MATLAB trainlm's defaults, but epochs (trainlm: 1000), to keep the pipeline within minutes
-    epochs: 400
+    epochs: 100                # validation-stopped folds take 20-100; the cap keeps the stage within budget
     goal: 0.0
     min_grad: 1.0e-7
     mu: 1.0e-3
@@ -163,13 +180,46 @@ fit:
     max_fail: 6
     time_s: 3600               # a safety net only: a fit stopped by the clock is not reproducible
     chunk_rows: 4096
-  split: random                # the seed's 70/15/15 random split for the exported models; contiguous beside it
+  free_run:                    # for models with training: free_run
+    horizon_frames: 50
+    epochs: 100
+    lr: 1.0e-3
+    max_fail: 10
+  # auto: by episode (train/val/test episodes disjoint) with >= 3 episodes, else contiguous blocks
+  # separated by the model's memory. The frame-random split leaks neighbouring frames: comparison only.
+  split: auto
   fractions: [0.7, 0.15, 0.15]
-  dual_input_inverse: false    # the seed's proposal: desired tip and measured motor angles as inputs
-  compare_unaligned: true
-  compare_static: true         # the seed's static map (taps [0]) beside the NARX default
-  compare_seed_network: true
-  seed_network_epochs: 60       # the ten-layer network is slow (about 3 epochs/s here)
+  loeo: true                   # headline: leave-one-episode-out, mean and 95 % interval over folds
+  loeo_max_folds: 5            # folds 0-4 (episode k tested, k+1 validates); more folds: a tighter interval, more time
+  compare_unaligned: true      # paired per fold: what alignment buys
+  compare_static: false        # the seed's static map (taps [0]) beside, paired per fold (costs a fit per fold)
+  compare_seed_network: false  # the seed's ten-layer network, epoch-capped, paired per fold (slow)
+  compare_random_split: false  # the seed's frame-random split, labelled as leaking
+  seed_network_epochs: 60      # the ten-layer network is slow (about 3 epochs/s here)
+  anchors:                     # the field's tools on the same split: SysIdentPy NARX (FROLS) and N4SID
+    sysidentpy: true
+    sysidentpy_degree: 2
+    sysidentpy_ylag: 2
+    sysidentpy_xlag: 2
+    sysidentpy_terms: 10
+    n4sid: true
+    n4sid_order: 6
+    n4sid_block_rows: 20       # 10 gives an unstable A on DaISy (|eigenvalue| 1.05 at order 6); 20 a stable one
+
+evaluate:                      # `flexid evaluate`: a saved model on any dataset with the same features
+  model: models/forward
+  dataset: datasets/flexarm-aligned
+  episodes: all                # or a list of episode indices
+
+real:                          # stage `real`: public real recordings -> reports/metrics/real.json
+  root: ../shared/data/real
+  daisy_order: 6               # DaISy NARX: input and output taps 1..6 (the anchors get the same orders)
+  daisy_hidden: [4]            # tansig units
+  daisy_epochs: 500
+  daisy_max_fail: 50
+  max_lag_s: 0.1               # KUKA delay window: the transmission's lag is a few ms
+  kuka_taps: [0, 5, 10, 20]    # reference history in frames at 250 Hz (80 ms)
+  fractions: [0.6, 0.2, 0.2]   # KUKA: contiguous blocks, separated by the model's memory
 
 teleop:                        # seed 000: the iiwa 7 R800 behind a network channel
   repo_id: flexid/teleop
@@ -207,3 +257,29 @@ fit_delay:
   rls_orders: [1, 3]
   rls_forgettings: [0.99, 0.999]
   bootstrap: 400               # resamples of the test episodes for the 95 % intervals
+
+finetune:                      # seed 000's DQN (stage finetune)
+  tasks: [hold, contour, press_turn]
+  regimes: [constant, variable, burst]
+  trials: 6                    # per controller, task and regime, on randomised robots never trained on
+  eval_duration_s: 2.0         # shorter than teleop-sim's 6.6 s: 270 evaluation episodes must fit the budget
+  train_duration_s: 2.0
+  pretrain_episodes: 16        # nominal robot (the seed: 100 k episodes; here a few minutes of CPU)
+  finetune_episodes: 16        # randomised ±10 % (mass, inertia, friction), gate on
+  randomise: 0.1
+  loss: 0.01
+  action_every: 5              # a decision every 10 ms, the delay estimator's 100 Hz
+  levels_nm: [-0.5, -0.25, 0.0, 0.25, 0.5]   # increments of the correction (the seed's Δτ)
+  gate_nm: 2.0                 # the seed's safety gate on the accumulated correction
+  hidden: [64, 64]
+  lr: 1.0e-3
+  gamma: 0.95                  # 20 decisions (0.2 s) of horizon
+  replay: 100000
+  batch: 64
+  learning_starts: 500
+  train_every: 2               # decisions per gradient update
+  target_every: 250
+  epsilon_pretrain: [0.5, 0.05]
+  epsilon_finetune: [0.2, 0.05]
+  epsilon_decay_fraction: 0.5
+  reward_scale: 1.0

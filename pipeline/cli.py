@@ -19,9 +19,12 @@ STAGE_HELP = {
     "simulate": "run the simulated flexible arm (Exudyn) and write raw logs (MCAP, Motive CSV, ground truth)",
     "ingest": "raw logs (bags, MCAP, Motive CSV, CSV, .mat, video, LeRobot) → one LeRobot v3 dataset",
     "align": "per-joint delays (wave prior + cross-correlation), tracker clock offset, lead sweep, aligned dataset",
-    "fit": "Levenberg–Marquardt forward (joints → tip) and inverse (tip → commands) networks → models/",
+    "fit": "networks by feature name (static, time-delay, NARX) by Levenberg–Marquardt, baselines beside → models/",
+    "evaluate": "apply a saved model to any dataset with the same features (one-step, free-run, baselines)",
+    "real": "the public real recordings (DaISy, KUKA KR300, TIAGo, SO-101): delays and models → real.json",
     "teleop-sim": "the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)",
     "fit-delay": "the delay estimator (GRU over the best baseline) against tuned baselines and the Bayes bound",
+    "finetune": "train the residual DQN (branching dueling double-Q) in the simulated teleop loop; compare controllers",
     "report": "model cards, dataset cards and the run report (Markdown and self-contained HTML) from the run's files",
     "publish": "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
     "bench": "benchmarks that print ratios measured side by side",
@@ -117,7 +120,7 @@ def _add_align(sub: argparse._SubParsersAction) -> None:
             "95 % block-bootstrap interval, or 'no reliable estimate' and why), beside the wave-propagation "
             "prior from the links' material and geometry; the tip's delay; the tracker's clock offset against "
             "the encoders; the seed's lead sweep; and write the aligned dataset (each response advanced by its "
-            "delay). Parameters: the align section (and simulate.rig for the links)."
+            "delay). Parameters: the align section (and rig for the geometry)."
         ),
         "align.json",
     )
@@ -138,11 +141,13 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
         sub,
         "fit",
         (
-            "Train the seed's forward model (commanded joint angles → tip position) and inverse model (desired "
-            "tip → motor commands) with a Levenberg–Marquardt trainer that follows MATLAB's trainlm (μ schedule, "
-            "every stopping rule, best-validation weights restored), on the aligned dataset; the same fits on "
-            "the unaligned dataset, on random and contiguous splits, and the seed's ten-layer network are "
-            "reported beside them. Writes models/forward and models/inverse (safetensors + config)."
+            "Train the models fit.models names by feature (and channel): inputs and outputs of any name and "
+            "unit, input taps (a time-delay network) and output taps (NARX), with a Levenberg–Marquardt trainer "
+            "that follows MATLAB's trainlm (and optionally Adam on the free-run error). Scores are on episodes "
+            "the model never saw (or blocks separated by its memory), one-step and free-run, with a "
+            "leave-one-episode-out interval, beside the trivial predictor, a linear ARX/FIR with the same taps "
+            "and the anchors (SysIdentPy, N4SID). Default: the seed's forward (commands → tip) and inverse "
+            "(tip → commands) models. Writes models/<name> (safetensors + config)."
         ),
         "fit.json",
     )
@@ -161,6 +166,49 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
         fit.main(args.params, args.aligned, args.unaligned, args.models, args.metrics, args.plots)
 
     p.set_defaults(func=run)
+
+    e = sub.add_parser(
+        "evaluate",
+        help=STAGE_HELP["evaluate"],
+        description=(
+            "Run a model folder written by `flexid fit` on any dataset with the same features (and units): "
+            "one-step and free-run scores per output channel in the shape of fit.json, the trivial and linear "
+            "baselines trained with the model beside it, and a warning counting the rows whose inputs are "
+            "outside the training range. --model/--dataset override the params' evaluate section."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    e.add_argument("--params", type=Path, default=config.PARAMS, help="parameter file (its evaluate section)")
+    e.add_argument("--model", type=Path, default=None, help="model folder (default: evaluate.model)")
+    e.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: evaluate.dataset)")
+    e.add_argument("--metrics", type=Path, default=config.METRICS_DIR / "evaluate.json", help="metrics JSON")
+
+    def run_evaluate(args: argparse.Namespace) -> None:
+        from pipeline.stages import evaluate
+
+        evaluate.main(args.params, args.model, args.dataset, args.metrics)
+
+    e.set_defaults(func=run_evaluate)
+
+    r = _stage_parser(
+        sub,
+        "real",
+        (
+            "Run flexid's ingest, align and fit on the public real recordings under real.root: the DaISy robot "
+            "arm (ARX(n, n) for n = 2..10, the anchors SysIdentPy and N4SID, flexid's NARX, one-step and "
+            "free-run), the KUKA KR300 (command → link and motor → link delays per axis, reference → link "
+            "models against 'link = reference' and ARX), TIAGo and SO-101 delays, and the refusals. Writes "
+            "reports/metrics/real.json. Parameters: the real section (and fit for the network settings)."
+        ),
+        "real.json",
+    )
+
+    def run_real(args: argparse.Namespace) -> None:
+        from pipeline.stages import real
+
+        real.main(args.params, args.metrics)
+
+    r.set_defaults(func=run_real)
 
 
 def _add_teleop(sub: argparse._SubParsersAction) -> None:
@@ -204,6 +252,36 @@ def _add_teleop(sub: argparse._SubParsersAction) -> None:
         fit_delay.main(args.params, args.models, args.metrics)
 
     d.set_defaults(func=run_delay)
+
+
+def _add_finetune(sub: argparse._SubParsersAction) -> None:
+    p = _stage_parser(
+        sub,
+        "finetune",
+        (
+            "Train seed 000's residual policy, a branching dueling double DQN that adds gated torque-correction "
+            "increments (±2 N·m gate) to the rnea feedforward on the delay-shifted command: pre-train on the "
+            "nominal iiwa, fine-tune on randomised ones (±10 %). Then run five controllers (no compensation, "
+            "Smith predictor at the operator, shifted feedforward, flexid, the zero-delay floor) on the same "
+            "seeded trials with unseen robots, per regime and task: force and joint RMS error, energy, "
+            "stability, 95 % intervals, the share of the no-compensation → floor gap closed, and a paired "
+            "test of flexid against the Smith predictor. Parameters: finetune."
+        ),
+        "finetune.json",
+    )
+    p.add_argument("--models", type=Path, default=config.MODELS_DIR, help="folder for models/dqn")
+    p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for the plots")
+    p.add_argument(
+        "--delay-model",
+        type=Path,
+        default=config.MODELS_DIR / "delay_rnn",
+        help="the fit-delay GRU (models/delay_rnn)",
+    )
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import finetune
+
+        finetune.main(args.params, args.models, args.metrics, args.plots, args.delay_model)
 
 
 def _add_report(sub: argparse._SubParsersAction) -> None:
@@ -392,6 +470,30 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     t.set_defaults(func=run_teleop)
 
+    ft = bench_sub.add_parser(
+        "finetune",
+        help="DQN training throughput: env steps/s, gradient updates/s, 1 vs 2 vector environments",
+        description=(
+            "Times the finetune environment (one decision = 5 control periods, with the delay GRU), the "
+            "learner's gradient updates (batch 64), and gymnasium's vector environments with 1 and 2 "
+            "environments (sync and async), side by side; writes reports/bench/finetune.json."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ft.add_argument(
+        "--params", type=Path, default=config.PARAMS, help="parameter file (its finetune section)"
+    )
+    ft.add_argument("--delay-model", type=Path, default=config.MODELS_DIR / "delay_rnn", help="the delay GRU")
+    ft.add_argument("--decisions", type=int, default=400, help="decisions per environment timing")
+    ft.add_argument("--updates", type=int, default=500, help="gradient updates timed")
+
+    def run_finetune(args: argparse.Namespace) -> None:
+        from pipeline.bench import finetune as bench_finetune
+
+        bench_finetune.main(args.params, args.delay_model, args.decisions, args.updates)
+
+    ft.set_defaults(func=run_finetune)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -409,6 +511,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_align(sub)
     _add_fit(sub)
     _add_teleop(sub)
+    _add_finetune(sub)
     _add_report(sub)
     _add_publish(sub)
     _add_bench(sub)
@@ -430,16 +533,26 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from pipeline import logs
+    from pipeline.fsutil import interrupt_on_sigterm
+    from pipeline.lerobot_io.writer import offline_environment
 
     logs.setup(args.verbose)
+    interrupt_on_sigterm()  # SIGTERM unwinds like Ctrl-C: temporary outputs are removed
+    if args.command != "publish":
+        offline_environment()  # no stage but publish reaches the network, whatever the environment says
     try:
         args.func(args)
     except FlexidError as error:
         logging.getLogger("flexid").debug("details", exc_info=True)
         print(f"flexid {args.command}: error: {error}", file=sys.stderr)
         return error.exit_code
-    except KeyboardInterrupt:
-        print("flexid: interrupted; no output was left half-written", file=sys.stderr)
+    except KeyboardInterrupt as interrupt:
+        what = str(interrupt) or "SIGINT"
+        print(
+            f"flexid {args.command}: interrupted ({what}); every output is the previous one or the new one "
+            "complete, and temporary folders were removed",
+            file=sys.stderr,
+        )
         return 130
     return 0
 

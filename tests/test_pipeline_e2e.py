@@ -11,6 +11,10 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
+
+from pipeline.params import load_raw
+from tests.conftest import SHARED
 
 pytestmark = pytest.mark.slow
 
@@ -35,9 +39,15 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def project(tmp_path_factory, repo_root) -> Path:
     root = tmp_path_factory.mktemp("project")
+    # the `real` stage reads ../shared/data/real, as from a clone of the project beside the shared data
+    if not (root.parent / "shared").exists():
+        (root.parent / "shared").symlink_to(SHARED)
     shutil.copytree(repo_root / "pipeline", root / "pipeline", ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(repo_root / "dvc.yaml", root / "dvc.yaml")
-    shutil.copy(repo_root / "params.smoke.yaml", root / "params.yaml")
+    # DVC tracks the values in params.yaml itself: the smoke overlay, merged over the defaults
+    (root / "params.yaml").write_text(
+        yaml.safe_dump(load_raw(repo_root / "params.smoke.yaml"), sort_keys=False)
+    )
     _run(["git", "init", "-q", "-b", "main"], root)
     _run([str(BIN / "dvc"), "init", "-q"], root)
     _run([str(BIN / "dvc"), "config", "core.analytics", "false"], root)
@@ -48,7 +58,7 @@ def project(tmp_path_factory, repo_root) -> Path:
 
 def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     first = _run([str(BIN / "dvc"), "repro"], project)
-    for stage in ("simulate", "ingest", "align", "fit", "teleop-sim", "fit-delay"):
+    for stage in ("simulate", "ingest", "align", "fit", "teleop-sim", "fit-delay", "finetune"):
         assert f"Running stage '{stage}'" in first.stdout
     metrics = json.loads((project / "reports/metrics/simulate.json").read_text())
     assert set(metrics["episodes"]) == {"circle_00", "random_00"}
@@ -66,6 +76,9 @@ def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     delay = json.loads((project / "reports/metrics/delay_rnn.json").read_text())
     assert set(delay["mae_ms"]) == {"constant", "burst"}
     assert (project / "datasets/teleop/meta/info.json").is_file()
+    tuned = json.loads((project / "reports/metrics/finetune.json").read_text())
+    assert set(tuned["per_regime"]) == {"constant", "burst"}
+    assert (project / "models/dqn/model.safetensors").is_file()
     shown = _run([str(BIN / "dvc"), "metrics", "show", "--json"], project)
     assert "tip_lag_s" in shown.stdout
 

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline import fsutil
+from pipeline.fsutil import round_significant
 from pipeline.params import parse_params
 from pipeline.sim import rawlog, sensors
 from pipeline.sources import units
@@ -41,8 +43,8 @@ def _read_mcap(path: Path) -> dict[str, list]:
 def test_episodes_and_files(smoke_run, smoke_params):
     root, metrics = smoke_run
     names = sorted(p.name for p in (root / "raw").iterdir())
-    assert names == ["circle_00", "random_00"]
-    for name in names:
+    assert names == [".flexid-output", "circle_00", "random_00"]  # fsutil's marker: simulate's output
+    for name in names[1:]:
         assert {p.name for p in (root / "raw" / name).iterdir()} == {
             "rig.mcap",
             "tracker.csv",
@@ -51,7 +53,7 @@ def test_episodes_and_files(smoke_run, smoke_params):
         }
     assert (root / "plots" / "simulate_circle.png").stat().st_size > 10_000
     on_disk = json.loads((root / "metrics.json").read_text())
-    assert on_disk == json.loads(json.dumps(metrics))
+    assert on_disk == round_significant(json.loads(json.dumps(metrics)))  # written at 6 significant digits
     assert not list((root).glob(".*tmp-*")), "a temporary folder was left behind"
 
 
@@ -187,6 +189,7 @@ def test_failure_leaves_nothing_half_written(smoke_params, tmp_path, monkeypatch
     out = tmp_path / "raw"
     out.mkdir()
     (out / "previous_run").mkdir()  # an earlier complete output must survive a failed run
+    (out / ".flexid-output").write_text(fsutil.marker_text("simulate"))  # ... and it is simulate's output
 
     calls = {"n": 0}
     real = rawlog.write_mcap
@@ -200,7 +203,7 @@ def test_failure_leaves_nothing_half_written(smoke_params, tmp_path, monkeypatch
     monkeypatch.setattr(rawlog, "write_mcap", fail_on_second)
     with pytest.raises(OSError, match="disk full"):
         simulate.run(smoke_params, out, tmp_path / "m.json", tmp_path / "plots")
-    assert [p.name for p in out.iterdir()] == ["previous_run"]
+    assert sorted(p.name for p in out.iterdir()) == [".flexid-output", "previous_run"]
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
     assert not (tmp_path / "m.json").exists()
 
@@ -212,3 +215,13 @@ def test_tip_lag_metric_tracks_the_servo_gain(smoke_run, smoke_params):
     kv = smoke_params.simulate.rig.joints.position_gain_per_s[0]
     assert circle["tip_lag_s"] == pytest.approx(math.atan(omega / kv) / omega, rel=0.08)
     assert 5 < circle["static_tip_sag_mm"] < 40
+
+
+def test_static_sag_of_the_reference_pose_is_recorded(smoke_run):
+    """simulate.json holds the sag the README quotes (one fixed pose; each episode's sag depends on its
+    start pose), beside the hand calculation (a cantilever with springs in series) it must agree with."""
+    _root, metrics = smoke_run
+    sag = metrics["static_sag_reference_pose"]
+    assert sag["pose_rad"] == [0.0, round(math.pi / 2, 6), round(-math.pi / 2, 6)]
+    assert sag["tip_sag_mm"] == pytest.approx(sag["hand_calculation_mm"], rel=0.03)
+    assert sag["tip_sag_mm"] > 5.0  # well above solver noise

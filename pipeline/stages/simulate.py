@@ -10,6 +10,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import __version__, config
+from pipeline.errors import ParamsError
 from pipeline.fsutil import atomic_dir, write_json
 from pipeline.params import Params, effective_rig, load_params
 from pipeline.sim import analysis, flexarm, rawlog, sensors, trajectories
@@ -19,7 +20,7 @@ log = logging.getLogger("flexid.simulate")
 
 def episodes(params: Params) -> list[trajectories.Trajectory]:
     sim = params.simulate
-    rig = effective_rig(sim)
+    rig = effective_rig(params)
     rate = sim.sensors.command_rate_hz
     plan = [trajectories.circle(rig, sim.circle, rate, "circle_00")]
     for k in range(sim.excitation.count):
@@ -30,8 +31,10 @@ def episodes(params: Params) -> list[trajectories.Trajectory]:
 
 
 def run(params: Params, out_dir: Path, metrics_path: Path, plots_dir: Path) -> dict:
+    if params.simulate is None:
+        raise ParamsError("params: the simulate section is missing")
     sim = params.simulate
-    rig = effective_rig(sim)
+    rig = effective_rig(params)
     for warning in flexarm.check_physical(rig):
         log.warning(warning)
     plan = episodes(params)
@@ -45,11 +48,27 @@ def run(params: Params, out_dir: Path, metrics_path: Path, plots_dir: Path) -> d
         sim.joint_delay_s,
     )
     metrics: dict = {"episodes": {}, "expected_tip_lag_s": expected_lag, "rig_preset": sim.rig_preset}
+    # the static sag at one fixed pose (each episode's sag depends on where it starts), beside the hand
+    # calculation of the same pose: the number the README quotes
+    reference = flexarm.FlexArm(rig, np.asarray(analysis.REFERENCE_POSE_RAD)).solve_static(
+        sim.newton_tolerance
+    )
+    metrics["static_sag_reference_pose"] = {
+        "pose_rad": [round(q, 6) for q in analysis.REFERENCE_POSE_RAD],
+        "pose": "link 1 vertical, link 2 horizontal",
+        "tip_sag_mm": round(float(-reference[2]) * 1e3, 4),
+        "hand_calculation_mm": round(analysis.hand_static_sag_m(rig) * 1e3, 4),
+    }
+    log.info(
+        "static tip sag at the reference pose: %.2f mm (hand calculation %.2f mm)",
+        metrics["static_sag_reference_pose"]["tip_sag_mm"],
+        metrics["static_sag_reference_pose"]["hand_calculation_mm"],
+    )
     wall_total = 0.0
     circle_plot = None
     bar_format = "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} sim-s [{elapsed}<{remaining}]"
     progress_bar = tqdm(total=total_sim, desc="simulate", bar_format=bar_format, leave=False, mininterval=0.5)
-    with atomic_dir(out_dir) as staging, progress_bar as bar:
+    with atomic_dir(out_dir, stage="simulate") as staging, progress_bar as bar:
         for index, trajectory in enumerate(plan):
             done = bar.n
 
