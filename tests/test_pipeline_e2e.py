@@ -44,6 +44,8 @@ def project(tmp_path_factory, repo_root) -> Path:
         (root.parent / "shared").symlink_to(SHARED)
     shutil.copytree(repo_root / "pipeline", root / "pipeline", ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(repo_root / "dvc.yaml", root / "dvc.yaml")
+    # the report stage reads the committed benchmark files, as a clone has them
+    shutil.copytree(repo_root / "reports" / "bench", root / "reports" / "bench")
     # DVC tracks the values in params.yaml itself: the smoke overlay, merged over the defaults
     (root / "params.yaml").write_text(
         yaml.safe_dump(load_raw(repo_root / "params.smoke.yaml"), sort_keys=False)
@@ -58,7 +60,7 @@ def project(tmp_path_factory, repo_root) -> Path:
 
 def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     first = _run([str(BIN / "dvc"), "repro"], project)
-    for stage in ("simulate", "ingest", "align", "fit", "teleop-sim", "fit-delay", "finetune"):
+    for stage in ("simulate", "ingest", "align", "fit", "teleop-sim", "fit-delay", "finetune", "report"):
         assert f"Running stage '{stage}'" in first.stdout
     metrics = json.loads((project / "reports/metrics/simulate.json").read_text())
     assert set(metrics["episodes"]) == {"circle_00", "random_00"}
@@ -79,6 +81,11 @@ def test_repro_runs_the_graph_then_has_nothing_to_do(project):
     tuned = json.loads((project / "reports/metrics/finetune.json").read_text())
     assert set(tuned["per_regime"]) == {"constant", "burst"}
     assert (project / "models/dqn/model.safetensors").is_file()
+    report = (project / "reports/report.md").read_text()
+    assert (
+        "## Delays: wave prior against measurement" in report and (project / "reports/report.html").is_file()
+    )
+    assert (project / "reports/cards/forward.md").is_file() and (project / "reports/cards/dqn.md").is_file()
     shown = _run([str(BIN / "dvc"), "metrics", "show", "--json"], project)
     assert "tip_lag_s" in shown.stdout
 

@@ -73,6 +73,14 @@ def simulated_rig(m: Metrics) -> Section:
     return section
 
 
+def _stationarity(entry: dict) -> str:
+    consistency = entry.get("consistency") or {}
+    flag = consistency.get("non_stationary")
+    if flag is None:
+        return NOT_MEASURED
+    return f"yes (sub-windows spread {show(consistency.get('spread_ms'), 'ms')})" if flag else "no"
+
+
 def delays(m: Metrics) -> Section:
     section = Section("Delays: wave prior against measurement", anchor="delays")
     joints = m.get("align.joints") or {}
@@ -90,7 +98,7 @@ def delays(m: Metrics) -> Section:
                 else f"{NOT_MEASURED} ({joint.get('reason', 'no reliable estimate')})",
                 show(joint.get("ci_s"), "ms", 1e3),
                 show(joint.get("peak_corr")),
-                show(joint.get("non_stationary")),
+                _stationarity(joint),
             ]
         )
     section.add(
@@ -109,7 +117,8 @@ def delays(m: Metrics) -> Section:
         ),
         Para(
             f"Tip delay (rigid forward kinematics of the commands against the tracker): "
-            f"{show(m.get('align.tip.delay_s'), 'ms', 1e3)}, interval {show(m.get('align.tip.ci_s'), 'ms', 1e3)}. "
+            f"{show(m.get('align.tip.delay_s'), 'ms', 1e3)}, interval {show(m.get('align.tip.ci_s'), 'ms', 1e3)} "
+            f"(non-stationary: {_stationarity(m.get('align.tip') or {})}). "
             f"Tracker clock offset estimated by align: {show(m.get('align.tracker_clock_offset.estimated_offset_s'), 'ms', 1e3)}."
         ),
     )
