@@ -283,6 +283,8 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
 
         finetune.main(args.params, args.models, args.metrics, args.plots, args.delay_model)
 
+    p.set_defaults(func=run)
+
 
 def _add_report(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
