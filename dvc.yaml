@@ -199,3 +199,35 @@ stages:
     metrics:
       - reports/metrics/finetune.json:
           cache: false
+  report:
+    desc: model cards, dataset cards and the run report (Markdown + self-contained HTML) from the run's files
+    # it also reads dvc.lock for the stage graph as run (not a dep: dvc writes it as the stages finish)
+    cmd: flexid report --metrics-dir reports/metrics --models models --datasets datasets/flexarm datasets/flexarm-aligned datasets/teleop --bench reports/bench --cards reports/cards --out reports/report.md --html reports/report.html
+    deps:
+      - pipeline/report
+      - pipeline/stages/report.py
+      - reports/metrics/simulate.json
+      - reports/metrics/ingest.json
+      - reports/metrics/align.json
+      - reports/metrics/fit.json
+      - reports/metrics/real.json
+      - reports/metrics/teleop.json
+      - reports/metrics/delay_rnn.json
+      - reports/metrics/finetune.json
+      - reports/metrics/export.json
+      - reports/bench
+      - models/export
+      - models/forward
+      - models/inverse
+      - models/delay_rnn
+      - models/dqn
+      - datasets/flexarm
+      - datasets/flexarm-aligned
+      - datasets/teleop
+    outs:
+      - reports/cards:
+          cache: false
+      - reports/report.md:
+          cache: false
+      - reports/report.html:
+          cache: false

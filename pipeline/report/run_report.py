@@ -1,0 +1,497 @@
+"""The run report: the whole `dvc repro` told for a reviewer, every number read from the run's files.
+
+Each section is a function of the run's metrics (and `dvc.lock`), so the report of a run is a pure
+function of what that run wrote: change a metric and the report changes; remove one and the report says
+'not measured'. Seeds' numbers stand beside flexid's, labelled as the seeds' claims.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+
+from pipeline.report.document import Code, Figure, Para, Section, Table
+from pipeline.report.seeds import SEED_000, SEED_001, inconsistencies
+from pipeline.report.values import NOT_MEASURED, Metrics, show
+
+
+def stage_graph(lock_path: Path) -> Section:
+    section = Section("The stage graph as run", anchor="graph")
+    if not lock_path.is_file():
+        return section.add(Para(f"{NOT_MEASURED}: {lock_path} is missing (run `dvc repro`)."))
+    lock = yaml.safe_load(lock_path.read_text()) or {}
+    rows = []
+    for name, stage in (lock.get("stages") or {}).items():
+        outs = stage.get("outs", [])
+        rows.append(
+            [
+                name,
+                f"`{stage.get('cmd', '')}`",
+                str(len(stage.get("deps", []))),
+                ", ".join(f"{o['path']} ({str(o.get('md5', ''))[:8]})" for o in outs) or "-",
+            ]
+        )
+    section.add(
+        Para(
+            "Every stage recorded in dvc.lock, with the command it ran and the content hash of each output "
+            "(the first 8 hex digits of DVC's md5): a reviewer who reruns `dvc repro` with the same params can "
+            "compare them."
+        ),
+        Table(["stage", "command", "deps", "outputs (hash)"], rows),
+    )
+    return section
+
+
+def simulated_rig(m: Metrics) -> Section:
+    section = Section("The simulated rig", anchor="rig")
+    episodes = m.get("simulate.episodes") or {}
+    rows = [
+        [
+            name,
+            show(ep.get("kind")),
+            show(ep.get("duration_s"), "s"),
+            show(ep.get("static_tip_sag_mm"), "mm"),
+            show(ep.get("tip_lag_s"), "s"),
+            show(ep.get("tracker_valid_fraction")),
+        ]
+        for name, ep in episodes.items()
+    ]
+    section.add(
+        Para(
+            "An Exudyn model of seed 001's arm (geometrically exact beams, compliant drives, P position loops). "
+            f"The seed reports a tip lag of about 0.3 s and a best lead of {SEED_001['best_lead_s']} s."
+        ),
+        Table(
+            ["episode", "kind", "duration", "static tip sag", "tip lag", "tracker valid"],
+            rows or [[NOT_MEASURED] * 6],
+        ),
+        Figure(
+            Path("reports/plots/simulate_circle.png"), "The seed's circle: commanded and simulated tip paths"
+        ),
+    )
+    return section
+
+
+def _stationarity(entry: dict) -> str:
+    consistency = entry.get("consistency") or {}
+    flag = consistency.get("non_stationary")
+    if flag is None:
+        return NOT_MEASURED
+    return f"yes (sub-windows spread {show(consistency.get('spread_ms'), 'ms')})" if flag else "no"
+
+
+def delays(m: Metrics) -> Section:
+    section = Section("Delays: wave prior against measurement", anchor="delays")
+    joints = m.get("align.joints") or {}
+    rows = []
+    for i, (name, joint) in enumerate(joints.items()):
+        seed_prior = SEED_001["wave_prior_s"][i] if i < len(SEED_001["wave_prior_s"]) else None
+        measured = joint.get("delay_s")
+        rows.append(
+            [
+                name,
+                show(joint.get("prior_s"), "ms", 1e3),
+                show(seed_prior, "ms", 1e3),
+                show(measured, "ms", 1e3)
+                if measured is not None
+                else f"{NOT_MEASURED} ({joint.get('reason', 'no reliable estimate')})",
+                show(joint.get("ci_s"), "ms", 1e3),
+                show(joint.get("peak_corr")),
+                _stationarity(joint),
+            ]
+        )
+    section.add(
+        Table(
+            [
+                "joint",
+                "wave prior (flexid)",
+                "wave prior (seed 001)",
+                "measured delay",
+                "95 % interval",
+                "peak corr.",
+                "non-stationary",
+            ],
+            rows or [[NOT_MEASURED] * 7],
+            "Per-joint delay from command to encoder (cross-correlation), beside the wave-propagation priors",
+        ),
+        Para(
+            f"Tip delay (rigid forward kinematics of the commands against the tracker): "
+            f"{show(m.get('align.tip.delay_s'), 'ms', 1e3)}, interval {show(m.get('align.tip.ci_s'), 'ms', 1e3)} "
+            f"(non-stationary: {_stationarity(m.get('align.tip') or {})}). "
+            f"Tracker clock offset estimated by align: {show(m.get('align.tracker_clock_offset.estimated_offset_s'), 'ms', 1e3)}."
+        ),
+    )
+    for note in m.get("align.notes") or []:
+        section.add(Para(str(note)))
+    section.add(
+        Figure(Path("reports/plots/align_xcorr.png"), "Cross-correlation curves per joint and for the tip")
+    )
+    return section
+
+
+def lead_sweep(m: Metrics) -> Section:
+    section = Section("The lead sweep (seed 001's Table 3)", anchor="lead")
+    leads = m.get("align.lead_sweep.leads_s") or []
+    val = m.get("align.lead_sweep.val_mse") or []
+    test = m.get("align.lead_sweep.test_mse") or []
+    rows = [
+        [show(lead, "s"), show(v), show(t)]
+        for lead, v, t in zip(leads, val + [None] * len(leads), test + [None] * len(leads), strict=False)
+    ]
+    section.add(
+        Table(["lead", "validation MSE (m²)", "test MSE (m²)"], rows or [[NOT_MEASURED] * 3]),
+        Para(
+            f"Best lead by validation: {show(m.get('align.lead_sweep.best_lead_s'), 's')} "
+            f"(distinguishable from its neighbours: {show(m.get('align.lead_sweep.best_distinguishable'))}); "
+            f"the seed chose {SEED_001['best_lead_s']} s among {SEED_001['lead_candidates_s']} s, with forward test "
+            f"MSE {SEED_001['forward_test_mse']['0.29']} at 0.29 s (seed 001, Table 3)."
+        ),
+        Figure(Path("reports/plots/align_lead_sweep.png"), "Validation error against the lead"),
+    )
+    return section
+
+
+def delay_estimator(m: Metrics) -> Section:
+    section = Section("The network-delay estimator (seed 000's RNN)", anchor="delay")
+    groups = m.get("delay_rnn.groups") or {}
+    rows = []
+    for name, group in groups.items():
+        best = group.get("best_baseline")
+        estimators = group.get("estimators") or {}
+        base = estimators.get(best) or {}
+        gru = estimators.get("gru_seed0") or {}
+        rows.append(
+            [
+                name,
+                show(best),
+                f"{show(base.get('mae_ms'), 'ms')} {show(base.get('mae_ci95_ms'))}",
+                f"{show(gru.get('mae_ms'), 'ms')} {show(gru.get('mae_ci95_ms'))}",
+                show((group.get("gru_over_seeds") or {}).get("mae_ms_mean"), "ms"),
+                show(group.get("bound_mae_ms"), "ms") if not name.startswith("trace") else "none known",
+                show(gru.get("ratio_to_best_baseline")),
+                show(gru.get("ratio_to_bound")),
+                show(group.get("gru_beats_best_baseline_every_seed")),
+            ]
+        )
+    section.add(
+        Para(f"Target: {show(m.get('delay_rnn.target')).rstrip('.')}."),
+        Table(
+            [
+                "regime / test trace",
+                "best baseline",
+                "its MAE [95 %]",
+                "GRU MAE [95 %] (seed 0)",
+                "GRU mean over seeds",
+                "bound (Bayes)",
+                "GRU / best",
+                "GRU / bound",
+                "GRU beats best, every seed",
+            ],
+            rows or [[NOT_MEASURED] * 9],
+            "Held-out MAE of the delay estimate, bootstrap intervals over episodes",
+        ),
+        Para(
+            f"Seed 000 reports an RNN MAE of {SEED_000['delay_rnn_mae_ms']} ms without saying what it predicts or "
+            "on which network; the table above is on held-out episodes and, for the traces, on networks not seen "
+            "in training."
+        ),
+    )
+    return section
+
+
+def _mean_ci(node: dict | None, unit: str) -> str:
+    node = node or {}
+    return f"{show(node.get('mean'), unit)} {show(node.get('ci95'))}" if node else NOT_MEASURED
+
+
+def fits(m: Metrics) -> Section:
+    section = Section("Fits on held-out episodes (seed 001's networks)", anchor="fits")
+    models = m.get("fit.models") or {}
+    rows, paired = [], []
+    for name, model in models.items():
+        loeo = (model.get("loeo") or {}) if isinstance(model, dict) else {}
+        summary = (loeo.get("summary") or {}).get("free_run") or {}
+        output_units = {o.get("unit") for o in ((model.get("spec") or {}).get("outputs") or [])}
+        unit = next(iter(output_units)) if len(output_units) == 1 else ""
+        if unit == "m" and "Euclidean" in str(loeo.get("metric", "")):
+            unit = "mm"  # a position's error is reported as the Euclidean distance in mm
+        rows.append(
+            [
+                name,
+                show((model.get("spec") or {}).get("structure")),
+                show(loeo.get("folds")),
+                _mean_ci(summary.get("network"), unit),
+                _mean_ci(summary.get("linear"), unit),
+                _mean_ci(summary.get("trivial"), unit),
+                _mean_ci(summary.get("unaligned"), unit),
+            ]
+        )
+        differences = ((loeo.get("paired_differences") or {}).get("free_run")) or {}
+        for other, diff in differences.items():
+            paired.append([name, other.replace("_", " "), _mean_ci(diff, unit)])
+        losses = ((model.get("test") or {}).get("network_loses_to")) or []
+        for loss in losses:
+            section.add(Para(f"{name}: the network loses to a baseline: {loss}."))
+    section.add(
+        Para(
+            f"Metric: {show(m.get('fit.models.forward.loeo.metric'))}. Leave-one-episode-out folds; mean and 95 % "
+            "interval over folds. The frame-random split, which leaks neighbouring frames into the test set, is "
+            "not used for any number here."
+        ),
+        Table(
+            [
+                "model",
+                "structure",
+                "folds",
+                "network",
+                "linear (same regressors)",
+                "trivial",
+                "network on unaligned data",
+            ],
+            rows or [[NOT_MEASURED] * 7],
+            "Free-run test error by leave-one-episode-out",
+        ),
+        Table(
+            ["model", "paired difference", "mean [95 %] (below zero: the network is better)"],
+            paired or [[NOT_MEASURED] * 3],
+        ),
+        Para(
+            f"Seed 001's Table 3 at its best lead: forward test MSE {SEED_001['forward_test_mse']['0.29']} and "
+            f"inverse {SEED_001['inverse_test_mse']['0.29']} (units not stated; on a random 70/15/15 split of one "
+            "recording, where test frames neighbour training frames)."
+        ),
+        Figure(Path("reports/plots/fit_predictions.png"), "Predicted against measured on held-out data"),
+        Figure(Path("reports/plots/fit_training.png"), "Training and validation error by epoch"),
+    )
+    return section
+
+
+def closed_loop(m: Metrics) -> Section:
+    section = Section("The closed loop on the seed's circle (seed 001's Table 4)", anchor="circle")
+    rows = []
+    for key, label in (
+        ("inverse_model", "inverse model (exported ONNX)"),
+        ("rigid_ik", "rigid inverse kinematics"),
+        ("desired", "desired"),
+    ):
+        here = m.get(f"export.closed_loop.{key}") or {}
+        seed = SEED_001["circle"][
+            "network" if key == "inverse_model" else "inverse_kinematics" if key == "rigid_ik" else "desired"
+        ]
+        rows.append(
+            [
+                label,
+                show(here.get("centre_yz_m"), "m", digits=4),
+                show(here.get("radius_m"), "m", digits=4),
+                show(here.get("radius_error_mm"), "mm"),
+                show(here.get("centre_error_mm"), "mm"),
+                show(here.get("rms_path_error_mm"), "mm"),
+                show(seed["centre_yz_m"], "m", digits=4),
+                show(seed["radius_m"], "m", digits=4),
+            ]
+        )
+    section.add(
+        Table(
+            [
+                "controller",
+                "centre (Y, Z)",
+                "radius",
+                "radius error",
+                "centre error",
+                "RMS path error",
+                "seed: centre",
+                "seed: radius",
+            ],
+            rows,
+            "Circle fitted to the tracked tip path, this run against the seed's Table 4",
+        ),
+        Para(show(m.get("export.closed_loop.note"))),
+    )
+    return section
+
+
+def teleoperation(m: Metrics) -> Section:
+    section = Section("Teleoperation under delay (seed 000's table)", anchor="teleop")
+    labels = {
+        "no_comp": "no compensation",
+        "smith": "Smith predictor",
+        "shifted_ff": "shifted feedforward",
+        "flexid": "flexid (feedforward + DQN)",
+        "floor": "zero-delay floor",
+    }
+    for regime, block in (m.get("finetune.per_regime") or {}).items():
+        rows = []
+        for name, c in (block.get("controllers") or {}).items():
+            rows.append(
+                [
+                    labels.get(name, name),
+                    _mean_ci(c.get("force_rms_n"), "N"),
+                    _mean_ci(c.get("joint_rms_rad"), "rad"),
+                    _mean_ci(c.get("energy_nm2s"), "N·m²·s"),
+                    show(c.get("diverged_fraction")),
+                    show(c.get("saturated_fraction")),
+                ]
+            )
+        seed = SEED_000["dqn"].get(regime)
+        if seed:
+            rows.append(
+                [
+                    "seed 000's DQN (claimed)",
+                    show(seed["force_rms_n"], "N"),
+                    show(seed["joint_rms_rad"], "rad"),
+                    show(seed["energy"], "N²·m²·s"),
+                    "-",
+                    "-",
+                ]
+            )
+        if regime == "variable":
+            smith = SEED_000["smith_variable"]
+            rows.append(
+                [
+                    "seed 000's Smith (claimed)",
+                    show(smith["force_rms_n"], "N"),
+                    show(smith["joint_rms_rad"], "rad"),
+                    show(smith["energy"], "N²·m²·s"),
+                    "-",
+                    "-",
+                ]
+            )
+        versus = block.get("flexid_vs_smith") or {}
+        section.add(
+            Table(
+                ["controller", "force error E_f", "joint error E_q", "energy", "diverged", "saturated"],
+                rows,
+                f"{regime} delay: mean [95 %] over seeded trials on randomised robots never trained on",
+            ),
+            Para(
+                f"flexid − Smith ({show(versus.get('metric'))}, paired over the same seeds): "
+                f"{show((versus.get('difference') or {}).get('mean'))} {show((versus.get('difference') or {}).get('ci95'))}, "
+                f"p = {show(versus.get('p_value'))}."
+            ),
+        )
+    for item in m.get("finetune.seed_inconsistencies") or []:
+        section.add(Para("Seed 000: " + str(item)))
+    section.add(
+        Figure(
+            Path("reports/plots/finetune_force_error.png"),
+            "Force error over time under variable delay (seed 000's Figure 1)",
+        )
+    )
+    return section
+
+
+def real_data(m: Metrics) -> Section:
+    section = Section("Real recordings (../shared/data/real)", anchor="real")
+    arx = m.get("real.daisy_robot_arm.arx") or {}
+    rows = [
+        [name, show(v.get("one_step_fit_percent"), "%"), show(v.get("free_run_fit_percent"), "%")]
+        for name, v in arx.items()
+    ]
+    rows.append(
+        [
+            "flexid NARX",
+            show(m.get("real.daisy_robot_arm.narx.fit_percent.one_step"), "%"),
+            show(m.get("real.daisy_robot_arm.narx.fit_percent.free_run"), "%"),
+        ]
+    )
+    section.add(
+        Table(
+            ["DaISy robot arm model", "one-step fit", "free-run fit"],
+            rows,
+            "DaISy: first half estimation, second half validation",
+        ),
+        Para(show(m.get("real.daisy_robot_arm.verdict"))),
+    )
+    kuka_rows = []
+    for axis, motor in (m.get("real.kuka_kr300.motor_to_link") or {}).items():
+        command = (m.get("real.kuka_kr300.command_to_link") or {}).get(axis) or {}
+        kuka_rows.append(
+            [
+                axis,
+                show(motor.get("delay_s"), "ms", 1e3)
+                if motor.get("delay_s") is not None
+                else f"{NOT_MEASURED}: {motor.get('no_reliable_estimate', '')}",
+                show(motor.get("ci_s"), "ms", 1e3),
+                show(command.get("delay_s"), "ms", 1e3),
+                show(command.get("ci_s"), "ms", 1e3),
+            ]
+        )
+    section.add(
+        Table(
+            ["KUKA KR300 axis", "motor → link", "95 %", "command → link", "95 %"],
+            kuka_rows or [[NOT_MEASURED] * 5],
+        )
+    )
+    for key, title in (("tiago", "TIAGo desired → actual"), ("so101", "SO-101 leader → follower")):
+        block = m.get(f"real.{key}") or {}
+        pairs = next((v for v in block.values() if isinstance(v, dict)), {})
+        delay_rows = [
+            [
+                joint,
+                show(d.get("delay_s"), "ms", 1e3) if d.get("delay_s") is not None else NOT_MEASURED,
+                show(d.get("ci_s"), "ms", 1e3),
+            ]
+            for joint, d in pairs.items()
+            if isinstance(d, dict)
+        ]
+        section.add(Table([title, "delay", "95 %"], delay_rows or [[NOT_MEASURED] * 3]))
+    for name, reason in (m.get("real.refusals") or {}).items():
+        section.add(Para(f"Refused: {name}: {reason}"))
+    return section
+
+
+def claims_not_supported(m: Metrics) -> Section:
+    section = Section("What the seeds claim that this run does not support", anchor="claims")
+    section.add(Para("The seeds' own inconsistencies, from their printed numbers:"))
+    for item in inconsistencies():
+        section.add(Para("• " + item))
+    rnn = m.get("delay_rnn.seed_mae_ms")
+    section.add(
+        Para(
+            f"Seed 000's delay RNN error of {SEED_000['delay_rnn_mae_ms']} ms is beside this run's measurements "
+            f"in the delay-estimator section ({'present' if rnn is not None else NOT_MEASURED})."
+        )
+    )
+    return section
+
+
+def benchmarks(bench_dir: Path) -> Section:
+    import json
+
+    section = Section("Benchmarks (reports/bench)", anchor="bench")
+    rows = []
+    for path in sorted(Path(bench_dir).glob("*.json")):
+        payload = json.loads(path.read_text())
+        machine = payload.get("machine", {})
+        rows.append(
+            [
+                path.name,
+                show(payload.get("measured_utc")),
+                show(machine.get("cpu_model")),
+                show(machine.get("cores")),
+            ]
+        )
+    section.add(
+        Para(
+            "Each benchmark file holds ratios measured side by side in one run, with the machine it ran on."
+        ),
+        Table(["file", "measured (UTC)", "CPU", "cores"], rows or [[NOT_MEASURED] * 4]),
+    )
+    return section
+
+
+def build(
+    metrics_dir: Path, lock_path: Path, bench_dir: Path, extra: list[Section] | None = None
+) -> list[Section]:
+    m = Metrics(metrics_dir)
+    sections = [stage_graph(lock_path), simulated_rig(m), delays(m), lead_sweep(m)]
+    sections += [fits(m), closed_loop(m), delay_estimator(m), teleoperation(m), real_data(m)]
+    sections += extra or []
+    sections += [claims_not_supported(m), benchmarks(bench_dir)]
+    sections.append(
+        Section("How to reproduce", anchor="repro").add(
+            Code("./dev.sh pipeline   # dvc repro of the whole graph")
+        )
+    )
+    return sections
