@@ -75,6 +75,18 @@ def test_feedforward_round_trip(exported, name, backend):
     np.testing.assert_allclose(got, expected, rtol=0, atol=tolerance)
 
 
+def test_artifacts_do_not_depend_on_where_the_checkout_lives(exported):
+    """The exporters record Python stack traces with absolute paths; an artifact must not carry them (its
+    bytes, and DVC's hash, would change with the clone's folder), nor the git commit."""
+    root, _, _ = exported
+    checkout = str(Path(__file__).resolve().parents[1]).encode()
+    for name in ("forward", "inverse", "delay_rnn"):
+        folder = root / "export" / name
+        for file in ("model.onnx", "metadata.json"):
+            assert checkout not in (folder / file).read_bytes(), f"{name}/{file} names {checkout!r}"
+        assert "git_commit" not in json.loads((folder / "metadata.json").read_text())["code"]
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_delay_gru_round_trip_with_explicit_state(exported, backend):
     from pipeline.delay import baselines

@@ -115,3 +115,7 @@ def test_same_params_same_weights(fitted, tmp_path):
         a = (root / "models" / model.name / "model.safetensors").read_bytes()
         b = (tmp_path / "models" / model.name / "model.safetensors").read_bytes()
         assert a == b
+        # what fit.json records of the model itself is reproducible: no wall time, no run-dependent value
+        for key in ("spec", "split", "network", "test", "range"):
+            assert again["models"][model.name][key] == metrics["models"][model.name][key], key
+        assert not any(k.endswith("_s") for k in again["models"][model.name]), "a wall time in fit.json"

@@ -55,7 +55,6 @@ class Examples(_Strict):
 
 class CodeVersion(_Strict):
     flexid: str
-    git_commit: str | None
     source_sha256: Sha256  # over pipeline/**/*.py, names and contents
 
 

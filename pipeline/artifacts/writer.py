@@ -10,7 +10,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import subprocess
 import warnings
 from pathlib import Path
 
@@ -65,7 +64,28 @@ def onnx_model(exportable: Exportable, opset: int):
             dynamo=True,
             verbose=False,
         )
-    return program.model_proto
+    return without_source_paths(program.model_proto)
+
+
+def without_source_paths(model_proto):
+    """The dynamo exporter records each node's Python stack trace (absolute paths of this checkout) in its
+    `metadata_props` and `doc_string`. They carry nothing a runtime needs and make the artifact's bytes
+    depend on where the repository was cloned, so they are dropped; the graph itself is untouched."""
+
+    def clean(nodes) -> None:
+        for node in nodes:
+            del node.metadata_props[:]
+            node.doc_string = ""
+            for attribute in node.attribute:
+                if attribute.HasField("g"):
+                    clean(attribute.g.node)
+                for graph in attribute.graphs:
+                    clean(graph.node)
+
+    clean(model_proto.graph.node)
+    for function in model_proto.functions:
+        clean(function.node)
+    return model_proto
 
 
 def source_sha256(root: Path | None = None) -> str:
@@ -76,21 +96,6 @@ def source_sha256(root: Path | None = None) -> str:
         digest.update(path.relative_to(root).as_posix().encode())
         digest.update(sha256_file(path).encode())
     return digest.hexdigest()
-
-
-def git_commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=Path(__file__).resolve().parent,
-            timeout=10,
-        )
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def write(
@@ -112,6 +117,8 @@ def write(
 
     folder = Path(folder)
     onnx.save(model_proto, str(folder / ONNX_FILE))
+    for node in program.graph.nodes:  # the same stack traces, with this checkout's paths, in the program
+        node.meta.pop("stack_trace", None)
     torch.export.save(program, str(folder / PROGRAM_FILE))
     np.savez(folder / EXAMPLES_FILE, **examples)
     files = {name: sha256_file(folder / name) for name in (ONNX_FILE, PROGRAM_FILE, EXAMPLES_FILE)}
@@ -127,7 +134,7 @@ def write(
         assumptions=exportable.assumptions,
         training=training,
         params=params,
-        code=meta.CodeVersion(flexid=__version__, git_commit=git_commit(), source_sha256=source_sha256()),
+        code=meta.CodeVersion(flexid=__version__, source_sha256=source_sha256()),
         validation=validation,
         formats=meta.Formats(
             onnx=meta.OnnxFormat(

@@ -256,7 +256,9 @@ def run_model(
         "test": score_all(main, split, fitted, fit.anchors, True),
         "range": {"test": _range(fitted, main.rows.x[split.parts[2]])},
     }
-    entry["fit_s"] = round(time.perf_counter() - started, 1)
+    # the wall time goes to the log, not to fit.json: a metrics file holds what the same params reproduce
+    # (a time would change the file's bytes, and DVC's hash, from run to run and machine to machine)
+    log.info("%s: fitted in %.1f s", spec.name, time.perf_counter() - started)
     if not entry["network"]["validation_stop_before_limit"]:
         entry["network"]["why_no_validation_stop"] = (
             f"stopped by '{fitted.result.stop_reason}' before the validation error rose {lm_params.max_fail} "
