@@ -23,6 +23,8 @@ def stage_graph(lock_path: Path) -> Section:
     lock = yaml.safe_load(lock_path.read_text()) or {}
     rows = []
     for name, stage in (lock.get("stages") or {}).items():
+        if name == "report":  # its own entry is the previous run's: the report would describe itself
+            continue
         outs = stage.get("outs", [])
         rows.append(
             [
