@@ -127,34 +127,6 @@ def training_curves(path: Path, curves: dict[str, dict]) -> None:
     plt.close(fig)
 
 
-def fit_predictions(path: Path, fitted: dict) -> None:
-    """Test rows: predicted against measured, per output channel."""
-    import torch
-
-    plt = _pyplot()
-    fig, axes = plt.subplots(len(fitted), 3, figsize=(13, 3.8 * len(fitted)), squeeze=False)
-    for row, (kind, (model, (x, y, parts))) in enumerate(fitted.items()):
-        test = parts[2]
-        with torch.no_grad():
-            predicted = model.net(torch.from_numpy(x[test])).numpy()
-        unit, scale = ("mm", 1e3) if kind == "forward" else ("mrad", 1e3)
-        for k in range(min(3, y.shape[1])):
-            ax = axes[row][k]
-            ax.plot(y[test, k] * scale, predicted[:, k] * scale, ".", ms=2, alpha=0.5)
-            low, high = np.min(y[test, k]) * scale, np.max(y[test, k]) * scale
-            ax.plot([low, high], [low, high], "k--", lw=0.8)
-            rmse = float(np.sqrt(np.mean((predicted[:, k] - y[test, k]) ** 2)) * scale)
-            ax.set(
-                title=f"{kind} output {k}: test RMSE {rmse:.2f} {unit}",
-                xlabel=f"measured ({unit})",
-                ylabel=f"predicted ({unit})",
-            )
-            ax.grid(alpha=0.3)
-    fig.tight_layout()
-    save(fig, path)
-    plt.close(fig)
-
-
 def finetune_learning(path: Path, curves: list[dict]) -> None:
     """The DQN's learning curves: return per episode (pre-training, then fine-tuning) and the mean TD loss."""
     plt = _pyplot()
