@@ -47,6 +47,30 @@ def _stage_parser(sub, name: str, description: str, metrics_file: str, params_he
     return parser
 
 
+def _add_workers(parser: argparse.ArgumentParser, what: str) -> None:
+    """--workers and --ray-address: where the stage's independent items (its `what`) run."""
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help=f"how many of its {what} run at once, as Ray tasks (1: serially in this process, without Ray); "
+        "default: $FLEXID_WORKERS, else every core of this machine (or of the cluster at --ray-address). "
+        "The outputs are the same whatever the number",
+    )
+    parser.add_argument(
+        "--ray-address",
+        default=None,
+        help="a running Ray cluster to send the work to (ray://HEAD:10001 or HEAD:6379; default $RAY_ADDRESS): "
+        "its workers must see the same data paths (README: 'Running on a cluster')",
+    )
+
+
+def _workers(args: argparse.Namespace):
+    from pipeline import parallel
+
+    return parallel.resolve(args.workers, args.ray_address)
+
+
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p = _stage_parser(
         sub,
@@ -62,11 +86,12 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", type=Path, default=config.RAW_DIR, help="folder for the raw logs (replaced)")
     p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for plots")
+    _add_workers(p, "episodes")
 
     def run(args: argparse.Namespace) -> None:
         from pipeline.stages import simulate
 
-        simulate.main(args.params, args.out, args.metrics, args.plots)
+        simulate.main(args.params, args.out, args.metrics, args.plots, workers=_workers(args))
 
     p.set_defaults(func=run)
 
@@ -93,6 +118,7 @@ def _add_ingest(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--keys", action="store_true", help="print every stream key, by format (the README's table) and exit"
     )
+    _add_workers(p, "episodes")
 
     def run(args: argparse.Namespace) -> None:
         if args.keys:
@@ -107,7 +133,7 @@ def _add_ingest(sub: argparse._SubParsersAction) -> None:
             return
         from pipeline.stages import ingest
 
-        ingest.main(args.params, args.out, args.metrics)
+        ingest.main(args.params, args.out, args.metrics, workers=_workers(args))
 
     p.set_defaults(func=run)
 
@@ -128,11 +154,12 @@ def _add_align(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", type=Path, default=config.DATASET_DIR, help="the ingested dataset")
     p.add_argument("--out", type=Path, default=config.ALIGNED_DIR, help="aligned dataset folder (replaced)")
     p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for plots")
+    _add_workers(p, "episodes")
 
     def run(args: argparse.Namespace) -> None:
         from pipeline.stages import align
 
-        align.main(args.params, args.dataset, args.out, args.metrics, args.plots)
+        align.main(args.params, args.dataset, args.out, args.metrics, args.plots, workers=_workers(args))
 
     p.set_defaults(func=run)
 
@@ -160,11 +187,20 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
         "--models", type=Path, default=config.MODELS_DIR, help="folder for models/forward, models/inverse"
     )
     p.add_argument("--plots", type=Path, default=config.PLOTS_DIR, help="folder for plots")
+    _add_workers(p, "leave-one-episode-out folds")
 
     def run(args: argparse.Namespace) -> None:
         from pipeline.stages import fit
 
-        fit.main(args.params, args.aligned, args.unaligned, args.models, args.metrics, args.plots)
+        fit.main(
+            args.params,
+            args.aligned,
+            args.unaligned,
+            args.models,
+            args.metrics,
+            args.plots,
+            workers=_workers(args),
+        )
 
     p.set_defaults(func=run)
 
@@ -225,11 +261,12 @@ def _add_teleop(sub: argparse._SubParsersAction) -> None:
         "teleop.json",
     )
     p.add_argument("--out", type=Path, default=config.TELEOP_DIR, help="dataset folder (replaced)")
+    _add_workers(p, "episodes")
 
     def run(args: argparse.Namespace) -> None:
         from pipeline.stages import teleop_sim
 
-        teleop_sim.main(args.params, args.out, args.metrics)
+        teleop_sim.main(args.params, args.out, args.metrics, workers=_workers(args))
 
     p.set_defaults(func=run)
     d = _stage_parser(
@@ -311,11 +348,14 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
         default=config.MODELS_DIR / "delay_rnn",
         help="the fit-delay GRU (models/delay_rnn)",
     )
+    _add_workers(p, "evaluation trials")
 
     def run(args: argparse.Namespace) -> None:
         from pipeline.stages import finetune
 
-        finetune.main(args.params, args.models, args.metrics, args.plots, args.delay_model)
+        finetune.main(
+            args.params, args.models, args.metrics, args.plots, args.delay_model, workers=_workers(args)
+        )
 
     p.set_defaults(func=run)
 

@@ -57,3 +57,13 @@ def with_updates(raw: dict, updates: dict[str, object]) -> dict:
         else:
             node[last] = value
     return out
+
+
+@pytest.fixture(scope="session")
+def ray_two_workers():
+    """A local Ray instance with two CPUs (started once for the session) and the Workers that use both."""
+    from pipeline import parallel
+
+    pytest.importorskip("ray")
+    parallel.start_local(num_cpus=2)
+    yield parallel.Workers(count=2)

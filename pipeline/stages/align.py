@@ -14,6 +14,7 @@ from pipeline.align import lead_sweep, wave, xcorr
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import reader, writer
+from pipeline.parallel import SERIAL, Workers
 from pipeline.params import AlignParams, Params, RigGeometryParams, load_params
 from pipeline.sim import kinematics
 
@@ -191,7 +192,14 @@ def aligned_episodes(dataset_cols, parts, features, delays: dict[str, np.ndarray
         yield writer.Episode(f"episode_{index:03d}", frames)
 
 
-def run(params: Params, dataset_dir: Path, out_dir: Path, metrics_path: Path, plots_dir: Path) -> dict:
+def run(
+    params: Params,
+    dataset_dir: Path,
+    out_dir: Path,
+    metrics_path: Path,
+    plots_dir: Path,
+    workers: Workers = SERIAL,
+) -> dict:
     if params.align is None:
         raise ParamsError("params: the align section is missing")
     align = params.align
@@ -379,7 +387,19 @@ def _writer_feature(feature: dict) -> dict:
     return {"dtype": feature["dtype"], "shape": tuple(feature["shape"]), "names": feature.get("names")}
 
 
-def main(params_path: Path, dataset_dir: Path, out_dir: Path, metrics_path: Path, plots_dir: Path) -> dict:
+def main(
+    params_path: Path,
+    dataset_dir: Path,
+    out_dir: Path,
+    metrics_path: Path,
+    plots_dir: Path,
+    workers: Workers = SERIAL,
+) -> dict:
     return run(
-        load_params(params_path), Path(dataset_dir), Path(out_dir), Path(metrics_path), Path(plots_dir)
+        load_params(params_path),
+        Path(dataset_dir),
+        Path(out_dir),
+        Path(metrics_path),
+        Path(plots_dir),
+        workers,
     )

@@ -16,6 +16,7 @@ from tqdm import tqdm
 from pipeline import __version__
 from pipeline.errors import ParamsError
 from pipeline.fsutil import atomic_dir, write_json
+from pipeline.parallel import SERIAL, Workers
 from pipeline.params import Params, load_params
 from pipeline.report import plots
 from pipeline.rl import evaluate, table, train
@@ -56,7 +57,14 @@ def _summarise(
     return cells, per_regime
 
 
-def run(params: Params, models_dir: Path, metrics_path: Path, plots_dir: Path, delay_model: Path) -> dict:
+def run(
+    params: Params,
+    models_dir: Path,
+    metrics_path: Path,
+    plots_dir: Path,
+    delay_model: Path,
+    workers: Workers = SERIAL,
+) -> dict:
     if params.finetune is None:
         raise ParamsError("params: the finetune section is missing")
     cfg, seed = params.finetune, params.seed
@@ -228,7 +236,19 @@ def run(params: Params, models_dir: Path, metrics_path: Path, plots_dir: Path, d
     return metrics
 
 
-def main(params_path: Path, models_dir: Path, metrics_path: Path, plots_dir: Path, delay_model: Path) -> dict:
+def main(
+    params_path: Path,
+    models_dir: Path,
+    metrics_path: Path,
+    plots_dir: Path,
+    delay_model: Path,
+    workers: Workers = SERIAL,
+) -> dict:
     return run(
-        load_params(params_path), Path(models_dir), Path(metrics_path), Path(plots_dir), Path(delay_model)
+        load_params(params_path),
+        Path(models_dir),
+        Path(metrics_path),
+        Path(plots_dir),
+        Path(delay_model),
+        workers,
     )

@@ -25,6 +25,7 @@ from pipeline.fsutil import atomic_dirs, write_json
 from pipeline.lerobot_io import reader
 from pipeline.nn import baselines, data, evaluation, export, fitting, lm
 from pipeline.nn import spec as specs
+from pipeline.parallel import SERIAL, Workers
 from pipeline.params import (
     MAX_LM_WEIGHTS,
     FitParams,
@@ -455,6 +456,7 @@ def run(
     models_dir: Path,
     metrics_path: Path,
     plots_dir: Path,
+    workers: Workers = SERIAL,
 ) -> dict:
     if params.fit is None:
         raise ParamsError("params: the fit section is missing")
@@ -501,6 +503,7 @@ def main(
     models_dir: Path,
     metrics_path: Path,
     plots_dir: Path,
+    workers: Workers = SERIAL,
 ) -> dict:
     return run(
         load_params(params_path),
@@ -509,4 +512,5 @@ def main(
         Path(models_dir),
         Path(metrics_path),
         Path(plots_dir),
+        workers,
     )

@@ -14,6 +14,7 @@ from pipeline import __version__, fsutil
 from pipeline.errors import IngestError, ParamsError
 from pipeline.fsutil import sha256_file, write_json
 from pipeline.lerobot_io import writer
+from pipeline.parallel import SERIAL, Workers
 from pipeline.params import IngestParams, Params, StreamSpec, load_params
 from pipeline.sources import checks, lerobot_input, registry, resample, units
 from pipeline.sources.stream import Stream, check_stream
@@ -211,7 +212,7 @@ def episodes_for_writer(prepared: list[Prepared], flagged: list[str]):
         yield writer.Episode(episode.name, frames)
 
 
-def run(params: Params, out_dir: Path, metrics_path: Path) -> dict:
+def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SERIAL) -> dict:
     if params.ingest is None:
         raise ParamsError("params: the ingest section is missing")
     ingest = params.ingest
@@ -312,5 +313,5 @@ def run(params: Params, out_dir: Path, metrics_path: Path) -> dict:
     return metrics
 
 
-def main(params_path: Path, out_dir: Path, metrics_path: Path) -> dict:
-    return run(load_params(params_path), Path(out_dir), Path(metrics_path))
+def main(params_path: Path, out_dir: Path, metrics_path: Path, workers: Workers = SERIAL) -> dict:
+    return run(load_params(params_path), Path(out_dir), Path(metrics_path), workers)

@@ -12,6 +12,7 @@ from tqdm import tqdm
 from pipeline import __version__, config
 from pipeline.errors import ParamsError
 from pipeline.fsutil import atomic_dir, write_json
+from pipeline.parallel import SERIAL, Workers
 from pipeline.params import Params, effective_rig, load_params
 from pipeline.sim import analysis, flexarm, rawlog, sensors, trajectories
 
@@ -30,7 +31,9 @@ def episodes(params: Params) -> list[trajectories.Trajectory]:
     return plan
 
 
-def run(params: Params, out_dir: Path, metrics_path: Path, plots_dir: Path) -> dict:
+def run(
+    params: Params, out_dir: Path, metrics_path: Path, plots_dir: Path, workers: Workers = SERIAL
+) -> dict:
     if params.simulate is None:
         raise ParamsError("params: the simulate section is missing")
     sim = params.simulate
@@ -199,8 +202,13 @@ def main(
     out_dir: Path = config.RAW_DIR,
     metrics_path: Path | None = None,
     plots_dir: Path = config.PLOTS_DIR,
+    workers: Workers = SERIAL,
 ) -> dict:
     params = load_params(params_path)
     return run(
-        params, Path(out_dir), Path(metrics_path or config.METRICS_DIR / "simulate.json"), Path(plots_dir)
+        params,
+        Path(out_dir),
+        Path(metrics_path or config.METRICS_DIR / "simulate.json"),
+        Path(plots_dir),
+        workers,
     )

@@ -16,6 +16,7 @@ from pipeline import __version__
 from pipeline.errors import ParamsError
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import writer
+from pipeline.parallel import SERIAL, Workers
 from pipeline.params import Params, load_params
 from pipeline.sim import iiwa, rtt_traces, teleop
 
@@ -85,7 +86,7 @@ FEATURES = {
 }
 
 
-def run(params: Params, out_dir: Path, metrics_path: Path) -> dict:
+def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SERIAL) -> dict:
     if params.teleop is None:
         raise ParamsError("params: the teleop section is missing")
     section = params.teleop
@@ -161,5 +162,5 @@ def run(params: Params, out_dir: Path, metrics_path: Path) -> dict:
     return metrics
 
 
-def main(params_path: Path, out_dir: Path, metrics_path: Path) -> dict:
-    return run(load_params(params_path), Path(out_dir), Path(metrics_path))
+def main(params_path: Path, out_dir: Path, metrics_path: Path, workers: Workers = SERIAL) -> dict:
+    return run(load_params(params_path), Path(out_dir), Path(metrics_path), workers)

@@ -1,0 +1,226 @@
+"""Independent work items (episodes, folds, evaluation trials, rollouts) on Ray tasks, or serially.
+
+Why Ray and not `multiprocessing` or `concurrent.futures`: the same call runs on this machine's cores and, with
+`--ray-address` (or `RAY_ADDRESS`), on a running cluster, and Ray retries a task whose worker died (killed, out
+of memory, a lost node) without flexid writing a scheduler. What flexid adds is small and is the contract its
+stages rely on:
+
+- **Results do not depend on the number of workers.** Items return in their input order, each item carries
+  its own seed (the caller derives it from the item's identity, never from a shared generator), and every item
+  runs with one BLAS/torch thread whether it runs serially or in a worker (a reduction split over a different
+  number of threads rounds differently). `--workers 1` runs in this process, without Ray.
+- **A failure is the item's failure, told once.** A `FlexidError` raised inside a task (bad input, a bad
+  parameter) reaches the caller as the same exception with the same message it has serially, the other tasks
+  are cancelled, and the stage exits with it: nothing hangs and nothing is retried (bad input stays bad). A
+  worker that *dies* (a system failure) is retried up to `retries` times by Ray itself; after that the stage
+  fails naming the item.
+- **At most `count` items in flight**, so `--workers 2` on a cluster of 64 CPUs uses two, and one local Ray
+  instance serves any worker count.
+
+Ray starts on first use (about 3 s here, see `reports/bench/scale.json`); the process's exit stops it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+from tqdm import tqdm
+
+from pipeline.errors import FlexidError
+
+log = logging.getLogger("flexid.parallel")
+
+Item = TypeVar("Item")
+Result = TypeVar("Result")
+
+WORKERS_ENV = "FLEXID_WORKERS"
+ADDRESS_ENV = "RAY_ADDRESS"
+# the local object store: enough for a few episodes' arrays in flight, far below Ray's 30 % of RAM default
+LOCAL_OBJECT_STORE_BYTES = 512 * 1024**2
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+class WorkerError(FlexidError):
+    """A work item's worker died more often than it may be retried, or the cluster cannot run the work."""
+
+
+@dataclass(frozen=True)
+class Workers:
+    """How a stage runs its independent items: `count` in flight at once (1: serially, in this process),
+    on the local machine or on the Ray cluster at `address`; a dead worker's task is retried `retries` times."""
+
+    count: int = 1
+    address: str | None = None
+    retries: int = 2
+
+    def __post_init__(self) -> None:
+        if self.count < 1:
+            raise FlexidError(f"--workers {self.count}: must be at least 1")
+        if self.retries < 0:
+            raise FlexidError(f"retries {self.retries}: must be at least 0")
+
+    @property
+    def serial(self) -> bool:
+        return self.count == 1 and self.address is None
+
+    def describe(self) -> str:
+        if self.serial:
+            return "serially in this process (--workers 1)"
+        where = f"the Ray cluster at {self.address}" if self.address else "a local Ray instance"
+        return f"{self.count} worker(s) on {where}"
+
+
+SERIAL = Workers()
+
+
+def resolve(workers: int | None = None, address: str | None = None, retries: int = 2) -> Workers:
+    """The CLI's `--workers` and `--ray-address`, falling back on FLEXID_WORKERS and RAY_ADDRESS. Without
+    either, every core of this machine (`os.sched_getaffinity`, which honours a container's CPU set); with a
+    cluster address and no count, the cluster's CPUs."""
+    if workers is None and os.environ.get(WORKERS_ENV):
+        raw = os.environ[WORKERS_ENV]
+        try:
+            workers = int(raw)
+        except ValueError:
+            raise FlexidError(f"{WORKERS_ENV}={raw!r}: not a whole number of workers") from None
+    address = address or os.environ.get(ADDRESS_ENV) or None
+    if workers is None:
+        workers = _cluster_cpus(address) if address else len(os.sched_getaffinity(0))
+    return Workers(count=workers, address=address, retries=retries)
+
+
+def _cluster_cpus(address: str) -> int:
+    _init(address)
+    import ray
+
+    return max(1, int(ray.cluster_resources().get("CPU", 0)))
+
+
+def start_local(num_cpus: int | None = None) -> None:
+    """Start Ray on this machine with `num_cpus` CPUs (default: every usable core), unless it runs already."""
+    _init(None, num_cpus)
+
+
+def _init(address: str | None, num_cpus: int | None = None) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    started = time.perf_counter()
+    # the driver's environment, so that workers read the same offline settings and find the same HF cache
+    env_vars = {
+        k: os.environ[k]
+        for k in ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE", "HF_HOME", "MPLBACKEND", "PYTHONHASHSEED")
+        if k in os.environ
+    }
+    try:
+        if address:
+            # ship this checkout's package, so the cluster runs the code that the driver runs
+            runtime_env = {"env_vars": env_vars, "py_modules": [str(PACKAGE_DIR)]}
+            ray.init(
+                address=address, runtime_env=runtime_env, logging_level=logging.WARNING, namespace="flexid"
+            )
+        else:
+            os.environ.pop(ADDRESS_ENV, None)  # ray.init() would read it and join that cluster instead
+            ray.init(
+                num_cpus=num_cpus or len(os.sched_getaffinity(0)),
+                object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+                include_dashboard=False,
+                runtime_env={"env_vars": env_vars},
+                logging_level=logging.WARNING,
+                namespace="flexid",
+            )
+    except Exception as error:  # ConnectionError, a version mismatch, a head that is not there
+        where = address or "this machine"
+        raise WorkerError(f"Ray could not start on {where}: {type(error).__name__}: {error}") from None
+    if not ray.cluster_resources().get("CPU"):
+        raise WorkerError(f"the Ray cluster at {address} has no CPUs to run tasks on")
+    log.info("Ray started in %.1f s: %s", time.perf_counter() - started, ray.cluster_resources().get("CPU"))
+
+
+@contextmanager
+def one_thread():
+    """One BLAS/torch thread for the item: serially as in a Ray worker (which Ray starts with
+    OMP_NUM_THREADS=1), so that a reduction rounds the same whatever the number of workers."""
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch is not None else None
+    if torch is not None:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if torch is not None and before is not None:
+            torch.set_num_threads(before)
+
+
+def _run_item(fn: Callable[[Any], Any], item: Any) -> Any:
+    import torch  # noqa: F401  (so one_thread() can set it; every worker's numeric code imports it anyway)
+
+    with one_thread():
+        return fn(item)
+
+
+def map_items(
+    fn: Callable[[Item], Result],
+    items: Sequence[Item],
+    workers: Workers = SERIAL,
+    desc: str = "items",
+    names: Sequence[str] | None = None,
+    unit: str = "item",
+) -> list[Result]:
+    """`[fn(item) for item in items]`, in order, on `workers`. `fn` and the items must pickle (a module-level
+    function, or a functools.partial of one); `names` label the items in errors and progress."""
+    items = list(items)
+    names = [str(n) for n in names] if names is not None else [f"{desc} {i}" for i in range(len(items))]
+    if len(names) != len(items):
+        raise ValueError(f"{len(names)} names for {len(items)} items")
+    if workers.serial or (len(items) <= 1 and workers.address is None):
+        return [_run_item(fn, item) for item in tqdm(items, desc=desc, unit=unit, leave=False)]
+    return _map_ray(fn, items, workers, desc, names, unit)
+
+
+def _map_ray(fn, items: list, workers: Workers, desc: str, names: list[str], unit: str) -> list:
+    _init(workers.address)
+    import ray
+    from ray.exceptions import RayTaskError, TaskCancelledError, WorkerCrashedError
+
+    remote = ray.remote(num_cpus=1, max_retries=workers.retries, retry_exceptions=False)(_run_item)
+    fn_ref = ray.put(fn)
+    results: list = [None] * len(items)
+    pending: dict = {}
+    queue = list(range(len(items)))
+    log.info("%s: %d %s(s) on %s", desc, len(items), unit, workers.describe())
+    with tqdm(total=len(items), desc=desc, unit=unit, leave=False) as bar:
+        try:
+            while queue or pending:
+                while queue and len(pending) < workers.count:
+                    index = queue.pop(0)
+                    pending[remote.remote(fn_ref, items[index])] = index
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    index = pending.pop(ref)
+                    try:
+                        results[index] = ray.get(ref)
+                    except RayTaskError as error:
+                        cause = error.cause if isinstance(error.cause, BaseException) else None
+                        if isinstance(cause, FlexidError | ValueError | KeyError | FileNotFoundError):
+                            raise cause from None  # the same error, with the same message, as serially
+                        raise WorkerError(f"{names[index]}: failed in a Ray worker: {error}") from None
+                    except (WorkerCrashedError, TaskCancelledError, ray.exceptions.RayError) as error:
+                        raise WorkerError(
+                            f"{names[index]}: its worker died {workers.retries + 1} time(s) (killed or out of "
+                            f"memory?): {type(error).__name__}: {error}"
+                        ) from None
+                    bar.update(1)
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+    return results
