@@ -594,6 +594,11 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     ft.set_defaults(func=run_finetune)
 
+    from pipeline.bench import scale_episodes, scale_ingest, scale_workers
+
+    for module in (scale_ingest, scale_episodes, scale_workers):  # reports/bench/scale.json, one section each
+        module.add_cli(bench_sub)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
