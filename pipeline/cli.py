@@ -60,8 +60,8 @@ def _add_workers(parser: argparse.ArgumentParser, what: str) -> None:
     parser.add_argument(
         "--ray-address",
         default=None,
-        help="a running Ray cluster to send the work to (ray://HEAD:10001 or HEAD:6379; default $RAY_ADDRESS): "
-        "its workers must see the same data paths (README: 'Running on a cluster')",
+        help="a running Ray cluster to send the work to: its head's HOST:6379 (default $RAY_ADDRESS); its "
+        "workers must see the same data paths (README: 'Running on a cluster')",
     )
 
 

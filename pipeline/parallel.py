@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -121,6 +122,8 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
         for k in ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE", "HF_HOME", "MPLBACKEND", "PYTHONHASHSEED")
         if k in os.environ
     }
+    if address and address != "auto":
+        _check_reachable(address)
     try:
         if address:
             # ship this checkout's package, so the cluster runs the code that the driver runs
@@ -131,6 +134,7 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
         else:
             os.environ.pop(ADDRESS_ENV, None)  # ray.init() would read it and join that cluster instead
             ray.init(
+                address="local",  # a new instance: never join a `ray start` cluster found in /tmp/ray
                 num_cpus=num_cpus or len(os.sched_getaffinity(0)),
                 object_store_memory=LOCAL_OBJECT_STORE_BYTES,
                 include_dashboard=False,
@@ -144,6 +148,23 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     if not ray.cluster_resources().get("CPU"):
         raise WorkerError(f"the Ray cluster at {address} has no CPUs to run tasks on")
     log.info("Ray started in %.1f s: %s", time.perf_counter() - started, ray.cluster_resources().get("CPU"))
+
+
+def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """Fail fast on a head that is not there: Ray itself keeps retrying the connection for a minute or more."""
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        raise WorkerError(
+            f"--ray-address {address!r}: expected HOST:PORT (the head's GCS, e.g. 10.0.0.5:6379)"
+        )
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as error:
+        raise WorkerError(
+            f"Ray could not start on {address}: nothing answers there ({error}); is `ray start --head` running, "
+            "and is the port open from this machine?"
+        ) from None
 
 
 @contextmanager

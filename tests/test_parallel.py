@@ -101,3 +101,46 @@ def test_the_cli_refuses_zero_workers(capsys):
     assert main(["simulate", "--params", "params.smoke.yaml", "--workers", "0", "--out", "/tmp/never"]) == 2
     assert "--workers 0: must be at least 1" in capsys.readouterr().err
     assert not Path("/tmp/never").exists()
+
+
+def test_a_second_driver_sends_the_work_to_a_running_cluster(ray_two_workers, tmp_path):
+    """--ray-address: another process joins the running Ray instance (as a laptop joins a cluster's head),
+    ships this checkout's package to it, and gets the serial results; the worker count is the cluster's."""
+    import subprocess
+
+    address = ray.get_runtime_context().gcs_address
+    script = tmp_path / "driver.py"
+    script.write_text(
+        "import json, sys\n"
+        "import numpy as np\n"
+        "from pipeline import parallel\n"
+        "def draw(i):\n"
+        "    return float(np.random.default_rng([7, i]).normal())\n"
+        f"workers = parallel.resolve(None, {address!r})\n"
+        "print(json.dumps({'count': workers.count, 'values': parallel.map_items(draw, range(5), workers)}))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env.pop("RAY_ADDRESS", None)
+    done = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=120, check=False
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    import json
+
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["count"] == 2  # the cluster's CPUs, with no --workers
+    assert result["values"] == [float(np.random.default_rng([7, i]).normal()) for i in range(5)]
+
+
+def test_an_unreachable_cluster_is_a_clear_error(tmp_path):
+    import subprocess
+
+    script = (
+        "from pipeline import parallel\nparallel.map_items(abs, [1, 2], parallel.Workers(2, '127.0.0.1:1'))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120, check=False
+    )
+    assert done.returncode != 0
+    assert "Ray could not start on 127.0.0.1:1" in done.stderr
