@@ -252,6 +252,54 @@ def _local_maxima(corr: np.ndarray) -> np.ndarray:
     return peaks
 
 
+@dataclass
+class PairTerms:
+    """One (reference, response) pair's share of a pooled estimate: its per-block correlation sums
+    (n_blocks, 6, n_lags), each block's centre as a fraction of the record, and whether both series move.
+    Computed per pair (per episode and axis) and pooled by `pooled`, so a stage can compute the pairs of
+    different episodes in different processes and get the same estimate."""
+
+    blocks: np.ndarray
+    centres: np.ndarray
+    moving: bool
+
+
+def _lag_grid(dt_s: float, settings: Settings) -> tuple[int, int, np.ndarray, int]:
+    lo = int(np.floor(settings.window_s[0] / dt_s))
+    hi = int(np.ceil(settings.window_s[1] / dt_s))
+    block = max(round(settings.block_s / dt_s), hi - lo + 4)  # a block is never shorter than the window
+    return lo, hi, np.arange(lo, hi + 1), block
+
+
+def pair_terms(
+    x: np.ndarray,
+    y: np.ndarray,
+    dt_s: float,
+    settings: Settings = Settings(),
+    valid: tuple[np.ndarray, np.ndarray] | None = None,
+) -> PairTerms:
+    """The block sums of one (reference, response) pair, with its validity masks (both valid if None)."""
+    _lo, _hi, lags, block = _lag_grid(dt_s, settings)
+    x, y = np.asarray(x, dtype=float).ravel(), np.asarray(y, dtype=float).ravel()
+    mx, my = (np.ones(len(x), bool), np.ones(len(y), bool)) if valid is None else valid
+    mx, my = np.asarray(mx, bool).ravel() & np.isfinite(x), np.asarray(my, bool).ravel() & np.isfinite(y)
+    x, y = np.where(mx, np.nan_to_num(x), 0.0), np.where(my, np.nan_to_num(y), 0.0)
+    if settings.detrend == "linear":
+        x, y = _detrend(x, mx), _detrend(y, my)
+    moving = bool(
+        np.std(x[mx]) > 1e-12 * max(1.0, np.abs(x).max())
+        and np.std(y[my]) > 1e-12 * max(1.0, np.abs(y).max())
+    )
+    if settings.prewhiten:
+        fir = _whitening_filter(x[mx] if mx.all() else x, settings.ar_order)
+        x, y = signal.lfilter(fir, [1.0], x), signal.lfilter(fir, [1.0], y)
+        edge = len(fir)
+        mx, my = mx.copy(), my.copy()
+        mx[:edge], my[:edge] = False, False
+    blocks, centres = _block_terms(x, y, mx.astype(float), my.astype(float), lags, block)
+    return PairTerms(blocks, centres, moving)
+
+
 def estimate(
     pairs: list[tuple[np.ndarray, np.ndarray]],
     dt_s: float,
@@ -263,30 +311,19 @@ def estimate(
     `pairs` are (reference, response) series sampled every dt_s; `valid` optional masks of the same
     shapes. Episodes and axes are pooled: their correlation terms add before normalisation.
     """
-    lo = int(np.floor(settings.window_s[0] / dt_s))
-    hi = int(np.ceil(settings.window_s[1] / dt_s))
-    lags = np.arange(lo, hi + 1)
-    block = max(round(settings.block_s / dt_s), hi - lo + 4)  # a block is never shorter than the window
-    terms = []
-    moving = False
-    for index, (x, y) in enumerate(pairs):
-        x, y = np.asarray(x, dtype=float).ravel(), np.asarray(y, dtype=float).ravel()
-        mx, my = (np.ones(len(x), bool), np.ones(len(y), bool)) if valid is None else valid[index]
-        mx, my = np.asarray(mx, bool).ravel() & np.isfinite(x), np.asarray(my, bool).ravel() & np.isfinite(y)
-        x, y = np.where(mx, np.nan_to_num(x), 0.0), np.where(my, np.nan_to_num(y), 0.0)
-        if settings.detrend == "linear":
-            x, y = _detrend(x, mx), _detrend(y, my)
-        if np.std(x[mx]) > 1e-12 * max(1.0, np.abs(x).max()) and np.std(y[my]) > 1e-12 * max(
-            1.0, np.abs(y).max()
-        ):
-            moving = True
-        if settings.prewhiten:
-            fir = _whitening_filter(x[mx] if mx.all() else x, settings.ar_order)
-            x, y = signal.lfilter(fir, [1.0], x), signal.lfilter(fir, [1.0], y)
-            edge = len(fir)
-            mx, my = mx.copy(), my.copy()
-            mx[:edge], my[:edge] = False, False
-        terms.append(_block_terms(x, y, mx.astype(float), my.astype(float), lags, block))
+    terms = [
+        pair_terms(x, y, dt_s, settings, None if valid is None else valid[index])
+        for index, (x, y) in enumerate(pairs)
+    ]
+    return pooled(terms, dt_s, settings)
+
+
+def pooled(terms: list[PairTerms], dt_s: float, settings: Settings = Settings()) -> DelayEstimate:
+    """The estimate from every pair's block sums (in the order given): what `estimate` computes, from
+    terms that may have been computed elsewhere (`pair_terms`)."""
+    lo, _hi, lags, _block = _lag_grid(dt_s, settings)
+    moving = any(t.moving for t in terms)
+    terms = [(t.blocks, t.centres) for t in terms]
     lags_s = lags * dt_s
     if not moving:
         return DelayEstimate(

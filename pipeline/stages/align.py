@@ -4,12 +4,13 @@ trains on (each response advanced by its own delay)."""
 
 from __future__ import annotations
 
+import functools
 import logging
 from pathlib import Path
 
 import numpy as np
 
-from pipeline import __version__
+from pipeline import __version__, parallel
 from pipeline.align import lead_sweep, wave, xcorr
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.fsutil import write_json
@@ -41,18 +42,35 @@ def _valid_of(cols: dict, feature: str, part: slice, n: int) -> np.ndarray:
     return cols[key][part].ravel().astype(bool) if key in cols else np.ones(n, dtype=bool)
 
 
-def joint_delays(cols, parts, names, align: AlignParams, fps: float, seed: int, priors=None) -> dict:
-    """One estimate per channel of `joint_response` against the same channel of `reference`."""
+def _episode_masks(cols: dict, features: list[str], part: slice) -> dict[str, np.ndarray]:
+    """One episode's columns of `features` and their validity (all valid where there is no `_valid`)."""
+    n = part.stop - part.start
     out = {}
-    for j, name in enumerate(names):
-        pairs, masks = [], []
-        for part in parts:
-            x, y = cols[align.reference][part][:, j], cols[align.joint_response][part][:, j]
-            n = len(x)
-            pairs.append((x, y))
-            masks.append(
-                (_valid_of(cols, align.reference, part, n), _valid_of(cols, align.joint_response, part, n))
-            )
+    for feature in features:
+        out[feature] = cols[feature][part]
+        out[f"{feature}_valid"] = _valid_of(cols, feature, part, n)
+    return out
+
+
+def _joint_terms(
+    reference: str, response: str, settings: list[xcorr.Settings], fps: float, episode: dict
+) -> list[xcorr.PairTerms]:
+    """One episode's correlation sums for every joint channel (a task of its own: episodes are independent)."""
+    masks = (episode[f"{reference}_valid"], episode[f"{response}_valid"])
+    return [
+        xcorr.pair_terms(episode[reference][:, j], episode[response][:, j], 1 / fps, settings[j], masks)
+        for j in range(len(settings))
+    ]
+
+
+def joint_delays(
+    cols, parts, names, align: AlignParams, fps: float, seed: int, priors=None, workers: Workers = SERIAL
+) -> dict:
+    """One estimate per channel of `joint_response` against the same channel of `reference`, pooled over
+    the episodes; each episode's correlation sums are computed on its own (on `workers`), then pooled in
+    episode order, so the estimate is the same however many workers computed them."""
+    entries, settings = [], []
+    for name in names:
         low = align.min_lag_s
         entry: dict = {
             "reference": f"{align.reference}[{name}]",
@@ -63,30 +81,69 @@ def joint_delays(cols, parts, names, align: AlignParams, fps: float, seed: int, 
             entry["prior_s"] = entry["prior"]["prior_s"]
             if not priors[name].quasi_static:
                 low = max(low, priors[name].prior_s)
-        estimate = xcorr.estimate(pairs, 1 / fps, settings_for(align, (low, align.max_lag_s), seed), masks)
+        entries.append(entry)
+        settings.append(settings_for(align, (low, align.max_lag_s), seed))
+    wanted = list(dict.fromkeys([align.reference, align.joint_response]))
+    per_episode = parallel.map_items(
+        functools.partial(_joint_terms, align.reference, align.joint_response, settings, fps),
+        [_episode_masks(cols, wanted, part) for part in parts],
+        workers,
+        desc="align: joint correlations",
+        names=[f"episode {i}" for i in range(len(parts))],
+        unit="episode",
+    )
+    out = {}
+    for j, (name, entry) in enumerate(zip(names, entries, strict=True)):
+        estimate = xcorr.pooled([terms[j] for terms in per_episode], 1 / fps, settings[j])
         entry.update(estimate.to_json())
         entry["_estimate"] = estimate
         out[name] = entry
     return out
 
 
-def _fk_pairs(cols, parts, source, tip, geometry: RigGeometryParams, tip_shift_s: float, fps: float):
-    """(rigid FK of `source`, tracked tip) pairs per moving axis and episode; the tip advanced by
-    `tip_shift_s` (the tracker's estimated clock lag) when that is known."""
+def _fk_terms(
+    source: str,
+    tip: str,
+    geometry: RigGeometryParams,
+    tip_shift_s: float,
+    fps: float,
+    settings: xcorr.Settings,
+    episode: dict,
+) -> dict:
+    """One episode's (rigid FK of `source`, tracked tip) correlation sums per moving axis, the tip advanced
+    by `tip_shift_s` (the tracker's estimated clock lag) when that is known; with the (shifted) tip and its
+    validity, which the lead sweep reads."""
     lengths = (geometry.links[0].length_m, geometry.links[1].length_m)
-    pairs, masks, axes = [], [], []
-    for part in parts:
-        fk = kinematics.forward(cols[source][part], lengths, geometry.shoulder_height_m)
-        measured = cols[tip][part]
-        valid = _valid_of(cols, tip, part, len(measured))
-        if tip_shift_s:
-            measured, valid = shift_episode(measured, valid, tip_shift_s * fps)
-        for k, axis in enumerate("xyz"):
-            if np.ptp(fk[:, k]) > 1e-3:  # an axis the motion does not move carries no timing
-                pairs.append((fk[:, k], measured[:, k]))
-                masks.append((np.ones(len(fk), bool), valid))
-                axes.append(axis)
-    return pairs, masks, sorted(set(axes))
+    fk = kinematics.forward(episode[source], lengths, geometry.shoulder_height_m)
+    measured, valid = episode[tip], episode[f"{tip}_valid"]
+    if tip_shift_s:
+        measured, valid = shift_episode(measured, valid, tip_shift_s * fps)
+    terms, axes = [], []
+    for k, axis in enumerate("xyz"):
+        if np.ptp(fk[:, k]) > 1e-3:  # an axis the motion does not move carries no timing
+            terms.append(
+                xcorr.pair_terms(fk[:, k], measured[:, k], 1 / fps, settings, (np.ones(len(fk), bool), valid))
+            )
+            axes.append(axis)
+    return {"terms": terms, "axes": axes, "tip": measured, "tip_valid": valid}
+
+
+def _fk_estimate(
+    cols, parts, source, tip, geometry, tip_shift_s, fps, settings, workers: Workers, what: str
+) -> tuple[xcorr.DelayEstimate, list[str], list[dict]]:
+    """(rigid FK of `source`, tracked tip) pooled over episodes and moving axes, episode by episode on
+    `workers`; returns the estimate, the axes that moved, and each episode's result."""
+    per_episode = parallel.map_items(
+        functools.partial(_fk_terms, source, tip, geometry, tip_shift_s, fps, settings),
+        [_episode_masks(cols, [source, tip], part) for part in parts],
+        workers,
+        desc=f"align: {what}",
+        names=[f"episode {i}" for i in range(len(parts))],
+        unit="episode",
+    )
+    terms = [t for episode in per_episode for t in episode["terms"]]
+    axes = sorted({a for episode in per_episode for a in episode["axes"]})
+    return xcorr.pooled(terms, 1 / fps, settings), axes, per_episode
 
 
 def shift_episode(values: np.ndarray, valid: np.ndarray, frames: float) -> tuple[np.ndarray, np.ndarray]:
@@ -98,10 +155,13 @@ def shift_episode(values: np.ndarray, valid: np.ndarray, frames: float) -> tuple
     return shifted, both & inside
 
 
-def tip_and_clock(cols, parts, align: AlignParams, params: Params, fps: float) -> tuple[dict, dict]:
+def tip_and_clock(
+    cols, parts, align: AlignParams, params: Params, fps: float, workers: Workers = SERIAL
+) -> tuple[dict, dict, list[dict]]:
     """The tracker's clock offset (rigid FK of the encoders against the tracker), then the tip's delay (rigid
     FK of the commands against the tracker put on the encoders' clock by that estimate), each pooled over
-    the moving axes. Nothing here knows the true offset: ingest assumes what params.yaml says (for the
+    the moving axes; the third result is each episode's tip on the encoders' clock (for the lead sweep).
+    Nothing here knows the true offset: ingest assumes what params.yaml says (for the
     simulated rig, nothing), and this measures what is left."""
     if params.rig is None:
         raise ParamsError(
@@ -109,9 +169,19 @@ def tip_and_clock(cols, parts, align: AlignParams, params: Params, fps: float) -
             "kinematics; add it or set align.tip_response: null"
         )
     tip = align.tip_response
-    pairs, masks, axes = _fk_pairs(cols, parts, align.joint_response, tip, params.rig, 0.0, fps)
     window = (-align.clock_offset_max_s, align.clock_offset_max_s)
-    clock = xcorr.estimate(pairs, 1 / fps, settings_for(align, window, params.seed), masks)
+    clock, axes, _ = _fk_estimate(
+        cols,
+        parts,
+        align.joint_response,
+        tip,
+        params.rig,
+        0.0,
+        fps,
+        settings_for(align, window, params.seed),
+        workers,
+        "tracker clock",
+    )
     assumed = 0.0
     if params.ingest is not None:
         for spec in params.ingest.streams:
@@ -136,9 +206,17 @@ def tip_and_clock(cols, parts, align: AlignParams, params: Params, fps: float) -
     else:
         clock_entry["no_reliable_estimate"] = clock.reason
     shift = clock.delay_s if clock.reliable else 0.0
-    pairs, masks, axes = _fk_pairs(cols, parts, align.reference, tip, params.rig, shift, fps)
-    estimate = xcorr.estimate(
-        pairs, 1 / fps, settings_for(align, (align.min_lag_s, align.max_lag_s), params.seed), masks
+    estimate, axes, shifted = _fk_estimate(
+        cols,
+        parts,
+        align.reference,
+        tip,
+        params.rig,
+        shift,
+        fps,
+        settings_for(align, (align.min_lag_s, align.max_lag_s), params.seed),
+        workers,
+        "tip delay",
     )
     tip_entry = {
         "reference": f"rigid FK of {align.reference}",
@@ -150,7 +228,7 @@ def tip_and_clock(cols, parts, align: AlignParams, params: Params, fps: float) -
         "_estimate": estimate,
         "_clock_shift_s": shift,
     }
-    return tip_entry, clock_entry
+    return tip_entry, clock_entry, shifted
 
 
 def advance_episode(values: np.ndarray, delays_frames: np.ndarray) -> np.ndarray:
@@ -162,34 +240,51 @@ def advance_episode(values: np.ndarray, delays_frames: np.ndarray) -> np.ndarray
     return out
 
 
-def aligned_episodes(dataset_cols, parts, features, delays: dict[str, np.ndarray], fps: float):
-    """Responses advanced by their delays; every episode loses the frames its largest advance runs past."""
+def _aligned_episode(
+    features: dict, delays: dict[str, np.ndarray], fps: float, cut: int, item: tuple[int, dict]
+) -> writer.Episode:
+    """One episode's responses advanced by their delays, less the last `cut` frames (a task of its own)."""
+    index, columns = item
+    n = len(next(iter(columns.values())))
+    keep = n - cut
+    frames = {}
+    for name, feature in features.items():
+        values = columns[name].reshape(n, -1)
+        base = name[: -len("_valid")] if name.endswith("_valid") else name
+        if base in delays:
+            frames_delay = np.nan_to_num(np.asarray(delays[base], dtype=float)) * fps
+            if feature["dtype"] == "bool":
+                # a shifted frame is valid only if both frames it is interpolated from are
+                shifted = advance_episode(values.astype(float), np.full(values.shape[1], frames_delay.max()))
+                values = shifted >= 1.0 - 1e-9
+            else:
+                values = advance_episode(values, frames_delay)
+        frames[name] = values[:keep].astype(np.float32 if feature["dtype"] == "float32" else bool)
+    return writer.Episode(f"episode_{index:03d}", frames)
+
+
+def aligned_episodes(
+    dataset_cols, parts, features, delays: dict[str, np.ndarray], fps: float, workers: Workers = SERIAL
+) -> list[writer.Episode]:
+    """Responses advanced by their delays; every episode loses the frames its largest advance runs past.
+    Episode by episode on `workers` (each episode's shift reads that episode only)."""
     largest = max((float(np.nanmax(np.asarray(d, dtype=float))) for d in delays.values()), default=0.0)
     largest = 0.0 if not np.isfinite(largest) else largest
     cut = int(np.ceil(max(largest, 0.0) * fps + 1e-9))
     for index, part in enumerate(parts):
-        frames = {}
-        n = part.stop - part.start
-        keep = n - cut
-        if keep < 2:
-            raise FlexidError(f"episode {index}: {n} frames cannot be advanced by {largest:.3f} s")
-        for name, feature in features.items():
-            if feature["dtype"] not in ("float32", "bool"):
-                continue
-            values = dataset_cols[name][part].reshape(n, -1)
-            base = name[: -len("_valid")] if name.endswith("_valid") else name
-            if base in delays:
-                frames_delay = np.nan_to_num(np.asarray(delays[base], dtype=float)) * fps
-                if feature["dtype"] == "bool":
-                    # a shifted frame is valid only if both frames it is interpolated from are
-                    shifted = advance_episode(
-                        values.astype(float), np.full(values.shape[1], frames_delay.max())
-                    )
-                    values = shifted >= 1.0 - 1e-9
-                else:
-                    values = advance_episode(values, frames_delay)
-            frames[name] = values[:keep].astype(np.float32 if feature["dtype"] == "float32" else bool)
-        yield writer.Episode(f"episode_{index:03d}", frames)
+        if part.stop - part.start - cut < 2:
+            raise FlexidError(
+                f"episode {index}: {part.stop - part.start} frames cannot be advanced by {largest:.3f} s"
+            )
+    shifted = {k: v for k, v in features.items() if v["dtype"] in ("float32", "bool")}
+    return parallel.map_items(
+        functools.partial(_aligned_episode, shifted, delays, fps, cut),
+        [(index, {name: dataset_cols[name][part] for name in shifted}) for index, part in enumerate(parts)],
+        workers,
+        desc="align: shifting episodes",
+        names=[f"episode {i}" for i in range(len(parts))],
+        unit="episode",
+    )
 
 
 def run(
@@ -230,7 +325,7 @@ def run(
         if path is not None and links is not None:
             frequency = wave.dominant_frequency_hz([cols[align.reference][p][:, j] for p in parts], fps)
             priors[name] = wave.prior(name, path, links, frequency)
-    joints = joint_delays(cols, parts, names, align, fps, params.seed, priors)
+    joints = joint_delays(cols, parts, names, align, fps, params.seed, priors, workers)
     for name, entry in joints.items():
         if "no_reliable_estimate" in entry:
             log.warning("%s: no reliable estimate: %s", name, entry["no_reliable_estimate"])
@@ -262,20 +357,16 @@ def run(
             "%s: no tip delay: rigid forward kinematics needs the rig section's links", align.tip_response
         )
     elif align.tip_response is not None and align.tip_response in dataset.features:
-        tip_entry, clock_entry = tip_and_clock(cols, parts, align, params, fps)
+        tip_entry, clock_entry, shifted = tip_and_clock(cols, parts, align, params, fps, workers)
         log.info(
             "tip: %s; tracker clock: %s",
             {k: v for k, v in tip_entry.items() if not k.startswith("_")},
             {k: v for k, v in clock_entry.items() if not k.startswith("_")},
         )
-        clock_shift = tip_entry["_clock_shift_s"]
-        episodes = []
-        for p in parts:
-            tip_values = cols[align.tip_response][p]
-            tip_valid = _valid_of(cols, align.tip_response, p, p.stop - p.start)
-            if clock_shift:
-                tip_values, tip_valid = shift_episode(tip_values, tip_valid, clock_shift * fps)
-            episodes.append((cols[align.reference][p], tip_values, tip_valid))
+        # the tip on the encoders' clock, as the tip's delay was measured on it
+        episodes = [
+            (cols[align.reference][p], e["tip"], e["tip_valid"]) for p, e in zip(parts, shifted, strict=True)
+        ]
         sweep = lead_sweep.sweep(
             episodes,
             fps,
@@ -323,7 +414,7 @@ def run(
         "null: no reliable estimate, not advanced; the tip's advance is the tracker clock estimate plus the "
         "tip's delay; episodes lose the frames the largest advance runs past",
     }
-    episodes_out = list(aligned_episodes(cols, parts, features, applied, fps))
+    episodes_out = aligned_episodes(cols, parts, features, applied, fps, workers)
     written = writer.write(
         out_dir,
         align.repo_id,
