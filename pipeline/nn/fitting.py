@@ -37,8 +37,9 @@ def fit(
 ) -> Fitted:
     seeded(seed)
     X, Y = (
-        torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64)),
-        torch.from_numpy(np.ascontiguousarray(y, dtype=np.float64)),
+        # writable (a copy only where needed): arrays a Ray task receives from the object store are read-only
+        torch.from_numpy(np.require(x, np.float64, ["C", "W"])),
+        torch.from_numpy(np.require(y, np.float64, ["C", "W"])),
     )
     train, val, test = (torch.from_numpy(p) for p in parts)
     x_scaler = models.Scaler(X[train].min(0).values, X[train].max(0).values)

@@ -11,6 +11,7 @@ static map, the seed's ten-layer network, the frame-random split) are paired on 
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline import __version__
+from pipeline import __version__, parallel
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.fsutil import atomic_dirs, write_json
 from pipeline.lerobot_io import reader
@@ -201,6 +202,7 @@ def run_model(
     unaligned: Dataset | None,
     fit: FitParams,
     seed: int,
+    workers: Workers = SERIAL,
 ) -> tuple[dict, tuple]:
     network, lm_params = fit.effective()
     spec = specs.resolve(model, aligned.features, aligned.provenance, aligned.root)
@@ -280,7 +282,7 @@ def run_model(
         evaluation.headline(entry["test"]["trivial"]["free_run"]),
     )
     if fit.loeo and len(lengths) >= 3:
-        entry["loeo"] = loeo(variants, lengths, fit, seed)
+        entry["loeo"] = loeo(variants, lengths, fit, seed, workers)
     elif fit.loeo:
         entry["loeo"] = {"refused": f"{len(lengths)} episode(s): leave-one-episode-out needs at least 3"}
         shared = data.make(fit.split, variants[0].rows, lengths, tuple(fit.fractions), start, seed)
@@ -300,26 +302,38 @@ def run_model(
     return entry, (fitted, main, split)
 
 
-def _fold_scores(variants: list[Variant], split_for, folds, fit: FitParams, seed: int) -> dict:
-    per_fold = []
-    for k, (val, test) in enumerate(tqdm(folds, desc="leave-one-episode-out", unit="fold", leave=False)):
-        row: dict = {"val": val, "test": test}
-        for v in variants:
-            split = split_for(v, val, test)
-            fitted = train(v, split, fit, seed, f"fold {k} {v.label}")
-            scored = {"network": assess(v, split, evaluation.network_predictor(fitted.net))}
-            if v.label == "network":
-                scored["linear"] = assess(v, split, baselines.linear(v.rows, split))
-                scored["trivial"] = assess(v, split, baselines.trivial(v.spec, v.rows, split)[1])
-            row[v.label] = {
-                name: {mode: evaluation.headline(s[mode]) for mode in ("one_step", "free_run")}
-                for name, s in scored.items()
-            }
-            row[v.label]["stop_reason"] = fitted.result.stop_reason
-            row[v.label]["epochs"] = fitted.result.epochs
-            row[v.label]["test_rows_outside_range"] = _range(fitted, v.rows.x[split.parts[2]])["rows_outside"]
-        per_fold.append(row)
-    return per_fold
+def fold_scores(
+    variants: list[Variant],
+    lengths: list[int],
+    fit: FitParams,
+    seed: int,
+    fold: tuple[int, list[int], list[int]],
+) -> dict:
+    """One leave-one-episode-out fold (a task of its own): every variant trained on the episodes that are
+    neither `val` nor `test`, stopped on `val`, scored on `test`.
+
+    Its random choices are seeded from `seed` alone (fitting.seeded before every training, as for the
+    exported model), never from a generator shared across folds: a fold's result depends on which episodes it
+    holds out and on the params, not on which worker ran it or what ran there before. Every fold starts its
+    network from the same initial weights, as it did when the folds ran in one loop, so the default numbers
+    are the ones the serial stage gave (and the comparison between folds is one of held-out data only)."""
+    k, val, test = fold
+    row: dict = {"val": val, "test": test}
+    for v in variants:
+        split = data.by_episode(v.rows, lengths, val, test)
+        fitted = train(v, split, fit, seed, f"fold {k} {v.label}")
+        scored = {"network": assess(v, split, evaluation.network_predictor(fitted.net))}
+        if v.label == "network":
+            scored["linear"] = assess(v, split, baselines.linear(v.rows, split))
+            scored["trivial"] = assess(v, split, baselines.trivial(v.spec, v.rows, split)[1])
+        row[v.label] = {
+            name: {mode: evaluation.headline(s[mode]) for mode in ("one_step", "free_run")}
+            for name, s in scored.items()
+        }
+        row[v.label]["stop_reason"] = fitted.result.stop_reason
+        row[v.label]["epochs"] = fitted.result.epochs
+        row[v.label]["test_rows_outside_range"] = _range(fitted, v.rows.x[split.parts[2]])["rows_outside"]
+    return row
 
 
 def _intervals(per_fold: list[dict], labels: list[str]) -> tuple[dict, dict]:
@@ -350,13 +364,22 @@ def _intervals(per_fold: list[dict], labels: list[str]) -> tuple[dict, dict]:
     return summary, paired
 
 
-def loeo(variants: list[Variant], lengths: list[int], fit: FitParams, seed: int) -> dict:
+def loeo(
+    variants: list[Variant], lengths: list[int], fit: FitParams, seed: int, workers: Workers = SERIAL
+) -> dict:
+    """The leave-one-episode-out headline: one fold per task on `workers` (each fold's variants, rows and
+    episodes travel with it as arrays), summarised in fold order."""
     folds = data.loeo_folds(len(lengths), fit.loeo_max_folds)
-
-    def split_for(v, val, test):
-        return data.by_episode(v.rows, lengths, val, test)
-
-    per_fold = _fold_scores(variants, split_for, folds, fit, seed)
+    per_fold = parallel.map_items(
+        functools.partial(fold_scores, variants, lengths, fit, seed),
+        [(k, val, test) for k, (val, test) in enumerate(folds)],
+        workers,
+        desc=f"{variants[0].spec.name}: leave-one-episode-out",
+        names=[
+            f"{variants[0].spec.name} fold {k} (test episode {test})" for k, (_, test) in enumerate(folds)
+        ],
+        unit="fold",
+    )
     summary, paired = _intervals(per_fold, [v.label for v in variants])
     return {
         "metric": "free-run and one-step test error per fold: Euclidean RMS (mm) for position outputs, else "
@@ -476,7 +499,7 @@ def run(
     exported = {}
     configs = {}
     for model in fit.models:
-        entry, (fitted, main, split) = run_model(model, aligned, unaligned, fit, params.seed)
+        entry, (fitted, main, split) = run_model(model, aligned, unaligned, fit, params.seed, workers)
         metrics["models"][model.name] = entry
         exported[model.name] = (fitted, main, split)
         configs[model.name] = model_config(fitted, main, split, fit, params, aligned)
