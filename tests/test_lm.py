@@ -145,3 +145,25 @@ def test_same_seed_same_weights_and_scaling_round_trip():
     assert not torch.equal(a.net.core[0].weight, c.net.core[0].weight)
     # errors are reported in physical units: the second output's scale is 5e4 times the first's
     assert a.mse["test"][1] > 100 * a.mse["test"][0]
+
+
+def test_jacobian_memory_follows_the_chunk_within_the_bound():
+    """Peak memory of one pass of the normal equations (a fresh process per chunk size, pipeline.nn.lm_memory)
+    against lm.py's bound B = 8 bytes × (chunk·outputs·P + P²), at P = 1143 weights where the chunk term
+    (28 and 112 MB) dominates JᵀJ (10 MB).
+
+    The tolerance comes from the bound's constant factors, not from a run: J itself and JᵀJ must both exist,
+    so the peak is at least B; a chunk's Jacobian blocks and their concatenation are alive together, and
+    JᵀJ beside one chunk's product, so it is at most 2 B, plus the chunk's activations and per-output
+    gradients ((inputs + hidden)/P ≈ 7 % of the chunk term) — at most 2.3 B. The chunk term's share alone
+    (the difference between the two chunks, in which JᵀJ cancels) is between 1 and 2.3 copies of the chunk's
+    Jacobian: a trainer that built the whole Jacobian (no chunking) has the same peak at both chunk sizes,
+    and one that kept a previous chunk's J alive beside the next shows three copies."""
+    from pipeline.nn import lm_memory
+
+    small, large = (lm_memory.measure(chunk, 4096, 15, 60, 3) for chunk in (1024, 4096))
+    for row in (small, large):
+        assert row["params"] == 1143
+        assert 1.0 <= row["peak_mb"] / row["bound_mb"] <= 2.3, row
+    copies = (large["peak_mb"] - small["peak_mb"]) / (large["chunk_term_mb"] - small["chunk_term_mb"])
+    assert 1.0 <= copies <= 2.3, (copies, small, large)

@@ -7,8 +7,10 @@ weights, and none follows trainlm's μ schedule and stopping rules, which the se
 
 What it does, per epoch:
 - the Jacobian J of the residuals e = f(x) − y with respect to every parameter, by torch.func (vmap over
-  samples of jacrev), accumulated as JᵀJ and Jᵀe over chunks of rows, so memory is chunk × outputs ×
-  parameters + parameters², not samples × parameters (100k samples × 10k parameters fits in a few GB);
+  samples of jacrev), accumulated as JᵀJ and Jᵀe over chunks of rows, so memory is O(chunk × outputs ×
+  parameters + parameters²) float64 values, not samples × parameters: at its peak a chunk's Jacobian blocks
+  and their concatenation are alive together, beside JᵀJ and one chunk's product, so about twice that sum
+  (measured against `chunk_rows` by pipeline/nn/lm_memory.py and `flexid bench scale-episodes`);
 - the step (JᵀJ + μI)·Δ = −Jᵀe, solved by Cholesky, falling back to a least-squares solve when the damped
   matrix is not numerically positive definite;
 - μ divided by `mu_dec` (× 0.1) after a step that lowers the training MSE, multiplied by `mu_inc` (× 10)
@@ -107,9 +109,13 @@ class _Problem:
                 e = (functional_call(self.model, params, (xs,)) - ys).reshape(-1)
             jac = self._jac(params, xs)  # name -> (rows, outputs, *shape)
             j = torch.cat([jac[name].reshape(len(xs) * ys.shape[1], -1) for name in params], dim=1)
+            # the blocks are copied into j: free them before the products, and j before the next chunk's
+            # Jacobian is built (else three chunks' worth are alive at once; the arithmetic is unchanged)
+            del jac
             jtj += j.T @ j
             jte += j.T @ e
             sse += float(e @ e)
+            del j
         return jtj, jte, sse
 
     @property
