@@ -261,7 +261,7 @@ def run_model(
     }
     # the wall time goes to the log, not to fit.json: a metrics file holds what the same params reproduce
     # (a time would change the file's bytes, and DVC's hash, from run to run and machine to machine)
-    log.info("%s: fitted in %.1f s", spec.name, time.perf_counter() - started)
+    log.info("%s: fitted in %.3f s", spec.name, time.perf_counter() - started)
     if not entry["network"]["validation_stop_before_limit"]:
         entry["network"]["why_no_validation_stop"] = (
             f"stopped by '{fitted.result.stop_reason}' before the validation error rose {lm_params.max_fail} "
