@@ -138,7 +138,8 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
                 num_cpus=num_cpus or len(os.sched_getaffinity(0)),
                 object_store_memory=LOCAL_OBJECT_STORE_BYTES,
                 include_dashboard=False,
-                runtime_env={"env_vars": env_vars},
+                # the driver's own checkout first on the workers' path: the code that runs is the code that called
+                runtime_env={"env_vars": {**env_vars, "PYTHONPATH": _pythonpath()}},
                 logging_level=logging.WARNING,
                 namespace="flexid",
             )
@@ -148,6 +149,11 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     if not ray.cluster_resources().get("CPU"):
         raise WorkerError(f"the Ray cluster at {address} has no CPUs to run tasks on")
     log.info("Ray started in %.1f s: %s", time.perf_counter() - started, ray.cluster_resources().get("CPU"))
+
+
+def _pythonpath() -> str:
+    rest = os.environ.get("PYTHONPATH")
+    return os.pathsep.join([str(PACKAGE_DIR.parent), *([rest] if rest else [])])
 
 
 def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
