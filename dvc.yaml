@@ -6,6 +6,8 @@ stages:
     deps:
       - pipeline/sim
       - pipeline/stages/simulate.py
+      - pipeline/parallel.py
+      - pipeline/report/plots.py        # its circle plot
       - pipeline/params.py
     params:
       - seed
@@ -26,6 +28,7 @@ stages:
       - pipeline/sources
       - pipeline/lerobot_io
       - pipeline/stages/ingest.py
+      - pipeline/parallel.py
       - pipeline/params.py
     params:
       - ingest
@@ -42,6 +45,8 @@ stages:
       - pipeline/align
       - pipeline/stages/align.py
       - pipeline/lerobot_io
+      - pipeline/parallel.py
+      - pipeline/report/plots.py        # its cross-correlation and lead-sweep plots
       - pipeline/params.py
     params:
       - seed
@@ -65,6 +70,9 @@ stages:
       - datasets/flexarm
       - pipeline/nn
       - pipeline/stages/fit.py
+      - pipeline/parallel.py
+      - pipeline/report/plots.py
+      - pipeline/report/fit_plots.py
       - pipeline/params.py
     params:
       - seed
@@ -86,6 +94,7 @@ stages:
       - ${real.root}
       - pipeline/nn
       - pipeline/stages/real.py
+      - pipeline/parallel.py
       - pipeline/stages/fit.py
       - pipeline/stages/ingest.py
       - pipeline/stages/align.py
@@ -109,6 +118,7 @@ stages:
       - pipeline/sim/teleop.py
       - pipeline/delay
       - pipeline/stages/teleop_sim.py
+      - pipeline/parallel.py
       - pipeline/assets
       - pipeline/params.py
     params:
@@ -183,6 +193,8 @@ stages:
       - pipeline/delay
       - pipeline/sim/rtt_traces.py
       - pipeline/stages/finetune.py
+      - pipeline/parallel.py
+      - pipeline/report/plots.py
       - pipeline/assets
       - pipeline/params.py
     params:
