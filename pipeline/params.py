@@ -681,6 +681,10 @@ class EvaluateParams(Strict):
 
 
 TraceName = Literal["003", "005", "006", "010", "023", "036"]
+# one name per concept: the teleoperation tasks and the network regimes, as teleop, fit_delay and finetune know them
+TeleopTask = Literal["hold", "contour", "press_turn"]
+SyntheticRegime = Literal["constant", "variable", "burst"]
+Regime = Literal["constant", "variable", "burst", "trace"]
 MAX_TELEOP_RIG_S = 7200.0
 
 
@@ -689,12 +693,12 @@ class TeleopParams(Strict):
 
     repo_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+/[A-Za-z0-9_.-]+$")] = "flexid/teleop"
     fps: Annotated[int, Field(ge=1, le=500)] = 100  # encoders at 100 Hz, as in the seed
-    tasks: Annotated[list[Literal["hold", "contour", "press_turn"]], Field(min_length=1)] = [
+    tasks: Annotated[list[TeleopTask], Field(min_length=1)] = [
         "hold",
         "contour",
         "press_turn",
     ]
-    regimes: Annotated[list[Literal["constant", "variable", "burst", "trace"]], Field(min_length=1)] = [
+    regimes: Annotated[list[Regime], Field(min_length=1)] = [
         "constant",
         "variable",
         "burst",
@@ -737,7 +741,7 @@ class FitDelayParams(Strict):
     """The delay estimator: episodes of the link (the teleop section's channel), baselines tuned on the
     training episodes, the GRU trained on the same, all scored on held-out episodes and held-out traces."""
 
-    regimes: list[Literal["constant", "variable", "burst"]] = ["constant", "variable", "burst"]
+    regimes: list[SyntheticRegime] = ["constant", "variable", "burst"]
     train_episodes: Annotated[int, Field(ge=1, le=10000)] = 16  # per synthetic regime
     test_episodes: Annotated[int, Field(ge=2, le=10000)] = 24  # per synthetic regime, fresh seeds
     train_traces: list[TraceName] = ["005", "006", "023"]
@@ -808,8 +812,8 @@ class ExportDQNParams(Strict):
     """The DQN policy's gate: the exported policy in its environment (one regime) on the same seeds as the
     in-memory policy; returns must match, and Q values and corrections agree on the observations met there."""
 
-    regime: Literal["constant", "variable", "burst"] = "variable"
-    task: Literal["hold", "contour", "press_turn"] = "contour"
+    regime: SyntheticRegime = "variable"
+    task: TeleopTask = "contour"
     # env.reset(seed=...) seeds: a stream the finetune stage never trains on ([seed, 14, phase, episode])
     seeds: Annotated[list[Annotated[int, Field(ge=0, le=2**32 - 1)]], Field(min_length=1, max_length=64)] = [
         0,
@@ -868,14 +872,14 @@ class FinetuneParams(Strict):
     """Stage `finetune` (seed 000's DQN): pre-train on the nominal iiwa, fine-tune on randomised ones, then
     evaluate five controllers on seeded trials with robots the policy never trained on."""
 
-    tasks: Annotated[list[Literal["hold", "contour", "press_turn"]], Field(min_length=1)] = [
+    tasks: Annotated[list[TeleopTask], Field(min_length=1)] = [
         "hold",
         "contour",
         "press_turn",
     ]
     # trace: fit-delay's held-out test traces (fit_delay.test_traces) replayed, evaluation only; the policy
     # trains on the synthetic regimes listed here
-    regimes: Annotated[list[Literal["constant", "variable", "burst", "trace"]], Field(min_length=1)] = [
+    regimes: Annotated[list[Regime], Field(min_length=1)] = [
         "constant",
         "variable",
         "burst",
