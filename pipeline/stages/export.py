@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -141,7 +142,23 @@ def _formats(exportable: modules.Exportable, opset: int):
     )
 
 
-def gate_feedforward(name: str, models_dir: Path, aligned_dir: Path, params: Params) -> dict:
+@dataclass
+class Gated:
+    """One model through its gate: what the writer needs to write its artifact, whatever the model's kind."""
+
+    exportable: modules.Exportable
+    program: object  # torch.export's ExportedProgram
+    proto: object  # the ONNX ModelProto
+    checks: list[meta.Check]
+    results: dict
+    data: str  # where the held-back inputs came from, in words
+    examples: dict[str, np.ndarray]
+    tolerance: dict[str, float]
+    period_s: float  # the control period the artifact is called at
+    folder: Path
+
+
+def gate_feedforward(name: str, models_dir: Path, aligned_dir: Path, params: Params) -> Gated:
     cfg = params.export
     folder = models_dir / name
     exportable = modules.feedforward(folder, name)
@@ -196,21 +213,10 @@ def gate_feedforward(name: str, models_dir: Path, aligned_dir: Path, params: Par
     pick = _spread(len(rows), cfg.example_rows)
     examples = {"input.inputs": rows[pick], "output.outputs": reference[0][pick]}
     period = 1.0 / params.simulate.sensors.encoder_rate_hz
-    return {
-        "exportable": exportable,
-        "program": program,
-        "proto": proto,
-        "checks": checks,
-        "results": results,
-        "data": source,
-        "examples": examples,
-        "tolerance": tolerance,
-        "period": period,
-        "folder": folder,
-    }
+    return Gated(exportable, program, proto, checks, results, source, examples, tolerance, period, folder)
 
 
-def gate_delay(name: str, models_dir: Path, params: Params) -> dict:
+def gate_delay(name: str, models_dir: Path, params: Params) -> Gated:
     """The delay GRU on held-back episodes: the fit-delay stage's own test episodes (fresh seeds and the test
     traces, rebuilt from params by `pipeline.stages.fit_delay.build_episodes`), features and base estimates
     as it computes them (`fit_delay.gru_inputs`)."""
@@ -300,24 +306,24 @@ def gate_delay(name: str, models_dir: Path, params: Params) -> dict:
         "output.correction": reference[1][pick],
         "output.next_hidden": np.ascontiguousarray(reference[2][:, pick]),
     }
-    return {
-        "exportable": exportable,
-        "program": program,
-        "proto": proto,
-        "checks": checks,
-        "results": results,
-        "data": source,
-        "examples": examples,
-        "tolerance": tolerance,
-        "period": float(config["architecture"].get("control_period_s", 0.002)),
-        "folder": folder,
-    }
+    return Gated(
+        exportable,
+        program,
+        proto,
+        checks,
+        results,
+        source,
+        examples,
+        tolerance,
+        float(config["architecture"].get("control_period_s", 0.002)),
+        folder,
+    )
 
 
 DQN_KIND = "branching_dueling_double_dqn"  # config.json `kind` of the finetune stage's models/dqn
 
 
-def gate_dqn(name: str, models_dir: Path, params: Params) -> dict:
+def gate_dqn(name: str, models_dir: Path, params: Params) -> Gated:
     """The finetune stage's DQN as a greedy policy with the safety gate in the graph (increments: next
     correction = clip(correction + level, ±gate)). The gate runs the policy in its environment
     (`FinetuneEnv`, controller flexid, one regime and task from export.dqn, randomised robots, the station's
@@ -404,18 +410,7 @@ def gate_dqn(name: str, models_dir: Path, params: Params) -> dict:
         "held_back_observations": len(rows),
         "delay_estimator": str(delay_model),
     }
-    return {
-        "exportable": exportable,
-        "program": program,
-        "proto": proto,
-        "checks": checks,
-        "results": results,
-        "data": source,
-        "examples": examples,
-        "tolerance": tolerance,
-        "period": period,
-        "folder": folder,
-    }
+    return Gated(exportable, program, proto, checks, results, source, examples, tolerance, period, folder)
 
 
 def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metrics_path: Path) -> dict:
@@ -442,16 +437,16 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
                 f"{folder}/config.json: kind {config.get('kind')!r}, architecture.type "
                 f"{config.get('architecture', {}).get('type')!r}: neither a fit network nor the delay GRU"
             )
-        for c in gated[name]["checks"]:
+        for c in gated[name].checks:
             log.info("%s: %s %s %s (threshold %s)", name, c.name, c.value, c.unit, c.threshold)
     # one closed-loop table in the metrics: one model may play the seed's inverse model
-    driven = [n for n, g in gated.items() if "closed_loop" in g["results"]]
+    driven = [n for n, g in gated.items() if "closed_loop" in g.results]
     if len(driven) > 1:
         raise FlexidError(f"export.models: {driven} all map the desired tip to commands; export one of them")
     failures = []
     for name, g in gated.items():
         try:
-            gate.require(name, g["checks"])
+            gate.require(name, g.checks)
         except gate.GateError as error:
             failures.append(str(error))
     if failures:
@@ -461,32 +456,30 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
     with atomic_dir(out_dir, stage=STAGE) as staging:
         for name, g in gated.items():
             section = {"feedforward": "fit", "recurrent_step": "fit_delay", "q_policy": "finetune"}[
-                g["exportable"].kind
+                g.exportable.kind
             ]
             record = {
                 **params_record,
                 section: getattr(params, section).model_dump() if getattr(params, section) else None,
             }
-            if "closed_loop" in g["results"]:
+            if "closed_loop" in g.results:
                 record["simulate"] = params.simulate.model_dump()
                 record["rig"] = params.rig.model_dump() if params.rig else None
-            validation = meta.Validation(
-                passed=True, checks=g["checks"], data=g["data"], results=g["results"]
-            )
+            validation = meta.Validation(passed=True, checks=g.checks, data=g.data, results=g.results)
             target = staging / name
             target.mkdir()
             written = writer.write(
                 target,
-                g["exportable"],
-                g["program"],
-                g["proto"],
-                g["examples"],
-                f"held-back inputs ({g['data']}) and the in-memory model's outputs",
-                g["tolerance"],
+                g.exportable,
+                g.program,
+                g.proto,
+                g.examples,
+                f"held-back inputs ({g.data}) and the in-memory model's outputs",
+                g.tolerance,
                 validation,
-                writer.training_record(g["folder"], g["exportable"].config),
+                writer.training_record(g.folder, g.exportable.config),
                 record,
-                g["period"],
+                g.period_s,
             )
             try:
                 verify(target)
@@ -497,9 +490,9 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
                 "inputs": {t.name: t.shape for t in written.inputs},
                 "outputs": {t.name: t.shape for t in written.outputs},
                 "checks": {
-                    c.name: {"value": c.value, "threshold": c.threshold, "unit": c.unit} for c in g["checks"]
+                    c.name: {"value": c.value, "threshold": c.threshold, "unit": c.unit} for c in g.checks
                 },
-                **g["results"],
+                **g.results,
                 "files_bytes": {n: (target / n).stat().st_size for n in written.files},
             }
         shutil.copy(
