@@ -61,6 +61,23 @@ def test_numbers_follow_the_metrics_file(tmp_path):
     assert "abab" in card  # the dataset hash from its config
 
 
+def test_the_leaky_split_is_shown_beside_the_held_out_one(tmp_path):
+    def fit(held: float, leaky: float) -> dict:
+        return {
+            "models": {
+                "forward": {
+                    "test": {"network": {"one_step": {"mean_fit_percent": held, "rows": 1857}}},
+                    "random_split": {"one_step": {"mean_fit_percent": leaky, "rows": 1425}},
+                }
+            }
+        }
+
+    md, _ = _run(tmp_path, {"fit": fit(91.2345, 99.8765)})
+    row = next(line for line in md.splitlines() if line.startswith("| forward") and "99.9 %" in line)
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1:3] == ["91.2 %", "99.9 %"]  # held-out first, the leaking split beside it, never swapped
+
+
 def test_missing_metrics_read_not_measured(tmp_path):
     md, _ = _run(tmp_path, {"align": _align_metrics(None)})
     row = next(line for line in md.splitlines() if line.startswith("| joint1"))

@@ -210,7 +210,7 @@ def _mean_ci(node: dict | None, unit: str) -> str:
 def fits(m: Metrics) -> Section:
     section = Section("Fits on held-out episodes (seed 001's networks)", anchor="fits")
     models = m.get("fit.models") or {}
-    rows, paired = [], []
+    rows, paired, leak = [], [], []
     for name, model in models.items():
         loeo = (model.get("loeo") or {}) if isinstance(model, dict) else {}
         summary = (loeo.get("summary") or {}).get("free_run") or {}
@@ -232,6 +232,18 @@ def fits(m: Metrics) -> Section:
         differences = ((loeo.get("paired_differences") or {}).get("free_run")) or {}
         for other, diff in differences.items():
             paired.append([name, other.replace("_", " "), _mean_ci(diff, unit)])
+        held = ((model.get("test") or {}).get("network") or {}).get("one_step") or {}
+        leaky = (model.get("random_split") or {}).get("one_step") or {}
+        if leaky:
+            leak.append(
+                [
+                    name,
+                    show(held.get("mean_fit_percent"), "%"),
+                    show(leaky.get("mean_fit_percent"), "%"),
+                    show(held.get("rows")),
+                    show(leaky.get("rows")),
+                ]
+            )
         losses = ((model.get("test") or {}).get("network_loses_to")) or []
         for loss in losses:
             section.add(Para(f"{name}: the network loses to a baseline: {loss}."))
@@ -239,7 +251,7 @@ def fits(m: Metrics) -> Section:
         Para(
             f"Metric: {show(m.get('fit.models.forward.loeo.metric'))}. Leave-one-episode-out folds; mean and 95 % "
             "interval over folds. The frame-random split, which leaks neighbouring frames into the test set, is "
-            "not used for any number here."
+            "used for no number but those of the last table, which shows how much it flatters a model."
         ),
         Table(
             [
@@ -257,6 +269,17 @@ def fits(m: Metrics) -> Section:
         Table(
             ["model", "paired difference", "mean [95 %] (below zero: the network is better)"],
             paired or [[NOT_MEASURED] * 3],
+        ),
+        Table(
+            [
+                "model",
+                "one-step fit, held-out episodes",
+                "one-step fit, frame-random split (leaks)",
+                "test rows (episodes)",
+                "test rows (random)",
+            ],
+            leak or [[NOT_MEASURED] * 5],
+            "The same network trained and tested on the seed's frame-random split: fit % = 100·(1 − ‖y − ŷ‖/‖y − ȳ‖)",
         ),
         Para(
             f"Seed 001's Table 3 at its best lead: forward test MSE {SEED_001['forward_test_mse']['0.29']} and "
