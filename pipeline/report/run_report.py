@@ -481,6 +481,101 @@ def claims_not_supported(m: Metrics) -> Section:
     return section
 
 
+def scale(bench_dir: Path) -> Section:
+    """reports/bench/scale.json: ingest against log size, align and fit against episodes, the LM trainer's
+    memory against its chunk, and 1 against 2 workers; each section with the machine and day it ran on."""
+    import json
+
+    section = Section("Scale (reports/bench/scale.json)", anchor="scale")
+    path = Path(bench_dir) / "scale.json"
+    sections = json.loads(path.read_text()).get("sections", {}) if path.is_file() else {}
+    ingest = (sections.get("ingest") or {}).get("results") or {}
+    rows = [
+        [
+            show(r.get("log_mb"), "MB"),
+            show(r.get("episodes")),
+            show(r.get("frames")),
+            show(r.get("ingest_s"), "s"),
+            show(r.get("peak_rss_mb"), "MB"),
+        ]
+        for r in ingest.get("sizes", [])
+    ]
+    section.add(
+        Table(
+            ["MCAP log", "episodes", "frames", "ingest wall time", "peak RSS"],
+            rows or [[NOT_MEASURED] * 5],
+            f"flexid ingest on synthetic logs (dominant part: {show(ingest.get('dominant_part'))})",
+        )
+    )
+    episodes = (sections.get("episodes") or {}).get("results") or {}
+    rows = [
+        [
+            stage,
+            show(r.get("episodes")),
+            show(r.get("frames")),
+            show(r.get("time_s"), "s"),
+            show(r.get("peak_rss_mb"), "MB"),
+        ]
+        for stage in ("align", "fit")
+        for r in episodes.get(stage, [])
+    ]
+    section.add(
+        Table(
+            ["stage", "episodes", "frames", "wall time", "peak RSS"],
+            rows or [[NOT_MEASURED] * 5],
+            "align and fit against the number of episodes",
+        )
+    )
+    rows = [
+        [
+            show(r.get("chunk_rows")),
+            show(r.get("params")),
+            show(r.get("peak_mb"), "MB"),
+            show(r.get("bound_mb"), "MB"),
+        ]
+        for r in episodes.get("lm_memory", [])
+    ]
+    section.add(
+        Table(
+            ["LM chunk (rows)", "parameters P", "peak memory", "bound chunk·outputs·P + P² (float64)"],
+            rows or [[NOT_MEASURED] * 4],
+            "The Levenberg–Marquardt trainer's memory against its Jacobian chunk",
+        )
+    )
+    workers = (sections.get("workers") or {}).get("results") or {}
+    rows = [
+        [
+            name.replace("_", " "),
+            show(w.get("items")),
+            show(w.get("serial_s"), "s"),
+            show(w.get("workers_1_s"), "s"),
+            show(w.get("workers_2_s"), "s"),
+            show(w.get("speedup_2_vs_serial")),
+        ]
+        for name, w in workers.items()
+        if isinstance(w, dict) and "serial_s" in w
+    ]
+    overhead = workers.get("ray_overhead") or {}
+    section.add(
+        Table(
+            [
+                "work",
+                "items",
+                "serial",
+                "1 Ray worker",
+                "2 Ray workers",
+                "speed-up (2 workers / serial; at most 2)",
+            ],
+            rows or [[NOT_MEASURED] * 6],
+            f"Ray on this machine: start {show(overhead.get('start_s'), 's')}, "
+            f"{show(overhead.get('per_task_ms'), 'ms')} per task",
+        )
+    )
+    if (Path(bench_dir) / "scale.png").is_file():
+        section.add(Figure(Path(bench_dir) / "scale.png", "Cost against the size of the work"))
+    return section
+
+
 def benchmarks(bench_dir: Path) -> Section:
     import json
 
@@ -513,7 +608,7 @@ def build(
     sections = [stage_graph(lock_path), simulated_rig(m), delays(m), lead_sweep(m)]
     sections += [fits(m), closed_loop(m), delay_estimator(m), teleoperation(m), real_data(m)]
     sections += extra or []
-    sections += [claims_not_supported(m), benchmarks(bench_dir)]
+    sections += [claims_not_supported(m), scale(bench_dir), benchmarks(bench_dir)]
     sections.append(
         Section("How to reproduce", anchor="repro").add(
             Code("./dev.sh pipeline   # dvc repro of the whole graph")
