@@ -116,6 +116,7 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     if ray.is_initialized():
         return
     started = time.perf_counter()
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network at run time: no usage report either
     # the driver's environment, so that workers read the same offline settings and find the same HF cache
     env_vars = {
         k: os.environ[k]
