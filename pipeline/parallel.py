@@ -116,6 +116,7 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     if ray.is_initialized():
         return
     started = time.perf_counter()
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network at run time: no usage report either
     # the driver's environment, so that workers read the same offline settings and find the same HF cache
     env_vars = {
         k: os.environ[k]
@@ -138,7 +139,8 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
                 num_cpus=num_cpus or len(os.sched_getaffinity(0)),
                 object_store_memory=LOCAL_OBJECT_STORE_BYTES,
                 include_dashboard=False,
-                runtime_env={"env_vars": env_vars},
+                # the driver's own checkout first on the workers' path: the code that runs is the code that called
+                runtime_env={"env_vars": {**env_vars, "PYTHONPATH": _pythonpath()}},
                 logging_level=logging.WARNING,
                 namespace="flexid",
             )
@@ -148,6 +150,11 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     if not ray.cluster_resources().get("CPU"):
         raise WorkerError(f"the Ray cluster at {address} has no CPUs to run tasks on")
     log.info("Ray started in %.1f s: %s", time.perf_counter() - started, ray.cluster_resources().get("CPU"))
+
+
+def _pythonpath() -> str:
+    rest = os.environ.get("PYTHONPATH")
+    return os.pathsep.join([str(PACKAGE_DIR.parent), *([rest] if rest else [])])
 
 
 def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
