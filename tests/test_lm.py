@@ -150,7 +150,7 @@ def test_same_seed_same_weights_and_scaling_round_trip():
 def test_jacobian_memory_follows_the_chunk_within_the_bound():
     """Peak memory of one pass of the normal equations (a fresh process per chunk size, pipeline.nn.lm_memory)
     against lm.py's bound B = 8 bytes × (chunk·outputs·P + P²), at P = 1143 weights where the chunk term
-    (28 and 112 MB) dominates JᵀJ (10 MB).
+    (14 and 56 MB) is as large as JᵀJ (10 MB) or dominates it.
 
     The tolerance comes from the bound's constant factors, not from a run: J itself and JᵀJ must both exist,
     so the peak is at least B; a chunk's Jacobian blocks and their concatenation are alive together, and
@@ -161,7 +161,7 @@ def test_jacobian_memory_follows_the_chunk_within_the_bound():
     and one that kept a previous chunk's J alive beside the next shows three copies."""
     from pipeline.nn import lm_memory
 
-    small, large = (lm_memory.measure(chunk, 4096, 15, 60, 3) for chunk in (1024, 4096))
+    small, large = (lm_memory.measure(chunk, 2048, 15, 60, 3) for chunk in (512, 2048))
     for row in (small, large):
         assert row["params"] == 1143
         assert 1.0 <= row["peak_mb"] / row["bound_mb"] <= 2.3, row

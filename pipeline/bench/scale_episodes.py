@@ -8,7 +8,7 @@ What it measures, side by side in one run on this machine:
   standard deviation on every float feature (validity flags kept), written with lerobot through
   pipeline/lerobot_io/writer into a temporary folder (removed afterwards). `flexid align` runs on each, then
   `flexid fit` on align's output, each in a fresh process (`scale.measure_process`: wall time and that
-  child's own peak RSS), serially (`--workers 1`: growth, not parallelism, is measured here).
+  child's own peak RSS, and its CPU seconds, which a shared machine's load moves far less), serially (`--workers 1`: growth, not parallelism, is measured here).
   Fit runs with a bench overlay of params.yaml, written next to the data and recorded in the section:
   `--epochs` fixed LM epochs (max_fail above it and min_grad 0, so no early stop), leave-one-episode-out
   capped at 2 folds, and the comparisons and anchors that fit runs beside the network (unaligned, frame
@@ -28,7 +28,9 @@ import argparse
 import json
 import logging
 import math
+import os
 import re
+import resource
 import shutil
 import sys
 import tempfile
@@ -123,6 +125,21 @@ def bench_params(work: Path, epochs: int) -> Path:
     return path
 
 
+def measured(argv: list[str]) -> dict:
+    """`scale.measure_process`, plus that child's CPU time (user + system) and the machine's load around it.
+
+    On a machine shared with other work the wall time moves with the load (here two cores, often a load of
+    5 to 10); the child's own CPU seconds barely do, so growth is read from `cpu_s`. It is the increase of
+    this process's RUSAGE_CHILDREN, to which the child's usage is added when measure_process reaps it."""
+    load_before = os.getloadavg()[0]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    run = scale.measure_process(argv)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    run["cpu_s"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    run["load_1min"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
+    return run
+
+
 FITTED = re.compile(r"flexid\.fit INFO: (\S+): fitted in ([0-9.]+) s")
 
 
@@ -142,6 +159,8 @@ def _fit_row(run: dict, metrics: dict, episodes: int, frames: int) -> dict:
         "frames": frames,
         "time_s": run["wall_s"],
         "peak_rss_mb": run["peak_rss_mb"],
+        "cpu_s": run["cpu_s"],
+        "load_1min": run["load_1min"],
         "epochs": epochs,
         "epochs_all_fits": all_epochs,
         "fits": len(metrics["models"]) * (1 + forward.get("loeo", {}).get("folds", 0)),
@@ -172,6 +191,8 @@ def growth(results: dict) -> dict:
             continue
         frames = [r["frames"] for r in rows]
         out[f"{stage}_time_exponent_vs_frames"] = _slope(frames, [r["time_s"] for r in rows])
+        out[f"{stage}_cpu_exponent_vs_frames"] = _slope(frames, [r["cpu_s"] for r in rows])
+        out[f"{stage}_cpu_per_frame_ms"] = [round(r["cpu_s"] / r["frames"] * 1e3, 4) for r in rows]
         out[f"{stage}_rss_exponent_vs_frames"] = _slope(frames, [r["peak_rss_mb"] for r in rows])
         first, last = rows[0], rows[-1]
         out[f"{stage}_time_ratio_{last['episodes']}_vs_{first['episodes']}"] = (
@@ -233,7 +254,7 @@ def run(
                 written["frames"],
                 read_s,
             )
-            run_align = scale.measure_process(
+            run_align = measured(
                 scale.python_argv(
                     "pipeline.cli",
                     *("align", "--params", str(params), "--dataset", str(ds), "--out", str(aligned)),
@@ -247,6 +268,8 @@ def run(
                     "frames": written["frames"],
                     "time_s": run_align["wall_s"],
                     "peak_rss_mb": run_align["peak_rss_mb"],
+                    "cpu_s": run_align["cpu_s"],
+                    "load_1min": run_align["load_1min"],
                     "dataset_write_s": written[
                         "write_s"
                     ],  # the bench writing align's input (align writes as much)
@@ -256,7 +279,7 @@ def run(
             log.info(
                 "align: %.1f s, %.0f MB; fit on %d episodes", run_align["wall_s"], run_align["peak_rss_mb"], n
             )
-            run_fit = scale.measure_process(
+            run_fit = measured(
                 scale.python_argv(
                     "pipeline.cli",
                     *("fit", "--params", str(params), "--aligned", str(aligned), "--unaligned", str(ds)),
