@@ -194,6 +194,12 @@ def growth(results: dict) -> dict:
         out[f"{stage}_cpu_exponent_vs_frames"] = _slope(frames, [r["cpu_s"] for r in rows])
         out[f"{stage}_cpu_per_frame_ms"] = [round(r["cpu_s"] / r["frames"] * 1e3, 4) for r in rows]
         out[f"{stage}_rss_exponent_vs_frames"] = _slope(frames, [r["peak_rss_mb"] for r in rows])
+        # between the two largest sizes: the fixed cost of a process (imports, Ray-free start, plots) no
+        # longer hides how the work itself grows
+        a, b = rows[-2], rows[-1]
+        for key, name in (("time_s", "time"), ("cpu_s", "cpu"), ("peak_rss_mb", "rss")):
+            exponent = _slope([a["frames"], b["frames"]], [a[key], b[key]])
+            out[f"{stage}_{name}_exponent_{a['episodes']}_to_{b['episodes']}_episodes"] = exponent
         first, last = rows[0], rows[-1]
         out[f"{stage}_time_ratio_{last['episodes']}_vs_{first['episodes']}"] = (
             last["time_s"] / first["time_s"]
