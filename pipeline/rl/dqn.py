@@ -13,7 +13,8 @@ seed gives the same policy bit for bit.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -112,6 +113,43 @@ class EpsilonSchedule:
         return self.start + fraction * (self.end - self.start)
 
 
+def greedy_action(net: BranchingDuelingQNet, obs: np.ndarray) -> np.ndarray:
+    """Each branch's best level for one observation."""
+    with torch.no_grad():
+        q = net(torch.from_numpy(np.asarray(obs, dtype=np.float64)[None]))
+    return q[0].argmax(dim=-1).numpy()
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A Q-network's greedy policy as plain data (its architecture and weights as numpy arrays), so that
+    it pickles into a Ray task and is rebuilt there bit for bit: `PolicySpec.of(net).build()`."""
+
+    obs_dim: int
+    branches: int
+    levels: int
+    hidden: tuple[int, ...]
+    state: dict[str, np.ndarray] = field(repr=False)
+
+    @classmethod
+    def of(cls, net: BranchingDuelingQNet) -> PolicySpec:
+        hidden = tuple(m.out_features for m in net.body if isinstance(m, nn.Linear))
+        obs_dim = net.body[0].in_features if hidden else net.value.in_features
+        state = {k: v.detach().cpu().numpy().copy() for k, v in net.state_dict().items()}
+        return cls(obs_dim, net.branches, net.levels, hidden, state)
+
+    def build(self) -> Callable[[np.ndarray], np.ndarray]:
+        with torch.random.fork_rng():  # the layers' random initialisation must not move the caller's stream
+            net = BranchingDuelingQNet(self.obs_dim, self.branches, self.levels, self.hidden)
+        net.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in self.state.items()})
+        net.eval()
+
+        def policy(obs: np.ndarray) -> np.ndarray:
+            return greedy_action(net, obs)
+
+        return policy
+
+
 class BranchingDQN:
     """The learner: online and target networks, Adam, Huber loss averaged over branches."""
 
@@ -135,9 +173,7 @@ class BranchingDQN:
         self.branches, self.levels = branches, levels
 
     def greedy(self, obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            q = self.online(torch.from_numpy(np.asarray(obs, dtype=np.float64)[None]))
-        return q[0].argmax(dim=-1).numpy()
+        return greedy_action(self.online, obs)
 
     def act(self, obs: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
         """ε-greedy per branch: each joint explores on its own with probability ε."""

@@ -1,16 +1,31 @@
 """The evaluation: every controller on the same seeded trials (robot, delays and losses drawn from one seed
 per trial, never a training seed), per-cell statistics with 95 % intervals, the fraction of the
 no-compensation → floor gap each controller closes, and the paired test of flexid against the Smith
-predictor."""
+predictor.
+
+The trials are independent items (`evaluate_cases` → `pipeline.parallel.map_items`, one Ray task per case
+(regime, task, k) running the five controllers on that case's seed). A task gets everything as data: the
+params, the greedy policy as its weights (`dqn.PolicySpec`), the delay estimator as its files' bytes
+(`estimator.EstimatorSpec`), and builds its own environments; the only file it reads is a real round-trip
+trace under the trace regime (`trace_dir`, an absolute path the workers must see). The results come back in
+case order, so the metrics are byte-identical whatever the number of workers.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import functools
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import stats
 
+from pipeline import parallel
+from pipeline.params import FinetuneParams
+from pipeline.rl import train
+from pipeline.rl.dqn import PolicySpec
 from pipeline.rl.env import CONTROLLERS, USES_ESTIMATE, FinetuneEnv
+from pipeline.rl.estimator import EstimatorSpec, OnlineEstimator, build_estimator
 from pipeline.sim import iiwa, teleop
 
 METRICS = ("force_rms_n", "force_rms_contact_n", "joint_rms_rad", "energy_nm2s", "render_rms_n")
@@ -66,6 +81,83 @@ def run_trial(
             float(np.mean(error_s[warm]) * 1e3) if warm.any() else None
         )
     return row, trace
+
+
+@dataclass(frozen=True)
+class EvalSetup:
+    """What every evaluation trial shares (pickled once per run into the Ray tasks)."""
+
+    cfg: FinetuneParams
+    seed: int
+    estimator: EstimatorSpec | OnlineEstimator
+    policy: PolicySpec  # the flexid controller's greedy policy
+    trace_dir: str  # absolute: a worker's working folder is not the driver's
+    figure_case: tuple[str, str, int]  # (task, regime, k) whose force-error traces come back for the figure
+
+
+@dataclass(frozen=True)
+class EvalCase:
+    """One (regime, task, k) trial; under the trace regime, which real trace and from where (drawn by the
+    driver, which has the traces' lengths)."""
+
+    regime_index: int
+    regime: str
+    task_index: int
+    task: str
+    k: int
+    trace: str | None = None
+    trace_start_s: float = 0.0
+
+    @property
+    def name(self) -> str:
+        return f"trial {self.regime}/{self.task}/{self.k}"
+
+
+def evaluate_case(setup: EvalSetup, case: EvalCase) -> dict:
+    """The five controllers on one case's seed: {"rows": {controller: metrics}, "figure": {controller:
+    force error per period} for the figure's case, else None}."""
+    import torch
+
+    torch.use_deterministic_algorithms(True)
+    cfg = setup.cfg
+    estimator = build_estimator(setup.estimator)
+    greedy = setup.policy.build()
+    rows: dict[str, dict] = {}
+    figure: dict[str, np.ndarray] | None = (
+        {} if (case.task, case.regime, case.k) == setup.figure_case else None
+    )
+    for controller in CONTROLLERS:
+        env = train.make_env(
+            cfg, estimator, cfg.eval_duration_s, setup.trace_dir, controller=controller, record=True
+        )
+        policy = greedy if controller == "flexid" else functools.partial(_hold, env.zero_action)
+        rng = np.random.default_rng(
+            [setup.seed, train.STREAM, EVAL_PHASE, case.regime_index, case.task_index, case.k]
+        )
+        row, trace = run_trial(env, policy, rng, case.task, case.regime, case.trace, case.trace_start_s)
+        rows[controller] = row
+        if figure is not None:
+            figure[controller] = trace["force_error_n"]
+    return {"rows": rows, "figure": figure}
+
+
+def _hold(zero_action: int, obs: np.ndarray) -> np.ndarray:
+    """The controllers without a policy: every branch at the zero increment."""
+    return np.full(iiwa.N_JOINTS, zero_action)
+
+
+def evaluate_cases(
+    setup: EvalSetup, cases: Sequence[EvalCase], workers: parallel.Workers = parallel.SERIAL
+) -> list[dict]:
+    """`evaluate_case` over `cases`, in order, on `workers`."""
+    return parallel.map_items(
+        functools.partial(evaluate_case, setup),
+        cases,
+        workers,
+        desc="finetune: evaluate",
+        names=[c.name for c in cases],
+        unit="trial",
+    )
 
 
 def interval(values: list[float]) -> dict:

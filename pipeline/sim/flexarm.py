@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.errors import PhysicsError, SimulationError
+from pipeline.errors import ParamsError, PhysicsError, SimulationError
 from pipeline.params import RigParams
 from pipeline.sim import kinematics
 from pipeline.sim.trajectories import Trajectory
@@ -381,6 +381,12 @@ class FlexArm:
         """Curvature sensors at the gauge position of each link (curvature is constant per element)."""
         exu, items, _ = _import_exudyn()
         for i, link in enumerate(self.rig.links):
+            if not 0.0 <= position_from_root_m <= link.length_m:
+                # a gauge past the link's end would silently read the last element: refuse it instead
+                raise ParamsError(
+                    f"simulate.sensors.gauge_position_from_root_m = {position_from_root_m} m: beyond link "
+                    f"{i + 1}'s length of {link.length_m} m (rig.links[{i}].length_m)"
+                )
             n_el = self.elements[i]
             element_length = link.length_m / n_el
             k = min(int(position_from_root_m // element_length), n_el - 1)

@@ -14,10 +14,14 @@ recorded one:
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import datetime as dt
+import io
 import json
+from collections.abc import Iterator
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -43,8 +47,21 @@ def _msgdefs() -> dict[str, str]:
     return {name: store.generate_msgdef(name, ros_version=2)[0] for name in names}
 
 
-def write_mcap(path: Path, streams: RigStreams, start_time_unix_s: float, metadata: dict[str, str]) -> int:
-    """Write the rig's streams as one MCAP file, messages in log-time order. Returns the message count."""
+@contextlib.contextmanager
+def _opened(target: Path | IO, mode: str) -> Iterator[IO]:
+    """`target` itself when it is an open file (an in-memory buffer of a Ray task, say), else the file opened."""
+    if isinstance(target, str | Path):
+        with open(target, mode, **({} if "b" in mode else {"newline": ""})) as handle:
+            yield handle
+    else:
+        yield target
+
+
+def write_mcap(
+    path: Path | IO[bytes], streams: RigStreams, start_time_unix_s: float, metadata: dict[str, str]
+) -> int:
+    """Write the rig's streams as one MCAP file (a path, or an open binary file), messages in log-time
+    order. Returns the message count."""
     from mcap_ros2.writer import Writer
 
     joint_names = list(streams.command.names)
@@ -91,7 +108,7 @@ def write_mcap(path: Path, streams: RigStreams, start_time_unix_s: float, metada
     records.sort(key=lambda r: (r[0], r[1]))
 
     defs = _msgdefs()
-    with open(path, "wb") as handle:
+    with _opened(path, "wb") as handle:
         writer = Writer(handle)
         schemas = {
             TOPIC_COMMANDS: writer.register_msgdef(
@@ -130,9 +147,10 @@ def _cell(value: float) -> str:
 
 
 def write_motive_csv(
-    path: Path, tracker: TrackerStream, rate_hz: float, take_name: str, start_time_unix_s: float
+    path: Path | IO[str], tracker: TrackerStream, rate_hz: float, take_name: str, start_time_unix_s: float
 ) -> None:
-    """An OptiTrack Motive CSV export (format version 1.23) of one rigid body, metres, quaternions.
+    """An OptiTrack Motive CSV export (format version 1.23) of one rigid body, metres, quaternions, to a path
+    or an open text file (opened with newline="", as the csv module wants).
 
     Time (Seconds) is the tracker's clock from its time zero, which its own wall clock calls
     `start_time_unix_s` (the Capture Start Time). The tracker runs ahead of the rig, so the rig's episode
@@ -165,7 +183,7 @@ def write_motive_csv(
     ]
     quantities = ["Rotation"] * 4 + ["Position"] * 3 + ["Mean Marker Error"]
     body_id = "1"
-    with open(path, "w", newline="") as handle:
+    with _opened(path, "w") as handle:
         out = csv.writer(handle, lineterminator="\r\n")
         out.writerow(metadata)
         out.writerow([])
@@ -182,6 +200,16 @@ def write_motive_csv(
             )
 
 
+def ground_truth_files(summary: dict, signals: dict[str, np.ndarray]) -> dict[str, bytes]:
+    """The ground truth's two files, as their bytes: ground_truth.json (the summary) and ground_truth.npz."""
+    arrays = io.BytesIO()
+    np.savez_compressed(arrays, **signals)
+    return {
+        "ground_truth.json": (json.dumps(summary, indent=2) + "\n").encode(),
+        "ground_truth.npz": arrays.getvalue(),
+    }
+
+
 def write_ground_truth(directory: Path, summary: dict, signals: dict[str, np.ndarray]) -> None:
-    (directory / "ground_truth.json").write_text(json.dumps(summary, indent=2) + "\n")
-    np.savez_compressed(directory / "ground_truth.npz", **signals)
+    for name, content in ground_truth_files(summary, signals).items():
+        (directory / name).write_bytes(content)

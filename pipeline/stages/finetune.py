@@ -19,9 +19,9 @@ from pipeline.fsutil import atomic_dir, write_json
 from pipeline.parallel import SERIAL, Workers
 from pipeline.params import Params, load_params
 from pipeline.report import plots
-from pipeline.rl import evaluate, table, train
+from pipeline.rl import dqn, evaluate, table, train
 from pipeline.rl.env import CONTROLLERS, OBS_DIM
-from pipeline.rl.estimator import load_delay_estimator
+from pipeline.rl.estimator import EstimatorSpec
 from pipeline.sim import iiwa, rtt_traces, teleop
 
 log = logging.getLogger("flexid.finetune")
@@ -71,7 +71,8 @@ def run(
     import torch
 
     torch.use_deterministic_algorithms(True)
-    estimator = load_delay_estimator(delay_model)
+    estimator_spec = EstimatorSpec.read(delay_model)
+    estimator = estimator_spec.build()
     started = time.perf_counter()
 
     total = cfg.pretrain_episodes + cfg.finetune_episodes
@@ -87,52 +88,51 @@ def run(
     log.info("trained %d episodes, %d updates in %.0f s", total, agent.updates, trained_s)
 
     trace_dir = params.teleop.trace_dir if params.teleop is not None else teleop.TeleopConfig.trace_dir
-    envs = {
-        c: train.make_env(cfg, estimator, cfg.eval_duration_s, trace_dir, controller=c, record=True)
-        for c in CONTROLLERS
-    }
     # the trace regime replays fit-delay's held-out test traces (never seen by the estimator's training)
     test_traces = params.fit_delay.test_traces if "trace" in cfg.regimes and params.fit_delay else []
     traces = {name: rtt_traces.load(Path(trace_dir), name) for name in test_traces}
-
-    def zero(obs: np.ndarray) -> np.ndarray:
-        return np.full(iiwa.N_JOINTS, envs["flexid"].zero_action)
-
-    policies = {c: zero for c in CONTROLLERS} | {"flexid": agent.greedy}
     figure_task = "contour" if "contour" in cfg.tasks else cfg.tasks[0]
     figure_regime = "variable" if "variable" in cfg.regimes else cfg.regimes[0]
+    cases = []
+    trial_traces: dict = {r: {t: [] for t in cfg.tasks} for r in cfg.regimes}
+    for ri, regime in enumerate(cfg.regimes):
+        for ti, task in enumerate(cfg.tasks):
+            for k in range(cfg.trials):
+                name, start_s = None, 0.0
+                if regime == "trace":
+                    # as teleop-sim: the trials take the traces in turn, each from a seeded point of the trace
+                    name = test_traces[(ti * cfg.trials + k) % len(test_traces)]
+                    pick = np.random.default_rng([seed, train.STREAM, evaluate.EVAL_PHASE, 1000 + ri, ti, k])
+                    room = (
+                        traces[name].send_s[-1] - cfg.eval_duration_s - float(traces[name].rtt_s.max()) - 2.0
+                    )
+                    start_s = float(pick.uniform(0, max(room, 0.0)))
+                    trial_traces[regime][task].append({"trace": name, "start_s": start_s})
+                cases.append(evaluate.EvalCase(ri, regime, ti, task, k, name, start_s))
+    # each case a task of its own, given the policy's weights and the estimator's files as data
+    setup = evaluate.EvalSetup(
+        cfg,
+        seed,
+        estimator_spec,
+        dqn.PolicySpec.of(agent.online),
+        str(Path(trace_dir).resolve()),
+        (figure_task, figure_regime, 0),
+    )
+    log.info("evaluating %d trials of %d controllers on %s", len(cases), len(CONTROLLERS), workers.describe())
+    results = evaluate.evaluate_cases(setup, cases, workers)
     rows: dict = {r: {t: {c: [] for c in CONTROLLERS} for t in cfg.tasks} for r in cfg.regimes}
     figure: dict[str, np.ndarray] = {}
-    cases = [
-        (ri, r, ti, t, k)
-        for ri, r in enumerate(cfg.regimes)
-        for ti, t in enumerate(cfg.tasks)
-        for k in range(cfg.trials)
-    ]
-    trial_traces: dict = {r: {t: [] for t in cfg.tasks} for r in cfg.regimes}
-    for ri, regime, ti, task, k in tqdm(cases, desc="finetune: evaluate", unit="trial", leave=False):
-        name, start_s = None, 0.0
-        if regime == "trace":
-            # as teleop-sim: the trials take the traces in turn, each from a seeded point of the trace
-            name = test_traces[(ti * cfg.trials + k) % len(test_traces)]
-            pick = np.random.default_rng([seed, train.STREAM, evaluate.EVAL_PHASE, 1000 + ri, ti, k])
-            room = traces[name].send_s[-1] - cfg.eval_duration_s - float(traces[name].rtt_s.max()) - 2.0
-            start_s = float(pick.uniform(0, max(room, 0.0)))
-            trial_traces[regime][task].append({"trace": name, "start_s": start_s})
+    for case, result in zip(cases, results, strict=True):
         for controller in CONTROLLERS:
-            rng = np.random.default_rng([seed, train.STREAM, evaluate.EVAL_PHASE, ri, ti, k])
-            row, trace = evaluate.run_trial(
-                envs[controller], policies[controller], rng, task, regime, name, start_s
-            )
-            rows[regime][task][controller].append(row)
-            if (task, regime, k) == (figure_task, figure_regime, 0):
-                figure[controller] = trace["force_error_n"]
+            rows[case.regime][case.task][controller].append(result["rows"][controller])
+        if result["figure"] is not None:
+            figure = result["figure"]
         log.debug(
             "%s/%s trial %d: %s",
-            regime,
-            task,
-            k,
-            {c: rows[regime][task][c][-1]["force_rms_n"] for c in CONTROLLERS},
+            case.regime,
+            case.task,
+            case.k,
+            {c: result["rows"][c]["force_rms_n"] for c in CONTROLLERS},
         )
     cells, per_regime = _summarise(rows, cfg.regimes, cfg.tasks)
     verdict = {}
