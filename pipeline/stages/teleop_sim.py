@@ -2,17 +2,24 @@
 burst, and replays of real round-trip traces), operated by the scripted operator for each task, logged at
 the encoders' rate into a LeRobot v3 dataset (datasets/teleop). The delay columns are what the operator
 station observes (round-trip samples, packet age: no synchronised clocks), beside the true forward delay
-(ground truth, for tests and reports only)."""
+(ground truth, for tests and reports only).
+
+The episodes are independent items (`pipeline.parallel.map_items`, `--workers`): each is seeded from its
+own index (`[seed, 6, index]`; a trace episode's start point from `[seed, 6, 1000 + index]`, drawn by the
+driver, which has the traces' lengths), runs in its own task and returns its frames to the driver, which
+writes the one LeRobot dataset. The only file a task reads is a real round-trip trace under the trace
+regime (`teleop.trace_dir`, made absolute; a cluster's workers must see it). The dataset and metrics are
+the same whatever the number of workers."""
 
 from __future__ import annotations
 
+import functools
 import logging
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from pipeline import __version__
+from pipeline import __version__, parallel
 from pipeline.errors import ParamsError
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import writer
@@ -73,6 +80,12 @@ def record(config: teleop.TeleopConfig, rng: np.random.Generator, fps: int) -> t
     return {k: v.astype(np.float32) for k, v in frames.items()}, stats
 
 
+def record_episode(seed: int, fps: int, job: tuple[int, teleop.TeleopConfig]) -> tuple[dict, dict]:
+    """Episode `index` (a Ray task): `record` on its own seed."""
+    index, config = job
+    return record(config, np.random.default_rng([seed, 6, index]), fps)
+
+
 FEATURES = {
     "action": writer.float_feature(JOINTS),
     "observation.state": writer.float_feature(JOINTS),
@@ -102,7 +115,9 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
         if "trace" in section.regimes
         else {}
     )
-    for index, (task, regime, k) in enumerate(tqdm(cases, desc="teleop-sim", unit="episode", leave=False)):
+    trace_dir = str(Path(section.trace_dir).resolve())  # a worker's working folder is not the driver's
+    configs, names = [], []
+    for index, (task, regime, k) in enumerate(cases):
         trace, start_s = None, 0.0
         if regime == "trace":
             # the trace episodes take the traces in turn, each from a seeded point of the trace
@@ -111,25 +126,36 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
             pick = np.random.default_rng([params.seed, 6, 1000 + index])
             room = traces[trace].send_s[-1] - section.duration_s - float(traces[trace].rtt_s.max()) - 2.0
             start_s = float(pick.uniform(0, max(room, 0.0)))
-        config = teleop.TeleopConfig(
-            task=task,
-            regime=regime,
-            duration_s=section.duration_s,
-            loss=section.loss,
-            randomise=section.randomise,
-            clock_offset_s=section.clock_offset_s,
-            clock_drift_ppm=section.clock_drift_ppm,
-            variable_mean_s=section.variable_mean_s,
-            variable_sigma_s=section.variable_sigma_s,
-            variable_correlation_s=section.variable_correlation_s,
-            trace=trace,
-            trace_start_s=start_s,
-            trace_dir=section.trace_dir,
+        configs.append(
+            teleop.TeleopConfig(
+                task=task,
+                regime=regime,
+                duration_s=section.duration_s,
+                loss=section.loss,
+                randomise=section.randomise,
+                clock_offset_s=section.clock_offset_s,
+                clock_drift_ppm=section.clock_drift_ppm,
+                variable_mean_s=section.variable_mean_s,
+                variable_sigma_s=section.variable_sigma_s,
+                variable_correlation_s=section.variable_correlation_s,
+                trace=trace,
+                trace_start_s=start_s,
+                trace_dir=trace_dir,
+            )
         )
-        frames, stats = record(config, np.random.default_rng([params.seed, 6, index]), section.fps)
-        name = f"{task}_{regime}_{k:02d}" + (f"_{trace}" if trace else "")
+        names.append(f"{task}_{regime}_{k:02d}" + (f"_{trace}" if trace else ""))
+    log.info("simulating %d teleoperation episodes on %s", len(cases), workers.describe())
+    recorded = parallel.map_items(
+        functools.partial(record_episode, params.seed, section.fps),
+        list(enumerate(configs)),
+        workers,
+        desc="teleop-sim",
+        names=[f"episode {n}" for n in names],
+        unit="episode",
+    )
+    for name, config, (frames, stats) in zip(names, configs, recorded, strict=True):
         episodes.append(writer.Episode(name, frames))
-        metrics["episodes"][name] = {"task": task, "regime": regime, **stats}
+        metrics["episodes"][name] = {"task": config.task, "regime": config.regime, **stats}
         log.info(
             "%s: force RMS error %.2f N, joint RMS error %.4f rad%s",
             name,
