@@ -210,7 +210,7 @@ def _mean_ci(node: dict | None, unit: str) -> str:
 def fits(m: Metrics) -> Section:
     section = Section("Fits on held-out episodes (seed 001's networks)", anchor="fits")
     models = m.get("fit.models") or {}
-    rows, paired = [], []
+    rows, paired, leak = [], [], []
     for name, model in models.items():
         loeo = (model.get("loeo") or {}) if isinstance(model, dict) else {}
         summary = (loeo.get("summary") or {}).get("free_run") or {}
@@ -232,6 +232,18 @@ def fits(m: Metrics) -> Section:
         differences = ((loeo.get("paired_differences") or {}).get("free_run")) or {}
         for other, diff in differences.items():
             paired.append([name, other.replace("_", " "), _mean_ci(diff, unit)])
+        held = ((model.get("test") or {}).get("network") or {}).get("one_step") or {}
+        leaky = (model.get("random_split") or {}).get("one_step") or {}
+        if leaky:
+            leak.append(
+                [
+                    name,
+                    show(held.get("mean_fit_percent"), "%"),
+                    show(leaky.get("mean_fit_percent"), "%"),
+                    show(held.get("rows")),
+                    show(leaky.get("rows")),
+                ]
+            )
         losses = ((model.get("test") or {}).get("network_loses_to")) or []
         for loss in losses:
             section.add(Para(f"{name}: the network loses to a baseline: {loss}."))
@@ -239,7 +251,7 @@ def fits(m: Metrics) -> Section:
         Para(
             f"Metric: {show(m.get('fit.models.forward.loeo.metric'))}. Leave-one-episode-out folds; mean and 95 % "
             "interval over folds. The frame-random split, which leaks neighbouring frames into the test set, is "
-            "not used for any number here."
+            "used for no number but those of the last table, which shows how much it flatters a model."
         ),
         Table(
             [
@@ -257,6 +269,17 @@ def fits(m: Metrics) -> Section:
         Table(
             ["model", "paired difference", "mean [95 %] (below zero: the network is better)"],
             paired or [[NOT_MEASURED] * 3],
+        ),
+        Table(
+            [
+                "model",
+                "one-step fit, held-out episodes",
+                "one-step fit, frame-random split (leaks)",
+                "test rows (episodes)",
+                "test rows (random)",
+            ],
+            leak or [[NOT_MEASURED] * 5],
+            "The same network trained and tested on the seed's frame-random split: fit % = 100·(1 − ‖y − ŷ‖/‖y − ȳ‖)",
         ),
         Para(
             f"Seed 001's Table 3 at its best lead: forward test MSE {SEED_001['forward_test_mse']['0.29']} and "
@@ -458,6 +481,101 @@ def claims_not_supported(m: Metrics) -> Section:
     return section
 
 
+def scale(bench_dir: Path) -> Section:
+    """reports/bench/scale.json: ingest against log size, align and fit against episodes, the LM trainer's
+    memory against its chunk, and 1 against 2 workers; each section with the machine and day it ran on."""
+    import json
+
+    section = Section("Scale (reports/bench/scale.json)", anchor="scale")
+    path = Path(bench_dir) / "scale.json"
+    sections = json.loads(path.read_text()).get("sections", {}) if path.is_file() else {}
+    ingest = (sections.get("ingest") or {}).get("results") or {}
+    rows = [
+        [
+            show(r.get("log_mb"), "MB"),
+            show(r.get("episodes")),
+            show(r.get("frames")),
+            show(r.get("ingest_s"), "s"),
+            show(r.get("peak_rss_mb"), "MB"),
+        ]
+        for r in ingest.get("sizes", [])
+    ]
+    section.add(
+        Table(
+            ["MCAP log", "episodes", "frames", "ingest wall time", "peak RSS"],
+            rows or [[NOT_MEASURED] * 5],
+            f"flexid ingest on synthetic logs (dominant part: {show(ingest.get('dominant_part'))})",
+        )
+    )
+    episodes = (sections.get("episodes") or {}).get("results") or {}
+    rows = [
+        [
+            stage,
+            show(r.get("episodes")),
+            show(r.get("frames")),
+            show(r.get("time_s"), "s"),
+            show(r.get("peak_rss_mb"), "MB"),
+        ]
+        for stage in ("align", "fit")
+        for r in episodes.get(stage, [])
+    ]
+    section.add(
+        Table(
+            ["stage", "episodes", "frames", "wall time", "peak RSS"],
+            rows or [[NOT_MEASURED] * 5],
+            "align and fit against the number of episodes",
+        )
+    )
+    rows = [
+        [
+            show(r.get("chunk_rows")),
+            show(r.get("params")),
+            show(r.get("peak_mb"), "MB"),
+            show(r.get("bound_mb"), "MB"),
+        ]
+        for r in episodes.get("lm_memory", [])
+    ]
+    section.add(
+        Table(
+            ["LM chunk (rows)", "parameters P", "peak memory", "bound chunk·outputs·P + P² (float64)"],
+            rows or [[NOT_MEASURED] * 4],
+            "The Levenberg–Marquardt trainer's memory against its Jacobian chunk",
+        )
+    )
+    workers = (sections.get("workers") or {}).get("results") or {}
+    rows = [
+        [
+            name.replace("_", " "),
+            show(w.get("items")),
+            show(w.get("serial_s"), "s"),
+            show(w.get("workers_1_s"), "s"),
+            show(w.get("workers_2_s"), "s"),
+            show(w.get("speedup_2_vs_serial")),
+        ]
+        for name, w in workers.items()
+        if isinstance(w, dict) and "serial_s" in w
+    ]
+    overhead = workers.get("ray_overhead") or {}
+    section.add(
+        Table(
+            [
+                "work",
+                "items",
+                "serial",
+                "1 Ray worker",
+                "2 Ray workers",
+                "speed-up (2 workers / serial; at most 2)",
+            ],
+            rows or [[NOT_MEASURED] * 6],
+            f"Ray on this machine: start {show(overhead.get('start_s'), 's')}, "
+            f"{show(overhead.get('per_task_ms'), 'ms')} per task",
+        )
+    )
+    if (Path(bench_dir) / "scale.png").is_file():
+        section.add(Figure(Path(bench_dir) / "scale.png", "Cost against the size of the work"))
+    return section
+
+
 def benchmarks(bench_dir: Path) -> Section:
     import json
 
@@ -490,7 +608,7 @@ def build(
     sections = [stage_graph(lock_path), simulated_rig(m), delays(m), lead_sweep(m)]
     sections += [fits(m), closed_loop(m), delay_estimator(m), teleoperation(m), real_data(m)]
     sections += extra or []
-    sections += [claims_not_supported(m), benchmarks(bench_dir)]
+    sections += [claims_not_supported(m), scale(bench_dir), benchmarks(bench_dir)]
     sections.append(
         Section("How to reproduce", anchor="repro").add(
             Code("./dev.sh pipeline   # dvc repro of the whole graph")
