@@ -243,6 +243,7 @@ def main(
     warmup_s = time.perf_counter() - started
     _warm(0)  # and the same imports in this process, for the serial runs, with the plots the driver draws
     from pipeline.report import plots  # noqa: F401
+
     log.info("Ray started in %.2f s; the first tasks took %.2f s (workers %s)", start_s, warmup_s, pids)
     overhead = bench_overhead(overhead_tasks, configs, repeats)
     overhead.update({"start_s": round(start_s, 3), "first_tasks_s": round(warmup_s, 3)})
