@@ -61,13 +61,16 @@ def _rounds(
     burst of someone else's load, or a first call's imports, hits every configuration alike): each
     configuration's fastest time, all its times, and its last result."""
     runs: dict[str, list[float]] = {label: [] for label in configs}
+    # the machine's 1-minute load average as each round starts: how much of the cores other users took
+    runs["load_average_per_round"] = []
     results: dict[str, Any] = {}
     for repeat in range(repeats):
+        runs["load_average_per_round"].append(round(os.getloadavg()[0], 2))
         for label, workers in configs.items():
             started = time.perf_counter()
             results[label] = work(label, workers, repeat)
             runs[label].append(round(time.perf_counter() - started, 4))
-    return {label: min(times) for label, times in runs.items()}, runs, results
+    return {label: min(runs[label]) for label in configs}, runs, results
 
 
 def _comparison(items: int, times: dict[str, float], runs: dict[str, list[float]], ideal: float) -> dict:
