@@ -1,5 +1,8 @@
 """Training: pre-train on the nominal iiwa, then fine-tune on randomised ones (the seed's
-simulation-to-hardware step), the gate always on, every random choice from the params' seed."""
+simulation-to-hardware step), the gate always on, every random choice from the params' seed.
+
+Sequential by nature, so not on Ray (see pipeline/stages/finetune.py): every rollout acts with the network
+the previous updates left, and draws from the one exploration generator and epsilon schedule of the run."""
 
 from __future__ import annotations
 

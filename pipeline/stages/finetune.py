@@ -1,7 +1,16 @@
 """Stage `finetune`: train seed 000's residual DQN (pre-train on the nominal iiwa, fine-tune on randomised
 ones, the safety gate on) and measure it against no compensation, the Smith predictor, the delay-shifted
 feedforward alone and the zero-delay floor, on seeded trials with robots it never trained on. Writes
-models/dqn (safetensors, config, learning curves), reports/metrics/finetune.json and two plots."""
+models/dqn (safetensors, config, learning curves), reports/metrics/finetune.json and two plots.
+
+Workers (`--workers`): the evaluation trials are independent and run as Ray tasks, one per case (regime,
+task, k) of five controllers (`pipeline.rl.evaluate.evaluate_cases`), given the trained policy as its
+weights and the delay estimator as its files' bytes; finetune.json is byte-identical whatever the number
+of workers. The training is not parallelised, because none of its rollouts is independent: each episode
+acts with the online network as the updates of the episodes before it left it, and one exploration
+generator, one epsilon schedule and one replay buffer run through all of them. Even the first episodes,
+before `learning_starts` transitions allow an update (2.5 of the default 32 episodes), draw from that
+shared exploration stream: running them apart would change the policy, to save a few seconds."""
 
 from __future__ import annotations
 
