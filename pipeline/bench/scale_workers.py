@@ -16,6 +16,11 @@ Each configuration runs `--repeats` times, the configurations interleaved round 
 run counts (the machine is shared: the slower runs carry someone else's load; every run is recorded). The outputs of the three configurations are compared byte for byte and the result
 is recorded. On two cores the bound of the speed-up is 2, and the episodes' lengths (all equal here) set
 the best schedule: both are reported beside the measured ratio.
+
+Priority: Ray starts its workers 15 nice levels below the driver (its `worker_niceness`). On a machine where
+anything else runs, such workers get a small share of the cores and lose to the serial run for that reason
+alone, so the main comparison starts Ray with `RAY_worker_niceness=0` (workers at the driver's priority);
+`ray_default_niceness` then repeats the serial and two-worker runs on a Ray started with the default.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from pipeline.errors import FlexidError
 
 log = logging.getLogger("flexid.bench")
 DELAY_MODEL = config.MODELS_DIR / "delay_rnn"
+NICENESS_ENV = "RAY_worker_niceness"  # read by the raylet when it starts: how much nicer its workers run
 
 
 def _identity(index: int) -> int:
@@ -74,20 +80,25 @@ def _rounds(
 
 
 def _comparison(items: int, times: dict[str, float], runs: dict[str, list[float]], ideal: float) -> dict:
-    serial, one, two = times["serial"], times["workers_1"], times["workers_2"]
-    return {
-        "items": items,
-        "serial_s": round(serial, 3),
-        "workers_1_s": round(one, 3),
-        "workers_2_s": round(two, 3),
-        "speedup_2_vs_serial": round(serial / two, 3),
-        "speedup_2_vs_1": round(one / two, 3),
-        "bound_speedup": 2.0,
-        "ratio_to_bound": round(serial / two / 2.0, 3),
-        "ideal_schedule_speedup": round(ideal, 3),
-        "ray_1_overhead_vs_serial": round(one / serial - 1.0, 3),
-        "runs_s": runs,
-    }
+    serial, two = times["serial"], times["workers_2"]
+    out = {"items": items, "serial_s": round(serial, 3)}
+    if "workers_1" in times:
+        out["workers_1_s"] = round(times["workers_1"], 3)
+    out["workers_2_s"] = round(two, 3)
+    out["speedup_2_vs_serial"] = round(serial / two, 3)
+    if "workers_1" in times:
+        out["speedup_2_vs_1"] = round(times["workers_1"] / two, 3)
+    out.update(
+        {
+            "bound_speedup": 2.0,
+            "ratio_to_bound": round(serial / two / 2.0, 3),
+            "ideal_schedule_speedup": round(ideal, 3),
+        }
+    )
+    if "workers_1" in times:
+        out["ray_1_overhead_vs_serial"] = round(times["workers_1"] / serial - 1.0, 3)
+    out["runs_s"] = runs
+    return out
 
 
 def _ideal_speedup(costs: list[float], workers: int = 2) -> float:
@@ -208,6 +219,18 @@ def bench_overhead(tasks: int, configs: dict[str, parallel.Workers], repeats: in
     }
 
 
+def _start_ray() -> float:
+    started = time.perf_counter()
+    parallel.start_local(num_cpus=2)
+    return time.perf_counter() - started
+
+
+def _warm_up(workers: parallel.Workers) -> tuple[float, list[str]]:
+    started = time.perf_counter()
+    pids = parallel.map_items(_warm, range(2), workers, desc="warm-up")
+    return time.perf_counter() - started, pids
+
+
 def main(
     params_path: Path = config.PARAMS,
     delay_model: Path = DELAY_MODEL,
@@ -231,9 +254,12 @@ def main(
     if not Path(delay_model).is_dir():
         raise FlexidError(f"{delay_model}: no delay estimator (run `flexid fit-delay` or `dvc checkout`)")
     load_before = os.getloadavg()
-    started = time.perf_counter()
-    parallel.start_local(num_cpus=2)
-    start_s = time.perf_counter() - started
+    # Ray starts its workers `worker_niceness` (default 15) above the driver: on a machine where anything
+    # else runs, they get a small share of the cores and lose to the serial run for that reason alone. The
+    # main comparison puts them at the driver's priority; the default is measured after it.
+    niceness_before = os.environ.get(NICENESS_ENV)
+    os.environ[NICENESS_ENV] = "0"
+    start_s = _start_ray()
     address = ray.get_runtime_context().gcs_address
     configs = {
         "serial": parallel.SERIAL,
@@ -241,9 +267,7 @@ def main(
         "workers_1": parallel.Workers(count=1, address=address),
         "workers_2": parallel.Workers(count=2),
     }
-    started = time.perf_counter()
-    pids = parallel.map_items(_warm, range(2), configs["workers_2"], desc="warm-up")
-    warmup_s = time.perf_counter() - started
+    warmup_s, pids = _warm_up(configs["workers_2"])
     _warm(0)  # and the same imports in this process, for the serial runs, with the plots the driver draws
     from pipeline.report import plots  # noqa: F401
 
@@ -257,13 +281,34 @@ def main(
             Path(params_path), Path(delay_model), cases, configs, repeats
         ),
         "ray_overhead": overhead,
-        "repeats": repeats,
-        "timing": "each configuration's fastest of `repeats` interleaved runs, Ray already started and its "
-        "workers warm (start_s and first_tasks_s are those one-off costs)",
-        "load_average_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
-        "ray": ray.__version__,
-        "command": command or "flexid bench scale-workers",
+        "worker_niceness": "the driver's (RAY_worker_niceness=0)",
     }
+    # the same two-worker runs with Ray's default worker niceness, against the serial run beside them
+    ray.shutdown()
+    if niceness_before is None:
+        os.environ.pop(NICENESS_ENV)
+    else:
+        os.environ[NICENESS_ENV] = niceness_before
+    _start_ray()
+    _warm_up(configs["workers_2"])
+    default = {"serial": parallel.SERIAL, "workers_2": configs["workers_2"]}
+    results["ray_default_niceness"] = {
+        "worker_niceness": f"the driver's + {niceness_before or 15} (Ray's default worker_niceness)",
+        "simulate": bench_simulate(sim_params, default, repeats),
+        "controller_evaluation": bench_evaluation(
+            Path(params_path), Path(delay_model), cases, default, repeats
+        ),
+    }
+    results.update(
+        {
+            "repeats": repeats,
+            "timing": "each configuration's fastest of `repeats` interleaved runs, Ray already started and its "
+            "workers warm (start_s and first_tasks_s are those one-off costs)",
+            "load_average_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
+            "ray": ray.__version__,
+            "command": command or "flexid bench scale-workers",
+        }
+    )
     path = scale.update_section("workers", results, out_dir or scale.BENCH_DIR)
     log.info("wrote the workers section of %s", path)
     for name in ("simulate", "controller_evaluation"):
@@ -278,6 +323,14 @@ def main(
             r["speedup_2_vs_serial"],
             100 * r["ratio_to_bound"],
             r["identical_outputs"],
+        )
+        d = results["ray_default_niceness"][name]
+        log.info(
+            "%s at Ray's default worker niceness: serial %.2f s, Ray 2 workers %.2f s: speed-up %.2f",
+            name,
+            d["serial_s"],
+            d["workers_2_s"],
+            d["speedup_2_vs_serial"],
         )
     return results
 
