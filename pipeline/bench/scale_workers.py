@@ -73,10 +73,39 @@ def _rounds(
     for repeat in range(repeats):
         runs["load_average_per_round"].append(round(os.getloadavg()[0], 2))
         for label, workers in configs.items():
+            cpu_before = _group_cpu_s()
             started = time.perf_counter()
             results[label] = work(label, workers, repeat)
-            runs[label].append(round(time.perf_counter() - started, 4))
+            wall_s = time.perf_counter() - started
+            runs[label].append(round(wall_s, 4))
+            if cpu_before is not None:
+                cores = runs.setdefault(f"{label}_cores_granted", [])
+                cores.append(round((_group_cpu_s() - cpu_before) / wall_s, 3))
     return {label: min(runs[label]) for label in configs}, runs, results
+
+
+def _group_cpu_s() -> float | None:
+    """CPU seconds used so far by the processes of this process's scheduler autogroup (this bench, its Ray
+    raylet and workers), or None where the kernel does not group. With autogroup on (Linux's default for
+    desktops and this machine), the cores are shared fairly between sessions, not processes: however many
+    workers this session runs, it gets its share, so the cores it was granted are measured beside the time."""
+    try:
+        mine = Path("/proc/self/autogroup").read_text().split()[0]
+    except OSError:
+        return None
+    ticks = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if (entry / "autogroup").read_text().split()[0] != mine:
+                continue
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # a process that ended while being read
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+    return total / ticks
 
 
 def _comparison(items: int, times: dict[str, float], runs: dict[str, list[float]], ideal: float) -> dict:
@@ -219,6 +248,21 @@ def bench_overhead(tasks: int, configs: dict[str, parallel.Workers], repeats: in
     }
 
 
+def _scheduler() -> dict:
+    """How this machine shares its cores, which bounds what a second worker can win here."""
+    try:
+        autogroup = Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
+    except OSError:
+        autogroup = None
+    return {
+        "sched_autogroup": autogroup,
+        "note": "with autogroup the cores are shared fairly between sessions (this bench, its Ray workers "
+        "included, is one): while other sessions keep the cores busy, two workers get about this session's "
+        "share, not two cores; *_cores_granted in runs_s is the CPU this session obtained per second of "
+        "each run",
+    }
+
+
 def _start_ray() -> float:
     started = time.perf_counter()
     parallel.start_local(num_cpus=2)
@@ -282,6 +326,7 @@ def main(
         ),
         "ray_overhead": overhead,
         "worker_niceness": "the driver's (RAY_worker_niceness=0)",
+        "scheduler": _scheduler(),
     }
     # the same two-worker runs with Ray's default worker niceness, against the serial run beside them
     ray.shutdown()
