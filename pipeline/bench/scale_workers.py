@@ -21,6 +21,13 @@ Priority: Ray starts its workers 15 nice levels below the driver (its `worker_ni
 anything else runs, such workers get a small share of the cores and lose to the serial run for that reason
 alone, so the main comparison starts Ray with `RAY_worker_niceness=0` (workers at the driver's priority);
 `ray_default_niceness` then repeats the serial and two-worker runs on a Ray started with the default.
+
+Cores granted: with the kernel's scheduler autogroups (on here) the cores are shared fairly between
+sessions, and this bench with its Ray workers is one session. While other sessions keep the cores busy, two
+workers get this session's share, not two cores. Each run therefore records the CPU its session obtained
+per second (`*_cores_granted`), and each comparison the speed-up those cores allow (`granted_bound_speedup`)
+and the ratio to it, beside the ratio to the bound of 2, and the extra CPU the Ray path spends on the same
+work (`cpu_overhead_2_vs_serial`).
 """
 
 from __future__ import annotations
@@ -126,6 +133,25 @@ def _comparison(items: int, times: dict[str, float], runs: dict[str, list[float]
     )
     if "workers_1" in times:
         out["ray_1_overhead_vs_serial"] = round(times["workers_1"] / serial - 1.0, 3)
+    granted = {
+        label: runs[f"{label}_cores_granted"][runs[label].index(times[label])]
+        for label in times
+        if f"{label}_cores_granted" in runs
+    }
+    if "serial" in granted and "workers_2" in granted:
+        # what the cores this session was granted allow: one process uses at most one, two at most two
+        allowed = min(2.0, granted["workers_2"]) / min(1.0, granted["serial"])
+        out.update(
+            {
+                "cores_granted": granted,
+                "cpu_s": {label: round(times[label] * cores, 3) for label, cores in granted.items()},
+                "cpu_overhead_2_vs_serial": round(
+                    times["workers_2"] * granted["workers_2"] / (serial * granted["serial"]) - 1.0, 3
+                ),
+                "granted_bound_speedup": round(allowed, 3),
+                "ratio_to_granted_bound": round(serial / two / allowed, 3),
+            }
+        )
     out["runs_s"] = runs
     return out
 
@@ -359,14 +385,16 @@ def main(
     for name in ("simulate", "controller_evaluation"):
         r = results[name]
         log.info(
-            "%s: serial %.2f s, Ray 1 worker %.2f s, Ray 2 workers %.2f s: speed-up %.2f (bound 2, %.0f %% of it), "
-            "identical outputs: %s",
+            "%s: serial %.2f s, Ray 1 worker %.2f s, Ray 2 workers %.2f s: speed-up %.2f (bound 2, %.0f %% of it; "
+            "cores granted %s, which allow %s), identical outputs: %s",
             name,
             r["serial_s"],
             r["workers_1_s"],
             r["workers_2_s"],
             r["speedup_2_vs_serial"],
             100 * r["ratio_to_bound"],
+            r.get("cores_granted"),
+            r.get("granted_bound_speedup"),
             r["identical_outputs"],
         )
         d = results["ray_default_niceness"][name]
