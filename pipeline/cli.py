@@ -600,6 +600,108 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         module.add_cli(bench_sub)
 
 
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="parameter sweeps as Ray Tune trials (the cluster case; locally: dvc exp run --queue), and their table",
+        description=(
+            "`flexid sweep run NAME -S key=v1,v2 ...` runs a stage (default fit, on the repository's aligned "
+            "dataset) once per combination of the -S values, each as a Ray Tune trial with its own params.yaml "
+            "(the repository's with the overrides, its seed included) and its own folder under --out; the "
+            "record, in the shape of `dvc exp show --json`, goes to reports/sweeps/NAME.json. "
+            "`flexid sweep show FILE...` prints the comparison table of a record or of `dvc exp show --json` "
+            "output (`-`: stdin), DVC's own table. Local sweeps with DVC's queue: README, 'Sweeps'."
+        ),
+    )
+    actions = p.add_subparsers(dest="sweep", required=True, metavar="ACTION")
+    r = actions.add_parser(
+        "run",
+        help="run a sweep on Ray Tune",
+        description=(
+            "Every -S is DVC's (Hydra's override grammar, as `dvc exp run -S`): `key=value`, `key=v1,v2` (a "
+            "grid: the trials are the cartesian product), `key=choice(a,b)`, `key=range(1,4)`; a list item is "
+            "`section.list.N.key` (e.g. fit.models.0.input_taps=[0,5,10],[5,10,15]). Every trial's parameters "
+            "are validated before any trial runs. A trial's own refusal (bad input) fails it with the stage's "
+            "message; a dead worker's trial is retried (--max-failures). Exits non-zero if any trial failed."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    r.add_argument("name", help="the sweep's name: its folder under --out and its record's name")
+    r.add_argument(
+        "-S",
+        "--set-param",
+        dest="sets",
+        action="append",
+        required=True,
+        metavar="KEY=VALUES",
+        help="a parameter override, DVC's syntax (repeat for more keys)",
+    )
+    r.add_argument("--stages", nargs="+", default=["fit"], help="dvc.yaml stages each trial runs, in order")
+    r.add_argument(
+        "--params", type=Path, default=config.PARAMS, help="the parameter file the trials start from"
+    )
+    r.add_argument("--repo", type=Path, default=Path("."), help="the repository (its dvc.yaml and inputs)")
+    r.add_argument(
+        "--out",
+        type=Path,
+        default=Path("sweeps"),
+        help="folder for the trials' folders and Tune's logs (not committed; on a cluster, a path every worker sees)",
+    )
+    r.add_argument("--record", type=Path, default=None, help="the record (default reports/sweeps/NAME.json)")
+    r.add_argument(
+        "--ray-address", default=None, help="a running Ray cluster (default $RAY_ADDRESS, else local)"
+    )
+    r.add_argument("--cpus-per-trial", type=float, default=1.0, help="CPUs Tune reserves for each trial")
+    r.add_argument("--max-failures", type=int, default=2, help="retries of a trial whose worker died")
+    r.add_argument("--force", action="store_true", help="replace an existing sweep of this name")
+
+    def run(args: argparse.Namespace) -> None:
+        from pipeline.stages import sweep
+
+        sweep.main(
+            args.name,
+            args.params,
+            args.sets,
+            args.stages,
+            args.out,
+            args.record,
+            args.repo,
+            args.ray_address or os.environ.get("RAY_ADDRESS") or None,
+            args.cpus_per_trial,
+            args.max_failures,
+            args.force,
+        )
+
+    r.set_defaults(func=run)
+    s = actions.add_parser(
+        "show",
+        help="the comparison table of sweep records and/or `dvc exp show --json` output",
+        description=(
+            "DVC's experiment table (the renderer of `dvc exp show`) for flexid sweep records and `dvc exp show "
+            "--json` output alike: the parameters that differ between rows (a list of mappings by index, as -S "
+            "names them) and the metrics --metrics selects."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    s.add_argument(
+        "files",
+        nargs="+",
+        help="records (reports/sweeps/NAME.json) or `dvc exp show --json` files; - for stdin",
+    )
+    from pipeline.sweep_records import DEFAULT_METRICS
+
+    s.add_argument("--metrics", default=DEFAULT_METRICS, help="regular expression: the metrics columns shown")
+    s.add_argument("--all-params", action="store_true", help="every parameter, not only those that differ")
+    s.add_argument("--format", choices=["table", "md", "csv"], default="table", help="output format")
+
+    def show(args: argparse.Namespace) -> None:
+        from pipeline.stages import sweep
+
+        sweep.show(args.files, args.metrics, args.all_params, args.format)
+
+    s.set_defaults(func=show)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flexid",
@@ -621,6 +723,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_report(sub)
     _add_publish(sub)
     _add_bench(sub)
+    _add_sweep(sub)
     return parser
 
 
