@@ -41,6 +41,14 @@ def params_rev(params_file: Path) -> str:
     return hashlib.sha1(Path(params_file).read_bytes()).hexdigest()
 
 
+def dvc_metrics(values: Any, path: str) -> Any:
+    """A metrics file's content as `dvc exp show` reports it: numbers, strings and mappings of them (DVC
+    drops lists, e.g. an interval's [low, high], and nulls), by DVC's own reader."""
+    from dvc.repo.metrics.show import _extract_metrics
+
+    return _extract_metrics(values, path)
+
+
 def experiment(
     rev: str,
     name: str,
@@ -49,14 +57,15 @@ def experiment(
     timestamp: datetime,
     error: tuple[str, str] | None = None,
 ):
-    """One trial as DVC's `ExpState` (params and metrics keyed by file, each `{"data": {...}}`)."""
+    """One trial as DVC's `ExpState` (params and metrics keyed by file, each `{"data": {...}}`, the metrics
+    as DVC reads them: `dvc_metrics`)."""
     from dvc.repo.experiments.serialize import ExpState, SerializableError, SerializableExp
 
     data = SerializableExp(
         rev=rev,
         timestamp=timestamp,
         params={path: {"data": values} for path, values in params.items()},
-        metrics={path: {"data": values} for path, values in metrics.items()},
+        metrics={path: {"data": dvc_metrics(values, path)} for path, values in metrics.items()},
     )
     failure = SerializableError(msg=error[1], type=error[0]) if error else None
     return ExpState(rev=rev, name=name, data=data, error=failure)

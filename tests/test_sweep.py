@@ -162,14 +162,13 @@ def test_trials_are_recorded_in_dvc_exp_show_shape(two_sweeps, tiny_repo):
     for r in record[0]["experiments"]:
         folder = Path(r["executor"]["local"]["root"])
         assert (folder / "models" / "narx" / "model.safetensors").is_file()
-        assert (
-            json.loads((folder / FIT_JSON).read_text()) == r["revs"][0]["data"]["metrics"][FIT_JSON]["data"]
-        )
+        written = sweep_records.dvc_metrics(json.loads((folder / FIT_JSON).read_text()), FIT_JSON)
+        assert written == r["revs"][0]["data"]["metrics"][FIT_JSON]["data"]
 
 
 def test_the_repositorys_outputs_are_untouched_and_reproduced(two_sweeps, tiny_repo):
     baseline = two_sweeps[0][0]["data"]["metrics"][FIT_JSON]["data"]
-    assert baseline == json.loads((tiny_repo / FIT_JSON).read_text())
+    assert baseline == sweep_records.dvc_metrics(json.loads((tiny_repo / FIT_JSON).read_text()), FIT_JSON)
     model = tiny_repo / "models" / "narx"
     assert json.loads((model / "config.json").read_text())["architecture"]["hidden"] == [3]
     # trial 001 has hidden [3], the repository's own value: the same params, the same metrics as its fit
@@ -224,3 +223,28 @@ def test_show_reads_a_sweep_record_and_dvc_output_alike(two_sweeps, tiny_repo, c
         assert name in printed
     with pytest.raises(FlexidError, match="not JSON"):
         sweep_records.load(tiny_repo / "params.yaml")
+
+
+def test_a_trial_writes_under_its_folder_and_chains_its_stages(default_raw, tmp_path):
+    from pipeline import sweep_stages
+
+    stages = sweep_stages.load_stages(REPO, default_raw, ["align", "fit"])
+    planned = sweep_stages.plan(stages, ["fit", "align"], tmp_path, tmp_path / "params.yaml")
+    assert [s.name for s in planned] == ["align", "fit"]  # dvc.yaml's order
+    align, fit = (dict(zip(s.args[1::2], s.args[2::2], strict=False)) for s in planned)
+    assert align["--dataset"] == "datasets/flexarm"  # the repository's input
+    assert align["--out"] == str(tmp_path / "datasets" / "flexarm-aligned")
+    assert fit["--aligned"] == str(tmp_path / "datasets" / "flexarm-aligned")  # align's, in this trial
+    assert fit["--unaligned"] == "datasets/flexarm"
+    assert fit["--models"] == str(tmp_path / "models") and fit["--params"] == str(tmp_path / "params.yaml")
+    assert planned[1].args[-2:] == ("--workers", "1")
+    with pytest.raises(ParamsError, match="--stages fitt"):
+        sweep_stages.load_stages(REPO, default_raw, ["fitt"])
+    # ingest reads its raw logs from a params key (${ingest.episodes_dir}): after simulate, the trial's own
+    chained = sweep_stages.plan(
+        sweep_stages.load_stages(REPO, default_raw, ["simulate", "ingest"]),
+        ["simulate", "ingest"],
+        tmp_path,
+        tmp_path / "params.yaml",
+    )
+    assert chained[1].overrides == (f"ingest.episodes_dir='{tmp_path / 'datasets' / 'raw'}'",)
