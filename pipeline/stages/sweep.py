@@ -275,6 +275,10 @@ def main(
     max_failures: int = 2,
     force: bool = False,
 ) -> list[dict]:
+    if max_failures < 0:
+        raise FlexidError(f"--max-failures {max_failures}: must be 0 or more")
+    if not cpus_per_trial > 0:
+        raise FlexidError(f"--cpus-per-trial {cpus_per_trial}: must be above 0")
     plan = prepare(name, params_path, sets, stages, out_dir, repo, force)
     grid = execute(plan, address, cpus_per_trial, max_failures)
     entries, failures = record(plan, grid, params_path)
