@@ -105,6 +105,11 @@ def _cluster_cpus(address: str) -> int:
     return max(1, int(ray.cluster_resources().get("CPU", 0)))
 
 
+def connect(address: str) -> None:
+    """Join the Ray cluster at `address` (HOST:PORT of its head), shipping this checkout's package to it."""
+    _init(address)
+
+
 def start_local(num_cpus: int | None = None) -> None:
     """Start Ray on this machine with `num_cpus` CPUs (default: every usable core), unless it runs already."""
     _init(None, num_cpus)

@@ -104,7 +104,7 @@ def _connect(address: str | None) -> None:
     from pipeline import parallel
 
     if address:
-        parallel.resolve(None, address)  # connects (and ships this checkout's package to the cluster)
+        parallel.connect(address)  # ships this checkout's package to the cluster
     else:
         parallel.start_local()
 
