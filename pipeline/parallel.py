@@ -22,6 +22,7 @@ Ray starts on first use (about 3 s here, see `reports/bench/scale.json`); the pr
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import socket
@@ -122,6 +123,9 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
         return
     started = time.perf_counter()
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network at run time: no usage report either
+    # Ray starts workers 15 niceness levels below the driver: on a busy machine they would lose to any other
+    # process, and a stage on Ray would run slower than serially (reports/bench/scale.json, workers section)
+    os.environ.setdefault("RAY_worker_niceness", "0")
     # the driver's environment, so that workers read the same offline settings and find the same HF cache
     env_vars = {
         k: os.environ[k]
@@ -256,4 +260,9 @@ def _map_ray(fn, items: list, workers: Workers, desc: str, names: list[str], uni
         finally:
             for ref in pending:
                 ray.cancel(ref, force=True)
+            for ref in pending:  # collect them, so Ray does not report their errors as unhandled later
+                with contextlib.suppress(
+                    Exception
+                ):  # cancelled, or failed too: the first error is the one told
+                    ray.get(ref, timeout=10)
     return results
