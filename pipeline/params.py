@@ -405,6 +405,10 @@ class IngestParams(Strict):
     # forward longer than this cannot be told from a clock jump, and is an error too
     clock_jump_s: Annotated[float, Field(gt=0, le=3600)] = 0.5
     anti_alias: bool = True
+    # a long recording cut into episodes of this length (`<folder>_<k>`), each read through the log's time index
+    # (memory bounded by a segment, not the log); null: one episode per folder. At least 10 s: each segment
+    # re-reads SEGMENT_PAD_S of its neighbours on each side (pipeline/stages/ingest.py)
+    segment_s: Annotated[float, Field(ge=10, le=86400)] | None = None
     streams: Annotated[list[StreamSpec], Field(min_length=1)]
 
     @model_validator(mode="after")
@@ -418,6 +422,8 @@ class IngestParams(Strict):
         formats = {s.format for s in self.streams}
         if "lerobot" in formats and formats != {"lerobot"}:
             raise ValueError("a lerobot source brings its own episodes: map every feature from it")
+        if "lerobot" in formats and self.segment_s is not None:
+            raise ValueError("segment_s cuts recording folders; a lerobot source brings its own episodes")
         return self
 
 

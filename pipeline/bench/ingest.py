@@ -82,12 +82,12 @@ def write_rate(params_path: Path, min_frames: int = 5000) -> dict:
         simulate.run(params, root / "raw", root / "s.json", root / "p")
         section = params.ingest.model_copy(update={"episodes_dir": str(root / "raw")})
         start = time.perf_counter()
-        prepared, _ = ingest.read_episodes(section)
+        prepared = [ingest.prepare_item(section, item) for item in ingest.plan(section)]
         read_s = time.perf_counter() - start
         read_frames = sum(len(e.frame_time_s) for e in prepared)
         repeats = max(1, -(-min_frames // read_frames))
         episodes = prepared * repeats
-        features, flagged = ingest.build_features(episodes)
+        features, flagged = ingest.build_features([ingest.summary_of(e) for e in episodes])
         written = writer.write(
             root / "ds",
             section.repo_id,

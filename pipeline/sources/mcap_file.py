@@ -1,4 +1,8 @@
-"""Bare MCAP files of ROS 2 messages through mcap's reader with mcap-ros2-support's decoder (CRCs checked)."""
+"""Bare MCAP files of ROS 2 messages through mcap's reader with mcap-ros2-support's decoder (CRCs checked).
+
+A file whose chunks are indexed (every writer of mcap's libraries indexes them) is read by time window through
+that index; an unindexed one is read linearly by mcap, once per window.
+"""
 
 from __future__ import annotations
 
@@ -17,33 +21,88 @@ def _reader(handle):
     return make_reader(handle, validate_crcs=True, decoder_factories=[DecoderFactory()])
 
 
-def read(spec: StreamSpec, path: Path) -> list[Stream]:
+def _summary(reader, path: Path):
+    summary = reader.get_summary()
+    if summary is None:
+        raise IngestError(f"{path}: MCAP file has no summary (truncated: the recording was not closed)")
+    return summary
+
+
+def _check_topics(summary, specs: list[StreamSpec], path: Path) -> None:
+    topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    for spec in specs:
+        if spec.topic not in topics:
+            raise IngestError(f"{path}: topic {spec.topic!r} not found; the file has {sorted(topics)}")
+
+
+def _not_readable(path: Path, error: Exception) -> IngestError:
+    # mcap raises InvalidMagic, CRC and record errors; the decoder its own
+    return IngestError(
+        f"{path}: not a readable MCAP file (truncated or corrupt?): {type(error).__name__}: {error}"
+    )
+
+
+def read_topics(
+    specs: list[StreamSpec], path: Path, window_ns: tuple[int, int] | None = None
+) -> list[Stream]:
+    """One stream per spec, every topic of the file read in one pass (each message decoded once, however
+    many streams take a field of it). `window_ns`: only the messages logged in [start, end) ns, found
+    through the file's chunk index (mcap seeks to the chunks that overlap it and decompresses only those),
+    so a segment of a long log costs memory and time for that segment, not for the log."""
     require_file(path)
-    where = f"{path} {spec.topic}"
-    gathered = messages.TopicRows(spec, where)
+    gathered = [messages.TopicRows(spec, f"{path} {spec.topic}") for spec in specs]
+    by_topic: dict[str, list[messages.TopicRows]] = {}
+    for spec, rows in zip(specs, gathered, strict=True):
+        by_topic.setdefault(spec.topic, []).append(rows)
+    start_ns, end_ns = window_ns if window_ns is not None else (None, None)
     with open(path, "rb") as handle:
         try:
             reader = _reader(handle)
-            summary = reader.get_summary()
-            if summary is None:
-                raise IngestError(
-                    f"{path}: MCAP file has no summary (truncated: the recording was not closed)"
-                )
-            topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-            if spec.topic not in topics:
-                raise IngestError(f"{path}: topic {spec.topic!r} not found; the file has {sorted(topics)}")
+            _check_topics(_summary(reader, path), specs, path)
             # in the file's order: sorting by log time would hide a log clock that went backwards
+            for _, channel, message, decoded in reader.iter_decoded_messages(
+                topics=list(by_topic), start_time=start_ns, end_time=end_ns, log_time_order=False
+            ):
+                for rows in by_topic[channel.topic]:
+                    rows.add(decoded, message.log_time * 1e-9)
+        except IngestError:
+            raise
+        except Exception as error:
+            raise _not_readable(path, error) from None
+    return [rows.stream(path) for rows in gathered]
+
+
+def read(spec: StreamSpec, path: Path, window_ns: tuple[int, int] | None = None) -> list[Stream]:
+    return read_topics([spec], path, window_ns)
+
+
+def first_sample(spec: StreamSpec, path: Path) -> tuple[float, float, float]:
+    """(the stream's first sample on its own clock, that message's log time, the file's last log time), in
+    seconds, from the index and the topic's first message: what a long log's segments are planned from."""
+    require_file(path)
+    rows = messages.TopicRows(spec, f"{path} {spec.topic}")
+    log_s = None
+    with open(path, "rb") as handle:
+        try:
+            reader = _reader(handle)
+            summary = _summary(reader, path)
+            _check_topics(summary, [spec], path)
             for _, _, message, decoded in reader.iter_decoded_messages(
                 topics=[spec.topic], log_time_order=False
             ):
-                gathered.add(decoded, message.log_time * 1e-9)
+                rows.add(decoded, message.log_time * 1e-9)
+                log_s = message.log_time * 1e-9
+                break
         except IngestError:
             raise
-        except Exception as error:  # mcap raises InvalidMagic, CRC and record errors; the decoder its own
-            raise IngestError(
-                f"{path}: not a readable MCAP file (truncated or corrupt?): {type(error).__name__}: {error}"
-            ) from None
-    return [gathered.stream(path)]
+        except Exception as error:
+            raise _not_readable(path, error) from None
+    stream = rows.stream(path)  # refuses a topic without messages, or without the stamps `time` asks for
+    if summary.statistics is not None:
+        end_ns = summary.statistics.message_end_time
+    else:
+        end_ns = max((c.message_end_time for c in summary.chunk_indexes), default=0)
+    return float(stream.time_s[0]), float(log_s), end_ns * 1e-9
 
 
 def metadata(path: Path) -> dict[str, dict[str, str]]:

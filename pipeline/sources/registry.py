@@ -5,10 +5,12 @@ from __future__ import annotations
 import glob
 from pathlib import Path
 
+import numpy as np
+
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
 from pipeline.sources import lerobot_input, mcap_file, motive, ros, tabular, video
-from pipeline.sources.stream import Stream
+from pipeline.sources.stream import Stream, within
 
 READERS = {
     "ros": ros.read,
@@ -19,11 +21,84 @@ READERS = {
     "video": video.read,
 }
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".webm"}
+# formats read through their file's time index: by window, and every stream of one file in one pass
+INDEXED = {"ros": ros, "mcap": mcap_file}
+NANOSECONDS = 1_000_000_000
 
 
 def read_stream(spec: StreamSpec, path: Path) -> Stream:
     streams = READERS[spec.format](spec, path)
     return streams[0]
+
+
+def file_key(spec: StreamSpec, path: Path) -> tuple:
+    """The streams read in one pass of one file: same indexed file, same message definitions."""
+    if spec.format in INDEXED:
+        return (spec.format, str(path), spec.typestore)
+    return (spec.format, str(path), spec.feature)  # read on its own
+
+
+def read_streams(
+    specs: list[StreamSpec],
+    folder: Path,
+    window_s: tuple[float, float] | None = None,
+    log_minus_episode_s: dict[tuple, float] | None = None,
+) -> list[Stream]:
+    """The streams of one episode folder, in the order of `specs`. The streams of one ROS bag or MCAP file
+    are read in one pass of it (each message decoded once).
+
+    `window_s`: only [start, end) seconds of the episode clock (the reference stream's clock): a segment of a
+    long recording. An indexed file is read through its time index, on its log clock, at
+    `log_minus_episode_s[file_key]` from the episode clock; a source without a time index (CSV, Motive CSV,
+    .mat, video) is read whole and cut to the window on its own clock (time + clock_offset_s)."""
+    paths = [episode_file(spec, folder) for spec in specs]
+    groups: dict[tuple, list[int]] = {}
+    for i, (spec, path) in enumerate(zip(specs, paths, strict=True)):
+        groups.setdefault(file_key(spec, path), []).append(i)
+    streams: list[Stream | None] = [None] * len(specs)
+    for key, members in groups.items():
+        group = [specs[i] for i in members]
+        path = paths[members[0]]
+        if group[0].format in INDEXED:
+            window_ns = None
+            if window_s is not None:
+                shift = (log_minus_episode_s or {})[key]
+                start = int(np.floor((window_s[0] + shift) * NANOSECONDS))
+                end = int(np.ceil((window_s[1] + shift) * NANOSECONDS)) if np.isfinite(window_s[1]) else None
+                window_ns = (max(start, 0), end)
+            read = INDEXED[group[0].format].read_topics(group, path, window_ns)
+        else:
+            read = [read_stream(group[0], path)]
+            if window_s is not None:
+                offset = group[0].clock_offset_s
+                read = [within(read[0], window_s[0] - offset, window_s[1] - offset)]
+        for i, stream in zip(members, read, strict=True):
+            streams[i] = stream
+    return streams
+
+
+def log_offsets(specs: list[StreamSpec], folder: Path) -> dict[tuple, float]:
+    """For each indexed file of an episode folder, its log clock minus the episode clock (from the first
+    message of its first stream: header stamps may run on another clock than the recorder's log time)."""
+    offsets: dict[tuple, float] = {}
+    for spec in specs:
+        path = episode_file(spec, folder)
+        key = file_key(spec, path)
+        if spec.format in INDEXED and key not in offsets:
+            own_s, log_s, _ = INDEXED[spec.format].first_sample(spec, path)
+            offsets[key] = log_s - (own_s + spec.clock_offset_s)
+    return offsets
+
+
+def stream_span(spec: StreamSpec, path: Path) -> tuple[float, float]:
+    """(first sample, an upper bound of the last) of one stream on the episode clock (time + clock_offset_s):
+    from the index and one message for an indexed file, from the whole stream otherwise."""
+    if spec.format in INDEXED:
+        own_s, log_s, end_log_s = INDEXED[spec.format].first_sample(spec, path)
+        first = own_s + spec.clock_offset_s
+        return first, end_log_s - log_s + first
+    stream = read_stream(spec, path)
+    return float(stream.time_s[0]) + spec.clock_offset_s, float(stream.time_s[-1]) + spec.clock_offset_s
 
 
 def episode_file(spec: StreamSpec, folder: Path) -> Path:

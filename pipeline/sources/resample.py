@@ -114,8 +114,16 @@ def resample(
     return Resampled(values, valid, method, gaps, short)
 
 
-def frame_grid(streams: list[Stream], fps: float, origin_s: float) -> np.ndarray:
-    """Frame times k/fps after `origin_s` that every stream covers (the intersection of their spans)."""
+def frame_grid(
+    streams: list[Stream],
+    fps: float,
+    origin_s: float,
+    first_frame: int | None = None,
+    stop_frame: int | None = None,
+) -> np.ndarray:
+    """Frame times k/fps after `origin_s` that every stream covers (the intersection of their spans); with
+    `first_frame`/`stop_frame`, only frames first_frame <= k < stop_frame (one segment of a long recording,
+    on the recording's own grid, so that its frames are those the whole recording would have)."""
     start = max(float(s.shifted()[0]) for s in streams)
     end = min(float(s.shifted()[-1]) for s in streams)
     if end <= start:
@@ -123,4 +131,8 @@ def frame_grid(streams: list[Stream], fps: float, origin_s: float) -> np.ndarray
         raise ValueError(f"the streams do not overlap in time ({spans}); check their clock offsets")
     k0 = int(np.ceil((start - origin_s) * fps - FRAME_TOLERANCE))
     k1 = int(np.floor((end - origin_s) * fps + FRAME_TOLERANCE))
+    if first_frame is not None:
+        k0 = max(k0, first_frame)
+    if stop_frame is not None:
+        k1 = min(k1, stop_frame - 1)
     return origin_s + np.arange(k0, k1 + 1) / fps

@@ -65,35 +65,85 @@ def _open(path: Path, typestore: str | None = None):
     return reader
 
 
-def read(spec: StreamSpec, path: Path) -> list[Stream]:
-    where = f"{path} {spec.topic}"
-    reader = _open(path, spec.typestore)
-    try:
+def _connections(reader, specs: list[StreamSpec], path: Path) -> list:
+    wanted = []
+    for spec in specs:
         connections = [c for c in reader.connections if c.topic == spec.topic]
         if not connections:
             topics = sorted({f"{c.topic} ({c.msgtype})" for c in reader.connections})
             raise IngestError(f"{path}: topic {spec.topic!r} not found; the bag has {topics}")
-        gathered = messages.TopicRows(spec, where)
-        try:
-            for connection, log_ns, raw in reader.messages(connections=connections):
-                try:
-                    message = reader.deserialize(raw, connection.msgtype)
-                except Exception as error:
-                    raise IngestError(
-                        f"{where}: cannot decode {connection.msgtype} ({error}): the message definition in use "
-                        "(the bag's own, or rosbags' typestore where the bag carries none) does not match the "
-                        "bytes; the bag is corrupt, or it needs `typestore` (e.g. ROS2_FOXY) in the stream's mapping"
-                    ) from None
-                gathered.add(message, log_ns * 1e-9)
-        except IngestError:
-            raise
-        except Exception as error:
-            raise IngestError(
-                f"{where}: cannot read messages (truncated or corrupt?): {type(error).__name__}: {error}"
-            ) from None
+        wanted += [c for c in connections if c not in wanted]
+    return wanted
+
+
+def _messages(
+    reader, connections: list, path: Path, where: str, start_ns: int | None = None, stop_ns: int | None = None
+):
+    """(connection, log time in s, decoded message), with rosbags' errors told as flexid's (a message that
+    does not decode names its own topic; a bag that cannot be read, `where`)."""
+    try:
+        for connection, log_ns, raw in reader.messages(connections=connections, start=start_ns, stop=stop_ns):
+            try:
+                message = reader.deserialize(raw, connection.msgtype)
+            except Exception as error:
+                raise IngestError(
+                    f"{path} {connection.topic}: cannot decode {connection.msgtype} ({error}): the message definition in use "
+                    "(the bag's own, or rosbags' typestore where the bag carries none) does not match the "
+                    "bytes; the bag is corrupt, or it needs `typestore` (e.g. ROS2_FOXY) in the stream's mapping"
+                ) from None
+            yield connection, log_ns * 1e-9, message
+    except IngestError:
+        raise
+    except Exception as error:
+        raise IngestError(
+            f"{where}: cannot read messages (truncated or corrupt?): {type(error).__name__}: {error}"
+        ) from None
+
+
+def read_topics(
+    specs: list[StreamSpec], path: Path, window_ns: tuple[int, int] | None = None
+) -> list[Stream]:
+    """One stream per spec (the specs share `typestore`), every topic read in one pass, each message decoded
+    once. `window_ns`: only the messages in [start, stop) ns, which rosbags finds through the bag's own index
+    (ROS 1 chunk and index records, the SQLite timestamp index, MCAP's chunk index), so a segment of a long
+    bag costs memory for that segment, not for the bag."""
+    reader = _open(path, specs[0].typestore)
+    try:
+        connections = _connections(reader, specs, path)
+        gathered = [messages.TopicRows(spec, f"{path} {spec.topic}") for spec in specs]
+        by_topic: dict[str, list[messages.TopicRows]] = {}
+        for spec, rows in zip(specs, gathered, strict=True):
+            by_topic.setdefault(spec.topic, []).append(rows)
+        start_ns, stop_ns = window_ns if window_ns is not None else (None, None)
+        where = f"{path} {specs[0].topic}"
+        for connection, log_s, message in _messages(reader, connections, path, where, start_ns, stop_ns):
+            for rows in by_topic[connection.topic]:
+                rows.add(message, log_s)
     finally:
         reader.close()
-    return [gathered.stream(path)]
+    return [rows.stream(path) for rows in gathered]
+
+
+def read(spec: StreamSpec, path: Path, window_ns: tuple[int, int] | None = None) -> list[Stream]:
+    return read_topics([spec], path, window_ns)
+
+
+def first_sample(spec: StreamSpec, path: Path) -> tuple[float, float, float]:
+    """(the stream's first sample on its own clock, that message's log time, the bag's last log time), in
+    seconds: what a long bag's segments are planned from."""
+    reader = _open(path, spec.typestore)
+    try:
+        connections = _connections(reader, [spec], path)
+        rows = messages.TopicRows(spec, f"{path} {spec.topic}")
+        log_s = None
+        for _, log_s, message in _messages(reader, connections, path, f"{path} {spec.topic}"):
+            rows.add(message, log_s)
+            break
+        end_s = reader.end_time * 1e-9
+    finally:
+        reader.close()
+    stream = rows.stream(path)
+    return float(stream.time_s[0]), float(log_s), end_s
 
 
 def inspect(path: Path) -> list[str]:

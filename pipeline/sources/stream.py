@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -85,6 +86,24 @@ class Stream:
     def shifted(self) -> np.ndarray:
         """Times on the episode clock: the source's clock plus its declared offset."""
         return self.time_s + self.clock_offset_s
+
+
+def within(stream: Stream, start_s: float, end_s: float) -> Stream:
+    """The samples of `stream` whose own time is in [start_s, end_s), for a source without a time index (CSV,
+    Motive CSV, .mat, video), read whole and then cut to one segment of a long recording. The source's own
+    gaps are kept where they touch the window; a video's frames are cut with their times."""
+    keep = (stream.time_s >= start_s) & (stream.time_s < end_s)
+    changes = {
+        "time_s": stream.time_s[keep],
+        "values": stream.values[keep],
+        "second_clock_s": None if stream.second_clock_s is None else stream.second_clock_s[keep],
+        "gaps_s": [(a, b) for a, b in stream.gaps_s if b >= start_s and a < end_s],
+        "notes": list(stream.notes),
+        "warnings": list(stream.warnings),
+    }
+    if getattr(stream, "frames", None) is not None:
+        changes["frames"] = stream.frames[keep]
+    return dataclasses.replace(stream, **changes)
 
 
 def check_stream(stream: Stream, clock_jump_s: float = 0.5) -> None:

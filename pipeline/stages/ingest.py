@@ -1,16 +1,46 @@
 """Stage `ingest`: raw logs (one folder per recorded run, or someone else's LeRobot dataset) → one LeRobot v3
-dataset on one time base, with provenance in meta/flexid.json and per-stream facts in the metrics."""
+dataset on one time base, with provenance in meta/flexid.json and per-stream facts in the metrics.
+
+Memory is bounded by one episode, not by the recordings, in two passes:
+
+1. **Read and prepare**, item by item: an item is one episode folder, or, with `ingest.segment_s`, one segment
+   of a long recording (`<folder>_<k>`, frames k·N ≤ j < (k+1)·N of the recording's own frame grid, N =
+   segment_s·fps; the last segment takes the rest, so it is 0.5–1.5 segments long). A segment is read
+   through its file's time index (mcap's chunk index, rosbags' index) with SEGMENT_PAD_S of the neighbours
+   on each side, so that interpolation and the anti-alias filter at its edges see the samples the whole
+   recording would give them: its frames are the whole recording's frames over that span (the filter's
+   transient decays to below float32 rounding within the pad, see tests/test_ingest_scale.py). Every check
+   (NaN, time going backwards, clock jumps, gaps, a missing topic) runs on each segment's streams as on a
+   whole episode; a step backwards in the file's order is seen when both messages fall in one segment's
+   read window. Formats without a time index (CSV, Motive CSV, .mat, video) are read whole for each
+   segment and cut to it: only MCAP and ROS bags are bounded by the segment.
+   The items run through `pipeline.parallel.map_items` on `workers` (Ray tasks, or serially), in batches
+   of `workers.count` items: each task returns its episode's arrays (frames × features, far smaller than
+   the raw messages it read) through Ray's object store to this process, which **spills them at once to a
+   temporary folder on its own disk** and keeps only a summary (names, shapes, which features had invalid
+   frames, the per-stream report). The spill is the driver's, not the workers': a cluster's workers need to
+   see the raw logs (as for every stage) but no shared scratch disk, and the driver holds at most one
+   batch of episodes at a time.
+2. **Write**: with every summary known (which features need a `<feature>_valid` column is decided over all
+   episodes), the spilled episodes are loaded one at a time and written with lerobot's writer.
+
+The outputs do not depend on the number of workers: every item is read and prepared on its own, from its
+own files, and the results are written in the items' order.
+"""
 
 from __future__ import annotations
 
+import functools
 import logging
-from dataclasses import dataclass
+import tempfile
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from pipeline import __version__, fsutil
+from pipeline import __version__, fsutil, parallel
 from pipeline.errors import IngestError, ParamsError
 from pipeline.fsutil import sha256_file, write_json
 from pipeline.lerobot_io import writer
@@ -36,6 +66,7 @@ class Prepared:
     sources: list[str]
     start_time_s: float  # the first frame on the reference stream's clock (seconds since the epoch for ROS)
     start_after_reference_s: float  # the first frame after the reference stream's first sample
+    phase_s: dict[str, float] = field(default_factory=dict)  # wall time of read_decode and resample (logged)
 
 
 def to_si(stream: Stream, spec: StreamSpec) -> Stream:
@@ -94,9 +125,56 @@ def _video_frames(stream: VideoStream, frame_time_s: np.ndarray) -> tuple[np.nda
     return stream.frames[np.clip(index, 0, len(t) - 1)], valid
 
 
+# each segment of a long recording is read with this much of its neighbours on each side: interpolation at
+# its edge frames uses the samples around them, and the anti-alias filter's start-up transient (its slowest
+# pole, of a 4th-order Butterworth at 0.4·fps = 40 Hz, decays by 1e-6 in 0.14 s) dies out before the first
+# frame; a header clock may also run this far from the log clock the index is on
+SEGMENT_PAD_S = 1.0
+
+
+@dataclass(frozen=True)
+class Item:
+    """One episode to read and prepare: a recording folder whole, or one segment of it."""
+
+    folder: str
+    name: str
+    segment: int | None = None
+    origin_s: float | None = None  # the recording's frame 0 (its reference stream's first sample)
+    first_frame: int | None = None  # frames first_frame <= k < stop_frame of the recording
+    stop_frame: int | None = None  # None: to the end
+    window_s: tuple[float, float] | None = None  # the episode clock to read: the frames ± SEGMENT_PAD_S
+    log_minus_episode_s: tuple[
+        tuple[tuple, float], ...
+    ] = ()  # per indexed file: its log clock − episode clock
+
+
+@dataclass
+class Summary:
+    """What the write pass needs of an episode whose arrays are spilled: small (no frames)."""
+
+    name: str
+    frames: int
+    names: dict[str, list[str]]
+    shapes: dict[str, tuple[int, ...]]  # each feature's per-frame shape
+    invalid: dict[str, bool]  # whether the feature has an invalid frame
+    report: dict[str, dict]
+    sources: list[str]
+    start_time_s: float
+    start_after_reference_s: float
+    spilled: Path | None = None
+
+
 def prepare_episode(
-    name: str, streams: list[Stream], specs: list[StreamSpec], ingest: IngestParams
+    name: str,
+    streams: list[Stream],
+    specs: list[StreamSpec],
+    ingest: IngestParams,
+    origin_s: float | None = None,
+    first_frame: int | None = None,
+    stop_frame: int | None = None,
 ) -> Prepared:
+    """Check, convert and resample one episode's streams onto its frame grid. A segment of a long recording
+    gives the recording's `origin_s` and its frames [first_frame, stop_frame): its grid is the recording's."""
     by_feature = {}
     for stream, spec in zip(streams, specs, strict=True):
         check_stream(stream, ingest.clock_jump_s)
@@ -105,9 +183,11 @@ def prepare_episode(
             checks.check_rate(stream, ingest.fps)
         by_feature[spec.feature] = to_si(stream, spec)
     reference = by_feature[ingest.reference]
-    origin = float(reference.shifted()[0])
+    origin = float(reference.shifted()[0]) if origin_s is None else origin_s
+    # gaps and the first frame are stated from the episode's start: a segment's own first frame time
+    start = origin if first_frame is None else origin + first_frame / ingest.fps
     try:
-        grid = resample.frame_grid(list(by_feature.values()), ingest.fps, origin)
+        grid = resample.frame_grid(list(by_feature.values()), ingest.fps, origin, first_frame, stop_frame)
     except ValueError as error:
         raise IngestError(f"episode {name}: {error}") from None
     if len(grid) < 2:
@@ -131,7 +211,7 @@ def prepare_episode(
             out = resample.resample(stream, grid, ingest.fps, ingest.max_gap_s, ingest.anti_alias)
             values[feature], valid[feature] = out.values, out.valid
             entry["method"] = out.method
-            entry["gaps"] = [[round(a - origin, 6), round(b - origin, 6)] for a, b in out.gaps_s]
+            entry["gaps"] = [[round(a - start, 6), round(b - start, 6)] for a, b in out.gaps_s]
             entry["short_gaps_interpolated"] = out.short_gaps
         entry["invalid_frames"] = int((~valid[feature]).sum())
         entry["notes"] = stream.notes
@@ -139,9 +219,7 @@ def prepare_episode(
         names[feature] = stream.names
         report[feature] = entry
     sources = sorted({s.source for s in by_feature.values()})
-    return Prepared(
-        name, grid, values, valid, names, report, sources, float(grid[0]), float(grid[0] - origin)
-    )
+    return Prepared(name, grid, values, valid, names, report, sources, float(grid[0]), float(grid[0] - start))
 
 
 def _episode_folders(ingest: IngestParams) -> list[Path]:
@@ -160,66 +238,180 @@ def _episode_folders(ingest: IngestParams) -> list[Path]:
     return folders
 
 
-def read_episodes(ingest: IngestParams) -> tuple[list[Prepared], list[str]]:
-    notes: list[str] = []
-    prepared = []
+def _segments(ingest: IngestParams, folder: Path) -> list[Item]:
+    """A long recording's segments: on its own frame grid (frame 0 at the reference stream's first sample),
+    segment_s·fps frames each, the remainder in the last (so the last is 0.5 to 1.5 segments long)."""
+    spec = next(s for s in ingest.streams if s.feature == ingest.reference)
+    origin_s, end_s = registry.stream_span(spec, registry.episode_file(spec, folder))
+    offsets = tuple(registry.log_offsets(ingest.streams, folder).items())
+    per_segment = max(1, round(ingest.segment_s * ingest.fps))
+    count = max(1, round((end_s - origin_s) * ingest.fps / per_segment))
+    width = len(str(count - 1))
+    items = []
+    for k in range(count):
+        first, stop = k * per_segment, (k + 1) * per_segment if k < count - 1 else None
+        window = (
+            origin_s + first / ingest.fps - SEGMENT_PAD_S,
+            np.inf if stop is None else origin_s + stop / ingest.fps + SEGMENT_PAD_S,
+        )
+        items.append(
+            Item(str(folder), f"{folder.name}_{k:0{width}d}", k, origin_s, first, stop, window, offsets)
+        )
+    return items
+
+
+def plan(ingest: IngestParams) -> list[Item]:
+    """The items to read: one per episode folder, or with `segment_s`, one per segment of each folder."""
+    folders = _episode_folders(ingest)
+    if ingest.segment_s is None:
+        return [Item(str(folder), folder.name) for folder in folders]
+    items = []
+    for folder in tqdm(folders, desc="ingest: plan segments", unit="folder", leave=False):
+        items += _segments(ingest, folder)
+    log.info(
+        "%d folder(s) cut into %d segment(s) of %g s (ingest.segment_s)",
+        len(folders),
+        len(items),
+        ingest.segment_s,
+    )
+    return items
+
+
+def prepare_item(ingest: IngestParams, item: Item) -> Prepared:
+    """Read one item's streams and prepare its episode (a Ray task, or a call in this process)."""
+    started = time.perf_counter()
+    folder = Path(item.folder)
+    if item.segment is None:
+        streams = registry.read_streams(ingest.streams, folder)
+        read_s = time.perf_counter() - started
+        prepared = prepare_episode(item.name, streams, ingest.streams, ingest)
+    else:
+        window = item.window_s
+        try:
+            streams = registry.read_streams(ingest.streams, folder, window, dict(item.log_minus_episode_s))
+            read_s = time.perf_counter() - started
+            prepared = prepare_episode(
+                item.name, streams, ingest.streams, ingest, item.origin_s, item.first_frame, item.stop_frame
+            )
+        except IngestError as error:
+            raise IngestError(
+                f"{item.name} (segment {item.segment} of {folder}, {window[0] + SEGMENT_PAD_S:.3f} s on): {error}"
+            ) from None
+    prepared.phase_s = {"read_decode": read_s, "resample": time.perf_counter() - started - read_s}
+    return prepared
+
+
+def _lerobot_episodes(ingest: IngestParams, notes: list[str]):
+    """Someone else's LeRobot dataset: its episodes, prepared one by one (lerobot_input reads its table)."""
+    root = Path(ingest.streams[0].file)  # the dataset folder itself
+    names, episodes, read_notes = lerobot_input.read_all(ingest.streams, root)
+    notes.extend(read_notes)
+    if not names:
+        raise IngestError(f"{root}: the dataset holds no episodes (zero rows)")
+    for name, streams in zip(names, episodes, strict=True):
+        started = time.perf_counter()
+        prepared = prepare_episode(name, streams, ingest.streams, ingest)
+        prepared.phase_s = {"read_decode": 0.0, "resample": time.perf_counter() - started}
+        yield prepared
+
+
+def prepared_episodes(ingest: IngestParams, workers: Workers, notes: list[str]):
+    """Every episode, prepared, in order; at most one batch (`workers.count` items) held at a time."""
     if ingest.streams[0].format == "lerobot":
-        root = Path(ingest.streams[0].file)  # the dataset folder itself
-        names, episodes, notes = lerobot_input.read_all(ingest.streams, root)
-        for name, streams in zip(names, episodes, strict=True):
-            prepared.append(prepare_episode(name, streams, ingest.streams, ingest))
-        if not prepared:
-            raise IngestError(f"{root}: the dataset holds no episodes (zero rows)")
-        return prepared, notes
-    for folder in tqdm(_episode_folders(ingest), desc="ingest: read", unit="episode", leave=False):
-        streams = [registry.read_stream(spec, registry.episode_file(spec, folder)) for spec in ingest.streams]
-        prepared.append(prepare_episode(folder.name, streams, ingest.streams, ingest))
-    return prepared, notes
+        yield from _lerobot_episodes(ingest, notes)
+        return
+    items = plan(ingest)
+    task = functools.partial(prepare_item, ingest)
+    batch = max(1, workers.count)
+    with tqdm(total=len(items), desc="ingest: read", unit="episode", leave=False) as bar:
+        for first in range(0, len(items), batch):
+            chunk = items[first : first + batch]
+            results = parallel.map_items(
+                task, chunk, workers, desc="ingest: read batch", names=[i.name for i in chunk], unit="episode"
+            )
+            for prepared in results:
+                yield prepared
+                bar.update(1)
+            del results
 
 
-def build_features(prepared: list[Prepared]) -> tuple[dict[str, dict], list[str]]:
+def summary_of(episode: Prepared, spilled: Path | None = None) -> Summary:
+    return Summary(
+        episode.name,
+        len(episode.frame_time_s),
+        episode.names,
+        {f: tuple(v.shape[1:]) for f, v in episode.values.items()},
+        {f: not bool(v.all()) for f, v in episode.valid.items()},
+        episode.report,
+        episode.sources,
+        episode.start_time_s,
+        episode.start_after_reference_s,
+        spilled,
+    )
+
+
+def _stored(values: np.ndarray) -> np.ndarray:
+    """A feature's values as the dataset stores them: video frames as they are, the rest float32."""
+    return values if values.ndim == 4 else values.astype(np.float32, copy=False)
+
+
+def spill(episode: Prepared, folder: Path) -> Summary:
+    """Write one episode's arrays (as the dataset will store them) to `folder`; return its summary."""
+    folder.mkdir(parents=True)
+    for j, feature in enumerate(episode.values):
+        np.save(folder / f"{j}.values.npy", _stored(episode.values[feature]))
+        np.save(folder / f"{j}.valid.npy", episode.valid[feature])
+    return summary_of(episode, folder)
+
+
+def writer_episode(
+    name: str, values: dict[str, np.ndarray], valid: dict[str, np.ndarray], flagged: list[str]
+) -> writer.Episode:
+    frames = {feature: _stored(v) for feature, v in values.items()}
+    for feature in flagged:
+        frames[f"{feature}_valid"] = valid[feature][:, None].astype(bool)
+    return writer.Episode(name, frames)
+
+
+def episodes_for_writer(prepared: list[Prepared], flagged: list[str]):
+    """Episodes held in memory (small benches) for the writer."""
+    for episode in prepared:
+        yield writer_episode(episode.name, episode.values, episode.valid, flagged)
+
+
+def spilled_for_writer(summaries: list[Summary], flagged: list[str]):
+    """The spilled episodes for the writer, loaded one at a time."""
+    for summary in summaries:
+        features = list(summary.shapes)
+        values = {f: np.load(summary.spilled / f"{j}.values.npy") for j, f in enumerate(features)}
+        valid = {f: np.load(summary.spilled / f"{j}.valid.npy") for j, f in enumerate(features)}
+        yield writer_episode(summary.name, values, valid, flagged)
+
+
+def build_features(summaries: list[Summary]) -> tuple[dict[str, dict], list[str]]:
     """Features, described once for all episodes; a `_valid` flag for every stream that ever had a gap."""
-    first = prepared[0]
+    first = summaries[0]
     features: dict[str, dict] = {}
     flagged = []
-    for feature, values in first.values.items():
-        for episode in prepared[1:]:
-            if (
-                episode.names[feature] != first.names[feature]
-                or episode.values[feature].shape[1:] != values.shape[1:]
-            ):
+    for feature, shape in first.shapes.items():
+        for episode in summaries[1:]:
+            if episode.names[feature] != first.names[feature] or episode.shapes[feature] != shape:
                 raise IngestError(
                     f"feature {feature}: episode {episode.name} has channels {episode.names[feature]}, "
                     f"episode {first.name} {first.names[feature]}; every episode must carry the same"
                 )
-        if values.ndim == 4:
-            features[feature] = writer.video_feature(values.shape[1], values.shape[2])
+        if len(shape) == 3:
+            features[feature] = writer.video_feature(shape[0], shape[1])
         else:
             features[feature] = writer.float_feature(first.names[feature])
-        if any(not e.valid[feature].all() for e in prepared):
+        if any(e.invalid[feature] for e in summaries):
             features[f"{feature}_valid"] = writer.valid_feature()
             flagged.append(feature)
     return features, flagged
 
 
-def episodes_for_writer(prepared: list[Prepared], flagged: list[str]):
-    for episode in prepared:
-        frames = {}
-        for feature, values in episode.values.items():
-            frames[feature] = values if values.ndim == 4 else values.astype(np.float32)
-        for feature in flagged:
-            frames[f"{feature}_valid"] = episode.valid[feature][:, None].astype(bool)
-        yield writer.Episode(episode.name, frames)
-
-
-def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SERIAL) -> dict:
-    if params.ingest is None:
-        raise ParamsError("params: the ingest section is missing")
-    ingest = params.ingest
-    fsutil.check_output(out_dir, "ingest")  # before any work: --out . or a folder that is not ours
-    prepared, notes = read_episodes(ingest)
-    features, flagged = build_features(prepared)
-    warnings = list(notes)
+def _warnings(prepared: list[Summary], ingest: IngestParams) -> list[str]:
+    warnings = []
     for episode in prepared:
         for feature, entry in episode.report.items():
             if entry["invalid_frames"]:
@@ -240,72 +432,105 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
                     f"{episode.name} {feature}: {entry['short_gaps_interpolated']} short gap(s) "
                     "interpolated across"
                 )
-    for warning in warnings:
-        log.warning(warning)
-    sources = sorted({s for e in prepared for s in e.sources})
-    hashes = {}
-    for source in sources:
-        path = Path(source)
-        hashes[source] = sha256_file(path) if path.is_file() else "(folder)"
-    provenance = {
-        "created_by": f"flexid {__version__} ingest",
-        "repo_id": ingest.repo_id,
-        "fps": ingest.fps,
-        "reference": ingest.reference,
-        "max_gap_s": ingest.max_gap_s,
-        "invalid_fill": "hold the last valid value; see <feature>_valid",
-        "time_base": "frame k of an episode is at start_time_s + k/fps on the reference stream's clock; frames "
-        "cover the span every stream covers",
-        "sources": hashes,
-        "episodes": [
-            {
-                "index": i,
-                "name": e.name,
-                "start_time_s": e.start_time_s,
-                "start_after_reference_s": round(e.start_after_reference_s, 9),
-                "frames": len(e.frame_time_s),
-                "sources": e.sources,
-                "streams": e.report,
-            }
-            for i, e in enumerate(prepared)
-        ],
-        "notes": notes,
-        "params": ingest.model_dump(),
-    }
-    total = sum(len(e.frame_time_s) for e in prepared)
-    log.info("writing %d episodes, %d frames at %d fps to %s", len(prepared), total, ingest.fps, out_dir)
-    with tqdm(total=total, desc="ingest: write", unit="frame", leave=False) as bar:
-        written = writer.write(
-            out_dir,
-            ingest.repo_id,
-            ingest.fps,
-            features,
-            episodes_for_writer(prepared, flagged),
-            ingest.task,
-            ingest.robot_type,
-            provenance,
-            progress=lambda name, n: bar.update(n),
-        )
+    return warnings
+
+
+def _params_record(ingest: IngestParams) -> dict:
+    # segment_s unset is one episode per folder, what every dataset before it was: left out, so that such a
+    # dataset's provenance (and its hash) stays what it was
+    return ingest.model_dump(exclude={"segment_s"} if ingest.segment_s is None else None)
+
+
+def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SERIAL) -> dict:
+    if params.ingest is None:
+        raise ParamsError("params: the ingest section is missing")
+    ingest = params.ingest
+    fsutil.check_output(out_dir, "ingest")  # before any work: --out . or a folder that is not ours
+    notes: list[str] = []
+    phase_s = {"read_decode": 0.0, "resample": 0.0, "spill": 0.0, "write": 0.0}
+    Path(out_dir).parent.mkdir(parents=True, exist_ok=True)
+    # beside the output: the disk that must hold the dataset holds its spilled arrays (about its size)
+    with tempfile.TemporaryDirectory(prefix=".ingest-spill-", dir=Path(out_dir).parent) as scratch:
+        summaries: list[Summary] = []
+        for index, episode in enumerate(prepared_episodes(ingest, workers, notes)):
+            for phase, seconds in episode.phase_s.items():
+                phase_s[phase] += seconds
+            started = time.perf_counter()
+            summaries.append(spill(episode, Path(scratch) / f"{index:06d}"))
+            phase_s["spill"] += time.perf_counter() - started
+            del episode
+        features, flagged = build_features(summaries)
+        warnings = list(notes) + _warnings(summaries, ingest)
+        for warning in warnings:
+            log.warning(warning)
+        sources = sorted({s for e in summaries for s in e.sources})
+        hashes = {}
+        for source in sources:
+            path = Path(source)
+            hashes[source] = sha256_file(path) if path.is_file() else "(folder)"
+        provenance = {
+            "created_by": f"flexid {__version__} ingest",
+            "repo_id": ingest.repo_id,
+            "fps": ingest.fps,
+            "reference": ingest.reference,
+            "max_gap_s": ingest.max_gap_s,
+            "invalid_fill": "hold the last valid value; see <feature>_valid",
+            "time_base": "frame k of an episode is at start_time_s + k/fps on the reference stream's clock; "
+            "frames cover the span every stream covers",
+            "sources": hashes,
+            "episodes": [
+                {
+                    "index": i,
+                    "name": e.name,
+                    "start_time_s": e.start_time_s,
+                    "start_after_reference_s": round(e.start_after_reference_s, 9),
+                    "frames": e.frames,
+                    "sources": e.sources,
+                    "streams": e.report,
+                }
+                for i, e in enumerate(summaries)
+            ],
+            "notes": notes,
+            "params": _params_record(ingest),
+        }
+        total = sum(e.frames for e in summaries)
+        log.info("writing %d episodes, %d frames at %d fps to %s", len(summaries), total, ingest.fps, out_dir)
+        with tqdm(total=total, desc="ingest: write", unit="frame", leave=False) as bar:
+            written = writer.write(
+                out_dir,
+                ingest.repo_id,
+                ingest.fps,
+                features,
+                spilled_for_writer(summaries, flagged),
+                ingest.task,
+                ingest.robot_type,
+                provenance,
+                progress=lambda name, n: bar.update(n),
+            )
+    phase_s["write"] = written["write_s"]
     log.info(
         "wrote %d frames in %.1f s (%.0f frames/s)",
         written["frames"],
         written["write_s"],
         written["frames"] / max(written["write_s"], 1e-9),
     )
+    # one line a bench reads (pipeline/bench/scale_ingest.py); wall times stay out of the metrics, which
+    # must be the same on every run
+    log.info("phases: %s", " ".join(f"{phase}={seconds:.3f}s" for phase, seconds in phase_s.items()))
     metrics = {
         "fps": ingest.fps,
-        "episodes": len(prepared),
+        "episodes": len(summaries),
         "frames": total,
         "features": {name: list(f["shape"]) for name, f in features.items()},
         "per_episode": {
             e.name: {
-                "frames": len(e.frame_time_s),
-                "duration_s": round(len(e.frame_time_s) / ingest.fps, 6),
+                "frames": e.frames,
+                "duration_s": round(e.frames / ingest.fps, 6),
                 "streams": {
                     f: {k: v for k, v in r.items() if k not in ("notes",)} for f, r in e.report.items()
                 },
             }
-            for e in prepared
+            for e in summaries
         },
         "warnings": warnings,
     }
