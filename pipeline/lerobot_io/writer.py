@@ -4,10 +4,11 @@ temporary folder and renamed into place only when complete."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +40,28 @@ def offline_environment(network: bool = False) -> None:
     os.environ.setdefault("HF_HOME", str(Path.home() / ".cache" / "flexid" / "hf-home"))
 
 
+@contextlib.contextmanager
+def _no_image_embedding(features: dict[str, dict]) -> Iterator[None]:
+    """lerobot 0.4.4's save_episode embeds image bytes into the episode's table with datasets'
+    `map(embed_table_storage, batched=False)`: one Python call per frame (about 1 ms here, nine tenths of
+    ingest's write time, linear in the frames) even for a dataset with no image feature, where the table it
+    returns holds the same arrays under the same schema. For such a dataset (flexid's: floats, flags, and
+    videos, which lerobot encodes apart) the call is skipped while this writer runs; a dataset with an image
+    feature goes through lerobot's own path. The written files are the same bytes (checked on the default
+    dataset: `dvc repro ingest` leaves datasets/flexarm's hash as it was)."""
+    if any(f["dtype"] == "image" for f in features.values()):
+        yield
+        return
+    from lerobot.datasets import lerobot_dataset
+
+    original = lerobot_dataset.embed_images
+    lerobot_dataset.embed_images = lambda dataset: dataset
+    try:
+        yield
+    finally:
+        lerobot_dataset.embed_images = original
+
+
 def write(
     root: Path,
     repo_id: str,
@@ -63,7 +86,7 @@ def write(
     start = time.perf_counter()
     # the stage that writes (provenance's "flexid <version> <stage>") names the output's marker
     stage = str(provenance.get("created_by", "")).split()[-1] if provenance.get("created_by") else None
-    with atomic_new_dir(root, stage) as tmp:
+    with atomic_new_dir(root, stage) as tmp, _no_image_embedding(features):
         dataset = LeRobotDataset.create(
             repo_id, fps, features, root=tmp, robot_type=robot_type, use_videos=use_videos
         )

@@ -61,7 +61,7 @@ def read_topics(
             _check_topics(_summary(reader, path), specs, path)
             # in the file's order: sorting by log time would hide a log clock that went backwards
             for _, channel, message, decoded in reader.iter_decoded_messages(
-                topics=list(by_topic), start_time=start_ns, end_time=end_ns, log_time_order=False
+                topics=list(by_topic), starting_at=start_ns, ending_before=end_ns, log_time_order=False
             ):
                 for rows in by_topic[channel.topic]:
                     rows.add(decoded, message.log_time * 1e-9)
