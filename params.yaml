@@ -89,6 +89,8 @@ ingest:
   max_gap_s: 0.05              # longer gaps are flagged invalid (<feature>_valid), never interpolated across
   clock_jump_s: 0.5
   anti_alias: true
+  segment_s: null               # cut each folder's recording into episodes of this length (<folder>_<k>), read through
+                               # the log's time index: an hours-long bag in bounded memory; null: one episode per folder
   streams:                     # `flexid ingest --inspect FILE` lists what a file holds; --keys every key
     - feature: action          # commanded joint angles
       file: rig.mcap
