@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -115,12 +116,15 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     if ray.is_initialized():
         return
     started = time.perf_counter()
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network at run time: no usage report either
     # the driver's environment, so that workers read the same offline settings and find the same HF cache
     env_vars = {
         k: os.environ[k]
         for k in ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE", "HF_HOME", "MPLBACKEND", "PYTHONHASHSEED")
         if k in os.environ
     }
+    if address and address != "auto":
+        _check_reachable(address)
     try:
         if address:
             # ship this checkout's package, so the cluster runs the code that the driver runs
@@ -131,10 +135,12 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
         else:
             os.environ.pop(ADDRESS_ENV, None)  # ray.init() would read it and join that cluster instead
             ray.init(
+                address="local",  # a new instance: never join a `ray start` cluster found in /tmp/ray
                 num_cpus=num_cpus or len(os.sched_getaffinity(0)),
                 object_store_memory=LOCAL_OBJECT_STORE_BYTES,
                 include_dashboard=False,
-                runtime_env={"env_vars": env_vars},
+                # the driver's own checkout first on the workers' path: the code that runs is the code that called
+                runtime_env={"env_vars": {**env_vars, "PYTHONPATH": _pythonpath()}},
                 logging_level=logging.WARNING,
                 namespace="flexid",
             )
@@ -144,6 +150,28 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     if not ray.cluster_resources().get("CPU"):
         raise WorkerError(f"the Ray cluster at {address} has no CPUs to run tasks on")
     log.info("Ray started in %.1f s: %s", time.perf_counter() - started, ray.cluster_resources().get("CPU"))
+
+
+def _pythonpath() -> str:
+    rest = os.environ.get("PYTHONPATH")
+    return os.pathsep.join([str(PACKAGE_DIR.parent), *([rest] if rest else [])])
+
+
+def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """Fail fast on a head that is not there: Ray itself keeps retrying the connection for a minute or more."""
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        raise WorkerError(
+            f"--ray-address {address!r}: expected HOST:PORT (the head's GCS, e.g. 10.0.0.5:6379)"
+        )
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as error:
+        raise WorkerError(
+            f"Ray could not start on {address}: nothing answers there ({error}); is `ray start --head` running, "
+            "and is the port open from this machine?"
+        ) from None
 
 
 @contextmanager
