@@ -145,3 +145,31 @@ def test_a_truncated_mcap_is_refused(tmp_path, segment_s):
 def test_a_bad_segment_length_names_the_key(tmp_path, value):
     with pytest.raises(ParamsError, match=r"ingest\.segment_s"):
         _params(tmp_path, value)
+
+
+def test_a_ros1_bag_cut_into_segments_gives_the_whole_bags_frames(tmp_path):
+    """rosbags' time index on a real bag (TIAGo, 44 s at 50 Hz, header stamps beside log times): the segments'
+    frames are the whole bag's, bit for bit (both streams are at the frame rate: interpolated, not filtered)."""
+    from tests.ingest_helpers import REAL
+
+    bag = "arm_jointstate.bag"
+    streams = [
+        {
+            "feature": feature,
+            "file": bag,
+            "format": "ros",
+            "topic": "/arm_right_controller/state",
+            "field": field,
+        }
+        for feature, field in (("action", "desired.positions"), ("observation.state", "actual.positions"))
+    ]
+    section = {"fps": 50, "episodes_dir": str(REAL), "episodes": ["ros1_tiago"], "streams": streams}
+    whole = ingest.run(parse_params({"ingest": section}), tmp_path / "whole", tmp_path / "w.json")
+    cut = ingest.run(
+        parse_params({"ingest": {**section, "segment_s": 10.0}}), tmp_path / "cut", tmp_path / "c.json"
+    )
+    assert list(cut["per_episode"]) == [f"ros1_tiago_{k}" for k in range(4)]
+    assert cut["frames"] == whole["frames"]
+    a, b = _frames(tmp_path / "whole"), _frames(tmp_path / "cut")
+    for feature in ("action", "observation.state"):
+        assert np.array_equal(np.stack(a[feature].to_numpy()), np.stack(b[feature].to_numpy())), feature
