@@ -243,6 +243,8 @@ def measure(sizes_mb: list[float], segment_s: float, work: Path) -> list[dict]:
         measured = measure_process(argv)
         facts = json.loads(metrics.read_text())
         parts = parse_phases(measured["stderr"])
+        # the rest of the process: the interpreter, flexid's and its libraries' imports, the exit
+        parts["other"] = measured["wall_s"] - parts["read_loop"] - parts["hash"] - parts["write"]
         rows.append(
             {
                 "log_mb": made["bytes"] / 1e6,
@@ -268,8 +270,7 @@ def measure(sizes_mb: list[float], segment_s: float, work: Path) -> list[dict]:
 def summarise(rows: list[dict], segment_s: float, command: str) -> dict:
     time_per_mb = [r["ingest_s"] / r["log_mb"] for r in rows]
     rss = [r["peak_rss_mb"] for r in rows]
-    largest = rows[-1]["parts_s"]
-    phases = {k: v for k, v in largest.items()}
+    largest = {k: v for k, v in rows[-1]["parts_s"].items() if k != "read_loop"}  # read_loop holds the others
     return {
         "sizes": rows,
         "time_per_mb_s": time_per_mb,
@@ -279,7 +280,10 @@ def summarise(rows: list[dict], segment_s: float, command: str) -> dict:
         if len(rows) > 1
         else None,
         "rss_spread_mb": max(rss) - min(rss),
-        "dominant_part": max(phases, key=phases.get),
+        "dominant_part": max(largest, key=largest.get),
+        "parts_note": "parts_s: wall seconds of ingest's phases from its log line 'phases:'; read_loop is the "
+        "first pass whole (plan + read_decode + resample + spill + the loop's own cost), other the process's "
+        "start, imports and exit",
         "segment_s": segment_s,
         "workers": 1,
         "log_format": "MCAP, uncompressed 1 MiB chunks, the default rig's four topics",

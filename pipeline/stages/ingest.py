@@ -315,12 +315,15 @@ def _lerobot_episodes(ingest: IngestParams, notes: list[str]):
         yield prepared
 
 
-def prepared_episodes(ingest: IngestParams, workers: Workers, notes: list[str]):
-    """Every episode, prepared, in order; at most one batch (`workers.count` items) held at a time."""
+def prepared_episodes(ingest: IngestParams, workers: Workers, notes: list[str], phase_s: dict[str, float]):
+    """Every episode, prepared, in order; at most one batch (`workers.count` items) held at a time. The
+    planning's wall time goes into `phase_s["plan"]`."""
     if ingest.streams[0].format == "lerobot":
         yield from _lerobot_episodes(ingest, notes)
         return
+    started = time.perf_counter()
     items = plan(ingest)
+    phase_s["plan"] += time.perf_counter() - started
     task = functools.partial(prepare_item, ingest)
     batch = max(1, workers.count)
     with tqdm(total=len(items), desc="ingest: read", unit="episode", leave=False) as bar:
@@ -447,27 +450,33 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
     ingest = params.ingest
     fsutil.check_output(out_dir, "ingest")  # before any work: --out . or a folder that is not ours
     notes: list[str] = []
-    phase_s = {"read_decode": 0.0, "resample": 0.0, "spill": 0.0, "write": 0.0}
+    # wall times of the phases, logged for people and for `flexid bench scale-ingest` (read_decode and resample
+    # are summed over the items: with several workers they overlap); "read_loop" is the whole first pass
+    phase_s = dict.fromkeys(("plan", "read_decode", "resample", "spill", "read_loop", "hash", "write"), 0.0)
+    loop_started = time.perf_counter()
     Path(out_dir).parent.mkdir(parents=True, exist_ok=True)
     # beside the output: the disk that must hold the dataset holds its spilled arrays (about its size)
     with tempfile.TemporaryDirectory(prefix=".ingest-spill-", dir=Path(out_dir).parent) as scratch:
         summaries: list[Summary] = []
-        for index, episode in enumerate(prepared_episodes(ingest, workers, notes)):
+        for index, episode in enumerate(prepared_episodes(ingest, workers, notes, phase_s)):
             for phase, seconds in episode.phase_s.items():
                 phase_s[phase] += seconds
             started = time.perf_counter()
             summaries.append(spill(episode, Path(scratch) / f"{index:06d}"))
             phase_s["spill"] += time.perf_counter() - started
             del episode
+        phase_s["read_loop"] = time.perf_counter() - loop_started
         features, flagged = build_features(summaries)
         warnings = list(notes) + _warnings(summaries, ingest)
         for warning in warnings:
             log.warning(warning)
         sources = sorted({s for e in summaries for s in e.sources})
         hashes = {}
+        started = time.perf_counter()
         for source in sources:
             path = Path(source)
             hashes[source] = sha256_file(path) if path.is_file() else "(folder)"
+        phase_s["hash"] = time.perf_counter() - started
         provenance = {
             "created_by": f"flexid {__version__} ingest",
             "repo_id": ingest.repo_id,
@@ -495,6 +504,7 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
         }
         total = sum(e.frames for e in summaries)
         log.info("writing %d episodes, %d frames at %d fps to %s", len(summaries), total, ingest.fps, out_dir)
+        started = time.perf_counter()
         with tqdm(total=total, desc="ingest: write", unit="frame", leave=False) as bar:
             written = writer.write(
                 out_dir,
@@ -507,7 +517,7 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
                 provenance,
                 progress=lambda name, n: bar.update(n),
             )
-    phase_s["write"] = written["write_s"]
+        phase_s["write"] = time.perf_counter() - started  # lerobot's import and set-up included
     log.info(
         "wrote %d frames in %.1f s (%.0f frames/s)",
         written["frames"],
