@@ -87,8 +87,10 @@ def first_sample(spec: StreamSpec, path: Path) -> tuple[float, float, float]:
             reader = _reader(handle)
             summary = _summary(reader, path)
             _check_topics(summary, [spec], path)
+            # in log-time order mcap reads the chunks as it needs them; in the file's order (its insertion-order
+            # queue) it reads every chunk into the queue before it yields the first message: the whole file
             for _, _, message, decoded in reader.iter_decoded_messages(
-                topics=[spec.topic], log_time_order=False
+                topics=[spec.topic], log_time_order=True
             ):
                 rows.add(decoded, message.log_time * 1e-9)
                 log_s = message.log_time * 1e-9
