@@ -36,10 +36,11 @@ def open_dataset(root: Path, repo_id: str | None = None, video_backend: str = "p
 
 
 def columns(dataset, names: list[str] | None = None) -> dict[str, np.ndarray]:
-    """Whole columns as numpy arrays (fast: no per-frame decoding); video features are not columns."""
-    table = dataset.hf_dataset.with_format("numpy")
-    wanted = names or [n for n in table.column_names]
-    return {name: np.asarray(table[name]) for name in wanted}
+    """Whole columns as numpy arrays; video features are not columns. One slice of the selected columns
+    (`[:]`), not `table[name]` per column, which formats the column row by row (seconds per column)."""
+    wanted = names or list(dataset.hf_dataset.column_names)
+    block = dataset.hf_dataset.select_columns(wanted).with_format("numpy")[:]
+    return {name: np.asarray(block[name]) for name in wanted}
 
 
 def episode_slices(dataset) -> list[slice]:
