@@ -28,7 +28,7 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -215,54 +215,76 @@ def map_items(
 ) -> list[Result]:
     """`[fn(item) for item in items]`, in order, on `workers`. `fn` and the items must pickle (a module-level
     function, or a functools.partial of one); `names` label the items in errors and progress."""
+    return list(iter_items(fn, items, workers, desc, names, unit))
+
+
+def iter_items(
+    fn: Callable[[Item], Result],
+    items: Sequence[Item],
+    workers: Workers = SERIAL,
+    desc: str = "items",
+    names: Sequence[str] | None = None,
+    unit: str = "item",
+    lookahead: int | None = None,
+) -> Iterator[Result]:
+    """`fn(item)` for each item, yielded in input order as soon as it and every item before it are done, with
+    `workers.count` tasks in flight. At most `lookahead` results (default twice the count) are held by the
+    driver at once, waiting for an earlier one, so a stage that writes each result as it comes holds a bounded
+    number of them, however many items there are, and no worker idles waiting for a batch's slowest item."""
     items = list(items)
     names = [str(n) for n in names] if names is not None else [f"{desc} {i}" for i in range(len(items))]
     if len(names) != len(items):
         raise ValueError(f"{len(names)} names for {len(items)} items")
     if workers.serial or (len(items) <= 1 and workers.address is None):
-        return [_run_item(fn, item) for item in tqdm(items, desc=desc, unit=unit, leave=False)]
-    return _map_ray(fn, items, workers, desc, names, unit)
+        for item in tqdm(items, desc=desc, unit=unit, leave=False):
+            yield _run_item(fn, item)
+        return
+    yield from _iter_ray(fn, items, workers, desc, names, unit, lookahead or 2 * workers.count)
 
 
-def _map_ray(fn, items: list, workers: Workers, desc: str, names: list[str], unit: str) -> list:
+def _iter_ray(fn, items: list, workers: Workers, desc: str, names: list[str], unit: str, lookahead: int):
     _init(workers.address)
     import ray
-    from ray.exceptions import RayTaskError, TaskCancelledError, WorkerCrashedError
+    from ray.exceptions import RayTaskError
 
     remote = ray.remote(num_cpus=1, max_retries=workers.retries, retry_exceptions=False)(_run_item)
     fn_ref = ray.put(fn)
-    results: list = [None] * len(items)
-    pending: dict = {}
-    queue = list(range(len(items)))
+    pending: dict = {}  # ref → index, in flight
+    done: dict[int, Any] = {}  # index → result, finished but not yet yielded
+    next_submit = next_yield = 0
     log.info("%s: %d %s(s) on %s", desc, len(items), unit, workers.describe())
     with tqdm(total=len(items), desc=desc, unit=unit, leave=False) as bar:
         try:
-            while queue or pending:
-                while queue and len(pending) < workers.count:
-                    index = queue.pop(0)
-                    pending[remote.remote(fn_ref, items[index])] = index
-                done, _ = ray.wait(list(pending), num_returns=1)
-                for ref in done:
+            while next_yield < len(items):
+                while (
+                    next_submit < len(items)
+                    and len(pending) < workers.count
+                    and next_submit - next_yield < max(lookahead, workers.count)
+                ):
+                    pending[remote.remote(fn_ref, items[next_submit])] = next_submit
+                    next_submit += 1
+                finished, _ = ray.wait(list(pending), num_returns=1)
+                for ref in finished:
                     index = pending.pop(ref)
                     try:
-                        results[index] = ray.get(ref)
+                        done[index] = ray.get(ref)
                     except RayTaskError as error:
                         cause = error.cause if isinstance(error.cause, BaseException) else None
                         if isinstance(cause, FlexidError | ValueError | KeyError | FileNotFoundError):
                             raise cause from None  # the same error, with the same message, as serially
                         raise WorkerError(f"{names[index]}: failed in a Ray worker: {error}") from None
-                    except (WorkerCrashedError, TaskCancelledError, ray.exceptions.RayError) as error:
+                    except ray.exceptions.RayError as error:  # the worker died more often than retried
                         raise WorkerError(
                             f"{names[index]}: its worker died {workers.retries + 1} time(s) (killed or out of "
                             f"memory?): {type(error).__name__}: {error}"
                         ) from None
                     bar.update(1)
-        finally:
+                while next_yield in done:
+                    yield done.pop(next_yield)
+                    next_yield += 1
+        finally:  # an error, or a caller that stopped early (GeneratorExit): nothing is left running
             for ref in pending:
                 ray.cancel(ref, force=True)
             for ref in pending:  # collect them, so Ray does not report their errors as unhandled later
-                with contextlib.suppress(
-                    Exception
-                ):  # cancelled, or failed too: the first error is the one told
+                with contextlib.suppress(Exception):  # cancelled, or failed too: the first error is told
                     ray.get(ref, timeout=10)
-    return results

@@ -144,3 +144,22 @@ def test_an_unreachable_cluster_is_a_clear_error(tmp_path):
     )
     assert done.returncode != 0
     assert "Ray could not start on 127.0.0.1:1" in done.stderr
+
+
+def slow_first(index: int) -> int:
+    import time
+
+    if index == 0:
+        time.sleep(1.0)
+    return index
+
+
+def test_iter_items_yields_in_order_and_stops_cleanly(ray_two_workers):
+    # item 0 is slow: the others finish first, but come out after it
+    seen = list(parallel.iter_items(slow_first, range(8), ray_two_workers, lookahead=3))
+    assert seen == list(range(8))
+    # a caller that stops early leaves nothing running and no error behind
+    for value in parallel.iter_items(slow_first, range(8), ray_two_workers):
+        assert value == 0
+        break
+    assert parallel.map_items(slow_first, [3, 2, 1], ray_two_workers) == [3, 2, 1]

@@ -14,13 +14,13 @@ Memory is bounded by one episode, not by the recordings, in two passes:
    whole episode; a step backwards in the file's order is seen when both messages fall in one segment's
    read window. Formats without a time index (CSV, Motive CSV, .mat, video) are read whole for each
    segment and cut to it: only MCAP and ROS bags are bounded by the segment.
-   The items run through `pipeline.parallel.map_items` on `workers` (Ray tasks, or serially), in batches
-   of `workers.count` items: each task returns its episode's arrays (frames × features, far smaller than
+   The items run through `pipeline.parallel.iter_items` on `workers` (Ray tasks, or serially), in order,
+   `workers.count` in flight: each task returns its episode's arrays (frames × features, far smaller than
    the raw messages it read) through Ray's object store to this process, which **spills them at once to a
    temporary folder on its own disk** and keeps only a summary (names, shapes, which features had invalid
    frames, the per-stream report). The spill is the driver's, not the workers': a cluster's workers need to
-   see the raw logs (as for every stage) but no shared scratch disk, and the driver holds at most one
-   batch of episodes at a time.
+   see the raw logs (as for every stage) but no shared scratch disk, and the driver holds at most
+   `iter_items`' lookahead (twice the worker count) of prepared episodes at a time.
 2. **Write**: with every summary known (which features need a `<feature>_valid` column is decided over all
    episodes), the spilled episodes are loaded one at a time and written with lerobot's writer.
 
@@ -316,7 +316,7 @@ def _lerobot_episodes(ingest: IngestParams, notes: list[str]):
 
 
 def prepared_episodes(ingest: IngestParams, workers: Workers, notes: list[str], phase_s: dict[str, float]):
-    """Every episode, prepared, in order; at most one batch (`workers.count` items) held at a time. The
+    """Every episode, prepared, in order; at most a few (iter_items' lookahead) held at a time. The
     planning's wall time goes into `phase_s["plan"]`."""
     if ingest.streams[0].format == "lerobot":
         yield from _lerobot_episodes(ingest, notes)
@@ -325,17 +325,10 @@ def prepared_episodes(ingest: IngestParams, workers: Workers, notes: list[str], 
     items = plan(ingest)
     phase_s["plan"] += time.perf_counter() - started
     task = functools.partial(prepare_item, ingest)
-    batch = max(1, workers.count)
-    with tqdm(total=len(items), desc="ingest: read", unit="episode", leave=False) as bar:
-        for first in range(0, len(items), batch):
-            chunk = items[first : first + batch]
-            results = parallel.map_items(
-                task, chunk, workers, desc="ingest: read batch", names=[i.name for i in chunk], unit="episode"
-            )
-            for prepared in results:
-                yield prepared
-                bar.update(1)
-            del results
+    # in order, as each is done: the driver holds at most a few prepared episodes (iter_items' lookahead)
+    yield from parallel.iter_items(
+        task, items, workers, desc="ingest: read", names=[i.name for i in items], unit="episode"
+    )
 
 
 def summary_of(episode: Prepared, spilled: Path | None = None) -> Summary:

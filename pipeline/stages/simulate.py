@@ -1,14 +1,14 @@
 """Stage `simulate`: run the Exudyn flexible arm through the circle and the identification excitations and
 write each episode's raw logs (MCAP, Motive CSV, ground truth) under datasets/raw/<episode>/.
 
-The episodes are independent items (`pipeline.parallel.map_items`, `--workers`): each episode's Exudyn
+The episodes are independent items (`pipeline.parallel.iter_items`, `--workers`): each episode's Exudyn
 simulation, its sensor sampling (seeded from the episode's identity, `[seed, 2, index]`, never from a
 generator shared across episodes) and the encoding of its files run in one task, which returns the files'
 *bytes* to the driver; the driver alone writes them into its staging folder. So a cluster's workers need
 not see the output disk, the staging folder stays the one atomic output, and the files are byte-identical
-whatever the number of workers. The driver takes the episodes in batches of a few per worker, writing
-each batch before the next is simulated, so its memory holds a batch's files (about 2 MB an episode with
-the default rig), not the whole run's. Progress: serially, a bar in seconds of rig time fed by Exudyn's
+whatever the number of workers. The driver writes each episode as soon as it and every earlier one are
+done (`parallel.iter_items`), so its memory holds a few episodes' files per worker (about 2 MB an episode
+with the default rig), not the whole run's. Progress: serially, a bar in seconds of rig time fed by Exudyn's
 step callback; on Ray, a bar per episode completed (the callback cannot cross processes)."""
 
 from __future__ import annotations
@@ -70,9 +70,9 @@ class EpisodeOutput:
     circle_plot: tuple | None = None
 
 
-# episodes per worker taken at once: enough to keep every worker busy across a batch's tail, few enough
-# that the driver never holds more than a few episodes' files per worker
-BATCH_PER_WORKER = 4
+# finished episodes the driver may hold per worker while an earlier one is still running: enough that no
+# worker idles behind a slow episode, few enough that the driver holds a few episodes' files, not the run's
+LOOKAHEAD_PER_WORKER = 4
 
 
 def simulate_one(
@@ -227,36 +227,34 @@ def run(
     wall_total = 0.0
     circle_plot = None
     with atomic_dir(out_dir, stage="simulate") as staging, _rig_time_bar(plan, workers) as progress:
-        batch = BATCH_PER_WORKER * workers.count
-        for first in range(0, len(jobs), batch):
-            chunk = jobs[first : first + batch]
-            outputs = parallel.map_items(
-                functools.partial(simulate_one, setup, progress=progress),
-                chunk,
-                workers,
-                desc="simulate",
-                names=[f"episode {t.name}" for _, t in chunk],
-                unit="episode",
+        outputs = parallel.iter_items(
+            functools.partial(simulate_one, setup, progress=progress),
+            jobs,
+            workers,
+            desc="simulate",
+            names=[f"episode {t.name}" for _, t in jobs],
+            unit="episode",
+            lookahead=LOOKAHEAD_PER_WORKER * workers.count,
+        )
+        for output in outputs:
+            episode_dir = staging / output.name
+            episode_dir.mkdir()
+            for file_name, content in output.files.items():
+                (episode_dir / file_name).write_bytes(content)
+            wall_total += output.wall_s
+            metrics["episodes"][output.name] = output.entry
+            if circle_plot is None and output.circle_plot is not None:
+                circle_plot = output.circle_plot
+            entry = output.entry
+            log.info(
+                "%s: %.1f s simulated in %.1f s (real-time factor %.1f), %d messages%s",
+                output.name,
+                output.duration_s,
+                output.wall_s,
+                output.realtime_factor,
+                entry["messages"],
+                f", tip lag {entry['tip_lag_s']:.3f} s" if "tip_lag_s" in entry else "",
             )
-            for output in outputs:
-                episode_dir = staging / output.name
-                episode_dir.mkdir()
-                for file_name, content in output.files.items():
-                    (episode_dir / file_name).write_bytes(content)
-                wall_total += output.wall_s
-                metrics["episodes"][output.name] = output.entry
-                if circle_plot is None and output.circle_plot is not None:
-                    circle_plot = output.circle_plot
-                entry = output.entry
-                log.info(
-                    "%s: %.1f s simulated in %.1f s (real-time factor %.1f), %d messages%s",
-                    output.name,
-                    output.duration_s,
-                    output.wall_s,
-                    output.realtime_factor,
-                    entry["messages"],
-                    f", tip lag {entry['tip_lag_s']:.3f} s" if "tip_lag_s" in entry else "",
-                )
     # the wall times are logged, never written to the metrics: they differ from run to run
     log.info("wrote %s; total real-time factor %.1f", out_dir, total_sim / max(wall_total, 1e-9))
     write_json(metrics_path, metrics)
