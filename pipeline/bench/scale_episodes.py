@@ -14,9 +14,9 @@ What it measures, side by side in one run on this machine:
   capped at 2 folds, and the comparisons and anchors that fit runs beside the network (unaligned, frame
   random, SysIdentPy, N4SID) off: what grows is the network's own training and scoring. Time per epoch is
   the main forward model's own fit time (the stage logs it) over its epochs.
-  Cost: lerobot's save_episode takes about a second per episode here whatever its length (it maps every
-  frame through `embed_images`), and align writes as many episodes as it reads, so 1000 episodes cost about
-  half an hour of writing alone on this machine; `--episodes` picks the sizes.
+  Cost: about 6 minutes for 10, 100 and 1000 episodes on this machine, most of it align and fit at 1000
+  (flexid's writer skips lerobot's per-frame image embedding for datasets without images, which had cost
+  about a second per episode); `--episodes` picks the sizes.
 - **the LM trainer's memory against its chunk** (pipeline/nn/lm_memory.py): one pass of the normal
   equations, a fresh process per `chunk_rows`, at P = 1143 weights, beside the bound 8·(chunk·outputs·P + P²)
   bytes.
