@@ -492,11 +492,11 @@ def scale(bench_dir: Path) -> Section:
     ingest = (sections.get("ingest") or {}).get("results") or {}
     rows = [
         [
-            show(r.get("log_mb"), "MB"),
+            show(r.get("log_mb"), "MB", digits=4),
             show(r.get("episodes")),
             show(r.get("frames")),
-            show(r.get("ingest_s"), "s"),
-            show(r.get("peak_rss_mb"), "MB"),
+            show(r.get("ingest_s"), "s", digits=4),
+            show(r.get("peak_rss_mb"), "MB", digits=4),
         ]
         for r in ingest.get("sizes", [])
     ]
@@ -513,8 +513,8 @@ def scale(bench_dir: Path) -> Section:
             stage,
             show(r.get("episodes")),
             show(r.get("frames")),
-            show(r.get("time_s"), "s"),
-            show(r.get("peak_rss_mb"), "MB"),
+            show(r.get("time_s"), "s", digits=4),
+            show(r.get("peak_rss_mb"), "MB", digits=4),
         ]
         for stage in ("align", "fit")
         for r in episodes.get(stage, [])
