@@ -656,6 +656,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--force", action="store_true", help="replace an existing sweep of this name")
 
     def run(args: argparse.Namespace) -> None:
+        from pipeline import parallel
         from pipeline.stages import sweep
 
         sweep.main(
@@ -666,7 +667,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
             args.out,
             args.record,
             args.repo,
-            args.ray_address or os.environ.get("RAY_ADDRESS") or None,
+            parallel.cluster_address(args.ray_address),
             args.cpus_per_trial,
             args.max_failures,
             args.force,

@@ -45,6 +45,8 @@ Result = TypeVar("Result")
 
 WORKERS_ENV = "FLEXID_WORKERS"
 ADDRESS_ENV = "RAY_ADDRESS"
+NICENESS_ENV = "RAY_worker_niceness"  # read by the raylet when it starts: how much nicer its workers run
+RAY_DEFAULT_NICENESS = "15"
 # the local object store: enough for a few episodes' arrays in flight, far below Ray's 30 % of RAM default
 LOCAL_OBJECT_STORE_BYTES = 512 * 1024**2
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -93,10 +95,15 @@ def resolve(workers: int | None = None, address: str | None = None, retries: int
             workers = int(raw)
         except ValueError:
             raise FlexidError(f"{WORKERS_ENV}={raw!r}: not a whole number of workers") from None
-    address = address or os.environ.get(ADDRESS_ENV) or None
+    address = cluster_address(address)
     if workers is None:
         workers = _cluster_cpus(address) if address else len(os.sched_getaffinity(0))
     return Workers(count=workers, address=address, retries=retries)
+
+
+def cluster_address(address: str | None = None) -> str | None:
+    """`--ray-address`, else $RAY_ADDRESS, else None (a local instance)."""
+    return address or os.environ.get(ADDRESS_ENV) or None
 
 
 def _cluster_cpus(address: str) -> int:
@@ -125,7 +132,7 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network at run time: no usage report either
     # Ray starts workers 15 niceness levels below the driver: on a busy machine they would lose to any other
     # process, and a stage on Ray would run slower than serially (reports/bench/scale.json, workers section)
-    os.environ.setdefault("RAY_worker_niceness", "0")
+    os.environ.setdefault(NICENESS_ENV, "0")
     # the driver's environment, so that workers read the same offline settings and find the same HF cache
     env_vars = {
         k: os.environ[k]

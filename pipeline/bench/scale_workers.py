@@ -48,7 +48,6 @@ from pipeline.errors import FlexidError
 
 log = logging.getLogger("flexid.bench")
 DELAY_MODEL = config.MODELS_DIR / "delay_rnn"
-NICENESS_ENV = "RAY_worker_niceness"  # read by the raylet when it starts: how much nicer its workers run
 
 
 def _identity(index: int) -> int:
@@ -327,8 +326,8 @@ def main(
     # Ray starts its workers `worker_niceness` (default 15) above the driver: on a machine where anything
     # else runs, they get a small share of the cores and lose to the serial run for that reason alone. The
     # main comparison puts them at the driver's priority; the default is measured after it.
-    niceness_before = os.environ.get(NICENESS_ENV)
-    os.environ[NICENESS_ENV] = "0"
+    niceness_before = os.environ.get(parallel.NICENESS_ENV)
+    os.environ[parallel.NICENESS_ENV] = "0"
     start_s = _start_ray()
     address = ray.get_runtime_context().gcs_address
     configs = {
@@ -356,20 +355,22 @@ def main(
     }
     # the same two-worker runs with Ray's default worker niceness, against the serial run beside them
     ray.shutdown()
-    if niceness_before is None:
-        os.environ.pop(NICENESS_ENV)
-    else:
-        os.environ[NICENESS_ENV] = niceness_before
+    # set, not removed: flexid's own start-up (parallel._init) would put an unset value back to 0
+    os.environ[parallel.NICENESS_ENV] = parallel.RAY_DEFAULT_NICENESS
     _start_ray()
     _warm_up(configs["workers_2"])
     default = {"serial": parallel.SERIAL, "workers_2": configs["workers_2"]}
     results["ray_default_niceness"] = {
-        "worker_niceness": f"the driver's + {niceness_before or 15} (Ray's default worker_niceness)",
+        "worker_niceness": f"the driver's + {parallel.RAY_DEFAULT_NICENESS} (Ray's default worker_niceness)",
         "simulate": bench_simulate(sim_params, default, repeats),
         "controller_evaluation": bench_evaluation(
             Path(params_path), Path(delay_model), cases, default, repeats
         ),
     }
+    if niceness_before is None:
+        os.environ.pop(parallel.NICENESS_ENV)
+    else:
+        os.environ[parallel.NICENESS_ENV] = niceness_before
     results.update(
         {
             "repeats": repeats,
