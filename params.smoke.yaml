@@ -80,3 +80,8 @@ finetune:                      # only what differs from the schema's defaults
   finetune_episodes: 2
   learning_starts: 64
   replay: 1000
+  force_loop: {proportional: [0.0, 1.0], integral_per_s: [0.0]}
+  validation_trials: 1
+  validate_every: 1
+  jump_trials: 1
+  jump_duration_s: 2.5

@@ -285,11 +285,25 @@ export:                        # validated artifacts (ONNX + torch.export) in mo
 finetune:                      # seed 000's DQN (stage finetune)
   tasks: [hold, contour, press_turn]
   regimes: [constant, variable, burst, trace]   # trace: fit_delay.test_traces, evaluation only
-  trials: 6                    # per controller, task and regime, on randomised robots never trained on
-  eval_duration_s: 2.0         # shorter than teleop-sim's 6.6 s: 360 evaluation episodes must fit the budget
+  operator:                    # the benchmark operator (pipeline.sim.teleop.operator_gain derives its gain)
+    bandwidth_hz: 2.0          # Brooks 1990: 1-2 Hz for unexpected signals
+    phase_margin_deg: 60.0     # of the zero-delay force loop
+  force_loop:                  # robot-side force loop gains tried on the tuning seeds (lowest E_f wins)
+    proportional: [0.0, 0.5, 1.0, 2.0]
+    integral_per_s: [0.0, 10.0]
+  residual_base: smith_echo    # flexid's base: the best classical controller on the validation seeds
+  tune_trials: 1               # per task and training regime
+  validation_trials: 1         # per task and training regime
+  validate_every: 15           # training episodes between validation checks (the kept checkpoint is the best)
+  converged_checks: 3
+  converged_tolerance: 0.02
+  jump_trials: 2               # per task: 10 -> 300 ms one-way delay at 1.5 s (the stability column)
+  jump_duration_s: 6.0
+  trials: 4                    # per controller, task and regime, on randomised robots never trained on
+  eval_duration_s: 2.0
   train_duration_s: 2.0
-  pretrain_episodes: 16        # nominal robot (the seed: 100 k episodes; here a few minutes of CPU)
-  finetune_episodes: 16        # randomised ±10 % (mass, inertia, friction), gate on
+  pretrain_episodes: 24        # nominal robot (the seed: 100 k episodes)
+  finetune_episodes: 36        # randomised ±10 % (mass, inertia, friction), gate on
   randomise: 0.1
   loss: 0.01
   action_every: 5              # a decision every 10 ms, the delay estimator's 100 Hz
@@ -298,7 +312,7 @@ finetune:                      # seed 000's DQN (stage finetune)
   hidden: [64, 64]
   lr: 1.0e-3
   gamma: 0.95                  # 20 decisions (0.2 s) of horizon
-  replay: 100000
+  replay: 12000                # filled: 60 episodes × 200 decisions (the seed's 1e5 would take 500)
   batch: 64
   learning_starts: 500
   train_every: 2               # decisions per gradient update

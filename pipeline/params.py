@@ -874,9 +874,41 @@ class RealParams(Strict):
     _fractions = field_validator("fractions")(_split_fractions)
 
 
+class OperatorParams(Strict):
+    """The benchmark operator (pipeline.sim.teleop.OperatorSettings): its output bandwidth (Brooks 1990's
+    1–2 Hz for unexpected signals) and the phase margin its zero-delay force loop keeps; the integral gain
+    follows from both (teleop.operator_gain)."""
+
+    bandwidth_hz: Annotated[float, Field(gt=0, le=20)] = 2.0
+    phase_margin_deg: Annotated[float, Field(gt=0, lt=90)] = 60.0
+
+
+class ForceLoopGridParams(Strict):
+    """The robot-side force loop's gains tried on the tuning seeds (every pair; the lowest mean E_f wins)."""
+
+    proportional: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 0.5, 1.0, 2.0]
+    integral_per_s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 10.0]
+
+
+ResidualBase = Literal["no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force"]
+
+
 class FinetuneParams(Strict):
-    """Stage `finetune` (seed 000's DQN): pre-train on the nominal iiwa, fine-tune on randomised ones, then
-    evaluate five controllers on seeded trials with robots the policy never trained on."""
+    """Stage `finetune` (seed 000's DQN): tune the classical controllers on training seeds, train the residual
+    DQN over the base controller (pre-train on the nominal iiwa, fine-tune on randomised ones), keep it
+    where validation shows it helps, then evaluate every controller on seeded trials with robots never
+    trained on, and the stability after a 10 → 300 ms delay jump."""
+
+    operator: OperatorParams = OperatorParams()
+    force_loop: ForceLoopGridParams = ForceLoopGridParams()
+    residual_base: ResidualBase = "smith_echo"  # flexid's base (the stage reports the best on validation)
+    tune_trials: Annotated[int, Field(ge=1, le=100)] = 1  # per task and training regime, for the force loop
+    validation_trials: Annotated[int, Field(ge=1, le=100)] = 1  # per task and training regime
+    validate_every: Annotated[int, Field(ge=0)] = 15  # training episodes between validation checks (0: none)
+    converged_checks: Annotated[int, Field(ge=2)] = 3  # the last checks whose spread says "converged"
+    converged_tolerance: Annotated[float, Field(gt=0, lt=1)] = 0.02  # ... relative to their best
+    jump_trials: Annotated[int, Field(ge=1, le=100)] = 2  # per task, the 10 → 300 ms stability trials
+    jump_duration_s: Annotated[float, Field(gt=2.0, le=60)] = 6.0  # the jump is at 1.5 s
 
     tasks: Annotated[list[TeleopTask], Field(min_length=1)] = [
         "hold",
@@ -891,11 +923,11 @@ class FinetuneParams(Strict):
         "burst",
         "trace",
     ]
-    trials: Annotated[int, Field(ge=2, le=1000)] = 6  # seeded trials per controller, task and regime
+    trials: Annotated[int, Field(ge=2, le=1000)] = 4  # seeded trials per controller, task and regime
     eval_duration_s: Annotated[float, Field(gt=1.0, le=60)] = 2.0  # E_f of the contact phase is from 1 s on
     train_duration_s: Annotated[float, Field(gt=0.1, le=60)] = 2.0
-    pretrain_episodes: Annotated[int, Field(ge=1)] = 16  # nominal robot
-    finetune_episodes: Annotated[int, Field(ge=1)] = 16  # randomised robots
+    pretrain_episodes: Annotated[int, Field(ge=1)] = 24  # nominal robot
+    finetune_episodes: Annotated[int, Field(ge=1)] = 36  # randomised robots
     randomise: Annotated[float, Field(ge=0, le=0.5)] = 0.1  # mass, inertia, friction ± this fraction
     loss: Annotated[float, Field(ge=0, lt=1)] = 0.01  # packet loss each way
     action_every: Annotated[int, Field(ge=1, le=50)] = 5  # control periods per decision (100 Hz)
@@ -904,7 +936,7 @@ class FinetuneParams(Strict):
     hidden: Annotated[list[Annotated[int, Field(ge=1, le=4096)]], Field(min_length=1)] = [64, 64]
     lr: Positive = 1e-3
     gamma: Annotated[float, Field(ge=0, lt=1)] = 0.95
-    replay: Annotated[int, Field(ge=64)] = 100_000
+    replay: Annotated[int, Field(ge=64)] = 12_000  # the 60 default episodes' 12 000 decisions fill it
     batch: Annotated[int, Field(ge=1)] = 64
     learning_starts: Annotated[int, Field(ge=1)] = 500  # decisions before the first update
     train_every: Annotated[int, Field(ge=1)] = 2  # decisions per gradient update

@@ -1,5 +1,8 @@
-"""Seed 000's residual DQN (issue 14): the safety gate, the branching network's per-branch double-Q targets,
-the Smith predictor's exactness, the delay estimator's adapter, determinism of training, and the stage."""
+"""Seed 000's teleoperation benchmark (issues 14, 24): the safety gate, the branching network's per-branch
+double-Q targets and its zero start, the Smith predictor's exactness (echo alignment under bursts), the
+benchmark operator's derived gain, floor against no compensation on unseen seeds, flexid at zero correction
+equal to its base bit for bit, the heavy-tail statistics, the delay estimator's adapter, determinism of
+training, and the stage."""
 
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ import torch
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.nn import delay_rnn
 from pipeline.params import FinetuneParams, parse_params
-from pipeline.rl import dqn, train
+from pipeline.rl import dqn, evaluate, stats, train
 from pipeline.rl.env import OBS_DIM, FinetuneEnv
 from pipeline.rl.estimator import LastObserved, load_delay_estimator
 from pipeline.rl.smith import SmithPredictor
@@ -33,6 +36,10 @@ TINY = FinetuneParams(
     batch=16,
     learning_starts=16,
     target_every=10,
+    force_loop={"proportional": [0.0, 1.0], "integral_per_s": [0.0]},
+    validate_every=1,
+    jump_trials=1,
+    jump_duration_s=2.2,
 )
 
 
@@ -115,11 +122,11 @@ def test_an_update_moves_each_branch_toward_its_own_target():
 
 
 # ----------------------------------------------------------------------------------- the Smith predictor
-def _perceived(config: teleop.TeleopConfig, smith_round_trip_s: float | None) -> np.ndarray:
+def _perceived(config: teleop.TeleopConfig, alignment: str | None, round_trip_s: float = 0.0) -> np.ndarray:
     world = teleop.Teleop(config, np.random.default_rng(1))
-    if smith_round_trip_s is not None:
-        world.smith = SmithPredictor(world)
-        world.smith.round_trip_s = smith_round_trip_s
+    if alignment is not None:
+        world.smith = SmithPredictor(world, alignment=alignment)
+        world.smith.round_trip_s = round_trip_s
     out = []
     for _ in range(world.steps):
         world.step(np.zeros(7))
@@ -127,16 +134,84 @@ def _perceived(config: teleop.TeleopConfig, smith_round_trip_s: float | None) ->
     return np.array(out)
 
 
+def _rms(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
+
+
 def test_smith_predictor_reproduces_the_undelayed_response_with_an_exact_model_and_delay():
     # nominal robot (the model is exact), constant 50 ms each way, no loss (the delay is exact)
     config = teleop.TeleopConfig(task="hold", regime="constant", duration_s=1.2, loss=0.0, randomise=0.0)
     floor = _perceived(replace(config, zero_delay=True), None)
     assert np.max(np.linalg.norm(floor, axis=1)) > 2.0  # the contact happened
-    exact = _perceived(config, 0.1)  # the round trip: 50 ms each way
-    np.testing.assert_allclose(exact, floor, rtol=0, atol=1e-9)
+    for alignment in ("estimate", "oracle", "echo"):
+        np.testing.assert_allclose(_perceived(config, alignment, 0.1), floor, rtol=0, atol=1e-9)
     # the effect it removes is of newtons: without the predictor, or with a 10 ms wrong delay, it is not exact
     assert np.max(np.abs(_perceived(config, None) - floor)) > 0.5
-    assert np.max(np.abs(_perceived(config, 0.09) - floor)) > 0.1
+    assert np.max(np.abs(_perceived(config, "estimate", 0.09) - floor)) > 0.1
+
+
+def test_under_bursts_only_the_echo_alignment_renders_the_undelayed_force():
+    # 10 ms / 300 ms spells: the round trip of the command sent now is not the age of the reply arriving now.
+    # The echo leaves only the robot's held and skipped commands at each jump (measured 0.071 N RMS), the
+    # true round trip of the command sent now 0.60 N
+    config = teleop.TeleopConfig(task="hold", regime="burst", duration_s=2.0, loss=0.0, randomise=0.0)
+    floor = _perceived(replace(config, zero_delay=True), None)
+    echo, oracle = _perceived(config, "echo"), _perceived(config, "oracle")
+    assert _rms(echo, floor) < 0.15
+    assert _rms(oracle, floor) > 3 * _rms(echo, floor)
+    with pytest.raises(ValueError, match="alignment"):
+        SmithPredictor(teleop.Teleop(config, np.random.default_rng(1)), alignment="guess")
+
+
+# ----------------------------------------------------------------------------------- the benchmark operator
+def test_operator_gain_gives_the_stated_phase_margin_at_the_crossover():
+    stiffness, bandwidth, margin, dead = 3000.0, 2 * np.pi * 2.0, np.deg2rad(60.0), 0.002
+    gain, crossover = teleop.operator_gain(stiffness, bandwidth, margin, dead)
+    s = 1j * crossover
+    loop = gain / s * bandwidth / (s + bandwidth) * stiffness * np.exp(-s * dead)
+    assert abs(loop) == pytest.approx(1.0, rel=1e-9)
+    assert np.angle(loop) + np.pi == pytest.approx(margin, abs=1e-9)
+    # a wider operator bandwidth allows a higher crossover at the same margin
+    assert teleop.operator_gain(stiffness, 2 * bandwidth, margin, dead)[1] > crossover
+    with pytest.raises(ValueError, match="phase margin"):
+        teleop.operator_gain(stiffness, bandwidth, np.deg2rad(95.0), dead)
+
+
+def test_the_zero_delay_loop_reaches_the_desired_force_and_the_recording_operator_is_unchanged():
+    config = teleop.TeleopConfig(
+        task="hold", regime="constant", duration_s=2.0, operator=teleop.OperatorSettings()
+    )
+    world = teleop.Teleop(replace(config, zero_delay=True), np.random.default_rng(0))
+    pressing = []
+    for _ in range(world.steps):
+        world.step(np.zeros(7))
+        pressing.append(float(np.dot(world.robot.force_world, world.robot.contact.normal)))
+    assert np.mean(pressing[-250:]) == pytest.approx(teleop.DESIRED_FORCE_N, abs=0.1)  # settled in 1.4 s
+    assert world.operator_crossover_rad_s == pytest.approx(7.0, abs=1.0)
+    legacy = teleop.Teleop(replace(config, operator=None), np.random.default_rng(0))
+    assert (
+        legacy.operator.gain_m_per_ns == teleop.RECORDING_GAIN_M_PER_NS and legacy.operator.smoothing is None
+    )
+
+
+def test_floor_beats_no_compensation_on_seeds_never_used_for_tuning():
+    # seed 7 at the evaluation phase: no tuning, validation or training episode draws from it
+    cfg = TINY.model_copy(update={"tasks": ["hold", "contour", "press_turn"]})
+    tuned = evaluate.Tuned()
+    diffs = {"render_rms_n": [], "task_force_rms_contact_n": []}
+    for ri, regime in enumerate(("constant", "variable", "burst")):
+        for ti, task in enumerate(cfg.tasks):
+            rows = {}
+            for controller in ("floor", "no_comp"):
+                env = evaluate.controller_env(cfg, LastObserved(), controller, tuned, 2.0, regime)
+                rng = np.random.default_rng([7, train.STREAM, evaluate.EVAL_PHASE, ri, ti, 0])
+                rows[controller] = evaluate.run_trial(env, evaluate.hold_policy(2), rng, task, regime)[0]
+            for metric in diffs:
+                diffs[metric].append(rows["floor"][metric] - rows["no_comp"][metric])
+    for metric, values in diffs.items():
+        ci = stats.bootstrap_mean_ci(np.array(values), 0)
+        assert ci[1] < 0, metric  # the paired interval lies below zero
+    assert max(diffs["render_rms_n"]) < -0.1  # every pair, by a tenth of a newton at least
 
 
 # ----------------------------------------------------------------------------------- the estimator
@@ -184,13 +259,72 @@ def test_finetune_env_passes_gymnasium_checks():
 
 def test_same_seed_gives_the_same_policy_bit_for_bit():
     def weights(seed: int) -> dict[str, torch.Tensor]:
-        agent, curves = train.train(TINY, seed, LastObserved())
-        assert agent.updates > 0 and len(curves) == 3
-        return agent.online.state_dict()
+        result = train.train(TINY, seed, LastObserved())
+        assert result.agent.updates > 0 and len(result.curves) == 3
+        return result.agent.online.state_dict()
 
     first, again, other = weights(0), weights(0), weights(1)
     assert all(torch.equal(first[k], again[k]) for k in first)
     assert not all(torch.equal(first[k], other[k]) for k in first)
+    assert torch.get_num_threads() == 1  # training pins torch to one thread
+
+
+def test_the_residual_starts_as_no_correction_and_then_equals_its_base_bit_for_bit():
+    agent = dqn.BranchingDQN(OBS_DIM, 7, 5, (16,), lr=1e-3, gamma=0.9, target_every=10, seed=3, zero_action=2)
+    greedy = dqn.PolicySpec.of(agent.online).build()
+    for obs in np.random.default_rng(0).normal(scale=5.0, size=(50, OBS_DIM)):
+        np.testing.assert_array_equal(greedy(obs), np.full(7, 2))  # the zero increment in every state
+    for base in ("smith_echo", "force_loop"):
+        tuned = evaluate.Tuned(force_gains=evaluate.ForceGains(1.0, 10.0), base=base)
+        rows, traces = {}, {}
+        for controller in ("flexid", base):
+            env = evaluate.controller_env(TINY, LastObserved(), controller, tuned, 1.2, "burst")
+            policy = greedy if controller == "flexid" else evaluate.hold_policy(env.zero_action)
+            rows[controller], traces[controller] = evaluate.run_trial(
+                env, policy, np.random.default_rng(4), "hold", "burst"
+            )
+        for key in ("render_error_n", "force_error_n", "joint_error_rad", "pressing_force_n"):
+            np.testing.assert_array_equal(traces["flexid"][key], traces[base][key])
+        assert rows["flexid"]["energy_nm2s"] == rows[base]["energy_nm2s"]
+    # ... and a trained policy that does correct does change the trajectory (the comparison is not vacuous)
+    env = evaluate.controller_env(TINY, LastObserved(), "flexid", tuned, 1.2, "burst")
+    pushed, _ = evaluate.run_trial(env, lambda obs: np.full(7, 4), np.random.default_rng(4), "hold", "burst")
+    assert pushed["energy_nm2s"] != rows["flexid"]["energy_nm2s"]
+
+
+def test_the_jump_regime_steps_the_one_way_delay_from_10_to_300_ms():
+    world = teleop.Teleop(
+        teleop.TeleopConfig(regime="jump", duration_s=3.0, jump_at_s=1.5), np.random.default_rng(0)
+    )
+    t = np.arange(len(world.forward_delay)) / teleop.CONTROL_HZ
+    np.testing.assert_array_equal(world.forward_delay[t < 1.5], 0.01)
+    np.testing.assert_array_equal(world.forward_delay[t >= 1.5], 0.3)
+    np.testing.assert_array_equal(world.backward_delay, world.forward_delay)
+
+
+# ----------------------------------------------------------------------------------- statistics
+def test_sign_flip_and_wilcoxon_see_a_heavy_tailed_shift_a_t_test_misses():
+    from scipy import stats as scipy_stats
+
+    # twelve small positive differences and one large negative outlier: the mean is not far from zero in
+    # units of the outlier-inflated standard error, but eleven signs out of thirteen agree
+    diff = np.array([0.8, 0.7, 0.9, 0.75, 0.85, 0.8, 0.7, 0.9, 0.78, 0.82, 0.76, 0.8, -9.0])
+    assert scipy_stats.ttest_1samp(diff, 0).pvalue > 0.5
+    assert stats.wilcoxon_p(diff) < 0.05
+    # exact sign flips over all 2^13 patterns: reference by brute force
+    signs = np.array(np.meshgrid(*[[-1, 1]] * 13)).reshape(13, -1).T
+    expected = np.mean(np.abs(signs @ diff) >= abs(diff.sum()) - 1e-12)
+    assert stats.sign_flip_p(diff, 0) == pytest.approx(expected, rel=1e-12)
+    assert stats.sign_flip_p(np.full(4, 1.0), 0) == pytest.approx(2 / 16)
+
+
+def test_holm_adjusts_by_rank_and_keeps_order():
+    adjusted = stats.holm([0.01, 0.04, None, 0.03, 0.005])
+    # four tests: ranks 0.005·4, 0.01·3, 0.03·2, max(0.04·1, running 0.06)
+    assert adjusted[2] is None
+    assert [adjusted[i] for i in (0, 1, 3, 4)] == pytest.approx([0.03, 0.06, 0.06, 0.02], rel=1e-12)
+    interval = stats.bootstrap_mean_ci(np.array([1.0, 2.0, 3.0, 4.0]), 0)
+    assert 1.0 < interval[0] < 2.5 < interval[1] < 4.0
 
 
 def test_floor_and_no_comp_share_the_robot_and_differ_only_by_the_network():
@@ -238,7 +372,7 @@ def test_a_trace_trial_replays_the_real_round_trips():
     expected_s = trace.rtt_s[np.minimum(k, len(trace.rtt_s) - 1)]
     assert np.mean(recorded["true_delay_s"]) > 0.5
     assert np.median(np.abs(recorded["true_delay_s"] - expected_s)) < 2 / teleop.CONTROL_HZ
-    assert row["force_rms_n"] > 0
+    assert row["joint_rms_rad"] > 0.01  # the robot lags the nominal path by a half-second forward delay
 
 
 def test_the_trace_regime_needs_fit_delays_test_traces_and_a_synthetic_regime_to_train_on(smoke_raw):
@@ -253,6 +387,7 @@ def test_the_trace_regime_needs_fit_delays_test_traces_and_a_synthetic_regime_to
 
 # ----------------------------------------------------------------------------------- the stage
 def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params):
+    from pipeline.rl.env import CONTROLLERS
     from pipeline.stages import finetune
 
     _write_gru(tmp_path / "delay_rnn")
@@ -263,26 +398,47 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
         params, tmp_path / "models", tmp_path / "finetune.json", tmp_path / "plots", tmp_path / "delay_rnn"
     )
     on_disk = json.loads((tmp_path / "finetune.json").read_text())
-    assert on_disk["controllers"] == ["no_comp", "smith", "shifted_ff", "flexid", "floor"]
-    assert set(on_disk["per_regime"]) == set(on_disk["cells"]) == {"constant", "trace"}
+    assert on_disk["controllers"] == list(CONTROLLERS)
+    assert set(on_disk["per_regime"]) == {"constant", "trace"}
     for regime in ("constant", "trace"):
-        cell = on_disk["cells"][regime]["hold"]
-        for name, summary in cell["controllers"].items():
-            low, high = summary["force_rms_n"]["ci95"]
-            assert low <= summary["force_rms_n"]["mean"] <= high, name
-            assert summary["energy_nm2s"]["mean"] > 0
-        assert set(cell["gap_closed"]["force_rms_n"]) == {"smith", "shifted_ff", "flexid"}
-        assert cell["flexid_vs_smith"]["n"] == TINY.trials
-        for metric in ("force_rms_n", "force_rms_contact_n"):
-            assert on_disk["flexid_vs_smith"][regime][metric]["flexid_beats_smith"] in (True, False)
+        block = on_disk["per_regime"][regime]
+        floor = block["controllers"]["floor"]["render_rms_n"]["mean"]
+        assert (
+            floor < 1e-6 < block["controllers"]["no_comp"]["render_rms_n"]["mean"]
+        )  # f̂ = f without a network
+        # flexid is its base where the residual is not in force, bit for bit
+        if not on_disk["tuning"]["residual_in_force"][regime]:
+            for metric in ("render_rms_n", "joint_rms_rad", "energy_nm2s"):
+                assert (
+                    block["controllers"]["flexid"][metric] == block["controllers"][tiny.residual_base][metric]
+                )
+        for test in block["tests"]:
+            assert test["n"] == TINY.trials
+            assert test["p_holm"] is None or test["p_holm"] >= test["p_sign_flip"]
+    # the stability trials: a time within what is left after the jump, for every controller
+    left = TINY.jump_duration_s - 1.5
+    for name, summary in on_disk["stability_after_jump"].items():
+        assert 0 <= summary["stability_s"]["mean"] <= left + 1e-9, name
+    # the choices: the force loop's gains from its grid, the best classical among the deployable ones
+    chosen = on_disk["tuning"]["force_loop"]
+    grid = on_disk["tuning"]["force_loop_grid"]
+    assert min(grid, key=lambda g: g["render_rms_n"])["proportional"] == chosen["proportional"]
+    best = on_disk["tuning"]["best_classical_on_validation"]["all"]
+    scores = on_disk["tuning"]["validation_render_rms_n"]
+    assert scores[best]["all"] == min(v["all"] for v in scores.values())
+    # the kept checkpoint is the best validation check, and the first check is the zero correction
+    checks = on_disk["training"]["validation_checks"]
+    assert checks[0]["episode"] == 0 and checks[0]["updates"] == 0
+    kept = min(checks, key=lambda c: c["render_rms_n"])["episode"]
+    assert on_disk["training"]["kept_checkpoint_episode"] == kept
     # the trace trials take fit-delay's test traces in turn, from seeded points
-    trials = on_disk["trace_trials"]["trace"]["hold"]
+    trials = on_disk["trace_trials"]["hold"]
     assert [t["trace"] for t in trials] == ["003", "036"] and trials[0]["start_s"] > 0
     # the trace regime is evaluation only: the policy trained on the synthetic regime
     curves = json.loads((tmp_path / "models" / "dqn" / "curves.json").read_text())
     assert {row["regime"] for row in curves} == {"constant"}
     assert metrics["training"]["updates"] > 0
-    for name in ("model.safetensors", "config.json", "curves.json"):
+    for name in ("model.safetensors", "config.json", "curves.json", "validation.json"):
         assert (tmp_path / "models" / "dqn" / name).is_file()
     assert (tmp_path / "plots" / "finetune_force_error.png").stat().st_size > 0
     assert (tmp_path / "plots" / "finetune_learning.png").stat().st_size > 0

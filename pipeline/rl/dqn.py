@@ -150,6 +150,19 @@ class PolicySpec:
         return policy
 
 
+ZERO_START_MARGIN = 1e-3
+
+
+def start_at_zero(net: BranchingDuelingQNet, zero_action: int) -> None:
+    """Zero the advantage head's weights and bias every branch towards `zero_action`: argmax is the zero
+    increment whatever the state, until training moves the head."""
+    with torch.no_grad():
+        net.advantage.weight.zero_()
+        bias = torch.zeros(net.branches, net.levels, dtype=DTYPE)
+        bias[:, zero_action] = ZERO_START_MARGIN
+        net.advantage.bias.copy_(bias.reshape(-1))
+
+
 class BranchingDQN:
     """The learner: online and target networks, Adam, Huber loss averaged over branches."""
 
@@ -163,9 +176,15 @@ class BranchingDQN:
         gamma: float,
         target_every: int,
         seed: int,
+        zero_action: int | None = None,
     ):
+        """zero_action: the level index of the zero increment; given, both networks start with a zero
+        advantage weight and a bias that favours it by `ZERO_START_MARGIN`, so the greedy policy starts as
+        no correction in every state (a residual starts as its base controller)."""
         torch.manual_seed(seed)
         self.online = BranchingDuelingQNet(obs_dim, branches, levels, hidden)
+        if zero_action is not None:
+            start_at_zero(self.online, zero_action)
         self.target = BranchingDuelingQNet(obs_dim, branches, levels, hidden)
         self.target.load_state_dict(self.online.state_dict())
         self.optimiser = torch.optim.Adam(self.online.parameters(), lr=lr)

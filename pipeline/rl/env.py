@@ -1,19 +1,24 @@
-"""The environment the policy trains and every controller is evaluated in: `TeleopEnv`'s world, with the
-robot's delay estimate from the delay estimator (never the channel's truth), the five controllers of the
-comparison, the safety gate, and decisions at the delay estimator's rate (every `action_every` control
-periods; the correction is an increment applied once per decision and held, through the gate).
+"""The environment the policy trains and every controller is evaluated in: `Teleop`'s world under the
+benchmark operator (`teleop.OperatorSettings`), the station's delay estimate from the delay estimator (never
+the channel's truth, except for the labelled oracle), the controllers of the comparison, the safety gate,
+and decisions at the delay estimator's rate (every `action_every` control periods; the learned correction is
+an increment applied once per decision and held, through the gate).
 
 Controllers (`CONTROLLERS`), all on the same world for a seed:
-- ``no_comp``: rnea feedforward + PD on the newest command as it arrives;
-- ``smith``: the same robot, and a Smith predictor at the operator (`pipeline.rl.smith`);
-- ``shifted_ff``: rnea feedforward + PD on the command moved forward by the delay estimate;
-- ``flexid``: ``shifted_ff`` plus the policy's corrections through the gate;
-- ``floor``: ``no_comp`` without a network (no delay, no loss): the bound a compensator aims at.
+- ``floor``: no compensation without a network (no delay, no loss): the bound a compensator aims at;
+- ``no_comp``: rnea feedforward + PD on the newest command as it arrives, the feedback rendered as it comes;
+- ``smith``: a Smith predictor at the operator on the delay estimator's round trip (the seed's baseline);
+- ``smith_oracle``: the same on the channel's true round trip (an upper bound, not deployable);
+- ``smith_echo``: the Smith predictor aligned by the echoed command (`pipeline.rl.smith`);
+- ``shifted_ff``: the command moved forward by half the estimated round trip (the seed's feedforward);
+- ``force_loop``: a robot-side force loop (`ForceLoop`) through the ±2 N·m gate;
+- ``smith_echo_force``: both: the echo-aligned predictor at the operator and the force loop at the robot;
+- ``flexid``: the learned residual (the DQN's gated increments) over a base controller (`FinetuneEnv.base`).
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import gymnasium as gym
@@ -23,18 +28,90 @@ from pipeline.rl.estimator import OnlineEstimator
 from pipeline.rl.smith import SmithPredictor
 from pipeline.sim import iiwa, teleop
 
-CONTROLLERS = ("no_comp", "smith", "shifted_ff", "flexid", "floor")
-USES_ESTIMATE = ("smith", "shifted_ff", "flexid")
+
+@dataclass(frozen=True)
+class Scheme:
+    """What a controller does: the Smith alignment at the operator (None: none), the shifted command, the
+    robot-side force loop, and whether it runs without a network."""
+
+    smith: str | None = None
+    shift: bool = False
+    force_loop: bool = False
+    zero_delay: bool = False
+
+    @property
+    def uses_estimate(self) -> bool:
+        return self.smith == "estimate" or self.shift
+
+
+SCHEMES = {
+    "floor": Scheme(zero_delay=True),
+    "no_comp": Scheme(),
+    "smith": Scheme(smith="estimate"),
+    "smith_oracle": Scheme(smith="oracle"),
+    "smith_echo": Scheme(smith="echo"),
+    "shifted_ff": Scheme(shift=True),
+    "force_loop": Scheme(force_loop=True),
+    "smith_echo_force": Scheme(smith="echo", force_loop=True),
+}
+CLASSICAL = tuple(SCHEMES)
+# the controllers a best classical controller is chosen among: deployable ones with a network
+DEPLOYABLE = ("no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force")
+CONTROLLERS = (*CLASSICAL, "flexid")
 OBS_DIM = 7 + 7 + 7 + 3 + 1 + 7
 REWARD_FLOOR = (
     -100.0
 )  # a diverging step costs 1e6 and more; clipped so one blow-up does not swamp the TD loss
 
 
+@dataclass(frozen=True)
+class ForceGains:
+    """The robot-side force loop's gains: proportional (N per N of force error) and integral (1/s)."""
+
+    proportional: float = 0.0
+    integral_per_s: float = 0.0
+
+
+NO_FORCE_GAINS = ForceGains()
+
+
+class ForceLoop:
+    """A force loop at the robot, which measures its own contact force without delay: the pressing-force
+    error e = F_d − n·f (F_d the task's desired force once it applies) drives a wrench −n·(k_p·e + k_i·∫e)
+    on the flange, mapped to joints through the nominal model's position Jacobian (τ = Jᵀw), updated once
+    per decision (100 Hz) and clipped to the safety gate per joint. The integral stops while the gate clips
+    (conditional integration, the usual anti-windup)."""
+
+    def __init__(self, gains: ForceGains, gate_nm: float, period_s: float):
+        self.gains, self.gate_nm, self.period_s = gains, gate_nm, period_s
+        self.integral_ns = 0.0
+        self.torque_nm = np.zeros(iiwa.N_JOINTS)
+
+    def update(self, world: teleop.Teleop) -> np.ndarray:
+        normal = np.asarray(world.robot.contact.normal)
+        desired = float(np.dot(world.desired_force(), normal))
+        if desired == 0.0:
+            self.torque_nm = np.zeros(iiwa.N_JOINTS)
+            return self.torque_nm
+        error = desired - float(np.dot(world.robot.force_world, normal))
+        integral = self.integral_ns + error * self.period_s
+        push = self.gains.proportional * error + self.gains.integral_per_s * integral
+        wanted = world.nominal.jacobian(world.robot.q)[:3].T @ (-normal * push)
+        self.torque_nm = np.clip(wanted, -self.gate_nm, self.gate_nm)
+        if np.array_equal(self.torque_nm, wanted):
+            self.integral_ns = integral
+        return self.torque_nm
+
+
 class FinetuneEnv(gym.Env):
     """Observation (float64, each part scaled to order one): q, q̇, 10·(target − q), 0.1·(contact force −
     desired force), 10·round-trip estimate (s), correction / gate. Action: per joint, the index of the increment
-    in `levels_nm`. Reward: −reward_scale × the seed's cost averaged over the decision's control periods."""
+    in `levels_nm` (used by ``flexid`` only; the others hold). Reward: −reward_scale × the seed's cost
+    (rendered-force error² + λ1 joint error² + λ2 correction²) averaged over the decision's control periods.
+
+    base: the classical controller ``flexid`` corrects; operator: the benchmark operator; force_gains: the
+    force loop's gains; residual: False runs ``flexid`` with its correction held at zero (its base exactly),
+    for regimes where the correction was not kept."""
 
     metadata: ClassVar[dict] = {"render_modes": []}
 
@@ -48,14 +125,22 @@ class FinetuneEnv(gym.Env):
         gate_nm: float = teleop.SAFETY_GATE_NM,
         reward_scale: float = 1.0,
         record: bool = False,
+        base: str = "smith_echo",
+        force_gains: ForceGains = NO_FORCE_GAINS,
+        residual: bool = True,
     ):
         super().__init__()
         if controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {controller!r}; use one of {CONTROLLERS}")
+        if base not in DEPLOYABLE:
+            raise ValueError(f"flexid's base must be one of {DEPLOYABLE}, got {base!r}")
         if action_every < 1:
             raise ValueError(f"action_every must be >= 1, got {action_every}")
         self.config, self.estimator, self.controller = config, estimator, controller
+        self.scheme = SCHEMES[base if controller == "flexid" else controller]
+        self.learned = controller == "flexid" and residual
         self.action_every, self.gate_nm, self.reward_scale = action_every, gate_nm, reward_scale
+        self.force_gains = force_gains
         self.levels_nm = np.asarray(levels_nm, dtype=float)
         self.zero_action = int(np.flatnonzero(self.levels_nm == 0.0)[0])
         self.record = record
@@ -77,19 +162,33 @@ class FinetuneEnv(gym.Env):
             randomise=options.get("randomise", self.config.randomise),
             trace=options.get("trace", self.config.trace),
             trace_start_s=options.get("trace_start_s", self.config.trace_start_s),
-            zero_delay=self.controller == "floor",
+            zero_delay=self.scheme.zero_delay,
         )
         rng = options.get("rng", self.np_random)
-        # only the controllers that use an estimate run the estimator (the GRU is a fair share of a period)
-        self.world = teleop.Teleop(config, rng, self.estimator if self.controller in USES_ESTIMATE else None)
-        if self.controller == "smith":
-            self.world.smith = SmithPredictor(self.world)
+        # only the controllers that use an estimate run the estimator (the GRU is a fair share of a period);
+        # flexid's observation holds the estimate, so it always runs it
+        runs_estimator = self.scheme.uses_estimate or self.controller == "flexid"
+        self.world = teleop.Teleop(config, rng, self.estimator if runs_estimator else None)
+        if self.scheme.smith is not None:
+            self.world.smith = SmithPredictor(self.world, alignment=self.scheme.smith)
+        self.force_loop = (
+            ForceLoop(self.force_gains, self.gate_nm, self.action_every / teleop.CONTROL_HZ)
+            if self.scheme.force_loop
+            else None
+        )
         self.gate = teleop.SafetyGate(self.gate_nm)
         self.estimate_s = 0.0
         self.first_event_s: float | None = None
         self.trace: dict[str, list[float]] = {
             k: []
-            for k in ("force_error_n", "joint_error_rad", "render_error_n", "estimate_s", "true_delay_s")
+            for k in (
+                "render_error_n",
+                "force_error_n",
+                "joint_error_rad",
+                "pressing_force_n",
+                "estimate_s",
+                "true_delay_s",
+            )
         }
         return self._observation(), {
             "controller": self.controller,
@@ -100,12 +199,13 @@ class FinetuneEnv(gym.Env):
     def step(self, action):
         w = self.world
         increment = np.zeros(iiwa.N_JOINTS)
-        if self.controller == "flexid":
+        if self.learned:
             increment = self.levels_nm[np.asarray(action, dtype=int)]
         correction = self.gate.apply(increment)
+        robot_torque = self.force_loop.update(w) if self.force_loop is not None else None
         total, ticks, info = 0.0, 0, {}
         for _ in range(self.action_every):
-            info = self._tick(correction)
+            info = self._tick(correction, robot_torque)
             total += info["cost"]
             ticks += 1
             if info["unstable"] or w.k >= w.steps:
@@ -117,27 +217,25 @@ class FinetuneEnv(gym.Env):
         return self._observation(), reward, terminated, truncated, info
 
     # ------------------------------------------------------------------------------------------ inside
-    def _tick(self, correction: np.ndarray) -> dict:
+    def _tick(self, correction: np.ndarray, robot_torque: np.ndarray | None) -> dict:
         w = self.world
         # the station's round-trip estimate; the command at the robot is about half a round trip old (one
         # way cannot be observed without synchronised clocks)
-        shift_s = 0.5 * self.estimate_s if self.controller in ("shifted_ff", "flexid") else 0.0
+        shift_s = 0.5 * self.estimate_s if self.scheme.shift else 0.0
         if w.smith is not None:
             w.smith.round_trip_s = self.estimate_s
         k = w.k
-        info = w.step(correction, shift_s)
-        if self.controller in USES_ESTIMATE:
+        info = w.step(correction, shift_s, robot_torque)
+        if w.estimator is not None:
             self.estimate_s = max(0.0, w.delay_estimate_s)  # for the next period
         if self.first_event_s is None and (info["unstable"] or w.saturated):
             self.first_event_s = w.time_s
         if self.record:
             forward = float(w.forward_delay[min(k, len(w.forward_delay) - 1)])
             back = min(k + round(forward * teleop.CONTROL_HZ), len(w.backward_delay) - 1)
-            self.trace["force_error_n"].append(info["force_error_n"])
-            self.trace["joint_error_rad"].append(info["joint_error_rad"])
-            self.trace["render_error_n"].append(
-                float(np.linalg.norm(w.perceived_force - w.robot.force_world))
-            )
+            for key in ("render_error_n", "force_error_n", "joint_error_rad"):
+                self.trace[key].append(info[key])
+            self.trace["pressing_force_n"].append(float(np.dot(w.robot.force_world, w.robot.contact.normal)))
             self.trace["estimate_s"].append(self.estimate_s)
             self.trace["true_delay_s"].append(forward + float(w.backward_delay[back]))  # round trip, ±2 ms
         return info

@@ -1,40 +1,79 @@
 """The evaluation: every controller on the same seeded trials (robot, delays and losses drawn from one seed
-per trial, never a training seed), per-cell statistics with 95 % intervals, the fraction of the
-no-compensation → floor gap each controller closes, and the paired test of flexid against the Smith
-predictor.
+per trial, never a training or validation seed), per-regime means with bootstrap intervals, and paired tests
+that fit heavy tails (`pipeline.rl.stats`), Holm-corrected over the table.
+
+Metrics per trial (the seed's, Section 5.3, as it defines them):
+- ``render_rms_n``, E_f: RMS over the episode of |f̂ − f|, the force the operator is rendered against the
+  true contact force now (haptic transparency);
+- ``joint_rms_rad``, E_q: RMS of |q − q_des|, q_des the nominal trajectory (the path's inverse kinematics
+  without force feedback);
+- ``energy_nm2s``: ∫|τ|² dt of the applied joint torques;
+- ``stability_s`` (the jump trials only): the time from a 10 → 300 ms one-way delay jump until divergence
+  (|q̇| > 10 rad/s, |f| > 500 N), torque saturation, the operator's command at its ±5 cm limit, or the
+  pressing force leaving (0, 4·F_d] once in contact; the time left in the trial when none happens;
+- ``task_force_rms_n`` / ``task_force_rms_contact_n``: the task's force-tracking error, |contact force −
+  desired force| at the robot, over the episode and from 1 s on (a second, labelled metric: it holds the
+  contour's sideways friction, which no controller can remove).
 
 The trials are independent items (`evaluate_cases` → `pipeline.parallel.map_items`, one Ray task per case
-(regime, task, k) running the five controllers on that case's seed). A task gets everything as data: the
-params, the greedy policy as its weights (`dqn.PolicySpec`), the delay estimator as its files' bytes
-(`estimator.EstimatorSpec`), and builds its own environments; the only file it reads is a real round-trip
-trace under the trace regime (`trace_dir`, an absolute path the workers must see). The results come back in
-case order, so the metrics are byte-identical whatever the number of workers.
+(regime, task, k) running every controller on that case's seed); the results come back in case order, so
+the metrics are byte-identical whatever the number of workers.
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
 
 from pipeline import parallel
 from pipeline.params import FinetuneParams
-from pipeline.rl import train
+from pipeline.rl import stats, train
 from pipeline.rl.dqn import PolicySpec
-from pipeline.rl.env import CONTROLLERS, USES_ESTIMATE, FinetuneEnv
+from pipeline.rl.env import CONTROLLERS, NO_FORCE_GAINS, FinetuneEnv, ForceGains
 from pipeline.rl.estimator import EstimatorSpec, OnlineEstimator, build_estimator
 from pipeline.sim import iiwa, teleop
 
-METRICS = ("force_rms_n", "force_rms_contact_n", "joint_rms_rad", "energy_nm2s", "render_rms_n")
-# the approach ends at 0.5 s and the desired force starts at 0.6 s; from 1 s on, the contact is made in every
-# controller and what is left is tracking under delay (the whole-episode E_f is dominated by the approach)
-CONTACT_FROM_S = 1.0
+METRICS = ("render_rms_n", "joint_rms_rad", "energy_nm2s", "task_force_rms_n", "task_force_rms_contact_n")
+CONTACT_FROM_S = 1.0  # from 1 s on, the contact is made in every controller
 WARMUP_S = 0.5  # the estimator's first round trips are not yet observed
 EVAL_PHASE = 2
-GAP_METRICS = ("force_rms_n", "force_rms_contact_n", "joint_rms_rad")
+JUMP = "jump"
+PRESSING_BAND = (0.0, 4.0 * teleop.DESIRED_FORCE_N)
+
+
+@dataclass(frozen=True)
+class Tuned:
+    """What the stage chose on training and validation seeds and every evaluation trial uses."""
+
+    force_gains: ForceGains = NO_FORCE_GAINS
+    base: str = "smith_echo"  # flexid's base
+    keep_residual: dict[str, bool] = field(default_factory=dict)  # per regime; missing: kept
+
+
+def controller_env(
+    cfg: FinetuneParams,
+    estimator: OnlineEstimator,
+    controller: str,
+    tuned: Tuned,
+    duration_s: float,
+    regime: str,
+    trace_dir: str = teleop.TeleopConfig.trace_dir,
+    record: bool = True,
+) -> FinetuneEnv:
+    return train.make_env(
+        cfg,
+        estimator,
+        duration_s,
+        trace_dir,
+        controller=controller,
+        record=record,
+        base=tuned.base,
+        force_gains=tuned.force_gains,
+        residual=tuned.keep_residual.get(regime, True),
+    )
 
 
 def run_trial(
@@ -52,35 +91,57 @@ def run_trial(
     obs, _ = env.reset(options=options)
     done = terminated = False
     info: dict = {}
+    at_limit: list[bool] = []
     while not done:
         obs, _, terminated, truncated, info = env.step(policy(obs))
+        at_limit.append(abs(env.world.operator.integral_m) >= teleop.DEPTH_LIMIT_M)
         done = terminated or truncated
     trace = {k: np.asarray(v) for k, v in env.trace.items()}
     world = env.world
-    duration_s = world.steps / teleop.CONTROL_HZ
-    contact = np.arange(1, len(trace["force_error_n"]) + 1) / teleop.CONTROL_HZ >= CONTACT_FROM_S
+    time_s = np.arange(1, len(trace["render_error_n"]) + 1) / teleop.CONTROL_HZ
+    contact = time_s >= CONTACT_FROM_S
+
+    def rms(x: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(x**2)))
+
     row = {
-        "force_rms_n": float(np.sqrt(np.mean(trace["force_error_n"] ** 2))),
-        "force_rms_contact_n": float(np.sqrt(np.mean(trace["force_error_n"][contact] ** 2)))
-        if contact.any()
-        else None,
-        "joint_rms_rad": float(np.sqrt(np.mean(trace["joint_error_rad"] ** 2))),
+        "render_rms_n": rms(trace["render_error_n"]),
+        "joint_rms_rad": rms(trace["joint_error_rad"]),
         "energy_nm2s": world.energy_nm2s,
-        "render_rms_n": float(np.sqrt(np.mean(trace["render_error_n"] ** 2))),
+        "task_force_rms_n": rms(trace["force_error_n"]),
+        "task_force_rms_contact_n": rms(trace["force_error_n"][contact]) if contact.any() else None,
         "diverged": bool(terminated),
         "saturated": bool(world.saturated),
-        "time_to_event_s": env.first_event_s if env.first_event_s is not None else duration_s,
         "gate_clips": int(info.get("gate_clips", 0)),
         "gate_clip_fraction": int(info.get("gate_clips", 0)) / max(1, env.gate.steps * iiwa.N_JOINTS),
     }
-    if env.controller in USES_ESTIMATE:
+    if regime == JUMP:
+        row["stability_s"] = stability_time(
+            env, time_s, trace, np.repeat(at_limit, env.action_every), bool(terminated)
+        )
+    if world.estimator is not None:
         error_s = np.abs(trace["estimate_s"] - trace["true_delay_s"])
-        warm = np.arange(len(error_s)) / teleop.CONTROL_HZ >= WARMUP_S
-        row["delay_estimate_mae_ms"] = float(np.mean(error_s) * 1e3)
+        warm = time_s - 1 / teleop.CONTROL_HZ >= WARMUP_S
         row["delay_estimate_mae_after_warmup_ms"] = (
             float(np.mean(error_s[warm]) * 1e3) if warm.any() else None
         )
     return row, trace
+
+
+def stability_time(
+    env: FinetuneEnv, time_s: np.ndarray, trace: dict, at_limit: np.ndarray, diverged: bool
+) -> float:
+    """Seconds from the delay jump to the first loss of stability (see the module's definition)."""
+    jump_s, end_s = env.world.config.jump_at_s, env.world.steps / teleop.CONTROL_HZ
+    pressing = trace["pressing_force_n"]
+    after = time_s > jump_s
+    lost = after & ((pressing <= PRESSING_BAND[0]) | (pressing > PRESSING_BAND[1]) | at_limit[: len(time_s)])
+    events = [time_s[lost][0]] if lost.any() else []
+    if env.first_event_s is not None and env.first_event_s > jump_s:
+        events.append(env.first_event_s)  # divergence or torque saturation
+    if diverged:
+        events.append(time_s[-1])
+    return float(min(events) - jump_s) if events else float(end_s - jump_s)
 
 
 @dataclass(frozen=True)
@@ -93,6 +154,7 @@ class EvalSetup:
     policy: PolicySpec  # the flexid controller's greedy policy
     trace_dir: str  # absolute: a worker's working folder is not the driver's
     figure_case: tuple[str, str, int]  # (task, regime, k) whose force-error traces come back for the figure
+    tuned: Tuned = Tuned()
 
 
 @dataclass(frozen=True)
@@ -113,37 +175,41 @@ class EvalCase:
         return f"trial {self.regime}/{self.task}/{self.k}"
 
 
+def hold_policy(zero_action: int) -> Callable[[np.ndarray], np.ndarray]:
+    return functools.partial(_hold, zero_action)
+
+
+def _hold(zero_action: int, obs: np.ndarray) -> np.ndarray:
+    """The controllers without a policy: every branch at the zero increment."""
+    return np.full(iiwa.N_JOINTS, zero_action)
+
+
 def evaluate_case(setup: EvalSetup, case: EvalCase) -> dict:
-    """The five controllers on one case's seed: {"rows": {controller: metrics}, "figure": {controller:
+    """Every controller on one case's seed: {"rows": {controller: metrics}, "figure": {controller: rendered
     force error per period} for the figure's case, else None}."""
     import torch
 
+    torch.set_num_threads(1)  # one thread per process: 124 updates/s against 3 with two (issue 24)
     torch.use_deterministic_algorithms(True)
     cfg = setup.cfg
     estimator = build_estimator(setup.estimator)
     greedy = setup.policy.build()
+    duration_s = cfg.jump_duration_s if case.regime == JUMP else cfg.eval_duration_s
     rows: dict[str, dict] = {}
-    figure: dict[str, np.ndarray] | None = (
-        {} if (case.task, case.regime, case.k) == setup.figure_case else None
-    )
+    figure = {} if (case.task, case.regime, case.k) == setup.figure_case else None
     for controller in CONTROLLERS:
-        env = train.make_env(
-            cfg, estimator, cfg.eval_duration_s, setup.trace_dir, controller=controller, record=True
+        env = controller_env(
+            cfg, estimator, controller, setup.tuned, duration_s, case.regime, setup.trace_dir
         )
-        policy = greedy if controller == "flexid" else functools.partial(_hold, env.zero_action)
+        policy = greedy if controller == "flexid" else hold_policy(env.zero_action)
         rng = np.random.default_rng(
             [setup.seed, train.STREAM, EVAL_PHASE, case.regime_index, case.task_index, case.k]
         )
         row, trace = run_trial(env, policy, rng, case.task, case.regime, case.trace, case.trace_start_s)
         rows[controller] = row
         if figure is not None:
-            figure[controller] = trace["force_error_n"]
+            figure[controller] = trace["render_error_n"]
     return {"rows": rows, "figure": figure}
-
-
-def _hold(zero_action: int, obs: np.ndarray) -> np.ndarray:
-    """The controllers without a policy: every branch at the zero increment."""
-    return np.full(iiwa.N_JOINTS, zero_action)
 
 
 def evaluate_cases(
@@ -160,70 +226,32 @@ def evaluate_cases(
     )
 
 
-def interval(values: list[float]) -> dict:
-    """Mean with a two-sided 95 % Student-t interval over trials."""
+def mean_ci(values: list[float], seed: int) -> dict:
     x = np.asarray(values, dtype=float)
-    mean = float(np.mean(x))
-    half = float(stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else None
-    return {"mean": mean, "ci95": [mean - half, mean + half] if half is not None else None}
+    return {"mean": float(np.mean(x)), "ci95": stats.bootstrap_mean_ci(x, seed), "n": len(x)}
 
 
-def cell_summary(rows: dict[str, list[dict]]) -> dict:
-    """rows[controller] = the trials of one (regime, task) cell, in the same seed order for every controller."""
-    out: dict = {"controllers": {}}
-    for name, trials in rows.items():
-        if any(t["force_rms_contact_n"] is None for t in trials):
-            raise ValueError(f"episodes shorter than {CONTACT_FROM_S} s have no contact phase to measure")
-        summary = {m: interval([t[m] for t in trials]) for m in METRICS}
-        summary["diverged_fraction"] = float(np.mean([t["diverged"] for t in trials]))
-        summary["saturated_fraction"] = float(np.mean([t["saturated"] for t in trials]))
-        summary["time_to_event_s"] = interval([t["time_to_event_s"] for t in trials])
-        summary["gate_clips"] = int(sum(t["gate_clips"] for t in trials))
-        if "delay_estimate_mae_ms" in trials[0]:
-            for key in ("delay_estimate_mae_ms", "delay_estimate_mae_after_warmup_ms"):
-                values = [t[key] for t in trials if t[key] is not None]
-                summary[key] = float(np.mean(values)) if values else None
-        out["controllers"][name] = summary
-    # is there a gap at all? no_comp − floor on the same seeds; a fraction of a gap whose interval reaches 0 is
-    # noise over noise, so it is not reported
-    out["no_comp_minus_floor"] = {m: paired(rows["no_comp"], rows["floor"], m) for m in GAP_METRICS}
-    significant = {
-        m: bool(d["difference"]["ci95"] is not None and d["difference"]["ci95"][0] > 0)
-        for m, d in out["no_comp_minus_floor"].items()
-    }
-    out["gap_closed"] = gap_closed({n: out["controllers"][n] for n in rows}, significant)
-    if "flexid" in rows and "smith" in rows:
-        out["flexid_vs_smith"] = paired(rows["flexid"], rows["smith"])
-        out["flexid_vs_smith_contact"] = paired(rows["flexid"], rows["smith"], "force_rms_contact_n")
-    return out
-
-
-def gap_closed(summary: dict, significant: dict[str, bool]) -> dict:
-    """Per metric, (no_comp − controller) / (no_comp − floor) of the cell means: 1 reaches the floor, 0 does
-    nothing, < 0 is worse than no compensation, > 1 beats the floor (which has no corrections). None where
-    the paired no_comp − floor interval is not above zero (no gap to close)."""
+def summarise(trials: dict[str, list[dict]], seed: int) -> dict:
+    """trials[controller] = the trials of one regime, in the same seed order for every controller."""
     out: dict = {}
-    for metric in GAP_METRICS:
-        base, floor = summary["no_comp"][metric]["mean"], summary["floor"][metric]["mean"]
-        gap = base - floor
-        out[metric] = {
-            name: (float((base - summary[name][metric]["mean"]) / gap) if significant[metric] else None)
-            for name in CONTROLLERS
-            if name in summary and name not in ("no_comp", "floor")
-        }
+    for name, rows in trials.items():
+        summary = {m: mean_ci([t[m] for t in rows], seed) for m in METRICS if rows[0].get(m) is not None}
+        if "stability_s" in rows[0]:
+            summary["stability_s"] = mean_ci([t["stability_s"] for t in rows], seed)
+        summary["diverged_fraction"] = float(np.mean([t["diverged"] for t in rows]))
+        summary["saturated_fraction"] = float(np.mean([t["saturated"] for t in rows]))
+        summary["gate_clip_fraction"] = float(np.mean([t["gate_clip_fraction"] for t in rows]))
+        values = [
+            t["delay_estimate_mae_after_warmup_ms"]
+            for t in rows
+            if t.get("delay_estimate_mae_after_warmup_ms")
+        ]
+        if values:
+            summary["delay_estimate_mae_after_warmup_ms"] = float(np.mean(values))
+        out[name] = summary
     return out
 
 
-def paired(a: list[dict], b: list[dict], metric: str = "force_rms_n") -> dict:
-    """Paired t-test of a against b on the same seeds: mean difference a − b with its 95 % interval, the
-    relative change of the means, and the two-sided p-value."""
-    x = np.array([t[metric] for t in a])
-    y = np.array([t[metric] for t in b])
-    diff = x - y
-    result = {"metric": metric, "n": len(diff), "difference": interval(diff.tolist())}
-    result["relative_change"] = float(np.mean(x) / np.mean(y) - 1) if np.mean(y) > 0 else None
-    if len(diff) > 1 and np.std(diff) > 0:
-        result["p_value"] = float(stats.ttest_rel(x, y).pvalue)
-    else:
-        result["p_value"] = None
-    return result
+def paired_test(trials: dict[str, list[dict]], a: str, b: str, metric: str, seed: int) -> dict:
+    test = stats.paired([t[metric] for t in trials[a]], [t[metric] for t in trials[b]], seed)
+    return {"a": a, "b": b, "metric": metric, **test}

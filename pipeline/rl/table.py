@@ -1,6 +1,7 @@
-"""The finetune stage's table as Markdown, per regime: `python -m pipeline.rl.table [reports/metrics/finetune.json]`.
+"""The finetune stage's tables as Markdown, per regime: `python -m pipeline.rl.table [reports/metrics/finetune.json]`.
 
-Rows are the five controllers; cells are means over every task's trials with their 95 % intervals."""
+Seed 000's table in its shape (E_f, E_q, energy, stability) for every controller with the seed's numbers
+beside, then the task's force-tracking error (labelled, second), then the paired tests (Holm-corrected)."""
 
 from __future__ import annotations
 
@@ -11,63 +12,70 @@ from pathlib import Path
 from pipeline.errors import FlexidError
 
 
-def _cell(summary: dict, digits: int) -> str:
-    mean, ci = summary["mean"], summary["ci95"]
+def _cell(summary: dict | None, digits: int) -> str:
+    if not summary:
+        return "—"
+    mean, ci = summary["mean"], summary.get("ci95")
     return f"{mean:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else f"{mean:.{digits}f}"
 
 
-def _fraction(name: str, value: float | None) -> str:
-    if name in ("no_comp", "floor"):
-        return "—"
-    return "no gap" if value is None else f"{value:+.2f}"
+def _p(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3g}"
 
 
-def _change(test: dict) -> str:
-    d, p = test["difference"], test["p_value"]
-    ci = f" [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]" if d["ci95"] else ""
+def _test(t: dict) -> str:
+    ci = t["ci95_bootstrap"]
+    interval = f" [{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else ""
     return (
-        f"{d['mean']:+.3f} N{ci} ({100 * (test['relative_change'] or 0):+.1f} %, p = "
-        + ("n/a" if p is None else f"{p:.3g}")
-        + ")"
+        f"| {t['a']} − {t['b']} | {t['metric']} | {t['mean_difference']:+.3f}{interval} | "
+        f"{t['median_difference']:+.3f} | {_p(t['p_wilcoxon'])} | {_p(t['p_sign_flip'])} | {_p(t['p_holm'])} | "
+        f"{t['verdict']} |"
     )
 
 
 def markdown(metrics: dict) -> str:
     lines = []
+    stability = metrics.get("stability_after_jump") or {}
     for regime, block in metrics["per_regime"].items():
-        gap = block["gap_closed"]["force_rms_n"]
-        gap_q = block["gap_closed"]["joint_rms_rad"]
-        gap_c = block["gap_closed"]["force_rms_contact_n"]
-        floor_gap = block["no_comp_minus_floor"]["force_rms_n"]["difference"]
+        seed = metrics["seed_table"]
         lines += [
-            f"### {regime} ({block['flexid_vs_smith']['n']} trials per controller, all tasks)",
+            f"### {regime} (best classical on validation: {block['best_classical']})",
             "",
-            "| controller | E_f (N) | E_f from 1 s (N) | E_q (rad) | energy (N·m²·s) | rendered E_f (N) | diverged "
-            "| saturated | time to either (s) | gap closed E_f / E_f from 1 s / E_q |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| controller | E_f (N) | E_q (rad) | energy (N²·m²·s) | stability after 10 → 300 ms (s) "
+            "| task force error from 1 s (N) | gate clips |",
+            "|---|---|---|---|---|---|---|",
         ]
         for name, s in block["controllers"].items():
-            closed = " / ".join(_fraction(name, g.get(name)) for g in (gap, gap_c, gap_q))
             lines.append(
-                f"| {name} | {_cell(s['force_rms_n'], 3)} | {_cell(s['force_rms_contact_n'], 3)} | "
-                f"{_cell(s['joint_rms_rad'], 4)} | "
-                f"{_cell(s['energy_nm2s'], 0)} | {_cell(s['render_rms_n'], 3)} | {s['diverged_fraction']:.2f} | "
-                f"{s['saturated_fraction']:.2f} | {_cell(s['time_to_event_s'], 2)} | {closed} |"
+                f"| {name} | {_cell(s['render_rms_n'], 3)} | {_cell(s['joint_rms_rad'], 4)} | "
+                f"{_cell(s['energy_nm2s'], 0)} | {_cell((stability.get(name) or {}).get('stability_s'), 2)} | "
+                f"{_cell(s.get('task_force_rms_contact_n'), 3)} | {s['gate_clip_fraction']:.3f} |"
             )
-        test = block["flexid_vs_smith"]
-        d = test["difference"]
-        ci = d["ci95"]
+        for who in ("flexid", "smith"):
+            claimed = seed[who].get(regime)
+            if claimed:
+                lines.append(
+                    f"| seed 000's {who} (claimed) | {claimed['render_rms_n']} | {claimed['joint_rms_rad']} | "
+                    f"{claimed['energy_nm2s']} | {claimed.get('stability_s', '—')} | — | — |"
+                )
         lines += [
             "",
-            f"flexid − Smith, E_f: {d['mean']:+.3f} N"
-            + (f" [{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "")
-            + f" ({100 * (test['relative_change'] or 0):+.1f} %), paired t-test p = "
-            + ("n/a" if test["p_value"] is None else f"{test['p_value']:.3g}")
-            + f"; from 1 s on: {_change(block['flexid_vs_smith_contact'])}"
-            + f"; no_comp − floor: {floor_gap['mean']:+.3f} N"
-            + (f" [{floor_gap['ci95'][0]:+.3f}, {floor_gap['ci95'][1]:+.3f}]" if floor_gap["ci95"] else ""),
+            "| paired test | metric | mean [95 % bootstrap] | median | p Wilcoxon | p sign-flip | p Holm | verdict |",
+            "|---|---|---|---|---|---|---|---|",
+            *(_test(t) for t in block["tests"]),
             "",
         ]
+    jump = [t for t in metrics.get("tests", []) if t["regime"] == "jump"]
+    if jump:
+        lines += [
+            "### stability trials (10 → 300 ms at 1.5 s)",
+            "",
+            "| paired test | metric | mean [95 % bootstrap] "
+            "| median | p Wilcoxon | p sign-flip | p Holm | verdict |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        lines += [_test(t) for t in jump] + [""]
+    lines += [f"Seed 000: {item}" for item in metrics.get("seed_inconsistencies", [])]
     return "\n".join(lines)
 
 

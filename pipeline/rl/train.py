@@ -1,6 +1,16 @@
 """Training: pre-train on the nominal iiwa, then fine-tune on randomised ones (the seed's
 simulation-to-hardware step), the gate always on, every random choice from the params' seed.
 
+The policy is a residual over a base controller and starts as no correction at all (`BranchingDQN` with
+`zero_action`: the greedy action is the zero increment in every state until an update says otherwise), so
+training's first checkpoint is the base controller itself. Every `validate_every` episodes the greedy
+policy is scored on validation seeds (E_f, `validate`); the checkpoint kept is the best of these, so the
+policy kept is never worse on validation than the base it started as, and the validation curve is the
+evidence of convergence (its last checks within `converged_tolerance` of each other).
+
+Torch runs one thread per process: with the network this small, two threads spend their time
+synchronising (3 updates/s against 124/s with one, issue 24), and the weights are bit-identical.
+
 Sequential by nature, so not on Ray (see pipeline/stages/finetune.py): every rollout acts with the network
 the previous updates left, and draws from the one exploration generator and epsilon schedule of the run."""
 
@@ -8,18 +18,20 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
 from pipeline.params import FinetuneParams
-from pipeline.rl.dqn import BranchingDQN, EpsilonSchedule, ReplayBuffer
-from pipeline.rl.env import OBS_DIM, FinetuneEnv
+from pipeline.rl.dqn import BranchingDQN, EpsilonSchedule, PolicySpec, ReplayBuffer
+from pipeline.rl.env import NO_FORCE_GAINS, OBS_DIM, FinetuneEnv, ForceGains
 from pipeline.rl.estimator import OnlineEstimator
 from pipeline.sim import iiwa, teleop
 
 log = logging.getLogger("flexid.finetune")
 STREAM = 14  # this stage's branch of the seed sequence (issue 14): [seed, 14, phase, ...]
-PHASES = {"pretrain": 0, "finetune": 1}  # evaluation trials use phase 2: robots never trained on
+# evaluation trials use phase 2 (robots never trained on); tuning 3 and validation 4
+PHASES = {"pretrain": 0, "finetune": 1, "tune": 3, "validate": 4}
 
 
 def episode_case(cfg: FinetuneParams, index: int) -> tuple[str, str]:
@@ -31,6 +43,18 @@ def episode_case(cfg: FinetuneParams, index: int) -> tuple[str, str]:
     return task, regime
 
 
+def teleop_config(cfg: FinetuneParams, duration_s: float, trace_dir: str) -> teleop.TeleopConfig:
+    return teleop.TeleopConfig(
+        task=cfg.tasks[0],
+        regime=cfg.train_regimes[0],
+        duration_s=duration_s,
+        loss=cfg.loss,
+        randomise=cfg.randomise,
+        trace_dir=trace_dir,
+        operator=teleop.OperatorSettings(cfg.operator.bandwidth_hz, cfg.operator.phase_margin_deg),
+    )
+
+
 def make_env(
     cfg: FinetuneParams,
     estimator: OnlineEstimator,
@@ -38,16 +62,11 @@ def make_env(
     trace_dir: str = teleop.TeleopConfig.trace_dir,
     **kwargs,
 ) -> FinetuneEnv:
-    config = teleop.TeleopConfig(
-        task=cfg.tasks[0],
-        regime=cfg.train_regimes[0],
-        duration_s=duration_s,
-        loss=cfg.loss,
-        randomise=cfg.randomise,
-        trace_dir=trace_dir,
-    )
+    """The environment under the benchmark operator; kwargs go to `FinetuneEnv` (controller, base,
+    force_gains, ...), flexid's base defaulting to `finetune.residual_base`."""
+    kwargs.setdefault("base", cfg.residual_base)
     return FinetuneEnv(
-        config,
+        teleop_config(cfg, duration_s, trace_dir),
         estimator,
         action_every=cfg.action_every,
         levels_nm=cfg.levels_nm,
@@ -57,13 +76,33 @@ def make_env(
     )
 
 
+@dataclass
+class TrainResult:
+    agent: BranchingDQN
+    curves: list[dict]  # one row per training episode
+    checks: list[dict]  # one row per validation check: episode, E_f
+    kept_episode: int  # the episode count of the checkpoint kept (0: the zero correction)
+    converged: bool
+
+    @property
+    def policy(self) -> PolicySpec:
+        return PolicySpec.of(self.agent.online)
+
+
 def train(
     cfg: FinetuneParams,
     seed: int,
     estimator: OnlineEstimator,
     progress: Callable[[str, dict], None] | None = None,
-) -> tuple[BranchingDQN, list[dict]]:
-    """Returns the learner and one learning-curve row per episode (phase, return, mean TD loss, ε, clips)."""
+    validate: Callable[[PolicySpec], float] | None = None,
+    base: str | None = None,
+    force_gains: ForceGains = NO_FORCE_GAINS,
+) -> TrainResult:
+    """Train the residual over `base` (default `finetune.residual_base`). validate(policy) → validation
+    E_f (N); None skips the checks (tests) and keeps the last weights."""
+    import torch
+
+    torch.set_num_threads(1)
     agent = BranchingDQN(
         OBS_DIM,
         iiwa.N_JOINTS,
@@ -73,12 +112,30 @@ def train(
         cfg.gamma,
         cfg.target_every,
         seed,
+        zero_action=cfg.levels_nm.index(0.0),
     )
     buffer = ReplayBuffer(cfg.replay, OBS_DIM, iiwa.N_JOINTS, np.random.default_rng([seed, STREAM, 3]))
     explore = np.random.default_rng([seed, STREAM, 4])
-    env = make_env(cfg, estimator, cfg.train_duration_s)
+    env = make_env(
+        cfg, estimator, cfg.train_duration_s, base=base or cfg.residual_base, force_gains=force_gains
+    )
     decisions = int(np.ceil(cfg.train_duration_s * teleop.CONTROL_HZ / cfg.action_every))
     curves: list[dict] = []
+    checks: list[dict] = []
+    best: tuple[float, int, dict] | None = None
+
+    def check(episodes_done: int) -> None:
+        nonlocal best
+        if validate is None:
+            return
+        score = float(validate(PolicySpec.of(agent.online)))
+        checks.append({"episode": episodes_done, "render_rms_n": score, "updates": agent.updates})
+        log.info("validation after %d episodes: E_f %.4f N", episodes_done, score)
+        if best is None or score < best[0]:
+            best = (score, episodes_done, {k: v.clone() for k, v in agent.online.state_dict().items()})
+
+    check(0)
+    done_episodes = 0
     for phase, episodes, randomise, (eps_start, eps_end) in (
         ("pretrain", cfg.pretrain_episodes, 0.0, cfg.epsilon_pretrain),
         ("finetune", cfg.finetune_episodes, cfg.randomise, cfg.epsilon_finetune),
@@ -89,16 +146,18 @@ def train(
             task, regime = episode_case(cfg, index)
             rng = np.random.default_rng([seed, STREAM, PHASES[phase], index])
             obs, _ = env.reset(options={"task": task, "regime": regime, "randomise": randomise, "rng": rng})
-            total, losses, done = 0.0, [], False
+            total, losses, done, render = 0.0, [], False, []
             while not done:
                 epsilon = schedule(step)
                 action = agent.act(obs, epsilon, explore)
                 next_obs, reward, terminated, truncated, info = env.step(action)
                 buffer.add(obs, action, reward, next_obs, terminated)
+                render.append(info["render_error_n"])
                 if buffer.size >= cfg.learning_starts and step % cfg.train_every == 0:
                     losses.append(agent.update(buffer.sample(cfg.batch)))
                 obs, total, step = next_obs, total + reward, step + 1
                 done = terminated or truncated
+            done_episodes += 1
             row = {
                 "phase": phase,
                 "episode": index,
@@ -111,11 +170,21 @@ def train(
                 "gate_clip_fraction": info["gate_clips"] / max(1, env.gate.steps * iiwa.N_JOINTS),
                 "diverged": bool(terminated),
                 "updates": agent.updates,
+                "replay_fill": buffer.size / buffer.capacity,
             }
             curves.append(row)
-            log.debug(
-                "%s %d %s/%s: return %.3f, TD loss %s", phase, index, task, regime, total, row["td_loss"]
-            )
             if progress is not None:
                 progress(phase, row)
-    return agent, curves
+            if cfg.validate_every and done_episodes % cfg.validate_every == 0:
+                check(done_episodes)
+    if validate is not None and (not checks or checks[-1]["episode"] != done_episodes):
+        check(done_episodes)
+    kept, converged = done_episodes, False
+    if best is not None:
+        agent.online.load_state_dict(best[2])
+        kept = best[1]
+        tail = [c["render_rms_n"] for c in checks[-cfg.converged_checks :]]
+        converged = len(tail) == cfg.converged_checks and (
+            max(tail) - min(tail)
+        ) <= cfg.converged_tolerance * max(min(tail), 1e-12)
+    return TrainResult(agent, curves, checks, kept, converged)

@@ -7,9 +7,15 @@ sends joint targets (position, velocity, acceleration, by inverse kinematics of 
 the robot runs 1 kHz physics, controls at 500 Hz from the newest command packet it has, and sends its
 state and force back at 500 Hz.
 
-Where the seed is loose: its cost compares the force the operator feels with the true force, which a
-torque correction at the robot cannot change. Here the force error is the contact force against the
-task's desired force, which the correction can change.
+The seed's force error is E_f = RMS(f̂ − f): the force rendered to the operator (the delayed feedback, or a
+predictor's estimate) against the true contact force now, i.e. haptic transparency; `step` reports it as
+`render_error_n` and the seed's cost uses it. The task's force-tracking error (contact force against the
+desired 5 N) is kept as `force_error_n`, a second, labelled metric (teleop-sim records it).
+
+Two operators: the recording operator of teleop-sim (`OperatorSettings` None: a slow integral force loop,
+kept as it was because datasets/teleop and the delay models downstream were made with it), and the
+benchmark's operator (`OperatorSettings`: a human-bandwidth integral force loop with its gain derived
+from the zero-delay loop's phase margin, `operator_gain`), for which the loop delay actually hurts.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
+from scipy.optimize import brentq
 
 from pipeline.delay import baselines, episodes, link
 from pipeline.sim import iiwa, network, rtt_traces
@@ -33,6 +40,21 @@ DESIRED_FORCE_N = 5.0
 TORQUE_LEVELS_NM = np.array([-0.5, -0.25, 0.0, 0.25, 0.5])
 SAFETY_GATE_NM = 2.0
 Q_HOME = np.array([0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0])
+
+
+@dataclass(frozen=True)
+class OperatorSettings:
+    """The benchmark operator: a human closing the force loop through the force it is rendered.
+
+    bandwidth_hz: the operator's output bandwidth, a first-order low-pass on the commanded depth. 2 Hz is
+    the top of the 1–2 Hz band of motion/force commands a person generates in response to unexpected
+    signals (Brooks 1990, "Telerobotic response requirements", IEEE SMC; 2–5 Hz only for periodic or
+    learned ones). phase_margin_deg: the margin the zero-delay loop keeps (the gain follows from it,
+    `operator_gain`); 60° is the usual well-damped design target (Åström & Murray, Feedback Systems, §10.3).
+    """
+
+    bandwidth_hz: float = 2.0
+    phase_margin_deg: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -56,6 +78,11 @@ class TeleopConfig:
     trace_start_s: float = 0.0  # ... from where in it
     trace_dir: str = "../shared/data/real/network_rtt"
     zero_delay: bool = False  # no network at all (no delay, no loss): the floor a compensator aims at
+    operator: OperatorSettings | None = None  # None: teleop-sim's recording operator
+    # the `jump` regime (the seed's stability test): one-way delay jump_s[0] each way until jump_at_s, then
+    # jump_s[1]; built here, not in pipeline.sim.network, because only the stability trial uses it
+    jump_at_s: float = 1.5
+    jump_s: tuple[float, float] = (0.01, 0.3)
 
     def shape(self) -> network.RegimeShape:
         return network.RegimeShape(
@@ -109,19 +136,87 @@ def start_position(task: str) -> np.ndarray:
     return np.array([0.55, 0.0, 0.55]) if task in ("hold", "contour") else np.array([0.5, 0.0, 0.40])
 
 
+RECORDING_GAIN_M_PER_NS = 3e-4  # teleop-sim's operator: stable with a 600 ms round trip, and slow
+DEPTH_LIMIT_M = 0.05  # the operator never pushes the target more than 5 cm past the path
+
+
+def contact_stiffness_n_per_m(
+    robot: iiwa.Iiwa, q: np.ndarray, kp: np.ndarray, contact: iiwa.Contact
+) -> float:
+    """The stiffness from the operator's commanded depth to the pressing force: the surface in series with
+    the robot's position loop seen at the flange along the normal, 1 / (1/k_s + nᵀ J K_p⁻¹ Jᵀ n) (joint
+    stiffness K_p mapped through the position Jacobian J; the feedforward does not know the contact)."""
+    jac = robot.jacobian(q)[:3]
+    normal = np.asarray(contact.normal)
+    robot_compliance = float(normal @ jac @ np.diag(1.0 / kp) @ jac.T @ normal)
+    return 1.0 / (1.0 / contact.stiffness_n_per_m + robot_compliance)
+
+
+def operator_gain(
+    stiffness_n_per_m: float, bandwidth_rad_s: float, phase_margin_rad: float, dead_time_s: float
+) -> tuple[float, float]:
+    """The operator's integral gain (m/(N·s)) and the loop's crossover (rad/s) for a given zero-delay margin.
+
+    The operator's force loop at zero delay, from the force error it perceives to the force it causes:
+
+        L(s) = K_i/s · ω_h/(s + ω_h) · k_c · e^(−s·T0)
+
+    integral action K_i (depth per newton-second), its own output bandwidth ω_h, the contact stiffness k_c
+    (`contact_stiffness_n_per_m`; the contact mode of the position loop rings well above the crossover and
+    is left out), and the loop's dead time T0 without a network (one control period: the force is rendered
+    the tick after it is measured). Its phase at the crossover ω_c is −π/2 − atan(ω_c/ω_h) − ω_c·T0, so a
+    phase margin φ_m requires
+
+        atan(ω_c/ω_h) + ω_c·T0 = π/2 − φ_m,
+
+    whose left side rises monotonically in ω_c: one root, found by bisection (scipy's brentq). The gain
+    makes |L(jω_c)| = 1: K_i = ω_c·sqrt(1 + (ω_c/ω_h)²)/k_c. A round-trip delay d then removes ω_c·d of
+    margin: the loop is worse than the floor at every delay and loses stability at d = φ_m/ω_c (the
+    argument a Smith predictor removes)."""
+    if not 0 < phase_margin_rad < np.pi / 2:
+        raise ValueError(f"the phase margin must lie in (0, 90°), got {np.rad2deg(phase_margin_rad):.1f}°")
+
+    def excess(w: float) -> float:
+        return np.arctan(w / bandwidth_rad_s) + w * dead_time_s - (np.pi / 2 - phase_margin_rad)
+
+    crossover = brentq(excess, 1e-9, 1e6)
+    gain = crossover * np.sqrt(1 + (crossover / bandwidth_rad_s) ** 2) / stiffness_n_per_m
+    return float(gain), float(crossover)
+
+
 class Operator:
     """The scripted operator. It follows the task's path and, like a person, closes the force loop through
-    the delayed force feedback: it pushes the target further into the surface by an integral of the force
-    error it perceives (gain low enough to stay stable with a 600 ms round trip). Joint targets come from
-    inverse kinematics of the nominal robot, online, warm-started from the previous target."""
+    the force it is rendered: it pushes the target further into the surface by an integral of the force
+    error it perceives. Joint targets come from inverse kinematics of the nominal robot, online,
+    warm-started from the previous target.
 
-    def __init__(self, robot: iiwa.Iiwa, task: str, duration_s: float, contact: iiwa.Contact):
+    gain_m_per_ns: the integral gain; bandwidth_rad_s: a first-order low-pass on the commanded depth (the
+    operator's own bandwidth; None for none, teleop-sim's recording operator)."""
+
+    def __init__(
+        self,
+        robot: iiwa.Iiwa,
+        task: str,
+        duration_s: float,
+        contact: iiwa.Contact,
+        gain_m_per_ns: float = RECORDING_GAIN_M_PER_NS,
+        bandwidth_rad_s: float | None = None,
+    ):
         self.robot, self.contact = robot, contact
         self.path, self.turn = task_path(task, duration_s, CONTROL_HZ, start_position(task))
         self.q = robot.inverse_kinematics(self.path[0], Q_HOME, iterations=300)
         self.history = [self.q.copy(), self.q.copy(), self.q.copy()]
-        self.depth_m = 0.0
-        self.gain_m_per_ns = 3e-4
+        self.integral_m = 0.0  # the integral of the perceived force error, times the gain
+        self.depth_m = 0.0  # the depth commanded, after the operator's low-pass
+        self.set_loop(gain_m_per_ns, bandwidth_rad_s)
+
+    def set_loop(self, gain_m_per_ns: float, bandwidth_rad_s: float | None) -> None:
+        self.gain_m_per_ns = gain_m_per_ns
+        # backward-Euler step of the low-pass (unconditionally stable): y += a·(u − y), a = ω·dt/(1 + ω·dt)
+        dt = 1.0 / CONTROL_HZ
+        self.smoothing = (
+            None if bandwidth_rad_s is None else bandwidth_rad_s * dt / (1 + bandwidth_rad_s * dt)
+        )
 
     def command(self, k: int, perceived_force: np.ndarray, in_contact_phase: bool) -> np.ndarray:
         k = min(k, len(self.path) - 1)
@@ -129,7 +224,15 @@ class Operator:
         if in_contact_phase:
             # the surface pushes the flange along its normal: that component is the pressing force
             error = DESIRED_FORCE_N - float(np.dot(perceived_force, normal))
-            self.depth_m = float(np.clip(self.depth_m + self.gain_m_per_ns * error / CONTROL_HZ, -0.05, 0.05))
+            self.integral_m = float(
+                np.clip(
+                    self.integral_m + self.gain_m_per_ns * error / CONTROL_HZ, -DEPTH_LIMIT_M, DEPTH_LIMIT_M
+                )
+            )
+            if self.smoothing is None:
+                self.depth_m = self.integral_m
+            else:
+                self.depth_m += self.smoothing * (self.integral_m - self.depth_m)
         target = self.path[k] - self.depth_m * normal
         q = self.robot.inverse_kinematics(target, self.history[-1], iterations=4)
         q_cmd = q.copy()
@@ -238,6 +341,15 @@ class Teleop:
         diag = np.diag(self.nominal.mass_matrix(self.robot.q))
         w = config.natural_frequency_rad_s
         self.kp, self.kd = diag * w * w, diag * 2 * w
+        self.operator_crossover_rad_s: float | None = None
+        if config.operator is not None:
+            # the operator's gain from the zero-delay loop's margin, on the nominal model it knows
+            stiffness = contact_stiffness_n_per_m(self.nominal, self.operator.q, self.kp, contact)
+            bandwidth = 2 * np.pi * config.operator.bandwidth_hz
+            gain, self.operator_crossover_rad_s = operator_gain(
+                stiffness, bandwidth, np.deg2rad(config.operator.phase_margin_deg), dt
+            )
+            self.operator.set_loop(gain, bandwidth)
         self.k = 0
         self.command = np.concatenate([self.operator.q, np.zeros(14)])
         self.last_correction = np.zeros(iiwa.N_JOINTS)
@@ -255,6 +367,11 @@ class Teleop:
 
     @staticmethod
     def _delays(config: TeleopConfig, rng: np.random.Generator, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if config.regime == "jump":
+            n_all = round((config.duration_s + 2.0) / dt) + 1
+            one_way = np.where(np.arange(n_all) * dt < config.jump_at_s, *config.jump_s)
+            # the draws a synthetic regime would make are not needed: loss masks come next from the same rng
+            return one_way, one_way.copy()
         if config.regime == "trace":
             if config.trace is None:
                 raise ValueError("the trace regime needs TeleopConfig.trace (e.g. '036')")
@@ -297,14 +414,26 @@ class Teleop:
         feedforward = self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
         return feedforward + self.kp * (q_cmd - robot.q) + self.kd * (qd_cmd - robot.qd)
 
-    def step(self, correction_nm: np.ndarray, shift_s: float = 0.0) -> dict:
-        """One control period. correction_nm: the (already gated) torque correction, within the gate's limit;
-        shift_s: move the newest command forward by this much (a delay estimate), 0 for none."""
+    def step(
+        self, correction_nm: np.ndarray, shift_s: float = 0.0, robot_torque_nm: np.ndarray | None = None
+    ) -> dict:
+        """One control period. correction_nm: the (already gated) learned torque correction, within the gate's
+        limit; shift_s: move the newest command forward by this much (a delay estimate), 0 for none;
+        robot_torque_nm: a robot-side controller's torque (a force loop), also within the gate's limit."""
         correction = np.asarray(correction_nm, dtype=float)
         if np.any(np.abs(correction) > SAFETY_GATE_NM + 1e-12):
             raise ValueError(f"correction {correction} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate")
+        if robot_torque_nm is not None:
+            if np.any(np.abs(robot_torque_nm) > SAFETY_GATE_NM + 1e-12):
+                raise ValueError(
+                    f"robot-side torque {robot_torque_nm} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate"
+                )
+            added = correction + robot_torque_nm
+        else:
+            added = correction
         t = self.time_s
         sent = self.operator.command(self.k, self.perceived_force, t > 0.6)
+        self.sent = sent
         self.to_robot.send(t, sent)
         packet = self.to_robot.receive(t)
         if packet is not None:
@@ -314,7 +443,7 @@ class Teleop:
         robot = self.robot
         dt_physics = 1.0 / PHYSICS_HZ
         for _ in range(PHYSICS_HZ // CONTROL_HZ):
-            tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd) + correction
+            tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd) + added
             self.applied = robot.step(tau)
             self.energy_nm2s += dt_physics * float(self.applied @ self.applied)
             self.saturated = self.saturated or bool(np.any(self.applied != tau))
@@ -322,23 +451,25 @@ class Teleop:
         back = self.to_operator.receive(t)
         if back is not None:
             self.feedback_force = back.payload
+        self._observe_link()  # before the predictor: it aligns by the echo of the reply that just arrived
         if self.smith is None:
             self.perceived_force = self.feedback_force
         else:
             self.perceived_force = self.smith.perceive(sent, self.feedback_force)
-        self._observe_link()
         self.last_correction = correction
         self.k += 1
         q_des = self.nominal_q[min(self.k, len(self.nominal_q) - 1)]
         force_error = robot.force_world - self.desired_force()
+        render_error = self.perceived_force - robot.force_world  # f̂ − f: the seed's E_f
         c = self.config
         cost = (
-            c.force_weight * float(force_error @ force_error)
+            c.force_weight * float(render_error @ render_error)
             + c.joint_weight * float(np.sum((robot.q - q_des) ** 2))
             + c.torque_weight * float(correction @ correction)
         )
         return {
             "cost": cost,
+            "render_error_n": float(np.linalg.norm(render_error)),
             "force_error_n": float(np.linalg.norm(force_error)),
             "joint_error_rad": float(np.linalg.norm(robot.q - q_des)),
             "true_delay_s": self.to_robot.delay_at(t),
@@ -356,7 +487,7 @@ class TeleopEnv(gym.Env):
     gate (`SafetyGate`); the DQN trains in `pipeline.rl.env.FinetuneEnv` over the same world. Observation: q, q̇, contact force, the delay estimate
     (the round trip of the command sent now, s, from `estimator` if given, else the newest round-trip
     sample the station has; no synchronised clocks assumed) and the last corrections. Reward: the seed's
-    negative cost."""
+    negative cost (rendered-force error² + λ1 joint error² + λ2 correction²)."""
 
     metadata: ClassVar[dict] = {"render_modes": []}
 

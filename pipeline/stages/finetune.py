@@ -1,69 +1,77 @@
-"""Stage `finetune`: train seed 000's residual DQN (pre-train on the nominal iiwa, fine-tune on randomised
-ones, the safety gate on) and measure it against no compensation, the Smith predictor, the delay-shifted
-feedforward alone and the zero-delay floor, on seeded trials with robots it never trained on. Writes
-models/dqn (safetensors, config, learning curves), reports/metrics/finetune.json and two plots.
+"""Stage `finetune`: seed 000's teleoperation benchmark. Tune the classical controllers on training seeds,
+train the residual DQN over the base controller (starting as no correction), keep it per regime where
+training-side and validation seeds show a lower E_f, then run every controller on seeded test trials with
+robots never trained on, and the stability trials after a 10 → 300 ms delay jump. Writes models/dqn
+(safetensors, config, learning curves), reports/metrics/finetune.json and two plots.
 
-Workers (`--workers`): the evaluation trials are independent and run as Ray tasks, one per case (regime,
-task, k) of five controllers (`pipeline.rl.evaluate.evaluate_cases`), given the trained policy as its
-weights and the delay estimator as its files' bytes; finetune.json is byte-identical whatever the number
-of workers. The training is not parallelised, because none of its rollouts is independent: each episode
-acts with the online network as the updates of the episodes before it left it, and one exploration
-generator, one epsilon schedule and one replay buffer run through all of them. Even the first episodes,
-before `learning_starts` transitions allow an update (2.5 of the default 32 episodes), draw from that
-shared exploration stream: running them apart would change the policy, to save a few seconds."""
+The algorithms live in pipeline/rl (tune, train, evaluate, summary, stats); this module orchestrates.
+Workers (`--workers`): the test trials are independent and run as Ray tasks (`evaluate.evaluate_cases`);
+finetune.json is byte-identical whatever their number. Tuning, training and validation run here, serially:
+each training episode acts with the network the updates before it left."""
 
 from __future__ import annotations
 
 import json
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from pipeline import __version__
 from pipeline.errors import ParamsError
 from pipeline.fsutil import atomic_dir, write_json
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import Params, load_params
+from pipeline.params import FinetuneParams, Params, load_params
 from pipeline.report import plots
-from pipeline.rl import dqn, evaluate, table, train
-from pipeline.rl.env import CONTROLLERS, OBS_DIM
+from pipeline.rl import evaluate, summary, table, train, tune
+from pipeline.rl.env import CONTROLLERS, DEPLOYABLE, OBS_DIM
 from pipeline.rl.estimator import EstimatorSpec
 from pipeline.sim import iiwa, rtt_traces, teleop
 
 log = logging.getLogger("flexid.finetune")
 
-# Seed 000's Section 6 as printed (its flexid rows per regime; the Smith baseline only under variable delay)
-SEED_TABLE = {
-    "flexid": {
-        "constant": {"force_rms_n": 0.32, "joint_rms_rad": 0.005, "energy_nm2s": 1.24, "stability_s": 12},
-        "variable": {"force_rms_n": 0.48, "joint_rms_rad": 0.008, "energy_nm2s": 1.39, "stability_s": 11},
-        "burst": {"force_rms_n": 0.60, "joint_rms_rad": 0.011, "energy_nm2s": 1.58, "stability_s": 10},
-    },
-    "smith": {"variable": {"force_rms_n": 0.68, "joint_rms_rad": 0.015, "energy_nm2s": 1.70}},
-}
-SEED_INCONSISTENCIES = [
-    "force error: the text claims 42 % less than the Smith predictor; its table gives (0.68 − 0.48) / 0.68 = 29 % "
-    "(42 % is 0.20 / 0.48, the difference over the smaller number)",
-    "trajectory error: the text claims 56 % better; the table gives (0.015 − 0.008) / 0.015 = 47 %",
-    "energy: the text says it rose by 10 %; the table shows 1.39 against 1.70 N·m²·s, 18 % less",
-    "'across all delay regimes': the Smith baseline is given only for the variable regime",
-    "trials: six per condition in Section 5.2, five in the commentary",
-    "stability: 'time until divergence' of 10-12 s while 'no divergence observed in any trial'",
-]
+
+def _cases(cfg: FinetuneParams, seed: int, traces: dict) -> tuple[list[evaluate.EvalCase], dict]:
+    """The test cases (regime × task × trial, then the jump trials) and where the trace trials start."""
+    names = list(traces)
+    cases, trace_trials = [], {t: [] for t in cfg.tasks}
+    for ri, regime in enumerate(cfg.regimes):
+        for ti, task in enumerate(cfg.tasks):
+            for k in range(cfg.trials):
+                name, start_s = None, 0.0
+                if regime == "trace":
+                    # as teleop-sim: the trials take the traces in turn, each from a seeded point of the trace
+                    name = names[(ti * cfg.trials + k) % len(names)]
+                    pick = np.random.default_rng([seed, train.STREAM, evaluate.EVAL_PHASE, 1000 + ri, ti, k])
+                    room = (
+                        traces[name].send_s[-1] - cfg.eval_duration_s - float(traces[name].rtt_s.max()) - 2.0
+                    )
+                    start_s = float(pick.uniform(0, max(room, 0.0)))
+                    trace_trials[task].append({"trace": name, "start_s": start_s})
+                cases.append(evaluate.EvalCase(ri, regime, ti, task, k, name, start_s))
+    jump_index = len(cfg.regimes)
+    for ti, task in enumerate(cfg.tasks):
+        cases += [evaluate.EvalCase(jump_index, evaluate.JUMP, ti, task, k) for k in range(cfg.jump_trials)]
+    return cases, trace_trials
 
 
-def _summarise(
-    rows: dict[str, dict[str, dict[str, list[dict]]]], regimes: list[str], tasks: list[str]
-) -> tuple[dict, dict]:
-    cells = {r: {t: evaluate.cell_summary(rows[r][t]) for t in tasks} for r in regimes}
-    per_regime = {}
-    for regime in regimes:
-        pooled = {c: [trial for t in tasks for trial in rows[regime][t][c]] for c in CONTROLLERS}
-        per_regime[regime] = evaluate.cell_summary(pooled)
-    return cells, per_regime
+def _operator(cfg: FinetuneParams) -> dict:
+    """The benchmark operator's derived gain and crossover per task, and the round trip that uses up its margin."""
+    out = {"bandwidth_hz": cfg.operator.bandwidth_hz, "phase_margin_deg": cfg.operator.phase_margin_deg}
+    for task in cfg.tasks:
+        world = teleop.Teleop(
+            replace(train.teleop_config(cfg, 0.2, ""), task=task, randomise=0.0, zero_delay=True),
+            np.random.default_rng(0),
+        )
+        crossover = world.operator_crossover_rad_s
+        out[task] = {
+            "gain_m_per_ns": world.operator.gain_m_per_ns,
+            "crossover_rad_s": crossover,
+            "round_trip_at_zero_margin_ms": 1e3 * np.deg2rad(cfg.operator.phase_margin_deg) / crossover,
+        }
+    return out
 
 
 def run(
@@ -79,131 +87,110 @@ def run(
     cfg, seed = params.finetune, params.seed
     import torch
 
+    torch.set_num_threads(1)  # issue 24: 124 updates/s on one thread against 3 on two
     torch.use_deterministic_algorithms(True)
     estimator_spec = EstimatorSpec.read(delay_model)
     estimator = estimator_spec.build()
     started = time.perf_counter()
 
-    total = cfg.pretrain_episodes + cfg.finetune_episodes
-    bar = tqdm(total=total, desc="finetune: train", unit="episode", leave=False)
+    gains, grid = tune.tune_force_loop(cfg, seed, estimator)
+    log.info(
+        "force loop: k_p %.2f, k_i %.1f /s on the tuning seeds", gains.proportional, gains.integral_per_s
+    )
+    tuned = evaluate.Tuned(force_gains=gains, base=cfg.residual_base)
+    scores = tune.score_controllers(cfg, seed, estimator, tuned, DEPLOYABLE)
+    best = {r: min(DEPLOYABLE, key=lambda c, r=r: scores[c][r]) for r in [*cfg.train_regimes, "all"]}
+    log.info("best classical on validation seeds: %s (flexid's base: %s)", best, cfg.residual_base)
 
-    def progress(phase: str, row: dict) -> None:
-        bar.update(1)
-        bar.set_postfix(phase=phase, ret=f"{row['return']:.2f}")
-
-    agent, curves = train.train(cfg, seed, estimator, progress)
-    bar.close()
+    result = train.train(
+        cfg,
+        seed,
+        estimator,
+        None,
+        tune.validation_score(cfg, seed, estimator, tuned),
+        cfg.residual_base,
+        gains,
+    )
     trained_s = time.perf_counter() - started
-    log.info("trained %d episodes, %d updates in %.0f s", total, agent.updates, trained_s)
+    kept = tune.keep_residual(cfg, seed, estimator, tuned, result.policy)
+    everywhere = all(block["kept"] for block in kept.values())
+    keep = {r: kept[r]["kept"] if r in kept else everywhere for r in [*cfg.regimes, evaluate.JUMP]}
+    tuned = replace(tuned, keep_residual=keep)
+    log.info("trained %d updates in %.0f s; residual kept: %s", result.agent.updates, trained_s, keep)
 
     trace_dir = params.teleop.trace_dir if params.teleop is not None else teleop.TeleopConfig.trace_dir
     # the trace regime replays fit-delay's held-out test traces (never seen by the estimator's training)
     test_traces = params.fit_delay.test_traces if "trace" in cfg.regimes and params.fit_delay else []
     traces = {name: rtt_traces.load(Path(trace_dir), name) for name in test_traces}
-    figure_task = "contour" if "contour" in cfg.tasks else cfg.tasks[0]
+    cases, trace_trials = _cases(cfg, seed, traces)
     figure_regime = "variable" if "variable" in cfg.regimes else cfg.regimes[0]
-    cases = []
-    trial_traces: dict = {r: {t: [] for t in cfg.tasks} for r in cfg.regimes}
-    for ri, regime in enumerate(cfg.regimes):
-        for ti, task in enumerate(cfg.tasks):
-            for k in range(cfg.trials):
-                name, start_s = None, 0.0
-                if regime == "trace":
-                    # as teleop-sim: the trials take the traces in turn, each from a seeded point of the trace
-                    name = test_traces[(ti * cfg.trials + k) % len(test_traces)]
-                    pick = np.random.default_rng([seed, train.STREAM, evaluate.EVAL_PHASE, 1000 + ri, ti, k])
-                    room = (
-                        traces[name].send_s[-1] - cfg.eval_duration_s - float(traces[name].rtt_s.max()) - 2.0
-                    )
-                    start_s = float(pick.uniform(0, max(room, 0.0)))
-                    trial_traces[regime][task].append({"trace": name, "start_s": start_s})
-                cases.append(evaluate.EvalCase(ri, regime, ti, task, k, name, start_s))
-    # each case a task of its own, given the policy's weights and the estimator's files as data
+    figure_task = "contour" if "contour" in cfg.tasks else cfg.tasks[0]
     setup = evaluate.EvalSetup(
         cfg,
         seed,
         estimator_spec,
-        dqn.PolicySpec.of(agent.online),
+        result.policy,
         str(Path(trace_dir).resolve()),
         (figure_task, figure_regime, 0),
+        tuned,
     )
     log.info("evaluating %d trials of %d controllers on %s", len(cases), len(CONTROLLERS), workers.describe())
     results = evaluate.evaluate_cases(setup, cases, workers)
-    rows: dict = {r: {t: {c: [] for c in CONTROLLERS} for t in cfg.tasks} for r in cfg.regimes}
-    figure: dict[str, np.ndarray] = {}
-    for case, result in zip(cases, results, strict=True):
+    rows = {r: {c: [] for c in CONTROLLERS} for r in [*cfg.regimes, evaluate.JUMP]}
+    figure: dict = {}
+    for case, out in zip(cases, results, strict=True):
         for controller in CONTROLLERS:
-            rows[case.regime][case.task][controller].append(result["rows"][controller])
-        if result["figure"] is not None:
-            figure = result["figure"]
-        log.debug(
-            "%s/%s trial %d: %s",
-            case.regime,
-            case.task,
-            case.k,
-            {c: result["rows"][c]["force_rms_n"] for c in CONTROLLERS},
-        )
-    cells, per_regime = _summarise(rows, cfg.regimes, cfg.tasks)
-    verdict = {}
-    for regime in cfg.regimes:
-        verdict[regime] = {}
-        for key, metric in (
-            ("flexid_vs_smith", "force_rms_n"),
-            ("flexid_vs_smith_contact", "force_rms_contact_n"),
-        ):
-            test = per_regime[regime][key]
-            verdict[regime][metric] = {
-                "flexid": per_regime[regime]["controllers"]["flexid"][metric]["mean"],
-                "smith": per_regime[regime]["controllers"]["smith"][metric]["mean"],
-                "relative_change": test["relative_change"],
-                "p_value": test["p_value"],
-                "flexid_beats_smith": bool(
-                    test["difference"]["ci95"] is not None and test["difference"]["ci95"][1] < 0
-                ),
-            }
-        test = per_regime[regime]["flexid_vs_smith"]
-        log.info(
-            "%s: E_f no-comp %.3f, smith %.3f, shifted-ff %.3f, flexid %.3f, floor %.3f N; flexid vs smith %+.1f %% (p=%s)",
-            regime,
-            *(per_regime[regime]["controllers"][c]["force_rms_n"]["mean"] for c in CONTROLLERS),
-            100 * (test["relative_change"] or 0.0),
-            None if test["p_value"] is None else f"{test['p_value']:.3g}",
-        )
-    gate_clips = sum(row["gate_clips"] for row in curves)
+            rows[case.regime][controller].append(out["rows"][controller])
+        figure = out["figure"] or figure
+    jump_rows = rows.pop(evaluate.JUMP)
+    comparison = summary.compare(rows, jump_rows, best, cfg.residual_base, seed)
     metrics = {
         "controllers": list(CONTROLLERS),
-        "definitions": {
-            "force_rms_n": "RMS over the episode of |contact force − desired force| at the robot (N)",
-            "force_rms_contact_n": "the same from 1 s on: the contact made, tracking under delay (N)",
-            "render_rms_n": "RMS of |force the operator feels − contact force now| (the seed's E_f, N)",
-            "joint_rms_rad": "RMS of |q − nominal planned q| (rad)",
-            "energy_nm2s": "∫|τ|² dt of the applied joint torques (N·m²·s)",
-            "time_to_event_s": "time to divergence or torque saturation; the episode's length when neither",
-            "gap_closed": "(no_comp − controller) / (no_comp − floor), cell means",
-            "flexid_vs_smith": "paired t-test on force_rms_n over the same seeds: flexid − smith",
-            "flexid_vs_smith_contact": "the same on force_rms_contact_n",
-        },
+        "definitions": summary.DEFINITIONS,
         "trials_per_cell": cfg.trials,
-        "trace_trials": {r: v for r, v in trial_traces.items() if r == "trace"},
-        "trace_regime": "fit_delay.test_traces replayed (both ways half the measured round trip); "
-        "evaluation only, the policy trains on the synthetic regimes",
         "eval_duration_s": cfg.eval_duration_s,
-        "per_regime": per_regime,
-        "cells": cells,
-        "flexid_vs_smith": verdict,
+        "trace_trials": trace_trials if "trace" in cfg.regimes else {},
+        "operator": _operator(cfg),
+        "tuning": {
+            "force_loop_grid": grid,
+            "force_loop": {"proportional": gains.proportional, "integral_per_s": gains.integral_per_s},
+            "validation_render_rms_n": scores,
+            "best_classical_on_validation": best,
+            "residual_base": cfg.residual_base,
+            "residual_kept": kept,
+            "residual_in_force": keep,
+        },
+        **comparison,
         "training": {
             "episodes": {"pretrain": cfg.pretrain_episodes, "finetune": cfg.finetune_episodes},
-            "updates": agent.updates,
-            "final_return": {
-                p: [r["return"] for r in curves if r["phase"] == p][-1] for p in ("pretrain", "finetune")
-            },
-            "gate_clips": gate_clips,
-            "gate_clip_fraction": float(np.mean([r["gate_clip_fraction"] for r in curves])),
+            "updates": result.agent.updates,
+            "replay_fill": result.curves[-1]["replay_fill"],
+            "validation_checks": result.checks,
+            "kept_checkpoint_episode": result.kept_episode,
+            "converged": result.converged,
+            "converged_rule": f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of their best",
+            "gate_clip_fraction": float(np.mean([r["gate_clip_fraction"] for r in result.curves])),
+            "seconds": trained_s,
         },
         "delay_estimator": str(delay_model),
-        "seed_table": SEED_TABLE,
-        "seed_inconsistencies": SEED_INCONSISTENCIES,
+        "seed_table": summary.SEED_TABLE,
+        "seed_inconsistencies": summary.SEED_INCONSISTENCIES,
     }
+    metrics["seed_shaped_table"] = summary.seed_shaped_table(metrics)
+    _write_model(models_dir / "dqn", result, cfg, seed, delay_model, tuned)
+    plots.finetune_learning(plots_dir / "finetune_learning.png", result.curves)
+    time_s = np.arange(1, round(cfg.eval_duration_s * teleop.CONTROL_HZ) + 1) / teleop.CONTROL_HZ
+    title = f"rendered force error |f̂ − f| under {figure_regime} delay, {figure_task}, trial 0 (seed 000's Figure 1)"
+    plots.force_error_traces(plots_dir / "finetune_force_error.png", time_s, figure, title)
+    write_json(metrics_path, metrics)
+    log.info("the table (python -m pipeline.rl.table %s):\n%s", metrics_path, table.markdown(metrics))
+    log.info("finetune done in %.0f s (tuning and training %.0f s)", time.perf_counter() - started, trained_s)
+    return metrics
+
+
+def _write_model(
+    folder: Path, result: train.TrainResult, cfg: FinetuneParams, seed: int, delay_model: Path, tuned
+) -> None:
     from safetensors.torch import save_file
 
     config = {
@@ -219,6 +206,12 @@ def run(
             "dtype": "float64",
         },
         "action": "per joint, an increment of the torque correction; correction = clip(previous + increment, ±gate)",
+        "residual_over": tuned.base,
+        "force_loop_gains": {
+            "proportional": tuned.force_gains.proportional,
+            "integral_per_s": tuned.force_gains.integral_per_s,
+        },
+        "residual_in_force": tuned.keep_residual,
         "gate_nm": cfg.gate_nm,
         "decision_every_control_periods": cfg.action_every,
         "control_hz": teleop.CONTROL_HZ,
@@ -226,23 +219,12 @@ def run(
         "params": cfg.model_dump(),
         "seed": seed,
     }
-    with atomic_dir(models_dir / "dqn") as tmp:
-        state = {k: v.contiguous() for k, v in agent.online.state_dict().items()}
+    with atomic_dir(folder) as tmp:
+        state = {k: v.contiguous() for k, v in result.agent.online.state_dict().items()}
         save_file(state, str(tmp / "model.safetensors"))
         (tmp / "config.json").write_text(json.dumps(config, indent=2, ensure_ascii=False) + "\n")
-        (tmp / "curves.json").write_text(json.dumps(curves, indent=2) + "\n")
-    plots.finetune_learning(plots_dir / "finetune_learning.png", curves)
-    time_s = np.arange(1, round(cfg.eval_duration_s * teleop.CONTROL_HZ) + 1) / teleop.CONTROL_HZ
-    plots.force_error_traces(
-        plots_dir / "finetune_force_error.png",
-        time_s,
-        figure,
-        f"force error under {figure_regime} delay, {figure_task}, trial 0 (seed 000's Figure 1)",
-    )
-    write_json(metrics_path, metrics)
-    log.info("the table (python -m pipeline.rl.table %s):\n%s", metrics_path, table.markdown(metrics))
-    log.info("finetune done in %.0f s (training %.0f s)", time.perf_counter() - started, trained_s)
-    return metrics
+        (tmp / "curves.json").write_text(json.dumps(result.curves, indent=2) + "\n")
+        (tmp / "validation.json").write_text(json.dumps(result.checks, indent=2) + "\n")
 
 
 def main(

@@ -1,0 +1,119 @@
+"""finetune.json's comparison: per regime, every controller's means with bootstrap intervals; the paired
+tests (floor against no compensation first, then flexid against its base and against the regime's best
+classical controller, and the echo alignment against the estimate's), Holm-corrected together; the
+stability after the delay jump; and seed 000's table as printed, beside ours."""
+
+from __future__ import annotations
+
+from pipeline.rl import evaluate, stats
+
+# Seed 000's Section 6 as printed (its flexid rows per regime; the Smith baseline only under variable delay)
+SEED_TABLE = {
+    "flexid": {
+        "constant": {"render_rms_n": 0.32, "joint_rms_rad": 0.005, "energy_nm2s": 1.24, "stability_s": 12},
+        "variable": {"render_rms_n": 0.48, "joint_rms_rad": 0.008, "energy_nm2s": 1.39, "stability_s": 11},
+        "burst": {"render_rms_n": 0.60, "joint_rms_rad": 0.011, "energy_nm2s": 1.58, "stability_s": 10},
+    },
+    "smith": {"variable": {"render_rms_n": 0.68, "joint_rms_rad": 0.015, "energy_nm2s": 1.70}},
+}
+SEED_INCONSISTENCIES = [
+    "force error: the text claims 42 % less than the Smith predictor; its table gives (0.68 − 0.48) / 0.68 = 29 % "
+    "(42 % is 0.20 / 0.48, the difference over the smaller number)",
+    "trajectory error: the text claims 56 % better; the table gives (0.015 − 0.008) / 0.015 = 47 %",
+    "energy: the text says it rose by 10 %; the table shows 1.39 against 1.70 N·m²·s, 18 % less",
+    "'across all delay regimes': the Smith baseline is given only for the variable regime",
+    "trials: six per condition in Section 5.2, five in the commentary",
+    "stability: 'time until divergence' of 10-12 s while 'no divergence observed in any trial'",
+]
+DEFINITIONS = {
+    "render_rms_n": "E_f, the seed's: RMS over the episode of |f̂ − f|, the force rendered to the operator "
+    "against the true contact force now (N)",
+    "joint_rms_rad": "E_q: RMS of |q − q_des|, q_des the nominal trajectory (rad)",
+    "energy_nm2s": "∫|τ|² dt of the applied joint torques (N²·m²·s)",
+    "stability_s": "jump trials: time from a 10 → 300 ms one-way delay jump (at 1.5 s) to divergence, torque "
+    "saturation, the operator's command at its limit or the pressing force leaving (0, 20 N]; the time left "
+    "when none (s)",
+    "task_force_rms_n": "second metric, the task's: RMS of |contact force − desired force| at the robot (N)",
+    "task_force_rms_contact_n": "the same from 1 s on (N)",
+    "tests": "paired over the same seeds: a − b; mean with a percentile-bootstrap 95 % interval, Wilcoxon "
+    "signed-rank and sign-flip permutation p-values, p_holm = sign-flip p Holm-corrected over every test here",
+}
+
+
+def regime_tests(trials: dict[str, list[dict]], regime: str, base: str, best: str, seed: int) -> list[dict]:
+    wanted = [
+        ("floor", "no_comp", "render_rms_n"),
+        ("floor", "no_comp", "task_force_rms_contact_n"),
+        ("smith_echo", "smith", "render_rms_n"),
+        ("flexid", base, "render_rms_n"),
+    ]
+    if best != base:
+        wanted.append(("flexid", best, "render_rms_n"))
+    return [{"regime": regime, **evaluate.paired_test(trials, a, b, m, seed)} for a, b, m in wanted]
+
+
+def compare(
+    rows: dict[str, dict[str, list[dict]]],
+    jump_rows: dict[str, list[dict]],
+    best_classical: dict[str, str],
+    base: str,
+    seed: int,
+) -> dict:
+    """rows[regime][controller] = trials (every task, seed order); jump_rows[controller] = the jump trials."""
+    per_regime: dict = {}
+    tests: list[dict] = []
+    for regime, trials in rows.items():
+        best = best_classical.get(regime, best_classical["all"])
+        per_regime[regime] = {"controllers": evaluate.summarise(trials, seed), "best_classical": best}
+        tests += regime_tests(trials, regime, base, best, seed)
+    if jump_rows:
+        tests.append(
+            {"regime": evaluate.JUMP, **evaluate.paired_test(jump_rows, "flexid", base, "stability_s", seed)}
+        )
+    for test, p in zip(tests, stats.holm([t["p_sign_flip"] for t in tests]), strict=True):
+        test["p_holm"] = p
+        test["verdict"] = stats.verdict(test)
+    for regime in per_regime:
+        per_regime[regime]["tests"] = [t for t in tests if t["regime"] == regime]
+
+    def first(regime: str, a: str, b: str, metric: str = "render_rms_n") -> dict:
+        return next(t for t in tests if (t["regime"], t["a"], t["b"], t["metric"]) == (regime, a, b, metric))
+
+    findings = {
+        "floor_below_no_comp_every_regime": all(
+            (first(r, "floor", "no_comp")["ci95_bootstrap"] or [0, 0])[1] < 0 for r in rows
+        ),
+        "flexid_never_significantly_worse_than_base": all(
+            first(r, "flexid", base)["verdict"] != "higher" for r in rows
+        ),
+        "flexid_significantly_better_than_base": [
+            r for r in rows if first(r, "flexid", base)["verdict"] == "lower"
+        ],
+    }
+    return {
+        "per_regime": per_regime,
+        "stability_after_jump": evaluate.summarise(jump_rows, seed) if jump_rows else {},
+        "tests": tests,
+        "findings": findings,
+    }
+
+
+def seed_shaped_table(metrics: dict) -> dict:
+    """Per regime, seed 000's columns for every controller (E_f, E_q, energy, stability), seed's numbers beside."""
+    out: dict = {}
+    stability = metrics.get("stability_after_jump") or {}
+    for regime, block in metrics["per_regime"].items():
+        rows = {}
+        for name, s in block["controllers"].items():
+            rows[name] = {
+                "render_rms_n": s["render_rms_n"]["mean"],
+                "joint_rms_rad": s["joint_rms_rad"]["mean"],
+                "energy_nm2s": s["energy_nm2s"]["mean"],
+                "stability_s": (stability.get(name) or {}).get("stability_s", {}).get("mean"),
+            }
+        out[regime] = {
+            "measured": rows,
+            "seed_flexid": SEED_TABLE["flexid"].get(regime),
+            "seed_smith": SEED_TABLE["smith"].get(regime),
+        }
+    return out
