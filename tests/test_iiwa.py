@@ -132,3 +132,22 @@ def test_contour_is_3_m_at_half_a_metre_per_second():
     assert length == pytest.approx(3.0, rel=0.01)
     speed = np.linalg.norm(np.diff(path[:, 1:], axis=0), axis=1) * teleop.CONTROL_HZ
     assert np.median(speed[t[1:] > 1.0]) == pytest.approx(0.5, rel=1e-3)
+
+
+def test_contact_stiffness_is_the_wall_in_series_with_the_position_loop():
+    # the plant of the operator's force loop (pipeline.sim.teleop.operator_gain): a target 2 mm into the
+    # wall under rnea + PD settles at k_c·2 mm, k_c the wall in series with the loop's Cartesian stiffness
+    robot = iiwa.Iiwa(None, 0.0, iiwa.WALL)
+    q_cmd = robot.inverse_kinematics(np.array([0.602, 0.0, 0.55]), teleop.Q_HOME, 300)
+    robot.q = robot.inverse_kinematics(np.array([0.59, 0.0, 0.55]), teleop.Q_HOME, 300)
+    diag = np.diag(robot.mass_matrix(q_cmd))
+    kp, kd = diag * 25.0**2, diag * 2 * 25.0  # the teleop world's PD at its default 25 rad/s
+    for _ in range(3000):
+        robot.step(
+            robot.inverse_dynamics(q_cmd, np.zeros(7), np.zeros(7)) + kp * (q_cmd - robot.q) - kd * robot.qd
+        )
+    pressing = float(np.dot(robot.force_world, iiwa.WALL.normal))
+    stiffness = teleop.contact_stiffness_n_per_m(robot, q_cmd, kp, iiwa.WALL)
+    assert pressing == pytest.approx(stiffness * 0.002, rel=0.01)
+    # the position loop's compliance matters: the series stiffness is well below the wall's 5 kN/m alone
+    assert stiffness < 0.6 * iiwa.WALL.stiffness_n_per_m

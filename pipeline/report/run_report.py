@@ -337,25 +337,21 @@ def closed_loop(m: Metrics) -> Section:
 
 
 def teleoperation(m: Metrics) -> Section:
+    """Seed 000's table in its shape per regime (E_f = rendered against true force, E_q, energy, stability
+    after a 10 → 300 ms jump), the seed's claimed rows beside, and the Holm-corrected paired tests."""
     section = Section("Teleoperation under delay (seed 000's table)", anchor="teleop")
-    labels = {
-        "no_comp": "no compensation",
-        "smith": "Smith predictor",
-        "shifted_ff": "shifted feedforward",
-        "flexid": "flexid (feedforward + DQN)",
-        "floor": "zero-delay floor",
-    }
+    stability = m.get("finetune.stability_after_jump") or {}
     for regime, block in (m.get("finetune.per_regime") or {}).items():
         rows = []
         for name, c in (block.get("controllers") or {}).items():
             rows.append(
                 [
-                    labels.get(name, name),
-                    _mean_ci(c.get("force_rms_n"), "N"),
+                    name,
+                    _mean_ci(c.get("render_rms_n"), "N"),
                     _mean_ci(c.get("joint_rms_rad"), "rad"),
-                    _mean_ci(c.get("energy_nm2s"), "N·m²·s"),
-                    show(c.get("diverged_fraction")),
-                    show(c.get("saturated_fraction")),
+                    _mean_ci(c.get("energy_nm2s"), "N²·m²·s"),
+                    _mean_ci((stability.get(name) or {}).get("stability_s"), "s"),
+                    _mean_ci(c.get("task_force_rms_contact_n"), "N"),
                 ]
             )
         seed = SEED_000["dqn"].get(regime)
@@ -382,25 +378,33 @@ def teleoperation(m: Metrics) -> Section:
                     "-",
                 ]
             )
-        versus = block.get("flexid_vs_smith") or {}
+        tests = [
+            f"{t['a']} − {t['b']} ({t['metric']}): {show(t.get('mean_difference'))} "
+            f"{show(t.get('ci95_bootstrap'))}, Holm p = {show(t.get('p_holm'))} ({t.get('verdict')})"
+            for t in block.get("tests") or []
+        ]
         section.add(
             Table(
-                ["controller", "force error E_f", "joint error E_q", "energy", "diverged", "saturated"],
+                [
+                    "controller",
+                    "E_f (rendered vs true)",
+                    "E_q",
+                    "energy",
+                    "stability after jump",
+                    "task force error",
+                ],
                 rows,
-                f"{regime} delay: mean [95 %] over seeded trials on randomised robots never trained on",
+                f"{regime} delay: mean [95 % bootstrap] over seeded trials on randomised robots never trained on; "
+                f"best classical on validation: {show(block.get('best_classical'))}",
             ),
-            Para(
-                f"flexid − Smith ({show(versus.get('metric'))}, paired over the same seeds): "
-                f"{show((versus.get('difference') or {}).get('mean'))} {show((versus.get('difference') or {}).get('ci95'))}, "
-                f"p = {show(versus.get('p_value'))}."
-            ),
+            Para("Paired tests (sign-flip, Holm-corrected over the stage): " + "; ".join(tests) + "."),
         )
     for item in m.get("finetune.seed_inconsistencies") or []:
         section.add(Para("Seed 000: " + str(item)))
     section.add(
         Figure(
             Path("reports/plots/finetune_force_error.png"),
-            "Force error over time under variable delay (seed 000's Figure 1)",
+            "Rendered force error |f̂ − f| over time under variable delay (seed 000's Figure 1)",
         )
     )
     return section
