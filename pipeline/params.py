@@ -886,8 +886,8 @@ class OperatorParams(Strict):
 class ForceLoopGridParams(Strict):
     """The robot-side force loop's gains tried on the tuning seeds (every pair; the lowest mean E_f wins)."""
 
-    proportional: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 0.5, 1.0, 2.0]
-    integral_per_s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 10.0]
+    proportional: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 1.0, 2.0, 4.0]
+    integral_per_s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 10.0, 30.0]
 
 
 ResidualBase = Literal["no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force"]
@@ -901,7 +901,7 @@ class FinetuneParams(Strict):
 
     operator: OperatorParams = OperatorParams()
     force_loop: ForceLoopGridParams = ForceLoopGridParams()
-    residual_base: ResidualBase = "smith_echo"  # flexid's base (the stage reports the best on validation)
+    residual_base: ResidualBase = "smith_echo_force"  # flexid's base (the stage reports the best on validation)
     tune_trials: Annotated[int, Field(ge=1, le=100)] = 1  # per task and training regime, for the force loop
     validation_trials: Annotated[int, Field(ge=1, le=100)] = 1  # per task and training regime
     validate_every: Annotated[int, Field(ge=0)] = 15  # training episodes between validation checks (0: none)

@@ -226,6 +226,30 @@ def evaluate_cases(
     )
 
 
+def test_cases(cfg: FinetuneParams, seed: int, traces: dict) -> tuple[list[EvalCase], dict]:
+    """The test cases (regime × task × trial, then the jump trials) and where the trace trials start."""
+    names = list(traces)
+    cases, trace_trials = [], {t: [] for t in cfg.tasks}
+    for ri, regime in enumerate(cfg.regimes):
+        for ti, task in enumerate(cfg.tasks):
+            for k in range(cfg.trials):
+                name, start_s = None, 0.0
+                if regime == "trace":
+                    # as teleop-sim: the trials take the traces in turn, each from a seeded point of the trace
+                    name = names[(ti * cfg.trials + k) % len(names)]
+                    pick = np.random.default_rng([seed, train.STREAM, EVAL_PHASE, 1000 + ri, ti, k])
+                    room = (
+                        traces[name].send_s[-1] - cfg.eval_duration_s - float(traces[name].rtt_s.max()) - 2.0
+                    )
+                    start_s = float(pick.uniform(0, max(room, 0.0)))
+                    trace_trials[task].append({"trace": name, "start_s": start_s})
+                cases.append(EvalCase(ri, regime, ti, task, k, name, start_s))
+    jump_index = len(cfg.regimes)
+    for ti, task in enumerate(cfg.tasks):
+        cases += [EvalCase(jump_index, JUMP, ti, task, k) for k in range(cfg.jump_trials)]
+    return cases, trace_trials
+
+
 def mean_ci(values: list[float], seed: int) -> dict:
     x = np.asarray(values, dtype=float)
     return {"mean": float(np.mean(x)), "ci95": stats.bootstrap_mean_ci(x, seed), "n": len(x)}

@@ -5,7 +5,13 @@ stability after the delay jump; and seed 000's table as printed, beside ours."""
 
 from __future__ import annotations
 
-from pipeline.rl import evaluate, stats
+from dataclasses import replace
+
+import numpy as np
+
+from pipeline.params import FinetuneParams
+from pipeline.rl import evaluate, stats, train
+from pipeline.sim import teleop
 
 # Seed 000's Section 6 as printed (its flexid rows per regime; the Smith baseline only under variable delay)
 SEED_TABLE = {
@@ -115,5 +121,22 @@ def seed_shaped_table(metrics: dict) -> dict:
             "measured": rows,
             "seed_flexid": SEED_TABLE["flexid"].get(regime),
             "seed_smith": SEED_TABLE["smith"].get(regime),
+        }
+    return out
+
+
+def operator_loop(cfg: FinetuneParams) -> dict:
+    """The benchmark operator's derived gain and crossover per task, and the round trip that uses up its margin."""
+    out = {"bandwidth_hz": cfg.operator.bandwidth_hz, "phase_margin_deg": cfg.operator.phase_margin_deg}
+    for task in cfg.tasks:
+        world = teleop.Teleop(
+            replace(train.teleop_config(cfg, 0.2, ""), task=task, randomise=0.0, zero_delay=True),
+            np.random.default_rng(0),
+        )
+        crossover = world.operator_crossover_rad_s
+        out[task] = {
+            "gain_m_per_ns": world.operator.gain_m_per_ns,
+            "crossover_rad_s": crossover,
+            "round_trip_at_zero_margin_ms": 1e3 * np.deg2rad(cfg.operator.phase_margin_deg) / crossover,
         }
     return out

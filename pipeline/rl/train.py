@@ -16,12 +16,15 @@ the previous updates left, and draws from the one exploration generator and epsi
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from pipeline.fsutil import atomic_dir
 from pipeline.params import FinetuneParams
 from pipeline.rl.dqn import BranchingDQN, EpsilonSchedule, PolicySpec, ReplayBuffer
 from pipeline.rl.env import NO_FORCE_GAINS, OBS_DIM, FinetuneEnv, ForceGains
@@ -188,3 +191,51 @@ def train(
             max(tail) - min(tail)
         ) <= cfg.converged_tolerance * max(min(tail), 1e-12)
     return TrainResult(agent, curves, checks, kept, converged)
+
+
+def write_model(
+    folder: Path,
+    result: TrainResult,
+    cfg: FinetuneParams,
+    seed: int,
+    delay_model: str,
+    tuned,
+    created_by: str,
+) -> None:
+    """models/dqn: the kept weights (safetensors), config.json (what export and the card read: architecture,
+    gate, decision period, the base it corrects and the force loop's gains), the learning curves and the
+    validation checks."""
+    from safetensors.torch import save_file
+
+    config = {
+        "kind": "branching_dueling_double_dqn",
+        "created_by": created_by,
+        "reference": "Tavakoli, Pardo & Kormushev, Action Branching Architectures for Deep RL, AAAI 2018",
+        "architecture": {
+            "obs_dim": OBS_DIM,
+            "observation": "q, q̇, 10·(target − q), 0.1·(force − desired), 10·delay estimate (s), correction/gate",
+            "branches": iiwa.N_JOINTS,
+            "levels_nm": cfg.levels_nm,
+            "hidden": cfg.hidden,
+            "dtype": "float64",
+        },
+        "action": "per joint, an increment of the torque correction; correction = clip(previous + increment, ±gate)",
+        "residual_over": tuned.base,
+        "force_loop_gains": {
+            "proportional": tuned.force_gains.proportional,
+            "integral_per_s": tuned.force_gains.integral_per_s,
+        },
+        "residual_in_force": tuned.keep_residual,
+        "gate_nm": cfg.gate_nm,
+        "decision_every_control_periods": cfg.action_every,
+        "control_hz": teleop.CONTROL_HZ,
+        "delay_estimator": delay_model,
+        "params": cfg.model_dump(),
+        "seed": seed,
+    }
+    with atomic_dir(folder) as tmp:
+        state = {k: v.contiguous() for k, v in result.agent.online.state_dict().items()}
+        save_file(state, str(tmp / "model.safetensors"))
+        (tmp / "config.json").write_text(json.dumps(config, indent=2, ensure_ascii=False) + "\n")
+        (tmp / "curves.json").write_text(json.dumps(result.curves, indent=2) + "\n")
+        (tmp / "validation.json").write_text(json.dumps(result.checks, indent=2) + "\n")

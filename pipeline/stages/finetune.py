@@ -11,7 +11,6 @@ each training episode acts with the network the updates before it left."""
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import replace
@@ -21,57 +20,16 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.errors import ParamsError
-from pipeline.fsutil import atomic_dir, write_json
+from pipeline.fsutil import write_json
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import FinetuneParams, Params, load_params
+from pipeline.params import Params, load_params
 from pipeline.report import plots
 from pipeline.rl import evaluate, summary, table, train, tune
-from pipeline.rl.env import CONTROLLERS, DEPLOYABLE, OBS_DIM
+from pipeline.rl.env import CONTROLLERS, DEPLOYABLE
 from pipeline.rl.estimator import EstimatorSpec
-from pipeline.sim import iiwa, rtt_traces, teleop
+from pipeline.sim import rtt_traces, teleop
 
 log = logging.getLogger("flexid.finetune")
-
-
-def _cases(cfg: FinetuneParams, seed: int, traces: dict) -> tuple[list[evaluate.EvalCase], dict]:
-    """The test cases (regime × task × trial, then the jump trials) and where the trace trials start."""
-    names = list(traces)
-    cases, trace_trials = [], {t: [] for t in cfg.tasks}
-    for ri, regime in enumerate(cfg.regimes):
-        for ti, task in enumerate(cfg.tasks):
-            for k in range(cfg.trials):
-                name, start_s = None, 0.0
-                if regime == "trace":
-                    # as teleop-sim: the trials take the traces in turn, each from a seeded point of the trace
-                    name = names[(ti * cfg.trials + k) % len(names)]
-                    pick = np.random.default_rng([seed, train.STREAM, evaluate.EVAL_PHASE, 1000 + ri, ti, k])
-                    room = (
-                        traces[name].send_s[-1] - cfg.eval_duration_s - float(traces[name].rtt_s.max()) - 2.0
-                    )
-                    start_s = float(pick.uniform(0, max(room, 0.0)))
-                    trace_trials[task].append({"trace": name, "start_s": start_s})
-                cases.append(evaluate.EvalCase(ri, regime, ti, task, k, name, start_s))
-    jump_index = len(cfg.regimes)
-    for ti, task in enumerate(cfg.tasks):
-        cases += [evaluate.EvalCase(jump_index, evaluate.JUMP, ti, task, k) for k in range(cfg.jump_trials)]
-    return cases, trace_trials
-
-
-def _operator(cfg: FinetuneParams) -> dict:
-    """The benchmark operator's derived gain and crossover per task, and the round trip that uses up its margin."""
-    out = {"bandwidth_hz": cfg.operator.bandwidth_hz, "phase_margin_deg": cfg.operator.phase_margin_deg}
-    for task in cfg.tasks:
-        world = teleop.Teleop(
-            replace(train.teleop_config(cfg, 0.2, ""), task=task, randomise=0.0, zero_delay=True),
-            np.random.default_rng(0),
-        )
-        crossover = world.operator_crossover_rad_s
-        out[task] = {
-            "gain_m_per_ns": world.operator.gain_m_per_ns,
-            "crossover_rad_s": crossover,
-            "round_trip_at_zero_margin_ms": 1e3 * np.deg2rad(cfg.operator.phase_margin_deg) / crossover,
-        }
-    return out
 
 
 def run(
@@ -122,7 +80,7 @@ def run(
     # the trace regime replays fit-delay's held-out test traces (never seen by the estimator's training)
     test_traces = params.fit_delay.test_traces if "trace" in cfg.regimes and params.fit_delay else []
     traces = {name: rtt_traces.load(Path(trace_dir), name) for name in test_traces}
-    cases, trace_trials = _cases(cfg, seed, traces)
+    cases, trace_trials = evaluate.test_cases(cfg, seed, traces)
     figure_regime = "variable" if "variable" in cfg.regimes else cfg.regimes[0]
     figure_task = "contour" if "contour" in cfg.tasks else cfg.tasks[0]
     setup = evaluate.EvalSetup(
@@ -150,7 +108,7 @@ def run(
         "trials_per_cell": cfg.trials,
         "eval_duration_s": cfg.eval_duration_s,
         "trace_trials": trace_trials if "trace" in cfg.regimes else {},
-        "operator": _operator(cfg),
+        "operator": summary.operator_loop(cfg),
         "tuning": {
             "force_loop_grid": grid,
             "force_loop": {"proportional": gains.proportional, "integral_per_s": gains.integral_per_s},
@@ -177,7 +135,9 @@ def run(
         "seed_inconsistencies": summary.SEED_INCONSISTENCIES,
     }
     metrics["seed_shaped_table"] = summary.seed_shaped_table(metrics)
-    _write_model(models_dir / "dqn", result, cfg, seed, delay_model, tuned)
+    train.write_model(
+        models_dir / "dqn", result, cfg, seed, str(delay_model), tuned, f"flexid {__version__} finetune"
+    )
     plots.finetune_learning(plots_dir / "finetune_learning.png", result.curves)
     time_s = np.arange(1, round(cfg.eval_duration_s * teleop.CONTROL_HZ) + 1) / teleop.CONTROL_HZ
     title = f"rendered force error |f̂ − f| under {figure_regime} delay, {figure_task}, trial 0 (seed 000's Figure 1)"
@@ -186,45 +146,6 @@ def run(
     log.info("the table (python -m pipeline.rl.table %s):\n%s", metrics_path, table.markdown(metrics))
     log.info("finetune done in %.0f s (tuning and training %.0f s)", time.perf_counter() - started, trained_s)
     return metrics
-
-
-def _write_model(
-    folder: Path, result: train.TrainResult, cfg: FinetuneParams, seed: int, delay_model: Path, tuned
-) -> None:
-    from safetensors.torch import save_file
-
-    config = {
-        "kind": "branching_dueling_double_dqn",
-        "created_by": f"flexid {__version__} finetune",
-        "reference": "Tavakoli, Pardo & Kormushev, Action Branching Architectures for Deep RL, AAAI 2018",
-        "architecture": {
-            "obs_dim": OBS_DIM,
-            "observation": "q, q̇, 10·(target − q), 0.1·(force − desired), 10·delay estimate (s), correction/gate",
-            "branches": iiwa.N_JOINTS,
-            "levels_nm": cfg.levels_nm,
-            "hidden": cfg.hidden,
-            "dtype": "float64",
-        },
-        "action": "per joint, an increment of the torque correction; correction = clip(previous + increment, ±gate)",
-        "residual_over": tuned.base,
-        "force_loop_gains": {
-            "proportional": tuned.force_gains.proportional,
-            "integral_per_s": tuned.force_gains.integral_per_s,
-        },
-        "residual_in_force": tuned.keep_residual,
-        "gate_nm": cfg.gate_nm,
-        "decision_every_control_periods": cfg.action_every,
-        "control_hz": teleop.CONTROL_HZ,
-        "delay_estimator": str(delay_model),
-        "params": cfg.model_dump(),
-        "seed": seed,
-    }
-    with atomic_dir(folder) as tmp:
-        state = {k: v.contiguous() for k, v in result.agent.online.state_dict().items()}
-        save_file(state, str(tmp / "model.safetensors"))
-        (tmp / "config.json").write_text(json.dumps(config, indent=2, ensure_ascii=False) + "\n")
-        (tmp / "curves.json").write_text(json.dumps(result.curves, indent=2) + "\n")
-        (tmp / "validation.json").write_text(json.dumps(result.checks, indent=2) + "\n")
 
 
 def main(
