@@ -289,8 +289,8 @@ finetune:                      # seed 000's DQN (stage finetune)
     bandwidth_hz: 2.0          # Brooks 1990: 1-2 Hz for unexpected signals
     phase_margin_deg: 60.0     # of the zero-delay force loop
   force_loop:                  # robot-side force loop gains tried on the tuning seeds (lowest E_f wins)
-    proportional: [0.0, 1.0, 2.0, 4.0]
-    integral_per_s: [0.0, 10.0, 30.0]
+    proportional: [0.0, 2.0, 8.0, 32.0]
+    integral_per_s: [0.0, 30.0, 100.0]
   residual_base: smith_echo_force   # flexid's base: the best classical on validation seeds (a smaller run's)
   tune_trials: 1               # per task and training regime
   validation_trials: 1         # per task and training regime

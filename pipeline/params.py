@@ -886,8 +886,8 @@ class OperatorParams(Strict):
 class ForceLoopGridParams(Strict):
     """The robot-side force loop's gains tried on the tuning seeds (every pair; the lowest mean E_f wins)."""
 
-    proportional: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 1.0, 2.0, 4.0]
-    integral_per_s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 10.0, 30.0]
+    proportional: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 2.0, 8.0, 32.0]
+    integral_per_s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 30.0, 100.0]
 
 
 ResidualBase = Literal["no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force"]
