@@ -291,7 +291,7 @@ finetune:                      # seed 000's DQN (stage finetune)
   force_loop:                  # robot-side force loop gains tried on the tuning seeds (lowest E_f wins)
     proportional: [0.0, 2.0, 8.0, 32.0]
     integral_per_s: [0.0, 30.0, 100.0]
-  residual_base: smith_echo_force   # flexid's base: the best classical on validation seeds (a smaller run's)
+  residual_base: smith         # flexid's base: the best classical on the validation seeds (the stage checks it)
   tune_trials: 1               # per task and training regime
   validation_trials: 1         # per task and training regime
   validate_every: 15           # training episodes between validation checks (the kept checkpoint is the best)

@@ -901,7 +901,7 @@ class FinetuneParams(Strict):
 
     operator: OperatorParams = OperatorParams()
     force_loop: ForceLoopGridParams = ForceLoopGridParams()
-    residual_base: ResidualBase = "smith_echo_force"  # flexid's base (the stage reports the best on validation)
+    residual_base: ResidualBase = "smith"  # flexid's base (the stage reports the best on validation)
     tune_trials: Annotated[int, Field(ge=1, le=100)] = 1  # per task and training regime, for the force loop
     validation_trials: Annotated[int, Field(ge=1, le=100)] = 1  # per task and training regime
     validate_every: Annotated[int, Field(ge=0)] = 15  # training episodes between validation checks (0: none)

@@ -59,6 +59,12 @@ def run(
     scores = tune.score_controllers(cfg, seed, estimator, tuned, DEPLOYABLE)
     best = {r: min(DEPLOYABLE, key=lambda c, r=r: scores[c][r]) for r in [*cfg.train_regimes, "all"]}
     log.info("best classical on validation seeds: %s (flexid's base: %s)", best, cfg.residual_base)
+    if best["all"] != cfg.residual_base:
+        log.warning(
+            "finetune.residual_base %s is not the best classical on validation (%s)",
+            cfg.residual_base,
+            best["all"],
+        )
 
     result = train.train(
         cfg,
@@ -115,6 +121,7 @@ def run(
             "validation_render_rms_n": scores,
             "best_classical_on_validation": best,
             "residual_base": cfg.residual_base,
+            "residual_base_is_best_on_validation": best["all"] == cfg.residual_base,
             "residual_kept": kept,
             "residual_in_force": keep,
         },
