@@ -7,8 +7,8 @@
 - The best classical controller (`score_controllers`): every deployable controller on the validation seeds
   (phase 4), per training regime; the lowest mean E_f.
 - Whether the residual is kept in a regime (`keep_residual`): flexid's greedy policy against its base on the
-  validation seeds and on the training episodes' seeds of that regime (the same trials for both); kept
-  where both mean differences are below zero.
+  validation seeds and on seeds of the training stream (phase 1, the fine-tuning phase's branch; the same
+  trials for both controllers); kept where both mean differences are below zero.
 """
 
 from __future__ import annotations
@@ -128,8 +128,8 @@ def validation_score(
 def keep_residual(
     cfg: FinetuneParams, seed: int, estimator: OnlineEstimator, tuned: evaluate.Tuned, policy: PolicySpec
 ) -> dict[str, dict]:
-    """Per training regime: flexid − base E_f on the validation seeds and on training seeds; kept where both
-    are below zero. The trace and jump regimes have no training episodes: kept there only where kept in
+    """Per training regime: flexid − base E_f on the validation seeds and on training-stream seeds; kept where
+    both are below zero. The trace and jump regimes have no training episodes: kept there only where kept in
     every training regime."""
     out: dict[str, dict] = {}
     for phase in ("validate", "finetune"):
