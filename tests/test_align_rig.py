@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.align import xcorr
+from pipeline.align import joints, xcorr
 from pipeline.lerobot_io import reader
 from pipeline.params import AlignParams, ExcitationParams, effective_rig
 from pipeline.sim import flexarm, sensors, trajectories
@@ -186,7 +186,7 @@ def _real_delays(default_raw, tmp_path, streams, **section):
     dataset = reader.open_dataset(tmp_path / "ds")
     cols = reader.columns(dataset, ["action", "observation.state"])
     names = dataset.features["observation.state"]["names"]
-    return align.joint_delays(
+    return joints.joint_delays(
         cols,
         reader.episode_slices(dataset),
         names,

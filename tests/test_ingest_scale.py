@@ -13,6 +13,7 @@ import pytest
 
 from pipeline.bench import scale_ingest
 from pipeline.errors import IngestError, ParamsError
+from pipeline.ingestion import items as ingest_items
 from pipeline.params import parse_params
 from pipeline.sim import rawlog
 from pipeline.stages import ingest
@@ -93,7 +94,7 @@ def test_a_segmented_log_gives_the_whole_logs_frames(tmp_path):
 def test_segments_follow_the_logs_own_frame_grid(tmp_path):
     raw = tmp_path / "raw"
     _log(raw, "long", 40.0)
-    items = ingest.plan(_params(raw, segment_s=15.0).ingest)
+    items = ingest_items.plan(_params(raw, segment_s=15.0).ingest)
     # 40 s in 15 s segments: two of 1500 frames, the remaining 10 s in a third (last: 0.5 to 1.5 segments)
     assert [(i.name, i.first_frame, i.stop_frame) for i in items] == [
         ("long_0", 0, 1500),

@@ -107,3 +107,15 @@ def prior(joint: str, path: tuple[int, ...], links: list[LinkParams], frequency_
             }
         )
     return Prior(joint, frequency_hz, total, torsional, rows, quasi_static, SEED_PRIORS_S.get(joint))
+
+
+# what align.json says about the seed's equations and, where the links move quasi-statically, the priors
+SEED_EQUATION_NOTES = (
+    "seed eq. 10 uses E for torsional waves: the torsional speed is sqrt(G/ρ) (sqrt(E/ρ) is the bar speed)",
+    "seed eq. 11, sqrt(EI/(ρA)), has units m²/s: bending waves are dispersive, c_p = sqrt(ω)(EI/ρA)^¼, "
+    "c_g = 2 c_p; priors here are group delays at each joint's dominant command frequency",
+)
+QUASI_STATIC_NOTE = (
+    "at these frequencies a bending wavelength is far longer than the links: they move quasi-statically, so "
+    "the wave prior is not a delay the data can show; the measured lag is the servo's"
+)

@@ -159,9 +159,10 @@ def kuka_rows(real_dir: Path) -> dict | None:
     maps it. None when the shared recordings are not there."""
     import tempfile
 
+    from pipeline.align.joints import joint_delays
     from pipeline.lerobot_io import reader
     from pipeline.params import AlignParams, parse_params
-    from pipeline.stages import align, ingest
+    from pipeline.stages import ingest
 
     if not (real_dir / "kuka_kr300" / "recorded_FF_A_08ms.mat").is_file():
         return None
@@ -192,7 +193,7 @@ def kuka_rows(real_dir: Path) -> dict | None:
         ingest.run(params, Path(tmp) / "ds", Path(tmp) / "i.json")
         dataset = reader.open_dataset(Path(tmp) / "ds")
         cols = reader.columns(dataset, ["action", "observation.state"])
-        delays = align.joint_delays(cols, reader.episode_slices(dataset), axes, settings, dataset.fps, 0)
+        delays = joint_delays(cols, reader.episode_slices(dataset), axes, settings, dataset.fps, 0)
     keep = ("delay_s", "ci_s", "bootstrap_ci_s", "peak_corr", "consistency", "no_reliable_estimate")
     return {
         "recording": str(real_dir / "kuka_kr300" / "recorded_FF_A_08ms.mat"),

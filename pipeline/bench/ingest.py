@@ -72,9 +72,10 @@ def ros1_rows(path: Path, topic: str, field: str, repeat: int) -> list[dict]:
 
 def write_rate(params_path: Path, min_frames: int = 5000) -> dict:
     """Frames/s read + resampled by ingest, and frames/s written by lerobot (episodes repeated to min_frames)."""
+    from pipeline.ingestion import items, spill
     from pipeline.lerobot_io import writer
     from pipeline.params import load_params
-    from pipeline.stages import ingest, simulate
+    from pipeline.stages import simulate
 
     params = load_params(params_path)
     with tempfile.TemporaryDirectory() as tmp:
@@ -82,18 +83,18 @@ def write_rate(params_path: Path, min_frames: int = 5000) -> dict:
         simulate.run(params, root / "raw", root / "s.json", root / "p")
         section = params.ingest.model_copy(update={"episodes_dir": str(root / "raw")})
         start = time.perf_counter()
-        prepared = [ingest.prepare_item(section, item) for item in ingest.plan(section)]
+        prepared = [items.prepare_item(section, item) for item in items.plan(section)]
         read_s = time.perf_counter() - start
         read_frames = sum(len(e.frame_time_s) for e in prepared)
         repeats = max(1, -(-min_frames // read_frames))
         episodes = prepared * repeats
-        features, flagged = ingest.build_features([ingest.summary_of(e) for e in episodes])
+        features, flagged = spill.build_features([spill.summary_of(e) for e in episodes])
         written = writer.write(
             root / "ds",
             section.repo_id,
             section.fps,
             features,
-            ingest.episodes_for_writer(episodes, flagged),
+            spill.episodes_for_writer(episodes, flagged),
             section.task,
             section.robot_type,
             {},

@@ -1,0 +1,105 @@
+"""One episode's streams checked, converted into SI units and resampled onto its frame grid (the one time
+base every dataset has): what `pipeline.sources` makes of one recorded run.
+
+Every check of a stream runs here (clock going backwards or jumping, a second clock, a rate far from the
+declared one, then the values' plausibility in `convert.stream_to_si`), so that a segment of a long recording
+is checked exactly as a whole episode is. Video frames are taken as instants (the latest frame at or before
+each frame time), every other stream is resampled by `resample.resample` (anti-aliased decimation or
+interpolation, never across a gap longer than `ingest.max_gap_s`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.errors import IngestError
+from pipeline.params import IngestParams, StreamSpec
+from pipeline.sources import checks, resample
+from pipeline.sources.convert import stream_to_si
+from pipeline.sources.stream import Stream, check_stream
+from pipeline.sources.video import VideoStream
+
+
+@dataclass
+class Prepared:
+    """One episode on the frame grid: resampled features, their validity, and what was done to each."""
+
+    name: str
+    frame_time_s: np.ndarray
+    values: dict[str, np.ndarray]
+    valid: dict[str, np.ndarray]
+    names: dict[str, list[str]]
+    report: dict[str, dict]
+    sources: list[str]
+    start_time_s: float  # the first frame on the reference stream's clock (seconds since the epoch for ROS)
+    start_after_reference_s: float  # the first frame after the reference stream's first sample
+    phase_s: dict[str, float] = field(default_factory=dict)  # wall time of read_decode and resample (logged)
+
+
+def _video_frames(stream: VideoStream, frame_time_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The latest video frame at or before each dataset frame (a camera frame is an instant, not a level)."""
+    t = stream.shifted()
+    index = np.searchsorted(t, frame_time_s + 1e-9, side="right") - 1
+    period = float(np.median(np.diff(t))) if len(t) > 1 else np.inf
+    valid = (index >= 0) & (frame_time_s <= t[-1] + period)
+    return stream.frames[np.clip(index, 0, len(t) - 1)], valid
+
+
+def prepare_episode(
+    name: str,
+    streams: list[Stream],
+    specs: list[StreamSpec],
+    ingest: IngestParams,
+    origin_s: float | None = None,
+    first_frame: int | None = None,
+    stop_frame: int | None = None,
+) -> Prepared:
+    """Check, convert and resample one episode's streams onto its frame grid. A segment of a long recording
+    gives the recording's `origin_s` and its frames [first_frame, stop_frame): its grid is the recording's."""
+    by_feature = {}
+    for stream, spec in zip(streams, specs, strict=True):
+        check_stream(stream, ingest.clock_jump_s)
+        checks.check_one_clock(stream, ingest.clock_jump_s)
+        if not isinstance(stream, VideoStream):
+            checks.check_rate(stream, ingest.fps)
+        by_feature[spec.feature] = stream_to_si(stream, spec)
+    reference = by_feature[ingest.reference]
+    origin = float(reference.shifted()[0]) if origin_s is None else origin_s
+    # gaps and the first frame are stated from the episode's start: a segment's own first frame time
+    start = origin if first_frame is None else origin + first_frame / ingest.fps
+    try:
+        grid = resample.frame_grid(list(by_feature.values()), ingest.fps, origin, first_frame, stop_frame)
+    except ValueError as error:
+        raise IngestError(f"episode {name}: {error}") from None
+    if len(grid) < 2:
+        raise IngestError(f"episode {name}: the streams overlap for less than two frames")
+    checks.check_frames(name, len(grid), ingest.fps)
+    values, valid, names, report = {}, {}, {}, {}
+    for feature, stream in by_feature.items():
+        entry = {
+            "source": stream.source,
+            "field": stream.field,
+            "unit": stream.unit,
+            "samples": len(stream.time_s),
+            "native_rate_hz": round(stream.native_rate_hz, 4),
+            "clock_offset_s": stream.clock_offset_s,
+        }
+        if isinstance(stream, VideoStream):
+            values[feature], valid[feature] = _video_frames(stream, grid)
+            entry["method"] = "latest frame at or before each frame time"
+            entry["gaps"] = []
+        else:
+            out = resample.resample(stream, grid, ingest.fps, ingest.max_gap_s, ingest.anti_alias)
+            values[feature], valid[feature] = out.values, out.valid
+            entry["method"] = out.method
+            entry["gaps"] = [[round(a - start, 6), round(b - start, 6)] for a, b in out.gaps_s]
+            entry["short_gaps_interpolated"] = out.short_gaps
+        entry["invalid_frames"] = int((~valid[feature]).sum())
+        entry["notes"] = stream.notes
+        entry["warnings"] = stream.warnings
+        names[feature] = stream.names
+        report[feature] = entry
+    sources = sorted({s.source for s in by_feature.values()})
+    return Prepared(name, grid, values, valid, names, report, sources, float(grid[0]), float(grid[0] - start))
