@@ -18,6 +18,7 @@ from safetensors.torch import load_file, save_file
 
 from pipeline.artifacts import closed_loop, gate, modules, writer
 from pipeline.artifacts import metadata as meta
+from pipeline.artifacts.held_back import held_back_rows
 from pipeline.artifacts.standalone import Artifact, ArtifactError, verify
 from pipeline.errors import FlexidError
 from pipeline.fsutil import MARKER, OutputError
@@ -357,7 +358,7 @@ def test_held_back_rows_are_the_rows_fit_tested_on(exported, name):
     root, _, _ = exported
     folder = root / "models" / name
     net, config = nn_export.load(folder)
-    rows, source = export.held_back_rows(root / "aligned", config, folder)
+    rows, source = held_back_rows(root / "aligned", config, folder)
     split = config["split"]
     assert len(rows.x) == split["rows"]["test"] > 0
     if split["scheme"] == "episode":
@@ -379,9 +380,9 @@ def test_held_back_rows_refuse_a_split_that_does_not_rebuild(exported, tmp_path)
     split = config["split"]
     wrong = {**config, "split": {**split, "rows": {**split["rows"], "test": split["rows"]["test"] + 1}}}
     with pytest.raises(FlexidError, match=r"split\.rows\.test is \d+ but"):
-        export.held_back_rows(root / "aligned", wrong, tmp_path)
+        held_back_rows(root / "aligned", wrong, tmp_path)
     with pytest.raises(FlexidError, match="no split recorded"):
-        export.held_back_rows(root / "aligned", {k: v for k, v in config.items() if k != "split"}, tmp_path)
+        held_back_rows(root / "aligned", {k: v for k, v in config.items() if k != "split"}, tmp_path)
 
 
 def test_export_output_carries_its_marker_and_a_foreign_folder_is_refused(exported, tmp_path):
