@@ -18,21 +18,22 @@ from pipeline.align import wave, xcorr
 from pipeline.parallel import SERIAL, Workers
 from pipeline.params import AlignParams, LinkParams
 
+# the align section's fields that xcorr.Settings takes under the same name
+SETTINGS_FIELDS = (
+    "min_peak_corr",
+    "max_ci_s",
+    "ambiguity_ratio",
+    "prewhiten",
+    "ar_order",
+    "bootstrap",
+    "block_s",
+)
+
 
 def settings_for(align: AlignParams, window_s: tuple[float, float], seed: int) -> xcorr.Settings:
     """The cross-correlation settings of the align section, over the lag window `window_s`."""
-    return xcorr.Settings(
-        window_s=window_s,
-        min_peak_corr=align.min_peak_corr,
-        max_ci_s=align.max_ci_s,
-        ambiguity_ratio=align.ambiguity_ratio,
-        prewhiten=align.prewhiten,
-        ar_order=align.ar_order,
-        bootstrap=align.bootstrap,
-        block_s=align.block_s,
-        seed=seed,
-        windows=align.consistency_windows,
-    )
+    shared = {name: getattr(align, name) for name in SETTINGS_FIELDS}
+    return xcorr.Settings(window_s=window_s, seed=seed, windows=align.consistency_windows, **shared)
 
 
 def describe_method(align: AlignParams) -> str:

@@ -23,7 +23,7 @@ import numpy as np
 
 from pipeline.errors import FlexidError
 from pipeline.params import Params, effective_rig
-from pipeline.sim import flexarm, sensors, trajectories
+from pipeline.sim import raw_episode, trajectories
 
 log = logging.getLogger("flexid.export")
 
@@ -117,18 +117,9 @@ def _desired_function(params: Params) -> Callable[[np.ndarray], np.ndarray]:
 
 def _run_arm(params: Params, trajectory: trajectories.Trajectory, rng_index: int) -> np.ndarray:
     """Simulate the arm on a command sequence; return the tracked tip (valid tracker frames) as (t, xyz)."""
-    sim = params.simulate
-    rig = effective_rig(params)
-    result = flexarm.simulate_episode(
-        rig,
-        trajectory,
-        sim.step_s,
-        sim.joint_delay_s,
-        sim.sensors.gauge_position_from_root_m,
-        sim.newton_tolerance,
-    )
     rng = np.random.default_rng([params.seed, 15, rng_index])
-    tracker = sensors.sample_rig(result, rig, sim.sensors, rng).tracker
+    _, streams = raw_episode.run_rig(effective_rig(params), params.simulate, trajectory, rng)
+    tracker = streams.tracker
     keep = tracker.valid
     return np.column_stack([tracker.rig_time_s[keep], tracker.position_m[keep]])
 
