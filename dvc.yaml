@@ -26,6 +26,7 @@ stages:
     deps:
       - ${ingest.episodes_dir}        # the raw logs: the simulate stage's, or a real rig's (params.yaml)
       - pipeline/sources
+      - pipeline/ingestion
       - pipeline/lerobot_io
       - pipeline/stages/ingest.py
       - pipeline/parallel.py
@@ -43,6 +44,7 @@ stages:
     deps:
       - datasets/flexarm
       - pipeline/align
+      - pipeline/sim/kinematics.py      # the rigid forward kinematics of the tip and clock estimates
       - pipeline/stages/align.py
       - pipeline/lerobot_io
       - pipeline/parallel.py
@@ -99,6 +101,7 @@ stages:
       - pipeline/stages/ingest.py
       - pipeline/stages/align.py
       - pipeline/sources
+      - pipeline/ingestion
       - pipeline/align
       - pipeline/params.py
     params:
@@ -116,6 +119,7 @@ stages:
       - pipeline/sim/network.py
       - pipeline/sim/rtt_traces.py
       - pipeline/sim/teleop.py
+      - pipeline/sim/teleop_record.py
       - pipeline/delay
       - pipeline/stages/teleop_sim.py
       - pipeline/parallel.py
