@@ -92,8 +92,15 @@ def _joint_terms(
 
 
 def joint_delays(
-    cols, parts, names, align: AlignParams, fps: float, seed: int, priors=None, workers: Workers = SERIAL
-) -> dict:
+    cols: dict[str, np.ndarray],
+    parts: list[slice],
+    names: list[str],
+    align: AlignParams,
+    fps: float,
+    seed: int,
+    priors: dict[str, wave.Prior] | None = None,
+    workers: Workers = SERIAL,
+) -> dict[str, dict]:
     """One estimate per channel of `joint_response` against the same channel of `reference`, pooled over
     the episodes; each episode's correlation sums are computed on its own (on `workers`), then pooled in
     episode order, so the estimate is the same however many workers computed them."""

@@ -80,7 +80,12 @@ def _aligned_episode(
 
 
 def aligned_episodes(
-    dataset_cols, parts, features, delays: dict[str, np.ndarray], fps: float, workers: Workers = SERIAL
+    dataset_cols: dict[str, np.ndarray],
+    parts: list[slice],
+    features: dict[str, dict],
+    delays: dict[str, list[float | None]],
+    fps: float,
+    workers: Workers = SERIAL,
 ) -> list[writer.Episode]:
     """Responses advanced by their delays; every episode loses the frames its largest advance runs past.
     Episode by episode on `workers` (each episode's shift reads that episode only)."""

@@ -72,7 +72,12 @@ def _fk_estimate(
 
 
 def tip_and_clock(
-    cols, parts, align: AlignParams, params: Params, fps: float, workers: Workers = SERIAL
+    cols: dict[str, np.ndarray],
+    parts: list[slice],
+    align: AlignParams,
+    params: Params,
+    fps: float,
+    workers: Workers = SERIAL,
 ) -> tuple[dict, dict, list[dict]]:
     """The tracker's clock offset (rigid FK of the encoders against the tracker), then the tip's delay (rigid
     FK of the commands against the tracker put on the encoders' clock by that estimate), each pooled over
@@ -148,7 +153,13 @@ def tip_and_clock(
 
 
 def tip_lead_sweep(
-    cols, parts, shifted: list[dict], tip_entry: dict, align: AlignParams, fps: float, seed: int
+    cols: dict[str, np.ndarray],
+    parts: list[slice],
+    shifted: list[dict],
+    tip_entry: dict,
+    align: AlignParams,
+    fps: float,
+    seed: int,
 ) -> dict:
     """The seed's lead sweep (`lead_sweep.sweep`) on the tip on the encoders' clock (`shifted`, from
     `tip_and_clock`), as the tip's delay was measured on it; with that delay beside it."""

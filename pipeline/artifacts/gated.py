@@ -9,14 +9,20 @@ the checks (`pipeline.artifacts.gate`) and the artifact (`pipeline.artifacts.wri
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.artifacts import gate, modules, writer
 from pipeline.artifacts import metadata as meta
 from pipeline.errors import FlexidError
+
+if TYPE_CHECKING:
+    import onnx
+    import torch
 
 log = logging.getLogger("flexid.export")
 
@@ -26,7 +32,9 @@ def spread(n: int, k: int) -> np.ndarray:
     return np.arange(n) if k >= n else np.unique(np.linspace(0, n - 1, k).round().astype(int))
 
 
-def exported_formats(exportable: modules.Exportable, opset: int):
+def exported_formats(
+    exportable: modules.Exportable, opset: int
+) -> tuple[torch.export.ExportedProgram, onnx.ModelProto, dict[str, Callable[..., list[np.ndarray]]]]:
     """The module as a torch.export program and as an ONNX graph (checked by onnx.checker, full check),
     and a runner for each format, by name."""
     import onnx

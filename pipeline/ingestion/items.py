@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,7 +132,7 @@ def prepare_item(ingest: IngestParams, item: Item) -> Prepared:
     return prepared
 
 
-def _lerobot_episodes(ingest: IngestParams, notes: list[str]):
+def _lerobot_episodes(ingest: IngestParams, notes: list[str]) -> Iterator[Prepared]:
     """Someone else's LeRobot dataset: its episodes, prepared one by one (lerobot_input reads its table)."""
     root = Path(ingest.streams[0].file)  # the dataset folder itself
     names, episodes, read_notes = lerobot_input.read_all(ingest.streams, root)
@@ -145,7 +146,9 @@ def _lerobot_episodes(ingest: IngestParams, notes: list[str]):
         yield prepared
 
 
-def prepared_episodes(ingest: IngestParams, workers: Workers, notes: list[str], phase_s: dict[str, float]):
+def prepared_episodes(
+    ingest: IngestParams, workers: Workers, notes: list[str], phase_s: dict[str, float]
+) -> Iterator[Prepared]:
     """Every episode, prepared, in order; at most a few (iter_items' lookahead) held at a time. The
     planning's wall time goes into `phase_s["plan"]`."""
     if ingest.streams[0].format == "lerobot":

@@ -9,6 +9,7 @@ that will hold the dataset), so a cluster's workers need no shared scratch disk.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +37,7 @@ class Summary:
 
 
 def summary_of(episode: Prepared, spilled: Path | None = None) -> Summary:
+    """What the write pass needs of `episode` (its arrays at `spilled`, or held by the caller)."""
     return Summary(
         episode.name,
         len(episode.frame_time_s),
@@ -67,19 +69,20 @@ def spill(episode: Prepared, folder: Path) -> Summary:
 def writer_episode(
     name: str, values: dict[str, np.ndarray], valid: dict[str, np.ndarray], flagged: list[str]
 ) -> writer.Episode:
+    """One episode's frames as the writer takes them, with a `<feature>_valid` column for each flagged one."""
     frames = {feature: _stored(v) for feature, v in values.items()}
     for feature in flagged:
         frames[f"{feature}_valid"] = valid[feature][:, None].astype(bool)
     return writer.Episode(name, frames)
 
 
-def episodes_for_writer(prepared: list[Prepared], flagged: list[str]):
+def episodes_for_writer(prepared: list[Prepared], flagged: list[str]) -> Iterator[writer.Episode]:
     """Episodes held in memory (small benches) for the writer."""
     for episode in prepared:
         yield writer_episode(episode.name, episode.values, episode.valid, flagged)
 
 
-def spilled_for_writer(summaries: list[Summary], flagged: list[str]):
+def spilled_for_writer(summaries: list[Summary], flagged: list[str]) -> Iterator[writer.Episode]:
     """The spilled episodes for the writer, loaded one at a time."""
     for summary in summaries:
         features = list(summary.shapes)
