@@ -82,6 +82,6 @@ finetune:                      # only what differs from the schema's defaults
   replay: 1000
   force_loop: {proportional: [0.0, 1.0], integral_per_s: [0.0]}
   validation_trials: 1
-  validate_every: 1
+  validate_every: 0            # no validation checks: the last weights are kept (export's gate needs a policy that acts)
   jump_trials: 1
   jump_duration_s: 2.5

@@ -138,10 +138,14 @@ def test_dqn_round_trip_and_returns_on_the_same_seeds(exported, backend):
     # observations far from the examples too, and corrections near the gate: the clip must be in the graph
     obs = _inputs(root / "export" / "dqn")["observation"]
     obs = np.vstack([obs, 3.0 * obs + 0.5])
-    correction = np.tile(np.linspace(-gate_nm, gate_nm, a["branches"]), (len(obs), 1))
-    out = artifact.run(observation=obs, correction_nm=correction)
     with torch.no_grad():
         q = net(torch.from_numpy(obs)).numpy()
+    # corrections across the gate, and at the gate on the side each greedy level pushes (whichever way the
+    # trained policy leans), so the clip binds
+    greedy_levels = np.asarray(a["levels_nm"])[q.argmax(-1)]
+    correction = np.tile(np.linspace(-gate_nm, gate_nm, a["branches"]), (len(obs), 1))
+    correction = np.where(greedy_levels != 0, np.sign(greedy_levels) * gate_nm, correction)
+    out = artifact.run(observation=obs, correction_nm=correction)
     np.testing.assert_allclose(out["q_values"], q, rtol=0, atol=params.export.dqn.q_values)
     np.testing.assert_array_equal(out["action_index"], q.argmax(-1))
     levels = np.asarray(a["levels_nm"])[q.argmax(-1)]

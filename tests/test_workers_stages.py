@@ -148,8 +148,8 @@ def test_the_evaluation_trials_are_the_same_with_one_and_two_workers(tmp_path, r
         assert a.tobytes() == b.tobytes()
     # the untrained policy acts (its corrections change the trial) and the trace case replays a real trace
     rows = serial[0]["rows"]
-    assert rows["flexid"]["force_rms_n"] != rows["shifted_ff"]["force_rms_n"]
-    assert serial[2]["rows"]["no_comp"]["force_rms_n"] != serial[0]["rows"]["no_comp"]["force_rms_n"]
+    assert rows["flexid"]["render_rms_n"] != rows[EVAL.residual_base]["render_rms_n"]
+    assert serial[2]["rows"]["no_comp"]["render_rms_n"] != serial[0]["rows"]["no_comp"]["render_rms_n"]
 
 
 def test_a_missing_trace_fails_in_the_ray_task_as_it_does_serially(tmp_path, ray_two_workers):

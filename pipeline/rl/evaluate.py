@@ -49,7 +49,7 @@ class Tuned:
     """What the stage chose on training and validation seeds and every evaluation trial uses."""
 
     force_gains: ForceGains = NO_FORCE_GAINS
-    base: str = "smith_echo"  # flexid's base
+    base: str | None = None  # flexid's base; None: finetune.residual_base
     keep_residual: dict[str, bool] = field(default_factory=dict)  # per regime; missing: kept
 
 
@@ -70,7 +70,7 @@ def controller_env(
         trace_dir,
         controller=controller,
         record=record,
-        base=tuned.base,
+        base=tuned.base or cfg.residual_base,
         force_gains=tuned.force_gains,
         residual=tuned.keep_residual.get(regime, True),
     )

@@ -102,7 +102,7 @@ def train(
     force_gains: ForceGains = NO_FORCE_GAINS,
 ) -> TrainResult:
     """Train the residual over `base` (default `finetune.residual_base`). validate(policy) → validation
-    E_f (N); None skips the checks (tests) and keeps the last weights."""
+    E_f (N); None (or `finetune.validate_every` 0) skips the checks and keeps the last weights."""
     import torch
 
     torch.set_num_threads(1)
@@ -126,6 +126,8 @@ def train(
     curves: list[dict] = []
     checks: list[dict] = []
     best: tuple[float, int, dict] | None = None
+    if cfg.validate_every == 0:
+        validate = None  # no checks: the last weights are kept (the smoke run's small CI budget)
 
     def check(episodes_done: int) -> None:
         nonlocal best
@@ -220,7 +222,7 @@ def write_model(
             "dtype": "float64",
         },
         "action": "per joint, an increment of the torque correction; correction = clip(previous + increment, ±gate)",
-        "residual_over": tuned.base,
+        "residual_over": tuned.base or cfg.residual_base,
         "force_loop_gains": {
             "proportional": tuned.force_gains.proportional,
             "integral_per_s": tuned.force_gains.integral_per_s,

@@ -137,7 +137,9 @@ def keep_residual(
         learned = episode_rows(
             cfg, seed, estimator, "flexid", tuned, phase, cfg.train_regimes, trials, policy
         )
-        base = episode_rows(cfg, seed, estimator, tuned.base, tuned, phase, cfg.train_regimes, trials)
+        base = episode_rows(
+            cfg, seed, estimator, tuned.base or cfg.residual_base, tuned, phase, cfg.train_regimes, trials
+        )
         for regime in cfg.train_regimes:
             diff = [
                 a["render_rms_n"] - b["render_rms_n"]
