@@ -8,7 +8,7 @@ stages:
       - pipeline/stages/simulate.py
       - pipeline/parallel.py
       - pipeline/report/plots.py        # its circle plot
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - rig
@@ -29,7 +29,7 @@ stages:
       - pipeline/lerobot_io
       - pipeline/stages/ingest.py
       - pipeline/parallel.py
-      - pipeline/params.py
+      - pipeline/params
     params:
       - ingest
     outs:
@@ -47,7 +47,7 @@ stages:
       - pipeline/lerobot_io
       - pipeline/parallel.py
       - pipeline/report/plots.py        # its cross-correlation and lead-sweep plots
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - align
@@ -73,7 +73,7 @@ stages:
       - pipeline/parallel.py
       - pipeline/report/plots.py
       - pipeline/report/fit_plots.py
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - fit
@@ -100,7 +100,7 @@ stages:
       - pipeline/stages/align.py
       - pipeline/sources
       - pipeline/align
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - real
@@ -120,7 +120,7 @@ stages:
       - pipeline/stages/teleop_sim.py
       - pipeline/parallel.py
       - pipeline/assets
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - teleop
@@ -139,7 +139,7 @@ stages:
       - pipeline/sim/network.py
       - pipeline/sim/rtt_traces.py
       - pipeline/stages/fit_delay.py
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - teleop
@@ -165,7 +165,7 @@ stages:
       - pipeline/stages/fit_delay.py
       - pipeline/sim
       - pipeline/nn
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - export
@@ -196,7 +196,7 @@ stages:
       - pipeline/parallel.py
       - pipeline/report/plots.py
       - pipeline/assets
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - finetune

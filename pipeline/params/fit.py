@@ -1,0 +1,183 @@
+"""`fit` (params.yaml): the models by feature name, the network, the trainers, the splits and comparisons."""
+
+from __future__ import annotations
+
+import itertools
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from pipeline.params.base import MAX_LM_WEIGHTS, Epochs, NonNegative, Positive, Strict, Tap, split_fractions
+
+
+class LMParams(Strict):
+    """trainlm's settings; the defaults are MATLAB's."""
+
+    epochs: Epochs = 1000
+    goal: NonNegative = 0.0
+    min_grad: NonNegative = 1e-7
+    mu: Positive = 1e-3
+    mu_dec: Annotated[float, Field(gt=0, lt=1)] = 0.1
+    mu_inc: Annotated[float, Field(gt=1)] = 10.0
+    mu_max: Positive = 1e10
+    max_fail: Annotated[int, Field(ge=1, le=100000)] = 6
+    time_s: Annotated[float, Field(gt=0, le=86400)] = 120.0
+    chunk_rows: Annotated[int, Field(ge=1, le=10**6)] = 4096
+
+
+class NetworkParams(Strict):
+    hidden: Annotated[list[Annotated[int, Field(ge=1, le=1024)]], Field(min_length=1, max_length=20)] = [20]
+    activation: Literal["logsig", "tansig"] = "logsig"
+
+    def weights(self, n_in: int, n_out: int) -> int:
+        sizes = [n_in, *self.hidden, n_out]
+        return sum((a + 1) * b for a, b in itertools.pairwise(sizes))
+
+    @model_validator(mode="after")
+    def _bounded(self) -> NetworkParams:
+        # Levenberg–Marquardt holds JᵀJ, weights × weights float64: the hidden layers alone (one input, one
+        # output) must fit the bound; fit.models checks each model's real size
+        weights = self.weights(1, 1)
+        if weights > MAX_LM_WEIGHTS:
+            raise ValueError(
+                f"hidden {self.hidden} is at least {weights:,d} weights: Levenberg–Marquardt's JᵀJ alone would "
+                f"need {weights**2 * 8 / 1e9:,.1f} GB; at most {MAX_LM_WEIGHTS:,d} weights "
+                f"({MAX_LM_WEIGHTS**2 * 8 / 1e9:.1f} GB)"
+            )
+        return self
+
+
+# The seed's settings (DESIGN.md): ten hidden layers, and trainlm stopped at 5000 epochs, gradient 1e-15,
+# 1000 validation failures, mu 1e60.
+SEED_NETWORK = {"hidden": [10] * 10}
+SEED_LM = {"epochs": 5000, "min_grad": 1e-15, "max_fail": 1000, "mu_max": 1e60}
+
+
+class SignalParams(Strict):
+    """One dataset feature, all its channels or some (by name from meta/info.json, or by index)."""
+
+    feature: Annotated[str, Field(min_length=1)]
+    channels: list[str | int] | None = None
+
+
+class FreeRunParams(Strict):
+    """Training on the simulation error: Adam over windows of `horizon_frames` in which the network is fed
+    its own past outputs, started from the series-parallel (LM) solution; validation-stopped."""
+
+    horizon_frames: Annotated[int, Field(ge=2, le=10000)] = 50
+    epochs: Annotated[int, Field(ge=1)] = 100
+    lr: Positive = 1e-3
+    max_fail: Annotated[int, Field(ge=1)] = 10
+
+
+class ModelSpecParams(Strict):
+    """A model by feature names: y(t) = f(u(t − k) for k in input_taps, y(t − k) for k in output_taps).
+
+    No output taps and input taps [0]: the static map; more input taps: a time-delay network (FIR-like);
+    output taps: NARX. Forward and inverse models are two such specifications."""
+
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+$")]
+    inputs: Annotated[list[SignalParams], Field(min_length=1)]
+    outputs: Annotated[list[SignalParams], Field(min_length=1)]
+    input_taps: Annotated[list[Tap], Field(min_length=1)] = [0]
+    output_taps: list[Annotated[int, Field(ge=1, le=1000)]] = []
+    training: Literal["series_parallel", "free_run"] = "series_parallel"  # free_run: also tune on it
+
+    @field_validator("input_taps", "output_taps")
+    @classmethod
+    def _distinct(cls, taps: list[int]) -> list[int]:
+        if len(set(taps)) != len(taps):
+            raise ValueError(f"taps must be distinct, got {taps}")
+        return sorted(taps)
+
+    @model_validator(mode="after")
+    def _free_run_needs_feedback(self) -> ModelSpecParams:
+        if self.training == "free_run" and not self.output_taps:
+            raise ValueError(f"model {self.name!r}: training free_run needs output_taps (a NARX)")
+        return self
+
+
+def _default_models() -> list[ModelSpecParams]:
+    taps = [0, 5, 10, 20, 40]
+    return [
+        ModelSpecParams(
+            name="forward",
+            inputs=[SignalParams(feature="action")],
+            outputs=[SignalParams(feature="observation.tip_position")],
+            input_taps=taps,
+        ),
+        ModelSpecParams(
+            name="inverse",
+            inputs=[SignalParams(feature="observation.tip_position")],
+            outputs=[SignalParams(feature="action")],
+            input_taps=taps,
+        ),
+    ]
+
+
+class AnchorParams(Strict):
+    """The field's reference tools on the same rows: SysIdentPy's polynomial NARX (FROLS) and N4SID."""
+
+    sysidentpy: bool = True
+    sysidentpy_degree: Annotated[int, Field(ge=1, le=3)] = 2
+    sysidentpy_ylag: Annotated[int, Field(ge=1, le=50)] = 2
+    sysidentpy_xlag: Annotated[int, Field(ge=1, le=100)] = 2
+    sysidentpy_terms: Annotated[int, Field(ge=1, le=200)] = 10
+    n4sid: bool = True
+    n4sid_order: Annotated[int, Field(ge=1, le=50)] = 6
+    n4sid_block_rows: Annotated[int, Field(ge=2, le=200)] = 20
+
+
+class FitParams(Strict):
+    preset: Literal["default", "seed"] = "default"  # seed: the seed's network and trainlm settings
+    models: Annotated[list[ModelSpecParams], Field(min_length=1)] = _default_models()
+    network: NetworkParams = NetworkParams()
+    lm: LMParams = LMParams()
+    free_run: FreeRunParams = FreeRunParams()
+    # the split of the exported models: auto = by episode where there are >= 3 episodes, else contiguous
+    # blocks per episode separated by a gap of the model's memory. The frame-random split leaks
+    # neighbouring frames and is only ever a labelled comparison (compare_random_split), never exported.
+    split: Literal["auto", "episode", "blocks"] = "auto"
+    fractions: Annotated[list[float], Field(min_length=3, max_length=3)] = [0.7, 0.15, 0.15]
+    loeo: bool = True  # leave-one-episode-out headline: mean and 95 % interval over folds
+    loeo_max_folds: Annotated[int, Field(ge=2, le=1000)] = 100
+    compare_unaligned: bool = True  # also fit on the unaligned dataset, to show what alignment buys
+    compare_static: bool = False  # also fit without taps (the seed's static map), paired per fold
+    compare_seed_network: bool = False  # also fit the seed's ten-layer network, epoch-capped
+    compare_random_split: bool = False  # also the frame-random split, labelled as leaking
+    # an epoch cap, not a time cap: a fit stopped by the clock is not reproducible
+    seed_network_epochs: Epochs = 60
+    anchors: AnchorParams = AnchorParams()
+
+    _fractions = field_validator("fractions")(split_fractions)
+
+    @field_validator("models")
+    @classmethod
+    def _unique_names(cls, models: list[ModelSpecParams]) -> list[ModelSpecParams]:
+        names = [m.name for m in models]
+        if len(set(names)) != len(names):
+            raise ValueError(f"model names must be distinct, got {names}")
+        return models
+
+    @model_validator(mode="after")
+    def _bounded(self) -> FitParams:
+        # Levenberg–Marquardt holds JᵀJ, weights × weights float64: bound it before any work. A signal
+        # without named channels counts as one channel here (a lower estimate); `fit` checks the real size.
+        network, _ = self.effective()
+        for model in self.models:
+            n_in = sum(len(s.channels or [0]) for s in model.inputs) * len(model.input_taps)
+            n_out = sum(len(s.channels or [0]) for s in model.outputs)
+            weights = network.weights(n_in + n_out * len(model.output_taps), n_out)
+            if weights > MAX_LM_WEIGHTS:
+                raise ValueError(
+                    f"model {model.name!r}: hidden {network.hidden} with {len(model.input_taps)} input and "
+                    f"{len(model.output_taps)} output taps is at least {weights:,d} weights: "
+                    f"Levenberg–Marquardt's JᵀJ alone would need {weights**2 * 8 / 1e9:,.1f} GB; at most "
+                    f"{MAX_LM_WEIGHTS:,d} weights ({MAX_LM_WEIGHTS**2 * 8 / 1e9:.1f} GB)"
+                )
+        return self
+
+    def effective(self) -> tuple[NetworkParams, LMParams]:
+        if self.preset == "default":
+            return self.network, self.lm
+        return self.network.model_copy(update=SEED_NETWORK), self.lm.model_copy(update=SEED_LM)

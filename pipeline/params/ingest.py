@@ -1,0 +1,211 @@
+"""`ingest` (params.yaml): where each dataset feature comes from (ingest.streams), and the time base."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field, model_validator
+
+from pipeline.params.base import Positive, Strict
+
+
+class BridgeParams(Strict):
+    """Strain-gauge bridge: volts to strain, ε = 4·V / (active_arms · GF · V_ex)."""
+
+    gauge_factor: Positive = Field(description="the gauges' gauge factor")
+    excitation_v: Positive = Field(description="the bridge's excitation voltage, V")
+    active_arms: Annotated[int, Field(ge=1, le=4)] = Field(
+        1, description="active gauges in the bridge (1 quarter, 2 half, 4 full bridge)"
+    )
+
+
+class EncoderParams(Strict):
+    """Incremental encoder on the motor shaft: counts to link-side radians."""
+
+    pulses_per_rev: Annotated[int, Field(ge=1)] = Field(description="encoder lines per motor revolution")
+    gear_ratio: Positive = Field(1.0, description="motor revolutions per link revolution")
+    quadrature: Literal[1, 2, 4] = Field(1, description="counts per line (4 for x4 quadrature decoding)")
+
+
+SourceFormat = Literal["ros", "mcap", "motive_csv", "csv", "mat", "video", "lerobot"]
+SOURCE_FORMATS: tuple[str, ...] = SourceFormat.__args__
+EPISODE_PLACEHOLDER = "{episode}"
+
+
+def _key(default, formats: str | tuple[str, ...], doc: str, **kwargs):
+    """A stream key with the formats it applies to and what it means: the README's stream-key table is
+    generated from these (`flexid ingest --keys`), so the documentation cannot fall behind the schema."""
+    formats = SOURCE_FORMATS if formats == "all" else formats
+    return Field(default, description=doc, json_schema_extra={"formats": list(formats)}, **kwargs)
+
+
+class StreamSpec(Strict):
+    """Where one dataset feature comes from: a file (relative to the episode folder), a topic or column,
+    its unit and its clock offset. `flexid ingest --inspect FILE` lists what a file holds; `flexid ingest
+    --keys` prints every key of this schema, by format (the README's stream-key table)."""
+
+    feature: Annotated[str, Field(pattern=r"^(action|observation\.[A-Za-z0-9_.]+)$")] = _key(
+        ..., "all", "the dataset feature: `action` or `observation.<name>`"
+    )
+    file: str | None = _key(
+        None,
+        "all",
+        "the file, relative to each episode folder; `{episode}` is replaced by the episode folder's name, "
+        "and a glob (`*.mat`) must match exactly one file; lerobot: the dataset folder (or any file in it)",
+    )
+    files: dict[str, str] | None = _key(
+        None,
+        ("ros", "mcap", "motive_csv", "csv", "mat", "video"),
+        "per-episode files: episode folder name → file (relative to that folder), for episodes whose files "
+        "have different names; episodes not listed use `file`",
+    )
+    format: SourceFormat = _key(..., "all", f"the reader: one of {', '.join(SOURCE_FORMATS)}")
+    topic: str | None = _key(None, ("ros", "mcap"), "the topic (required)")
+    typestore: str | None = _key(
+        None,
+        ("ros",),
+        "message definitions for bags that carry none: a rosbags Stores name (e.g. `ros2_humble`)",
+    )
+    field: str | None = _key(
+        None,
+        ("ros", "mcap", "motive_csv", "mat", "lerobot"),
+        "ros/mcap: the dotted message field (required); mat: the dotted variable/struct field (required); "
+        "motive_csv: `position` or `rotation` (required); lerobot: the source dataset's feature (required)",
+    )
+    columns: Annotated[list[str], Field(min_length=1)] | None = _key(
+        None, ("csv",), "the value columns, by header name (required)"
+    )
+    time: str = _key(
+        "header",
+        ("ros", "mcap", "csv", "mat"),
+        "ros/mcap: `header` (the message's stamp) or `log` (the bag's receive time); csv/mat: the time "
+        "column or field (this or `rate_hz` is required)",
+    )
+    time_scale: Annotated[float, Field(gt=0, le=1e6)] = _key(
+        1.0, ("csv", "mat"), "multiply the time column by this to get seconds (0.001 for ms)"
+    )
+    rate_hz: Annotated[float, Field(gt=0, le=1e6)] | None = _key(
+        None, ("csv", "mat"), "the sample rate, for a source without a time column (sample k at k/rate_hz)"
+    )
+    rigid_body: str | None = _key(
+        None,
+        ("motive_csv",),
+        "the rigid body's name (required); for a take with markers only, the marker's name",
+    )
+    time_origin: Literal["capture_start", "zero"] = _key(
+        "capture_start",
+        ("motive_csv",),
+        "`capture_start`: times from the take's Capture Start Time (a wall clock); `zero`: from 0",
+    )
+    names: Annotated[list[str], Field(min_length=1)] | None = _key(
+        None,
+        "all",
+        "one name per channel (after `select`); align compares action and observation.state by these",
+    )
+    select: Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1)] | None = _key(
+        None, "all", "keep these channels (0-based) of a wider field, in this order"
+    )
+    transpose: bool = _key(
+        False,
+        ("mat",),
+        "the field is stored channels × samples (`--inspect` says which); true turns it to samples × channels",
+    )
+    unit: str = _key(
+        "1",
+        "all",
+        "the unit of scale·raw + offset, converted to SI: deg → rad, mm → m, mV → V, mA → A, ... "
+        "(`counts` needs `encoder`; `bridge` turns V into strain)",
+    )
+    scale: float = _key(
+        1.0,
+        "all",
+        "a sensor gain: the value in `unit` is scale·raw + offset, applied before the unit conversion",
+    )
+    offset: float = _key(0.0, "all", "a sensor offset, in `unit` (see `scale`)")
+    bridge: BridgeParams | None = _key(
+        None, "all", "unit V or mV from a strain-gauge bridge: converted to strain (keys below)"
+    )
+    encoder: EncoderParams | None = _key(
+        None, "all", "unit counts from an incremental encoder: converted to radians (keys below)"
+    )
+    clock_offset_s: float = _key(
+        0.0, "all", "seconds added to the source's clock to put it on the episode's clock"
+    )
+
+    @model_validator(mode="after")
+    def _complete(self) -> StreamSpec:
+        needs = {
+            "ros": ("topic", "field"),
+            "mcap": ("topic", "field"),
+            "motive_csv": ("rigid_body", "field"),
+            "mat": ("field",),
+            "lerobot": ("field", "file"),
+        }.get(self.format, ())
+        missing = [name for name in needs if getattr(self, name) is None]
+        if self.format == "csv" and not self.columns:
+            missing.append("columns")
+        if self.file is None and self.files is None and self.format != "lerobot":
+            missing.append("file (or files)")
+        if missing:
+            raise ValueError(f"format {self.format} needs {', '.join(missing)}")
+        if self.format == "lerobot" and self.files is not None:
+            raise ValueError("a lerobot source is one dataset folder: give `file`, not `files`")
+        if self.bridge is not None and self.unit not in ("V", "mV"):
+            raise ValueError(f"a bridge converts volts to strain: declare unit V or mV, not {self.unit!r}")
+        if self.unit == "counts" and self.encoder is None:
+            raise ValueError("unit counts needs an encoder (pulses_per_rev, gear_ratio) to become radians")
+        if self.format in ("csv", "mat") and self.time == "header" and self.rate_hz is None:
+            raise ValueError("csv and mat sources need `time` (the time column or field) or `rate_hz`")
+        if self.format in ("ros", "mcap") and self.time not in ("header", "log"):
+            raise ValueError("time must be header or log for ros sources")
+        return self
+
+    def file_for(self, episode: str) -> str:
+        """The file of this stream in one episode folder: its `files` entry, else `file` with `{episode}`
+        replaced by the folder's name (a glob in it is resolved by the reader's caller)."""
+        if self.files is not None and episode in self.files:
+            return self.files[episode]
+        if self.file is None:
+            raise ValueError(
+                f"{self.feature}: episode {episode!r} is not in `files` ({sorted(self.files or {})}) and "
+                "there is no `file` for the others"
+            )
+        return self.file.replace(EPISODE_PLACEHOLDER, episode)
+
+
+class IngestParams(Strict):
+    fps: Annotated[int, Field(ge=1, le=10000)] = 100
+    repo_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+/[A-Za-z0-9_.-]+$")] = "flexid/flexarm"
+    robot_type: str = "flexid_flexarm"
+    task: str = "follow the commanded joint trajectory"
+    # every sub-folder of episodes_dir is one recorded run (one episode), in name order; `episodes` picks some
+    episodes_dir: str = "datasets/raw"
+    episodes: Annotated[list[str], Field(min_length=1)] | None = None
+    reference: str = "action"  # the feature whose clock starts the episode (frame times are k/fps after it)
+    max_gap_s: Annotated[float, Field(gt=0, le=3600)] = (
+        0.05  # longer gaps are marked invalid, not interpolated
+    )
+    # a disagreement between a source's two clocks beyond this is an error; in a source with one clock, a step
+    # forward longer than this cannot be told from a clock jump, and is an error too
+    clock_jump_s: Annotated[float, Field(gt=0, le=3600)] = 0.5
+    anti_alias: bool = True
+    # a long recording cut into episodes of this length (`<folder>_<k>`), each read through the log's time index
+    # (memory bounded by a segment, not the log); null: one episode per folder. At least 10 s: each segment
+    # re-reads SEGMENT_PAD_S of its neighbours on each side (pipeline/stages/ingest.py)
+    segment_s: Annotated[float, Field(ge=10, le=86400)] | None = None
+    streams: Annotated[list[StreamSpec], Field(min_length=1)]
+
+    @model_validator(mode="after")
+    def _features(self) -> IngestParams:
+        features = [s.feature for s in self.streams]
+        duplicated = sorted({f for f in features if features.count(f) > 1})
+        if duplicated:
+            raise ValueError(f"features mapped twice: {duplicated}")
+        if self.reference not in features:
+            raise ValueError(f"reference {self.reference!r} is not one of the mapped features {features}")
+        formats = {s.format for s in self.streams}
+        if "lerobot" in formats and formats != {"lerobot"}:
+            raise ValueError("a lerobot source brings its own episodes: map every feature from it")
+        if "lerobot" in formats and self.segment_s is not None:
+            raise ValueError("segment_s cuts recording folders; a lerobot source brings its own episodes")
+        return self
