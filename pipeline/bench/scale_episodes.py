@@ -7,7 +7,7 @@ What it measures, side by side in one run on this machine:
   frames of source episode i mod N at a seeded offset, with seeded Gaussian noise of 1e-3 of each channel's
   standard deviation on every float feature (validity flags kept), written with lerobot through
   pipeline/lerobot_io/writer into a temporary folder (removed afterwards). `flexid align` runs on each, then
-  `flexid fit` on align's output, each in a fresh process (`scale.measure_process`: wall time and that
+  `flexid fit` on align's output, each in a fresh process (`child_process.measure_process`: wall time and that
   child's own peak RSS, and its CPU seconds, which a shared machine's load moves far less), serially (`--workers 1`: growth, not parallelism, is measured here).
   Fit runs with a bench overlay of params.yaml, written next to the data and recorded in the section:
   `--epochs` fixed LM epochs (max_fail above it and min_grad 0, so no early stop), leave-one-episode-out
@@ -42,7 +42,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from pipeline import config
+from pipeline import child_process, config
 from pipeline.bench import scale
 from pipeline.errors import FlexidError
 from pipeline.lerobot_io import reader, writer
@@ -126,14 +126,15 @@ def bench_params(work: Path, epochs: int) -> Path:
 
 
 def measured(argv: list[str]) -> dict:
-    """`scale.measure_process`, plus that child's CPU time (user + system) and the machine's load around it.
+    """`child_process.measure_process`, plus that child's CPU time (user + system) and the machine's load
+    around it.
 
     On a machine shared with other work the wall time moves with the load (here two cores, often a load of
     5 to 10); the child's own CPU seconds barely do, so growth is read from `cpu_s`. It is the increase of
     this process's RUSAGE_CHILDREN, to which the child's usage is added when measure_process reaps it."""
     load_before = os.getloadavg()[0]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    run = scale.measure_process(argv)
+    run = child_process.measure_process(argv)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     run["cpu_s"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     run["load_1min"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
@@ -261,7 +262,7 @@ def run(
                 read_s,
             )
             run_align = measured(
-                scale.python_argv(
+                child_process.python_argv(
                     "pipeline.cli",
                     *("align", "--params", str(params), "--dataset", str(ds), "--out", str(aligned)),
                     *("--metrics", str(work / f"align_{n}.json"), "--plots", str(work / f"plots_{n}")),
@@ -286,7 +287,7 @@ def run(
                 "align: %.1f s, %.0f MB; fit on %d episodes", run_align["wall_s"], run_align["peak_rss_mb"], n
             )
             run_fit = measured(
-                scale.python_argv(
+                child_process.python_argv(
                     "pipeline.cli",
                     *("fit", "--params", str(params), "--aligned", str(aligned), "--unaligned", str(ds)),
                     *("--models", str(work / f"models_{n}"), "--metrics", str(work / f"fit_{n}.json")),

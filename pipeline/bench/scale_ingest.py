@@ -6,7 +6,7 @@ default rig's topics and messages (`/joint_commands` and `/joint_states` as sens
 the schemas of pipeline/sim/rawlog.py) with long smooth signals, written message by message with
 mcap-ros2-support's writer in uncompressed 1 MiB chunks (rosbag2's MCAP default: no compression), so that a
 1 GB log is about three hours of recording. Each is ingested by `flexid ingest --workers 1` in a fresh process
-(`pipeline.bench.scale.measure_process`: its wall time and its own peak RSS; serially, because Ray's workers
+(`pipeline.child_process.measure_process`: its wall time and its own peak RSS; serially, because Ray's workers
 are not the measured process's children and their memory would not be counted), with `ingest.segment_s`
 cutting it into episodes. The phases' times come from ingest's own log line `phases: ...`.
 """
@@ -227,7 +227,7 @@ def parse_phases(stderr: str) -> dict[str, float]:
 def measure(sizes_mb: list[float], segment_s: float, work: Path) -> list[dict]:
     import json
 
-    from pipeline.bench.scale import measure_process, python_argv
+    from pipeline.child_process import measure_process, python_argv
 
     rows = []
     for size_mb in sizes_mb:

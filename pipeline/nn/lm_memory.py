@@ -93,7 +93,7 @@ def measure(
 ) -> dict[str, Any]:
     """`measure_here` in a fresh process (nothing an earlier setting allocated counts), with its wall time
     and that child's whole peak RSS beside (imports included)."""
-    from pipeline.bench.scale import measure_process, python_argv
+    from pipeline.child_process import measure_process, python_argv
 
     argv = python_argv(
         "pipeline.nn.lm_memory",
