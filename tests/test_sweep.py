@@ -20,9 +20,11 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline import sweep_overrides, sweep_records
+from pipeline.cli import run_stage
 from pipeline.errors import FlexidError, ParamsError
-from pipeline.stages import sweep
+from pipeline.sweep import overrides as sweep_overrides
+from pipeline.sweep import records as sweep_records
+from pipeline.sweep import run as sweep
 from tests.fit_helpers import nonlinear_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -58,6 +60,7 @@ def tiny_repo(tmp_path_factory) -> Path:
     """A repository as a sweep sees one: flexid's own dvc.yaml, a small params.yaml, an aligned dataset, and
     the fit stage's outputs of its own run (the baseline a sweep is compared with, and must not touch)."""
     from pipeline import parallel
+    from pipeline.params import load_params
     from pipeline.stages import fit
 
     root = tmp_path_factory.mktemp("repo")
@@ -68,8 +71,8 @@ def tiny_repo(tmp_path_factory) -> Path:
     os.chdir(root)  # the stage's own relative paths, as dvc.yaml gives them (they are in fit.json)
     try:
         with parallel.one_thread():  # as a trial runs
-            fit.main(
-                Path("params.yaml"),
+            fit.run(
+                load_params(Path("params.yaml")),
                 Path("datasets/flexarm-aligned"),
                 Path("datasets/flexarm"),
                 Path("models"),
@@ -83,7 +86,14 @@ def tiny_repo(tmp_path_factory) -> Path:
 
 def _run(repo: Path, name: str, sets: list[str]) -> list[dict]:
     return sweep.main(
-        name, Path("params.yaml"), sets, ["fit"], repo / "sweeps", repo / "records" / f"{name}.json", repo
+        name,
+        Path("params.yaml"),
+        sets,
+        ["fit"],
+        repo / "sweeps",
+        repo / "records" / f"{name}.json",
+        repo,
+        run_stage=run_stage,
     )
 
 
@@ -226,7 +236,7 @@ def test_show_reads_a_sweep_record_and_dvc_output_alike(two_sweeps, tiny_repo, c
 
 
 def test_a_trial_writes_under_its_folder_and_chains_its_stages(default_raw, tmp_path):
-    from pipeline import sweep_stages
+    from pipeline.sweep import dvc_stages as sweep_stages
 
     stages = sweep_stages.load_stages(REPO, default_raw, ["align", "fit"])
     planned = sweep_stages.plan(stages, ["fit", "align"], tmp_path, tmp_path / "params.yaml")
@@ -238,6 +248,14 @@ def test_a_trial_writes_under_its_folder_and_chains_its_stages(default_raw, tmp_
     assert fit["--unaligned"] == "datasets/flexarm"
     assert fit["--models"] == str(tmp_path / "models") and fit["--params"] == str(tmp_path / "params.yaml")
     assert planned[1].args[-2:] == ("--workers", "1")
+    # a stage whose command takes no --workers (pipeline.commands) is not given one
+    (real,) = sweep_stages.plan(
+        sweep_stages.load_stages(REPO, default_raw, ["real"]),
+        ["real"],
+        tmp_path,
+        tmp_path / "params.yaml",
+    )
+    assert "--workers" not in real.args and real.args[0] == "real"
     with pytest.raises(ParamsError, match="--stages fitt"):
         sweep_stages.load_stages(REPO, default_raw, ["fitt"])
     # ingest reads its raw logs from a params key (${ingest.episodes_dir}): after simulate, the trial's own

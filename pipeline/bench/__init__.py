@@ -1,1 +1,117 @@
-"""Benchmarks: each prints ratios measured side by side in one run, never absolute timings alone."""
+"""Benchmarks: each prints ratios measured side by side in one run, never absolute timings alone.
+
+`BENCH` declares the `flexid bench` subcommands (`pipeline.commands`: the CLI builds them from it); the scale
+benches add theirs with their own `add_cli`.
+"""
+
+from pathlib import Path
+
+from pipeline import config
+from pipeline.commands import Command, Group, path, value
+
+REPEAT = value("--repeat", int, 3, "best of this many runs")
+
+BENCH = Group(
+    "bench",
+    "benchmarks that print ratios measured side by side",
+    "Benchmarks that print measured ratios.",
+    "BENCH",
+    (
+        Command(
+            "simulate",
+            "real-time factor of the arm, and wall time against elements per link and step size",
+            "Times the default arm model on a circle segment, then the same segment with other numbers of "
+            "beam elements per link and other step sizes, and prints each wall time as a ratio to the default.",
+            "pipeline.bench.simulate:main",
+            (
+                path("--params", config.PARAMS, "parameter file (its simulate section)", "params_path"),
+                value("--duration", float, 4.0, "simulated seconds per run", "duration_s"),
+                value("--elements", int, [1, 2, 4, 8], "beam elements per link", nargs="+"),
+                value("--steps-ms", float, [0.5, 1.0, 2.0, 5.0], "step sizes", nargs="+"),
+            ),
+        ),
+        Command(
+            "ingest",
+            "ingest throughput against plain mcap/rosbags iteration, and frames/s written to LeRobot",
+            "Reads one MCAP topic and one ROS 1 bag topic with flexid's readers and with the plain libraries "
+            "(raw iteration, then decoding) and prints messages/s and the ratio; then runs ingest on the smoke "
+            "rig's raw logs and prints frames/s read and written.",
+            "pipeline.bench.ingest:main",
+            (
+                path("--mcap", config.RAW_DIR / "circle_00" / "rig.mcap", "an MCAP file"),
+                path(
+                    "--bag",
+                    Path("../shared/data/real/ros1_tiago/arm_jointstate.bag"),
+                    "a ROS 1 bag with /arm_right_controller/state",
+                ),
+                path("--params", Path("params.smoke.yaml"), "params for the write test", "params_path"),
+                REPEAT,
+            ),
+        ),
+        Command(
+            "align",
+            "FFT cross-correlation against direct numpy.correlate by length; accuracy against injected delays",
+            "Times numpy.correlate (direct, O(n²)) and scipy's FFT correlation on the same signals for growing "
+            "lengths and prints the ratio and their largest difference, then the delay estimator's error and "
+            "its interval's coverage on signals with known injected delays.",
+            "pipeline.bench.align:main",
+            (
+                value("--lengths", int, [1000, 4000, 16000, 64000], "samples per signal", nargs="+"),
+                REPEAT,
+                value("--trials", int, 20, "random signals per injected delay"),
+            ),
+        ),
+        Command(
+            "fit",
+            "Levenberg–Marquardt against Adam: MSE at equal wall-clock time, and time to a given MSE",
+            "Trains the same network on the same data (the forward model of the aligned dataset, or a synthetic "
+            "function if there is none) with the LM trainer and with Adam for the same wall-clock time, and "
+            "prints the training MSE each reached at equal times and the time each needed to reach given MSEs, "
+            "as ratios.",
+            "pipeline.bench.fit:main",
+            (
+                path("--dataset", config.ALIGNED_DIR, "aligned dataset (optional)"),
+                value("--seconds", float, 20.0, "wall-clock budget of each optimiser"),
+                value("--hidden", int, [20], "hidden layer sizes", nargs="+"),
+                value("--taps", int, [0, 5, 10, 20, 40], "input taps (frames)", nargs="+"),
+            ),
+        ),
+        Command(
+            "teleop",
+            "environment steps/s beside bare pinocchio aba calls/s, and delay GRU inference time per step",
+            "Times bare pinocchio aba, the teleoperation environment, and the delay GRU, side by side.",
+            "pipeline.bench.teleop:main",
+            (value("--steps", int, 2000, "environment steps (2 ms each)"),),
+        ),
+        Command(
+            "export",
+            "per-call latency of each exported artifact in onnxruntime and torch against its control period",
+            "Loads each artifact under --artifacts (checksums verified), and times single-sample calls in "
+            "onnxruntime, in the torch.export program and in the eager in-memory module, one thread each; "
+            "prints the median and p99 per call beside the control period (2 ms teleoperation, the encoder "
+            "period for the arm) and writes reports/bench/export.json.",
+            "pipeline.bench.export:main",
+            (
+                path("--artifacts", config.MODELS_DIR / "export", "artifact folders", "artifacts_dir"),
+                path("--models", config.MODELS_DIR, "model folders (for the eager module)", "models_dir"),
+                value("--calls", int, 2000, "timed calls per artifact and runtime"),
+            ),
+        ),
+        Command(
+            "finetune",
+            "DQN training throughput: env steps/s, gradient updates/s, 1 vs 2 vector environments",
+            "Times the finetune environment (one decision = 5 control periods, with the delay GRU), the "
+            "learner's gradient updates (batch 64), and gymnasium's vector environments with 1 and 2 "
+            "environments (sync and async), side by side; writes reports/bench/finetune.json.",
+            "pipeline.bench.finetune:main",
+            (
+                path("--params", config.PARAMS, "parameter file (its finetune section)", "params_path"),
+                path("--delay-model", config.MODELS_DIR / "delay_rnn", "the delay GRU"),
+                value("--decisions", int, 400, "decisions per environment timing"),
+                value("--updates", int, 500, "gradient updates timed"),
+            ),
+        ),
+    ),
+    # reports/bench/scale.json, one section each
+    add_cli=("pipeline.bench.scale_ingest", "pipeline.bench.scale_episodes", "pipeline.bench.scale_workers"),
+)

@@ -16,7 +16,7 @@ from pipeline.errors import FlexidError, ParamsError
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import reader, writer
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import AlignParams, Params, RigGeometryParams, load_params
+from pipeline.params import AlignParams, Params, RigGeometryParams
 from pipeline.sim import kinematics
 
 log = logging.getLogger("flexid.align")
@@ -476,21 +476,3 @@ def _public(entry: dict) -> dict:
 
 def _writer_feature(feature: dict) -> dict:
     return {"dtype": feature["dtype"], "shape": tuple(feature["shape"]), "names": feature.get("names")}
-
-
-def main(
-    params_path: Path,
-    dataset_dir: Path,
-    out_dir: Path,
-    metrics_path: Path,
-    plots_dir: Path,
-    workers: Workers = SERIAL,
-) -> dict:
-    return run(
-        load_params(params_path),
-        Path(dataset_dir),
-        Path(out_dir),
-        Path(metrics_path),
-        Path(plots_dir),
-        workers,
-    )

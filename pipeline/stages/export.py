@@ -25,7 +25,7 @@ from pipeline.lerobot_io import reader
 from pipeline.nn import data
 from pipeline.nn import export as nn_export
 from pipeline.nn import spec as specs
-from pipeline.params import Params, load_params
+from pipeline.params import Params
 
 log = logging.getLogger("flexid.export")
 
@@ -504,9 +504,3 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
     write_json(metrics_path, metrics)
     log.info("wrote %s (%s)", out_dir, ", ".join(gated))
     return metrics
-
-
-def main(params_path: Path, models_dir: Path, aligned_dir: Path, out_dir: Path, metrics_path: Path) -> dict:
-    return run(
-        load_params(params_path), Path(models_dir), Path(aligned_dir), Path(out_dir), Path(metrics_path)
-    )

@@ -26,7 +26,7 @@ from pipeline import __version__
 from pipeline.errors import ParamsError
 from pipeline.fsutil import atomic_dir, write_json
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import Params, load_params
+from pipeline.params import Params
 from pipeline.report import plots
 from pipeline.rl import dqn, evaluate, table, train
 from pipeline.rl.env import CONTROLLERS, OBS_DIM
@@ -243,21 +243,3 @@ def run(
     log.info("the table (python -m pipeline.rl.table %s):\n%s", metrics_path, table.markdown(metrics))
     log.info("finetune done in %.0f s (training %.0f s)", time.perf_counter() - started, trained_s)
     return metrics
-
-
-def main(
-    params_path: Path,
-    models_dir: Path,
-    metrics_path: Path,
-    plots_dir: Path,
-    delay_model: Path,
-    workers: Workers = SERIAL,
-) -> dict:
-    return run(
-        load_params(params_path),
-        Path(models_dir),
-        Path(metrics_path),
-        Path(plots_dir),
-        Path(delay_model),
-        workers,
-    )

@@ -34,7 +34,6 @@ from pipeline.params import (
     ModelSpecParams,
     NetworkParams,
     Params,
-    load_params,
 )
 
 log = logging.getLogger("flexid.fit")
@@ -517,23 +516,3 @@ def run(
     )
     fit_plots.predictions(plots_dir / "fit_predictions.png", exported)
     return metrics
-
-
-def main(
-    params_path: Path,
-    aligned_dir: Path,
-    unaligned_dir: Path,
-    models_dir: Path,
-    metrics_path: Path,
-    plots_dir: Path,
-    workers: Workers = SERIAL,
-) -> dict:
-    return run(
-        load_params(params_path),
-        Path(aligned_dir),
-        Path(unaligned_dir),
-        Path(models_dir),
-        Path(metrics_path),
-        Path(plots_dir),
-        workers,
-    )

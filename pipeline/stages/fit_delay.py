@@ -30,7 +30,7 @@ from pipeline.delay.episodes import Episode, LinkSpec, from_trace, synthetic, tr
 from pipeline.errors import ParamsError
 from pipeline.fsutil import atomic_dir, sha256_file, write_json
 from pipeline.nn import delay_rnn
-from pipeline.params import FitDelayParams, Params, TeleopParams, load_params
+from pipeline.params import FitDelayParams, Params, TeleopParams
 from pipeline.sim import network, rtt_traces, teleop
 
 log = logging.getLogger("flexid.fit_delay")
@@ -379,7 +379,3 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     write_json(metrics_path, metrics)
     return metrics
-
-
-def main(params_path: Path, models_dir: Path, metrics_path: Path) -> dict:
-    return run(load_params(params_path), Path(models_dir), Path(metrics_path))

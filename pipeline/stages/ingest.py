@@ -45,7 +45,7 @@ from pipeline.errors import IngestError, ParamsError
 from pipeline.fsutil import sha256_file, write_json
 from pipeline.lerobot_io import writer
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import IngestParams, Params, StreamSpec, load_params
+from pipeline.params import IngestParams, Params, StreamSpec
 from pipeline.sources import checks, lerobot_input, registry, resample, units
 from pipeline.sources.stream import Stream, check_stream
 from pipeline.sources.video import VideoStream
@@ -539,7 +539,3 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
     }
     write_json(metrics_path, metrics)
     return metrics
-
-
-def main(params_path: Path, out_dir: Path, metrics_path: Path, workers: Workers = SERIAL) -> dict:
-    return run(load_params(params_path), Path(out_dir), Path(metrics_path), workers)

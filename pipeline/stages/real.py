@@ -35,7 +35,6 @@ from pipeline.params import (
     Params,
     RealParams,
     SignalParams,
-    load_params,
 )
 from pipeline.stages import fit as fit_stage
 
@@ -358,7 +357,3 @@ def run(params: Params, metrics_path: Path) -> dict:
         }
     write_json(metrics_path, metrics)
     return metrics
-
-
-def main(params_path: Path, metrics_path: Path) -> dict:
-    return run(load_params(params_path), Path(metrics_path))

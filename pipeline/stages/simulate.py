@@ -24,11 +24,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline import __version__, config, parallel
+from pipeline import __version__, parallel
 from pipeline.errors import ParamsError
 from pipeline.fsutil import atomic_dir, write_json
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import Params, RigParams, SimulateParams, effective_rig, load_params
+from pipeline.params import Params, RigParams, SimulateParams, effective_rig
 from pipeline.sim import analysis, flexarm, rawlog, sensors, trajectories
 
 log = logging.getLogger("flexid.simulate")
@@ -294,20 +294,3 @@ def _rig_time_bar(
             bar.update(max(0.0, float(starts_s[index]) + t - bar.n))
 
         yield progress
-
-
-def main(
-    params_path: Path = config.PARAMS,
-    out_dir: Path = config.RAW_DIR,
-    metrics_path: Path | None = None,
-    plots_dir: Path = config.PLOTS_DIR,
-    workers: Workers = SERIAL,
-) -> dict:
-    params = load_params(params_path)
-    return run(
-        params,
-        Path(out_dir),
-        Path(metrics_path or config.METRICS_DIR / "simulate.json"),
-        Path(plots_dir),
-        workers,
-    )

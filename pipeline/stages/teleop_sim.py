@@ -24,7 +24,7 @@ from pipeline.errors import ParamsError
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import writer
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import Params, load_params
+from pipeline.params import Params
 from pipeline.sim import iiwa, rtt_traces, teleop
 
 log = logging.getLogger("flexid.teleop")
@@ -186,7 +186,3 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
     )
     write_json(metrics_path, metrics)
     return metrics
-
-
-def main(params_path: Path, out_dir: Path, metrics_path: Path, workers: Workers = SERIAL) -> dict:
-    return run(load_params(params_path), Path(out_dir), Path(metrics_path), workers)

@@ -10,7 +10,6 @@ lock, and a sweep only needs the stage definitions (the trials are not tracked b
 
 from __future__ import annotations
 
-import argparse
 import posixpath
 import re
 import shlex
@@ -96,13 +95,13 @@ def _covers(token: str, paths) -> bool:
 
 
 def _accepts_workers(argv: tuple[str, ...]) -> bool:
-    from pipeline.cli import build_parser
+    """The stage's command takes --workers (pipeline.commands, the declaration the CLI is built from)."""
+    from pipeline import commands
 
-    parser = build_parser()
-    for action in parser._subparsers._group_actions:  # the STAGE subcommands
-        if isinstance(action, argparse._SubParsersAction) and argv[1] in action.choices:
-            return "--workers" in action.choices[argv[1]]._option_string_actions
-    return False
+    try:
+        return commands.stage(argv[1]).workers is not None
+    except KeyError:
+        return False
 
 
 @dataclass(frozen=True)

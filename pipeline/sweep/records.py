@@ -26,12 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.errors import FlexidError
+from pipeline.sweep import DEFAULT_METRICS
 
-# each fitted model's headline: the leave-one-episode-out mean of the free-run error (Euclidean RMS in mm for
-# a position, else the mean RMSE over channels) and the test split's mean fit %; other stages' files: --metrics
-DEFAULT_METRICS = (
-    r"models\.[^.]+\.(loeo\.summary\.free_run\.network\.mean|test\.network\.free_run\.mean_fit_percent)$"
-)
 FIXED_COLUMNS = ("Experiment", "rev", "typ", "Created", "parent", "State", "Executor")
 
 

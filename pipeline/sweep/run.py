@@ -27,6 +27,7 @@ import logging
 import os
 import shutil
 import subprocess
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -47,7 +48,7 @@ class Trial:
     name: str
     overrides: tuple[str, ...]
     folder: str
-    stages: tuple  # sweep_stages.TrialStage
+    stages: tuple  # dvc_stages.TrialStage
 
 
 @dataclass(frozen=True)
@@ -57,27 +58,29 @@ class Plan:
     trials: tuple[Trial, ...]
 
 
-def run_trial(config: dict, plan: Plan) -> None:
+# runs one stage from the words after `flexid` (the CLI's own `run_stage`, handed in by the CLI: the sweep is
+# library code and does not import the command line it serves)
+StageRunner = Callable[[Sequence[str]], None]
+
+
+def run_trial(config: dict, plan: Plan, run_stage: StageRunner) -> None:
     """One Tune trial (a function trainable): its stages' `flexid` commands, in-process, with one torch
     thread, in the repository's folder (so relative inputs resolve as under `dvc repro`)."""
     import torch  # noqa: F401  (so that one_thread() sets its thread count)
     from ray import tune
 
     from pipeline import logs, parallel
-    from pipeline.cli import build_parser
     from pipeline.lerobot_io.writer import offline_environment
 
     trial = plan.trials[config["index"]]
     logs.setup(False)
     offline_environment()
     os.chdir(plan.repo)
-    parser = build_parser()
     try:
         with parallel.one_thread():
             for stage in trial.stages:
                 log.info("%s: flexid %s", trial.name, " ".join(stage.args))
-                args = parser.parse_args(list(stage.args))
-                args.func(args)
+                run_stage(stage.args)
     except FlexidError as error:
         tune.report({ERROR_KEY: f"{type(error).__name__}: {error}"})
         return
@@ -119,15 +122,16 @@ def prepare(
     force: bool = False,
 ) -> Plan:
     """Every trial's folder and parameter file, validated, before any trial runs."""
-    from pipeline import sweep_overrides, sweep_stages
     from pipeline.params import load_raw
+    from pipeline.sweep import dvc_stages
+    from pipeline.sweep import overrides as sweep_overrides
 
     if not name or "/" in name or name.startswith("."):
         raise ParamsError(f"sweep name {name!r}: a plain folder name, e.g. lead-taps")
     repo = repo.resolve()
     params_path = params_path if params_path.is_absolute() else repo / params_path
     base_raw = load_raw(params_path)
-    definitions = sweep_stages.load_stages(repo, base_raw, stages)
+    definitions = dvc_stages.load_stages(repo, base_raw, stages)
     overrides = sweep_overrides.expand(sets)
     root = (out_dir if out_dir.is_absolute() else repo / out_dir).resolve() / name
     if root.exists() and not force:
@@ -140,7 +144,7 @@ def prepare(
             trial_name = f"{name}-{index:03d}"
             folder = root / "trials" / trial_name
             staged = staging / "trials" / trial_name
-            planned = sweep_stages.plan(definitions, stages, folder, folder / sweep_overrides.PARAMS_NAME)
+            planned = dvc_stages.plan(definitions, stages, folder, folder / sweep_overrides.PARAMS_NAME)
             chained = [o for stage in planned for o in stage.overrides]
             sweep_overrides.write_trial_params(
                 params_path,
@@ -191,14 +195,22 @@ def _progress(total: int):
     return Progress()
 
 
-def execute(plan: Plan, address: str | None = None, cpus_per_trial: float = 1.0, max_failures: int = 2):
-    """Run the plan's trials on Ray Tune; returns Tune's ResultGrid."""
+def execute(
+    plan: Plan,
+    run_stage: StageRunner,
+    address: str | None = None,
+    cpus_per_trial: float = 1.0,
+    max_failures: int = 2,
+):
+    """Run the plan's trials on Ray Tune, each stage by `run_stage`; returns Tune's ResultGrid."""
     from ray import tune
 
     _connect(address)
     root = Path(plan.trials[0].folder).parent.parent
     names = [t.name for t in plan.trials]
-    trainable = tune.with_resources(tune.with_parameters(run_trial, plan=plan), {"cpu": cpus_per_trial})
+    trainable = tune.with_resources(
+        tune.with_parameters(run_trial, plan=plan, run_stage=run_stage), {"cpu": cpus_per_trial}
+    )
     tuner = tune.Tuner(
         trainable,
         param_space={"index": tune.grid_search(list(range(len(plan.trials))))},
@@ -219,8 +231,8 @@ def execute(plan: Plan, address: str | None = None, cpus_per_trial: float = 1.0,
 
 def record(plan: Plan, grid, params_path: Path) -> tuple[list[dict], list[str]]:
     """The sweep in the shape of `dvc exp show --json`, and the failed trials' messages."""
-    from pipeline import sweep_records
     from pipeline.params import load_raw
+    from pipeline.sweep import records as sweep_records
 
     repo = Path(plan.repo)
     params_path = params_path if params_path.is_absolute() else repo / params_path
@@ -274,13 +286,19 @@ def main(
     cpus_per_trial: float = 1.0,
     max_failures: int = 2,
     force: bool = False,
+    *,
+    run_stage: StageRunner,
 ) -> list[dict]:
+    """`flexid sweep run`: prepare every trial, run them on Ray Tune (at `address`, else $RAY_ADDRESS, else
+    a local instance), write the record; FlexidError naming each failed trial."""
+    from pipeline import parallel
+
     if max_failures < 0:
         raise FlexidError(f"--max-failures {max_failures}: must be 0 or more")
     if not cpus_per_trial > 0:
         raise FlexidError(f"--cpus-per-trial {cpus_per_trial}: must be above 0")
     plan = prepare(name, params_path, sets, stages, out_dir, repo, force)
-    grid = execute(plan, address, cpus_per_trial, max_failures)
+    grid = execute(plan, run_stage, parallel.cluster_address(address), cpus_per_trial, max_failures)
     entries, failures = record(plan, grid, params_path)
     path = record_path or Path(plan.repo) / "reports" / "sweeps" / f"{name}.json"
     write_json(path, entries, significant_digits=None)  # the files' own values (a param is not rounded)
@@ -293,9 +311,10 @@ def main(
 
 
 def show(paths: list[str], metrics: str, all_params: bool, fmt: str) -> None:
+    """`flexid sweep show`: print the comparison table of records and `dvc exp show --json` files."""
     import sys
 
-    from pipeline import sweep_records
+    from pipeline.sweep import records as sweep_records
 
     states = []
     for path in paths:
