@@ -167,3 +167,46 @@ def test_outputs_do_not_depend_on_the_interpreter_hash_seed(tmp_path, repo_root)
         )
         outputs.append((out / "meta" / "stats.json").read_bytes())
     assert outputs[0] == outputs[1]
+
+
+def _declared():
+    from pipeline.bench import BENCH
+    from pipeline.commands import STAGES
+    from pipeline.sweep import SWEEP
+
+    return [(c.name, c) for c in STAGES] + [
+        (f"{g.name} {c.name}", c) for g in (BENCH, SWEEP) for c in g.commands
+    ]
+
+
+@pytest.mark.parametrize("name,command", _declared(), ids=[name for name, _ in _declared()])
+def test_each_declared_command_fits_the_function_it_calls(name, command):
+    """The keywords the CLI passes (pipeline.commands' convention) are the called function's parameters,
+    and every parameter without a default is passed: a stage whose run() is renamed or reordered fails here,
+    not on a user's command line."""
+    import inspect
+
+    from pipeline.cli import _function
+
+    passed = {arg.target for arg in command.args if arg.instead is None}
+    passed |= {"params"} if command.params else set()
+    passed |= {"metrics_path"} if command.metrics else set()
+    passed |= {"workers"} if command.workers else set()
+    passed |= {"run_stage"} if command.runs_stages else set()
+    signature = inspect.signature(_function(command.call))
+    assert passed <= set(signature.parameters), (name, passed - set(signature.parameters))
+    required = {p.name for p in signature.parameters.values() if p.default is inspect.Parameter.empty}
+    assert required <= passed, (name, required - passed)
+    for arg in command.args:
+        if arg.instead is not None:
+            assert callable(_function(arg.instead))
+
+
+def test_ingest_keys_prints_the_table_instead_of_running(capsys, tmp_path):
+    from pipeline.sources.keys import stream_keys_table
+
+    # a --params that does not exist: --keys never reads it
+    assert main(["ingest", "--params", str(tmp_path / "none.yaml"), "--keys"]) == 0
+    assert capsys.readouterr().out == stream_keys_table() + "\n"
+    assert main(["ingest", "--params", str(tmp_path / "none.yaml")]) == 2  # without it, the stage runs
+    assert "parameter file not found" in capsys.readouterr().err
