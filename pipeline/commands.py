@@ -100,10 +100,24 @@ def _call(stage: str, function: str = "run") -> str:
     return f"pipeline.stages.{stage}:{function}"
 
 
+def _stage(
+    name: str,
+    help: str,
+    description: str,
+    args: tuple[Arg, ...] = (),
+    *,
+    metrics: str,
+    workers: str | None = None,
+    params: str = "parameter file",
+) -> Command:
+    """A pipeline stage's command: `pipeline.stages.<name>.run(params, ..., metrics_path[, workers])`."""
+    return Command(name, help, description, _call(name.replace("-", "_")), args, params, metrics, workers)
+
+
 PLOTS = path("--plots", config.PLOTS_DIR, "folder for plots", "plots_dir")
 
 STAGES: tuple[Command, ...] = (
-    Command(
+    _stage(
         "simulate",
         "run the simulated flexible arm (Exudyn) and write raw logs (MCAP, Motive CSV, ground truth)",
         "Simulate the seed-001 rig: a 2-link, 3-DOF arm with flexible links (geometrically exact beams), "
@@ -111,13 +125,11 @@ STAGES: tuple[Command, ...] = (
         "excitations. Writes one folder per episode under --out with rig.mcap (ROS 2 JointState, strain, "
         "PoseStamped), tracker.csv (Motive export) and the ground truth (true delays and parameters) that "
         "only tests and reports read. Parameters: the `simulate` section of params.yaml.",
-        _call("simulate"),
         (path("--out", config.RAW_DIR, "folder for the raw logs (replaced)", "out_dir"), PLOTS),
-        params="parameter file",
         metrics="simulate.json",
         workers="episodes",
     ),
-    Command(
+    _stage(
         "ingest",
         "raw logs (bags, MCAP, Motive CSV, CSV, .mat, video, LeRobot) → one LeRobot v3 dataset",
         "Read every episode folder under ingest.episodes_dir (or someone else's LeRobot dataset), map each "
@@ -128,7 +140,6 @@ STAGES: tuple[Command, ...] = (
         "orientation; a LeRobot dataset from any of its files), to help write the mapping. Every key of "
         "ingest.streams[], by format: README.md, section 'Stream keys' (the same table: --keys). A first "
         "real rig, step by step: README.md, 'Your own rig in ten minutes'.",
-        _call("ingest"),
         (
             path("--out", config.DATASET_DIR, "dataset folder (replaced)", "out_dir"),
             Arg(
@@ -148,7 +159,7 @@ STAGES: tuple[Command, ...] = (
         metrics="ingest.json",
         workers="episodes",
     ),
-    Command(
+    _stage(
         "align",
         "per-joint delays (wave prior + cross-correlation), tracker clock offset, lead sweep, aligned dataset",
         "Measure each joint's delay between the command and its sensor by FFT cross-correlation (with a "
@@ -156,17 +167,15 @@ STAGES: tuple[Command, ...] = (
         "prior from the links' material and geometry; the tip's delay; the tracker's clock offset against "
         "the encoders; the seed's lead sweep; and write the aligned dataset (each response advanced by its "
         "delay). Parameters: the align section (and rig for the geometry).",
-        _call("align"),
         (
             path("--dataset", config.DATASET_DIR, "the ingested dataset", "dataset_dir"),
             path("--out", config.ALIGNED_DIR, "aligned dataset folder (replaced)", "out_dir"),
             PLOTS,
         ),
-        params="parameter file",
         metrics="align.json",
         workers="episodes",
     ),
-    Command(
+    _stage(
         "fit",
         "networks by feature name (static, time-delay, NARX) by Levenberg–Marquardt, baselines beside → models/",
         "Train the models fit.models names by feature (and channel): inputs and outputs of any name and "
@@ -176,14 +185,12 @@ STAGES: tuple[Command, ...] = (
         "leave-one-episode-out interval, beside the trivial predictor, a linear ARX/FIR with the same taps "
         "and the anchors (SysIdentPy, N4SID). Default: the seed's forward (commands → tip) and inverse "
         "(tip → commands) models. Writes models/<name> (safetensors + config).",
-        _call("fit"),
         (
             path("--aligned", config.ALIGNED_DIR, "the aligned dataset", "aligned_dir"),
             path("--unaligned", config.DATASET_DIR, "the unaligned dataset (comparison)", "unaligned_dir"),
             path("--models", config.MODELS_DIR, "folder for models/forward, models/inverse", "models_dir"),
             PLOTS,
         ),
-        params="parameter file",
         metrics="fit.json",
         workers="leave-one-episode-out folds",
     ),
@@ -202,7 +209,7 @@ STAGES: tuple[Command, ...] = (
         ),
         metrics="evaluate.json",
     ),
-    Command(
+    _stage(
         "real",
         "the public real recordings (DaISy, KUKA KR300, TIAGo, SO-101): delays and models → real.json",
         "Run flexid's ingest, align and fit on the public real recordings under real.root: the DaISy robot "
@@ -210,24 +217,20 @@ STAGES: tuple[Command, ...] = (
         "free-run), the KUKA KR300 (command → link and motor → link delays per axis, reference → link "
         "models against 'link = reference' and ARX), TIAGo and SO-101 delays, and the refusals. Writes "
         "reports/metrics/real.json. Parameters: the real section (and fit for the network settings).",
-        _call("real"),
-        params="parameter file",
         metrics="real.json",
     ),
-    Command(
+    _stage(
         "teleop-sim",
         "the simulated iiwa 7 R800 under network delay → teleop logs (datasets/teleop, LeRobot v3)",
         "Run the KUKA LBR iiwa 7 R800 (pinocchio, 1 kHz, friction, torque limits, contact with a wall or a "
         "compliant block, ±10 % randomised) behind a network channel each way (constant 50 ms, variable "
         "20–200 ms, burst 10/300 ms; packet loss and reordering), operated by a scripted operator for the "
         "seed's tasks, and write the logs at 100 Hz as datasets/teleop. Parameters: the teleop section.",
-        _call("teleop_sim"),
         (path("--out", config.TELEOP_DIR, "dataset folder (replaced)", "out_dir"),),
-        params="parameter file",
         metrics="teleop.json",
         workers="episodes",
     ),
-    Command(
+    _stage(
         "fit-delay",
         "the delay estimator (GRU over the best baseline) against tuned baselines and the Bayes bound",
         "Simulate the link packet by packet as the operator station sees it (unsynchronised clocks, losses, "
@@ -236,12 +239,10 @@ STAGES: tuple[Command, ...] = (
         "a GRU that corrects the best of them (several seeds); score all on held-out episodes and held-out "
         "traces (MAE, p95, bootstrap intervals, ratio to the Bayes-optimal bound). Parameters: fit_delay and "
         "the channel in teleop.",
-        _call("fit_delay"),
         (path("--models", config.MODELS_DIR, "folder for models/delay_rnn", "models_dir"),),
-        params="parameter file",
         metrics="delay_rnn.json",
     ),
-    Command(
+    _stage(
         "export",
         "validated controller artifacts (ONNX + torch.export, metadata, checksums) → models/export/",
         "Export the fitted models (export.models: forward, inverse, delay_rnn) as files a controller loads "
@@ -253,7 +254,6 @@ STAGES: tuple[Command, ...] = (
         "seed's circle (Table 4) within export.closed_loop; a model failing a check is not exported and the "
         "stage fails naming the check and by how much. models/export/flexid_artifact.py loads an artifact "
         "without flexid.",
-        _call("export"),
         (
             path("--models", config.MODELS_DIR, "folder holding the model folders", "models_dir"),
             path(
@@ -261,10 +261,9 @@ STAGES: tuple[Command, ...] = (
             ),
             path("--out", config.MODELS_DIR / "export", "artifact folder (replaced)", "out_dir"),
         ),
-        params="parameter file",
         metrics="export.json",
     ),
-    Command(
+    _stage(
         "finetune",
         "train the residual DQN (branching dueling double-Q) in the simulated teleop loop; compare controllers",
         "Train seed 000's residual policy, a branching dueling double DQN that adds gated torque-correction "
@@ -274,13 +273,11 @@ STAGES: tuple[Command, ...] = (
         "seeded trials with unseen robots, per regime and task: force and joint RMS error, energy, "
         "stability, 95 % intervals, the share of the no-compensation → floor gap closed, and a paired "
         "test of flexid against the Smith predictor. Parameters: finetune.",
-        _call("finetune"),
         (
             path("--models", config.MODELS_DIR, "folder for models/dqn", "models_dir"),
             path("--plots", config.PLOTS_DIR, "folder for the plots", "plots_dir"),
             path("--delay-model", config.MODELS_DIR / "delay_rnn", "the fit-delay GRU (models/delay_rnn)"),
         ),
-        params="parameter file",
         metrics="finetune.json",
         workers="evaluation trials",
     ),

@@ -12,21 +12,7 @@ reading a file (YAML 1.2, overlays, error messages) in `load`. Everything is imp
 """
 
 from pipeline.params.align import AlignParams, LeadSweepParams
-from pipeline.params.base import (
-    MAX_LM_WEIGHTS,
-    MAX_SIMULATION_STEPS,
-    MAX_TELEOP_RIG_S,
-    N_JOINTS,
-    Duration,
-    Epochs,
-    NonNegative,
-    PerJoint,
-    Positive,
-    Rate,
-    Settle,
-    Strict,
-    Tap,
-)
+from pipeline.params.base import MAX_LM_WEIGHTS, N_JOINTS, Strict
 from pipeline.params.evaluate import EvaluateParams
 from pipeline.params.export import (
     ExportClosedLoopParams,
@@ -76,8 +62,6 @@ __all__ = [
     "EPISODE_PLACEHOLDER",
     "MAX_LM_WEIGHTS",
     "MAX_PARAMS_BYTES",
-    "MAX_SIMULATION_STEPS",
-    "MAX_TELEOP_RIG_S",
     "MAX_YAML_NODES",
     "N_JOINTS",
     "OVERLAY_KEY",
@@ -89,9 +73,7 @@ __all__ = [
     "AnchorParams",
     "BridgeParams",
     "CircleParams",
-    "Duration",
     "EncoderParams",
-    "Epochs",
     "EvaluateParams",
     "ExcitationParams",
     "ExportClosedLoopParams",
@@ -109,17 +91,12 @@ __all__ = [
     "LinkParams",
     "ModelSpecParams",
     "NetworkParams",
-    "NonNegative",
     "Params",
-    "PerJoint",
-    "Positive",
-    "Rate",
     "RealParams",
     "Regime",
     "RigGeometryParams",
     "RigParams",
     "SensorParams",
-    "Settle",
     "SignalParams",
     "SimRigParams",
     "SimulateParams",
@@ -127,7 +104,6 @@ __all__ = [
     "StreamSpec",
     "Strict",
     "SyntheticRegime",
-    "Tap",
     "TeleopParams",
     "TeleopTask",
     "TraceName",
