@@ -210,3 +210,16 @@ def test_ingest_keys_prints_the_table_instead_of_running(capsys, tmp_path):
     assert capsys.readouterr().out == stream_keys_table() + "\n"
     assert main(["ingest", "--params", str(tmp_path / "none.yaml")]) == 2  # without it, the stage runs
     assert "parameter file not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name,command", _declared(), ids=[name for name, _ in _declared()])
+def test_each_command_explains_itself(name, command, capsys, monkeypatch):
+    """`flexid <command> --help` prints the declared description and every argument with its help."""
+    monkeypatch.setenv("COLUMNS", "100000")  # argparse wraps at hyphens too: one line per paragraph
+    with pytest.raises(SystemExit) as caught:
+        build_parser().parse_args([*name.split(), "--help"])
+    assert caught.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps the text
+    assert " ".join(command.description.split()) in out
+    for arg in command.args:
+        assert arg.flag in out and " ".join(arg.help.split()) in out

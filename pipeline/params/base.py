@@ -34,6 +34,14 @@ MAX_LM_WEIGHTS = 16000  # Levenberg–Marquardt holds JᵀJ, weights × weights 
 MAX_TELEOP_RIG_S = 7200.0  # seconds of 1 kHz teleoperation simulation in one teleop-sim run
 
 
+def lm_cost(weights: int) -> str:
+    """What `weights` cost Levenberg–Marquardt, against the bound: the refusal's reason, in GB."""
+    return (
+        f"Levenberg–Marquardt's JᵀJ alone would need {weights**2 * 8 / 1e9:,.1f} GB; at most "
+        f"{MAX_LM_WEIGHTS:,d} weights ({MAX_LM_WEIGHTS**2 * 8 / 1e9:.1f} GB)"
+    )
+
+
 def split_fractions(values: list[float]) -> list[float]:
     if any(v <= 0 for v in values) or abs(sum(values) - 1) > 1e-9:
         raise ValueError(f"train/val/test fractions must be > 0 and sum to 1, got {values}")

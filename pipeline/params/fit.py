@@ -7,7 +7,16 @@ from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from pipeline.params.base import MAX_LM_WEIGHTS, Epochs, NonNegative, Positive, Strict, Tap, split_fractions
+from pipeline.params.base import (
+    MAX_LM_WEIGHTS,
+    Epochs,
+    NonNegative,
+    Positive,
+    Strict,
+    Tap,
+    lm_cost,
+    split_fractions,
+)
 
 
 class LMParams(Strict):
@@ -39,11 +48,7 @@ class NetworkParams(Strict):
         # output) must fit the bound; fit.models checks each model's real size
         weights = self.weights(1, 1)
         if weights > MAX_LM_WEIGHTS:
-            raise ValueError(
-                f"hidden {self.hidden} is at least {weights:,d} weights: Levenberg–Marquardt's JᵀJ alone would "
-                f"need {weights**2 * 8 / 1e9:,.1f} GB; at most {MAX_LM_WEIGHTS:,d} weights "
-                f"({MAX_LM_WEIGHTS**2 * 8 / 1e9:.1f} GB)"
-            )
+            raise ValueError(f"hidden {self.hidden} is at least {weights:,d} weights: {lm_cost(weights)}")
         return self
 
 
@@ -171,9 +176,7 @@ class FitParams(Strict):
             if weights > MAX_LM_WEIGHTS:
                 raise ValueError(
                     f"model {model.name!r}: hidden {network.hidden} with {len(model.input_taps)} input and "
-                    f"{len(model.output_taps)} output taps is at least {weights:,d} weights: "
-                    f"Levenberg–Marquardt's JᵀJ alone would need {weights**2 * 8 / 1e9:,.1f} GB; at most "
-                    f"{MAX_LM_WEIGHTS:,d} weights ({MAX_LM_WEIGHTS**2 * 8 / 1e9:.1f} GB)"
+                    f"{len(model.output_taps)} output taps is at least {weights:,d} weights: {lm_cost(weights)}"
                 )
         return self
 
