@@ -22,7 +22,7 @@ from pipeline.artifacts.feedforward_gate import gate_feedforward
 from pipeline.artifacts.standalone import ArtifactError, verify
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.fsutil import atomic_dir, check_output, write_json
-from pipeline.params import Params, load_params
+from pipeline.params import Params
 
 log = logging.getLogger("flexid.export")
 
@@ -122,9 +122,3 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
     write_json(metrics_path, metrics)
     log.info("wrote %s (%s)", out_dir, ", ".join(gated))
     return metrics
-
-
-def main(params_path: Path, models_dir: Path, aligned_dir: Path, out_dir: Path, metrics_path: Path) -> dict:
-    return run(
-        load_params(params_path), Path(models_dir), Path(aligned_dir), Path(out_dir), Path(metrics_path)
-    )
