@@ -7,7 +7,7 @@ room of a lower layer; never one above):
    command declarations are data: they name the functions they call as strings, and import only config);
    a base module may import any other (the circle check keeps them apart);
 1. params: the schema of params.yaml;
-2. library rooms: lerobot_io, sources, sim, delay, align, nn, evaluation, rl, artifacts, report, sweep (which
+2. library rooms: lerobot_io, sources, ingestion, sim, delay, align, nn, evaluation, rl, artifacts, report, sweep (which
    library room may import which: LIBRARY below, drawn from what the code does and why);
 3. stages, and bench beside them (a bench may run a stage; a stage never imports a bench);
 4. cli: the command line, built on all of the above and imported by none.
@@ -34,6 +34,7 @@ LAYERS: dict[str, int] = {
         (
             "lerobot_io",
             "sources",
+            "ingestion",
             "sim",
             "delay",
             "align",
@@ -55,6 +56,7 @@ LAYERS: dict[str, int] = {
 SAME_LAYER: dict[str, set[str]] = {
     "lerobot_io": set(),  # LeRobot v3 reading and writing: knows no source format and no model
     "sources": {"lerobot_io"},  # readers of raw formats; a LeRobot dataset is one of them
+    "ingestion": {"sources", "lerobot_io"},  # ingest's planning, workers, spill and provenance over sources
     "sim": {"sources", "delay"},  # the simulated sensors emit what sources' units read; teleop's estimators
     "delay": {"sim"},  # the link's channel model (sim.network), the real round-trip traces (sim.rtt_traces)
     "align": set(),  # cross-correlation and the lead sweep: arrays in, delays out
