@@ -8,7 +8,7 @@ stages:
       - pipeline/stages/simulate.py
       - pipeline/parallel.py
       - pipeline/report/plots.py        # its circle plot
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - rig
@@ -30,7 +30,7 @@ stages:
       - pipeline/lerobot_io
       - pipeline/stages/ingest.py
       - pipeline/parallel.py
-      - pipeline/params.py
+      - pipeline/params
     params:
       - ingest
     outs:
@@ -49,7 +49,7 @@ stages:
       - pipeline/lerobot_io
       - pipeline/parallel.py
       - pipeline/report/plots.py        # its cross-correlation and lead-sweep plots
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - align
@@ -75,7 +75,7 @@ stages:
       - pipeline/parallel.py
       - pipeline/report/plots.py
       - pipeline/report/fit_plots.py
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - fit
@@ -103,7 +103,7 @@ stages:
       - pipeline/sources
       - pipeline/ingestion
       - pipeline/align
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - real
@@ -124,7 +124,7 @@ stages:
       - pipeline/stages/teleop_sim.py
       - pipeline/parallel.py
       - pipeline/assets
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - teleop
@@ -143,7 +143,7 @@ stages:
       - pipeline/sim/network.py
       - pipeline/sim/rtt_traces.py
       - pipeline/stages/fit_delay.py
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - teleop
@@ -169,7 +169,7 @@ stages:
       - pipeline/stages/fit_delay.py
       - pipeline/sim
       - pipeline/nn
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - export
@@ -200,7 +200,7 @@ stages:
       - pipeline/parallel.py
       - pipeline/report/plots.py
       - pipeline/assets
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - finetune

@@ -32,7 +32,7 @@ from pipeline.fsutil import write_json
 from pipeline.ingestion import items, record, spill
 from pipeline.lerobot_io import writer
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import Params, load_params
+from pipeline.params import Params
 
 log = logging.getLogger("flexid.ingest")
 
@@ -95,7 +95,3 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
     metrics = record.metrics(ingest, features, summaries, warnings)
     write_json(metrics_path, metrics)
     return metrics
-
-
-def main(params_path: Path, out_dir: Path, metrics_path: Path, workers: Workers = SERIAL) -> dict:
-    return run(load_params(params_path), Path(out_dir), Path(metrics_path), workers)
