@@ -135,7 +135,6 @@ def run(
             "converged": result.converged,
             "converged_rule": f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of their best",
             "gate_clip_fraction": float(np.mean([r["gate_clip_fraction"] for r in result.curves])),
-            "seconds": trained_s,
         },
         "delay_estimator": str(delay_model),
         "seed_table": summary.SEED_TABLE,
