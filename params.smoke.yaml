@@ -40,21 +40,28 @@ teleop:
 
 fit_delay:
   regimes: [constant, burst]
-  train_episodes: 4
-  test_episodes: 3
+  session_s: 8.0
+  train_sessions: 2
+  validation_sessions: 1
+  test_sessions: 2
   train_traces: []
   test_traces: []
-  episodes_per_trace: 2
-  train_episodes_per_trace: 2
+  trace_session_s: 20.0
+  train_sessions_per_trace: 1
+  validation_sessions_per_trace: 1
+  test_sessions_per_trace: 1
   warmup_s: 0.5
+  block_s: 1.0
   hidden: 8
   epochs: 2
-  batch_episodes: 4
+  batch_chunks: 16
   seeds: [0, 1]
   srtt_alphas: [0.125, 0.5]
-  median_windows: [15]
+  median_windows_s: [2.0]
   rls_orders: [1]
   rls_forgettings: [0.999]
+  aci_gammas: [0.005]
+  aci_window_s: 5.0
   bootstrap: 50
 
 export:

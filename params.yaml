@@ -242,23 +242,31 @@ teleop:                        # seed 000: the iiwa 7 R800 behind a network chan
 
 fit_delay:
   regimes: [constant, variable, burst]
-  train_episodes: 16           # per synthetic regime
-  test_episodes: 24            # per synthetic regime, fresh seeds
+  session_s: 60.0              # one continuous run of the station per synthetic session
+  train_sessions: 4            # per synthetic regime (fresh seeds per split)
+  validation_sessions: 2       # every choice is made on these
+  test_sessions: 6             # scored only
   train_traces: ["005", "006", "023"]   # Wi-Fi+fibre, 4G 64 KB, Spain–Argentina
   test_traces: ["003", "010", "036"]    # 4G 1 KB, Wi-Fi repeater, moving robot on Wi-Fi: unseen networks
-  episodes_per_trace: 24       # non-overlapping windows spread over each trace (test)
-  train_episodes_per_trace: 16 # the same, on each training trace
+  trace_session_s: 120.0       # at most (036's 245 s is shared out between its sessions)
+  train_sessions_per_trace: 4  # training and validation sessions interleave over each training trace
+  validation_sessions_per_trace: 2
+  test_sessions_per_trace: 4
   warmup_s: 1.0                # link time before scoring starts
+  block_s: 5.0                 # bootstrap blocks: contiguous seconds of a session
   hidden: 16
-  epochs: 60
+  epochs: 8
   lr: 1.0e-2
-  batch_episodes: 32
-  seeds: [0, 1, 2]             # the GRU is trained once per seed; the metrics give the spread
+  batch_chunks: 128            # 1 s chunks per gradient step
+  seeds: [0, 1, 2]             # the GRU is trained once per seed; the seed best on validation is the model
   srtt_alphas: [0.03125, 0.0625, 0.125, 0.25, 0.5, 1.0]
-  median_windows: [15, 127, 1023]   # odd: a median of an odd count
+  median_windows_s: [0.1, 2.0, 30.0]   # seconds, not replies
   rls_orders: [1, 3]
   rls_forgettings: [0.99, 0.999]
-  bootstrap: 400               # resamples of the test episodes for the 95 % intervals
+  bound_miss_rate: 0.05        # the upper bound: 95 % coverage, adaptive conformal (Gibbs & Candès 2021)
+  aci_gammas: [0.005, 0.02]    # its step size, chosen on validation with the score scale (absolute or age)
+  aci_window_s: 30.0
+  bootstrap: 400               # block resamples for the 95 % intervals
 
 export:                        # validated artifacts (ONNX + torch.export) in models/export/<model>/
   models: [forward, inverse, delay_rnn, dqn]

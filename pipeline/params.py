@@ -744,21 +744,29 @@ class TeleopParams(Strict):
 
 
 class FitDelayParams(Strict):
-    """The delay estimator: episodes of the link (the teleop section's channel), baselines tuned on the
-    training episodes, the GRU trained on the same, all scored on held-out episodes and held-out traces."""
+    """The delay estimator: continuous sessions of the link (the teleop section's channel); every estimator
+    fitted on the training sessions, every choice (window, α, slope, base, model, the bound's step size) made
+    on the validation sessions, and only then scored on the test sessions and the test traces."""
 
     regimes: list[SyntheticRegime] = ["constant", "variable", "burst"]
-    train_episodes: Annotated[int, Field(ge=1, le=10000)] = 16  # per synthetic regime
-    test_episodes: Annotated[int, Field(ge=2, le=10000)] = 24  # per synthetic regime, fresh seeds
+    session_s: Annotated[float, Field(gt=1.0, le=3600)] = 60.0  # one synthetic session (a station's run)
+    train_sessions: Annotated[int, Field(ge=1, le=1000)] = 4  # per synthetic regime
+    validation_sessions: Annotated[int, Field(ge=1, le=1000)] = 2  # per synthetic regime, fresh seeds
+    test_sessions: Annotated[int, Field(ge=1, le=1000)] = 6  # per synthetic regime, fresh seeds
     train_traces: list[TraceName] = ["005", "006", "023"]
     test_traces: list[TraceName] = ["003", "010", "036"]
-    episodes_per_trace: Annotated[int, Field(ge=2, le=10000)] = 24  # test traces: non-overlapping windows
-    train_episodes_per_trace: Annotated[int, Field(ge=1, le=10000)] = 16  # training traces: the same
+    trace_session_s: Annotated[float, Field(gt=1.0, le=36000)] = 120.0  # at most; a short trace is shared out
+    train_sessions_per_trace: Annotated[int, Field(ge=1, le=1000)] = 4
+    validation_sessions_per_trace: Annotated[int, Field(ge=1, le=1000)] = 2  # interleaved with training ones
+    test_sessions_per_trace: Annotated[int, Field(ge=1, le=1000)] = 4
     warmup_s: NonNegative = 1.0  # link time before scoring starts (every estimator has seen samples)
+    block_s: Annotated[float, Field(gt=0, le=3600)] = (
+        5.0  # bootstrap blocks (contiguous seconds of a session)
+    )
     hidden: Annotated[int, Field(ge=1, le=1024)] = 16
-    epochs: Annotated[int, Field(ge=1, le=10000)] = 20
+    epochs: Annotated[int, Field(ge=1, le=10000)] = 8
     lr: Annotated[float, Field(gt=0, le=10)] = 1e-2
-    batch_episodes: Annotated[int, Field(ge=1, le=65536)] = 32
+    batch_chunks: Annotated[int, Field(ge=1, le=65536)] = 128  # 1 s chunks per gradient step
     seeds: Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1)] = [0, 1, 2]
     srtt_alphas: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [
         0.03125,
@@ -768,21 +776,24 @@ class FitDelayParams(Strict):
         0.5,
         1.0,
     ]
-    median_windows: Annotated[list[Annotated[int, Field(ge=1, le=10001)]], Field(min_length=1)] = [
-        15,
-        127,
-        1023,
+    median_windows_s: Annotated[list[Annotated[float, Field(gt=0, le=3600)]], Field(min_length=1)] = [
+        0.1,
+        2.0,
+        30.0,
     ]
     rls_orders: Annotated[list[Annotated[int, Field(ge=1, le=20)]], Field(min_length=1)] = [1, 3]
     rls_forgettings: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [0.99, 0.999]
+    bound_miss_rate: Annotated[float, Field(gt=0, lt=0.5)] = 0.05  # the upper bound's target: 95 % coverage
+    aci_gammas: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [
+        0.001,
+        0.005,
+        0.02,
+    ]
+    aci_window_s: Annotated[float, Field(gt=0, le=3600)] = 30.0  # the scores the quantile is taken over
     bootstrap: Annotated[int, Field(ge=10, le=100000)] = 400
 
     @model_validator(mode="after")
     def _disjoint_traces(self) -> FitDelayParams:
-        if any(w % 2 == 0 for w in self.median_windows):
-            raise ValueError(
-                f"median_windows must be odd (a median of an odd count), got {self.median_windows}"
-            )
         shared = set(self.train_traces) & set(self.test_traces)
         if shared:
             raise ValueError(
@@ -790,7 +801,7 @@ class FitDelayParams(Strict):
             )
         if self.test_traces and not self.train_traces:
             raise ValueError(
-                "test_traces need train_traces (baselines and the GRU are tuned on training traces)"
+                "test_traces need train_traces (the estimators are fitted and chosen on training traces)"
             )
         return self
 

@@ -1,5 +1,7 @@
 """The delay estimator's parts: the station's view of the link with unsynchronised clocks, the baselines
-(batch and online), the Bayes-optimal bound, the real-trace replay, and the GRU's zero correction."""
+(batch and online, windows in seconds), the OU bound and the line predictor that reaches it, continuous
+sessions that score round trips longer than any episode, the conformal upper bound, the real-trace replay,
+and the GRU's zero correction and its numpy step."""
 
 from __future__ import annotations
 
@@ -7,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.delay import baselines, episodes, link, oracle
+from pipeline.delay import baselines, conformal, episodes, link, oracle, scoring
 from pipeline.errors import IngestError
 from pipeline.nn import delay_rnn
 from pipeline.sim import network, rtt_traces
@@ -78,7 +80,7 @@ def test_no_estimator_reads_the_truth():
     ep = episodes.synthetic("burst", SPEC, np.random.default_rng(5), "burst")
     obs = ep.log.observed()
     assert not {"target_rtt_s", "true_forward_s", "true_backward_s"} & set(obs)
-    choices = [c for cs in baselines.grid([0.25], [15], [2], [0.99]).values() for c in cs]
+    choices = [c for cs in baselines.grid([0.25], [0.5], [2], [0.99]).values() for c in cs]
     before = {c.label(): c.run(obs, DT) for c in choices}
     # scramble the truth in the log: nothing the estimators return may change
     ep.log.target_rtt_s[:] = 9.0
@@ -113,7 +115,11 @@ def test_srtt_is_updated_once_per_sample_with_its_alpha():
 def test_online_baselines_equal_the_batch_ones(regime):
     ep = episodes.synthetic(regime, SPEC, np.random.default_rng(6), regime)
     obs = ep.log.observed()
-    choices = [c for cs in baselines.grid([0.25], [15], [2], [0.99]).values() for c in cs]
+    choices = [c for cs in baselines.grid([0.25], [0.5, 0.0013], [2], [0.99]).values() for c in cs]
+    choices += [
+        baselines.Choice("line", (("slope", 0.6), ("window_s", 0.5))),
+        baselines.Choice("line", (("slope", 0.7), ("level_s", 0.2))),
+    ]
     for c in choices:
         batch = c.run(obs, DT)
         est = c.online(DT)
@@ -147,9 +153,44 @@ def test_age_aware_bounds_the_round_trip_of_an_unanswered_command():
     )
 
 
-def test_gru_correction_is_zero_on_a_constant_delay_and_online_equals_batch():
+def _trained_looking_gru(hidden: int = 8) -> delay_rnn.DelayGRU:
+    """A GRU with a non-zero head (a fresh one's head is zero by design), as a trained one has."""
     torch.manual_seed(0)
+    model = delay_rnn.DelayGRU(hidden).double().eval()
+    with torch.no_grad():
+        model.head.weight.normal_(0.0, 0.5)
+    return model
+
+
+def test_a_fresh_gru_is_its_base_exactly():
+    # the head starts at zero: before training the estimator is the base, so training can only improve on it
     model = delay_rnn.DelayGRU(8).double().eval()
+    ep = episodes.synthetic("burst", SPEC, np.random.default_rng(8), "burst")
+    obs = ep.log.observed()
+    base = baselines.age_aware(obs, DT)
+    est = delay_rnn.predict(model, delay_rnn.features(obs, base, DT)[None], base[None])[0]
+    np.testing.assert_array_equal(est, base)
+
+
+def test_the_numpy_gru_step_is_torch_to_1e12():
+    model = _trained_looking_gru(16)
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(1, 300, 4))
+    with torch.no_grad():
+        g_torch, h_torch = model(torch.from_numpy(x))
+    step = delay_rnn.NumpyGRU(model)
+    h = np.zeros(16)
+    g = []
+    for t in range(300):
+        value, h = step.step(x[0, t], h)
+        g.append(value)
+    np.testing.assert_allclose(g, g_torch.numpy()[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(h, h_torch.numpy()[0, 0], rtol=0, atol=1e-12)
+    assert np.max(np.abs(g)) > 0.05  # not a trivially zero comparison
+
+
+def test_gru_correction_is_zero_on_a_constant_delay_and_online_equals_batch():
+    model = _trained_looking_gru()
     log = constant_log(network.Clock(0.01, 0.0), network.Clock(-0.02, 0.0), ticks=1000)
     obs = log.observed()
     base = baselines.age_aware(obs, DT)
@@ -192,3 +233,115 @@ def test_a_bad_trace_is_named_with_its_line(tmp_path):
         rtt_traces.load(tmp_path, "036")
     with pytest.raises(IngestError, match="not found"):
         rtt_traces.load(tmp_path, "005")
+
+
+def test_the_ou_line_predictor_reaches_the_ou_bound_within_2_percent():
+    # the bound (the conditional median given the true one-way delays) and the scoring agree: the station's
+    # one-line predictor 2μ + a·(rtt − 2μ), fitted on a training session, scores within 2 % of it
+    shape = network.RegimeShape()
+    spec = episodes.LinkSpec(DT, 60.0, 1.0, 0.01, 0.03, 50.0, shape)
+    train = episodes.synthetic("variable", spec, np.random.default_rng(20), "train")
+    fitted = baselines.fit_line(
+        [train.log.observed()], [train.log.target_rtt_s], [train.scored], ["variable"], None, DT
+    )
+    slope, level = dict(fitted.params)["slope"], dict(fitted.params)["level_s"]
+    # e^(−Δ/τ) with Δ about one round trip (0.22 s): 0.73; 60 s of training is only ~85 τ of the process
+    assert slope == pytest.approx(np.exp(-0.22 / 0.7), abs=0.1)
+    assert level == pytest.approx(2 * shape.variable_mean_s, abs=0.005)
+    line_err, bound_err, last_err = [], [], []
+    for seed in (21, 22):
+        test = episodes.synthetic("variable", spec, np.random.default_rng(seed), "test")
+        truth, m = test.log.target_rtt_s, test.scored
+        bound, _ = oracle.predict("variable", test.log, shape, loss=0.01)
+        line_err.append(np.abs(fitted.run(test.log.observed(), DT) - truth)[m])
+        bound_err.append(np.abs(bound - truth)[m])
+        last_err.append(np.abs(test.log.rtt_s - truth)[m])
+    ratio = np.mean(np.concatenate(line_err)) / np.mean(np.concatenate(bound_err))
+    assert 0.98 < ratio <= 1.02
+    # and the ratio separates: the last value is ≥ 5 % above the bound (a wrong bound would not show this)
+    assert np.mean(np.concatenate(last_err)) / np.mean(np.concatenate(bound_err)) > 1.05
+
+
+def _trace_file(folder, rtt_ms: np.ndarray, name: str = "036"):
+    (folder / f"{rtt_traces.TRACE_FILES[name]}.csv").write_text("\n".join(f"{v:.3f}" for v in rtt_ms) + "\n")
+    return rtt_traces.load(folder, name)
+
+
+def test_a_trace_whose_round_trips_outlast_a_block_is_scored(tmp_path):
+    # a 4G-like path with 12 s round trips: longer than the 5 s blocks and than any old 7.6 s episode.
+    # A continuous session scores it from its first reply on (the old episodes gave zero scored ticks)
+    rng = np.random.default_rng(30)
+    trace = _trace_file(tmp_path, 12000.0 * rng.lognormal(0.0, 0.2, size=80))
+    spec = episodes.LinkSpec(DT, 60.0, 1.0, 0.01, 0.03, 50.0, network.RegimeShape())
+    built = episodes.build([], {}, 60.0, {"036": ("test", trace)}, {"test": 2}, 100.0, spec, 0)
+    sessions = built.test
+    assert len(sessions) == 2 and built.traces["036"]["session_s"] == pytest.approx(100.0)
+    for s in sessions:
+        first_reply = np.flatnonzero(s.log.echo_seq >= 0)[0] * DT
+        assert 6.0 < first_reply < 40.0  # the first reply alone takes longer than a block
+        assert s.scored.sum() > 0.5 * len(s.log)
+    estimates = {
+        "last": [s.log.rtt_s for s in sessions],
+        "median": [baselines.median(s.log.observed(), 30.0, DT) for s in sessions],
+    }
+    upper = [
+        conformal.aci_upper(s.log.observed(), p, 0.05, 0.01, 30.0, DT)
+        for s, p in zip(sessions, estimates["last"], strict=True)
+    ]
+    entry = scoring.score_group(
+        sessions, estimates, "last", "median", upper, 5.0, np.random.default_rng(0), 50
+    )
+    assert entry["test_ticks"] == sum(int(s.scored.sum()) for s in sessions)
+    for row in entry["estimators"].values():
+        assert 100.0 < row["mae_ms"] < 12000.0 and np.all(np.isfinite(row["mae_ci95_ms"]))
+    assert 0.5 < entry["upper_bound"]["coverage"] <= 1.0
+
+
+def _shifted_log(seed: int, ticks: int = 40000) -> link.StationLog:
+    """An OU path whose spread triples half-way (a network that changes under the station)."""
+    rng = np.random.default_rng(seed)
+    n_all = ticks + 2000
+    f = network.ou_path(n_all, DT, 0.05, 0.004, 0.3, rng)
+    b = network.ou_path(n_all, DT, 0.05, 0.004, 0.3, rng)
+    half = ticks // 2
+    f[half:] = 0.05 + 3 * (f[half:] - 0.05)
+    b[half:] = 0.05 + 3 * (b[half:] - 0.05)
+    none = np.zeros(n_all, dtype=bool)
+    return link.simulate(f, b, DT, network.Clock(), network.Clock(), none, none, ticks)
+
+
+def test_the_conformal_bound_keeps_95_percent_where_a_fixed_one_does_not():
+    log = _shifted_log(40)
+    obs = log.observed()
+    point = baselines.last(obs)
+    upper = conformal.aci_upper(obs, point, 0.05, 0.01, 10.0, DT)
+    half = len(log) // 2
+    late = slice(half + 5000, len(log))  # 10 s after the shift
+    ok = np.isfinite(upper)
+    assert ok[1000:].all()
+    covered = log.target_rtt_s <= upper
+    assert 0.93 <= covered[1000:].mean() <= 0.97
+    assert 0.92 <= covered[late].mean() <= 0.98
+    # a bound calibrated once on the first half (split conformal) under-covers after the shift
+    residual = (log.target_rtt_s - point)[1000:half]
+    fixed = point + np.quantile(residual, 0.95)
+    assert (log.target_rtt_s <= fixed)[late].mean() < 0.85
+    # and the bound is not trivially wide: well under the spread of the round trip itself
+    assert np.mean((upper - point)[late]) < 4 * np.std(log.target_rtt_s[late])
+
+
+def test_the_sliding_median_window_is_in_seconds_at_any_reply_rate():
+    # 0.2 s is 100 ticks: the median of the samples received in those 100 ticks, whether a reply comes every
+    # tick or every 7th (a window counted in replies would span 7× more time on the slower path)
+    rng = np.random.default_rng(9)
+    n = 3000
+    rtt = rng.lognormal(np.log(0.05), 0.5, n)
+    for every in (1, 7):
+        new = np.zeros(n, dtype=bool)
+        new[::every] = True
+        held = baselines.ffill(np.where(new, rtt, np.nan), new)
+        out = baselines.median({"rtt_s": held, "new": new}, 0.2, DT)
+        for k in (2500, 2999):
+            in_window = new & (np.arange(n) > k - 100) & (np.arange(n) <= k)
+            assert out[k] == pytest.approx(np.median(rtt[in_window]), rel=1e-12)
+        assert out[2500] != pytest.approx(np.median(rtt[new][:2501][-100:]), rel=1e-6) or every == 1

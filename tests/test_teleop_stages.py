@@ -1,6 +1,7 @@
 """teleop-sim writes a LeRobot dataset that loads offline, with the station's view of the link; fit-delay
-tunes the baselines, trains the GRU over several seeds and scores everything on held-out episodes and a
-held-out real trace, with bootstrap intervals and the ratio to the bound."""
+makes every choice on validation sessions (a test proves it never reads the test ones), trains the GRU over
+several seeds and scores everything on held-out sessions and a held-out real trace, with block-bootstrap
+intervals, the bound or reference predictor, and the conformal upper bound's coverage."""
 
 from __future__ import annotations
 
@@ -67,34 +68,70 @@ def test_teleop_dataset_loads_offline(teleop_run):
     assert all(not e["unstable"] for e in metrics["episodes"].values())
 
 
-def test_delay_metrics_cover_every_group_with_intervals_and_the_bound(teleop_run):
+def test_delay_metrics_cover_every_group_with_intervals_the_bound_and_the_reference(teleop_run):
     root, params, _, _ = teleop_run
     on_disk = json.loads((root / "delay_rnn.json").read_text())
     assert set(on_disk["groups"]) == {"constant", "burst", "trace_036"}
     assert on_disk["seed_mae_ms"] == 7.0
     assert on_disk["traces"]["036"]["split"] == "test" and on_disk["traces"]["023"]["split"] == "train"
-    expected = {"last", "srtt_rfc6298", "srtt_tuned", "age_aware", "median", "rls"}
-    expected |= {f"gru_seed{s}" for s in params.fit_delay.seeds}
+    assert on_disk["traces"]["023"]["sessions"] == {"train": 1, "validation": 1}
+    expected = {"last", "srtt_rfc6298", "srtt_tuned", "age_aware", "median", "rls", "line"}
+    gru = {f"gru_seed{s}" for s in params.fit_delay.seeds}
     for group, entry in on_disk["groups"].items():
         names = set(entry["estimators"])
-        assert expected <= names
-        assert ("bound" in names) == (group != "trace_036")  # no bound is known for a real trace
+        assert expected | gru <= names
+        # a bound only where one is known (constant), the burst oracle is a reference predictor, not a bound
+        assert ("bound" in names) == (group == "constant")
+        assert ("reference" in names) == (group == "burst")
         for row in entry["estimators"].values():
             low, high = row["mae_ci95_ms"]
             assert low <= row["mae_ms"] <= high or np.isclose(low, high)
-            assert row["p95_ms"] >= 0
-        assert entry["best_baseline"] in expected
-    # a constant delay is observed exactly, the bound is exact, and the GRU adds next to nothing
+        assert entry["best_baseline"] in expected and entry["chosen"] in expected | gru
+        assert entry["best_baseline"] == on_disk["selection"]["best_baseline"][group.split("_")[0]]
+        low, high = entry["chosen_minus_best_baseline"]["ci95_ms"]
+        assert low <= entry["chosen_minus_best_baseline"]["mae_ms"] <= high
+        assert 0.0 <= entry["upper_bound"]["coverage"] <= 1.0
+    # p95 is the 95th percentile of the absolute errors: recomputed from the test sessions themselves
+    test = [s for s in fit_delay.build_sessions(params).test if s.group == "trace_036"]
+    errors = np.concatenate([np.abs(s.log.rtt_s - s.log.target_rtt_s)[s.scored] for s in test])
+    last = on_disk["groups"]["trace_036"]["estimators"]["last"]
+    assert last["p95_ms"] == pytest.approx(np.percentile(errors, 95) * 1e3, rel=1e-3)
+    assert last["mae_ms"] == pytest.approx(errors.mean() * 1e3, rel=1e-3)
+    # a constant delay is observed exactly, the bound is exact, the fitted line matches it
     constant = on_disk["groups"]["constant"]["estimators"]
     assert constant["last"]["mae_ms"] < 0.01 and constant["bound"]["mae_ms"] == 0.0
-    assert constant["gru_seed0"]["mae_ms"] < 1.0
-    # in the burst regime the packet age is worth a lot, and the bound is below every baseline
+    assert constant["line"]["mae_ms"] < 0.01 and constant["gru_seed0"]["mae_ms"] < 1.0
+    # in the burst regime the packet age is worth a lot
     burst = on_disk["groups"]["burst"]["estimators"]
     assert burst["age_aware"]["mae_ms"] < burst["last"]["mae_ms"]
-    assert all(burst["bound"]["mae_ms"] < burst[n]["mae_ms"] for n in expected if not n.startswith("gru"))
     config = json.loads((root / "models" / "delay_rnn" / "config.json").read_text())
     assert config["architecture"]["hidden"] == params.fit_delay.hidden
+    assert config["architecture"]["base"]["name"] == on_disk["gru"]["base"].split()[0]
     assert (root / "models" / "delay_rnn" / "model.safetensors").is_file()
+
+
+def test_selection_never_reads_the_test_sessions(teleop_run, tmp_path, monkeypatch):
+    # every choice comes from training and validation sessions: scramble the test sessions (the round trips
+    # the station sees and the truth, all ×3) and the choices stay, while the test scores move with them
+    root, params, _, _ = teleop_run
+    first = json.loads((root / "delay_rnn.json").read_text())
+    build = fit_delay.build_sessions
+
+    def perturbed(p):
+        data = build(p)
+        for s in data.test:
+            for field in ("rtt_s", "age_s", "fwd_apparent_s", "bwd_apparent_s", "target_rtt_s"):
+                setattr(s.log, field, getattr(s.log, field) * 3.0)
+        return data
+
+    monkeypatch.setattr(fit_delay, "build_sessions", perturbed)
+    again = fit_delay.run(params, tmp_path / "models", tmp_path / "delay_rnn.json")
+    assert again["selection"] == first["selection"]
+    assert (
+        again["gru"]["base"] == first["gru"]["base"] and again["gru"]["training"] == first["gru"]["training"]
+    )
+    moved = again["groups"]["trace_036"]["estimators"]["last"]["mae_ms"]
+    assert moved == pytest.approx(3 * first["groups"]["trace_036"]["estimators"]["last"]["mae_ms"], rel=1e-3)
 
 
 def test_fit_delay_is_deterministic(teleop_run, tmp_path):

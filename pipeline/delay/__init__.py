@@ -1,3 +1,6 @@
-"""Delay estimation at the operator station: what the station observes of the link (`link`), the estimators
-a network engineer would use (`baselines`), and the Bayes-optimal predictor of the synthetic regimes
-(`oracle`). The GRU that corrects the best baseline is `pipeline.nn.delay_rnn`."""
+"""Delay estimation at the operator station: what the station observes of the link (`link`), continuous
+sessions of it (`episodes`), the estimators a network engineer would use and the fitted OU line
+(`baselines`), every choice made on validation (`selection`), the GRU correction over the best classical
+estimator (`correction`, model in `pipeline.nn.delay_rnn`), the 95 % upper bound by adaptive conformal
+inference (`conformal`), the block-bootstrap scores (`scoring`) and the synthetic regimes' bound and
+reference predictor (`oracle`)."""

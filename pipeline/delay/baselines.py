@@ -7,7 +7,13 @@ each predicts the target, the round trip of the command sent at this tick (s).
   SRTT (RTTVAR feeds TCP's timeout, not the delay estimate; it is kept in the online class for that use).
 - `age_aware`: max(newest sample, age of the newest echoed command − one period): the command sent one tick
   after the echoed one has not come back yet, so its round trip is at least that.
-- `median`: the median of the last W samples.
+- `median`: the median of the samples received in the last W seconds (a window in seconds, not in replies:
+  replies come every control tick on one path and once a second on another, and a network's marginal only
+  shows over many of its own round trips). At a tick with no sample in the window it holds its last value.
+- `line`: the OU one-line predictor, level + a·(x − level), x the newest sample. For an Ornstein–Uhlenbeck
+  delay of mean μ observed one round trip Δ ago this is the conditional mean with level 2μ and
+  a = e^(−Δ/τ); here `a` and the level are fitted on training data (`fit_line`), the level either a
+  constant (a known regime) or the sliding median over W seconds (an unknown network).
 - `rls`: recursive least squares at the target's real horizon. The feature vector at tick k is
   [1, x_k, x_{k−1}, …] (x = newest sample seen at tick k); its label is the round trip of command k, which
   the station learns when command k's echo comes back, about one round trip later. So the regression learns
@@ -16,7 +22,8 @@ each predicts the target, the round trip of the command sent at this tick (s).
 
 Each has a vectorised form over an episode (`estimate`, used for tuning and evaluation) and an online class
 with `reset()` and `update(tick) -> s` (for a controller stepping the link); a test checks they agree.
-scipy's lfilter runs the exponential recursions; scipy.ndimage's median filter the sliding median.
+scipy's lfilter runs the exponential recursions; pandas' rolling median (a skip list, NaN-skipping) the
+sliding median over the tick grid.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import lfilter
 
-NAMES = ("last", "srtt_rfc6298", "srtt_tuned", "age_aware", "median", "rls")
+NAMES = ("last", "srtt_rfc6298", "srtt_tuned", "age_aware", "median", "rls", "line")
 
 
 def ffill(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -69,18 +76,25 @@ def age_aware(obs: dict[str, np.ndarray], period_s: float) -> np.ndarray:
     return np.fmax(obs["rtt_s"], obs["age_s"] - period_s)
 
 
-def median(obs: dict[str, np.ndarray], window: int = 15) -> np.ndarray:
-    """The median of the last `window` samples (odd), the first sample standing in for those before it;
-    scipy.ndimage's median filter shifted to look back only."""
-    from scipy.ndimage import median_filter
+def median(obs: dict[str, np.ndarray], window_s: float, period_s: float) -> np.ndarray:
+    """The median of the samples received in the last `window_s` seconds, at every tick (an even count: the
+    mean of the two middle ones); held over ticks whose window is empty; NaN before the first sample."""
+    import pandas as pd
 
-    if window % 2 == 0:
-        raise ValueError(f"the sliding median's window must be odd (got {window})")
-    ticks, samples = sample_events(obs)
-    if len(samples) == 0:
-        return np.full(len(obs["rtt_s"]), np.nan)
-    medians = median_filter(samples, size=window, mode="nearest", origin=(window - 1) // 2)
-    return on_ticks(len(obs["rtt_s"]), ticks, medians)
+    rtt = obs["rtt_s"]
+    samples = np.where(obs["new"], rtt, np.nan)
+    ticks = max(1, round(window_s / period_s))
+    out = pd.Series(samples).rolling(ticks, min_periods=1).median().to_numpy()
+    return ffill(out, ~np.isnan(out))
+
+
+def line(
+    obs: dict[str, np.ndarray], slope: float, level_s: float | None, window_s: float | None, period_s: float
+) -> np.ndarray:
+    """level + slope·(x − level): the level a constant (level_s) or the sliding median over window_s."""
+    x = obs["rtt_s"]
+    level = np.full(len(x), level_s) if level_s is not None else median(obs, window_s, period_s)
+    return level + slope * (x - level)
 
 
 def rls_features(x: np.ndarray, order: int) -> np.ndarray:
@@ -147,9 +161,11 @@ class Choice:
         if self.name == "age_aware":
             return age_aware(obs, period_s)
         if self.name == "median":
-            return median(obs, int(kw.get("window", 15)))
+            return median(obs, kw["window_s"], period_s)
         if self.name == "rls":
             return rls(obs, int(kw.get("order", 2)), kw.get("forgetting", 0.999))
+        if self.name == "line":
+            return line(obs, kw["slope"], kw.get("level_s"), kw.get("window_s"), period_s)
         raise ValueError(f"unknown baseline {self.name!r}; use one of {NAMES}")
 
     def online(self, period_s: float) -> OnlineEstimator:
@@ -161,9 +177,11 @@ class Choice:
         if self.name == "age_aware":
             return AgeAware(period_s)
         if self.name == "median":
-            return SlidingMedian(int(kw.get("window", 15)))
+            return SlidingMedian(kw["window_s"], period_s)
         if self.name == "rls":
             return HorizonRLS(int(kw.get("order", 2)), kw.get("forgetting", 0.999))
+        if self.name == "line":
+            return LinePredictor(kw["slope"], kw.get("level_s"), kw.get("window_s"), period_s)
         raise ValueError(f"unknown baseline {self.name!r}; use one of {NAMES}")
 
     def label(self) -> str:
@@ -171,17 +189,60 @@ class Choice:
 
 
 def grid(
-    alphas: list[float], windows: list[int], orders: list[int], forgettings: list[float]
+    alphas: list[float], windows_s: list[float], orders: list[int], forgettings: list[float]
 ) -> dict[str, list[Choice]]:
-    """The candidates each baseline is tuned over (RFC 6298's α = 1/8 is fixed: it is the standard)."""
+    """The candidates each station-only baseline is tuned over (RFC 6298's α = 1/8 is fixed: it is the
+    standard). The fitted line predictor is not here: its candidates are fitted (`fit_line`)."""
     return {
         "last": [Choice("last")],
         "srtt_rfc6298": [Choice("srtt_rfc6298", (("alpha", 0.125),))],
         "srtt_tuned": [Choice("srtt_tuned", (("alpha", a),)) for a in alphas],
         "age_aware": [Choice("age_aware")],
-        "median": [Choice("median", (("window", float(w)),)) for w in windows],
+        "median": [Choice("median", (("window_s", float(w)),)) for w in windows_s],
         "rls": [Choice("rls", (("order", float(o)), ("forgetting", f))) for o in orders for f in forgettings],
     }
+
+
+SLOPES = np.round(np.linspace(0.0, 1.0, 101), 2)  # the line's slope is fitted on a 0.01 grid
+
+
+def fit_line(
+    observed: list[dict[str, np.ndarray]],
+    targets: list[np.ndarray],
+    masks: list[np.ndarray],
+    groups: list[str],
+    window_s: float | None,
+    period_s: float,
+) -> Choice:
+    """The line predictor fitted on training sessions by the loss it is scored by (absolute error), the
+    slope on a 0.01 grid. window_s None: a constant level, the intercept c = median(y − a·x) (the MAE-optimal
+    one for a given slope) and level = c/(1 − a). Otherwise the level is the station's sliding median and
+    only the slope is fitted, by the mean over groups of MAE relative to the group's median target (one
+    slope for networks whose scales differ 200-fold)."""
+    x = [o["rtt_s"][m] for o, m in zip(observed, masks, strict=True)]
+    y = [t[m] for t, m in zip(targets, masks, strict=True)]
+    if window_s is None:
+        xs, ys = np.concatenate(x), np.concatenate(y)
+        best = None
+        for a in SLOPES[:-1]:
+            c = float(np.median(ys - a * xs))
+            score = float(np.mean(np.abs(c + a * xs - ys)))
+            if best is None or score < best[0]:
+                best = (score, float(a), c / (1 - a))
+        return Choice("line", (("slope", best[1]), ("level_s", best[2])))
+    level = [median(o, window_s, period_s)[m] for o, m in zip(observed, masks, strict=True)]
+    scale: dict[str, list[np.ndarray]] = {}
+    for g, t in zip(groups, y, strict=True):
+        scale.setdefault(g, []).append(t)
+    scale_of = {g: float(np.median(np.concatenate(v))) for g, v in scale.items()}
+    scores = []
+    for a in SLOPES:
+        by_group: dict[str, list[float]] = {}
+        for g, xi, yi, li in zip(groups, x, y, level, strict=True):
+            by_group.setdefault(g, []).append(np.abs(li + a * (xi - li) - yi).sum())
+        counts = {g: sum(len(yi) for gi, yi in zip(groups, y, strict=True) if gi == g) for g in by_group}
+        scores.append(np.mean([sum(v) / counts[g] / scale_of[g] for g, v in by_group.items()]))
+    return Choice("line", (("slope", float(SLOPES[int(np.argmin(scores))])), ("window_s", float(window_s))))
 
 
 # ---- online forms: one tick at a time, for a controller (the dqn environment) ----
@@ -260,21 +321,52 @@ class AgeAware(OnlineEstimator):
 
 
 class SlidingMedian(OnlineEstimator):
-    def __init__(self, window: int = 15):
-        self.window = window
+    """The median of the samples of the last window_s seconds, in a sorted list (O(log n) per sample: the
+    window holds thousands of samples at one reply per tick)."""
+
+    def __init__(self, window_s: float, period_s: float):
+        self.ticks = max(1, round(window_s / period_s))
         self.reset()
 
     def reset(self) -> None:
-        self.samples: deque[float] = deque(maxlen=self.window)
+        from sortedcontainers import SortedList
+
+        self.sorted = SortedList()
+        self.arrivals: deque[tuple[int, float]] = deque()
         self.value = float("nan")
+        self.k = 0
 
     def update(self, tick: StationTick) -> float:
+        k = self.k
+        self.k += 1
+        while self.arrivals and self.arrivals[0][0] <= k - self.ticks:
+            self.sorted.remove(self.arrivals.popleft()[1])
         if tick.new:
-            if not self.samples:  # the first sample stands in for the ones before it
-                self.samples.extend([tick.rtt_s] * (self.window - 1))
-            self.samples.append(tick.rtt_s)
-            self.value = float(np.median(self.samples))
+            self.arrivals.append((k, tick.rtt_s))
+            self.sorted.add(tick.rtt_s)
+        n = len(self.sorted)
+        if n:
+            self.value = (
+                float(self.sorted[n // 2]) if n % 2 else 0.5 * (self.sorted[n // 2 - 1] + self.sorted[n // 2])
+            )
         return self.value
+
+
+class LinePredictor(OnlineEstimator):
+    """level + slope·(x − level), the level a constant or a `SlidingMedian`."""
+
+    def __init__(self, slope: float, level_s: float | None, window_s: float | None, period_s: float):
+        self.slope, self.level_s = slope, level_s
+        self.median = SlidingMedian(window_s, period_s) if level_s is None else None
+        self.reset()
+
+    def reset(self) -> None:
+        if self.median is not None:
+            self.median.reset()
+
+    def update(self, tick: StationTick) -> float:
+        level = self.level_s if self.median is None else self.median.update(tick)
+        return level + self.slope * (tick.rtt_s - level)
 
 
 class HorizonRLS(OnlineEstimator):

@@ -1,5 +1,15 @@
-"""Episodes of the link for the delay estimator: a synthetic regime or a window of a real trace, each way,
-with seeded losses and seeded clocks, seen from the station (`link.simulate`)."""
+"""Sessions of the link for the delay estimator: one continuous run of the station over a synthetic regime or
+over a stretch of a real trace, each way, with seeded losses and seeded clocks, seen from the station
+(`link.simulate`).
+
+A session is a station's life, not an episode's: every estimator runs over the whole of it with its state
+carried (a sliding median over 30 s needs 30 s of history; a 1 s path gives one sample a second), and
+scoring starts after `warmup_s` and at the first reply, however late that is (a path whose round trips
+are longer than any episode is scored from its first reply on). Intervals resample blocks of `block_s`
+seconds of a session (`pipeline.delay.scoring`), not sessions, so a few long sessions still give intervals.
+Splits: synthetic sessions draw fresh seeds per split; each training trace gives training and validation
+sessions on disjoint stretches (interleaved over the trace); the test traces are networks never seen
+before they are scored."""
 
 from __future__ import annotations
 
@@ -14,7 +24,7 @@ LOOKAHEAD_S = 2.0  # the synthetic delay arrays reach this far past the episode 
 
 
 @dataclass
-class Episode:
+class Session:
     name: str
     group: str  # the regime, or "trace_<name>"
     regime: str
@@ -22,6 +32,7 @@ class Episode:
     warmup_ticks: int  # ticks before these are not scored (the estimators have seen nothing yet)
     forward_age: np.ndarray | None = None  # burst only: the spells' ages per tick (for the oracle)
     backward_age: np.ndarray | None = None
+    split: str = "test"  # train, validation or test
 
     @property
     def scored(self) -> np.ndarray:
@@ -51,7 +62,7 @@ def _finish(
     rng: np.random.Generator,
     ticks: int,
     ages: tuple[np.ndarray, np.ndarray] | None = None,
-) -> Episode:
+) -> Session:
     n_all = len(forward)
     lost_f = rng.random(n_all) < spec.loss
     lost_b = rng.random(n_all) < spec.loss
@@ -59,7 +70,7 @@ def _finish(
     robot = network.Clock.draw(rng, spec.clock_offset_s, spec.clock_drift_ppm)
     log = link.simulate(forward, backward, spec.period_s, station, robot, lost_f, lost_b, ticks)
     warm = round(spec.warmup_s / spec.period_s)
-    return Episode(name, group, regime, log, warm, *(ages or (None, None)))
+    return Session(name, group, regime, log, warm, *(ages or (None, None)))
 
 
 def synthetic_delays(
@@ -84,7 +95,7 @@ def trace_delays(trace: rtt_traces.Trace, start_s: float, duration_s: float, per
     return rtt_traces.one_way_delay(trace, start_s, duration_s + float(window.max()) + 4 * period_s, period_s)
 
 
-def synthetic(regime: str, spec: LinkSpec, rng: np.random.Generator, name: str) -> Episode:
+def synthetic(regime: str, spec: LinkSpec, rng: np.random.Generator, name: str) -> Session:
     ticks = round((spec.warmup_s + spec.duration_s) / spec.period_s)
     n_all = ticks + round(LOOKAHEAD_S / spec.period_s)
     forward, backward, ages = synthetic_delays(regime, n_all, spec.period_s, rng, spec.shape)
@@ -93,19 +104,84 @@ def synthetic(regime: str, spec: LinkSpec, rng: np.random.Generator, name: str) 
 
 def from_trace(
     trace: rtt_traces.Trace, start_s: float, spec: LinkSpec, rng: np.random.Generator, name: str
-) -> Episode:
+) -> Session:
     """A window of a real trace: both directions take half of the same measured round trip."""
     ticks = round((spec.warmup_s + spec.duration_s) / spec.period_s)
     one_way = trace_delays(trace, start_s, spec.warmup_s + spec.duration_s, spec.period_s)
     return _finish(name, f"trace_{trace.name}", "trace", one_way, one_way.copy(), spec, rng, ticks)
 
 
-def trace_starts(trace: rtt_traces.Trace, spec: LinkSpec, count: int) -> np.ndarray:
-    """Non-overlapping episode windows spread over the trace, leaving room at the end for the look-ahead."""
-    room = float(trace.rtt_s.max()) + 1.0
-    usable = rtt_traces.Trace(
-        trace.name, trace.rtt_s, trace.send_s[trace.send_s < trace.send_s[-1] - room], {}
-    )
-    if len(usable.send_s) < 2:
-        raise ValueError(f"trace {trace.name} is too short for one episode")
-    return rtt_traces.episode_starts(usable, spec.warmup_s + spec.duration_s + LOOKAHEAD_S, count)
+def trace_session_starts(trace: rtt_traces.Trace, session_s: float, count: int) -> tuple[np.ndarray, float]:
+    """Up to `count` non-overlapping sessions spread over the trace, each `session_s` long or, on a trace
+    too short for that, an equal share of it; room is left at the end for the last round trips. Returns the
+    starts and the sessions' length (s)."""
+    room = float(trace.rtt_s.max()) + 1.0 + LOOKAHEAD_S
+    usable = float(trace.send_s[-1]) - room
+    length = min(session_s, usable / count)
+    if length < 2 * float(np.median(trace.rtt_s)) or length <= 0:
+        raise ValueError(
+            f"trace {trace.name} ({trace.send_s[-1]:.1f} s) is too short for {count} sessions of two round trips"
+        )
+    fit = int(usable // length)
+    slots = np.unique(np.linspace(0, fit - 1, min(count, fit)).round().astype(int))
+    return slots * length, length
+
+
+@dataclass
+class Sessions:
+    train: list[Session]
+    validation: list[Session]
+    test: list[Session]
+    traces: dict  # each trace's description, split and sha256
+
+
+SPLIT_STREAMS = {"train": 0, "validation": 2, "test": 1}  # the seed streams (test keeps the old stream 1)
+
+
+def build(
+    regimes: list[str],
+    counts: dict[str, int],
+    session_s: float,
+    traces: dict[str, tuple[str, rtt_traces.Trace]],
+    trace_counts: dict[str, int],
+    trace_session_s: float,
+    spec: LinkSpec,
+    seed: int,
+) -> Sessions:
+    """Training, validation and test sessions: per synthetic regime `counts[split]` sessions of session_s on
+    fresh seeds; per trace (name → (its split, the trace)) sessions spread over it, a training trace's
+    slots dealt out to training and validation in turn, a test trace's all to test."""
+    out: dict[str, list[Session]] = {"train": [], "validation": [], "test": []}
+    synthetic_spec = LinkSpec(**{**spec.__dict__, "duration_s": session_s})
+    for r_index, regime in enumerate(regimes):
+        for split, count in counts.items():
+            for k in range(count):
+                rng = np.random.default_rng([seed, 13, r_index, SPLIT_STREAMS[split], k])
+                session = synthetic(regime, synthetic_spec, rng, f"{regime}_{split}_{k:03d}")
+                session.split = split
+                out[split].append(session)
+    described = {}
+    for name, (split, trace) in traces.items():
+        if split == "train":
+            plan = _interleave(trace_counts["train"], trace_counts["validation"])
+        else:
+            plan = ["test"] * trace_counts["test"]
+        starts, length = trace_session_starts(trace, trace_session_s, len(plan))
+        trace_spec = LinkSpec(**{**spec.__dict__, "duration_s": length - spec.warmup_s})
+        described[name] = {"split": split, **rtt_traces.describe(trace), "session_s": round(length, 3)}
+        for k, (start, part) in enumerate(zip(starts, plan, strict=False)):
+            rng = np.random.default_rng([seed, 13, 100 + int(name), k])
+            session = from_trace(trace, float(start), trace_spec, rng, f"trace_{name}_{part}_{k:03d}")
+            session.split = part
+            out[part].append(session)
+        described[name]["sessions"] = {p: plan[: len(starts)].count(p) for p in set(plan)}
+    return Sessions(out["train"], out["validation"], out["test"], described)
+
+
+def _interleave(train: int, validation: int) -> list[str]:
+    """train and validation labels spread evenly over the slots (validation every k-th slot)."""
+    total = train + validation
+    chosen = set(np.linspace(1, total - 1, validation).round().astype(int)) if validation else set()
+    while len(chosen) < validation:  # rounding collided: take the first free slots
+        chosen.add(min(set(range(total)) - chosen))
+    return ["validation" if i in chosen else "train" for i in range(total)]

@@ -1,20 +1,24 @@
-"""The best possible predictor of the target for the synthetic regimes: the bound every estimator's MAE is
-divided by.
+"""What the estimators' MAE is divided by on the synthetic regimes: the bound where there is one
+(constant, variable) and a reference predictor where there is not (burst).
 
 The oracle knows more than the station: the true one-way delays (no clock offset) of the newest echoed
 command and of the newest reply, the regime's law and its parameters, and for the burst regime how long
 the current spells have lasted. Given that, it predicts the round trip of the command sent now,
-d_f(t_k) + d_b(t_m(k)), by the conditional median (optimal for absolute error). What it ignores: that the
-absence of newer echoes also says a little (a censoring bound), and the first burst spell's length bias.
-So it is a bound up to those (small) effects, not a proof.
+d_f(t_k) + d_b(t_m(k)), by the conditional median (optimal for absolute error).
 
 - `variable` (Ornstein–Uhlenbeck, mean μ, spread σ, time scale τ): given d observed Δ before, the delay is
   Gaussian with mean μ + (d − μ)·e^(−Δ/τ) and variance σ²·(1 − e^(−2Δ/τ)); the round trip adds the two
   directions' independent Gaussians, so its MAE has the closed form sqrt(Σ σ²(1 − e^(−2Δ/τ)))·sqrt(2/π).
-- `burst` (alternating two levels, spells of uniform length): the posterior over the level after h ticks
-  given the spell's age a, by dynamic programming over the renewal process (`level_table`), and for the
-  round trip the median over the four level pairs.
-- `constant`: exact.
+  For a Gaussian process this conditional median given the newest observations is the best any predictor
+  can do (the older ones add nothing: OU is Markov), so it is a bound; a test checks that the station's
+  OU one-line predictor reaches it within 2 %, so the bound and the scoring agree.
+- `constant`: exact (MAE 0).
+- `burst` (alternating two levels, spells of uniform length): the posterior over the levels given the
+  spells' ages, by dynamic programming over the renewal process (`level_table`), and for the round trip
+  the median over the level pairs. It is NOT a bound: it approximates the censoring (the levels of the
+  commands after the first unanswered one are taken as its own) and the age of an unseen backward spell,
+  so a predictor that uses everything the station has seen, including how long no newer reply has come,
+  can beat it (issue 23: 68.9 ms against its 71.1). It is reported as the "reference" predictor.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from pipeline.delay.link import StationLog
 from pipeline.sim.network import RegimeShape
 
 SQRT_2_OVER_PI = float(np.sqrt(2 / np.pi))
+# what the oracle's prediction is called in the metrics, per regime: a bound only where it is one
+NAME = {"constant": "bound", "variable": "bound", "burst": "reference"}
 
 
 def ou_conditional_mean(observed_s: np.ndarray, lag_s: np.ndarray, mean_s: float, tau_s: float) -> np.ndarray:
@@ -111,7 +117,7 @@ def predict(
         if forward_age_ticks is None or backward_age_ticks is None:
             raise ValueError("the burst oracle needs the spells' ages")
         return burst_predict(log, shape, forward_age_ticks, backward_age_ticks, loss), None
-    raise ValueError(f"no oracle for regime {regime!r} (the real traces have no known bound)")
+    raise ValueError(f"no oracle for regime {regime!r} (the real traces have no known bound or reference)")
 
 
 def burst_predict(

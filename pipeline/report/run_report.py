@@ -157,46 +157,68 @@ def lead_sweep(m: Metrics) -> Section:
 def delay_estimator(m: Metrics) -> Section:
     section = Section("The network-delay estimator (seed 000's RNN)", anchor="delay")
     groups = m.get("delay_rnn.groups") or {}
-    rows = []
+    rows, bound_rows = [], []
     for name, group in groups.items():
-        best = group.get("best_baseline")
+        best, chosen = group.get("best_baseline"), group.get("chosen")
         estimators = group.get("estimators") or {}
-        base = estimators.get(best) or {}
-        gru = estimators.get("gru_seed0") or {}
+        base, pick = estimators.get(best) or {}, estimators.get(chosen) or {}
+        paired = group.get("chosen_minus_best_baseline") or {}
+        if "bound_mae_ms" in group:
+            oracle = f"bound {show(group['bound_mae_ms'], 'ms')} (×{show(pick.get('ratio_to_bound'))})"
+        elif "reference_mae_ms" in group:
+            oracle = (
+                f"reference {show(group['reference_mae_ms'], 'ms')} (×{show(pick.get('ratio_to_reference'))})"
+            )
+        else:
+            oracle = "none known"
         rows.append(
             [
                 name,
-                show(best),
-                f"{show(base.get('mae_ms'), 'ms')} {show(base.get('mae_ci95_ms'))}",
-                f"{show(gru.get('mae_ms'), 'ms')} {show(gru.get('mae_ci95_ms'))}",
-                show((group.get("gru_over_seeds") or {}).get("mae_ms_mean"), "ms"),
-                show(group.get("bound_mae_ms"), "ms") if not name.startswith("trace") else "none known",
-                show(gru.get("ratio_to_best_baseline")),
-                show(gru.get("ratio_to_bound")),
-                show(group.get("gru_beats_best_baseline_every_seed")),
+                f"{show(best)} {show(base.get('mae_ms'), 'ms')} {show(base.get('mae_ci95_ms'))}",
+                f"{show(chosen)} {show(pick.get('mae_ms'), 'ms')} {show(pick.get('mae_ci95_ms'))}",
+                f"{show(paired.get('mae_ms'), 'ms')} {show(paired.get('ci95_ms'))}",
+                show(paired.get("verdict")),
+                oracle,
+            ]
+        )
+        upper = group.get("upper_bound") or {}
+        bound_rows.append(
+            [
+                name,
+                show(upper.get("over")),
+                f"{show(upper.get('score_scale'))}, γ = {show(upper.get('aci_gamma'))}",
+                f"{show(upper.get('coverage'))} {show(upper.get('coverage_ci95'))}",
+                f"{show(upper.get('median_width_ms'), 'ms')} / {show(upper.get('mean_width_ms'), 'ms')}",
             ]
         )
     section.add(
         Para(f"Target: {show(m.get('delay_rnn.target')).rstrip('.')}."),
+        Para(
+            "Every choice (each baseline's setting, the best baseline, the chosen estimator among the best "
+            "baseline, the fitted OU line and the GRU correction, the bound's scale and step size) is made on "
+            "validation sessions; the test sessions and test traces are only scored."
+        ),
         Table(
             [
                 "regime / test trace",
-                "best baseline",
-                "its MAE [95 %]",
-                "GRU MAE [95 %] (seed 0)",
-                "GRU mean over seeds",
-                "bound (Bayes)",
-                "GRU / best",
-                "GRU / bound",
-                "GRU beats best, every seed",
+                "best baseline (validation) MAE [95 %]",
+                "chosen (validation) MAE [95 %]",
+                "chosen − best, paired [95 %]",
+                "verdict",
+                "bound or reference",
             ],
-            rows or [[NOT_MEASURED] * 9],
-            "Held-out MAE of the delay estimate, bootstrap intervals over episodes",
+            rows or [[NOT_MEASURED] * 6],
+            "Held-out MAE of the delay estimate, block-bootstrap intervals",
+        ),
+        Table(
+            ["regime / test trace", "over", "scores, step", "coverage [95 %]", "width median / mean"],
+            bound_rows or [[NOT_MEASURED] * 5],
+            "The 95 % upper bound (adaptive conformal inference), target coverage 0.95",
         ),
         Para(
             f"Seed 000 reports an RNN MAE of {SEED_000['delay_rnn_mae_ms']} ms without saying what it predicts or "
-            "on which network; the table above is on held-out episodes and, for the traces, on networks not seen "
-            "in training."
+            "on which network; the tables above are on held-out sessions and, for the traces, on networks not "
+            "seen in training or validation. The burst regime's oracle is a reference predictor, not a bound."
         ),
     )
     return section

@@ -1,0 +1,231 @@
+"""Scores of delay estimates on sessions: MAE per group, the domain score choices are made by, and the block
+bootstrap every interval comes from.
+
+Intervals resample blocks of `block_s` contiguous seconds of a session (a moving-block bootstrap, Künsch
+1989): the errors of neighbouring ticks are strongly dependent (one slow reply shows in hundreds of ticks),
+so resampling ticks would give intervals far too narrow, and resampling whole sessions would give none when
+a trace has only a few. Paired intervals resample the same blocks for both estimators, so the network's
+own variation cancels out of a difference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.delay.baselines import Choice
+from pipeline.delay.episodes import Session
+from pipeline.params import FitDelayParams
+from pipeline.sim.network import RegimeShape
+
+# a bound counts as covering within 10 µs: the station measures round trips on its own clock, whose drift
+# (±50 ppm) alone moves a 100 ms round trip by 5 µs; a controller acts on 2 ms ticks
+COVER_TOLERANCE_S = 1e-5
+
+
+def domain(session: Session) -> str:
+    """What estimators are tuned per: a synthetic regime, or all real traces together."""
+    return "trace" if session.regime == "trace" else session.regime
+
+
+def scale_of(sessions: list[Session]) -> dict[str, float]:
+    """Per group, the median target over the scored ticks: what errors are relative to when groups of
+    different scales (a 5 ms and a 1 s path) are pooled into one score."""
+    pooled: dict[str, list[np.ndarray]] = {}
+    for s in sessions:
+        pooled.setdefault(s.group, []).append(s.log.target_rtt_s[s.scored])
+    return {g: max(float(np.median(np.concatenate(v))), 1e-9) for g, v in pooled.items()}
+
+
+def relative_mae(estimates: list[np.ndarray], sessions: list[Session]) -> float:
+    """The mean over groups of (the group's MAE / its median target): one score for pooled networks, the plain
+    relative MAE for one group (so a choice within one group is the MAE-optimal one)."""
+    scale = scale_of(sessions)
+    sums: dict[str, float] = {}
+    counts: dict[str, int] = {}
+    for est, s in zip(estimates, sessions, strict=True):
+        err = np.abs(est - s.log.target_rtt_s)[s.scored]
+        err = np.where(np.isfinite(err), err, s.log.target_rtt_s[s.scored])  # no estimate: as bad as zero
+        sums[s.group] = sums.get(s.group, 0.0) + float(err.sum())
+        counts[s.group] = counts.get(s.group, 0) + len(err)
+    return float(np.mean([sums[g] / max(counts[g], 1) / scale[g] for g in sums]))
+
+
+def blocks(
+    values: list[np.ndarray], sessions: list[Session], block_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per block of block_s seconds of each session (from its warm-up on), the sum of `values` over the
+    block's scored ticks and their count; empty blocks dropped."""
+    sums, counts = [], []
+    for v, s in zip(values, sessions, strict=True):
+        block_ticks = max(1, round(block_s / s.log.period_s))
+        mask = s.scored & np.isfinite(v)
+        index = (np.arange(len(v)) - s.warmup_ticks) // block_ticks
+        n = int(index.max()) + 1
+        sums.append(np.bincount(index[mask], weights=v[mask], minlength=n))
+        counts.append(np.bincount(index[mask], minlength=n))
+    total, count = np.concatenate(sums), np.concatenate(counts)
+    return total[count > 0], count[count > 0]
+
+
+def block_bootstrap(
+    sums: np.ndarray, counts: np.ndarray, rng: np.random.Generator, resamples: int
+) -> np.ndarray:
+    """Bootstrap draws of Σ sums / Σ counts over resampled blocks, for several quantities at once.
+
+    sums: (quantities, blocks), counts: (blocks,); every quantity is resampled with the same blocks, so
+    draws of two estimators' MAE are paired. Returns (quantities, resamples)."""
+    sums = np.atleast_2d(sums)
+    picks = rng.integers(sums.shape[1], size=(resamples, sums.shape[1]))
+    return sums[:, picks].sum(axis=2) / counts[picks].sum(axis=1)
+
+
+def interval(draws: np.ndarray, scale: float = 1.0, digits: int = 4) -> list[float]:
+    return [round(float(np.percentile(draws, q)) * scale, digits) for q in (2.5, 97.5)]
+
+
+def errors_of(estimate: np.ndarray, session: Session) -> np.ndarray:
+    """|estimate − target| per tick; a tick without an estimate counts as an estimate of zero."""
+    err = np.abs(estimate - session.log.target_rtt_s)
+    return np.where(np.isfinite(err), err, session.log.target_rtt_s)
+
+
+def verdict(ci: list[float]) -> str:
+    return "win" if ci[1] < 0 else "loss" if ci[0] > 0 else "tie"
+
+
+def score_group(
+    sessions: list[Session],
+    estimates: dict[str, list[np.ndarray]],
+    best: str,
+    chosen: str,
+    upper: list[np.ndarray],
+    block_s: float,
+    rng: np.random.Generator,
+    resamples: int,
+) -> dict:
+    """One test group's table: MAE with block-bootstrap intervals and p95 per estimator, the chosen
+    estimator against the best baseline with a paired interval (both chosen on validation), and the upper
+    bound's coverage and width (`upper`: the bound over the chosen estimator per session)."""
+    names = list(estimates)
+    errors = {n: [errors_of(e, s) for e, s in zip(estimates[n], sessions, strict=True)] for n in names}
+    diff = [a - b for a, b in zip(errors[chosen], errors[best], strict=True)]
+    covered = [
+        (s.log.target_rtt_s <= u + COVER_TOLERANCE_S).astype(float)
+        for s, u in zip(sessions, upper, strict=True)
+    ]
+    width = [np.where(np.isfinite(u), u - e, np.nan) for u, e in zip(upper, estimates[chosen], strict=True)]
+    quantities = [errors[n] for n in names] + [diff, covered]
+    sums, counts = zip(*(blocks(q, sessions, block_s) for q in quantities), strict=True)
+    draws = block_bootstrap(np.stack(sums), counts[0], rng, resamples)
+    ms = 1e3
+    table = {}
+    for i, n in enumerate(names):
+        pooled = np.concatenate([e[s.scored] for e, s in zip(errors[n], sessions, strict=True)])
+        table[n] = {
+            "mae_ms": round(float(pooled.mean()) * ms, 4),
+            "mae_ci95_ms": interval(draws[i], ms),
+            "p95_ms": round(float(np.percentile(pooled, 95)) * ms, 4),
+        }
+    for row in table.values():
+        row["ratio_to_best_baseline"] = (
+            round(row["mae_ms"] / table[best]["mae_ms"], 4) if table[best]["mae_ms"] > 0 else None
+        )
+    diff_ci = interval(draws[len(names)], ms)
+    mean_diff = float(np.concatenate([d[s.scored] for d, s in zip(diff, sessions, strict=True)]).mean())
+    scored_cover = np.concatenate([c[s.scored] for c, s in zip(covered, sessions, strict=True)])
+    widths = np.concatenate([w[s.scored] for w, s in zip(width, sessions, strict=True)])
+    target = np.concatenate([s.log.target_rtt_s[s.scored] for s in sessions])
+    return {
+        "regime": sessions[0].regime,
+        "test_sessions": len(sessions),
+        "test_ticks": len(target),
+        "test_seconds": round(len(target) * sessions[0].log.period_s, 1),
+        "median_target_ms": round(float(np.median(target)) * ms, 4),
+        "estimators": table,
+        "best_baseline": best,
+        "chosen": chosen,
+        "chosen_minus_best_baseline": {
+            "mae_ms": round(mean_diff * ms, 4),
+            "ci95_ms": diff_ci,
+            "relative": round(mean_diff / (table[best]["mae_ms"] / ms), 4)
+            if table[best]["mae_ms"] > 0
+            else None,
+            "verdict": verdict(diff_ci) if chosen != best else "same estimator",
+        },
+        "upper_bound": {
+            "over": chosen,
+            "coverage": round(float(scored_cover.mean()), 4),
+            "coverage_ci95": interval(draws[len(names) + 1]),
+            "mean_width_ms": round(float(np.nanmean(widths)) * ms, 4),
+            "median_width_ms": round(float(np.nanmedian(widths)) * ms, 4),
+            "ticks_without_bound": int(np.sum(~np.isfinite(widths))),
+        },
+    }
+
+
+def score_test(
+    test: list[Session],
+    tuned: dict[str, dict[str, Choice]],
+    best_baseline: dict[str, str],
+    chosen: dict[str, str],
+    gru_points: dict[str, list[np.ndarray]],
+    bounds: dict[str, tuple[str, float]],
+    cfg: FitDelayParams,
+    shape: RegimeShape,
+    loss: float,
+    rng: np.random.Generator,
+) -> dict[str, dict]:
+    """Every test group (regime or test trace) scored with the choices made on validation: the domain's tuned
+    baselines, each GRU seed (`gru_points`: name → estimates per test session), the bound or reference
+    predictor of a synthetic regime, and the conformal upper bound over the chosen estimator (`bounds`: its
+    score scale and step size per domain)."""
+    from pipeline.delay import conformal, oracle
+    from pipeline.sim.network import SYNTHETIC_REGIMES
+
+    groups = sorted({s.group for s in test}, key=lambda g: (g.startswith("trace"), g))
+    results = {}
+    for group in groups:
+        idx = [i for i, s in enumerate(test) if s.group == group]
+        sessions = [test[i] for i in idx]
+        dom = domain(sessions[0])
+        period = sessions[0].log.period_s
+        estimates = {n: [c.run(s.log.observed(), period) for s in sessions] for n, c in tuned[dom].items()}
+        for name, points in gru_points.items():
+            estimates[name] = [points[i] for i in idx]
+        reference = None
+        if sessions[0].regime in SYNTHETIC_REGIMES:
+            reference = oracle.NAME[sessions[0].regime]
+            estimates[reference] = [
+                oracle.predict(s.regime, s.log, shape, s.forward_age, s.backward_age, loss)[0]
+                for s in sessions
+            ]
+        upper = [
+            conformal.aci_upper(
+                s.log.observed(),
+                p,
+                cfg.bound_miss_rate,
+                bounds[dom][1],
+                cfg.aci_window_s,
+                period,
+                bounds[dom][0],
+            )
+            for s, p in zip(sessions, estimates[chosen[dom]], strict=True)
+        ]
+        entry = score_group(
+            sessions, estimates, best_baseline[dom], chosen[dom], upper, cfg.block_s, rng, cfg.bootstrap
+        )
+        entry["best_baseline_setting"] = tuned[dom][best_baseline[dom]].label()
+        entry["upper_bound"]["score_scale"], entry["upper_bound"]["aci_gamma"] = bounds[dom]
+        if reference is not None:
+            ref_mae = entry["estimators"][reference]["mae_ms"]
+            entry[f"{reference}_mae_ms"] = ref_mae
+            for row in entry["estimators"].values():
+                row[f"ratio_to_{reference}"] = round(row["mae_ms"] / ref_mae, 4) if ref_mae > 0 else None
+        gru_mae = np.array([entry["estimators"][n]["mae_ms"] for n in gru_points])
+        entry["gru_over_seeds"] = {
+            "mae_ms_mean": round(float(gru_mae.mean()), 4),
+            "mae_ms_min": round(float(gru_mae.min()), 4),
+            "mae_ms_max": round(float(gru_mae.max()), 4),
+        }
+        results[group] = entry
+    return results
