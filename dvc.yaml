@@ -131,7 +131,7 @@ stages:
           cache: false
   fit-delay:
     # the real traces (teleop.trace_dir, outside the repository) are not a DVC dependency; their sha256 is in the metrics
-    desc: the delay estimator (a GRU correcting the best baseline) against tuned baselines and the Bayes-optimal bound → models/delay_rnn
+    desc: the delay estimator and its 95 % conformal upper bound, every choice on validation sessions, against tuned baselines, the OU bound and the burst reference predictor → models/delay_rnn
     cmd: flexid fit-delay --params params.yaml --models models --metrics reports/metrics/delay_rnn.json
     deps:
       - pipeline/delay

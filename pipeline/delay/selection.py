@@ -34,6 +34,7 @@ class Selection:
     base: baselines.Choice  # the GRU's base
     base_validation: float
     chosen: dict[str, str] = field(default_factory=dict)  # domain → best baseline, "line" or the GRU
+    chosen_by: dict[str, dict] = field(default_factory=dict)  # domain → the paired validation comparisons
 
     def as_dict(self) -> dict:
         return {
@@ -45,6 +46,7 @@ class Selection:
             "best_baseline": self.best_baseline,
             "gru_base": self.base.label(),
             "chosen": self.chosen,
+            "chosen_by": self.chosen_by,
         }
 
 
@@ -150,9 +152,11 @@ def choose_models(
     gru_name: str,
     cfg: FitDelayParams,
     period_s: float,
+    rng: np.random.Generator,
 ) -> tuple[dict[str, tuple[str, float]], dict[str, dict], dict[str, float]]:
-    """Per domain, on its validation sessions: the best of the best baseline, the fitted line and the GRU
-    (`gru_points`, its estimates per validation session) into `selection.chosen`; then the ACI step size over the
+    """Per domain, on its validation sessions: the best baseline, replaced by the fitted line and then by the
+    GRU (`gru_points`, its estimates per validation session) where each wins clearly, into
+    `selection.chosen`; then the ACI step size over the
     chosen estimator. Returns the bound's (scale, step size), their validation tables and the GRU's
     validation scores, per domain."""
     gammas, tables, gru_scores = {}, {}, {}
@@ -162,13 +166,47 @@ def choose_models(
         gru = [gru_points[i] for i in idx]
         gru_scores[dom] = relative_mae(gru, sessions)
         best = selection.best_baseline[dom]
-        options = {best: selection.validation[dom][best], "line": selection.validation[dom]["line"]}
-        options[gru_name] = gru_scores[dom]
-        pick = min(options, key=options.get)
+        line = [selection.tuned[dom]["line"].run(s.log.observed(), period_s) for s in sessions]
+        base = [selection.tuned[dom][best].run(s.log.observed(), period_s) for s in sessions]
+        # simplest first: a more complex estimator replaces the current pick only if its validation win is
+        # clear (the paired block-bootstrap interval of the difference below zero; the one-standard-error
+        # rule's idea, Breiman et al. 1984): validation networks are the training ones, and on a network
+        # never seen a tie in validation is not a win
+        pick, pick_points, trail = best, base, {}
+        for name, points in (("line", line), (gru_name, gru)):
+            diff, ci = paired_difference(points, pick_points, sessions, cfg.block_s, rng, cfg.bootstrap)
+            trail[f"{name} - {pick}"] = {"relative_mae": round(diff, 6), "ci95": [round(c, 6) for c in ci]}
+            if ci[1] < 0:
+                pick, pick_points = name, points
         selection.chosen[dom] = pick
-        choice = selection.tuned[dom].get(pick)
-        points = gru if pick == gru_name else [choice.run(s.log.observed(), period_s) for s in sessions]
+        selection.chosen_by[dom] = trail
         gammas[dom], tables[dom] = choose_bound(
-            sessions, points, cfg.aci_gammas, cfg.bound_miss_rate, cfg.aci_window_s, period_s
+            sessions, pick_points, cfg.aci_gammas, cfg.bound_miss_rate, cfg.aci_window_s, period_s
         )
     return gammas, tables, gru_scores
+
+
+def paired_difference(
+    a: list[np.ndarray],
+    b: list[np.ndarray],
+    sessions: list[Session],
+    block_s: float,
+    rng: np.random.Generator,
+    resamples: int,
+) -> tuple[float, list[float]]:
+    """relative_mae(a) − relative_mae(b) and its paired block-bootstrap 95 % interval: each tick's error
+    difference weighted so that the mean over all ticks is the difference of the pooled scores."""
+    from pipeline.delay.scoring import block_bootstrap, blocks, errors_of, scale_of
+
+    scale = scale_of(sessions)
+    ticks: dict[str, int] = {}
+    for s in sessions:
+        ticks[s.group] = ticks.get(s.group, 0) + int(s.scored.sum())
+    total, groups = sum(ticks.values()), len(ticks)
+    values = [
+        (errors_of(x, s) - errors_of(y, s)) * total / (groups * ticks[s.group] * scale[s.group])
+        for x, y, s in zip(a, b, sessions, strict=True)
+    ]
+    sums, counts = blocks(values, sessions, block_s)
+    draws = block_bootstrap(sums[None], counts, rng, resamples)[0]
+    return float(sums.sum() / counts.sum()), [float(np.percentile(draws, q)) for q in (2.5, 97.5)]

@@ -121,7 +121,13 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         models[best_seed], correction.gru_inputs(data.validation, chosen.base), data.validation
     )
     bounds, bound_tables, gru_validation = selection.choose_models(
-        chosen, data.validation, val_points, gru_name, cfg, PERIOD_S
+        chosen,
+        data.validation,
+        val_points,
+        gru_name,
+        cfg,
+        PERIOD_S,
+        np.random.default_rng([params.seed, 13, 998]),
     )
     # only now, every choice made, the test sessions
     test_inputs = correction.gru_inputs(data.test, chosen.base)
