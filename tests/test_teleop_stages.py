@@ -126,10 +126,9 @@ def test_selection_never_reads_the_test_sessions(teleop_run, tmp_path, monkeypat
 
     monkeypatch.setattr(fit_delay, "build_sessions", perturbed)
     again = fit_delay.run(params, tmp_path / "models", tmp_path / "delay_rnn.json")
-    assert again["selection"] == first["selection"]
-    assert (
-        again["gru"]["base"] == first["gru"]["base"] and again["gru"]["training"] == first["gru"]["training"]
-    )
+    # (the file holds 6 significant digits)
+    assert round_significant(again["selection"]) == first["selection"]
+    assert round_significant(again["gru"]) == first["gru"]
     moved = again["groups"]["trace_036"]["estimators"]["last"]["mae_ms"]
     assert moved == pytest.approx(3 * first["groups"]["trace_036"]["estimators"]["last"]["mae_ms"], rel=1e-3)
 
