@@ -8,7 +8,7 @@ stages:
       - pipeline/stages/simulate.py
       - pipeline/parallel.py
       - pipeline/report/plots.py        # its circle plot
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - rig
@@ -26,10 +26,11 @@ stages:
     deps:
       - ${ingest.episodes_dir}        # the raw logs: the simulate stage's, or a real rig's (params.yaml)
       - pipeline/sources
+      - pipeline/ingestion
       - pipeline/lerobot_io
       - pipeline/stages/ingest.py
       - pipeline/parallel.py
-      - pipeline/params.py
+      - pipeline/params
     params:
       - ingest
     outs:
@@ -43,11 +44,12 @@ stages:
     deps:
       - datasets/flexarm
       - pipeline/align
+      - pipeline/sim/kinematics.py      # the rigid forward kinematics of the tip and clock estimates
       - pipeline/stages/align.py
       - pipeline/lerobot_io
       - pipeline/parallel.py
       - pipeline/report/plots.py        # its cross-correlation and lead-sweep plots
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - align
@@ -73,7 +75,7 @@ stages:
       - pipeline/parallel.py
       - pipeline/report/plots.py
       - pipeline/report/fit_plots.py
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - fit
@@ -99,8 +101,9 @@ stages:
       - pipeline/stages/ingest.py
       - pipeline/stages/align.py
       - pipeline/sources
+      - pipeline/ingestion
       - pipeline/align
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - real
@@ -116,11 +119,12 @@ stages:
       - pipeline/sim/network.py
       - pipeline/sim/rtt_traces.py
       - pipeline/sim/teleop.py
+      - pipeline/sim/teleop_record.py
       - pipeline/delay
       - pipeline/stages/teleop_sim.py
       - pipeline/parallel.py
       - pipeline/assets
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - teleop
@@ -139,7 +143,7 @@ stages:
       - pipeline/sim/network.py
       - pipeline/sim/rtt_traces.py
       - pipeline/stages/fit_delay.py
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - teleop
@@ -165,7 +169,7 @@ stages:
       - pipeline/stages/fit_delay.py
       - pipeline/sim
       - pipeline/nn
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - export
@@ -196,7 +200,7 @@ stages:
       - pipeline/parallel.py
       - pipeline/report/plots.py
       - pipeline/assets
-      - pipeline/params.py
+      - pipeline/params
     params:
       - seed
       - finetune

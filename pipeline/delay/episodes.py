@@ -14,10 +14,12 @@ before they are scored."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from pipeline.delay import link
+from pipeline.params import Params, TeleopParams
 from pipeline.sim import network, rtt_traces
 
 LOOKAHEAD_S = 2.0  # the synthetic delay arrays reach this far past the episode (the target looks ahead)
@@ -185,3 +187,45 @@ def _interleave(train: int, validation: int) -> list[str]:
     while len(chosen) < validation:  # rounding collided: take the first free slots
         chosen.add(min(set(range(total)) - chosen))
     return ["validation" if i in chosen else "train" for i in range(total)]
+
+
+def shape_of(section: TeleopParams) -> network.RegimeShape:
+    """The synthetic regimes' shape from the teleop section (the channel teleop-sim runs too)."""
+    return network.RegimeShape(
+        variable_mean_s=section.variable_mean_s,
+        variable_sigma_s=section.variable_sigma_s,
+        variable_correlation_s=section.variable_correlation_s,
+    )
+
+
+def from_params(params: Params, period_s: float) -> Sessions:
+    """The fit-delay stage's sessions from params (teleop: the channel; fit_delay: the splits), each trace
+    described with its file's sha256."""
+    from pipeline.fsutil import sha256_file
+
+    section, cfg = params.teleop, params.fit_delay
+    spec = LinkSpec(
+        period_s,
+        cfg.session_s,
+        cfg.warmup_s,
+        section.loss,
+        section.clock_offset_s,
+        section.clock_drift_ppm,
+        shape_of(section),
+    )
+    splits = [("train", n) for n in cfg.train_traces] + [("test", n) for n in cfg.test_traces]
+    traces = {name: (split, rtt_traces.load(Path(section.trace_dir), name)) for split, name in splits}
+    counts = {"train": cfg.train_sessions, "validation": cfg.validation_sessions, "test": cfg.test_sessions}
+    trace_counts = {
+        "train": cfg.train_sessions_per_trace,
+        "validation": cfg.validation_sessions_per_trace,
+        "test": cfg.test_sessions_per_trace,
+    }
+    built = build(
+        cfg.regimes, counts, cfg.session_s, traces, trace_counts, cfg.trace_session_s, spec, params.seed
+    )
+    for name in built.traces:
+        built.traces[name]["sha256"] = sha256_file(
+            Path(section.trace_dir) / f"{rtt_traces.TRACE_FILES[name]}.csv"
+        )
+    return built

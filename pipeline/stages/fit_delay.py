@@ -7,7 +7,7 @@ network engineer would use, with every choice made on validation and the test se
    are networks never seen before they are scored).
 2. `pipeline.delay.selection`: every classical family tuned per domain on validation, the OU line fitted
    on training, the best baseline per domain and the GRU's base chosen on validation.
-3. `pipeline.delay.correction`: the GRU, a correction over the base starting at zero, trained on the
+3. `pipeline.nn.delay_correction`: the GRU, a correction over the base starting at zero, trained on the
    absolute error, one per seed, epoch and seed chosen on validation; then per domain the GRU or the best
    baseline, whichever is better on validation, is the chosen estimator.
 4. `pipeline.delay.conformal`: the upper bound, adaptive conformal inference over the chosen estimator,
@@ -26,12 +26,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.delay import baselines, correction, episodes, scoring, selection
+from pipeline.delay import baselines, episodes, scoring, selection
 from pipeline.errors import ParamsError
-from pipeline.fsutil import sha256_file, write_json
-from pipeline.nn import delay_rnn
-from pipeline.params import Params, TeleopParams, load_params
-from pipeline.sim import network, rtt_traces, teleop
+from pipeline.fsutil import write_json
+from pipeline.nn import delay_correction, delay_rnn
+from pipeline.params import Params
+from pipeline.sim import teleop
 
 log = logging.getLogger("flexid.fit_delay")
 PERIOD_S = 1.0 / teleop.CONTROL_HZ
@@ -43,44 +43,13 @@ TARGET = (
     "compensates; it is measurable without synchronised clocks (one-way delays are not: an offset cannot be "
     "told from an asymmetric path); under a symmetric path the forward delay is half of it."
 )
-gru_inputs = correction.gru_inputs  # export's delay gate rebuilds the held-back inputs through these two
-
-
-def shape_of(section: TeleopParams) -> network.RegimeShape:
-    return network.RegimeShape(
-        variable_mean_s=section.variable_mean_s,
-        variable_sigma_s=section.variable_sigma_s,
-        variable_correlation_s=section.variable_correlation_s,
-    )
+gru_inputs = (
+    delay_correction.gru_inputs
+)  # export's delay gate rebuilds the held-back inputs through these two
 
 
 def build_sessions(params: Params) -> episodes.Sessions:
-    section, cfg = params.teleop, params.fit_delay
-    spec = episodes.LinkSpec(
-        PERIOD_S,
-        cfg.session_s,
-        cfg.warmup_s,
-        section.loss,
-        section.clock_offset_s,
-        section.clock_drift_ppm,
-        shape_of(section),
-    )
-    splits = [("train", n) for n in cfg.train_traces] + [("test", n) for n in cfg.test_traces]
-    traces = {name: (split, rtt_traces.load(Path(section.trace_dir), name)) for split, name in splits}
-    counts = {"train": cfg.train_sessions, "validation": cfg.validation_sessions, "test": cfg.test_sessions}
-    trace_counts = {
-        "train": cfg.train_sessions_per_trace,
-        "validation": cfg.validation_sessions_per_trace,
-        "test": cfg.test_sessions_per_trace,
-    }
-    built = episodes.build(
-        cfg.regimes, counts, cfg.session_s, traces, trace_counts, cfg.trace_session_s, spec, params.seed
-    )
-    for name in built.traces:
-        built.traces[name]["sha256"] = sha256_file(
-            Path(section.trace_dir) / f"{rtt_traces.TRACE_FILES[name]}.csv"
-        )
-    return built
+    return episodes.from_params(params, PERIOD_S)
 
 
 def build_episodes(params: Params) -> tuple[list[episodes.Session], list[episodes.Session], dict]:
@@ -112,13 +81,13 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
             bar.set_postfix(loss=f"{loss:.4f}", val=f"{score:.4f}"),
         )
 
-    models, records = correction.train_seeds(
+    models, records = delay_correction.train_seeds(
         data.train, data.validation, chosen.base, cfg.seeds, params.seed * 1000, settings, progress
     )
     best_seed = int(np.argmin([r["validation"] for r in records]))
     gru_name = f"gru_seed{cfg.seeds[best_seed]}"
-    val_points = correction.estimates(
-        models[best_seed], correction.gru_inputs(data.validation, chosen.base), data.validation
+    val_points = delay_correction.estimates(
+        models[best_seed], delay_correction.gru_inputs(data.validation, chosen.base), data.validation
     )
     bounds, bound_tables, gru_validation = selection.choose_models(
         chosen,
@@ -130,9 +99,9 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         np.random.default_rng([params.seed, 13, 998]),
     )
     # only now, every choice made, the test sessions
-    test_inputs = correction.gru_inputs(data.test, chosen.base)
+    test_inputs = delay_correction.gru_inputs(data.test, chosen.base)
     gru_points = {
-        f"gru_seed{s}": correction.estimates(m, test_inputs, data.test)
+        f"gru_seed{s}": delay_correction.estimates(m, test_inputs, data.test)
         for s, m in zip(cfg.seeds, models, strict=True)
     }
     rng = np.random.default_rng([params.seed, 13, 999])
@@ -144,7 +113,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         gru_points,
         bounds,
         cfg,
-        shape_of(params.teleop),
+        episodes.shape_of(params.teleop),
         params.teleop.loss,
         rng,
     )
@@ -199,7 +168,3 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
     )
     write_json(metrics_path, metrics)
     return metrics
-
-
-def main(params_path: Path, models_dir: Path, metrics_path: Path) -> dict:
-    return run(load_params(params_path), Path(models_dir), Path(metrics_path))
