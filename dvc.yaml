@@ -140,6 +140,7 @@ stages:
     deps:
       - pipeline/delay
       - pipeline/nn/delay_rnn.py
+      - pipeline/nn/delay_correction.py
       - pipeline/sim/network.py
       - pipeline/sim/rtt_traces.py
       - pipeline/stages/fit_delay.py
