@@ -13,7 +13,10 @@ import pytest
 from pipeline.params import Params, load_raw, parse_params, read_yaml
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+# ../shared beside the checkout (the main checkout), or the nearest ancestor's shared/ (a worktree below it)
+SHARED = next(
+    (p / "shared" for p in REPO.parents if (p / "shared" / "data").is_dir()), REPO.parent / "shared"
+)
 
 
 @pytest.fixture(scope="session")
@@ -39,6 +42,18 @@ def smoke_raw() -> dict:
 @pytest.fixture(scope="session")
 def smoke_params(smoke_raw) -> Params:
     return parse_params(smoke_raw, "params.smoke.yaml")
+
+
+@pytest.fixture(scope="session")
+def smoke_logs(tmp_path_factory, smoke_params) -> tuple[Path, Params]:
+    """The smoke rig simulated once for the session: its folder (logs in raw/, each episode's ground truth
+    beside them) and the smoke params with ingest reading those logs."""
+    from pipeline.stages import simulate
+
+    root = tmp_path_factory.mktemp("smoke_logs")
+    simulate.run(smoke_params, root / "raw", root / "s.json", root / "p")
+    ingest = smoke_params.ingest.model_copy(update={"episodes_dir": str(root / "raw")})
+    return root, smoke_params.model_copy(update={"ingest": ingest})
 
 
 def with_updates(raw: dict, updates: dict[str, object]) -> dict:

@@ -52,3 +52,42 @@ def nonlinear_dataset(root: Path, episodes: int, frames: int, seed: int, amplitu
         {"observation.force": ["drive"], "observation.position": ["carriage"]},
         {"observation.force": "N", "observation.position": "m"},
     )
+
+
+def channel_spreads(root: Path, feature: str) -> dict[str, float]:
+    """Each channel's standard deviation over a dataset's frames, keyed as fit.json names channels."""
+    from pipeline.lerobot_io import reader
+
+    dataset = reader.open_dataset(root)
+    values = np.asarray(reader.columns(dataset, [feature])[feature], dtype=float).reshape(len(dataset), -1)
+    names = dataset.features[feature]["names"]
+    return {f"{feature}[{name}]": float(np.nanstd(values[:, k])) for k, name in enumerate(names)}
+
+
+# An error ten times the output's own spread is a model that has left the data: a one-step or free-run
+# prediction that bad is reported as diverged, or it is a defect (a 1e11 mm N4SID is not a baseline).
+SANE_ERROR_SPREADS = 10.0
+
+
+def assert_anchors_sane(anchors: dict, spread: float | dict[str, float]) -> None:
+    """Every anchor either failed and says why, or, in each mode, scored rows and is reported diverged (no
+    numbers), or has finite per-channel RMSEs under SANE_ERROR_SPREADS times the output's standard deviation
+    (`spread`: one number, or one per channel name as fit.json names them)."""
+    assert anchors, "no anchor ran"
+    for name, anchor in anchors.items():
+        if "failed" in anchor:
+            assert anchor["failed"].strip(), name
+            continue
+        for mode in ("one_step", "free_run"):
+            score = anchor[mode]
+            assert score["rows"] > 0, (name, mode)
+            for channel, entry in score["channels"].items():
+                if score["diverged"]:
+                    assert entry["rmse"] is None and entry["fit_percent"] is None, (name, mode, channel)
+                    continue
+                bound = SANE_ERROR_SPREADS * (spread[channel] if isinstance(spread, dict) else spread)
+                rmse = entry["rmse"]
+                assert rmse is not None and np.isfinite(rmse) and rmse < bound, (
+                    f"anchor {name} {mode} {channel}: RMSE {rmse} against a bound of {bound:.3g} "
+                    f"({SANE_ERROR_SPREADS:g} times the output's spread), and not reported as diverged"
+                )

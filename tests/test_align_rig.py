@@ -12,7 +12,7 @@ from pipeline.align import xcorr
 from pipeline.lerobot_io import reader
 from pipeline.params import AlignParams, ExcitationParams, effective_rig
 from pipeline.sim import flexarm, sensors, trajectories
-from pipeline.stages import align, ingest, simulate
+from pipeline.stages import align, ingest
 from tests.ingest_helpers import REAL, ingest_params
 
 pytestmark = pytest.mark.slow
@@ -69,16 +69,6 @@ def test_injected_fractional_joint_delays_are_recovered_within_half_a_ms(default
         assert 0.1 < found[0].delay_s < 0.35
 
 
-@pytest.fixture(scope="module")
-def smoke_chain(tmp_path_factory, smoke_params):
-    root = tmp_path_factory.mktemp("align_chain")
-    simulate.run(smoke_params, root / "raw", root / "s.json", root / "p")
-    params = smoke_params.model_copy(
-        update={"ingest": smoke_params.ingest.model_copy(update={"episodes_dir": str(root / "raw")})}
-    )
-    return root, params
-
-
 def _with_tracker_offset(params, offset_s):
     streams = [
         s.model_copy(update={"clock_offset_s": offset_s}) if s.feature == "observation.tip_position" else s
@@ -88,12 +78,12 @@ def _with_tracker_offset(params, offset_s):
 
 
 @pytest.mark.parametrize("assumed_s", [0.0, -0.0137])
-def test_tracker_clock_offset_is_recovered_within_a_millisecond(smoke_chain, tmp_path, assumed_s):
+def test_tracker_clock_offset_is_recovered_within_a_millisecond(smoke_logs, tmp_path, assumed_s):
     """params.yaml tells ingest nothing about the tracker's clock (assumed 0, as for a real rig); align
     measures the offset and the tip is put on the encoders' clock by the estimate. The effect is 13.7 ms
     (1.6 tracker frames); the bound is 1 ms: a wrong sign, or a lag quantised to a frame (8.3 ms at 120 Hz,
     10 ms at 100 Hz), fails it, and so does an estimator that only finds the peak's integer lag."""
-    root, params = smoke_chain
+    root, params = smoke_logs
     params = _with_tracker_offset(params, assumed_s)
     ingest.run(params, tmp_path / "ds", tmp_path / "i.json")
     metrics = align.run(
@@ -118,8 +108,8 @@ def test_tracker_clock_offset_is_recovered_within_a_millisecond(smoke_chain, tmp
     assert metrics["tip"]["response"].endswith("(advanced by the tracker clock estimate)")
 
 
-def test_align_stage_outputs(smoke_chain, tmp_path):
-    _root, params = smoke_chain
+def test_align_stage_outputs(smoke_logs, tmp_path):
+    _root, params = smoke_logs
     ingest.run(params, tmp_path / "ds", tmp_path / "i.json")
     metrics = align.run(
         params, tmp_path / "ds", tmp_path / "aligned", tmp_path / "align.json", tmp_path / "plots"
@@ -281,12 +271,12 @@ def test_so101_leader_to_follower(default_raw, tmp_path):
     assert "wider than" in delays["wrist_flex.pos"]["no_reliable_estimate"]
 
 
-def test_ingest_and_align_need_no_ground_truth(smoke_chain, tmp_path):
+def test_ingest_and_align_need_no_ground_truth(smoke_logs, tmp_path):
     """The default stages after simulate, on the smoke rig's logs with every ground-truth file removed: they
     succeed, and give the same numbers as with the files there (so nothing read them)."""
     import shutil
 
-    root, params = smoke_chain
+    root, params = smoke_logs
     bare = tmp_path / "raw"
     shutil.copytree(root / "raw", bare, ignore=shutil.ignore_patterns("ground_truth.*"))
     assert not list(bare.glob("*/ground_truth.*")) and list(bare.glob("*/rig.mcap"))

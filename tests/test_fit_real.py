@@ -11,17 +11,46 @@ import pytest
 
 from pipeline.params import FitParams, ModelSpecParams, SignalParams, load_params
 from pipeline.stages import fit, real
-from tests.fit_helpers import write_dataset
+from tests.fit_helpers import assert_anchors_sane, write_dataset
 from tests.ingest_helpers import REAL
 from tests.ingest_helpers import real as real_file
 
 pytestmark = pytest.mark.slow
 
 
+def daisy_table() -> np.ndarray:
+    """DaISy 96-009: column 0 the reaction torque (input), column 1 the arm's acceleration (output)."""
+    return np.loadtxt(real_file("daisy_robot_arm", "robot_arm.dat"))
+
+
+def _best_arx_free_run(table: np.ndarray) -> tuple[str, float]:
+    """ARX(n, n), n = 2..10, y(t) = sum_k a_k y(t-k) + b_k u(t-k) + c, fitted on the first half and simulated
+    on the second from its first n measured outputs; a simulation past a thousand times the recording's
+    range has diverged. Returns the best free-run fit %."""
+    u, y = table[:, 0], table[:, 1]
+    half = len(u) // 2
+    fits = {}
+    for n in range(2, 11):
+        t = np.arange(n, half)
+        design = np.column_stack([y[t - k] for k in range(1, n + 1)] + [u[t - k] for k in range(1, n + 1)])
+        theta = np.linalg.lstsq(np.column_stack([design, np.ones(len(t))]), y[t], rcond=None)[0]
+        a, b, c = theta[:n], theta[n : 2 * n], theta[-1]
+        uu, sim = u[half:], y[half:].astype(float).copy()
+        with np.errstate(all="ignore"):
+            for k in range(n, len(sim)):
+                sim[k] = a @ sim[k - n : k][::-1] + b @ uu[k - n : k][::-1] + c
+        measured, simulated = y[half + n :], sim[n:]
+        if np.all(np.isfinite(simulated)) and np.max(np.abs(simulated)) <= 1e3 * np.ptp(y):
+            error = np.linalg.norm(measured - simulated) / np.linalg.norm(measured - measured.mean())
+            fits[f"ARX({n},{n})"] = 100 * (1 - error)
+    best = max(fits, key=fits.get)
+    return best, fits[best]
+
+
 @pytest.fixture(scope="module")
 def daisy_fit(tmp_path_factory):
     root = tmp_path_factory.mktemp("daisy")
-    table = np.loadtxt(real_file("daisy_robot_arm", "robot_arm.dat"))
+    table = daisy_table()
     dataset = write_dataset(
         root / "ds",
         [{"observation.torque": table[:, 0], "observation.acceleration": table[:, 1]}],
@@ -71,9 +100,17 @@ def test_a_non_tip_output_with_its_own_unit_from_params_alone(daisy_fit):
     assert channel["unit"] == "m/s²" and "euclidean_mm" not in entry["test"]["network"]["one_step"]
     # one step ahead an order-6 model explains the arm to well under 1 % (ARX(6): 99.7 % on the halves)
     assert channel["fit_percent"] > 98
-    # (its free-run is not asserted: a series-parallel NARX is not promised a stable simulation, and on this
-    # split it is not; the real stage's DaISy protocol below reports it against ARX)
-    assert set(entry["test"]["network"]["free_run"]) >= {"rows", "channels", "mean_fit_percent"}
+    # its free run is a simulation on the same rows, not the one-step prediction again: a series-parallel
+    # NARX is not promised a stable simulation, so it is either reported as diverged (no numbers) or a
+    # finite fit below the one-step fit
+    free = entry["test"]["network"]["free_run"]
+    assert free["rows"] == entry["test"]["network"]["one_step"]["rows"]
+    free_fit = free["channels"]["observation.acceleration[arm]"]["fit_percent"]
+    if free["diverged"]:
+        assert free_fit is None and free["mean_fit_percent"] is None
+    else:
+        assert np.isfinite(free_fit) and free_fit < channel["fit_percent"] - 0.1
+    assert_anchors_sane(entry["test"]["anchors"], float(np.std(daisy_table()[:, 1])))
     assert entry["test"]["linear"]["one_step"]["mean_fit_percent"] > 98
     assert entry["test"]["trivial"]["rule"] == "last output y(t-1)"
     # the trivial predictor of an acceleration (the last sample) is far worse than a model
@@ -93,10 +130,18 @@ def test_real_stage_daisy_protocol_reproduces_the_published_arx_figures():
     assert not arx["ARX(8,8)"]["free_run_diverged"]
     narx = result["narx"]["fit_percent"]
     assert narx["one_step"] > 99
-    # the verdict states the comparison either way, with the margin
-    best = result["best_arx_free_run"]["fit_percent"]
-    assert ("beats" in result["verdict"]) == (narx["free_run"] > best)
-    assert set(result["narx"]["test"]["anchors"]) == {"sysidentpy", "n4sid"}
+    # the best ARX free run, computed here by a least-squares ARX of this test's own
+    best_name, best = _best_arx_free_run(daisy_table())
+    assert result["best_arx_free_run"]["model"] == best_name
+    assert result["best_arx_free_run"]["fit_percent"] == pytest.approx(best, abs=1e-3)
+    # the verdict states the comparison with that number, either way
+    beats = narx["free_run"] is not None and narx["free_run"] > best
+    assert result["verdict"].startswith("flexid's NARX free-run ")
+    assert f"({best_name}, {best:.2f} %)" in result["verdict"]
+    assert (" does not beat " in result["verdict"]) == (not beats)
+    anchors = result["narx"]["test"]["anchors"]
+    assert set(anchors) == {"sysidentpy", "n4sid"}
+    assert_anchors_sane(anchors, float(np.std(daisy_table()[:, 1])))
 
 
 def test_real_stage_kuka_delays_per_axis_refusals_and_the_reference_baseline(tmp_path):
@@ -114,6 +159,23 @@ def test_real_stage_kuka_delays_per_axis_refusals_and_the_reference_baseline(tmp
     assert models["test"]["trivial"]["rule"] == "output = input u(t-0)"  # "link = reference"
     # the range coverage is stated: the last block of this trajectory leaves the first blocks' range
     assert models["range_coverage"]["rows_outside"] > 0
-    # the network's losses to the baselines are listed, not hidden
-    losses = models["test"]["network_loses_to"]
-    assert all(("trivial" in n or "linear" in n) for n in losses)
+
+    # the network's losses to the baselines are listed, each one and only those: recomputed here from the
+    # per-channel RMSEs (outputs in degrees: the headline is their mean)
+    def mean_rmse(score):
+        rmse = [c["rmse"] for c in score["channels"].values()]
+        return None if None in rmse else float(np.mean(rmse))
+
+    test = models["test"]
+    expected = set()
+    for mode in ("one_step", "free_run"):
+        mine = mean_rmse(test["network"][mode])
+        for name in ("linear", "trivial"):
+            theirs = mean_rmse(test[name][mode])
+            if theirs is not None and (mine is None or theirs < mine):
+                expected.add((mode, name))
+    listed = set()
+    for note in test["network_loses_to"]:
+        mode, text = note.split(": ", 1)
+        listed.add((mode, next(name for name in ("linear", "trivial") if name in text.split())))
+    assert listed == expected and len(test["network_loses_to"]) == len(expected)

@@ -16,7 +16,7 @@ from pipeline.nn import data
 from pipeline.nn import spec as specs
 from pipeline.params import FitParams, ModelSpecParams, SignalParams, load_params
 from pipeline.stages import evaluate, fit
-from tests.fit_helpers import nonlinear_dataset
+from tests.fit_helpers import assert_anchors_sane, channel_spreads, nonlinear_dataset
 
 FEATURES = {
     "action": {"dtype": "float32", "shape": [3], "names": ["joint1", "joint2", "joint3"]},
@@ -170,7 +170,10 @@ def test_a_narx_simulates_a_known_nonlinear_system_better_than_a_time_delay_netw
     # the linear ARX on the same regressors cannot follow the saturation (about 70 % free-run)
     assert narx["test"]["linear"]["free_run"]["mean_fit_percent"] < free_narx - 10
     assert narx["test"]["trivial"]["rule"] == "last output y(t-1)"
-    assert set(narx["test"]["anchors"]) == {"sysidentpy", "n4sid"}
+    spreads = channel_spreads(root / "train", "observation.position")
+    for entry in (narx, tdnn):
+        assert set(entry["test"]["anchors"]) == {"sysidentpy", "n4sid"}
+        assert_anchors_sane(entry["test"]["anchors"], spreads)
     config = json.loads((root / "models" / "narx" / "config.json").read_text())
     assert config["units"] == {"inputs": {"observation.force": "N"}, "outputs": {"observation.position": "m"}}
     assert config["architecture"]["output_taps"] == [1, 2] and config["architecture"]["taps"] == [1, 2]

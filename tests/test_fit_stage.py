@@ -11,18 +11,16 @@ import pytest
 
 from pipeline.nn import data, evaluation, export
 from pipeline.nn import spec as specs
-from pipeline.stages import align, fit, ingest, simulate
+from pipeline.stages import align, fit, ingest
+from tests.fit_helpers import assert_anchors_sane, channel_spreads
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def fitted(tmp_path_factory, smoke_params):
+def fitted(tmp_path_factory, smoke_logs):
+    _, params = smoke_logs
     root = tmp_path_factory.mktemp("fit")
-    simulate.run(smoke_params, root / "raw", root / "s.json", root / "p")
-    params = smoke_params.model_copy(
-        update={"ingest": smoke_params.ingest.model_copy(update={"episodes_dir": str(root / "raw")})}
-    )
     ingest.run(params, root / "ds", root / "i.json")
     align.run(params, root / "ds", root / "aligned", root / "a.json", root / "p")
     metrics = fit.run(params, root / "aligned", root / "ds", root / "models", root / "fit.json", root / "p")
@@ -98,6 +96,27 @@ def test_baselines_and_errors_in_the_outputs_units(fitted):
     assert "leaks" in leaky["label"] and leaky["split"]["scheme"] == "random"
     inverse = metrics["models"]["inverse"]["test"]["network"]["one_step"]["channels"]
     assert {c["unit"] for c in inverse.values()} == {"rad"}
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="a defect in pipeline/: an anchor's runaway simulation is scored as a finite number (SysIdentPy's "
+    "free run of the smoke rig's tip z: RMSE 68 km, 'diverged': false; the committed fit.json has N4SID's "
+    "forward one-step at 6.6e11 mm). evaluation.scores calls only non-finite predictions diverged; real.py's "
+    "rule (beyond 1e3 times the recording's range) is not applied to the anchors",
+)
+def test_anchors_are_sane_or_reported_as_diverged(fitted):
+    """SysIdentPy and N4SID beside each network: errors finite and within ten times the output's spread on
+    the aligned data, or the anchor says it diverged or failed."""
+    root, params, metrics = fitted
+    for model in params.fit.models:
+        anchors = metrics["models"][model.name]["test"]["anchors"]
+        assert set(anchors) == {"sysidentpy", "n4sid"}
+        spreads = {}
+        for signal in model.outputs:
+            spreads.update(channel_spreads(root / "aligned", signal.feature))
+        assert_anchors_sane(anchors, spreads)
 
 
 def test_same_params_same_weights(fitted, tmp_path):

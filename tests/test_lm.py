@@ -98,25 +98,34 @@ def test_validation_stop_restores_the_best_validation_weights():
     assert final_val < history[-1]
 
 
-def test_mu_schedule_follows_trainlm():
+def _train_nonlinear(hidden: list[int], **config) -> lm.LMResult:
     x, y = _nonlinear()
     seeded(0)
-    result = lm.train(
-        models.mlp(2, [6], 2), (torch.from_numpy(x), torch.from_numpy(y)), None, lm.LMConfig(epochs=5)
+    return lm.train(
+        models.mlp(2, hidden, 2), (torch.from_numpy(x), torch.from_numpy(y)), None, lm.LMConfig(**config)
     )
+
+
+@pytest.mark.parametrize(("mu_dec", "mu_inc"), [(0.1, 10.0), (0.5, 3.0)])
+def test_mu_schedule_follows_trainlm(mu_dec, mu_inc):
+    """trainlm's rule: an epoch tries μ, μ·mu_inc, μ·mu_inc², … until a step lowers the training MSE, and
+    the next epoch starts from the accepted μ times mu_dec. So from one recorded μ to the next the ratio is
+    mu_inc^f · mu_dec, with f ≥ 0 failed tries: a whole number. The second, non-default pair tells the
+    rule from a hard-coded ×0.1/×10 and from a μ not lowered after a success (3^f is never 3^f' · 0.5)."""
+    result = _train_nonlinear([6], epochs=30, mu_dec=mu_dec, mu_inc=mu_inc)
     mu = result.history["mu"]
-    # every recorded μ is the initial 1e-3 times a power of ten: ×0.1 after a good step, ×10 per failed try
-    exponents = [math.log10(m / 1e-3) for m in mu]
-    assert all(abs(e - round(e)) < 1e-9 for e in exponents)
-    assert mu[1] == pytest.approx(1e-4) or mu[1] > 1e-3
+    assert mu[0] == 1e-3 and len(mu) == result.epochs + 1
+    failed_tries = []
+    for before, after in itertools.pairwise(mu):
+        f = math.log(after / (before * mu_dec)) / math.log(mu_inc)
+        assert abs(f - round(f)) < 1e-9 and round(f) >= 0, (before, after)
+        failed_tries.append(round(f))
+    # both branches are exercised: steps taken at the first try (μ falls) and after failed tries (μ rises)
+    assert 0 in failed_tries and max(failed_tries) >= 2, failed_tries
 
 
 def test_training_error_never_increases():
-    x, y = _nonlinear()
-    seeded(0)
-    result = lm.train(
-        models.mlp(2, [8], 2), (torch.from_numpy(x), torch.from_numpy(y)), None, lm.LMConfig(epochs=40)
-    )
+    result = _train_nonlinear([8], epochs=40)
     train = result.history["train"]
     assert all(b < a for a, b in itertools.pairwise(train))
     assert train[-1] < 1e-2 * train[0]
