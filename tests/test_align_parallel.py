@@ -76,10 +76,14 @@ def test_align_gives_the_same_bytes_on_two_workers_as_serially(tmp_path, default
         shutil.move(tmp_path / "aligned", tmp_path / f"aligned_{label}")
         outputs[label] = (metrics, (tmp_path / "align.json").read_bytes())
     serial, ray = outputs["serial"], outputs["ray"]
-    # the estimates are real ones (a refused estimate would make this comparison of nulls), then equal bytes
-    assert all(serial[0]["joints"][j]["delay_s"] is not None for j in ("joint1", "joint2", "joint3"))
-    assert abs(serial[0]["joints"]["joint1"]["delay_s"] - 0.08) < 0.005
-    assert serial[0]["tracker_clock_offset"]["residual_lag_s"] is not None
+    # the estimates are the injected ones (a refused or wrong estimate would make this a comparison of nulls
+    # or of errors), within half a frame: encoders 8 frames behind the commands, the tracked tip 3 frames
+    # behind the encoders (the tracker clock's lag), so 8 frames behind the commands on the encoders' clock
+    for joint in ("joint1", "joint2", "joint3"):
+        assert abs(serial[0]["joints"][joint]["delay_s"] - 8 / FPS) < 0.5 / FPS, joint
+    assert abs(serial[0]["tracker_clock_offset"]["residual_lag_s"] - 3 / FPS) < 0.5 / FPS
+    assert abs(serial[0]["tip"]["delay_s"] - 8 / FPS) < 0.5 / FPS
+    # then equal bytes
     assert serial[1] == ray[1]
     files = sorted(
         p.relative_to(tmp_path / "aligned_serial") for p in (tmp_path / "aligned_serial").rglob("*")

@@ -109,7 +109,7 @@ def test_tracker_clock_offset_is_recovered_within_a_millisecond(smoke_logs, tmp_
 
 
 def test_align_stage_outputs(smoke_logs, tmp_path):
-    _root, params = smoke_logs
+    root, params = smoke_logs
     ingest.run(params, tmp_path / "ds", tmp_path / "i.json")
     metrics = align.run(
         params, tmp_path / "ds", tmp_path / "aligned", tmp_path / "align.json", tmp_path / "plots"
@@ -148,7 +148,17 @@ def test_align_stage_outputs(smoke_logs, tmp_path):
     a_cols = reader.columns(aligned, ["observation.state", "action"])
     s_part, a_part = reader.episode_slices(source)[0], reader.episode_slices(aligned)[0]
     fps = source.fps
+    # what the dataset applies is align.json's estimate, joint by joint (null where refused), and each estimate
+    # is the apparent delay of the rig's first-order servo: the group delay of a lag 1/Kv is at most 1/Kv (the
+    # ground truth's expected_tip_lag_s; no transport delay here) and, at the circle's low frequencies, above
+    # half of it. A constant, the wave prior (55 to 105 ms here) or a zero fails it.
+    truth = json.loads((root / "raw" / "circle_00" / "ground_truth.json").read_text())
+    assert delays == [on_disk["joints"][n]["delay_s"] for n in ("joint1", "joint2", "joint3")]
     assert any(d is not None for d in delays), "the smoke rig should give at least one joint a delay"
+    for j, d in enumerate(delays):
+        servo_lag_s = truth["expected_tip_lag_s"][j] + truth["joint_delay_s"][j]
+        if d is not None:
+            assert 0.5 * servo_lag_s < d < servo_lag_s + 1 / fps, (j, d, servo_lag_s)
     for j in range(3):
         original = s_cols["observation.state"][s_part][:, j]
         advance_frames = 0.0 if delays[j] is None else delays[j] * fps  # null: not moved
@@ -297,4 +307,8 @@ def test_ingest_and_align_need_no_ground_truth(smoke_logs, tmp_path):
         )
     keep = ("joints", "tip", "tracker_clock_offset", "lead_sweep")
     assert {k: results[0][k] for k in keep} == {k: results[1][k] for k in keep}
-    assert results[1]["tracker_clock_offset"]["estimated_offset_s"] is not None
+    # and what they measure is the truth they were not given: the tracker's 13.7 ms lead within 1 ms
+    truth = json.loads((root / "raw" / "circle_00" / "ground_truth.json").read_text())
+    assert (
+        abs(results[1]["tracker_clock_offset"]["estimated_offset_s"] + truth["tracker_clock_offset_s"]) < 1e-3
+    )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -73,7 +74,17 @@ def test_bench_simulate_prints_ratios_side_by_side(repo_root, capsys, tmp_path):
     out = capsys.readouterr().out
     assert [r["config"] for r in rows] == ["default", "1 el/link", "step 2 ms"]
     assert rows[0]["wall_ratio_to_default"] == 1.0 and rows[0]["max_tip_difference_mm"] == 0.0
-    assert all(r["wall_s"] > 0 and r["realtime_factor"] > 0 for r in rows)
+    # the ratios are the ratios of what was measured: simulated seconds per wall second, wall time against
+    # the default's, and the tip against the default run's tip (zero for itself, sub-mm for a coarser mesh or
+    # a halved step: a tip compared with anything but the default run's would be off by the arm's reach)
+    segment_s = written["results"]["segment_s"]
+    assert segment_s == 0.8
+    for r in rows:
+        assert r["wall_s"] > 0 and r["realtime_factor"] * r["wall_s"] == pytest.approx(segment_s, rel=1e-3)
+        assert r["wall_ratio_to_default"] == pytest.approx(r["wall_s"] / rows[0]["wall_s"], rel=1e-12)
+    assert all(0.0 < r["max_tip_difference_mm"] < 2.0 for r in rows[1:])
+    for mine, on_disk in zip(rows, written["results"]["rows"], strict=True):
+        assert on_disk["wall_s"] == pytest.approx(mine["wall_s"], rel=1e-5)
     assert "wall / default" in out and "tip diff mm" in out
 
 
@@ -81,11 +92,16 @@ def test_bench_ingest_readers_count_the_same_messages(repo_root):
     from pipeline.bench import ingest as bench_ingest
     from tests.ingest_helpers import real
 
+    started = time.perf_counter()
     rows = bench_ingest.ros1_rows(
         real("ros1_tiago", "arm_jointstate.bag"), "/arm_right_controller/state", "actual.positions", repeat=1
     )
+    wall_s = time.perf_counter() - started
     assert [r["messages"] for r in rows] == [2206, 2206, 2206]
-    assert all(r["s"] > 0 for r in rows)
+    # each row is one timed pass in seconds (not ms, not a rate): together they fit in the call's wall time
+    assert all(r["s"] > 0 for r in rows) and sum(r["s"] for r in rows) <= wall_s
+    # deserialising every message is work on top of iterating the raw bytes (measured: 4x)
+    assert rows[0]["s"] < rows[1]["s"]
 
 
 def test_bench_fit_lm_against_adam_prints_ratios(capsys):
