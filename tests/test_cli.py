@@ -12,6 +12,7 @@ import pytest
 
 from pipeline import __version__
 from pipeline.cli import build_parser, main
+from tests.cli_helpers import run_stage
 
 
 @pytest.mark.parametrize(
@@ -139,21 +140,14 @@ def test_outputs_do_not_depend_on_the_interpreter_hash_seed(tmp_path, repo_root)
     script = Path(sys.executable).parent / "flexid"
     raw = tmp_path / "raw"
     params = repo_root / "params.smoke.yaml"
-    subprocess.run(
-        [
-            str(script),
-            "simulate",
-            "--params",
-            str(params),
-            "--out",
-            str(raw),
-            "--metrics",
-            str(tmp_path / "s.json"),
-            "--plots",
-            str(tmp_path / "p"),
-        ],
+    run_stage(
+        "simulate",
+        params,
+        command=[str(script)],
         check=True,
-        capture_output=True,
+        out=raw,
+        metrics=tmp_path / "s.json",
+        plots=tmp_path / "p",
     )
     import yaml
 

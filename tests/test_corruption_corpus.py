@@ -13,8 +13,6 @@ import json
 import re
 import shutil
 import struct
-import subprocess
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +22,7 @@ import pytest
 
 from pipeline.errors import IngestError
 from pipeline.stages import ingest, simulate
+from tests.cli_helpers import run_stage
 from tests.ingest_helpers import ingest_params, real
 
 pytestmark = pytest.mark.slow
@@ -936,23 +935,8 @@ def test_cli_refusal_is_one_line_without_traceback(tmp_path, sim_raw, default_ra
     }
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump(raw, allow_unicode=True))
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipeline.cli",
-            "ingest",
-            "--params",
-            str(params),
-            "--out",
-            str(tmp_path / "ds"),
-            "--metrics",
-            str(tmp_path / "ingest.json"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
+    proc = run_stage(
+        "ingest", str(params), out=str(tmp_path / "ds"), metrics=str(tmp_path / "ingest.json"), timeout=120
     )
     assert proc.returncode == 2
     lines = [line for line in proc.stderr.splitlines() if line.startswith("flexid ingest: error:")]

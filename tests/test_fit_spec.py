@@ -9,14 +9,15 @@ import logging
 
 import numpy as np
 import pytest
+import torch
 
 from pipeline.errors import FlexidError
 from pipeline.fsutil import round_significant
-from pipeline.nn import data
+from pipeline.nn import baselines, data, fitting, lm
 from pipeline.nn import spec as specs
 from pipeline.params import FitParams, ModelSpecParams, SignalParams, load_params
 from pipeline.stages import evaluate, fit
-from tests.fit_helpers import assert_anchors_sane, channel_spreads, nonlinear_dataset
+from tests.fit_helpers import assert_anchors_sane, channel_spreads, nonlinear_dataset, nonlinear_system
 
 FEATURES = {
     "action": {"dtype": "float32", "shape": [3], "names": ["joint1", "joint2", "joint3"]},
@@ -119,6 +120,38 @@ def test_splits_by_episode_are_disjoint_and_blocks_keep_a_gap_of_the_memory():
         )
     folds = data.loeo_folds(6, 100)
     assert len(folds) == 6 and all(v != t for v, t in folds)
+
+
+def _narx_rows(episodes: list[tuple[np.ndarray, np.ndarray]]) -> specs.Rows:
+    """Rows [u(t-1), u(t-2), y(t-1), y(t-2)] → y(t) of each episode, as specs.rows lays them out."""
+    xs, ys, es, ts = [], [], [], []
+    for e, (u, y) in enumerate(episodes):
+        t = np.arange(2, len(u))
+        xs.append(np.column_stack([u[t - 1], u[t - 2], y[t - 1], y[t - 2]]))
+        ys.append(y[t, None])
+        es.append(np.full(len(t), e))
+        ts.append(t)
+    return specs.Rows(np.vstack(xs), np.vstack(ys), np.concatenate(es), np.concatenate(ts))
+
+
+def test_nothing_fitted_on_a_fold_reads_its_test_episode():
+    """Fold-level leakage: with the test episode's rows replaced by anything (here scaled by 100, shifted and
+    sign-flipped), the scalers, the weights, the early-stopping choice and the linear baseline's coefficients
+    are bit for bit the same; only the test scores move (so they were read there, and only there)."""
+    clean = _narx_rows([nonlinear_system(200, seed) for seed in range(4)])
+    split = data.by_episode(clean, [200] * 4, val=[1], test=[3])
+    test = split.parts[2]
+    assert set(clean.episode[test].tolist()) == {3}
+    dirty = specs.Rows(clean.x.copy(), clean.y.copy(), clean.episode, clean.t)
+    dirty.x[test] = dirty.x[test] * 100 + 7
+    dirty.y[test] = -dirty.y[test] * 100 + 3
+    config = lm.LMConfig(epochs=15, max_fail=3)
+    a, b = (fitting.fit(r.x, r.y, split.parts, [4], "tansig", config, seed=0) for r in (clean, dirty))
+    for (name, value), other in zip(a.net.state_dict().items(), b.net.state_dict().values(), strict=True):
+        assert torch.equal(value, other), name  # x_scaler.*, y_scaler.* and the weights
+    assert (a.result.best_epoch, a.result.history["val"]) == (b.result.best_epoch, b.result.history["val"])
+    assert a.mse["train"] == b.mse["train"] and a.mse["test"] != b.mse["test"]
+    np.testing.assert_array_equal(baselines.linear_theta(clean, split), baselines.linear_theta(dirty, split))
 
 
 @pytest.fixture(scope="module")

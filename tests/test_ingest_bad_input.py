@@ -4,8 +4,6 @@ exit, and no dataset folder (nor a temporary one) left behind."""
 from __future__ import annotations
 
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,6 +11,7 @@ import yaml
 
 from pipeline.errors import IngestError, ParamsError
 from pipeline.stages import ingest, simulate
+from tests.cli_helpers import run_stage
 from tests.ingest_helpers import ingest_params, real
 
 pytestmark = pytest.mark.slow
@@ -313,22 +312,8 @@ def test_cli_exit_code_and_message(tmp_path, default_raw):
     _episode(tmp_path, "arm.bag", b"\x00" * 100)
     raw = {**default_raw, "ingest": {"streams": [TIAGO], "episodes_dir": str(tmp_path / "episodes")}}
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(raw))
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipeline.cli",
-            "ingest",
-            "--params",
-            str(tmp_path / "params.yaml"),
-            "--out",
-            str(tmp_path / "ds"),
-            "--metrics",
-            str(tmp_path / "m.json"),
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
+    proc = run_stage(
+        "ingest", str(tmp_path / "params.yaml"), out=str(tmp_path / "ds"), metrics=str(tmp_path / "m.json")
     )
     assert proc.returncode == 2
     assert "arm.bag: not a readable ROS bag" in proc.stderr and "Traceback" not in proc.stderr

@@ -10,7 +10,15 @@ import pytest
 from pipeline.errors import IngestError
 from pipeline.lerobot_io import reader
 from pipeline.stages import ingest
-from tests.ingest_helpers import REAL, ingest_params, real
+from tests.ingest_helpers import (
+    REAL,
+    TIAGO_ARM,
+    TIAGO_EPISODE,
+    TIAGO_WRIST,
+    ingest_params,
+    real,
+    tiago_stream,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -23,28 +31,12 @@ def _run(default_raw, tmp_path, streams, **section):
 
 
 def test_tiago_ros1_arm_state(default_raw, tmp_path):
-    bag = "arm_jointstate.bag"
+    bag = TIAGO_ARM["file"]
     streams = [
-        {
-            "feature": "action",
-            "file": bag,
-            "format": "ros",
-            "topic": "/arm_right_controller/state",
-            "field": "desired.positions",
-            "unit": "rad",
-        },
-        {
-            "feature": "observation.state",
-            "file": bag,
-            "format": "ros",
-            "topic": "/arm_right_controller/state",
-            "field": "actual.positions",
-            "unit": "rad",
-        },
+        tiago_stream("action", TIAGO_ARM, "desired.positions", unit="rad"),
+        tiago_stream("observation.state", TIAGO_ARM, "actual.positions", unit="rad"),
     ]
-    metrics, dataset = _run(
-        default_raw, tmp_path, streams, fps=50, episodes_dir=str(REAL), episodes=["ros1_tiago"]
-    )
+    metrics, dataset = _run(default_raw, tmp_path, streams, fps=50, **TIAGO_EPISODE)
     assert dataset.num_episodes == 1 and dataset.fps == 50
     assert dataset.features["action"]["names"] == [f"arm_right_{i}_joint" for i in range(1, 8)]
     stream = metrics["per_episode"]["ros1_tiago"]["streams"]["observation.state"]
@@ -70,32 +62,11 @@ def test_tiago_ros1_arm_state(default_raw, tmp_path):
 
 def test_tiago_ros1_force_in_newtons(default_raw, tmp_path):
     streams = [
-        {
-            "feature": "observation.force",
-            "file": "force_sensor.bag",
-            "format": "ros",
-            "topic": "/wrist_right_ft",
-            "field": "wrench.force",
-            "unit": "N",
-            "names": ["fx", "fy", "fz"],
-        },
-        {
-            "feature": "observation.torque",
-            "file": "force_sensor.bag",
-            "format": "ros",
-            "topic": "/wrist_right_ft",
-            "field": "wrench.torque",
-            "unit": "N·m",
-        },
+        tiago_stream("observation.force", TIAGO_WRIST, "wrench.force", unit="N", names=["fx", "fy", "fz"]),
+        tiago_stream("observation.torque", TIAGO_WRIST, "wrench.torque", unit="N·m"),
     ]
     _metrics, dataset = _run(
-        default_raw,
-        tmp_path,
-        streams,
-        fps=50,
-        episodes_dir=str(REAL),
-        episodes=["ros1_tiago"],
-        reference="observation.force",
+        default_raw, tmp_path, streams, fps=50, reference="observation.force", **TIAGO_EPISODE
     )
     assert abs(len(dataset) - 576) <= 2  # 576 messages at 50 Hz, resampled at 50 fps
     assert dataset.features["observation.torque"]["names"] == [
@@ -108,39 +79,29 @@ def test_tiago_ros1_force_in_newtons(default_raw, tmp_path):
 
 
 def test_tiago_empty_effort_is_refused(default_raw, tmp_path):
-    streams = [
-        {
-            "feature": "action",
-            "file": "arm_jointstate.bag",
-            "format": "ros",
-            "topic": "/arm_right_controller/state",
-            "field": "actual.effort",
-        }
-    ]
+    streams = [tiago_stream("action", TIAGO_ARM, "actual.effort")]
     with pytest.raises(IngestError, match=r"arm_jointstate.bag.*'actual.effort' is empty"):
-        _run(default_raw, tmp_path, streams, episodes_dir=str(REAL), episodes=["ros1_tiago"])
+        _run(default_raw, tmp_path, streams, **TIAGO_EPISODE)
     assert not (tmp_path / "ds").exists()
 
 
-def test_ros2_bag_mcap_storage(default_raw, tmp_path):
-    streams = [
-        {
-            "feature": "observation.level",
-            "file": ".",
-            "format": "ros",
-            "topic": "/rosout",
-            "field": "level",
-            "time": "log",
-        }
-    ]
-    metrics, dataset = _run(
+def _ros2_bag(default_raw, tmp_path, bag: str, feature: str, topic: str, field: str, **section):
+    """One field of a topic of a ROS 2 bag folder in ros2_fixtures, on the log clock, as the reference."""
+    stream = {"feature": feature, "file": ".", "format": "ros", "topic": topic, "field": field, "time": "log"}
+    return _run(
         default_raw,
         tmp_path,
-        streams,
-        fps=10,
+        [stream],
         episodes_dir=str(REAL / "ros2_fixtures"),
-        episodes=["talker_mcap"],
-        reference="observation.level",
+        episodes=[bag],
+        reference=feature,
+        **section,
+    )
+
+
+def test_ros2_bag_mcap_storage(default_raw, tmp_path):
+    metrics, dataset = _ros2_bag(
+        default_raw, tmp_path, "talker_mcap", "observation.level", "/rosout", "level", fps=10
     )
     entry = metrics["per_episode"]["talker_mcap"]["streams"]["observation.level"]
     assert entry["samples"] == 10
@@ -156,51 +117,16 @@ def test_ros2_bag_sqlite3_storage_without_definitions_is_refused_clearly(default
 
     listing = "\n".join(registry.inspect(REAL / "ros2_fixtures" / "talker_sqlite3"))
     assert "/rosout" in listing and "rcl_interfaces/msg/Log" in listing and "20 messages" in listing
-    streams = [
-        {
-            "feature": "observation.level",
-            "file": ".",
-            "format": "ros",
-            "topic": "/rosout",
-            "field": "level",
-            "time": "log",
-        }
-    ]
     with pytest.raises(
         IngestError, match=r"talker_sqlite3 /rosout: cannot decode rcl_interfaces/msg/Log.*typestore"
     ):
-        _run(
-            default_raw,
-            tmp_path,
-            streams,
-            fps=10,
-            episodes_dir=str(REAL / "ros2_fixtures"),
-            episodes=["talker_sqlite3"],
-            reference="observation.level",
-        )
+        _ros2_bag(default_raw, tmp_path, "talker_sqlite3", "observation.level", "/rosout", "level", fps=10)
     assert not (tmp_path / "ds").exists()
 
 
 def test_ros2_string_topic_is_refused_as_not_numbers(default_raw, tmp_path):
-    streams = [
-        {
-            "feature": "observation.text",
-            "file": ".",
-            "format": "ros",
-            "topic": "/topic",
-            "field": "data",
-            "time": "log",
-        }
-    ]
     with pytest.raises(IngestError, match=r"talker_mcap /topic: field 'data' is a str, not numbers"):
-        _run(
-            default_raw,
-            tmp_path,
-            streams,
-            episodes_dir=str(REAL / "ros2_fixtures"),
-            episodes=["talker_mcap"],
-            reference="observation.text",
-        )
+        _ros2_bag(default_raw, tmp_path, "talker_mcap", "observation.text", "/topic", "data")
 
 
 def test_motive_take_with_time_gaps_is_marked_invalid(default_raw, tmp_path):

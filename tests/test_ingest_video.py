@@ -34,8 +34,8 @@ def _episode(tmp_path):
     return folder
 
 
-def test_video_feature_round_trip(default_raw, tmp_path):
-    _episode(tmp_path)
+def _params(default_raw, tmp_path):
+    """The encoder log as the reference clock and the camera as a video feature, from _episode's folder."""
     streams = [
         {
             "feature": "observation.state",
@@ -47,9 +47,14 @@ def test_video_feature_round_trip(default_raw, tmp_path):
         },
         {"feature": "observation.images.wrist", "file": "camera.mp4", "format": "video"},
     ]
-    params = ingest_params(
+    return ingest_params(
         default_raw, streams, fps=FPS, episodes_dir=str(tmp_path / "episodes"), reference="observation.state"
     )
+
+
+def test_video_feature_round_trip(default_raw, tmp_path):
+    _episode(tmp_path)
+    params = _params(default_raw, tmp_path)
     metrics = ingest.run(params, tmp_path / "ds", tmp_path / "m.json")
     dataset = reader.open_dataset(tmp_path / "ds")
     assert dataset.features["observation.images.wrist"]["dtype"] == "video"
@@ -67,20 +72,7 @@ def test_corrupt_video_is_refused(default_raw, tmp_path):
     folder = _episode(tmp_path)
     data = (folder / "camera.mp4").read_bytes()
     (folder / "camera.mp4").write_bytes(data[:200])
-    streams = [
-        {
-            "feature": "observation.state",
-            "file": "enc.csv",
-            "format": "csv",
-            "time": "t",
-            "columns": ["q"],
-            "unit": "rad",
-        },
-        {"feature": "observation.images.wrist", "file": "camera.mp4", "format": "video"},
-    ]
-    params = ingest_params(
-        default_raw, streams, fps=FPS, episodes_dir=str(tmp_path / "episodes"), reference="observation.state"
-    )
+    params = _params(default_raw, tmp_path)
     with pytest.raises(
         IngestError, match=r"camera\.mp4: (OpenCV cannot open|the video has no decodable frames)"
     ):

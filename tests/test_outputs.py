@@ -16,6 +16,7 @@ import pytest
 
 from pipeline import fsutil
 from pipeline.fsutil import MARKER, OutputError, atomic_dir, atomic_dirs, output_lock
+from tests.cli_helpers import run_stage
 from tests.conftest import REPO
 
 SCRIPT = textwrap.dedent(
@@ -75,8 +76,8 @@ def _leftovers(parent: Path) -> list[str]:
     return sorted(p.name for p in parent.iterdir() if ".tmp-" in p.name or ".old-" in p.name)
 
 
-def _run(tmp_path: Path, signal_name: str, when: str, finals: list[Path]) -> int:
-    proc = subprocess.run(
+def _run(tmp_path: Path, signal_name: str, when: str, finals: list[Path]) -> subprocess.CompletedProcess:
+    return subprocess.run(
         [sys.executable, "-c", SCRIPT, signal_name, when, *map(str, finals)],
         cwd=tmp_path,
         env={**os.environ, "PYTHONPATH": str(REPO)},
@@ -85,7 +86,6 @@ def _run(tmp_path: Path, signal_name: str, when: str, finals: list[Path]) -> int
         timeout=60,
         check=False,
     )
-    return proc.returncode
 
 
 def _next_run_fails(finals: list[Path]) -> None:
@@ -98,7 +98,7 @@ def _next_run_fails(finals: list[Path]) -> None:
 def test_interrupt_during_the_write_keeps_the_previous_output(tmp_path, signal_name):
     final = tmp_path / "out"
     _previous(final)
-    code = _run(tmp_path, signal_name, "write", [final])
+    code = _run(tmp_path, signal_name, "write", [final]).returncode
     assert code == (-9 if signal_name == "SIGKILL" else 130)
     assert _state(final) == "old"
     if signal_name == "SIGKILL":  # nothing can clean up after SIGKILL: the next run does
@@ -112,7 +112,7 @@ def test_interrupt_during_the_write_keeps_the_previous_output(tmp_path, signal_n
 def test_interrupt_during_the_swap(tmp_path, signal_name):
     final = tmp_path / "out"
     _previous(final)
-    code = _run(tmp_path, signal_name, "swap", [final])
+    code = _run(tmp_path, signal_name, "swap", [final]).returncode
     if signal_name == "SIGKILL":
         assert code == -9
         assert _state(final) == "missing" and _leftovers(tmp_path)  # killed between the two renames
@@ -130,7 +130,7 @@ def test_two_outputs_are_replaced_together(tmp_path, signal_name):
     finals = [tmp_path / "models" / "forward", tmp_path / "models" / "inverse"]
     for final in finals:
         _previous(final)
-    code = _run(tmp_path, signal_name, "between", finals)
+    code = _run(tmp_path, signal_name, "between", finals).returncode
     if signal_name == "SIGKILL":
         assert code == -9
         assert [_state(f) for f in finals] == ["new", "missing"]  # cut between the two models
@@ -151,15 +151,7 @@ def test_a_second_concurrent_run_fails_clearly(tmp_path):
     final = tmp_path / "out"
     _previous(final)
     with output_lock([final]):  # another run holds the output
-        code = subprocess.run(
-            [sys.executable, "-c", SCRIPT, "SIGINT", "never", str(final)],
-            cwd=tmp_path,
-            env={**os.environ, "PYTHONPATH": str(REPO)},
-            capture_output=True,
-            text=True,
-            timeout=60,
-            check=False,
-        )
+        code = _run(tmp_path, "SIGINT", "never", [final])
         assert code.returncode == 1
         assert "another flexid run (pid " in code.stderr and "is writing this output" in code.stderr
         assert str(final) in code.stderr
@@ -170,25 +162,14 @@ def test_a_second_concurrent_run_fails_clearly(tmp_path):
 
 
 def _cli_ingest(cwd: Path, out: str, params: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipeline.cli",
-            "ingest",
-            "--params",
-            str(params),
-            "--out",
-            out,
-            "--metrics",
-            str(cwd / "m" / "ingest.json"),
-        ],
+    return run_stage(
+        "ingest",
+        params,
+        out=out,
+        metrics=cwd / "m" / "ingest.json",
         cwd=cwd,
         env={**os.environ, "PYTHONPATH": str(REPO)},
-        capture_output=True,
-        text=True,
         timeout=120,
-        check=False,
     )
 
 

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import pytest
 import yaml
 
 from pipeline.errors import ParamsError
 from pipeline.params import effective_rig, load_params, parse_params
+from tests.cli_helpers import run_stage
 from tests.conftest import with_updates
 
 
@@ -94,24 +92,8 @@ def test_cli_refuses_bad_params_before_any_work(tmp_path, default_raw):
     bad = tmp_path / "params.yaml"
     bad.write_text(yaml.safe_dump(with_updates(default_raw, {"simulate.rig.tip_mass_kg": "heavy"})))
     out = tmp_path / "raw"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipeline.cli",
-            "simulate",
-            "--params",
-            str(bad),
-            "--out",
-            str(out),
-            "--metrics",
-            str(tmp_path / "m.json"),
-            "--plots",
-            str(tmp_path / "plots"),
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
+    proc = run_stage(
+        "simulate", str(bad), out=str(out), metrics=str(tmp_path / "m.json"), plots=str(tmp_path / "plots")
     )
     assert proc.returncode == 2
     assert "simulate.rig.tip_mass_kg" in proc.stderr
@@ -230,23 +212,7 @@ def test_cli_refuses_string_numbers_before_any_work(tmp_path, repo_root):
     text = (repo_root / "params.yaml").read_text().replace("  fps: 100", '  fps: "100"', 1)
     assert '"100"' in text
     bad = _yaml_file(tmp_path, text)
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipeline.cli",
-            "ingest",
-            "--params",
-            str(bad),
-            "--out",
-            str(tmp_path / "ds"),
-            "--metrics",
-            str(tmp_path / "m.json"),
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    proc = run_stage("ingest", str(bad), out=str(tmp_path / "ds"), metrics=str(tmp_path / "m.json"))
     assert proc.returncode == 2, proc.stderr
     assert "ingest.fps" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "ds").exists() and not (tmp_path / "m.json").exists()

@@ -13,7 +13,7 @@ import sys
 import pytest
 
 from pipeline.stages import ingest
-from tests.ingest_helpers import REAL, ingest_params
+from tests.ingest_helpers import TIAGO_EPISODE, TIAGO_WRIST, ingest_params, tiago_stream
 
 pytestmark = pytest.mark.slow
 
@@ -21,24 +21,14 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def small_dataset(tmp_path_factory, default_raw):
     root = tmp_path_factory.mktemp("publish")
-    streams = [
-        {
-            "feature": "observation.force",
-            "file": "force_sensor.bag",
-            "format": "ros",
-            "topic": "/wrist_right_ft",
-            "field": "wrench.force",
-            "unit": "N",
-        }
-    ]
+    streams = [tiago_stream("observation.force", TIAGO_WRIST, "wrench.force", unit="N")]
     params = ingest_params(
         default_raw,
         streams,
         fps=50,
-        episodes_dir=str(REAL),
-        episodes=["ros1_tiago"],
         reference="observation.force",
         repo_id="flexid/tiago-wrist",
+        **TIAGO_EPISODE,
     )
     ingest.run(params, root / "ds", root / "m.json")
     return root / "ds"
