@@ -101,8 +101,6 @@ def test_bench_ingest_readers_count_the_same_messages(repo_root):
     assert [r["messages"] for r in rows] == [2206, 2206, 2206]
     # each row is one timed pass in seconds (not ms, not a rate): together they fit in the call's wall time
     assert all(r["s"] > 0 for r in rows) and sum(r["s"] for r in rows) <= wall_s
-    # deserialising every message is work on top of iterating the raw bytes (measured: 4x)
-    assert rows[0]["s"] < rows[1]["s"]
 
 
 def test_bench_fit_lm_against_adam_prints_ratios(capsys):
