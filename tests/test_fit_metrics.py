@@ -6,9 +6,9 @@ The system (tests/fit_helpers.nonlinear_system) is a saturating actuator into a 
 model is a NARX with exactly its regressors (y(t-1), y(t-2), u(t-1), u(t-2)). The "unaligned" dataset is
 the same recording with the output 8 frames late: u(t-1) and u(t-2) then fall in other hold levels of the
 input (held 5 frames) than the one that drives y, so the unaligned model sees no input at all and its
-free run can only follow the output's mean (fit about 0 %), while the aligned one matches the structure
-(fit above 99 %). The linear ARX on the same regressors cannot follow the saturation, and the trivial
-predictor's free run holds the initial output."""
+free run errs by about the output's own spread (RMSE near the standard deviation of y), while the aligned
+one has the system's structure (measured: under 1 % of that spread). The linear ARX on the same regressors
+cannot follow the saturation, and the trivial predictor's free run holds the initial output."""
 
 from __future__ import annotations
 
