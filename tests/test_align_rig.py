@@ -12,7 +12,7 @@ from pipeline.align import joints, xcorr
 from pipeline.lerobot_io import reader
 from pipeline.params import AlignParams, ExcitationParams, effective_rig
 from pipeline.sim import flexarm, sensors, trajectories
-from pipeline.stages import align, ingest, simulate
+from pipeline.stages import align, ingest
 from tests.ingest_helpers import REAL, ingest_params
 
 pytestmark = pytest.mark.slow
@@ -69,16 +69,6 @@ def test_injected_fractional_joint_delays_are_recovered_within_half_a_ms(default
         assert 0.1 < found[0].delay_s < 0.35
 
 
-@pytest.fixture(scope="module")
-def smoke_chain(tmp_path_factory, smoke_params):
-    root = tmp_path_factory.mktemp("align_chain")
-    simulate.run(smoke_params, root / "raw", root / "s.json", root / "p")
-    params = smoke_params.model_copy(
-        update={"ingest": smoke_params.ingest.model_copy(update={"episodes_dir": str(root / "raw")})}
-    )
-    return root, params
-
-
 def _with_tracker_offset(params, offset_s):
     streams = [
         s.model_copy(update={"clock_offset_s": offset_s}) if s.feature == "observation.tip_position" else s
@@ -88,12 +78,12 @@ def _with_tracker_offset(params, offset_s):
 
 
 @pytest.mark.parametrize("assumed_s", [0.0, -0.0137])
-def test_tracker_clock_offset_is_recovered_within_a_millisecond(smoke_chain, tmp_path, assumed_s):
+def test_tracker_clock_offset_is_recovered_within_a_millisecond(smoke_logs, tmp_path, assumed_s):
     """params.yaml tells ingest nothing about the tracker's clock (assumed 0, as for a real rig); align
     measures the offset and the tip is put on the encoders' clock by the estimate. The effect is 13.7 ms
     (1.6 tracker frames); the bound is 1 ms: a wrong sign, or a lag quantised to a frame (8.3 ms at 120 Hz,
     10 ms at 100 Hz), fails it, and so does an estimator that only finds the peak's integer lag."""
-    root, params = smoke_chain
+    root, params = smoke_logs
     params = _with_tracker_offset(params, assumed_s)
     ingest.run(params, tmp_path / "ds", tmp_path / "i.json")
     metrics = align.run(
@@ -118,8 +108,8 @@ def test_tracker_clock_offset_is_recovered_within_a_millisecond(smoke_chain, tmp
     assert metrics["tip"]["response"].endswith("(advanced by the tracker clock estimate)")
 
 
-def test_align_stage_outputs(smoke_chain, tmp_path):
-    _root, params = smoke_chain
+def test_align_stage_outputs(smoke_logs, tmp_path):
+    root, params = smoke_logs
     ingest.run(params, tmp_path / "ds", tmp_path / "i.json")
     metrics = align.run(
         params, tmp_path / "ds", tmp_path / "aligned", tmp_path / "align.json", tmp_path / "plots"
@@ -158,7 +148,17 @@ def test_align_stage_outputs(smoke_chain, tmp_path):
     a_cols = reader.columns(aligned, ["observation.state", "action"])
     s_part, a_part = reader.episode_slices(source)[0], reader.episode_slices(aligned)[0]
     fps = source.fps
+    # what the dataset applies is align.json's estimate, joint by joint (null where refused), and each estimate
+    # is the apparent delay of the rig's first-order servo: the group delay of a lag 1/Kv is at most 1/Kv (the
+    # ground truth's expected_tip_lag_s; no transport delay here) and, at the circle's low frequencies, above
+    # half of it. A constant, the wave prior (55 to 105 ms here) or a zero fails it.
+    truth = json.loads((root / "raw" / "circle_00" / "ground_truth.json").read_text())
+    assert delays == [on_disk["joints"][n]["delay_s"] for n in ("joint1", "joint2", "joint3")]
     assert any(d is not None for d in delays), "the smoke rig should give at least one joint a delay"
+    for j, d in enumerate(delays):
+        servo_lag_s = truth["expected_tip_lag_s"][j] + truth["joint_delay_s"][j]
+        if d is not None:
+            assert 0.5 * servo_lag_s < d < servo_lag_s + 1 / fps, (j, d, servo_lag_s)
     for j in range(3):
         original = s_cols["observation.state"][s_part][:, j]
         advance_frames = 0.0 if delays[j] is None else delays[j] * fps  # null: not moved
@@ -281,12 +281,12 @@ def test_so101_leader_to_follower(default_raw, tmp_path):
     assert "wider than" in delays["wrist_flex.pos"]["no_reliable_estimate"]
 
 
-def test_ingest_and_align_need_no_ground_truth(smoke_chain, tmp_path):
+def test_ingest_and_align_need_no_ground_truth(smoke_logs, tmp_path):
     """The default stages after simulate, on the smoke rig's logs with every ground-truth file removed: they
     succeed, and give the same numbers as with the files there (so nothing read them)."""
     import shutil
 
-    root, params = smoke_chain
+    root, params = smoke_logs
     bare = tmp_path / "raw"
     shutil.copytree(root / "raw", bare, ignore=shutil.ignore_patterns("ground_truth.*"))
     assert not list(bare.glob("*/ground_truth.*")) and list(bare.glob("*/rig.mcap"))
@@ -307,4 +307,8 @@ def test_ingest_and_align_need_no_ground_truth(smoke_chain, tmp_path):
         )
     keep = ("joints", "tip", "tracker_clock_offset", "lead_sweep")
     assert {k: results[0][k] for k in keep} == {k: results[1][k] for k in keep}
-    assert results[1]["tracker_clock_offset"]["estimated_offset_s"] is not None
+    # and what they measure is the truth they were not given: the tracker's 13.7 ms lead within 1 ms
+    truth = json.loads((root / "raw" / "circle_00" / "ground_truth.json").read_text())
+    assert (
+        abs(results[1]["tracker_clock_offset"]["estimated_offset_s"] + truth["tracker_clock_offset_s"]) < 1e-3
+    )
