@@ -232,13 +232,16 @@ STAGES: tuple[Command, ...] = (
     ),
     _stage(
         "fit-delay",
-        "the delay estimator (GRU over the best baseline) against tuned baselines and the Bayes bound",
+        "the delay estimator and its 95 % bound against tuned baselines, the OU bound and the burst reference predictor",
         "Simulate the link packet by packet as the operator station sees it (unsynchronised clocks, losses, "
-        "reordering) under the synthetic regimes and replayed real round-trip traces; tune last-observed, "
-        "RFC 6298 SRTT, packet-age-aware, sliding-median and horizon-RLS baselines on training episodes; train "
-        "a GRU that corrects the best of them (several seeds); score all on held-out episodes and held-out "
-        "traces (MAE, p95, bootstrap intervals, ratio to the Bayes-optimal bound). Parameters: fit_delay and "
-        "the channel in teleop.",
+        "reordering) over continuous sessions of the synthetic regimes and of replayed real round-trip traces; "
+        "tune last-observed, RFC 6298 SRTT, packet-age-aware, sliding-median and horizon-RLS baselines, fit the "
+        "OU line and train a zero-initialised GRU correction over the best station-only estimator (several "
+        "seeds); choose the estimator and its adaptive-conformal 95 % upper bound on validation (the real "
+        "traces leave-one-network-out over the training traces); score on held-out sessions and unseen test "
+        "traces (MAE, p95, paired block-bootstrap intervals, coverage; ratio to the OU bound, or to the "
+        "reference predictor for bursts, which is not a bound). Parameters: fit_delay and the channel in "
+        "teleop.",
         (path("--models", config.MODELS_DIR, "folder for models/delay_rnn", "models_dir"),),
         metrics="delay_rnn.json",
     ),

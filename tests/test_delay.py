@@ -345,3 +345,53 @@ def test_the_sliding_median_window_is_in_seconds_at_any_reply_rate():
             in_window = new & (np.arange(n) > k - 100) & (np.arange(n) <= k)
             assert out[k] == pytest.approx(np.median(rtt[in_window]), rel=1e-12)
         assert out[2500] != pytest.approx(np.median(rtt[new][:2501][-100:]), rel=1e-6) or every == 1
+
+
+def _three_training_traces(tmp_path) -> episodes.Sessions:
+    # three networks whose scales differ 10-fold, as the real training traces do
+    rng = np.random.default_rng(31)
+    traces = {
+        name: ("train", _trace_file(tmp_path, scale * rng.lognormal(0.0, 0.3, size=4000), name))
+        for name, scale in (("005", 8.0), ("006", 40.0), ("023", 90.0))
+    }
+    spec = episodes.LinkSpec(DT, 3.0, 0.5, 0.01, 0.03, 50.0, network.RegimeShape())
+    return episodes.build([], {}, 3.0, traces, {"train": 2, "validation": 1}, 4.0, spec, 0)
+
+
+def test_trace_choices_are_validated_on_networks_the_fitted_parts_never_saw(tmp_path):
+    # leave-one-network-out: every stretch of each training trace is validation, scored by parts fitted
+    # without its trace. Tripling one trace's truth (what fitting reads, not what the station sees) must
+    # leave its own out-of-fold estimates exactly as they were and move the other traces' ones
+    from pipeline.delay import selection
+    from pipeline.nn import delay_correction
+
+    data = _three_training_traces(tmp_path)
+    held = selection.network_folds(data.train, data.validation)
+    assert (
+        held is not None
+        and len(held) == 9
+        and {s.group for s in held} == {"trace_005", "trace_006", "trace_023"}
+    )
+    one = [s for s in data.train + data.validation if s.group == "trace_023"]
+    assert (
+        selection.network_folds([s for s in data.train if s in one], [s for s in data.validation if s in one])
+        is None
+    )
+    base = baselines.Choice("median", (("window_s", 2.0),))
+    settings = {"hidden": 4, "epochs": 2, "lr": 3e-2, "batch_chunks": 4}
+
+    def out_of_fold():
+        chosen = selection.select(data.train, data.validation, {"median": [base]}, [0.1, 2.0], DT)
+        gru = delay_correction.network_held_out(data.train, data.validation, held, base, 0, 0, settings)
+        return chosen.line_points["trace"], gru
+
+    line_before, gru_before = out_of_fold()
+    for s in data.train + data.validation:
+        if s.group == "trace_005":
+            s.log.target_rtt_s = s.log.target_rtt_s * 3.0
+    line_after, gru_after = out_of_fold()
+    for i, s in enumerate(held):
+        same = s.group == "trace_005"
+        for before, after in ((line_before, line_after), (gru_before, gru_after)):
+            ok = np.isfinite(before[i])
+            assert np.array_equal(before[i][ok], after[i][ok]) == same, (s.name, same)

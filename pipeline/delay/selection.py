@@ -11,6 +11,16 @@ know which network it is on):
 - the GRU's base is one station-only setting for every domain (the GRU, like the station, is not told the
   network), the one best on validation pooled over all domains (mean over groups of relative MAE).
 
+On the real traces the validation networks must be networks the fitted parts never saw: a test trace is
+a new network, and stretches of the training networks reward a part that learned those networks (the GRU,
+chosen on such stretches, lost on two of three unseen networks). So with two or more training traces the
+trace domain is validated leave-one-network-out (cross-validation by group; Roberts et al. 2017, Ecography,
+on blocked cross-validation for structured data): every stretch of each training trace, training and
+validation ones, is scored by the line fitted and the GRU trained without that trace (`network_folds`);
+the classical families have no fitted parts and are scored on the same stretches. With one training
+trace there is no other network to fit on and the trace domain falls back to its validation stretches
+(`Selection.made_on` says which).
+
 The functions take training and validation sessions only: they cannot read a test session.
 """
 
@@ -33,12 +43,16 @@ class Selection:
     best_baseline: dict[str, str]  # domain → family
     base: baselines.Choice  # the GRU's base
     base_validation: float
+    sessions: dict[str, list[Session]]  # domain → the sessions its choices are made on
+    line_points: dict[str, list[np.ndarray]]  # domain → the tuned line's estimates on them (out of fold)
+    made_on: dict[str, str]  # domain → how its validation sessions were drawn
     chosen: dict[str, str] = field(default_factory=dict)  # domain → best baseline, "line" or the GRU
     chosen_by: dict[str, dict] = field(default_factory=dict)  # domain → the paired validation comparisons
 
     def as_dict(self) -> dict:
         return {
             "made_on": "validation sessions only (test sessions are scored after every choice is made)",
+            "validation_sessions": self.made_on,
             "tuned": {d: {n: c.label() for n, c in v.items()} for d, v in self.tuned.items()},
             "validation_relative_mae": {
                 d: {n: round(x, 6) for n, x in v.items()} for d, v in self.validation.items()
@@ -70,6 +84,30 @@ def line_candidates(
     return [baselines.fit_line(obs, targets, masks, groups, w, period_s) for w in windows]
 
 
+def network_folds(train: list[Session], validation: list[Session]) -> list[Session] | None:
+    """The trace domain's leave-one-network-out validation sessions: every stretch (training and validation)
+    of every training trace, each to be scored by parts fitted without its trace; None with fewer than two
+    training traces (no other network to fit on)."""
+    held = [s for s in train + validation if domain(s) == "trace"]
+    return held if len({s.group for s in held}) >= 2 else None
+
+
+def _line_out_of_fold(
+    train: list[Session], held: list[Session], windows_s: list[float], period_s: float
+) -> list[list[np.ndarray]]:
+    """Per line option (window), its estimates on each held-out session, the line fitted on the training
+    sessions of the other traces."""
+    points: list[list[np.ndarray | None]] = [[None] * len(held) for _ in windows_s]
+    for group in sorted({s.group for s in held}):
+        others = [s for s in train if domain(s) == "trace" and s.group != group]
+        fitted = line_candidates(others, "trace", windows_s, period_s)
+        for i, s in enumerate(held):
+            if s.group == group:
+                for j, c in enumerate(fitted):
+                    points[j][i] = c.run(s.log.observed(), period_s)
+    return points  # type: ignore[return-value]
+
+
 def select(
     train: list[Session],
     validation: list[Session],
@@ -77,26 +115,59 @@ def select(
     windows_s: list[float],
     period_s: float,
 ) -> Selection:
-    """Tune every family per domain on validation, name the best baseline per domain and the GRU's base."""
+    """Tune every family per domain on validation (the trace domain leave-one-network-out where it can be),
+    name the best baseline per domain and the GRU's base."""
     tuned: dict[str, dict[str, baselines.Choice]] = {}
     scores: dict[str, dict[str, float]] = {}
     pooled: dict[str, list[float]] = {}  # station-only candidate → its validation score per domain
+    made_on: dict[str, str] = {}
+    on: dict[str, list[Session]] = {}
+    line_points: dict[str, list[np.ndarray]] = {}
     train_by = _by_domain(train)
+    held = network_folds(train, validation)
     for dom, sessions in _by_domain(validation).items():
+        final_line = line_candidates(train_by[dom], dom, windows_s, period_s)
+        if dom == "trace" and held is not None:
+            sessions = held
+            line_options = _line_out_of_fold(train, held, windows_s, period_s)
+            made_on[dom] = (
+                "leave-one-network-out: every stretch of each training trace, scored by the line fitted and "
+                "the GRU trained without that trace"
+            )
+        else:
+            line_options = [[c.run(s.log.observed(), period_s) for s in sessions] for c in final_line]
+            made_on[dom] = (
+                "stretches of the one training trace interleaved with its training ones"
+                if dom == "trace"
+                else "fresh seeds of the regime"
+            )
+        on[dom] = sessions
         observed = [s.log.observed() for s in sessions]
-        families = {**candidates, "line": line_candidates(train_by[dom], dom, windows_s, period_s)}
-        for family, options in families.items():
+        for family, options in candidates.items():
             values = [relative_mae([c.run(o, period_s) for o in observed], sessions) for c in options]
             best = int(np.argmin(values))
             tuned.setdefault(dom, {})[family] = options[best]
             scores.setdefault(dom, {})[family] = float(values[best])
-            if family != "line":
-                for c, v in zip(options, values, strict=True):
-                    pooled.setdefault(c.label(), []).append(float(v))
+            for c, v in zip(options, values, strict=True):
+                pooled.setdefault(c.label(), []).append(float(v))
+        values = [relative_mae(points, sessions) for points in line_options]
+        best = int(np.argmin(values))
+        tuned[dom]["line"] = final_line[best]  # the test sessions get the line fitted on every training trace
+        scores[dom]["line"] = float(values[best])
+        line_points[dom] = line_options[best]
     best_baseline = {d: min(candidates, key=v.get) for d, v in scores.items()}
     labels = {c.label(): c for options in candidates.values() for c in options}
     base_label = min(pooled, key=lambda k: float(np.mean(pooled[k])))
-    return Selection(tuned, scores, best_baseline, labels[base_label], float(np.mean(pooled[base_label])))
+    return Selection(
+        tuned,
+        scores,
+        best_baseline,
+        labels[base_label],
+        float(np.mean(pooled[base_label])),
+        on,
+        line_points,
+        made_on,
+    )
 
 
 SCALES = ("absolute", "age")  # the conformal scores' scale (`pipeline.delay.conformal.aci_upper`)
@@ -147,31 +218,28 @@ def choose_bound(
 
 def choose_models(
     selection: Selection,
-    validation: list[Session],
-    gru_points: list[np.ndarray],
+    gru_points: dict[str, list[np.ndarray]],
     gru_name: str,
     cfg: FitDelayParams,
     period_s: float,
     rng: np.random.Generator,
 ) -> tuple[dict[str, tuple[str, float]], dict[str, dict], dict[str, float]]:
-    """Per domain, on its validation sessions: the best baseline, replaced by the fitted line and then by the
-    GRU (`gru_points`, its estimates per validation session) where each wins clearly, into
-    `selection.chosen`; then the ACI step size over the
-    chosen estimator. Returns the bound's (scale, step size), their validation tables and the GRU's
-    validation scores, per domain."""
+    """Per domain, on the sessions its choices are made on (`selection.sessions`): the best baseline,
+    replaced by the fitted line and then by the GRU (`gru_points[domain]`, its estimates on those sessions,
+    out of fold where the domain is validated leave-one-network-out) where each wins clearly, into
+    `selection.chosen`; then the ACI step size over the chosen estimator. Returns the bound's (scale, step
+    size), their validation tables and the GRU's validation scores, per domain."""
     gammas, tables, gru_scores = {}, {}, {}
     for dom in selection.best_baseline:
-        idx = [i for i, s in enumerate(validation) if domain(s) == dom]
-        sessions = [validation[i] for i in idx]
-        gru = [gru_points[i] for i in idx]
+        sessions = selection.sessions[dom]
+        gru = gru_points[dom]
         gru_scores[dom] = relative_mae(gru, sessions)
         best = selection.best_baseline[dom]
-        line = [selection.tuned[dom]["line"].run(s.log.observed(), period_s) for s in sessions]
+        line = selection.line_points[dom]
         base = [selection.tuned[dom][best].run(s.log.observed(), period_s) for s in sessions]
         # simplest first: a more complex estimator replaces the current pick only if its validation win is
         # clear (the paired block-bootstrap interval of the difference below zero; the one-standard-error
-        # rule's idea, Breiman et al. 1984): validation networks are the training ones, and on a network
-        # never seen a tie in validation is not a win
+        # rule's idea, Breiman et al. 1984): on a network never seen a tie in validation is not a win
         pick, pick_points, trail = best, base, {}
         for name, points in (("line", line), (gru_name, gru)):
             diff, ci = paired_difference(points, pick_points, sessions, cfg.block_s, rng, cfg.bootstrap)

@@ -87,3 +87,28 @@ def train_seeds(
         models.append(model)
         records.append({"seed": seed, **record})
     return models, records
+
+
+def network_held_out(
+    train: list[Session],
+    validation: list[Session],
+    held: list[Session],
+    base: baselines.Choice,
+    seed: int,
+    seed_offset: int,
+    settings: dict,
+) -> list[np.ndarray]:
+    """The GRU's estimates on each held-out session (`pipeline.delay.selection.network_folds`) from a GRU
+    trained, and its epoch chosen, without any session of that session's trace: what the GRU does on a
+    network it never saw, the question a test trace asks. One model per held-out trace, on the model's
+    seed (the seed is chosen among full models; a fold re-asks only whether the GRU transfers)."""
+    out: list[np.ndarray | None] = [None] * len(held)
+    for group in sorted({s.group for s in held}):
+        fold_train = [s for s in train if s.group != group]
+        fold_validation = [s for s in validation if s.group != group]
+        models, _ = train_seeds(fold_train, fold_validation, base, [seed], seed_offset, settings)
+        idx = [i for i, s in enumerate(held) if s.group == group]
+        sessions = [held[i] for i in idx]
+        for i, points in zip(idx, estimates(models[0], gru_inputs(sessions, base), sessions), strict=True):
+            out[i] = points
+    return out  # type: ignore[return-value]

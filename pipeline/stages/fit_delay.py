@@ -6,10 +6,12 @@ network engineer would use, with every choice made on validation and the test se
    the real round-trip traces (training traces give training and validation sessions; the test traces
    are networks never seen before they are scored).
 2. `pipeline.delay.selection`: every classical family tuned per domain on validation, the OU line fitted
-   on training, the best baseline per domain and the GRU's base chosen on validation.
+   on training, the best baseline per domain and the GRU's base chosen on validation; on the real traces
+   validation is leave-one-network-out over the training traces (a test trace is a network never seen).
 3. `pipeline.nn.delay_correction`: the GRU, a correction over the base starting at zero, trained on the
-   absolute error, one per seed, epoch and seed chosen on validation; then per domain the GRU or the best
-   baseline, whichever is better on validation, is the chosen estimator.
+   absolute error, one per seed, epoch and seed chosen on validation (on the traces, one more per held-out
+   training trace, trained without it); then per domain the best baseline, the line or the GRU, a more
+   complex one only where it wins clearly on validation, is the chosen estimator.
 4. `pipeline.delay.conformal`: the upper bound, adaptive conformal inference over the chosen estimator,
    its step size chosen on validation.
 5. `pipeline.delay.scoring`: on the test sessions, per regime and per test trace, MAE, p95, the chosen
@@ -86,13 +88,28 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
     )
     best_seed = int(np.argmin([r["validation"] for r in records]))
     gru_name = f"gru_seed{cfg.seeds[best_seed]}"
-    val_points = delay_correction.estimates(
-        models[best_seed], delay_correction.gru_inputs(data.validation, chosen.base), data.validation
-    )
+    # the GRU's estimates on each domain's choice sessions: the model's own on fresh seeds of a regime (or
+    # a lone training trace's validation stretches); on the traces, leave-one-network-out, a GRU per
+    # held-out training trace trained without it
+    gru_choice_points = {}
+    for dom, sessions in chosen.sessions.items():
+        if dom == "trace" and selection.network_folds(data.train, data.validation) is not None:
+            log.info("GRU leave-one-network-out over %d training traces", len({s.group for s in sessions}))
+            gru_choice_points[dom] = delay_correction.network_held_out(
+                data.train,
+                data.validation,
+                sessions,
+                chosen.base,
+                cfg.seeds[best_seed],
+                params.seed * 1000,
+                settings,
+            )
+        else:
+            inputs = delay_correction.gru_inputs(sessions, chosen.base)
+            gru_choice_points[dom] = delay_correction.estimates(models[best_seed], inputs, sessions)
     bounds, bound_tables, gru_validation = selection.choose_models(
         chosen,
-        data.validation,
-        val_points,
+        gru_choice_points,
         gru_name,
         cfg,
         PERIOD_S,
@@ -138,7 +155,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
             f"{cfg.test_sessions} test sessions of {cfg.session_s:g} s, fresh seeds per split",
             "train_traces": cfg.train_traces,
             "test_traces": cfg.test_traces,
-            "validation": "stretches of the training traces interleaved with the training ones",
+            "validation": chosen.made_on,
         },
         "traces": data.traces,
         "selection": {
