@@ -244,6 +244,19 @@ def choose_models(
         for name, points in (("line", line), (gru_name, gru)):
             diff, ci = paired_difference(points, pick_points, sessions, cfg.block_s, rng, cfg.bootstrap)
             trail[f"{name} - {pick}"] = {"relative_mae": round(diff, 6), "ci95": [round(c, 6) for c in ci]}
+            networks = sorted({s.group for s in sessions})
+            if (
+                len(networks) > 1
+            ):  # per held-out network, on a jumped copy (the pooled draws stay as they were)
+                side = np.random.Generator(rng.bit_generator.jumped())
+                trail[f"{name} - {pick}"]["per_network"] = {
+                    g: _rounded(
+                        *paired_difference(
+                            *_of_group(g, points, pick_points, sessions), cfg.block_s, side, cfg.bootstrap
+                        )
+                    )
+                    for g in networks
+                }
             if ci[1] < 0:
                 pick, pick_points = name, points
         selection.chosen[dom] = pick
@@ -252,6 +265,17 @@ def choose_models(
             sessions, pick_points, cfg.aci_gammas, cfg.bound_miss_rate, cfg.aci_window_s, period_s
         )
     return gammas, tables, gru_scores
+
+
+def _of_group(
+    group: str, a: list[np.ndarray], b: list[np.ndarray], sessions: list[Session]
+) -> tuple[list[np.ndarray], list[np.ndarray], list[Session]]:
+    idx = [i for i, s in enumerate(sessions) if s.group == group]
+    return [a[i] for i in idx], [b[i] for i in idx], [sessions[i] for i in idx]
+
+
+def _rounded(diff: float, ci: list[float]) -> dict:
+    return {"relative_mae": round(diff, 6), "ci95": [round(c, 6) for c in ci]}
 
 
 def paired_difference(
