@@ -116,8 +116,8 @@ stages:
     cmd: flexid teleop-sim --params params.yaml --out datasets/teleop --metrics reports/metrics/teleop.json
     deps:
       - pipeline/sim/iiwa.py
-      - pipeline/sim/network.py
-      - pipeline/sim/rtt_traces.py
+      - pipeline/delay/network.py
+      - pipeline/delay/rtt_traces.py
       - pipeline/sim/teleop.py
       - pipeline/sim/teleop_record.py
       - pipeline/delay
@@ -141,8 +141,8 @@ stages:
       - pipeline/delay
       - pipeline/nn/delay_rnn.py
       - pipeline/nn/delay_correction.py
-      - pipeline/sim/network.py
-      - pipeline/sim/rtt_traces.py
+      - pipeline/delay/network.py
+      - pipeline/delay/rtt_traces.py
       - pipeline/stages/fit_delay.py
       - pipeline/params
     params:
@@ -192,11 +192,11 @@ stages:
       - models/delay_rnn
       - pipeline/rl
       - pipeline/sim/iiwa.py
-      - pipeline/sim/network.py
+      - pipeline/delay/network.py
       - pipeline/sim/teleop.py
       - pipeline/nn/delay_rnn.py
       - pipeline/delay
-      - pipeline/sim/rtt_traces.py
+      - pipeline/delay/rtt_traces.py
       - pipeline/stages/finetune.py
       - pipeline/parallel.py
       - pipeline/report/plots.py

@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.delay import baselines, conformal, episodes, link, oracle, scoring
+from pipeline.delay import baselines, conformal, episodes, link, network, oracle, rtt_traces, scoring
 from pipeline.errors import IngestError
 from pipeline.nn import delay_rnn
-from pipeline.sim import network, rtt_traces
 
 from .conftest import SHARED
 

@@ -22,7 +22,7 @@ from pipeline.artifacts.held_back import held_back_rows
 from pipeline.artifacts.standalone import Artifact, ArtifactError, verify
 from pipeline.errors import FlexidError
 from pipeline.fsutil import MARKER, OutputError
-from pipeline.nn import delay_rnn
+from pipeline.nn import delay_correction, delay_rnn
 from pipeline.nn import export as nn_export
 from pipeline.stages import align, export, finetune, fit, fit_delay, ingest, simulate
 
@@ -96,8 +96,10 @@ def test_delay_gru_round_trip_with_explicit_state(exported, backend):
     artifact = Artifact(root / "export" / "delay_rnn", backend)
     model, config = delay_rnn.load(root / "models" / "delay_rnn")
     base = config["architecture"]["base"]
-    _, test, _ = fit_delay.build_episodes(params)
-    x, b, _, _ = fit_delay.gru_inputs(test[:1], baselines.Choice(base["name"], tuple(base["params"].items())))
+    test = fit_delay.build_sessions(params).test
+    x, b, _, _ = delay_correction.gru_inputs(
+        test[:1], baselines.Choice(base["name"], tuple(base["params"].items()))
+    )
     steps = x[0, :: delay_rnn.STEP_TICKS][:60]
     base_s = np.nan_to_num(b[0, :: delay_rnn.STEP_TICKS][:60], nan=0.1)
     with torch.no_grad():

@@ -345,8 +345,8 @@ def test_floor_and_no_comp_share_the_robot_and_differ_only_by_the_network():
 
 
 def test_a_trace_trial_replays_the_real_round_trips():
+    from pipeline.delay import rtt_traces
     from pipeline.rl import evaluate
-    from pipeline.sim import rtt_traces
 
     trace = rtt_traces.load(teleop.TeleopConfig.trace_dir, "010")  # a 4G link: round trips near 1 s
     start_s = 1000.0

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.sim import iiwa, network, teleop
+from pipeline.delay import network
+from pipeline.sim import iiwa, teleop
 
 DRAKE_MASSES_KG = [2.7025, 2.7258, 3.175, 2.73, 1.69, 1.8, 0.4]  # links 1-7 of Drake's iiwa7 description
 

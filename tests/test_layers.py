@@ -57,13 +57,28 @@ SAME_LAYER: dict[str, set[str]] = {
     "lerobot_io": set(),  # LeRobot v3 reading and writing: knows no source format and no model
     "sources": {"lerobot_io"},  # readers of raw formats; a LeRobot dataset is one of them
     "ingestion": {"sources", "lerobot_io"},  # ingest's planning, workers, spill and provenance over sources
-    "sim": {"sources", "delay"},  # the simulated sensors emit what sources' units read; teleop's estimators
-    "delay": {"sim"},  # the link's channel model (sim.network), the real round-trip traces (sim.rtt_traces)
-    "align": set(),  # cross-correlation and the lead sweep: arrays in, delays out
+    "sim": {
+        "sources",
+        "delay",
+        "lerobot_io",
+    },  # the simulated sensors emit what sources' units read; teleop's estimators
+    "delay": set(),  # the link: its channel model (delay.network), real round-trip traces, the estimators
+    "align": {
+        "sim",
+        "lerobot_io",
+    },  # delays from arrays; the rig's rigid kinematics (sim.kinematics); episode
+    # shifting writes the aligned dataset's frames in lerobot_io's shape
     "nn": {"delay"},  # the delay GRU builds on the baselines it corrects
     "evaluation": {"nn", "lerobot_io"},  # the evaluation protocol of fitted models
     "rl": {"sim", "delay", "nn"},  # the DQN in the simulated teleop loop with the delay estimator
-    "artifacts": {"nn", "rl", "sim"},  # the exported models, and the closed loop that gates them
+    "artifacts": {
+        "nn",
+        "rl",
+        "sim",
+        "delay",
+        "lerobot_io",
+        "evaluation",
+    },  # the exported models, and the closed loop that gates them
     "report": {"nn", "evaluation"},  # cards and the run report read model folders
     "sweep": {"lerobot_io"},  # Tune trials run offline (lerobot_io.writer.offline_environment)
     "stages": set(),

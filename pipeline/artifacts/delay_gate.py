@@ -17,13 +17,13 @@ from pipeline.params import Params
 
 def gate_delay(name: str, models_dir: Path, params: Params) -> Gated:
     """The delay GRU on held-back episodes: the fit-delay stage's own test episodes (fresh seeds and the test
-    traces, rebuilt from params by `pipeline.stages.fit_delay.build_episodes`), features and base estimates
-    as it computes them (`fit_delay.gru_inputs`)."""
+    traces, rebuilt from params by `pipeline.delay.episodes.from_params` at the station's control period),
+    features and base estimates as fit-delay computes them (`pipeline.nn.delay_correction.gru_inputs`)."""
     import torch
 
-    from pipeline.delay import baselines
-    from pipeline.nn import delay_rnn
-    from pipeline.stages import fit_delay
+    from pipeline.delay import baselines, episodes
+    from pipeline.nn import delay_correction, delay_rnn
+    from pipeline.sim import teleop
 
     cfg = params.export
     folder = models_dir / name
@@ -32,11 +32,11 @@ def gate_delay(name: str, models_dir: Path, params: Params) -> Gated:
     exportable = modules.delay_gru(folder, name)
     model, config = delay_rnn.load(folder)
     program, proto, runners = exported_formats(exportable, cfg.opset)
-    _, test, _ = fit_delay.build_episodes(params)
+    test = episodes.from_params(params, 1.0 / teleop.CONTROL_HZ).test
     test = [test[i] for i in spread(len(test), max(2, cfg.held_back_rows // 128))]
     base = config["architecture"]["base"]
     choice = baselines.Choice(base["name"], tuple((k, v) for k, v in base["params"].items()))
-    x, b, target_ratio, scored = fit_delay.gru_inputs(test, choice)
+    x, b, target_ratio, scored = delay_correction.gru_inputs(test, choice)
     source = f"{len(test)} of fit-delay's held-back episodes (test seeds and test traces)"
     steps = x[:, :: delay_rnn.STEP_TICKS]
     base_steps = np.nan_to_num(b[:, :: delay_rnn.STEP_TICKS], nan=0.0)

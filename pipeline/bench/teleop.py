@@ -12,9 +12,9 @@ import numpy as np
 import torch
 
 from pipeline.bench.record import BENCH_DIR, write_bench
-from pipeline.delay import baselines, episodes
+from pipeline.delay import baselines, episodes, network
 from pipeline.nn import delay_rnn
-from pipeline.sim import iiwa, network, teleop
+from pipeline.sim import iiwa, teleop
 
 
 def _estimator_ticks(model_dir: Path | None, hidden: int, ticks: int) -> dict:

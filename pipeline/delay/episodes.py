@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.delay import link
+from pipeline.delay import link, network, rtt_traces
 from pipeline.params import Params, TeleopParams
-from pipeline.sim import network, rtt_traces
 
 LOOKAHEAD_S = 2.0  # the synthetic delay arrays reach this far past the episode (the target looks ahead)
 

@@ -19,7 +19,7 @@ it is measurable after the fact without synchronised clocks, whereas the split i
 (an offset cannot be told from an asymmetric path). Under the usual symmetric-path assumption the forward
 delay is half of it.
 
-This models the same link as `pipeline.sim.network.Channel` (same delays, same losses, newest-packet-wins
+This models the same link as `pipeline.delay.network.Channel` (same delays, same losses, newest-packet-wins
 receivers), vectorised over a whole episode because the send schedule does not depend on the robot.
 """
 
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.sim.network import Clock
+from pipeline.delay.network import Clock
 
 
 @dataclass

@@ -28,7 +28,7 @@ import functools
 import numpy as np
 
 from pipeline.delay.link import StationLog
-from pipeline.sim.network import RegimeShape
+from pipeline.delay.network import RegimeShape
 
 SQRT_2_OVER_PI = float(np.sqrt(2 / np.pi))
 # what the oracle's prediction is called in the metrics, per regime: a bound only where it is one

@@ -14,8 +14,8 @@ import numpy as np
 
 from pipeline.delay.baselines import Choice
 from pipeline.delay.episodes import Session
+from pipeline.delay.network import RegimeShape
 from pipeline.params import FitDelayParams
-from pipeline.sim.network import RegimeShape
 
 # a bound counts as covering within 10 µs: the station measures round trips on its own clock, whose drift
 # (±50 ppm) alone moves a 100 ms round trip by 5 µs; a controller acts on 2 ms ticks
@@ -180,7 +180,7 @@ def score_test(
     predictor of a synthetic regime, and the conformal upper bound over the chosen estimator (`bounds`: its
     score scale and step size per domain)."""
     from pipeline.delay import conformal, oracle
-    from pipeline.sim.network import SYNTHETIC_REGIMES
+    from pipeline.delay.network import SYNTHETIC_REGIMES
 
     groups = sorted({s.group for s in test}, key=lambda g: (g.startswith("trace"), g))
     results = {}

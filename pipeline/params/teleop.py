@@ -32,7 +32,7 @@ class TeleopParams(Strict):
     # the two ends' clocks: offset uniform in ±clock_offset_s, drift uniform in ±clock_drift_ppm, each end
     clock_offset_s: Annotated[float, Field(ge=0, le=10)] = 0.03
     clock_drift_ppm: Annotated[float, Field(ge=0, le=1000)] = 50.0
-    # the variable regime (Ornstein–Uhlenbeck; see pipeline/sim/network.py for why these values)
+    # the variable regime (Ornstein–Uhlenbeck; see pipeline/delay/network.py for why these values)
     variable_mean_s: Positive = 0.11
     variable_sigma_s: Positive = 0.01
     variable_correlation_s: Positive = 0.7

@@ -27,8 +27,8 @@ import gymnasium as gym
 import numpy as np
 from scipy.optimize import brentq
 
-from pipeline.delay import baselines, episodes, link
-from pipeline.sim import iiwa, network, rtt_traces
+from pipeline.delay import baselines, episodes, link, network, rtt_traces
+from pipeline.sim import iiwa
 
 TASKS = ("hold", "contour", "press_turn")
 CONTROL_HZ = 500
@@ -68,7 +68,7 @@ class TeleopConfig:
     joint_weight: float = 100.0
     torque_weight: float = 0.01
     natural_frequency_rad_s: float = 25.0  # PD bandwidth per joint, from the mass matrix's diagonal
-    # the channel (pipeline.sim.network): the ends' clocks, the variable regime's shape, the trace regime
+    # the channel (pipeline.delay.network): the ends' clocks, the variable regime's shape, the trace regime
     clock_offset_s: float = 0.03
     clock_drift_ppm: float = 50.0
     variable_mean_s: float = 0.11
@@ -80,7 +80,7 @@ class TeleopConfig:
     zero_delay: bool = False  # no network at all (no delay, no loss): the floor a compensator aims at
     operator: OperatorSettings | None = None  # None: teleop-sim's recording operator
     # the `jump` regime (the seed's stability test): one-way delay jump_s[0] each way until jump_at_s, then
-    # jump_s[1]; built here, not in pipeline.sim.network, because only the stability trial uses it
+    # jump_s[1]; built here, not in pipeline.delay.network, because only the stability trial uses it
     jump_at_s: float = 1.5
     jump_s: tuple[float, float] = (0.01, 0.3)
 

@@ -15,9 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.delay import rtt_traces
 from pipeline.lerobot_io import writer
 from pipeline.params import TeleopParams
-from pipeline.sim import iiwa, rtt_traces, teleop
+from pipeline.sim import iiwa, teleop
 
 JOINTS = [f"iiwa_joint_{i}" for i in range(1, 8)]
 # the teleop section's fields a TeleopConfig takes as they are (the channel and the episode's length)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import __version__
+from pipeline.delay import rtt_traces
 from pipeline.errors import ParamsError
 from pipeline.fsutil import write_json
 from pipeline.parallel import SERIAL, Workers
@@ -27,7 +28,7 @@ from pipeline.report import plots
 from pipeline.rl import evaluate, summary, table, train, tune
 from pipeline.rl.env import CONTROLLERS, DEPLOYABLE
 from pipeline.rl.estimator import EstimatorSpec
-from pipeline.sim import rtt_traces, teleop
+from pipeline.sim import teleop
 
 log = logging.getLogger("flexid.finetune")
 

@@ -45,19 +45,12 @@ TARGET = (
     "compensates; it is measurable without synchronised clocks (one-way delays are not: an offset cannot be "
     "told from an asymmetric path); under a symmetric path the forward delay is half of it."
 )
-gru_inputs = (
-    delay_correction.gru_inputs
-)  # export's delay gate rebuilds the held-back inputs through these two
 
 
 def build_sessions(params: Params) -> episodes.Sessions:
+    """Training, validation and test sessions at the station's control period (export's delay gate rebuilds
+    the same test sessions through `episodes.from_params`)."""
     return episodes.from_params(params, PERIOD_S)
-
-
-def build_episodes(params: Params) -> tuple[list[episodes.Session], list[episodes.Session], dict]:
-    """Training and test sessions and the traces' descriptions (what export's delay gate reads)."""
-    built = build_sessions(params)
-    return built.train, built.test, built.traces
 
 
 def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:

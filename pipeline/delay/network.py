@@ -13,7 +13,7 @@ Delay regimes:
   2 ms/2.33 give σ ≈ 10 ms. No reflection at band edges (it would make the process non-Gaussian and the
   closed-form bound wrong); a floor of 5 ms is almost never reached (8 σ below the mean).
 - `burst`: alternating 10 ms and 300 ms spells of uniformly random length (0.3–1.5 s), as in seed 000.
-- `trace`: a replay of a real round-trip trace (`pipeline.sim.rtt_traces`): each one-way delay is half the
+- `trace`: a replay of a real round-trip trace (`pipeline.delay.rtt_traces`): each one-way delay is half the
   round trip measured over the interval the packet is sent in.
 """
 
@@ -73,7 +73,7 @@ def delay_trace(
         return burst_path(n, dt_s, rng, shape)[0]
     if regime == "trace":
         raise ValueError(
-            "the trace regime replays a recorded trace: use pipeline.sim.rtt_traces.one_way_delay"
+            "the trace regime replays a recorded trace: use pipeline.delay.rtt_traces.one_way_delay"
         )
     raise ValueError(f"unknown delay regime {regime!r}; use one of {REGIMES}")
 
