@@ -351,7 +351,7 @@ def test_closed_loop_table_in_the_metrics(exported):
 def test_held_back_rows_are_the_rows_fit_tested_on(exported, name):
     """The gate's rows are fit's test rows: the in-memory network scores exactly fit's recorded test error on
     them, and for a split by episode they come from the test episodes only."""
-    from pipeline.nn import evaluation
+    from pipeline.evaluation import scoring as evaluation
     from pipeline.nn import spec as specs
 
     root, _, _ = exported

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.nn.evaluation import headline
+from pipeline.evaluation.scoring import headline
 
 METRICS = Path(__file__).resolve().parents[1] / "reports" / "metrics" / "fit.json"
 

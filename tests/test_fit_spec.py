@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from pipeline.errors import FlexidError
+from pipeline.evaluation import splits as data
 from pipeline.fsutil import round_significant
-from pipeline.nn import data
 from pipeline.nn import spec as specs
 from pipeline.params import FitParams, ModelSpecParams, SignalParams, load_params
 from pipeline.stages import evaluate, fit

@@ -9,7 +9,9 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.nn import data, evaluation, export
+from pipeline.evaluation import scoring as evaluation
+from pipeline.evaluation import splits as data
+from pipeline.nn import export
 from pipeline.nn import spec as specs
 from pipeline.stages import align, fit, ingest, simulate
 

@@ -14,9 +14,9 @@ from pipeline.nn import fitting, lm, models
 
 def _data(dataset: Path | None, taps: list[int]):
     if dataset is not None and (dataset / "meta" / "info.json").is_file():
+        from pipeline.lerobot_io.dataset import load_dataset
         from pipeline.nn import spec
         from pipeline.params import ModelSpecParams, SignalParams
-        from pipeline.stages.fit import load_dataset
 
         model = ModelSpecParams(
             name="forward",

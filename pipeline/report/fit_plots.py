@@ -11,15 +11,15 @@ from pipeline.report.plots import _pyplot, save
 
 def predictions(path: Path, exported: dict) -> None:
     """One row per model, up to three output channels: the test rows, measured against simulated."""
-    from pipeline.nn import evaluation
+    from pipeline.evaluation import scoring
 
     plt = _pyplot()
     fig, axes = plt.subplots(len(exported), 3, figsize=(13, 3.8 * len(exported)), squeeze=False)
     for row, (name, (fitted, variant, split)) in enumerate(exported.items()):
         test = split.parts[2]
         y = variant.rows.y[test]
-        predicted = evaluation.free_run(
-            variant.spec, evaluation.network_predictor(fitted.net), variant.episodes, split, variant.rows
+        predicted = scoring.free_run(
+            variant.spec, scoring.network_predictor(fitted.net), variant.episodes, split, variant.rows
         )
         for k in range(3):
             ax = axes[row][k]

@@ -12,11 +12,12 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.errors import FlexidError, ParamsError
+from pipeline.evaluation import protocol, scoring, splits
 from pipeline.fsutil import write_json
-from pipeline.nn import baselines, data, evaluation, export
+from pipeline.lerobot_io.dataset import load_dataset
+from pipeline.nn import export
 from pipeline.nn import spec as specs
 from pipeline.params import Params, load_params
-from pipeline.stages.fit import load_dataset
 
 log = logging.getLogger("flexid.evaluate")
 
@@ -57,28 +58,12 @@ def evaluate(model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "al
     if bad:
         raise FlexidError(f"{dataset_dir}: no episode {bad}; the dataset has {len(all_episodes)}")
     rows = specs.rows(model_spec, all_episodes)
-    test = np.flatnonzero(np.isin(rows.episode, chosen))
-    split = data.Split(
-        "evaluate",
-        [np.zeros(0, int), np.zeros(0, int), test],
-        [(e, 0, len(all_episodes[e].y)) for e in chosen],
-        {"test": chosen},
-        "every row of the chosen episodes (the model was trained elsewhere)",
-    )
-    from pipeline.stages.fit import Variant, assess, losses
-
-    variant = Variant("network", model_spec, all_episodes, rows, None, None)
-    entry: dict = {"network": assess(variant, split, evaluation.network_predictor(net))}
-    saved = config.get("baselines")
-    if saved:
-        theta = np.asarray(saved["linear_theta"])
-        entry["linear"] = {"method": "least squares on the model's training rows (ARX/FIR, same regressors)"}
-        entry["linear"].update(assess(variant, split, baselines.linear_predictor(theta)))
-        rule, trivial = baselines.trivial_rule(model_spec, np.asarray(saved["train_output_mean"]))
-        entry["trivial"] = {"rule": rule, **assess(variant, split, trivial)}
-        entry["network_loses_to"] = losses(entry)
+    split = splits.held_out(rows, [len(e.y) for e in all_episodes], chosen)
+    test = split.parts[2]
+    variant = protocol.Variant("network", model_spec, all_episodes, rows, None, None)
+    entry = protocol.score_saved(net, config.get("baselines"), variant, split)
     low = net.x_scaler.low.numpy()
-    extrapolation = evaluation.out_of_range(low, low + net.x_scaler.span.numpy(), rows.x[test])
+    extrapolation = scoring.out_of_range(low, low + net.x_scaler.span.numpy(), rows.x[test])
     if extrapolation["rows_outside"]:
         log.warning(
             "%s on %s: %d of %d rows have inputs outside the training range (%d of %d regressors): the "

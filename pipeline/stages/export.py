@@ -20,9 +20,9 @@ from pipeline.artifacts import closed_loop, gate, modules, writer
 from pipeline.artifacts import metadata as meta
 from pipeline.artifacts.standalone import ArtifactError, verify
 from pipeline.errors import FlexidError, ParamsError
+from pipeline.evaluation import splits as data
 from pipeline.fsutil import atomic_dir, check_output, write_json
 from pipeline.lerobot_io import reader
-from pipeline.nn import data
 from pipeline.nn import export as nn_export
 from pipeline.nn import spec as specs
 from pipeline.params import Params, load_params

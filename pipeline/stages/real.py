@@ -2,7 +2,8 @@
 align and fit code, into reports/metrics/real.json, so the README's real-data numbers come from `dvc repro`.
 
 - DaISy robot arm (96-009): first half estimation, second half validation; ARX(n, n) for n = 2..10 by
-  least squares, the anchors (SysIdentPy, N4SID) and flexid's NARX, one-step and free-run.
+  least squares, the anchors (SysIdentPy, N4SID) and flexid's NARX, one-step and free-run
+  (`pipeline.evaluation.daisy`).
 - KUKA KR300 R2500 (recording FF A 08 ms): command → link-side and motor-side → link-side delays per axis
   (axes whose link-side encoder does not move are refused), and reference → link models on a contiguous
   split (blocks separated by the model's memory) against "link = reference" and ARX, with the share of
@@ -23,9 +24,10 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.errors import FlexidError, ParamsError
+from pipeline.evaluation import protocol, splits
+from pipeline.evaluation.daisy import daisy
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import reader
-from pipeline.nn import data, sysid
 from pipeline.nn import spec as specs
 from pipeline.params import (
     AlignParams,
@@ -33,11 +35,9 @@ from pipeline.params import (
     IngestParams,
     ModelSpecParams,
     Params,
-    RealParams,
     SignalParams,
     load_params,
 )
-from pipeline.stages import fit as fit_stage
 
 log = logging.getLogger("flexid.real")
 
@@ -98,114 +98,6 @@ def _delays(cols, parts, names, reference, response, fps, seed, max_lag_s) -> di
     return out
 
 
-def daisy(root: Path, fit: FitParams, seed: int, real: RealParams | None = None) -> dict:
-    real = real or RealParams()
-    path = root / "daisy_robot_arm" / "robot_arm.dat"
-    if not path.is_file():
-        raise FlexidError(f"{path}: the DaISy recording is missing")
-    table = np.loadtxt(path)  # two whitespace columns: reaction torque (input), arm acceleration (output)
-    u, y = table[:, 0], table[:, 1]
-    half = len(u) // 2
-    arx = {}
-    for n in range(2, 11):
-        theta = sysid.arx_fit(u[:half], y[:half], n, n)
-        x_val, t_val, first = sysid.lagged(u[half:], y[half:], n, n)
-        one = np.column_stack([x_val, np.ones(len(x_val))]) @ theta
-        with np.errstate(all="ignore"):
-            sim = sysid.simulate(sysid.arx_step(theta), u[half:], y[half:], n, n)
-        free = sysid.fit_percent(y[half + first :], sim[first:])
-        # an unstable model's simulation may stay finite while it grows without bound (ARX(5,5) reaches
-        # 1e19 here): beyond a thousand times the recording's own range it has diverged, and a fit % of
-        # -3e38 would be a number without meaning
-        diverged = not np.all(np.isfinite(sim[first:])) or np.max(np.abs(sim[first:])) > 1e3 * np.ptp(y)
-        arx[f"ARX({n},{n})"] = {
-            "one_step_fit_percent": round(sysid.fit_percent(t_val, one), 3),
-            "free_run_fit_percent": None if diverged else round(free, 3),
-            "free_run_diverged": bool(diverged),
-        }
-    # flexid's NARX by the same specification mechanism as `fit`, on one episode split in time: the first
-    # half trains (its last 15 % validates, for the LM stop), the second half is the test segment
-    order = real.daisy_order
-    model = ModelSpecParams(
-        name="daisy_narx",
-        inputs=[SignalParams(feature="observation.torque")],
-        outputs=[SignalParams(feature="observation.acceleration")],
-        input_taps=list(range(1, order + 1)),
-        output_taps=list(range(1, order + 1)),
-    )
-    features = {
-        "observation.torque": {"shape": [1], "names": ["reaction_torque"]},
-        "observation.acceleration": {"shape": [1], "names": ["arm_acceleration"]},
-    }
-    provenance = {
-        "units": {
-            "observation.torque": "unknown (DaISy: not stated)",
-            "observation.acceleration": "unknown (DaISy: not stated)",
-        }
-    }
-    spec = specs.resolve(model, features, provenance, path)
-    episodes = specs.episodes_for(
-        spec, [{"observation.torque": u[:, None], "observation.acceleration": y[:, None]}]
-    )
-    rows = specs.rows(spec, episodes)
-    cut = int(0.85 * half)
-    parts = [
-        np.flatnonzero(rows.t < cut),
-        np.flatnonzero((rows.t >= cut + spec.memory) & (rows.t < half)),
-        np.flatnonzero(rows.t >= half + spec.memory),
-    ]
-    split = data.Split(
-        "halves",
-        parts,
-        [(0, half, len(u))],
-        {"all": [0]},
-        "first half estimation, second half validation",
-        [(0, 0, half)],
-    )
-    network, lm_params = fit.effective()
-    variant = fit_stage.Variant(
-        "network",
-        spec,
-        episodes,
-        rows,
-        network.model_copy(update={"hidden": real.daisy_hidden, "activation": "tansig"}),
-        lm_params.model_copy(update={"epochs": real.daisy_epochs, "max_fail": real.daisy_max_fail}),
-    )
-    fitted = fit_stage.train(variant, split, fit, seed, "real: DaISy NARX")
-    # the anchors get the NARX's orders: SysIdentPy lags 1..6 (degree 2, 2n terms), N4SID of order 6
-    anchors = fit.anchors.model_copy(
-        update={
-            "sysidentpy_ylag": order,
-            "sysidentpy_xlag": order,
-            "sysidentpy_terms": 2 * order,
-            "n4sid_order": order,
-        }
-    )
-    entry = fit_stage.score_all(variant, split, fitted, anchors, True)
-    narx = {mode: entry["network"][mode]["mean_fit_percent"] for mode in ("one_step", "free_run")}
-    best_name = max(arx, key=lambda k: arx[k]["free_run_fit_percent"] or -np.inf)
-    best = arx[best_name]["free_run_fit_percent"]
-    verdict = (
-        f"flexid's NARX free-run {narx['free_run']:.2f} % beats the best ARX ({best_name}, {best:.2f} %)"
-        if narx["free_run"] is not None and narx["free_run"] > best
-        else f"flexid's NARX free-run {narx['free_run']} % does not beat the best ARX ({best_name}, {best:.2f} %)"
-        f" by {None if narx['free_run'] is None else round(best - narx['free_run'], 2)} points"
-    )
-    return {
-        "protocol": "first half (512 samples) estimation, second half validation; fit % = 100 (1 − ‖y − ŷ‖/‖y − ȳ‖)",
-        "units": "DaISy states torque and acceleration without units: the errors are in the file's units",
-        "arx": arx,
-        "best_arx_free_run": {"model": best_name, "fit_percent": best},
-        "narx": {
-            "spec": spec.describe(),
-            "network": fit_stage.network_summary(fitted, real.daisy_epochs),
-            "fit_percent": narx,
-            "test": entry,
-        },
-        "verdict": verdict,
-    }
-
-
 def kuka(root: Path, params: Params, work: Path, real) -> dict:
     folder = root / "kuka_kr300"
     cols, parts, features, fps = _ingest(
@@ -241,13 +133,13 @@ def kuka(root: Path, params: Params, work: Path, real) -> dict:
     spec = specs.resolve(model, features, provenance, folder)
     episodes = specs.episodes_for(spec, [{k: v[p] for k, v in cols.items()} for p in parts])
     rows = specs.rows(spec, episodes)
-    split = data.blocks(rows, [len(e.y) for e in episodes], tuple(real.fractions), spec.memory)
+    split = splits.blocks(rows, [len(e.y) for e in episodes], tuple(real.fractions), spec.memory)
     fit = params.fit or FitParams()
     network, lm_params = fit.effective()
-    variant = fit_stage.Variant("network", spec, episodes, rows, network, lm_params)
-    fitted = fit_stage.train(variant, split, fit, params.seed, "real: KUKA reference → link")
-    entry = fit_stage.score_all(variant, split, fitted, fit.anchors, False)
-    coverage = fit_stage._range(fitted, rows.x[split.parts[2]])
+    variant = protocol.Variant("network", spec, episodes, rows, network, lm_params)
+    fitted = protocol.train(variant, split, fit, params.seed, "real: KUKA reference → link")
+    entry = protocol.score_all(variant, split, fitted, fit.anchors, False)
+    coverage = protocol.input_range(fitted, rows.x[split.parts[2]])
     return {
         "recording": str(folder / KUKA_COMMON["file"]),
         "fps": fps,
@@ -263,7 +155,7 @@ def kuka(root: Path, params: Params, work: Path, real) -> dict:
         "reference_to_link": {
             "spec": spec.describe(),
             "split": split.describe(),
-            "network": fit_stage.network_summary(fitted, lm_params.epochs),
+            "network": protocol.network_summary(fitted, lm_params.epochs),
             "test": entry,
             "range_coverage": {
                 **coverage,

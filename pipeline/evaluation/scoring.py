@@ -1,6 +1,6 @@
 """Scoring a model on held-out rows: one-step-ahead prediction and free-run simulation, fit % per output
-channel, RMSE in the output's own unit, the Euclidean error where the outputs are a position, inputs
-outside the training range, and intervals over folds.
+channel, RMSE in the output's own unit, the Euclidean error where the outputs are a position, the
+divergence rule, and inputs outside the training range.
 
 A predictor is any function (rows of regressors, raw units) → outputs (raw units): a network, a linear
 model, a trivial rule. Free-run feeds the predictor its own past outputs wherever the model has output
@@ -13,10 +13,32 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from pipeline.nn.data import Split
+from pipeline.evaluation.splits import Split
 from pipeline.nn.spec import Episode, Rows, Spec, regressors
 
 Predictor = Callable[[np.ndarray], np.ndarray]
+
+# An unstable model's simulation (or a badly conditioned anchor's Kalman filter) may stay finite while it
+# grows without bound: DaISy's ARX(5,5) reaches 1e19, N4SID's one-step on the flexarm 1e11 mm. A prediction
+# a thousand times the measured output's range away from that range is no estimate of the output, and a fit %
+# of -3e38 or an RMS of 1e11 mm would be a number without meaning: such a prediction has diverged.
+DIVERGENCE_MULTIPLE = 1e3
+
+
+def diverged(y: np.ndarray, y_hat: np.ndarray, multiple: float | None = DIVERGENCE_MULTIPLE) -> np.ndarray:
+    """Per row: True where any predicted channel is not finite or, with `multiple`, lies farther than
+    `multiple` times the measured channel's range (max − min over `y`) outside that range. A constant
+    channel (range 0) is measured against its magnitude (at least 1 in its unit) instead. `multiple=None`
+    keeps only the non-finite test."""
+    bad = ~np.all(np.isfinite(y_hat), axis=1)
+    if multiple is None or len(y) == 0:
+        return bad
+    low, high = y.min(axis=0), y.max(axis=0)
+    span = high - low
+    scale = np.where(span > 0, span, np.maximum(np.abs(high), 1.0))
+    with np.errstate(invalid="ignore"):
+        beyond = (y_hat < low - multiple * scale) | (y_hat > high + multiple * scale)
+    return bad | beyond.any(axis=1)
 
 
 def network_predictor(net: torch.nn.Module) -> Predictor:
@@ -57,12 +79,16 @@ def _finite(value: float) -> float | None:
     return float(value) if np.isfinite(value) else None
 
 
-def scores(spec: Spec, y: np.ndarray, y_hat: np.ndarray) -> dict:
+def scores(spec: Spec, y: np.ndarray, y_hat: np.ndarray, divergence_multiple: float | None = None) -> dict:
     """Per output channel: fit % = 100 (1 − ‖y − ŷ‖ / ‖y − ȳ‖) and RMSE in its unit; per position feature
-    (outputs in m): the Euclidean error's mean and RMS in mm."""
+    (outputs in m): the Euclidean error's mean and RMS in mm.
+
+    A prediction that diverged on any row (`diverged`: not finite, or with `divergence_multiple` beyond that
+    multiple of the output's range) is scored as diverged (`diverged: true`, every error null), never as a
+    number. `divergence_multiple=None` is the non-finite test alone (the default of `fit` until issue 22)."""
     if len(y) == 0:
         return {"rows": 0}
-    bad = ~np.all(np.isfinite(y_hat), axis=1)
+    bad = diverged(y, y_hat, divergence_multiple)
     channels = {}
     for j, c in enumerate(spec.outputs):
         if bad.any():
@@ -113,19 +139,4 @@ def out_of_range(low: np.ndarray, high: np.ndarray, x: np.ndarray) -> dict:
         "rows": len(x),
         "fraction": float(rows.mean()) if len(x) else 0.0,
         "regressors_outside": int(outside.any(axis=0).sum()),
-    }
-
-
-def interval(values: list[float]) -> dict:
-    """Mean and the 95 % Student-t interval of the mean over folds (n − 1 degrees of freedom)."""
-    from scipy import stats
-
-    v = np.asarray([x for x in values if x is not None], dtype=float)
-    if len(v) < 2:
-        return {"mean": float(v.mean()) if len(v) else None, "ci95": None, "folds": len(v)}
-    half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
-    return {
-        "mean": float(v.mean()),
-        "ci95": [float(v.mean() - half), float(v.mean() + half)],
-        "folds": len(v),
     }

@@ -1,9 +1,11 @@
 """Honest splits of regression rows for time series.
 
-- by episode: train, validation and test episodes are disjoint (the default where there are >= 3);
+- by episode (and leave-one-episode-out folds): train, validation and test episodes are disjoint (the default where there are >= 3);
 - blocks: for datasets of one or two episodes, each episode's first part trains, the next validates, the
   last tests, and the first `memory` frames of each later block are dropped, so no validation or test row
   reads a frame that a training row also reads (the gap is at least the model's memory);
+- estimation / validation: one recording's classical protocol (first part estimates, the rest tests);
+- held out: every row of chosen episodes tests (a saved model trained elsewhere);
 - random over frames: the seed's split, kept only as a labelled comparison: with taps, almost every test
   frame has a training frame one step away, so it measures interpolation, not prediction.
 
@@ -85,30 +87,80 @@ def loeo_folds(n_episodes: int, max_folds: int) -> list[tuple[list[int], list[in
 
 def blocks(rows: Rows, lengths: list[int], fractions: tuple[float, float, float], memory: int) -> Split:
     """Contiguous blocks per episode, separated by a gap of `memory` frames."""
+    bounds = [(int(fractions[0] * length), int((fractions[0] + fractions[1]) * length)) for length in lengths]
+    return contiguous(
+        rows,
+        lengths,
+        bounds,
+        memory,
+        "blocks",
+        f"contiguous blocks per episode {list(fractions)}, separated by a gap of {memory} frames (the memory)",
+    )
+
+
+def estimation_validation(
+    rows: Rows, length: int, estimation_frames: int, train_share: float, memory: int
+) -> Split:
+    """One recording in the classical protocol (Ljung, *System Identification*, 1999, §16.4): the first
+    `estimation_frames` estimate, the rest validates (here: tests). A network's early stop needs rows of its
+    own: the estimation stretch after its first `train_share`, past a gap of `memory` frames (none with
+    `train_share=1`, for least squares). The series-based
+    anchors, which stop on nothing, estimate on the whole stretch, as the protocol has it."""
+    cut = int(train_share * estimation_frames)
+    return contiguous(
+        rows,
+        [length],
+        [(cut, estimation_frames)],
+        memory,
+        "halves",
+        "first half estimation, second half validation",
+        series_through_validation=True,
+        needs_validation=cut < estimation_frames,
+    )
+
+
+def contiguous(
+    rows: Rows,
+    lengths: list[int],
+    bounds: list[tuple[int, int]],
+    memory: int,
+    scheme: str,
+    label: str,
+    series_through_validation: bool = False,
+    needs_validation: bool = True,
+) -> Split:
+    """Per episode e with bounds (a, b): frames [0, a) train, [a + memory, b) validate, [b + memory, end)
+    test; the gap of `memory` frames keeps every validation and test row from reading a training frame.
+    The series-based anchors train on [0, a), or on [0, b) with `series_through_validation`; a model that
+    stops on nothing (least squares) may have no validation rows (`needs_validation=False`)."""
     train, val, test, segments, train_segments = [], [], [], [], []
-    for e, length in enumerate(lengths):
-        a = int(fractions[0] * length)
-        b = int((fractions[0] + fractions[1]) * length)
+    for e, (length, (a, b)) in enumerate(zip(lengths, bounds, strict=True)):
         mine = rows.episode == e
         t = rows.t
         train.append(np.flatnonzero(mine & (t < a)))
         val.append(np.flatnonzero(mine & (t >= a + memory) & (t < b)))
         test.append(np.flatnonzero(mine & (t >= b + memory)))
         segments.append((e, b, length))
-        train_segments.append((e, 0, a))
+        train_segments.append((e, 0, b if series_through_validation else a))
     parts = [np.concatenate(p) for p in (train, val, test)]
-    if any(len(p) == 0 for p in parts):
+    required = (0, 1, 2) if needs_validation else (0, 2)
+    if any(len(parts[k]) == 0 for k in required):
         raise FlexidError(
             f"the contiguous split leaves an empty part ({[len(p) for p in parts]} rows): episodes of "
             f"{lengths} frames are too short for a gap of {memory} frames"
         )
+    return Split(scheme, parts, segments, {"all": list(range(len(lengths)))}, label, train_segments)
+
+
+def held_out(rows: Rows, lengths: list[int], chosen: list[int]) -> Split:
+    """Every row of the `chosen` episodes tests; nothing trains or validates (a saved model trained
+    elsewhere, `flexid evaluate`)."""
     return Split(
-        "blocks",
-        parts,
-        segments,
-        {"all": list(range(len(lengths)))},
-        f"contiguous blocks per episode {list(fractions)}, separated by a gap of {memory} frames (the memory)",
-        train_segments,
+        "evaluate",
+        [np.zeros(0, int), np.zeros(0, int), np.flatnonzero(np.isin(rows.episode, chosen))],
+        [(e, 0, lengths[e]) for e in chosen],
+        {"test": chosen},
+        "every row of the chosen episodes (the model was trained elsewhere)",
     )
 
 

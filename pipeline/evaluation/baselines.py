@@ -16,15 +16,15 @@ import logging
 
 import numpy as np
 
-from pipeline.nn import evaluation
-from pipeline.nn.data import Split
+from pipeline.evaluation import scoring
+from pipeline.evaluation.splits import Split
 from pipeline.nn.spec import Episode, Rows, Spec
 from pipeline.params import AnchorParams
 
 log = logging.getLogger("flexid.fit")
 
 
-def trivial(spec: Spec, rows: Rows, split: Split) -> tuple[str, evaluation.Predictor]:
+def trivial(spec: Spec, rows: Rows, split: Split) -> tuple[str, scoring.Predictor]:
     return trivial_rule(spec, rows.y[split.parts[0]].mean(axis=0))
 
 
@@ -36,15 +36,15 @@ def linear_theta(rows: Rows, split: Split) -> np.ndarray:
     return theta
 
 
-def linear_predictor(theta: np.ndarray) -> evaluation.Predictor:
+def linear_predictor(theta: np.ndarray) -> scoring.Predictor:
     return lambda x: x @ theta[:-1] + theta[-1]
 
 
-def linear(rows: Rows, split: Split) -> evaluation.Predictor:
+def linear(rows: Rows, split: Split) -> scoring.Predictor:
     return linear_predictor(linear_theta(rows, split))
 
 
-def trivial_rule(spec: Spec, mean: np.ndarray) -> tuple[str, evaluation.Predictor]:
+def trivial_rule(spec: Spec, mean: np.ndarray) -> tuple[str, scoring.Predictor]:
     """The trivial predictor of `trivial`, with the training mean given (a saved model carries it)."""
     n_in = len(spec.inputs) * len(spec.input_taps)
     if 1 in spec.output_taps:
@@ -83,7 +83,12 @@ def _gather(rows: Rows, split: Split, series: dict[int, tuple[int, np.ndarray, n
 
 
 def sysidentpy_narx(
-    spec: Spec, episodes: list[Episode], rows: Rows, split: Split, anchors: AnchorParams
+    spec: Spec,
+    episodes: list[Episode],
+    rows: Rows,
+    split: Split,
+    anchors: AnchorParams,
+    divergence_multiple: float | None = None,
 ) -> dict:
     from sysidentpy.basis_function import Polynomial
     from sysidentpy.model_structure_selection import FROLS
@@ -128,10 +133,18 @@ def sysidentpy_narx(
             "terms_per_output": anchors.sysidentpy_terms,
             "note": "one single-output model per channel; lags start at 1 (u(t) is not a regressor)",
         },
+        divergence_multiple,
     )
 
 
-def n4sid(spec: Spec, episodes: list[Episode], rows: Rows, split: Split, anchors: AnchorParams) -> dict:
+def n4sid(
+    spec: Spec,
+    episodes: list[Episode],
+    rows: Rows,
+    split: Split,
+    anchors: AnchorParams,
+    divergence_multiple: float | None = None,
+) -> dict:
     import pandas as pd
     from nfoursid.kalman import Kalman
     from nfoursid.nfoursid import NFourSID
@@ -176,21 +189,31 @@ def n4sid(spec: Spec, episodes: list[Episode], rows: Rows, split: Split, anchors
             "note": "signals centred by the training means; one-step through nfoursid's Kalman filter, free-run "
             "from a zero state",
         },
+        divergence_multiple,
     )
 
 
-def _anchor_scores(spec, rows, split, series, first, name, settings) -> dict:
+def _anchor_scores(spec, rows, split, series, first, name, settings, divergence_multiple) -> dict:
     keep, one, free = _gather(rows, split, series, first)
     y = rows.y[split.parts[2]][keep]
     return {
         "method": name,
         "settings": settings,
-        "one_step": evaluation.scores(spec, y, one) if len(keep) else {"rows": 0},
-        "free_run": evaluation.scores(spec, y, free) if len(keep) else {"rows": 0},
+        "one_step": scoring.scores(spec, y, one, divergence_multiple) if len(keep) else {"rows": 0},
+        "free_run": scoring.scores(spec, y, free, divergence_multiple) if len(keep) else {"rows": 0},
     }
 
 
-def anchors_for(spec: Spec, episodes: list[Episode], rows: Rows, split: Split, anchors: AnchorParams) -> dict:
+def anchors_for(
+    spec: Spec,
+    episodes: list[Episode],
+    rows: Rows,
+    split: Split,
+    anchors: AnchorParams,
+    divergence_multiple: float | None = None,
+) -> dict:
+    """The enabled anchors on the split's test rows; one that cannot fit is reported as failed, and (with
+    `divergence_multiple`) one whose predictions leave the output's range by that multiple as diverged."""
     out = {}
     for key, enabled, function in (
         ("sysidentpy", anchors.sysidentpy, sysidentpy_narx),
@@ -199,7 +222,7 @@ def anchors_for(spec: Spec, episodes: list[Episode], rows: Rows, split: Split, a
         if not enabled:
             continue
         try:
-            out[key] = function(spec, episodes, rows, split, anchors)
+            out[key] = function(spec, episodes, rows, split, anchors, divergence_multiple)
         except (
             ValueError,
             np.linalg.LinAlgError,

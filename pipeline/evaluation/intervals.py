@@ -1,0 +1,79 @@
+"""Intervals over held-out groups (folds, episodes) and paired comparisons on the same groups.
+
+- `interval`: the mean over folds and its 95 % Student-t interval (n − 1 degrees of freedom), the usual
+  interval for a leave-one-episode-out mean where each fold gives one number (Hastie, Tibshirani and
+  Friedman, *The Elements of Statistical Learning*, §7.10; the folds share training data, so the interval is
+  optimistic, Bengio and Grandvalet 2004, and is reported as the spread of folds rather than a test).
+- `paired_interval`: the same over per-fold differences of two models scored on the same test rows, so the
+  episode-to-episode spread they share cancels (a paired comparison).
+- `bootstrap_groups`: percentile intervals from resampling whole groups with replacement (a block
+  bootstrap with the episode as the block: rows within an episode are correlated in time, episodes are
+  not; Efron and Tibshirani 1993, ch. 13; Künsch 1989).
+
+A fold whose score is None diverged (`scoring.scores`): it is counted (`diverged_folds`), never dropped
+silently; the interval is over the folds that gave a number."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+
+import numpy as np
+
+
+def interval(values: Sequence[float | None]) -> dict:
+    """Mean and the 95 % Student-t interval of the mean over the folds that gave a number; the folds that
+    diverged (None) are counted beside it."""
+    from scipy import stats
+
+    v = np.asarray([x for x in values if x is not None], dtype=float)
+    lost = len(values) - len(v)
+    extra = {"diverged_folds": lost} if lost else {}
+    if len(v) < 2:
+        return {"mean": float(v.mean()) if len(v) else None, "ci95": None, "folds": len(v), **extra}
+    half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
+    return {
+        "mean": float(v.mean()),
+        "ci95": [float(v.mean() - half), float(v.mean() + half)],
+        "folds": len(v),
+        **extra,
+    }
+
+
+def paired_interval(mine: Sequence[float | None], other: Sequence[float | None]) -> dict:
+    """`interval` of the per-fold differences mine − other; a fold where either diverged has no difference
+    and is counted as diverged."""
+    if len(mine) != len(other):
+        raise ValueError(f"paired folds differ in number: {len(mine)} and {len(other)}")
+    diffs = [None if a is None or b is None else a - b for a, b in zip(mine, other, strict=True)]
+    return interval(diffs)
+
+
+def difference(a: float | None, b: float | None) -> float | None:
+    """a − b, or None where either diverged (a single split's paired difference: one draw, no interval)."""
+    return None if a is None or b is None else a - b
+
+
+def bootstrap_groups(
+    n_groups: int,
+    statistics: Mapping[str, Callable[[np.ndarray], float]],
+    rng: np.random.Generator,
+    resamples: int,
+    level: float = 0.95,
+) -> dict[str, list[float]]:
+    """Percentile intervals of each statistic over `resamples` resamples of whole groups.
+
+    Each statistic receives the indices of the groups drawn (with replacement, `n_groups` of them) and
+    returns one number; every statistic sees the same draws, so intervals of, say, a mean and a percentile
+    of one error come from one bootstrap. The caller computes the point estimates (on all groups) itself:
+    a statistic may be cheapened for the resamples (a thinned percentile), which the point need not be."""
+    if n_groups < 1:
+        raise ValueError("a bootstrap over groups needs at least one group")
+    draws: dict[str, list[float]] = {name: [] for name in statistics}
+    for _ in range(resamples):
+        pick = rng.integers(n_groups, size=n_groups)
+        for name, statistic in statistics.items():
+            draws[name].append(statistic(pick))
+    tail = round(50 * (1 - level), 9)  # 2.5 for 0.95 exactly (not 2.5000000000000022)
+    return {
+        name: [float(np.percentile(values, q)) for q in (tail, 100 - tail)] for name, values in draws.items()
+    }

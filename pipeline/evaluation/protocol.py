@@ -1,0 +1,158 @@
+"""One model on one split: train it (Levenberg–Marquardt, and for a NARX the free-run tuning), score it
+one step ahead and in free run on the split's test rows, and score the baselines beside it on the same rows
+(the trivial predictor, the least-squares ARX/FIR on the same regressors, the anchors).
+
+Nothing here reads a test row before scoring: the network's scaler and weights come from the training
+rows (`fitting.fit`), its early stop from the validation rows, the linear model and the trivial rule's
+mean from the training rows, the anchors from the split's training stretches."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline.evaluation import baselines, scoring, verdicts
+from pipeline.evaluation.splits import Split
+from pipeline.nn import fitting, lm
+from pipeline.nn import spec as specs
+from pipeline.params import AnchorParams, FitParams, LMParams, NetworkParams
+
+MODES = verdicts.MODES
+
+
+def lm_config(params: LMParams) -> lm.LMConfig:
+    """The trainer's settings from the params' `lm` section."""
+    return lm.LMConfig(
+        epochs=params.epochs,
+        goal=params.goal,
+        min_grad=params.min_grad,
+        mu=params.mu,
+        mu_dec=params.mu_dec,
+        mu_inc=params.mu_inc,
+        mu_max=params.mu_max,
+        max_fail=params.max_fail,
+        time_s=params.time_s,
+        chunk_rows=params.chunk_rows,
+    )
+
+
+@dataclass
+class Variant:
+    """One model to fit on a split: a resolved specification, its episodes, rows, network and trainer."""
+
+    label: str
+    spec: specs.Spec
+    episodes: list[specs.Episode]
+    rows: specs.Rows
+    network: NetworkParams | None
+    lm: LMParams | None
+
+
+def train(variant: Variant, split: Split, fit: FitParams, seed: int, desc: str) -> fitting.Fitted:
+    """The variant's network on the split's training rows, stopped on its validation rows."""
+    bar = tqdm(total=variant.lm.epochs, desc=desc, unit="epoch", leave=False, mininterval=1.0)
+
+    def progress(epoch, perf, val):
+        bar.update(1)
+        bar.set_postfix(mse=f"{perf:.2e}", val=f"{val:.2e}", refresh=False)
+
+    fitted = fitting.fit(
+        variant.rows.x,
+        variant.rows.y,
+        split.parts,
+        variant.network.hidden,
+        variant.network.activation,
+        lm_config(variant.lm),
+        seed,
+        progress,
+    )
+    bar.close()
+    if variant.spec.training == "free_run":
+        fitted.free_run = fitting.tune_free_run(
+            fitted.net, variant.spec, variant.episodes, split, fit.free_run, seed
+        )
+    return fitted
+
+
+def assess(
+    variant: Variant, split: Split, predict: scoring.Predictor, divergence_multiple: float | None = None
+) -> dict:
+    """One-step and free-run scores of a predictor at the split's test rows."""
+    test = split.parts[2]
+    y = variant.rows.y[test]
+    one = predict(variant.rows.x[test])
+    free = scoring.free_run(variant.spec, predict, variant.episodes, split, variant.rows)
+    return {
+        "one_step": scoring.scores(variant.spec, y, one, divergence_multiple),
+        "free_run": scoring.scores(variant.spec, y, free, divergence_multiple),
+    }
+
+
+def network_summary(fitted: fitting.Fitted, epochs: int) -> dict:
+    """What was trained and why it stopped (a validation stop, or which limit)."""
+    out = {
+        "hidden": fitted.hidden,
+        "activation": fitted.activation,
+        "parameters": sum(p.numel() for p in fitted.net.core.parameters()),
+        "trainer": "Levenberg–Marquardt (series-parallel: measured past outputs as inputs)",
+        "stop_reason": fitted.result.stop_reason,
+        "epochs": fitted.result.epochs,
+        "epoch_limit": epochs,
+        "best_epoch": fitted.result.best_epoch,
+        "validation_stop_before_limit": fitted.result.stop_reason.startswith("validation stop"),
+    }
+    if fitted.free_run is not None:
+        out["free_run_tuning"] = fitted.free_run
+    return out
+
+
+def input_range(fitted: fitting.Fitted, x: np.ndarray) -> dict:
+    """Rows of `x` outside the network's training range (its input scaler's [min, max])."""
+    scaler = fitted.net.x_scaler
+    low = scaler.low.numpy()
+    return scoring.out_of_range(low, low + scaler.span.numpy(), x)
+
+
+def score_all(
+    variant: Variant,
+    split: Split,
+    fitted: fitting.Fitted,
+    anchors: AnchorParams,
+    with_anchors: bool,
+    divergence_multiple: float | None = None,
+) -> dict:
+    """The network and every baseline on the split's test rows, and where the network loses."""
+    entry = {"network": assess(variant, split, scoring.network_predictor(fitted.net), divergence_multiple)}
+    entry["linear"] = {"method": "least squares on the same regressors (ARX/FIR)"}
+    entry["linear"].update(assess(variant, split, baselines.linear(variant.rows, split), divergence_multiple))
+    rule, trivial = baselines.trivial(variant.spec, variant.rows, split)
+    entry["trivial"] = {"rule": rule, **assess(variant, split, trivial, divergence_multiple)}
+    if with_anchors:
+        entry["anchors"] = baselines.anchors_for(
+            variant.spec, variant.episodes, variant.rows, split, anchors, divergence_multiple
+        )
+    entry["network_loses_to"] = verdicts.losses(entry)
+    return entry
+
+
+def score_saved(
+    net,
+    saved_baselines: dict | None,
+    variant: Variant,
+    split: Split,
+    divergence_multiple: float | None = None,
+) -> dict:
+    """A saved model and the baselines trained with it (their coefficients and training mean travel in its
+    config) on the split's test rows: nothing is refitted on the rows being scored."""
+    entry: dict = {"network": assess(variant, split, scoring.network_predictor(net), divergence_multiple)}
+    if saved_baselines:
+        theta = np.asarray(saved_baselines["linear_theta"])
+        entry["linear"] = {"method": "least squares on the model's training rows (ARX/FIR, same regressors)"}
+        entry["linear"].update(assess(variant, split, baselines.linear_predictor(theta), divergence_multiple))
+        mean = np.asarray(saved_baselines["train_output_mean"])
+        rule, trivial = baselines.trivial_rule(variant.spec, mean)
+        entry["trivial"] = {"rule": rule, **assess(variant, split, trivial, divergence_multiple)}
+        entry["network_loses_to"] = verdicts.losses(entry)
+    return entry
