@@ -69,6 +69,8 @@ stages:
       - datasets/flexarm-aligned
       - datasets/flexarm
       - pipeline/nn
+      - pipeline/evaluation
+      - pipeline/lerobot_io
       - pipeline/stages/fit.py
       - pipeline/parallel.py
       - pipeline/report/plots.py
@@ -93,9 +95,10 @@ stages:
     deps:
       - ${real.root}
       - pipeline/nn
+      - pipeline/evaluation
+      - pipeline/lerobot_io
       - pipeline/stages/real.py
       - pipeline/parallel.py
-      - pipeline/stages/fit.py
       - pipeline/stages/ingest.py
       - pipeline/stages/align.py
       - pipeline/sources

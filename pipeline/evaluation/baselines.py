@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,6 +23,17 @@ from pipeline.nn.spec import Episode, Rows, Spec
 from pipeline.params import AnchorParams
 
 log = logging.getLogger("flexid.fit")
+
+
+@dataclass
+class Anchor:
+    """An anchor's predictions on the split's test segments: per episode (first frame, one-step, free-run
+    outputs), scored from `first` frames into each segment."""
+
+    series: dict[int, tuple[int, np.ndarray, np.ndarray]]
+    first: int
+    method: str
+    settings: dict
 
 
 def trivial(spec: Spec, rows: Rows, split: Split) -> tuple[str, scoring.Predictor]:
@@ -82,14 +94,8 @@ def _gather(rows: Rows, split: Split, series: dict[int, tuple[int, np.ndarray, n
     return np.asarray(keep, dtype=int), np.asarray(one), np.asarray(free)
 
 
-def sysidentpy_narx(
-    spec: Spec,
-    episodes: list[Episode],
-    rows: Rows,
-    split: Split,
-    anchors: AnchorParams,
-    divergence_multiple: float | None = None,
-) -> dict:
+def sysidentpy_narx(episodes: list[Episode], split: Split, anchors: AnchorParams) -> Anchor:
+    """SysIdentPy's FROLS polynomial NARX, one model per output channel, on the training stretches."""
     from sysidentpy.basis_function import Polynomial
     from sysidentpy.model_structure_selection import FROLS
     from sysidentpy.parameter_estimation import LeastSquares
@@ -119,10 +125,7 @@ def sysidentpy_narx(
             )
             free = np.column_stack([m.predict(X=uu, y=yy[:first, [j]])[:, 0] for j, m in enumerate(models)])
             series[e] = (lo, one, free)
-    return _anchor_scores(
-        spec,
-        rows,
-        split,
+    return Anchor(
         series,
         first,
         "SysIdentPy 0.9.0 FROLS polynomial NARX",
@@ -133,18 +136,12 @@ def sysidentpy_narx(
             "terms_per_output": anchors.sysidentpy_terms,
             "note": "one single-output model per channel; lags start at 1 (u(t) is not a regressor)",
         },
-        divergence_multiple,
     )
 
 
-def n4sid(
-    spec: Spec,
-    episodes: list[Episode],
-    rows: Rows,
-    split: Split,
-    anchors: AnchorParams,
-    divergence_multiple: float | None = None,
-) -> dict:
+def n4sid(episodes: list[Episode], split: Split, anchors: AnchorParams, memory: int) -> Anchor:
+    """nfoursid's N4SID state-space model on the training stretches (centred), scored from `memory`
+    frames into each test segment (the network's first scored row)."""
     import pandas as pd
     from nfoursid.kalman import Kalman
     from nfoursid.nfoursid import NFourSID
@@ -176,12 +173,9 @@ def n4sid(
                 free[t] = (ss.c @ x + ss.d @ uu[t][:, None])[:, 0]
                 x = ss.a @ x + ss.b @ uu[t][:, None]
             series[e] = (lo, one + y_mean, free + y_mean)
-    return _anchor_scores(
-        spec,
-        rows,
-        split,
+    return Anchor(
         series,
-        spec.memory,
+        memory,
         "nfoursid 1.0.2 N4SID state space",
         {
             "order": anchors.n4sid_order,
@@ -189,16 +183,17 @@ def n4sid(
             "note": "signals centred by the training means; one-step through nfoursid's Kalman filter, free-run "
             "from a zero state",
         },
-        divergence_multiple,
     )
 
 
-def _anchor_scores(spec, rows, split, series, first, name, settings, divergence_multiple) -> dict:
-    keep, one, free = _gather(rows, split, series, first)
+def _anchor_scores(
+    spec: Spec, rows: Rows, split: Split, anchor: Anchor, divergence_multiple: float | None
+) -> dict:
+    keep, one, free = _gather(rows, split, anchor.series, anchor.first)
     y = rows.y[split.parts[2]][keep]
     return {
-        "method": name,
-        "settings": settings,
+        "method": anchor.method,
+        "settings": anchor.settings,
         "one_step": scoring.scores(spec, y, one, divergence_multiple) if len(keep) else {"rows": 0},
         "free_run": scoring.scores(spec, y, free, divergence_multiple) if len(keep) else {"rows": 0},
     }
@@ -215,14 +210,14 @@ def anchors_for(
     """The enabled anchors on the split's test rows; one that cannot fit is reported as failed, and (with
     `divergence_multiple`) one whose predictions leave the output's range by that multiple as diverged."""
     out = {}
-    for key, enabled, function in (
-        ("sysidentpy", anchors.sysidentpy, sysidentpy_narx),
-        ("n4sid", anchors.n4sid, n4sid),
+    for key, enabled, fit_anchor in (
+        ("sysidentpy", anchors.sysidentpy, lambda: sysidentpy_narx(episodes, split, anchors)),
+        ("n4sid", anchors.n4sid, lambda: n4sid(episodes, split, anchors, spec.memory)),
     ):
         if not enabled:
             continue
         try:
-            out[key] = function(spec, episodes, rows, split, anchors, divergence_multiple)
+            out[key] = _anchor_scores(spec, rows, split, fit_anchor(), divergence_multiple)
         except (
             ValueError,
             np.linalg.LinAlgError,

@@ -16,7 +16,7 @@ import numpy as np
 
 from pipeline.errors import ParamsError
 from pipeline.evaluation import folds, scoring, splits
-from pipeline.evaluation.protocol import Variant, input_range, network_summary, score_all, train
+from pipeline.evaluation.protocol import Variant, fit_on_split, input_range, network_summary, train
 from pipeline.lerobot_io.dataset import Dataset
 from pipeline.nn import fitting
 from pipeline.nn import spec as specs
@@ -97,14 +97,8 @@ def run_model(
         split.describe()["rows"],
     )
     started = time.perf_counter()
-    fitted = train(main, split, fit, seed, f"fit {spec.name} ({split.scheme})")
-    entry: dict = {
-        "spec": spec.describe(),
-        "split": split.describe(),
-        "network": network_summary(fitted, lm_params.epochs),
-        "test": score_all(main, split, fitted, fit.anchors, True),
-        "range": {"test": input_range(fitted, main.rows.x[split.parts[2]])},
-    }
+    fitted, entry = fit_on_split(main, split, fit, seed, f"fit {spec.name} ({split.scheme})", True)
+    entry["range"] = {"test": input_range(fitted, main.rows.x[split.parts[2]])}
     # the wall time goes to the log, not to fit.json: a metrics file holds what the same params reproduce
     # (a time would change the file's bytes, and DVC's hash, from run to run and machine to machine)
     log.info("%s: fitted in %.3f s", spec.name, time.perf_counter() - started)

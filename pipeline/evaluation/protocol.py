@@ -137,6 +137,20 @@ def score_all(
     return entry
 
 
+def fit_on_split(
+    variant: Variant, split: Split, fit: FitParams, seed: int, desc: str, with_anchors: bool
+) -> tuple[fitting.Fitted, dict]:
+    """Train the variant on the split and score it with its baselines: the trained network, and its
+    specification, split, training summary and test scores."""
+    fitted = train(variant, split, fit, seed, desc)
+    return fitted, {
+        "spec": variant.spec.describe(),
+        "split": split.describe(),
+        "network": network_summary(fitted, variant.lm.epochs),
+        "test": score_all(variant, split, fitted, fit.anchors, with_anchors),
+    }
+
+
 def score_saved(
     net,
     saved_baselines: dict | None,

@@ -135,21 +135,7 @@ def run(
     return metrics
 
 
-def main(
-    params_path: Path,
-    aligned_dir: Path,
-    unaligned_dir: Path,
-    models_dir: Path,
-    metrics_path: Path,
-    plots_dir: Path,
-    workers: Workers = SERIAL,
-) -> dict:
-    return run(
-        load_params(params_path),
-        Path(aligned_dir),
-        Path(unaligned_dir),
-        Path(models_dir),
-        Path(metrics_path),
-        Path(plots_dir),
-        workers,
-    )
+def main(params_path: Path, *paths: Path, workers: Workers = SERIAL) -> dict:
+    """`flexid fit`: the params file, then `run`'s five paths in its order (aligned, unaligned, models,
+    metrics, plots)."""
+    return run(load_params(params_path), *(Path(p) for p in paths), workers)

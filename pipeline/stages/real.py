@@ -137,8 +137,9 @@ def kuka(root: Path, params: Params, work: Path, real) -> dict:
     fit = params.fit or FitParams()
     network, lm_params = fit.effective()
     variant = protocol.Variant("network", spec, episodes, rows, network, lm_params)
-    fitted = protocol.train(variant, split, fit, params.seed, "real: KUKA reference → link")
-    entry = protocol.score_all(variant, split, fitted, fit.anchors, False)
+    fitted, reference_to_link = protocol.fit_on_split(
+        variant, split, fit, params.seed, "real: KUKA reference → link", False
+    )
     coverage = protocol.input_range(fitted, rows.x[split.parts[2]])
     return {
         "recording": str(folder / KUKA_COMMON["file"]),
@@ -153,10 +154,7 @@ def kuka(root: Path, params: Params, work: Path, real) -> dict:
             "note": "the motor-side to link-side lag is the transmission's; it should agree across axes",
         },
         "reference_to_link": {
-            "spec": spec.describe(),
-            "split": split.describe(),
-            "network": protocol.network_summary(fitted, lm_params.epochs),
-            "test": entry,
+            **reference_to_link,
             "range_coverage": {
                 **coverage,
                 "note": "test rows (the last block of the trajectory) with a reference outside the training "
