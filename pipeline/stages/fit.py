@@ -26,7 +26,7 @@ from pipeline.lerobot_io.dataset import Dataset, load_dataset
 from pipeline.nn import export, fitting
 from pipeline.nn import spec as specs
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import FitParams, Params, load_params
+from pipeline.params import FitParams, Params
 
 log = logging.getLogger("flexid.fit")
 
@@ -133,9 +133,3 @@ def run(
     )
     fit_plots.predictions(plots_dir / "fit_predictions.png", exported)
     return metrics
-
-
-def main(params_path: Path, *paths: Path, workers: Workers = SERIAL) -> dict:
-    """`flexid fit`: the params file, then `run`'s five paths in its order (aligned, unaligned, models,
-    metrics, plots)."""
-    return run(load_params(params_path), *(Path(p) for p in paths), workers)

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import __version__
+from pipeline.align.joints import joint_delays
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.evaluation import protocol, splits
 from pipeline.evaluation.daisy import daisy
@@ -36,7 +37,6 @@ from pipeline.params import (
     ModelSpecParams,
     Params,
     SignalParams,
-    load_params,
 )
 
 log = logging.getLogger("flexid.real")
@@ -81,13 +81,11 @@ def _ingest(
 
 
 def _delays(cols, parts, names, reference, response, fps, seed, max_lag_s) -> dict:
-    from pipeline.stages import align
-
     settings = AlignParams(
         reference=reference, joint_response=response, max_lag_s=max_lag_s, tip_response=None
     )
     out = {}
-    for name, entry in align.joint_delays(cols, parts, names, settings, fps, seed).items():
+    for name, entry in joint_delays(cols, parts, names, settings, fps, seed).items():
         clean = {k: v for k, v in entry.items() if not k.startswith("_")}
         # no reliable estimate: the delay is null (align may already say so), never a number beside a refusal
         if clean.get("no_reliable_estimate"):
@@ -248,7 +246,3 @@ def run(params: Params, metrics_path: Path) -> dict:
         }
     write_json(metrics_path, metrics)
     return metrics
-
-
-def main(params_path: Path, metrics_path: Path) -> dict:
-    return run(load_params(params_path), Path(metrics_path))
