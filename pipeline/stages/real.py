@@ -11,8 +11,8 @@ align and fit code, into reports/metrics/real.json, so the README's real-data nu
 - TIAGo desired → actual and SO-101 leader → follower delays with their intervals.
 - Refusals stated: what the recordings lack (SO-101 videos, the ROS 2 SQLite3 fixture's definitions).
 
-The recordings' stream mappings are part of this module (they describe those files, not a choice); the
-settings that are choices live in params.yaml's `real` section."""
+The recordings' stream mappings describe those files, not a choice (`pipeline.sources.public_recordings`);
+the settings that are choices live in params.yaml's `real` section."""
 
 from __future__ import annotations
 
@@ -25,11 +25,11 @@ import numpy as np
 from pipeline import __version__
 from pipeline.align.joints import joint_delays
 from pipeline.errors import FlexidError, ParamsError
-from pipeline.evaluation import protocol, splits
 from pipeline.evaluation.daisy import daisy
+from pipeline.evaluation.experiment import contiguous_model
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import reader
-from pipeline.nn import spec as specs
+from pipeline.lerobot_io.dataset import Dataset
 from pipeline.params import (
     AlignParams,
     FitParams,
@@ -38,33 +38,9 @@ from pipeline.params import (
     Params,
     SignalParams,
 )
+from pipeline.sources.public_recordings import KUKA_COMMON, KUKA_STREAMS, TIAGO_BAG, TIAGO_STREAMS
 
 log = logging.getLogger("flexid.real")
-
-KUKA_AXES = [f"A{i}" for i in range(1, 7)]
-KUKA_COMMON = {
-    "file": "recorded_FF_A_08ms.mat",
-    "format": "mat",
-    "time": "rec.time_cont",
-    "transpose": True,
-    "unit": "deg",
-    "names": KUKA_AXES,
-}
-KUKA_STREAMS = [
-    {"feature": "action", "field": "rec.ref_pos_deg", **KUKA_COMMON},
-    {"feature": "observation.state", "field": "rec.act_pos_mot_deg", **KUKA_COMMON},
-    {"feature": "observation.link_angle", "field": "rec.act_pos_se_deg", **KUKA_COMMON},
-]
-TIAGO_BAG = {
-    "file": "arm_jointstate.bag",
-    "format": "ros",
-    "topic": "/arm_right_controller/state",
-    "unit": "rad",
-}
-TIAGO_STREAMS = [
-    {"feature": "action", "field": "desired.positions", **TIAGO_BAG},
-    {"feature": "observation.state", "field": "actual.positions", **TIAGO_BAG},
-]
 
 
 def _ingest(
@@ -127,18 +103,17 @@ def kuka(root: Path, params: Params, work: Path, real) -> dict:
         outputs=[SignalParams(feature="observation.link_angle", channels=moving)],
         input_taps=real.kuka_taps,
     )
-    provenance = reader.provenance(work / "kuka")
-    spec = specs.resolve(model, features, provenance, folder)
-    episodes = specs.episodes_for(spec, [{k: v[p] for k, v in cols.items()} for p in parts])
-    rows = specs.rows(spec, episodes)
-    split = splits.blocks(rows, [len(e.y) for e in episodes], tuple(real.fractions), spec.memory)
+    episodes = [{k: v[p] for k, v in cols.items()} for p in parts]
+    recording = Dataset(folder, episodes, features, reader.provenance(work / "kuka"))
     fit = params.fit or FitParams()
-    network, lm_params = fit.effective()
-    variant = protocol.Variant("network", spec, episodes, rows, network, lm_params)
-    fitted, reference_to_link = protocol.fit_on_split(
-        variant, split, fit, params.seed, "real: KUKA reference → link", False
+    description = "real: KUKA reference → link"
+    reference_to_link = contiguous_model(
+        model, recording, tuple(real.fractions), fit, params.seed, description
     )
-    coverage = protocol.input_range(fitted, rows.x[split.parts[2]])
+    reference_to_link["range_coverage"]["note"] = (
+        "test rows (the last block of the trajectory) with a reference outside the training block's range: "
+        "the network extrapolates there, the linear model and 'link = reference' do not"
+    )
     return {
         "recording": str(folder / KUKA_COMMON["file"]),
         "fps": fps,
@@ -151,14 +126,7 @@ def kuka(root: Path, params: Params, work: Path, real) -> dict:
             "spread_ms": round((max(lags) - min(lags)) * 1e3, 3) if lags else None,
             "note": "the motor-side to link-side lag is the transmission's; it should agree across axes",
         },
-        "reference_to_link": {
-            **reference_to_link,
-            "range_coverage": {
-                **coverage,
-                "note": "test rows (the last block of the trajectory) with a reference outside the training "
-                "block's range: the network extrapolates there, the linear model and 'link = reference' do not",
-            },
-        },
+        "reference_to_link": reference_to_link,
     }
 
 
