@@ -340,15 +340,18 @@ def test_fold_summaries_count_a_diverged_fold():
 
 
 def test_the_group_bootstrap_serves_the_delay_stage_and_covers_the_mean():
-    """`bootstrap_groups` with fit-delay's statistics and generator gives fit-delay's intervals exactly (it
-    can replace that copy), and a group mean's interval brackets the mean of all groups."""
-    from pipeline.stages import fit_delay
+    """`bootstrap_groups` with fit-delay's statistic (MAE over resampled blocks) and generator gives
+    `delay.scoring.block_bootstrap`'s interval exactly (it can replace that copy), and a group mean's
+    interval brackets the mean of all groups."""
+    from pipeline.delay import scoring as delay_scoring
 
     rng = np.random.default_rng(7)
     errors = [np.abs(rng.normal(0.01 * (1 + k % 3), 0.004, 200 + 10 * k)) for k in range(12)]
-    expected = fit_delay.bootstrap(errors, np.random.default_rng(5), 300)
     sums = np.array([e.sum() for e in errors])
     counts = np.array([len(e) for e in errors])
+    expected = delay_scoring.interval(
+        delay_scoring.block_bootstrap(sums[None], counts, np.random.default_rng(5), 300)[0], 1e3
+    )
     thin = [e[::5] for e in errors]
     got = intervals.bootstrap_groups(
         len(errors),
@@ -359,10 +362,11 @@ def test_the_group_bootstrap_serves_the_delay_stage_and_covers_the_mean():
         np.random.default_rng(5),
         300,
     )
-    assert [round(v * 1e3, 4) for v in got["mae"]] == expected["mae_ci95_ms"]
-    assert [round(v * 1e3, 4) for v in got["p95"]] == expected["p95_ci95_ms"]
+    assert [round(v * 1e3, 4) for v in got["mae"]] == expected
     low, high = got["mae"]
     assert low < sums.sum() / counts.sum() < high
+    p95_low, p95_high = got["p95"]
+    assert p95_low < np.percentile(np.concatenate(thin), 95) < p95_high
     # the interval narrows with more groups of the same kind (whole groups are resampled, not rows)
     wide = intervals.bootstrap_groups(3, {"mae": lambda p: sums[:3][p].sum() / counts[:3][p].sum()}, rng, 300)
     assert wide["mae"][1] - wide["mae"][0] > high - low

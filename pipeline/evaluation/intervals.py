@@ -68,11 +68,9 @@ def bootstrap_groups(
     a statistic may be cheapened for the resamples (a thinned percentile), which the point need not be."""
     if n_groups < 1:
         raise ValueError("a bootstrap over groups needs at least one group")
-    draws: dict[str, list[float]] = {name: [] for name in statistics}
-    for _ in range(resamples):
-        pick = rng.integers(n_groups, size=n_groups)
-        for name, statistic in statistics.items():
-            draws[name].append(statistic(pick))
+    # all draws at once, in the order `delay.scoring.block_bootstrap` makes them (same generator, same picks)
+    picks = rng.integers(n_groups, size=(resamples, n_groups))
+    draws = {name: [statistic(pick) for pick in picks] for name, statistic in statistics.items()}
     tail = round(50 * (1 - level), 9)  # 2.5 for 0.95 exactly (not 2.5000000000000022)
     return {
         name: [float(np.percentile(values, q)) for q in (tail, 100 - tail)] for name, values in draws.items()
