@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from pipeline.nn.evaluation import headline
+from pipeline.evaluation.scoring import headline
 from pipeline.params import FitParams, ModelSpecParams, SignalParams
 from pipeline.stages import fit
 from tests.fit_helpers import assert_anchors_sane, nonlinear_system, write_dataset

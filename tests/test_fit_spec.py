@@ -12,8 +12,10 @@ import pytest
 import torch
 
 from pipeline.errors import FlexidError
+from pipeline.evaluation import baselines
+from pipeline.evaluation import splits as data
 from pipeline.fsutil import round_significant
-from pipeline.nn import baselines, data, fitting, lm
+from pipeline.nn import fitting, lm
 from pipeline.nn import spec as specs
 from pipeline.params import FitParams, ModelSpecParams, SignalParams, load_params
 from pipeline.stages import evaluate, fit

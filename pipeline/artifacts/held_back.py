@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import FlexidError
-from pipeline.nn import data
+from pipeline.evaluation import splits
+from pipeline.lerobot_io.dataset import load_dataset
 from pipeline.nn import export as nn_export
 from pipeline.nn import spec as specs
 
@@ -32,11 +33,9 @@ def held_back_rows(dataset_dir: Path, config: dict, folder: Path) -> tuple[specs
 
     Rows: `pipeline.nn.spec.rows` of the model's specification (`spec.from_config`: features, channels,
     input and output taps; a row is kept only where its target and every tapped frame are valid). Test rows:
-    for a split by episode, every row of `split.episodes.test`; for contiguous blocks, `data.blocks` with
-    the recorded fractions and the model's memory as the gap; for the frame-random split, `data.random_frames`
+    for a split by episode, every row of `split.episodes.test`; for contiguous blocks, `splits.blocks` with
+    the recorded fractions and the model's memory as the gap; for the frame-random split, `splits.random_frames`
     with the recorded seed. The count must equal `split.rows.test`, or the rows are not the ones fit held back."""
-    from pipeline.stages import fit as fit_stage
-
     check_dataset(dataset_dir, config, folder)
     split = config.get("split")
     if not split or "scheme" not in split:
@@ -48,7 +47,7 @@ def held_back_rows(dataset_dir: Path, config: dict, folder: Path) -> tuple[specs
             f"{folder}/config.json: architecture.{error.args[0]} missing: not a model of the fit stage "
             "(features by name); re-run fit"
         ) from None
-    dataset = fit_stage.load_dataset(dataset_dir, spec.features)
+    dataset = load_dataset(dataset_dir, spec.features)
     episodes = specs.episodes_for(spec, dataset.episodes)
     rows = specs.rows(spec, episodes)
     scheme, fractions = split["scheme"], tuple(split["fractions"])
@@ -64,14 +63,14 @@ def held_back_rows(dataset_dir: Path, config: dict, folder: Path) -> tuple[specs
         test = np.flatnonzero(np.isin(rows.episode, held))
         source = f"rows of the test episodes {held} of {dataset_dir} (split by episode)"
     elif scheme == "blocks":
-        test = data.blocks(rows, [len(e.y) for e in episodes], fractions, spec.memory).parts[2]
+        test = splits.blocks(rows, [len(e.y) for e in episodes], fractions, spec.memory).parts[2]
         source = (
             f"last blocks of the episodes of {dataset_dir} (contiguous split {list(fractions)}, "
             f"gap {spec.memory} frames)"
         )
     elif scheme == "random":
-        test = data.random_frames(rows, fractions, split["seed"]).parts[2]
-        source = f"test rows of {dataset_dir} (frame-random split, seed {split['seed']}: {data.LEAK_LABEL})"
+        test = splits.random_frames(rows, fractions, split["seed"]).parts[2]
+        source = f"test rows of {dataset_dir} (frame-random split, seed {split['seed']}: {splits.LEAK_LABEL})"
     else:
         raise FlexidError(f"{folder}/config.json: split.scheme {scheme!r} is not one the fit stage writes")
     recorded = split.get("rows", {}).get("test")
