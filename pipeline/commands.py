@@ -232,7 +232,7 @@ STAGES: tuple[Command, ...] = (
     ),
     _stage(
         "fit-delay",
-        "the delay estimator and its 95 % bound against tuned baselines, the OU bound and the burst reference predictor",
+        "the delay estimator and its upper bound (95th percentile) against tuned baselines, the OU bound and the burst reference predictor",
         "Simulate the link packet by packet as the operator station sees it (unsynchronised clocks, losses, "
         "reordering) over continuous sessions of the synthetic regimes and of replayed real round-trip traces; "
         "tune last-observed, RFC 6298 SRTT, packet-age-aware, sliding-median and horizon-RLS baselines, fit the "
