@@ -100,14 +100,6 @@ def test_baselines_and_errors_in_the_outputs_units(fitted):
     assert {c["unit"] for c in inverse.values()} == {"rad"}
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="a defect in pipeline/: an anchor's runaway simulation is scored as a finite number (SysIdentPy's "
-    "free run of the smoke rig's tip z: RMSE 68 km, 'diverged': false; the committed fit.json has N4SID's "
-    "forward one-step at 6.6e11 mm). evaluation.scores calls only non-finite predictions diverged; real.py's "
-    "rule (beyond 1e3 times the recording's range) is not applied to the anchors",
-)
 def test_anchors_are_sane_or_reported_as_diverged(fitted):
     """SysIdentPy and N4SID beside each network: errors finite and within ten times the output's spread on
     the aligned data, or the anchor says it diverged or failed."""

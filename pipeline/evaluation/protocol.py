@@ -147,7 +147,7 @@ def fit_on_split(
         "spec": variant.spec.describe(),
         "split": split.describe(),
         "network": network_summary(fitted, variant.lm.epochs),
-        "test": score_all(variant, split, fitted, fit.anchors, with_anchors),
+        "test": score_all(variant, split, fitted, fit.anchors, with_anchors, scoring.DIVERGENCE_MULTIPLE),
     }
 
 

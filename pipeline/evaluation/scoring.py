@@ -85,7 +85,8 @@ def scores(spec: Spec, y: np.ndarray, y_hat: np.ndarray, divergence_multiple: fl
 
     A prediction that diverged on any row (`diverged`: not finite, or with `divergence_multiple` beyond that
     multiple of the output's range) is scored as diverged (`diverged: true`, every error null), never as a
-    number. `divergence_multiple=None` is the non-finite test alone (the default of `fit` until issue 22)."""
+    number. `divergence_multiple=None` is the non-finite test alone (the leave-one-episode-out folds' scores, until
+    issue 22 applies the rule there too: it changes their intervals)."""
     if len(y) == 0:
         return {"rows": 0}
     bad = diverged(y, y_hat, divergence_multiple)
