@@ -201,11 +201,9 @@ fit:
   anchors:                     # the field's tools on the same split: SysIdentPy NARX (FROLS) and N4SID
     sysidentpy: true
     sysidentpy_degree: 2
-    sysidentpy_ylag: 2
-    sysidentpy_xlag: 2
-    sysidentpy_terms: 10
+    sysidentpy_terms: 10       # lags: the network's taps (sysidentpy_xlag / _ylag: n fixes lags 1..n)
     n4sid: true
-    n4sid_order: 6
+    n4sid_orders: [2, 4, 6, 8, 10]   # chosen on the validation rows (lowest free-run error)
     n4sid_block_rows: 20       # 10 gives an unstable A on DaISy (|eigenvalue| 1.05 at order 6); 20 a stable one
 
 evaluate:                      # `flexid evaluate`: a saved model on any dataset with the same features

@@ -78,7 +78,7 @@ def _trained_state(variant: protocol.Variant, split: splits.Split) -> dict:
         "linear_theta": baselines.linear_theta(variant.rows, split),
         "trivial_mean": training_mean(probe[:, : static.n_regressors]),
         "trivial": last_output(probe),
-        "anchor_series": baselines._train_series(variant.episodes, split),
+        "anchor_series": baselines._series_of(variant.episodes, split.train_segments),
     }
 
 
@@ -212,26 +212,24 @@ def test_an_absurd_anchor_is_flagged_as_diverged_not_scored():
     y = 0.8 + 0.1 * rng.standard_normal((200, 2))  # a tip within ~0.5 m
     absurd = y + 1e8  # 1e11 mm away, finite
     sane = y + 1e-3
-    flagged = scoring.scores(spec, y, absurd, scoring.DIVERGENCE_MULTIPLE)
+    flagged = scoring.scores(spec, y, absurd)
     assert flagged["diverged"] and flagged["euclidean_mm"]["observation.tip_position"] is None
     assert flagged["mean_fit_percent"] is None and scoring.headline(flagged) is None
-    kept = scoring.scores(spec, y, sane, scoring.DIVERGENCE_MULTIPLE)
+    kept = scoring.scores(spec, y, sane)
     assert not kept["diverged"] and scoring.headline(kept) == pytest.approx(np.sqrt(2), rel=1e-9)
-    # without the rule (fit's default until issue 22) only a non-finite prediction is a divergence
-    assert scoring.headline(scoring.scores(spec, y, absurd)) == pytest.approx(np.sqrt(2) * 1e11, rel=1e-6)
 
 
 def test_the_anchor_path_flags_an_absurd_anchor_beside_a_sane_one(monkeypatch):
-    """Through `anchors_for` (the path fit and real take): an N4SID whose one-step is 1e11 mm off is
-    diverged under the rule and the SysIdentPy beside it is scored normally; without the rule (fit's
-    default until issue 22 changes fit.json on purpose) the absurd number stands."""
+    """Through `anchors_for` (the path fit, its folds and real take): an N4SID whose one-step is 1e11 mm
+    off is diverged under the rule and the SysIdentPy beside it is scored normally."""
     spec = _spec()
     variant = _variant(spec)
     lengths = [len(e.y) for e in variant.episodes]
     split = splits.by_episode(variant.rows, lengths, [1], [0])
 
     def series(offset: float):
-        def fit_anchor(episodes, split, anchors, *memory):
+        def fit_anchor(spec, episodes, *rest):
+            split = rest[-2]
             out = {}
             for e, lo, hi in split.segments:
                 y = episodes[e].y[lo:hi]
@@ -243,12 +241,10 @@ def test_the_anchor_path_flags_an_absurd_anchor_beside_a_sane_one(monkeypatch):
     monkeypatch.setattr(baselines, "n4sid", series(1e8))
     monkeypatch.setattr(baselines, "sysidentpy_narx", series(1e-3))
     settings = FitParams().anchors
-    flagged = baselines.anchors_for(spec, variant.episodes, variant.rows, split, settings, 1e3)
+    flagged = baselines.anchors_for(spec, variant.episodes, variant.rows, split, settings)
     assert flagged["n4sid"]["one_step"]["diverged"] and scoring.headline(flagged["n4sid"]["one_step"]) is None
     assert not flagged["n4sid"]["free_run"]["diverged"]
     assert scoring.headline(flagged["sysidentpy"]["one_step"]) == pytest.approx(1e-3, rel=1e-9)
-    unflagged = baselines.anchors_for(spec, variant.episodes, variant.rows, split, settings)
-    assert scoring.headline(unflagged["n4sid"]["one_step"]) == pytest.approx(1e8, rel=1e-9)
 
 
 def test_the_divergence_rule_is_a_stated_multiple_of_the_output_range():
@@ -274,19 +270,20 @@ def test_a_free_run_that_grows_without_bound_but_stays_finite_is_a_divergence():
     lengths = [len(e.y) for e in variant.episodes]
     split = splits.by_episode(variant.rows, lengths, [1], [0])
     unstable = lambda x: 1.5 * x[:, [2]] + 0.1  # noqa: E731 (regressors: u(t-1), u(t-2), y(t-1), y(t-2))
-    flagged = protocol.assess(variant, split, unstable, scoring.DIVERGENCE_MULTIPLE)
+    flagged = protocol.assess(variant, split, unstable)
     assert flagged["free_run"]["diverged"] and flagged["free_run"]["mean_fit_percent"] is None
     assert not flagged["one_step"]["diverged"]  # one step ahead the same model is merely poor
-    assert not protocol.assess(variant, split, unstable)["free_run"]["diverged"]  # finite: not caught
+    free = scoring.free_run(variant.spec, unstable, variant.episodes, split, variant.rows)
+    assert np.all(np.isfinite(free))  # finite throughout: only the multiple of the range catches it
 
 
 def test_a_diverged_anchor_is_never_a_win_or_a_number_in_the_verdicts():
     spec = _position_spec()
     rng = np.random.default_rng(1)
     y = 0.8 + 0.1 * rng.standard_normal((100, 2))
-    good = scoring.scores(spec, y, y + 1e-3, scoring.DIVERGENCE_MULTIPLE)
-    worse = scoring.scores(spec, y, y + 2e-3, scoring.DIVERGENCE_MULTIPLE)
-    absurd = scoring.scores(spec, y, y + 1e8, scoring.DIVERGENCE_MULTIPLE)
+    good = scoring.scores(spec, y, y + 1e-3)
+    worse = scoring.scores(spec, y, y + 2e-3)
+    absurd = scoring.scores(spec, y, y + 1e8)
     entry = {
         "network": {"one_step": worse, "free_run": worse},
         "linear": {"one_step": good, "free_run": good},
@@ -307,11 +304,14 @@ def test_a_diverged_fold_is_counted_never_dropped():
         "folds": 3,
     }
     counted = intervals.interval([1.0, None, 2.0, 3.0])
-    assert counted["folds"] == 3 and counted["diverged_folds"] == 1 and counted["mean"] == 2.0
+    # a diverged fold leaves no mean behind: the model's mean is None, the finite folds' beside it, labelled
+    assert counted["folds"] == 4 and counted["diverged_folds"] == 1 and counted["mean"] is None
+    assert counted["finite_folds"]["mean"] == 2.0 and counted["finite_folds"]["folds"] == 3
     all_lost = intervals.interval([None, None])
     assert all_lost["mean"] is None and all_lost["diverged_folds"] == 2
     paired = intervals.paired_interval([1.0, 2.0, None, 4.0], [0.5, None, 1.0, 1.0])
-    assert paired["folds"] == 2 and paired["diverged_folds"] == 2 and paired["mean"] == pytest.approx(1.75)
+    assert paired["mean"] is None and paired["diverged_folds"] == 2
+    assert paired["finite_folds"]["mean"] == pytest.approx(1.75)
     with pytest.raises(ValueError, match="differ in number"):
         intervals.paired_interval([1.0], [1.0, 2.0])
 
@@ -328,11 +328,12 @@ def test_fold_summaries_count_a_diverged_fold():
             fold["network"]["trivial"][mode] = 4.0
         per_fold.append(fold)
     summary, paired = folds.summarise(per_fold, ["network"])
-    assert (
-        summary["free_run"]["network"]["diverged_folds"] == 1 and summary["free_run"]["network"]["folds"] == 2
-    )
+    network = summary["free_run"]["network"]
+    assert network["diverged_folds"] == 1 and network["folds"] == 3 and network["mean"] is None
     assert paired["one_step"]["network_minus_linear"]["diverged_folds"] == 1
-    assert paired["one_step"]["network_minus_trivial"]["mean"] == pytest.approx(-2.0)
+    assert paired["one_step"]["network_minus_trivial"]["finite_folds"]["mean"] == pytest.approx(-2.0)
+    verdict = summary["free_run"]["against_best_baseline"]
+    assert verdict["best_baseline"] == "linear" and "1 of 3 folds diverged" in verdict["verdict"]
     assert summary["validation_stops"] == "2 of 3 folds"
 
 

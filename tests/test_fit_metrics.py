@@ -48,7 +48,7 @@ def known(tmp_path_factory, smoke_params):
                 network={"hidden": [6], "activation": "tansig"},
                 lm={"epochs": 30, "max_fail": 8},
                 fractions=[0.6, 0.2, 0.2],
-                anchors={"n4sid_order": 2, "n4sid_block_rows": 5},
+                anchors={"n4sid_orders": [2], "n4sid_block_rows": 5},
             )
         }
     )

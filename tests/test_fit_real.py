@@ -78,7 +78,7 @@ def daisy_fit(tmp_path_factory):
                     "sysidentpy_ylag": 6,
                     "sysidentpy_xlag": 6,
                     "sysidentpy_terms": 12,
-                    "n4sid_order": 6,
+                    "n4sid_orders": [6],
                 },
             )
         }

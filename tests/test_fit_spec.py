@@ -183,7 +183,7 @@ def narx_models(tmp_path_factory):
                 fractions=[0.6, 0.2, 0.2],
                 loeo=False,
                 compare_unaligned=False,
-                anchors={"n4sid_order": 2, "n4sid_block_rows": 5},
+                anchors={"n4sid_orders": [2], "n4sid_block_rows": 5},
             )
         }
     )

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import FlexidError
-from pipeline.evaluation import baselines, protocol, scoring, splits, verdicts
+from pipeline.evaluation import baselines, protocol, splits, verdicts
 from pipeline.nn import spec as specs
 from pipeline.params import FitParams, ModelSpecParams, RealParams, SignalParams
 
@@ -58,7 +58,7 @@ def arx_orders(path: Path, u: np.ndarray, y: np.ndarray, half: int) -> dict:
         variant = _variant(path, u, y, "daisy_arx", n)
         split = splits.estimation_validation(variant.rows, len(u), half, 1.0, variant.spec.memory)
         linear = baselines.linear(variant.rows, split)
-        scored = protocol.assess(variant, split, linear, scoring.DIVERGENCE_MULTIPLE)
+        scored = protocol.assess(variant, split, linear)
         arx[f"ARX({n},{n})"] = {
             "one_step_fit_percent": _rounded(scored["one_step"].get("mean_fit_percent")),
             "free_run_fit_percent": _rounded(scored["free_run"].get("mean_fit_percent")),
@@ -96,7 +96,7 @@ def daisy(root: Path, fit: FitParams, seed: int, real: RealParams | None = None)
             "sysidentpy_ylag": order,
             "sysidentpy_xlag": order,
             "sysidentpy_terms": 2 * order,
-            "n4sid_order": order,
+            "n4sid_orders": list(ARX_ORDERS),
         }
     )
     entry = protocol.score_all(variant, split, fitted, anchors, True)

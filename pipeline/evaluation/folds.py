@@ -9,7 +9,7 @@ from __future__ import annotations
 import functools
 
 from pipeline import parallel
-from pipeline.evaluation import baselines, intervals, scoring, splits
+from pipeline.evaluation import baselines, intervals, scoring, splits, verdicts
 from pipeline.evaluation.protocol import MODES, Variant, assess, input_range, train
 from pipeline.parallel import SERIAL, Workers
 from pipeline.params import FitParams
@@ -65,6 +65,9 @@ def summarise(per_fold: list[dict], labels: list[str]) -> tuple[dict, dict]:
             f"network_minus_{name}": intervals.paired_interval(mine, values)
             for name, values in others.items()
         }
+        summary[mode]["against_best_baseline"] = verdicts.against_best_baseline(
+            summary[mode], paired[mode], ["linear", "trivial"]
+        )
     stops = [f["network"]["stop_reason"] for f in per_fold]
     summary["validation_stops"] = (
         f"{sum(s.startswith('validation stop') for s in stops)} of {len(stops)} folds"

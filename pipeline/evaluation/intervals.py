@@ -10,8 +10,9 @@
   bootstrap with the episode as the block: rows within an episode are correlated in time, episodes are
   not; Efron and Tibshirani 1993, ch. 13; Künsch 1989).
 
-A fold whose score is None diverged (`scoring.scores`): it is counted (`diverged_folds`), never dropped
-silently; the interval is over the folds that gave a number."""
+A fold whose score is None diverged (`scoring.scores`): it is counted (`diverged_folds`) and the mean
+over all folds is then None (a model that diverged on a held-out episode has no mean error); the interval
+of the folds that gave a number is reported beside it, labelled as such, never in its place."""
 
 from __future__ import annotations
 
@@ -20,28 +21,42 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 
 
-def interval(values: Sequence[float | None]) -> dict:
-    """Mean and the 95 % Student-t interval of the mean over the folds that gave a number; the folds that
-    diverged (None) are counted beside it."""
+def _t_interval(v: np.ndarray) -> dict:
     from scipy import stats
 
-    v = np.asarray([x for x in values if x is not None], dtype=float)
-    lost = len(values) - len(v)
-    extra = {"diverged_folds": lost} if lost else {}
     if len(v) < 2:
-        return {"mean": float(v.mean()) if len(v) else None, "ci95": None, "folds": len(v), **extra}
+        return {"mean": float(v.mean()) if len(v) else None, "ci95": None, "folds": len(v)}
     half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
     return {
         "mean": float(v.mean()),
         "ci95": [float(v.mean() - half), float(v.mean() + half)],
         "folds": len(v),
-        **extra,
+    }
+
+
+def interval(values: Sequence[float | None]) -> dict:
+    """Mean and the 95 % Student-t interval of the mean over the folds. Where a fold diverged (None) the
+    mean over all folds is None, the diverged folds are counted, and the interval over the folds that gave
+    a number comes beside it (`finite_folds`): a diverged fold never silently leaves a mean."""
+    v = np.asarray([x for x in values if x is not None], dtype=float)
+    lost = len(values) - len(v)
+    if not lost:
+        return _t_interval(v)
+    return {
+        "mean": None,
+        "ci95": None,
+        "folds": len(values),
+        "diverged_folds": lost,
+        "finite_folds": {
+            **_t_interval(v),
+            "note": f"over the {len(v)} folds that did not diverge ({lost} did): not the model's mean",
+        },
     }
 
 
 def paired_interval(mine: Sequence[float | None], other: Sequence[float | None]) -> dict:
     """`interval` of the per-fold differences mine − other; a fold where either diverged has no difference
-    and is counted as diverged."""
+    and is counted as diverged (the mean difference is then None)."""
     if len(mine) != len(other):
         raise ValueError(f"paired folds differ in number: {len(mine)} and {len(other)}")
     diffs = [None if a is None or b is None else a - b for a, b in zip(mine, other, strict=True)]

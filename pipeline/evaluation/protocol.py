@@ -76,17 +76,15 @@ def train(variant: Variant, split: Split, fit: FitParams, seed: int, desc: str) 
     return fitted
 
 
-def assess(
-    variant: Variant, split: Split, predict: scoring.Predictor, divergence_multiple: float | None = None
-) -> dict:
+def assess(variant: Variant, split: Split, predict: scoring.Predictor) -> dict:
     """One-step and free-run scores of a predictor at the split's test rows."""
     test = split.parts[2]
     y = variant.rows.y[test]
     one = predict(variant.rows.x[test])
     free = scoring.free_run(variant.spec, predict, variant.episodes, split, variant.rows)
     return {
-        "one_step": scoring.scores(variant.spec, y, one, divergence_multiple),
-        "free_run": scoring.scores(variant.spec, y, free, divergence_multiple),
+        "one_step": scoring.scores(variant.spec, y, one),
+        "free_run": scoring.scores(variant.spec, y, free),
     }
 
 
@@ -121,18 +119,15 @@ def score_all(
     fitted: fitting.Fitted,
     anchors: AnchorParams,
     with_anchors: bool,
-    divergence_multiple: float | None = None,
 ) -> dict:
     """The network and every baseline on the split's test rows, and where the network loses."""
-    entry = {"network": assess(variant, split, scoring.network_predictor(fitted.net), divergence_multiple)}
+    entry = {"network": assess(variant, split, scoring.network_predictor(fitted.net))}
     entry["linear"] = {"method": "least squares on the same regressors (ARX/FIR)"}
-    entry["linear"].update(assess(variant, split, baselines.linear(variant.rows, split), divergence_multiple))
+    entry["linear"].update(assess(variant, split, baselines.linear(variant.rows, split)))
     rule, trivial = baselines.trivial(variant.spec, variant.rows, split)
-    entry["trivial"] = {"rule": rule, **assess(variant, split, trivial, divergence_multiple)}
+    entry["trivial"] = {"rule": rule, **assess(variant, split, trivial)}
     if with_anchors:
-        entry["anchors"] = baselines.anchors_for(
-            variant.spec, variant.episodes, variant.rows, split, anchors, divergence_multiple
-        )
+        entry["anchors"] = baselines.anchors_for(variant.spec, variant.episodes, variant.rows, split, anchors)
     entry["network_loses_to"] = verdicts.losses(entry)
     return entry
 
@@ -147,7 +142,7 @@ def fit_on_split(
         "spec": variant.spec.describe(),
         "split": split.describe(),
         "network": network_summary(fitted, variant.lm.epochs),
-        "test": score_all(variant, split, fitted, fit.anchors, with_anchors, scoring.DIVERGENCE_MULTIPLE),
+        "test": score_all(variant, split, fitted, fit.anchors, with_anchors),
     }
 
 
@@ -156,17 +151,16 @@ def score_saved(
     saved_baselines: dict | None,
     variant: Variant,
     split: Split,
-    divergence_multiple: float | None = None,
 ) -> dict:
     """A saved model and the baselines trained with it (their coefficients and training mean travel in its
     config) on the split's test rows: nothing is refitted on the rows being scored."""
-    entry: dict = {"network": assess(variant, split, scoring.network_predictor(net), divergence_multiple)}
+    entry: dict = {"network": assess(variant, split, scoring.network_predictor(net))}
     if saved_baselines:
         theta = np.asarray(saved_baselines["linear_theta"])
         entry["linear"] = {"method": "least squares on the model's training rows (ARX/FIR, same regressors)"}
-        entry["linear"].update(assess(variant, split, baselines.linear_predictor(theta), divergence_multiple))
+        entry["linear"].update(assess(variant, split, baselines.linear_predictor(theta)))
         mean = np.asarray(saved_baselines["train_output_mean"])
         rule, trivial = baselines.trivial_rule(variant.spec, mean)
-        entry["trivial"] = {"rule": rule, **assess(variant, split, trivial, divergence_multiple)}
+        entry["trivial"] = {"rule": rule, **assess(variant, split, trivial)}
         entry["network_loses_to"] = verdicts.losses(entry)
     return entry

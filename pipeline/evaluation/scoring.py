@@ -26,10 +26,10 @@ DIVERGENCE_MULTIPLE = 1e3
 
 
 def diverged(y: np.ndarray, y_hat: np.ndarray, multiple: float | None = DIVERGENCE_MULTIPLE) -> np.ndarray:
-    """Per row: True where any predicted channel is not finite or, with `multiple`, lies farther than
-    `multiple` times the measured channel's range (max − min over `y`) outside that range. A constant
-    channel (range 0) is measured against its magnitude (at least 1 in its unit) instead. `multiple=None`
-    keeps only the non-finite test."""
+    """Per row: True where any predicted channel is not finite or lies farther than `multiple` times the
+    measured channel's range (max − min over `y`) outside that range. A constant channel (range 0) is
+    measured against its magnitude (at least 1 in its unit) instead. `multiple=None` keeps only the
+    non-finite test (for a comparison in tests; every score uses the rule)."""
     bad = ~np.all(np.isfinite(y_hat), axis=1)
     if multiple is None or len(y) == 0:
         return bad
@@ -79,29 +79,47 @@ def _finite(value: float) -> float | None:
     return float(value) if np.isfinite(value) else None
 
 
-def scores(spec: Spec, y: np.ndarray, y_hat: np.ndarray, divergence_multiple: float | None = None) -> dict:
-    """Per output channel: fit % = 100 (1 − ‖y − ŷ‖ / ‖y − ȳ‖) and RMSE in its unit; per position feature
-    (outputs in m): the Euclidean error's mean and RMS in mm.
+def channel_metrics(y: np.ndarray, y_hat: np.ndarray) -> dict:
+    """One output channel's errors, in the forms people compare:
 
-    A prediction that diverged on any row (`diverged`: not finite, or with `divergence_multiple` beyond that
-    multiple of the output's range) is scored as diverged (`diverged: true`, every error null), never as a
-    number. `divergence_multiple=None` is the non-finite test alone (the leave-one-episode-out folds' scores, until
-    issue 22 applies the rule there too: it changes their intervals)."""
+    - fit % = 100 (1 − ‖y − ŷ‖ / ‖y − ȳ‖) (MATLAB's `compare`, Ljung's fit);
+    - NRMSE = RMSE / std(y) = ‖y − ŷ‖ / ‖y − ȳ‖ (so fit % = 100 (1 − NRMSE)), and R² = 1 − NRMSE²;
+    - relative error ‖y − ŷ‖ / ‖y‖ (against zero, not the mean: the norm a force or torque error is quoted in);
+    - RMSE in the channel's own unit.
+
+    A constant channel has no spread: its fit %, NRMSE and R² are None; a channel that is zero throughout
+    has no relative error."""
+    error = y - y_hat
+    norm_error = float(np.linalg.norm(error))
+    spread = float(np.linalg.norm(y - y.mean()))
+    size = float(np.linalg.norm(y))
+    nrmse = norm_error / spread if spread > 0 else None
+    return {
+        "fit_percent": _finite(100 * (1 - nrmse)) if nrmse is not None else None,
+        "nrmse": _finite(nrmse) if nrmse is not None else None,
+        "r2": _finite(1 - nrmse**2) if nrmse is not None else None,
+        "relative_error": _finite(norm_error / size) if size > 0 else None,
+        "rmse": _finite(np.sqrt(np.mean(error**2))),
+    }
+
+
+NULL_CHANNEL = {"fit_percent": None, "nrmse": None, "r2": None, "relative_error": None, "rmse": None}
+
+
+def scores(spec: Spec, y: np.ndarray, y_hat: np.ndarray) -> dict:
+    """Per output channel: `channel_metrics` (fit %, NRMSE, R², ‖e‖/‖y‖, RMSE in its unit); per position
+    feature (outputs in m): the Euclidean error's mean, RMS and 95th percentile in mm.
+
+    A prediction that diverged on any row (`diverged`: not finite, or beyond `DIVERGENCE_MULTIPLE` times
+    the output's range) is scored as diverged (`diverged: true`, every error null), never as a number:
+    everywhere, the leave-one-episode-out folds included."""
     if len(y) == 0:
         return {"rows": 0}
-    bad = diverged(y, y_hat, divergence_multiple)
+    bad = diverged(y, y_hat)
     channels = {}
     for j, c in enumerate(spec.outputs):
-        if bad.any():
-            channels[f"{c.feature}[{c.name}]"] = {"fit_percent": None, "rmse": None, "unit": c.unit}
-            continue
-        error = y[:, j] - y_hat[:, j]
-        spread = np.linalg.norm(y[:, j] - y[:, j].mean())
-        channels[f"{c.feature}[{c.name}]"] = {
-            "fit_percent": _finite(100 * (1 - np.linalg.norm(error) / spread)) if spread > 0 else None,
-            "rmse": _finite(np.sqrt(np.mean(error**2))),
-            "unit": c.unit,
-        }
+        metrics = dict(NULL_CHANNEL) if bad.any() else channel_metrics(y[:, j], y_hat[:, j])
+        channels[f"{c.feature}[{c.name}]"] = {**metrics, "unit": c.unit}
     out: dict = {"rows": len(y), "diverged": bool(bad.any()), "channels": channels}
     fits = [v["fit_percent"] for v in channels.values()]
     out["mean_fit_percent"] = None if any(f is None for f in fits) else float(np.mean(fits))

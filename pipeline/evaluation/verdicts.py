@@ -40,3 +40,34 @@ def fit_percent_verdict(challenger: str, value: float | None, reference: str, re
         return f"{challenger} {value:.2f} % beats {reference}"
     margin = None if value is None else round(reference_value - value, 2)
     return f"{challenger} {value} % does not beat {reference} by {margin} points"
+
+
+def paired_verdict(model: str, baseline: str, paired: dict, unit: str = "") -> str:
+    """A sentence from a paired interval of (model − baseline) errors (lower is better): better where the
+    whole 95 % interval lies below zero, worse where it lies above, else no difference the folds resolve."""
+    unit = f" {unit}" if unit else ""
+    if paired.get("mean") is None:
+        lost = paired.get("diverged_folds", 0)
+        return f"{model} against {baseline}: no paired mean ({lost} of {paired.get('folds')} folds diverged)"
+    mean, ci = paired["mean"], paired.get("ci95")
+    if ci is None:
+        return f"{model} − {baseline}: {mean:+.4g}{unit} on {paired['folds']} fold(s), no interval"
+    span = f"{mean:+.4g}{unit}, 95 % interval [{ci[0]:+.4g}, {ci[1]:+.4g}]"
+    if ci[1] < 0:
+        return f"{model} beats {baseline}: {span}"
+    if ci[0] > 0:
+        return f"{model} loses to {baseline}: {span}"
+    return f"{model} and {baseline} do not differ on these folds: {span}"
+
+
+def against_best_baseline(summary: dict, paired: dict, baselines: list[str], model: str = "network") -> dict:
+    """The model against the baseline with the lowest mean fold error (a diverged baseline ranks last),
+    with the paired interval of their per-fold differences and the sentence."""
+    means = {b: summary[b]["mean"] for b in baselines if b in summary}
+    best_name = min(means, key=lambda b: np.inf if means[b] is None else means[b])
+    pair = paired[f"{model}_minus_{best_name}"]
+    return {
+        "best_baseline": best_name,
+        "paired_difference": pair,
+        "verdict": paired_verdict(model, best_name, pair),
+    }

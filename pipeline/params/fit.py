@@ -121,15 +121,18 @@ def _default_models() -> list[ModelSpecParams]:
 
 
 class AnchorParams(Strict):
-    """The field's reference tools on the same rows: SysIdentPy's polynomial NARX (FROLS) and N4SID."""
+    """The field's reference tools on the same rows: SysIdentPy's polynomial NARX (FROLS) and N4SID.
+
+    SysIdentPy's lags are the network's taps unless `sysidentpy_xlag` / `sysidentpy_ylag` fix them (lags
+    1..n); N4SID's order is chosen among `n4sid_orders` on the validation rows."""
 
     sysidentpy: bool = True
     sysidentpy_degree: Annotated[int, Field(ge=1, le=3)] = 2
-    sysidentpy_ylag: Annotated[int, Field(ge=1, le=50)] = 2
-    sysidentpy_xlag: Annotated[int, Field(ge=1, le=100)] = 2
+    sysidentpy_ylag: Annotated[int, Field(ge=1, le=50)] | None = None
+    sysidentpy_xlag: Annotated[int, Field(ge=1, le=100)] | None = None
     sysidentpy_terms: Annotated[int, Field(ge=1, le=200)] = 10
     n4sid: bool = True
-    n4sid_order: Annotated[int, Field(ge=1, le=50)] = 6
+    n4sid_orders: Annotated[list[Annotated[int, Field(ge=1, le=50)]], Field(min_length=1)] = [2, 4, 6, 8, 10]
     n4sid_block_rows: Annotated[int, Field(ge=2, le=200)] = 20
 
 
