@@ -26,6 +26,8 @@ fit:
     epochs: 40
   free_run:
     epochs: 5
+  search:
+    initialisations: 1
   loeo_max_folds: 100
   compare_static: true
   compare_seed_network: true

@@ -158,7 +158,7 @@ fit:
   # Models by feature name (and channel: names from meta/info.json, or indices): any number of inputs and
   # outputs, units from meta/flexid.json. input_taps [0] and no output_taps: the static map; more input
   # taps: a time-delay network; output_taps (frames, >= 1): NARX. training: series_parallel (LM on
-  # measured past outputs) or free_run (then also Adam on the simulation error over short horizons).
+  # measured past outputs) or free_run (then also LM on the simulation error over short windows).
   models:
     - name: forward            # commanded joint angles -> tracked tip (m)
       inputs: [{feature: action}]
@@ -170,7 +170,7 @@ fit:
       input_taps: [0, 5, 10, 20, 40]
   network:
     hidden: [10]               # one hidden layer of 10 (193 weights for 15 regressors and 3 outputs)
-    activation: logsig         # sigmoid hidden layers, linear output, scaling to [-1, 1]
+    activation: logsig         # sigmoid hidden layers, linear output; regressors standardised (train mean/std)
   lm:                          # MATLAB trainlm's defaults, but epochs (trainlm: 1000), to keep the pipeline within minutes
     epochs: 100                # validation-stopped folds take 20-100; the cap keeps the stage within budget
     goal: 0.0
@@ -182,11 +182,15 @@ fit:
     max_fail: 6
     time_s: 3600               # a safety net only: a fit stopped by the clock is not reproducible
     chunk_rows: 4096
-  free_run:                    # for models with training: free_run
-    horizon_frames: 50
-    epochs: 100
-    lr: 1.0e-3
+  free_run:                    # for models with training: free_run (NARX): LM on the free-run error of
+    horizon_frames: 50         # windows of this many frames, each started from measured outputs; kept only
+    epochs: 100                # where it lowers the validation free-run error
     max_fail: 10
+  search:                      # every model's structure, chosen on its split's validation rows (never test);
+    structures: [linear, network, linear+network]   # nested: each LOEO fold searches on its own validation episode
+    hidden: [[10]]             # hidden-layer lists tried for the network structures
+    initialisations: 3         # seeds per network structure (the spread is reported); linear is fitted once
+    regularisation: [1.0e-6]   # lambda of MSE + lambda |w_N|^2 on the network term: keeps the linear trend in L
   # auto: by episode (train/val/test episodes disjoint) with >= 3 episodes, else contiguous blocks
   # separated by the model's memory. The frame-random split leaks neighbouring frames: comparison only.
   split: auto

@@ -315,6 +315,19 @@ STAGES: tuple[Command, ...] = (
         ),
     ),
     Command(
+        "params",
+        "the parameter defaults (params.yaml's), or where a parameter file differs from them",
+        "Validate a parameter file and list the keys where it differs from the defaults, or (--defaults) "
+        "print every key's default. The defaults are params.yaml's: a key left out of a file takes the "
+        "value params.yaml writes for it (tests/test_defaults.py checks every one).",
+        "pipeline.params.load:describe",
+        (
+            path("--params", config.PARAMS, "parameter file to check", "params_path"),
+            flag("--defaults", "print the defaults table instead"),
+        ),
+        prints=True,
+    ),
+    Command(
         "publish",
         "push a dataset folder and its card to the Hugging Face Hub (needs network; --dry-run does not)",
         "Push a LeRobot dataset folder to the Hugging Face Hub with lerobot's push_to_hub and its dataset card. "

@@ -14,7 +14,15 @@ import torch
 
 from pipeline.evaluation import baselines, folds, intervals, protocol, scoring, splits, verdicts
 from pipeline.nn import spec as specs
-from pipeline.params import FitParams, FreeRunParams, LMParams, ModelSpecParams, NetworkParams, SignalParams
+from pipeline.params import (
+    FitParams,
+    FreeRunParams,
+    LMParams,
+    ModelSpecParams,
+    NetworkParams,
+    SearchParams,
+    SignalParams,
+)
 from tests.fit_helpers import nonlinear_system
 
 FEATURES = {
@@ -55,7 +63,11 @@ def _variant(spec: specs.Spec, poison: dict[int, tuple[int, float]] | None = Non
     return protocol.Variant("network", spec, episodes, specs.rows(spec, episodes), network, trainer)
 
 
-FIT = FitParams(free_run=FreeRunParams(horizon_frames=20, epochs=4, max_fail=2))
+# the structure search runs inside `protocol.train` (nested in every fold): a small one, with a network in it
+FIT = FitParams(
+    free_run=FreeRunParams(horizon_frames=20, epochs=4, max_fail=2),
+    search=SearchParams(structures=["linear", "linear+network"], hidden=[[3]], initialisations=2),
+)
 
 
 def _trained_state(variant: protocol.Variant, split: splits.Split) -> dict:
@@ -75,6 +87,7 @@ def _trained_state(variant: protocol.Variant, split: splits.Split) -> dict:
         "weights": {k: v.clone() for k, v in fitted.net.state_dict().items()},  # scalers included
         "stop": (fitted.result.stop_reason, fitted.result.epochs, fitted.result.best_epoch),
         "free_run": fitted.free_run,
+        "selection": fitted.selection,  # the structure search's table: validation scores, never test
         "linear_theta": baselines.linear_theta(variant.rows, split),
         "trivial_mean": training_mean(probe[:, : static.n_regressors]),
         "trivial": last_output(probe),
@@ -88,6 +101,7 @@ def _assert_same(clean: dict, poisoned: dict) -> None:
         assert torch.equal(tensor, poisoned["weights"][name]), name
     assert clean["stop"] == poisoned["stop"]
     assert clean["free_run"] == poisoned["free_run"]
+    assert clean["selection"] == poisoned["selection"]
     for key in ("linear_theta", "trivial_mean", "trivial"):
         np.testing.assert_array_equal(clean[key], poisoned[key])
     for a, b in zip(clean["anchor_series"], poisoned["anchor_series"], strict=True):

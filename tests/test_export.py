@@ -286,10 +286,11 @@ def test_artifact_runs_in_a_process_without_pipeline(exported, backend, tmp_path
 
 
 def _perturb_output_offset(folder: Path, joint: int, offset_rad: float) -> None:
-    """Shift one output of a saved ScaledNet by a constant: the network's command is off by offset_rad."""
+    """Shift one output of a saved model by a constant (its output scaler's mean): the command is off by
+    offset_rad."""
     state = load_file(str(folder / "model.safetensors"))
-    state["y_scaler.low"] = state["y_scaler.low"].clone()
-    state["y_scaler.low"][joint] += offset_rad
+    state["y_scaler.mean"] = state["y_scaler.mean"].clone()
+    state["y_scaler.mean"][joint] += offset_rad
     save_file(state, str(folder / "model.safetensors"))
 
 

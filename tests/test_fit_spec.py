@@ -218,10 +218,13 @@ def test_a_narx_simulates_a_known_nonlinear_system_better_than_a_time_delay_netw
 def test_free_run_training_tunes_a_narx_on_its_simulation_error(narx_models):
     _, metrics = narx_models
     entry = metrics["models"]["narx_free"]
-    tuning = entry["network"]["free_run_tuning"]
-    assert tuning["optimiser"] == "Adam" and tuning["windows"]["train"] > 10
+    tuning = entry["network"]["simulation_error_training"]
+    assert tuning["trainer"].startswith("Levenberg–Marquardt") and tuning["windows"]["train"] > 10
     # the best-validation weights are kept: never worse on the validation windows than where LM left it
-    assert tuning["val_mse_scaled"]["after"] <= tuning["val_mse_scaled"]["before"]
+    windows = tuning["window_mse_trainer_units"]
+    assert windows["after"]["val"] <= windows["before"]["val"]
+    # kept only where the validation free run improves (the choice is recorded either way)
+    assert isinstance(tuning["kept"], bool)
     assert entry["test"]["network"]["free_run"]["mean_fit_percent"] > 99.0
 
 

@@ -47,7 +47,6 @@ def _nonlinear(n=300, seed=1):
         (lm.LMConfig(epochs=3), "maximum epochs reached"),
         (lm.LMConfig(goal=10.0), "performance goal met"),
         (lm.LMConfig(min_grad=1e6), "minimum gradient reached"),
-        (lm.LMConfig(time_s=0.0), "time limit reached"),
     ],
 )
 def test_each_stopping_rule_triggers(config, reason):
@@ -58,8 +57,17 @@ def test_each_stopping_rule_triggers(config, reason):
     assert result.stop_reason == reason
     if reason == "maximum epochs reached":
         assert result.epochs == 3 and len(result.history["train"]) == 4  # the initial evaluation + 3 epochs
-    if reason in ("performance goal met", "minimum gradient reached", "time limit reached"):
+    if reason in ("performance goal met", "minimum gradient reached"):
         assert result.epochs == 1 and len(result.history["train"]) == 1
+
+
+def test_the_time_limit_fails_the_fit_with_its_reason():
+    """`time_s` is a safety net: reaching it raises (naming the key), it never returns clock-cut weights."""
+    x, y = _nonlinear()
+    seeded(0)
+    core = models.mlp(2, [8], 2)
+    with pytest.raises(lm.FitTimeLimitError, match=r"fit\.lm\.time_s"):
+        lm.train(core, (torch.from_numpy(x), torch.from_numpy(y)), None, lm.LMConfig(time_s=1e-9))
 
 
 def test_maximum_mu_stops_at_a_minimum():
@@ -151,7 +159,7 @@ def test_same_seed_same_weights_and_scaling_round_trip():
     for pa, pb in zip(a.net.state_dict().values(), b.net.state_dict().values(), strict=True):
         assert torch.equal(pa, pb)
     c = fit(x, y, parts, [6], "logsig", lm.LMConfig(epochs=20), seed=6)
-    assert not torch.equal(a.net.core[0].weight, c.net.core[0].weight)
+    assert not torch.equal(a.net.core.network[0].weight, c.net.core.network[0].weight)
     # errors are reported in physical units: the second output's scale is 5e4 times the first's
     assert a.mse["test"][1] > 100 * a.mse["test"][0]
 

@@ -2,7 +2,7 @@
 
 Three shapes of controller cover the project's models:
 - a feedforward map (the forward and inverse networks): one input tensor (batch, n_in) of raw physical values,
-  one output (batch, n_out); the [-1, 1] scaling is inside the module (`pipeline.nn.models.ScaledNet`);
+  one output (batch, n_out); the scaling is inside the module (`pipeline.nn.models.StructuredNet`);
 - a recurrent estimator stepped by the runtime (the GRU delay estimator): inputs (features (batch, k), hidden
   state (layers, batch, h)) → (estimate (batch,), next hidden state); the feature scaling is inside;
 - a Q-network policy (the DQN): observation (batch, n_obs) → (Q values (batch, branches, levels), the greedy
@@ -157,18 +157,15 @@ def feedforward(folder: Path, name: str) -> Exportable:
             output_columns,
         )
     ]
-    example = (
-        torch.as_tensor(
-            np.stack([net.x_scaler.low.numpy(), (net.x_scaler.low + net.x_scaler.span).numpy()]), dtype=dtype
-        ),
-    )
+    low, high = net.training_range()
+    example = (torch.as_tensor(np.stack([low.numpy(), high.numpy()]), dtype=dtype),)
     assumptions = {
         "taps_frames": list(taps),
         "output_taps_frames": list(arch.get("output_taps", [])),
         "delays_s": config.get("delays_s", {}),
         "input_range": {
-            "low": net.x_scaler.low.tolist(),
-            "high": (net.x_scaler.low + net.x_scaler.span).tolist(),
+            "low": low.tolist(),
+            "high": high.tolist(),
             "note": "the training rows' min/max; outside it the network extrapolates",
         },
     }

@@ -5,10 +5,16 @@ one honest split), and the frame-random split as a labelled comparison.
 The comparison variants (unaligned data, the static map, the seed's ten-layer network) share one set of
 rows: the longest memory of any of them, and only frames every variant can use, so their differences are
 paired on the same test rows. The exported model is built from its own specification alone (its rows do
-not depend on which comparisons are switched on)."""
+not depend on which comparisons are switched on).
+
+The exported model and every fold's model are the structure search's validation winner (`selection`,
+nested: each fold searches on its own validation episode); the comparisons (unaligned, static map, the
+frame-random split) compare data, taps or splits, not structures, and are fitted once with the model's own
+`structure`; the seed's ten-layer network is its own fixed structure."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
@@ -41,22 +47,48 @@ def comparison_variants(
     """The network and the comparisons `fit` switches on, on shared rows (the network's first)."""
     network, lm_params = fit.effective()
     variants = [
-        Variant("network", spec, specs.episodes_for(spec, aligned.episodes), None, network, lm_params)
+        Variant(
+            "network",
+            spec,
+            specs.episodes_for(spec, aligned.episodes),
+            None,
+            network,
+            lm_params,
+            model.structure,
+        )
     ]
     if unaligned is not None:
         u_spec = specs.resolve(model, unaligned.features, unaligned.provenance, unaligned.root)
         variants.append(
+            # a comparison of the data (what alignment buys), not of structures: the model's own structure,
+            # fitted once per fold (the search's cost is spent on the reported model)
             Variant(
-                "unaligned", u_spec, specs.episodes_for(u_spec, unaligned.episodes), None, network, lm_params
+                "unaligned",
+                u_spec,
+                specs.episodes_for(u_spec, unaligned.episodes),
+                None,
+                network,
+                lm_params,
+                model.structure,
+                False,
             )
         )
     static = specs.Spec(spec.name, spec.inputs, spec.outputs, [0], [], "series_parallel", spec.features)
     if fit.compare_static and spec.structure != "static map":
-        variants.append(Variant("static_map", static, variants[0].episodes, None, network, lm_params))
+        variants.append(
+            Variant(
+                "static_map", static, variants[0].episodes, None, network, lm_params, model.structure, False
+            )
+        )
     if fit.compare_seed_network and fit.preset == "default":
         seed_network, seed_lm = fit.model_copy(update={"preset": "seed"}).effective()
         capped = seed_lm.model_copy(update={"epochs": min(seed_lm.epochs, fit.seed_network_epochs)})
-        variants.append(Variant("seed_network", static, variants[0].episodes, None, seed_network, capped))
+        # the seed's network as it was (no linear term, no search): a fixed comparison
+        variants.append(
+            Variant(
+                "seed_network", static, variants[0].episodes, None, seed_network, capped, "network", False
+            )
+        )
     start = max(v.spec.memory for v in variants)
     all_rows = [specs.rows(v.spec, v.episodes, start) for v in variants]
     keys = set.intersection(*(_keys(r) for r in all_rows))
@@ -76,15 +108,23 @@ def run_model(
     """fit.json's entry for one model, and the exported network with its variant and split."""
     network, lm_params = fit.effective()
     spec = specs.resolve(model, aligned.features, aligned.provenance, aligned.root)
-    weights = network.weights(spec.n_regressors, len(spec.outputs))
-    if weights > MAX_LM_WEIGHTS:
-        raise ParamsError(
-            f"fit.models {model.name!r}: {spec.n_regressors} regressors, hidden {network.hidden} and "
-            f"{len(spec.outputs)} outputs are {weights:,d} weights; Levenberg–Marquardt allows {MAX_LM_WEIGHTS:,d}"
-        )
+    for candidate in fit.candidate_networks():
+        weights = candidate.weights(spec.n_regressors, len(spec.outputs))
+        if weights > MAX_LM_WEIGHTS:
+            raise ParamsError(
+                f"fit.models {model.name!r}: {spec.n_regressors} regressors, hidden {candidate.hidden} and "
+                f"{len(spec.outputs)} outputs are {weights:,d} weights; Levenberg–Marquardt allows "
+                f"{MAX_LM_WEIGHTS:,d}"
+            )
     variants = comparison_variants(model, spec, aligned, unaligned, fit)
     main = Variant(
-        "network", spec, variants[0].episodes, specs.rows(spec, variants[0].episodes), network, lm_params
+        "network",
+        spec,
+        variants[0].episodes,
+        specs.rows(spec, variants[0].episodes),
+        network,
+        lm_params,
+        model.structure,
     )
     lengths = [len(e.y) for e in main.episodes]
     split = splits.make(fit.split, main.rows, lengths, tuple(fit.fractions), spec.memory, seed)
@@ -141,7 +181,9 @@ def random_split(main: Variant, fit: FitParams, seed: int) -> dict:
     """The seed's frame-random split, as a labelled comparison (it leaks: neighbouring frames of one
     trajectory land in train and test)."""
     leaky = splits.random_frames(main.rows, tuple(fit.fractions), seed)
-    leaky_fit = train(main, leaky, fit, seed, f"fit {main.spec.name} (frame-random)")
+    # a labelled comparison of splits: the model's own structure, fitted once (no search)
+    fixed = dataclasses.replace(main, searched=False)
+    leaky_fit = train(fixed, leaky, fit, seed, f"fit {main.spec.name} (frame-random)")
     test = leaky.parts[2]
     predicted = scoring.network_predictor(leaky_fit.net)(main.rows.x[test])
     return {
@@ -168,7 +210,7 @@ def contiguous_model(
     rows = specs.rows(spec, episodes)
     split = splits.blocks(rows, [len(e.y) for e in episodes], fractions, spec.memory)
     network, lm_params = fit.effective()
-    variant = Variant("network", spec, episodes, rows, network, lm_params)
+    variant = Variant("network", spec, episodes, rows, network, lm_params, model.structure)
     fitted, entry = fit_on_split(variant, split, fit, seed, desc, False)
     entry["range_coverage"] = input_range(fitted, rows.x[split.parts[2]])
     return entry

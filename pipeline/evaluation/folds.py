@@ -42,6 +42,9 @@ def fold_scores(
         row[v.label] = {
             name: {mode: scoring.headline(s[mode]) for mode in MODES} for name, s in scored.items()
         }
+        row[v.label]["chosen"] = (fitted.selection or {}).get(
+            "chosen", fitted.structure
+        )  # on this fold's val
         row[v.label]["stop_reason"] = fitted.result.stop_reason
         row[v.label]["epochs"] = fitted.result.epochs
         row[v.label]["test_rows_outside_range"] = input_range(fitted, v.rows.x[split.parts[2]])[

@@ -1,4 +1,5 @@
-"""One model on one split: train it (Levenberg–Marquardt, and for a NARX the free-run tuning), score it
+"""One model on one split: train it (the structure search of `selection`: least squares, Levenberg–
+Marquardt, and for a NARX the simulation-error refinement, chosen on validation rows), score it
 one step ahead and in free run on the split's test rows, and score the baselines beside it on the same rows
 (the trivial predictor, the least-squares ARX/FIR on the same regressors, the anchors).
 
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.evaluation import baselines, scoring, verdicts
+from pipeline.evaluation import baselines, scoring, selection, verdicts
 from pipeline.evaluation.splits import Split
 from pipeline.nn import fitting, lm
 from pipeline.nn import spec as specs
@@ -40,7 +41,9 @@ def lm_config(params: LMParams) -> lm.LMConfig:
 
 @dataclass
 class Variant:
-    """One model to fit on a split: a resolved specification, its episodes, rows, network and trainer."""
+    """One model to fit on a split: a resolved specification, its episodes, rows, network and trainer, its
+    own structure (`fit.models[].structure`) and whether the structure search applies to it (not to the
+    seed's ten-layer network, a fixed comparison)."""
 
     label: str
     spec: specs.Spec
@@ -48,32 +51,56 @@ class Variant:
     rows: specs.Rows
     network: NetworkParams | None
     lm: LMParams | None
+    structure: str = "linear+network"
+    searched: bool = True
 
 
 def train(variant: Variant, split: Split, fit: FitParams, seed: int, desc: str) -> fitting.Fitted:
-    """The variant's network on the split's training rows, stopped on its validation rows."""
-    bar = tqdm(total=variant.lm.epochs, desc=desc, unit="epoch", leave=False, mininterval=1.0)
+    """The variant's model on the split's training rows: the structure search's validation winner
+    (`selection.select`: every candidate trained on the training rows, stopped and scored on the
+    validation rows), or, for a variant outside the search, its own network."""
+    if variant.searched:
+        structures = list(fit.search.structures) or [variant.structure]
+        hidden = [n.hidden for n in fit.candidate_networks()]
+        initialisations = fit.search.initialisations
+        regularisation = list(fit.search.regularisation)
+    else:
+        structures, hidden, initialisations = [variant.structure], [variant.network.hidden], 1
+        # the seed's network as it was trained (no penalty); the other fixed comparisons: the search's first λ
+        regularisation = [0.0 if variant.label == "seed_network" else fit.search.regularisation[0]]
 
-    def progress(epoch, perf, val):
-        bar.update(1)
-        bar.set_postfix(mse=f"{perf:.2e}", val=f"{val:.2e}", refresh=False)
-
-    fitted = fitting.fit(
-        variant.rows.x,
-        variant.rows.y,
-        split.parts,
-        variant.network.hidden,
-        variant.network.activation,
-        lm_config(variant.lm),
-        seed,
-        progress,
-    )
-    bar.close()
-    if variant.spec.training == "free_run":
-        fitted.free_run = fitting.tune_free_run(
-            fitted.net, variant.spec, variant.episodes, split, fit.free_run, seed
+    def progress_factory(candidate: selection.Candidate):
+        if candidate.structure == "linear":
+            return None
+        bar = tqdm(
+            total=variant.lm.epochs,
+            desc=f"{desc} {candidate.label()}",
+            unit="epoch",
+            leave=False,
+            mininterval=1.0,
         )
-    return fitted
+
+        def progress(epoch, perf, val):
+            bar.update(1)
+            bar.set_postfix(mse=f"{perf:.2e}", val=f"{val:.2e}", refresh=False)
+            if epoch >= variant.lm.epochs:
+                bar.close()
+
+        return progress
+
+    return selection.select(
+        variant,
+        split,
+        structures,
+        hidden,
+        variant.network.activation,
+        initialisations,
+        lm_config(variant.lm),
+        fit.free_run,
+        seed,
+        progress_factory,
+        regularisation,
+    )
 
 
 def assess(
@@ -91,12 +118,17 @@ def assess(
 
 
 def network_summary(fitted: fitting.Fitted, epochs: int) -> dict:
-    """What was trained and why it stopped (a validation stop, or which limit)."""
+    """What was trained (the chosen structure) and why it stopped (a validation stop, or which limit)."""
     out = {
+        "structure": fitted.structure,
         "hidden": fitted.hidden,
         "activation": fitted.activation,
         "parameters": sum(p.numel() for p in fitted.net.core.parameters()),
-        "trainer": "Levenberg–Marquardt (series-parallel: measured past outputs as inputs)",
+        "trainer": "least squares (closed form)"
+        if fitted.structure == "linear"
+        else "Levenberg–Marquardt (series-parallel: measured past outputs as inputs), from the linear solution"
+        if fitted.structure == "linear+network"
+        else "Levenberg–Marquardt (series-parallel: measured past outputs as inputs), random start",
         "stop_reason": fitted.result.stop_reason,
         "epochs": fitted.result.epochs,
         "epoch_limit": epochs,
@@ -104,15 +136,16 @@ def network_summary(fitted: fitting.Fitted, epochs: int) -> dict:
         "validation_stop_before_limit": fitted.result.stop_reason.startswith("validation stop"),
     }
     if fitted.free_run is not None:
-        out["free_run_tuning"] = fitted.free_run
+        out["simulation_error_training"] = fitted.free_run
+    if fitted.selection is not None:
+        out["selection"] = fitted.selection
     return out
 
 
 def input_range(fitted: fitting.Fitted, x: np.ndarray) -> dict:
-    """Rows of `x` outside the network's training range (its input scaler's [min, max])."""
-    scaler = fitted.net.x_scaler
-    low = scaler.low.numpy()
-    return scoring.out_of_range(low, low + scaler.span.numpy(), x)
+    """Rows of `x` outside the model's training range (the training rows' [min, max])."""
+    low, high = fitted.net.training_range()
+    return scoring.out_of_range(low.numpy(), high.numpy(), x)
 
 
 def score_all(

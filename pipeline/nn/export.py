@@ -1,4 +1,4 @@
-"""Model folders: weights (safetensors), the architecture, the scaling, the delays and the dataset hash
+"""Model folders: weights (safetensors), the architecture (its terms: linear, network or both), the scaling, the delays and the dataset hash
 they were trained on, and their metrics. `load` rebuilds the network from the folder alone."""
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ def dataset_hash(root: Path) -> str:
     return digest.hexdigest()
 
 
-def write_folder(folder: Path, net: models.ScaledNet, config: dict, metrics: dict) -> None:
+def write_folder(folder: Path, net: torch.nn.Module, config: dict, metrics: dict) -> None:
     """Write a model's files into an existing (temporary) folder; `save`, or fsutil.atomic_dirs for several."""
     from safetensors.torch import save_file
 
@@ -32,26 +32,41 @@ def write_folder(folder: Path, net: models.ScaledNet, config: dict, metrics: dic
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
 
 
-def save(folder: Path, net: models.ScaledNet, config: dict, metrics: dict) -> None:
+def save(folder: Path, net: torch.nn.Module, config: dict, metrics: dict) -> None:
     with atomic_dir(folder) as tmp:
         write_folder(tmp, net, config, metrics)
 
 
-def load(folder: Path) -> tuple[models.ScaledNet, dict]:
+def load(folder: Path) -> tuple[torch.nn.Module, dict]:
+    """The model a folder holds, from its config.json and weights alone: y = y₀ + Lᵀφ + N(φ) with the terms
+    `architecture.terms` names (`models.StructuredNet`), or, for a folder without `terms` (written before
+    the linear term existed), the seed's [-1, 1]-scaled network (`models.ScaledNet`)."""
     from safetensors.torch import load_file
 
     folder = Path(folder)
     config = json.loads((folder / "config.json").read_text())
     arch = config["architecture"]
     state = load_file(str(folder / "model.safetensors"))
-    core = models.mlp(arch["n_inputs"], arch["hidden"], arch["n_outputs"], arch["activation"])
-    x_scaler = models.Scaler(state["x_scaler.low"], state["x_scaler.low"] + state["x_scaler.span"])
-    y_scaler = models.Scaler(state["y_scaler.low"], state["y_scaler.low"] + state["y_scaler.span"])
-    net = models.ScaledNet(core, x_scaler, y_scaler)
+    if "terms" in arch:
+        core = models.StructuredCore(
+            arch["n_inputs"], arch["n_outputs"], arch["terms"], arch["hidden"], arch["activation"]
+        )
+        net = models.StructuredNet(
+            core,
+            models.Standardiser(state["x_scaler.mean"], state["x_scaler.std"]),
+            models.Standardiser(state["y_scaler.mean"], state["y_scaler.std"]),
+            state["x_low"],
+            state["x_high"],
+        )
+    else:
+        core = models.mlp(arch["n_inputs"], arch["hidden"], arch["n_outputs"], arch["activation"])
+        x_scaler = models.Scaler(state["x_scaler.low"], state["x_scaler.low"] + state["x_scaler.span"])
+        y_scaler = models.Scaler(state["y_scaler.low"], state["y_scaler.low"] + state["y_scaler.span"])
+        net = models.ScaledNet(core, x_scaler, y_scaler)
     net.load_state_dict(state)
     return net.eval(), config
 
 
-def predict(net: models.ScaledNet, x) -> torch.Tensor:
+def predict(net: torch.nn.Module, x) -> torch.Tensor:
     with torch.no_grad():
         return net(torch.as_tensor(x, dtype=torch.float64))

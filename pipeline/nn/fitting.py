@@ -1,28 +1,69 @@
-"""Fit one scaled network with the Levenberg–Marquardt trainer and measure it on every split."""
+"""Fit one model y = y₀ + Lᵀφ + N(φ) (`models.StructuredNet`) on training rows and measure it on every split,
+and its simulation-error refinement over truncated windows.
+
+Series-parallel (`fit`): the regressors hold measured past outputs. The linear term and the offset start at
+the least-squares solution on the training rows (in the standardised units the trainer works in), the
+network's output layer at zero, so Levenberg–Marquardt starts at the linear fit (MATLAB's nonlinear ARX
+with `idSigmoidNetwork` initialises its linear block the same way) and the validation stop returns the
+best-validation weights of L, y₀ and N together. A `linear` structure is the least-squares solution itself
+(no iteration: it is the optimum); `network` is the seed's structure (no linear term, random start).
+
+Simulation error (`simulation_error_fit`): the NARX's free-run error over truncated windows of
+`horizon_frames` frames, each started from the measured outputs of its first `memory` frames (multiple
+shooting with the initial states from the data: the windows do not need a state carried across them, and a
+short window keeps an unstable early iterate from running away), minimised by the same Levenberg–Marquardt
+trainer: each window is one "sample" whose residuals are its simulated outputs, so the Jacobian is exact
+(torch.func through the recursion) and the memory O(windows per chunk × horizon × outputs × parameters).
+Validation windows stop it. Whether the result replaces the series-parallel fit is decided by the caller
+on validation free-run (`pipeline.evaluation.selection`).
+"""
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from torch import nn
 
 from pipeline.nn import lm, models
 
 
 @dataclass
 class Fitted:
-    net: models.ScaledNet
+    net: nn.Module
     result: lm.LMResult
     mse: dict[str, list[float]]  # per split, per output, physical units squared
     hidden: list[int]
     activation: str
-    free_run: dict | None = field(default=None)  # the free-run tuning's record, where it ran
+    free_run: dict | None = field(default=None)  # the simulation-error training's record, where it ran
+    structure: str = "linear+network"
+    seed: int = 0
+    selection: dict | None = field(default=None)  # the validation search that chose it, where one ran
 
 
 def seeded(seed: int) -> None:
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
+
+
+def _least_squares(z: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """L (n_out, n_in) and y₀ (n_out) minimising ‖y − y₀ − zLᵀ‖ (numpy's lstsq: minimum norm where the
+    regressors are collinear, as the linear baseline's)."""
+    design = np.column_stack([z.numpy(), np.ones(len(z))])
+    theta, *_ = np.linalg.lstsq(design, y.numpy(), rcond=None)
+    theta = torch.from_numpy(theta)
+    return theta[:-1].T.contiguous(), theta[-1].contiguous()
+
+
+def _mse_history(core: nn.Module, parts: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> dict:
+    with torch.no_grad():
+        out = {
+            k: [float(torch.mean((core(x) - y) ** 2)) if len(x) else float("nan")]
+            for k, (x, y) in parts.items()
+        }
+    return {**out, "mu": [float("nan")], "gradient": [float("nan")]}
 
 
 def fit(
@@ -34,7 +75,15 @@ def fit(
     config: lm.LMConfig,
     seed: int,
     progress=None,
+    structure: str = "linear+network",
+    regularisation: float = 0.0,
 ) -> Fitted:
+    """A `structure` model on the rows `parts[0]`, stopped on `parts[1]`; MSE per split and output.
+
+    `regularisation` λ penalises the network term's weights (MSE + λ‖w_N‖², trainer units; L and y₀ are
+    free): L and N together can represent a line in many ways (a sigmoid is nearly linear over the
+    training range), and without a price on N Levenberg–Marquardt lets N absorb the linear trend, which it
+    then cannot extrapolate; with one, the trend stays in L, the term that extrapolates."""
     seeded(seed)
     X, Y = (
         # writable (a copy only where needed): arrays a Ray task receives from the object store are read-only
@@ -42,101 +91,143 @@ def fit(
         torch.from_numpy(np.require(y, np.float64, ["C", "W"])),
     )
     train, val, test = (torch.from_numpy(p) for p in parts)
-    x_scaler = models.Scaler(X[train].min(0).values, X[train].max(0).values)
-    y_scaler = models.Scaler(Y[train].min(0).values, Y[train].max(0).values)
-    core = models.mlp(X.shape[1], hidden, Y.shape[1], activation)
+    x_scaler = models.Standardiser(X[train].mean(0), X[train].std(0))
+    y_scaler = models.Standardiser(Y[train].mean(0), Y[train].std(0))
+    core = models.StructuredCore(X.shape[1], Y.shape[1], structure, hidden, activation)
     Xs, Ys = x_scaler(X), y_scaler(Y)
-    result = lm.train(
-        core,
-        (Xs[train], Ys[train]),
-        (Xs[val], Ys[val]) if len(val) else None,
-        config,
-        (Xs[test], Ys[test]) if len(test) else None,
-        progress,
-    )
-    net = models.ScaledNet(core, x_scaler, y_scaler).eval()
+    with torch.no_grad():
+        if core.linear is not None:
+            weight, bias = _least_squares(Xs[train], Ys[train])
+            core.linear.weight.copy_(weight)
+            core.linear.bias.copy_(bias)
+        if core.linear is not None and core.network is not None:
+            core.network[-1].weight.zero_()  # N = 0: the trainer starts at the linear fit
+    if core.network is None:
+        splits_xy = {"train": (Xs[train], Ys[train]), "val": (Xs[val], Ys[val]), "test": (Xs[test], Ys[test])}
+        result = lm.LMResult("least squares (closed form; no iteration)", 0, 0, _mse_history(core, splits_xy))
+    else:
+        penalty = torch.cat(
+            [
+                torch.full(
+                    (p.numel(),), regularisation if name.startswith("network.") else 0.0, dtype=torch.float64
+                )
+                for name, p in core.named_parameters()
+            ]
+        )
+        result = lm.train(
+            core,
+            (Xs[train], Ys[train]),
+            (Xs[val], Ys[val]) if len(val) else None,
+            config,
+            (Xs[test], Ys[test]) if len(test) else None,
+            progress,
+            penalty,
+        )
+    net = models.StructuredNet(
+        core, x_scaler, y_scaler, X[train].min(0).values, X[train].max(0).values
+    ).eval()
     with torch.no_grad():
         error = (net(X) - Y).numpy()
     mse = {
         name: (error[p] ** 2).mean(axis=0).tolist() if len(p) else []
         for name, p in zip(("train", "val", "test"), parts, strict=True)
     }
-    return Fitted(net, result, mse, list(hidden), activation)
+    return Fitted(
+        net, result, mse, list(hidden) if core.network is not None else [], activation, None, structure, seed
+    )
 
 
-def _windows(spec, episodes, segments, horizon: int):
-    """Windows of memory + horizon frames from the segments (non-overlapping), as tensors (W, L, n)."""
-    us, ys = [], []
+def windows(spec, episodes, segments, horizon: int) -> torch.Tensor | None:
+    """Non-overlapping windows of memory + horizon frames from the segments (episode, lo, hi): a tensor
+    (W, memory + horizon, n_inputs + n_outputs), inputs first. Only windows whose frames are all valid."""
+    out = []
     length = spec.memory + horizon
     for e, lo, hi in segments:
         ep = episodes[e]
         for start in range(lo, hi - length + 1, horizon):
-            us.append(ep.u[start : start + length])
-            ys.append(ep.y[start : start + length])
-    if not us:
-        return None
-    return torch.from_numpy(np.stack(us)), torch.from_numpy(np.stack(ys))
+            stop = start + length
+            if ep.u_valid[start:stop].all() and ep.y_valid[start:stop].all():
+                out.append(np.column_stack([ep.u[start:stop], ep.y[start:stop]]))
+    return torch.from_numpy(np.stack(out)) if out else None
 
 
-def _simulate_windows(net: models.ScaledNet, spec, u: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Free-run over every window at once: measured outputs for the first `memory` frames, then the
-    network's own outputs feed its output taps. Returns the simulated outputs after the memory frames."""
-    m = spec.memory
-    history = [y[:, t] for t in range(m)]
-    for t in range(m, u.shape[1]):
-        parts = [u[:, t - k] for k in spec.input_taps] + [history[t - k] for k in spec.output_taps]
-        history.append(net(torch.cat(parts, dim=1)))
-    return torch.stack(history[m:], dim=1)
+class WindowSimulator(nn.Module):
+    """A window (memory + horizon frames of [u, y]) → the model's free-run outputs after the first `memory`
+    frames, in the trainer's output units, flattened: the residual function of simulation-error LM."""
+
+    def __init__(self, net: nn.Module, spec, n_inputs: int):
+        super().__init__()
+        self.net, self.n_inputs = net, n_inputs
+        self.input_taps, self.output_taps, self.memory = (
+            list(spec.input_taps),
+            list(spec.output_taps),
+            spec.memory,
+        )
+        self.register_buffer("scale", models.output_scale(net).clone())
+
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
+        u, y = window[..., : self.n_inputs], window[..., self.n_inputs :]
+        history = [y[:, t] for t in range(self.memory)]
+        for t in range(self.memory, window.shape[1]):
+            parts = [u[:, t - k] for k in self.input_taps] + [history[t - k] for k in self.output_taps]
+            history.append(self.net(torch.cat(parts, dim=1)))
+        simulated = torch.stack(history[self.memory :], dim=1) / self.scale
+        return simulated.reshape(len(window), -1)
+
+    def targets(self, window: torch.Tensor) -> torch.Tensor:
+        y = window[:, self.memory :, self.n_inputs :] / self.scale
+        return y.reshape(len(window), -1)
 
 
-def tune_free_run(net: models.ScaledNet, spec, episodes, split, params, seed: int) -> dict:
-    """Tune a NARX on its simulation error over short horizons (the error that matters when the model
-    runs on its own outputs), with Adam: backpropagation through `horizon_frames` steps of its own
-    feedback has no cheap Jacobian for LM. Validation windows stop it (`max_fail` epochs without a new
-    best); the best-validation weights are kept. Errors are in scaled output units."""
-    seeded(seed)
-    train_segments = split.train_segments
-    val_segments = [(e, 0, len(episodes[e].y)) for e in split.episodes.get("val", [])]
-    if split.scheme == "blocks":
-        return {"skipped": "free-run tuning needs whole validation episodes (split by episode)"}
-    train_w = _windows(spec, episodes, train_segments, params.horizon_frames)
-    val_w = _windows(spec, episodes, val_segments, params.horizon_frames)
+def simulation_error_fit(
+    fitted: Fitted,
+    spec,
+    episodes,
+    train_segments,
+    val_segments,
+    horizon: int,
+    config: lm.LMConfig,
+) -> tuple[Fitted | None, dict]:
+    """A copy of the series-parallel model refined on its free-run error over windows of `horizon` frames
+    (training segments), stopped on the validation segments' windows. Returns (None, why) where there is no
+    window or no output tap; the record gives the windows' MSE (trainer units) before and after."""
+    if not spec.output_taps:
+        return None, {"skipped": "no output taps: free run is the one-step prediction"}
+    train_w = windows(spec, episodes, train_segments, horizon)
+    val_w = windows(spec, episodes, val_segments, horizon)
     if train_w is None or val_w is None:
-        return {"skipped": f"no window of {spec.memory + params.horizon_frames} frames in the episodes"}
-    y_scale = net.y_scaler.span / 2
-
-    def loss(windows) -> torch.Tensor:
-        u, y = windows
-        simulated = _simulate_windows(net, spec, u, y)
-        return torch.mean(((simulated - y[:, spec.memory :]) / y_scale) ** 2)
-
-    optimiser = torch.optim.Adam(net.core.parameters(), lr=params.lr)
+        return None, {
+            "skipped": f"no valid window of {spec.memory + horizon} frames in the training or validation part"
+        }
+    seeded(fitted.seed)
+    net = copy.deepcopy(fitted.net)
+    simulator = WindowSimulator(net, spec, episodes[0].u.shape[1])
+    targets_train, targets_val = simulator.targets(train_w), simulator.targets(val_w)
+    # a chunk holds windows, each horizon × outputs residuals: keep the chunk's Jacobian near the series-
+    # parallel chunk's size
+    chunk = max(1, config.chunk_rows // horizon)
+    sim_config = lm.LMConfig(**{**config.__dict__, "chunk_rows": chunk})
     with torch.no_grad():
-        best, start_val = float(loss(val_w)), float(loss(val_w))
-    best_state = {k: v.clone() for k, v in net.state_dict().items()}
-    fails, epoch, history = 0, 0, []
-    for epoch in range(1, params.epochs + 1):  # noqa: B007 (the count is reported)
-        optimiser.zero_grad()
-        value = loss(train_w)
-        value.backward()
-        optimiser.step()
-        with torch.no_grad():
-            v = float(loss(val_w))
-        history.append([float(value.detach()), v])
-        if v < best:
-            best, fails = v, 0
-            best_state = {k: t.clone() for k, t in net.state_dict().items()}
-        else:
-            fails += 1
-            if fails >= params.max_fail:
-                break
-    net.load_state_dict(best_state)
+        before = {
+            "train": float(torch.mean((simulator(train_w) - targets_train) ** 2)),
+            "val": float(torch.mean((simulator(val_w) - targets_val) ** 2)),
+        }
+    result = lm.train(simulator, (train_w, targets_train), (val_w, targets_val), sim_config)
     net.eval()
-    return {
-        "optimiser": "Adam",
-        "horizon_frames": params.horizon_frames,
-        "windows": {"train": len(train_w[0]), "val": len(val_w[0])},
-        "epochs": epoch,
-        "stopped": "validation stop" if fails >= params.max_fail else "epoch limit",
-        "val_mse_scaled": {"before": start_val, "after": best},
+    with torch.no_grad():
+        after = {
+            "train": float(torch.mean((simulator(train_w) - targets_train) ** 2)),
+            "val": float(torch.mean((simulator(val_w) - targets_val) ** 2)),
+        }
+    record = {
+        "trainer": "Levenberg–Marquardt on the free-run error of truncated windows (multiple shooting, "
+        "initial outputs from the data)",
+        "horizon_frames": horizon,
+        "windows": {"train": len(train_w), "val": len(val_w)},
+        "epochs": result.epochs,
+        "stop_reason": result.stop_reason,
+        "window_mse_trainer_units": {"before": before, "after": after},
     }
+    # the per-row MSE is the series-parallel fit's; the refinement is measured by its windows and in free run
+    refined = Fitted(net, result, {}, fitted.hidden, fitted.activation, record, fitted.structure, fitted.seed)
+    return refined, record

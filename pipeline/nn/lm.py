@@ -16,7 +16,9 @@ What it does, per epoch:
 - μ divided by `mu_dec` (× 0.1) after a step that lowers the training MSE, multiplied by `mu_inc` (× 10)
   and the step retried after one that does not;
 - trainlm's stopping rules: `epochs`, `goal` (training MSE), `min_grad` (norm of the MSE's gradient,
-  2·Jᵀe/N), `mu_max`, `max_fail` successive epochs without a new best validation MSE, and `time_s`;
+  2·Jᵀe/N), `mu_max`, `max_fail` successive epochs without a new best validation MSE;
+- `time_s` is a safety net, never a stopping rule: a fit that reaches it raises `FitTimeLimitError` with its
+  reason (a result decided by the wall clock would depend on the machine's load, so none is returned);
 - on stopping, the weights of the best validation epoch are restored (trainlm returns that network).
 
 Everything runs in float64 on the CPU; with torch's deterministic algorithms the same seed gives the same
@@ -31,6 +33,12 @@ from dataclasses import dataclass, field
 
 import torch
 from torch.func import functional_call, jacrev, vmap
+
+from pipeline.errors import FlexidError
+
+
+class FitTimeLimitError(FlexidError):
+    """Levenberg–Marquardt ran past `lm.time_s`: the fit failed (no clock-decided weights are returned)."""
 
 
 @dataclass(frozen=True)
@@ -107,8 +115,12 @@ class _Problem:
             xs, ys = self.x[start : start + self.chunk], self.y[start : start + self.chunk]
             with torch.no_grad():
                 e = (functional_call(self.model, params, (xs,)) - ys).reshape(-1)
-            jac = self._jac(params, xs)  # name -> (rows, outputs, *shape)
-            j = torch.cat([jac[name].reshape(len(xs) * ys.shape[1], -1) for name in params], dim=1)
+            closed = self.model.jacobian(params, xs) if hasattr(self.model, "jacobian") else None
+            if closed is not None:  # the model's closed form (models.StructuredCore), same layout
+                jac, j = None, closed.reshape(len(xs) * ys.shape[1], -1)
+            else:
+                jac = self._jac(params, xs)  # name -> (rows, outputs, *shape)
+                j = torch.cat([jac[name].reshape(len(xs) * ys.shape[1], -1) for name in params], dim=1)
             # the blocks are copied into j: free them before the products, and j before the next chunk's
             # Jacobian is built (else three chunks' worth are alive at once; the arithmetic is unchanged)
             del jac
@@ -138,8 +150,14 @@ def train(
     config: LMConfig = LMConfig(),
     test_xy: tuple[torch.Tensor, torch.Tensor] | None = None,
     progress=None,
+    penalty: torch.Tensor | None = None,
 ) -> LMResult:
-    """Train `model` in place; returns why it stopped, the epochs run and the per-epoch history (MSE)."""
+    """Train `model` in place; returns why it stopped, the epochs run and the per-epoch history (MSE).
+
+    `penalty` (one λ ≥ 0 per parameter, in `named_parameters` order): minimise MSE + Σ λᵢ wᵢ² instead of the
+    MSE (Tikhonov regularisation; Sjöberg and Ljung 1995, "Overtraining, regularization and searching for
+    a minimum", Int. J. Control 62). The damped system gains N·diag(λ) and the gradient N·λ⊙w (N residuals);
+    the recorded training history stays the MSE, the steps and `goal` use the penalised objective."""
     problem = _Problem(model, *train_xy, config.chunk_rows)
     val = _Problem(model, *val_xy, config.chunk_rows) if val_xy is not None and len(val_xy[0]) else None
     test = _Problem(model, *test_xy, config.chunk_rows) if test_xy is not None and len(test_xy[0]) else None
@@ -148,12 +166,19 @@ def train(
     mu = config.mu
     history: dict[str, list[float]] = {"train": [], "val": [], "test": [], "mu": [], "gradient": []}
     start = time.perf_counter()
+    n = problem.n_residuals
+    lam = torch.zeros_like(w) if penalty is None else penalty.to(w.dtype)
+
+    def penalised(jtj, jte, sse, w):
+        """The normal equations and objective of MSE + Σλw² (unchanged where λ = 0)."""
+        return jtj + torch.diag(n * lam), jte + n * lam * w, sse / n + float(torch.sum(lam * w * w))
+
     jtj, jte, sse = problem.normal_equations(like)
-    perf = sse / problem.n_residuals
+    jtj, jte, perf = penalised(jtj, jte, sse, w)
     best_w, best_val, best_epoch, fails = w.clone(), math.inf, 0, 0
 
-    def record(epoch_perf: float, params) -> float:
-        history["train"].append(epoch_perf)
+    def record(epoch_mse: float, params) -> float:
+        history["train"].append(epoch_mse)
         v = val.sse(params) / val.n_residuals if val is not None else math.nan
         history["val"].append(v)
         history["test"].append(test.sse(params) / test.n_residuals if test is not None else math.nan)
@@ -161,7 +186,7 @@ def train(
         history["gradient"].append(float(torch.linalg.norm(2 * jte / problem.n_residuals)))
         return v
 
-    val_perf = record(perf, like)
+    val_perf = record(sse / n, like)
     if val is not None:
         best_val = val_perf
     reason, epoch = "maximum epochs reached", 0
@@ -173,13 +198,17 @@ def train(
         if gradient < config.min_grad:
             reason = "minimum gradient reached"
             break
-        if time.perf_counter() - start > config.time_s:
-            reason = "time limit reached"
-            break
+        elapsed = time.perf_counter() - start
+        if elapsed > config.time_s:
+            raise FitTimeLimitError(
+                f"Levenberg–Marquardt stopped at epoch {epoch} after {elapsed:.1f} s, past fit.lm.time_s = "
+                f"{config.time_s:g} s (a safety net: a fit cut by the clock would depend on the machine's load). "
+                "Raise fit.lm.time_s, or lower fit.lm.epochs or the model's size."
+            )
         stepped = False
         while mu <= config.mu_max:
             candidate = w + _solve(jtj, jte, mu)
-            candidate_perf = problem.sse(_unflat(candidate, like)) / problem.n_residuals
+            candidate_perf = problem.sse(_unflat(candidate, like)) / n + float(torch.sum(lam * candidate**2))
             if candidate_perf < perf:
                 w, perf, mu, stepped = candidate, candidate_perf, mu * config.mu_dec, True
                 break
@@ -190,8 +219,8 @@ def train(
             break
         params = _unflat(w, like)
         jtj, jte, sse = problem.normal_equations(params)
-        perf = sse / problem.n_residuals
-        val_perf = record(perf, params)
+        jtj, jte, perf = penalised(jtj, jte, sse, w)
+        val_perf = record(sse / n, params)
         if progress is not None:
             progress(epoch, perf, val_perf)
         if val is None or val_perf < best_val:

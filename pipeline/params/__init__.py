@@ -30,6 +30,7 @@ from pipeline.params.fit import (
     LMParams,
     ModelSpecParams,
     NetworkParams,
+    SearchParams,
     SignalParams,
 )
 from pipeline.params.fit_delay import FitDelayParams
@@ -96,6 +97,7 @@ __all__ = [
     "Regime",
     "RigGeometryParams",
     "RigParams",
+    "SearchParams",
     "SensorParams",
     "SignalParams",
     "SimRigParams",

@@ -20,9 +20,10 @@ from pipeline.params.base import (
 
 
 class LMParams(Strict):
-    """trainlm's settings; the defaults are MATLAB's."""
+    """trainlm's settings: MATLAB's defaults but `epochs` (100, to keep the pipeline within minutes) and
+    `time_s` (a safety net that fails the fit, never a stopping rule). Every default equals params.yaml's."""
 
-    epochs: Epochs = 1000
+    epochs: Epochs = 100
     goal: NonNegative = 0.0
     min_grad: NonNegative = 1e-7
     mu: Positive = 1e-3
@@ -30,12 +31,12 @@ class LMParams(Strict):
     mu_inc: Annotated[float, Field(gt=1)] = 10.0
     mu_max: Positive = 1e10
     max_fail: Annotated[int, Field(ge=1, le=100000)] = 6
-    time_s: Annotated[float, Field(gt=0, le=86400)] = 120.0
+    time_s: Annotated[float, Field(gt=0, le=86400)] = 3600.0
     chunk_rows: Annotated[int, Field(ge=1, le=10**6)] = 4096
 
 
 class NetworkParams(Strict):
-    hidden: Annotated[list[Annotated[int, Field(ge=1, le=1024)]], Field(min_length=1, max_length=20)] = [20]
+    hidden: Annotated[list[Annotated[int, Field(ge=1, le=1024)]], Field(min_length=1, max_length=20)] = [10]
     activation: Literal["logsig", "tansig"] = "logsig"
 
     def weights(self, n_in: int, n_out: int) -> int:
@@ -66,13 +67,45 @@ class SignalParams(Strict):
 
 
 class FreeRunParams(Strict):
-    """Training on the simulation error: Adam over windows of `horizon_frames` in which the network is fed
-    its own past outputs, started from the series-parallel (LM) solution; validation-stopped."""
+    """Training on the simulation error (models with `training: free_run`): Levenberg–Marquardt on the
+    free-run error over non-overlapping windows of `horizon_frames` frames, each started from the measured
+    outputs (multiple shooting), from the series-parallel solution, stopped after `max_fail` epochs without a
+    new best validation-window error (at most `epochs`); kept only where its validation free-run error is
+    below the series-parallel fit's (`pipeline.evaluation.selection`). The other trainer settings are `lm`'s."""
 
     horizon_frames: Annotated[int, Field(ge=2, le=10000)] = 50
-    epochs: Annotated[int, Field(ge=1)] = 100
-    lr: Positive = 1e-3
-    max_fail: Annotated[int, Field(ge=1)] = 10
+    epochs: Epochs = 100
+    max_fail: Annotated[int, Field(ge=1, le=100000)] = 10
+
+
+Structure = Literal["linear", "network", "linear+network"]
+
+
+class SearchParams(Strict):
+    """The structure search every model's fit runs on its split's validation rows
+    (`pipeline.evaluation.selection`): each structure × each hidden-layer list, `initialisations` seeds each
+    (params seed + 0, 1, ...; a linear structure has one solution, fitted once) × each `regularisation`
+    λ. The candidate with the
+    lowest validation error (free run; one-step where the model has no output taps) is the reported and
+    exported model. `structures: []` fits only each model's own `structure`; `hidden: []` only
+    `network.hidden`."""
+
+    structures: Annotated[list[Structure], Field(max_length=3)] = ["linear", "network", "linear+network"]
+    hidden: Annotated[
+        list[Annotated[list[Annotated[int, Field(ge=1, le=1024)]], Field(min_length=1, max_length=20)]],
+        Field(max_length=10),
+    ] = [[10]]
+    initialisations: Annotated[int, Field(ge=1, le=20)] = 3
+    # λ of MSE + λ‖w_N‖² on the network term's weights (trainer units): without a price on N it absorbs
+    # the linear trend that L should carry (and extrapolate); each value is a candidate
+    regularisation: Annotated[list[NonNegative], Field(min_length=1, max_length=10)] = [1.0e-6]
+
+    @field_validator("structures")
+    @classmethod
+    def _distinct(cls, structures: list[str]) -> list[str]:
+        if len(set(structures)) != len(structures):
+            raise ValueError(f"structures must be distinct, got {structures}")
+        return structures
 
 
 class ModelSpecParams(Strict):
@@ -87,6 +120,9 @@ class ModelSpecParams(Strict):
     input_taps: Annotated[list[Tap], Field(min_length=1)] = [0]
     output_taps: list[Annotated[int, Field(ge=1, le=1000)]] = []
     training: Literal["series_parallel", "free_run"] = "series_parallel"  # free_run: also tune on it
+    # y = y0 + L'phi + N(phi) (linear+network), the linear term alone, or the network alone; fit.search's
+    # structures (when it lists any) are searched instead
+    structure: Structure = "linear+network"
 
     @field_validator("input_taps", "output_taps")
     @classmethod
@@ -139,17 +175,18 @@ class FitParams(Strict):
     network: NetworkParams = NetworkParams()
     lm: LMParams = LMParams()
     free_run: FreeRunParams = FreeRunParams()
+    search: SearchParams = SearchParams()
     # the split of the exported models: auto = by episode where there are >= 3 episodes, else contiguous
     # blocks per episode separated by a gap of the model's memory. The frame-random split leaks
     # neighbouring frames and is only ever a labelled comparison (compare_random_split), never exported.
     split: Literal["auto", "episode", "blocks"] = "auto"
     fractions: Annotated[list[float], Field(min_length=3, max_length=3)] = [0.7, 0.15, 0.15]
     loeo: bool = True  # leave-one-episode-out headline: mean and 95 % interval over folds
-    loeo_max_folds: Annotated[int, Field(ge=2, le=1000)] = 100
+    loeo_max_folds: Annotated[int, Field(ge=2, le=1000)] = 5
     compare_unaligned: bool = True  # also fit on the unaligned dataset, to show what alignment buys
     compare_static: bool = False  # also fit without taps (the seed's static map), paired per fold
     compare_seed_network: bool = False  # also fit the seed's ten-layer network, epoch-capped
-    compare_random_split: bool = False  # also the frame-random split, labelled as leaking
+    compare_random_split: bool = True  # also the frame-random split, labelled as leaking
     # an epoch cap, not a time cap: a fit stopped by the clock is not reproducible
     seed_network_epochs: Epochs = 60
     anchors: AnchorParams = AnchorParams()
@@ -168,17 +205,25 @@ class FitParams(Strict):
     def _bounded(self) -> FitParams:
         # Levenberg–Marquardt holds JᵀJ, weights × weights float64: bound it before any work. A signal
         # without named channels counts as one channel here (a lower estimate); `fit` checks the real size.
-        network, _ = self.effective()
-        for model in self.models:
-            n_in = sum(len(s.channels or [0]) for s in model.inputs) * len(model.input_taps)
-            n_out = sum(len(s.channels or [0]) for s in model.outputs)
-            weights = network.weights(n_in + n_out * len(model.output_taps), n_out)
-            if weights > MAX_LM_WEIGHTS:
-                raise ValueError(
-                    f"model {model.name!r}: hidden {network.hidden} with {len(model.input_taps)} input and "
-                    f"{len(model.output_taps)} output taps is at least {weights:,d} weights: {lm_cost(weights)}"
-                )
+        for network in self.candidate_networks():
+            for model in self.models:
+                n_in = sum(len(s.channels or [0]) for s in model.inputs) * len(model.input_taps)
+                n_out = sum(len(s.channels or [0]) for s in model.outputs)
+                weights = network.weights(n_in + n_out * len(model.output_taps), n_out)
+                if weights > MAX_LM_WEIGHTS:
+                    raise ValueError(
+                        f"model {model.name!r}: hidden {network.hidden} with {len(model.input_taps)} input and "
+                        f"{len(model.output_taps)} output taps is at least {weights:,d} weights: {lm_cost(weights)}"
+                    )
         return self
+
+    def candidate_networks(self) -> list[NetworkParams]:
+        """The networks the structure search fits: `search.hidden`'s lists (the seed preset: its own
+        ten-layer network only), or `network` where the search lists none."""
+        network, _ = self.effective()
+        if self.preset == "seed" or not self.search.hidden:
+            return [network]
+        return [network.model_copy(update={"hidden": list(h)}) for h in self.search.hidden]
 
     def effective(self) -> tuple[NetworkParams, LMParams]:
         if self.preset == "default":

@@ -51,11 +51,7 @@ class FitDelayParams(Strict):
     rls_orders: Annotated[list[Annotated[int, Field(ge=1, le=20)]], Field(min_length=1)] = [1, 3]
     rls_forgettings: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [0.99, 0.999]
     bound_miss_rate: Annotated[float, Field(gt=0, lt=0.5)] = 0.05  # the upper bound's target: 95 % coverage
-    aci_gammas: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [
-        0.001,
-        0.005,
-        0.02,
-    ]
+    aci_gammas: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [0.005, 0.02]
     aci_window_s: Annotated[float, Field(gt=0, le=3600)] = 30.0  # the scores the quantile is taken over
     bootstrap: Annotated[int, Field(ge=10, le=100000)] = 400
 

@@ -217,3 +217,96 @@ def load_params(path: Path | str = "params.yaml") -> Params:
     """Read and validate params.yaml (or an overlay of it); raises ParamsError naming the file and every
     bad key path."""
     return parse_params(load_raw(path), str(path))
+
+
+# ---- the one set of defaults ---------------------------------------------------------------------------
+
+
+def _section_model(annotation) -> type | None:
+    """The params model class an annotation holds (X, or X | None), else None."""
+    import typing
+
+    from pydantic import BaseModel
+
+    for candidate in (annotation, *typing.get_args(annotation)):
+        if isinstance(candidate, type) and issubclass(candidate, BaseModel):
+            return candidate
+    return None
+
+
+def _plain(value: object) -> object:
+    from pydantic import BaseModel
+
+    if isinstance(value, BaseModel):
+        return value.model_dump(mode="json")
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def default_rows(model: type | None = None, prefix: str = "") -> list[tuple[str, str, str]]:
+    """(key path, default as JSON or '(required)', type) for every key of the schema, sections expanded.
+    These are the values a key takes when a file leaves it out; tests/test_defaults.py checks that each
+    equals params.yaml's, so writing a key with params.yaml's value and leaving it out are the same."""
+    import json
+
+    from pydantic_core import PydanticUndefined
+
+    model = model or Params
+    rows = []
+    for name, info in model.model_fields.items():
+        key = f"{prefix}{name}"
+        section = _section_model(info.annotation)
+        default = (
+            info.get_default(call_default_factory=True)
+            if info.default is not PydanticUndefined or info.default_factory
+            else PydanticUndefined
+        )
+        if section is not None and (
+            default is None or default is PydanticUndefined or _section_model(type(default))
+        ):
+            rows.extend(default_rows(section, key + "."))
+            continue
+        shown = (
+            "(required)" if default is PydanticUndefined else json.dumps(_plain(default), ensure_ascii=False)
+        )
+        kind = getattr(info.annotation, "__name__", None) or str(info.annotation).replace("typing.", "")
+        rows.append((key, shown, kind))
+    return rows
+
+
+def defaults_table() -> list[str]:
+    """`flexid params --defaults`: every key's default (params.yaml's), one line each."""
+    rows = default_rows()
+    width = max(len(key) for key, _, _ in rows)
+    return [f"{key:<{width}}  {shown}" for key, shown, _ in rows]
+
+
+_REQUIRED = object()
+
+
+def describe(params_path: Path, defaults: bool = False) -> list[str]:
+    """`flexid params`: the defaults table (`--defaults`), or the keys where a parameter file (validated
+    first) differs from the defaults, with both values."""
+    if defaults:
+        return defaults_table()
+    params = load_params(params_path)
+    lines = [f"{params_path}: valid; keys that differ from the defaults (flexid params --defaults):"]
+
+    def walk(value, default, key: str) -> None:
+        from pydantic import BaseModel
+
+        if default is _REQUIRED:  # a key without a default: the file must give it
+            return
+        if isinstance(value, BaseModel) and isinstance(default, BaseModel) and type(value) is type(default):
+            for name in type(value).model_fields:
+                walk(
+                    getattr(value, name), getattr(default, name, _REQUIRED), f"{key}.{name}" if key else name
+                )
+        elif isinstance(value, BaseModel) and default is None:
+            walk(value, type(value).model_construct(), key)
+        elif _plain(value) != _plain(default):
+            lines.append(f"  {key}: {_plain(value)!r} (default {_plain(default)!r})")
+
+    walk(params, Params.model_construct(), "")
+    return lines

@@ -59,9 +59,9 @@ class CircleParams(Strict):
 class ExcitationParams(Strict):
     """Identification episodes: joint motions around the circle's centre pose."""
 
-    count: Annotated[int, Field(ge=0, le=100)] = 2
+    count: Annotated[int, Field(ge=0, le=100)] = 9
     kind: Literal["smooth_random", "multisine"] = "smooth_random"
-    duration_s: Duration = 20.0
+    duration_s: Duration = 10.0
     bandwidth_hz: Annotated[float, Field(gt=0, le=100)] = 1.0
     amplitude_rad: PerJoint = [0.3, 0.2, 0.3]
     settle_s: Settle = 1.0

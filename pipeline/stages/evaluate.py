@@ -62,8 +62,8 @@ def evaluate(model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "al
     test = split.parts[2]
     variant = protocol.Variant("network", model_spec, all_episodes, rows, None, None)
     entry = protocol.score_saved(net, config.get("baselines"), variant, split)
-    low = net.x_scaler.low.numpy()
-    extrapolation = scoring.out_of_range(low, low + net.x_scaler.span.numpy(), rows.x[test])
+    low, high = (bound.numpy() for bound in net.training_range())
+    extrapolation = scoring.out_of_range(low, high, rows.x[test])
     if extrapolation["rows_outside"]:
         log.warning(
             "%s on %s: %d of %d rows have inputs outside the training range (%d of %d regressors): the "

@@ -45,6 +45,8 @@ def model_config(
         "architecture": {
             "type": "mlp",
             "structure": spec.structure,
+            # y = y0 + L'phi + N(phi): which terms the validation search chose (pipeline.nn.models)
+            "terms": fitted.structure,
             "hidden": fitted.hidden,
             "activation": fitted.activation,
             "output": "linear",
@@ -57,12 +59,13 @@ def model_config(
             "taps": spec.input_taps,
             "output_taps": spec.output_taps,
             "regressors": spec.regressor_names(),
-            "n_inputs": int(fitted.net.x_scaler.low.numel()),
-            "n_outputs": int(fitted.net.y_scaler.low.numel()),
+            "n_inputs": spec.n_regressors,
+            "n_outputs": len(spec.outputs),
         },
         "regressor_layout": "one row = [u(t-k) for k in taps] + [y(t-k) for k in output_taps], each block all "
         "input (output) columns in order; the module maps a raw row to raw outputs y(t)",
-        "scaling": "inputs and outputs mapped to [-1, 1] by the training rows' min/max (buffers x_scaler, y_scaler)",
+        "scaling": "regressors and outputs standardised by the training rows' mean and std (buffers x_scaler, "
+        "y_scaler); x_low/x_high: the training rows' range",
         "units": {
             "inputs": {c.feature: c.unit for c in spec.inputs},
             "outputs": {c.feature: c.unit for c in spec.outputs},
@@ -78,6 +81,7 @@ def model_config(
         "network_params": network.model_dump(),
         "split": {**split.describe(), "fractions": fit.fractions, "seed": params.seed},
         "stop_reason": fitted.result.stop_reason,
+        "selection": {k: v for k, v in (fitted.selection or {}).items() if k != "table"},
         # the baselines trained on the same rows, so that `flexid evaluate` can show them beside the model
         "baselines": {
             "linear_theta": baselines.linear_theta(main.rows, split).tolist(),
