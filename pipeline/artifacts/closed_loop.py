@@ -79,6 +79,11 @@ def feedforward_commands(
             f"closed loop: the inverse model reads {inputs}; the feedforward run supports a model of the desired "
             f"tip ({TIP!r}) only (a model that reads measured signals needs the simulator stepped in the loop)"
         )
+    if any(d.get("regressor", True) for d in arch.get("derived", [])) or not arch.get("raw_inputs", True):
+        raise FlexidError(
+            "closed loop: the inverse model reads derived regressors (architecture.derived); the feedforward "
+            "run builds rows of raw desired-tip taps only"
+        )
     if arch.get("output_taps"):
         raise FlexidError(
             "closed loop: the inverse model reads its own past outputs (output taps "

@@ -172,6 +172,10 @@ def feedforward(folder: Path, name: str) -> Exportable:
             "note": "the training rows' min/max; outside it the network extrapolates",
         },
     }
+    if arch.get("derived"):
+        # derived regressors (filtered derivatives, kinematics): the runtime builds those columns of a row
+        # as pipeline.nn.features does (architecture.derived says how); the module takes the whole row
+        assumptions["derived_regressors"] = list(arch["derived"])
     if is_inverse(config):
         tip = config.get("delays_s", {}).get(TIP)
         assumptions["lead_s"] = tip

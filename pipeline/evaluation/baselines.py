@@ -58,14 +58,18 @@ def linear(rows: Rows, split: Split) -> scoring.Predictor:
 
 def trivial_rule(spec: Spec, mean: np.ndarray) -> tuple[str, scoring.Predictor]:
     """The trivial predictor of `trivial`, with the training mean given (a saved model carries it)."""
-    n_in = len(spec.inputs) * len(spec.input_taps)
+    width = len(spec.regressor_columns)  # u's columns: raw inputs, then derived regressors
+    n_in = width * len(spec.input_taps)
     if 1 in spec.output_taps:
         offset = n_in + spec.output_taps.index(1) * len(spec.outputs)
         return "last output y(t-1)", lambda x: x[:, offset : offset + len(spec.outputs)]
-    if spec.identity_baseline():
+    identity = spec.identity_columns()
+    if identity is not None:
+        label, columns = identity
         k = spec.input_taps.index(min(spec.input_taps))
-        cols = slice(k * len(spec.inputs), (k + 1) * len(spec.inputs))
-        return f"output = input u(t-{min(spec.input_taps)})", lambda x: x[:, cols]
+        cols = [k * width + j for j in columns]
+        what = "input u" if label == "input" else f"derived {label}"  # derived: e.g. rigid FK(command)
+        return f"output = {what}(t-{min(spec.input_taps)})", lambda x: x[:, cols]
     return "training mean", lambda x: np.broadcast_to(mean, (len(x), len(mean))).copy()
 
 

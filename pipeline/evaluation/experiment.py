@@ -50,7 +50,7 @@ def comparison_variants(
                 "unaligned", u_spec, specs.episodes_for(u_spec, unaligned.episodes), None, network, lm_params
             )
         )
-    static = specs.Spec(spec.name, spec.inputs, spec.outputs, [0], [], "series_parallel", spec.features)
+    static = spec.with_taps([0], [])
     if fit.compare_static and spec.structure != "static map":
         variants.append(Variant("static_map", static, variants[0].episodes, None, network, lm_params))
     if fit.compare_seed_network and fit.preset == "default":

@@ -36,4 +36,6 @@ def load_dataset(root: Path, wanted: list[str]) -> Dataset:
     names = [k for k in dataset.features if k in wanted or k in {f"{w}_valid" for w in wanted}]
     cols = reader.columns(dataset, names)
     episodes = [{k: v[part] for k, v in cols.items()} for part in reader.episode_slices(dataset)]
-    return Dataset(Path(root), episodes, dict(dataset.features), reader.provenance(root))
+    provenance = reader.provenance(root)
+    provenance.setdefault("fps", dataset.fps)  # derived regressors (filtered derivatives) need the rate
+    return Dataset(Path(root), episodes, dict(dataset.features), provenance)

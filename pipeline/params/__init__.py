@@ -22,14 +22,18 @@ from pipeline.params.export import (
 )
 from pipeline.params.finetune import FinetuneParams
 from pipeline.params.fit import (
+    DERIVED_OPS,
     SEED_LM,
     SEED_NETWORK,
     AnchorParams,
+    DerivativeFilterParams,
+    DerivedParams,
     FitParams,
     FreeRunParams,
     LMParams,
     ModelSpecParams,
     NetworkParams,
+    RigKinematicsParams,
     SignalParams,
 )
 from pipeline.params.fit_delay import FitDelayParams
@@ -59,6 +63,7 @@ from pipeline.params.simulate import CircleParams, ExcitationParams, SensorParam
 from pipeline.params.teleop import Regime, SyntheticRegime, TeleopParams, TeleopTask, TraceName
 
 __all__ = [
+    "DERIVED_OPS",
     "EPISODE_PLACEHOLDER",
     "MAX_LM_WEIGHTS",
     "MAX_PARAMS_BYTES",
@@ -73,6 +78,8 @@ __all__ = [
     "AnchorParams",
     "BridgeParams",
     "CircleParams",
+    "DerivativeFilterParams",
+    "DerivedParams",
     "EncoderParams",
     "EvaluateParams",
     "ExcitationParams",
@@ -95,6 +102,7 @@ __all__ = [
     "RealParams",
     "Regime",
     "RigGeometryParams",
+    "RigKinematicsParams",
     "RigParams",
     "SensorParams",
     "SignalParams",

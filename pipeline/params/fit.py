@@ -65,6 +65,73 @@ class SignalParams(Strict):
     channels: list[str | int] | None = None
 
 
+class DerivativeFilterParams(Strict):
+    """How a derivative is estimated from a sampled channel: a Butterworth low-pass of `order` at
+    `cutoff_hz`, then a difference.
+
+    causal: the filter run forward from rest at the first sample (scipy.signal.lfilter), then a backward
+    difference; the estimate at t reads frames up to t only, so it is what a controller in the loop could
+    compute, and it lags the true derivative by the filter's group delay (about order / (2π cutoff) s at low
+    frequency) plus half a frame (velocity) or one frame (acceleration).
+    zero_phase: the filter forward and backward (scipy.signal.filtfilt), then a central difference; no lag,
+    but it reads future frames, so it serves offline identification only and is refused where the model is
+    simulated on its own outputs (output taps: free-run)."""
+
+    cutoff_hz: Annotated[float, Field(gt=0, le=10000)]
+    order: Annotated[int, Field(ge=1, le=8)] = 2
+    phase: Literal["causal", "zero_phase"] = "causal"
+
+
+class RigKinematicsParams(Strict):
+    """The rigid geometry a kinematic feature uses; filled from params.yaml's `rig` section when left out."""
+
+    link_lengths_m: Annotated[list[Annotated[float, Field(gt=0)]], Field(min_length=2, max_length=2)]
+    shoulder_height_m: Annotated[float, Field(gt=0)]
+
+
+DERIVATIVE_OPS = ("velocity", "acceleration")
+KINEMATIC_OPS = ("forward_kinematics", "inverse_kinematics")
+DERIVED_OPS = (*DERIVATIVE_OPS, "sign", "abs", "product", *KINEMATIC_OPS)
+
+
+class DerivedParams(Strict):
+    """A regressor computed from the model's input channels (or from an earlier derived feature), once per
+    episode, then tapped like a raw channel (`pipeline.nn.features`).
+
+    `of` names its sources: an input feature (every channel the model selects of it), one channel of it
+    (`feature[channel]`, by name or index), or an earlier derived feature by its `name` (`name[k]` for one
+    of its columns). velocity/acceleration: the filtered derivative of each source channel (`filter`
+    required); sign/abs: of each source channel (Coulomb friction: sign of a velocity); product: of two
+    sources, channel by channel (or one channel times each of the other); forward_kinematics: the rig's
+    rigid tip position (m) of three joint angles; inverse_kinematics: the rigid joint angles (rad) of a tip
+    position. `regressor: false` keeps a feature as a source only (say, a velocity only its sign uses)."""
+
+    name: Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")]
+    op: Literal[DERIVED_OPS]
+    of: Annotated[list[Annotated[str, Field(min_length=1)]], Field(min_length=1, max_length=2)]
+    filter: DerivativeFilterParams | None = None
+    rig: RigKinematicsParams | None = None
+    regressor: bool = True
+
+    @model_validator(mode="after")
+    def _consistent(self) -> DerivedParams:
+        sources = 2 if self.op == "product" else 1
+        if len(self.of) != sources:
+            raise ValueError(
+                f"derived {self.name!r}: {self.op} takes {sources} source(s) in `of`, got {self.of}"
+            )
+        if self.op in DERIVATIVE_OPS and self.filter is None:
+            raise ValueError(
+                f"derived {self.name!r}: {self.op} needs `filter` (cutoff_hz, order, phase: causal or "
+                "zero_phase): a raw difference of a measured signal amplifies its noise"
+            )
+        if self.op not in DERIVATIVE_OPS and self.filter is not None:
+            raise ValueError(f"derived {self.name!r}: `filter` applies to velocity and acceleration only")
+        if self.op not in KINEMATIC_OPS and self.rig is not None:
+            raise ValueError(f"derived {self.name!r}: `rig` applies to forward/inverse_kinematics only")
+        return self
+
+
 class FreeRunParams(Strict):
     """Training on the simulation error: Adam over windows of `horizon_frames` in which the network is fed
     its own past outputs, started from the series-parallel (LM) solution; validation-stopped."""
@@ -79,7 +146,14 @@ class ModelSpecParams(Strict):
     """A model by feature names: y(t) = f(u(t − k) for k in input_taps, y(t − k) for k in output_taps).
 
     No output taps and input taps [0]: the static map; more input taps: a time-delay network (FIR-like);
-    output taps: NARX. Forward and inverse models are two such specifications."""
+    output taps: NARX. Forward and inverse models are two such specifications.
+
+    u holds the raw input channels (unless `raw_inputs: false`) and then the `derived` features' columns
+    (filtered derivatives, sign, abs, products, rigid kinematics), every one tapped alike.
+    `per_output`: joint (one model of every output), separate (one model per output channel, each on all
+    regressors) or axis (output channel j from channel j of every input feature only: a multi-axis
+    recording fitted axis by axis, so near-collinear axes are never mixed); `pipeline.nn.spec.expand`
+    turns separate/axis into one model per channel, named `<name>.<channel>`."""
 
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+$")]
     inputs: Annotated[list[SignalParams], Field(min_length=1)]
@@ -87,6 +161,9 @@ class ModelSpecParams(Strict):
     input_taps: Annotated[list[Tap], Field(min_length=1)] = [0]
     output_taps: list[Annotated[int, Field(ge=1, le=1000)]] = []
     training: Literal["series_parallel", "free_run"] = "series_parallel"  # free_run: also tune on it
+    derived: Annotated[list[DerivedParams], Field(max_length=64)] = []
+    raw_inputs: bool = True  # false: the raw input channels are sources of `derived` only, not regressors
+    per_output: Literal["joint", "separate", "axis"] = "joint"
 
     @field_validator("input_taps", "output_taps")
     @classmethod
@@ -99,6 +176,42 @@ class ModelSpecParams(Strict):
     def _free_run_needs_feedback(self) -> ModelSpecParams:
         if self.training == "free_run" and not self.output_taps:
             raise ValueError(f"model {self.name!r}: training free_run needs output_taps (a NARX)")
+        return self
+
+    @model_validator(mode="after")
+    def _derived_sources(self) -> ModelSpecParams:
+        """Sources name input features or earlier derived features, never an output: a feature computed
+        once from the recording would read the measured output, at t (a leak) and in free-run (where the
+        simulated output should stand); past outputs enter through output_taps."""
+        inputs = {s.feature for s in self.inputs}
+        outputs = {s.feature for s in self.outputs}
+        seen: list[str] = []
+        for d in self.derived:
+            if d.name in seen or d.name in inputs:
+                raise ValueError(f"model {self.name!r}: derived name {d.name!r} is used twice")
+            for ref in d.of:
+                base = ref.split("[", 1)[0]
+                if base in outputs and base not in seen:
+                    raise ValueError(
+                        f"model {self.name!r}: derived {d.name!r} reads the output feature {base!r}; derived "
+                        "features are computed from the recorded channels, so one of an output would read the "
+                        "measured output where free-run must use the simulated one (use output_taps)"
+                    )
+                if base not in inputs and base not in seen:
+                    raise ValueError(
+                        f"model {self.name!r}: derived {d.name!r} reads {ref!r}, which is neither an input "
+                        f"feature {sorted(inputs)} nor an earlier derived feature {seen}"
+                    )
+            if d.filter is not None and d.filter.phase == "zero_phase" and self.output_taps:
+                raise ValueError(
+                    f"model {self.name!r}: derived {d.name!r} is zero-phase (it reads future frames); a NARX "
+                    "is simulated on its own outputs in free-run, frame by frame: use phase causal"
+                )
+            seen.append(d.name)
+        if not self.raw_inputs and not any(d.regressor for d in self.derived):
+            raise ValueError(
+                f"model {self.name!r}: raw_inputs false leaves no regressor: add a derived feature"
+            )
         return self
 
 

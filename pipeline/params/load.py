@@ -4,14 +4,38 @@ and every error a ParamsError naming the file and the key path."""
 from __future__ import annotations
 
 import re
+import typing
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import yaml
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from pipeline.errors import ParamsError
 from pipeline.params.schema import Params
+
+
+def _models_in(annotation: Any) -> list[type[BaseModel]]:
+    """The schema classes a field's type holds (through Optional, unions, Annotated, lists and dicts)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    out: list[type[BaseModel]] = []
+    for arg in typing.get_args(annotation):
+        out += _models_in(arg)
+    return out
+
+
+def valid_keys(loc: tuple) -> list[str]:
+    """The keys the schema allows where an unknown key at `loc` (its parents' path) was found."""
+    models: list[type[BaseModel]] = [Params]
+    for part in loc:
+        if isinstance(part, int):
+            continue  # a list element: the same classes (their lists' element types are in _models_in)
+        fields = [m.model_fields[part] for m in models if part in m.model_fields]
+        if fields:
+            models = [m for f in fields for m in _models_in(f.annotation)]
+        # else a dict's free key (a stream's name): the classes of its values stand
+    return sorted({key for m in models for key in m.model_fields})
 
 
 def _format_errors(source: str, error: ValidationError) -> str:
@@ -21,6 +45,9 @@ def _format_errors(source: str, error: ValidationError) -> str:
         message = item["msg"]
         if item["type"] == "extra_forbidden":
             message = "unknown key (check its spelling and section)"
+            keys = valid_keys(tuple(item["loc"][:-1]))
+            if keys:
+                message += f"; valid keys here: {', '.join(keys)}"
         got = item.get("input")
         if isinstance(got, dict):  # a whole section: its key path says which; the error says what is wrong
             lines.append(f"  {path}: {message}")

@@ -13,7 +13,7 @@ from pipeline.params.base import Strict
 from pipeline.params.evaluate import EvaluateParams
 from pipeline.params.export import ExportParams
 from pipeline.params.finetune import FinetuneParams
-from pipeline.params.fit import FitParams
+from pipeline.params.fit import KINEMATIC_OPS, FitParams, RigKinematicsParams
 from pipeline.params.fit_delay import FitDelayParams
 from pipeline.params.ingest import IngestParams
 from pipeline.params.real import RealParams
@@ -42,6 +42,33 @@ class Params(Strict):
         if trace and (self.fit_delay is None or not self.fit_delay.test_traces):
             raise ValueError("finetune's trace regime replays fit_delay.test_traces: give at least one")
         return self
+
+    @model_validator(mode="after")
+    def _rig_for_kinematic_features(self) -> Params:
+        """A kinematic feature (fit.models[*].derived[*] forward/inverse_kinematics) without its own `rig`
+        takes the geometry of params.yaml's `rig` section: the kinematics align and export already use."""
+        if self.fit is None:
+            return self
+        models, changed = [], False
+        for i, model in enumerate(self.fit.models):
+            derived = []
+            for j, d in enumerate(model.derived):
+                if d.op in KINEMATIC_OPS and d.rig is None:
+                    if self.rig is None:
+                        raise ValueError(
+                            f"fit.models.{i}.derived.{j} ({d.name!r}): {d.op} needs the rig section "
+                            "(shoulder_height_m, links) or its own `rig` (link_lengths_m, shoulder_height_m)"
+                        )
+                    geometry = RigKinematicsParams(
+                        link_lengths_m=[link.length_m for link in self.rig.links],
+                        shoulder_height_m=self.rig.shoulder_height_m,
+                    )
+                    d, changed = d.model_copy(update={"rig": geometry}), True
+                derived.append(d)
+            models.append(model.model_copy(update={"derived": derived}))
+        if not changed:
+            return self
+        return self.model_copy(update={"fit": self.fit.model_copy(update={"models": models})})
 
     @model_validator(mode="after")
     def _rig_for_simulate(self) -> Params:

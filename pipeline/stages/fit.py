@@ -59,6 +59,7 @@ def model_config(
             "regressors": spec.regressor_names(),
             "n_inputs": int(fitted.net.x_scaler.low.numel()),
             "n_outputs": int(fitted.net.y_scaler.low.numel()),
+            **spec.architecture(),  # derived regressors, raw_inputs, fps: what from_config rebuilds rows from
         },
         "regressor_layout": "one row = [u(t-k) for k in taps] + [y(t-k) for k in output_taps], each block all "
         "input (output) columns in order; the module maps a raw row to raw outputs y(t)",
@@ -112,7 +113,8 @@ def run(
     }
     exported = {}
     configs = {}
-    for model in fit.models:
+    # per_output separate/axis: one model per output channel (pipeline.nn.spec.expand), each fitted alone
+    for model in [m for declared in fit.models for m in specs.expand(declared, aligned.features)]:
         entry, (fitted, main, split) = experiment.run_model(
             model, aligned, unaligned, fit, params.seed, workers
         )

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from pipeline.errors import ParamsError
 from pipeline.params import Params, load_raw, parse_params
+from pipeline.params.load import valid_keys
 
 PARAMS_NAME = "params.yaml"  # each trial's own parameter file, named as the stage commands read it
 
@@ -64,9 +65,12 @@ def _composition_error(base: Path, overrides: list[str], error: BaseException) -
     unknown = re.search(r"Could not override '([^']+)'", text)
     if unknown:
         key = unknown.group(1)
+        parent = tuple(int(p) if p.isdigit() else p for p in key.split(".")[:-1])
+        keys = valid_keys(parent)
         return ParamsError(
             f"-S {key}=...: unknown key {key!r}: {base} has no such parameter (check its spelling and "
             "section; a list item is `section.list.N.key`)"
+            + (f"; valid keys here: {', '.join(keys)}" if keys else "")
         )
     missing = re.search(r"Could not (?:delete|append to) (?:from config\. )?'?([^'\s]+)", text)
     if missing:
