@@ -58,7 +58,7 @@ def test_units_come_from_the_metadata_then_the_convention_and_channels_by_name_o
     assert [(c.name, c.unit) for c in spec.inputs] == [("joint3", "deg"), ("joint1", "deg")]
     assert spec.inputs[0].unit_source == "meta/flexid.json"
     assert [(c.name, c.unit) for c in spec.outputs] == [("a1", "rad"), ("a2", "rad"), ("z", "m")]
-    assert spec.outputs[2].unit_source.startswith("DESIGN.md")
+    assert spec.outputs[2].unit_source.startswith("flexid feature convention")
     assert spec.structure == "static map" and spec.memory == 0
     with pytest.raises(FlexidError, match="no channel named 'q'"):
         specs.resolve(

@@ -126,10 +126,15 @@ def test_a_causal_feature_reads_no_future_frame_and_a_zero_phase_one_does():
         zero, _ = features.derivative(x, degree, 100.0, 8.0, 2, "zero_phase")
         zero_changed, _ = features.derivative(changed, degree, 100.0, 8.0, 2, "zero_phase")
         assert not np.allclose(zero[250:300], zero_changed[250:300])
-    # a derivative of a ramp is its slope (per second), after the filter settles
-    ramp = (np.arange(400) * 0.01 * 3.0)[:, None]  # 3 units/s at 100 frames/s
-    velocity, _ = features.derivative(ramp, 1, 100.0, 8.0, 2, "causal")
-    np.testing.assert_allclose(velocity[100:], 3.0, rtol=1e-6)
+    # the derivatives of a ramp and of a parabola, per second and per second², from the first frame the
+    # feature calls valid (`reach.back`): the filter starts at rest on the first sample, so a signal far from
+    # zero (50 units here) leaves no start-up transient
+    t_s = np.arange(400) / 100.0
+    for phase in ("causal", "zero_phase"):
+        velocity, reach = features.derivative((50 + 3.0 * t_s)[:, None], 1, 100.0, 8.0, 2, phase)
+        np.testing.assert_allclose(velocity[reach.back : 400 - reach.forward], 3.0, rtol=1e-2)
+        acceleration, reach = features.derivative((50 + 2.0 * t_s**2)[:, None], 2, 100.0, 8.0, 2, phase)
+        np.testing.assert_allclose(acceleration[reach.back : 400 - reach.forward], 4.0, rtol=1e-2)
 
 
 def test_a_derived_feature_is_invalid_where_it_reads_an_invalid_frame():

@@ -61,6 +61,15 @@ def check_cutoff(cutoff_hz: float, fps: float, where: str) -> None:
         )
 
 
+def derivative_reach(degree: int, fps: float, cutoff_hz: float, order: int, phase: str) -> Reach:
+    """Frames a filtered derivative reads around its estimate: the filter's settling, and the difference's
+    stencil (backward: `degree` frames before; central: one frame each side)."""
+    settle = settle_frames(order, cutoff_hz, fps)
+    if phase == "causal":
+        return Reach(back=settle + degree)
+    return Reach(back=settle + 1, forward=settle + 1)
+
+
 def derivative(
     x: np.ndarray, degree: int, fps: float, cutoff_hz: float, order: int, phase: str
 ) -> tuple[np.ndarray, Reach]:
@@ -68,7 +77,7 @@ def derivative(
     second, of the Butterworth-filtered signal; and the frames it reads around each estimate."""
     x = np.asarray(x, dtype=np.float64)
     b, a = signal.butter(order, cutoff_hz, fs=fps)
-    settle = settle_frames(order, cutoff_hz, fps)
+    reach = derivative_reach(degree, fps, cutoff_hz, order, phase)
     if phase == "causal":
         # from rest at the first sample: no start-up transient from an implicit zero history
         zi = signal.lfilter_zi(b, a)[:, None] * x[:1]
@@ -78,7 +87,7 @@ def derivative(
             out[1:] = (smooth[1:] - smooth[:-1]) * fps
         else:
             out[2:] = (smooth[2:] - 2 * smooth[1:-1] + smooth[:-2]) * fps**2
-        return out, Reach(back=settle + degree)
+        return out, reach
     if len(x) <= 3 * max(len(a), len(b)):
         raise FlexidError(
             f"a zero-phase filter needs more than {3 * max(len(a), len(b))} frames, got {len(x)}"
@@ -90,7 +99,7 @@ def derivative(
     else:
         out[1:-1] = (smooth[2:] - 2 * smooth[1:-1] + smooth[:-2]) * fps**2
     out[0], out[-1] = out[1], out[-2]
-    return out, Reach(back=settle + 1, forward=settle + 1)
+    return out, reach
 
 
 def product(a: np.ndarray, b: np.ndarray, where: str) -> np.ndarray:

@@ -12,7 +12,7 @@ the anchors, free-run scoring, evaluate, export) sees them the same way. None is
 so free-run needs no recomputation: past outputs enter through output taps alone.
 
 Units come from the dataset's provenance (meta/flexid.json, per stream, where ingest wrote them); where it
-has none, from the feature naming convention of DESIGN.md (action and observation.state in rad,
+has none, from flexid's feature naming convention (`CONVENTION_UNITS`: action and observation.state in rad,
 observation.tip_position in m, ...), and the resolved specification says which source each unit came from.
 """
 
@@ -29,7 +29,7 @@ from pipeline.errors import FlexidError
 from pipeline.nn import features as derive
 from pipeline.params import DerivedParams, ModelSpecParams, SignalParams
 
-# DESIGN.md's data conventions: every feature in SI units, by name
+# flexid's data conventions (the design's contract between stages): every feature in SI units, by name
 CONVENTION_UNITS = {
     "action": "rad",
     "observation.state": "rad",
@@ -309,7 +309,10 @@ def resolve(params: ModelSpecParams, features: dict, provenance: dict, where: st
             if signal.feature in units:
                 unit, source = units[signal.feature], "meta/flexid.json"
             elif signal.feature in CONVENTION_UNITS:
-                unit, source = CONVENTION_UNITS[signal.feature], "DESIGN.md feature convention (SI)"
+                unit, source = (
+                    CONVENTION_UNITS[signal.feature],
+                    "flexid feature convention (SI by feature name, pipeline.nn.spec.CONVENTION_UNITS)",
+                )
             else:
                 unit, source = "unknown", "neither meta/flexid.json nor the feature convention names one"
             for index, name in _channels(signal, features[signal.feature], where):
@@ -388,13 +391,9 @@ def resolve_derived(
             if fps is None:
                 raise FlexidError(f"{here}: a filtered derivative needs the dataset's fps (meta/flexid.json)")
             derive.check_cutoff(d.filter.cutoff_hz, fps, here)
-            settle = derive.settle_frames(d.filter.order, d.filter.cutoff_hz, fps)
-            own = (
-                derive.Reach(back=settle + (1 if d.op == "velocity" else 2))
-                if d.filter.phase == "causal"
-                else derive.Reach(back=settle + 1, forward=settle + 1)
-            )
-            reach = reach + own
+            degree = 1 if d.op == "velocity" else 2
+            f = d.filter
+            reach = reach + derive.derivative_reach(degree, fps, f.cutoff_hz, f.order, f.phase)
         sources = [[key for key, _ in chosen] for chosen in picked]
         first = [c for _, c in picked[0]]
         feature = f"derived:{d.name}"
