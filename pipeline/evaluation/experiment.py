@@ -73,7 +73,7 @@ def comparison_variants(
                 False,
             )
         )
-    static = specs.Spec(spec.name, spec.inputs, spec.outputs, [0], [], "series_parallel", spec.features)
+    static = spec.with_taps([0], [])
     if fit.compare_static and spec.structure != "static map":
         variants.append(
             Variant(
