@@ -110,10 +110,10 @@ def validation_scores(variant, val_split: Split, fitted: fitting.Fitted) -> dict
     y = variant.rows.y[val_split.parts[2]]
     predict = scoring.network_predictor(fitted.net)
     one = predict(variant.rows.x[val_split.parts[2]])
-    out = {"one_step": scoring.headline(scoring.scores(variant.spec, y, one, scoring.DIVERGENCE_MULTIPLE))}
+    out = {"one_step": scoring.headline(scoring.scores(variant.spec, y, one))}
     if variant.spec.output_taps and val_split.scheme != "random":
         free = scoring.free_run(variant.spec, predict, variant.episodes, val_split, variant.rows)
-        out["free_run"] = scoring.headline(scoring.scores(variant.spec, y, free, scoring.DIVERGENCE_MULTIPLE))
+        out["free_run"] = scoring.headline(scoring.scores(variant.spec, y, free))
     else:
         out["free_run"] = out["one_step"]
     return out
