@@ -217,10 +217,16 @@ evaluate:                      # `flexid evaluate`: a saved model on any dataset
 
 real:                          # stage `real`: public real recordings -> reports/metrics/real.json
   root: ../shared/data/real
-  daisy_order: 6               # DaISy NARX: input and output taps 1..6 (the anchors get the same orders)
+  daisy_training: series_parallel   # free_run: refined on the simulation error where validation pays
+  daisy_orders: [6, 8, 10]     # DaISy model: taps 1..n, n chosen on the estimation half's validation part
   daisy_hidden: [4]            # tansig units
   daisy_epochs: 500
   daisy_max_fail: 50
+  search_initialisations: 1    # seeds per network structure in this stage's searches (fit.search's structures)
+  rlc_orders: [1, 2]           # RLC circuit: NARX taps 1..n on (V_C, I_L), n chosen on validation
+  rlc_hidden: [16]             # tansig units of the network term
+  rlc_epochs: 200
+  rlc_n4sid_orders: [2, 3, 4]  # N4SID's orders, chosen on the same validation part
   max_lag_s: 0.1               # KUKA delay window: the transmission's lag is a few ms
   kuka_taps: [0, 5, 10, 20]    # reference history in frames at 250 Hz (80 ms)
   fractions: [0.6, 0.2, 0.2]   # KUKA: contiguous blocks, separated by the model's memory

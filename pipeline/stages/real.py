@@ -5,9 +5,10 @@ align and fit code, into reports/metrics/real.json, so the README's real-data nu
   least squares, the anchors (SysIdentPy, N4SID) and flexid's NARX, one-step and free-run
   (`pipeline.evaluation.daisy`).
 - KUKA KR300 R2500 (recording FF A 08 ms): command → link-side and motor-side → link-side delays per axis
-  (axes whose link-side encoder does not move are refused), and reference → link models on a contiguous
-  split (blocks separated by the model's memory) against "link = reference" and ARX, with the share of
-  test rows outside the training range.
+  (axes whose link-side encoder does not move are refused), and reference → link, one model per axis
+  chosen on the validation block among "link = reference", the FIR, the reference plus a FIR of its
+  deviations and flexid's searched model (`pipeline.evaluation.kuka`), on contiguous blocks separated by
+  the model's memory.
 - TIAGo desired → actual and SO-101 leader → follower delays with their intervals.
 - Refusals stated: what the recordings lack (SO-101 videos, the ROS 2 SQLite3 fixture's definitions).
 
@@ -25,8 +26,9 @@ import numpy as np
 from pipeline import __version__
 from pipeline.align.joints import joint_delays
 from pipeline.errors import FlexidError, ParamsError
+from pipeline.evaluation import kuka as kuka_models
 from pipeline.evaluation.daisy import daisy
-from pipeline.evaluation.experiment import contiguous_model
+from pipeline.evaluation.rlc import rlc
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import reader
 from pipeline.lerobot_io.dataset import Dataset
@@ -106,13 +108,12 @@ def kuka(root: Path, params: Params, work: Path, real) -> dict:
     episodes = [{k: v[p] for k, v in cols.items()} for p in parts]
     recording = Dataset(folder, episodes, features, reader.provenance(work / "kuka"))
     fit = params.fit or FitParams()
-    description = "real: KUKA reference → link"
-    reference_to_link = contiguous_model(
-        model, recording, tuple(real.fractions), fit, params.seed, description
+    reference_to_link = kuka_models.per_axis(
+        model, recording, tuple(real.fractions), fit, params.seed, "real: KUKA reference → link"
     )
-    reference_to_link["range_coverage"]["note"] = (
-        "test rows (the last block of the trajectory) with a reference outside the training block's range: "
-        "the network extrapolates there, the linear model and 'link = reference' do not"
+    reference_to_link["note"] = (
+        "one model per axis (the axes are nearly collinear in this trajectory: a joint model extrapolates "
+        "badly); test rows: the last block, most of them outside the training block's range"
     )
     return {
         "recording": str(folder / KUKA_COMMON["file"]),
@@ -203,6 +204,8 @@ def run(params: Params, metrics_path: Path) -> dict:
         metrics: dict = {"created_by": f"flexid {__version__} real", "root": str(root)}
         log.info("DaISy robot arm: ARX(2..10), anchors, NARX")
         metrics["daisy_robot_arm"] = daisy(root, fit, params.seed, real)
+        log.info("RLC circuit: the model by order, ARX and N4SID, free-run R² on the test record")
+        metrics["rlc_circuit"] = rlc(root, fit, params.seed, real)
         log.info("KUKA KR300: delays per axis and reference → link models")
         metrics["kuka_kr300"] = kuka(root, params, work, real)
         log.info("TIAGo and SO-101: delays")

@@ -1,0 +1,77 @@
+"""real.json's protocols choose on validation, never on the test record (issue 22).
+
+DaISy: every order (the ARX's, the model's, N4SID's) is chosen inside the estimation half; the RLC circuit:
+inside the identification record. Poisoning the test part (DaISy's second half, the RLC test record) with
+absurd values must leave every choice and every validation number unchanged, while the test scores move
+(so the poison does reach what is scored)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.evaluation import daisy, rlc
+from pipeline.params import FitParams, RealParams
+
+REAL_DATA = "../shared/data/real"
+SMALL_FIT = FitParams(
+    search={"structures": ["linear", "linear+network"], "hidden": [[2]], "initialisations": 1},
+    lm={"epochs": 4, "max_fail": 2},
+    free_run={"horizon_frames": 10, "epochs": 2, "max_fail": 1},
+    anchors={"sysidentpy": False, "n4sid_orders": [2, 4], "n4sid_block_rows": 5},
+)
+
+
+def _daisy_root(tmp_path, poison: float | None):
+    table = np.loadtxt(f"{REAL_DATA}/daisy_robot_arm/robot_arm.dat")[:400]
+    if poison is not None:
+        table = table.copy()
+        table[300:, 1] = poison  # the second half's outputs (the test part) only
+    folder = tmp_path / "daisy_robot_arm"
+    folder.mkdir(parents=True)
+    np.savetxt(folder / "robot_arm.dat", table)
+    return tmp_path
+
+
+def test_daisy_choices_never_read_the_second_half(tmp_path):
+    real = RealParams(daisy_orders=[2, 4], daisy_hidden=[2], daisy_epochs=4, daisy_max_fail=2)
+    clean = daisy.daisy(_daisy_root(tmp_path / "clean", None), SMALL_FIT, 0, real)
+    poisoned = daisy.daisy(_daisy_root(tmp_path / "poisoned", 1e3), SMALL_FIT, 0, real)
+    for key in ("order", "validation_free_run_rmse"):
+        assert clean["arx_order_chosen_on_validation"][key] == poisoned["arx_order_chosen_on_validation"][key]
+    assert clean["model"]["orders"] == poisoned["model"]["orders"]
+    assert clean["model"]["order"] == poisoned["model"]["order"]
+    n4sid = [r["model"]["test"]["anchors"]["n4sid"]["settings"] for r in (clean, poisoned)]
+    assert n4sid[0]["order"] == n4sid[1]["order"] and n4sid[0]["validation"] == n4sid[1]["validation"]
+    # the poison reaches the test scores (so the comparison above is not vacuous)
+    assert clean["model"]["test"]["linear"]["one_step"] != poisoned["model"]["test"]["linear"]["one_step"]
+
+
+def _rlc_root(tmp_path, poison: float | None):
+    folder = tmp_path / "rlc_circuit"
+    folder.mkdir(parents=True)
+    for name in ("RLC_data_id.csv", "RLC_data_test.csv"):
+        table = np.loadtxt(f"{REAL_DATA}/rlc_circuit/{name}", delimiter=",", skiprows=1)[:600]
+        if poison is not None and name == "RLC_data_test.csv":
+            table = table.copy()
+            table[300:, 1:3] = poison
+        np.savetxt(folder / name, table, delimiter=",", header="time,V_C,I_L,V_IN,V_C", comments="")
+    return tmp_path
+
+
+def test_rlc_choices_never_read_the_test_record(tmp_path):
+    real = RealParams(rlc_orders=[1, 2], rlc_hidden=[2], rlc_epochs=4, rlc_n4sid_orders=[2, 3])
+    clean = rlc.rlc(_rlc_root(tmp_path / "clean", None), SMALL_FIT, 0, real)
+    poisoned = rlc.rlc(_rlc_root(tmp_path / "poisoned", 1e4), SMALL_FIT, 0, real)
+    assert clean["model"]["orders"] == poisoned["model"]["orders"]
+    assert clean["model"]["order"] == poisoned["model"]["order"]
+    n4sid = [r["model"]["test"]["anchors"]["n4sid"] for r in (clean, poisoned)]
+    if "settings" in n4sid[0]:
+        assert n4sid[0]["settings"]["validation"] == n4sid[1]["settings"]["validation"]
+    assert clean["model"]["free_run_r2"] != poisoned["model"]["free_run_r2"]
+
+
+def test_rlc_adds_the_papers_noise_to_the_identification_record_only():
+    u, y = rlc.read_record(__import__("pathlib").Path(f"{REAL_DATA}/rlc_circuit/RLC_data_test.csv"))
+    assert u.shape == (10000,) and y.shape == (10000, 2)
+    assert rlc.NOISE_STD == {"V_C": 10.0, "I_L": 1.0}
