@@ -8,7 +8,6 @@ absurd values must leave every choice and every validation number unchanged, whi
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from pipeline.evaluation import daisy, rlc
 from pipeline.params import FitParams, RealParams
