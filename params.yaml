@@ -223,9 +223,10 @@ real:                          # stage `real`: public real recordings -> reports
   daisy_epochs: 500
   daisy_max_fail: 50
   search_initialisations: 1    # seeds per network structure in this stage's searches (fit.search's structures)
-  rlc_orders: [1, 2]           # RLC circuit: NARX taps 1..n on (V_C, I_L), n chosen on validation
+  search_structures: [linear, linear+network]   # the structures DaISy's and the RLC circuit's searches try
+  rlc_orders: [1]              # RLC circuit: NARX taps 1..n on (V_C, I_L) (1: the circuit's state), n chosen on validation
   rlc_hidden: [16]             # tansig units of the network term
-  rlc_epochs: 200
+  rlc_epochs: 100
   rlc_n4sid_orders: [2, 3, 4]  # N4SID's orders, chosen on the same validation part
   max_lag_s: 0.1               # KUKA delay window: the transmission's lag is a few ms
   kuka_taps: [0, 5, 10, 20]    # reference history in frames at 250 Hz (80 ms)

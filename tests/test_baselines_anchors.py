@@ -135,3 +135,18 @@ def test_the_per_output_metrics_on_a_case_worked_by_hand():
     constant = scoring.channel_metrics(np.full(4, 2.0), np.full(4, 2.5))
     assert constant["fit_percent"] is None and constant["nrmse"] is None and constant["r2"] is None
     assert constant["relative_error"] == pytest.approx(0.25) and constant["rmse"] == pytest.approx(0.5)
+
+
+def test_the_steady_state_gain_solves_the_scalar_riccati_equation():
+    """x(t+1) = 0.9 x + w, y = x + v, Q = R = 1, S = 0: P = 0.81 P + 1 − 0.81 P² / (P + 1), so
+    P² − 0.81 P − 1 = 0, P = (0.81 + √4.6561) / 2 and K = 0.9 P / (P + 1)."""
+    p = (0.81 + np.sqrt(4.6561)) / 2
+    gain = baselines.steady_state_gain(
+        np.array([[0.9]]), np.array([[1.0]]), np.array([[1.0]]), np.array([[1.0]]), np.array([[0.0]])
+    )
+    assert gain[0, 0] == pytest.approx(0.9 * p / (p + 1), rel=1e-9)
+    with pytest.raises(baselines.AnchorRefusedError, match="no stabilising Riccati solution"):
+        # an unobservable unstable mode (C = 0): no stabilising solution exists
+        baselines.steady_state_gain(
+            np.array([[1.2]]), np.array([[0.0]]), np.array([[1.0]]), np.array([[1.0]]), np.array([[0.0]])
+        )

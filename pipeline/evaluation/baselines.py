@@ -263,7 +263,10 @@ def steady_state_gain(
     from scipy.linalg import solve_discrete_are
 
     q, r = (q + q.T) / 2, (r + r.T) / 2
-    p = solve_discrete_are(a.T, c.T, q, r, s=s)
+    try:
+        p = solve_discrete_are(a.T, c.T, q, r, s=s)
+    except (np.linalg.LinAlgError, ValueError) as error:
+        raise AnchorRefusedError(f"no stabilising Riccati solution ({error})") from error
     gain = (a @ p @ c.T + s) @ np.linalg.inv(c @ p @ c.T + r)
     if not np.all(np.isfinite(gain)):
         raise AnchorRefusedError("the Riccati solution gives a non-finite Kalman gain")

@@ -131,7 +131,11 @@ def daisy(root: Path, fit: FitParams, seed: int, real: RealParams | None = None)
     search_fit = fit.model_copy(
         update={
             "search": fit.search.model_copy(
-                update={"hidden": [real.daisy_hidden], "initialisations": real.search_initialisations}
+                update={
+                    "hidden": [real.daisy_hidden],
+                    "initialisations": real.search_initialisations,
+                    "structures": list(real.search_structures),
+                }
             )
         }
     )

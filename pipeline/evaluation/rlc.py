@@ -114,7 +114,11 @@ def rlc(root: Path, fit: FitParams, seed: int, real: RealParams) -> dict:
     search_fit = fit.model_copy(
         update={
             "search": fit.search.model_copy(
-                update={"hidden": [real.rlc_hidden], "initialisations": real.search_initialisations}
+                update={
+                    "hidden": [real.rlc_hidden],
+                    "initialisations": real.search_initialisations,
+                    "structures": list(real.search_structures),
+                }
             )
         }
     )

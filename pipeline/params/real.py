@@ -23,10 +23,15 @@ class RealParams(Strict):
     # the structure search's seeds per network structure in this stage (fit.search's structures and λ):
     # the stage fits every order of three recordings, so it keeps to one initialisation by default
     search_initialisations: Annotated[int, Field(ge=1, le=20)] = 1
+    # the structures DaISy's and the RLC circuit's searches try (the network alone rarely wins where the
+    # linear+network structure, started from the linear solution, is also tried)
+    search_structures: Annotated[
+        list[Literal["linear", "network", "linear+network"]], Field(min_length=1, max_length=3)
+    ] = ["linear", "linear+network"]
     # the RLC circuit: NARX taps 1..n on (V_C, I_L), n chosen on the identification record's validation part
-    rlc_orders: Annotated[list[Annotated[int, Field(ge=1, le=10)]], Field(min_length=1)] = [1, 2]
+    rlc_orders: Annotated[list[Annotated[int, Field(ge=1, le=10)]], Field(min_length=1)] = [1]
     rlc_hidden: Annotated[list[Annotated[int, Field(ge=1, le=256)]], Field(min_length=1)] = [16]
-    rlc_epochs: Annotated[int, Field(ge=1)] = 200
+    rlc_epochs: Annotated[int, Field(ge=1)] = 100
     rlc_n4sid_orders: Annotated[list[Annotated[int, Field(ge=1, le=20)]], Field(min_length=1)] = [2, 3, 4]
     max_lag_s: Positive = 0.1  # KUKA delay window (the transmission's lag is a few ms)
     kuka_taps: Annotated[list[Tap], Field(min_length=1)] = [0, 5, 10, 20]  # frames at 250 Hz
