@@ -249,6 +249,7 @@ fit_delay:
   train_traces: ["005", "006", "023"]   # Wi-Fi+fibre, 4G 64 KB, Spain–Argentina
   test_traces: ["003", "010", "036"]    # 4G 1 KB, Wi-Fi repeater, moving robot on Wi-Fi: unseen networks
   trace_session_s: 120.0       # at most (036's 245 s is shared out between its sessions)
+  trace_time_scales: [1.0, 0.1, 0.01]  # training traces also replayed 10x and 100x faster (5 ms - 1.2 s networks)
   train_sessions_per_trace: 4  # training and validation sessions interleave over each training trace
   validation_sessions_per_trace: 2
   test_sessions_per_trace: 4
@@ -263,8 +264,10 @@ fit_delay:
   median_windows_s: [0.1, 2.0, 30.0]   # seconds, not replies
   rls_orders: [1, 3]
   rls_forgettings: [0.99, 0.999]
+  marginal_window_s: 30.0      # the log-normal mixture of the marginal: replies of the last 30 s
   bound_miss_rate: 0.05        # the upper bound: 95 % coverage, adaptive conformal (Gibbs & Candès 2021)
   aci_gammas: [0.005, 0.02]    # its step size, chosen on validation with the score scale (absolute or age)
+  bound_resolution_s: 1.0e-3   # round trips are read to 1 ms (the traces' own resolution): coverage given the reading
   aci_window_s: 30.0
   bootstrap: 400               # block resamples for the 95 % intervals
 

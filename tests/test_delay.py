@@ -394,3 +394,54 @@ def test_trace_choices_are_validated_on_networks_the_fitted_parts_never_saw(tmp_
         for before, after in ((line_before, line_after), (gru_before, gru_after)):
             ok = np.isfinite(before[i])
             assert np.array_equal(before[i][ok], after[i][ok]) == same, (s.name, same)
+
+
+def _echoed_after(y_s: np.ndarray, lag_ticks: int) -> dict[str, np.ndarray]:
+    """A station's view of round trips y_s learnt a fixed lag later (every command echoed in order)."""
+    n = len(y_s)
+    echo = np.arange(n) - lag_ticks
+    rtt = np.where(echo >= 0, y_s[np.maximum(echo, 0)], np.nan)
+    return {
+        "echo_seq": echo,
+        "new": echo >= 0,
+        "rtt_s": rtt,
+        "age_s": np.full(n, lag_ticks * DT),
+        "fwd_apparent_s": rtt / 2,
+        "bwd_apparent_s": rtt / 2,
+    }
+
+
+def test_the_bound_and_the_marginal_reach_a_known_quantile():
+    # i.i.d. log-normal round trips: the 95 % quantile is exp(μ + 1.645 σ). ACI over the median covers 95 %
+    # and its bound sits at that quantile; the marginal model's 95 % quantile finds it without calibration
+    from pipeline.delay import marginal
+
+    rng = np.random.default_rng(50)
+    mu, sigma, n = np.log(0.1), 0.3, 60000
+    y = np.exp(mu + sigma * rng.standard_normal(n))
+    known = np.exp(mu + 1.6449 * sigma)
+    obs = _echoed_after(y, 20)  # labels 40 ms on: a stall's floor (age − period) below almost every y
+    upper = conformal.aci_upper(obs, np.full(n, np.exp(mu)), 0.05, 0.005, 30.0, DT, "absolute", 1e-3)
+    late = slice(20000, n)
+    covered = conformal.covered_fraction(y, upper, 1e-3)[late]
+    assert 0.94 <= covered.mean() <= 0.96
+    assert np.median(upper[late]) == pytest.approx(known, rel=0.03)
+    q = marginal.conditional_quantiles(obs, (0.5, 0.95), 30.0, DT)
+    assert np.median(q[0][late]) == pytest.approx(np.exp(mu), rel=0.03)
+    assert np.median(q[1][late]) == pytest.approx(known, rel=0.03)
+    # a bound one σ-step too low (the 90 % quantile) is told apart
+    assert (y <= np.exp(mu + 1.2816 * sigma))[late].mean() < 0.92
+
+
+def test_a_constant_delay_is_covered_95_percent_at_its_resolution_not_100():
+    # a constant round trip has residuals all zero: read exactly, every bound at or above it covers 100 %.
+    # Read to 1 ms (the round trip somewhere in its cell), the bound covers 95 %, 0.45 ms above the point
+    n = 20000
+    y = np.full(n, 0.1)
+    obs = _echoed_after(y, 50)
+    exact = conformal.aci_upper(obs, y.copy(), 0.05, 0.005, 10.0, DT, "absolute", 0.0)
+    assert conformal.covered_fraction(y, exact, 0.0)[1000:].mean() == 1.0
+    upper = conformal.aci_upper(obs, y.copy(), 0.05, 0.005, 10.0, DT, "absolute", 1e-3)
+    coverage = conformal.covered_fraction(y, upper, 1e-3)[1000:]
+    assert 0.94 <= coverage.mean() <= 0.96
+    assert np.median(upper[1000:] - 0.1) == pytest.approx(0.45e-3, abs=0.05e-3)

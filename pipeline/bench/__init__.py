@@ -98,6 +98,27 @@ BENCH = Group(
             ),
         ),
         Command(
+            "delay-step",
+            "one delay-GRU step as the loop's numpy step, eager torch and the ONNX artifact in onnxruntime",
+            "Steps the delay GRU over the same burst-session inputs as the numpy float64 step the station's "
+            "loop runs, as the eager torch module and as the exported artifact in onnxruntime (session held "
+            "open), one thread each; prints the median and p99 per call and the ratio to the numpy step, "
+            "checks the estimates agree, and writes reports/bench/delay_step.json.",
+            "pipeline.bench.delay_step:main",
+            (
+                path(
+                    "--models", config.MODELS_DIR / "delay_rnn", "the delay GRU's model folder", "model_dir"
+                ),
+                path(
+                    "--artifact",
+                    config.MODELS_DIR / "export" / "delay_rnn",
+                    "its exported artifact",
+                    "artifact_dir",
+                ),
+                value("--steps", int, 2000, "GRU steps timed per runtime"),
+            ),
+        ),
+        Command(
             "finetune",
             "DQN training throughput: env steps/s, gradient updates/s, 1 vs 2 vector environments",
             "Times the finetune environment (one decision = 5 control periods, with the delay GRU), the "

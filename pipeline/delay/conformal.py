@@ -22,6 +22,16 @@ At the station, per control tick k:
   scores labelled in the last `window_s` seconds. When α_t ≤ 0 Gibbs & Candès issue an infinite bound; a
   controller cannot use one, so this issues the largest score in the window (the bound then covers every
   recent residual), and for α_t ≥ 1 the smallest.
+
+Resolution. A round trip is read to a resolution r (the real traces hold whole milliseconds; a station's
+timestamps have one too), so a reading y stands for a round trip somewhere in [y − r/2, y + r/2], placed
+uniformly (the randomised probability integral transform for discrete observations; Czado, Gneiting &
+Held 2009, Biometrics 65). A bound b covers it with probability clip((b − y)/r + 1/2, 0, 1)
+(`covered_fraction`), and the scores are dequantised the same way (y + r·(u − 1/2), u a fixed
+low-discrepancy sequence, so one trace gives one bound). Without this a constant delay has residuals all
+zero and every bound at or above the point covers 100 %, whatever α asks; with it a constant delay is
+covered 95 % by the point plus 0.45 r. Where the spread is many r wide (every regime but the constant
+one) the fraction is the plain indicator to within r over the spread.
 """
 
 from __future__ import annotations
@@ -29,6 +39,28 @@ from __future__ import annotations
 import numpy as np
 
 QUANTILE_STEP_S = 0.05  # the station recomputes its quantile every 50 ms (the bound itself moves every tick)
+# a bound counts as covering within 10 µs: the station measures round trips on its own clock, whose drift
+# (±50 ppm) alone moves a 100 ms round trip by 5 µs; a controller acts on 2 ms ticks
+COVER_TOLERANCE_S = 1e-5
+GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0  # the additive recurrence u_i = frac(1/2 + i·φ⁻¹): uniform, no seed
+
+
+def covered_fraction(y_s: np.ndarray, bound_s: np.ndarray, resolution_s: float) -> np.ndarray:
+    """The probability that the round trip read as y_s lies at or below the bound (NaN bound: 0). With a
+    zero resolution the plain indicator y ≤ b (to COVER_TOLERANCE_S)."""
+    bound = np.asarray(bound_s, dtype=float)
+    if resolution_s <= 0:
+        return np.where(np.isfinite(bound), (y_s <= bound + COVER_TOLERANCE_S).astype(float), 0.0)
+    with np.errstate(invalid="ignore"):
+        fraction = np.clip((bound - y_s) / resolution_s + 0.5, 0.0, 1.0)
+    return np.where(np.isfinite(bound), fraction, 0.0)
+
+
+def dequantise(y_s: np.ndarray, resolution_s: float) -> np.ndarray:
+    """Readings spread uniformly over their resolution cell, deterministically (a low-discrepancy sequence
+    over the label index)."""
+    u = np.mod(0.5 + np.arange(len(y_s)) * GOLDEN, 1.0)
+    return y_s + resolution_s * (u - 0.5)
 
 
 def labels(observed: dict[str, np.ndarray], period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -55,18 +87,20 @@ def aci_upper(
     window_s: float,
     period_s: float,
     scale: str = "absolute",
+    resolution_s: float = 0.0,
 ) -> np.ndarray:
     """The upper bound (s) per tick over `point_s` (NaN until the first labelled score). scale "absolute":
     scores y − ŷ, bound ŷ + Q; "age": scores (y − ŷ)/σ with σ = max(ŷ, age of the newest echo), bound
     ŷ + Q·σ, a bound that grows while no reply comes (a stall's remaining length grows with its age).
     Q and α_t are updated every QUANTILE_STEP_S from the labels learnt by then; the bound moves every tick
-    with ŷ and σ."""
+    with ŷ and σ. resolution_s: the readings' resolution (module doc); misses count fractionally, the
+    expected miss of a reading within its cell (Gibbs & Candès's update needs only err_t in [0, 1])."""
     n = len(point_s)
     sigma = np.fmax(point_s, observed["age_s"]) if scale == "age" else np.ones(n)
     tick, command, y = labels(observed, period_s)
     ok = np.isfinite(point_s[command]) & (sigma[command] > 0)
     tick, command, y = tick[ok], command[ok], y[ok]
-    score = (y - point_s[command]) / sigma[command]
+    score = (dequantise(y, resolution_s) - point_s[command]) / sigma[command]
     step = max(1, round(QUANTILE_STEP_S / period_s))
     window_ticks = max(1, round(window_s / period_s))
     bound = np.full(n, np.nan)
@@ -77,7 +111,7 @@ def aci_upper(
         if upto > learnt:  # the misses learnt since the last step move α_t (Gibbs & Candès, eq. 2)
             issued = bound[command[learnt:upto]]
             known = np.isfinite(issued)
-            misses = y[learnt:upto][known] > issued[known]
+            misses = 1.0 - covered_fraction(y[learnt:upto][known], issued[known], resolution_s)
             alpha_t += gamma * float(np.sum(miss_rate - misses))
             learnt = upto
         first = int(np.searchsorted(tick, k0 - window_ticks, side="right"))

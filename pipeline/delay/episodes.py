@@ -34,6 +34,12 @@ class Session:
     forward_age: np.ndarray | None = None  # burst only: the spells' ages per tick (for the oracle)
     backward_age: np.ndarray | None = None
     split: str = "test"  # train, validation or test
+    network: str = ""  # a real trace's network ("trace_<name>") at every time scale; "" on a synthetic regime
+
+    @property
+    def fold(self) -> str:
+        """What leave-one-network-out holds out together: the network, whatever time scale it is replayed at."""
+        return self.network or self.group
 
     @property
     def scored(self) -> np.ndarray:
@@ -112,16 +118,24 @@ def from_trace(
     return _finish(name, f"trace_{trace.name}", "trace", one_way, one_way.copy(), spec, rng, ticks)
 
 
-def trace_session_starts(trace: rtt_traces.Trace, session_s: float, count: int) -> tuple[np.ndarray, float]:
+def scaled_group(name: str, scale: float) -> str:
+    """A trace's group: "trace_<name>" as recorded, "trace_<name>_x<scale>" replayed at another time scale."""
+    return f"trace_{name}" if scale == 1.0 else f"trace_{name}_x{scale:g}"
+
+
+def trace_session_starts(
+    trace: rtt_traces.Trace, session_s: float, count: int, warmup_s: float = 0.0
+) -> tuple[np.ndarray, float]:
     """Up to `count` non-overlapping sessions spread over the trace, each `session_s` long or, on a trace
     too short for that, an equal share of it; room is left at the end for the last round trips. Returns the
     starts and the sessions' length (s)."""
     room = float(trace.rtt_s.max()) + 1.0 + LOOKAHEAD_S
     usable = float(trace.send_s[-1]) - room
     length = min(session_s, usable / count)
-    if length < 2 * float(np.median(trace.rtt_s)) or length <= 0:
+    if length - warmup_s < 2 * float(np.median(trace.rtt_s)) or length <= warmup_s:
         raise ValueError(
-            f"trace {trace.name} ({trace.send_s[-1]:.1f} s) is too short for {count} sessions of two round trips"
+            f"trace {trace.name} ({trace.send_s[-1]:.1f} s) is too short for {count} sessions of two round "
+            f"trips after a {warmup_s:g} s warm-up"
         )
     fit = int(usable // length)
     slots = np.unique(np.linspace(0, fit - 1, min(count, fit)).round().astype(int))
@@ -148,10 +162,19 @@ def build(
     trace_session_s: float,
     spec: LinkSpec,
     seed: int,
+    time_scales: tuple[float, ...] | list[float] = (1.0,),
 ) -> Sessions:
     """Training, validation and test sessions: per synthetic regime `counts[split]` sessions of session_s on
     fresh seeds; per trace (name → (its split, the trace)) sessions spread over it, a training trace's
-    slots dealt out to training and validation in turn, a test trace's all to test."""
+    slots dealt out to training and validation in turn, a test trace's all to test.
+
+    time_scales: a training trace is also replayed with every round trip (and so every gap between its
+    samples) multiplied by each of these, a network of the same shape at another speed. The six traces'
+    medians span 5 ms to 1.2 s but the three training ones only 0.37–1.2 s, and a correction stepping on a
+    fixed 10 ms clock learnt on networks that change once a second does not transfer to one that changes
+    every 5 ms (the GRU lost on 003 and 036, the two fastest test networks, issue 23). Rescaled copies let
+    the fitted parts see, and leave-one-network-out validation score them on, the speeds a test network can
+    have; a copy too short for its sessions is skipped (and said so in the description)."""
     out: dict[str, list[Session]] = {"train": [], "validation": [], "test": []}
     synthetic_spec = LinkSpec(**{**spec.__dict__, "duration_s": session_s})
     for r_index, regime in enumerate(regimes):
@@ -167,15 +190,37 @@ def build(
             plan = _interleave(trace_counts["train"], trace_counts["validation"])
         else:
             plan = ["test"] * trace_counts["test"]
-        starts, length = trace_session_starts(trace, trace_session_s, len(plan))
-        trace_spec = LinkSpec(**{**spec.__dict__, "duration_s": length - spec.warmup_s})
-        described[name] = {"split": split, **rtt_traces.describe(trace), "session_s": round(length, 3)}
-        for k, (start, part) in enumerate(zip(starts, plan, strict=False)):
-            rng = np.random.default_rng([seed, 13, 100 + int(name), k])
-            session = from_trace(trace, float(start), trace_spec, rng, f"trace_{name}_{part}_{k:03d}")
-            session.split = part
-            out[part].append(session)
-        described[name]["sessions"] = {p: plan[: len(starts)].count(p) for p in set(plan)}
+        described[name] = {"split": split, **rtt_traces.describe(trace)}
+        # a test trace is replayed as recorded; a training trace also at the other time scales
+        for j, scale in enumerate(
+            [1.0] + [c for c in time_scales if c != 1.0] if split == "train" else [1.0]
+        ):
+            at = rtt_traces.scaled(trace, scale)
+            try:
+                starts, length = trace_session_starts(at, trace_session_s, len(plan), spec.warmup_s)
+            except ValueError as too_short:
+                if scale == 1.0:
+                    raise
+                described[name].setdefault("time_scales", {})[f"x{scale:g}"] = {"skipped": str(too_short)}
+                continue
+            trace_spec = LinkSpec(**{**spec.__dict__, "duration_s": length - spec.warmup_s})
+            group = scaled_group(name, scale)
+            for k, (start, part) in enumerate(zip(starts, plan, strict=False)):
+                # the recorded scale keeps the seed stream it always had
+                stream = [seed, 13, 100 + int(name), k] + ([] if scale == 1.0 else [1000 + j])
+                session = from_trace(
+                    at, float(start), trace_spec, np.random.default_rng(stream), f"{group}_{part}_{k:03d}"
+                )
+                session.group, session.split, session.network = group, part, f"trace_{name}"
+                out[part].append(session)
+            counts_of = {p: plan[: len(starts)].count(p) for p in set(plan)}
+            if scale == 1.0:
+                described[name].update({"session_s": round(length, 3), "sessions": counts_of})
+            else:
+                described[name].setdefault("time_scales", {})[f"x{scale:g}"] = {
+                    "session_s": round(length, 3),
+                    "sessions": counts_of,
+                }
     return Sessions(out["train"], out["validation"], out["test"], described)
 
 
@@ -221,7 +266,15 @@ def from_params(params: Params, period_s: float) -> Sessions:
         "test": cfg.test_sessions_per_trace,
     }
     built = build(
-        cfg.regimes, counts, cfg.session_s, traces, trace_counts, cfg.trace_session_s, spec, params.seed
+        cfg.regimes,
+        counts,
+        cfg.session_s,
+        traces,
+        trace_counts,
+        cfg.trace_session_s,
+        spec,
+        params.seed,
+        cfg.trace_time_scales,
     )
     for name in built.traces:
         built.traces[name]["sha256"] = sha256_file(

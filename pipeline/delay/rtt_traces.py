@@ -50,6 +50,14 @@ class Trace:
         return float(self.send_s[-1] + self.rtt_s[-1])
 
 
+def scaled(trace: Trace, factor: float) -> Trace:
+    """The trace with every round trip multiplied by `factor`: the same network shape (marginal, sample
+    order, one request per reply) at another speed."""
+    if factor == 1.0:
+        return trace
+    return Trace(trace.name, trace.rtt_s * factor, trace.send_s * factor, trace.metadata)
+
+
 def load(trace_dir: Path | str, name: str) -> Trace:
     """Read trace `name` (e.g. "036"); a missing file, a non-number or a non-positive round trip is an error
     naming the file and the line."""

@@ -13,13 +13,10 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.delay.baselines import Choice
+from pipeline.delay.conformal import COVER_TOLERANCE_S, covered_fraction
 from pipeline.delay.episodes import Session
 from pipeline.delay.network import RegimeShape
 from pipeline.params import FitDelayParams
-
-# a bound counts as covering within 10 µs: the station measures round trips on its own clock, whose drift
-# (±50 ppm) alone moves a 100 ms round trip by 5 µs; a controller acts on 2 ms ticks
-COVER_TOLERANCE_S = 1e-5
 
 
 def domain(session: Session) -> str:
@@ -102,16 +99,21 @@ def score_group(
     block_s: float,
     rng: np.random.Generator,
     resamples: int,
+    resolution_s: float = 0.0,
 ) -> dict:
     """One test group's table: MAE with block-bootstrap intervals and p95 per estimator, the chosen
     estimator against the best baseline with a paired interval (both chosen on validation), and the upper
-    bound's coverage and width (`upper`: the bound over the chosen estimator per session)."""
+    bound's coverage and width (`upper`: the bound over the chosen estimator per session). Coverage is the
+    probability the round trip lies under the bound given its reading to `resolution_s`
+    (`conformal.covered_fraction`); `coverage_of_the_reading` is the plain share of readings at or under it."""
     names = list(estimates)
     errors = {n: [errors_of(e, s) for e, s in zip(estimates[n], sessions, strict=True)] for n in names}
     diff = [a - b for a, b in zip(errors[chosen], errors[best], strict=True)]
     covered = [
-        (s.log.target_rtt_s <= u + COVER_TOLERANCE_S).astype(float)
-        for s, u in zip(sessions, upper, strict=True)
+        covered_fraction(s.log.target_rtt_s, u, resolution_s) for s, u in zip(sessions, upper, strict=True)
+    ]
+    reading_covered = [
+        (s.log.target_rtt_s <= u + COVER_TOLERANCE_S)[s.scored] for s, u in zip(sessions, upper, strict=True)
     ]
     width = [np.where(np.isfinite(u), u - e, np.nan) for u, e in zip(upper, estimates[chosen], strict=True)]
     quantities = [errors[n] for n in names] + [diff, covered]
@@ -156,6 +158,8 @@ def score_group(
             "over": chosen,
             "coverage": round(float(scored_cover.mean()), 4),
             "coverage_ci95": interval(draws[len(names) + 1]),
+            "coverage_of_the_reading": round(float(np.concatenate(reading_covered).mean()), 4),
+            "resolution_ms": resolution_s * ms,
             "mean_width_ms": round(float(np.nanmean(widths)) * ms, 4),
             "median_width_ms": round(float(np.nanmedian(widths)) * ms, 4),
             "ticks_without_bound": int(np.sum(~np.isfinite(widths))),
@@ -174,13 +178,17 @@ def score_test(
     shape: RegimeShape,
     loss: float,
     rng: np.random.Generator,
+    marginal: tuple[list[np.ndarray], list[np.ndarray]] | None = None,
 ) -> dict[str, dict]:
     """Every test group (regime or test trace) scored with the choices made on validation: the domain's tuned
     baselines, each GRU seed (`gru_points`: name → estimates per test session), the bound or reference
     predictor of a synthetic regime, and the conformal upper bound over the chosen estimator (`bounds`: its
-    score scale and step size per domain)."""
-    from pipeline.delay import conformal, oracle
+    score scale and step size per domain; `marginal`: the marginal model's median and (1 − α) quantile
+    per test session, the first scored as the estimator "marginal", the second what a bound over the
+    marginal's quantile is built on)."""
+    from pipeline.delay import oracle
     from pipeline.delay.network import SYNTHETIC_REGIMES
+    from pipeline.delay.selection import bound_over
 
     groups = sorted({s.group for s in test}, key=lambda g: (g.startswith("trace"), g))
     results = {}
@@ -190,6 +198,8 @@ def score_test(
         dom = domain(sessions[0])
         period = sessions[0].log.period_s
         estimates = {n: [c.run(s.log.observed(), period) for s in sessions] for n, c in tuned[dom].items()}
+        if marginal is not None:
+            estimates["marginal"] = [marginal[0][i] for i in idx]
         for name, points in gru_points.items():
             estimates[name] = [points[i] for i in idx]
         reference = None
@@ -199,20 +209,30 @@ def score_test(
                 oracle.predict(s.regime, s.log, shape, s.forward_age, s.backward_age, loss)[0]
                 for s in sessions
             ]
+        quantiles = [marginal[1][i] for i in idx] if marginal is not None else [None] * len(idx)
         upper = [
-            conformal.aci_upper(
+            bound_over(
+                bounds[dom],
                 s.log.observed(),
                 p,
+                q,
                 cfg.bound_miss_rate,
-                bounds[dom][1],
                 cfg.aci_window_s,
                 period,
-                bounds[dom][0],
+                cfg.bound_resolution_s,
             )
-            for s, p in zip(sessions, estimates[chosen[dom]], strict=True)
+            for s, p, q in zip(sessions, estimates[chosen[dom]], quantiles, strict=True)
         ]
         entry = score_group(
-            sessions, estimates, best_baseline[dom], chosen[dom], upper, cfg.block_s, rng, cfg.bootstrap
+            sessions,
+            estimates,
+            best_baseline[dom],
+            chosen[dom],
+            upper,
+            cfg.block_s,
+            rng,
+            cfg.bootstrap,
+            cfg.bound_resolution_s,
         )
         entry["best_baseline_setting"] = tuned[dom][best_baseline[dom]].label()
         entry["upper_bound"]["score_scale"], entry["upper_bound"]["aci_gamma"] = bounds[dom]

@@ -7,7 +7,12 @@ know which network it is on):
   choices), the kind of level (a constant, or the sliding median over which window) on validation;
 - the best baseline is the station-only family (last, SRTT, age-aware, median, RLS: what a network engineer
   runs) best on validation: the bar the chosen estimator is measured against;
-- the chosen estimator is the best on validation of the best baseline, the fitted OU line and the GRU;
+- the chosen estimator: the best baseline, replaced in turn by the fitted OU line, the marginal model
+  (`pipeline.delay.marginal`) and the GRU correction where each wins clearly on validation and, on the
+  traces, loses clearly on no held-out network (a deviation from the classical solution only where the
+  validation networks pay for it);
+- the bound: ACI over the chosen point or over the marginal model's quantile, its score scale and step
+  size, the narrowest calibrated one on validation;
 - the GRU's base is one station-only setting for every domain (the GRU, like the station, is not told the
   network), the one best on validation pooled over all domains (mean over groups of relative MAE).
 
@@ -17,7 +22,9 @@ chosen on such stretches, lost on two of three unseen networks). So with two or 
 trace domain is validated leave-one-network-out (cross-validation by group; Roberts et al. 2017, Ecography,
 on blocked cross-validation for structured data): every stretch of each training trace, training and
 validation ones, is scored by the line fitted and the GRU trained without that trace (`network_folds`);
-the classical families have no fitted parts and are scored on the same stretches. With one training
+the classical families have no fitted parts and are scored on the same stretches. The held-out network
+is scored at every time scale it is replayed at (`pipeline.delay.episodes.build`): the training networks
+all change about once a second, the test ones up to 200 times faster. With one training
 trace there is no other network to fit on and the trace domain falls back to its validation stretches
 (`Selection.made_on` says which).
 
@@ -89,7 +96,7 @@ def network_folds(train: list[Session], validation: list[Session]) -> list[Sessi
     of every training trace, each to be scored by parts fitted without its trace; None with fewer than two
     training traces (no other network to fit on)."""
     held = [s for s in train + validation if domain(s) == "trace"]
-    return held if len({s.group for s in held}) >= 2 else None
+    return held if len({s.fold for s in held}) >= 2 else None
 
 
 def _line_out_of_fold(
@@ -98,11 +105,11 @@ def _line_out_of_fold(
     """Per line option (window), its estimates on each held-out session, the line fitted on the training
     sessions of the other traces."""
     points: list[list[np.ndarray | None]] = [[None] * len(held) for _ in windows_s]
-    for group in sorted({s.group for s in held}):
-        others = [s for s in train if domain(s) == "trace" and s.group != group]
+    for fold in sorted({s.fold for s in held}):
+        others = [s for s in train if domain(s) == "trace" and s.fold != fold]
         fitted = line_candidates(others, "trace", windows_s, period_s)
         for i, s in enumerate(held):
-            if s.group == group:
+            if s.fold == fold:
                 for j, c in enumerate(fitted):
                     points[j][i] = c.run(s.log.observed(), period_s)
     return points  # type: ignore[return-value]
@@ -171,6 +178,31 @@ def select(
 
 
 SCALES = ("absolute", "age")  # the conformal scores' scale (`pipeline.delay.conformal.aci_upper`)
+# a bound over the marginal model's (1 − α) quantile instead of over the chosen point (`pipeline.delay.marginal`)
+MARGINAL_BOUND = "marginal_quantile"
+
+
+def bound_over(
+    setting: tuple[str, float],
+    observed: dict[str, np.ndarray],
+    point_s: np.ndarray,
+    marginal_upper_s: np.ndarray | None,
+    miss_rate: float,
+    window_s: float,
+    period_s: float,
+    resolution_s: float,
+) -> np.ndarray:
+    """The bound of one setting (scale, γ): ACI over the chosen point with that score scale, or, for
+    MARGINAL_BOUND, ACI over the marginal model's (1 − α) quantile (a conformalised quantile, the idea of
+    Romano et al. 2019; absolute scores)."""
+    from pipeline.delay.conformal import aci_upper
+
+    scale, gamma = setting
+    if scale == MARGINAL_BOUND:
+        return aci_upper(
+            observed, marginal_upper_s, miss_rate, gamma, window_s, period_s, "absolute", resolution_s
+        )
+    return aci_upper(observed, point_s, miss_rate, gamma, window_s, period_s, scale, resolution_s)
 
 
 def choose_bound(
@@ -180,23 +212,31 @@ def choose_bound(
     miss_rate: float,
     window_s: float,
     period_s: float,
+    resolution_s: float = 0.0,
+    marginal_upper: list[np.ndarray] | None = None,
 ) -> tuple[tuple[str, float], dict[str, dict]]:
     """The conformal bound's score scale and step size for a domain, on its validation sessions: among the
     settings whose coverage is within ±0.01 of the target on every validation group, the narrowest (median
-    width over the target, averaged over groups); if none is, the one closest to the target in its worst
-    group."""
-    from pipeline.delay.conformal import aci_upper
-    from pipeline.delay.scoring import COVER_TOLERANCE_S
+    width over the target, averaged over groups); if none is, the one whose worst group falls least below
+    the target (then the narrowest). With `marginal_upper` (the marginal model's quantile per session) the bound over it competes
+    too."""
+    from pipeline.delay.conformal import covered_fraction
 
     table: dict[str, dict] = {}
-    settings = [(scale, gamma) for scale in SCALES for gamma in gammas]
+    scales = SCALES + ((MARGINAL_BOUND,) if marginal_upper is not None else ())
+    settings = [(scale, gamma) for scale in scales for gamma in gammas]
+    extra = marginal_upper if marginal_upper is not None else [None] * len(points)
     for scale, gamma in settings:
         covered: dict[str, list[np.ndarray]] = {}
         width: dict[str, list[np.ndarray]] = {}
-        for s, p in zip(validation, points, strict=True):
-            upper = aci_upper(s.log.observed(), p, miss_rate, gamma, window_s, period_s, scale)
+        for s, p, q in zip(validation, points, extra, strict=True):
+            upper = bound_over(
+                (scale, gamma), s.log.observed(), p, q, miss_rate, window_s, period_s, resolution_s
+            )
             ok = s.scored
-            covered.setdefault(s.group, []).append((s.log.target_rtt_s <= upper + COVER_TOLERANCE_S)[ok])
+            covered.setdefault(s.group, []).append(
+                covered_fraction(s.log.target_rtt_s, upper, resolution_s)[ok]
+            )
             width.setdefault(s.group, []).append(((upper - p) / s.log.target_rtt_s)[ok])
         table[f"{scale} {gamma:g}"] = {
             "coverage": {g: round(float(np.mean(np.concatenate(v))), 4) for g, v in covered.items()},
@@ -212,8 +252,15 @@ def choose_bound(
     def width_of(setting: tuple[str, float]) -> float:
         return table[f"{setting[0]} {setting[1]:g}"]["median_relative_width"]
 
+    def short_of(setting: tuple[str, float]) -> float:  # how far its worst group falls below the target
+        return max(0.0, target - min(table[f"{setting[0]} {setting[1]:g}"]["coverage"].values()))
+
     inside = [x for x in settings if worst(x) <= 0.01]
-    return (min(inside, key=width_of) if inside else min(settings, key=worst)), table
+    if inside:
+        return min(inside, key=width_of), table
+    # none calibrated everywhere: a bound that misses more than it says is what a robust scheme cannot
+    # take, one that covers more only costs width, so the least under-coverage first, then the narrowest
+    return min(settings, key=lambda x: (round(short_of(x), 4), width_of(x))), table
 
 
 def choose_models(
@@ -223,12 +270,14 @@ def choose_models(
     cfg: FitDelayParams,
     period_s: float,
     rng: np.random.Generator,
+    marginal: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] | None = None,
 ) -> tuple[dict[str, tuple[str, float]], dict[str, dict], dict[str, float]]:
     """Per domain, on the sessions its choices are made on (`selection.sessions`): the best baseline,
-    replaced by the fitted line and then by the GRU (`gru_points[domain]`, its estimates on those sessions,
-    out of fold where the domain is validated leave-one-network-out) where each wins clearly, into
-    `selection.chosen`; then the ACI step size over the chosen estimator. Returns the bound's (scale, step
-    size), their validation tables and the GRU's validation scores, per domain."""
+    replaced by the fitted line, the marginal model (`marginal[domain]`: its median and (1 − α) quantile
+    per session) and then the GRU (`gru_points[domain]`, its estimates on those sessions, out of fold where
+    the domain is validated leave-one-network-out) where each wins clearly, into `selection.chosen`; then
+    the bound (over the chosen point, or over the marginal's quantile) and its ACI step size. Returns the
+    bound's (scale, step size), their validation tables and the GRU's validation scores, per domain."""
     gammas, tables, gru_scores = {}, {}, {}
     for dom in selection.best_baseline:
         sessions = selection.sessions[dom]
@@ -239,9 +288,16 @@ def choose_models(
         base = [selection.tuned[dom][best].run(s.log.observed(), period_s) for s in sessions]
         # simplest first: a more complex estimator replaces the current pick only if its validation win is
         # clear (the paired block-bootstrap interval of the difference below zero; the one-standard-error
-        # rule's idea, Breiman et al. 1984): on a network never seen a tie in validation is not a win
+        # rule's idea, Breiman et al. 1984) and, where validation holds out several networks, it loses
+        # clearly on none of them: on a network never seen a tie in validation is not a win
         pick, pick_points, trail = best, base, {}
-        for name, points in (("line", line), (gru_name, gru)):
+        marginal_median, marginal_upper = marginal[dom] if marginal is not None else (None, None)
+        steps = (
+            [("line", line)]
+            + ([("marginal", marginal_median)] if marginal_median else [])
+            + [(gru_name, gru)]
+        )
+        for name, points in steps:
             diff, ci = paired_difference(points, pick_points, sessions, cfg.block_s, rng, cfg.bootstrap)
             trail[f"{name} - {pick}"] = {"relative_mae": round(diff, 6), "ci95": [round(c, 6) for c in ci]}
             networks = sorted({s.group for s in sessions})
@@ -257,12 +313,25 @@ def choose_models(
                     )
                     for g in networks
                 }
-            if ci[1] < 0:
+            # and never a clear loss on one held-out network for a pooled win elsewhere: a test trace is one
+            # network, and the bar it is held to is a paired interval against the best baseline on it
+            losing = [
+                g for g, d in trail[f"{name} - {pick}"].get("per_network", {}).items() if d["ci95"][0] > 0
+            ]
+            trail[f"{name} - {pick}"]["clear_loss_on"] = losing
+            if ci[1] < 0 and not losing:
                 pick, pick_points = name, points
         selection.chosen[dom] = pick
         selection.chosen_by[dom] = trail
         gammas[dom], tables[dom] = choose_bound(
-            sessions, pick_points, cfg.aci_gammas, cfg.bound_miss_rate, cfg.aci_window_s, period_s
+            sessions,
+            pick_points,
+            cfg.aci_gammas,
+            cfg.bound_miss_rate,
+            cfg.aci_window_s,
+            period_s,
+            cfg.bound_resolution_s,
+            marginal_upper,
         )
     return gammas, tables, gru_scores
 

@@ -103,11 +103,11 @@ def network_held_out(
     network it never saw, the question a test trace asks. One model per held-out trace, on the model's
     seed (the seed is chosen among full models; a fold re-asks only whether the GRU transfers)."""
     out: list[np.ndarray | None] = [None] * len(held)
-    for group in sorted({s.group for s in held}):
-        fold_train = [s for s in train if s.group != group]
-        fold_validation = [s for s in validation if s.group != group]
+    for fold in sorted({s.fold for s in held}):
+        fold_train = [s for s in train if s.fold != fold]
+        fold_validation = [s for s in validation if s.fold != fold]
         models, _ = train_seeds(fold_train, fold_validation, base, [seed], seed_offset, settings)
-        idx = [i for i, s in enumerate(held) if s.group == group]
+        idx = [i for i, s in enumerate(held) if s.fold == fold]
         sessions = [held[i] for i in idx]
         for i, points in zip(idx, estimates(models[0], gru_inputs(sessions, base), sessions), strict=True):
             out[i] = points

@@ -23,6 +23,12 @@ class FitDelayParams(Strict):
     train_traces: list[TraceName] = ["005", "006", "023"]
     test_traces: list[TraceName] = ["003", "010", "036"]
     trace_session_s: Annotated[float, Field(gt=1.0, le=36000)] = 120.0  # at most; a short trace is shared out
+    # a training trace is also replayed at these speeds (round trips × factor; `episodes.build` says why)
+    trace_time_scales: Annotated[list[Annotated[float, Field(gt=0, le=10)]], Field(min_length=1)] = [
+        1.0,
+        0.1,
+        0.01,
+    ]
     train_sessions_per_trace: Annotated[int, Field(ge=1, le=1000)] = 4
     validation_sessions_per_trace: Annotated[int, Field(ge=1, le=1000)] = 2  # interleaved with training ones
     test_sessions_per_trace: Annotated[int, Field(ge=1, le=1000)] = 4
@@ -50,12 +56,17 @@ class FitDelayParams(Strict):
     ]
     rls_orders: Annotated[list[Annotated[int, Field(ge=1, le=20)]], Field(min_length=1)] = [1, 3]
     rls_forgettings: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [0.99, 0.999]
+    # the marginal model's window: the replies of the last this many seconds (`pipeline.delay.marginal`)
+    marginal_window_s: Annotated[float, Field(gt=0, le=3600)] = 30.0
     bound_miss_rate: Annotated[float, Field(gt=0, lt=0.5)] = 0.05  # the upper bound's target: 95 % coverage
     aci_gammas: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [
         0.001,
         0.005,
         0.02,
     ]
+    # the resolution a round trip is read to (the traces hold whole ms): coverage is the probability the
+    # round trip lies under the bound given its reading (`pipeline.delay.conformal`)
+    bound_resolution_s: Annotated[float, Field(ge=0, le=1)] = 1e-3
     aci_window_s: Annotated[float, Field(gt=0, le=3600)] = 30.0  # the scores the quantile is taken over
     bootstrap: Annotated[int, Field(ge=10, le=100000)] = 400
 

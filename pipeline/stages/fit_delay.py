@@ -3,17 +3,21 @@ network engineer would use, with every choice made on validation and the test se
 
 1. Sessions of the link, packet by packet, as the station sees them (`pipeline.delay.episodes`): each a
    continuous run of the station, on the synthetic regimes (fresh seeds per split) and on stretches of
-   the real round-trip traces (training traces give training and validation sessions; the test traces
-   are networks never seen before they are scored).
+   the real round-trip traces (training traces give training and validation sessions, also replayed 10×
+   and 100× faster so that the speeds of the test networks are seen; the test traces are networks never
+   seen before they are scored, replayed as recorded).
 2. `pipeline.delay.selection`: every classical family tuned per domain on validation, the OU line fitted
    on training, the best baseline per domain and the GRU's base chosen on validation; on the real traces
    validation is leave-one-network-out over the training traces (a test trace is a network never seen).
 3. `pipeline.nn.delay_correction`: the GRU, a correction over the base starting at zero, trained on the
    absolute error, one per seed, epoch and seed chosen on validation (on the traces, one more per held-out
    training trace, trained without it); then per domain the best baseline, the line or the GRU, a more
-   complex one only where it wins clearly on validation, is the chosen estimator.
-4. `pipeline.delay.conformal`: the upper bound, adaptive conformal inference over the chosen estimator,
-   its step size chosen on validation.
+   complex one only where it wins clearly on validation (and, on the traces, loses clearly on no held-out
+   network), is the chosen estimator; `pipeline.delay.marginal`, a log-normal mixture of the marginal with
+   change detection, conditioned on the stall the station sees, competes beside the line and the GRU.
+4. `pipeline.delay.conformal`: the upper bound, adaptive conformal inference over the chosen estimator or
+   over the marginal model's 95 % quantile, the readings' 1 ms resolution accounted for, its scale and
+   step size chosen on validation.
 5. `pipeline.delay.scoring`: on the test sessions, per regime and per test trace, MAE, p95, the chosen
    estimator against the best baseline with paired block-bootstrap intervals, the bound's coverage and
    width, and on the synthetic regimes the ratio to the bound (OU, constant) or to the reference predictor
@@ -28,11 +32,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.delay import baselines, episodes, scoring, selection
+from pipeline.delay import baselines, episodes, marginal, scoring, selection
 from pipeline.errors import ParamsError
 from pipeline.fsutil import write_json
 from pipeline.nn import delay_correction, delay_rnn
-from pipeline.params import Params
+from pipeline.params import FitDelayParams, Params
 from pipeline.sim import teleop
 
 log = logging.getLogger("flexid.fit_delay")
@@ -51,6 +55,16 @@ def build_sessions(params: Params) -> episodes.Sessions:
     """Training, validation and test sessions at the station's control period (export's delay gate rebuilds
     the same test sessions through `episodes.from_params`)."""
     return episodes.from_params(params, PERIOD_S)
+
+
+def _marginal(sessions: list[episodes.Session], cfg: FitDelayParams) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The marginal model's conditional median and (1 − α) quantile per session."""
+    levels = (0.5, 1.0 - cfg.bound_miss_rate)
+    q = [
+        marginal.conditional_quantiles(s.log.observed(), levels, cfg.marginal_window_s, PERIOD_S)
+        for s in sessions
+    ]
+    return [x[0] for x in q], [x[1] for x in q]
 
 
 def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
@@ -87,7 +101,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
     gru_choice_points = {}
     for dom, sessions in chosen.sessions.items():
         if dom == "trace" and selection.network_folds(data.train, data.validation) is not None:
-            log.info("GRU leave-one-network-out over %d training traces", len({s.group for s in sessions}))
+            log.info("GRU leave-one-network-out over %d training traces", len({s.fold for s in sessions}))
             gru_choice_points[dom] = delay_correction.network_held_out(
                 data.train,
                 data.validation,
@@ -100,6 +114,9 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         else:
             inputs = delay_correction.gru_inputs(sessions, chosen.base)
             gru_choice_points[dom] = delay_correction.estimates(models[best_seed], inputs, sessions)
+    # the marginal model has no fitted parts (the station fits it as it goes): on every domain's choice
+    # sessions as they are
+    marginal_choice = {d: _marginal(sessions, cfg) for d, sessions in chosen.sessions.items()}
     bounds, bound_tables, gru_validation = selection.choose_models(
         chosen,
         gru_choice_points,
@@ -107,6 +124,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         cfg,
         PERIOD_S,
         np.random.default_rng([params.seed, 13, 998]),
+        marginal_choice,
     )
     # only now, every choice made, the test sessions
     test_inputs = delay_correction.gru_inputs(data.test, chosen.base)
@@ -126,6 +144,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         episodes.shape_of(params.teleop),
         params.teleop.loss,
         rng,
+        _marginal(data.test, cfg),
     )
     for group, entry in results.items():
         log.info(
