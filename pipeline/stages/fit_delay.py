@@ -57,7 +57,9 @@ def build_sessions(params: Params) -> episodes.Sessions:
     return episodes.from_params(params, PERIOD_S)
 
 
-def _marginal(sessions: list[episodes.Session], cfg: FitDelayParams) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def _marginal(
+    sessions: list[episodes.Session], cfg: FitDelayParams
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """The marginal model's conditional median and (1 − α) quantile per session."""
     levels = (0.5, 1.0 - cfg.bound_miss_rate)
     q = [
