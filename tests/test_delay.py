@@ -445,3 +445,33 @@ def test_a_constant_delay_is_covered_95_percent_at_its_resolution_not_100():
     coverage = conformal.covered_fraction(y, upper, 1e-3)[1000:]
     assert 0.94 <= coverage.mean() <= 0.96
     assert np.median(upper[1000:] - 0.1) == pytest.approx(0.45e-3, abs=0.05e-3)
+
+
+def test_a_pooled_win_that_loses_clearly_on_one_held_out_network_is_not_taken(tmp_path):
+    # the chosen estimator deviates from the best baseline only where every held-out network pays or ties:
+    # a candidate exact on two networks and 35 % off on the third wins the pooled score, yet on a network
+    # like the third it would be a significant loss, so the baseline (or the line) stays; exact everywhere,
+    # it is taken
+    from pipeline.delay import selection
+    from pipeline.params import FitDelayParams
+
+    data = _three_training_traces(tmp_path)
+    cfg = FitDelayParams(bootstrap=50, aci_gammas=[0.01], block_s=1.0, aci_window_s=2.0)
+    candidates = {"median": [baselines.Choice("median", (("window_s", 2.0),))]}
+
+    def chosen_with(points_of) -> str:
+        picked = selection.select(data.train, data.validation, candidates, [2.0], DT)
+        sessions = picked.sessions["trace"]
+        gru = {"trace": [points_of(s) for s in sessions]}
+        selection.choose_models(picked, gru, "candidate", cfg, DT, np.random.default_rng(0))
+        return picked.chosen["trace"], picked.chosen_by["trace"]
+
+    def exact_but_023(s):
+        return s.log.target_rtt_s * (1.35 if s.fold == "trace_023" else 1.0)
+
+    pick, trail = chosen_with(exact_but_023)
+    step = next(v for k, v in trail.items() if k.startswith("candidate"))
+    assert step["ci95"][1] < 0 and step["clear_loss_on"] == ["trace_023"], step
+    assert pick != "candidate"
+    pick, _ = chosen_with(lambda s: s.log.target_rtt_s.copy())
+    assert pick == "candidate"
