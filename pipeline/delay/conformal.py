@@ -31,7 +31,10 @@ Held 2009, Biometrics 65). A bound b covers it with probability clip((b − y)/r
 low-discrepancy sequence, so one trace gives one bound). Without this a constant delay has residuals all
 zero and every bound at or above the point covers 100 %, whatever α asks; with it a constant delay is
 covered 95 % by the point plus 0.45 r. Where the spread is many r wide (every regime but the constant
-one) the fraction is the plain indicator to within r over the spread.
+one) the fraction is the plain indicator to within r over the spread. ACI holds the miss rate of the
+labels at α; with 1 % loss per direction about 2 % of commands are labelled by a later echo plus the
+periods between (above their own round trip), misses among labels that are covers of the target, so the
+constant regime's target coverage sits near 0.965, not 0.95.
 """
 
 from __future__ import annotations
