@@ -475,3 +475,23 @@ def test_a_pooled_win_that_loses_clearly_on_one_held_out_network_is_not_taken(tm
     assert pick != "candidate"
     pick, _ = chosen_with(lambda s: s.log.target_rtt_s.copy())
     assert pick == "candidate"
+
+
+def test_a_training_trace_is_replayed_faster_as_the_same_network_and_a_too_short_copy_is_skipped(tmp_path):
+    # 0.1× the round trips: a network ten times faster in the same fold (held out together); 0.001×
+    # leaves 0.3 s of trace, too short for its sessions: skipped and said so
+    rng = np.random.default_rng(32)
+    trace = _trace_file(tmp_path, 40.0 * rng.lognormal(0.0, 0.3, size=8000), "005")
+    spec = episodes.LinkSpec(DT, 3.0, 0.5, 0.01, 0.03, 50.0, network.RegimeShape())
+    built = episodes.build(
+        [], {}, 3.0, {"005": ("train", trace)}, {"train": 2, "validation": 1}, 4.0, spec, 0, [1.0, 0.1, 0.001]
+    )
+    sessions = built.train + built.validation
+    groups = {s.group for s in sessions}
+    assert groups == {"trace_005", "trace_005_x0.1"} and {s.fold for s in sessions} == {"trace_005"}
+    assert "skipped" in built.traces["005"]["time_scales"]["x0.001"]
+    median = {
+        g: np.median(np.concatenate([s.log.target_rtt_s[s.scored] for s in sessions if s.group == g]))
+        for g in groups
+    }
+    assert median["trace_005_x0.1"] == pytest.approx(0.1 * median["trace_005"], rel=0.2)
