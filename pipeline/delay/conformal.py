@@ -132,3 +132,28 @@ def aci_upper(
         end = min(n, k0 + step)
         bound[k0:end] = point_s[k0:end] + q * sigma[k0:end]
     return bound
+
+
+# a bound over the marginal model's (1 − α) quantile instead of over the chosen point (`pipeline.delay.marginal`)
+MARGINAL_BOUND = "marginal_quantile"
+
+
+def bound_over(
+    setting: tuple[str, float],
+    observed: dict[str, np.ndarray],
+    point_s: np.ndarray,
+    marginal_upper_s: np.ndarray | None,
+    miss_rate: float,
+    window_s: float,
+    period_s: float,
+    resolution_s: float,
+) -> np.ndarray:
+    """The bound of one setting (scale, γ): ACI over the chosen point with that score scale, or, for
+    MARGINAL_BOUND, ACI over the marginal model's (1 − α) quantile (a conformalised quantile, the idea of
+    Romano et al. 2019; absolute scores)."""
+    scale, gamma = setting
+    if scale == MARGINAL_BOUND:
+        return aci_upper(
+            observed, marginal_upper_s, miss_rate, gamma, window_s, period_s, "absolute", resolution_s
+        )
+    return aci_upper(observed, point_s, miss_rate, gamma, window_s, period_s, scale, resolution_s)

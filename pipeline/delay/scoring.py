@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.delay.baselines import Choice
-from pipeline.delay.conformal import COVER_TOLERANCE_S, covered_fraction
+from pipeline.delay.conformal import COVER_TOLERANCE_S, bound_over, covered_fraction
 from pipeline.delay.episodes import Session
 from pipeline.delay.network import RegimeShape
 from pipeline.params import FitDelayParams
@@ -188,7 +188,6 @@ def score_test(
     marginal's quantile is built on)."""
     from pipeline.delay import oracle
     from pipeline.delay.network import SYNTHETIC_REGIMES
-    from pipeline.delay.selection import bound_over
 
     groups = sorted({s.group for s in test}, key=lambda g: (g.startswith("trace"), g))
     results = {}

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.delay import baselines
+from pipeline.delay import baselines, conformal
 from pipeline.delay.episodes import Session
 from pipeline.delay.scoring import domain, relative_mae
 from pipeline.params import FitDelayParams
@@ -178,31 +178,7 @@ def select(
 
 
 SCALES = ("absolute", "age")  # the conformal scores' scale (`pipeline.delay.conformal.aci_upper`)
-# a bound over the marginal model's (1 − α) quantile instead of over the chosen point (`pipeline.delay.marginal`)
-MARGINAL_BOUND = "marginal_quantile"
-
-
-def bound_over(
-    setting: tuple[str, float],
-    observed: dict[str, np.ndarray],
-    point_s: np.ndarray,
-    marginal_upper_s: np.ndarray | None,
-    miss_rate: float,
-    window_s: float,
-    period_s: float,
-    resolution_s: float,
-) -> np.ndarray:
-    """The bound of one setting (scale, γ): ACI over the chosen point with that score scale, or, for
-    MARGINAL_BOUND, ACI over the marginal model's (1 − α) quantile (a conformalised quantile, the idea of
-    Romano et al. 2019; absolute scores)."""
-    from pipeline.delay.conformal import aci_upper
-
-    scale, gamma = setting
-    if scale == MARGINAL_BOUND:
-        return aci_upper(
-            observed, marginal_upper_s, miss_rate, gamma, window_s, period_s, "absolute", resolution_s
-        )
-    return aci_upper(observed, point_s, miss_rate, gamma, window_s, period_s, scale, resolution_s)
+MARGINAL_BOUND = conformal.MARGINAL_BOUND
 
 
 def choose_bound(
@@ -220,8 +196,6 @@ def choose_bound(
     width over the target, averaged over groups); if none is, the one whose worst group falls least below
     the target (then the narrowest). With `marginal_upper` (the marginal model's quantile per session) the bound over it competes
     too."""
-    from pipeline.delay.conformal import covered_fraction
-
     table: dict[str, dict] = {}
     scales = SCALES + ((MARGINAL_BOUND,) if marginal_upper is not None else ())
     settings = [(scale, gamma) for scale in scales for gamma in gammas]
@@ -230,12 +204,12 @@ def choose_bound(
         covered: dict[str, list[np.ndarray]] = {}
         width: dict[str, list[np.ndarray]] = {}
         for s, p, q in zip(validation, points, extra, strict=True):
-            upper = bound_over(
+            upper = conformal.bound_over(
                 (scale, gamma), s.log.observed(), p, q, miss_rate, window_s, period_s, resolution_s
             )
             ok = s.scored
             covered.setdefault(s.group, []).append(
-                covered_fraction(s.log.target_rtt_s, upper, resolution_s)[ok]
+                conformal.covered_fraction(s.log.target_rtt_s, upper, resolution_s)[ok]
             )
             width.setdefault(s.group, []).append(((upper - p) / s.log.target_rtt_s)[ok])
         table[f"{scale} {gamma:g}"] = {
