@@ -188,7 +188,7 @@ fit:
     max_fail: 10
   search:                      # every model's structure, chosen on its split's validation rows (never test);
     structures: [linear, network, linear+network]   # nested: each LOEO fold searches on its own validation episode
-    hidden: [[10]]             # hidden-layer lists tried for the network structures
+    hidden: []                 # hidden-layer lists to try, e.g. [[5], [10], [20]]; []: network.hidden alone
     initialisations: 3         # seeds per network structure (the spread is reported); linear is fitted once
     regularisation: [1.0e-6]   # lambda of MSE + lambda |w_N|^2 on the network term: keeps the linear trend in L
   # auto: by episode (train/val/test episodes disjoint) with >= 3 episodes, else contiguous blocks

@@ -44,8 +44,13 @@ class Fitted:
 
 
 def seeded(seed: int) -> None:
+    """Seed torch, and make its arithmetic the same wherever it runs: deterministic algorithms, and one
+    intra-op thread (a matrix product's summation order depends on how many threads split it, so the
+    weights LM reaches would depend on the machine's core count; measured here, two threads on the shared
+    2-core machine also cost five times the CPU of one, spinning on each other)."""
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
+    torch.set_num_threads(1)
 
 
 def _least_squares(z: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

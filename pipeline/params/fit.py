@@ -154,14 +154,14 @@ class SearchParams(Strict):
     (params seed + 0, 1, ...; a linear structure has one solution, fitted once) × each `regularisation`
     λ. The candidate with the
     lowest validation error (free run; one-step where the model has no output taps) is the reported and
-    exported model. `structures: []` fits only each model's own `structure`; `hidden: []` only
-    `network.hidden`."""
+    exported model. `structures: []` fits only each model's own `structure`; `hidden: []` (the default)
+    only `network.hidden`, a list of hidden-layer lists tries each."""
 
     structures: Annotated[list[Structure], Field(max_length=3)] = ["linear", "network", "linear+network"]
     hidden: Annotated[
         list[Annotated[list[Annotated[int, Field(ge=1, le=1024)]], Field(min_length=1, max_length=20)]],
         Field(max_length=10),
-    ] = [[10]]
+    ] = []
     initialisations: Annotated[int, Field(ge=1, le=20)] = 3
     # λ of MSE + λ‖w_N‖² on the network term's weights (trainer units): without a price on N it absorbs
     # the linear trend that L should carry (and extrapolate); each value is a candidate

@@ -1,7 +1,9 @@
 """Stage `fit`: the models `fit.models` names (by default the seed-001 forward model, commanded joint angles
 → tip position, and inverse model, desired tip → commands), each a specification by feature name: static
-map, time-delay network or NARX, trained by Levenberg–Marquardt (and, for a NARX, optionally tuned on its
-free-run error).
+map, time-delay network or NARX, each y = y₀ + Lᵀφ + N(φ) with the terms the structure search chose on
+validation rows (`pipeline.evaluation.selection`: linear by least squares, the network alone, or both by
+Levenberg–Marquardt from the linear solution; for a NARX with `training: free_run` also refined on its
+simulation error). The exported model is the validation winner, a linear one included.
 
 Every number is measured on rows the model never saw: by default a split by episode (or, for one or two
 episodes, contiguous blocks separated by the model's memory), with a leave-one-episode-out headline (mean
