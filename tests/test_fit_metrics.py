@@ -47,6 +47,7 @@ def known(tmp_path_factory, smoke_params):
                 models=[ModelSpecParams(name="narx", input_taps=[1, 2], output_taps=[1, 2], **signals)],
                 network={"hidden": [6], "activation": "tansig"},
                 lm={"epochs": 30, "max_fail": 8},
+                search={"initialisations": 1},  # each structure once (test time)
                 fractions=[0.6, 0.2, 0.2],
                 anchors={"n4sid_order": 2, "n4sid_block_rows": 5},
             )

@@ -22,6 +22,7 @@ def test_loeo_folds_give_the_same_fit_json_on_two_workers(tmp_path, ray_two_work
                 models=[ModelSpecParams(name="narx", input_taps=[1, 2], output_taps=[1, 2], **signals)],
                 network={"hidden": [4], "activation": "tansig"},
                 lm={"epochs": 8, "max_fail": 3},
+                search={"initialisations": 1},  # each structure once (test time)
                 loeo=True,
                 loeo_max_folds=4,
                 compare_unaligned=False,

@@ -72,6 +72,7 @@ def daisy_fit(tmp_path_factory):
                 ],
                 network={"hidden": [4], "activation": "tansig"},
                 lm={"epochs": 300, "max_fail": 30},
+                search={"initialisations": 1},  # each structure once (test time)
                 fractions=[0.45, 0.1, 0.45],
                 compare_unaligned=False,
                 anchors={

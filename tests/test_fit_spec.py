@@ -180,6 +180,7 @@ def narx_models(tmp_path_factory):
                 models=models,
                 network={"hidden": [8], "activation": "tansig"},
                 lm={"epochs": 80, "max_fail": 10},
+                search={"initialisations": 1},  # the three structures once each (test time)
                 fractions=[0.6, 0.2, 0.2],
                 loeo=False,
                 compare_unaligned=False,

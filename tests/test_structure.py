@@ -297,3 +297,42 @@ def test_the_closed_form_jacobian_equals_torch_func():
             jac = vmap(jacrev(single), in_dims=(None, 0))(params, z)
             reference = torch.cat([jac[n].reshape(40, 3, -1) for n in params], dim=2)
             torch.testing.assert_close(core.jacobian(params, z), reference, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("structure", ["linear", "linear+network"])
+def test_an_onnx_artifact_of_every_structure_matches_the_module(tmp_path, structure):
+    """The export path (`artifacts.modules.feedforward`, the dynamo ONNX exporter, onnxruntime): a linear
+    winner exports like a network (the graph has no hidden layer), outputs equal to float64 rounding."""
+    import onnxruntime
+
+    from pipeline.artifacts import modules, writer
+
+    series = [nonlinear_system(FRAMES, 40 + k) for k in range(EPISODES)]
+    variant = _variant(series, [1], [1, 2])
+    split = _split(variant)
+    fitted = fitting.fit(
+        variant.rows.x, variant.rows.y, split.parts, [4], "logsig", lm.LMConfig(epochs=3), 0, None, structure
+    )
+    arch = {
+        "type": "mlp",
+        "terms": structure,
+        "hidden": fitted.hidden,
+        "activation": "logsig",
+        "inputs": ["observation.force"],
+        "input_names": ["drive"],
+        "outputs": ["observation.position"],
+        "output_names": ["carriage"],
+        "taps": [1],
+        "output_taps": [1, 2],
+        "regressors": variant.spec.regressor_names(),
+        "n_inputs": variant.spec.n_regressors,
+        "n_outputs": 1,
+    }
+    export.save(tmp_path / "m", fitted.net, {"name": "known", "architecture": arch, "units": {}}, {})
+    exportable = modules.feedforward(tmp_path / "m", "known")
+    proto = writer.onnx_model(exportable, 20)
+    session = onnxruntime.InferenceSession(proto.SerializeToString())
+    x = variant.rows.x[:64]
+    (onnx_out,) = session.run(None, {"inputs": x})
+    with torch.no_grad():
+        np.testing.assert_allclose(onnx_out, fitted.net(torch.from_numpy(x)).numpy(), rtol=0, atol=1e-10)

@@ -147,7 +147,7 @@ def run_model(
             f"stopped by '{fitted.result.stop_reason}' before the validation error rose {lm_params.max_fail} "
             "epochs in a row"
         )
-    _log_test(spec.name, entry)
+    _log_test(spec.name, entry, spec)
     if fit.loeo and len(lengths) >= 3:
         entry["loeo"] = folds.loeo(variants, lengths, fit, seed, workers)
     elif fit.loeo:
@@ -160,7 +160,7 @@ def run_model(
     return entry, (fitted, main, split)
 
 
-def _log_test(name: str, entry: dict) -> None:
+def _log_test(name: str, entry: dict, spec: specs.Spec) -> None:
     outside = entry["range"]["test"]
     if outside["rows_outside"]:
         log.warning(
@@ -170,10 +170,15 @@ def _log_test(name: str, entry: dict) -> None:
             outside["rows"],
         )
     test = entry["test"]
+    # the headline's unit: Euclidean RMS in mm for a position, else the mean RMSE in the outputs' unit
+    unit = "mm" if spec.position_groups() else "/".join(dict.fromkeys(c.unit for c in spec.outputs))
     log.info(
-        "%s: test free-run %s (network) vs %s (linear) vs %s (trivial)",
+        "%s: test free-run %s %s (%s, chosen on validation) vs %s (linear) vs %s (trivial)",
         name,
-        *(scoring.headline(test[k]["free_run"]) for k in ("network", "linear", "trivial")),
+        scoring.headline(test["network"]["free_run"]),
+        unit,
+        entry["network"].get("selection", {}).get("chosen", entry["network"]["structure"]),
+        *(scoring.headline(test[k]["free_run"]) for k in ("linear", "trivial")),
     )
 
 
