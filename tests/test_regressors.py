@@ -439,3 +439,22 @@ def test_an_unknown_key_inside_a_derived_feature_lists_the_filter_keys(default_r
         match=r"derived\.0\.filter\.cutof: unknown key .*valid keys here: cutoff_hz, order, phase",
     ):
         parse_params(with_updates(default_raw, {"fit.models.0.derived": derived}), "params.yaml")
+
+
+def test_a_sweep_override_of_an_unknown_key_lists_the_valid_keys():
+    from pathlib import Path
+
+    from pipeline.sweep import overrides
+
+    error = overrides._composition_error(
+        Path("params.yaml"), ["fit.lm.epochz=5"], ValueError("Could not override 'fit.lm.epochz'")
+    )
+    assert "unknown key 'fit.lm.epochz'" in str(error)
+    assert "valid keys here: chunk_rows, epochs, goal, max_fail" in str(error)
+
+
+def test_evaluate_refuses_a_dataset_at_another_rate_than_the_derived_features_were_computed_at():
+    spec = specs.resolve(_inverse_dynamics_model("causal"), AXIS_FEATURES, {"fps": FPS}, "geared axis")
+    specs.check_rate(spec, {"fps": FPS}, "same")
+    with pytest.raises(FlexidError, match="computed at 200 frames/s; the dataset is at 100"):
+        specs.check_rate(spec, {"fps": 100}, "other")

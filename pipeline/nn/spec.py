@@ -475,6 +475,19 @@ def expand(params: ModelSpecParams, features: dict) -> list[ModelSpecParams]:
     return models
 
 
+def check_rate(spec: Spec, provenance: dict, where: str | Path) -> None:
+    """A saved model's filtered derivatives hold its training frame rate (their cut-off and difference are
+    per frame): a dataset at another rate would give other features, so it is refused."""
+    if spec.fps is None or not any(d.params.filter is not None for d in spec.derived):
+        return
+    fps = provenance.get("fps")
+    if fps is None or abs(float(fps) - spec.fps) > 1e-9 * spec.fps:
+        raise FlexidError(
+            f"{where}: the model's derived derivatives were computed at {spec.fps:g} frames/s; the dataset is at "
+            f"{fps} frames/s (resample it, or refit)"
+        )
+
+
 def from_config(config: dict) -> Spec:
     """The specification a saved model was trained with (its config.json)."""
     arch = config["architecture"]

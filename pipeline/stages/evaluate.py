@@ -25,6 +25,7 @@ log = logging.getLogger("flexid.evaluate")
 def check_features(model_spec: specs.Spec, dataset, where: Path) -> None:
     """The dataset's channels and units must be the model's: a name or unit that differs is an error."""
     units = specs.feature_units(dataset.provenance)
+    specs.check_rate(model_spec, dataset.provenance, where)
     for column in model_spec.inputs + model_spec.outputs:
         info = dataset.features[column.feature]
         names = info.get("names")
