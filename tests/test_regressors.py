@@ -458,3 +458,18 @@ def test_evaluate_refuses_a_dataset_at_another_rate_than_the_derived_features_we
     specs.check_rate(spec, {"fps": FPS}, "same")
     with pytest.raises(FlexidError, match="computed at 200 frames/s; the dataset is at 100"):
         specs.check_rate(spec, {"fps": 100}, "other")
+
+
+def test_output_equals_input_needs_units_that_are_known_and_equal():
+    """A pump's volts and a tank's level with no recorded unit are both 'unknown': not the same quantity."""
+    model = ModelSpecParams.model_validate(
+        {
+            "name": "m",
+            "inputs": [{"feature": "observation.pump"}],
+            "outputs": [{"feature": "observation.level"}],
+        }
+    )
+    features_ = {"observation.pump": {"shape": [1]}, "observation.level": {"shape": [1]}}
+    assert not specs.resolve(model, features_, {}, "tanks").identity_baseline()
+    provenance = {"units": {"observation.pump": "m", "observation.level": "m"}}
+    assert specs.resolve(model, features_, provenance, "tanks").identity_baseline()

@@ -223,13 +223,15 @@ class Spec:
     def identity_columns(self) -> tuple[str, list[int]] | None:
         """The columns of one tap block of u that stand for the outputs one to one (same count and units),
         with their label: the raw inputs ("link = reference"), else the first derived regressor that does
-        (the rigid forward kinematics of the command for a tip model). None where neither does."""
+        (the rigid forward kinematics of the command for a tip model). None where neither does, or where a
+        unit is unknown."""
         blocks: list[tuple[str, list[Column]]] = [("input", list(self.inputs))] if self.raw_inputs else []
         blocks += [(d.name, d.columns) for d in self.derived if d.params.regressor]
         offset = 0
         for label, cols in blocks:
+            # a unit nobody recorded ("unknown" on both sides) says nothing: volts are not metres
             if len(cols) == len(self.outputs) and all(
-                a.unit == b.unit for a, b in zip(cols, self.outputs, strict=True)
+                a.unit == b.unit != "unknown" for a, b in zip(cols, self.outputs, strict=True)
             ):
                 return label, list(range(offset, offset + len(cols)))
             offset += len(cols)
