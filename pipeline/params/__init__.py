@@ -34,6 +34,7 @@ from pipeline.params.fit import (
     ModelSpecParams,
     NetworkParams,
     RigKinematicsParams,
+    SearchParams,
     SignalParams,
 )
 from pipeline.params.fit_delay import FitDelayParams
@@ -104,6 +105,7 @@ __all__ = [
     "RigGeometryParams",
     "RigKinematicsParams",
     "RigParams",
+    "SearchParams",
     "SensorParams",
     "SignalParams",
     "SimRigParams",
