@@ -47,6 +47,7 @@ def _nonlinear(n=300, seed=1):
         (lm.LMConfig(epochs=3), "maximum epochs reached"),
         (lm.LMConfig(goal=10.0), "performance goal met"),
         (lm.LMConfig(min_grad=1e6), "minimum gradient reached"),
+        (lm.LMConfig(time_s=0.0, time_stops=True), "time limit reached"),  # the benchmark's clock only
     ],
 )
 def test_each_stopping_rule_triggers(config, reason):
@@ -57,7 +58,7 @@ def test_each_stopping_rule_triggers(config, reason):
     assert result.stop_reason == reason
     if reason == "maximum epochs reached":
         assert result.epochs == 3 and len(result.history["train"]) == 4  # the initial evaluation + 3 epochs
-    if reason in ("performance goal met", "minimum gradient reached"):
+    if reason in ("performance goal met", "minimum gradient reached", "time limit reached"):
         assert result.epochs == 1 and len(result.history["train"]) == 1
 
 

@@ -54,7 +54,13 @@ def run_lm(X, Y, hidden, seconds, seed):
 
     with torch.no_grad():
         trace.append((0.0, float(torch.mean((core(X) - Y) ** 2))))
-    lm.train(core, (X, Y), None, lm.LMConfig(epochs=100000, time_s=seconds, min_grad=0.0), progress=progress)
+    lm.train(
+        core,
+        (X, Y),
+        None,
+        lm.LMConfig(epochs=100000, time_s=seconds, min_grad=0.0, time_stops=True),
+        progress=progress,
+    )
     return trace
 
 

@@ -19,6 +19,7 @@ What it does, per epoch:
   2·Jᵀe/N), `mu_max`, `max_fail` successive epochs without a new best validation MSE;
 - `time_s` is a safety net, never a stopping rule: a fit that reaches it raises `FitTimeLimitError` with its
   reason (a result decided by the wall clock would depend on the machine's load, so none is returned);
+  only `time_stops=True` (flexid bench fit, which compares trainers at equal wall-clock time) stops on it;
 - on stopping, the weights of the best validation epoch are restored (trainlm returns that network).
 
 Everything runs in float64 on the CPU; with torch's deterministic algorithms the same seed gives the same
@@ -52,6 +53,8 @@ class LMConfig:
     mu_max: float = 1e10
     max_fail: int = 6
     time_s: float = math.inf
+    # a benchmark at equal wall-clock time (flexid bench fit) stops on the clock on purpose; a fit never does
+    time_stops: bool = False
     chunk_rows: int = 4096  # samples per Jacobian chunk
 
 
@@ -199,6 +202,9 @@ def train(
             reason = "minimum gradient reached"
             break
         elapsed = time.perf_counter() - start
+        if elapsed > config.time_s and config.time_stops:
+            reason = "time limit reached"
+            break
         if elapsed > config.time_s:
             raise FitTimeLimitError(
                 f"Levenberg–Marquardt stopped at epoch {epoch} after {elapsed:.1f} s, past fit.lm.time_s = "
