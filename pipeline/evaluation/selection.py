@@ -22,8 +22,11 @@ would have looked at episodes that some folds then test (fold k tests episode k,
 validates on two of the folds' test episodes), so the LOEO interval would no longer be a held-out estimate of
 the whole procedure (Cawley and Talbot, JMLR 2010: selection outside the resampling biases the estimate
 optimistically). The cost is the search's fits per fold: with the defaults (three structures, one hidden list,
-three initialisations) seven fits of which one is a least-squares solve, about seven times the network's
-single fit; measured on the simulated rig it keeps the stage within a few minutes on two cores.
+three initialisations) seven fits of which one is a least-squares solve, for the reported model only: the
+comparisons (unaligned data, static map, frame-random split) fit the model's own structure once. Measured on
+the simulated rig (forward and inverse, five folds, two Ray workers): 721 s wall on the shared 2-core
+machine at a load average of 10 (the main process's own CPU: 94 s; the folds ran in the workers);
+`search.initialisations` and `loeo_max_folds` are the levers.
 
 The same validation rows also stop Levenberg–Marquardt (as trainlm does); the test rows are read by no step
 here.
