@@ -68,7 +68,9 @@ SAME_LAYER: dict[str, set[str]] = {
         "lerobot_io",
     },  # delays from arrays; the rig's rigid kinematics (sim.kinematics); episode
     # shifting writes the aligned dataset's frames in lerobot_io's shape
-    "nn": {"delay"},  # the delay GRU builds on the baselines it corrects
+    # the delay GRU builds on the baselines it corrects; the rig's rigid kinematics (sim.kinematics) are a
+    # feature transform of nn.features, the model align and export use
+    "nn": {"delay", "sim"},
     "evaluation": {"nn", "lerobot_io"},  # the evaluation protocol of fitted models
     "rl": {"sim", "delay", "nn"},  # the DQN in the simulated teleop loop with the delay estimator
     "artifacts": {
