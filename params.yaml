@@ -281,7 +281,7 @@ export:                        # validated artifacts (ONNX + torch.export) in mo
   closed_loop:                 # seed Table 4: the inverse model drives the simulated arm along the circle
     enabled: true
     radius_error_max_mm: 1.0   # the seed's network: 1.0 mm (rigid IK 6.7 mm)
-    centre_error_max_mm: 6.9   # the seed's network: 6.9 mm (rigid IK 24.7 mm)
+    centre_error_max_mm: 6.9   # the seed's network: 6.9 mm in Z alone, 7.08 mm in (Y, Z) (rigid IK 24.7 / 25.47 mm; export.json closed_loop.seed_table4)
     rms_path_error_max_mm: 3.0
     beat_rigid_ik: true        # and a smaller RMS path error than rigid IK on the same arm
   dqn:                         # the DQN policy in its environment (one regime): exported return = in-memory

@@ -200,11 +200,18 @@ STAGES: tuple[Command, ...] = (
         "Run a model folder written by `flexid fit` on any dataset with the same features (and units): "
         "one-step and free-run scores per output channel in the shape of fit.json, the trivial and linear "
         "baselines trained with the model beside it, and a warning counting the rows whose inputs are "
-        "outside the training range. --model/--dataset override the params' evaluate section.",
+        "outside the training range. --model (one folder or several)/--dataset override the params' evaluate "
+        "section. A dataset the model was trained on is refused unless evaluate.seen is label (then scored "
+        "under `seen`, not `test`).",
         _call("evaluate", "main"),
         (
             path("--params", config.PARAMS, "parameter file (its evaluate section)", "params_path"),
-            path("--model", None, "model folder (default: evaluate.model)", "model_dir"),
+            Arg(
+                "--model",
+                "model folder(s), scored on the same dataset in one call (default: evaluate.model)",
+                "model_dirs",
+                {"type": Path, "default": None, "nargs": "+"},
+            ),
             path("--dataset", None, "dataset folder (default: evaluate.dataset)", "dataset_dir"),
         ),
         metrics="evaluate.json",

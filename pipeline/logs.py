@@ -3,6 +3,19 @@
 import logging
 import sys
 
+# lines other libraries log at INFO on every call whatever the data: lerobot's dataset constructor resolves a
+# video codec even for a dataset with no video feature ("Using video codec: libsvtav1"), which in a stage's log
+# reads as if it encoded video. Shown with --verbose.
+LIBRARY_NOISE = ("Using video codec:",)
+
+
+class _LibraryNoise(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.name.startswith("flexid") or record.levelno > logging.INFO:
+            return True
+        message = record.getMessage()
+        return not message.startswith(LIBRARY_NOISE)
+
 
 def setup(verbose: bool = False) -> None:
     logging.basicConfig(
@@ -12,3 +25,6 @@ def setup(verbose: bool = False) -> None:
         stream=sys.stderr,
         force=True,
     )
+    if not verbose:
+        for handler in logging.getLogger().handlers:
+            handler.addFilter(_LibraryNoise())

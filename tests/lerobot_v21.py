@@ -35,12 +35,13 @@ def _stats(values: np.ndarray) -> dict:
     }
 
 
-def write_v21(root: Path, lengths: list[int], present: list[int] | None = None) -> Path:
+def write_v21(root: Path, lengths: list[int], present: list[int] | None = None, names: object = None) -> Path:
     """A v2.1 dataset of len(lengths) episodes; only the episodes in `present` get their parquet file (a
-    partial copy), all are listed in the metadata."""
+    partial copy), all are listed in the metadata. `names`: the vectors' channel names as info.json holds
+    them (default the list JOINTS; many v2.1 datasets write `{"motors": [...]}`)."""
     present = list(range(len(lengths))) if present is None else present
     (root / "meta").mkdir(parents=True)
-    vector = {"dtype": "float32", "shape": [len(JOINTS)], "names": JOINTS}
+    vector = {"dtype": "float32", "shape": [len(JOINTS)], "names": JOINTS if names is None else names}
     scalar = {"dtype": "int64", "shape": [1], "names": None}
     info = {
         "codebase_version": "v2.1",

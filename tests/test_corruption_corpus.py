@@ -481,9 +481,8 @@ CASES = [
         "csv",
         "a unit that contradicts the feature",
         _csv(lambda t, q: _csv_text(t, q), spec={**KUKA_CSV, "feature": "observation.tip_position"}),
-        F
-        + r"log\.csv \[q1,q2,q3\] \(observation\.tip_position\): observation\.tip_position holds m, but the "
-        r"stream's unit 'deg' is rad",
+        F + r"log\.csv \(observation\.tip_position\): observation\.tip_position holds m, but the "
+        r"declared unit 'deg' is rad",  # from the declaration, before the file is read
     ),
     Case(
         "csv",

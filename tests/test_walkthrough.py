@@ -93,4 +93,19 @@ def test_walkthrough_runs_as_written(tmp_path):
     assert model["range"]["test"]["rows_outside"] > 0 and "outside the training range" in outputs[3]
     evaluation = json.loads((clone / "my_rig" / "evaluate.json").read_text())
     assert evaluation["range_warning"] is True and "outside the training range" in outputs[4]
-    assert evaluation["range"]["test"]["rows"] == 2501 - max(model["spec"]["input_taps"])
+    # the recording the model was fitted on: labelled `seen` (params: seen: label), never `test`
+    assert "test" not in evaluation and evaluation["overlap"]["episodes"] == [0]
+    assert evaluation["range"]["seen"]["rows"] == 2501 - max(model["spec"]["input_taps"])
+    assert "labelled `seen`, not a test" in outputs[4]
+
+    # issue 27, item 8: each log says what happened, and nothing that did not
+    for command, output in zip(commands, outputs, strict=True):
+        assert "Using video codec" not in output, shlex.join(command)  # no stage here writes video
+        assert "Warning:" not in output, f"{shlex.join(command)}: {output[-2000:]}"
+    # 2501 frames at 250 Hz hold 2 sub-windows of 5 bootstrap blocks: the method says 2, not the 4 asked
+    assert "2 equal sub-windows (align.consistency_windows asks 4" in align["method"]
+    assert {entry["consistency"]["windows"] for entry in joints.values() if "consistency" in entry} == {2}
+    # the aligned dataset keeps the units ingest recorded, and fit reads them from it
+    aligned_meta = json.loads((clone / "my_rig" / "aligned" / "meta" / "flexid.json").read_text())
+    assert aligned_meta["units"] == {"action": "rad", "observation.state": "rad"}
+    assert "DESIGN.md" not in json.dumps(config)

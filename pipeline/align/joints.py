@@ -36,14 +36,22 @@ def settings_for(align: AlignParams, window_s: tuple[float, float], seed: int) -
     return xcorr.Settings(window_s=window_s, seed=seed, windows=align.consistency_windows, **shared)
 
 
-def describe_method(align: AlignParams) -> str:
-    """The estimator in words, as align.json states it."""
+def describe_method(align: AlignParams, windows_used: list[int] | None = None) -> str:
+    """The estimator in words, as align.json states it. `windows_used`: the sub-window counts the joints'
+    consistency checks used (fewer than align.consistency_windows for a short record: each part must hold
+    enough bootstrap blocks), so that the text says what was done, not what was asked."""
+    asked = align.consistency_windows
+    if windows_used and sorted(set(windows_used)) != [asked]:
+        shown = "/".join(str(w) for w in sorted(set(windows_used)))
+        windows = f"{shown} equal sub-windows (align.consistency_windows asks {asked}; a part must hold enough blocks)"
+    else:
+        windows = f"{asked} equal sub-windows"
     return (
         "FFT cross-correlation as a Pearson coefficient per lag over the valid overlap (means removed per lag)"
         + (", pre-whitened" if align.prewhiten else "")
         + f", cubic-spline sub-sample peak, {align.bootstrap}-replicate "
         f"moving-block bootstrap ({align.block_s:g} s blocks) for the 95 % interval, widened to cover the "
-        f"estimates of {align.consistency_windows} equal sub-windows where they disagree beyond it "
+        f"estimates of {windows} where they disagree beyond it "
         "(consistency.non_stationary); delay_s is null wherever there is no reliable estimate"
     )
 

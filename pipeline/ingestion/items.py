@@ -25,7 +25,7 @@ from pipeline import parallel
 from pipeline.errors import IngestError
 from pipeline.parallel import Workers
 from pipeline.params import IngestParams
-from pipeline.sources import lerobot_input, registry
+from pipeline.sources import checks, lerobot_input, registry
 from pipeline.sources.episode import Prepared, prepare_episode
 
 log = logging.getLogger("flexid.ingest")
@@ -91,6 +91,18 @@ def _segments(ingest: IngestParams, folder: Path) -> list[Item]:
     return items
 
 
+def preflight_files(ingest: IngestParams) -> None:
+    """Every stream's declaration (its unit against its feature) and its file in every episode folder,
+    checked before the first file is read: a missing file in the last folder or a wrong unit is an error in
+    milliseconds, not after the other folders' logs were read."""
+    for folder in _episode_folders(ingest):
+        for spec in ingest.streams:
+            path = registry.episode_file(spec, folder)
+            checks.check_declaration(spec, str(path))
+            if not path.exists():
+                raise IngestError(f"{path}: file not found ({spec.feature}: ingest.streams[].file)")
+
+
 def plan(ingest: IngestParams) -> list[Item]:
     """The items to read: one per episode folder, or with `segment_s`, one per segment of each folder."""
     folders = _episode_folders(ingest)
@@ -132,9 +144,32 @@ def prepare_item(ingest: IngestParams, item: Item) -> Prepared:
     return prepared
 
 
+def lerobot_root(ingest: IngestParams) -> Path:
+    """The LeRobot dataset a `format: lerobot` source names: `file` relative to the episode folder, as for
+    every format (`episodes_dir`, or `episodes_dir/<the one folder of episodes>`); an absolute path as it is.
+    Every stream of a lerobot source reads one dataset (it brings its own episodes)."""
+    files = sorted({s.file for s in ingest.streams})
+    if len(files) != 1:
+        raise IngestError(f"ingest.streams: a lerobot source is one dataset, the streams name {files}")
+    if ingest.episodes is not None and len(ingest.episodes) != 1:
+        raise IngestError(
+            f"ingest.episodes {ingest.episodes}: a lerobot source brings its own episodes; name at most one "
+            "folder (the dataset's, or the one that holds it)"
+        )
+    folder = Path(ingest.episodes_dir)
+    if ingest.episodes is not None:
+        folder = folder / ingest.episodes[0]
+    root = folder / files[0]  # an absolute `file` stays itself
+    if not root.exists():
+        raise IngestError(
+            f"{root}: not found (ingest.streams[].file {files[0]!r}, relative to the episode folder {folder})"
+        )
+    return root
+
+
 def _lerobot_episodes(ingest: IngestParams, notes: list[str]) -> Iterator[Prepared]:
     """Someone else's LeRobot dataset: its episodes, prepared one by one (lerobot_input reads its table)."""
-    root = Path(ingest.streams[0].file)  # the dataset folder itself
+    root = lerobot_root(ingest)
     names, episodes, read_notes = lerobot_input.read_all(ingest.streams, root)
     notes.extend(read_notes)
     if not names:
@@ -152,9 +187,12 @@ def prepared_episodes(
     """Every episode, prepared, in order; at most a few (iter_items' lookahead) held at a time. The
     planning's wall time goes into `phase_s["plan"]`."""
     if ingest.streams[0].format == "lerobot":
+        for spec in ingest.streams:
+            checks.check_declaration(spec, str(lerobot_root(ingest)))
         yield from _lerobot_episodes(ingest, notes)
         return
     started = time.perf_counter()
+    preflight_files(ingest)
     items = plan(ingest)
     phase_s["plan"] += time.perf_counter() - started
     task = functools.partial(prepare_item, ingest)

@@ -65,7 +65,7 @@ def _no_image_embedding(features: dict[str, dict]) -> Iterator[None]:
 def write(
     root: Path,
     repo_id: str,
-    fps: int,
+    fps: float,
     features: dict[str, dict],
     episodes: Iterable[Episode],
     task: str,

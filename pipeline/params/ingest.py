@@ -51,7 +51,8 @@ class StreamSpec(Strict):
         None,
         "all",
         "the file, relative to each episode folder; `{episode}` is replaced by the episode folder's name, "
-        "and a glob (`*.mat`) must match exactly one file; lerobot: the dataset folder (or any file in it)",
+        "and a glob (`*.mat`) must match exactly one file; lerobot: the dataset folder (or any file in it), "
+        "relative to `episodes_dir` (or to the one folder `episodes` names; `.` for that folder itself)",
     )
     files: dict[str, str] | None = _key(
         None,
@@ -73,7 +74,23 @@ class StreamSpec(Strict):
         "motive_csv: `position` or `rotation` (required); lerobot: the source dataset's feature (required)",
     )
     columns: Annotated[list[str], Field(min_length=1)] | None = _key(
-        None, ("csv",), "the value columns, by header name (required)"
+        None, ("csv",), "the value columns, by header name (or by `column_names`) (required)"
+    )
+    delimiter: str = _key(
+        ",",
+        ("csv",),
+        "the cell separator: one character (`,`, `;`, a tab `\\t`), or `whitespace` for columns separated by "
+        "runs of spaces and tabs (DaISy `.dat` files, most system-identification benchmark archives)",
+    )
+    header: bool = _key(
+        True,
+        ("csv",),
+        "the first row names the columns; `false`: every row is data, and `column_names` names the columns",
+    )
+    column_names: Annotated[list[str], Field(min_length=1)] | None = _key(
+        None,
+        ("csv",),
+        "with `header: false`: one name per column of the file, in order; `columns` and `time` use these",
     )
     time: str = _key(
         "header",
@@ -144,6 +161,14 @@ class StreamSpec(Strict):
         missing = [name for name in needs if getattr(self, name) is None]
         if self.format == "csv" and not self.columns:
             missing.append("columns")
+        if self.format == "csv" and not self.header and self.column_names is None:
+            missing.append("column_names (the file has no header row: header: false)")
+        if self.header and self.column_names is not None:
+            raise ValueError(
+                "column_names names the columns of a file without a header row: set header: false"
+            )
+        if self.delimiter != "whitespace" and len(self.delimiter) != 1:
+            raise ValueError(f"delimiter {self.delimiter!r}: one character (',', ';', '\\t') or 'whitespace'")
         if self.file is None and self.files is None and self.format != "lerobot":
             missing.append("file (or files)")
         if missing:
@@ -174,26 +199,54 @@ class StreamSpec(Strict):
 
 
 class IngestParams(Strict):
-    fps: Annotated[int, Field(ge=1, le=10000)] = 100
-    repo_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+/[A-Za-z0-9_.-]+$")] = "flexid/flexarm"
-    robot_type: str = "flexid_flexarm"
-    task: str = "follow the commanded joint trajectory"
-    # every sub-folder of episodes_dir is one recorded run (one episode), in name order; `episodes` picks some
-    episodes_dir: str = "datasets/raw"
-    episodes: Annotated[list[str], Field(min_length=1)] | None = None
-    reference: str = "action"  # the feature whose clock starts the episode (frame times are k/fps after it)
-    max_gap_s: Annotated[float, Field(gt=0, le=3600)] = (
-        0.05  # longer gaps are marked invalid, not interpolated
+    """The `ingest` section: where the recordings are, the time base, and each feature's stream. Every key
+    has its meaning in its description: `flexid ingest --keys` prints them (the README's key tables)."""
+
+    fps: Annotated[int, Field(ge=1, le=10000)] | Annotated[float, Field(gt=0, le=10000)] = Field(
+        100,
+        description="the frame rate in Hz: a whole number, or any positive rate, below 1 Hz too (`0.25`: a "
+        "frame every 4 s, for a slow process); frame k is at k/fps s",
     )
-    # a disagreement between a source's two clocks beyond this is an error; in a source with one clock, a step
-    # forward longer than this cannot be told from a clock jump, and is an error too
-    clock_jump_s: Annotated[float, Field(gt=0, le=3600)] = 0.5
-    anti_alias: bool = True
-    # a long recording cut into episodes of this length (`<folder>_<k>`), each read through the log's time index
-    # (memory bounded by a segment, not the log); null: one episode per folder. At least 10 s: each segment
-    # re-reads SEGMENT_PAD_S of its neighbours on each side (pipeline/stages/ingest.py)
-    segment_s: Annotated[float, Field(ge=10, le=86400)] | None = None
-    streams: Annotated[list[StreamSpec], Field(min_length=1)]
+    repo_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+/[A-Za-z0-9_.-]+$")] = Field(
+        "flexid/flexarm", description="the dataset's name, `owner/name` (LeRobot's repo_id)"
+    )
+    robot_type: str = Field("flexid_flexarm", description="the robot's type, as LeRobot records it")
+    task: str = Field("follow the commanded joint trajectory", description="the task of every episode")
+    episodes_dir: str = Field(
+        "datasets/raw",
+        description="the folder of recordings: every sub-folder is one recorded run (one episode), in name order",
+    )
+    episodes: Annotated[list[str], Field(min_length=1)] | None = Field(
+        None, description="only these sub-folders of `episodes_dir`, in this order (default: all)"
+    )
+    reference: str = Field(
+        "action",
+        description="the feature whose clock starts each episode (frame k at k/fps after its first sample); "
+        "set it when no stream is mapped as `action` (e.g. `observation.level`)",
+    )
+    max_gap_s: Annotated[float, Field(gt=0, le=3600)] = Field(
+        0.05,
+        description="longer gaps are marked invalid (`<feature>_valid`), not interpolated; must exceed each "
+        "stream's sample period",
+    )
+    clock_jump_s: Annotated[float, Field(gt=0, le=3600)] = Field(
+        0.5,
+        description="a disagreement between a source's two clocks beyond this is an error; with one clock, a "
+        "forward step this long cannot be told from a clock jump, and is an error too",
+    )
+    anti_alias: bool = Field(
+        True,
+        description="low-pass streams faster than 1.5 × fps before sampling them (Butterworth, zero phase)",
+    )
+    # at least 10 s: each segment re-reads SEGMENT_PAD_S of its neighbours on each side (ingestion/items.py)
+    segment_s: Annotated[float, Field(ge=10, le=86400)] | None = Field(
+        None,
+        description="cut a long recording into episodes of this length (`<folder>_<k>`), each read through the "
+        "log's time index; null: one episode per folder",
+    )
+    streams: Annotated[list[StreamSpec], Field(min_length=1)] = Field(
+        description="one entry per dataset feature (the stream keys below)"
+    )
 
     @model_validator(mode="after")
     def _features(self) -> IngestParams:

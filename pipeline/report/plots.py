@@ -79,7 +79,8 @@ def correlation_curves(path: Path, joints: dict, tip, priors: dict) -> None:
         title = name if estimate.reason is None else f"{name}: no reliable estimate"
         ax.set(title=title, xlabel="lag (s)", ylabel="normalised correlation")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
+        if ax.get_legend_handles_labels()[1]:  # a refused joint has no peak, interval or prior to label
+            ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     save(fig, path)
     plt.close(fig)

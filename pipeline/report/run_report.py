@@ -13,7 +13,7 @@ import yaml
 
 from pipeline.report.document import Code, Figure, Para, Section, Table
 from pipeline.report.seeds import SEED_000, SEED_001, inconsistencies
-from pipeline.report.values import NOT_MEASURED, Metrics, show
+from pipeline.report.values import NOT_APPLICABLE, NOT_MEASURED, Metrics, refused, rounded_text, show
 
 
 def stage_graph(lock_path: Path) -> Section:
@@ -45,6 +45,23 @@ def stage_graph(lock_path: Path) -> Section:
     return section
 
 
+def _holm(test: dict) -> str:
+    """A paired test's Holm-corrected p; where there is none, why: every paired difference is zero (the
+    two controllers are the same one), so there is nothing to test."""
+    if test.get("p_holm") is not None:
+        return f"Holm p = {show(test['p_holm'])}"
+    if test.get("ci95_bootstrap") == [0.0, 0.0] and test.get("mean_difference") == 0.0:
+        return "no p-value (every paired difference is 0)"
+    return f"Holm p = {NOT_MEASURED}"
+
+
+def _ratio(value, bound) -> str:
+    """A ratio to a bound; undefined where the bound is 0 (a constant delay, predicted exactly)."""
+    if value is None and bound == 0:
+        return "undefined: the bound is 0"
+    return show(value)
+
+
 def simulated_rig(m: Metrics) -> Section:
     section = Section("The simulated rig", anchor="rig")
     episodes = m.get("simulate.episodes") or {}
@@ -54,7 +71,7 @@ def simulated_rig(m: Metrics) -> Section:
             show(ep.get("kind")),
             show(ep.get("duration_s"), "s"),
             show(ep.get("static_tip_sag_mm"), "mm"),
-            show(ep.get("tip_lag_s"), "s"),
+            show(ep.get("tip_lag_s"), "s") if ep.get("kind") == "circle" else NOT_APPLICABLE,
             show(ep.get("tracker_valid_fraction")),
         ]
         for name, ep in episodes.items()
@@ -164,7 +181,7 @@ def delay_estimator(m: Metrics) -> Section:
         base, pick = estimators.get(best) or {}, estimators.get(chosen) or {}
         paired = group.get("chosen_minus_best_baseline") or {}
         if "bound_mae_ms" in group:
-            oracle = f"bound {show(group['bound_mae_ms'], 'ms')} (×{show(pick.get('ratio_to_bound'))})"
+            oracle = f"bound {show(group['bound_mae_ms'], 'ms')} (×{_ratio(pick.get('ratio_to_bound'), group['bound_mae_ms'])})"
         elif "reference_mae_ms" in group:
             oracle = (
                 f"reference {show(group['reference_mae_ms'], 'ms')} (×{show(pick.get('ratio_to_reference'))})"
@@ -402,7 +419,7 @@ def teleoperation(m: Metrics) -> Section:
             )
         tests = [
             f"{t['a']} − {t['b']} ({t['metric']}): {show(t.get('mean_difference'))} "
-            f"{show(t.get('ci95_bootstrap'))}, Holm p = {show(t.get('p_holm'))} ({t.get('verdict')})"
+            f"{show(t.get('ci95_bootstrap'))}, {_holm(t)} ({t.get('verdict')})"
             for t in block.get("tests") or []
         ]
         section.add(
@@ -436,7 +453,7 @@ def real_data(m: Metrics) -> Section:
     section = Section("Real recordings (../shared/data/real)", anchor="real")
     arx = m.get("real.daisy_robot_arm.arx") or {}
     rows = [
-        [name, show(v.get("one_step_fit_percent"), "%"), show(v.get("free_run_fit_percent"), "%")]
+        [name, refused(v, "one_step_fit_percent", "%"), refused(v, "free_run_fit_percent", "%")]
         for name, v in arx.items()
     ]
     rows.append(
@@ -452,7 +469,7 @@ def real_data(m: Metrics) -> Section:
             rows,
             "DaISy: first half estimation, second half validation",
         ),
-        Para(show(m.get("real.daisy_robot_arm.verdict"))),
+        Para(rounded_text(show(m.get("real.daisy_robot_arm.verdict")))),
     )
     kuka_rows = []
     for axis, motor in (m.get("real.kuka_kr300.motor_to_link") or {}).items():
@@ -460,12 +477,10 @@ def real_data(m: Metrics) -> Section:
         kuka_rows.append(
             [
                 axis,
-                show(motor.get("delay_s"), "ms", 1e3)
-                if motor.get("delay_s") is not None
-                else f"{NOT_MEASURED}: {motor.get('no_reliable_estimate', '')}",
-                show(motor.get("ci_s"), "ms", 1e3),
-                show(command.get("delay_s"), "ms", 1e3),
-                show(command.get("ci_s"), "ms", 1e3),
+                refused(motor, "delay_s", "ms", 1e3),
+                show(motor.get("ci_s"), "ms", 1e3) if motor.get("ci_s") else NOT_APPLICABLE,
+                refused(command, "delay_s", "ms", 1e3),
+                show(command.get("ci_s"), "ms", 1e3) if command.get("ci_s") else NOT_APPLICABLE,
             ]
         )
     section.add(
@@ -480,8 +495,8 @@ def real_data(m: Metrics) -> Section:
         delay_rows = [
             [
                 joint,
-                show(d.get("delay_s"), "ms", 1e3) if d.get("delay_s") is not None else NOT_MEASURED,
-                show(d.get("ci_s"), "ms", 1e3),
+                refused(d, "delay_s", "ms", 1e3),
+                show(d.get("ci_s"), "ms", 1e3) if d.get("ci_s") else NOT_APPLICABLE,
             ]
             for joint, d in pairs.items()
             if isinstance(d, dict)

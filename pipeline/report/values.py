@@ -10,12 +10,16 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
 from pipeline.errors import FlexidError
 
 NOT_MEASURED = "not measured"
+NOT_APPLICABLE = "–"  # a value with no meaning in that cell (a tip lag of a random excitation), not a gap
+# numbers inside a stage's text (a verdict) as the stage wrote them, e.g. 96.20284750840273: shown rounded
+_LONG_NUMBER = re.compile(r"(?<![\w.])(-?\d+\.\d{5,})(?![\w.])")
 
 
 class Metrics:
@@ -76,3 +80,23 @@ def _num(x: float, digits: int) -> str:
     if isinstance(x, int) or (float(x).is_integer() and abs(x) < 1e6):
         return str(int(x))
     return f"{x:.{digits}g}"
+
+
+def rounded_text(text: str, digits: int = 4) -> str:
+    """A stage's sentence with every long decimal in it rounded to `digits` significant digits: a report
+    prints 96.2 %, not 96.20284750840273 %."""
+    return _LONG_NUMBER.sub(lambda match: f"{float(match.group(1)):.{digits}g}", text)
+
+
+def refused(entry: dict | None, key: str, unit: str = "", scale: float = 1.0) -> str:
+    """`entry[key]` as text; where it is null, why: the refusal's reason (`no_reliable_estimate`, a diverged
+    free run) rather than a bare NOT_MEASURED, which is for what no stage measured."""
+    entry = entry or {}
+    value = entry.get(key)
+    if value is not None:
+        return show(value, unit, scale)
+    if entry.get("no_reliable_estimate"):
+        return f"no reliable estimate: {entry['no_reliable_estimate']}"
+    if any(entry.get(k) for k in ("diverged", "free_run_diverged", f"{key}_diverged")):
+        return "diverged"
+    return NOT_MEASURED

@@ -30,6 +30,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.errors import IngestError
+from pipeline.params import StreamSpec
+from pipeline.sources import units
 from pipeline.sources.stream import Stream
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
@@ -44,7 +46,9 @@ SPIKE_FLOOR = {"rad": 0.05, "m": 0.01}  # and at least this far (encoder and tra
 # features whose physical quantity DESIGN.md fixes (observation.<stream> of other names are free)
 # (joint positions: rad for a revolute joint, m for a prismatic one)
 FEATURE_UNITS = {
-    "action": ("rad", "m"),
+    # a command is what the controller was told: a position (rad, m) for a position loop, or a force, torque,
+    # voltage, current or rate where the actuator takes that (a pump's voltage, a shaker's force)
+    "action": ("rad", "m", "N", "N·m", "V", "A", "W", "Pa", "m/s", "rad/s", "m/s^2"),
     "observation.state": ("rad", "m"),
     "observation.link_angle": ("rad",),
     "observation.tip_position": ("m",),
@@ -202,6 +206,38 @@ def check_declared_unit(stream: Stream, declared_unit: str) -> list[str]:
     raise IngestError(
         f"{_where(stream)}: {stream.feature} holds {' or '.join(expected)}, but the stream's unit "
         f"{declared_unit!r} is {stream.unit}; map another feature name, or declare the right unit"
+    )
+
+
+def declared_si_unit(spec: StreamSpec, where: str) -> str | None:
+    """The SI unit a stream's values will have, from its declaration alone (None where the file says it: a
+    Motive take's length unit, a video). An unknown unit is refused here, before any file is read."""
+    if spec.format in ("motive_csv", "video"):
+        return None
+    if spec.bridge is not None:
+        return "strain"
+    if spec.unit == "counts":
+        return "rad"
+    if spec.unit not in units.SCALE:
+        raise IngestError(
+            f"{where} ({spec.feature}): unknown unit {spec.unit!r}; use one of {sorted(units.SCALE)} "
+            "(or counts with an encoder)"
+        )
+    return units.SCALE[spec.unit][0]
+
+
+def check_declaration(spec: StreamSpec, where: str) -> None:
+    """What a declaration allows to check without its data, before the first file is opened (a long log
+    takes seconds to read; a wrong unit is known at once): the declared unit against the physical quantity
+    the feature's name fixes (FEATURE_UNITS), as check_declared_unit does again on the data. `where`: the
+    file it names."""
+    si = declared_si_unit(spec, where)
+    expected = FEATURE_UNITS.get(spec.feature)
+    if si is None or expected is None or si in expected or si == "1":
+        return
+    raise IngestError(
+        f"{where} ({spec.feature}): {spec.feature} holds {' or '.join(expected)}, but the declared unit "
+        f"{spec.unit!r} is {si}; map another feature name (observation.<name>), or declare the right unit"
     )
 
 

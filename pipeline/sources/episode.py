@@ -47,6 +47,43 @@ def _video_frames(stream: VideoStream, frame_time_s: np.ndarray) -> tuple[np.nda
     return stream.frames[np.clip(index, 0, len(t) - 1)], valid
 
 
+def _check_gap_bound(stream: Stream, max_gap_s: float) -> None:
+    """`ingest.max_gap_s` shorter than a stream's own sample period makes every step of it a gap: nothing
+    would be interpolated and each frame would stand alone (a process sampled every 4 s against the 0.05 s
+    default). Refused, with the key to raise."""
+    if len(stream.time_s) < 2:
+        return
+    period = float(np.median(np.diff(stream.time_s)))
+    if period > max_gap_s:
+        raise IngestError(
+            f"{stream.label} ({stream.feature}): sampled every {period:.6g} s, longer than ingest.max_gap_s "
+            f"({max_gap_s:g} s): every step would be a gap. Raise ingest.max_gap_s above the period (e.g. "
+            f"{3 * period:.3g} s)"
+        )
+
+
+def _relabelled(by_feature: dict[str, Stream]) -> str | None:
+    """Why markers of one Motive take do not overlap: not a clock offset (one take has one clock), but
+    Motive's labelling. A marker that is lost and found again may come back under another label (or as
+    `Unlabeled N`), so each label holds a part of the take and two labels can cover disjoint spans."""
+    markers = {f: s for f, s in by_feature.items() if s.asset == "Marker"}
+    if len(markers) < 2 or len({s.source for s in markers.values()}) != 1:
+        return None
+    start = min(float(s.time_s[0]) for s in markers.values())
+    spans = ", ".join(
+        f"{s.field.rsplit('.', 1)[0]} ({feature}) seen {s.time_s[0] - start:.3f}–{s.time_s[-1] - start:.3f} s"
+        for feature, s in markers.items()
+    )
+    return (
+        f"the markers of take {next(iter(markers.values())).source} do not overlap in time ({spans} from the "
+        "first one seen): one "
+        "take has one clock, so no clock offset explains it; Motive relabelled them (a marker lost and found "
+        "again may come back under another label or as 'Unlabeled N', so each label covers a part of the "
+        "take). Map one marker, or define a rigid body on the markers in Motive and map it (rigid_body: its "
+        "name, field: position)"
+    )
+
+
 def prepare_episode(
     name: str,
     streams: list[Stream],
@@ -72,7 +109,7 @@ def prepare_episode(
     try:
         grid = resample.frame_grid(list(by_feature.values()), ingest.fps, origin, first_frame, stop_frame)
     except ValueError as error:
-        raise IngestError(f"episode {name}: {error}") from None
+        raise IngestError(f"episode {name}: {_relabelled(by_feature) or error}") from None
     if len(grid) < 2:
         raise IngestError(f"episode {name}: the streams overlap for less than two frames")
     checks.check_frames(name, len(grid), ingest.fps)
@@ -91,6 +128,7 @@ def prepare_episode(
             entry["method"] = "latest frame at or before each frame time"
             entry["gaps"] = []
         else:
+            _check_gap_bound(stream, ingest.max_gap_s)
             out = resample.resample(stream, grid, ingest.fps, ingest.max_gap_s, ingest.anti_alias)
             values[feature], valid[feature] = out.values, out.valid
             entry["method"] = out.method

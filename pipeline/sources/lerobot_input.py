@@ -205,6 +205,19 @@ def read_all(specs: list[StreamSpec], root: Path) -> tuple[list[str], list[list[
     return _read_v3(specs, root, source=root)
 
 
+def source_names(names) -> list[str]:
+    """A LeRobot feature's channel names in any of the shapes datasets use: a list (v3.0), a dict of one
+    list (`{"motors": [...]}`, common in v2.1 datasets), or a list of one list; [] where there are none."""
+    if isinstance(names, dict):
+        lists = [v for v in names.values() if isinstance(v, list)]
+        names = [n for part in lists for n in part] if lists else None
+    if isinstance(names, list) and len(names) == 1 and isinstance(names[0], list):
+        names = names[0]
+    if not isinstance(names, list) or not all(isinstance(n, str | int | float) for n in names):
+        return []
+    return [str(n) for n in names]
+
+
 def _read_v3(
     specs: list[StreamSpec], root: Path, source: Path
 ) -> tuple[list[str], list[list[Stream]], list[str]]:
@@ -230,8 +243,8 @@ def _read_v3(
                 )
             values = np.asarray(columns[spec.field][rows], dtype=float)
             values = values.reshape(len(values), -1)
-            channel_names = spec.names or (meta.features[spec.field].get("names") or [])
-            if not isinstance(channel_names, list) or len(channel_names) != values.shape[1]:
+            channel_names = spec.names or source_names(meta.features[spec.field].get("names"))
+            if len(channel_names) != values.shape[1]:
                 channel_names = [f"{spec.field}[{i}]" for i in range(values.shape[1])]
             streams.append(
                 Stream(

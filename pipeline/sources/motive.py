@@ -181,6 +181,7 @@ def read(spec: StreamSpec, path: Path) -> list[Stream]:
         gaps_s=gaps,
         second_clock_s=frame[keep] / rate + origin,
     )
+    stream.asset = assets[spec.rigid_body]
     stream.notes.append(f"{int(occluded.sum())} occluded frame(s) of {len(frames)}")
     stream.warnings.extend(_frame_count(take, frame))
     return [stream]

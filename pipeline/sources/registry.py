@@ -21,6 +21,8 @@ READERS = {
     "video": video.read,
 }
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".webm"}
+# text tables, read by the csv reader (`delimiter`, `header`): DaISy and benchmark archives use .dat / .txt
+TEXT_TABLE_SUFFIXES = {".csv", ".dat", ".txt", ".tsv"}
 # formats read through their file's time index: by window, and every stream of one file in one pass
 INDEXED = {"ros": ros, "mcap": mcap_file}
 NANOSECONDS = 1_000_000_000
@@ -142,7 +144,7 @@ def guess_format(path: Path) -> str:
         return "mat"
     if suffix in VIDEO_SUFFIXES:
         return "video"
-    if suffix == ".csv":
+    if suffix in TEXT_TABLE_SUFFIXES:
         with open(path, encoding="utf-8-sig", errors="replace") as handle:
             return "motive_csv" if handle.readline().startswith("Format Version") else "csv"
     raise IngestError(f"{path}: unknown file type {suffix!r}")

@@ -50,6 +50,11 @@ def _lowpass(
     # the tolerance the grid lost the last sample, and the frame on it was flagged invalid (a false warning)
     steps = int(np.floor((time_s[-1] - time_s[0]) * rate_hz + FRAME_TOLERANCE))
     uniform_t = np.minimum(time_s[0] + np.arange(steps + 1) / rate_hz, time_s[-1])
+    # a jittery log's span is not a whole number of median steps: the grid then stops up to one step short of
+    # the last sample, and a frame between the two (the episode's last) was flagged invalid ("no gap: frames
+    # outside the stream's samples"); the last sample itself closes the grid
+    if time_s[-1] - uniform_t[-1] > FRAME_TOLERANCE / rate_hz:
+        uniform_t = np.append(uniform_t, time_s[-1])
     if len(uniform_t) < 2:
         return time_s, values
     on_grid = np.stack([np.interp(uniform_t, time_s, values[:, k]) for k in range(values.shape[1])], axis=1)

@@ -72,6 +72,7 @@ class Stream:
     second_clock_s: np.ndarray | None = None
     notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)  # stated in ingest.json (pipeline.sources.checks)
+    asset: str = ""  # what the source calls the thing measured, where that matters: Motive's "Marker"
 
     @property
     def label(self) -> str:

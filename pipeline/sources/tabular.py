@@ -19,27 +19,55 @@ def _times(spec: StreamSpec, column: np.ndarray | None, n: int) -> np.ndarray:
     return np.asarray(column, dtype=float).ravel() * spec.time_scale
 
 
-def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
-    require_file(path)
-    require_complete_text(path)
+def _text_rows(path: Path, delimiter: str) -> list[list[str]]:
+    """The non-empty rows of a text table, split at `delimiter` (`whitespace`: at runs of spaces and tabs,
+    as MATLAB's `load -ascii` and numpy's `loadtxt` read DaISy and benchmark files; CRLF endings included)."""
     try:
         with open(path, newline="", encoding="utf-8-sig") as handle:
-            rows = [r for r in csv.reader(handle) if r]
+            if delimiter == "whitespace":
+                return [line.split() for line in handle if line.strip()]
+            return [r for r in csv.reader(handle, delimiter=delimiter) if r]
     except (UnicodeDecodeError, csv.Error) as error:
-        raise IngestError(f"{path}: not a text CSV file: {error}") from None
-    if len(rows) < 2:
-        raise IngestError(f"{path}: no data rows under the header")
-    header = [h.strip() for h in rows[0]]
+        raise IngestError(f"{path}: not a text table: {error}") from None
+
+
+def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
+    """A text table: comma-separated with a header row by default; any one-character delimiter or runs of
+    whitespace (`delimiter`), and files without a header row whose columns `column_names` names (`header:
+    false`). Every cell is parsed strictly (`parse_number`): a logger writes no `1_000`."""
+    require_file(path)
+    require_complete_text(path)
+    rows = _text_rows(path, spec.delimiter)
+    if spec.header:
+        if len(rows) < 2:
+            raise IngestError(f"{path}: no data rows under the header")
+        header, data, first_row = [h.strip() for h in rows[0]], rows[1:], 2
+    else:
+        if not rows:
+            raise IngestError(f"{path}: no data rows")
+        header, data, first_row = list(spec.column_names), rows, 1
+        if len(rows[0]) != len(header):
+            raise IngestError(
+                f"{path}: column_names gives {len(header)} names but row 1 has {len(rows[0])} cells "
+                f"(delimiter {spec.delimiter!r}; `flexid ingest --inspect {path}` shows the layout)"
+            )
     wanted = list(spec.columns or [])
     use_time = spec.rate_hz is None
     if use_time:
         wanted = [spec.time, *wanted]
     missing = [c for c in wanted if c not in header]
+    if missing and spec.header and len(header) == 1:
+        raise IngestError(
+            f"{path}: the header row is one cell ({header[0][:60]!r}): not {spec.delimiter!r}-separated? Set "
+            "ingest.streams[].delimiter (`whitespace`, `;`, a tab; `flexid ingest --inspect` tells)"
+        )
     if missing:
-        raise IngestError(f"{path}: column(s) {missing} not found; the header has {header}")
+        named_by = "the header has" if spec.header else "column_names gives"
+        raise IngestError(f"{path}: column(s) {missing} not found; {named_by} {header}")
     index = [header.index(c) for c in wanted]
-    table = np.empty((len(rows) - 1, len(index)))
-    for number, row in enumerate(rows[1:], start=2):
+    table = np.empty((len(data), len(index)))
+    for offset, row in enumerate(data):
+        number = first_row + offset
         if len(row) != len(header):
             raise IngestError(
                 f"{path}: row {number} has {len(row)} cells, the header {len(header)} (truncated file?)"
@@ -47,10 +75,11 @@ def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
         for j, i in enumerate(index):
             cell = row[i].strip()
             try:
-                table[number - 2, j] = parse_number(cell) if cell else np.nan
+                table[offset, j] = parse_number(cell) if cell else np.nan
             except ValueError:
                 raise IngestError(
                     f"{path}: row {number}, column {header[i]!r}: {cell!r} is not a number"
+                    + (" (a header row? set header: true)" if not spec.header and offset == 0 else "")
                 ) from None
     time_s = _times(spec, table[:, 0] if use_time else None, len(table))
     values = table[:, 1:] if use_time else table
@@ -129,9 +158,12 @@ def read_mat(spec: StreamSpec, path: Path) -> list[Stream]:
     return [Stream(spec.feature, str(path), spec.field, time_s, values, names, spec.unit)]
 
 
+SMALL_FIELD_ELEMENTS = 8  # `--inspect` of a .mat shows fields up to this size with their values
+
+
 def _time_axis(array: np.ndarray) -> tuple[int, float] | None:
     """(samples, rate in Hz) when `array` looks like a time field: 1-D, increasing, nearly uniform steps."""
-    if array.ndim != 1 or len(array) < 3 or array.dtype.kind not in "fiu":
+    if array.ndim != 1 or len(array) <= SMALL_FIELD_ELEMENTS or array.dtype.kind not in "fiu":
         return None
     step = np.diff(array.astype(float))
     if not np.all(step > 0):
@@ -197,17 +229,90 @@ def inspect_mat(path: Path) -> list[str]:
         lines.append("  no time field (1-D, increasing, uniform steps): give rate_hz")
     for name, array in fields:
         hint = _orientation(array.shape, samples) if array.dtype.kind in "fiub" else ""
-        lines.append(f"  {name:<40} {array.dtype!s:<10} {array.shape!s:<12} {hint}".rstrip())
+        value = _small_value(array)
+        lines.append(f"  {name:<40} {array.dtype!s:<10} {array.shape!s:<12} {value or hint}".rstrip())
     return lines
 
 
+def _small_value(array: np.ndarray) -> str:
+    """The value of a scalar or a short field (a gear ratio, a gain, a channel count, a name), which a
+    mapping needs as `scale` or `encoder` keys: a field is worth showing whole when it has a few elements."""
+    if array.size == 0 or array.size > SMALL_FIELD_ELEMENTS or array.dtype.kind not in "fiubUS":
+        return ""
+    if array.dtype.kind in "US":
+        return f"= {str(array.item() if array.ndim == 0 else array.tolist())!r}"
+    shown = [f"{v:.10g}" for v in np.asarray(array, dtype=float).ravel()]
+    return f"= {shown[0]}" if array.size == 1 else f"= [{', '.join(shown)}]"
+
+
+def _sniff_delimiter(line: str) -> str:
+    """The delimiter of a text table's first line: `,` or `;` where present; a tab where it separates clean
+    cells; else runs of whitespace (DaISy pads its columns with spaces and ends each row with a tab)."""
+    line = line.rstrip("\r\n")
+    counts = {d: line.count(d) for d in (",", ";")}
+    best = max(counts, key=counts.get)
+    if counts[best]:
+        return best
+    cells = line.split("\t")
+    if len(cells) > 1 and all(c and c == c.strip() for c in cells):
+        return "\t"
+    return "whitespace"
+
+
+def _is_numeric(row: list[str]) -> bool:
+    try:
+        for cell in row:
+            if cell.strip():
+                parse_number(cell.strip())
+    except ValueError:
+        return False
+    return any(cell.strip() for cell in row)
+
+
 def inspect_csv(path: Path) -> list[str]:
+    """A text table's layout: its delimiter and whether its first row is a header (sniffed), the columns
+    with their range, and which column looks like a time (increasing, uniform steps, with its rate). What it
+    says is what `ingest.streams[]` needs: `delimiter`, `header`, `column_names`, `columns`, `time`/`rate_hz`."""
     require_file(path)
-    with open(path, newline="", encoding="utf-8-sig") as handle:
-        rows = [r for r in csv.reader(handle) if r]
-    if not rows:
+    with open(path, encoding="utf-8-sig", errors="replace") as handle:
+        first = next((line for line in handle if line.strip()), "")
+    if not first:
         raise IngestError(f"{path}: empty file")
-    return [
-        f"{path}: CSV, {len(rows) - 1} rows",
-        *[f"  column {i}: {name}" for i, name in enumerate(rows[0])],
+    delimiter = _sniff_delimiter(first)
+    rows = _text_rows(path, delimiter)
+    header = not _is_numeric(rows[0])
+    names = [h.strip() for h in rows[0]] if header else [f"column_{i + 1}" for i in range(len(rows[0]))]
+    data = rows[1:] if header else rows
+    width = len(names)
+    shown = {"whitespace": "whitespace", ",": "comma", ";": "semicolon", "\t": "tab"}[delimiter]
+    lines = [
+        f"{path}: text table, {len(data)} rows × {width} columns, {shown}-separated, "
+        + ("a header row" if header else "no header row")
     ]
+    keys = [] if delimiter == "," else [f"delimiter: {delimiter if delimiter != chr(9) else chr(92) + 't'}"]
+    if not header:
+        keys += ["header: false", f"column_names: [{', '.join(names)}] (your names)"]
+    if keys:
+        lines.append("  ingest.streams[] keys for it: " + "; ".join(keys))
+    columns: list[np.ndarray] = []
+    for i in range(width):
+        try:
+            cells = [row[i].strip() for row in data if len(row) == width]
+            columns.append(np.array([parse_number(c) if c else np.nan for c in cells], dtype=float))
+        except ValueError:
+            columns.append(np.array([]))
+    times = {i: axis for i, c in enumerate(columns) if (axis := _time_axis(c)) is not None}
+    for i, name in enumerate(names):
+        column = columns[i]
+        if column.size == 0:
+            lines.append(f"  column {i}: {name} (not numeric)")
+            continue
+        finite = column[np.isfinite(column)]
+        span = f"{finite.min():.6g} … {finite.max():.6g}" if finite.size else "no finite value"
+        hint = ""
+        if i in times:
+            hint = f"; increasing, uniform steps: a time column? {times[i][1]:.6g} Hz if in seconds (time: {name})"
+        lines.append(f"  column {i}: {name}: {span}{hint}")
+    if not times:
+        lines.append("  no time column (increasing, uniform steps): give rate_hz (sample k at k/rate_hz)")
+    return lines

@@ -15,6 +15,7 @@ from pipeline.align.tip_clock import tip_and_clock, tip_lead_sweep
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io import reader, writer
+from pipeline.nn.spec import feature_units
 from pipeline.parallel import SERIAL, Workers
 from pipeline.params import Params
 
@@ -114,6 +115,8 @@ def run(
         "fps": fps,
         "source_dataset": str(dataset_dir),
         "source_provenance": provenance,
+        # the units ingest recorded, by feature: what fit reads (nn.spec.feature_units) for this dataset too
+        "units": feature_units(provenance),
         "advanced_by_s": {k: [None if v is None else round(v, 6) for v in vs] for k, vs in applied.items()},
         "note": "each response feature is advanced by its delay (value at t + delay), by linear interpolation; "
         "null: no reliable estimate, not advanced; the tip's advance is the tracker clock estimate plus the "
@@ -123,7 +126,7 @@ def run(
     written = writer.write(
         out_dir,
         align.repo_id,
-        int(fps),
+        int(fps) if fps.is_integer() else fps,  # a slow process's rate (0.25 Hz) stays itself
         {k: _writer_feature(v) for k, v in features.items()},
         episodes_out,
         provenance.get("params", {}).get("task", "aligned"),
@@ -134,7 +137,9 @@ def run(
 
     metrics = {
         "fps": fps,
-        "method": describe_method(align),
+        "method": describe_method(
+            align, [e["consistency"]["windows"] for e in joints.values() if e.get("consistency")]
+        ),
         "joints": {k: _public(v) for k, v in joints.items()},
         "notes": list(wave.SEED_EQUATION_NOTES),
     }

@@ -14,6 +14,7 @@ from pipeline import __version__
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.evaluation import protocol, scoring, splits
 from pipeline.fsutil import write_json
+from pipeline.lerobot_io import reader
 from pipeline.lerobot_io.dataset import load_dataset
 from pipeline.nn import export
 from pipeline.nn import spec as specs
@@ -47,7 +48,59 @@ def check_features(model_spec: specs.Spec, dataset, where: Path) -> None:
             )
 
 
-def evaluate(model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "all") -> dict:
+def recorded_episodes(provenance: dict) -> list[tuple[str, tuple[str, ...]]]:
+    """Each episode's identity as a recording: its name and the sha256 of the files it was read from, from
+    ingest's provenance (an aligned dataset's, through its `source_provenance`): the same run whether it is
+    evaluated aligned or not."""
+    while isinstance(provenance.get("source_provenance"), dict):
+        provenance = provenance["source_provenance"]
+    hashes = provenance.get("sources") or {}
+    return [
+        (
+            str(e.get("name")),
+            tuple(sorted(str(hashes.get(source, source)) for source in e.get("sources", []))),
+        )
+        for e in provenance.get("episodes", [])
+    ]
+
+
+def seen_episodes(config: dict, dataset_dir: Path, provenance: dict, chosen: list[int]) -> dict | None:
+    """Which of the `chosen` episodes the model trained or validated on: the dataset its config names (the
+    same sha256 over its files), or, where that dataset is still at its recorded path, any dataset made from
+    the same recorded runs (the same episode names and source files: the unaligned ingest of an aligned
+    training set). By episode, the training and validation episodes count; a blocks or frame-random split
+    trained on part of every episode, so all of them do. None where nothing overlaps."""
+    trained = config.get("dataset") or {}
+    split = config.get("split") or {}
+    if split.get("scheme") == "episode":
+        fitted = set(split["episodes"].get("train", [])) | set(split["episodes"].get("val", []))
+        why = "its training or validation episodes"
+    else:
+        fitted = None  # every episode
+        why = f"a {split.get('scheme', 'unknown')} split trains on part of every episode"
+    if trained.get("sha256") and export.dataset_hash(dataset_dir) == trained["sha256"]:
+        mapped = {e: e for e in chosen}
+        how = "the dataset it was trained on (the same sha256 as its config.json's dataset)"
+    else:
+        trained_dir = Path(trained.get("path", ""))
+        if not trained.get("path") or not (trained_dir / "meta").is_dir():
+            return None
+        try:
+            trained_runs = recorded_episodes(reader.provenance(trained_dir))
+        except FlexidError:
+            return None
+        runs = recorded_episodes(provenance)
+        mapped = {e: trained_runs.index(runs[e]) for e in chosen if e < len(runs) and runs[e] in trained_runs}
+        how = f"made from the recordings of its training dataset {trained_dir} (same episodes, same source files)"
+    overlap = [e for e in chosen if e in mapped and (fitted is None or mapped[e] in fitted)]
+    if not overlap:
+        return None
+    return {"episodes": overlap, "dataset": how, "why": why}
+
+
+def evaluate(
+    model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "all", seen: str = "refuse"
+) -> dict:
     net, config = export.load(model_dir)
     model_spec = specs.from_config(config)
     dataset = load_dataset(dataset_dir, model_spec.features)
@@ -57,6 +110,14 @@ def evaluate(model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "al
     bad = [e for e in chosen if not 0 <= e < len(all_episodes)]
     if bad:
         raise FlexidError(f"{dataset_dir}: no episode {bad}; the dataset has {len(all_episodes)}")
+    overlap = seen_episodes(config, dataset_dir, dataset.provenance, chosen)
+    if overlap is not None and seen == "refuse":
+        raise FlexidError(
+            f"{dataset_dir}: for {model_dir} this is {overlap['dataset']}, and episodes {overlap['episodes']} "
+            f"are rows it trained or validated on ({overlap['why']}): a score there is not a test. Point "
+            "evaluate.dataset at a recording the model never saw, choose other evaluate.episodes, or set "
+            "evaluate.seen: label to score it as `seen`"
+        )
     rows = specs.rows(model_spec, all_episodes)
     split = splits.held_out(rows, [len(e.y) for e in all_episodes], chosen)
     test = split.parts[2]
@@ -75,33 +136,63 @@ def evaluate(model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "al
             extrapolation["regressors_outside"],
             model_spec.n_regressors,
         )
-    return {
+    # the scores' key says what they are: `test` only on rows the model never saw
+    scored_on = "test" if overlap is None else "seen"
+    if overlap is not None:
+        log.warning(
+            "%s on %s: scored on rows it trained or validated on (%s): labelled `seen`, not a test",
+            model_dir,
+            dataset_dir,
+            overlap["why"],
+        )
+    result = {
         "model": str(model_dir),
         "trained_on": config.get("dataset", {}),
         "dataset": {"path": str(dataset_dir), "episodes": chosen, "rows": len(test)},
         "spec": model_spec.describe(),
-        "test": entry,
-        "range": {"test": extrapolation},
+        scored_on: entry,
+        "range": {scored_on: extrapolation},
         "range_warning": bool(extrapolation["rows_outside"]),
     }
+    if overlap is not None:
+        result["overlap"] = overlap
+    return result
 
 
 def run(
-    params: Params | None, model_dir: Path, dataset_dir: Path, metrics_path: Path, episodes="all"
+    params: Params | None,
+    model_dirs: Path | list[Path],
+    dataset_dir: Path,
+    metrics_path: Path,
+    episodes="all",
+    seen: str = "refuse",
 ) -> dict:
-    metrics = {"created_by": f"flexid {__version__} evaluate", **evaluate(model_dir, dataset_dir, episodes)}
+    """One model: its scores, in fit.json's test-entry shape. Several: `models`, one such entry per
+    folder, all on the same dataset, read once per model in one process (one start-up)."""
+    folders = [Path(model_dirs)] if isinstance(model_dirs, str | Path) else [Path(m) for m in model_dirs]
+    scored = [evaluate(folder, dataset_dir, episodes, seen) for folder in folders]
+    created = {"created_by": f"flexid {__version__} evaluate"}
+    if len(scored) == 1:
+        metrics = {**created, **scored[0]}
+    else:
+        names = [str(folder) for folder in folders]
+        if len(set(names)) != len(names):
+            raise ParamsError(f"evaluate: a model folder is named twice: {names}")
+        metrics = {**created, "dataset": str(dataset_dir), "models": dict(zip(names, scored, strict=True))}
     write_json(metrics_path, metrics)
     return metrics
 
 
 def main(
-    params_path: Path | None, model_dir: Path | None, dataset_dir: Path | None, metrics_path: Path
+    params_path: Path | None, model_dirs: list[Path] | None, dataset_dir: Path | None, metrics_path: Path
 ) -> dict:
     params = load_params(params_path) if params_path is not None and Path(params_path).is_file() else None
     settings = params.evaluate if params is not None else None
-    if (model_dir is None or dataset_dir is None) and settings is None:
+    if (model_dirs is None or dataset_dir is None) and settings is None:
         raise ParamsError(f"{params_path}: no evaluate section; give --model and --dataset")
-    model = Path(model_dir if model_dir is not None else settings.model)
+    if model_dirs is None:
+        model_dirs = [settings.model] if isinstance(settings.model, str) else list(settings.model)
     dataset = Path(dataset_dir if dataset_dir is not None else settings.dataset)
     episodes = settings.episodes if settings is not None else "all"
-    return run(params, model, dataset, Path(metrics_path), episodes)
+    seen = settings.seen if settings is not None else "refuse"
+    return run(params, [Path(m) for m in model_dirs], dataset, Path(metrics_path), episodes, seen)

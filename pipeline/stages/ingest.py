@@ -68,7 +68,7 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
         phase_s["hash"] = time.perf_counter() - started
         provenance = record.provenance(ingest, hashes, summaries, notes)
         total = sum(e.frames for e in summaries)
-        log.info("writing %d episodes, %d frames at %d fps to %s", len(summaries), total, ingest.fps, out_dir)
+        log.info("writing %d episodes, %d frames at %g fps to %s", len(summaries), total, ingest.fps, out_dir)
         started = time.perf_counter()
         with tqdm(total=total, desc="ingest: write", unit="frame", leave=False) as bar:
             written = writer.write(

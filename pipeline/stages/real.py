@@ -146,11 +146,13 @@ def tiago(root: Path, params: Params, work: Path, real) -> dict:
 
 def so101(root: Path, params: Params, work: Path, real) -> dict:
     folder = str(root / "lerobot_v30_so101")
+    # `file` is relative to the episode folder, as for every format
+    source = {"file": "lerobot_v30_so101", "format": "lerobot"}
     streams = [
-        {"feature": "action", "file": folder, "format": "lerobot", "field": "action"},
-        {"feature": "observation.state", "file": folder, "format": "lerobot", "field": "observation.state"},
+        {"feature": "action", **source, "field": "action"},
+        {"feature": "observation.state", **source, "field": "observation.state"},
     ]
-    cols, parts, features, fps = _ingest(params, work / "so101", streams, fps=30)
+    cols, parts, features, fps = _ingest(params, work / "so101", streams, fps=30, episodes_dir=str(root))
     names = features["observation.state"]["names"]
     return {
         "recording": folder,

@@ -1,0 +1,94 @@
+"""Every number the README quotes with a citation is the value in the file it cites (issue 27, item 10), and
+the check and its rewrite are not vacuous. After a rerun changes the metrics,
+`python -m pipeline.report.readme_numbers --write` rewrites the cited numbers from their files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from pipeline.report import readme_numbers
+from tests.conftest import REPO
+
+# the README's result sections quote these files; each must carry citations (a section whose numbers were
+# left uncited would not be checked)
+CITED_FILES = {
+    "reports/metrics/simulate.json",
+    "reports/metrics/align.json",
+    "reports/metrics/fit.json",
+    "reports/metrics/real.json",
+    "reports/metrics/teleop.json",
+    "reports/metrics/export.json",
+    "reports/metrics/delay_rnn.json",
+    "reports/metrics/finetune.json",
+    "reports/bench/align.json",
+    "reports/bench/simulate.json",
+}
+
+
+def test_every_cited_number_is_the_value_in_its_file():
+    found, problems = readme_numbers.check(REPO / "README.md", REPO)
+    assert not problems, (
+        "README numbers disagree with their files (rewrite them: "
+        "python -m pipeline.report.readme_numbers --write):\n" + "\n".join(problems)
+    )
+    assert len(found) >= 150
+    assert {c.file for c in found} >= CITED_FILES
+
+
+def test_the_numbers_issue_27_found_wrong_are_cited():
+    text = (REPO / "README.md").read_text()
+    cited = {(c.file, c.key) for c in readme_numbers.citations(text)}
+    # SO-101: four joints measured, two refused (not "127–154 ms on five joints")
+    assert ("reports/metrics/real.json", "so101/leader_to_follower/gripper.pos/delay_ms") in cited
+    assert "127–154 ms on five joints" not in text
+    # the contour's force error per episode (not "2.5 / 2.8 / 5.7 N")
+    assert ("reports/metrics/teleop.json", "episodes/contour_burst_00/force_rms_error_n") in cited
+    assert (
+        "reports/bench/align.json",
+        "results/fractional_simulated/one_delay_per_joint/2/commands_shift_error_ms",
+    ) in cited
+    # the export stage's cost is in no file: no figure is quoted for it
+    assert "28–44 s wall" not in text
+
+
+def test_a_wrong_number_a_wrong_key_and_a_null_are_each_caught(tmp_path):
+    (tmp_path / "m.json").write_text(json.dumps({"a": {"b.c": [0.0123456, None]}, "d": -0.0072}))
+    readme = tmp_path / "README.md"
+    readme.write_text(
+        "ok 12.35<!-- cite m.json a/b.c/0 ×1000 --> ms, minus −7.2<!-- cite m.json d ×1000 --> ms;\n"
+        "wrong 12.4<!-- cite m.json a/b.c/0 ×1000 -->; missing 1.0<!-- cite m.json a/x -->;\n"
+        "null 2.0<!-- cite m.json a/b.c/1 -->; no file 3<!-- cite nowhere.json a -->\n"
+    )
+    found, problems = readme_numbers.check(readme, tmp_path)
+    assert len(found) == 6 and len(problems) == 4, problems
+    assert problems[0].startswith("README.md:2: 12.4 (m.json a/b.c/0)") and problems[0].endswith("says 12.3")
+    assert "'x' not under a" in problems[1]
+    assert "README.md:3: 2.0" in problems[2] and "not a finite number" in problems[2]
+    assert "nowhere.json" in problems[3]
+    # the rewrite puts the file's value in at the decimals the number is written with; the others stay
+    assert readme_numbers.rewrite(readme, tmp_path) == 1
+    text = readme.read_text()
+    assert "wrong 12.3<!--" in text and "ok 12.35<!--" in text and "minus −7.2<!--" in text
+    assert "missing 1.0<!--" in text and "null 2.0<!--" in text
+
+
+def test_the_rewrite_follows_the_file(tmp_path):
+    (tmp_path / "m.json").write_text(json.dumps({"x": 0.2791, "y": -0.0129}))
+    readme = tmp_path / "README.md"
+    readme.write_text(
+        "lag 0.279<!-- cite m.json x --> s, offset −13<!-- cite m.json y ×1000 --> ms, plain 0.279 s\n"
+    )
+    (tmp_path / "m.json").write_text(json.dumps({"x": 0.2836, "y": -0.0141}))  # a rerun moved them
+    assert readme_numbers.check(readme, tmp_path)[1]  # now stale
+    done = subprocess.run(
+        [sys.executable, "-m", "pipeline.report.readme_numbers", "--readme", str(readme), "--write"],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    assert readme.read_text() == (
+        "lag 0.284<!-- cite m.json x --> s, offset −14<!-- cite m.json y ×1000 --> ms, plain 0.279 s\n"
+    )
+    assert readme_numbers.check(readme, tmp_path)[1] == []
