@@ -186,7 +186,14 @@ STAGES: tuple[Command, ...] = (
         "and the anchors (SysIdentPy, N4SID). Default: the seed's forward (commands → tip) and inverse "
         "(tip → commands) models. Writes models/<name> (safetensors + config).",
         (
-            path("--aligned", config.ALIGNED_DIR, "the aligned dataset", "aligned_dir"),
+            Arg(
+                "--aligned",
+                "the dataset to fit: align's output, or, where nothing was aligned (a process with no "
+                "joint pairs), the ingested dataset itself; --dataset is the same option",
+                "aligned_dir",
+                {"type": Path, "default": config.ALIGNED_DIR, "dest": "aligned_dir"},
+                short="--dataset",
+            ),
             path("--unaligned", config.DATASET_DIR, "the unaligned dataset (comparison)", "unaligned_dir"),
             path("--models", config.MODELS_DIR, "folder for models/forward, models/inverse", "models_dir"),
             PLOTS,

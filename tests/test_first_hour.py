@@ -27,14 +27,6 @@ from tests.ingest_helpers import REAL, ingest_params
 from tests.lerobot_v21 import FPS, JOINTS, write_v21
 
 DAISY = REAL / "daisy_robot_arm" / "robot_arm.dat"
-DAISY_TABLE = {
-    "file": "robot_arm.dat",
-    "format": "csv",
-    "delimiter": "whitespace",
-    "header": False,
-    "column_names": ["torque", "acceleration"],
-    "rate_hz": 100,
-}
 
 
 def _inspect(path) -> str:
@@ -62,14 +54,20 @@ def test_daisy_dat_is_inspected_as_a_whitespace_table_without_header():
     assert "no time column" in out and "rate_hz" in out
 
 
-def test_daisy_dat_is_ingested_as_it_is(default_raw, tmp_path):
-    streams = [
-        {"feature": "action", **DAISY_TABLE, "columns": ["torque"], "unit": "N·m"},
-        {"feature": "observation.acceleration", **DAISY_TABLE, "columns": ["acceleration"], "unit": "m/s^2"},
-    ]
-    params = ingest_params(
-        default_raw, streams, fps=100, episodes_dir=str(REAL), episodes=["daisy_robot_arm"]
-    )
+def _readme_yaml(containing: str) -> dict:
+    """The README's params block that mentions `containing`, as a user copies it."""
+    import yaml
+
+    blocks = re.findall(r"```yaml\n(.*?)```", (REPO / "README.md").read_text(), flags=re.DOTALL)
+    chosen = [b for b in blocks if containing in b]
+    assert len(chosen) == 1, f"{len(chosen)} README params blocks mention {containing}"
+    return yaml.safe_load(chosen[0])
+
+
+def test_daisy_dat_is_ingested_as_it_is(default_raw, tmp_path, monkeypatch):
+    section = _readme_yaml("robot_arm.dat")["ingest"]
+    monkeypatch.chdir(REPO)  # the README's paths are relative to the repository, as for a user in a clone
+    params = ingest_params(default_raw, **section)
     metrics = ingest.run(params, tmp_path / "ds", tmp_path / "ingest.json")
     assert metrics["frames"] == 1024 and metrics["warnings"] == []
     assert metrics["per_episode"]["daisy_robot_arm"]["streams"]["action"]["unit"] == "N·m"

@@ -90,6 +90,55 @@ def test_missing_metrics_read_not_measured(tmp_path):
     assert Metrics(tmp_path / "nowhere").get("fit.headline.forward") is None
 
 
+def test_real_recordings_print_rounded_numbers_and_why_a_value_is_missing(tmp_path):
+    """issue 27: the report printed "96.20284750840273 %" (from a stage's sentence), "not measured" for an
+    ARX whose free run diverged and for joints refused with a reason."""
+    real = {
+        "daisy_robot_arm": {
+            "arx": {
+                "ARX(5,5)": {
+                    "one_step_fit_percent": 98.886,
+                    "free_run_fit_percent": None,
+                    "free_run_diverged": True,
+                },
+                "ARX(8,8)": {
+                    "one_step_fit_percent": 99.913,
+                    "free_run_fit_percent": 97.12,
+                    "free_run_diverged": False,
+                },
+            },
+            "verdict": "flexid's NARX free-run 96.20284750840273 % does not beat the best ARX (ARX(8,8), 97.12 %)",
+        },
+        "so101": {
+            "leader_to_follower": {
+                "gripper.pos": {"delay_s": 0.12654, "ci_s": [0.119151, 0.132683]},
+                "wrist_flex.pos": {
+                    "delay_s": None,
+                    "ci_s": None,
+                    "no_reliable_estimate": "95 % interval [0.1309, 0.2100] s is wider than 0.05 s",
+                },
+            }
+        },
+    }
+    md, _ = _run(tmp_path, {"real": real})
+    assert "96.20284750840273" not in md and "free-run 96.2 % does not beat" in md
+    arx = next(line for line in md.splitlines() if line.startswith("| ARX(5,5)"))
+    assert arx.split("|")[2:4] == [" 98.9 % ", " diverged "]
+    wrist = next(line for line in md.splitlines() if line.startswith("| wrist_flex.pos"))
+    assert "no reliable estimate: 95 % interval [0.1309, 0.2100] s is wider than 0.05 s" in wrist
+    assert NOT_MEASURED not in wrist
+    gripper = next(line for line in md.splitlines() if line.startswith("| gripper.pos"))
+    assert "127 ms" in gripper
+
+
+def test_no_stale_screenshot_is_committed():
+    """The screenshot showed other hashes than report.md: it was not regenerated with the report, so it is
+    not kept (the report itself, md and html, is what the stage writes)."""
+    from tests.conftest import REPO
+
+    assert not (REPO / "reports" / "report_screenshot.png").exists()
+
+
 def test_html_is_self_contained(tmp_path):
     png = tmp_path / "dot.png"
     png.write_bytes(base64.b64decode(_PNG_1PX))

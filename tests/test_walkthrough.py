@@ -11,29 +11,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+from pipeline.bench import walkthrough as bench_walkthrough
 from tests.conftest import REPO, SHARED
-
-SECTION = "## Your own rig in ten minutes"
 
 
 def walkthrough() -> tuple[str, str, list[list[str]]]:
-    """(params file name, its text, the commands) parsed from the README's section."""
-    text = (REPO / "README.md").read_text()
-    assert SECTION in text
-    section = text.split(SECTION, 1)[1].split("\n## ", 1)[0]
-    blocks = re.findall(r"```(\w+)\n(.*?)```", section, flags=re.DOTALL)
-    yaml_blocks = [body for lang, body in blocks if lang == "yaml"]
-    assert len(yaml_blocks) == 1, "the walkthrough has one params file"
-    name = re.search(r"Save the mapping as `([\w.]+)`", section).group(1)
-    commands = []
-    for lang, body in blocks:
-        if lang != "bash":
-            continue
-        for line in body.splitlines():
-            line = line.split("  #", 1)[0].strip()
-            if line:
-                commands.append(shlex.split(line))
-    return name, yaml_blocks[0], commands
+    """(params file name, its text, the commands) parsed from the README's section (as the bench does)."""
+    return bench_walkthrough.walkthrough(REPO / "README.md")
 
 
 def test_walkthrough_runs_as_written(tmp_path):

@@ -111,6 +111,18 @@ BENCH = Group(
                 value("--updates", int, 500, "gradient updates timed"),
             ),
         ),
+        Command(
+            "walkthrough",
+            "the README's walkthrough run as written, each command's wall and CPU time",
+            "Runs the commands of the README's 'Your own rig in ten minutes' (parsed from the README) one "
+            "process each, from a folder beside ../shared like a fresh clone's, and writes each command's "
+            "wall and CPU time (its process tree's user + system) to reports/bench/walkthrough.json.",
+            "pipeline.bench.walkthrough:main",
+            (
+                path("--shared", Path("../shared"), "the shared folder (its data/real recordings)"),
+                path("--out", Path("reports/bench"), "folder for walkthrough.json", "out_dir"),
+            ),
+        ),
     ),
     # reports/bench/scale.json, one section each
     add_cli=("pipeline.bench.scale_ingest", "pipeline.bench.scale_episodes", "pipeline.bench.scale_workers"),

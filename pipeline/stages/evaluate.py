@@ -12,9 +12,9 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.errors import FlexidError, ParamsError
+from pipeline.evaluation import overlap as seen_rows
 from pipeline.evaluation import protocol, scoring, splits
 from pipeline.fsutil import write_json
-from pipeline.lerobot_io import reader
 from pipeline.lerobot_io.dataset import load_dataset
 from pipeline.nn import export
 from pipeline.nn import spec as specs
@@ -48,56 +48,6 @@ def check_features(model_spec: specs.Spec, dataset, where: Path) -> None:
             )
 
 
-def recorded_episodes(provenance: dict) -> list[tuple[str, tuple[str, ...]]]:
-    """Each episode's identity as a recording: its name and the sha256 of the files it was read from, from
-    ingest's provenance (an aligned dataset's, through its `source_provenance`): the same run whether it is
-    evaluated aligned or not."""
-    while isinstance(provenance.get("source_provenance"), dict):
-        provenance = provenance["source_provenance"]
-    hashes = provenance.get("sources") or {}
-    return [
-        (
-            str(e.get("name")),
-            tuple(sorted(str(hashes.get(source, source)) for source in e.get("sources", []))),
-        )
-        for e in provenance.get("episodes", [])
-    ]
-
-
-def seen_episodes(config: dict, dataset_dir: Path, provenance: dict, chosen: list[int]) -> dict | None:
-    """Which of the `chosen` episodes the model trained or validated on: the dataset its config names (the
-    same sha256 over its files), or, where that dataset is still at its recorded path, any dataset made from
-    the same recorded runs (the same episode names and source files: the unaligned ingest of an aligned
-    training set). By episode, the training and validation episodes count; a blocks or frame-random split
-    trained on part of every episode, so all of them do. None where nothing overlaps."""
-    trained = config.get("dataset") or {}
-    split = config.get("split") or {}
-    if split.get("scheme") == "episode":
-        fitted = set(split["episodes"].get("train", [])) | set(split["episodes"].get("val", []))
-        why = "its training or validation episodes"
-    else:
-        fitted = None  # every episode
-        why = f"a {split.get('scheme', 'unknown')} split trains on part of every episode"
-    if trained.get("sha256") and export.dataset_hash(dataset_dir) == trained["sha256"]:
-        mapped = {e: e for e in chosen}
-        how = "the dataset it was trained on (the same sha256 as its config.json's dataset)"
-    else:
-        trained_dir = Path(trained.get("path", ""))
-        if not trained.get("path") or not (trained_dir / "meta").is_dir():
-            return None
-        try:
-            trained_runs = recorded_episodes(reader.provenance(trained_dir))
-        except FlexidError:
-            return None
-        runs = recorded_episodes(provenance)
-        mapped = {e: trained_runs.index(runs[e]) for e in chosen if e < len(runs) and runs[e] in trained_runs}
-        how = f"made from the recordings of its training dataset {trained_dir} (same episodes, same source files)"
-    overlap = [e for e in chosen if e in mapped and (fitted is None or mapped[e] in fitted)]
-    if not overlap:
-        return None
-    return {"episodes": overlap, "dataset": how, "why": why}
-
-
 def evaluate(
     model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "all", seen: str = "refuse"
 ) -> dict:
@@ -110,7 +60,7 @@ def evaluate(
     bad = [e for e in chosen if not 0 <= e < len(all_episodes)]
     if bad:
         raise FlexidError(f"{dataset_dir}: no episode {bad}; the dataset has {len(all_episodes)}")
-    overlap = seen_episodes(config, dataset_dir, dataset.provenance, chosen)
+    overlap = seen_rows.seen_episodes(config, dataset_dir, dataset.provenance, chosen)
     if overlap is not None and seen == "refuse":
         raise FlexidError(
             f"{dataset_dir}: for {model_dir} this is {overlap['dataset']}, and episodes {overlap['episodes']} "
