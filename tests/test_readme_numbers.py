@@ -24,6 +24,7 @@ CITED_FILES = {
     "reports/metrics/finetune.json",
     "reports/bench/align.json",
     "reports/bench/simulate.json",
+    "reports/bench/walkthrough.json",
 }
 
 
@@ -33,7 +34,7 @@ def test_every_cited_number_is_the_value_in_its_file():
         "README numbers disagree with their files (rewrite them: "
         "python -m pipeline.report.readme_numbers --write):\n" + "\n".join(problems)
     )
-    assert len(found) >= 150
+    assert len(found) >= 200
     assert {c.file for c in found} >= CITED_FILES
 
 
