@@ -348,9 +348,11 @@ def closed_loop(m: Metrics) -> Section:
                 label,
                 show(here.get("centre_yz_m"), "m", digits=4),
                 show(here.get("radius_m"), "m", digits=4),
-                show(here.get("radius_error_mm"), "mm"),
-                show(here.get("centre_error_mm"), "mm"),
-                show(here.get("rms_path_error_mm"), "mm"),
+                # the desired circle has no error of its own: the cells say so, not "not measured"
+                *(
+                    NOT_APPLICABLE if key == "desired" else show(here.get(name), "mm")
+                    for name in ("radius_error_mm", "centre_error_mm", "rms_path_error_mm")
+                ),
                 show(seed["centre_yz_m"], "m", digits=4),
                 show(seed["radius_m"], "m", digits=4),
             ]
@@ -587,11 +589,11 @@ def scale(bench_dir: Path) -> Section:
     rows = [
         [
             name.replace("_", " "),
-            show(w.get("items")),
+            show(w.get("items")) if "items" in w else NOT_APPLICABLE,  # Ray's own overhead: no items
             show(w.get("serial_s"), "s"),
             show(w.get("workers_1_s"), "s"),
             show(w.get("workers_2_s"), "s"),
-            show(w.get("speedup_2_vs_serial")),
+            show(w.get("speedup_2_vs_serial")) if "speedup_2_vs_serial" in w else NOT_APPLICABLE,
         ]
         for name, w in workers.items()
         if isinstance(w, dict) and "serial_s" in w
