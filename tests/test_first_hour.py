@@ -103,7 +103,7 @@ def test_text_tables_with_other_delimiters_and_their_refusals(default_raw, tmp_p
         ParamsError, match=r"ingest\.streams\.0: .*needs column_names \(the file has no header row"
     ):
         ingest_params(default_raw, [{**streams[0], "header": False}], **episodes)
-    short = [{**s, "header": False, "column_names": ["t", "u_V"]} for s in streams]
+    short = [{**streams[0], "header": False, "column_names": ["t", "u_V"]}]  # the file has 3 columns
     with pytest.raises(IngestError, match=r"column_names gives 2 names but row 1 has 3 cells"):
         ingest.run(ingest_params(default_raw, short, **episodes), tmp_path / "ds3", tmp_path / "i3.json")
     # header: false on a file that has one: its first row is not numbers, and the message says so
@@ -204,6 +204,14 @@ def test_a_wrong_unit_and_a_missing_file_are_refused_before_any_file_is_read(
     streams[1]["unit"] = "mm"
     streams[1]["feature"] = "observation.level"
     with pytest.raises(IngestError, match=r"run_2/log\.csv: file not found \(action"):
+        ingest.run(ingest_params(default_raw, streams, **episodes), tmp_path / "ds", tmp_path / "i.json")
+    # ... and a column missing from it, from its header line alone
+    _pump_log(tmp_path / "episodes" / "run_2")
+    text = (tmp_path / "episodes" / "run_2" / "log.csv").read_text()
+    (tmp_path / "episodes" / "run_2" / "log.csv").write_text(text.replace("level_mm", "height_mm", 1))
+    with pytest.raises(
+        IngestError, match=r"run_2/log\.csv: column\(s\) \['level_mm'\] not found; the header has"
+    ):
         ingest.run(ingest_params(default_raw, streams, **episodes), tmp_path / "ds", tmp_path / "i.json")
 
 

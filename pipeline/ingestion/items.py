@@ -25,7 +25,7 @@ from pipeline import parallel
 from pipeline.errors import IngestError
 from pipeline.parallel import Workers
 from pipeline.params import IngestParams
-from pipeline.sources import checks, lerobot_input, registry
+from pipeline.sources import checks, lerobot_input, registry, tabular
 from pipeline.sources.episode import Prepared, prepare_episode
 
 log = logging.getLogger("flexid.ingest")
@@ -92,15 +92,18 @@ def _segments(ingest: IngestParams, folder: Path) -> list[Item]:
 
 
 def preflight_files(ingest: IngestParams) -> None:
-    """Every stream's declaration (its unit against its feature) and its file in every episode folder,
-    checked before the first file is read: a missing file in the last folder or a wrong unit is an error in
-    milliseconds, not after the other folders' logs were read."""
+    """Every stream's declaration (its unit against its feature), its file in every episode folder and a
+    text table's columns (from its header line), checked before any file is read whole: a missing file or
+    column in the last folder, or a wrong unit, is an error in milliseconds, not after the other folders'
+    logs were read."""
     for folder in _episode_folders(ingest):
         for spec in ingest.streams:
             path = registry.episode_file(spec, folder)
             checks.check_declaration(spec, str(path))
             if not path.exists():
                 raise IngestError(f"{path}: file not found ({spec.feature}: ingest.streams[].file)")
+            if spec.format == "csv" and path.is_file() and path.stat().st_size:
+                tabular.check_columns(spec, path)  # the header line alone
 
 
 def plan(ingest: IngestParams) -> list[Item]:

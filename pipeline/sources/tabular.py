@@ -31,6 +31,34 @@ def _text_rows(path: Path, delimiter: str) -> list[list[str]]:
         raise IngestError(f"{path}: not a text table: {error}") from None
 
 
+def check_columns(spec: StreamSpec, path: Path) -> None:
+    """The columns a text-table stream names are in the file's header row (or its `column_names`): read
+    from the first line alone, so that a missing column is refused before any file's rows are read."""
+    if spec.header:
+        with open(path, newline="", encoding="utf-8-sig", errors="replace") as handle:
+            first = next((line for line in handle if line.strip()), "")
+        header = [h.strip() for h in _split(first, spec.delimiter)]
+    else:
+        header = list(spec.column_names)
+    wanted = [*([spec.time] if spec.rate_hz is None else []), *(spec.columns or [])]
+    missing = [c for c in wanted if c not in header]
+    if not missing:
+        return
+    if spec.header and len(header) == 1:
+        raise IngestError(
+            f"{path}: the header row is one cell ({header[0][:60]!r}): not {spec.delimiter!r}-separated? Set "
+            "ingest.streams[].delimiter (`whitespace`, `;`, a tab; `flexid ingest --inspect` tells)"
+        )
+    named_by = "the header has" if spec.header else "column_names gives"
+    raise IngestError(f"{path}: column(s) {missing} not found; {named_by} {header}")
+
+
+def _split(line: str, delimiter: str) -> list[str]:
+    if delimiter == "whitespace":
+        return line.split()
+    return next(csv.reader([line.rstrip("\r\n")], delimiter=delimiter), [])
+
+
 def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
     """A text table: comma-separated with a header row by default; any one-character delimiter or runs of
     whitespace (`delimiter`), and files without a header row whose columns `column_names` names (`header:
@@ -55,15 +83,7 @@ def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
     use_time = spec.rate_hz is None
     if use_time:
         wanted = [spec.time, *wanted]
-    missing = [c for c in wanted if c not in header]
-    if missing and spec.header and len(header) == 1:
-        raise IngestError(
-            f"{path}: the header row is one cell ({header[0][:60]!r}): not {spec.delimiter!r}-separated? Set "
-            "ingest.streams[].delimiter (`whitespace`, `;`, a tab; `flexid ingest --inspect` tells)"
-        )
-    if missing:
-        named_by = "the header has" if spec.header else "column_names gives"
-        raise IngestError(f"{path}: column(s) {missing} not found; {named_by} {header}")
+    check_columns(spec, path)
     index = [header.index(c) for c in wanted]
     table = np.empty((len(data), len(index)))
     for offset, row in enumerate(data):
