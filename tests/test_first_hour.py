@@ -429,3 +429,17 @@ def test_a_process_sampled_every_four_seconds_is_declared_as_such(default_raw, t
     cols = reader.columns(dataset, ["timestamp", "observation.level"])
     np.testing.assert_allclose(cols["timestamp"].reshape(-1), t, atol=1e-3)  # every frame at its own time
     np.testing.assert_allclose(cols["observation.level"].reshape(-1), level_mm / 1000, atol=1e-6)
+
+
+def test_the_command_line_takes_several_models_and_fit_takes_any_dataset():
+    from pathlib import Path
+
+    from pipeline.cli import build_parser
+
+    parser = build_parser()
+    args = parser.parse_args(["evaluate", "--model", "models/forward", "models/inverse", "--dataset", "d"])
+    assert args.model == [Path("models/forward"), Path("models/inverse")]  # called as model_dirs
+    # a dataset nothing aligned: --dataset is fit's --aligned (the default stays align's output)
+    assert parser.parse_args(["fit", "--dataset", "my_rig/dataset"]).aligned_dir == Path("my_rig/dataset")
+    assert parser.parse_args(["fit", "--aligned", "a"]).aligned_dir == Path("a")
+    assert parser.parse_args(["fit"]).aligned_dir == Path("datasets/flexarm-aligned")
