@@ -212,6 +212,7 @@ evaluate:                      # `flexid evaluate`: a saved model on any dataset
   model: models/forward
   dataset: datasets/flexarm-aligned
   episodes: all                # or a list of episode indices
+  seen: refuse                 # rows the model trained or validated on: refuse, or label (scored as `seen`)
 
 real:                          # stage `real`: public real recordings -> reports/metrics/real.json
   root: ../shared/data/real
