@@ -1,7 +1,11 @@
-"""Stage `evaluate`: apply a saved model (a folder `fit` wrote) to any dataset with the same features and
-write its scores in the shape of fit.json's test entry: one-step and free-run, per output channel, with
+"""Stage `evaluate`: apply saved models (folders `fit` wrote) to any dataset with the same features and
+write their scores in the shape of fit.json's test entry: one-step and free-run, per output channel, with
 the trivial and linear baselines (trained with the model, on its training rows) beside it, and a warning
-with the count of rows whose inputs fall outside the training range (the model extrapolates there)."""
+with the count of rows whose inputs fall outside the training range (the model extrapolates there).
+
+A score is called `test` only on rows the model never saw: rows it trained or validated on (its own
+dataset, or one made from the same recordings: `pipeline.evaluation.overlap`) are refused, or with
+`evaluate.seen: label` scored under `seen`. Several models are scored in one call (one start-up)."""
 
 from __future__ import annotations
 
