@@ -443,3 +443,23 @@ def test_the_command_line_takes_several_models_and_fit_takes_any_dataset():
     assert parser.parse_args(["fit", "--dataset", "my_rig/dataset"]).aligned_dir == Path("my_rig/dataset")
     assert parser.parse_args(["fit", "--aligned", "a"]).aligned_dir == Path("a")
     assert parser.parse_args(["fit"]).aligned_dir == Path("datasets/flexarm-aligned")
+
+
+def test_a_recorded_run_is_known_by_its_source_files_not_its_name():
+    from pipeline.evaluation.overlap import recorded_episodes
+
+    ingested = {
+        "sources": {"raw/run_a/log.csv": "aa" * 32, "raw/run_b/log.csv": "bb" * 32},
+        "episodes": [
+            {"name": "run_a", "sources": ["raw/run_a/log.csv"]},
+            {"name": "run_b", "sources": ["raw/run_b/log.csv"]},
+        ],
+    }
+    aligned = {"repo_id": "x/aligned", "source_provenance": ingested}  # align nests its source's
+    assert (
+        recorded_episodes(aligned)
+        == recorded_episodes(ingested)
+        == [("run_a", ("aa" * 32,)), ("run_b", ("bb" * 32,))]
+    )
+    # a dataset written without source files (episode_000, ...) matches no other: no false overlap
+    assert recorded_episodes({"episodes": [{"index": 0}, {"index": 1}]}) == [None, None]

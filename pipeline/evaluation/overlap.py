@@ -18,20 +18,19 @@ from pipeline.lerobot_io import reader
 from pipeline.nn import export
 
 
-def recorded_episodes(provenance: dict) -> list[tuple[str, tuple[str, ...]]]:
+def recorded_episodes(provenance: dict) -> list[tuple[str, tuple[str, ...]] | None]:
     """Each episode's identity as a recording: its name and the sha256 of the files it was read from, from
     ingest's provenance (an aligned dataset's, through its `source_provenance`): the same run whether it is
-    evaluated aligned or not."""
+    evaluated aligned or not. None for an episode that names no source file (a dataset written by other
+    means: its name alone, `episode_000`, says nothing about which run it is)."""
     while isinstance(provenance.get("source_provenance"), dict):
         provenance = provenance["source_provenance"]
     hashes = provenance.get("sources") or {}
-    return [
-        (
-            str(e.get("name")),
-            tuple(sorted(str(hashes.get(source, source)) for source in e.get("sources", []))),
-        )
-        for e in provenance.get("episodes", [])
-    ]
+    identities = []
+    for episode in provenance.get("episodes", []):
+        sources = tuple(sorted(str(hashes.get(s, s)) for s in episode.get("sources") or []))
+        identities.append((str(episode.get("name")), sources) if sources else None)
+    return identities
 
 
 def seen_episodes(config: dict, dataset_dir: Path, provenance: dict, chosen: list[int]) -> dict | None:
@@ -60,7 +59,11 @@ def seen_episodes(config: dict, dataset_dir: Path, provenance: dict, chosen: lis
         except FlexidError:
             return None
         runs = recorded_episodes(provenance)
-        mapped = {e: trained_runs.index(runs[e]) for e in chosen if e < len(runs) and runs[e] in trained_runs}
+        mapped = {
+            e: trained_runs.index(runs[e])
+            for e in chosen
+            if e < len(runs) and runs[e] is not None and runs[e] in trained_runs
+        }
         how = f"made from the recordings of its training dataset {trained_dir} (same episodes, same source files)"
     overlap = [e for e in chosen if e in mapped and (fitted is None or mapped[e] in fitted)]
     if not overlap:

@@ -50,11 +50,6 @@ def _lowpass(
     # the tolerance the grid lost the last sample, and the frame on it was flagged invalid (a false warning)
     steps = int(np.floor((time_s[-1] - time_s[0]) * rate_hz + FRAME_TOLERANCE))
     uniform_t = np.minimum(time_s[0] + np.arange(steps + 1) / rate_hz, time_s[-1])
-    # a jittery log's span is not a whole number of median steps: the grid then stops up to one step short of
-    # the last sample, and a frame between the two (the episode's last) was flagged invalid ("no gap: frames
-    # outside the stream's samples"); the last sample itself closes the grid
-    if time_s[-1] - uniform_t[-1] > FRAME_TOLERANCE / rate_hz:
-        uniform_t = np.append(uniform_t, time_s[-1])
     if len(uniform_t) < 2:
         return time_s, values
     on_grid = np.stack([np.interp(uniform_t, time_s, values[:, k]) for k in range(values.shape[1])], axis=1)
@@ -62,7 +57,23 @@ def _lowpass(
     pad = min(3 * (2 * len(sos) + 1), len(uniform_t) - 1)
     if n < 4 or pad < 1:
         return uniform_t, on_grid
-    return uniform_t, signal.sosfiltfilt(sos, on_grid, axis=0, padlen=pad)
+    filtered = signal.sosfiltfilt(sos, on_grid, axis=0, padlen=pad)
+    return _to_last_sample(uniform_t, filtered, float(time_s[-1]), rate_hz)
+
+
+def _to_last_sample(
+    uniform_t: np.ndarray, filtered: np.ndarray, last_s: float, rate_hz: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A jittery log's span is no whole number of median steps: the uniform grid then stops up to one step
+    short of the last sample, and a frame between the two (the episode's last) was flagged invalid ("no gap:
+    frames outside the stream's samples"). The filtered series is carried on to the last sample by its last
+    step's slope (less than one step: an error of order step² · |v''|), after filtering, so that the filtered
+    samples themselves stay what the uniform grid gives (a segment of a long log keeps the whole log's)."""
+    beyond = last_s - uniform_t[-1]
+    if beyond <= FRAME_TOLERANCE / rate_hz:
+        return uniform_t, filtered
+    slope = (filtered[-1] - filtered[-2]) / (uniform_t[-1] - uniform_t[-2])
+    return np.append(uniform_t, last_s), np.vstack([filtered, filtered[-1] + slope * beyond])
 
 
 def resample(
