@@ -180,7 +180,8 @@ STAGES: tuple[Command, ...] = (
         "networks by feature name (static, time-delay, NARX) by Levenberg–Marquardt, baselines beside → models/",
         "Train the models fit.models names by feature (and channel): inputs and outputs of any name and "
         "unit, input taps (a time-delay network) and output taps (NARX), with a Levenberg–Marquardt trainer "
-        "that follows MATLAB's trainlm (and optionally Adam on the free-run error). Scores are on episodes "
+        "that follows MATLAB's trainlm (also on the simulation error with training: free_run), and a structure "
+        "search (linear, network, linear + network) chosen on validation. Scores are on episodes "
         "the model never saw (or blocks separated by its memory), one-step and free-run, with a "
         "leave-one-episode-out interval, beside the trivial predictor, a linear ARX/FIR with the same taps "
         "and the anchors (SysIdentPy, N4SID). Default: the seed's forward (commands → tip) and inverse "
