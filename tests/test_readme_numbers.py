@@ -93,3 +93,19 @@ def test_the_rewrite_follows_the_file(tmp_path):
         "lag 0.284<!-- cite m.json x --> s, offset −14<!-- cite m.json y ×1000 --> ms, plain 0.279 s\n"
     )
     assert readme_numbers.check(readme, tmp_path)[1] == []
+
+
+def test_the_readme_lists_every_parameter_default_as_flexid_params_prints_it():
+    """issue 27 item 1: one defaults table, printed by `flexid params --defaults` and in the README."""
+    from pipeline.params.load import default_rows
+
+    text = (REPO / "README.md").read_text()
+    assert text.count(readme_numbers.DEFAULTS_BEGIN) == 1 and text.count(readme_numbers.DEFAULTS_END) == 1
+    block = text[text.index(readme_numbers.DEFAULTS_BEGIN) : text.index(readme_numbers.DEFAULTS_END)]
+    assert block + readme_numbers.DEFAULTS_END == readme_numbers.defaults_block(), (
+        "README.md's defaults table is out of date: python -m pipeline.report.readme_numbers --write"
+    )
+    shown = dict(row[:2] for row in default_rows())
+    # the keys a new user's own params file got wrong (issue 27): the README gives params.yaml's values
+    for key in ("fit.lm.time_s", "fit.network.hidden", "ingest.fps", "evaluate.seen"):
+        assert f"| `{key}` | `{shown[key]}` |" in block
