@@ -1,7 +1,11 @@
-"""Stage `evaluate`: apply a saved model (a folder `fit` wrote) to any dataset with the same features and
-write its scores in the shape of fit.json's test entry: one-step and free-run, per output channel, with
+"""Stage `evaluate`: apply saved models (folders `fit` wrote) to any dataset with the same features and
+write their scores in the shape of fit.json's test entry: one-step and free-run, per output channel, with
 the trivial and linear baselines (trained with the model, on its training rows) beside it, and a warning
-with the count of rows whose inputs fall outside the training range (the model extrapolates there)."""
+with the count of rows whose inputs fall outside the training range (the model extrapolates there).
+
+A score is called `test` only on rows the model never saw: rows it trained or validated on (its own
+dataset, or one made from the same recordings: `pipeline.evaluation.overlap`) are refused, or with
+`evaluate.seen: label` scored under `seen`. Several models are scored in one call (one start-up)."""
 
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.errors import FlexidError, ParamsError
+from pipeline.evaluation import overlap as seen_rows
 from pipeline.evaluation import protocol, scoring, splits
 from pipeline.fsutil import write_json
 from pipeline.lerobot_io.dataset import load_dataset
@@ -48,7 +53,9 @@ def check_features(model_spec: specs.Spec, dataset, where: Path) -> None:
             )
 
 
-def evaluate(model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "all") -> dict:
+def evaluate(
+    model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "all", seen: str = "refuse"
+) -> dict:
     net, config = export.load(model_dir)
     model_spec = specs.from_config(config)
     dataset = load_dataset(dataset_dir, model_spec.features)
@@ -58,6 +65,14 @@ def evaluate(model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "al
     bad = [e for e in chosen if not 0 <= e < len(all_episodes)]
     if bad:
         raise FlexidError(f"{dataset_dir}: no episode {bad}; the dataset has {len(all_episodes)}")
+    overlap = seen_rows.seen_episodes(config, dataset_dir, dataset.provenance, chosen)
+    if overlap is not None and seen == "refuse":
+        raise FlexidError(
+            f"{dataset_dir}: for {model_dir} this is {overlap['dataset']}, and episodes {overlap['episodes']} "
+            f"are rows it trained or validated on ({overlap['why']}): a score there is not a test. Point "
+            "evaluate.dataset at a recording the model never saw, choose other evaluate.episodes, or set "
+            "evaluate.seen: label to score it as `seen`"
+        )
     rows = specs.rows(model_spec, all_episodes)
     split = splits.held_out(rows, [len(e.y) for e in all_episodes], chosen)
     test = split.parts[2]
@@ -76,33 +91,63 @@ def evaluate(model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "al
             extrapolation["regressors_outside"],
             model_spec.n_regressors,
         )
-    return {
+    # the scores' key says what they are: `test` only on rows the model never saw
+    scored_on = "test" if overlap is None else "seen"
+    if overlap is not None:
+        log.warning(
+            "%s on %s: scored on rows it trained or validated on (%s): labelled `seen`, not a test",
+            model_dir,
+            dataset_dir,
+            overlap["why"],
+        )
+    result = {
         "model": str(model_dir),
         "trained_on": config.get("dataset", {}),
         "dataset": {"path": str(dataset_dir), "episodes": chosen, "rows": len(test)},
         "spec": model_spec.describe(),
-        "test": entry,
-        "range": {"test": extrapolation},
+        scored_on: entry,
+        "range": {scored_on: extrapolation},
         "range_warning": bool(extrapolation["rows_outside"]),
     }
+    if overlap is not None:
+        result["overlap"] = overlap
+    return result
 
 
 def run(
-    params: Params | None, model_dir: Path, dataset_dir: Path, metrics_path: Path, episodes="all"
+    params: Params | None,
+    model_dirs: Path | list[Path],
+    dataset_dir: Path,
+    metrics_path: Path,
+    episodes="all",
+    seen: str = "refuse",
 ) -> dict:
-    metrics = {"created_by": f"flexid {__version__} evaluate", **evaluate(model_dir, dataset_dir, episodes)}
+    """One model: its scores, in fit.json's test-entry shape. Several: `models`, one such entry per
+    folder, all on the same dataset, read once per model in one process (one start-up)."""
+    folders = [Path(model_dirs)] if isinstance(model_dirs, str | Path) else [Path(m) for m in model_dirs]
+    scored = [evaluate(folder, dataset_dir, episodes, seen) for folder in folders]
+    created = {"created_by": f"flexid {__version__} evaluate"}
+    if len(scored) == 1:
+        metrics = {**created, **scored[0]}
+    else:
+        names = [str(folder) for folder in folders]
+        if len(set(names)) != len(names):
+            raise ParamsError(f"evaluate: a model folder is named twice: {names}")
+        metrics = {**created, "dataset": str(dataset_dir), "models": dict(zip(names, scored, strict=True))}
     write_json(metrics_path, metrics)
     return metrics
 
 
 def main(
-    params_path: Path | None, model_dir: Path | None, dataset_dir: Path | None, metrics_path: Path
+    params_path: Path | None, model_dirs: list[Path] | None, dataset_dir: Path | None, metrics_path: Path
 ) -> dict:
     params = load_params(params_path) if params_path is not None and Path(params_path).is_file() else None
     settings = params.evaluate if params is not None else None
-    if (model_dir is None or dataset_dir is None) and settings is None:
+    if (model_dirs is None or dataset_dir is None) and settings is None:
         raise ParamsError(f"{params_path}: no evaluate section; give --model and --dataset")
-    model = Path(model_dir if model_dir is not None else settings.model)
+    if model_dirs is None:
+        model_dirs = [settings.model] if isinstance(settings.model, str) else list(settings.model)
     dataset = Path(dataset_dir if dataset_dir is not None else settings.dataset)
     episodes = settings.episodes if settings is not None else "all"
-    return run(params, model, dataset, Path(metrics_path), episodes)
+    seen = settings.seen if settings is not None else "refuse"
+    return run(params, [Path(m) for m in model_dirs], dataset, Path(metrics_path), episodes, seen)
