@@ -208,8 +208,12 @@ def run(params: Params, metrics_path: Path) -> dict:
         metrics["daisy_robot_arm"] = daisy(root, fit, params.seed, real)
         log.info("RLC circuit: the model by order, ARX and N4SID, free-run R² on the test record")
         metrics["rlc_circuit"] = rlc(root, fit, params.seed, real)
+        log.info("DaISy: %s", metrics["daisy_robot_arm"]["verdict"])
+        log.info("RLC circuit: %s", metrics["rlc_circuit"]["verdict"])
         log.info("KUKA KR300: delays per axis and reference → link models")
         metrics["kuka_kr300"] = kuka(root, params, work, real)
+        for axis, verdict in metrics["kuka_kr300"]["reference_to_link"]["verdicts"].items():
+            log.info("KUKA %s: %s", axis, verdict)
         log.info("TIAGo and SO-101: delays")
         metrics["tiago"] = tiago(root, params, work, real)
         metrics["so101"] = so101(root, params, work, real)
