@@ -150,3 +150,9 @@ def test_the_steady_state_gain_solves_the_scalar_riccati_equation():
         baselines.steady_state_gain(
             np.array([[1.2]]), np.array([[0.0]]), np.array([[1.0]]), np.array([[1.0]]), np.array([[0.0]])
         )
+
+
+def test_a_single_listed_order_is_fitted_without_a_choice():
+    spec, episodes, rows, split = _dataset()
+    anchor = baselines.n4sid(spec, episodes, rows, split, AnchorParams(sysidentpy=False, n4sid_orders=[4]))
+    assert anchor.settings["order"] == 4 and anchor.settings["order_criterion"] == "the only order listed"

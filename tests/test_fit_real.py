@@ -129,18 +129,21 @@ def test_real_stage_daisy_protocol_reproduces_the_published_arx_figures():
     # ARX(5,5) is unstable on the validation half: its simulation is reported as diverged, not as a number
     assert arx["ARX(5,5)"]["free_run_diverged"] and arx["ARX(5,5)"]["free_run_fit_percent"] is None
     assert not arx["ARX(8,8)"]["free_run_diverged"]
-    narx = result["narx"]["fit_percent"]
-    assert narx["one_step"] > 99
+    model = result["model"]["fit_percent"]
+    assert model["one_step"] > 99
     # the best ARX free run, computed here by a least-squares ARX of this test's own
     best_name, best = _best_arx_free_run(daisy_table())
     assert result["best_arx_free_run"]["model"] == best_name
     assert result["best_arx_free_run"]["fit_percent"] == pytest.approx(best, abs=1e-3)
     # the verdict states the comparison with that number, either way
-    beats = narx["free_run"] is not None and narx["free_run"] > best
-    assert result["verdict"].startswith("flexid's NARX free-run ")
+    beats = model["free_run"] is not None and model["free_run"] > best
+    assert result["verdict"].startswith("flexid's model (orders chosen on validation) free-run ")
     assert f"({best_name}, {best:.2f} %)" in result["verdict"]
     assert (" does not beat " in result["verdict"]) == (not beats)
-    anchors = result["narx"]["test"]["anchors"]
+    # the order is the validation part's choice, and the model was chosen among the listed orders
+    orders = result["model"]["orders"]
+    assert str(result["model"]["order"]) in {str(k) for k in orders}
+    anchors = result["model"]["test"]["anchors"]
     assert set(anchors) == {"sysidentpy", "n4sid"}
     assert_anchors_sane(anchors, float(np.std(daisy_table()[:, 1])))
 
@@ -156,27 +159,14 @@ def test_real_stage_kuka_delays_per_axis_refusals_and_the_reference_baseline(tmp
     lag = result["transmission_lag_ms"]
     assert all(2.0 < v < 4.5 for v in lag["per_axis"].values()) and lag["spread_ms"] < 0.5
     models = result["reference_to_link"]
-    assert models["split"]["scheme"] == "blocks"
-    assert models["test"]["trivial"]["rule"] == "output = input u(t-0)"  # "link = reference"
-    # the range coverage is stated: the last block of this trajectory leaves the first blocks' range
-    assert models["range_coverage"]["rows_outside"] > 0
-
-    # the network's losses to the baselines are listed, each one and only those: recomputed here from the
-    # per-channel RMSEs (outputs in degrees: the headline is their mean)
-    def mean_rmse(score):
-        rmse = [c["rmse"] for c in score["channels"].values()]
-        return None if None in rmse else float(np.mean(rmse))
-
-    test = models["test"]
-    expected = set()
-    for mode in ("one_step", "free_run"):
-        mine = mean_rmse(test["network"][mode])
-        for name in ("linear", "trivial"):
-            theirs = mean_rmse(test[name][mode])
-            if theirs is not None and (mine is None or theirs < mine):
-                expected.add((mode, name))
-    listed = set()
-    for note in test["network_loses_to"]:
-        mode, text = note.split(": ", 1)
-        listed.add((mode, next(name for name in ("linear", "trivial") if name in text.split())))
-    assert listed == expected and len(test["network_loses_to"]) == len(expected)
+    assert set(models["axes"]) == {"A1", "A2", "A3"}
+    for axis, entry in models["axes"].items():
+        assert entry["split"]["scheme"] == "blocks"
+        assert entry["spec"]["inputs"][0]["name"] == axis  # one model per axis, of its own reference
+        # the range coverage is stated; the choice is the validation block's lowest RMSE
+        assert "rows_outside" in entry["range_coverage"]
+        validation = entry["validation_rmse"]
+        assert entry["chosen"] == min(validation, key=validation.get)
+        # "link = reference" (u(t) itself, no parameter) is scored beside the models
+        assert entry["test_rmse"]["link = reference"] > 0
+        assert entry["verdict"].startswith(f"the chosen model ({entry['chosen']})")
