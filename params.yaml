@@ -299,9 +299,12 @@ finetune:                      # seed 000's DQN (stage finetune)
   force_loop:                  # robot-side force loop gains tried on the tuning seeds (lowest E_f wins)
     proportional: [0.0, 2.0, 8.0, 32.0]
     integral_per_s: [0.0, 30.0, 100.0]
-  residual_base: smith         # flexid's base: the best classical on the validation seeds (the stage checks it)
+  passivity_ports: [master, slave, both]   # TDPA's controlled ends tried on the tuning seeds (lowest E_f wins)
+  residual_base: smith         # the incumbent base (the seed's baseline): a challenger replaces it per regime ...
+  selection_margin_n: 0.02     # ... only with a paired validation difference below -0.02 N, interval below 0
   tune_trials: 1               # per task and training regime
-  validation_trials: 1         # per task and training regime
+  validation_trials: 3         # per task and training regime: 9 paired trials per regime decide the base
+  check_trials: 1              # of those, per cell, for the training's validation checks
   validate_every: 15           # training episodes between validation checks (the kept checkpoint is the best)
   converged_checks: 3
   converged_tolerance: 0.02

@@ -163,6 +163,41 @@ def test_under_bursts_only_the_echo_alignment_renders_the_undelayed_force():
         SmithPredictor(teleop.Teleop(config, np.random.default_rng(1)), alignment="guess")
 
 
+def _passivity_trial(ports: str, regime: str = "burst"):
+    env = evaluate.controller_env(
+        TINY, LastObserved(), "passivity", evaluate.Tuned(passivity_ports=ports), 2.0, regime
+    )
+    row, _ = evaluate.run_trial(env, evaluate.hold_policy(2), np.random.default_rng(5), "hold", regime)
+    return row, env.world.passivity
+
+
+def test_the_passivity_observers_never_go_negative_after_their_controllers_act():
+    # observers only: the delayed channel creates energy under bursts (measured: W_M down to -0.11 J,
+    # W_S to -0.06 J), so the check below is not vacuous
+    _, watched = _passivity_trial("none")
+    assert min(watched.master_observed_j) < -0.01 and min(watched.slave_observed_j) < -0.01
+    assert watched.dissipated_master_j == watched.dissipated_slave_j == 0.0 and watched.offset_m == 0.0
+    _, both = _passivity_trial("both")
+    for observed in (both.master_observed_j, both.slave_observed_j):
+        assert len(observed) == row_steps(2.0) and min(observed) >= -1e-12  # after the controller acted
+    # the energy the controllers removed is what the observers would have gone below zero by, order of it
+    assert both.dissipated_master_j > 1e-4 and both.dissipated_slave_j > 1e-3
+    assert both.offset_m < -1e-3  # the robot-end controller slowed the penetration (TDPA's position drift)
+    # each end alone keeps its own observer, not the other's
+    _, master = _passivity_trial("master")
+    assert min(master.master_observed_j) >= -1e-12 > min(master.slave_observed_j)
+    _, slave = _passivity_trial("slave")
+    assert min(slave.slave_observed_j) >= -1e-12 > min(slave.master_observed_j)
+    # cumulative energies never decrease (each end sends a running total: a lost packet loses nothing)
+    assert np.all(np.diff(both.master_in_j) >= 0) and np.all(np.diff(both.slave_in_j) >= 0)
+    with pytest.raises(ValueError, match="passivity ports"):
+        _passivity_trial("operator")
+
+
+def row_steps(duration_s: float) -> int:
+    return round(duration_s * teleop.CONTROL_HZ)
+
+
 # ----------------------------------------------------------------------------------- the benchmark operator
 def test_operator_gain_gives_the_stated_phase_margin_at_the_crossover():
     stiffness, bandwidth, margin, dead = 3000.0, 2 * np.pi * 2.0, np.deg2rad(60.0), 0.002
@@ -407,11 +442,11 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
             floor < 1e-6 < block["controllers"]["no_comp"]["render_rms_n"]["mean"]
         )  # f̂ = f without a network
         # flexid is its base where the residual is not in force, bit for bit
+        base = on_disk["tuning"]["flexid_base"][regime]
+        assert block["best_classical"] == base
         if not on_disk["tuning"]["residual_in_force"][regime]:
             for metric in ("render_rms_n", "joint_rms_rad", "energy_nm2s"):
-                assert (
-                    block["controllers"]["flexid"][metric] == block["controllers"][tiny.residual_base][metric]
-                )
+                assert block["controllers"]["flexid"][metric] == block["controllers"][base][metric]
         for test in block["tests"]:
             assert test["n"] == TINY.trials
             assert test["p_holm"] is None or test["p_holm"] >= test["p_sign_flip"]
@@ -423,9 +458,27 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
     chosen = on_disk["tuning"]["force_loop"]
     grid = on_disk["tuning"]["force_loop_grid"]
     assert min(grid, key=lambda g: g["render_rms_n"])["proportional"] == chosen["proportional"]
-    best = on_disk["tuning"]["best_classical_on_validation"]["all"]
-    scores = on_disk["tuning"]["validation_render_rms_n"]
-    assert scores[best]["all"] == min(v["all"] for v in scores.values())
+    # the base rule: the incumbent unless a challenger's paired difference is below -margin with its
+    # interval below zero; then the lowest mean among such challengers
+    selection = on_disk["tuning"]["base_selection"]
+    for regime, block in selection["per_regime"].items():
+        table = block["controllers"]
+        winners = [
+            name
+            for name, entry in table.items()
+            if name != selection["incumbent"]
+            and entry["difference_n"] < -selection["margin_n"]
+            and entry["ci95_bootstrap"][1] < 0
+        ]
+        expected = (
+            min(winners, key=lambda n: table[n]["mean_render_rms_n"]) if winners else selection["incumbent"]
+        )
+        assert block["base"] == expected, regime
+    assert on_disk["tuning"]["flexid_base"]["trace"] == selection["per_regime"]["all"]["base"]
+    assert (
+        on_disk["tuning"]["passivity_ports"]
+        == min(on_disk["tuning"]["passivity_grid"], key=lambda g: g["render_rms_n"])["ports"]
+    )
     # the kept checkpoint is the best validation check, and the first check is the zero correction
     checks = on_disk["training"]["validation_checks"]
     assert checks[0]["episode"] == 0 and checks[0]["updates"] == 0

@@ -27,7 +27,10 @@ class ForceLoopGridParams(Strict):
     integral_per_s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 30.0, 100.0]
 
 
-ResidualBase = Literal["no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force"]
+ResidualBase = Literal[
+    "no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force", "passivity"
+]
+PassivityPorts = Literal["master", "slave", "both"]
 
 
 class FinetuneParams(Strict):
@@ -38,9 +41,15 @@ class FinetuneParams(Strict):
 
     operator: OperatorParams = OperatorParams()
     force_loop: ForceLoopGridParams = ForceLoopGridParams()
-    residual_base: ResidualBase = "smith"  # flexid's base (the stage reports the best on validation)
+    # the passivity scheme's controlled ends tried on the tuning seeds (the lowest mean E_f wins)
+    passivity_ports: Annotated[list[PassivityPorts], Field(min_length=1)] = ["master", "slave", "both"]
+    # the incumbent base: a challenger replaces it per regime only where its paired validation difference is
+    # below -selection_margin_n with a bootstrap interval below zero (pipeline.rl.tune.select_bases)
+    residual_base: ResidualBase = "smith"
+    selection_margin_n: Annotated[float, Field(ge=0)] = 0.02
     tune_trials: Annotated[int, Field(ge=1, le=100)] = 1  # per task and training regime, for the force loop
-    validation_trials: Annotated[int, Field(ge=1, le=100)] = 1  # per task and training regime
+    validation_trials: Annotated[int, Field(ge=1, le=100)] = 3  # per task and training regime
+    check_trials: Annotated[int, Field(ge=1, le=100)] = 1  # of those, per cell, for the training's checks
     validate_every: Annotated[int, Field(ge=0)] = 15  # training episodes between validation checks (0: none)
     converged_checks: Annotated[int, Field(ge=2)] = 3  # the last checks whose spread says "converged"
     converged_tolerance: Annotated[float, Field(gt=0, lt=1)] = 0.02  # ... relative to their best
@@ -94,6 +103,15 @@ class FinetuneParams(Strict):
         if not self.train_regimes:
             raise ValueError(
                 "finetune.regimes needs a synthetic regime (constant, variable, burst) to train on"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _checks_within_validation(self) -> FinetuneParams:
+        if self.check_trials > self.validation_trials:
+            raise ValueError(
+                f"finetune.check_trials ({self.check_trials}) must not exceed finetune.validation_trials "
+                f"({self.validation_trials}): the training's checks use the first validation seeds"
             )
         return self
 

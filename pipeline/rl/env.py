@@ -13,6 +13,8 @@ Controllers (`CONTROLLERS`), all on the same world for a seed:
 - ``shifted_ff``: the command moved forward by half the estimated round trip (the seed's feedforward);
 - ``force_loop``: a robot-side force loop (`ForceLoop`) through the ±2 N·m gate;
 - ``smith_echo_force``: both: the echo-aligned predictor at the operator and the force loop at the robot;
+- ``passivity``: the time-domain passivity approach over the channel (`pipeline.rl.passivity`), the
+  delayed force rendered through its operator-end controller, the command through its robot-end one;
 - ``flexid``: the learned residual (the DQN's gated increments) over a base controller (`FinetuneEnv.base`).
 """
 
@@ -25,6 +27,7 @@ import gymnasium as gym
 import numpy as np
 
 from pipeline.rl.estimator import OnlineEstimator
+from pipeline.rl.passivity import TimeDomainPassivity
 from pipeline.rl.smith import SmithPredictor
 from pipeline.sim import iiwa, teleop
 
@@ -32,11 +35,12 @@ from pipeline.sim import iiwa, teleop
 @dataclass(frozen=True)
 class Scheme:
     """What a controller does: the Smith alignment at the operator (None: none), the shifted command, the
-    robot-side force loop, and whether it runs without a network."""
+    robot-side force loop, the passivity scheme over the channel, and whether it runs without a network."""
 
     smith: str | None = None
     shift: bool = False
     force_loop: bool = False
+    passivity: bool = False
     zero_delay: bool = False
 
     @property
@@ -53,10 +57,11 @@ SCHEMES = {
     "shifted_ff": Scheme(shift=True),
     "force_loop": Scheme(force_loop=True),
     "smith_echo_force": Scheme(smith="echo", force_loop=True),
+    "passivity": Scheme(passivity=True),
 }
 CLASSICAL = tuple(SCHEMES)
 # the controllers a best classical controller is chosen among: deployable ones with a network
-DEPLOYABLE = ("no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force")
+DEPLOYABLE = ("no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force", "passivity")
 CONTROLLERS = (*CLASSICAL, "flexid")
 OBS_DIM = 7 + 7 + 7 + 3 + 1 + 7
 REWARD_FLOOR = (
@@ -110,8 +115,9 @@ class FinetuneEnv(gym.Env):
     (rendered-force error² + λ1 joint error² + λ2 correction²) averaged over the decision's control periods.
 
     base: the classical controller ``flexid`` corrects; operator: the benchmark operator; force_gains: the
-    force loop's gains; residual: False runs ``flexid`` with its correction held at zero (its base exactly),
-    for regimes where the correction was not kept."""
+    force loop's gains; passivity_ports: which ends the passivity scheme controls (`passivity.PORTS`);
+    residual: False runs ``flexid`` with its correction held at zero (its base exactly), for regimes where
+    the correction was not kept."""
 
     metadata: ClassVar[dict] = {"render_modes": []}
 
@@ -128,6 +134,7 @@ class FinetuneEnv(gym.Env):
         base: str = "smith_echo",
         force_gains: ForceGains = NO_FORCE_GAINS,
         residual: bool = True,
+        passivity_ports: str = "both",
     ):
         super().__init__()
         if controller not in CONTROLLERS:
@@ -140,7 +147,7 @@ class FinetuneEnv(gym.Env):
         self.scheme = SCHEMES[base if controller == "flexid" else controller]
         self.learned = controller == "flexid" and residual
         self.action_every, self.gate_nm, self.reward_scale = action_every, gate_nm, reward_scale
-        self.force_gains = force_gains
+        self.force_gains, self.passivity_ports = force_gains, passivity_ports
         self.levels_nm = np.asarray(levels_nm, dtype=float)
         self.zero_action = int(np.flatnonzero(self.levels_nm == 0.0)[0])
         self.record = record
@@ -171,6 +178,8 @@ class FinetuneEnv(gym.Env):
         self.world = teleop.Teleop(config, rng, self.estimator if runs_estimator else None)
         if self.scheme.smith is not None:
             self.world.smith = SmithPredictor(self.world, alignment=self.scheme.smith)
+        if self.scheme.passivity:
+            self.world.passivity = TimeDomainPassivity(self.world, self.passivity_ports)
         self.force_loop = (
             ForceLoop(self.force_gains, self.gate_nm, self.action_every / teleop.CONTROL_HZ)
             if self.scheme.force_loop

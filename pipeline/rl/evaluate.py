@@ -30,7 +30,7 @@ import numpy as np
 
 from pipeline import parallel
 from pipeline.params import FinetuneParams
-from pipeline.rl import stats, train
+from pipeline.rl import numerics, stats, train
 from pipeline.rl.dqn import PolicySpec
 from pipeline.rl.env import CONTROLLERS, NO_FORCE_GAINS, FinetuneEnv, ForceGains
 from pipeline.rl.estimator import EstimatorSpec, OnlineEstimator, build_estimator
@@ -49,8 +49,19 @@ class Tuned:
     """What the stage chose on training and validation seeds and every evaluation trial uses."""
 
     force_gains: ForceGains = NO_FORCE_GAINS
-    base: str | None = None  # flexid's base; None: finetune.residual_base
+    passivity_ports: str = "both"  # the ends the passivity scheme controls (pipeline.rl.passivity.PORTS)
+    base: str | None = None  # the base the residual trained over; None: finetune.residual_base
+    # flexid's base per regime (the one chosen on validation, `tune.select_bases`); missing: `base`
+    bases: dict[str, str] = field(default_factory=dict)
     keep_residual: dict[str, bool] = field(default_factory=dict)  # per regime; missing: kept
+
+    def base_for(self, regime: str, default: str) -> str:
+        return self.bases.get(regime, self.base or default)
+
+    def residual_for(self, regime: str, default: str) -> bool:
+        """The learned correction acts only over the base it trained over, and where it was kept."""
+        trained_over = self.base or default
+        return self.base_for(regime, default) == trained_over and self.keep_residual.get(regime, True)
 
 
 def controller_env(
@@ -70,9 +81,10 @@ def controller_env(
         trace_dir,
         controller=controller,
         record=record,
-        base=tuned.base or cfg.residual_base,
+        base=tuned.base_for(regime, cfg.residual_base),
         force_gains=tuned.force_gains,
-        residual=tuned.keep_residual.get(regime, True),
+        residual=tuned.residual_for(regime, cfg.residual_base),
+        passivity_ports=tuned.passivity_ports,
     )
 
 
@@ -187,10 +199,7 @@ def _hold(zero_action: int, obs: np.ndarray) -> np.ndarray:
 def evaluate_case(setup: EvalSetup, case: EvalCase) -> dict:
     """Every controller on one case's seed: {"rows": {controller: metrics}, "figure": {controller: rendered
     force error per period} for the figure's case, else None}."""
-    import torch
-
-    torch.set_num_threads(1)  # one thread per process: 124 updates/s against 3 with two (issue 24)
-    torch.use_deterministic_algorithms(True)
+    numerics.pin()  # its own process: before its first torch operation (pipeline.rl.numerics)
     cfg = setup.cfg
     estimator = build_estimator(setup.estimator)
     greedy = setup.policy.build()

@@ -1,7 +1,7 @@
 """finetune.json's comparison: per regime, every controller's means with bootstrap intervals; the paired
-tests (floor against no compensation first, then flexid against its base and against the regime's best
-classical controller, and the echo alignment against the estimate's), Holm-corrected together; the
-stability after the delay jump; and seed 000's table as printed, beside ours."""
+tests (floor against no compensation first, then the echo alignment against the estimate's, and flexid
+against its base, the regime's best classical controller by the validation rule of `pipeline.rl.tune`),
+Holm-corrected together; the stability after the delay jump; and seed 000's table as printed, beside ours."""
 
 from __future__ import annotations
 
@@ -46,35 +46,37 @@ DEFINITIONS = {
 }
 
 
-def regime_tests(trials: dict[str, list[dict]], regime: str, base: str, best: str, seed: int) -> list[dict]:
+def regime_tests(trials: dict[str, list[dict]], regime: str, base: str, seed: int) -> list[dict]:
     wanted = [
         ("floor", "no_comp", "render_rms_n"),
         ("floor", "no_comp", "task_force_rms_contact_n"),
         ("smith_echo", "smith", "render_rms_n"),
         ("flexid", base, "render_rms_n"),
     ]
-    if best != base:
-        wanted.append(("flexid", best, "render_rms_n"))
     return [{"regime": regime, **evaluate.paired_test(trials, a, b, m, seed)} for a, b, m in wanted]
 
 
 def compare(
     rows: dict[str, dict[str, list[dict]]],
     jump_rows: dict[str, list[dict]],
-    best_classical: dict[str, str],
-    base: str,
+    bases: dict[str, str],
     seed: int,
 ) -> dict:
-    """rows[regime][controller] = trials (every task, seed order); jump_rows[controller] = the jump trials."""
+    """rows[regime][controller] = trials (every task, seed order); jump_rows[controller] = the jump trials;
+    bases[regime] = flexid's base there (the best classical controller by the validation rule)."""
     per_regime: dict = {}
     tests: list[dict] = []
     for regime, trials in rows.items():
-        best = best_classical.get(regime, best_classical["all"])
-        per_regime[regime] = {"controllers": evaluate.summarise(trials, seed), "best_classical": best}
-        tests += regime_tests(trials, regime, base, best, seed)
+        base = bases[regime]
+        per_regime[regime] = {"controllers": evaluate.summarise(trials, seed), "best_classical": base}
+        tests += regime_tests(trials, regime, base, seed)
     if jump_rows:
+        jump_base = bases.get(evaluate.JUMP, bases.get("all"))
         tests.append(
-            {"regime": evaluate.JUMP, **evaluate.paired_test(jump_rows, "flexid", base, "stability_s", seed)}
+            {
+                "regime": evaluate.JUMP,
+                **evaluate.paired_test(jump_rows, "flexid", jump_base, "stability_s", seed),
+            }
         )
     for test, p in zip(tests, stats.holm([t["p_sign_flip"] for t in tests]), strict=True):
         test["p_holm"] = p
@@ -90,10 +92,10 @@ def compare(
             (first(r, "floor", "no_comp")["ci95_bootstrap"] or [0, 0])[1] < 0 for r in rows
         ),
         "flexid_never_significantly_worse_than_base": all(
-            first(r, "flexid", base)["verdict"] != "higher" for r in rows
+            first(r, "flexid", bases[r])["verdict"] != "higher" for r in rows
         ),
         "flexid_significantly_better_than_base": [
-            r for r in rows if first(r, "flexid", base)["verdict"] == "lower"
+            r for r in rows if first(r, "flexid", bases[r])["verdict"] == "lower"
         ],
     }
     return {

@@ -33,6 +33,35 @@ def _test(t: dict) -> str:
     )
 
 
+def validation_markdown(tuning: dict) -> list[str]:
+    """The base selection's validation table: per training regime, each deployable controller's mean E_f and
+    its paired difference against the incumbent, and the base the rule picked."""
+    selection = tuning.get("base_selection")
+    if not selection:
+        return []
+    lines = [
+        f"### flexid's base on the validation seeds (incumbent {selection['incumbent']}; "
+        f"{selection['rule']})",
+        "",
+        "| regime | base | trials | "
+        + " | ".join(next(iter(selection["per_regime"].values()))["controllers"])
+        + " |",
+        "|---|---|---|" + "---|" * len(next(iter(selection["per_regime"].values()))["controllers"]),
+    ]
+    for regime, block in selection["per_regime"].items():
+        cells = []
+        for entry in block["controllers"].values():
+            ci = entry.get("ci95_bootstrap")
+            versus = (
+                f" ({entry['difference_n']:+.3f} [{ci[0]:+.3f}, {ci[1]:+.3f}])"
+                if "difference_n" in entry and ci
+                else ""
+            )
+            cells.append(f"{entry['mean_render_rms_n']:.3f}{versus}")
+        lines.append(f"| {regime} | {block['base']} | {block['trials']} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
 def markdown(metrics: dict) -> str:
     lines = []
     stability = metrics.get("stability_after_jump") or {}
@@ -75,6 +104,7 @@ def markdown(metrics: dict) -> str:
             "|---|---|---|---|---|---|---|---|",
         ]
         lines += [_test(t) for t in jump] + [""]
+    lines += validation_markdown(metrics.get("tuning", {}))
     lines += [f"Seed 000: {item}" for item in metrics.get("seed_inconsistencies", [])]
     return "\n".join(lines)
 

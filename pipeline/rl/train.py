@@ -8,8 +8,8 @@ policy is scored on validation seeds (E_f, `validate`); the checkpoint kept is t
 policy kept is never worse on validation than the base it started as, and the validation curve is the
 evidence of convergence (its last checks within `converged_tolerance` of each other).
 
-Torch runs one thread per process: with the network this small, two threads spend their time
-synchronising (3 updates/s against 124/s with one, issue 24), and the weights are bit-identical.
+Torch runs one thread per process with its CPU kernels pinned (`pipeline.rl.numerics`): the same weights
+on every x86-64 machine, and 124 updates/s instead of 3 with two threads (issue 24).
 
 Sequential by nature, so not on Ray (see pipeline/stages/finetune.py): every rollout acts with the network
 the previous updates left, and draws from the one exploration generator and epsilon schedule of the run."""
@@ -26,6 +26,7 @@ import numpy as np
 
 from pipeline.fsutil import atomic_dir
 from pipeline.params import FinetuneParams
+from pipeline.rl import numerics
 from pipeline.rl.dqn import BranchingDQN, EpsilonSchedule, PolicySpec, ReplayBuffer
 from pipeline.rl.env import NO_FORCE_GAINS, OBS_DIM, FinetuneEnv, ForceGains
 from pipeline.rl.estimator import OnlineEstimator
@@ -103,9 +104,7 @@ def train(
 ) -> TrainResult:
     """Train the residual over `base` (default `finetune.residual_base`). validate(policy) → validation
     E_f (N); None (or `finetune.validate_every` 0) skips the checks and keeps the last weights."""
-    import torch
-
-    torch.set_num_threads(1)
+    numerics.pin()
     agent = BranchingDQN(
         OBS_DIM,
         iiwa.N_JOINTS,
@@ -203,6 +202,7 @@ def write_model(
     delay_model: str,
     tuned,
     created_by: str,
+    numerics_in_force: dict[str, str] | None = None,
 ) -> None:
     """models/dqn: the kept weights (safetensors), config.json (what export and the card read: architecture,
     gate, decision period, the base it corrects and the force loop's gains), the learning curves and the
@@ -227,11 +227,14 @@ def write_model(
             "proportional": tuned.force_gains.proportional,
             "integral_per_s": tuned.force_gains.integral_per_s,
         },
-        "residual_in_force": tuned.keep_residual,
+        "flexid_base": tuned.bases,
+        "passivity_ports": tuned.passivity_ports,
+        "residual_in_force": {r: tuned.residual_for(r, cfg.residual_base) for r in tuned.keep_residual},
         "gate_nm": cfg.gate_nm,
         "decision_every_control_periods": cfg.action_every,
         "control_hz": teleop.CONTROL_HZ,
         "delay_estimator": delay_model,
+        "numerics": numerics_in_force or {},
         "params": cfg.model_dump(),
         "seed": seed,
     }

@@ -4,8 +4,15 @@
   seeds (phase 3: `tune_trials` per task and training regime), the lowest mean E_f wins (ties: the first,
   i.e. the gentlest, in the grid's order). The Smith predictors have nothing to tune: the model is the
   nominal robot, and the alignment is the estimate, the truth or the echo by construction.
-- The best classical controller (`score_controllers`): every deployable controller on the validation seeds
-  (phase 4), per training regime; the lowest mean E_f.
+- The passivity scheme's ends (`tune_passivity`): each of `finetune.passivity_ports` on the same tuning
+  seeds, the lowest mean E_f wins (TDPA has no gain: its controllers remove exactly the observed excess).
+- flexid's base per regime (`select_bases`): every deployable controller on the validation seeds (phase 4,
+  `validation_trials` per task and training regime), paired trial by trial against the incumbent
+  (`finetune.residual_base`, the seed's Smith predictor). A challenger replaces it only where its paired
+  mean difference is below −`selection_margin_n` and its bootstrap 95 % interval lies below zero; among
+  several, the lowest mean. The margin keeps a base that the validation seeds cannot tell apart from the
+  incumbent from being picked on noise (issue 24: one validation trial per cell picked a controller that
+  lost on test).
 - Whether the residual is kept in a regime (`keep_residual`): flexid's greedy policy against its base on the
   validation seeds and on seeds of the training stream (phase 1, the fine-tuning phase's branch; the same
   trials for both controllers); kept where both mean differences are below zero.
@@ -15,11 +22,12 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
 from pipeline.params import FinetuneParams
-from pipeline.rl import evaluate, train
+from pipeline.rl import evaluate, stats, train
 from pipeline.rl.dqn import PolicySpec
 from pipeline.rl.env import ForceGains
 from pipeline.rl.estimator import OnlineEstimator
@@ -85,28 +93,86 @@ def tune_force_loop(
     return ForceGains(grid[best]["proportional"], grid[best]["integral_per_s"]), grid
 
 
-def score_controllers(
+def tune_passivity(
+    cfg: FinetuneParams, seed: int, estimator: OnlineEstimator, tuned: evaluate.Tuned
+) -> tuple[str, list[dict]]:
+    grid = []
+    for ports in cfg.passivity_ports:
+        rows = episode_rows(
+            cfg,
+            seed,
+            estimator,
+            "passivity",
+            replace(tuned, passivity_ports=ports),
+            "tune",
+            cfg.train_regimes,
+            cfg.tune_trials,
+        )
+        grid.append({"ports": ports, "render_rms_n": mean_render(rows)})
+    best = min(range(len(grid)), key=lambda i: grid[i]["render_rms_n"])
+    return grid[best]["ports"], grid
+
+
+def validation_render(
     cfg: FinetuneParams,
     seed: int,
     estimator: OnlineEstimator,
     tuned: evaluate.Tuned,
     controllers: tuple[str, ...],
-) -> dict[str, dict[str, float]]:
-    """Validation E_f per controller and training regime, and pooled ('all')."""
-    scores: dict[str, dict[str, float]] = {}
+) -> dict[str, dict[str, list[float]]]:
+    """Per controller and training regime, and pooled ('all'), the validation trials' E_f in seed order."""
+    out: dict[str, dict[str, list[float]]] = {}
     for name in controllers:
         rows = episode_rows(
             cfg, seed, estimator, name, tuned, "validate", cfg.train_regimes, cfg.validation_trials
         )
-        scores[name] = {r: float(np.mean([t["render_rms_n"] for t in rows[r]])) for r in rows}
-        scores[name]["all"] = mean_render(rows)
-    return scores
+        out[name] = {r: [t["render_rms_n"] for t in rows[r]] for r in rows}
+        out[name]["all"] = [x for r in rows for x in out[name][r]]
+    return out
+
+
+def select_bases(
+    render: dict[str, dict[str, list[float]]], incumbent: str, margin_n: float, seed: int
+) -> dict[str, dict]:
+    """Per regime (and 'all'): the validation table (every controller's mean E_f and its paired difference
+    against the incumbent) and the base the rule picks (see the module's docstring)."""
+    out: dict[str, dict] = {}
+    for regime in render[incumbent]:
+        reference = np.asarray(render[incumbent][regime])
+        table, winners = {}, []
+        for name, per_regime in render.items():
+            values = np.asarray(per_regime[regime])
+            entry = {"mean_render_rms_n": float(values.mean())}
+            if name != incumbent:
+                test = stats.paired(values, reference, seed)
+                entry.update(
+                    {
+                        "difference_n": test["mean_difference"],
+                        "ci95_bootstrap": test["ci95_bootstrap"],
+                        "p_sign_flip": test["p_sign_flip"],
+                    }
+                )
+                ci = test["ci95_bootstrap"]
+                if test["mean_difference"] < -margin_n and ci is not None and ci[1] < 0:
+                    winners.append(name)
+            table[name] = entry
+        chosen = min(winners, key=lambda n: table[n]["mean_render_rms_n"]) if winners else incumbent
+        lowest = min(table, key=lambda n: table[n]["mean_render_rms_n"])
+        out[regime] = {
+            "base": chosen,
+            "lowest_mean": lowest,
+            "trials": len(reference),
+            "controllers": table,
+        }
+    return out
 
 
 def validation_score(
     cfg: FinetuneParams, seed: int, estimator: OnlineEstimator, tuned: evaluate.Tuned
 ) -> Callable[[PolicySpec], float]:
-    """validate(policy) → flexid's pooled validation E_f with that policy (the training's checks)."""
+    """validate(policy) → flexid's pooled validation E_f with that policy over the base it trains over, in
+    every training regime (the training's checks, on the first `check_trials` validation seeds per cell)."""
+    over_trained_base = replace(tuned, bases={}, keep_residual={})
 
     def validate(policy: PolicySpec) -> float:
         rows = episode_rows(
@@ -114,10 +180,10 @@ def validation_score(
             seed,
             estimator,
             "flexid",
-            tuned,
+            over_trained_base,
             "validate",
             cfg.train_regimes,
-            cfg.validation_trials,
+            cfg.check_trials,
             policy,
         )
         return mean_render(rows)
@@ -128,24 +194,28 @@ def validation_score(
 def keep_residual(
     cfg: FinetuneParams, seed: int, estimator: OnlineEstimator, tuned: evaluate.Tuned, policy: PolicySpec
 ) -> dict[str, dict]:
-    """Per training regime: flexid − base E_f on the validation seeds and on training-stream seeds; kept where
-    both are below zero. The trace and jump regimes have no training episodes: kept there only where kept in
-    every training regime."""
+    """Per training regime whose base is the one the residual trained over: flexid − base E_f on the
+    validation seeds and on training-stream seeds, with the validation difference's bootstrap interval;
+    kept where both means are below zero. The trace and jump regimes have no training episodes: kept there
+    only where kept in every training regime."""
+    trained_over = tuned.base or cfg.residual_base
+    regimes = [r for r in cfg.train_regimes if tuned.base_for(r, cfg.residual_base) == trained_over]
     out: dict[str, dict] = {}
+    if not regimes:
+        return out
+    everywhere = replace(tuned, keep_residual={})
     for phase in ("validate", "finetune"):
         trials = cfg.validation_trials
-        learned = episode_rows(
-            cfg, seed, estimator, "flexid", tuned, phase, cfg.train_regimes, trials, policy
-        )
-        base = episode_rows(
-            cfg, seed, estimator, tuned.base or cfg.residual_base, tuned, phase, cfg.train_regimes, trials
-        )
-        for regime in cfg.train_regimes:
+        learned = episode_rows(cfg, seed, estimator, "flexid", everywhere, phase, regimes, trials, policy)
+        base = episode_rows(cfg, seed, estimator, trained_over, tuned, phase, regimes, trials)
+        for regime in regimes:
             diff = [
                 a["render_rms_n"] - b["render_rms_n"]
                 for a, b in zip(learned[regime], base[regime], strict=True)
             ]
             out.setdefault(regime, {})[f"{phase}_difference_n"] = float(np.mean(diff))
+            if phase == "validate":
+                out[regime]["validate_ci95_bootstrap"] = stats.bootstrap_mean_ci(np.array(diff), seed)
     for block in out.values():
         block["kept"] = bool(block["validate_difference_n"] < 0 and block["finetune_difference_n"] < 0)
     return out

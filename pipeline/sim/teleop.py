@@ -361,6 +361,11 @@ class Teleop:
         self.feedback_force = np.zeros(3)
         self.perceived_force = np.zeros(3)  # what the operator reacts to: the feedback, or a predictor's
         self.smith = None  # an operator-side predictor with perceive(sent, feedback) (pipeline.rl.smith)
+        # a passivity scheme over the channel (pipeline.rl.passivity): robot_command(q, q̇, tick) at the robot,
+        # render(sent, force, tick) at the operator, each told the send tick of the packet it holds
+        self.passivity = None
+        self.command_tick = -1  # the send tick of the command the robot holds (-1: none yet)
+        self.feedback_tick = -1  # the send tick of the reply the operator holds
         self.target = self.command[:7].copy()  # the joint target the robot tracked in the last step
         self.energy_nm2s = 0.0  # ∫|τ|² dt of the applied joint torques
         self.saturated = False  # a torque limit cut the commanded torque
@@ -438,7 +443,10 @@ class Teleop:
         packet = self.to_robot.receive(t)
         if packet is not None:
             self.command = packet.payload
+            self.command_tick = round(packet.send_s * CONTROL_HZ)
         q_cmd, qd_cmd, qdd_cmd = shift_command(self.command, shift_s)
+        if self.passivity is not None:
+            q_cmd, qd_cmd = self.passivity.robot_command(q_cmd, qd_cmd, self.command_tick)
         self.target = q_cmd
         robot = self.robot
         dt_physics = 1.0 / PHYSICS_HZ
@@ -451,11 +459,14 @@ class Teleop:
         back = self.to_operator.receive(t)
         if back is not None:
             self.feedback_force = back.payload
+            self.feedback_tick = round(back.send_s * CONTROL_HZ)
         self._observe_link()  # before the predictor: it aligns by the echo of the reply that just arrived
         if self.smith is None:
             self.perceived_force = self.feedback_force
         else:
             self.perceived_force = self.smith.perceive(sent, self.feedback_force)
+        if self.passivity is not None:
+            self.perceived_force = self.passivity.render(sent, self.perceived_force, self.feedback_tick)
         self.last_correction = correction
         self.k += 1
         q_des = self.nominal_q[min(self.k, len(self.nominal_q) - 1)]

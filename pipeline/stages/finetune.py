@@ -25,7 +25,7 @@ from pipeline.fsutil import write_json
 from pipeline.parallel import SERIAL, Workers
 from pipeline.params import Params
 from pipeline.report import plots
-from pipeline.rl import evaluate, summary, table, train, tune
+from pipeline.rl import evaluate, numerics, summary, table, train, tune
 from pipeline.rl.env import CONTROLLERS, DEPLOYABLE
 from pipeline.rl.estimator import EstimatorSpec
 from pipeline.sim import teleop
@@ -44,10 +44,7 @@ def run(
     if params.finetune is None:
         raise ParamsError("params: the finetune section is missing")
     cfg, seed = params.finetune, params.seed
-    import torch
-
-    torch.set_num_threads(1)  # issue 24: 124 updates/s on one thread against 3 on two
-    torch.use_deterministic_algorithms(True)
+    numerics_in_force = numerics.pin()  # before the first torch operation (the delay estimator's load)
     estimator_spec = EstimatorSpec.read(delay_model)
     estimator = estimator_spec.build()
     started = time.perf_counter()
@@ -57,15 +54,19 @@ def run(
         "force loop: k_p %.2f, k_i %.1f /s on the tuning seeds", gains.proportional, gains.integral_per_s
     )
     tuned = evaluate.Tuned(force_gains=gains, base=cfg.residual_base)
-    scores = tune.score_controllers(cfg, seed, estimator, tuned, DEPLOYABLE)
-    best = {r: min(DEPLOYABLE, key=lambda c, r=r: scores[c][r]) for r in [*cfg.train_regimes, "all"]}
-    log.info("best classical on validation seeds: %s (flexid's base: %s)", best, cfg.residual_base)
-    if best["all"] != cfg.residual_base:
-        log.warning(
-            "finetune.residual_base %s is not the best classical on validation (%s)",
-            cfg.residual_base,
-            best["all"],
-        )
+    ports, passivity_grid = tune.tune_passivity(cfg, seed, estimator, tuned)
+    log.info("passivity: %s controlled on the tuning seeds", ports)
+    tuned = replace(tuned, passivity_ports=ports)
+    render = tune.validation_render(cfg, seed, estimator, tuned, DEPLOYABLE)
+    selection = tune.select_bases(render, cfg.residual_base, cfg.selection_margin_n, seed)
+    bases = {r: selection[r]["base"] for r in selection}  # per training regime, and pooled ('all')
+    # the residual trains over the pooled choice; the evaluation-only regimes (trace, jump) take it too
+    tuned = replace(
+        tuned,
+        base=bases["all"],
+        bases={r: bases.get(r, bases["all"]) for r in [*cfg.regimes, evaluate.JUMP]},
+    )
+    log.info("flexid's base per regime, chosen on validation seeds: %s", tuned.bases)
 
     result = train.train(
         cfg,
@@ -73,15 +74,16 @@ def run(
         estimator,
         None,
         tune.validation_score(cfg, seed, estimator, tuned),
-        cfg.residual_base,
+        tuned.base,
         gains,
     )
     trained_s = time.perf_counter() - started
     kept = tune.keep_residual(cfg, seed, estimator, tuned, result.policy)
-    everywhere = all(block["kept"] for block in kept.values())
+    everywhere = bool(kept) and all(block["kept"] for block in kept.values())
     keep = {r: kept[r]["kept"] if r in kept else everywhere for r in [*cfg.regimes, evaluate.JUMP]}
     tuned = replace(tuned, keep_residual=keep)
-    log.info("trained %d updates in %.0f s; residual kept: %s", result.agent.updates, trained_s, keep)
+    in_force = {r: tuned.residual_for(r, cfg.residual_base) for r in keep}
+    log.info("trained %d updates in %.0f s; residual in force: %s", result.agent.updates, trained_s, in_force)
 
     trace_dir = params.teleop.trace_dir if params.teleop is not None else teleop.TeleopConfig.trace_dir
     # the trace regime replays fit-delay's held-out test traces (never seen by the estimator's training)
@@ -108,7 +110,7 @@ def run(
             rows[case.regime][controller].append(out["rows"][controller])
         figure = out["figure"] or figure
     jump_rows = rows.pop(evaluate.JUMP)
-    comparison = summary.compare(rows, jump_rows, best, cfg.residual_base, seed)
+    comparison = summary.compare(rows, jump_rows, tuned.bases, seed)
     metrics = {
         "controllers": list(CONTROLLERS),
         "definitions": summary.DEFINITIONS,
@@ -119,12 +121,20 @@ def run(
         "tuning": {
             "force_loop_grid": grid,
             "force_loop": {"proportional": gains.proportional, "integral_per_s": gains.integral_per_s},
-            "validation_render_rms_n": scores,
-            "best_classical_on_validation": best,
-            "residual_base": cfg.residual_base,
-            "residual_base_is_best_on_validation": best["all"] == cfg.residual_base,
+            "passivity_grid": passivity_grid,
+            "passivity_ports": ports,
+            "base_selection": {
+                "incumbent": cfg.residual_base,
+                "margin_n": cfg.selection_margin_n,
+                "rule": "a challenger replaces the incumbent where its paired validation mean difference is "
+                f"below -{cfg.selection_margin_n} N and its bootstrap 95 % interval below zero; the lowest "
+                "mean among such",
+                "per_regime": selection,
+            },
+            "flexid_base": tuned.bases,
+            "residual_trained_over": tuned.base,
             "residual_kept": kept,
-            "residual_in_force": keep,
+            "residual_in_force": in_force,
         },
         **comparison,
         "training": {
@@ -136,6 +146,7 @@ def run(
             "converged": result.converged,
             "converged_rule": f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of their best",
             "gate_clip_fraction": float(np.mean([r["gate_clip_fraction"] for r in result.curves])),
+            "numerics": numerics_in_force,
         },
         "delay_estimator": str(delay_model),
         "seed_table": summary.SEED_TABLE,
@@ -143,7 +154,14 @@ def run(
     }
     metrics["seed_shaped_table"] = summary.seed_shaped_table(metrics)
     train.write_model(
-        models_dir / "dqn", result, cfg, seed, str(delay_model), tuned, f"flexid {__version__} finetune"
+        models_dir / "dqn",
+        result,
+        cfg,
+        seed,
+        str(delay_model),
+        tuned,
+        f"flexid {__version__} finetune",
+        numerics_in_force,
     )
     plots.finetune_learning(plots_dir / "finetune_learning.png", result.curves)
     time_s = np.arange(1, round(cfg.eval_duration_s * teleop.CONTROL_HZ) + 1) / teleop.CONTROL_HZ
