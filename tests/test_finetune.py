@@ -16,7 +16,8 @@ import torch
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.nn import delay_rnn
 from pipeline.params import FinetuneParams, parse_params
-from pipeline.rl import dqn, evaluate, stats, train
+from pipeline.rl import dqn, evaluate, passivity, stats, train, tune
+from pipeline.rl import env as env_module
 from pipeline.rl.env import OBS_DIM, FinetuneEnv
 from pipeline.rl.estimator import LastObserved, load_delay_estimator
 from pipeline.rl.smith import SmithPredictor
@@ -163,7 +164,43 @@ def test_under_bursts_only_the_echo_alignment_renders_the_undelayed_force():
         SmithPredictor(teleop.Teleop(config, np.random.default_rng(1)), alignment="guess")
 
 
-def _passivity_trial(ports: str, regime: str = "burst"):
+class _AuditedPassivity(passivity.TimeDomainPassivity):
+    """The scheme with a second set of books kept from what it returns (the command the robot tracks, the
+    force the operator is rendered), not from its own variables: W_S and W_M recomputed independently."""
+
+    def __init__(self, world, ports="both"):
+        super().__init__(world, ports)
+        self.audit = {"master_in": [], "slave_in": [], "master_out": 0.0, "slave_out": 0.0}
+        self.audit_master, self.audit_slave = [], []
+
+    def _v(self, q, qd):
+        return float(-self.normal @ (self.world.nominal.jacobian(q)[:3] @ qd))
+
+    def robot_command(self, q_cmd, qd_cmd, command_tick):
+        q_new, qd_new = super().robot_command(q_cmd, qd_cmd, command_tick)
+        a, dt = self.audit, 1 / teleop.CONTROL_HZ
+        power = float(self.normal @ self.world.robot.force_world) * self._v(q_cmd, qd_new)
+        a["slave_out"] += max(power, 0) * dt
+        a["slave_in"].append((a["slave_in"][-1] if a["slave_in"] else 0) + max(-power, 0) * dt)
+        sent = command_tick - 1
+        received = a["master_in"][min(sent, len(a["master_in"]) - 1)] if sent >= 0 and a["master_in"] else 0
+        self.audit_slave.append(received - a["slave_out"])
+        return q_new, qd_new
+
+    def render(self, sent, force_n, feedback_tick):
+        rendered = super().render(sent, force_n, feedback_tick)
+        a, dt = self.audit, 1 / teleop.CONTROL_HZ
+        q, qd, _ = np.split(np.asarray(sent), 3)
+        power = float(self.normal @ rendered) * self._v(q, qd)
+        a["master_out"] += max(-power, 0) * dt
+        a["master_in"].append((a["master_in"][-1] if a["master_in"] else 0) + max(power, 0) * dt)
+        received = a["slave_in"][feedback_tick] if feedback_tick >= 0 else 0
+        self.audit_master.append(received - a["master_out"])
+        return rendered
+
+
+def _passivity_trial(monkeypatch, ports: str, regime: str = "burst"):
+    monkeypatch.setattr(env_module, "TimeDomainPassivity", _AuditedPassivity)
     env = evaluate.controller_env(
         TINY, LastObserved(), "passivity", evaluate.Tuned(passivity_ports=ports), 2.0, regime
     )
@@ -171,31 +208,28 @@ def _passivity_trial(ports: str, regime: str = "burst"):
     return row, env.world.passivity
 
 
-def test_the_passivity_observers_never_go_negative_after_their_controllers_act():
+def test_the_passivity_observers_never_go_negative_after_their_controllers_act(monkeypatch):
     # observers only: the delayed channel creates energy under bursts (measured: W_M down to -0.11 J,
     # W_S to -0.06 J), so the check below is not vacuous
-    _, watched = _passivity_trial("none")
-    assert min(watched.master_observed_j) < -0.01 and min(watched.slave_observed_j) < -0.01
+    _, watched = _passivity_trial(monkeypatch, "none")
+    assert min(watched.audit_master) < -0.01 and min(watched.audit_slave) < -0.01
+    np.testing.assert_allclose(watched.audit_master, watched.master_observed_j, atol=1e-12)
     assert watched.dissipated_master_j == watched.dissipated_slave_j == 0.0 and watched.offset_m == 0.0
-    _, both = _passivity_trial("both")
-    for observed in (both.master_observed_j, both.slave_observed_j):
-        assert len(observed) == row_steps(2.0) and min(observed) >= -1e-12  # after the controller acted
-    # the energy the controllers removed is what the observers would have gone below zero by, order of it
-    assert both.dissipated_master_j > 1e-4 and both.dissipated_slave_j > 1e-3
-    assert both.offset_m < -1e-3  # the robot-end controller slowed the penetration (TDPA's position drift)
+    _, both = _passivity_trial(monkeypatch, "both")
+    steps = round(2.0 * teleop.CONTROL_HZ)
+    for observed in (both.audit_master, both.audit_slave, both.master_observed_j, both.slave_observed_j):
+        assert len(observed) == steps and min(observed) >= -1e-12  # after the controller acted
+    # the controllers did act, by millijoules, and the robot's slowed its penetration (TDPA's drift)
+    assert both.dissipated_master_j > 1e-4 and both.dissipated_slave_j > 1e-3 and both.offset_m < -1e-3
     # each end alone keeps its own observer, not the other's
-    _, master = _passivity_trial("master")
-    assert min(master.master_observed_j) >= -1e-12 > min(master.slave_observed_j)
-    _, slave = _passivity_trial("slave")
-    assert min(slave.slave_observed_j) >= -1e-12 > min(slave.master_observed_j)
+    _, master = _passivity_trial(monkeypatch, "master")
+    assert min(master.audit_master) >= -1e-12 > min(master.audit_slave)
+    _, slave = _passivity_trial(monkeypatch, "slave")
+    assert min(slave.audit_slave) >= -1e-12 > min(slave.audit_master)
     # cumulative energies never decrease (each end sends a running total: a lost packet loses nothing)
     assert np.all(np.diff(both.master_in_j) >= 0) and np.all(np.diff(both.slave_in_j) >= 0)
     with pytest.raises(ValueError, match="passivity ports"):
-        _passivity_trial("operator")
-
-
-def row_steps(duration_s: float) -> int:
-    return round(duration_s * teleop.CONTROL_HZ)
+        _passivity_trial(monkeypatch, "operator")
 
 
 # ----------------------------------------------------------------------------------- the benchmark operator
@@ -309,7 +343,7 @@ def test_the_residual_starts_as_no_correction_and_then_equals_its_base_bit_for_b
     greedy = dqn.PolicySpec.of(agent.online).build()
     for obs in np.random.default_rng(0).normal(scale=5.0, size=(50, OBS_DIM)):
         np.testing.assert_array_equal(greedy(obs), np.full(7, 2))  # the zero increment in every state
-    for base in ("smith_echo", "force_loop"):
+    for base in ("smith_echo", "force_loop", "passivity"):
         tuned = evaluate.Tuned(force_gains=evaluate.ForceGains(1.0, 10.0), base=base)
         rows, traces = {}, {}
         for controller in ("flexid", base):
@@ -325,6 +359,48 @@ def test_the_residual_starts_as_no_correction_and_then_equals_its_base_bit_for_b
     env = evaluate.controller_env(TINY, LastObserved(), "flexid", tuned, 1.2, "burst")
     pushed, _ = evaluate.run_trial(env, lambda obs: np.full(7, 4), np.random.default_rng(4), "hold", "burst")
     assert pushed["energy_nm2s"] != rows["flexid"]["energy_nm2s"]
+
+
+def test_the_observation_carries_the_echo_age_and_the_delay_bound_through_a_stall():
+    # 10 ms each way until 1.5 s, then 300 ms: no reply reaches the station for ~0.6 s after the jump
+    env = train.make_env(TINY, LastObserved(), 2.6)
+    env.config = replace(env.config, jump_at_s=1.5)
+    obs, _ = env.reset(options={"task": "hold", "regime": "jump", "rng": np.random.default_rng(2)})
+    seen = {}
+    while env.world.k < env.world.steps:
+        obs, *_ = env.step(np.full(7, env.zero_action))
+        seen[round(env.world.time_s, 2)] = obs[-3:] / np.array([10.0, 10.0, 0.1])
+    age, bound, _ = seen[1.4]
+    assert age == pytest.approx(0.02, abs=0.003) and bound == pytest.approx(0.02, abs=0.003)
+    age, bound, _ = seen[1.74]
+    # in the stall (no reply from 1.51 s until the first 10 + 300 ms one at 1.81 s) the newest sample (and the
+    # estimate) still say 20 ms; only the echo's age says otherwise
+    assert bound == pytest.approx(0.02, abs=0.003) and age > 0.2
+    age, bound, _ = seen[2.5]
+    assert bound == pytest.approx(0.6, abs=0.005) and age == pytest.approx(0.6, abs=0.005)
+    # the robot's view of the rendering error (f̂ when its command was sent, against f now) is newtons in
+    # contact and zero before
+    errors = np.array([v[2] for t, v in seen.items() if t > 0.7])
+    assert abs(seen[0.2][2]) < 1e-12 and np.max(np.abs(errors)) > 0.5
+
+
+def test_the_base_rule_keeps_the_incumbent_unless_a_challenger_wins_by_the_margin():
+    rng = np.random.default_rng(0)
+    incumbent = 1.0 + rng.normal(0, 0.2, 9)
+    render = {
+        "smith": {"variable": list(incumbent)},
+        "close": {"variable": list(incumbent - 0.015 + rng.normal(0, 0.001, 9))},  # better, under the margin
+        "noisy": {"variable": list(incumbent - 0.05 + rng.normal(0, 0.3, 9))},  # better on average, by luck
+        "clear": {"variable": list(incumbent - 0.05 + rng.normal(0, 0.005, 9))},
+        "clearer": {"variable": list(incumbent - 0.08 + rng.normal(0, 0.005, 9))},
+    }
+    only = {k: render[k] for k in ("smith", "close", "noisy")}
+    assert tune.select_bases(only, "smith", 0.02, 0)["variable"]["base"] == "smith"
+    picked = tune.select_bases(render, "smith", 0.02, 0)["variable"]
+    assert picked["base"] == "clearer" and picked["trials"] == 9
+    assert picked["controllers"]["clear"]["ci95_bootstrap"][1] < 0
+    # a margin wider than every gain keeps the incumbent
+    assert tune.select_bases(render, "smith", 0.1, 0)["variable"]["base"] == "smith"
 
 
 def test_the_jump_regime_steps_the_one_way_delay_from_10_to_300_ms():

@@ -27,6 +27,25 @@ class ForceLoopGridParams(Strict):
     integral_per_s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 30.0, 100.0]
 
 
+class ResidualVariantParams(Strict):
+    """One choice of the DQN's exploration (ε schedules), action levels and horizon (γ), trained with the
+    stage's budget; the stage keeps the variant whose best validation check is lowest (ties: the first).
+    Unset fields keep the finetune section's values."""
+
+    name: Annotated[str, Field(min_length=1)]
+    levels_nm: Annotated[list[float], Field(min_length=2)] | None = None
+    gamma: Annotated[float, Field(ge=0, lt=1)] | None = None
+    epsilon_pretrain: (
+        Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=2, max_length=2)] | None
+    ) = None
+    epsilon_finetune: (
+        Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=2, max_length=2)] | None
+    ) = None
+
+    def overrides(self) -> dict:
+        return {k: v for k, v in self.model_dump().items() if k != "name" and v is not None}
+
+
 ResidualBase = Literal[
     "no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force", "passivity"
 ]
@@ -91,6 +110,10 @@ class FinetuneParams(Strict):
         0.05,
     ]
     epsilon_decay_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5  # of each phase's decisions
+    # the DQN's choices tried on the validation seeds (pipeline.rl.tune); the first should be the section's own
+    residual_variants: Annotated[list[ResidualVariantParams], Field(min_length=1)] = [
+        ResidualVariantParams(name="section")
+    ]
     reward_scale: Positive = 1.0
 
     @property
@@ -114,6 +137,18 @@ class FinetuneParams(Strict):
                 f"({self.validation_trials}): the training's checks use the first validation seeds"
             )
         return self
+
+    def with_variant(self, variant: ResidualVariantParams) -> FinetuneParams:
+        """This section with `variant`'s choices, validated as a whole (its levels must include zero)."""
+        return FinetuneParams.model_validate({**self.model_dump(), **variant.overrides()})
+
+    @field_validator("residual_variants")
+    @classmethod
+    def _variant_names_unique(cls, values: list[ResidualVariantParams]) -> list[ResidualVariantParams]:
+        names = [v.name for v in values]
+        if len(set(names)) != len(names):
+            raise ValueError(f"residual variant names must be unique, got {names}")
+        return values
 
     @field_validator("levels_nm")
     @classmethod

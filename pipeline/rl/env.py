@@ -63,7 +63,8 @@ CLASSICAL = tuple(SCHEMES)
 # the controllers a best classical controller is chosen among: deployable ones with a network
 DEPLOYABLE = ("no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force", "passivity")
 CONTROLLERS = (*CLASSICAL, "flexid")
-OBS_DIM = 7 + 7 + 7 + 3 + 1 + 7
+OBS_DIM = 7 + 7 + 7 + 3 + 1 + 7 + 3
+BOUND_WINDOW_S = 0.5  # the delay bound in the observation: the largest round trip seen in this window
 REWARD_FLOOR = (
     -100.0
 )  # a diverging step costs 1e6 and more; clipped so one blow-up does not swamp the TD loss
@@ -110,7 +111,11 @@ class ForceLoop:
 
 class FinetuneEnv(gym.Env):
     """Observation (float64, each part scaled to order one): q, q̇, 10·(target − q), 0.1·(contact force −
-    desired force), 10·round-trip estimate (s), correction / gate. Action: per joint, the index of the increment
+    desired force), 10·round-trip estimate (s), correction / gate, and what the base controllers do not
+    use: 10·the echo's age (s, how old the newest echoed command is at the station), 10·a delay bound (the
+    largest round trip the station saw in the last `BOUND_WINDOW_S`), and 0.1·the rendering error the robot
+    can know, n·(f̂ − f): the force the operator was rendered when the command the robot holds was sent
+    (it rides with the command) against the pressing force now. Action: per joint, the index of the increment
     in `levels_nm` (used by ``flexid`` only; the others hold). Reward: −reward_scale × the seed's cost
     (rendered-force error² + λ1 joint error² + λ2 correction²) averaged over the decision's control periods.
 
@@ -187,6 +192,8 @@ class FinetuneEnv(gym.Env):
         )
         self.gate = teleop.SafetyGate(self.gate_nm)
         self.estimate_s = 0.0
+        self.round_trips_s: list[float] = []  # the station's newest round-trip sample, per tick
+        self.rendered_n: list[float] = []  # the pressing force rendered to the operator, per tick
         self.first_event_s: float | None = None
         self.trace: dict[str, list[float]] = {
             k: []
@@ -235,6 +242,8 @@ class FinetuneEnv(gym.Env):
             w.smith.round_trip_s = self.estimate_s
         k = w.k
         info = w.step(correction, shift_s, robot_torque)
+        self.round_trips_s.append(w.observed_delay)
+        self.rendered_n.append(float(np.dot(w.perceived_force, w.robot.contact.normal)))
         if w.estimator is not None:
             self.estimate_s = max(0.0, w.delay_estimate_s)  # for the next period
         if self.first_event_s is None and (info["unstable"] or w.saturated):
@@ -259,5 +268,20 @@ class FinetuneEnv(gym.Env):
                 0.1 * (w.robot.force_world - w.desired_force()),
                 [10.0 * self.estimate_s],
                 self.gate.correction_nm / self.gate_nm,
+                [10.0 * self._echo_age_s(), 10.0 * self._bound_s(), 0.1 * self._known_render_error_n()],
             ]
         )
+
+    def _echo_age_s(self) -> float:
+        tick = self.world.station_tick
+        return 0.0 if tick is None or not np.isfinite(tick.age_s) else float(tick.age_s)
+
+    def _bound_s(self) -> float:
+        window = round(BOUND_WINDOW_S * teleop.CONTROL_HZ)
+        return max(self.round_trips_s[-window:], default=0.0)
+
+    def _known_render_error_n(self) -> float:
+        w = self.world
+        sent = w.command_tick - 1  # the command sent at tick j left before tick j's rendering
+        rendered = self.rendered_n[sent] if 0 <= sent < len(self.rendered_n) else 0.0
+        return rendered - float(np.dot(w.robot.force_world, w.robot.contact.normal))

@@ -215,7 +215,8 @@ def write_model(
         "reference": "Tavakoli, Pardo & Kormushev, Action Branching Architectures for Deep RL, AAAI 2018",
         "architecture": {
             "obs_dim": OBS_DIM,
-            "observation": "q, q̇, 10·(target − q), 0.1·(force − desired), 10·delay estimate (s), correction/gate",
+            "observation": "q, q̇, 10·(target − q), 0.1·(force − desired), 10·delay estimate (s), "
+            "correction/gate, 10·echo age (s), 10·delay bound (s), 0.1·n·(f̂ at the held command − f)",
             "branches": iiwa.N_JOINTS,
             "levels_nm": cfg.levels_nm,
             "hidden": cfg.hidden,

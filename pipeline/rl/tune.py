@@ -13,6 +13,10 @@
   several, the lowest mean. The margin keeps a base that the validation seeds cannot tell apart from the
   incumbent from being picked on noise (issue 24: one validation trial per cell picked a controller that
   lost on test).
+- The DQN's exploration, levels and horizon (`train_variants`): each of `finetune.residual_variants`
+  trained with the same budget and seed, its checkpoint the best of its validation checks (the first check
+  is the zero correction); the variant with the lowest such check wins, ties to the first listed (so a
+  variant that never beats the zero correction cannot displace the section's own choices).
 - Whether the residual is kept in a regime (`keep_residual`): flexid's greedy policy against its base on the
   validation seeds and on seeds of the training stream (phase 1, the fine-tuning phase's branch; the same
   trials for both controllers); kept where both mean differences are below zero.
@@ -21,6 +25,8 @@
 from __future__ import annotations
 
 import itertools
+import logging
+import time
 from collections.abc import Callable
 from dataclasses import replace
 
@@ -33,6 +39,7 @@ from pipeline.rl.env import ForceGains
 from pipeline.rl.estimator import OnlineEstimator
 
 Policy = Callable[[np.ndarray], np.ndarray]
+log = logging.getLogger("flexid.finetune")
 
 
 def episode_rows(
@@ -164,6 +171,61 @@ def select_bases(
             "trials": len(reference),
             "controllers": table,
         }
+    return out
+
+
+def train_variants(
+    cfg: FinetuneParams,
+    seed: int,
+    estimator: OnlineEstimator,
+    tuned: evaluate.Tuned,
+    force_gains: ForceGains,
+) -> tuple[FinetuneParams, train.TrainResult, list[dict]]:
+    """Train every residual variant over `tuned.base`; returns the winner's section, its training result
+    and one row per variant (its choices, its validation checks with the TD loss between them)."""
+    rows, best = [], None
+    for variant in cfg.residual_variants:
+        chosen = cfg.with_variant(variant)
+        validate = validation_score(chosen, seed, estimator, tuned)
+        started = time.perf_counter()
+        result = train.train(chosen, seed, estimator, None, validate, tuned.base, force_gains)
+        score = min((c["render_rms_n"] for c in result.checks), default=float("inf"))
+        log.info(
+            "residual variant %s: best check E_f %.4f N (episode %d), %d updates in %.0f s",
+            variant.name,
+            score,
+            result.kept_episode,
+            result.agent.updates,
+            time.perf_counter() - started,
+        )
+        rows.append(
+            {
+                "name": variant.name,
+                "overrides": variant.overrides(),
+                "best_check_render_rms_n": score,
+                "kept_checkpoint_episode": result.kept_episode,
+                "converged": result.converged,
+                "updates": result.agent.updates,
+                "replay_fill": result.curves[-1]["replay_fill"] if result.curves else 0.0,
+                "checks": with_td_loss(result),
+            }
+        )
+        if best is None or score < best[0]:
+            best = (score, chosen, result, len(rows) - 1)
+    assert best is not None  # residual_variants has at least one entry (params)
+    for i, row in enumerate(rows):
+        row["chosen"] = i == best[3]
+    return best[1], best[2], rows
+
+
+def with_td_loss(result: train.TrainResult) -> list[dict]:
+    """The validation checks, each with the mean TD loss of the training episodes since the previous one
+    (the two curves that say whether training converged)."""
+    out, start = [], 0
+    for check in result.checks:
+        window = [r["td_loss"] for r in result.curves[start : check["episode"]] if r["td_loss"] is not None]
+        out.append({**check, "td_loss": float(np.mean(window)) if window else None})
+        start = check["episode"]
     return out
 
 

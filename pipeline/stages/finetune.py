@@ -68,15 +68,10 @@ def run(
     )
     log.info("flexid's base per regime, chosen on validation seeds: %s", tuned.bases)
 
-    result = train.train(
-        cfg,
-        seed,
-        estimator,
-        None,
-        tune.validation_score(cfg, seed, estimator, tuned),
-        tuned.base,
-        gains,
-    )
+    # the DQN's choices (levels, horizon, exploration) on the validation seeds; the winner's section is the
+    # one the rest of the stage uses (those fields act on flexid only)
+    cfg, result, variants = tune.train_variants(cfg, seed, estimator, tuned, gains)
+    log.info("residual variant chosen on validation: %s", next(v["name"] for v in variants if v["chosen"]))
     trained_s = time.perf_counter() - started
     kept = tune.keep_residual(cfg, seed, estimator, tuned, result.policy)
     everywhere = bool(kept) and all(block["kept"] for block in kept.values())
@@ -141,7 +136,8 @@ def run(
             "episodes": {"pretrain": cfg.pretrain_episodes, "finetune": cfg.finetune_episodes},
             "updates": result.agent.updates,
             "replay_fill": result.curves[-1]["replay_fill"],
-            "validation_checks": result.checks,
+            "variants": variants,
+            "validation_checks": tune.with_td_loss(result),
             "kept_checkpoint_episode": result.kept_episode,
             "converged": result.converged,
             "converged_rule": f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of their best",
