@@ -88,6 +88,7 @@ finetune:                      # only what differs from the schema's defaults
   learning_starts: 64
   replay: 1000
   force_loop: {proportional: [0.0, 1.0], integral_per_s: [0.0]}
+  passivity_ports: [slave]
   validation_trials: 1
   validate_every: 0            # no validation checks: the last weights are kept (export's gate needs a policy that acts)
   jump_trials: 1

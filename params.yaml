@@ -333,9 +333,8 @@ finetune:                      # seed 000's DQN (stage finetune)
   epsilon_decay_fraction: 0.5
   residual_variants:           # the DQN's choices, each trained with this budget; the lowest validation check wins
     - name: section            # the values above
-    - name: fine               # increments of 0.05 / 0.1 N·m: the gate takes 20 decisions to reach, not 4
-      levels_nm: [-0.1, -0.05, 0.0, 0.05, 0.1]
-    - name: fine_short         # ... with a 5-decision (50 ms) horizon and less exploration noise in the replay
+    - name: fine_short         # increments of 0.05 / 0.1 N·m (the gate takes 20 decisions to reach, not 4), a
+                               # 5-decision (50 ms) horizon and less exploration noise in the replay
       levels_nm: [-0.1, -0.05, 0.0, 0.05, 0.1]
       gamma: 0.8
       epsilon_finetune: [0.1, 0.02]

@@ -39,6 +39,9 @@ TINY = FinetuneParams(
     target_every=10,
     force_loop={"proportional": [0.0, 1.0], "integral_per_s": [0.0]},
     validate_every=1,
+    validation_trials=2,
+    advantage_thresholds=[0.1],
+    passivity_ports=["slave", "both"],
     jump_trials=1,
     jump_duration_s=2.2,
 )
@@ -384,6 +387,16 @@ def test_the_observation_carries_the_echo_age_and_the_delay_bound_through_a_stal
     assert abs(seen[0.2][2]) < 1e-12 and np.max(np.abs(errors)) > 0.5
 
 
+def test_the_exact_model_diagnostic_runs_the_trials_own_robot_and_smith_echo_the_nominal_one():
+    for controller, exact in (("smith_exact_model", True), ("smith_echo", False)):
+        env = evaluate.controller_env(TINY, LastObserved(), controller, evaluate.Tuned(), 1.0, "variable")
+        env.reset(options={"task": "hold", "rng": np.random.default_rng(3)})
+        robot, model = env.world.robot, env.world.smith.model
+        assert np.any(robot.scale["mass"] != 1.0)  # a randomised robot
+        for key in ("mass", "friction"):
+            assert np.array_equal(model.scale[key], robot.scale[key]) == exact, (controller, key)
+
+
 def test_the_base_rule_keeps_the_incumbent_unless_a_challenger_wins_by_the_margin():
     rng = np.random.default_rng(0)
     incumbent = 1.0 + rng.normal(0, 0.2, 9)
@@ -401,6 +414,22 @@ def test_the_base_rule_keeps_the_incumbent_unless_a_challenger_wins_by_the_margi
     assert picked["controllers"]["clear"]["ci95_bootstrap"][1] < 0
     # a margin wider than every gain keeps the incumbent
     assert tune.select_bases(render, "smith", 0.1, 0)["variable"]["base"] == "smith"
+
+
+def test_the_conservative_rule_corrects_only_where_q_beats_the_zero_increment_by_the_threshold():
+    agent = dqn.BranchingDQN(OBS_DIM, 7, 5, (8,), lr=1e-3, gamma=0.9, target_every=10, seed=0, zero_action=2)
+    with torch.no_grad():  # every branch: level 4 beats the zero increment by 0.05, branch 0 by 0.5
+        bias = torch.zeros(7, 5, dtype=torch.float64)
+        bias[:, 4] = 0.05
+        bias[0, 4] = 0.5
+        agent.online.advantage.bias.copy_(bias.reshape(-1))
+    obs = np.zeros(OBS_DIM)
+    plain = dqn.PolicySpec.of(agent.online)
+    np.testing.assert_array_equal(plain.build()(obs), np.full(7, 4))
+    cautious = replace(plain, zero_action=2, threshold=0.1)
+    np.testing.assert_array_equal(cautious.build()(obs), [4, 2, 2, 2, 2, 2, 2])
+    np.testing.assert_array_equal(replace(plain, zero_action=2, threshold=0.01).build()(obs), np.full(7, 4))
+    np.testing.assert_array_equal(replace(plain, zero_action=2, threshold=1.0).build()(obs), np.full(7, 2))
 
 
 def test_the_jump_regime_steps_the_one_way_delay_from_10_to_300_ms():
@@ -560,6 +589,12 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
     assert checks[0]["episode"] == 0 and checks[0]["updates"] == 0
     kept = min(checks, key=lambda c: c["render_rms_n"])["episode"]
     assert on_disk["training"]["kept_checkpoint_episode"] == kept
+    # the policy run: the checkpoint or the last weights under the conservative rule, the lowest on validation
+    grid = on_disk["training"]["advantage_threshold_grid"]
+    assert [g["weights"] for g in grid] == ["checkpoint", "last"]
+    best = min(grid, key=lambda g: g["render_rms_n"])
+    assert on_disk["training"]["advantage_threshold"] == best["threshold"]
+    assert [v["chosen"] for v in on_disk["training"]["variants"]] == [True]
     # the trace trials take fit-delay's test traces in turn, from seeded points
     trials = on_disk["trace_trials"]["hold"]
     assert [t["trace"] for t in trials] == ["003", "036"] and trials[0]["start_s"] > 0

@@ -110,6 +110,14 @@ class FinetuneParams(Strict):
         0.05,
     ]
     epsilon_decay_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5  # of each phase's decisions
+    # the conservative greedy rule: a branch corrects only where Q beats the zero increment by more than this
+    # (reward units); tried on the validation seeds, ties to the larger (pipeline.rl.tune.choose_threshold)
+    advantage_thresholds: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [
+        0.0,
+        0.01,
+        0.1,
+        1.0,
+    ]
     # the DQN's choices tried on the validation seeds (pipeline.rl.tune); the first should be the section's own
     residual_variants: Annotated[list[ResidualVariantParams], Field(min_length=1)] = [
         ResidualVariantParams(name="section")

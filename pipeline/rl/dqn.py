@@ -113,11 +113,19 @@ class EpsilonSchedule:
         return self.start + fraction * (self.end - self.start)
 
 
-def greedy_action(net: BranchingDuelingQNet, obs: np.ndarray) -> np.ndarray:
-    """Each branch's best level for one observation."""
+def greedy_action(
+    net: BranchingDuelingQNet, obs: np.ndarray, zero_action: int | None = None, threshold: float = 0.0
+) -> np.ndarray:
+    """Each branch's best level for one observation. With `zero_action` and a `threshold` > 0, a branch
+    leaves the zero increment only where its best level's Q exceeds the zero's by more than the threshold
+    (a conservative residual: a correction must promise more than the estimation noise of Q)."""
     with torch.no_grad():
-        q = net(torch.from_numpy(np.asarray(obs, dtype=np.float64)[None]))
-    return q[0].argmax(dim=-1).numpy()
+        q = net(torch.from_numpy(np.asarray(obs, dtype=np.float64)[None]))[0]
+    best = q.argmax(dim=-1).numpy()
+    if zero_action is None or threshold <= 0.0:
+        return best
+    gain = (q.max(dim=-1).values - q[:, zero_action]).numpy()
+    return np.where(gain > threshold, best, zero_action)
 
 
 @dataclass(frozen=True)
@@ -130,6 +138,8 @@ class PolicySpec:
     levels: int
     hidden: tuple[int, ...]
     state: dict[str, np.ndarray] = field(repr=False)
+    zero_action: int | None = None  # with threshold > 0: the conservative greedy rule of `greedy_action`
+    threshold: float = 0.0
 
     @classmethod
     def of(cls, net: BranchingDuelingQNet) -> PolicySpec:
@@ -144,8 +154,10 @@ class PolicySpec:
         net.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in self.state.items()})
         net.eval()
 
+        zero_action, threshold = self.zero_action, self.threshold
+
         def policy(obs: np.ndarray) -> np.ndarray:
-            return greedy_action(net, obs)
+            return greedy_action(net, obs, zero_action, threshold)
 
         return policy
 

@@ -13,6 +13,9 @@ Controllers (`CONTROLLERS`), all on the same world for a seed:
 - ``shifted_ff``: the command moved forward by half the estimated round trip (the seed's feedforward);
 - ``force_loop``: a robot-side force loop (`ForceLoop`) through the ±2 N·m gate;
 - ``smith_echo_force``: both: the echo-aligned predictor at the operator and the force loop at the robot;
+- ``smith_exact_model``: the echo-aligned predictor running the trial's true (randomised) robot as its
+  model: not deployable, a diagnostic: what is left of smith_echo's E_f when the model is exact is the
+  share no robot-side correction that makes the robot behave like its model could remove;
 - ``passivity``: the time-domain passivity approach over the channel (`pipeline.rl.passivity`), the
   delayed force rendered through its operator-end controller, the command through its robot-end one;
 - ``flexid``: the learned residual (the DQN's gated increments) over a base controller (`FinetuneEnv.base`).
@@ -20,6 +23,7 @@ Controllers (`CONTROLLERS`), all on the same world for a seed:
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
@@ -38,6 +42,7 @@ class Scheme:
     robot-side force loop, the passivity scheme over the channel, and whether it runs without a network."""
 
     smith: str | None = None
+    exact_model: bool = False  # the predictor runs the trial's true robot (a diagnostic, not deployable)
     shift: bool = False
     force_loop: bool = False
     passivity: bool = False
@@ -57,6 +62,7 @@ SCHEMES = {
     "shifted_ff": Scheme(shift=True),
     "force_loop": Scheme(force_loop=True),
     "smith_echo_force": Scheme(smith="echo", force_loop=True),
+    "smith_exact_model": Scheme(smith="echo", exact_model=True),
     "passivity": Scheme(passivity=True),
 }
 CLASSICAL = tuple(SCHEMES)
@@ -177,12 +183,15 @@ class FinetuneEnv(gym.Env):
             zero_delay=self.scheme.zero_delay,
         )
         rng = options.get("rng", self.np_random)
+        # the robot is the world's first draw: a copy of the generator draws the same one again
+        twin = copy.deepcopy(rng) if self.scheme.exact_model else None
         # only the controllers that use an estimate run the estimator (the GRU is a fair share of a period);
         # flexid's observation holds the estimate, so it always runs it
         runs_estimator = self.scheme.uses_estimate or self.controller == "flexid"
         self.world = teleop.Teleop(config, rng, self.estimator if runs_estimator else None)
         if self.scheme.smith is not None:
-            self.world.smith = SmithPredictor(self.world, alignment=self.scheme.smith)
+            model = iiwa.Iiwa(twin, config.randomise, self.world.robot.contact) if twin is not None else None
+            self.world.smith = SmithPredictor(self.world, model=model, alignment=self.scheme.smith)
         if self.scheme.passivity:
             self.world.passivity = TimeDomainPassivity(self.world, self.passivity_ports)
         self.force_loop = (

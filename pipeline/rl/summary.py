@@ -81,8 +81,13 @@ def compare(
     for test, p in zip(tests, stats.holm([t["p_sign_flip"] for t in tests]), strict=True):
         test["p_holm"] = p
         test["verdict"] = stats.verdict(test)
-    for regime in per_regime:
+    for regime, trials in rows.items():
         per_regime[regime]["tests"] = [t for t in tests if t["regime"] == regime]
+        if "smith_exact_model" in trials and "smith_echo" in trials:
+            # what an exact model would remove from smith_echo's E_f (not a test: a diagnostic, uncorrected)
+            per_regime[regime]["model_mismatch_share"] = evaluate.paired_test(
+                trials, "smith_echo", "smith_exact_model", "render_rms_n", seed
+            )
 
     def first(regime: str, a: str, b: str, metric: str = "render_rms_n") -> dict:
         return next(t for t in tests if (t["regime"], t["a"], t["b"], t["metric"]) == (regime, a, b, metric))
@@ -97,6 +102,14 @@ def compare(
         "flexid_significantly_better_than_base": [
             r for r in rows if first(r, "flexid", bases[r])["verdict"] == "lower"
         ],
+        "flexid_minus_base_render_rms_n": {
+            r: {
+                "base": bases[r],
+                "mean": first(r, "flexid", bases[r])["mean_difference"],
+                "ci95_bootstrap": first(r, "flexid", bases[r])["ci95_bootstrap"],
+            }
+            for r in rows
+        },
     }
     return {
         "per_regime": per_regime,

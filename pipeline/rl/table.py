@@ -94,6 +94,14 @@ def markdown(metrics: dict) -> str:
             *(_test(t) for t in block["tests"]),
             "",
         ]
+        share = block.get("model_mismatch_share")
+        if share:
+            ci = share["ci95_bootstrap"] or [float("nan")] * 2
+            lines += [
+                f"Diagnostic: smith_echo − smith_exact_model (what an exact robot model would remove) "
+                f"{share['mean_difference']:+.3f} N [{ci[0]:+.3f}, {ci[1]:+.3f}].",
+                "",
+            ]
     jump = [t for t in metrics.get("tests", []) if t["regime"] == "jump"]
     if jump:
         lines += [

@@ -87,6 +87,7 @@ class TrainResult:
     checks: list[dict]  # one row per validation check: episode, E_f
     kept_episode: int  # the episode count of the checkpoint kept (0: the zero correction)
     converged: bool
+    final: PolicySpec | None = None  # the last weights (before the best checkpoint was restored)
 
     @property
     def policy(self) -> PolicySpec:
@@ -184,6 +185,7 @@ def train(
     if validate is not None and (not checks or checks[-1]["episode"] != done_episodes):
         check(done_episodes)
     kept, converged = done_episodes, False
+    final = PolicySpec.of(agent.online)
     if best is not None:
         agent.online.load_state_dict(best[2])
         kept = best[1]
@@ -191,7 +193,7 @@ def train(
         converged = len(tail) == cfg.converged_checks and (
             max(tail) - min(tail)
         ) <= cfg.converged_tolerance * max(min(tail), 1e-12)
-    return TrainResult(agent, curves, checks, kept, converged)
+    return TrainResult(agent, curves, checks, kept, converged, final)
 
 
 def write_model(
@@ -203,6 +205,7 @@ def write_model(
     tuned,
     created_by: str,
     numerics_in_force: dict[str, str] | None = None,
+    advantage_threshold: float = 0.0,
 ) -> None:
     """models/dqn: the kept weights (safetensors), config.json (what export and the card read: architecture,
     gate, decision period, the base it corrects and the force loop's gains), the learning curves and the
@@ -224,6 +227,12 @@ def write_model(
         },
         "action": "per joint, an increment of the torque correction; correction = clip(previous + increment, ±gate)",
         "residual_over": tuned.base or cfg.residual_base,
+        "greedy_rule": {
+            "zero_action": cfg.levels_nm.index(0.0),
+            "advantage_threshold": advantage_threshold,
+            "rule": "a branch leaves the zero increment only where max_a Q exceeds Q(zero) by more than the "
+            "threshold (pipeline.rl.dqn.greedy_action)",
+        },
         "force_loop_gains": {
             "proportional": tuned.force_gains.proportional,
             "integral_per_s": tuned.force_gains.integral_per_s,

@@ -17,6 +17,10 @@
   trained with the same budget and seed, its checkpoint the best of its validation checks (the first check
   is the zero correction); the variant with the lowest such check wins, ties to the first listed (so a
   variant that never beats the zero correction cannot displace the section's own choices).
+- The policy flexid runs (`choose_threshold`): the best checkpoint, or the last weights under the
+  conservative rule (a branch corrects only where Q promises more than a threshold over the zero
+  increment), each of `finetune.advantage_thresholds`; on every validation seed, the lowest E_f wins,
+  ties to the checkpoint, then to the larger threshold.
 - Whether the residual is kept in a regime (`keep_residual`): flexid's greedy policy against its base on the
   validation seeds and on seeds of the training stream (phase 1, the fine-tuning phase's branch; the same
   trials for both controllers); kept where both mean differences are below zero.
@@ -24,6 +28,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import time
@@ -227,6 +232,33 @@ def with_td_loss(result: train.TrainResult) -> list[dict]:
         out.append({**check, "td_loss": float(np.mean(window)) if window else None})
         start = check["episode"]
     return out
+
+
+def choose_threshold(
+    cfg: FinetuneParams,
+    seed: int,
+    estimator: OnlineEstimator,
+    tuned: evaluate.Tuned,
+    result: train.TrainResult,
+) -> tuple[PolicySpec, list[dict]]:
+    """The policy flexid runs: the best validation checkpoint as it is, or the last weights under the
+    conservative rule (`dqn.greedy_action`) with one of `finetune.advantage_thresholds`, whichever has the
+    lowest pooled E_f on every validation seed (ties: the checkpoint, then the larger threshold)."""
+    zero = cfg.levels_nm.index(0.0)
+    score = validation_score(
+        cfg.model_copy(update={"check_trials": cfg.validation_trials}), seed, estimator, tuned
+    )
+    candidates = [("checkpoint", 0.0, result.policy)]
+    if result.final is not None:
+        candidates += [
+            ("last", t, dataclasses.replace(result.final, zero_action=zero, threshold=t))
+            for t in sorted(cfg.advantage_thresholds, reverse=True)
+        ]
+    grid = [
+        {"weights": name, "threshold": t, "render_rms_n": score(policy)} for name, t, policy in candidates
+    ]
+    best = min(range(len(grid)), key=lambda i: grid[i]["render_rms_n"])  # ties: the first listed
+    return candidates[best][2], grid
 
 
 def validation_score(

@@ -72,8 +72,10 @@ def run(
     # one the rest of the stage uses (those fields act on flexid only)
     cfg, result, variants = tune.train_variants(cfg, seed, estimator, tuned, gains)
     log.info("residual variant chosen on validation: %s", next(v["name"] for v in variants if v["chosen"]))
+    policy, threshold_grid = tune.choose_threshold(cfg, seed, estimator, tuned, result)
+    log.info("conservative threshold %.3g on validation: %s", policy.threshold, threshold_grid)
     trained_s = time.perf_counter() - started
-    kept = tune.keep_residual(cfg, seed, estimator, tuned, result.policy)
+    kept = tune.keep_residual(cfg, seed, estimator, tuned, policy)
     everywhere = bool(kept) and all(block["kept"] for block in kept.values())
     keep = {r: kept[r]["kept"] if r in kept else everywhere for r in [*cfg.regimes, evaluate.JUMP]}
     tuned = replace(tuned, keep_residual=keep)
@@ -91,7 +93,7 @@ def run(
         cfg,
         seed,
         estimator_spec,
-        result.policy,
+        policy,
         str(Path(trace_dir).resolve()),
         (figure_task, figure_regime, 0),
         tuned,
@@ -137,6 +139,8 @@ def run(
             "updates": result.agent.updates,
             "replay_fill": result.curves[-1]["replay_fill"],
             "variants": variants,
+            "advantage_threshold_grid": threshold_grid,
+            "advantage_threshold": policy.threshold,
             "validation_checks": tune.with_td_loss(result),
             "kept_checkpoint_episode": result.kept_episode,
             "converged": result.converged,
@@ -158,6 +162,7 @@ def run(
         tuned,
         f"flexid {__version__} finetune",
         numerics_in_force,
+        policy.threshold,
     )
     plots.finetune_learning(plots_dir / "finetune_learning.png", result.curves)
     time_s = np.arange(1, round(cfg.eval_duration_s * teleop.CONTROL_HZ) + 1) / teleop.CONTROL_HZ
