@@ -617,3 +617,60 @@ def test_stage_refuses_a_missing_delay_model_and_writes_nothing(tmp_path, smoke_
             params, tmp_path / "models", tmp_path / "m.json", tmp_path / "plots", tmp_path / "missing"
         )
     assert not (tmp_path / "models").exists() and not (tmp_path / "m.json").exists()
+
+
+# ----------------------------------------------------------------------------------- numerics
+_HASH_WEIGHTS = """
+import hashlib, sys
+if sys.argv[1] == "pinned":
+    from pipeline.rl import numerics
+    numerics.pin()
+import torch
+from pipeline.rl import dqn
+OBS_DIM = int(sys.argv[2])
+torch.set_num_threads(1)
+torch.manual_seed(0)
+agent = dqn.BranchingDQN(OBS_DIM, 7, 5, (64, 64), lr=1e-3, gamma=0.95, target_every=10, seed=0)
+g = torch.Generator().manual_seed(1)
+for _ in range(20):  # updates on seeded batches of the stage's shape: every product the training makes
+    batch = {"obs": torch.randn(64, OBS_DIM, generator=g, dtype=torch.float64),
+             "next_obs": torch.randn(64, OBS_DIM, generator=g, dtype=torch.float64),
+             "action": torch.randint(0, 5, (64, 7), generator=g), "reward": -torch.rand(64, generator=g,
+             dtype=torch.float64), "done": torch.zeros(64, dtype=torch.float64)}
+    agent.update(batch)
+digest = hashlib.sha256()
+for name, value in sorted(agent.online.state_dict().items()):
+    digest.update(value.numpy().tobytes())
+print(agent.updates, digest.hexdigest())
+"""
+
+
+def _weights_digest(mode: str, mkl_instructions: str | None) -> str:
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MKL_CBWR", "ATEN_CPU_CAPABILITY")}
+    env.pop("MKL_ENABLE_INSTRUCTIONS", None)
+    if mkl_instructions is not None:
+        env["MKL_ENABLE_INSTRUCTIONS"] = mkl_instructions  # what a CPU without the wider units gets
+    done = subprocess.run(
+        [sys.executable, "-c", _HASH_WEIGHTS, mode, str(OBS_DIM)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    updates, digest = done.stdout.split()
+    assert int(updates) == 20
+    return digest
+
+
+def test_pinned_numerics_train_the_same_weights_whatever_simd_the_cpu_offers():
+    # another CPU, simulated: MKL held to AVX2 on this machine. Pinned (pipeline.rl.numerics), the weights
+    # are the same bytes
+    assert _weights_digest("pinned", None) == _weights_digest("pinned", "AVX2")
+    with open("/proc/cpuinfo") as cpuinfo:
+        wide = "avx512f" in cpuinfo.read()
+    if wide:  # ... and unpinned they are not (so the check above is not vacuous on this machine)
+        assert _weights_digest("free", None) != _weights_digest("free", "AVX2")
