@@ -403,12 +403,19 @@ def test_the_base_rule_keeps_the_incumbent_unless_a_challenger_wins_by_the_margi
     render = {
         "smith": {"variable": list(incumbent)},
         "close": {"variable": list(incumbent - 0.015 + rng.normal(0, 0.001, 9))},  # better, under the margin
-        "noisy": {"variable": list(incumbent - 0.05 + rng.normal(0, 0.3, 9))},  # better on average, by luck
+        # better on average by 0.044 N, by luck: the paired differences swing ±0.9 N
+        "noisy": {"variable": list(incumbent + np.array([-0.9, 0.5, 0.3, -0.6, 0.2, -0.4, 0.3, -0.2, 0.4]))},
         "clear": {"variable": list(incumbent - 0.05 + rng.normal(0, 0.005, 9))},
         "clearer": {"variable": list(incumbent - 0.08 + rng.normal(0, 0.005, 9))},
     }
     only = {k: render[k] for k in ("smith", "close", "noisy")}
-    assert tune.select_bases(only, "smith", 0.02, 0)["variable"]["base"] == "smith"
+    kept = tune.select_bases(only, "smith", 0.02, 0)["variable"]
+    assert kept["base"] == "smith" and kept["lowest_mean"] == "noisy"
+    assert (
+        kept["controllers"]["noisy"]["ci95_bootstrap"][0]
+        < 0
+        < kept["controllers"]["noisy"]["ci95_bootstrap"][1]
+    )
     picked = tune.select_bases(render, "smith", 0.02, 0)["variable"]
     assert picked["base"] == "clearer" and picked["trials"] == 9
     assert picked["controllers"]["clear"]["ci95_bootstrap"][1] < 0
