@@ -602,6 +602,8 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
     best = min(grid, key=lambda g: g["render_rms_n"])
     assert on_disk["training"]["advantage_threshold"] == best["threshold"]
     assert [v["chosen"] for v in on_disk["training"]["variants"]] == [True]
+    note = on_disk["findings"]["residual_note"]
+    assert "constant: flexid − " in note and f"{grid[0]['render_rms_n']:.3f} N" in note
     # the trace trials take fit-delay's test traces in turn, from seeded points
     trials = on_disk["trace_trials"]["hold"]
     assert [t["trace"] for t in trials] == ["003", "036"] and trials[0]["start_s"] > 0

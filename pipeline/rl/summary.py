@@ -155,3 +155,38 @@ def operator_loop(cfg: FinetuneParams) -> dict:
             "round_trip_at_zero_margin_ms": 1e3 * np.deg2rad(cfg.operator.phase_margin_deg) / crossover,
         }
     return out
+
+
+def residual_note(metrics: dict) -> str:
+    """By how much flexid's residual is (or is not) better than its base, and the measured reasons: the best
+    non-zero candidate's validation E_f against the zero correction's, and what an exact robot model would
+    remove from smith_echo's E_f (the ceiling of a correction that makes the robot act like its model)."""
+    grid = metrics["training"].get("advantage_threshold_grid") or []
+    zero = next((g for g in grid if g["weights"] == "checkpoint"), None)
+    others = [g for g in grid if g["weights"] != "checkpoint"]
+    parts = []
+    for regime, d in metrics["findings"]["flexid_minus_base_render_rms_n"].items():
+        ci = d["ci95_bootstrap"] or [float("nan")] * 2
+        parts.append(f"{regime}: flexid − {d['base']} {d['mean']:+.3f} N [{ci[0]:+.3f}, {ci[1]:+.3f}]")
+    note = "; ".join(parts) + "."
+    if zero is not None and others:
+        best = min(others, key=lambda g: g["render_rms_n"])
+        note += (
+            f" On the validation seeds the best correcting policy (the {best['weights']} weights, threshold "
+            f"{best['threshold']:g}) had pooled E_f {best['render_rms_n']:.3f} N against the zero correction's "
+            f"{zero['render_rms_n']:.3f} N ({best['render_rms_n'] - zero['render_rms_n']:+.3f} N)."
+        )
+    shares = {
+        r: b["model_mismatch_share"]["mean_difference"]
+        for r, b in metrics["per_regime"].items()
+        if "model_mismatch_share" in b
+    }
+    if shares:
+        note += (
+            " An exact robot model would change smith_echo's E_f by "
+            + ", ".join(f"{-v:+.3f} N ({r})" for r, v in shares.items())
+            + ": the rest of the base's error is the delay itself (the predictor renders the undelayed loop's"
+            " force, which the robot reaches one forward delay later), which a torque at the robot cannot"
+            " bring forward."
+        )
+    return note

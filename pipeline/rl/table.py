@@ -113,6 +113,9 @@ def markdown(metrics: dict) -> str:
         ]
         lines += [_test(t) for t in jump] + [""]
     lines += validation_markdown(metrics.get("tuning", {}))
+    note = metrics.get("findings", {}).get("residual_note")
+    if note:
+        lines += [f"The residual: {note}", ""]
     lines += [f"Seed 000: {item}" for item in metrics.get("seed_inconsistencies", [])]
     return "\n".join(lines)
 

@@ -153,6 +153,7 @@ def run(
         "seed_inconsistencies": summary.SEED_INCONSISTENCIES,
     }
     metrics["seed_shaped_table"] = summary.seed_shaped_table(metrics)
+    metrics["findings"]["residual_note"] = summary.residual_note(metrics)
     train.write_model(
         models_dir / "dqn",
         result,
