@@ -11,29 +11,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+from pipeline.bench import walkthrough as bench_walkthrough
 from tests.conftest import REPO, SHARED
-
-SECTION = "## Your own rig in ten minutes"
 
 
 def walkthrough() -> tuple[str, str, list[list[str]]]:
-    """(params file name, its text, the commands) parsed from the README's section."""
-    text = (REPO / "README.md").read_text()
-    assert SECTION in text
-    section = text.split(SECTION, 1)[1].split("\n## ", 1)[0]
-    blocks = re.findall(r"```(\w+)\n(.*?)```", section, flags=re.DOTALL)
-    yaml_blocks = [body for lang, body in blocks if lang == "yaml"]
-    assert len(yaml_blocks) == 1, "the walkthrough has one params file"
-    name = re.search(r"Save the mapping as `([\w.]+)`", section).group(1)
-    commands = []
-    for lang, body in blocks:
-        if lang != "bash":
-            continue
-        for line in body.splitlines():
-            line = line.split("  #", 1)[0].strip()
-            if line:
-                commands.append(shlex.split(line))
-    return name, yaml_blocks[0], commands
+    """(params file name, its text, the commands) parsed from the README's section (as the bench does)."""
+    return bench_walkthrough.walkthrough(REPO / "README.md")
 
 
 def test_walkthrough_runs_as_written(tmp_path):
@@ -93,4 +77,19 @@ def test_walkthrough_runs_as_written(tmp_path):
     assert model["range"]["test"]["rows_outside"] > 0 and "outside the training range" in outputs[3]
     evaluation = json.loads((clone / "my_rig" / "evaluate.json").read_text())
     assert evaluation["range_warning"] is True and "outside the training range" in outputs[4]
-    assert evaluation["range"]["test"]["rows"] == 2501 - max(model["spec"]["input_taps"])
+    # the recording the model was fitted on: labelled `seen` (params: seen: label), never `test`
+    assert "test" not in evaluation and evaluation["overlap"]["episodes"] == [0]
+    assert evaluation["range"]["seen"]["rows"] == 2501 - max(model["spec"]["input_taps"])
+    assert "labelled `seen`, not a test" in outputs[4]
+
+    # issue 27, item 8: each log says what happened, and nothing that did not
+    for command, output in zip(commands, outputs, strict=True):
+        assert "Using video codec" not in output, shlex.join(command)  # no stage here writes video
+        assert "Warning:" not in output, f"{shlex.join(command)}: {output[-2000:]}"
+    # 2501 frames at 250 Hz hold 2 sub-windows of 5 bootstrap blocks: the method says 2, not the 4 asked
+    assert "2 equal sub-windows (align.consistency_windows asks 4" in align["method"]
+    assert {entry["consistency"]["windows"] for entry in joints.values() if "consistency" in entry} == {2}
+    # the aligned dataset keeps the units ingest recorded, and fit reads them from it
+    aligned_meta = json.loads((clone / "my_rig" / "aligned" / "meta" / "flexid.json").read_text())
+    assert aligned_meta["units"] == {"action": "rad", "observation.state": "rad"}
+    assert "DESIGN.md" not in json.dumps(config)

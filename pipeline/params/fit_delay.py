@@ -59,11 +59,7 @@ class FitDelayParams(Strict):
     # the marginal model's window: the replies of the last this many seconds (`pipeline.delay.marginal`)
     marginal_window_s: Annotated[float, Field(gt=0, le=3600)] = 30.0
     bound_miss_rate: Annotated[float, Field(gt=0, lt=0.5)] = 0.05  # the upper bound's target: 95 % coverage
-    aci_gammas: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [
-        0.001,
-        0.005,
-        0.02,
-    ]
+    aci_gammas: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [0.005, 0.02]
     # the resolution a round trip is read to (the traces hold whole ms): coverage is the probability the
     # round trip lies under the bound given its reading (`pipeline.delay.conformal`)
     bound_resolution_s: Annotated[float, Field(ge=0, le=1)] = 1e-3

@@ -1,7 +1,9 @@
 """Stage `fit`: the models `fit.models` names (by default the seed-001 forward model, commanded joint angles
 → tip position, and inverse model, desired tip → commands), each a specification by feature name: static
-map, time-delay network or NARX, trained by Levenberg–Marquardt (and, for a NARX, optionally tuned on its
-free-run error).
+map, time-delay network or NARX, each y = y₀ + Lᵀφ + N(φ) with the terms the structure search chose on
+validation rows (`pipeline.evaluation.selection`: linear by least squares, the network alone, or both by
+Levenberg–Marquardt from the linear solution; for a NARX with `training: free_run` also refined on its
+simulation error). The exported model is the validation winner, a linear one included.
 
 Every number is measured on rows the model never saw: by default a split by episode (or, for one or two
 episodes, contiguous blocks separated by the model's memory), with a leave-one-episode-out headline (mean
@@ -45,6 +47,8 @@ def model_config(
         "architecture": {
             "type": "mlp",
             "structure": spec.structure,
+            # y = y0 + L'phi + N(phi): which terms the validation search chose (pipeline.nn.models)
+            "terms": fitted.structure,
             "hidden": fitted.hidden,
             "activation": fitted.activation,
             "output": "linear",
@@ -57,12 +61,14 @@ def model_config(
             "taps": spec.input_taps,
             "output_taps": spec.output_taps,
             "regressors": spec.regressor_names(),
-            "n_inputs": int(fitted.net.x_scaler.low.numel()),
-            "n_outputs": int(fitted.net.y_scaler.low.numel()),
+            "n_inputs": spec.n_regressors,
+            "n_outputs": len(spec.outputs),
+            **spec.architecture(),  # derived regressors, raw_inputs, fps: what from_config rebuilds rows from
         },
         "regressor_layout": "one row = [u(t-k) for k in taps] + [y(t-k) for k in output_taps], each block all "
         "input (output) columns in order; the module maps a raw row to raw outputs y(t)",
-        "scaling": "inputs and outputs mapped to [-1, 1] by the training rows' min/max (buffers x_scaler, y_scaler)",
+        "scaling": "regressors and outputs standardised by the training rows' mean and std (buffers x_scaler, "
+        "y_scaler); x_low/x_high: the training rows' range",
         "units": {
             "inputs": {c.feature: c.unit for c in spec.inputs},
             "outputs": {c.feature: c.unit for c in spec.outputs},
@@ -78,6 +84,7 @@ def model_config(
         "network_params": network.model_dump(),
         "split": {**split.describe(), "fractions": fit.fractions, "seed": params.seed},
         "stop_reason": fitted.result.stop_reason,
+        "selection": {k: v for k, v in (fitted.selection or {}).items() if k != "table"},
         # the baselines trained on the same rows, so that `flexid evaluate` can show them beside the model
         "baselines": {
             "linear_theta": baselines.linear_theta(main.rows, split).tolist(),
@@ -112,7 +119,8 @@ def run(
     }
     exported = {}
     configs = {}
-    for model in fit.models:
+    # per_output separate/axis: one model per output channel (pipeline.nn.spec.expand), each fitted alone
+    for model in [m for declared in fit.models for m in specs.expand(declared, aligned.features)]:
         entry, (fitted, main, split) = experiment.run_model(
             model, aligned, unaligned, fit, params.seed, workers
         )
