@@ -438,6 +438,7 @@ def n4sid(spec: Spec, episodes: list[Episode], rows: Rows, split: Split, anchors
     view = validation_view(rows, split, memory)
     orders = list(anchors.n4sid_orders)
     table: dict[str, dict] = {}
+    identified = None
     if view is None or len(orders) == 1:
         chosen = orders[0]
         criterion = (
@@ -464,7 +465,7 @@ def n4sid(spec: Spec, episodes: list[Episode], rows: Rows, split: Split, anchors
             raise AnchorRefusedError(f"N4SID: no order of {orders} could be estimated ({table})")
         chosen = int(min(fitted, key=lambda k: _rank_key(fitted[k])))
         criterion = "lowest validation free-run error (one-step breaks a tie of diverged runs)"
-    if view is None or view.train_segments != split.train_segments:
+    if identified is None or view.train_segments != split.train_segments:
         identified = _identify(*_series_of(episodes, split.train_segments), anchors.n4sid_block_rows)
     model = _state_space(identified, chosen)
     return Anchor(
