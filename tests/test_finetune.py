@@ -16,7 +16,8 @@ import torch
 from pipeline.errors import FlexidError, ParamsError
 from pipeline.nn import delay_rnn
 from pipeline.params import FinetuneParams, parse_params
-from pipeline.rl import dqn, evaluate, stats, train
+from pipeline.rl import dqn, evaluate, passivity, stats, train, tune
+from pipeline.rl import env as env_module
 from pipeline.rl.env import OBS_DIM, FinetuneEnv
 from pipeline.rl.estimator import LastObserved, load_delay_estimator
 from pipeline.rl.smith import SmithPredictor
@@ -38,6 +39,9 @@ TINY = FinetuneParams(
     target_every=10,
     force_loop={"proportional": [0.0, 1.0], "integral_per_s": [0.0]},
     validate_every=1,
+    validation_trials=2,
+    advantage_thresholds=[0.1],
+    passivity_ports=["slave", "both"],
     jump_trials=1,
     jump_duration_s=2.2,
 )
@@ -163,6 +167,74 @@ def test_under_bursts_only_the_echo_alignment_renders_the_undelayed_force():
         SmithPredictor(teleop.Teleop(config, np.random.default_rng(1)), alignment="guess")
 
 
+class _AuditedPassivity(passivity.TimeDomainPassivity):
+    """The scheme with a second set of books kept from what it returns (the command the robot tracks, the
+    force the operator is rendered), not from its own variables: W_S and W_M recomputed independently."""
+
+    def __init__(self, world, ports="both"):
+        super().__init__(world, ports)
+        self.audit = {"master_in": [], "slave_in": [], "master_out": 0.0, "slave_out": 0.0}
+        self.audit_master, self.audit_slave = [], []
+
+    def _v(self, q, qd):
+        return float(-self.normal @ (self.world.nominal.jacobian(q)[:3] @ qd))
+
+    def robot_command(self, q_cmd, qd_cmd, command_tick):
+        q_new, qd_new = super().robot_command(q_cmd, qd_cmd, command_tick)
+        a, dt = self.audit, 1 / teleop.CONTROL_HZ
+        power = float(self.normal @ self.world.robot.force_world) * self._v(q_cmd, qd_new)
+        a["slave_out"] += max(power, 0) * dt
+        a["slave_in"].append((a["slave_in"][-1] if a["slave_in"] else 0) + max(-power, 0) * dt)
+        sent = command_tick - 1
+        received = a["master_in"][min(sent, len(a["master_in"]) - 1)] if sent >= 0 and a["master_in"] else 0
+        self.audit_slave.append(received - a["slave_out"])
+        return q_new, qd_new
+
+    def render(self, sent, force_n, feedback_tick):
+        rendered = super().render(sent, force_n, feedback_tick)
+        a, dt = self.audit, 1 / teleop.CONTROL_HZ
+        q, qd, _ = np.split(np.asarray(sent), 3)
+        power = float(self.normal @ rendered) * self._v(q, qd)
+        a["master_out"] += max(-power, 0) * dt
+        a["master_in"].append((a["master_in"][-1] if a["master_in"] else 0) + max(power, 0) * dt)
+        received = a["slave_in"][feedback_tick] if feedback_tick >= 0 else 0
+        self.audit_master.append(received - a["master_out"])
+        return rendered
+
+
+def _passivity_trial(monkeypatch, ports: str, regime: str = "burst"):
+    monkeypatch.setattr(env_module, "TimeDomainPassivity", _AuditedPassivity)
+    env = evaluate.controller_env(
+        TINY, LastObserved(), "passivity", evaluate.Tuned(passivity_ports=ports), 2.0, regime
+    )
+    row, _ = evaluate.run_trial(env, evaluate.hold_policy(2), np.random.default_rng(5), "hold", regime)
+    return row, env.world.passivity
+
+
+def test_the_passivity_observers_never_go_negative_after_their_controllers_act(monkeypatch):
+    # observers only: the delayed channel creates energy under bursts (measured: W_M down to -0.11 J,
+    # W_S to -0.06 J), so the check below is not vacuous
+    _, watched = _passivity_trial(monkeypatch, "none")
+    assert min(watched.audit_master) < -0.01 and min(watched.audit_slave) < -0.01
+    np.testing.assert_allclose(watched.audit_master, watched.master_observed_j, atol=1e-12)
+    assert watched.dissipated_master_j == watched.dissipated_slave_j == 0.0 and watched.offset_m == 0.0
+    _, both = _passivity_trial(monkeypatch, "both")
+    steps = round(2.0 * teleop.CONTROL_HZ)
+    for observed in (both.audit_master, both.audit_slave, both.master_observed_j, both.slave_observed_j):
+        assert len(observed) == steps and min(observed) >= -1e-12  # after the controller acted
+    # the controllers did act, by millijoules, and the robot's slowed its penetration (TDPA's drift)
+    assert both.dissipated_master_j > 1e-4 and both.dissipated_slave_j > 1e-3 and both.offset_m < -1e-3
+    # each end alone keeps its own observer, not the other's
+    _, master = _passivity_trial(monkeypatch, "master")
+    assert min(master.audit_master) >= -1e-12 > min(master.audit_slave)
+    _, slave = _passivity_trial(monkeypatch, "slave")
+    assert min(slave.audit_slave) >= -1e-12 > min(slave.audit_master)
+    # cumulative energies never decrease (each end sends a running total: a lost packet loses nothing)
+    assert np.all(np.diff(both.master_in_j) >= 0) and np.all(np.diff(both.slave_in_j) >= 0)
+    with pytest.raises(ValueError, match="passivity ports"):
+        _passivity_trial(monkeypatch, "operator")
+
+
 # ----------------------------------------------------------------------------------- the benchmark operator
 def test_operator_gain_gives_the_stated_phase_margin_at_the_crossover():
     stiffness, bandwidth, margin, dead = 3000.0, 2 * np.pi * 2.0, np.deg2rad(60.0), 0.002
@@ -274,7 +346,7 @@ def test_the_residual_starts_as_no_correction_and_then_equals_its_base_bit_for_b
     greedy = dqn.PolicySpec.of(agent.online).build()
     for obs in np.random.default_rng(0).normal(scale=5.0, size=(50, OBS_DIM)):
         np.testing.assert_array_equal(greedy(obs), np.full(7, 2))  # the zero increment in every state
-    for base in ("smith_echo", "force_loop"):
+    for base in ("smith_echo", "force_loop", "passivity"):
         tuned = evaluate.Tuned(force_gains=evaluate.ForceGains(1.0, 10.0), base=base)
         rows, traces = {}, {}
         for controller in ("flexid", base):
@@ -290,6 +362,81 @@ def test_the_residual_starts_as_no_correction_and_then_equals_its_base_bit_for_b
     env = evaluate.controller_env(TINY, LastObserved(), "flexid", tuned, 1.2, "burst")
     pushed, _ = evaluate.run_trial(env, lambda obs: np.full(7, 4), np.random.default_rng(4), "hold", "burst")
     assert pushed["energy_nm2s"] != rows["flexid"]["energy_nm2s"]
+
+
+def test_the_observation_carries_the_echo_age_and_the_delay_bound_through_a_stall():
+    # 10 ms each way until 1.5 s, then 300 ms: no reply reaches the station for ~0.6 s after the jump
+    env = train.make_env(TINY, LastObserved(), 2.6)
+    env.config = replace(env.config, jump_at_s=1.5)
+    obs, _ = env.reset(options={"task": "hold", "regime": "jump", "rng": np.random.default_rng(2)})
+    seen = {}
+    while env.world.k < env.world.steps:
+        obs, *_ = env.step(np.full(7, env.zero_action))
+        seen[round(env.world.time_s, 2)] = obs[-3:] / np.array([10.0, 10.0, 0.1])
+    age, bound, _ = seen[1.4]
+    assert age == pytest.approx(0.02, abs=0.003) and bound == pytest.approx(0.02, abs=0.003)
+    age, bound, _ = seen[1.74]
+    # in the stall (no reply from 1.51 s until the first 10 + 300 ms one at 1.81 s) the newest sample (and the
+    # estimate) still say 20 ms; only the echo's age says otherwise
+    assert bound == pytest.approx(0.02, abs=0.003) and age > 0.2
+    age, bound, _ = seen[2.5]
+    assert bound == pytest.approx(0.6, abs=0.005) and age == pytest.approx(0.6, abs=0.005)
+    # the robot's view of the rendering error (f̂ when its command was sent, against f now) is newtons in
+    # contact and zero before
+    errors = np.array([v[2] for t, v in seen.items() if t > 0.7])
+    assert abs(seen[0.2][2]) < 1e-12 and np.max(np.abs(errors)) > 0.5
+
+
+def test_the_exact_model_diagnostic_runs_the_trials_own_robot_and_smith_echo_the_nominal_one():
+    for controller, exact in (("smith_exact_model", True), ("smith_echo", False)):
+        env = evaluate.controller_env(TINY, LastObserved(), controller, evaluate.Tuned(), 1.0, "variable")
+        env.reset(options={"task": "hold", "rng": np.random.default_rng(3)})
+        robot, model = env.world.robot, env.world.smith.model
+        assert np.any(robot.scale["mass"] != 1.0)  # a randomised robot
+        for key in ("mass", "friction"):
+            assert np.array_equal(model.scale[key], robot.scale[key]) == exact, (controller, key)
+
+
+def test_the_base_rule_keeps_the_incumbent_unless_a_challenger_wins_by_the_margin():
+    rng = np.random.default_rng(0)
+    incumbent = 1.0 + rng.normal(0, 0.2, 9)
+    render = {
+        "smith": {"variable": list(incumbent)},
+        "close": {"variable": list(incumbent - 0.015 + rng.normal(0, 0.001, 9))},  # better, under the margin
+        # better on average by 0.044 N, by luck: the paired differences swing ±0.9 N
+        "noisy": {"variable": list(incumbent + np.array([-0.9, 0.5, 0.3, -0.6, 0.2, -0.4, 0.3, -0.2, 0.4]))},
+        "clear": {"variable": list(incumbent - 0.05 + rng.normal(0, 0.005, 9))},
+        "clearer": {"variable": list(incumbent - 0.08 + rng.normal(0, 0.005, 9))},
+    }
+    only = {k: render[k] for k in ("smith", "close", "noisy")}
+    kept = tune.select_bases(only, "smith", 0.02, 0)["variable"]
+    assert kept["base"] == "smith" and kept["lowest_mean"] == "noisy"
+    assert (
+        kept["controllers"]["noisy"]["ci95_bootstrap"][0]
+        < 0
+        < kept["controllers"]["noisy"]["ci95_bootstrap"][1]
+    )
+    picked = tune.select_bases(render, "smith", 0.02, 0)["variable"]
+    assert picked["base"] == "clearer" and picked["trials"] == 9
+    assert picked["controllers"]["clear"]["ci95_bootstrap"][1] < 0
+    # a margin wider than every gain keeps the incumbent
+    assert tune.select_bases(render, "smith", 0.1, 0)["variable"]["base"] == "smith"
+
+
+def test_the_conservative_rule_corrects_only_where_q_beats_the_zero_increment_by_the_threshold():
+    agent = dqn.BranchingDQN(OBS_DIM, 7, 5, (8,), lr=1e-3, gamma=0.9, target_every=10, seed=0, zero_action=2)
+    with torch.no_grad():  # every branch: level 4 beats the zero increment by 0.05, branch 0 by 0.5
+        bias = torch.zeros(7, 5, dtype=torch.float64)
+        bias[:, 4] = 0.05
+        bias[0, 4] = 0.5
+        agent.online.advantage.bias.copy_(bias.reshape(-1))
+    obs = np.zeros(OBS_DIM)
+    plain = dqn.PolicySpec.of(agent.online)
+    np.testing.assert_array_equal(plain.build()(obs), np.full(7, 4))
+    cautious = replace(plain, zero_action=2, threshold=0.1)
+    np.testing.assert_array_equal(cautious.build()(obs), [4, 2, 2, 2, 2, 2, 2])
+    np.testing.assert_array_equal(replace(plain, zero_action=2, threshold=0.01).build()(obs), np.full(7, 4))
+    np.testing.assert_array_equal(replace(plain, zero_action=2, threshold=1.0).build()(obs), np.full(7, 2))
 
 
 def test_the_jump_regime_steps_the_one_way_delay_from_10_to_300_ms():
@@ -407,11 +554,11 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
             floor < 1e-6 < block["controllers"]["no_comp"]["render_rms_n"]["mean"]
         )  # f̂ = f without a network
         # flexid is its base where the residual is not in force, bit for bit
+        base = on_disk["tuning"]["flexid_base"][regime]
+        assert block["best_classical"] == base
         if not on_disk["tuning"]["residual_in_force"][regime]:
             for metric in ("render_rms_n", "joint_rms_rad", "energy_nm2s"):
-                assert (
-                    block["controllers"]["flexid"][metric] == block["controllers"][tiny.residual_base][metric]
-                )
+                assert block["controllers"]["flexid"][metric] == block["controllers"][base][metric]
         for test in block["tests"]:
             assert test["n"] == TINY.trials
             assert test["p_holm"] is None or test["p_holm"] >= test["p_sign_flip"]
@@ -423,14 +570,40 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
     chosen = on_disk["tuning"]["force_loop"]
     grid = on_disk["tuning"]["force_loop_grid"]
     assert min(grid, key=lambda g: g["render_rms_n"])["proportional"] == chosen["proportional"]
-    best = on_disk["tuning"]["best_classical_on_validation"]["all"]
-    scores = on_disk["tuning"]["validation_render_rms_n"]
-    assert scores[best]["all"] == min(v["all"] for v in scores.values())
+    # the base rule: the incumbent unless a challenger's paired difference is below -margin with its
+    # interval below zero; then the lowest mean among such challengers
+    selection = on_disk["tuning"]["base_selection"]
+    for regime, block in selection["per_regime"].items():
+        table = block["controllers"]
+        winners = [
+            name
+            for name, entry in table.items()
+            if name != selection["incumbent"]
+            and entry["difference_n"] < -selection["margin_n"]
+            and entry["ci95_bootstrap"][1] < 0
+        ]
+        expected = (
+            min(winners, key=lambda n: table[n]["mean_render_rms_n"]) if winners else selection["incumbent"]
+        )
+        assert block["base"] == expected, regime
+    assert on_disk["tuning"]["flexid_base"]["trace"] == selection["per_regime"]["all"]["base"]
+    assert (
+        on_disk["tuning"]["passivity_ports"]
+        == min(on_disk["tuning"]["passivity_grid"], key=lambda g: g["render_rms_n"])["ports"]
+    )
     # the kept checkpoint is the best validation check, and the first check is the zero correction
     checks = on_disk["training"]["validation_checks"]
     assert checks[0]["episode"] == 0 and checks[0]["updates"] == 0
     kept = min(checks, key=lambda c: c["render_rms_n"])["episode"]
     assert on_disk["training"]["kept_checkpoint_episode"] == kept
+    # the policy run: the checkpoint or the last weights under the conservative rule, the lowest on validation
+    grid = on_disk["training"]["advantage_threshold_grid"]
+    assert [g["weights"] for g in grid] == ["checkpoint", "last"]
+    best = min(grid, key=lambda g: g["render_rms_n"])
+    assert on_disk["training"]["advantage_threshold"] == best["threshold"]
+    assert [v["chosen"] for v in on_disk["training"]["variants"]] == [True]
+    note = on_disk["findings"]["residual_note"]
+    assert "constant: flexid − " in note and f"{grid[0]['render_rms_n']:.3f} N" in note
     # the trace trials take fit-delay's test traces in turn, from seeded points
     trials = on_disk["trace_trials"]["hold"]
     assert [t["trace"] for t in trials] == ["003", "036"] and trials[0]["start_s"] > 0
@@ -453,3 +626,60 @@ def test_stage_refuses_a_missing_delay_model_and_writes_nothing(tmp_path, smoke_
             params, tmp_path / "models", tmp_path / "m.json", tmp_path / "plots", tmp_path / "missing"
         )
     assert not (tmp_path / "models").exists() and not (tmp_path / "m.json").exists()
+
+
+# ----------------------------------------------------------------------------------- numerics
+_HASH_WEIGHTS = """
+import hashlib, sys
+if sys.argv[1] == "pinned":
+    from pipeline.rl import numerics
+    numerics.pin()
+import torch
+from pipeline.rl import dqn
+OBS_DIM = int(sys.argv[2])
+torch.set_num_threads(1)
+torch.manual_seed(0)
+agent = dqn.BranchingDQN(OBS_DIM, 7, 5, (64, 64), lr=1e-3, gamma=0.95, target_every=10, seed=0)
+g = torch.Generator().manual_seed(1)
+for _ in range(20):  # updates on seeded batches of the stage's shape: every product the training makes
+    batch = {"obs": torch.randn(64, OBS_DIM, generator=g, dtype=torch.float64),
+             "next_obs": torch.randn(64, OBS_DIM, generator=g, dtype=torch.float64),
+             "action": torch.randint(0, 5, (64, 7), generator=g), "reward": -torch.rand(64, generator=g,
+             dtype=torch.float64), "done": torch.zeros(64, dtype=torch.float64)}
+    agent.update(batch)
+digest = hashlib.sha256()
+for name, value in sorted(agent.online.state_dict().items()):
+    digest.update(value.numpy().tobytes())
+print(agent.updates, digest.hexdigest())
+"""
+
+
+def _weights_digest(mode: str, mkl_instructions: str | None) -> str:
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MKL_CBWR", "ATEN_CPU_CAPABILITY")}
+    env.pop("MKL_ENABLE_INSTRUCTIONS", None)
+    if mkl_instructions is not None:
+        env["MKL_ENABLE_INSTRUCTIONS"] = mkl_instructions  # what a CPU without the wider units gets
+    done = subprocess.run(
+        [sys.executable, "-c", _HASH_WEIGHTS, mode, str(OBS_DIM)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    updates, digest = done.stdout.split()
+    assert int(updates) == 20
+    return digest
+
+
+def test_pinned_numerics_train_the_same_weights_whatever_simd_the_cpu_offers():
+    # another CPU, simulated: MKL held to AVX2 on this machine. Pinned (pipeline.rl.numerics), the weights
+    # are the same bytes
+    assert _weights_digest("pinned", None) == _weights_digest("pinned", "AVX2")
+    with open("/proc/cpuinfo") as cpuinfo:
+        wide = "avx512f" in cpuinfo.read()
+    if wide:  # ... and unpinned they are not (so the check above is not vacuous on this machine)
+        assert _weights_digest("free", None) != _weights_digest("free", "AVX2")

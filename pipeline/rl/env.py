@@ -13,11 +13,17 @@ Controllers (`CONTROLLERS`), all on the same world for a seed:
 - ``shifted_ff``: the command moved forward by half the estimated round trip (the seed's feedforward);
 - ``force_loop``: a robot-side force loop (`ForceLoop`) through the ±2 N·m gate;
 - ``smith_echo_force``: both: the echo-aligned predictor at the operator and the force loop at the robot;
+- ``smith_exact_model``: the echo-aligned predictor running the trial's true (randomised) robot as its
+  model: not deployable, a diagnostic: what is left of smith_echo's E_f when the model is exact is the
+  share no robot-side correction that makes the robot behave like its model could remove;
+- ``passivity``: the time-domain passivity approach over the channel (`pipeline.rl.passivity`), the
+  delayed force rendered through its operator-end controller, the command through its robot-end one;
 - ``flexid``: the learned residual (the DQN's gated increments) over a base controller (`FinetuneEnv.base`).
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
@@ -25,6 +31,7 @@ import gymnasium as gym
 import numpy as np
 
 from pipeline.rl.estimator import OnlineEstimator
+from pipeline.rl.passivity import TimeDomainPassivity
 from pipeline.rl.smith import SmithPredictor
 from pipeline.sim import iiwa, teleop
 
@@ -32,11 +39,13 @@ from pipeline.sim import iiwa, teleop
 @dataclass(frozen=True)
 class Scheme:
     """What a controller does: the Smith alignment at the operator (None: none), the shifted command, the
-    robot-side force loop, and whether it runs without a network."""
+    robot-side force loop, the passivity scheme over the channel, and whether it runs without a network."""
 
     smith: str | None = None
+    exact_model: bool = False  # the predictor runs the trial's true robot (a diagnostic, not deployable)
     shift: bool = False
     force_loop: bool = False
+    passivity: bool = False
     zero_delay: bool = False
 
     @property
@@ -53,12 +62,15 @@ SCHEMES = {
     "shifted_ff": Scheme(shift=True),
     "force_loop": Scheme(force_loop=True),
     "smith_echo_force": Scheme(smith="echo", force_loop=True),
+    "smith_exact_model": Scheme(smith="echo", exact_model=True),
+    "passivity": Scheme(passivity=True),
 }
 CLASSICAL = tuple(SCHEMES)
 # the controllers a best classical controller is chosen among: deployable ones with a network
-DEPLOYABLE = ("no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force")
+DEPLOYABLE = ("no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force", "passivity")
 CONTROLLERS = (*CLASSICAL, "flexid")
-OBS_DIM = 7 + 7 + 7 + 3 + 1 + 7
+OBS_DIM = 7 + 7 + 7 + 3 + 1 + 7 + 3
+BOUND_WINDOW_S = 0.5  # the delay bound in the observation: the largest round trip seen in this window
 REWARD_FLOOR = (
     -100.0
 )  # a diverging step costs 1e6 and more; clipped so one blow-up does not swamp the TD loss
@@ -105,13 +117,18 @@ class ForceLoop:
 
 class FinetuneEnv(gym.Env):
     """Observation (float64, each part scaled to order one): q, q̇, 10·(target − q), 0.1·(contact force −
-    desired force), 10·round-trip estimate (s), correction / gate. Action: per joint, the index of the increment
+    desired force), 10·round-trip estimate (s), correction / gate, and what the base controllers do not
+    use: 10·the echo's age (s, how old the newest echoed command is at the station), 10·a delay bound (the
+    largest round trip the station saw in the last `BOUND_WINDOW_S`), and 0.1·the rendering error the robot
+    can know, n·(f̂ − f): the force the operator was rendered when the command the robot holds was sent
+    (it rides with the command) against the pressing force now. Action: per joint, the index of the increment
     in `levels_nm` (used by ``flexid`` only; the others hold). Reward: −reward_scale × the seed's cost
     (rendered-force error² + λ1 joint error² + λ2 correction²) averaged over the decision's control periods.
 
     base: the classical controller ``flexid`` corrects; operator: the benchmark operator; force_gains: the
-    force loop's gains; residual: False runs ``flexid`` with its correction held at zero (its base exactly),
-    for regimes where the correction was not kept."""
+    force loop's gains; passivity_ports: which ends the passivity scheme controls (`passivity.PORTS`);
+    residual: False runs ``flexid`` with its correction held at zero (its base exactly), for regimes where
+    the correction was not kept."""
 
     metadata: ClassVar[dict] = {"render_modes": []}
 
@@ -128,6 +145,7 @@ class FinetuneEnv(gym.Env):
         base: str = "smith_echo",
         force_gains: ForceGains = NO_FORCE_GAINS,
         residual: bool = True,
+        passivity_ports: str = "both",
     ):
         super().__init__()
         if controller not in CONTROLLERS:
@@ -140,7 +158,7 @@ class FinetuneEnv(gym.Env):
         self.scheme = SCHEMES[base if controller == "flexid" else controller]
         self.learned = controller == "flexid" and residual
         self.action_every, self.gate_nm, self.reward_scale = action_every, gate_nm, reward_scale
-        self.force_gains = force_gains
+        self.force_gains, self.passivity_ports = force_gains, passivity_ports
         self.levels_nm = np.asarray(levels_nm, dtype=float)
         self.zero_action = int(np.flatnonzero(self.levels_nm == 0.0)[0])
         self.record = record
@@ -165,12 +183,17 @@ class FinetuneEnv(gym.Env):
             zero_delay=self.scheme.zero_delay,
         )
         rng = options.get("rng", self.np_random)
+        # the robot is the world's first draw: a copy of the generator draws the same one again
+        twin = copy.deepcopy(rng) if self.scheme.exact_model else None
         # only the controllers that use an estimate run the estimator (the GRU is a fair share of a period);
         # flexid's observation holds the estimate, so it always runs it
         runs_estimator = self.scheme.uses_estimate or self.controller == "flexid"
         self.world = teleop.Teleop(config, rng, self.estimator if runs_estimator else None)
         if self.scheme.smith is not None:
-            self.world.smith = SmithPredictor(self.world, alignment=self.scheme.smith)
+            model = iiwa.Iiwa(twin, config.randomise, self.world.robot.contact) if twin is not None else None
+            self.world.smith = SmithPredictor(self.world, model=model, alignment=self.scheme.smith)
+        if self.scheme.passivity:
+            self.world.passivity = TimeDomainPassivity(self.world, self.passivity_ports)
         self.force_loop = (
             ForceLoop(self.force_gains, self.gate_nm, self.action_every / teleop.CONTROL_HZ)
             if self.scheme.force_loop
@@ -178,6 +201,8 @@ class FinetuneEnv(gym.Env):
         )
         self.gate = teleop.SafetyGate(self.gate_nm)
         self.estimate_s = 0.0
+        self.round_trips_s: list[float] = []  # the station's newest round-trip sample, per tick
+        self.rendered_n: list[float] = []  # the pressing force rendered to the operator, per tick
         self.first_event_s: float | None = None
         self.trace: dict[str, list[float]] = {
             k: []
@@ -226,6 +251,8 @@ class FinetuneEnv(gym.Env):
             w.smith.round_trip_s = self.estimate_s
         k = w.k
         info = w.step(correction, shift_s, robot_torque)
+        self.round_trips_s.append(w.observed_delay)
+        self.rendered_n.append(float(np.dot(w.perceived_force, w.robot.contact.normal)))
         if w.estimator is not None:
             self.estimate_s = max(0.0, w.delay_estimate_s)  # for the next period
         if self.first_event_s is None and (info["unstable"] or w.saturated):
@@ -250,5 +277,20 @@ class FinetuneEnv(gym.Env):
                 0.1 * (w.robot.force_world - w.desired_force()),
                 [10.0 * self.estimate_s],
                 self.gate.correction_nm / self.gate_nm,
+                [10.0 * self._echo_age_s(), 10.0 * self._bound_s(), 0.1 * self._known_render_error_n()],
             ]
         )
+
+    def _echo_age_s(self) -> float:
+        tick = self.world.station_tick
+        return 0.0 if tick is None or not np.isfinite(tick.age_s) else float(tick.age_s)
+
+    def _bound_s(self) -> float:
+        window = round(BOUND_WINDOW_S * teleop.CONTROL_HZ)
+        return max(self.round_trips_s[-window:], default=0.0)
+
+    def _known_render_error_n(self) -> float:
+        w = self.world
+        sent = w.command_tick - 1  # the command sent at tick j left before tick j's rendering
+        rendered = self.rendered_n[sent] if 0 <= sent < len(self.rendered_n) else 0.0
+        return rendered - float(np.dot(w.robot.force_world, w.robot.contact.normal))

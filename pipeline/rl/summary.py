@@ -1,7 +1,7 @@
 """finetune.json's comparison: per regime, every controller's means with bootstrap intervals; the paired
-tests (floor against no compensation first, then flexid against its base and against the regime's best
-classical controller, and the echo alignment against the estimate's), Holm-corrected together; the
-stability after the delay jump; and seed 000's table as printed, beside ours."""
+tests (floor against no compensation first, then the echo alignment against the estimate's, and flexid
+against its base, the regime's best classical controller by the validation rule of `pipeline.rl.tune`),
+Holm-corrected together; the stability after the delay jump; and seed 000's table as printed, beside ours."""
 
 from __future__ import annotations
 
@@ -46,41 +46,48 @@ DEFINITIONS = {
 }
 
 
-def regime_tests(trials: dict[str, list[dict]], regime: str, base: str, best: str, seed: int) -> list[dict]:
+def regime_tests(trials: dict[str, list[dict]], regime: str, base: str, seed: int) -> list[dict]:
     wanted = [
         ("floor", "no_comp", "render_rms_n"),
         ("floor", "no_comp", "task_force_rms_contact_n"),
         ("smith_echo", "smith", "render_rms_n"),
         ("flexid", base, "render_rms_n"),
     ]
-    if best != base:
-        wanted.append(("flexid", best, "render_rms_n"))
     return [{"regime": regime, **evaluate.paired_test(trials, a, b, m, seed)} for a, b, m in wanted]
 
 
 def compare(
     rows: dict[str, dict[str, list[dict]]],
     jump_rows: dict[str, list[dict]],
-    best_classical: dict[str, str],
-    base: str,
+    bases: dict[str, str],
     seed: int,
 ) -> dict:
-    """rows[regime][controller] = trials (every task, seed order); jump_rows[controller] = the jump trials."""
+    """rows[regime][controller] = trials (every task, seed order); jump_rows[controller] = the jump trials;
+    bases[regime] = flexid's base there (the best classical controller by the validation rule)."""
     per_regime: dict = {}
     tests: list[dict] = []
     for regime, trials in rows.items():
-        best = best_classical.get(regime, best_classical["all"])
-        per_regime[regime] = {"controllers": evaluate.summarise(trials, seed), "best_classical": best}
-        tests += regime_tests(trials, regime, base, best, seed)
+        base = bases[regime]
+        per_regime[regime] = {"controllers": evaluate.summarise(trials, seed), "best_classical": base}
+        tests += regime_tests(trials, regime, base, seed)
     if jump_rows:
+        jump_base = bases.get(evaluate.JUMP, bases.get("all"))
         tests.append(
-            {"regime": evaluate.JUMP, **evaluate.paired_test(jump_rows, "flexid", base, "stability_s", seed)}
+            {
+                "regime": evaluate.JUMP,
+                **evaluate.paired_test(jump_rows, "flexid", jump_base, "stability_s", seed),
+            }
         )
     for test, p in zip(tests, stats.holm([t["p_sign_flip"] for t in tests]), strict=True):
         test["p_holm"] = p
         test["verdict"] = stats.verdict(test)
-    for regime in per_regime:
+    for regime, trials in rows.items():
         per_regime[regime]["tests"] = [t for t in tests if t["regime"] == regime]
+        if "smith_exact_model" in trials and "smith_echo" in trials:
+            # what an exact model would remove from smith_echo's E_f (not a test: a diagnostic, uncorrected)
+            per_regime[regime]["model_mismatch_share"] = evaluate.paired_test(
+                trials, "smith_echo", "smith_exact_model", "render_rms_n", seed
+            )
 
     def first(regime: str, a: str, b: str, metric: str = "render_rms_n") -> dict:
         return next(t for t in tests if (t["regime"], t["a"], t["b"], t["metric"]) == (regime, a, b, metric))
@@ -90,11 +97,19 @@ def compare(
             (first(r, "floor", "no_comp")["ci95_bootstrap"] or [0, 0])[1] < 0 for r in rows
         ),
         "flexid_never_significantly_worse_than_base": all(
-            first(r, "flexid", base)["verdict"] != "higher" for r in rows
+            first(r, "flexid", bases[r])["verdict"] != "higher" for r in rows
         ),
         "flexid_significantly_better_than_base": [
-            r for r in rows if first(r, "flexid", base)["verdict"] == "lower"
+            r for r in rows if first(r, "flexid", bases[r])["verdict"] == "lower"
         ],
+        "flexid_minus_base_render_rms_n": {
+            r: {
+                "base": bases[r],
+                "mean": first(r, "flexid", bases[r])["mean_difference"],
+                "ci95_bootstrap": first(r, "flexid", bases[r])["ci95_bootstrap"],
+            }
+            for r in rows
+        },
     }
     return {
         "per_regime": per_regime,
@@ -140,3 +155,38 @@ def operator_loop(cfg: FinetuneParams) -> dict:
             "round_trip_at_zero_margin_ms": 1e3 * np.deg2rad(cfg.operator.phase_margin_deg) / crossover,
         }
     return out
+
+
+def residual_note(metrics: dict) -> str:
+    """By how much flexid's residual is (or is not) better than its base, and the measured reasons: the best
+    non-zero candidate's validation E_f against the zero correction's, and what an exact robot model would
+    remove from smith_echo's E_f (the ceiling of a correction that makes the robot act like its model)."""
+    grid = metrics["training"].get("advantage_threshold_grid") or []
+    zero = next((g for g in grid if g["weights"] == "checkpoint"), None)
+    others = [g for g in grid if g["weights"] != "checkpoint"]
+    parts = []
+    for regime, d in metrics["findings"]["flexid_minus_base_render_rms_n"].items():
+        ci = d["ci95_bootstrap"] or [float("nan")] * 2
+        parts.append(f"{regime}: flexid − {d['base']} {d['mean']:+.3f} N [{ci[0]:+.3f}, {ci[1]:+.3f}]")
+    note = "; ".join(parts) + "."
+    if zero is not None and others:
+        best = min(others, key=lambda g: g["render_rms_n"])
+        note += (
+            f" On the validation seeds the best correcting policy (the {best['weights']} weights, threshold "
+            f"{best['threshold']:g}) had pooled E_f {best['render_rms_n']:.3f} N against the zero correction's "
+            f"{zero['render_rms_n']:.3f} N ({best['render_rms_n'] - zero['render_rms_n']:+.3f} N)."
+        )
+    shares = {
+        r: b["model_mismatch_share"]["mean_difference"]
+        for r, b in metrics["per_regime"].items()
+        if "model_mismatch_share" in b
+    }
+    if shares:
+        note += (
+            " An exact robot model would change smith_echo's E_f by "
+            + ", ".join(f"{-v:+.3f} N ({r})" for r, v in shares.items())
+            + ": the rest of the base's error is the delay itself (the predictor renders the undelayed loop's"
+            " force, which the robot reaches one forward delay later), which a torque at the robot cannot"
+            " bring forward."
+        )
+    return note
