@@ -72,13 +72,14 @@ def daisy_fit(tmp_path_factory):
                 ],
                 network={"hidden": [4], "activation": "tansig"},
                 lm={"epochs": 300, "max_fail": 30},
+                search={"initialisations": 1},  # each structure once (test time)
                 fractions=[0.45, 0.1, 0.45],
                 compare_unaligned=False,
                 anchors={
                     "sysidentpy_ylag": 6,
                     "sysidentpy_xlag": 6,
                     "sysidentpy_terms": 12,
-                    "n4sid_order": 6,
+                    "n4sid_orders": [6],
                 },
             )
         }

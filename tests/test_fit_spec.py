@@ -180,10 +180,11 @@ def narx_models(tmp_path_factory):
                 models=models,
                 network={"hidden": [8], "activation": "tansig"},
                 lm={"epochs": 80, "max_fail": 10},
+                search={"initialisations": 1},  # the three structures once each (test time)
                 fractions=[0.6, 0.2, 0.2],
                 loeo=False,
                 compare_unaligned=False,
-                anchors={"n4sid_order": 2, "n4sid_block_rows": 5},
+                anchors={"n4sid_orders": [2], "n4sid_block_rows": 5},
             )
         }
     )

@@ -154,14 +154,14 @@ class SearchParams(Strict):
     (params seed + 0, 1, ...; a linear structure has one solution, fitted once) × each `regularisation`
     λ. The candidate with the
     lowest validation error (free run; one-step where the model has no output taps) is the reported and
-    exported model. `structures: []` fits only each model's own `structure`; `hidden: []` only
-    `network.hidden`."""
+    exported model. `structures: []` fits only each model's own `structure`; `hidden: []` (the default)
+    only `network.hidden`, a list of hidden-layer lists tries each."""
 
     structures: Annotated[list[Structure], Field(max_length=3)] = ["linear", "network", "linear+network"]
     hidden: Annotated[
         list[Annotated[list[Annotated[int, Field(ge=1, le=1024)]], Field(min_length=1, max_length=20)]],
         Field(max_length=10),
-    ] = [[10]]
+    ] = []
     initialisations: Annotated[int, Field(ge=1, le=20)] = 3
     # λ of MSE + λ‖w_N‖² on the network term's weights (trainer units): without a price on N it absorbs
     # the linear trend that L should carry (and extrapolate); each value is a candidate
@@ -270,15 +270,18 @@ def _default_models() -> list[ModelSpecParams]:
 
 
 class AnchorParams(Strict):
-    """The field's reference tools on the same rows: SysIdentPy's polynomial NARX (FROLS) and N4SID."""
+    """The field's reference tools on the same rows: SysIdentPy's polynomial NARX (FROLS) and N4SID.
+
+    SysIdentPy's lags are the network's taps unless `sysidentpy_xlag` / `sysidentpy_ylag` fix them (lags
+    1..n); N4SID's order is chosen among `n4sid_orders` on the validation rows."""
 
     sysidentpy: bool = True
     sysidentpy_degree: Annotated[int, Field(ge=1, le=3)] = 2
-    sysidentpy_ylag: Annotated[int, Field(ge=1, le=50)] = 2
-    sysidentpy_xlag: Annotated[int, Field(ge=1, le=100)] = 2
+    sysidentpy_ylag: Annotated[int, Field(ge=1, le=50)] | None = None
+    sysidentpy_xlag: Annotated[int, Field(ge=1, le=100)] | None = None
     sysidentpy_terms: Annotated[int, Field(ge=1, le=200)] = 10
     n4sid: bool = True
-    n4sid_order: Annotated[int, Field(ge=1, le=50)] = 6
+    n4sid_orders: Annotated[list[Annotated[int, Field(ge=1, le=50)]], Field(min_length=1)] = [2, 4, 6, 8, 10]
     n4sid_block_rows: Annotated[int, Field(ge=2, le=200)] = 20
 
 
