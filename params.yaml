@@ -214,6 +214,7 @@ evaluate:                      # `flexid evaluate`: a saved model on any dataset
   model: models/forward
   dataset: datasets/flexarm-aligned
   episodes: all                # or a list of episode indices
+  seen: refuse                 # rows the model trained or validated on: refuse, or label (scored as `seen`)
 
 real:                          # stage `real`: public real recordings -> reports/metrics/real.json
   root: ../shared/data/real
@@ -286,7 +287,7 @@ export:                        # validated artifacts (ONNX + torch.export) in mo
   closed_loop:                 # seed Table 4: the inverse model drives the simulated arm along the circle
     enabled: true
     radius_error_max_mm: 1.0   # the seed's network: 1.0 mm (rigid IK 6.7 mm)
-    centre_error_max_mm: 6.9   # the seed's network: 6.9 mm (rigid IK 24.7 mm)
+    centre_error_max_mm: 6.9   # the seed's network: 6.9 mm in Z alone, 7.08 mm in (Y, Z) (rigid IK 24.7 / 25.47 mm; export.json closed_loop.seed_table4)
     rms_path_error_max_mm: 3.0
     beat_rigid_ik: true        # and a smaller RMS path error than rigid IK on the same arm
   dqn:                         # the DQN policy in its environment (one regime): exported return = in-memory
@@ -304,9 +305,12 @@ finetune:                      # seed 000's DQN (stage finetune)
   force_loop:                  # robot-side force loop gains tried on the tuning seeds (lowest E_f wins)
     proportional: [0.0, 2.0, 8.0, 32.0]
     integral_per_s: [0.0, 30.0, 100.0]
-  residual_base: smith         # flexid's base: the best classical on the validation seeds (the stage checks it)
+  passivity_ports: [master, slave, both]   # TDPA's controlled ends tried on the tuning seeds (lowest E_f wins)
+  residual_base: smith         # the incumbent base (the seed's baseline): a challenger replaces it per regime ...
+  selection_margin_n: 0.02     # ... only with a paired validation difference below -0.02 N, interval below 0
   tune_trials: 1               # per task and training regime
-  validation_trials: 1         # per task and training regime
+  validation_trials: 3         # per task and training regime: 9 paired trials per regime decide the base
+  check_trials: 1              # of those, per cell, for the training's validation checks
   validate_every: 15           # training episodes between validation checks (the kept checkpoint is the best)
   converged_checks: 3
   converged_tolerance: 0.02
@@ -333,4 +337,11 @@ finetune:                      # seed 000's DQN (stage finetune)
   epsilon_pretrain: [0.5, 0.05]
   epsilon_finetune: [0.2, 0.05]
   epsilon_decay_fraction: 0.5
+  residual_variants:           # the DQN's choices, each trained with this budget; the lowest validation check wins
+    - name: section            # the values above
+    - name: fine_short         # increments of 0.05 / 0.1 N·m (the gate takes 20 decisions to reach, not 4), a
+                               # 5-decision (50 ms) horizon and less exploration noise in the replay
+      levels_nm: [-0.1, -0.05, 0.0, 0.05, 0.1]
+      gamma: 0.8
+      epsilon_finetune: [0.1, 0.02]
   reward_scale: 1.0

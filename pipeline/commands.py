@@ -180,13 +180,21 @@ STAGES: tuple[Command, ...] = (
         "networks by feature name (static, time-delay, NARX) by Levenberg–Marquardt, baselines beside → models/",
         "Train the models fit.models names by feature (and channel): inputs and outputs of any name and "
         "unit, input taps (a time-delay network) and output taps (NARX), with a Levenberg–Marquardt trainer "
-        "that follows MATLAB's trainlm (and optionally Adam on the free-run error). Scores are on episodes "
+        "that follows MATLAB's trainlm (also on the simulation error with training: free_run), and a structure "
+        "search (linear, network, linear + network) chosen on validation. Scores are on episodes "
         "the model never saw (or blocks separated by its memory), one-step and free-run, with a "
         "leave-one-episode-out interval, beside the trivial predictor, a linear ARX/FIR with the same taps "
         "and the anchors (SysIdentPy, N4SID). Default: the seed's forward (commands → tip) and inverse "
         "(tip → commands) models. Writes models/<name> (safetensors + config).",
         (
-            path("--aligned", config.ALIGNED_DIR, "the aligned dataset", "aligned_dir"),
+            Arg(
+                "--aligned",
+                "the dataset to fit: align's output, or, where nothing was aligned (a process with no "
+                "joint pairs), the ingested dataset itself; --dataset is the same option",
+                "aligned_dir",
+                {"type": Path, "default": config.ALIGNED_DIR, "dest": "aligned_dir"},
+                short="--dataset",
+            ),
             path("--unaligned", config.DATASET_DIR, "the unaligned dataset (comparison)", "unaligned_dir"),
             path("--models", config.MODELS_DIR, "folder for models/forward, models/inverse", "models_dir"),
             PLOTS,
@@ -200,11 +208,18 @@ STAGES: tuple[Command, ...] = (
         "Run a model folder written by `flexid fit` on any dataset with the same features (and units): "
         "one-step and free-run scores per output channel in the shape of fit.json, the trivial and linear "
         "baselines trained with the model beside it, and a warning counting the rows whose inputs are "
-        "outside the training range. --model/--dataset override the params' evaluate section.",
+        "outside the training range. --model (one folder or several)/--dataset override the params' evaluate "
+        "section. A dataset the model was trained on is refused unless evaluate.seen is label (then scored "
+        "under `seen`, not `test`).",
         _call("evaluate", "main"),
         (
             path("--params", config.PARAMS, "parameter file (its evaluate section)", "params_path"),
-            path("--model", None, "model folder (default: evaluate.model)", "model_dir"),
+            Arg(
+                "--model",
+                "model folder(s), scored on the same dataset in one call (default: evaluate.model)",
+                "model_dirs",
+                {"type": Path, "default": None, "nargs": "+"},
+            ),
             path("--dataset", None, "dataset folder (default: evaluate.dataset)", "dataset_dir"),
         ),
         metrics="evaluate.json",

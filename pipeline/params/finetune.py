@@ -27,7 +27,29 @@ class ForceLoopGridParams(Strict):
     integral_per_s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [0.0, 30.0, 100.0]
 
 
-ResidualBase = Literal["no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force"]
+class ResidualVariantParams(Strict):
+    """One choice of the DQN's exploration (ε schedules), action levels and horizon (γ), trained with the
+    stage's budget; the stage keeps the variant whose best validation check is lowest (ties: the first).
+    Unset fields keep the finetune section's values."""
+
+    name: Annotated[str, Field(min_length=1)]
+    levels_nm: Annotated[list[float], Field(min_length=2)] | None = None
+    gamma: Annotated[float, Field(ge=0, lt=1)] | None = None
+    epsilon_pretrain: (
+        Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=2, max_length=2)] | None
+    ) = None
+    epsilon_finetune: (
+        Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=2, max_length=2)] | None
+    ) = None
+
+    def overrides(self) -> dict:
+        return {k: v for k, v in self.model_dump().items() if k != "name" and v is not None}
+
+
+ResidualBase = Literal[
+    "no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smith_echo_force", "passivity"
+]
+PassivityPorts = Literal["master", "slave", "both"]
 
 
 class FinetuneParams(Strict):
@@ -38,9 +60,15 @@ class FinetuneParams(Strict):
 
     operator: OperatorParams = OperatorParams()
     force_loop: ForceLoopGridParams = ForceLoopGridParams()
-    residual_base: ResidualBase = "smith"  # flexid's base (the stage reports the best on validation)
+    # the passivity scheme's controlled ends tried on the tuning seeds (the lowest mean E_f wins)
+    passivity_ports: Annotated[list[PassivityPorts], Field(min_length=1)] = ["master", "slave", "both"]
+    # the incumbent base: a challenger replaces it per regime only where its paired validation difference is
+    # below -selection_margin_n with a bootstrap interval below zero (pipeline.rl.tune.select_bases)
+    residual_base: ResidualBase = "smith"
+    selection_margin_n: Annotated[float, Field(ge=0)] = 0.02
     tune_trials: Annotated[int, Field(ge=1, le=100)] = 1  # per task and training regime, for the force loop
-    validation_trials: Annotated[int, Field(ge=1, le=100)] = 1  # per task and training regime
+    validation_trials: Annotated[int, Field(ge=1, le=100)] = 3  # per task and training regime
+    check_trials: Annotated[int, Field(ge=1, le=100)] = 1  # of those, per cell, for the training's checks
     validate_every: Annotated[int, Field(ge=0)] = 15  # training episodes between validation checks (0: none)
     converged_checks: Annotated[int, Field(ge=2)] = 3  # the last checks whose spread says "converged"
     converged_tolerance: Annotated[float, Field(gt=0, lt=1)] = 0.02  # ... relative to their best
@@ -82,6 +110,18 @@ class FinetuneParams(Strict):
         0.05,
     ]
     epsilon_decay_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5  # of each phase's decisions
+    # the conservative greedy rule: a branch corrects only where Q beats the zero increment by more than this
+    # (reward units); tried on the validation seeds, ties to the larger (pipeline.rl.tune.choose_threshold)
+    advantage_thresholds: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=1)] = [
+        0.0,
+        0.01,
+        0.1,
+        1.0,
+    ]
+    # the DQN's choices tried on the validation seeds (pipeline.rl.tune); the first should be the section's own
+    residual_variants: Annotated[list[ResidualVariantParams], Field(min_length=1)] = [
+        ResidualVariantParams(name="section")
+    ]
     reward_scale: Positive = 1.0
 
     @property
@@ -96,6 +136,27 @@ class FinetuneParams(Strict):
                 "finetune.regimes needs a synthetic regime (constant, variable, burst) to train on"
             )
         return self
+
+    @model_validator(mode="after")
+    def _checks_within_validation(self) -> FinetuneParams:
+        if self.check_trials > self.validation_trials:
+            raise ValueError(
+                f"finetune.check_trials ({self.check_trials}) must not exceed finetune.validation_trials "
+                f"({self.validation_trials}): the training's checks use the first validation seeds"
+            )
+        return self
+
+    def with_variant(self, variant: ResidualVariantParams) -> FinetuneParams:
+        """This section with `variant`'s choices, validated as a whole (its levels must include zero)."""
+        return FinetuneParams.model_validate({**self.model_dump(), **variant.overrides()})
+
+    @field_validator("residual_variants")
+    @classmethod
+    def _variant_names_unique(cls, values: list[ResidualVariantParams]) -> list[ResidualVariantParams]:
+        names = [v.name for v in values]
+        if len(set(names)) != len(names):
+            raise ValueError(f"residual variant names must be unique, got {names}")
+        return values
 
     @field_validator("levels_nm")
     @classmethod

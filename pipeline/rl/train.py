@@ -8,8 +8,8 @@ policy is scored on validation seeds (E_f, `validate`); the checkpoint kept is t
 policy kept is never worse on validation than the base it started as, and the validation curve is the
 evidence of convergence (its last checks within `converged_tolerance` of each other).
 
-Torch runs one thread per process: with the network this small, two threads spend their time
-synchronising (3 updates/s against 124/s with one, issue 24), and the weights are bit-identical.
+Torch runs one thread per process with its CPU kernels pinned (`pipeline.rl.numerics`): the same weights
+on every x86-64 machine, and 124 updates/s instead of 3 with two threads (issue 24).
 
 Sequential by nature, so not on Ray (see pipeline/stages/finetune.py): every rollout acts with the network
 the previous updates left, and draws from the one exploration generator and epsilon schedule of the run."""
@@ -26,6 +26,7 @@ import numpy as np
 
 from pipeline.fsutil import atomic_dir
 from pipeline.params import FinetuneParams
+from pipeline.rl import numerics
 from pipeline.rl.dqn import BranchingDQN, EpsilonSchedule, PolicySpec, ReplayBuffer
 from pipeline.rl.env import NO_FORCE_GAINS, OBS_DIM, FinetuneEnv, ForceGains
 from pipeline.rl.estimator import OnlineEstimator
@@ -86,6 +87,7 @@ class TrainResult:
     checks: list[dict]  # one row per validation check: episode, E_f
     kept_episode: int  # the episode count of the checkpoint kept (0: the zero correction)
     converged: bool
+    final: PolicySpec | None = None  # the last weights (before the best checkpoint was restored)
 
     @property
     def policy(self) -> PolicySpec:
@@ -103,9 +105,7 @@ def train(
 ) -> TrainResult:
     """Train the residual over `base` (default `finetune.residual_base`). validate(policy) → validation
     E_f (N); None (or `finetune.validate_every` 0) skips the checks and keeps the last weights."""
-    import torch
-
-    torch.set_num_threads(1)
+    numerics.pin()
     agent = BranchingDQN(
         OBS_DIM,
         iiwa.N_JOINTS,
@@ -185,6 +185,7 @@ def train(
     if validate is not None and (not checks or checks[-1]["episode"] != done_episodes):
         check(done_episodes)
     kept, converged = done_episodes, False
+    final = PolicySpec.of(agent.online)
     if best is not None:
         agent.online.load_state_dict(best[2])
         kept = best[1]
@@ -192,7 +193,7 @@ def train(
         converged = len(tail) == cfg.converged_checks and (
             max(tail) - min(tail)
         ) <= cfg.converged_tolerance * max(min(tail), 1e-12)
-    return TrainResult(agent, curves, checks, kept, converged)
+    return TrainResult(agent, curves, checks, kept, converged, final)
 
 
 def write_model(
@@ -203,6 +204,8 @@ def write_model(
     delay_model: str,
     tuned,
     created_by: str,
+    numerics_in_force: dict[str, str] | None = None,
+    advantage_threshold: float = 0.0,
 ) -> None:
     """models/dqn: the kept weights (safetensors), config.json (what export and the card read: architecture,
     gate, decision period, the base it corrects and the force loop's gains), the learning curves and the
@@ -215,7 +218,8 @@ def write_model(
         "reference": "Tavakoli, Pardo & Kormushev, Action Branching Architectures for Deep RL, AAAI 2018",
         "architecture": {
             "obs_dim": OBS_DIM,
-            "observation": "q, q̇, 10·(target − q), 0.1·(force − desired), 10·delay estimate (s), correction/gate",
+            "observation": "q, q̇, 10·(target − q), 0.1·(force − desired), 10·delay estimate (s), "
+            "correction/gate, 10·echo age (s), 10·delay bound (s), 0.1·n·(f̂ at the held command − f)",
             "branches": iiwa.N_JOINTS,
             "levels_nm": cfg.levels_nm,
             "hidden": cfg.hidden,
@@ -223,15 +227,24 @@ def write_model(
         },
         "action": "per joint, an increment of the torque correction; correction = clip(previous + increment, ±gate)",
         "residual_over": tuned.base or cfg.residual_base,
+        "greedy_rule": {
+            "zero_action": cfg.levels_nm.index(0.0),
+            "advantage_threshold": advantage_threshold,
+            "rule": "a branch leaves the zero increment only where max_a Q exceeds Q(zero) by more than the "
+            "threshold (pipeline.rl.dqn.greedy_action)",
+        },
         "force_loop_gains": {
             "proportional": tuned.force_gains.proportional,
             "integral_per_s": tuned.force_gains.integral_per_s,
         },
-        "residual_in_force": tuned.keep_residual,
+        "flexid_base": tuned.bases,
+        "passivity_ports": tuned.passivity_ports,
+        "residual_in_force": {r: tuned.residual_for(r, cfg.residual_base) for r in tuned.keep_residual},
         "gate_nm": cfg.gate_nm,
         "decision_every_control_periods": cfg.action_every,
         "control_hz": teleop.CONTROL_HZ,
         "delay_estimator": delay_model,
+        "numerics": numerics_in_force or {},
         "params": cfg.model_dump(),
         "seed": seed,
     }
