@@ -168,16 +168,8 @@ def so101(root: Path, params: Params, work: Path, real) -> dict:
 
 
 def sqlite3_refusal(root: Path, params: Params, work: Path) -> str:
-    streams = [
-        {
-            "feature": "observation.level",
-            "file": ".",
-            "format": "ros",
-            "topic": "/rosout",
-            "field": "level",
-            "time": "log",
-        }
-    ]
+    stream = {"feature": "observation.level", "file": ".", "format": "ros", "topic": "/rosout"}
+    streams = [{**stream, "field": "level", "time": "log"}]
     try:
         _ingest(
             params,
