@@ -120,7 +120,13 @@ class FinetuneParams(Strict):
     ]
     # the DQN's choices tried on the validation seeds (pipeline.rl.tune); the first should be the section's own
     residual_variants: Annotated[list[ResidualVariantParams], Field(min_length=1)] = [
-        ResidualVariantParams(name="section")
+        ResidualVariantParams(name="section"),
+        ResidualVariantParams(
+            name="fine_short",
+            levels_nm=[-0.1, -0.05, 0.0, 0.05, 0.1],
+            gamma=0.8,
+            epsilon_finetune=[0.1, 0.02],
+        ),
     ]
     reward_scale: Positive = 1.0
 
