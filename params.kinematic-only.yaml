@@ -1,3 +1,6 @@
+# params.kinematic.yaml's two kinematic models alone (forward_fk, inverse_ik), for reports/bench/fit_kinematic.json:
+# flexid fit --params params.kinematic-only.yaml --aligned datasets/flexarm-aligned --unaligned datasets/flexarm \
+#   --models /tmp/kin/models --metrics /tmp/kin/fit_kinematic.json --plots /tmp/kin/plots
 overlay_of: params.yaml
 fit:
   models:
