@@ -69,17 +69,34 @@ def test_walkthrough_runs_as_written(tmp_path):
     assert Path(clone / "my_rig" / "dataset" / "meta" / "flexid.json").is_file()
 
     fit = json.loads((clone / "my_rig" / "fit.json").read_text())
-    model = fit["models"]["reference_to_link"]
-    assert model["split"]["scheme"] == "blocks"
-    config = json.loads((clone / "my_rig" / "models" / "reference_to_link" / "config.json").read_text())
-    assert config["units"]["outputs"] == {"observation.state": "rad"}  # the unit the dataset declares
-    # the last block of the trajectory visits angles the first blocks never reached: the fit says so
-    assert model["range"]["test"]["rows_outside"] > 0 and "outside the training range" in outputs[3]
+    axes = ("A1", "A2", "A3")
+    outside: dict[str, int] = {}
+    assert sorted(fit["models"]) == [f"reference_to_link.{a}" for a in axes]  # per_output: axis
     evaluation = json.loads((clone / "my_rig" / "evaluate.json").read_text())
-    assert evaluation["range_warning"] is True and "outside the training range" in outputs[4]
-    # the recording the model was fitted on: labelled `seen` (params: seen: label), never `test`
-    assert "test" not in evaluation and evaluation["overlap"]["episodes"] == [0]
-    assert evaluation["range"]["seen"]["rows"] == 2501 - max(model["spec"]["input_taps"])
+    assert sorted(evaluation["models"]) == [f"my_rig/models/{name}" for name in sorted(fit["models"])]
+    for axis in axes:
+        model = fit["models"][f"reference_to_link.{axis}"]
+        assert model["split"]["scheme"] == "blocks"
+        folder = clone / "my_rig" / "models" / f"reference_to_link.{axis}"
+        config = json.loads((folder / "config.json").read_text())
+        assert config["units"]["outputs"] == {"observation.state": "rad"}  # the unit the dataset declares
+        # the README's claim: on the held-out block the chosen model beats "link = reference" and the FIR
+        test = model["test"]
+        rmse = {
+            k: test[k]["free_run"]["channels"][f"observation.state[{axis}]"]["rmse"]
+            for k in test
+            if k in ("network", "linear", "trivial")
+        }
+        assert rmse["network"] < rmse["trivial"] and rmse["network"] < rmse["linear"], (axis, rmse)
+        outside[axis] = model["range"]["test"]["rows_outside"]
+        scored = evaluation["models"][f"my_rig/models/reference_to_link.{axis}"]
+        assert scored["range_warning"] is bool(outside[axis])
+        # the recording the model was fitted on: labelled `seen` (params: seen: label), never `test`
+        assert "test" not in scored and scored["overlap"]["episodes"] == [0]
+        assert scored["range"]["seen"]["rows"] == 2501 - max(model["spec"]["input_taps"])
+    # the last block of the trajectory visits angles the first blocks never reached: the fit says so
+    assert any(outside.values()), outside
+    assert "outside the training range" in outputs[3] and "outside the training range" in outputs[4]
     assert "labelled `seen`, not a test" in outputs[4]
 
     # issue 27, item 8: each log says what happened, and nothing that did not
