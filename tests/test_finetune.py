@@ -44,6 +44,7 @@ TINY = FinetuneParams(
     passivity_ports=["slave", "both"],
     jump_trials=1,
     jump_duration_s=2.2,
+    residual_variants=[{"name": "section"}],  # one variant (the default tries params.yaml's two)
 )
 
 

@@ -101,7 +101,15 @@ def _ros2_bag(default_raw, tmp_path, bag: str, feature: str, topic: str, field: 
 
 def test_ros2_bag_mcap_storage(default_raw, tmp_path):
     metrics, dataset = _ros2_bag(
-        default_raw, tmp_path, "talker_mcap", "observation.level", "/rosout", "level", fps=10
+        # /rosout logs at 2 Hz: a gap bound above its period (ingest refuses one below it, issue 27 item 9)
+        default_raw,
+        tmp_path,
+        "talker_mcap",
+        "observation.level",
+        "/rosout",
+        "level",
+        fps=10,
+        max_gap_s=1.5,
     )
     entry = metrics["per_episode"]["talker_mcap"]["streams"]["observation.level"]
     assert entry["samples"] == 10
