@@ -463,3 +463,23 @@ def test_a_recorded_run_is_known_by_its_source_files_not_its_name():
     )
     # a dataset written without source files (episode_000, ...) matches no other: no false overlap
     assert recorded_episodes({"episodes": [{"index": 0}, {"index": 1}]}) == [None, None]
+
+
+def test_fit_on_a_dataset_nothing_aligned_names_the_unaligned_comparison(tmp_path):
+    """issue 27 item 9: `flexid fit --dataset D` with the default `compare_unaligned: true` read the default
+    `--unaligned datasets/flexarm` (another rig) and failed on it without naming the key; a dataset of other
+    recordings (another episode count) would have been compared without a word."""
+    mine = nonlinear_dataset(tmp_path / "mine", episodes=3, frames=200, seed=0)
+    other = nonlinear_dataset(tmp_path / "other", episodes=4, frames=200, seed=5)
+    signals = {
+        "inputs": [SignalParams(feature="observation.force")],
+        "outputs": [SignalParams(feature="observation.position")],
+    }
+    params = load_params("params.smoke.yaml").model_copy(
+        update={"fit": FitParams(models=[ModelSpecParams(name="fir", input_taps=[1, 2], **signals)])}
+    )
+    out = tmp_path / "out"
+    for unaligned, why in ((tmp_path / "nowhere", "not a flexid dataset"), (other, "4 episode")):
+        with pytest.raises(FlexidError, match=rf"{why}.*fit\.compare_unaligned: false"):
+            fit.run(params, mine, unaligned, out / "models", out / "fit.json", out / "plots")
+        assert not (out / "fit.json").exists() and not (out / "models").exists()

@@ -203,3 +203,21 @@ def test_html_renders_in_headless_chromium(tmp_path):
     images = re.findall(r'<img src="data:image/png;base64,([^"]+)"', dom)
     assert images and all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in images)
     assert plot.name  # the default figures are referenced by path; missing ones are stated, not broken
+
+
+def test_the_committed_metrics_render_without_a_value_missing(tmp_path):
+    """Every value the report reads is in the committed metrics files: a key a stage renamed (real.json's
+    DaISy `narx` became `model`) would print 'not measured' beside a number the stage did write."""
+    repo = Path(__file__).resolve().parents[1]
+    metrics = {p.stem: json.loads(p.read_text()) for p in (repo / "reports" / "metrics").glob("*.json")}
+    assert {"fit", "real", "delay_rnn", "finetune"} <= set(metrics)
+    md, _ = _run(tmp_path, metrics, plots=False)
+    real = md[md.index("Real recordings") :]
+    daisy_row = next(line for line in real.splitlines() if line.startswith("| flexid model"))
+    free_run = metrics["real"]["daisy_robot_arm"]["model"]["fit_percent"]["free_run"]
+    assert NOT_MEASURED not in daisy_row and show(free_run, "%") in daisy_row, daisy_row
+    for section in ("Real recordings", "Delay estimator", "Teleoperation"):
+        if section in md:
+            body = md[md.index(section) :]
+            body = body[: body.index("\n## ", 1)] if "\n## " in body[1:] else body
+            assert NOT_MEASURED not in body, (section, body[:3000])

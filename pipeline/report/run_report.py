@@ -458,11 +458,14 @@ def real_data(m: Metrics) -> Section:
         [name, refused(v, "one_step_fit_percent", "%"), refused(v, "free_run_fit_percent", "%")]
         for name, v in arx.items()
     ]
+    # flexid's model: order and structure chosen on the estimation half's validation part (real.json `model`)
+    order = show(m.get("real.daisy_robot_arm.model.order"))
+    structure = show(m.get("real.daisy_robot_arm.model.network.structure"))
     rows.append(
         [
-            "flexid NARX",
-            show(m.get("real.daisy_robot_arm.narx.fit_percent.one_step"), "%"),
-            show(m.get("real.daisy_robot_arm.narx.fit_percent.free_run"), "%"),
+            f"flexid model (order {order}, {structure}, chosen on validation)",
+            show(m.get("real.daisy_robot_arm.model.fit_percent.one_step"), "%"),
+            show(m.get("real.daisy_robot_arm.model.fit_percent.free_run"), "%"),
         ]
     )
     section.add(

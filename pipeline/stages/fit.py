@@ -19,7 +19,7 @@ import logging
 from pathlib import Path
 
 from pipeline import __version__
-from pipeline.errors import ParamsError
+from pipeline.errors import FlexidError, ParamsError
 from pipeline.evaluation import baselines, experiment
 from pipeline.evaluation.protocol import Variant
 from pipeline.evaluation.splits import Split
@@ -93,6 +93,22 @@ def model_config(
     }
 
 
+def _unaligned(unaligned_dir: Path, wanted: list[str], aligned: Dataset) -> Dataset:
+    """The dataset before align, for the aligned-vs-unaligned comparison (`fit.compare_unaligned`): the same
+    recordings, so the same episodes. Anything else is refused with the key that turns the comparison off."""
+    hint = "point --unaligned at the dataset align read, or set fit.compare_unaligned: false"
+    try:
+        unaligned = load_dataset(unaligned_dir, wanted)
+    except FlexidError as error:
+        raise FlexidError(f"{error} (the unaligned comparison reads it: {hint})") from error
+    if len(unaligned.episodes) != len(aligned.episodes):
+        raise FlexidError(
+            f"{unaligned_dir}: {len(unaligned.episodes)} episode(s) against {len(aligned.episodes)} in "
+            f"{aligned.root}: not the recordings the aligned dataset was made from ({hint})"
+        )
+    return unaligned
+
+
 def run(
     params: Params,
     aligned_dir: Path,
@@ -107,7 +123,7 @@ def run(
     fit = params.fit
     wanted = list(dict.fromkeys(s.feature for m in fit.models for s in m.inputs + m.outputs))
     aligned = load_dataset(aligned_dir, wanted)
-    unaligned = load_dataset(unaligned_dir, wanted) if fit.compare_unaligned else None
+    unaligned = _unaligned(unaligned_dir, wanted, aligned) if fit.compare_unaligned else None
     network, lm_params = fit.effective()
     metrics: dict = {
         "preset": fit.preset,
