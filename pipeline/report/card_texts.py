@@ -62,5 +62,10 @@ def held_out_tables(model_dir: Path) -> list[tuple[str, list[str], list[list[str
     path = model_dir / "metrics.json"
     if not path.is_file():
         return []
-    rows = [[f"`{k}`", cards.show(v)] for k, v in cards.flatten(json.loads(path.read_text())) if "test" in k]
+    # a null the file holds is shown as such (a diverged run, a refusal), not as missing
+    rows = [
+        [f"`{k}`", "null" if v is None else cards.show(v)]
+        for k, v in cards.flatten(json.loads(path.read_text()))
+        if "test" in k
+    ]
     return [("Held-out (test) numbers recorded with the model", ["metric", "value"], rows)] if rows else []

@@ -117,7 +117,9 @@ def model_card(
         lines.append(f"- Dataset: `{dataset.get('path', NOT_MEASURED)}` ({dataset.get('repo_id', 'local')})")
         lines.append(f"- sha256 of the dataset: `{dataset.get('sha256', NOT_MEASURED)}`")
     else:
-        lines.append(f"- Dataset: {NOT_MEASURED} (the model's config records none)")
+        lines.append(
+            "- Dataset: none recorded in the model's config (it was not trained on a flexid dataset)"
+        )
     for key in ("delays_s", "lead_s", "units", "split"):
         if key in config:
             lines.append(f"- {key}: `{json.dumps(config[key])}`")
@@ -138,7 +140,8 @@ def model_card(
         lines.append("")
     if own_metrics:
         lines += ["### Every number in the model's metrics.json", "", "| key | value |", "|---|---|"]
-        lines += [f"| `{k}` | {show(v)} |" for k, v in flatten(own_metrics)]
+        # a null the file holds is shown as such: the stage wrote it (a diverged run, a refusal), it is not missing
+        lines += [f"| `{k}` | {'null' if v is None else show(v)} |" for k, v in flatten(own_metrics)]
         lines.append("")
     lines += ["## Limitations and caveats", ""]
     lines += [f"- {item}" for item in text.limitations]
@@ -189,7 +192,8 @@ def dataset_card(dataset_dir: Path, license_id: str = "other") -> str:
             lines.append(f"- {key}: {provenance[key]}")
     sources = provenance.get("sources", {})
     lines += ["", "### Source files", "", "| file | sha256 |", "|---|---|"]
-    lines += [f"| `{path}` | `{digest}` |" for path, digest in sources.items()] or [f"| {NOT_MEASURED} | |"]
+    none = "| none recorded (made from another flexid dataset or a simulation, see Written by) | |"
+    lines += [f"| `{path}` | `{digest}` |" for path, digest in sources.items()] or [none]
     lines += ["", "### Streams per episode", ""]
     header = "| episode | feature | source field | unit | native rate (Hz) | clock offset (s) | method | gaps | invalid frames |"
     lines += [header, "|" + "|".join("---" for _ in range(9)) + "|"]
