@@ -100,7 +100,7 @@ def arx_chosen(path: Path, u: np.ndarray, y: np.ndarray, half: int) -> dict:
             variant.rows, len(u), half, NARX_TRAIN_SHARE, variant.spec.memory
         )
         table[n] = _validation_free_run(variant, split, baselines.linear(variant.rows, split))
-    chosen = min(table, key=lambda n: np.inf if table[n] is None else table[n])
+    chosen = verdicts.lowest(table)
     variant = _variant(path, u, y, "daisy_arx", chosen)
     split = splits.estimation_validation(variant.rows, len(u), half, 1.0, variant.spec.memory)
     scored = protocol.assess(variant, split, baselines.linear(variant.rows, split))
@@ -128,17 +128,7 @@ def daisy(root: Path, fit: FitParams, seed: int, real: RealParams | None = None)
     arx_by_validation = arx_chosen(path, u, y, half)
     network, lm_params = fit.effective()
     # the model at each order: the structure search (linear, network, linear+network) on the validation part
-    search_fit = fit.model_copy(
-        update={
-            "search": fit.search.model_copy(
-                update={
-                    "hidden": [real.daisy_hidden],
-                    "initialisations": real.search_initialisations,
-                    "structures": list(real.search_structures),
-                }
-            )
-        }
-    )
+    search_fit = real.searched(fit, real.daisy_hidden)
     by_order, fitted_by_order = {}, {}
     for n in real.daisy_orders:
         variant = _variant(
@@ -161,14 +151,7 @@ def daisy(root: Path, fit: FitParams, seed: int, real: RealParams | None = None)
             "validation_free_run_rmse": _rounded(_validation_free_run(variant, split, predict)),
         }
         fitted_by_order[n] = (variant, split, fitted)
-    order = min(
-        by_order,
-        key=lambda n: (
-            np.inf
-            if by_order[n]["validation_free_run_rmse"] is None
-            else by_order[n]["validation_free_run_rmse"]
-        ),
-    )
+    order = verdicts.lowest({n: entry["validation_free_run_rmse"] for n, entry in by_order.items()})
     variant, split, fitted = fitted_by_order[order]
     anchors = fit.anchors.model_copy(update={"sysidentpy_terms": 2 * order, "n4sid_orders": list(ARX_ORDERS)})
     entry = protocol.score_all(variant, split, fitted, anchors, True)

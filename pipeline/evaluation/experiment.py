@@ -197,25 +197,3 @@ def random_split(main: Variant, fit: FitParams, seed: int) -> dict:
         "network": network_summary(leaky_fit, main.lm.epochs),
         "one_step": scoring.scores(main.spec, main.rows.y[test], predicted),
     }
-
-
-def contiguous_model(
-    model: ModelSpecParams,
-    dataset: Dataset,
-    fractions: tuple[float, float, float],
-    fit: FitParams,
-    seed: int,
-    desc: str,
-) -> dict:
-    """A model of one recording on contiguous blocks (separated by its memory), with the baselines beside
-    it (no anchors) and the test rows outside the training range: fit's protocol for data too short for a
-    split by episode."""
-    spec = specs.resolve(model, dataset.features, dataset.provenance, dataset.root)
-    episodes = specs.episodes_for(spec, dataset.episodes)
-    rows = specs.rows(spec, episodes)
-    split = splits.blocks(rows, [len(e.y) for e in episodes], fractions, spec.memory)
-    network, lm_params = fit.effective()
-    variant = Variant("network", spec, episodes, rows, network, lm_params, model.structure)
-    fitted, entry = fit_on_split(variant, split, fit, seed, desc, False)
-    entry["range_coverage"] = input_range(fitted, rows.x[split.parts[2]])
-    return entry

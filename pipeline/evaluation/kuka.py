@@ -23,7 +23,7 @@ import itertools
 
 import numpy as np
 
-from pipeline.evaluation import baselines, intervals, protocol, scoring, splits
+from pipeline.evaluation import baselines, intervals, protocol, scoring, splits, verdicts
 from pipeline.lerobot_io.dataset import Dataset
 from pipeline.nn import spec as specs
 from pipeline.params import FitParams, ModelSpecParams
@@ -120,12 +120,12 @@ def axis_model(
         name: _rmse(scoring.scores(spec, rows.y[val], predict(rows.x[val])))
         for name, predict in predictors.items()
     }
-    chosen = min(validation, key=lambda k: np.inf if validation[k] is None else validation[k])
+    chosen = verdicts.lowest(validation)
     tested = {
         name: protocol.assess(variant, split, predict)["one_step"] for name, predict in predictors.items()
     }
     baseline_names = ["link = reference", "FIR"]
-    best = min(baseline_names, key=lambda k: np.inf if _rmse(tested[k]) is None else _rmse(tested[k]))
+    best = verdicts.lowest({name: _rmse(tested[name]) for name in baseline_names})
     y = rows.y[test]
     pair = paired_test_interval(y, predictors[chosen](rows.x[test]), predictors[best](rows.x[test]), seed)
     unit = spec.outputs[0].unit

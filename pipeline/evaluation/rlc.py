@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import FlexidError
-from pipeline.evaluation import baselines, protocol, scoring, splits
+from pipeline.evaluation import baselines, protocol, scoring, splits, verdicts
 from pipeline.nn import spec as specs
 from pipeline.params import FitParams, ModelSpecParams, RealParams, SignalParams
 
@@ -111,17 +111,7 @@ def rlc(root: Path, fit: FitParams, seed: int, real: RealParams) -> dict:
         }
         for u, y in ((u_id, noisy), (u_test, y_test))
     ]
-    search_fit = fit.model_copy(
-        update={
-            "search": fit.search.model_copy(
-                update={
-                    "hidden": [real.rlc_hidden],
-                    "initialisations": real.search_initialisations,
-                    "structures": list(real.search_structures),
-                }
-            )
-        }
-    )
+    search_fit = real.searched(fit, real.rlc_hidden)
     by_order, kept = {}, {}
     for n in real.rlc_orders:
         variant = _variant(n, raw, search_fit, real, folder)
@@ -131,14 +121,7 @@ def rlc(root: Path, fit: FitParams, seed: int, real: RealParams) -> dict:
         val = protocol.assess(variant, view, scoring.network_predictor(fitted.net))["free_run"]
         by_order[n] = {"structure": fitted.structure, "validation_free_run_rmse": scoring.headline(val)}
         kept[n] = (variant, split, fitted)
-    order = min(
-        by_order,
-        key=lambda n: (
-            np.inf
-            if by_order[n]["validation_free_run_rmse"] is None
-            else by_order[n]["validation_free_run_rmse"]
-        ),
-    )
+    order = verdicts.lowest({n: entry["validation_free_run_rmse"] for n, entry in by_order.items()})
     variant, split, fitted = kept[order]
     anchors = fit.anchors.model_copy(
         update={"sysidentpy": False, "n4sid_orders": list(real.rlc_n4sid_orders)}

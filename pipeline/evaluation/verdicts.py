@@ -3,6 +3,9 @@ sentences with the numbers, either way (a comparison is reported whichever side 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 
 from pipeline.evaluation.scoring import headline
@@ -31,6 +34,11 @@ def losses(entry: dict) -> list[str]:
 def best(values: dict[str, float | None]) -> str:
     """The candidate with the highest value (a fit %); a diverged one (None) ranks last."""
     return max(values, key=lambda k: -np.inf if values[k] is None else values[k])
+
+
+def lowest(values: Mapping[Any, float | None]) -> Any:
+    """The candidate with the lowest value (an error); a diverged one (None) ranks last, ties go to the first."""
+    return min(values, key=lambda k: np.inf if values[k] is None else values[k])
 
 
 def fit_percent_verdict(challenger: str, value: float | None, reference: str, reference_value: float) -> str:
@@ -64,7 +72,7 @@ def against_best_baseline(summary: dict, paired: dict, baselines: list[str], mod
     """The model against the baseline with the lowest mean fold error (a diverged baseline ranks last),
     with the paired interval of their per-fold differences and the sentence."""
     means = {b: summary[b]["mean"] for b in baselines if b in summary}
-    best_name = min(means, key=lambda b: np.inf if means[b] is None else means[b])
+    best_name = lowest(means)
     pair = paired[f"{model}_minus_{best_name}"]
     return {
         "best_baseline": best_name,

@@ -7,6 +7,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator
 
 from pipeline.params.base import Positive, Strict, Tap, split_fractions
+from pipeline.params.fit import FitParams
 
 
 class RealParams(Strict):
@@ -38,3 +39,15 @@ class RealParams(Strict):
     fractions: Annotated[list[float], Field(min_length=3, max_length=3)] = [0.6, 0.2, 0.2]
 
     _fractions = field_validator("fractions")(split_fractions)
+
+    def searched(self, fit: FitParams, hidden: list[int]) -> FitParams:
+        """`fit` with the structure search this stage runs on a recording: one hidden list, the stage's
+        initialisations and structures (fit.search's λ kept)."""
+        search = fit.search.model_copy(
+            update={
+                "hidden": [hidden],
+                "initialisations": self.search_initialisations,
+                "structures": list(self.search_structures),
+            }
+        )
+        return fit.model_copy(update={"search": search})
