@@ -41,17 +41,19 @@ def nonlinear_system(n: int, seed: int, amplitude: float = 1.0) -> tuple[np.ndar
     return u, y
 
 
+# the nonlinear system's features as a dataset holds them (meta/info.json) and their units (meta/flexid.json)
+NONLINEAR_NAMES = {"observation.force": ["drive"], "observation.position": ["carriage"]}
+NONLINEAR_UNITS = {"observation.force": "N", "observation.position": "m"}
+NONLINEAR_FEATURES = {k: {"shape": [1], "names": v} for k, v in NONLINEAR_NAMES.items()}
+NONLINEAR_PROVENANCE = {"units": NONLINEAR_UNITS}
+
+
 def nonlinear_dataset(root: Path, episodes: int, frames: int, seed: int, amplitude: float = 1.0) -> Path:
     data = []
     for k in range(episodes):
         u, y = nonlinear_system(frames, seed + k, amplitude)
         data.append({"observation.force": u, "observation.position": y})
-    return write_dataset(
-        root,
-        data,
-        {"observation.force": ["drive"], "observation.position": ["carriage"]},
-        {"observation.force": "N", "observation.position": "m"},
-    )
+    return write_dataset(root, data, NONLINEAR_NAMES, NONLINEAR_UNITS)
 
 
 def channel_spreads(root: Path, feature: str) -> dict[str, float]:

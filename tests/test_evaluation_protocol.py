@@ -23,13 +23,10 @@ from pipeline.params import (
     SearchParams,
     SignalParams,
 )
+from tests.fit_helpers import NONLINEAR_FEATURES as FEATURES
+from tests.fit_helpers import NONLINEAR_PROVENANCE as PROVENANCE
 from tests.fit_helpers import nonlinear_system
 
-FEATURES = {
-    "observation.force": {"shape": [1], "names": ["drive"]},
-    "observation.position": {"shape": [1], "names": ["carriage"]},
-}
-PROVENANCE = {"units": {"observation.force": "N", "observation.position": "m"}}
 EPISODES, FRAMES = 5, 240
 POISONS = [np.nan, 1e9]
 

@@ -23,13 +23,10 @@ from pipeline.params import (
     SearchParams,
     SignalParams,
 )
+from tests.fit_helpers import NONLINEAR_FEATURES as FEATURES
+from tests.fit_helpers import NONLINEAR_PROVENANCE as PROVENANCE
 from tests.fit_helpers import nonlinear_system
 
-FEATURES = {
-    "observation.force": {"shape": [1], "names": ["drive"]},
-    "observation.position": {"shape": [1], "names": ["carriage"]},
-}
-PROVENANCE = {"units": {"observation.force": "N", "observation.position": "m"}}
 EPISODES, FRAMES = 5, 400
 LM_SETTINGS = LMParams(epochs=40, max_fail=4)
 NETWORK = NetworkParams(hidden=[6], activation="tansig")
@@ -55,6 +52,17 @@ def _variant(
 def _split(variant: protocol.Variant) -> splits.Split:
     lengths = [len(e.y) for e in variant.episodes]
     return splits.by_episode(variant.rows, lengths, [3], [4])
+
+
+def _three_epoch_fit(structure: str) -> tuple[protocol.Variant, splits.Split, fitting.Fitted]:
+    """A NARX of the nonlinear system, `structure`, three LM epochs: a model to save, load and export."""
+    series = [nonlinear_system(FRAMES, 40 + k) for k in range(EPISODES)]
+    variant = _variant(series, [1], [1, 2])
+    split = _split(variant)
+    fitted = fitting.fit(
+        variant.rows.x, variant.rows.y, split.parts, [4], "logsig", lm.LMConfig(epochs=3), 0, None, structure
+    )
+    return variant, split, fitted
 
 
 def _fit_params(structures, initialisations=2, free_run=None) -> FitParams:
@@ -239,12 +247,7 @@ def test_the_validation_split_scores_validation_rows_only():
 
 @pytest.mark.parametrize("structure", ["linear", "network", "linear+network"])
 def test_every_structure_saves_loads_and_exports_to_the_same_map(tmp_path, structure):
-    series = [nonlinear_system(FRAMES, 40 + k) for k in range(EPISODES)]
-    variant = _variant(series, [1], [1, 2])
-    split = _split(variant)
-    fitted = fitting.fit(
-        variant.rows.x, variant.rows.y, split.parts, [4], "logsig", lm.LMConfig(epochs=3), 0, None, structure
-    )
+    variant, split, fitted = _three_epoch_fit(structure)
     config = {
         "architecture": {
             "terms": structure,
@@ -307,12 +310,7 @@ def test_an_onnx_artifact_of_every_structure_matches_the_module(tmp_path, struct
 
     from pipeline.artifacts import modules, writer
 
-    series = [nonlinear_system(FRAMES, 40 + k) for k in range(EPISODES)]
-    variant = _variant(series, [1], [1, 2])
-    split = _split(variant)
-    fitted = fitting.fit(
-        variant.rows.x, variant.rows.y, split.parts, [4], "logsig", lm.LMConfig(epochs=3), 0, None, structure
-    )
+    variant, _, fitted = _three_epoch_fit(structure)
     arch = {
         "type": "mlp",
         "terms": structure,

@@ -4,11 +4,8 @@ its `flexid` commands run one by one, from a folder beside ../shared like a clea
 from __future__ import annotations
 
 import json
-import os
 import re
 import shlex
-import subprocess
-import sys
 from pathlib import Path
 
 from pipeline.bench import walkthrough as bench_walkthrough
@@ -21,7 +18,7 @@ def walkthrough() -> tuple[str, str, list[list[str]]]:
 
 
 def test_walkthrough_runs_as_written(tmp_path):
-    name, params_text, commands = walkthrough()
+    *_, commands = walkthrough()
     assert [c[:2] for c in commands] == [
         ["flexid", "ingest"],
         ["flexid", "ingest"],
@@ -30,23 +27,11 @@ def test_walkthrough_runs_as_written(tmp_path):
         ["flexid", "evaluate"],
     ]
     assert commands[0][2] == "--inspect"
-    clone = tmp_path / "clone"  # ../shared from here is the shared data, as from a clone of the project
-    clone.mkdir()
-    (tmp_path / "shared").symlink_to(SHARED)
-    (clone / name).write_text(params_text)
-    env = {**os.environ, "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1", "MPLBACKEND": "Agg"}
-    outputs = []
-    for command in commands:
-        done = subprocess.run(
-            [sys.executable, "-m", "pipeline.cli", *command[1:]],
-            cwd=clone,
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-        assert done.returncode == 0, f"{shlex.join(command)} failed:\n{done.stderr[-3000:]}"
-        outputs.append(done.stdout + done.stderr)
+    # run as the bench runs it: a clone-like folder beside ../shared (a link to the shared data), one fresh
+    # process per command; a command that fails raises with its stderr
+    rows = bench_walkthrough.run_walkthrough(REPO, SHARED, tmp_path, timeout_s=300)
+    clone = tmp_path / "clone"
+    outputs = [row["output"] for row in rows]
 
     inspect = outputs[0]
     assert "time field rec.time_cont: 2501 samples, 250 Hz" in inspect

@@ -54,7 +54,8 @@ def _cpu_of_children() -> float:
 
 def run_walkthrough(repo: Path, shared: Path, work: Path, timeout_s: float = 600) -> list[dict]:
     """Run every command of the README's walkthrough in `work/clone` (with `work/shared` → `shared`), one
-    process each, and return per command its text, wall and CPU seconds and exit status."""
+    process each, and return per command its text, wall and CPU seconds, exit status and output (stdout then
+    stderr: tests/test_walkthrough.py reads it); a command that fails is an error with its stderr."""
     name, params_text, commands = walkthrough(repo / "README.md")
     clone = work / "clone"
     clone.mkdir(parents=True)
@@ -78,6 +79,7 @@ def run_walkthrough(repo: Path, shared: Path, work: Path, timeout_s: float = 600
                 "wall_s": round(time.perf_counter() - started, 2),
                 "cpu_s": round(_cpu_of_children() - before_cpu, 2),
                 "exit_status": done.returncode,
+                "output": done.stdout + done.stderr,
             }
         )
         if done.returncode != 0:
@@ -88,7 +90,11 @@ def run_walkthrough(repo: Path, shared: Path, work: Path, timeout_s: float = 600
 def main(shared: Path, out_dir: Path) -> dict:
     repo = Path(__file__).resolve().parents[2]
     with tempfile.TemporaryDirectory(prefix="flexid-walkthrough-") as work:
-        rows = run_walkthrough(repo, shared, Path(work))
+        # the bench file keeps the times, not the logs
+        rows = [
+            {k: v for k, v in row.items() if k != "output"}
+            for row in run_walkthrough(repo, shared, Path(work))
+        ]
     results = {
         "what": "the README's walkthrough (Your own rig in ten minutes), each command a fresh process from a "
         "folder beside ../shared like a clone's; cpu_s is user + system time of the command's process tree",
