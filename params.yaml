@@ -27,7 +27,8 @@ rig:                           # the arm as built: simulate builds its model fro
 
 simulate:
   step_s: 0.002                # solver step; the tip moves < 1 mm between 0.5 and 5 ms steps (flexid bench simulate)
-  newton_tolerance: 1.0e-6
+  newton_tolerance: 1.0e-6     # dynamic solve; 1e-4 runs ~25 % faster, tip within ~1e-7 m (flexid bench simulate)
+  static_newton_tolerance: 1.0e-6   # the gravity equilibrium at each episode's start (one solve)
   joint_delay_s: [0.0, 0.0, 0.0]   # pure transport delay on each joint's command, inside the rig
   # "sane" uses `rig` and the rig below. "seed_table1" puts the seed's Table 1 over them (link 1 radius 0.0005 m,
   # drive springs 23, 1.6e-4, 0.71e-4 N·m/rad): not physical, the arm collapses, and the stage says so.

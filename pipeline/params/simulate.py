@@ -71,7 +71,12 @@ class ExcitationParams(Strict):
 
 class SimulateParams(Strict):
     step_s: Annotated[float, Field(ge=1e-5, le=0.01)] = 0.002
+    # the dynamic solve's Newton tolerance (relative and absolute): the solve's main cost knob, measured by
+    # `flexid bench simulate` (1e-4: about a quarter less wall time, the tip within ~1e-7 m)
     newton_tolerance: Annotated[float, Field(gt=0, le=1e-2)] = 1e-6
+    # the gravity equilibrium's (relative; absolute 1e-2 of it): a single solve, so its cost is nothing,
+    # but a looser one moves the whole episode's tip by microseconds (1e-5: 2.9 µm)
+    static_newton_tolerance: Annotated[float, Field(gt=0, le=1e-2)] = 1e-6
     # a pure transport delay applied to each joint's command inside the rig, seconds
     joint_delay_s: PerJoint = [0.0, 0.0, 0.0]
     # "sane": the values below; "seed_table1": the seed's Table 1 as printed (link 1 radius 0.5 mm,

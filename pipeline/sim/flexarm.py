@@ -155,13 +155,49 @@ class SimResult:
     curvature_per_m: np.ndarray  # (n, 2 links, 3): torsion, out-of-plane bending, in-plane bending
     static_tip_displacement_m: np.ndarray
     rigid_tip_m: np.ndarray  # tip of the rigid arm at the first command
-    wall_s: float
+    wall_s: float  # the dynamic solve's wall time
+    cpu_s: float  # and its process CPU time (the steadier measure on a loaded machine)
     steps: int
     warnings: list[str] = field(default_factory=list)
 
     @property
     def realtime_factor(self) -> float:
         return float(self.time_s[-1] / self.wall_s) if self.wall_s > 0 else float("inf")
+
+    @property
+    def realtime_factor_cpu(self) -> float:
+        return float(self.time_s[-1] / self.cpu_s) if self.cpu_s > 0 else float("inf")
+
+
+def held_command(
+    command_rad: np.ndarray, rate_hz: float, t: float | np.ndarray, delay_s: np.ndarray
+) -> np.ndarray:
+    """The set-point each servo tracks at time t: the controller's samples (`command_rad`, one row per
+    sample at `rate_hz` from t = 0) interpolated linearly (the drive's fine interpolation, as industrial
+    servo drives do between set-point packets), read `delay_s` seconds in the past. Interpolating the
+    command history makes any transport delay exact: holding each sample instead would move a delay that
+    falls between two solver steps to the next step (an odd number of ms at 2 ms steps is 1 ms off).
+
+    Element-wise arithmetic only, so a row computed for an array of times equals, bit for bit, the same
+    time computed alone: the pre-step's table relies on it."""
+    n_cmd = len(command_rad)
+    at = (np.asarray(t, dtype=float)[..., None] - delay_s) * rate_hz  # fractional sample index
+    index = np.clip(np.floor(at).astype(int), 0, n_cmd - 1)
+    following = np.clip(index + 1, 0, n_cmd - 1)
+    weight = np.clip(at - index, 0.0, 1.0)
+    columns = np.arange(command_rad.shape[1])
+    return (1.0 - weight) * command_rad[index, columns] + weight * command_rad[following, columns]
+
+
+def solver_step_times_s(step_s: float, end_time_s: float) -> np.ndarray:
+    """The times Exudyn's fixed-step integrator passes to the pre-step function, one per step: the end of
+    each step, accumulated as `t += h` from h (measured on Exudyn 1.13: this, not k·h, to the last bit),
+    the last one clamped to the end time. A time that differs is no error: the pre-step then computes
+    the set-point instead of looking it up (`FlexArm.run`)."""
+    steps = max(1, round(end_time_s / step_s))
+    times = np.add.accumulate(np.full(steps, step_s))  # sequential, like the integrator's own sum
+    times[-1] = end_time_s
+    return times
 
 
 def _import_exudyn():
@@ -457,39 +493,53 @@ class FlexArm:
         joint_delay_s: np.ndarray,
         tolerance: float = 1e-6,
         progress: Callable[[float], None] | None = None,
+        pre_step_path: str = "table",
+        static_tolerance: float = 1e-6,
     ) -> SimResult:
-        """Static solve at the first command, then follow the commanded trajectory with the P loops."""
+        """Static solve at the first command (Newton tolerance `static_tolerance`), then follow the
+        commanded trajectory with the P loops (Newton tolerance `tolerance`).
+
+        `pre_step_path` is how the pre-step function finds each step's servo set-points: "table" looks
+        them up in a table computed once, vectorised, for the times Exudyn will pass
+        (`solver_step_times_s`); "interpolate" computes them in the step, as flexid did before. Both give
+        the same set-points bit for bit (the same float operations on the same times), so the same tip;
+        the table saves the per-step numpy calls, which were about a fifth of the solve (issue 26)."""
         exu = self._exu
         delays = np.asarray(joint_delay_s, dtype=float)
         rate = 1.0 / float(trajectory.time_s[1] - trajectory.time_s[0])
         command = trajectory.command_rad
-        n_cmd = len(command)
-        static = self.solve_static(tolerance)
+        static = self.solve_static(static_tolerance)
 
-        def held_command(t: float | np.ndarray, delay: np.ndarray) -> np.ndarray:
-            """The set-point the servo tracks at time t: the controller's samples interpolated linearly
-            (the drive's fine interpolation, as industrial servo drives do between set-point packets),
-            read `delay` seconds in the past. Interpolating the command history makes any transport delay
-            exact: holding each sample instead would move a delay that falls between two solver steps to
-            the next step (an odd number of ms at 2 ms steps is 1 ms off)."""
-            at = (np.asarray(t, dtype=float)[..., None] - delay) * rate  # fractional sample index
-            index = np.clip(np.floor(at).astype(int), 0, n_cmd - 1)
-            following = np.clip(index + 1, 0, n_cmd - 1)
-            weight = np.clip(at - index, 0.0, 1.0)
-            columns = np.arange(3)
-            return (1.0 - weight) * command[index, columns] + weight * command[following, columns]
+        def held(t: float | np.ndarray, delay: np.ndarray) -> np.ndarray:
+            return held_command(command, rate, t, delay)
 
         springs = self.servo_springs
         q0 = self.q0
         mbs = self.mbs
         report_every = max(1, round(0.5 / step_s))
         step_counter = [0]
+        # the implicit integrator evaluates forces at the end of the step: hold the command for t + h
+        if pre_step_path == "table":
+            step_times = solver_step_times_s(step_s, trajectory.duration_s)
+            targets = (held(step_times + step_s, delays) - q0).tolist()
+            steps_per_s = 1.0 / step_s
+            n_table = len(step_times)
+            table_times = step_times.tolist()
+        elif pre_step_path != "interpolate":
+            raise ValueError(f"pre_step_path must be 'table' or 'interpolate', got {pre_step_path!r}")
 
         def pre_step(mbs_, t):
-            # the implicit integrator evaluates forces at the end of the step: hold the command for t + h
-            target = held_command(t + step_s, delays) - q0
+            target = None
+            if pre_step_path == "table":
+                k = round(t * steps_per_s) - 1
+                # a table row holds the command at exactly the time Exudyn passes; any other time (a
+                # reduced step, a time that accumulated differently) is interpolated as before
+                if 0 <= k < n_table and table_times[k] == t:
+                    target = targets[k]
+            if target is None:
+                target = (held(t + step_s, delays) - q0).tolist()
             for j in range(3):
-                mbs_.SetObjectParameter(springs[j], "offset", float(target[j]))
+                mbs_.SetObjectParameter(springs[j], "offset", target[j])
             step_counter[0] += 1
             if progress is not None and step_counter[0] % report_every == 0:
                 progress(t)
@@ -497,7 +547,7 @@ class FlexArm:
 
         mbs.SetPreStepUserFunction(pre_step)
         settings = self.settings(step_s, trajectory.duration_s, tolerance)
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         with _quiet_exudyn(exu):
             try:
                 ok = mbs.SolveDynamic(settings)
@@ -505,7 +555,7 @@ class FlexArm:
                 raise SimulationError(
                     f"dynamic solve failed in episode {trajectory.name}: {error}; try a smaller simulate.step_s"
                 ) from None
-        wall = time.perf_counter() - start
+        wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
         if not ok:
             raise SimulationError(f"dynamic solve did not reach the end of episode {trajectory.name}")
         if progress is not None:
@@ -528,8 +578,8 @@ class FlexArm:
             curvature = np.zeros((len(time_s), 0, 3))
         result = SimResult(
             time_s=time_s,
-            command_rad=held_command(time_s, np.zeros(3)),
-            command_applied_rad=held_command(time_s, delays),
+            command_rad=held(time_s, np.zeros(3)),
+            command_applied_rad=held(time_s, delays),
             motor_angle_rad=motor,
             link_angle_rad=link,
             motor_torque_nm=torque,
@@ -539,6 +589,7 @@ class FlexArm:
             static_tip_displacement_m=static,
             rigid_tip_m=self.rigid_tip_m,
             wall_s=wall,
+            cpu_s=cpu,
             steps=int(settings.timeIntegration.numberOfSteps),
             warnings=list(self.warnings),
         )
@@ -556,8 +607,18 @@ def simulate_episode(
     tolerance: float = 1e-6,
     progress: Callable[[float], None] | None = None,
     elements_per_link: tuple[int, int] | None = None,
+    static_tolerance: float = 1e-6,
+    pre_step_path: str = "table",
 ) -> SimResult:
-    """Build the arm at the episode's first command and run it through the episode."""
+    """Build the arm at the episode's first command and run it through the episode (`FlexArm.run`)."""
     arm = FlexArm(rig, trajectory.command_rad[0], elements_per_link)
     arm.add_gauges(gauge_position_from_root_m)
-    return arm.run(trajectory, step_s, np.asarray(joint_delay_s), tolerance, progress)
+    return arm.run(
+        trajectory,
+        step_s,
+        np.asarray(joint_delay_s),
+        tolerance,
+        progress,
+        pre_step_path=pre_step_path,
+        static_tolerance=static_tolerance,
+    )

@@ -40,6 +40,7 @@ def run_rig(
         sim.sensors.gauge_position_from_root_m,
         sim.newton_tolerance,
         progress,
+        static_tolerance=sim.static_newton_tolerance,
     )
     return result, sensors.sample_rig(result, rig, sim.sensors, rng)
 

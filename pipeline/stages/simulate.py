@@ -57,7 +57,7 @@ def run(
     # the static sag at one fixed pose (each episode's sag depends on where it starts), beside the hand
     # calculation of the same pose: the number the README quotes
     reference = flexarm.FlexArm(rig, np.asarray(analysis.REFERENCE_POSE_RAD)).solve_static(
-        sim.newton_tolerance
+        sim.static_newton_tolerance
     )
     metrics["static_sag_reference_pose"] = {
         "pose_rad": [round(q, 6) for q in analysis.REFERENCE_POSE_RAD],
