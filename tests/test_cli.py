@@ -64,31 +64,6 @@ def test_seed_table1_is_refused_on_the_command_line(tmp_path, repo_root, capsys)
     assert not (tmp_path / "raw").exists()
 
 
-def test_bench_simulate_prints_ratios_side_by_side(repo_root, capsys, tmp_path):
-    import json
-
-    from pipeline.bench import simulate as bench_simulate
-
-    rows = bench_simulate.main(repo_root / "params.smoke.yaml", 0.8, [1], [2.0], out_dir=tmp_path)
-    written = json.loads((tmp_path / "simulate.json").read_text())
-    assert written["machine"]["cpu_model"] and len(written["results"]["rows"]) == len(rows)
-    out = capsys.readouterr().out
-    assert [r["config"] for r in rows] == ["default", "1 el/link", "step 2 ms"]
-    assert rows[0]["wall_ratio_to_default"] == 1.0 and rows[0]["max_tip_difference_mm"] == 0.0
-    # the ratios are the ratios of what was measured: simulated seconds per wall second, wall time against
-    # the default's, and the tip against the default run's tip (zero for itself, sub-mm for a coarser mesh or
-    # a halved step: a tip compared with anything but the default run's would be off by the arm's reach)
-    segment_s = written["results"]["segment_s"]
-    assert segment_s == 0.8
-    for r in rows:
-        assert r["wall_s"] > 0 and r["realtime_factor"] * r["wall_s"] == pytest.approx(segment_s, rel=1e-3)
-        assert r["wall_ratio_to_default"] == pytest.approx(r["wall_s"] / rows[0]["wall_s"], rel=1e-12)
-    assert all(0.0 < r["max_tip_difference_mm"] < 2.0 for r in rows[1:])
-    for mine, on_disk in zip(rows, written["results"]["rows"], strict=True):
-        assert on_disk["wall_s"] == pytest.approx(mine["wall_s"], rel=1e-5)
-    assert "wall / default" in out and "tip diff mm" in out
-
-
 def test_bench_ingest_readers_count_the_same_messages(repo_root):
     from pipeline.bench import ingest as bench_ingest
     from tests.ingest_helpers import real

@@ -19,15 +19,20 @@ BENCH = Group(
     (
         Command(
             "simulate",
-            "real-time factor of the arm, and wall time against elements per link and step size",
+            "real-time factor of the arm; its cost against elements, step, pre-step path, Newton tolerance",
             "Times the default arm model on a circle segment, then the same segment with other numbers of "
-            "beam elements per link and other step sizes, and prints each wall time as a ratio to the default.",
+            "beam elements per link, other step sizes, the old interpolating pre-step (outputs checked "
+            "bit-identical) and looser Newton tolerances (with the tip's difference), interleaved repeats, "
+            "and prints each median wall and CPU time as a ratio to the default; writes "
+            "reports/bench/simulate.json.",
             "pipeline.bench.simulate:main",
             (
                 path("--params", config.PARAMS, "parameter file (its simulate section)", "params_path"),
-                value("--duration", float, 4.0, "simulated seconds per run", "duration_s"),
+                value("--duration", float, 2.0, "simulated seconds per run", "duration_s"),
                 value("--elements", int, [1, 2, 4, 8], "beam elements per link", nargs="+"),
-                value("--steps-ms", float, [0.5, 1.0, 2.0, 5.0], "step sizes", nargs="+"),
+                value("--steps-ms", float, [1.0, 2.0, 5.0], "step sizes", nargs="+"),
+                value("--tolerances", float, [1e-5, 1e-4, 1e-3], "dynamic Newton tolerances", nargs="+"),
+                value("--repeat", int, 5, "interleaved runs of each configuration (medians kept)"),
             ),
         ),
         Command(

@@ -158,6 +158,7 @@ class SimResult:
     wall_s: float  # the dynamic solve's wall time
     cpu_s: float  # and its process CPU time (the steadier measure on a loaded machine)
     steps: int
+    newton_iterations: int  # of the dynamic solve, all steps together
     warnings: list[str] = field(default_factory=list)
 
     @property
@@ -591,6 +592,7 @@ class FlexArm:
             wall_s=wall,
             cpu_s=cpu,
             steps=int(settings.timeIntegration.numberOfSteps),
+            newton_iterations=int(mbs.sys["dynamicSolver"].it.newtonStepsCount),
             warnings=list(self.warnings),
         )
         if not np.all(np.isfinite(result.tip_position_m)):
