@@ -47,7 +47,7 @@ class Config:
     elements: tuple[int, int]
     step_s: float
     tolerance: float
-    pre_step_path: str = "table"
+    pre_step_path: flexarm.PreStepPath = "table"
 
 
 def _segment(params_path: Path, duration_s: float):

@@ -7,7 +7,7 @@ Model, joint by joint (i = 1, 2, 3):
 - the servo is a P position loop around a fast velocity loop. With velocity-loop gain D (N·m·s/rad) and
   position gain Kv (1/s) the motor torque is D·(Kv·(q_cmd − q_motor) − q̇_motor): a torsional
   spring-damper between carrier and rotor with stiffness D·Kv, damping D and `offset` = the command, set
-  each step by a pre-step function. D = bandwidth · rotor inertia. At low frequency this loop is a first-
+  each step by a pre-step function from a table of the interpolated commands computed once per episode. D = bandwidth · rotor inertia. At low frequency this loop is a first-
   order lag of time constant 1/Kv, which is where the seed's 0.3 s tip lag comes from;
 - the harmonic drive is a second torsional spring-damper from rotor to the link (its compliance);
 - the links are solid round bars of geometrically exact 3-D beam elements (ObjectBeamGeometricallyExact on
@@ -28,6 +28,7 @@ import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -43,6 +44,8 @@ COLLAPSE_DRIVE_TWIST_RAD = 0.2
 SANE_DRIVE_STIFFNESS_NM_PER_RAD = (1e3, 2e4)
 # A link that sags more than this fraction of its length under its payload is not a structure.
 COLLAPSE_LINK_SAG_FRACTION = 0.1
+# how the pre-step finds each step's servo set-points (FlexArm.run)
+PreStepPath = Literal["table", "interpolate"]
 
 
 # ---------------------------------------------------------------------------------------------- checks
@@ -494,7 +497,7 @@ class FlexArm:
         joint_delay_s: np.ndarray,
         tolerance: float = 1e-6,
         progress: Callable[[float], None] | None = None,
-        pre_step_path: str = "table",
+        pre_step_path: PreStepPath = "table",
         static_tolerance: float = 1e-6,
     ) -> SimResult:
         """Static solve at the first command (Newton tolerance `static_tolerance`), then follow the
@@ -519,19 +522,20 @@ class FlexArm:
         mbs = self.mbs
         report_every = max(1, round(0.5 / step_s))
         step_counter = [0]
+        if pre_step_path not in ("table", "interpolate"):
+            raise ValueError(f"pre_step_path must be 'table' or 'interpolate', got {pre_step_path!r}")
         # the implicit integrator evaluates forces at the end of the step: hold the command for t + h
-        if pre_step_path == "table":
+        use_table = pre_step_path == "table"
+        if use_table:
             step_times = solver_step_times_s(step_s, trajectory.duration_s)
             targets = (held(step_times + step_s, delays) - q0).tolist()
             steps_per_s = 1.0 / step_s
             n_table = len(step_times)
             table_times = step_times.tolist()
-        elif pre_step_path != "interpolate":
-            raise ValueError(f"pre_step_path must be 'table' or 'interpolate', got {pre_step_path!r}")
 
         def pre_step(mbs_, t):
             target = None
-            if pre_step_path == "table":
+            if use_table:
                 k = round(t * steps_per_s) - 1
                 # a table row holds the command at exactly the time Exudyn passes; any other time (a
                 # reduced step, a time that accumulated differently) is interpolated as before
@@ -610,7 +614,7 @@ def simulate_episode(
     progress: Callable[[float], None] | None = None,
     elements_per_link: tuple[int, int] | None = None,
     static_tolerance: float = 1e-6,
-    pre_step_path: str = "table",
+    pre_step_path: PreStepPath = "table",
 ) -> SimResult:
     """Build the arm at the episode's first command and run it through the episode (`FlexArm.run`)."""
     arm = FlexArm(rig, trajectory.command_rad[0], elements_per_link)
