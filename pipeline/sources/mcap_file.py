@@ -6,12 +6,17 @@ that index; an unindexed one is read linearly by mcap, once per window.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
+
+import numpy as np
 
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
-from pipeline.sources import messages
+from pipeline.sources import cdr, cdr_mcap, messages
 from pipeline.sources.stream import Stream, require_file
+
+log = logging.getLogger("flexid.ingest")
 
 
 def _reader(handle):
@@ -42,13 +47,39 @@ def _not_readable(path: Path, error: Exception) -> IngestError:
     )
 
 
+def _columnar(
+    handle, summary, by_topic: dict[str, list[messages.TopicRows]], path: Path, window_ns
+) -> dict[str, str]:
+    """Fill the rows of every topic the columnar decoder takes (cdr.py); returns the others, with why."""
+    decoded, fallback = cdr_mcap.read_columns(handle, summary, list(by_topic), path, window_ns)
+    for topic, columns in decoded.items():
+        try:
+            blocks = []
+            for rows in by_topic[topic]:
+                values, names = columns.values(rows.spec.field)
+                stamps = columns.header_time_s() if rows.spec.time == "header" else None
+                blocks.append((values, names, stamps))
+        except cdr.NotColumnarError as why:
+            fallback[topic] = str(why)
+            continue
+        log_s = columns.log_time_ns.astype(np.float64) * 1e-9  # as message.log_time * 1e-9 per message
+        for rows, (values, names, stamps) in zip(by_topic[topic], blocks, strict=True):
+            rows.add_columns(values, names, stamps, log_s)
+    for topic, why in fallback.items():
+        log.debug("%s %s: general decoder (%s)", path, topic, why)
+    return fallback
+
+
 def read_topics(
-    specs: list[StreamSpec], path: Path, window_ns: tuple[int, int] | None = None
+    specs: list[StreamSpec], path: Path, window_ns: tuple[int, int] | None = None, columnar: bool = True
 ) -> list[Stream]:
     """One stream per spec, every topic of the file read in one pass (each message decoded once, however
     many streams take a field of it). `window_ns`: only the messages logged in [start, end) ns, found
     through the file's chunk index (mcap seeks to the chunks that overlap it and decompresses only those),
-    so a segment of a long log costs memory and time for that segment, not for the log."""
+    so a segment of a long log costs memory and time for that segment, not for the log.
+
+    Each topic is decoded by the columnar decoder (cdr.py, through the chunk index) where its checks hold,
+    else (or with `columnar=False`) message by message by mcap-ros2-support; both give the same arrays."""
     require_file(path)
     gathered = [messages.TopicRows(spec, f"{path} {spec.topic}") for spec in specs]
     by_topic: dict[str, list[messages.TopicRows]] = {}
@@ -58,10 +89,18 @@ def read_topics(
     with open(path, "rb") as handle:
         try:
             reader = _reader(handle)
-            _check_topics(_summary(reader, path), specs, path)
+            summary = _summary(reader, path)
+            _check_topics(summary, specs, path)
+            general = list(by_topic)
+            if columnar:
+                general = list(_columnar(handle, summary, by_topic, path, (start_ns, end_ns)))
             # in the file's order: sorting by log time would hide a log clock that went backwards
-            for _, channel, message, decoded in reader.iter_decoded_messages(
-                topics=list(by_topic), starting_at=start_ns, ending_before=end_ns, log_time_order=False
+            for _, channel, message, decoded in (
+                reader.iter_decoded_messages(
+                    topics=general, starting_at=start_ns, ending_before=end_ns, log_time_order=False
+                )
+                if general
+                else ()
             ):
                 for rows in by_topic[channel.topic]:
                     rows.add(decoded, message.log_time * 1e-9)

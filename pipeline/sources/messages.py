@@ -85,7 +85,12 @@ def rows_to_arrays(rows: list[np.ndarray], where: str, path: str) -> np.ndarray:
 
 class TopicRows:
     """One field of one topic, gathered message by message with both clocks (header stamp and log time),
-    then turned into a Stream: the part the ROS bag and MCAP readers share."""
+    then turned into a Stream: the part the ROS bag and MCAP readers share.
+
+    A named array (JointState's `name`, a controller state's `joint_names`) is matched by name in every
+    message, not by position: the first message's names fix the columns; a later message with the same
+    names in another order is reordered to them, and one with other names (or none) is refused, naming the
+    file, the topic and the message's index in the file's order and its log time."""
 
     def __init__(self, spec, where: str):
         self.spec, self.where = spec, where
@@ -93,21 +98,47 @@ class TopicRows:
         self.stamps: list[float | None] = []
         self.log_times: list[float] = []
         self.names: list[str] | None = None
+        self.named = False  # the names are the message's own (so every message's are checked)
+        self.block: tuple[np.ndarray, np.ndarray | None, np.ndarray] | None = None
 
     def add(self, message: Any, log_time_s: float) -> None:
         row, default_names = to_row(
             resolve(message, self.spec.field, self.where), self.spec.field, self.where
         )
+        names = own_names(message, len(row))
         if self.names is None:
-            self.names = own_names(message, len(row)) or default_names
+            self.names, self.named = names or default_names, names is not None
+        elif self.named and names != self.names:
+            row = self._by_name(row, names, log_time_s)
         self.rows.append(row)
         self.log_times.append(log_time_s)
         self.stamps.append(header_time_s(message) if self.spec.time == "header" else None)
 
+    def _by_name(self, row: np.ndarray, names: list[str] | None, log_time_s: float) -> np.ndarray:
+        """`row` in the first message's name order, or a refusal where its names are not the same set."""
+        if names is not None and len(set(names)) == len(names) and set(names) == set(self.names):
+            position = {name: i for i, name in enumerate(names)}
+            return row[[position[name] for name in self.names]]
+        raise IngestError(
+            f"{self.where}: message {len(self.rows)} (in the file's order; log time {log_time_s:.6f} s) names "
+            f"its {self.spec.field!r} values {names} where the first message named them {self.names}: "
+            "a named array is matched by name, and these names are not the same set"
+        )
+
+    def add_columns(
+        self, values: np.ndarray, names: list[str], stamps: np.ndarray | None, log_s: np.ndarray
+    ) -> None:
+        """All of the topic's messages at once (the columnar decoder's output, cdr.Columns), in place of add()."""
+        self.block = (values, stamps, log_s)
+        self.names, self.named = names, True
+
     def stream(self, path) -> Stream:
-        if not self.rows:
+        if self.block is not None:
+            values, stamps, log_s = self.block
+        elif not self.rows:
             raise IngestError(f"{self.where}: the topic has no messages")
-        log_s = np.array(self.log_times)
+        else:
+            log_s, values, stamps = np.array(self.log_times), None, None
         back = np.flatnonzero(np.diff(log_s) < 0)
         if back.size:
             i = int(back[0]) + 1
@@ -116,14 +147,17 @@ class TopicRows:
                 f"{log_s[i]:.6f} s after {log_s[i - 1]:.6f} s; the recorder's clock was reset or the file is damaged"
             )
         if self.spec.time == "header":
-            if any(s is None for s in self.stamps):
-                raise IngestError(
-                    f"{self.where}: messages have no header stamp; set time: log for this stream"
-                )
-            time_s, second = np.array(self.stamps), log_s
+            if self.block is None:
+                if any(s is None for s in self.stamps):
+                    raise IngestError(
+                        f"{self.where}: messages have no header stamp; set time: log for this stream"
+                    )
+                stamps = np.array(self.stamps)
+            time_s, second = stamps, log_s
         else:
             time_s, second = log_s, None
-        values = rows_to_arrays(self.rows, self.where, self.spec.field)
+        if values is None:
+            values = rows_to_arrays(self.rows, self.where, self.spec.field)
         label = f"{self.spec.topic}.{self.spec.field}"
         return Stream(
             self.spec.feature,

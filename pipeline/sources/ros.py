@@ -8,14 +8,18 @@ Given the .db3/.mcap files it uses the storage's own numbering and reads them al
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
-from pipeline.sources import messages
+from pipeline.sources import cdr, messages
 from pipeline.sources.stream import Stream, require_file
+
+log = logging.getLogger("flexid.ingest")
 
 
 def storage_files(path: Path) -> list[Path]:
@@ -76,37 +80,76 @@ def _connections(reader, specs: list[StreamSpec], path: Path) -> list:
     return wanted
 
 
-def _messages(
-    reader, connections: list, path: Path, where: str, start_ns: int | None = None, stop_ns: int | None = None
+def _raw_messages(
+    reader, connections: list, where: str, start_ns: int | None = None, stop_ns: int | None = None
 ):
-    """(connection, log time in s, decoded message), with rosbags' errors told as flexid's (a message that
-    does not decode names its own topic; a bag that cannot be read, `where`)."""
+    """(connection, log time in ns, serialised message), a bag that cannot be read told as flexid's error."""
     try:
-        for connection, log_ns, raw in reader.messages(connections=connections, start=start_ns, stop=stop_ns):
-            try:
-                message = reader.deserialize(raw, connection.msgtype)
-            except Exception as error:
-                raise IngestError(
-                    f"{path} {connection.topic}: cannot decode {connection.msgtype} ({error}): the message definition in use "
-                    "(the bag's own, or rosbags' typestore where the bag carries none) does not match the "
-                    "bytes; the bag is corrupt, or it needs `typestore` (e.g. ROS2_FOXY) in the stream's mapping"
-                ) from None
-            yield connection, log_ns * 1e-9, message
-    except IngestError:
-        raise
+        yield from reader.messages(connections=connections, start=start_ns, stop=stop_ns)
     except Exception as error:
         raise IngestError(
             f"{where}: cannot read messages (truncated or corrupt?): {type(error).__name__}: {error}"
         ) from None
 
 
+def _deserialize(reader, connection, raw: bytes, path: Path):
+    """The message decoded by rosbags, a message that does not decode naming its own topic."""
+    try:
+        return reader.deserialize(raw, connection.msgtype)
+    except Exception as error:
+        raise IngestError(
+            f"{path} {connection.topic}: cannot decode {connection.msgtype} ({error}): the message definition in use "
+            "(the bag's own, or rosbags' typestore where the bag carries none) does not match the "
+            "bytes; the bag is corrupt, or it needs `typestore` (e.g. ROS2_FOXY) in the stream's mapping"
+        ) from None
+
+
+def _messages(
+    reader, connections: list, path: Path, where: str, start_ns: int | None = None, stop_ns: int | None = None
+):
+    """(connection, log time in s, decoded message), with rosbags' errors told as flexid's (a message that
+    does not decode names its own topic; a bag that cannot be read, `where`)."""
+    for connection, log_ns, raw in _raw_messages(reader, connections, where, start_ns, stop_ns):
+        yield connection, log_ns * 1e-9, _deserialize(reader, connection, raw, path)
+
+
+def _columnar(
+    reader, topic: str, raws: list, log_ns: list[int], rows_of_topic: list, path: Path
+) -> str | None:
+    """Fill the topic's rows by the columnar decoder (cdr.py) from its serialised messages; None where it
+    did, else why not (the general decoder then reads the same messages)."""
+    types = {connection.msgtype for connection, _ in raws}
+    try:
+        if len(types) != 1:
+            raise cdr.NotColumnarError(f"the topic carries {sorted(types)}")
+        payloads = cdr.stack_bytes([raw for _, raw in raws])
+        columns = cdr.columns(
+            reader.typestore.fielddefs, types.pop(), payloads, np.array(log_ns, np.int64), reader.is2
+        )
+        blocks = []
+        for rows in rows_of_topic:
+            values, names = columns.values(rows.spec.field)
+            blocks.append((values, names, columns.header_time_s() if rows.spec.time == "header" else None))
+    except cdr.NotColumnarError as why:
+        log.debug("%s %s: general decoder (%s)", path, topic, why)
+        return str(why)
+    log_s = columns.log_time_ns.astype(np.float64) * 1e-9  # as log_ns * 1e-9 per message
+    for rows, (values, names, stamps) in zip(rows_of_topic, blocks, strict=True):
+        rows.add_columns(values, names, stamps, log_s)
+    return None
+
+
 def read_topics(
-    specs: list[StreamSpec], path: Path, window_ns: tuple[int, int] | None = None
+    specs: list[StreamSpec], path: Path, window_ns: tuple[int, int] | None = None, columnar: bool = True
 ) -> list[Stream]:
     """One stream per spec (the specs share `typestore`), every topic read in one pass, each message decoded
     once. `window_ns`: only the messages in [start, stop) ns, which rosbags finds through the bag's own index
     (ROS 1 chunk and index records, the SQLite timestamp index, MCAP's chunk index), so a segment of a long
-    bag costs memory for that segment, not for the bag."""
+    bag costs memory for that segment, not for the bag.
+
+    rosbags' reader gives each message's bytes; a topic whose messages share one layout is decoded from
+    them by the columnar decoder (cdr.py: ROS 1's encoding or ROS 2's CDR), else (or with
+    `columnar=False`) message by message by rosbags' deserialiser: the same arrays either way."""
     reader = _open(path, specs[0].typestore)
     try:
         connections = _connections(reader, specs, path)
@@ -116,9 +159,22 @@ def read_topics(
             by_topic.setdefault(spec.topic, []).append(rows)
         start_ns, stop_ns = window_ns if window_ns is not None else (None, None)
         where = f"{path} {specs[0].topic}"
-        for connection, log_s, message in _messages(reader, connections, path, where, start_ns, stop_ns):
-            for rows in by_topic[connection.topic]:
-                rows.add(message, log_s)
+        raws: dict[str, list] = {topic: [] for topic in by_topic}
+        log_ns: dict[str, list[int]] = {topic: [] for topic in by_topic}
+        for connection, ns, raw in _raw_messages(reader, connections, where, start_ns, stop_ns):
+            raws[connection.topic].append((connection, raw))
+            log_ns[connection.topic].append(ns)
+        for topic, rows_of_topic in by_topic.items():
+            if (
+                raws[topic]
+                and columnar
+                and _columnar(reader, topic, raws[topic], log_ns[topic], rows_of_topic, path) is None
+            ):
+                continue
+            for (connection, raw), ns in zip(raws[topic], log_ns[topic], strict=True):
+                message = _deserialize(reader, connection, raw, path)
+                for rows in rows_of_topic:
+                    rows.add(message, ns * 1e-9)
     finally:
         reader.close()
     return [rows.stream(path) for rows in gathered]
