@@ -62,6 +62,51 @@ def _no_image_embedding(features: dict[str, dict]) -> Iterator[None]:
         lerobot_dataset.embed_images = original
 
 
+def _episode_buffer(dataset, episode: Episode, task: str, features: dict[str, dict]) -> dict:
+    """The episode buffer `add_frame` would have built, from the episode's arrays at once.
+
+    Profiled on the default dataset (10 episodes, 10,229 frames), `add_frame` costs 16 % of lerobot's write:
+    per frame it validates each feature's dtype and shape, appends each feature's row to a list, and derives
+    the frame index and timestamp, lists that `save_episode` then stacks. Stacking the whole arrays gives
+    the same arrays (the same dtypes: int64 frame indices, float64 `frame_index / fps` timestamps, the
+    features' own dtypes), so lerobot writes the same bytes; the dtype and shape checks are made once per
+    feature here instead."""
+    n = len(episode)
+    buffer = dataset.create_episode_buffer()
+    if set(episode.frames) != set(features):
+        raise ValueError(
+            f"episode {episode.name}: features {sorted(episode.frames)}, dataset {sorted(features)}"
+        )
+    for name, values in episode.frames.items():
+        wanted = np.dtype(features[name]["dtype"]), (n, *features[name]["shape"])
+        if (values.dtype, values.shape) != wanted:
+            raise ValueError(
+                f"episode {episode.name} {name}: {values.dtype} {values.shape}, expected {wanted}"
+            )
+        buffer[name] = values
+    frame_index = np.arange(n)
+    buffer.update(size=n, task=[task] * n, frame_index=frame_index, timestamp=frame_index / dataset.fps)
+    return buffer
+
+
+def _memoised_task_index(meta) -> None:
+    """lerobot's `save_episode` looks its task index up once per frame, in pandas (`tasks.loc[task]`, 0.15 ms
+    each: a third of its write time on the default dataset), always the same task. A task's index never
+    changes once given (`save_episode_tasks` only appends), so the answer is kept per task for this
+    dataset object; a task not yet given one is looked up again."""
+    lookup, known = meta.get_task_index, {}
+
+    def get_task_index(task: str) -> int | None:
+        if task not in known:
+            index = lookup(task)
+            if index is None:
+                return None
+            known[task] = index
+        return known[task]
+
+    meta.get_task_index = get_task_index
+
+
 def write(
     root: Path,
     repo_id: str,
@@ -72,8 +117,13 @@ def write(
     robot_type: str,
     provenance: dict,
     progress=None,
+    whole_episodes: bool = True,
 ) -> dict:
-    """Write every episode; returns {'frames', 'episodes', 'write_s'}."""
+    """Write every episode; returns {'frames', 'episodes', 'write_s'}.
+
+    `whole_episodes`: hand lerobot each episode's arrays at once (`save_episode(episode_data=...)`, see
+    `_episode_buffer`) rather than frame by frame through `add_frame`; a dataset with image or video
+    features always goes frame by frame (lerobot writes their frames as files as they come)."""
     offline_environment()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -90,13 +140,21 @@ def write(
         dataset = LeRobotDataset.create(
             repo_id, fps, features, root=tmp, robot_type=robot_type, use_videos=use_videos
         )
+        whole = (
+            whole_episodes and not use_videos and not any(f["dtype"] == "image" for f in features.values())
+        )
+        if whole:
+            _memoised_task_index(dataset.meta)
         for episode in episodes:
             n = len(episode)
-            for i in range(n):
-                frame = {name: values[i] for name, values in episode.frames.items()}
-                frame["task"] = task
-                dataset.add_frame(frame)
-            dataset.save_episode()
+            if whole:
+                dataset.save_episode(episode_data=_episode_buffer(dataset, episode, task, features))
+            else:
+                for i in range(n):
+                    frame = {name: values[i] for name, values in episode.frames.items()}
+                    frame["task"] = task
+                    dataset.add_frame(frame)
+                dataset.save_episode()
             frames_written += n
             count += 1
             if progress is not None:
