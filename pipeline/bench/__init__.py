@@ -32,20 +32,22 @@ BENCH = Group(
         ),
         Command(
             "ingest",
-            "ingest throughput against plain mcap/rosbags iteration, and frames/s written to LeRobot",
-            "Reads one MCAP topic and one ROS 1 bag topic with flexid's readers and with the plain libraries "
-            "(raw iteration, then decoding) and prints messages/s and the ratio; then runs ingest on the smoke "
-            "rig's raw logs and prints frames/s read and written.",
+            "ingest's decode against mcap-ros2, rosbags and a columnar limit; ingest as a whole against before",
+            "Decodes every message of the rig's MCAP topics with mcap-ros2-support's loop, rosbags' CDR "
+            "deserialiser, the columnar decoder alone and flexid's reader (columnar, then general), and a ROS 1 "
+            "bag with rosbags and flexid's reader; then runs ingest on the params' raw logs as it ran before "
+            "(general decoder, frames fed one by one) and as it runs; prints messages per CPU second and the "
+            "ratios (medians of interleaved repeats) and checks the outputs equal.",
             "pipeline.bench.ingest:main",
             (
-                path("--mcap", config.RAW_DIR / "circle_00" / "rig.mcap", "an MCAP file"),
+                path("--mcap", config.RAW_DIR / "circle_00" / "rig.mcap", "an MCAP file of the rig's topics"),
                 path(
                     "--bag",
                     Path("../shared/data/real/ros1_tiago/arm_jointstate.bag"),
                     "a ROS 1 bag with /arm_right_controller/state",
                 ),
-                path("--params", Path("params.smoke.yaml"), "params for the write test", "params_path"),
-                REPEAT,
+                path("--params", config.PARAMS, "params whose ingest section is run whole", "params_path"),
+                value("--repeat", int, 5, "interleaved repeats (medians); ingest as a whole: half as many"),
             ),
         ),
         Command(

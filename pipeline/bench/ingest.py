@@ -1,52 +1,163 @@
-"""`flexid bench ingest`: ingest throughput beside the plain library's own iteration over the same file,
-as ratios, and frames/s written to LeRobot, all measured in one run."""
+"""`flexid bench ingest`: ingest's decode and ingest as a whole, against the libraries beside them, as ratios
+of CPU seconds measured side by side in one run (medians of interleaved repeats), outputs checked equal.
+
+- MCAP decode (every message of the rig's four topics): mcap-ros2-support's `iter_decoded_messages` loop,
+  rosbags' CDR deserialiser over mcap's raw messages, the columnar decoder alone (cdr_mcap.read_columns and
+  the fields' arrays: the limit of a vectorised decode), flexid's read (`mcap_file.read_topics`: the
+  columnar decoder plus the fields, names, clocks and Stream), and flexid's general path (`columnar=False`,
+  what ingest ran before). flexid's two paths give bit-identical streams, and the limit the same arrays.
+- ROS 1 decode (a real TIAGo bag): rosbags' raw iteration, with its deserialiser, and flexid's read
+  (columnar, then general), bit-identical.
+- ingest as a whole: `pipeline.stages.ingest.run` serially in this process on the same raw logs, today's
+  path (general decoder, lerobot fed frame by frame) against flexid's, in messages per CPU second; the two
+  datasets' files and metrics compared byte for byte.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import filecmp
+import shutil
 import tempfile
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+
+import numpy as np
 
 from pipeline.bench.record import BENCH_DIR, write_bench
 from pipeline.params import StreamSpec
 
+RIG_FIELDS = (
+    ("/joint_commands", "position", "header"),
+    ("/joint_states", "position", "header"),
+    ("/joint_states", "effort", "header"),
+    ("/strain_gauges", "data", "log"),
+    ("/tip_pose", "pose.position", "header"),
+)
 
-def _best_of(repeat: int, func) -> tuple[float, object]:
-    best, result = float("inf"), None
+
+def _interleaved(cases: dict[str, Callable[[], object]], repeat: int) -> tuple[dict[str, float], dict]:
+    """Median CPU seconds of each case over `repeat` rounds, the cases run in turn within each round (so a
+    change of the machine's load falls on all of them); and each case's last result."""
+    times: dict[str, list[float]] = {name: [] for name in cases}
+    results: dict[str, object] = {}
     for _ in range(repeat):
-        start = time.perf_counter()
-        result = func()
-        best = min(best, time.perf_counter() - start)
-    return best, result
+        for name, case in cases.items():
+            started = time.process_time()
+            results[name] = case()
+            times[name].append(time.process_time() - started)
+    return {name: float(np.median(t)) for name, t in times.items()}, results
 
 
-def mcap_rows(path: Path, topic: str, field: str, repeat: int) -> list[dict]:
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
+def _same_streams(a: list, b: list) -> bool:
+    return all(
+        x.names == y.names
+        and all(
+            (u is None and v is None)
+            or (
+                u is not None
+                and v is not None
+                and u.dtype == v.dtype
+                and u.shape == v.shape
+                and u.tobytes() == v.tobytes()
+            )
+            for u, v in ((x.time_s, y.time_s), (x.values, y.values), (x.second_clock_s, y.second_clock_s))
+        )
+        for x, y in zip(a, b, strict=True)
+    )
 
-    from pipeline.sources import mcap_file
 
-    def plain_raw():
-        with open(path, "rb") as handle:
-            return sum(1 for _ in make_reader(handle).iter_messages(topics=[topic]))
-
-    def plain_decoded():
-        with open(path, "rb") as handle:
-            reader = make_reader(handle, decoder_factories=[DecoderFactory()])
-            return sum(1 for _ in reader.iter_decoded_messages(topics=[topic]))
-
-    spec = StreamSpec(feature="observation.state", file=path.name, format="mcap", topic=topic, field=field)
-    n_raw, count = _best_of(repeat, plain_raw)
-    n_dec, _ = _best_of(repeat, plain_decoded)
-    n_ours, _ = _best_of(repeat, lambda: mcap_file.read(spec, path))
+def rig_specs(path: Path) -> list[StreamSpec]:
     return [
-        {"case": f"MCAP {topic}: mcap iter_messages (raw bytes)", "messages": count, "s": n_raw},
-        {"case": f"MCAP {topic}: mcap-ros2 iter_decoded_messages", "messages": count, "s": n_dec},
-        {"case": f"MCAP {topic}: flexid read (decode + field + checks)", "messages": count, "s": n_ours},
+        StreamSpec(feature=f"observation.f{i}", file=path.name, format="mcap", topic=t, field=f, time=clock)
+        for i, (t, f, clock) in enumerate(RIG_FIELDS)
     ]
 
 
-def ros1_rows(path: Path, topic: str, field: str, repeat: int) -> list[dict]:
+def mcap_decode(path: Path, repeat: int) -> dict:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    from pipeline.sources import cdr_mcap, mcap_file
+
+    specs = rig_specs(path)
+    topics = sorted({s.topic for s in specs})
+
+    def mcap_ros2_loop():
+        with open(path, "rb") as handle:
+            reader = make_reader(handle, validate_crcs=True, decoder_factories=[DecoderFactory()])
+            return sum(1 for _ in reader.iter_decoded_messages(topics=topics, log_time_order=False))
+
+    def rosbags_cdr():
+        with open(path, "rb") as handle:
+            reader = make_reader(handle, validate_crcs=True)
+            store = get_typestore(Stores.EMPTY)
+            for schema in reader.get_summary().schemas.values():
+                store.register(get_types_from_msg(schema.data.decode(), schema.name))
+            count = 0
+            for schema, _, message in reader.iter_messages(topics=topics, log_time_order=False):
+                store.deserialize_cdr(message.data, schema.name)
+                count += 1
+            return count
+
+    def columnar_limit():
+        with open(path, "rb") as handle:
+            summary = make_reader(handle).get_summary()
+            decoded, fallback = cdr_mcap.read_columns(handle, summary, topics, path)
+        assert not fallback, fallback
+        arrays = [decoded[s.topic].values(s.field)[0] for s in specs]
+        stamps = [decoded[s.topic].header_time_s() for s in specs if s.time == "header"]
+        return sum(len(c.log_time_ns) for c in decoded.values()), arrays, stamps
+
+    cases = {
+        "mcap-ros2 iter_decoded_messages": mcap_ros2_loop,
+        "rosbags deserialize_cdr over mcap iter_messages": rosbags_cdr,
+        "columnar decode alone (the limit)": columnar_limit,
+        "flexid read_topics (columnar)": lambda: mcap_file.read_topics(specs, path),
+        "flexid read_topics (general, as before)": lambda: mcap_file.read_topics(specs, path, columnar=False),
+    }
+    cpu_s, out = _interleaved(cases, repeat)
+    count, arrays, _ = out["columnar decode alone (the limit)"]
+    flexid, general = out["flexid read_topics (columnar)"], out["flexid read_topics (general, as before)"]
+    checks = {
+        "messages_equal": count
+        == out["mcap-ros2 iter_decoded_messages"]
+        == out["rosbags deserialize_cdr over mcap iter_messages"],
+        "flexid_columnar_equals_general_bit_for_bit": _same_streams(flexid, general),
+        "limit_arrays_equal_flexid": all(
+            a.tobytes() == s.values.tobytes() for a, s in zip(arrays, flexid, strict=True)
+        ),
+    }
+    limit = cpu_s["columnar decode alone (the limit)"]
+    rows = [
+        {
+            "case": name,
+            "messages": count,
+            "cpu_s": s,
+            "messages_per_cpu_s": count / s,
+            "ratio_to_limit": s / limit,
+        }
+        for name, s in cpu_s.items()
+    ]
+    loop = cpu_s["mcap-ros2 iter_decoded_messages"]
+    return {
+        "file": str(path),
+        "bytes": path.stat().st_size,
+        "topics": topics,
+        "rows": rows,
+        "flexid_over_limit": cpu_s["flexid read_topics (columnar)"] / limit,
+        "flexid_speedup_over_mcap_ros2_loop": loop / cpu_s["flexid read_topics (columnar)"],
+        "flexid_speedup_over_its_general_path": cpu_s["flexid read_topics (general, as before)"]
+        / cpu_s["flexid read_topics (columnar)"],
+        "checks": checks,
+    }
+
+
+def ros1_rows(path: Path, topic: str, field: str, repeat: int, general: bool = False) -> list[dict]:
+    """rosbags' raw iteration, with its deserialiser, and flexid's read (and, with `general`, flexid's
+    general path): one row each, median CPU seconds of interleaved repeats in `s`."""
     from rosbags.highlevel import AnyReader
 
     from pipeline.sources import ros
@@ -60,73 +171,120 @@ def ros1_rows(path: Path, topic: str, field: str, repeat: int) -> list[dict]:
             return sum(1 for c, _, raw in reader.messages() if reader.deserialize(raw, c.msgtype) is not None)
 
     spec = StreamSpec(feature="observation.state", file=path.name, format="ros", topic=topic, field=field)
-    n_raw, count = _best_of(repeat, plain_raw)
-    n_dec, _ = _best_of(repeat, plain_decoded)
-    n_ours, _ = _best_of(repeat, lambda: ros.read(spec, path))
-    return [
-        {"case": f"ROS1 {topic}: rosbags AnyReader.messages (raw)", "messages": count, "s": n_raw},
-        {"case": f"ROS1 {topic}: rosbags + deserialize", "messages": count, "s": n_dec},
-        {"case": f"ROS1 {topic}: flexid read (decode + field + checks)", "messages": count, "s": n_ours},
+    cases = {
+        f"ROS1 {topic}: rosbags AnyReader.messages (raw)": plain_raw,
+        f"ROS1 {topic}: rosbags + deserialize": plain_decoded,
+        f"ROS1 {topic}: flexid read (columnar)": lambda: ros.read(spec, path),
+    }
+    if general:
+        cases[f"ROS1 {topic}: flexid read (general, as before)"] = lambda: ros.read(
+            spec, path, columnar=False
+        )
+    cpu_s, out = _interleaved(cases, repeat)
+    count = out[f"ROS1 {topic}: rosbags AnyReader.messages (raw)"]
+    rows = [
+        {"case": name, "messages": count, "s": s, "messages_per_cpu_s": count / s}
+        for name, s in cpu_s.items()
     ]
+    if general:
+        same = _same_streams(
+            out[f"ROS1 {topic}: flexid read (columnar)"],
+            out[f"ROS1 {topic}: flexid read (general, as before)"],
+        )
+        rows[-1]["equals_columnar_bit_for_bit"] = same
+    return rows
 
 
-def write_rate(params_path: Path, min_frames: int = 5000) -> dict:
-    """Frames/s read + resampled by ingest, and frames/s written by lerobot (episodes repeated to min_frames)."""
-    from pipeline.ingestion import items, spill
+@contextlib.contextmanager
+def _path(today: bool) -> Iterator[None]:
+    """Ingest as it ran before the columnar decoder and the whole-episode write (`today`), or as it runs."""
     from pipeline.lerobot_io import writer
+    from pipeline.sources import mcap_file, ros
+
+    saved = mcap_file.COLUMNAR, ros.COLUMNAR, writer.WHOLE_EPISODES
+    mcap_file.COLUMNAR = ros.COLUMNAR = writer.WHOLE_EPISODES = not today
+    try:
+        yield
+    finally:
+        mcap_file.COLUMNAR, ros.COLUMNAR, writer.WHOLE_EPISODES = saved
+
+
+def _same_tree(a: Path, b: Path) -> bool:
+    files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    return files_a == files_b and all(filecmp.cmp(a / f, b / f, shallow=False) for f in files_a)
+
+
+def ingest_whole(params_path: Path, repeat: int) -> dict:
+    from mcap.reader import make_reader
+
     from pipeline.params import load_params
-    from pipeline.stages import simulate
+    from pipeline.stages import ingest
 
     params = load_params(params_path)
+    folder = Path(params.ingest.episodes_dir)
+    messages = 0
+    for log in sorted(folder.glob("*/*.mcap")):
+        with open(log, "rb") as handle:
+            messages += make_reader(handle).get_summary().statistics.message_count
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        simulate.run(params, root / "raw", root / "s.json", root / "p")
-        section = params.ingest.model_copy(update={"episodes_dir": str(root / "raw")})
-        start = time.perf_counter()
-        prepared = [items.prepare_item(section, item) for item in items.plan(section)]
-        read_s = time.perf_counter() - start
-        read_frames = sum(len(e.frame_time_s) for e in prepared)
-        repeats = max(1, -(-min_frames // read_frames))
-        episodes = prepared * repeats
-        features, flagged = spill.build_features([spill.summary_of(e) for e in episodes])
-        written = writer.write(
-            root / "ds",
-            section.repo_id,
-            section.fps,
-            features,
-            spill.episodes_for_writer(episodes, flagged),
-            section.task,
-            section.robot_type,
-            {},
+
+        def run(name: str, today: bool) -> Callable[[], Path]:
+            def once() -> Path:
+                out = root / name
+                shutil.rmtree(out, ignore_errors=True)
+                out.mkdir()
+                with _path(today):
+                    ingest.run(params, out / "dataset", out / "ingest.json")
+                return out
+
+            return once
+
+        cases = {
+            "today (general decode, add_frame per frame)": run("today", True),
+            "flexid": run("now", False),
+        }
+        _interleaved(cases, 1)  # lerobot's, datasets' and pyarrow's imports and first calls, for both
+        cpu_s, _ = _interleaved(cases, repeat)
+        same = _same_tree(root / "today", root / "now")
+    today, now = cpu_s["today (general decode, add_frame per frame)"], cpu_s["flexid"]
+    return {
+        "params": str(params_path),
+        "episodes_dir": str(folder),
+        "mcap_messages": messages,
+        "cpu_s": cpu_s,
+        "messages_per_cpu_s": {name: messages / s for name, s in cpu_s.items()},
+        "speedup": today / now,
+        "checks": {"datasets_and_metrics_byte_identical": same},
+    }
+
+
+def main(mcap: Path, bag: Path, params_path: Path, repeat: int = 5, out_dir: Path | str = BENCH_DIR) -> dict:
+    decode = mcap_decode(mcap, repeat)
+    print(f"flexid bench ingest: median CPU s of {repeat} interleaved repeats; ratio = case / columnar limit")
+    print(f"MCAP {mcap} ({decode['bytes'] / 1e6:.1f} MB, topics {', '.join(decode['topics'])})")
+    print(f"  {'case':<52}{'messages':>9}{'msgs/CPU-s':>12}{'ratio':>8}")
+    for r in decode["rows"]:
+        print(
+            f"  {r['case']:<52}{r['messages']:>9}{r['messages_per_cpu_s']:>12,.0f}{r['ratio_to_limit']:>8.2f}"
         )
-    return {"read_frames": read_frames, "read_s": read_s, **written}
-
-
-def main(mcap: Path, bag: Path, params_path: Path, repeat: int = 3, out_dir: Path | str = BENCH_DIR) -> dict:
-    rows = mcap_rows(mcap, "/joint_states", "position", repeat) + ros1_rows(
-        bag, "/arm_right_controller/state", "actual.positions", repeat
-    )
     print(
-        f"flexid bench ingest (best of {repeat}); ratio = flexid time / plain library time on the same file"
+        f"  flexid / limit {decode['flexid_over_limit']:.2f} (target <= 2); flexid is "
+        f"{decode['flexid_speedup_over_mcap_ros2_loop']:.1f}x the mcap-ros2 loop; checks {decode['checks']}"
     )
-    print(f"{'case':<72}{'messages':>9}{'msgs/s':>11}{'ratio':>8}")
-    for group in (rows[:3], rows[3:]):
-        base = group[0]["s"]
-        for r in group:
-            print(f"{r['case']:<72}{r['messages']:>9}{r['messages'] / r['s']:>11,.0f}{r['s'] / base:>8.2f}")
-    written = write_rate(params_path)
+    ros1 = ros1_rows(bag, "/arm_right_controller/state", "actual.positions", repeat, general=True)
+    print(f"ROS 1 {bag}")
+    for r in ros1:
+        print(f"  {r['case']:<72}{r['messages']:>7}{r['messages_per_cpu_s']:>12,.0f}")
+    whole = ingest_whole(params_path, max(1, repeat // 2))
     print(
-        f"read + check + resample: {written['read_frames'] / written['read_s']:,.0f} frames/s "
-        f"({written['read_frames']} frames); LeRobot create/add_frame/save_episode/finalize: "
-        f"{written['frames'] / written['write_s']:,.0f} frames/s ({written['frames']} frames, {written['episodes']} episodes)"
+        f"ingest as a whole ({whole['params']}: {whole['mcap_messages']} MCAP messages), CPU s in this process:"
     )
-    for group in (rows[:3], rows[3:]):
-        for r in group:
-            r["messages_per_s"] = r["messages"] / r["s"]
-            r["ratio_to_plain_raw"] = r["s"] / group[0]["s"]
-    written["read_frames_per_s"] = written["read_frames"] / written["read_s"]
-    written["write_frames_per_s"] = written["frames"] / written["write_s"]
-    results = {"mcap": str(mcap), "bag": str(bag), "params": str(params_path), "repeat": repeat}
-    path = write_bench("ingest", {**results, "rows": rows, "write": written}, out_dir)
+    for name, s in whole["cpu_s"].items():
+        print(f"  {name:<52}{s:>8.2f} s{whole['messages_per_cpu_s'][name]:>12,.0f} msgs/CPU-s")
+    print(f"  speedup {whole['speedup']:.2f}x (target >= 1.8x); checks {whole['checks']}")
+    results = {"repeat": repeat, "mcap_decode": decode, "ros1_decode": ros1, "ingest": whole}
+    path = write_bench("ingest", results, out_dir)
     print(f"wrote {path}")
-    return {"rows": rows, "write": written}
+    return results

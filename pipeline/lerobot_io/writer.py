@@ -17,6 +17,8 @@ import numpy as np
 from pipeline.fsutil import atomic_new_dir
 
 PROVENANCE_FILE = "flexid.json"
+# write()'s default for `whole_episodes` (pipeline/bench/ingest.py measures ingest with it off, as it ran before)
+WHOLE_EPISODES = True
 
 
 @dataclass
@@ -117,14 +119,16 @@ def write(
     robot_type: str,
     provenance: dict,
     progress=None,
-    whole_episodes: bool = True,
+    whole_episodes: bool | None = None,
 ) -> dict:
     """Write every episode; returns {'frames', 'episodes', 'write_s'}.
 
     `whole_episodes`: hand lerobot each episode's arrays at once (`save_episode(episode_data=...)`, see
     `_episode_buffer`) rather than frame by frame through `add_frame`; a dataset with image or video
-    features always goes frame by frame (lerobot writes their frames as files as they come)."""
+    features always goes frame by frame (lerobot writes their frames as files as they come). None: the
+    module's WHOLE_EPISODES."""
     offline_environment()
+    whole_episodes = WHOLE_EPISODES if whole_episodes is None else whole_episodes
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     import datasets

@@ -17,6 +17,8 @@ from pipeline.sources import cdr, cdr_mcap, messages
 from pipeline.sources.stream import Stream, require_file
 
 log = logging.getLogger("flexid.ingest")
+# read_topics' default for `columnar` (pipeline/bench/ingest.py measures ingest with it off, as it ran before)
+COLUMNAR = True
 
 
 def _reader(handle):
@@ -71,7 +73,10 @@ def _columnar(
 
 
 def read_topics(
-    specs: list[StreamSpec], path: Path, window_ns: tuple[int, int] | None = None, columnar: bool = True
+    specs: list[StreamSpec],
+    path: Path,
+    window_ns: tuple[int, int] | None = None,
+    columnar: bool | None = None,
 ) -> list[Stream]:
     """One stream per spec, every topic of the file read in one pass (each message decoded once, however
     many streams take a field of it). `window_ns`: only the messages logged in [start, end) ns, found
@@ -81,6 +86,7 @@ def read_topics(
     Each topic is decoded by the columnar decoder (cdr.py, through the chunk index) where its checks hold,
     else (or with `columnar=False`) message by message by mcap-ros2-support; both give the same arrays."""
     require_file(path)
+    columnar = COLUMNAR if columnar is None else columnar
     gathered = [messages.TopicRows(spec, f"{path} {spec.topic}") for spec in specs]
     by_topic: dict[str, list[messages.TopicRows]] = {}
     for spec, rows in zip(specs, gathered, strict=True):
@@ -111,8 +117,10 @@ def read_topics(
     return [rows.stream(path) for rows in gathered]
 
 
-def read(spec: StreamSpec, path: Path, window_ns: tuple[int, int] | None = None) -> list[Stream]:
-    return read_topics([spec], path, window_ns)
+def read(
+    spec: StreamSpec, path: Path, window_ns: tuple[int, int] | None = None, columnar: bool | None = None
+) -> list[Stream]:
+    return read_topics([spec], path, window_ns, columnar)
 
 
 def first_sample(spec: StreamSpec, path: Path) -> tuple[float, float, float]:

@@ -20,6 +20,8 @@ from pipeline.sources import cdr, messages
 from pipeline.sources.stream import Stream, require_file
 
 log = logging.getLogger("flexid.ingest")
+# read_topics' default for `columnar` (pipeline/bench/ingest.py measures ingest with it off, as it ran before)
+COLUMNAR = True
 
 
 def storage_files(path: Path) -> list[Path]:
@@ -140,7 +142,10 @@ def _columnar(
 
 
 def read_topics(
-    specs: list[StreamSpec], path: Path, window_ns: tuple[int, int] | None = None, columnar: bool = True
+    specs: list[StreamSpec],
+    path: Path,
+    window_ns: tuple[int, int] | None = None,
+    columnar: bool | None = None,
 ) -> list[Stream]:
     """One stream per spec (the specs share `typestore`), every topic read in one pass, each message decoded
     once. `window_ns`: only the messages in [start, stop) ns, which rosbags finds through the bag's own index
@@ -150,6 +155,7 @@ def read_topics(
     rosbags' reader gives each message's bytes; a topic whose messages share one layout is decoded from
     them by the columnar decoder (cdr.py: ROS 1's encoding or ROS 2's CDR), else (or with
     `columnar=False`) message by message by rosbags' deserialiser: the same arrays either way."""
+    columnar = COLUMNAR if columnar is None else columnar
     reader = _open(path, specs[0].typestore)
     try:
         connections = _connections(reader, specs, path)
@@ -180,8 +186,10 @@ def read_topics(
     return [rows.stream(path) for rows in gathered]
 
 
-def read(spec: StreamSpec, path: Path, window_ns: tuple[int, int] | None = None) -> list[Stream]:
-    return read_topics([spec], path, window_ns)
+def read(
+    spec: StreamSpec, path: Path, window_ns: tuple[int, int] | None = None, columnar: bool | None = None
+) -> list[Stream]:
+    return read_topics([spec], path, window_ns, columnar)
 
 
 def first_sample(spec: StreamSpec, path: Path) -> tuple[float, float, float]:
