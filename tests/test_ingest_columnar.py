@@ -83,11 +83,16 @@ def _write_mcap(
     *,
     big_endian_at: int | None = None,
     frame_id_at: int | None = None,
+    frame_id: str = "base",
+    shift_at: int | None = None,
+    late_at: int | None = None,
     compression: str = "zstd",
     index: bool = True,
 ) -> Path:
     """A JointState topic of MESSAGES messages at 100 Hz written with mcap's writer (several chunks);
-    `order`: the names from message PERMUTED_FROM on; the other options each break one columnar check."""
+    `order`: the names from message PERMUTED_FROM on; the other options each break one columnar check:
+    a big-endian message, another frame_id, one position moved to `velocity` (the same payload length, other
+    sequence lengths), a message logged 50 ms before the one it follows."""
     from mcap.writer import CompressionType, IndexType, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -103,9 +108,11 @@ def _write_mcap(
         schema = writer.register_schema(JOINT_STATE, "ros2msg", rawlog._msgdefs()[JOINT_STATE].encode())
         channel = writer.register_channel("/joint_states", "cdr", schema)
         for i in range(MESSAGES):
-            message = _joint_state(store, i, _names_at(i, order), "base" if i == frame_id_at else "")
+            message = _joint_state(store, i, _names_at(i, order), frame_id if i == frame_id_at else "")
+            if i == shift_at:
+                message.velocity, message.position = message.position[2:], message.position[:2]
             data = bytes(store.serialize_cdr(message, JOINT_STATE, little_endian=i != big_endian_at))
-            ns = 1_700_000_000 * 10**9 + i * 10_000_000
+            ns = 1_700_000_000 * 10**9 + (i - 5 * (i == late_at)) * 10_000_000
             writer.add_message(channel, log_time=ns, data=data, publish_time=ns, sequence=i)
         writer.finish()
     return path
@@ -140,9 +147,13 @@ def test_simulated_rig_columnar_equals_general(smoke_logs):
         decoded, fallback = _columns(path, topics)
         assert fallback == {} and sorted(decoded) == topics
         _same(mcap_file.read_topics(specs, path), mcap_file.read_topics(specs, path, columnar=False))
-        # a window through the chunk index: the same messages as mcap's starting_at / ending_before
-        first = int(decoded[topics[0]].log_time_ns[0])
-        window = (first + 1_234_567_890, first + 2_345_678_901)
+        # a window through the chunk index: the same messages as mcap's starting_at / ending_before, its
+        # ends exactly on messages' log times (the first one in, the last one out)
+        log_ns = decoded[topics[0]].log_time_ns
+        window = (int(log_ns[100]), int(log_ns[400]))
+        first_topic = [s for s in specs if s.topic == topics[0]][:1]
+        inside = mcap_file.read_topics(first_topic, path, window)[0]
+        assert len(inside.time_s) == 300
         _same(
             mcap_file.read_topics(specs, path, window),
             mcap_file.read_topics(specs, path, window, columnar=False),
@@ -193,6 +204,8 @@ def test_real_ros2_string_topic_is_refused_by_both_paths():
         ({"big_endian_at": 0}, "not little-endian CDR"),
         ({"big_endian_at": 150}, "message 150 is not little-endian CDR"),
         ({"frame_id_at": 120}, "length changes at message 120"),
+        # a string one byte longer inside the CDR padding: the same payload length, a longer prefix
+        ({"frame_id_at": 120, "frame_id": "a"}, "length changes at message 120"),
         ({"index": False}, "no chunk index"),
         (
             {"order": ["joint2", "joint3", "joint1"]},
@@ -213,6 +226,52 @@ def test_each_failed_check_falls_back_to_the_same_streams(tmp_path, options, rea
         with pytest.raises(Exception, match=reason):
             decoded["/joint_states"].values("position")
     _same(mcap_file.read_topics(specs, path), mcap_file.read_topics(specs, path, columnar=False))
+
+
+def test_other_sequence_lengths_in_the_same_payload_length_are_refused_as_before(tmp_path):
+    # message 130 moves a position into `velocity`: its payload has the first message's length, but the
+    # positions are not where the first message's are; both paths refuse it (two positions for three names)
+    path = _write_mcap(tmp_path / "rig.mcap", shift_at=130)
+    _, fallback = _columns(path, ["/joint_states"])
+    assert "length changes at message 130" in fallback["/joint_states"]
+    for columnar in (True, False):
+        with pytest.raises(IngestError, match=r"rig.mcap /joint_states: message 130 .*not the same set"):
+            mcap_file.read_topics(_mcap_specs(), path, columnar=columnar)
+
+
+def _reverse_message_indexes(path: Path) -> None:
+    """Each MessageIndex record's entries in reverse order (still a valid index of the same messages)."""
+    from mcap.reader import make_reader
+
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as handle:
+        chunks = make_reader(handle).get_summary().chunk_indexes
+    for chunk in chunks:
+        for at in chunk.message_index_offsets.values():
+            length = int.from_bytes(data[at + 11 : at + 15], "little")
+            entries = np.frombuffer(bytes(data[at + 15 : at + 15 + length]), "<u8").reshape(-1, 2)
+            data[at + 15 : at + 15 + length] = entries[::-1].tobytes()
+    path.write_bytes(bytes(data))
+
+
+def test_messages_are_taken_in_the_files_order_not_the_indexs(tmp_path):
+    # a message index need not list a chunk's messages in the file's order (it may be by log time); a
+    # message logged before the one written before it must still come where the file has it, so that the
+    # log clock going backwards is seen
+    path = _write_mcap(tmp_path / "rig.mcap", late_at=77)
+    _reverse_message_indexes(path)
+    decoded, fallback = _columns(path, ["/joint_states"])
+    assert fallback == {}
+    assert np.flatnonzero(np.diff(decoded["/joint_states"].log_time_ns) < 0).tolist() == [76]
+    for columnar in (True, False):
+        with pytest.raises(IngestError, match="log time goes backwards at message 77"):
+            mcap_file.read_topics(_mcap_specs(), path, columnar=columnar)
+    plain = _write_mcap(tmp_path / "plain.mcap")
+    _reverse_message_indexes(plain)
+    _same(
+        mcap_file.read_topics(_mcap_specs(), plain),
+        mcap_file.read_topics(_mcap_specs(), plain, columnar=False),
+    )
 
 
 def test_a_bool_field_falls_back_to_the_general_decoder(tmp_path):

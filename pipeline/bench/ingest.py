@@ -37,16 +37,19 @@ RIG_FIELDS = (
 )
 
 
-def _interleaved(cases: dict[str, Callable[[], object]], repeat: int) -> tuple[dict[str, float], dict]:
+def _interleaved(
+    cases: dict[str, Callable[[], object]], repeat: int, clock: Callable[[], float] = time.thread_time
+) -> tuple[dict[str, float], dict]:
     """Median CPU seconds of each case over `repeat` rounds, the cases run in turn within each round (so a
-    change of the machine's load falls on all of them); and each case's last result."""
+    change of the machine's load falls on all of them); and each case's last result. `clock`: this thread's
+    CPU time (the decoders are single-threaded), or the process's where libraries start threads."""
     times: dict[str, list[float]] = {name: [] for name in cases}
     results: dict[str, object] = {}
     for _ in range(repeat):
         for name, case in cases.items():
-            started = time.process_time()
+            started = clock()
             results[name] = case()
-            times[name].append(time.process_time() - started)
+            times[name].append(clock() - started)
     return {name: float(np.median(t)) for name, t in times.items()}, results
 
 
@@ -245,8 +248,10 @@ def ingest_whole(params_path: Path, repeat: int) -> dict:
             "today (general decode, add_frame per frame)": run("today", True),
             "flexid": run("now", False),
         }
-        _interleaved(cases, 1)  # lerobot's, datasets' and pyarrow's imports and first calls, for both
-        cpu_s, _ = _interleaved(cases, repeat)
+        # lerobot's, datasets' and pyarrow's imports and first calls, for both; then the process's CPU time
+        # (pyarrow writes with threads of its own)
+        _interleaved(cases, 1, time.process_time)
+        cpu_s, _ = _interleaved(cases, repeat, time.process_time)
         same = _same_tree(root / "today", root / "now")
     today, now = cpu_s["today (general decode, add_frame per frame)"], cpu_s["flexid"]
     return {
