@@ -48,6 +48,9 @@ BENCH = Group(
                 ),
                 path("--params", config.PARAMS, "params whose ingest section is run whole", "params_path"),
                 value("--repeat", int, 5, "interleaved repeats (medians); ingest as a whole: half as many"),
+                value(
+                    "--long-mb", float, 0.0, "also decode a synthetic rig log of this size (60: the issue's)"
+                ),
             ),
         ),
         Command(

@@ -265,10 +265,8 @@ def ingest_whole(params_path: Path, repeat: int) -> dict:
     }
 
 
-def main(mcap: Path, bag: Path, params_path: Path, repeat: int = 5, out_dir: Path | str = BENCH_DIR) -> dict:
-    decode = mcap_decode(mcap, repeat)
-    print(f"flexid bench ingest: median CPU s of {repeat} interleaved repeats; ratio = case / columnar limit")
-    print(f"MCAP {mcap} ({decode['bytes'] / 1e6:.1f} MB, topics {', '.join(decode['topics'])})")
+def _print_decode(decode: dict) -> None:
+    print(f"MCAP {decode['file']} ({decode['bytes'] / 1e6:.1f} MB, topics {', '.join(decode['topics'])})")
     print(f"  {'case':<52}{'messages':>9}{'msgs/CPU-s':>12}{'ratio':>8}")
     for r in decode["rows"]:
         print(
@@ -278,6 +276,34 @@ def main(mcap: Path, bag: Path, params_path: Path, repeat: int = 5, out_dir: Pat
         f"  flexid / limit {decode['flexid_over_limit']:.2f} (target <= 2); flexid is "
         f"{decode['flexid_speedup_over_mcap_ros2_loop']:.1f}x the mcap-ros2 loop; checks {decode['checks']}"
     )
+
+
+def long_log_decode(size_mb: float, repeat: int) -> dict:
+    """The decode rows on a synthetic rig log of about `size_mb` (pipeline/bench/scale_ingest.py's writer:
+    the rig's four topics and rates, uncompressed 1 MiB chunks), written to a temporary folder."""
+    from pipeline.bench.scale_ingest import write_long_log
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "rig.mcap"
+        made = write_long_log(path, target_bytes=int(size_mb * 1e6))
+        decode = mcap_decode(path, repeat)
+    return {**decode, "file": f"synthetic {made['bytes'] / 1e6:.1f} MB log, {made['duration_s']:.0f} s"}
+
+
+def main(
+    mcap: Path,
+    bag: Path,
+    params_path: Path,
+    repeat: int = 5,
+    long_mb: float = 0.0,
+    out_dir: Path | str = BENCH_DIR,
+) -> dict:
+    decode = mcap_decode(mcap, repeat)
+    print(f"flexid bench ingest: median CPU s of {repeat} interleaved repeats; ratio = case / columnar limit")
+    _print_decode(decode)
+    long = long_log_decode(long_mb, max(1, repeat // 2)) if long_mb > 0 else None
+    if long is not None:
+        _print_decode(long)
     ros1 = ros1_rows(bag, "/arm_right_controller/state", "actual.positions", repeat, general=True)
     print(f"ROS 1 {bag}")
     for r in ros1:
@@ -290,6 +316,8 @@ def main(mcap: Path, bag: Path, params_path: Path, repeat: int = 5, out_dir: Pat
         print(f"  {name:<52}{s:>8.2f} s{whole['messages_per_cpu_s'][name]:>12,.0f} msgs/CPU-s")
     print(f"  speedup {whole['speedup']:.2f}x (target >= 1.8x); checks {whole['checks']}")
     results = {"repeat": repeat, "mcap_decode": decode, "ros1_decode": ros1, "ingest": whole}
+    if long is not None:
+        results["mcap_decode_long_log"] = long
     path = write_bench("ingest", results, out_dir)
     print(f"wrote {path}")
     return results
