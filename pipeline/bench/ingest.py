@@ -290,6 +290,45 @@ def long_log_decode(size_mb: float, repeat: int) -> dict:
     return {**decode, "file": f"synthetic {made['bytes'] / 1e6:.1f} MB log, {made['duration_s']:.0f} s"}
 
 
+def lerobot_write(params_path: Path, repeat: int) -> dict:
+    """The write alone (pipeline.lerobot_io.writer.write on the params' prepared episodes, held in memory):
+    lerobot fed frame by frame through add_frame against whole episodes, CPU s per episode, files compared."""
+    from pipeline.ingestion import items, spill
+    from pipeline.lerobot_io import writer
+    from pipeline.params import load_params
+
+    section = load_params(params_path).ingest
+    prepared = [items.prepare_item(section, item) for item in items.plan(section)]
+    features, flagged = spill.build_features([spill.summary_of(e) for e in prepared])
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+
+        def run(name: str, whole: bool) -> Callable[[], dict]:
+            def once() -> dict:
+                shutil.rmtree(root / name, ignore_errors=True)
+                episodes = spill.episodes_for_writer(prepared, flagged)
+                return writer.write(
+                    root / name, section.repo_id, section.fps, features, episodes, section.task,
+                    section.robot_type, {}, whole_episodes=whole,
+                )  # fmt: skip
+
+            return once
+
+        cases = {"add_frame per frame (before)": run("frames", False), "whole episodes": run("whole", True)}
+        _interleaved(cases, 1, time.process_time)
+        cpu_s, out = _interleaved(cases, repeat, time.process_time)
+        same = _same_tree(root / "frames", root / "whole")
+    episodes = out["whole episodes"]["episodes"]
+    return {
+        "episodes": episodes,
+        "frames": out["whole episodes"]["frames"],
+        "cpu_s": cpu_s,
+        "cpu_s_per_episode": {name: s / episodes for name, s in cpu_s.items()},
+        "speedup": cpu_s["add_frame per frame (before)"] / cpu_s["whole episodes"],
+        "checks": {"datasets_byte_identical": same},
+    }
+
+
 def main(
     mcap: Path,
     bag: Path,
@@ -315,7 +354,12 @@ def main(
     for name, s in whole["cpu_s"].items():
         print(f"  {name:<52}{s:>8.2f} s{whole['messages_per_cpu_s'][name]:>12,.0f} msgs/CPU-s")
     print(f"  speedup {whole['speedup']:.2f}x (target >= 1.8x); checks {whole['checks']}")
-    results = {"repeat": repeat, "mcap_decode": decode, "ros1_decode": ros1, "ingest": whole}
+    write = lerobot_write(params_path, max(1, repeat // 2))
+    print(f"lerobot write alone ({write['episodes']} episodes, {write['frames']} frames), CPU s per episode:")
+    for name, s in write["cpu_s_per_episode"].items():
+        print(f"  {name:<52}{s:>8.3f} s")
+    print(f"  speedup {write['speedup']:.2f}x; checks {write['checks']}")
+    results = {"repeat": repeat, "mcap_decode": decode, "ros1_decode": ros1, "ingest": whole, "write": write}
     if long is not None:
         results["mcap_decode_long_log"] = long
     path = write_bench("ingest", results, out_dir)

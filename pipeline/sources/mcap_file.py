@@ -53,7 +53,10 @@ def _columnar(
     handle, summary, by_topic: dict[str, list[messages.TopicRows]], path: Path, window_ns
 ) -> dict[str, str]:
     """Fill the rows of every topic the columnar decoder takes (cdr.py); returns the others, with why."""
-    decoded, fallback = cdr_mcap.read_columns(handle, summary, list(by_topic), path, window_ns)
+    try:
+        decoded, fallback = cdr_mcap.read_columns(handle, summary, list(by_topic), path, window_ns)
+    except Exception as error:  # whatever the fast path trips on, mcap's reader reads (or refuses) the file
+        decoded, fallback = {}, dict.fromkeys(by_topic, f"{type(error).__name__}: {error}")
     for topic, columns in decoded.items():
         try:
             blocks = []

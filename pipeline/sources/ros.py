@@ -132,9 +132,9 @@ def _columnar(
         for rows in rows_of_topic:
             values, names = columns.values(rows.spec.field)
             blocks.append((values, names, columns.header_time_s() if rows.spec.time == "header" else None))
-    except cdr.NotColumnarError as why:
+    except Exception as why:  # a failed check, or whatever else the fast path trips on: rosbags decodes it
         log.debug("%s %s: general decoder (%s)", path, topic, why)
-        return str(why)
+        return f"{type(why).__name__}: {why}"
     log_s = columns.log_time_ns.astype(np.float64) * 1e-9  # as log_ns * 1e-9 per message
     for rows, (values, names, stamps) in zip(rows_of_topic, blocks, strict=True):
         rows.add_columns(values, names, stamps, log_s)
