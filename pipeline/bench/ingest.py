@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import filecmp
+import gc
 import shutil
 import tempfile
 import time
@@ -47,6 +48,7 @@ def _interleaved(
     results: dict[str, object] = {}
     for _ in range(repeat):
         for name, case in cases.items():
+            gc.collect()  # the garbage of the case before (440k message objects) is not this case's cost
             started = clock()
             results[name] = case()
             times[name].append(clock() - started)
