@@ -87,7 +87,7 @@ def _write_mcap(
     shift_at: int | None = None,
     late_at: int | None = None,
     compression: str = "zstd",
-    index: bool = True,
+    index: str = "all",
 ) -> Path:
     """A JointState topic of MESSAGES messages at 100 Hz written with mcap's writer (several chunks);
     `order`: the names from message PERMUTED_FROM on; the other options each break one columnar check:
@@ -102,7 +102,7 @@ def _write_mcap(
             handle,
             chunk_size=4096,
             compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE,
-            index_types=IndexType.ALL if index else IndexType.NONE,
+            index_types={"all": IndexType.ALL, "none": IndexType.NONE, "chunks": IndexType.CHUNK}[index],
         )
         writer.start("ros2", "flexid test")
         schema = writer.register_schema(JOINT_STATE, "ros2msg", rawlog._msgdefs()[JOINT_STATE].encode())
@@ -206,7 +206,8 @@ def test_real_ros2_string_topic_is_refused_by_both_paths():
         ({"frame_id_at": 120}, "length changes at message 120"),
         # a string one byte longer inside the CDR padding: the same payload length, a longer prefix
         ({"frame_id_at": 120, "frame_id": "a"}, "length changes at message 120"),
-        ({"index": False}, "no chunk index"),
+        ({"index": "none"}, "no chunk index"),
+        ({"index": "chunks"}, "has no message index"),  # chunks indexed, their messages not
         (
             {"order": ["joint2", "joint3", "joint1"]},
             f"name differ from the first message's at message {PERMUTED_FROM}",
