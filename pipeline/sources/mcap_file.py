@@ -1,7 +1,11 @@
-"""Bare MCAP files of ROS 2 messages through mcap's reader with mcap-ros2-support's decoder (CRCs checked).
+"""Bare MCAP files of ROS 2 messages: columnar through the chunk index (cdr.py, cdr_mcap.py), else through
+mcap's reader with mcap-ros2-support's decoder (CRCs checked either way).
 
 A file whose chunks are indexed (every writer of mcap's libraries indexes them) is read by time window through
-that index; an unindexed one is read linearly by mcap, once per window.
+that index; an unindexed one is read linearly by mcap, once per window. A topic whose messages all share one
+layout is decoded column by column from the chunks' message indexes (measured on a 60 MB rig log: 21x the
+mcap-ros2 loop, reports/bench/ingest.json); any other topic, and any topic of a file the columnar reader
+does not expect, message by message by mcap-ros2: the same arrays, bit for bit.
 """
 
 from __future__ import annotations
