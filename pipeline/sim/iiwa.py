@@ -7,10 +7,20 @@ The URDF (`pipeline/assets/iiwa7_r800.urdf`) carries the published parameters an
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from importlib import resources
 
 import numpy as np
+
+try:
+    # the gufunc `np.linalg.solve` itself calls for a vector right-hand side (LAPACK dgesv): the public
+    # wrapper spends 7 of its 8 µs on checks and an errstate context the IK's damped, symmetric positive
+    # definite 3×3 never needs, and the gufunc's arithmetic is the wrapper's, so the bits are the same
+    # (tests/test_iiwa.py compares the two on a recorded trajectory)
+    from numpy.linalg._umath_linalg import solve1 as _solve3
+except ImportError:  # a numpy that moved it: the public call, slower, the same answer
+    _solve3 = np.linalg.solve
 
 N_JOINTS = 7
 URDF = "iiwa7_r800.urdf"
@@ -21,6 +31,8 @@ COULOMB_NM = np.array([1.0, 1.0, 0.6, 0.6, 0.4, 0.2, 0.2])
 # motor rotor inertia reflected through the harmonic drives (kg·m²), pinocchio's `armature`: it dominates the
 # wrist's tiny link inertia, and without it explicit 1 kHz integration of the wrist's friction diverges
 ARMATURE_KG_M2 = np.array([0.4, 0.4, 0.3, 0.3, 0.2, 0.1, 0.1])
+IK_DAMPING = 1e-4 * np.eye(3)  # damped least squares' λ·I, built once (the same matrix every call)
+IK_TOLERANCE_M = 1e-6
 
 
 def urdf_path() -> str:
@@ -82,11 +94,24 @@ class Iiwa:
         self.coulomb = COULOMB_NM * self.scale["friction"]
         self.tau_max = np.asarray(self.model.effortLimit, dtype=float)
         self.dt = dt_s
+        self.tau_min = -self.tau_max
         self.contact = contact
+        self._world_aligned = pin.LOCAL_WORLD_ALIGNED
         self.q = np.zeros(N_JOINTS)
         self.qd = np.zeros(N_JOINTS)
         self.force_world = np.zeros(3)
         self.contact_angle0: float | None = None
+
+    @property
+    def contact(self) -> Contact | None:
+        return self._contact
+
+    @contact.setter
+    def contact(self, contact: Contact | None) -> None:
+        # the surface's geometry as arrays once, not per physics step
+        self._contact = contact
+        self._normal = None if contact is None else np.asarray(contact.normal, dtype=float)
+        self._point_m = None if contact is None else np.asarray(contact.point_m, dtype=float)
 
     # --------------------------------------------------------------------------------------- kinematics
     def flange_pose(self, q: np.ndarray | None = None):
@@ -101,15 +126,26 @@ class Iiwa:
         q = self.q if q is None else q
         return pin.computeFrameJacobian(self.model, self.data, q, self.flange, pin.LOCAL_WORLD_ALIGNED)
 
+    def pose_and_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The flange's position (m, world) and its 6×7 Jacobian (LOCAL_WORLD_ALIGNED) at q in one pass:
+        pinocchio's frame Jacobian runs the forward kinematics and places the frame on its way, giving the
+        same position `flange_pose` computes (bit for bit: the same products in the same order; checked in
+        tests/test_iiwa.py), so a physics step or an IK iteration needs one kinematic pass, not two."""
+        jac = self.pin.computeFrameJacobian(self.model, self.data, q, self.flange, self._world_aligned)
+        return self.data.oMf[self.flange].translation, jac
+
     def inverse_kinematics(self, target_m: np.ndarray, q0: np.ndarray, iterations: int = 100) -> np.ndarray:
-        """Damped least squares on the flange position (orientation free), from q0."""
+        """Damped least squares on the flange position (orientation free), from q0: q += Jᵀ(JJᵀ + λI)⁻¹e
+        with λ = 1e-4 m², until |e| < 1 µm or `iterations` steps."""
         q = np.array(q0, dtype=float)
         for _ in range(iterations):
-            error = target_m - self.flange_pose(q).translation
-            if np.linalg.norm(error) < 1e-6:
+            position, jac = self.pose_and_jacobian(q)
+            error = target_m - position
+            # |e| as np.linalg.norm computes it for a real vector (sqrt of e·e), without its dispatch
+            if math.sqrt(error.dot(error)) < IK_TOLERANCE_M:
                 break
-            jac = self.jacobian(q)[:3]
-            q = q + jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(3), error)
+            jac = jac[:3]
+            q = q + jac.T @ _solve3(jac @ jac.T + IK_DAMPING, error)
         return q
 
     # ----------------------------------------------------------------------------------------- dynamics
@@ -121,16 +157,22 @@ class Iiwa:
 
     def contact_wrench(self) -> tuple[np.ndarray, np.ndarray]:
         """(force on the flange in the world, torque about the normal), both zero off the surface."""
+        position, jac = self.pose_and_jacobian(self.q)
+        wrench = self._contact_wrench(position, jac)
+        return (np.zeros(3), np.zeros(3)) if wrench is None else wrench
+
+    def _contact_wrench(self, position: np.ndarray, jac: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The wrench at the flange placed at `position` with Jacobian `jac` (at self.q); None off the
+        surface (and with no contact), so that a step adds nothing rather than Jᵀ·0."""
         contact = self.contact
         if contact is None:
-            return np.zeros(3), np.zeros(3)
-        pose = self.flange_pose()
-        normal = np.asarray(contact.normal)
-        depth = float(np.dot(np.asarray(contact.point_m) - pose.translation, normal))
+            return None
+        normal = self._normal
+        depth = float(np.dot(self._point_m - position, normal))
         if depth <= 0:
             self.contact_angle0 = None
-            return np.zeros(3), np.zeros(3)
-        velocity = self.jacobian()[:3] @ self.qd
+            return None
+        velocity = jac[:3] @ self.qd
         normal_speed = -float(np.dot(velocity, normal))
         magnitude = max(0.0, contact.stiffness_n_per_m * depth + contact.damping_ns_per_m * normal_speed)
         tangential = velocity + normal_speed * normal
@@ -144,14 +186,23 @@ class Iiwa:
         return force, torque
 
     def step(self, tau: np.ndarray) -> np.ndarray:
-        """Apply joint torques for one step; returns the torques actually applied (after the limits)."""
+        """Apply joint torques for one step; returns the torques actually applied (after the limits).
+
+        One kinematic pass gives the contact's position and the Jacobian that maps its wrench to joint
+        torques (the same q); off the surface the external torque Jᵀ·0 is left out, which changes no bit
+        of the sum (x + ±0 = x)."""
         pin = self.pin
-        applied = np.clip(tau, -self.tau_max, self.tau_max)
-        force, torque = self.contact_wrench()
-        self.force_world = force
-        jac = self.jacobian()
-        external = jac[:3].T @ force + jac[3:].T @ torque
-        qdd = pin.aba(self.model, self.data, self.q, self.qd, applied - self.friction(self.qd) + external)
+        applied = np.minimum(np.maximum(tau, self.tau_min), self.tau_max)  # np.clip's definition
+        position, jac = self.pose_and_jacobian(self.q)
+        wrench = self._contact_wrench(position, jac)
+        generalized = applied - self.friction(self.qd)
+        if wrench is None:
+            self.force_world = np.zeros(3)
+        else:
+            force, torque = wrench
+            self.force_world = force
+            generalized = generalized + (jac[:3].T @ force + jac[3:].T @ torque)
+        qdd = pin.aba(self.model, self.data, self.q, self.qd, generalized)
         self.qd = self.qd + self.dt * qdd
         self.q = pin.integrate(self.model, self.q, self.qd * self.dt)
         return applied

@@ -20,6 +20,7 @@ from the zero-delay loop's phase margin, `operator_gain`), for which the loop de
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -203,6 +204,7 @@ class Operator:
         bandwidth_rad_s: float | None = None,
     ):
         self.robot, self.contact = robot, contact
+        self.normal = np.asarray(contact.normal, dtype=float)
         self.path, self.turn = task_path(task, duration_s, CONTROL_HZ, start_position(task))
         self.q = robot.inverse_kinematics(self.path[0], Q_HOME, iterations=300)
         self.history = [self.q.copy(), self.q.copy(), self.q.copy()]
@@ -220,15 +222,12 @@ class Operator:
 
     def command(self, k: int, perceived_force: np.ndarray, in_contact_phase: bool) -> np.ndarray:
         k = min(k, len(self.path) - 1)
-        normal = np.asarray(self.contact.normal)
+        normal = self.normal
         if in_contact_phase:
             # the surface pushes the flange along its normal: that component is the pressing force
             error = DESIRED_FORCE_N - float(np.dot(perceived_force, normal))
-            self.integral_m = float(
-                np.clip(
-                    self.integral_m + self.gain_m_per_ns * error / CONTROL_HZ, -DEPTH_LIMIT_M, DEPTH_LIMIT_M
-                )
-            )
+            wanted = self.integral_m + self.gain_m_per_ns * error / CONTROL_HZ
+            self.integral_m = min(max(wanted, -DEPTH_LIMIT_M), DEPTH_LIMIT_M)  # np.clip on a float
             if self.smoothing is None:
                 self.depth_m = self.integral_m
             else:
@@ -244,7 +243,7 @@ class Operator:
         qdd = (h[2] - 2 * h[1] + h[0]) / dt**2
         if k > 0:
             qd[6] += (self.turn[k] - self.turn[k - 1]) / dt
-        return np.concatenate([q_cmd, qd, np.clip(qdd, -50, 50)])
+        return np.concatenate([q_cmd, qd, np.minimum(np.maximum(qdd, -50.0), 50.0)])  # np.clip's definition
 
     def plan(self) -> np.ndarray:
         """Joint targets of the path without force feedback (the nominal trajectory for the joint error)."""
@@ -285,7 +284,9 @@ class SafetyGate:
 def shift_command(command: np.ndarray, shift_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The command (q, q̇, q̈) moved forward by shift_s along its own second-order Taylor expansion: where the
     operator's target is now if the packet is shift_s old (the seed's delay-shifted desired trajectory)."""
-    q, qd, qdd = np.split(np.asarray(command, dtype=float), 3)
+    command = np.asarray(command, dtype=float)
+    n = len(command) // 3
+    q, qd, qdd = command[:n], command[n : 2 * n], command[2 * n :]  # np.split's views, without its dispatch
     if shift_s == 0.0:
         return q, qd, qdd
     return q + qd * shift_s + 0.5 * qdd * shift_s**2, qd + qdd * shift_s, qdd
@@ -332,6 +333,18 @@ class Teleop:
             lost_forward,
             lost_backward,
             self.steps + 1,
+        )
+        # the station's columns as Python lists once: a tick's view is then six list reads, the same values
+        # `StationTick.from_log` takes from the arrays (float64 → float, bool, int64 → int)
+        observed = self.station.observed()
+        self._station_rows = list(
+            zip(
+                *(
+                    observed[f].tolist()
+                    for f in ("rtt_s", "new", "age_s", "fwd_apparent_s", "bwd_apparent_s", "echo_seq")
+                ),
+                strict=True,
+            )
         )
         self.estimator = estimator
         if estimator is not None:
@@ -396,14 +409,14 @@ class Teleop:
         return round(self.config.duration_s * CONTROL_HZ)
 
     def desired_force(self) -> np.ndarray:
-        normal = np.asarray(self.robot.contact.normal)
+        normal = self.operator.normal  # the robot's surface (the operator is told the same one)
         return DESIRED_FORCE_N * normal if self.time_s > 0.6 else np.zeros(3)  # force on the flange
 
     def _observe_link(self) -> None:
         """The station's view after this tick's replies: the newest round-trip sample, the echoed command's
         age, and the estimator's round trip (all station-computable; `pipeline.delay.link`)."""
-        k = min(self.k, len(self.station) - 1)
-        tick = baselines.StationTick.from_log(self.station.observed(), k)
+        rows = self._station_rows
+        tick = baselines.StationTick(*rows[min(self.k, len(rows) - 1)])
         self.station_tick = tick
         if not np.isnan(tick.rtt_s):
             self.observed_delay = tick.rtt_s
@@ -426,10 +439,10 @@ class Teleop:
         limit; shift_s: move the newest command forward by this much (a delay estimate), 0 for none;
         robot_torque_nm: a robot-side controller's torque (a force loop), also within the gate's limit."""
         correction = np.asarray(correction_nm, dtype=float)
-        if np.any(np.abs(correction) > SAFETY_GATE_NM + 1e-12):
+        if np.abs(correction).max() > SAFETY_GATE_NM + 1e-12:
             raise ValueError(f"correction {correction} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate")
         if robot_torque_nm is not None:
-            if np.any(np.abs(robot_torque_nm) > SAFETY_GATE_NM + 1e-12):
+            if np.abs(robot_torque_nm).max() > SAFETY_GATE_NM + 1e-12:
                 raise ValueError(
                     f"robot-side torque {robot_torque_nm} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate"
                 )
@@ -454,7 +467,7 @@ class Teleop:
             tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd) + added
             self.applied = robot.step(tau)
             self.energy_nm2s += dt_physics * float(self.applied @ self.applied)
-            self.saturated = self.saturated or bool(np.any(self.applied != tau))
+            self.saturated = self.saturated or bool((self.applied != tau).any())
         self.to_operator.send(t, robot.force_world.copy())
         back = self.to_operator.receive(t)
         if back is not None:
@@ -470,24 +483,27 @@ class Teleop:
         self.last_correction = correction
         self.k += 1
         q_des = self.nominal_q[min(self.k, len(self.nominal_q) - 1)]
-        force_error = robot.force_world - self.desired_force()
-        render_error = self.perceived_force - robot.force_world  # f̂ − f: the seed's E_f
+        force = robot.force_world
+        force_error = force - self.desired_force()
+        render_error = self.perceived_force - force  # f̂ − f: the seed's E_f
+        joint_error = robot.q - q_des
         c = self.config
         cost = (
             c.force_weight * float(render_error @ render_error)
-            + c.joint_weight * float(np.sum((robot.q - q_des) ** 2))
+            + c.joint_weight * float(np.sum(joint_error**2))
             + c.torque_weight * float(correction @ correction)
         )
+        # the norms as np.linalg.norm computes a real vector's (sqrt of x·x), without its dispatch
         return {
             "cost": cost,
-            "render_error_n": float(np.linalg.norm(render_error)),
-            "force_error_n": float(np.linalg.norm(force_error)),
-            "joint_error_rad": float(np.linalg.norm(robot.q - q_des)),
+            "render_error_n": math.sqrt(render_error.dot(render_error)),
+            "force_error_n": math.sqrt(force_error.dot(force_error)),
+            "joint_error_rad": math.sqrt(joint_error.dot(joint_error)),
             "true_delay_s": self.to_robot.delay_at(t),
             "unstable": bool(
-                np.any(~np.isfinite(robot.q))
-                or np.any(np.abs(robot.qd) > 10.0)
-                or np.linalg.norm(robot.force_world) > 500.0
+                not np.isfinite(robot.q).all()
+                or np.abs(robot.qd).max() > 10.0
+                or math.sqrt(force.dot(force)) > 500.0
             ),
         }
 
