@@ -252,7 +252,8 @@ class FinetuneEnv(gym.Env):
         k = w.k
         info = w.step(correction, shift_s, robot_torque)
         self.round_trips_s.append(w.observed_delay)
-        self.rendered_n.append(float(np.dot(w.perceived_force, w.robot.contact.normal)))
+        normal = w.operator.normal  # the surface's normal as an array (the robot's contact)
+        self.rendered_n.append(float(np.dot(w.perceived_force, normal)))
         if w.estimator is not None:
             self.estimate_s = max(0.0, w.delay_estimate_s)  # for the next period
         if self.first_event_s is None and (info["unstable"] or w.saturated):
@@ -262,7 +263,7 @@ class FinetuneEnv(gym.Env):
             back = min(k + round(forward * teleop.CONTROL_HZ), len(w.backward_delay) - 1)
             for key in ("render_error_n", "force_error_n", "joint_error_rad"):
                 self.trace[key].append(info[key])
-            self.trace["pressing_force_n"].append(float(np.dot(w.robot.force_world, w.robot.contact.normal)))
+            self.trace["pressing_force_n"].append(float(np.dot(w.robot.force_world, normal)))
             self.trace["estimate_s"].append(self.estimate_s)
             self.trace["true_delay_s"].append(forward + float(w.backward_delay[back]))  # round trip, ±2 ms
         return info

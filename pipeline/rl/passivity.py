@@ -103,7 +103,7 @@ class TimeDomainPassivity:
         sent: the command sent this tick (its velocity is the operator's); force_n: the force to render;
         feedback_tick: the send tick of the reply held (−1 before the first; it carries E_in^S as of then)."""
         received = self._received(self.slave_in_j, feedback_tick)
-        q, qd, _ = np.split(np.asarray(sent, dtype=float), 3)
+        q, qd, _ = teleop.shift_command(sent, 0.0)  # the command's parts
         velocity = self._penetration_velocity(q, qd)
         pressing = float(self.normal @ force_n)
         rendered = np.asarray(force_n, dtype=float).copy()

@@ -56,9 +56,10 @@ class SmithPredictor:
         return round(self.round_trip_s * teleop.CONTROL_HZ)
 
     def perceive(self, sent: np.ndarray, feedback_force: np.ndarray) -> np.ndarray:
-        q_cmd, qd_cmd, qdd_cmd = np.split(np.asarray(sent, dtype=float), 3)
+        q_cmd, qd_cmd, qdd_cmd = teleop.shift_command(sent, 0.0)  # the command's three parts
+        feedforward = self.world.feedforward(q_cmd, qd_cmd, qdd_cmd)  # shared by the period's physics steps
         for _ in range(teleop.PHYSICS_HZ // teleop.CONTROL_HZ):
-            self.model.step(self.world.control_torque(self.model, q_cmd, qd_cmd, qdd_cmd))
+            self.model.step(self.world.control_torque(self.model, q_cmd, qd_cmd, qdd_cmd, feedforward))
         self.forces.append(self.model.force_world.copy())
         now = len(self.forces) - 1
         lag = self._lag_ticks(now)

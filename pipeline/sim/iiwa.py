@@ -97,6 +97,9 @@ class Iiwa:
         self.tau_min = -self.tau_max
         self.contact = contact
         self._world_aligned = pin.LOCAL_WORLD_ALIGNED
+        # every joint revolute (as many coordinates as velocities): pinocchio's integrate is then q + v, the
+        # same sum (checked bit for bit in tests/test_iiwa.py), without the call
+        self._vector_configuration = self.model.nq == self.model.nv
         self.q = np.zeros(N_JOINTS)
         self.qd = np.zeros(N_JOINTS)
         self.force_world = np.zeros(3)
@@ -130,7 +133,9 @@ class Iiwa:
         """The flange's position (m, world) and its 6×7 Jacobian (LOCAL_WORLD_ALIGNED) at q in one pass:
         pinocchio's frame Jacobian runs the forward kinematics and places the frame on its way, giving the
         same position `flange_pose` computes (bit for bit: the same products in the same order; checked in
-        tests/test_iiwa.py), so a physics step or an IK iteration needs one kinematic pass, not two."""
+        tests/test_iiwa.py), so a physics step or an IK iteration needs one kinematic pass, not two. The
+        position is pinocchio's own vector (as `flange_pose` returns its placement): valid until the next
+        kinematic call on this robot's data."""
         jac = self.pin.computeFrameJacobian(self.model, self.data, q, self.flange, self._world_aligned)
         return self.data.oMf[self.flange].translation, jac
 
@@ -189,8 +194,8 @@ class Iiwa:
         """Apply joint torques for one step; returns the torques actually applied (after the limits).
 
         One kinematic pass gives the contact's position and the Jacobian that maps its wrench to joint
-        torques (the same q); off the surface the external torque Jᵀ·0 is left out, which changes no bit
-        of the sum (x + ±0 = x)."""
+        torques (the same q); a zero wrench (off the surface) or a zero torque (a surface without torsion)
+        is left out rather than added as Jᵀ·0, which changes no bit of the sum (x + ±0 = x)."""
         pin = self.pin
         applied = np.minimum(np.maximum(tau, self.tau_min), self.tau_max)  # np.clip's definition
         position, jac = self.pose_and_jacobian(self.q)
@@ -201,10 +206,16 @@ class Iiwa:
         else:
             force, torque = wrench
             self.force_world = force
-            generalized = generalized + (jac[:3].T @ force + jac[3:].T @ torque)
+            external = jac[:3].T @ force
+            if self._contact.torsion_nm_per_rad > 0:  # else the torque is 0 and Jᵀ·0 adds no bit
+                external = external + jac[3:].T @ torque
+            generalized = generalized + external
         qdd = pin.aba(self.model, self.data, self.q, self.qd, generalized)
         self.qd = self.qd + self.dt * qdd
-        self.q = pin.integrate(self.model, self.q, self.qd * self.dt)
+        step_rad = self.qd * self.dt
+        self.q = (
+            self.q + step_rad if self._vector_configuration else pin.integrate(self.model, self.q, step_rad)
+        )
         return applied
 
     def mass_matrix(self, q: np.ndarray | None = None) -> np.ndarray:

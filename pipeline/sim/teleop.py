@@ -426,11 +426,23 @@ class Teleop:
             self.delay_estimate_s = float(estimate)
 
     def control_torque(
-        self, robot: iiwa.Iiwa, q_cmd: np.ndarray, qd_cmd: np.ndarray, qdd_cmd: np.ndarray
+        self,
+        robot: iiwa.Iiwa,
+        q_cmd: np.ndarray,
+        qd_cmd: np.ndarray,
+        qdd_cmd: np.ndarray,
+        feedforward_nm: np.ndarray | None = None,
     ) -> np.ndarray:
-        """The robot's controller: rnea feedforward of the nominal model on the target, plus PD."""
-        feedforward = self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
-        return feedforward + self.kp * (q_cmd - robot.q) + self.kd * (qd_cmd - robot.qd)
+        """The robot's controller: rnea feedforward of the nominal model on the target, plus PD.
+        feedforward_nm: that rnea term when the caller has it already: it depends on the command alone, so
+        the physics steps of one control period share it (`feedforward`)."""
+        if feedforward_nm is None:
+            feedforward_nm = self.feedforward(q_cmd, qd_cmd, qdd_cmd)
+        return feedforward_nm + self.kp * (q_cmd - robot.q) + self.kd * (qd_cmd - robot.qd)
+
+    def feedforward(self, q_cmd: np.ndarray, qd_cmd: np.ndarray, qdd_cmd: np.ndarray) -> np.ndarray:
+        """The nominal model's inverse dynamics (rnea) on the target: the controller's feedforward torque."""
+        return self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
 
     def step(
         self, correction_nm: np.ndarray, shift_s: float = 0.0, robot_torque_nm: np.ndarray | None = None
@@ -449,7 +461,7 @@ class Teleop:
             added = correction + robot_torque_nm
         else:
             added = correction
-        t = self.time_s
+        t = self.k / CONTROL_HZ  # self.time_s
         sent = self.operator.command(self.k, self.perceived_force, t > 0.6)
         self.sent = sent
         self.to_robot.send(t, sent)
@@ -463,8 +475,9 @@ class Teleop:
         self.target = q_cmd
         robot = self.robot
         dt_physics = 1.0 / PHYSICS_HZ
+        feedforward = self.feedforward(q_cmd, qd_cmd, qdd_cmd)  # the command's: the same every physics step
         for _ in range(PHYSICS_HZ // CONTROL_HZ):
-            tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd) + added
+            tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd, feedforward) + added
             self.applied = robot.step(tau)
             self.energy_nm2s += dt_physics * float(self.applied @ self.applied)
             self.saturated = self.saturated or bool((self.applied != tau).any())
@@ -490,7 +503,7 @@ class Teleop:
         c = self.config
         cost = (
             c.force_weight * float(render_error @ render_error)
-            + c.joint_weight * float(np.sum(joint_error**2))
+            + c.joint_weight * float((joint_error**2).sum())  # np.sum's reduction, without its dispatch
             + c.torque_weight * float(correction @ correction)
         )
         # the norms as np.linalg.norm computes a real vector's (sqrt of x·x), without its dispatch
