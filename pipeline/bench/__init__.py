@@ -78,10 +78,16 @@ BENCH = Group(
         ),
         Command(
             "teleop",
-            "environment steps/s beside bare pinocchio aba calls/s, and delay GRU inference time per step",
-            "Times bare pinocchio aba, the teleoperation environment, and the delay GRU, side by side.",
+            "a control period of teleop-sim's world and of finetune trials in bare pinocchio aba calls' worth",
+            "Times bare pinocchio aba and, interleaved with it, one control period of teleop-sim's world and "
+            "of finetune trials (no compensation, the Smith predictor, flexid with the delay estimator), the "
+            "operator's IK against its textbook form (answers checked equal) and the delay GRU per tick; "
+            "prints each period as aba calls' worth and writes reports/bench/teleop.json with the load.",
             "pipeline.bench.teleop:main",
-            (value("--steps", int, 2000, "environment steps (2 ms each)"),),
+            (
+                value("--steps", int, 2000, "control periods per case and repeat (2 ms each)"),
+                value("--repeat", int, 5, "interleaved repeats (medians reported)"),
+            ),
         ),
         Command(
             "export",

@@ -1,11 +1,30 @@
-"""`flexid bench teleop`: environment steps/s beside bare pinocchio aba calls/s (the ratio is the
-environment's overhead), and the delay estimator's cost per control tick beside the 2 ms control period
-(the GRU online, with its base baseline, as a controller would call it), measured in one run and written
-to reports/bench/teleop.json with the machine."""
+"""`flexid bench teleop`: one control period of the teleoperation environment, as teleop-sim's episodes and
+the finetune stage's trials take it, in bare pinocchio `aba` calls' worth measured in the same run; the
+operator's IK beside its textbook form (answers checked equal); and the delay estimator's cost per control
+tick beside the 2 ms control period. Written to reports/bench/teleop.json with the machine and its load.
+
+Why `aba` is the unit: it is the one library call a physics step cannot do without (pinocchio's articulated
+body algorithm, about 2.4 µs here), so "a period costs N aba calls" says how far the environment's Python is
+from the library it stands on, and the ratio survives a loaded machine better than a time does: every repeat
+times aba and each case back to back in CPU time, and the medians of the per-repeat ratios are reported.
+
+The cases (the contour task under the variable regime, the randomised robot, zero corrections):
+- ``teleop_sim``: `Teleop` under teleop-sim's recording operator, no estimator: 2 physics steps a period;
+- ``trial_no_comp``: a finetune trial's `FinetuneEnv` (the benchmark operator) without compensation:
+  the same world, 2 physics steps;
+- ``trial_smith_echo``: the echo-aligned Smith predictor, which runs its own robot model beside the world:
+  4 physics steps a period;
+- ``trial_flexid``: the learned residual over the Smith predictor (the finetune stage's incumbent base)
+  with the delay estimator running every tick (models/delay_rnn's GRU if given, else the newest sample);
+  the policy's forward pass is the trainer's, once a decision, and not timed here.
+Each case's reset (the operator's IK over the whole path, `Operator.plan`) is timed on its own.
+"""
 
 from __future__ import annotations
 
+import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +33,131 @@ import torch
 from pipeline.bench.record import BENCH_DIR, write_bench
 from pipeline.delay import baselines, episodes, network
 from pipeline.nn import delay_rnn
+from pipeline.rl import env as finetune_env
+from pipeline.rl.estimator import LastObserved, OnlineEstimator, load_delay_estimator
 from pipeline.sim import iiwa, teleop
+
+TARGET_ABA_CALLS_PER_PERIOD = 40.0  # issue 26: the environment's step at most 40 bare aba calls' worth
+ABA_CALLS = 20_000  # per repeat: ~50 ms, long enough for CPU time's resolution
+TASK, REGIME = "contour", "variable"  # contact and motion: the task that exercises every term of a step
+
+
+def _textbook_inverse_kinematics(robot: iiwa.Iiwa, target_m, q0, iterations: int) -> np.ndarray:
+    """The IK iteration as written before issue 26 (the naive method): forward kinematics and the Jacobian
+    as two pinocchio calls, np.linalg.norm, np.linalg.solve and np.eye on every iteration."""
+    q = np.array(q0, dtype=float)
+    for _ in range(iterations):
+        error = target_m - robot.flange_pose(q).translation
+        if np.linalg.norm(error) < iiwa.IK_TOLERANCE_M:
+            break
+        jac = robot.jacobian(q)[:3]
+        q = q + jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(3), error)
+    return q
+
+
+def _cpu_seconds(work: Callable[[], object]) -> float:
+    start = time.process_time()
+    work()
+    return time.process_time() - start
+
+
+class _Case:
+    """One environment as its user builds and steps it: `reset` builds a fresh episode (its own seed),
+    `run` steps it to its end with zero corrections (teleop-sim's loop, or FinetuneEnv.step per decision)."""
+
+    def __init__(self, name: str, estimator: OnlineEstimator | None, physics_steps: int, duration_s: float):
+        self.name, self.estimator, self.physics_steps = name, estimator, physics_steps
+        self.duration_s = duration_s
+        self.seed = 0
+
+    def reset(self) -> None:
+        self.seed += 1
+        if self.name == "teleop_sim":
+            config = teleop.TeleopConfig(task=TASK, regime=REGIME, duration_s=self.duration_s)
+            self.world = teleop.Teleop(config, np.random.default_rng([26, self.seed]))
+            return
+        config = teleop.TeleopConfig(
+            task=TASK, regime=REGIME, duration_s=self.duration_s, operator=teleop.OperatorSettings()
+        )
+        controller = self.name.removeprefix("trial_")
+        self.env = finetune_env.FinetuneEnv(config, self.estimator, controller=controller, base="smith")
+        self.env.reset(seed=self.seed)
+        self.world = self.env.world
+
+    def run(self) -> None:
+        if self.name == "teleop_sim":
+            zero = np.zeros(iiwa.N_JOINTS)
+            for _ in range(self.world.steps):
+                self.world.step(zero)
+            return
+        hold = np.full(iiwa.N_JOINTS, self.env.zero_action)
+        done = False
+        while not done:
+            _, _, terminated, truncated, _ = self.env.step(hold)
+            done = terminated or truncated
+
+
+def _environment(periods: int, repeats: int, estimator: OnlineEstimator, robot: iiwa.Iiwa) -> dict:
+    pin, model, data = robot.pin, robot.model, robot.data
+    rng = np.random.default_rng(0)
+    q, qd, tau = rng.uniform(-1, 1, 7), rng.uniform(-1, 1, 7), rng.uniform(-5, 5, 7)
+
+    def aba_block() -> None:
+        for _ in range(ABA_CALLS):
+            pin.aba(model, data, q, qd, tau)
+
+    duration_s = periods / teleop.CONTROL_HZ
+    cases = [
+        _Case("teleop_sim", None, 2, duration_s),
+        _Case("trial_no_comp", estimator, 2, duration_s),
+        _Case("trial_smith_echo", estimator, 4, duration_s),
+        _Case("trial_flexid", estimator, 4, duration_s),
+    ]
+    aba_s, per_period, per_reset = [], {c.name: [] for c in cases}, {c.name: [] for c in cases}
+    for _ in range(repeats):
+        aba_s.append(_cpu_seconds(aba_block) / ABA_CALLS)
+        for case in cases:
+            per_reset[case.name].append(_cpu_seconds(case.reset) / aba_s[-1])
+            seconds = _cpu_seconds(case.run)
+            per_period[case.name].append(seconds / case.world.k / aba_s[-1])
+    aba = float(np.median(aba_s))
+    results = {}
+    for case in cases:
+        calls = float(np.median(per_period[case.name]))
+        results[case.name] = {
+            "aba_calls_per_period": calls,
+            "us_per_period": calls * aba * 1e6,
+            "physics_steps_per_period": case.physics_steps,
+            "aba_calls_per_physics_step": calls / case.physics_steps,
+            "reset_ms": float(np.median(per_reset[case.name])) * aba * 1e3,
+            "within_target": calls <= TARGET_ABA_CALLS_PER_PERIOD,
+        }
+    return {"aba_us": aba * 1e6, "aba_calls_per_s": 1.0 / aba, "cases": results}
+
+
+def _ik(robot: iiwa.Iiwa, repeats: int) -> dict:
+    """The operator's IK (4 iterations, warm-started, along the contour) against the textbook iteration:
+    the same joint angles, bit for bit, and the time ratio."""
+    path, _ = teleop.task_path(TASK, 2.0, teleop.CONTROL_HZ, teleop.start_position(TASK))
+    targets = path + np.random.default_rng(3).normal(0, 0.005, path.shape)  # the force loop's depth moves it
+    start_q = robot.inverse_kinematics(path[0], teleop.Q_HOME, iterations=300)
+
+    def run(solve) -> np.ndarray:
+        q, rows = start_q, []
+        for target in targets:
+            q = solve(target, q)
+            rows.append(q)
+        return np.array(rows)
+
+    def fast(target, q):
+        return robot.inverse_kinematics(target, q, iterations=4)
+
+    def slow(target, q):
+        return _textbook_inverse_kinematics(robot, target, q, 4)
+
+    equal = bool(np.array_equal(run(fast), run(slow)))
+    ratios = [_cpu_seconds(lambda: run(slow)) / _cpu_seconds(lambda: run(fast)) for _ in range(repeats)]
+    return {"targets": len(targets), "textbook_over_flexid": float(np.median(ratios)), "equal": equal}
 
 
 def _estimator_ticks(model_dir: Path | None, hidden: int, ticks: int) -> dict:
@@ -35,7 +178,6 @@ def _estimator_ticks(model_dir: Path | None, hidden: int, ticks: int) -> dict:
         torch.manual_seed(0)
         model = delay_rnn.DelayGRU(hidden).double().eval()
         base = baselines.AgeAware(period)
-    torch.set_num_threads(1)
     results, worst = {}, {}
     for label, estimator in (
         ("base_only", base),
@@ -59,55 +201,64 @@ def _estimator_ticks(model_dir: Path | None, hidden: int, ticks: int) -> dict:
 
 
 def main(
-    steps: int = 2000, model_dir: Path | None = Path("models/delay_rnn"), out_dir: Path = BENCH_DIR
+    steps: int = 2000,
+    model_dir: Path | None = Path("models/delay_rnn"),
+    out_dir: Path = BENCH_DIR,
+    repeat: int = 5,
 ) -> dict:
+    """steps: control periods per case and repeat (one episode of steps × 2 ms); repeat: interleaved
+    repeats (medians reported)."""
+    torch.set_num_threads(1)
+    load_before = os.getloadavg()
+    have_model = model_dir is not None and (model_dir / "model.safetensors").is_file()
+    estimator = load_delay_estimator(model_dir) if have_model else LastObserved()
     robot = iiwa.Iiwa()
-    pin, model, data = robot.pin, robot.model, robot.data
-    rng = np.random.default_rng(0)
-    q, qd, tau = rng.uniform(-1, 1, 7), rng.uniform(-1, 1, 7), rng.uniform(-5, 5, 7)
-    start = time.perf_counter()
-    for _ in range(steps * 10):
-        pin.aba(model, data, q, qd, tau)
-    aba_per_s = steps * 10 / (time.perf_counter() - start)
-
-    env = teleop.TeleopEnv(
-        teleop.TeleopConfig(task="contour", regime="variable", duration_s=steps / teleop.CONTROL_HZ + 1)
-    )
-    env.reset(seed=0)
-    action = np.full(7, 2)
-    start = time.perf_counter()
-    for _ in range(steps):
-        env.step(action)
-    env_per_s = steps / (time.perf_counter() - start)
-    physics_per_env_step = teleop.PHYSICS_HZ // teleop.CONTROL_HZ
-
+    environment = _environment(steps, repeat, estimator, robot)
+    ik = _ik(robot, repeat)
     est = _estimator_ticks(model_dir, 16, steps)
     budget_ms = 1e3 / teleop.CONTROL_HZ
     gru_ms = est["ms_per_tick"]["gru_with_base"]
+    world = environment["cases"]["teleop_sim"]
     results = {
-        "aba_calls_per_s": aba_per_s,
-        "env_steps_per_s": env_per_s,
-        "env_physics_steps_per_s": env_per_s * physics_per_env_step,
-        "aba_calls_per_env_physics_step": aba_per_s / (env_per_s * physics_per_env_step),
-        "realtime_factor": env_per_s / teleop.CONTROL_HZ,
+        "aba_calls_per_s": environment["aba_calls_per_s"],
+        "env_steps_per_s": 1e6 / world["us_per_period"],  # teleop-sim's control periods per CPU second
+        "realtime_factor": 1e6 / world["us_per_period"] / teleop.CONTROL_HZ,
+        "target_aba_calls_per_period": TARGET_ABA_CALLS_PER_PERIOD,
+        "environment": environment,
+        "estimator_in_trial_flexid": str(model_dir) if have_model else "LastObserved (no delay model)",
+        "ik": ik,
         "control_period_ms": budget_ms,
         "delay_estimator": est,
         "gru_ms_per_tick_over_control_period": gru_ms / budget_ms,
         "gru_p99_ms_over_control_period": est["p99_ms_per_tick"]["gru_with_base"] / budget_ms,
         "gru_step_every_ticks": delay_rnn.STEP_TICKS,
+        "periods_per_case": steps,
+        "repeats": repeat,
+        "load_average_1min": {"before": load_before[0], "after": os.getloadavg()[0]},
     }
     path = write_bench("teleop", results, out_dir)
-    print("flexid bench teleop")
-    print(f"  bare pinocchio aba:            {aba_per_s:>12,.0f} calls/s")
+    print("flexid bench teleop (CPU time; medians of interleaved repeats)")
     print(
-        f"  environment (contour, 2 ms):   {env_per_s:>12,.0f} steps/s  = {env_per_s * physics_per_env_step:,.0f} "
-        f"physics steps/s; overhead per physics step = {results['aba_calls_per_env_physics_step']:.1f} aba calls"
+        f"  bare pinocchio aba:  {environment['aba_us']:.2f} µs = {environment['aba_calls_per_s']:,.0f} aba calls/s"
     )
-    print(f"  real-time factor:              {results['realtime_factor']:>12.2f}")
+    print(
+        f"  one control period (2 ms) of the {TASK} task, in aba calls' worth (target ≤ {TARGET_ABA_CALLS_PER_PERIOD:g}):"
+    )
+    for name, case in environment["cases"].items():
+        print(
+            f"    {name:<18} {case['aba_calls_per_period']:6.1f} aba calls ({case['us_per_period']:6.1f} µs, "
+            f"{case['physics_steps_per_period']} physics steps: {case['aba_calls_per_physics_step']:.1f} each); "
+            f"reset {case['reset_ms']:.0f} ms"
+        )
+    print(
+        f"  operator IK, {ik['targets']} warm-started targets: the textbook iteration takes "
+        f"{ik['textbook_over_flexid']:.2f}× flexid's; same joint angles bit for bit: {ik['equal']}"
+    )
     print(
         f"  delay estimator ({est['model']}, hidden {est['hidden']}): GRU + base {gru_ms:.3f} ms per tick "
         f"(base alone {est['ms_per_tick']['base_only']:.4f} ms), {gru_ms / budget_ms:.1%} of a {budget_ms:g} ms "
         f"control period; 99th percentile {est['p99_ms_per_tick']['gru_with_base']:.3f} ms"
     )
+    print(f"  load average (1 min): {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after")
     print(f"  written to {path}")
     return results

@@ -253,7 +253,7 @@ class FinetuneEnv(gym.Env):
         info = w.step(correction, shift_s, robot_torque)
         self.round_trips_s.append(w.observed_delay)
         normal = w.operator.normal  # the surface's normal as an array (the robot's contact)
-        self.rendered_n.append(float(np.dot(w.perceived_force, normal)))
+        self.rendered_n.append(float(np.asarray(w.perceived_force).dot(normal)))  # np.dot's product
         if w.estimator is not None:
             self.estimate_s = max(0.0, w.delay_estimate_s)  # for the next period
         if self.first_event_s is None and (info["unstable"] or w.saturated):

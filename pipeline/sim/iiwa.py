@@ -97,6 +97,9 @@ class Iiwa:
         self.tau_min = -self.tau_max
         self.contact = contact
         self._world_aligned = pin.LOCAL_WORLD_ALIGNED
+        # the flange's placement in data.oMf, held: pinocchio returns a reference into the vector it updates,
+        # so reading it costs a quarter of indexing oMf again
+        self._flange_placement = self.data.oMf[self.flange]
         # every joint revolute (as many coordinates as velocities): pinocchio's integrate is then q + v, the
         # same sum (checked bit for bit in tests/test_iiwa.py), without the call
         self._vector_configuration = self.model.nq == self.model.nv
@@ -137,7 +140,7 @@ class Iiwa:
         position is pinocchio's own vector (as `flange_pose` returns its placement): valid until the next
         kinematic call on this robot's data."""
         jac = self.pin.computeFrameJacobian(self.model, self.data, q, self.flange, self._world_aligned)
-        return self.data.oMf[self.flange].translation, jac
+        return self._flange_placement.translation, jac
 
     def inverse_kinematics(self, target_m: np.ndarray, q0: np.ndarray, iterations: int = 100) -> np.ndarray:
         """Damped least squares on the flange position (orientation free), from q0: q += Jᵀ(JJᵀ + λI)⁻¹e
@@ -173,12 +176,13 @@ class Iiwa:
         if contact is None:
             return None
         normal = self._normal
-        depth = float(np.dot(self._point_m - position, normal))
+        # ndarray.dot is np.dot (the same product), without the module function's dispatch
+        depth = float((self._point_m - position).dot(normal))
         if depth <= 0:
             self.contact_angle0 = None
             return None
         velocity = jac[:3] @ self.qd
-        normal_speed = -float(np.dot(velocity, normal))
+        normal_speed = -float(velocity.dot(normal))
         magnitude = max(0.0, contact.stiffness_n_per_m * depth + contact.damping_ns_per_m * normal_speed)
         tangential = velocity + normal_speed * normal
         force = magnitude * normal - contact.friction_ns_per_m * tangential

@@ -225,7 +225,7 @@ class Operator:
         normal = self.normal
         if in_contact_phase:
             # the surface pushes the flange along its normal: that component is the pressing force
-            error = DESIRED_FORCE_N - float(np.dot(perceived_force, normal))
+            error = DESIRED_FORCE_N - float(np.asarray(perceived_force).dot(normal))  # np.dot's product
             wanted = self.integral_m + self.gain_m_per_ns * error / CONTROL_HZ
             self.integral_m = min(max(wanted, -DEPTH_LIMIT_M), DEPTH_LIMIT_M)  # np.clip on a float
             if self.smoothing is None:
