@@ -85,7 +85,9 @@ BENCH = Group(
             "prints each period as aba calls' worth and writes reports/bench/teleop.json with the load.",
             "pipeline.bench.teleop:main",
             (
-                value("--steps", int, 2000, "control periods per case and repeat (2 ms each)"),
+                value(
+                    "--steps", int, 1000, "control periods per case and repeat (1000: a 2 s finetune trial)"
+                ),
                 value("--repeat", int, 5, "interleaved repeats (medians reported)"),
             ),
         ),

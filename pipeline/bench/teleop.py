@@ -201,7 +201,7 @@ def _estimator_ticks(model_dir: Path | None, hidden: int, ticks: int) -> dict:
 
 
 def main(
-    steps: int = 2000,
+    steps: int = 1000,
     model_dir: Path | None = Path("models/delay_rnn"),
     out_dir: Path = BENCH_DIR,
     repeat: int = 5,

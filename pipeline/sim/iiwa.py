@@ -17,7 +17,7 @@ try:
     # the gufunc `np.linalg.solve` itself calls for a vector right-hand side (LAPACK dgesv): the public
     # wrapper spends 7 of its 8 µs on checks and an errstate context the IK's damped, symmetric positive
     # definite 3×3 never needs, and the gufunc's arithmetic is the wrapper's, so the bits are the same
-    # (tests/test_iiwa.py compares the two on a recorded trajectory)
+    # (tests/test_iiwa_fast_path.py compares the two along the tasks' paths)
     from numpy.linalg._umath_linalg import solve1 as _solve3
 except ImportError:  # a numpy that moved it: the public call, slower, the same answer
     _solve3 = np.linalg.solve
@@ -98,10 +98,10 @@ class Iiwa:
         self.contact = contact
         self._world_aligned = pin.LOCAL_WORLD_ALIGNED
         # the flange's placement in data.oMf, held: pinocchio returns a reference into the vector it updates,
-        # so reading it costs a quarter of indexing oMf again
+        # so reading it costs a third of indexing oMf again
         self._flange_placement = self.data.oMf[self.flange]
         # every joint revolute (as many coordinates as velocities): pinocchio's integrate is then q + v, the
-        # same sum (checked bit for bit in tests/test_iiwa.py), without the call
+        # same sum (checked bit for bit in tests/test_iiwa_fast_path.py), without the call
         self._vector_configuration = self.model.nq == self.model.nv
         self.q = np.zeros(N_JOINTS)
         self.qd = np.zeros(N_JOINTS)
@@ -136,7 +136,7 @@ class Iiwa:
         """The flange's position (m, world) and its 6×7 Jacobian (LOCAL_WORLD_ALIGNED) at q in one pass:
         pinocchio's frame Jacobian runs the forward kinematics and places the frame on its way, giving the
         same position `flange_pose` computes (bit for bit: the same products in the same order; checked in
-        tests/test_iiwa.py), so a physics step or an IK iteration needs one kinematic pass, not two. The
+        tests/test_iiwa_fast_path.py), so a physics step or an IK iteration needs one kinematic pass, not two. The
         position is pinocchio's own vector (as `flange_pose` returns its placement): valid until the next
         kinematic call on this robot's data."""
         jac = self.pin.computeFrameJacobian(self.model, self.data, q, self.flange, self._world_aligned)
@@ -199,7 +199,8 @@ class Iiwa:
 
         One kinematic pass gives the contact's position and the Jacobian that maps its wrench to joint
         torques (the same q); a zero wrench (off the surface) or a zero torque (a surface without torsion)
-        is left out rather than added as Jᵀ·0, which changes no bit of the sum (x + ±0 = x)."""
+        is left out rather than added as Jᵀ·0: x + ±0 is x (a zero's sign aside, which aba's sums absorb),
+        so the trajectory is the same to the bit (tests/test_iiwa_fast_path.py)."""
         pin = self.pin
         applied = np.minimum(np.maximum(tau, self.tau_min), self.tau_max)  # np.clip's definition
         position, jac = self.pose_and_jacobian(self.q)
@@ -211,7 +212,7 @@ class Iiwa:
             force, torque = wrench
             self.force_world = force
             external = jac[:3].T @ force
-            if self._contact.torsion_nm_per_rad > 0:  # else the torque is 0 and Jᵀ·0 adds no bit
+            if self._contact.torsion_nm_per_rad > 0:  # else the torque is 0 and Jᵀ·0 adds nothing
                 external = external + jac[3:].T @ torque
             generalized = generalized + external
         qdd = pin.aba(self.model, self.data, self.q, self.qd, generalized)

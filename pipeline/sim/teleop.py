@@ -418,11 +418,11 @@ class Teleop:
         rows = self._station_rows
         tick = baselines.StationTick(*rows[min(self.k, len(rows) - 1)])
         self.station_tick = tick
-        if not np.isnan(tick.rtt_s):
+        if not math.isnan(tick.rtt_s):  # a float: math's test, not numpy's dispatch
             self.observed_delay = tick.rtt_s
             self.packet_age = tick.age_s
         estimate = self.estimator.update(tick) if self.estimator is not None else tick.rtt_s
-        if not np.isnan(estimate):
+        if not math.isnan(estimate):
             self.delay_estimate_s = float(estimate)
 
     def control_torque(
@@ -451,10 +451,12 @@ class Teleop:
         limit; shift_s: move the newest command forward by this much (a delay estimate), 0 for none;
         robot_torque_nm: a robot-side controller's torque (a force loop), also within the gate's limit."""
         correction = np.asarray(correction_nm, dtype=float)
-        if np.abs(correction).max() > SAFETY_GATE_NM + 1e-12:
+        # the reductions below are the ufuncs' own (np.maximum.reduce is what ndarray.max calls, without its
+        # Python wrapper): a control period makes a dozen such calls on 3- and 7-vectors
+        if np.maximum.reduce(np.abs(correction)) > SAFETY_GATE_NM + 1e-12:
             raise ValueError(f"correction {correction} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate")
         if robot_torque_nm is not None:
-            if np.abs(robot_torque_nm).max() > SAFETY_GATE_NM + 1e-12:
+            if np.maximum.reduce(np.abs(robot_torque_nm)) > SAFETY_GATE_NM + 1e-12:
                 raise ValueError(
                     f"robot-side torque {robot_torque_nm} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate"
                 )
@@ -480,7 +482,7 @@ class Teleop:
             tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd, feedforward) + added
             self.applied = robot.step(tau)
             self.energy_nm2s += dt_physics * float(self.applied @ self.applied)
-            self.saturated = self.saturated or bool((self.applied != tau).any())
+            self.saturated = self.saturated or bool(np.logical_or.reduce(self.applied != tau))
         self.to_operator.send(t, robot.force_world.copy())
         back = self.to_operator.receive(t)
         if back is not None:
@@ -503,7 +505,7 @@ class Teleop:
         c = self.config
         cost = (
             c.force_weight * float(render_error @ render_error)
-            + c.joint_weight * float((joint_error**2).sum())  # np.sum's reduction, without its dispatch
+            + c.joint_weight * float(np.add.reduce(joint_error**2))  # np.sum's reduction
             + c.torque_weight * float(correction @ correction)
         )
         # the norms as np.linalg.norm computes a real vector's (sqrt of x·x), without its dispatch
@@ -514,8 +516,8 @@ class Teleop:
             "joint_error_rad": math.sqrt(joint_error.dot(joint_error)),
             "true_delay_s": self.to_robot.delay_at(t),
             "unstable": bool(
-                not np.isfinite(robot.q).all()
-                or np.abs(robot.qd).max() > 10.0
+                not np.logical_and.reduce(np.isfinite(robot.q))
+                or np.maximum.reduce(np.abs(robot.qd)) > 10.0
                 or math.sqrt(force.dot(force)) > 500.0
             ),
         }
