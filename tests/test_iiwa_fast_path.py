@@ -138,3 +138,21 @@ def test_the_revolute_integration_is_pinocchios_bit_for_bit():
     for _ in range(200):
         q, step_rad = rng.uniform(-3, 3, iiwa.N_JOINTS), rng.uniform(-1e-2, 1e-2, iiwa.N_JOINTS)
         np.testing.assert_array_equal(q + step_rad, robot.pin.integrate(robot.model, q, step_rad))
+
+
+def test_the_bench_times_every_case_against_aba_and_checks_the_ik_equal(tmp_path):
+    from pipeline.bench import teleop as bench_teleop
+
+    results = bench_teleop.main(steps=60, model_dir=None, out_dir=tmp_path, repeat=1)
+    cases = results["environment"]["cases"]
+    assert set(cases) == {"teleop_sim", "trial_no_comp", "trial_smith_echo", "trial_flexid"}
+    for case in cases.values():
+        # a period is two physics steps at least: each more than one aba call's worth, never thousands
+        assert 2 < case["aba_calls_per_period"] < 2000
+        assert case["aba_calls_per_physics_step"] * case["physics_steps_per_period"] == pytest.approx(
+            case["aba_calls_per_period"]
+        )
+    # the Smith predictor runs a second robot: its period costs more than the world's alone
+    assert cases["trial_smith_echo"]["aba_calls_per_period"] > cases["trial_no_comp"]["aba_calls_per_period"]
+    assert results["ik"]["equal"] is True and results["ik"]["textbook_over_flexid"] > 1.0
+    assert (tmp_path / "teleop.json").is_file()

@@ -5,8 +5,9 @@ tick beside the 2 ms control period. Written to reports/bench/teleop.json with t
 
 Why `aba` is the unit: it is the one library call a physics step cannot do without (pinocchio's articulated
 body algorithm, about 2.4 µs here), so "a period costs N aba calls" says how far the environment's Python is
-from the library it stands on, and the ratio survives a loaded machine better than a time does: every repeat
-times aba and each case back to back in CPU time, and the medians of the per-repeat ratios are reported.
+from the library it stands on, and the ratio survives a loaded machine better than a time does: each case is
+timed in CPU time between two aba blocks, its ratio taken to their mean, and the median over `repeat`
+interleaved repeats is reported.
 
 The cases (the contour task under the variable regime, the randomised robot, zero corrections):
 - ``teleop_sim``: `Teleop` under teleop-sim's recording operator, no estimator: 2 physics steps a period;
@@ -115,11 +116,17 @@ def _environment(periods: int, repeats: int, estimator: OnlineEstimator, robot: 
     ]
     aba_s, per_period, per_reset = [], {c.name: [] for c in cases}, {c.name: [] for c in cases}
     for _ in range(repeats):
-        aba_s.append(_cpu_seconds(aba_block) / ABA_CALLS)
         for case in cases:
-            per_reset[case.name].append(_cpu_seconds(case.reset) / aba_s[-1])
-            seconds = _cpu_seconds(case.run)
-            per_period[case.name].append(seconds / case.world.k / aba_s[-1])
+            # aba timed right before and right after each case: the ratio's two sides share the machine's
+            # state of that moment (another process's burst slows both)
+            before = _cpu_seconds(aba_block) / ABA_CALLS
+            reset_s = _cpu_seconds(case.reset)
+            run_s = _cpu_seconds(case.run)
+            after = _cpu_seconds(aba_block) / ABA_CALLS
+            aba_here = 0.5 * (before + after)
+            aba_s += [before, after]
+            per_reset[case.name].append(reset_s / aba_here)
+            per_period[case.name].append(run_s / case.world.k / aba_here)
     aba = float(np.median(aba_s))
     results = {}
     for case in cases:
