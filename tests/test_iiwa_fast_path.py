@@ -19,6 +19,7 @@ fixture re-recorded from the old code, never a tolerance.
 from __future__ import annotations
 
 import hashlib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -138,6 +139,17 @@ def test_the_revolute_integration_is_pinocchios_bit_for_bit():
     for _ in range(200):
         q, step_rad = rng.uniform(-3, 3, iiwa.N_JOINTS), rng.uniform(-1e-2, 1e-2, iiwa.N_JOINTS)
         np.testing.assert_array_equal(q + step_rad, robot.pin.integrate(robot.model, q, step_rad))
+
+
+def test_episodes_of_a_task_and_length_share_one_read_only_plan_equal_to_a_fresh_one():
+    config = teleop.TeleopConfig(task="hold", duration_s=0.4)
+    first = teleop.Teleop(config, np.random.default_rng(0))
+    second = teleop.Teleop(config, np.random.default_rng(1))  # another robot, the same nominal plan
+    assert second.nominal_q is first.nominal_q and not first.nominal_q.flags.writeable
+    fresh = teleop.Operator(iiwa.Iiwa(), "hold", 0.4, iiwa.WALL).plan()
+    np.testing.assert_array_equal(first.nominal_q, fresh)
+    longer = teleop.Teleop(replace(config, duration_s=0.5), np.random.default_rng(0))
+    assert len(longer.nominal_q) == len(first.nominal_q) + 50
 
 
 def test_the_bench_times_every_case_against_aba_and_checks_the_ik_equal(tmp_path):

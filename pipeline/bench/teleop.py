@@ -18,7 +18,8 @@ The cases (the contour task under the variable regime, the randomised robot, zer
 - ``trial_flexid``: the learned residual over the Smith predictor (the finetune stage's incumbent base)
   with the delay estimator running every tick (models/delay_rnn's GRU if given, else the newest sample);
   the policy's forward pass is the trainer's, once a decision, and not timed here.
-Each case's reset (the operator's IK over the whole path, `Operator.plan`) is timed on its own.
+Each case's reset is timed on its own (the median: the operator's plan, IK over the whole path, cached by
+`teleop.nominal_plan` after a process's first episode of a task and length), and the plan once, cold.
 """
 
 from __future__ import annotations
@@ -128,6 +129,9 @@ def _environment(periods: int, repeats: int, estimator: OnlineEstimator, robot: 
             per_reset[case.name].append(reset_s / aba_here)
             per_period[case.name].append(run_s / case.world.k / aba_here)
     aba = float(np.median(aba_s))
+    # the operator's plan (IK over the whole path), which a process computes once per task and length
+    # (`teleop.nominal_plan`) and every later reset reads: timed cold, on its own
+    plan_s = _cpu_seconds(lambda: teleop.Operator(iiwa.Iiwa(), TASK, duration_s, iiwa.WALL).plan())
     results = {}
     for case in cases:
         calls = float(np.median(per_period[case.name]))
@@ -139,7 +143,13 @@ def _environment(periods: int, repeats: int, estimator: OnlineEstimator, robot: 
             "reset_ms": float(np.median(per_reset[case.name])) * aba * 1e3,
             "within_target": calls <= TARGET_ABA_CALLS_PER_PERIOD,
         }
-    return {"aba_us": aba * 1e6, "aba_calls_per_s": 1.0 / aba, "cases": results}
+    return {
+        "aba_us": aba * 1e6,
+        "aba_calls_per_s": 1.0 / aba,
+        "cases": results,
+        "plan_ms": plan_s * 1e3,
+        "plan_targets": periods + 1,
+    }
 
 
 def _ik(robot: iiwa.Iiwa, repeats: int) -> dict:
@@ -255,8 +265,12 @@ def main(
         print(
             f"    {name:<18} {case['aba_calls_per_period']:6.1f} aba calls ({case['us_per_period']:6.1f} µs, "
             f"{case['physics_steps_per_period']} physics steps: {case['aba_calls_per_physics_step']:.1f} each); "
-            f"reset {case['reset_ms']:.0f} ms"
+            f"reset {case['reset_ms']:.1f} ms (plan cached)"
         )
+    print(
+        f"  the operator's plan ({environment['plan_targets']} IK targets, once per task and length): "
+        f"{environment['plan_ms']:.0f} ms cold"
+    )
     print(
         f"  operator IK, {ik['targets']} warm-started targets: the textbook iteration takes "
         f"{ik['textbook_over_flexid']:.2f}× flexid's; same joint angles bit for bit: {ik['equal']}"

@@ -20,6 +20,7 @@ from the zero-delay loop's phase margin, `operator_gain`), for which the loop de
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import ClassVar
@@ -256,6 +257,19 @@ class Operator:
         return np.array(rows)
 
 
+@functools.lru_cache(maxsize=16)
+def nominal_plan(task: str, duration_s: float) -> np.ndarray:
+    """`Operator.plan` of the nominal robot for a task and an episode length: the joint targets the joint
+    error is measured against. It depends on nothing else (the nominal iiwa, the task's path, the IK from
+    Q_HOME; no randomisation, no seed), so a process computes it once per (task, length) and every episode
+    reads the same array (read-only), the same numbers a fresh plan gives: the plan is most of an episode's
+    reset (3,301 IK solves for teleop-sim's 6.6 s)."""
+    contact = iiwa.BLOCK if task == "press_turn" else iiwa.WALL
+    plan = Operator(iiwa.Iiwa(None, 0.0, None), task, duration_s, contact).plan()
+    plan.setflags(write=False)
+    return plan
+
+
 class SafetyGate:
     """The safety gate on the learned correction: c(t) = clip(c(t-1) + Δτ(t), -limit, +limit) per joint.
     Every joint-step whose sum lay beyond the limit is a clip; `clips` counts them per joint and
@@ -308,7 +322,7 @@ class Teleop:
         self.robot = iiwa.Iiwa(rng, config.randomise, contact)
         self.nominal = iiwa.Iiwa(None, 0.0, None)  # the controller's model: the nominal robot
         self.operator = Operator(self.nominal, config.task, config.duration_s, contact)
-        self.nominal_q = self.operator.plan()
+        self.nominal_q = nominal_plan(config.task, config.duration_s)
         dt = 1.0 / CONTROL_HZ
         self.forward_delay, self.backward_delay = self._delays(config, rng, dt)
         n_all = len(self.forward_delay)
