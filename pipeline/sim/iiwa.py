@@ -3,6 +3,11 @@ friction and torque limits, inverse dynamics (rnea) for the feedforward, and con
 wall and a compliant block modelled as spring-dampers. Mass, inertia and friction can be randomised (±10 %).
 
 The URDF (`pipeline/assets/iiwa7_r800.urdf`) carries the published parameters and cites them.
+
+Speed (issue 26): a physics step and an IK iteration make one kinematic pass (the frame Jacobian places the
+flange on its way), the IK's 3×3 solve goes to LAPACK without np.linalg's wrapper, and constants are built
+once; every one of these computes the same floating-point operations as the textbook calls it replaced, so
+trajectories are the same to the bit (tests/test_iiwa_fast_path.py; `flexid bench teleop` measures the step).
 """
 
 from __future__ import annotations
