@@ -207,6 +207,7 @@ class Operator:
         self.robot, self.contact = robot, contact
         self.normal = np.asarray(contact.normal, dtype=float)
         self.path, self.turn = task_path(task, duration_s, CONTROL_HZ, start_position(task))
+        self._turn_rad = self.turn.tolist()  # Python floats: the same values, cheaper scalar arithmetic
         self.q = robot.inverse_kinematics(self.path[0], Q_HOME, iterations=300)
         self.history = [self.q.copy(), self.q.copy(), self.q.copy()]
         self.integral_m = 0.0  # the integral of the perceived force error, times the gain
@@ -235,15 +236,16 @@ class Operator:
                 self.depth_m += self.smoothing * (self.integral_m - self.depth_m)
         target = self.path[k] - self.depth_m * normal
         q = self.robot.inverse_kinematics(target, self.history[-1], iterations=4)
+        turn = self._turn_rad
         q_cmd = q.copy()
-        q_cmd[6] += self.turn[k]
+        q_cmd[6] += turn[k]
         self.history = [*self.history[1:], q]
         dt = 1.0 / CONTROL_HZ
         h = self.history
         qd = (h[2] - h[1]) / dt
         qdd = (h[2] - 2 * h[1] + h[0]) / dt**2
         if k > 0:
-            qd[6] += (self.turn[k] - self.turn[k - 1]) / dt
+            qd[6] += (turn[k] - turn[k - 1]) / dt
         return np.concatenate([q_cmd, qd, np.minimum(np.maximum(qdd, -50.0), 50.0)])  # np.clip's definition
 
     def plan(self) -> np.ndarray:
