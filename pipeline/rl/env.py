@@ -24,6 +24,7 @@ Controllers (`CONTROLLERS`), all on the same world for a seed:
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
@@ -238,7 +239,7 @@ class FinetuneEnv(gym.Env):
         reward = max(-self.reward_scale * total / ticks, REWARD_FLOOR)
         terminated = bool(info["unstable"])
         truncated = w.k >= w.steps and not terminated
-        info["gate_clips"] = int(self.gate.clips.sum())
+        info["gate_clips"] = int(np.add.reduce(self.gate.clips))  # ndarray.sum's reduction
         return self._observation(), reward, terminated, truncated, info
 
     # ------------------------------------------------------------------------------------------ inside
@@ -284,7 +285,7 @@ class FinetuneEnv(gym.Env):
 
     def _echo_age_s(self) -> float:
         tick = self.world.station_tick
-        return 0.0 if tick is None or not np.isfinite(tick.age_s) else float(tick.age_s)
+        return 0.0 if tick is None or not math.isfinite(tick.age_s) else float(tick.age_s)
 
     def _bound_s(self) -> float:
         window = round(BOUND_WINDOW_S * teleop.CONTROL_HZ)
@@ -294,4 +295,4 @@ class FinetuneEnv(gym.Env):
         w = self.world
         sent = w.command_tick - 1  # the command sent at tick j left before tick j's rendering
         rendered = self.rendered_n[sent] if 0 <= sent < len(self.rendered_n) else 0.0
-        return rendered - float(np.dot(w.robot.force_world, w.robot.contact.normal))
+        return rendered - float(w.robot.force_world.dot(w.operator.normal))  # np.dot's product

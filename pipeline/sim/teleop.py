@@ -288,10 +288,10 @@ class SafetyGate:
 
     def apply(self, increment_nm: np.ndarray) -> np.ndarray:
         wanted = self.correction_nm + np.asarray(increment_nm, dtype=float)
-        passed = np.clip(wanted, -self.limit_nm, self.limit_nm)
+        passed = np.minimum(np.maximum(wanted, -self.limit_nm), self.limit_nm)  # np.clip's definition
         over = passed != wanted
         self.clips += over
-        self.clipped_nm += float(np.sum(np.abs(wanted - passed)))
+        self.clipped_nm += float(np.add.reduce(np.abs(wanted - passed)))  # np.sum's reduction
         self.steps += 1
         self.correction_nm = passed
         return passed.copy()
