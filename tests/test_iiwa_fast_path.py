@@ -141,6 +141,18 @@ def test_the_revolute_integration_is_pinocchios_bit_for_bit():
         np.testing.assert_array_equal(q + step_rad, robot.pin.integrate(robot.model, q, step_rad))
 
 
+def test_the_world_still_refuses_a_correction_beyond_the_gate_beside_a_nan():
+    """The step's checks moved from np.any(|x| > a) to one reduction; a NaN must not hide the joint that is
+    beyond the gate (np.maximum.reduce would return NaN and pass it)."""
+    world = teleop.Teleop(teleop.TeleopConfig(duration_s=0.2), np.random.default_rng(0))
+    correction = np.zeros(iiwa.N_JOINTS)
+    correction[:2] = np.nan, 2.5
+    with pytest.raises(ValueError, match="beyond"):
+        world.step(correction)
+    with pytest.raises(ValueError, match="robot-side"):
+        world.step(np.zeros(iiwa.N_JOINTS), robot_torque_nm=correction)
+
+
 def test_episodes_of_a_task_and_length_share_one_read_only_plan_equal_to_a_fresh_one():
     config = teleop.TeleopConfig(task="hold", duration_s=0.4)
     first = teleop.Teleop(config, np.random.default_rng(0))

@@ -467,12 +467,13 @@ class Teleop:
         limit; shift_s: move the newest command forward by this much (a delay estimate), 0 for none;
         robot_torque_nm: a robot-side controller's torque (a force loop), also within the gate's limit."""
         correction = np.asarray(correction_nm, dtype=float)
-        # the reductions below are the ufuncs' own (np.maximum.reduce is what ndarray.max calls, without its
-        # Python wrapper): a control period makes a dozen such calls on 3- and 7-vectors
-        if np.maximum.reduce(np.abs(correction)) > SAFETY_GATE_NM + 1e-12:
+        # the reductions below are the ufuncs' own, without ndarray.any/max's Python wrappers (a control period
+        # makes a dozen such calls on 3- and 7-vectors); fmax skips NaN, so `fmax.reduce(|x|) > a` is
+        # `any(|x| > a)` exactly, NaN entries included
+        if np.fmax.reduce(np.abs(correction)) > SAFETY_GATE_NM + 1e-12:
             raise ValueError(f"correction {correction} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate")
         if robot_torque_nm is not None:
-            if np.maximum.reduce(np.abs(robot_torque_nm)) > SAFETY_GATE_NM + 1e-12:
+            if np.fmax.reduce(np.abs(robot_torque_nm)) > SAFETY_GATE_NM + 1e-12:
                 raise ValueError(
                     f"robot-side torque {robot_torque_nm} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate"
                 )
@@ -533,7 +534,7 @@ class Teleop:
             "true_delay_s": self.to_robot.delay_at(t),
             "unstable": bool(
                 not np.logical_and.reduce(np.isfinite(robot.q))
-                or np.maximum.reduce(np.abs(robot.qd)) > 10.0
+                or np.fmax.reduce(np.abs(robot.qd)) > 10.0
                 or math.sqrt(force.dot(force)) > 500.0
             ),
         }
