@@ -24,6 +24,7 @@ Controllers (`CONTROLLERS`), all on the same world for a seed:
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
@@ -238,7 +239,7 @@ class FinetuneEnv(gym.Env):
         reward = max(-self.reward_scale * total / ticks, REWARD_FLOOR)
         terminated = bool(info["unstable"])
         truncated = w.k >= w.steps and not terminated
-        info["gate_clips"] = int(self.gate.clips.sum())
+        info["gate_clips"] = int(np.add.reduce(self.gate.clips))  # ndarray.sum's reduction
         return self._observation(), reward, terminated, truncated, info
 
     # ------------------------------------------------------------------------------------------ inside
@@ -252,7 +253,8 @@ class FinetuneEnv(gym.Env):
         k = w.k
         info = w.step(correction, shift_s, robot_torque)
         self.round_trips_s.append(w.observed_delay)
-        self.rendered_n.append(float(np.dot(w.perceived_force, w.robot.contact.normal)))
+        normal = w.operator.normal  # the surface's normal as an array (the robot's contact)
+        self.rendered_n.append(float(np.asarray(w.perceived_force).dot(normal)))  # np.dot's product
         if w.estimator is not None:
             self.estimate_s = max(0.0, w.delay_estimate_s)  # for the next period
         if self.first_event_s is None and (info["unstable"] or w.saturated):
@@ -262,7 +264,7 @@ class FinetuneEnv(gym.Env):
             back = min(k + round(forward * teleop.CONTROL_HZ), len(w.backward_delay) - 1)
             for key in ("render_error_n", "force_error_n", "joint_error_rad"):
                 self.trace[key].append(info[key])
-            self.trace["pressing_force_n"].append(float(np.dot(w.robot.force_world, w.robot.contact.normal)))
+            self.trace["pressing_force_n"].append(float(np.dot(w.robot.force_world, normal)))
             self.trace["estimate_s"].append(self.estimate_s)
             self.trace["true_delay_s"].append(forward + float(w.backward_delay[back]))  # round trip, ±2 ms
         return info
@@ -283,7 +285,7 @@ class FinetuneEnv(gym.Env):
 
     def _echo_age_s(self) -> float:
         tick = self.world.station_tick
-        return 0.0 if tick is None or not np.isfinite(tick.age_s) else float(tick.age_s)
+        return 0.0 if tick is None or not math.isfinite(tick.age_s) else float(tick.age_s)
 
     def _bound_s(self) -> float:
         window = round(BOUND_WINDOW_S * teleop.CONTROL_HZ)
@@ -293,4 +295,4 @@ class FinetuneEnv(gym.Env):
         w = self.world
         sent = w.command_tick - 1  # the command sent at tick j left before tick j's rendering
         rendered = self.rendered_n[sent] if 0 <= sent < len(self.rendered_n) else 0.0
-        return rendered - float(np.dot(w.robot.force_world, w.robot.contact.normal))
+        return rendered - float(w.robot.force_world.dot(w.operator.normal))  # np.dot's product

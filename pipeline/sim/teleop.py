@@ -20,6 +20,8 @@ from the zero-delay loop's phase margin, `operator_gain`), for which the loop de
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -203,7 +205,9 @@ class Operator:
         bandwidth_rad_s: float | None = None,
     ):
         self.robot, self.contact = robot, contact
+        self.normal = np.asarray(contact.normal, dtype=float)
         self.path, self.turn = task_path(task, duration_s, CONTROL_HZ, start_position(task))
+        self._turn_rad = self.turn.tolist()  # Python floats: the same values, cheaper scalar arithmetic
         self.q = robot.inverse_kinematics(self.path[0], Q_HOME, iterations=300)
         self.history = [self.q.copy(), self.q.copy(), self.q.copy()]
         self.integral_m = 0.0  # the integral of the perceived force error, times the gain
@@ -220,31 +224,29 @@ class Operator:
 
     def command(self, k: int, perceived_force: np.ndarray, in_contact_phase: bool) -> np.ndarray:
         k = min(k, len(self.path) - 1)
-        normal = np.asarray(self.contact.normal)
+        normal = self.normal
         if in_contact_phase:
             # the surface pushes the flange along its normal: that component is the pressing force
-            error = DESIRED_FORCE_N - float(np.dot(perceived_force, normal))
-            self.integral_m = float(
-                np.clip(
-                    self.integral_m + self.gain_m_per_ns * error / CONTROL_HZ, -DEPTH_LIMIT_M, DEPTH_LIMIT_M
-                )
-            )
+            error = DESIRED_FORCE_N - float(np.asarray(perceived_force).dot(normal))  # np.dot's product
+            wanted = self.integral_m + self.gain_m_per_ns * error / CONTROL_HZ
+            self.integral_m = min(max(wanted, -DEPTH_LIMIT_M), DEPTH_LIMIT_M)  # np.clip on a float
             if self.smoothing is None:
                 self.depth_m = self.integral_m
             else:
                 self.depth_m += self.smoothing * (self.integral_m - self.depth_m)
         target = self.path[k] - self.depth_m * normal
         q = self.robot.inverse_kinematics(target, self.history[-1], iterations=4)
+        turn = self._turn_rad
         q_cmd = q.copy()
-        q_cmd[6] += self.turn[k]
+        q_cmd[6] += turn[k]
         self.history = [*self.history[1:], q]
         dt = 1.0 / CONTROL_HZ
         h = self.history
         qd = (h[2] - h[1]) / dt
         qdd = (h[2] - 2 * h[1] + h[0]) / dt**2
         if k > 0:
-            qd[6] += (self.turn[k] - self.turn[k - 1]) / dt
-        return np.concatenate([q_cmd, qd, np.clip(qdd, -50, 50)])
+            qd[6] += (turn[k] - turn[k - 1]) / dt
+        return np.concatenate([q_cmd, qd, np.minimum(np.maximum(qdd, -50.0), 50.0)])  # np.clip's definition
 
     def plan(self) -> np.ndarray:
         """Joint targets of the path without force feedback (the nominal trajectory for the joint error)."""
@@ -255,6 +257,19 @@ class Operator:
             target[6] += self.turn[k]
             rows.append(target)
         return np.array(rows)
+
+
+@functools.lru_cache(maxsize=16)
+def nominal_plan(task: str, duration_s: float) -> np.ndarray:
+    """`Operator.plan` of the nominal robot for a task and an episode length: the joint targets the joint
+    error is measured against. It depends on nothing else (the nominal iiwa, the task's path, the IK from
+    Q_HOME; no randomisation, no seed), so a process computes it once per (task, length) and every episode
+    reads the same array (read-only), the same numbers a fresh plan gives: the plan is most of an episode's
+    reset (3,301 IK solves for teleop-sim's 6.6 s)."""
+    contact = iiwa.BLOCK if task == "press_turn" else iiwa.WALL
+    plan = Operator(iiwa.Iiwa(None, 0.0, None), task, duration_s, contact).plan()
+    plan.setflags(write=False)
+    return plan
 
 
 class SafetyGate:
@@ -273,10 +288,10 @@ class SafetyGate:
 
     def apply(self, increment_nm: np.ndarray) -> np.ndarray:
         wanted = self.correction_nm + np.asarray(increment_nm, dtype=float)
-        passed = np.clip(wanted, -self.limit_nm, self.limit_nm)
+        passed = np.minimum(np.maximum(wanted, -self.limit_nm), self.limit_nm)  # np.clip's definition
         over = passed != wanted
         self.clips += over
-        self.clipped_nm += float(np.sum(np.abs(wanted - passed)))
+        self.clipped_nm += float(np.add.reduce(np.abs(wanted - passed)))  # np.sum's reduction
         self.steps += 1
         self.correction_nm = passed
         return passed.copy()
@@ -285,7 +300,9 @@ class SafetyGate:
 def shift_command(command: np.ndarray, shift_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The command (q, q̇, q̈) moved forward by shift_s along its own second-order Taylor expansion: where the
     operator's target is now if the packet is shift_s old (the seed's delay-shifted desired trajectory)."""
-    q, qd, qdd = np.split(np.asarray(command, dtype=float), 3)
+    command = np.asarray(command, dtype=float)
+    n = len(command) // 3
+    q, qd, qdd = command[:n], command[n : 2 * n], command[2 * n :]  # np.split's views, without its dispatch
     if shift_s == 0.0:
         return q, qd, qdd
     return q + qd * shift_s + 0.5 * qdd * shift_s**2, qd + qdd * shift_s, qdd
@@ -307,7 +324,7 @@ class Teleop:
         self.robot = iiwa.Iiwa(rng, config.randomise, contact)
         self.nominal = iiwa.Iiwa(None, 0.0, None)  # the controller's model: the nominal robot
         self.operator = Operator(self.nominal, config.task, config.duration_s, contact)
-        self.nominal_q = self.operator.plan()
+        self.nominal_q = nominal_plan(config.task, config.duration_s)
         dt = 1.0 / CONTROL_HZ
         self.forward_delay, self.backward_delay = self._delays(config, rng, dt)
         n_all = len(self.forward_delay)
@@ -332,6 +349,18 @@ class Teleop:
             lost_forward,
             lost_backward,
             self.steps + 1,
+        )
+        # the station's columns as Python lists once: a tick's view is then six list reads, the same values
+        # `StationTick.from_log` takes from the arrays (float64 → float, bool, int64 → int)
+        observed = self.station.observed()
+        self._station_rows = list(
+            zip(
+                *(
+                    observed[f].tolist()
+                    for f in ("rtt_s", "new", "age_s", "fwd_apparent_s", "bwd_apparent_s", "echo_seq")
+                ),
+                strict=True,
+            )
         )
         self.estimator = estimator
         if estimator is not None:
@@ -396,28 +425,40 @@ class Teleop:
         return round(self.config.duration_s * CONTROL_HZ)
 
     def desired_force(self) -> np.ndarray:
-        normal = np.asarray(self.robot.contact.normal)
+        normal = self.operator.normal  # the robot's surface (the operator is told the same one)
         return DESIRED_FORCE_N * normal if self.time_s > 0.6 else np.zeros(3)  # force on the flange
 
     def _observe_link(self) -> None:
         """The station's view after this tick's replies: the newest round-trip sample, the echoed command's
         age, and the estimator's round trip (all station-computable; `pipeline.delay.link`)."""
-        k = min(self.k, len(self.station) - 1)
-        tick = baselines.StationTick.from_log(self.station.observed(), k)
+        rows = self._station_rows
+        tick = baselines.StationTick(*rows[min(self.k, len(rows) - 1)])
         self.station_tick = tick
-        if not np.isnan(tick.rtt_s):
+        if not math.isnan(tick.rtt_s):  # a float: math's test, not numpy's dispatch
             self.observed_delay = tick.rtt_s
             self.packet_age = tick.age_s
         estimate = self.estimator.update(tick) if self.estimator is not None else tick.rtt_s
-        if not np.isnan(estimate):
+        if not math.isnan(estimate):
             self.delay_estimate_s = float(estimate)
 
     def control_torque(
-        self, robot: iiwa.Iiwa, q_cmd: np.ndarray, qd_cmd: np.ndarray, qdd_cmd: np.ndarray
+        self,
+        robot: iiwa.Iiwa,
+        q_cmd: np.ndarray,
+        qd_cmd: np.ndarray,
+        qdd_cmd: np.ndarray,
+        feedforward_nm: np.ndarray | None = None,
     ) -> np.ndarray:
-        """The robot's controller: rnea feedforward of the nominal model on the target, plus PD."""
-        feedforward = self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
-        return feedforward + self.kp * (q_cmd - robot.q) + self.kd * (qd_cmd - robot.qd)
+        """The robot's controller: rnea feedforward of the nominal model on the target, plus PD.
+        feedforward_nm: that rnea term when the caller has it already: it depends on the command alone, so
+        the physics steps of one control period share it (`feedforward`)."""
+        if feedforward_nm is None:
+            feedforward_nm = self.feedforward(q_cmd, qd_cmd, qdd_cmd)
+        return feedforward_nm + self.kp * (q_cmd - robot.q) + self.kd * (qd_cmd - robot.qd)
+
+    def feedforward(self, q_cmd: np.ndarray, qd_cmd: np.ndarray, qdd_cmd: np.ndarray) -> np.ndarray:
+        """The nominal model's inverse dynamics (rnea) on the target: the controller's feedforward torque."""
+        return self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
 
     def step(
         self, correction_nm: np.ndarray, shift_s: float = 0.0, robot_torque_nm: np.ndarray | None = None
@@ -426,17 +467,20 @@ class Teleop:
         limit; shift_s: move the newest command forward by this much (a delay estimate), 0 for none;
         robot_torque_nm: a robot-side controller's torque (a force loop), also within the gate's limit."""
         correction = np.asarray(correction_nm, dtype=float)
-        if np.any(np.abs(correction) > SAFETY_GATE_NM + 1e-12):
+        # the reductions below are the ufuncs' own, without ndarray.any/max's Python wrappers (a control period
+        # makes a dozen such calls on 3- and 7-vectors); fmax skips NaN, so `fmax.reduce(|x|) > a` is
+        # `any(|x| > a)` exactly, NaN entries included
+        if np.fmax.reduce(np.abs(correction)) > SAFETY_GATE_NM + 1e-12:
             raise ValueError(f"correction {correction} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate")
         if robot_torque_nm is not None:
-            if np.any(np.abs(robot_torque_nm) > SAFETY_GATE_NM + 1e-12):
+            if np.fmax.reduce(np.abs(robot_torque_nm)) > SAFETY_GATE_NM + 1e-12:
                 raise ValueError(
                     f"robot-side torque {robot_torque_nm} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate"
                 )
             added = correction + robot_torque_nm
         else:
             added = correction
-        t = self.time_s
+        t = self.k / CONTROL_HZ  # self.time_s
         sent = self.operator.command(self.k, self.perceived_force, t > 0.6)
         self.sent = sent
         self.to_robot.send(t, sent)
@@ -450,11 +494,12 @@ class Teleop:
         self.target = q_cmd
         robot = self.robot
         dt_physics = 1.0 / PHYSICS_HZ
+        feedforward = self.feedforward(q_cmd, qd_cmd, qdd_cmd)  # the command's: the same every physics step
         for _ in range(PHYSICS_HZ // CONTROL_HZ):
-            tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd) + added
+            tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd, feedforward) + added
             self.applied = robot.step(tau)
             self.energy_nm2s += dt_physics * float(self.applied @ self.applied)
-            self.saturated = self.saturated or bool(np.any(self.applied != tau))
+            self.saturated = self.saturated or bool(np.logical_or.reduce(self.applied != tau))
         self.to_operator.send(t, robot.force_world.copy())
         back = self.to_operator.receive(t)
         if back is not None:
@@ -470,24 +515,27 @@ class Teleop:
         self.last_correction = correction
         self.k += 1
         q_des = self.nominal_q[min(self.k, len(self.nominal_q) - 1)]
-        force_error = robot.force_world - self.desired_force()
-        render_error = self.perceived_force - robot.force_world  # f̂ − f: the seed's E_f
+        force = robot.force_world
+        force_error = force - self.desired_force()
+        render_error = self.perceived_force - force  # f̂ − f: the seed's E_f
+        joint_error = robot.q - q_des
         c = self.config
         cost = (
             c.force_weight * float(render_error @ render_error)
-            + c.joint_weight * float(np.sum((robot.q - q_des) ** 2))
+            + c.joint_weight * float(np.add.reduce(joint_error**2))  # np.sum's reduction
             + c.torque_weight * float(correction @ correction)
         )
+        # the norms as np.linalg.norm computes a real vector's (sqrt of x·x), without its dispatch
         return {
             "cost": cost,
-            "render_error_n": float(np.linalg.norm(render_error)),
-            "force_error_n": float(np.linalg.norm(force_error)),
-            "joint_error_rad": float(np.linalg.norm(robot.q - q_des)),
+            "render_error_n": math.sqrt(render_error.dot(render_error)),
+            "force_error_n": math.sqrt(force_error.dot(force_error)),
+            "joint_error_rad": math.sqrt(joint_error.dot(joint_error)),
             "true_delay_s": self.to_robot.delay_at(t),
             "unstable": bool(
-                np.any(~np.isfinite(robot.q))
-                or np.any(np.abs(robot.qd) > 10.0)
-                or np.linalg.norm(robot.force_world) > 500.0
+                not np.logical_and.reduce(np.isfinite(robot.q))
+                or np.fmax.reduce(np.abs(robot.qd)) > 10.0
+                or math.sqrt(force.dot(force)) > 500.0
             ),
         }
 
