@@ -187,7 +187,7 @@ def _so101_copy(tmp: Path, change: Callable[[dict[str, list]], dict[str, list]])
 
 @dataclass
 class Case:
-    format: str
+    format: str  # for issue 25's variants (CASES_25): "<class>: <format>"
     name: str
     build: Callable  # (tmp, sim_raw) -> (episode files {name: bytes | Path}, streams, section)
     expect: str  # a regex: the IngestError's message, or (with warn=True) a warning in the metrics
@@ -494,7 +494,9 @@ CASES = [
         "csv",
         "cut inside the last row",
         _csv(lambda t, q: _csv_text(t, q)[:-4]),
-        F + r"log\.csv: the last row does not end with a newline",
+        F
+        + r"log\.csv: row 1001 \(the last\), column 'q3': '-?\d+\.\d{3}' has 3 decimal\(s\) where every row "
+        r"above has 6: the file was cut inside its last row",
     ),
     Case(
         "csv",
@@ -765,12 +767,13 @@ CASES = [
         F
         + r"rig\.mcap \[/joint_states\.position\] \(action\): sample 250 .*channel joint3 jumps by \+2\.1\d+ rad and back",
     ),
-    Case(
+    Case(  # the rig's joints turn ±π (rig.joint_limits): refused since issue 25, stated before
         "mcap",
         "degrees declared as radians",
         _mcap(_on("/joint_states", None, lambda i, ns, d: (ns, _scale_positions(d, 180 / np.pi)))),
-        r"action \(.*rig\.mcap\): angles up to 114 rad \(18 turns\): if these are degrees",
-        warn=True,
+        F
+        + r"rig\.mcap \[/joint_states\.position\] \(action\): channel joint2: 100% of the samples are beyond "
+        r"\[-3\.142, 3\.142\] rad \(rig\.joint_limits\.joint2\.position_rad\), up to 87\.58 rad",
     ),
     Case(
         "mcap",
@@ -844,6 +847,427 @@ def _scale_positions(data: bytes, factor: float) -> bytes:
     return data[:start] + values.tobytes() + data[start + 24 :]
 
 
+# --- issue 25: new variants of the same classes, from the same recordings ----------------------------------------
+# Each is one class of the issue's table; `format` is "<class>: <format>". The bounds come from the rig
+# (rig.joint_limits: ±π and π rad/s for joint1..3, the links' reach) and the units (pipeline.sources.plausibility).
+
+
+def _effort_offset(data: bytes, index: int = 0) -> int:
+    """Byte offset of effort[index] in the simulated rig's CDR JointState: after its three positions come
+    velocity[] (empty: its length 0) and effort[]'s length, then the values, 8-aligned."""
+    position = _cdr_position(data, 0)
+    velocities, efforts = struct.unpack_from("<II", data, position + 24)
+    assert (velocities, efforts) == (0, 3), "the simulated rig writes no velocities and three efforts"
+    return position + 32 + 8 * index
+
+
+def _mcap_messages(sim: Path, topic: str) -> int:
+    from mcap.reader import make_reader
+
+    with open(sim / "rig.mcap", "rb") as handle:
+        summary = make_reader(handle).get_summary()
+    channel = next(c.id for c in summary.channels.values() if c.topic == topic)
+    return summary.statistics.channel_message_counts[channel]
+
+
+def _mcap_last(topic: str, fn):
+    """An MCAP change applied to the topic's last message (its count from the file's statistics)."""
+
+    def build(tmp, sim):
+        last = _mcap_messages(sim, topic) - 1
+        return _mcap(_on(topic, last, fn))(tmp, sim)
+
+    return build
+
+
+def _add_position(index: int, by: float):
+    def fn(i, ns, d):
+        at = _cdr_position(d, index)
+        return ns, _set_double(d, at, struct.unpack_from("<d", d, at)[0] + by)
+
+    return fn
+
+
+def _flip_position(index: int, bit: int):
+    def fn(i, ns, d):
+        at = _cdr_position(d, index)
+        return ns, d[:at] + _flip_bit(struct.unpack_from("<d", d, at)[0], bit) + d[at + 8 :]
+
+    return fn
+
+
+def _scale_position(data: bytes, index: int, factor: float) -> bytes:
+    at = _cdr_position(data, index)
+    return _set_double(data, at, struct.unpack_from("<d", data, at)[0] * factor)
+
+
+def _set_effort(index: int, value: float):
+    return lambda i, ns, d: (ns, _set_double(d, _effort_offset(d, index), value))
+
+
+def _shift_header(by_ns: int):
+    """A JointState's header stamp (int32 sec, uint32 nanosec after the encapsulation header) moved."""
+
+    def fn(i, ns, d):
+        sec, nsec = struct.unpack_from("<iI", d, 4)
+        total = sec * 10**9 + nsec + by_ns
+        return ns, d[:4] + struct.pack("<iI", total // 10**9, total % 10**9) + d[12:]
+
+    return fn
+
+
+def _mcap_from(topic: str, start: int, fn):
+    return _mcap(lambda t, i, ns, d: fn(i, ns, d) if t == topic and i >= start else (ns, d))
+
+
+def _tiago_value(message: int, joint: int, fn):
+    """Joint `joint` of message `message` (negative: from the end) of the TIAGo bag, rewritten by fn."""
+    return _tiago(lambda s, p, v: [(p[message] + 8 * joint, fn(v[message][joint]))])
+
+
+def _motive_row(which: int, column: int, by: float):
+    """A Motive frame row (0 the first, -1 the last) with `by` added to one cell."""
+
+    def edit(lines):
+        index = 7 + which if which >= 0 else len(lines) + which
+        cells = lines[index].rstrip("\r\n").split(",")
+        cells[column] = f"{float(cells[column]) + by:.6f}"
+        return [*lines[:index], ",".join(cells) + "\n", *lines[index + 1 :]]
+
+    return edit
+
+
+def _motive_scaled(factor: float):
+    def edit(lines):
+        out = lines[:7]
+        for line in lines[7:]:
+            cells = line.rstrip("\r\n").split(",")
+            out.append(
+                ",".join(c if i < 6 or c == "" else f"{float(c) * factor:.6f}" for i, c in enumerate(cells))
+                + "\n"
+            )
+        return out
+
+    return edit
+
+
+def _so101_radians(change=None):
+    """The SO-101 dataset with its actions in radians (declared rad), then `change` applied."""
+
+    def wrapped(columns):
+        columns = {**columns, "action": [[float(np.radians(x)) for x in row] for row in columns["action"]]}
+        return change(columns) if change is not None else columns
+
+    return wrapped
+
+
+FORCE_CSV = {**KUKA_CSV, "feature": "observation.force", "unit": "N"}
+FORCE_MAT = {**KUKA_MAT, "feature": "observation.force", "unit": "N"}
+TORQUE_MCAP = {**MCAP, "feature": "observation.torque", "field": "effort", "unit": "N·m"}
+ONE_RAD_DEG = float(np.degrees(1.0))  # +1 rad in a log written in degrees
+IMPLAUSIBLE = r"is implausible: "
+STEP = IMPLAUSIBLE + r"a step of "
+
+CASES_25 = [
+    # implausible values: beyond a range, or a single sample beyond a speed at any position
+    Case(
+        "implausible: mcap",
+        "torque 3e38 N·m",
+        _mcap(_on("/joint_states", 150, _set_effort(0, 3e38)), spec=TORQUE_MCAP),
+        F
+        + r"rig\.mcap \[/joint_states\.effort\] \(observation\.torque\): sample 150 .*channel joint1: 3e\+38 N·m "
+        + IMPLAUSIBLE
+        + r"beyond \[-1e\+05, 1e\+05\] N·m",
+    ),
+    Case(
+        "implausible: mcap",
+        "torque 1e6 N·m",
+        _mcap(_on("/joint_states", 150, _set_effort(1, 1e6)), spec=TORQUE_MCAP),
+        F
+        + r"rig\.mcap \[/joint_states\.effort\] \(observation\.torque\): sample 150 .*channel joint2: 1e\+06 N·m "
+        + IMPLAUSIBLE,
+    ),
+    Case(
+        "implausible: csv",
+        "force 3e38 N",
+        _csv(lambda t, q: _csv_text(t, _with(q, (48, 0), 3e38)), spec=FORCE_CSV),
+        F + r"log\.csv \[q1,q2,q3\] \(observation\.force\): sample 48 .*channel q1: 3e\+38 N " + IMPLAUSIBLE,
+    ),
+    Case(
+        "implausible: csv",
+        "force 1e6 N",
+        _csv(lambda t, q: _csv_text(t, _with(q, (48, 0), 1e6)), spec=FORCE_CSV),
+        F + r"log\.csv \[q1,q2,q3\] \(observation\.force\): sample 48 .*: 1e\+06 N " + IMPLAUSIBLE,
+    ),
+    Case(
+        "implausible: mat",
+        "force 3e38 N",
+        _mat(lambda t, q: (t, _with(q, (100, 1), 3e38)), spec=FORCE_MAT),
+        F + r"log\.mat \[rec\.q_deg\] \(observation\.force\): sample 100 .*: 3e\+38 N " + IMPLAUSIBLE,
+    ),
+    Case(
+        "implausible: mat",
+        "force 1e6 N",
+        _mat(lambda t, q: (t, _with(q, (100, 1), 1e6)), spec=FORCE_MAT),
+        F + r"log\.mat \[rec\.q_deg\] \(observation\.force\): sample 100 .*: 1e\+06 N " + IMPLAUSIBLE,
+    ),
+    Case(
+        "implausible: csv",
+        "+1 rad in the first sample",
+        _csv(lambda t, q: _csv_text(t, _with(q, (0, 0), q[0, 0] + ONE_RAD_DEG))),
+        F + r"log\.csv \[q1,q2,q3\] \(action\): sample 0 .*channel q1: .* " + STEP + r"-1 rad in 0\.004 s",
+    ),
+    Case(
+        "implausible: csv",
+        "+1 rad in the last sample",
+        _csv(lambda t, q: _csv_text(t, _with(q, (-1, 2), q[-1, 2] + ONE_RAD_DEG))),
+        F + r"log\.csv \[q1,q2,q3\] \(action\): sample 999 .*channel q3: .* " + STEP + r"\+(1|0\.99\d*) rad",
+    ),
+    Case(
+        "implausible: mat",
+        "+1 rad in the first sample",
+        _mat(lambda t, q: (t, _with(q, (0, 1), q[0, 1] + ONE_RAD_DEG))),
+        F + r"log\.mat \[rec\.q_deg\] \(action\): sample 0 .*" + STEP,
+    ),
+    Case(
+        "implausible: mat",
+        "+1 rad in the last sample",
+        _mat(lambda t, q: (t, _with(q, (-1, 1), q[-1, 1] + ONE_RAD_DEG))),
+        F + r"log\.mat \[rec\.q_deg\] \(action\): sample 999 .*" + STEP,
+    ),
+    Case(
+        "implausible: mcap",
+        "+1 rad in the first message",
+        _mcap(_on("/joint_states", 0, _add_position(0, 1.0))),
+        F + r"rig\.mcap \[/joint_states\.position\] \(action\): sample 0 .*channel joint1: .*" + STEP,
+    ),
+    Case(
+        "implausible: mcap",
+        "+1 rad in the last message",
+        _mcap_last("/joint_states", _add_position(2, 1.0)),
+        F
+        + r"rig\.mcap \[/joint_states\.position\] \(action\): sample \d+ .*channel joint3: .*"
+        + STEP
+        + r"\+1",
+    ),
+    Case(
+        "implausible: mcap",
+        "+0.04 rad at message 100",
+        _mcap(_on("/joint_states", 100, _add_position(1, 0.04))),
+        F
+        + r"rig\.mcap \[/joint_states\.position\] \(action\): sample 100 .*channel joint2: .*"
+        + STEP
+        + r"\+0\.0\d+ "
+        r"rad in 0\.01 s, beyond 3\.142 rad/s \(rig\.joint_limits\.joint2\.speed_rad_s\)",
+    ),
+    Case(
+        "implausible: ros",
+        "+1 rad in the first message",
+        _tiago_value(0, 2, lambda x: struct.pack("<d", x + 1.0)),
+        F
+        + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 0 .*arm_right_3_joint"
+        + ".*"
+        + STEP,
+    ),
+    Case(
+        "implausible: ros",
+        "+1 rad in the last message",
+        _tiago_value(-1, 4, lambda x: struct.pack("<d", x + 1.0)),
+        F
+        + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 2205 .*arm_right_5_joint"
+        + ".*"
+        + STEP,
+    ),
+    Case(
+        "implausible: motive_csv",
+        "tip +0.3 m in the first row",
+        _motive(_motive_row(0, 6, 0.3)),
+        F
+        + r"take\.csv \[tip\.position\] \(observation\.tip_position\): sample 0 .*channel x: .*"
+        + STEP
+        + r"-0\.3",
+    ),
+    Case(
+        "implausible: motive_csv",
+        "tip +0.3 m in the last row",
+        _motive(_motive_row(-1, 8, 0.3)),
+        F
+        + r"take\.csv \[tip\.position\] \(observation\.tip_position\): sample \d+ .*channel z: .*"
+        + STEP
+        + r"\+0\.3",
+    ),
+    Case(
+        "implausible: lerobot",
+        "action +30 (degrees) where radians are declared",
+        _so101(
+            _so101_radians(_so101_set("action", 200, lambda row: [row[0] + 30.0, *row[1:]])),
+            spec={**SO101, "unit": "rad"},
+        ),
+        r"so101 \[episode 0 action\] \(action\): sample 200 .*channel shoulder_pan\.pos jumps by \+30",
+    ),
+    # units by evidence: the declared unit against the data's range, the rig's limits and reach
+    Case(
+        "units: csv",
+        "degrees declared as radians on the rig's joints (±π)",
+        _csv(
+            lambda t, q: _csv_text(t, q),
+            spec={**KUKA_CSV, "unit": "rad", "names": ["joint1", "joint2", "joint3"]},
+        ),
+        F
+        + r"log\.csv \[q1,q2,q3\] \(action\): channel joint\d: \d+% of the samples are beyond \[-3\.142, 3\.142\] rad "
+        r"\(rig\.joint_limits\.joint\d\.position_rad\), up to \d+\.\d+ rad: is the declared unit 'rad' right",
+    ),
+    Case(
+        "units: mcap",
+        "one joint's ±18° in degrees declared as radians (the rig's ±π)",
+        _mcap(_on("/joint_states", None, lambda i, ns, d: (ns, _scale_position(d, 0, 180 / np.pi)))),
+        F
+        + r"rig\.mcap \[/joint_states\.position\] \(action\): channel joint1: \d+% of the samples are beyond "
+        r"\[-3\.142, 3\.142\] rad \(rig\.joint_limits\.joint1\.position_rad\), up to 18\.4\d* rad",
+    ),
+    Case(
+        "units: motive_csv",
+        "centimetres in a take that says metres (travel beyond the arm's reach)",
+        _motive(_motive_scaled(10.0)),
+        F
+        + r"take\.csv \[tip\.position\] \(observation\.tip_position\): channel [xyz] travels \d\.\d+ m, more than "
+        r"the arm's workspace \(1\.76 m",
+    ),
+    Case(
+        "units: csv",
+        "metres declared as mm on a prismatic command",
+        _csv(lambda t, q: _csv_text(t, np.radians(q) * 0.5), spec={**KUKA_CSV, "unit": "mm"}),
+        r"action \(.*log\.csv\): a prismatic position that never travels 1 mm",
+        warn=True,
+    ),
+    Case(
+        "units: lerobot",
+        "degrees declared as radians",
+        _so101(lambda c: c, spec={**SO101, "unit": "rad"}),
+        r"so101 \[episode 0 action\] \(action\): channel \w+\.pos moves at \d+\.\d+ rad/s \(90th percentile of "
+        r"its steps\), beyond 50 rad/s \(any manipulator's joint\): is the declared unit 'rad' right",
+    ),
+    Case(
+        "units: lerobot",
+        "a unitless +30 (unit not declared: not checked, and said so)",
+        _so101(
+            _so101_set("action", 200, lambda row: [row[0] + 30.0, *row[1:]]),
+            spec={k: v for k, v in SO101.items() if k != "unit"},
+        ),
+        r"action \(.*so101\): no unit declared \(unit '1'\): stored as read, not converted .* and not checked",
+        warn=True,
+    ),
+    # bit flips (ROS 1 bags carry no checksum; an MCAP writer's own bug keeps its CRCs valid)
+    Case(
+        "bit flips: ros",
+        "mantissa bit 51 of one joint",
+        _tiago(lambda s, p, v: [(p[1500] + 8 * 1, _flip_bit(v[1500][1], 51))]),
+        F + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 1500 ",
+    ),
+    Case(
+        "bit flips: ros",
+        "sign bit 63 in the last message",
+        _tiago(lambda s, p, v: [(p[-1] + 8 * 3, _flip_bit(v[-1][3], 63))]),
+        F + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 2205 .*" + STEP,
+    ),
+    Case(
+        "bit flips: ros",
+        "exponent bit 62 in the last message",
+        _tiago(lambda s, p, v: [(p[-1] + 8 * 3, _flip_bit(v[-1][3], 62))]),
+        F
+        + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\].*(sample 2205|NaN or infinite|not plausible)",
+    ),
+    Case(
+        "bit flips: ros",
+        "nanosecond stamp bit 29",
+        _tiago(
+            lambda s, p, v: [
+                (s[800] + 4, struct.pack("<I", struct.unpack("<I", _clean_stamp(s[800] + 4))[0] ^ (1 << 29)))
+            ]
+        ),
+        F
+        + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\]: (time goes backwards|clock jump) at sample 80\d",
+    ),
+    Case(
+        "bit flips: mcap",
+        "mantissa bit 51 in the last message",
+        _mcap_last("/joint_states", _flip_position(1, 51)),
+        F + r"rig\.mcap \[/joint_states\.position\] \(action\): sample \d+ .*channel joint2: .*" + STEP,
+    ),
+    Case(
+        "bit flips: mcap",
+        "exponent bit 61 at message 300",
+        _mcap(_on("/joint_states", 300, _flip_position(0, 61))),
+        F + r"rig\.mcap \[/joint_states\.position\] \(action\): .*(sample 300|not plausible in rad)",
+    ),
+    # time: the time unit or scale wrong, a clock that steps
+    Case(
+        "time: csv",
+        "time_scale 0.01 for a time column already in seconds",
+        _csv(lambda t, q: _csv_text(t, q), spec={**KUKA_CSV, "time_scale": 0.01}),
+        F
+        + r"log\.csv \[q1,q2,q3\] \(action\): channel q\d accelerates at .* rad/s² \(90th percentile\), beyond any "
+        r"manipulator's joint .*or is time_scale 0\.01 wrong \(a time column already in seconds\?\)",
+    ),
+    Case(
+        "time: mat",
+        "time_scale 0.01 for a time field already in seconds",
+        _mat(lambda t, q: (t, q), spec={**KUKA_MAT, "time_scale": 0.01}),
+        F
+        + r"log\.mat \[rec\.q_deg\] \(action\): channel q\d|rec\.q_deg\[\d\] accelerates at .*time_scale 0\.01",
+    ),
+    Case(
+        "time: csv",
+        "milliseconds declared as seconds at 1 kHz, fps 20",
+        _csv(lambda t, q: _csv_text(np.arange(len(t)) * 1.0, q), section={"fps": 20}),
+        F
+        + r"log\.csv \[q1,q2,q3\] \(action\): sampled every 1 s, longer than ingest\.max_gap_s \(0\.05 s\): every "
+        r"step would be a gap\. Is the time in milliseconds read as seconds \(then time_scale: 0\.001, 1000 samples",
+    ),
+    Case(
+        "time: mcap",
+        "header stamps shifted by 0.04 s from message 400 (log time steady)",
+        _mcap_from("/joint_states", 400, _shift_header(40_000_000)),
+        F
+        + r"rig\.mcap \[/joint_states\.position\] \(action\): at sample 400 the time stamps shift by \+0\.04 s "
+        r"against the source's second clock",
+    ),
+    Case(
+        "time: motive_csv",
+        "times shifted by 0.04 s from row 300 (frame counter steady)",
+        _motive(_motive_time(300, 0.04, frames_too=False)),
+        F
+        + r"take\.csv \[tip\.position\] \(observation\.tip_position\): at sample \d+ the time stamps shift by "
+        r"\+0\.04 s",
+    ),
+    # truncation
+    Case(
+        "truncation: csv",
+        "cut inside its last cell, with a newline added",
+        _csv(lambda t, q: _csv_text(t, q)[:-5] + "\n"),
+        F
+        + r"log\.csv: row 1001 \(the last\), column 'q3': '-?\d+\.\d{2}' has 2 decimal\(s\) where every row above "
+        r"has 6: the file was cut inside its last row",
+    ),
+    Case(
+        "truncation: csv",
+        "cut after the decimal point of its last cell",
+        _csv(lambda t, q: _csv_text(t, q).rstrip("\n").rsplit(".", 1)[0] + ".\n"),
+        F + r"log\.csv: row 1001 \(the last\), column 'q3': '-?\d+\.' has 0 decimal\(s\)",
+    ),
+]
+
+# files that are valid and must be accepted, with the data of their plain form
+_csv_no_final_newline = _csv(lambda t, q: _csv_text(t, q).rstrip("\n"))
+_motive_blank_line = _motive(lambda ls: [*ls[:400], "\n", *ls[400:]])
+_csv_blank_line = _csv(lambda t, q: _csv_text(t, q).replace("\n", "\n\n", 300).replace("\n\n", "\n", 299))
+VALID = [
+    ("csv without a final newline", _csv_no_final_newline, _clean_csv),
+    ("csv with one blank line mid-file", _csv_blank_line, _clean_csv),
+    ("motive_csv with one blank line mid-file", _motive_blank_line, _clean_motive),
+]
+
+
 def _materialise(tmp: Path, files: dict) -> Path:
     folder = tmp / "episodes" / "run"
     folder.mkdir(parents=True, exist_ok=True)
@@ -878,8 +1302,7 @@ def _left_behind(tmp: Path) -> list[str]:
     return sorted(p.name for p in tmp.iterdir() if p.name.startswith(".") or p.name in ("ds", "ingest.json"))
 
 
-@pytest.mark.parametrize("case", CASES, ids=[f"{c.format}: {c.name}" for c in CASES])
-def test_corrupted_input(case, tmp_path, sim_raw):
+def _check_case(case: Case, tmp_path: Path, sim_raw: Path) -> None:
     metrics, error = _ingest(tmp_path, sim_raw, case.build)
     if not case.warn:
         assert error is not None, f"accepted: {metrics and metrics['warnings']}"
@@ -893,13 +1316,78 @@ def test_corrupted_input(case, tmp_path, sim_raw):
     stated = json.loads((tmp_path / "ingest.json").read_text())["warnings"]
     assert stated == metrics["warnings"]
     if case.clean is not None:  # the warning changes nothing in the data
-        clean_tmp = tmp_path / "clean"
-        clean_tmp.mkdir()
-        clean_metrics, clean_error = _ingest(clean_tmp, sim_raw, case.clean)
-        assert clean_error is None, str(clean_error)
-        assert not any(re.search(case.expect, w) for w in clean_metrics["warnings"])
-        for part in ("data/chunk-000/file-000.parquet",):
-            assert (tmp_path / "ds" / part).read_bytes() == (clean_tmp / "ds" / part).read_bytes()
+        _assert_same_data(tmp_path, sim_raw, case.clean, not_stated=case.expect)
+
+
+def _assert_same_data(tmp_path: Path, sim_raw: Path, clean, not_stated: str | None = None) -> None:
+    clean_tmp = tmp_path / "clean"
+    clean_tmp.mkdir()
+    clean_metrics, clean_error = _ingest(clean_tmp, sim_raw, clean)
+    assert clean_error is None, str(clean_error)
+    if not_stated is not None:
+        assert not any(re.search(not_stated, w) for w in clean_metrics["warnings"])
+    for part in ("data/chunk-000/file-000.parquet",):
+        assert (tmp_path / "ds" / part).read_bytes() == (clean_tmp / "ds" / part).read_bytes()
+
+
+@pytest.mark.parametrize("case", CASES, ids=[f"{c.format}: {c.name}" for c in CASES])
+def test_corrupted_input(case, tmp_path, sim_raw):
+    _check_case(case, tmp_path, sim_raw)
+
+
+@pytest.mark.parametrize("case", CASES_25, ids=[f"{c.format}: {c.name}" for c in CASES_25])
+def test_issue25_variant(case, tmp_path, sim_raw):
+    """Issue 25's variants of the classes: each refused naming file, stream, sample and value, or stated."""
+    _check_case(case, tmp_path, sim_raw)
+
+
+def test_issue25_counts_per_class():
+    counts: dict[str, dict[str, int]] = {}
+    for case in CASES_25:
+        entry = counts.setdefault(case.format.split(":")[0], {"refused": 0, "warned": 0})
+        entry["warned" if case.warn else "refused"] += 1
+    assert counts == {
+        "implausible": {"refused": 18, "warned": 0},
+        "units": {"refused": 4, "warned": 2},
+        "bit flips": {"refused": 6, "warned": 0},
+        "time": {"refused": 5, "warned": 0},
+        "truncation": {"refused": 2, "warned": 0},
+    }
+
+
+@pytest.mark.parametrize("name,build,plain", VALID, ids=[v[0] for v in VALID])
+def test_valid_file_is_accepted_with_its_plain_forms_data(name, build, plain, tmp_path, sim_raw):
+    _, error = _ingest(tmp_path, sim_raw, build)
+    assert error is None, str(error)
+    _assert_same_data(tmp_path, sim_raw, plain)
+
+
+def test_mask_keeps_the_stream_and_lists_the_sample(tmp_path, sim_raw):
+    """ingest.implausible: mask: the +0.04 rad sample is removed, stated, listed in meta/flexid.json and the
+    frames around it are invalid; every other frame is the clean input's."""
+    import pyarrow.parquet as pq
+
+    spiked = _mcap(_on("/joint_states", 100, _add_position(1, 0.04)), section={"implausible": "mask"})
+    metrics, error = _ingest(tmp_path, sim_raw, spiked)
+    assert error is None, str(error)
+    assert any(
+        re.search(r"sample 100 .*channel joint2: .* masked as implausible", w) for w in metrics["warnings"]
+    )
+    provenance = json.loads((tmp_path / "ds" / "meta" / "flexid.json").read_text())
+    (mask,) = provenance["episodes"][0]["streams"]["action"]["implausible_samples"]
+    assert (mask["sample"], mask["channel"]) == (100, "joint2")
+    assert "rig.joint_limits.joint2.speed_rad_s" in mask["reason"]
+    clean_tmp = tmp_path / "clean"
+    clean_tmp.mkdir()
+    _, clean_error = _ingest(clean_tmp, sim_raw, _clean_mcap)
+    assert clean_error is None
+    part = "data/chunk-000/file-000.parquet"
+    masked = pq.read_table(tmp_path / "ds" / part).to_pandas()
+    clean = pq.read_table(clean_tmp / "ds" / part).to_pandas()
+    valid = masked["action_valid"].to_numpy().astype(bool).ravel()
+    assert 1 <= (~valid).sum() <= 2 and not valid[100]  # the frames between its kept neighbours
+    kept = np.stack(masked["action"].to_numpy())[valid]
+    assert np.array_equal(kept, np.stack(clean["action"].to_numpy())[valid])
 
 
 def test_corpus_counts():
@@ -912,7 +1400,7 @@ def test_corpus_counts():
         "mat": {"refused": 8, "warned": 1},
         "motive_csv": {"refused": 12, "warned": 1},
         "ros": {"refused": 6, "warned": 1},
-        "mcap": {"refused": 8, "warned": 1},
+        "mcap": {"refused": 9, "warned": 0},
         "lerobot": {"refused": 5, "warned": 1},
     }
 

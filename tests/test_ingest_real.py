@@ -156,6 +156,7 @@ def test_motive_take_with_time_gaps_is_marked_invalid(default_raw, tmp_path):
         episodes_dir=str(REAL),
         episodes=["optitrack_motive"],
         reference="observation.tip_position",
+        limits={"reach_m": 2.0},  # a flight arena's tracked device (2.6 m of travel), not the flexarm's tip
     )
     cols = reader.columns(dataset, ["observation.tip_position_valid", "timestamp"])
     valid = cols["observation.tip_position_valid"].ravel().astype(bool)

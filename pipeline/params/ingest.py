@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import PurePosixPath, PureWindowsPath
 from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, PrivateAttr, field_validator, model_validator
 
 from pipeline.params.base import Positive, Strict
+from pipeline.params.rig import JointLimitParams
 
 
 class BridgeParams(Strict):
@@ -25,6 +27,31 @@ class EncoderParams(Strict):
     pulses_per_rev: Annotated[int, Field(ge=1)] = Field(description="encoder lines per motor revolution")
     gear_ratio: Positive = Field(1.0, description="motor revolutions per link revolution")
     quadrature: Literal[1, 2, 4] = Field(1, description="counts per line (4 for x4 quadrature decoding)")
+
+
+NAME_MAX_BYTES = 255  # a path component's longest name on Linux, macOS and Windows filesystems
+
+
+def check_name_lengths(path: str) -> str:
+    """Every component of a path fits a filesystem's name (else the OS refuses it mid-run, a traceback)."""
+    for part in PurePosixPath(path.replace("\\", "/")).parts:
+        if len(part.encode()) > NAME_MAX_BYTES:
+            raise ValueError(
+                f"{part[:40]}…: a path component of {len(part.encode())} bytes; a file name holds at most "
+                f"{NAME_MAX_BYTES}"
+            )
+    return path
+
+
+class LimitsParams(Strict):
+    """Physical bounds of the recorded channels, for the plausibility checks (pipeline.sources.plausibility)."""
+
+    joints: dict[str, JointLimitParams] = Field(
+        default_factory=dict, description="by channel name (a stream's `names`): each joint's range and speed"
+    )
+    reach_m: Positive | None = Field(
+        None, description="how far the tip gets from the shoulder: a tip travelling further is mis-scaled"
+    )
 
 
 SourceFormat = Literal["ros", "mcap", "motive_csv", "csv", "mat", "video", "lerobot"]
@@ -148,6 +175,67 @@ class StreamSpec(Strict):
     clock_offset_s: float = _key(
         0.0, "all", "seconds added to the source's clock to put it on the episode's clock"
     )
+    plausible_range: Annotated[list[float], Field(min_length=2, max_length=2)] | None = _key(
+        None,
+        "all",
+        "[lowest, highest] physically possible value, in `unit`: a sample beyond it is implausible "
+        "(default for N and N·m: ±1e5; see `ingest.implausible`)",
+    )
+
+    @field_validator("scale")
+    @classmethod
+    def _scale_not_zero(cls, value: float) -> float:
+        if value == 0:
+            raise ValueError(
+                "scale 0 makes every value the offset (a constant stream): give the sensor's gain"
+            )
+        return value
+
+    @field_validator("file", "files", "plausible_range")
+    @classmethod
+    def _paths_and_range(cls, value, info):
+        if info.field_name == "plausible_range":
+            if value is not None and not value[0] < value[1]:
+                raise ValueError(f"{value}: [lowest, highest] with lowest < highest")
+            return value
+        for name in [value] if isinstance(value, str) else list((value or {}).items()):
+            for part in name if isinstance(name, tuple) else (name,):
+                check_name_lengths(part)
+        return value
+
+    @model_validator(mode="after")
+    def _keys_of_the_format(self) -> StreamSpec:
+        """A key that this format does not read is refused, not ignored: `time_scale` on an MCAP log or
+        `rigid_body` on a CSV would otherwise do nothing without a word."""
+        foreign = sorted(
+            name
+            for name in self.model_fields_set
+            if self.format not in (StreamSpec.model_fields[name].json_schema_extra or {}).get("formats", ())
+        )
+        if foreign:
+            raise ValueError(
+                f"{', '.join(foreign)}: not read by format {self.format} (remove; `flexid ingest --keys` "
+                "lists each format's keys)"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _inside_the_episode_folder(self) -> StreamSpec:
+        """A recording's file lies in its own episode folder: `../random_00/rig.mcap` reads the neighbour's
+        log, an absolute path the same file for every episode (a lerobot source names one dataset folder,
+        relative to `episodes_dir` or absolute, and is exempt)."""
+        if self.format == "lerobot":
+            return self
+        for key, name in [("file", self.file), *((f"files.{e}", f) for e, f in (self.files or {}).items())]:
+            if name is None:
+                continue
+            path = PurePosixPath(name.replace("\\", "/"))
+            if path.is_absolute() or PureWindowsPath(name).is_absolute() or ".." in path.parts:
+                raise ValueError(
+                    f"{key} {name!r}: a file outside its episode folder (each episode would read the same or "
+                    "another episode's file); name it relative to the episode folder, inside it"
+                )
+        return self
 
     @model_validator(mode="after")
     def _complete(self) -> StreamSpec:
@@ -247,6 +335,48 @@ class IngestParams(Strict):
     streams: Annotated[list[StreamSpec], Field(min_length=1)] = Field(
         description="one entry per dataset feature (the stream keys below)"
     )
+    implausible: Literal["refuse", "mask"] = Field(
+        "refuse",
+        description="a sample beyond its channel's physical bounds (range, or a step beyond its speed): "
+        "`refuse` the stream, or `mask` it (removed, its frames marked invalid, listed in meta/flexid.json)",
+    )
+    limits: LimitsParams | None = Field(
+        None,
+        description="joint ranges and speeds by channel name, and the arm's reach; null: from the rig "
+        "section (rig.joint_limits, the links' lengths)",
+    )
+    # the rig section's limits, put here by Params (schema.py) when `limits` is left out: not a key of the
+    # file, so it is neither dumped nor reported as differing from the defaults
+    _rig_limits: LimitsParams | None = PrivateAttr(None)
+
+    @property
+    def physical_limits(self) -> LimitsParams | None:
+        """The bounds the plausibility checks use: `limits` as written, else the rig's."""
+        return self.limits if self.limits is not None else self._rig_limits
+
+    @field_validator("episodes_dir")
+    @classmethod
+    def _dir_names(cls, value: str) -> str:
+        return check_name_lengths(value)
+
+    @field_validator("episodes")
+    @classmethod
+    def _episode_names(cls, value: list[str] | None) -> list[str] | None:
+        """Each episode is one sub-folder of `episodes_dir`, named once: a recording named twice would sit
+        in both the training and the test folds of leave-one-episode-out."""
+        if value is None:
+            return value
+        for name in value:
+            check_name_lengths(name)
+            path = PurePosixPath(name.replace("\\", "/"))
+            if path.is_absolute() or ".." in path.parts or name == "":
+                raise ValueError(
+                    f"{name!r}: an episode is a sub-folder of episodes_dir (no '..', not absolute)"
+                )
+        twice = sorted({name for name in value if value.count(name) > 1})
+        if twice:
+            raise ValueError(f"{twice} named more than once: each recording is one episode")
+        return value
 
     @model_validator(mode="after")
     def _features(self) -> IngestParams:

@@ -64,6 +64,31 @@ class JointParams(Strict):
     )(all_non_negative)
 
 
+class JointLimitParams(Strict):
+    """What one joint can physically do, for ingest's plausibility checks (pipeline.sources.plausibility):
+    a recorded position beyond its range, or a step faster than its speed, is not the joint's motion."""
+
+    position_rad: Annotated[list[float], Field(min_length=2, max_length=2)] | None = Field(
+        None, description="[lowest, highest] angle the joint reaches, rad"
+    )
+    speed_rad_s: Positive | None = Field(None, description="the fastest the joint turns, rad/s")
+
+    @field_validator("position_rad")
+    @classmethod
+    def _ordered(cls, value: list[float] | None) -> list[float] | None:
+        if value is not None and not value[0] < value[1]:
+            raise ValueError(f"position_rad {value}: [lowest, highest] with lowest < highest")
+        return value
+
+
+# The flexible arm's joints: cabled revolute joints that do not turn a full circle (±π), driven by servo
+# motors rated 3000 rpm through 100:1 harmonic drives (simulate.rig.joints): π rad/s link side at most.
+FLEXARM_JOINT_LIMITS = {
+    name: JointLimitParams(position_rad=[-3.141593, 3.141593], speed_rad_s=3.141593)
+    for name in ("joint1", "joint2", "joint3")
+}
+
+
 class RigGeometryParams(Strict):
     """The arm as built (params.yaml `rig`): the shoulder's height and each link's length, section and
     material. `simulate` builds its model from it and `align` reads it for the forward kinematics and the
@@ -72,6 +97,13 @@ class RigGeometryParams(Strict):
 
     shoulder_height_m: Positive = 0.5
     links: Annotated[list[LinkParams], Field(min_length=2, max_length=2)]
+    # by joint name: ingest checks recorded joint positions against them (ingest.limits.joints)
+    joint_limits: dict[str, JointLimitParams] = Field(default_factory=lambda: dict(FLEXARM_JOINT_LIMITS))
+
+    @property
+    def reach_m(self) -> float:
+        """How far the tip gets from the shoulder: the links end to end."""
+        return sum(link.length_m for link in self.links)
 
 
 class SimRigParams(Strict):

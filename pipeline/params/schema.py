@@ -15,7 +15,7 @@ from pipeline.params.export import ExportParams
 from pipeline.params.finetune import FinetuneParams
 from pipeline.params.fit import KINEMATIC_OPS, FitParams, RigKinematicsParams
 from pipeline.params.fit_delay import FitDelayParams
-from pipeline.params.ingest import IngestParams
+from pipeline.params.ingest import IngestParams, LimitsParams
 from pipeline.params.real import RealParams
 from pipeline.params.rig import RigGeometryParams, RigParams
 from pipeline.params.simulate import SimulateParams
@@ -69,6 +69,16 @@ class Params(Strict):
         if not changed:
             return self
         return self.model_copy(update={"fit": self.fit.model_copy(update={"models": models})})
+
+    @model_validator(mode="after")
+    def _rig_for_plausibility(self) -> Params:
+        """Ingest's physical bounds (ingest.limits) left out take the rig's: its joints' limits by name and
+        its reach (the links end to end), so the rig described once bounds what is recorded on it."""
+        if self.ingest is None or self.ingest.limits is not None or self.rig is None:
+            return self
+        ingest = self.ingest.model_copy()
+        ingest._rig_limits = LimitsParams(joints=self.rig.joint_limits, reach_m=self.rig.reach_m)
+        return self.model_copy(update={"ingest": ingest})
 
     @model_validator(mode="after")
     def _rig_for_simulate(self) -> Params:

@@ -16,7 +16,7 @@ import numpy as np
 
 from pipeline.errors import IngestError
 from pipeline.params import IngestParams, StreamSpec
-from pipeline.sources import checks, resample
+from pipeline.sources import checks, plausibility, resample
 from pipeline.sources.convert import stream_to_si
 from pipeline.sources.stream import Stream, check_stream
 from pipeline.sources.video import VideoStream
@@ -57,9 +57,64 @@ def _check_gap_bound(stream: Stream, max_gap_s: float) -> None:
     if period > max_gap_s:
         raise IngestError(
             f"{stream.label} ({stream.feature}): sampled every {period:.6g} s, longer than ingest.max_gap_s "
-            f"({max_gap_s:g} s): every step would be a gap. Raise ingest.max_gap_s above the period (e.g. "
-            f"{3 * period:.3g} s)"
+            f"({max_gap_s:g} s): every step would be a gap. Is the time in milliseconds read as seconds (then "
+            f"time_scale: 0.001, {1000 / period:.4g} samples per second)? Otherwise raise ingest.max_gap_s "
+            f"above the period (e.g. {3 * period:.3g} s)"
         )
+
+
+STAMP_SHIFT_PERIODS = 3  # a step of a stream's stamps against its second clock beyond this many periods
+SHIFT_WINDOW = 10  # samples on each side whose median clock difference says the step stays
+SPAN_RATIO = 100  # one stream lasting this many times longer (or shorter) than the reference's
+
+
+def _check_stamp_shift(stream: Stream) -> None:
+    """A stream's stamps stepping against its second clock (a ROS message's header against the recorder's
+    log time, a tracker's time against its frame counter) and staying there: a clock shift, below
+    `clock_jump_s`, which the grid would take for a short gap (interpolated) while every later sample sits
+    on a shifted clock. A latency spike goes and comes back, and is not refused."""
+    if stream.second_clock_s is None or len(stream.time_s) < 2 * SHIFT_WINDOW + 2:
+        return
+    difference = stream.time_s - stream.second_clock_s
+    period = float(np.median(np.diff(stream.time_s)))
+    steps = np.abs(np.diff(difference))
+    for i in np.flatnonzero(steps > STAMP_SHIFT_PERIODS * period):
+        before = difference[max(0, i + 1 - SHIFT_WINDOW) : i + 1]
+        after = difference[i + 1 : i + 1 + SHIFT_WINDOW]
+        if len(before) < 3 or len(after) < 3:
+            continue
+        shift = float(np.median(after) - np.median(before))
+        # a recorder's latency jitters (a ROS 1 bag's log time by ±0.1 s): a shift counts beyond the spread
+        # on both sides of it
+        spread = float(np.ptp(before) + np.ptp(after))
+        if abs(shift) > max(STAMP_SHIFT_PERIODS * period, spread):
+            raise IngestError(
+                f"{stream.label} ({stream.feature}): at sample {i + 1} the time stamps shift by {shift:+.4g} s "
+                f"against the source's second clock (the recorder's log time, a frame counter) and stay "
+                f"shifted: a stamp clock that stepped ({shift / period:.3g} sample periods), not a gap; read "
+                "the other clock (ros/mcap: time: log) or split the recording at the step"
+            )
+
+
+def _check_spans(by_feature: dict[str, Stream], reference: str) -> None:
+    """A stream lasting a hundred times longer or shorter than the reference's has a time unit that is
+    off (milliseconds read as seconds: 1000×): said so here, before the grid would report its samples as
+    gaps or its frames as invalid."""
+
+    def span(stream: Stream) -> float:
+        return float(stream.time_s[-1] - stream.time_s[0]) if len(stream.time_s) > 1 else 0.0
+
+    ref = span(by_feature[reference])
+    if ref <= 0:
+        return
+    for feature, stream in by_feature.items():
+        ratio = span(stream) / ref
+        if ratio > SPAN_RATIO or 0 < ratio < 1 / SPAN_RATIO:
+            raise IngestError(
+                f"{stream.label} ({feature}): spans {span(stream):.6g} s while the reference {reference} "
+                f"spans {ref:.6g} s ({ratio:.3g}×): is one time column in milliseconds read as seconds "
+                "(time_scale: 0.001), or already in seconds but scaled (time_scale)?"
+            )
 
 
 def _relabelled(by_feature: dict[str, Stream]) -> str | None:
@@ -95,13 +150,19 @@ def prepare_episode(
 ) -> Prepared:
     """Check, convert and resample one episode's streams onto its frame grid. A segment of a long recording
     gives the recording's `origin_s` and its frames [first_frame, stop_frame): its grid is the recording's."""
-    by_feature = {}
+    by_feature, masks = {}, {}
     for stream, spec in zip(streams, specs, strict=True):
         check_stream(stream, ingest.clock_jump_s)
         checks.check_one_clock(stream, ingest.clock_jump_s)
+        _check_stamp_shift(stream)
         if not isinstance(stream, VideoStream):
             checks.check_rate(stream, ingest.fps)
-        by_feature[spec.feature] = stream_to_si(stream, spec)
+        stream = stream_to_si(stream, spec)
+        if not isinstance(stream, VideoStream):
+            # after the unit conversion (bounds are in SI), before resampling (a masked sample is a gap)
+            stream, masks[spec.feature] = plausibility.check(stream, spec, ingest)
+        by_feature[spec.feature] = stream
+    _check_spans(by_feature, ingest.reference)
     reference = by_feature[ingest.reference]
     origin = float(reference.shifted()[0]) if origin_s is None else origin_s
     # gaps and the first frame are stated from the episode's start: a segment's own first frame time
@@ -135,6 +196,8 @@ def prepare_episode(
             entry["gaps"] = [[round(a - start, 6), round(b - start, 6)] for a, b in out.gaps_s]
             entry["short_gaps_interpolated"] = out.short_gaps
         entry["invalid_frames"] = int((~valid[feature]).sum())
+        if masks.get(feature):  # only where there is one: a clean stream's record stays as it was
+            entry["implausible_samples"] = masks[feature]
         entry["notes"] = stream.notes
         entry["warnings"] = stream.warnings
         names[feature] = stream.names

@@ -81,9 +81,9 @@ def load(path: Path) -> MotiveTake:
         )
     del ids
     width = len(axes)
-    data = rows[HEADER_ROWS:]
-    while data and not any(data[-1]):
-        data.pop()  # trailing blank lines
+    # a blank line holds no frame (an exporter's or an editor's, mid-file or at the end): skipped; the frame
+    # counter and the header's frame count still tell a missing frame
+    data = [row for row in rows[HEADER_ROWS:] if row]
     for number, row in enumerate(data, start=HEADER_ROWS + 1):
         if len(row) != width:
             raise IngestError(

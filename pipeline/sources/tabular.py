@@ -10,13 +10,46 @@ import numpy as np
 
 from pipeline.errors import IngestError
 from pipeline.params import StreamSpec
-from pipeline.sources.stream import Stream, parse_number, require_complete_text, require_file
+from pipeline.sources.stream import Stream, parse_number, require_file
 
 
 def _times(spec: StreamSpec, column: np.ndarray | None, n: int) -> np.ndarray:
     if spec.rate_hz is not None and column is None:
         return np.arange(n) / spec.rate_hz
     return np.asarray(column, dtype=float).ravel() * spec.time_scale
+
+
+LAST_ROW_EVIDENCE = 50  # rows above the last whose decimals say how the logger writes a column
+
+
+def _decimals(cell: str) -> int | None:
+    """Digits after the decimal point of a plain decimal cell (None for other spellings: 1e-05, nan)."""
+    mantissa = cell.strip().lstrip("+-")
+    if not mantissa or any(c in mantissa for c in "eEnNiI"):
+        return None
+    return len(mantissa.split(".", 1)[1]) if "." in mantissa else 0
+
+
+def check_last_row(path: Path, header: list[str], data: list[list[str]], index: list[int]) -> None:
+    """A file cut inside its last cell (`-0.123456` cut to `-0.`, then a newline added, or not) still
+    parses; a logger writes every row of a column with the same number of decimals, so a last cell with
+    fewer than every row above it in that column is the cut. A complete last row is accepted whether or not
+    the file ends with a newline (many exporters write none)."""
+    if len(data) < 3:
+        return
+    above = data[-1 - LAST_ROW_EVIDENCE : -1]
+    for i in index:
+        written = {_decimals(row[i]) for row in above if i < len(row)}
+        if len(written) != 1 or None in written or i >= len(data[-1]):
+            continue  # no fixed format to compare with
+        (usual,) = written
+        last = _decimals(data[-1][i])
+        if last is not None and last < usual:
+            raise IngestError(
+                f"{path}: row {len(data) + 1} (the last), column {header[i]!r}: {data[-1][i].strip()!r} has "
+                f"{last} decimal(s) where every row above has {usual}: the file was cut inside its last row "
+                "(truncated copy or recording?)"
+            )
 
 
 def _text_rows(path: Path, delimiter: str) -> list[list[str]]:
@@ -64,7 +97,6 @@ def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
     whitespace (`delimiter`), and files without a header row whose columns `column_names` names (`header:
     false`). Every cell is parsed strictly (`parse_number`): a logger writes no `1_000`."""
     require_file(path)
-    require_complete_text(path)
     rows = _text_rows(path, spec.delimiter)
     if spec.header:
         if len(rows) < 2:
@@ -85,6 +117,8 @@ def read_csv(spec: StreamSpec, path: Path) -> list[Stream]:
         wanted = [spec.time, *wanted]
     check_columns(spec, path)
     index = [header.index(c) for c in wanted]
+    if data and len(data[-1]) == len(header):
+        check_last_row(path, header, data, index)
     table = np.empty((len(data), len(index)))
     for offset, row in enumerate(data):
         number = first_row + offset

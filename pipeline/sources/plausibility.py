@@ -1,0 +1,310 @@
+"""Plausibility by class: each stream, in SI units and before it is resampled, checked against the physical
+bounds of what it measures, per channel, from what the dataset knows (the unit, the feature, the channel's
+name in the rig's joint limits, a declared `plausible_range`), not from the recording's own statistics alone.
+
+Two kinds of evidence, two outcomes:
+
+- **The whole stream is off** (most samples beyond a joint's limits, a tip travelling further than the arm
+  reaches, speeds beyond the bound at the 90th percentile): the declared unit or the time scale is wrong
+  (degrees declared as radians, millimetres as metres, a time column already in seconds given
+  `time_scale: 0.01`). Always refused, naming the key to correct: nothing sensible can be masked.
+- **Single samples are off** (a value beyond the range, a jump beyond the channel's speed bound at any
+  position, the first and last samples included): a corrupt sample (a flipped bit, a logger's garbage).
+  Refused by default (`ingest.implausible: refuse`: IngestError naming the file, the stream, the sample,
+  the channel and the value); with `implausible: mask` each such sample is removed from the stream, stated
+  as a warning, the frames it would have touched are marked invalid (`<feature>_valid`; the source's own gap
+  between its neighbours, so resampling does not bridge it) and the mask (sample, time, channel, value,
+  why) is written into the stream's entry of the dataset's meta/flexid.json. Never kept or dropped silently.
+
+Bounds (each finding names the one it broke):
+
+| quantity | range | speed (one step) |
+|---|---|---|
+| a joint named in `ingest.limits.joints` (default: `rig.joint_limits`) | its `position_rad` | its `speed_rad_s` |
+| another joint position (`action`, `observation.state`, `observation.link_angle` in rad) | | 50 rad/s |
+| any other angle (a motor-side encoder) | | 1,047 rad/s (10,000 rpm) |
+| the tip or a tracked body (m) | travel ≤ twice the arm's reach (`ingest.limits.reach_m`) | 20 m/s |
+| force (N), torque (N·m) | `plausible_range`, default ±1e5 (10 t; a 300 kg payload's wrist torque is 3e3) | |
+
+and, for the whole stream only, a joint position's acceleration at its 90th percentile beyond 1,000 rad/s²
+(real arms stay below 15): a time axis compressed by a wrong `time_scale` moves the acceleration by its
+square, where a slow heavy arm's speed (KUKA KR300: 0.4 rad/s, ×100 = 43 rad/s) can stay under a speed bound.
+
+50 rad/s is above every manipulator joint we know of (fast SCARA axes reach 45 rad/s, hobby servos 6 rad/s);
+a command (`action`) may step, so for it a jump counts only where it goes and comes back (a spike) or
+where it is at the first or last sample (where no step can be told from a corrupt sample). A jump's bound
+is speed·Δt plus five times the channel's noise (from the median absolute second difference, robust to the
+jump itself), so a quantised encoder at 1 kHz does not trip it.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.errors import IngestError
+from pipeline.params import IngestParams, StreamSpec
+from pipeline.sources import units
+from pipeline.sources.stream import Stream
+
+JOINT_FEATURES = ("action", "observation.state", "observation.link_angle")
+DEFAULT_JOINT_SPEED_RAD_S = 50.0
+DEFAULT_SPEED = {"rad": 1047.0, "m": 20.0}  # per second: 10,000 rpm motor side; a thrown ball
+DEFAULT_RANGE = {"N": 1e5, "N·m": 1e5}  # ± in SI: beyond any manipulator's force or joint torque
+NOISE_SIGMAS = 5.0
+WHOLE_STREAM_FRACTION = 0.01  # beyond a bound at more samples than this: a unit, not a corrupt sample
+SPEED_PERCENTILE = 90  # a wrong unit or time scale moves every step; corrupt samples move a few
+# a joint accelerating beyond this at the 90th percentile of its samples (real arms: KUKA KR300 5, TIAGo 1,
+# SO-101 14 rad/s²); computed at most at ACCELERATION_RATE_HZ, where encoder noise stays far below it
+DEFAULT_JOINT_ACCELERATION_RAD_S2 = 1000.0
+ACCELERATION_RATE_HZ = 1000.0
+MIN_PRISMATIC_TRAVEL_M = 1e-3  # a prismatic command that never travels a millimetre: m declared as mm?
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Per channel: the range [low, high], the speed bound (per second), and where each came from."""
+
+    low: np.ndarray
+    high: np.ndarray
+    range_from: list[str]
+    speed: np.ndarray
+    speed_from: list[str]
+    max_travel: float  # the largest span one channel may cover (inf: none known)
+    commanded: bool  # a command may step: jumps count only as spikes or at the stream's ends
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One implausible sample: where it is, its value and the bound it broke."""
+
+    sample: int
+    time_s: float
+    channel: str
+    value: float
+    reason: str
+
+    def record(self) -> dict:
+        return {
+            "sample": self.sample,
+            "time_s": round(self.time_s, 9),
+            "channel": self.channel,
+            "value": float(self.value),
+            "reason": self.reason,
+        }
+
+
+def bounds_for(stream: Stream, spec: StreamSpec, ingest: IngestParams) -> Bounds:
+    """The bounds of each channel of `stream` (in SI units) from its unit, feature, name and the limits."""
+    k = stream.values.shape[1]
+    low, high = np.full(k, -np.inf), np.full(k, np.inf)
+    speed = np.full(k, np.inf)
+    range_from, speed_from = [""] * k, [""] * k
+    limits = ingest.physical_limits
+    joints = limits.joints if limits is not None else {}
+    key = "ingest.limits.joints" if ingest.limits is not None else "rig.joint_limits"
+    unit = stream.unit
+    if spec.plausible_range is not None:
+        (lo, hi), _ = units.to_si(np.asarray(spec.plausible_range, dtype=float), spec.unit, stream.label)
+        low[:], high[:] = lo, hi
+        range_from = ["ingest.streams[].plausible_range"] * k
+    elif unit in DEFAULT_RANGE:
+        low[:], high[:] = -DEFAULT_RANGE[unit], DEFAULT_RANGE[unit]
+        range_from = [f"the default range of {unit} (declare plausible_range)"] * k
+    if unit in DEFAULT_SPEED:
+        joint_position = unit == "rad" and stream.feature in JOINT_FEATURES
+        speed[:] = DEFAULT_JOINT_SPEED_RAD_S if joint_position else DEFAULT_SPEED[unit]
+        speed_from = ["any manipulator's joint" if joint_position else f"the default bound of {unit}"] * k
+    if unit == "rad":
+        for c, name in enumerate(stream.names[:k]):
+            limit = joints.get(name)
+            if limit is None:
+                continue
+            if limit.position_rad is not None:
+                low[c], high[c] = limit.position_rad
+                range_from[c] = f"{key}.{name}.position_rad"
+            if limit.speed_rad_s is not None:
+                speed[c] = limit.speed_rad_s
+                speed_from[c] = f"{key}.{name}.speed_rad_s"
+    reach = limits.reach_m if limits is not None else None
+    max_travel = (
+        2 * reach
+        if (unit == "m" and reach is not None and stream.feature == "observation.tip_position")
+        else np.inf
+    )
+    return Bounds(low, high, range_from, speed, speed_from, max_travel, stream.feature == "action")
+
+
+def _channel(stream: Stream, c: int) -> str:
+    return stream.names[c] if c < len(stream.names) else str(c)
+
+
+def _where(stream: Stream) -> str:
+    return f"{stream.label} ({stream.feature})"
+
+
+def _time_hint(spec: StreamSpec) -> str:
+    if spec.format in ("csv", "mat") and spec.time_scale != 1.0:
+        return f", or is time_scale {spec.time_scale:g} wrong (a time column already in seconds?)"
+    return ""
+
+
+def check_whole_stream(stream: Stream, spec: StreamSpec, bounds: Bounds) -> list[str]:
+    """Evidence that the declared unit or time scale is wrong: refused. Returns the warnings to state."""
+    v, t, unit = stream.values, stream.time_s, stream.unit
+    if v.size == 0:
+        return []
+    beyond = (v < bounds.low) | (v > bounds.high)
+    fraction = beyond.mean(axis=0)
+    worst = int(np.argmax(fraction))
+    if fraction[worst] > WHOLE_STREAM_FRACTION:
+        peak = float(np.max(np.abs(v[:, worst])))
+        raise IngestError(
+            f"{_where(stream)}: channel {_channel(stream, worst)}: {fraction[worst]:.0%} of the samples are "
+            f"beyond [{bounds.low[worst]:.4g}, {bounds.high[worst]:.4g}] {unit} ({bounds.range_from[worst]}), "
+            f"up to {peak:.4g} {unit}: is the declared unit {spec.unit!r} right (degrees as radians?)"
+        )
+    travel = np.ptp(v, axis=0)
+    if np.any(travel > bounds.max_travel):
+        c = int(np.argmax(travel))
+        raise IngestError(
+            f"{_where(stream)}: channel {_channel(stream, c)} travels {travel[c]:.4g} m, more than the arm's "
+            f"workspace ({bounds.max_travel:.3g} m: twice the reach, ingest.limits.reach_m or the rig's links): "
+            "millimetres declared (or "
+            "labelled by the take's header) as metres?"
+        )
+    if len(t) >= 3 and np.isfinite(bounds.speed).any():
+        speed = np.abs(np.diff(v, axis=0)) / np.diff(t)[:, None]
+        typical = np.percentile(speed, SPEED_PERCENTILE, axis=0)
+        over = typical > bounds.speed
+        if over.any():
+            c = int(np.argmax(np.where(over, typical / bounds.speed, 0)))
+            raise IngestError(
+                f"{_where(stream)}: channel {_channel(stream, c)} moves at {typical[c]:.4g} {unit}/s "
+                f"({SPEED_PERCENTILE}th percentile of its steps), beyond {bounds.speed[c]:.4g} {unit}/s "
+                f"({bounds.speed_from[c]}): is the declared unit {spec.unit!r} right{_time_hint(spec)}?"
+            )
+    if unit == "rad" and stream.feature in JOINT_FEATURES and len(t) >= 3 * 3:
+        stride = max(1, round(stream.native_rate_hz / ACCELERATION_RATE_HZ))
+        ts, vs = t[::stride], v[::stride]
+        dt = np.diff(ts)
+        acceleration = np.abs(np.diff(np.diff(vs, axis=0) / dt[:, None], axis=0)) / dt[1:, None]
+        typical = np.percentile(acceleration, SPEED_PERCENTILE, axis=0)
+        c = int(np.argmax(typical))
+        if typical[c] > DEFAULT_JOINT_ACCELERATION_RAD_S2:
+            raise IngestError(
+                f"{_where(stream)}: channel {_channel(stream, c)} accelerates at {typical[c]:.4g} rad/s² "
+                f"({SPEED_PERCENTILE}th percentile), beyond any manipulator's joint "
+                f"({DEFAULT_JOINT_ACCELERATION_RAD_S2:g} rad/s²): is the declared unit {spec.unit!r} "
+                f"right{_time_hint(spec)}?"
+            )
+    warnings = []
+    if unit == "m" and stream.feature in JOINT_FEATURES and np.all(travel < MIN_PRISMATIC_TRAVEL_M):
+        warnings.append(
+            f"a prismatic position that never travels {MIN_PRISMATIC_TRAVEL_M * 1e3:g} mm (at most "
+            f"{float(travel.max()) * 1e3:.3g} mm): if these are metres, declare unit: m"
+        )
+    return warnings
+
+
+def _noise(v: np.ndarray) -> np.ndarray:
+    """Per channel, the white-noise level from the median absolute deviation of the second differences
+    (var(Δ²x) = 6σ² for white noise; the median ignores the few corrupt samples being looked for)."""
+    if len(v) < 4:
+        return np.zeros(v.shape[1])
+    d2 = np.diff(v, n=2, axis=0)
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return 1.4826 * mad / np.sqrt(6.0)
+
+
+def sample_findings(stream: Stream, bounds: Bounds) -> list[Finding]:
+    """Single implausible samples: beyond the range, or a jump beyond the speed bound (a spike anywhere, a
+    jump at the first or last sample; any jump of a measured, not commanded, quantity)."""
+    v, t = stream.values, stream.time_s
+    findings: dict[tuple[int, int], Finding] = {}
+    beyond = (v < bounds.low) | (v > bounds.high)
+    for i, c in np.argwhere(beyond):
+        findings[(int(i), int(c))] = Finding(
+            int(i),
+            float(t[i]),
+            _channel(stream, int(c)),
+            float(v[i, c]),
+            f"beyond [{bounds.low[c]:.4g}, {bounds.high[c]:.4g}] {stream.unit} ({bounds.range_from[c]})",
+        )
+    if len(t) >= 3 and np.isfinite(bounds.speed).any():
+        step = np.diff(v, axis=0)
+        allowed = bounds.speed[None, :] * np.diff(t)[:, None] + NOISE_SIGMAS * _noise(v)[None, :]
+        big = np.abs(step) > allowed  # step j: from sample j to j + 1
+        n = len(t)
+        odd = np.zeros_like(v, dtype=bool)
+        odd[1:-1] = big[:-1] & big[1:] & (np.sign(step[:-1]) != np.sign(step[1:]))  # a spike
+        odd[0] |= big[0] & ~big[1]  # the first sample off its successor, which agrees with the rest
+        odd[n - 1] |= big[-1] & ~big[-2]
+        if not bounds.commanded:  # a measurement cannot step: the sample after a lone jump
+            lone = big[1:-1] & ~big[:-2] & ~big[2:] if n >= 4 else np.zeros((0, v.shape[1]), bool)
+            odd[2:-1] |= lone
+        for i, c in np.argwhere(odd):
+            i, c = int(i), int(c)
+            j = i - 1 if i > 0 else 0  # the step into sample i (out of it for the first)
+            findings.setdefault(
+                (i, c),
+                Finding(
+                    i,
+                    float(t[i]),
+                    _channel(stream, c),
+                    float(v[i, c]),
+                    f"a step of {step[j, c]:+.4g} {stream.unit} in {np.diff(t)[j]:.4g} s, beyond "
+                    f"{bounds.speed[c]:.4g} {stream.unit}/s ({bounds.speed_from[c]})",
+                ),
+            )
+    return [findings[key] for key in sorted(findings)]
+
+
+def _refusal(stream: Stream, found: list[Finding]) -> IngestError:
+    first = found[0]
+    return IngestError(
+        f"{_where(stream)}: sample {first.sample} (t = {first.time_s:.6f} s), channel {first.channel}: "
+        f"{first.value:.6g} {stream.unit} is implausible: {first.reason}; {len(found)} such sample(s) "
+        "(a corrupt sample? ingest.implausible: mask keeps the stream and marks them invalid)"
+    )
+
+
+def _masked(stream: Stream, found: list[Finding]) -> Stream:
+    """The stream without the implausible samples, each removed sample a gap of the source's own (between
+    its kept neighbours), so that resampling marks the frames around it invalid instead of bridging it."""
+    drop = np.zeros(len(stream.time_s), dtype=bool)
+    drop[[f.sample for f in found]] = True
+    kept = np.flatnonzero(~drop)
+    t = stream.time_s
+    gaps = list(stream.gaps_s)
+    for a, b in itertools.pairwise(kept):
+        if b - a > 1:
+            gaps.append((float(t[a]), float(t[b])))
+    stream.time_s, stream.values = t[kept], stream.values[kept]
+    if stream.second_clock_s is not None:
+        stream.second_clock_s = stream.second_clock_s[kept]
+    stream.gaps_s = sorted(gaps)
+    return stream
+
+
+def check(stream: Stream, spec: StreamSpec, ingest: IngestParams) -> tuple[Stream, list[dict]]:
+    """Refuse a stream whose unit or time scale the evidence contradicts; refuse or mask its implausible
+    samples (`ingest.implausible`). Returns the stream (its warnings updated, masked samples removed) and
+    the mask: one record per removed sample, for the dataset's metadata."""
+    if stream.values.size == 0 or stream.unit == "1":
+        return stream, []
+    bounds = bounds_for(stream, spec, ingest)
+    stream.warnings.extend(check_whole_stream(stream, spec, bounds))
+    found = sample_findings(stream, bounds)
+    if not found:
+        return stream, []
+    if ingest.implausible == "refuse":
+        raise _refusal(stream, found)
+    for f in found:
+        stream.warnings.append(
+            f"sample {f.sample} (t = {f.time_s:.6f} s), channel {f.channel}: {f.value:.6g} {stream.unit} "
+            f"masked as implausible: {f.reason}"
+        )
+    return _masked(stream, found), [f.record() for f in found]
