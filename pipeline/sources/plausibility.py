@@ -57,9 +57,9 @@ NOISE_SIGMAS = 5.0
 WHOLE_STREAM_FRACTION = 0.01  # beyond a bound at more samples than this: a unit, not a corrupt sample
 SPEED_PERCENTILE = 90  # a wrong unit or time scale moves every step; corrupt samples move a few
 # a joint accelerating beyond this at the 90th percentile of its samples (real arms: KUKA KR300 5, TIAGo 1,
-# SO-101 14 rad/s²); computed at most at ACCELERATION_RATE_HZ, where encoder noise stays far below it
+# SO-101 14 rad/s²)
 DEFAULT_JOINT_ACCELERATION_RAD_S2 = 1000.0
-ACCELERATION_RATE_HZ = 1000.0
+WHOLE_STREAM_RATE_HZ = 100.0  # whole-stream speeds and accelerations from samples at most this often
 MIN_PRISMATIC_TRAVEL_M = 1e-3  # a prismatic command that never travels a millimetre: m declared as mm?
 
 
@@ -175,8 +175,12 @@ def check_whole_stream(stream: Stream, spec: StreamSpec, bounds: Bounds) -> list
             "millimetres declared (or "
             "labelled by the take's header) as metres?"
         )
-    if len(t) >= 3 and np.isfinite(bounds.speed).any():
-        speed = np.abs(np.diff(v, axis=0)) / np.diff(t)[:, None]
+    # speed and acceleration over samples at most WHOLE_STREAM_RATE_HZ apart: a fast logger's noise,
+    # divided by its short step, would read as speed (1 kHz, σ = 2 mrad: 3 rad/s)
+    stride = max(1, round(stream.native_rate_hz / WHOLE_STREAM_RATE_HZ))
+    ts, vs = t[::stride], v[::stride]
+    if len(ts) >= 3 and np.isfinite(bounds.speed).any():
+        speed = np.abs(np.diff(vs, axis=0)) / np.diff(ts)[:, None]
         typical = np.percentile(speed, SPEED_PERCENTILE, axis=0)
         over = typical > bounds.speed
         if over.any():
@@ -186,9 +190,7 @@ def check_whole_stream(stream: Stream, spec: StreamSpec, bounds: Bounds) -> list
                 f"({SPEED_PERCENTILE}th percentile of its steps), beyond {bounds.speed[c]:.4g} {unit}/s "
                 f"({bounds.speed_from[c]}): is the declared unit {spec.unit!r} right{_time_hint(spec)}?"
             )
-    if unit == "rad" and stream.feature in JOINT_FEATURES and len(t) >= 3 * 3:
-        stride = max(1, round(stream.native_rate_hz / ACCELERATION_RATE_HZ))
-        ts, vs = t[::stride], v[::stride]
+    if unit == "rad" and stream.feature in JOINT_FEATURES and len(ts) >= 4:
         dt = np.diff(ts)
         acceleration = np.abs(np.diff(np.diff(vs, axis=0) / dt[:, None], axis=0)) / dt[1:, None]
         typical = np.percentile(acceleration, SPEED_PERCENTILE, axis=0)
@@ -235,16 +237,26 @@ def sample_findings(stream: Stream, bounds: Bounds) -> list[Finding]:
         )
     if len(t) >= 3 and np.isfinite(bounds.speed).any():
         step = np.diff(v, axis=0)
-        allowed = bounds.speed[None, :] * np.diff(t)[:, None] + NOISE_SIGMAS * _noise(v)[None, :]
-        big = np.abs(step) > allowed  # step j: from sample j to j + 1
-        n = len(t)
+        dt = np.diff(t)[:, None]
+        noise = NOISE_SIGMAS * _noise(v)[None, :]
+        # a sample's distance from the line through its neighbours (inside) or from the line through the next
+        # two (the ends): the motion cancels, and getting there and back takes at least |e|/Δt
+        inner = v[1:-1] - (v[:-2] * dt[1:] + v[2:] * dt[:-1]) / (dt[:-1] + dt[1:])
+        through = np.abs(v[2:] - v[:-2])
+        spike = (np.abs(inner) > bounds.speed * np.minimum(dt[:-1], dt[1:]) + noise) & (
+            through < np.abs(inner)
+        )
+        first = v[0] - (v[1] - step[1] * dt[0] / dt[1])
+        last = v[-1] - (v[-2] + step[-2] * dt[-1] / dt[-2])
         odd = np.zeros_like(v, dtype=bool)
-        odd[1:-1] = big[:-1] & big[1:] & (np.sign(step[:-1]) != np.sign(step[1:]))  # a spike
-        odd[0] |= big[0] & ~big[1]  # the first sample off its successor, which agrees with the rest
-        odd[n - 1] |= big[-1] & ~big[-2]
-        if not bounds.commanded:  # a measurement cannot step: the sample after a lone jump
-            lone = big[1:-1] & ~big[:-2] & ~big[2:] if n >= 4 else np.zeros((0, v.shape[1]), bool)
-            odd[2:-1] |= lone
+        odd[1:-1] = spike
+        # an end off the line through its next two, unless a spike there explains the line being off
+        odd[0] = (np.abs(first) > bounds.speed * dt[0] + noise[0]) & ~odd[1]
+        odd[-1] = (np.abs(last) > bounds.speed * dt[-1] + noise[0]) & ~odd[-2]
+        if not bounds.commanded:  # a measurement cannot step: the sample after a jump beyond the bound,
+            # unless the jump is into or out of a sample already found
+            jump = np.abs(step) > bounds.speed * dt + noise
+            odd[1:] |= jump & ~odd[:-1] & ~odd[1:]
         for i, c in np.argwhere(odd):
             i, c = int(i), int(c)
             j = i - 1 if i > 0 else 0  # the step into sample i (out of it for the first)

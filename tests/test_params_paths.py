@@ -1,0 +1,127 @@
+"""Issue 25's params checks: a key that does not apply to a stream's format, a recording named twice, a
+file outside its episode folder, `scale: 0` and over-long path components are refused before any file is
+read, each naming its key path."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.errors import ParamsError
+from pipeline.params import parse_params
+
+MCAP = {
+    "feature": "action",
+    "file": "rig.mcap",
+    "format": "mcap",
+    "topic": "/j",
+    "field": "position",
+    "unit": "rad",
+}
+RIG = {
+    "links": [
+        {
+            "name": n,
+            "material": "steel",
+            "length_m": 0.44,
+            "radius_m": 0.005,
+            "youngs_modulus_pa": 1e11,
+            "shear_modulus_pa": 7e10,
+            "density_kg_m3": 8000,
+        }
+        for n in ("link1", "link2")
+    ]
+}
+
+
+def _parse(stream: dict | None = None, **ingest):
+    return parse_params({"rig": RIG, "ingest": {"streams": [stream or MCAP], **ingest}}, "test params")
+
+
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("time_scale", 0.01),
+        ("rate_hz", 100.0),
+        ("columns", ["a"]),
+        ("typestore", "ros2_humble"),
+        ("rigid_body", "tip"),
+    ],
+)
+def test_a_key_the_format_does_not_read_is_refused(key, value):
+    with pytest.raises(ParamsError, match=rf"ingest\.streams\.0.*{key}: not read by format mcap"):
+        _parse({**MCAP, key: value})
+
+
+def test_the_keys_of_the_format_are_accepted():
+    _parse({**MCAP, "typestore": "ros2_humble", "format": "ros"})
+    _parse(
+        {
+            "feature": "action",
+            "file": "log.csv",
+            "format": "csv",
+            "time": "t",
+            "columns": ["q"],
+            "time_scale": 0.001,
+        }
+    )
+
+
+def test_a_recording_named_twice_is_refused():
+    with pytest.raises(ParamsError, match=r"ingest\.episodes.*\['circle_00'\] named more than once"):
+        _parse(episodes=["circle_00", "random_00", "circle_00"])
+
+
+@pytest.mark.parametrize("name", ["../circle_00", "/data/circle_00", "a/../../b"])
+def test_an_episode_outside_episodes_dir_is_refused(name):
+    with pytest.raises(ParamsError, match=r"ingest\.episodes.*an episode is a sub-folder of episodes_dir"):
+        _parse(episodes=[name])
+
+
+@pytest.mark.parametrize(
+    "file", ["../random_00/rig.mcap", "/data/tracker.csv", "sub/../../x.mcap", "C:\\logs\\x.mcap"]
+)
+def test_a_file_outside_its_episode_folder_is_refused(file):
+    with pytest.raises(ParamsError, match=r"ingest\.streams\.0.*: a file outside its episode folder"):
+        _parse({**MCAP, "file": file})
+
+
+def test_a_per_episode_file_outside_its_folder_is_refused_naming_the_episode():
+    with pytest.raises(ParamsError, match=r"files\.circle_00 '\.\./random_00/rig\.mcap': a file outside"):
+        _parse({**MCAP, "files": {"circle_00": "../random_00/rig.mcap"}})
+
+
+def test_a_lerobot_source_may_name_its_dataset_anywhere():
+    stream = {
+        "feature": "action",
+        "format": "lerobot",
+        "field": "action",
+        "file": "/data/so101",
+        "unit": "deg",
+    }
+    _parse(stream)
+
+
+def test_scale_zero_is_refused():
+    with pytest.raises(ParamsError, match=r"ingest\.streams\.0\.scale.*scale 0 makes every value the offset"):
+        _parse({**MCAP, "scale": 0.0})
+
+
+@pytest.mark.parametrize(
+    "where,ingest,stream",
+    [
+        ("episodes_dir", {"episodes_dir": "raw/" + "d" * 256}, None),
+        ("episodes", {"episodes": ["e" * 300]}, None),
+        (r"streams\.0\.file", {}, {**MCAP, "file": "f" * 252 + ".mcap"}),
+        (r"streams\.0\.files", {}, {**MCAP, "files": {"circle_00": "g" * 256}}),
+    ],
+)
+def test_a_path_component_longer_than_a_file_name_is_refused_with_its_key(where, ingest, stream):
+    with pytest.raises(
+        ParamsError, match=rf"ingest\.{where}.*a path component of 25\d|ingest\.{where}.*of 300 bytes"
+    ):
+        _parse(stream, **ingest)
+
+
+def test_a_reversed_plausible_range_is_refused():
+    with pytest.raises(ParamsError, match=r"plausible_range.*lowest < highest"):
+        _parse({**MCAP, "plausible_range": [5.0, -5.0]})
