@@ -961,6 +961,19 @@ def _so101_radians(change=None):
     return wrapped
 
 
+def _two_csv_streams():
+    """The KUKA log at 1 kHz as `action` (time in s) and as `observation.state` (time in ms, declared s)."""
+
+    def build(tmp, sim):
+        t, q = _kuka()
+        t = np.arange(len(t)) / 1000.0
+        state = {**KUKA_CSV, "feature": "observation.state", "file": "state.csv"}
+        files = {"log.csv": _csv_text(t, q).encode(), "state.csv": _csv_text(t * 1000, q).encode()}
+        return files, [KUKA_CSV, state], {"fps": 20}
+
+    return build
+
+
 FORCE_CSV = {**KUKA_CSV, "feature": "observation.force", "unit": "N"}
 FORCE_MAT = {**KUKA_MAT, "feature": "observation.force", "unit": "N"}
 TORQUE_MCAP = {**MCAP, "feature": "observation.torque", "field": "effort", "unit": "N·m"}
@@ -1224,6 +1237,14 @@ CASES_25 = [
         + r"log\.csv \[q1,q2,q3\] \(action\): sampled every 1 s, longer than ingest\.max_gap_s \(0\.05 s\): every "
         r"step would be a gap\. Is the time in milliseconds read as seconds \(then time_scale: 0\.001, 1000 samples",
     ),
+    Case(  # issue 25's misleading warning: reported as "94,981 frame(s) invalid (gaps)" before
+        "time: csv",
+        "milliseconds declared as seconds at 1 kHz, fps 20, beside a stream in seconds",
+        _two_csv_streams(),
+        F
+        + r"state\.csv \[q1,q2,q3\] \(observation\.state\): spans 999 s while the reference action spans 0\.999 s "
+        r"\(1e\+03×\): is one time column in milliseconds read as seconds \(time_scale: 0\.001\)",
+    ),
     Case(
         "time: mcap",
         "header stamps shifted by 0.04 s from message 400 (log time steady)",
@@ -1350,7 +1371,7 @@ def test_issue25_counts_per_class():
         "implausible": {"refused": 18, "warned": 0},
         "units": {"refused": 4, "warned": 2},
         "bit flips": {"refused": 6, "warned": 0},
-        "time": {"refused": 5, "warned": 0},
+        "time": {"refused": 6, "warned": 0},
         "truncation": {"refused": 2, "warned": 0},
     }
 

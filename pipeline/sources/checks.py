@@ -19,6 +19,10 @@ What is refused and what is only stated (the choice is tested by tests/test_corr
 | a Motive take with fewer rows than its header's frame count | | yes (a take cut at a row) |
 | a row cut inside (no final newline), cells like `1_000`, zero rows | yes (readers) | |
 
+After these, `pipeline.sources.plausibility` checks each channel against its own physical bounds (the rig's
+joint limits by name, a declared `plausible_range`, default force and torque ranges, single-sample jumps at
+any position, the first and last samples included) and refuses or masks what it finds (`ingest.implausible`).
+
 The bounds come from the physics of the rigs flexid is for, not from one recording: no servo motor turns
 faster than 10,000 rpm (1,047 rad/s, motor side), no manipulator's tip or tracked body moves faster than
 20 m/s, a logger runs below 50 kHz, and interpolating more than 20 frames between two samples is inventing
