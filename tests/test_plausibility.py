@@ -134,3 +134,28 @@ def test_tip_travel_beyond_the_reach_is_a_unit_error():
     plausibility.check(_stream(t, tip, "observation.tip_position", "m", "xyz"), spec, _ingest())
     with pytest.raises(IngestError, match=r"travels 6 m, more than the arm's workspace \(1\.76 m"):
         plausibility.check(_stream(t, tip * 10, "observation.tip_position", "m", "xyz"), spec, _ingest())
+
+
+URDF = """<robot name="arm">
+  <joint name="shoulder" type="revolute"><limit lower="-1.5" upper="1.5" velocity="2.0" effort="50"/></joint>
+  <joint name="wrist" type="continuous"><limit velocity="4.0" effort="5"/></joint>
+  <joint name="slide" type="prismatic"><limit lower="0" upper="0.3" velocity="0.5" effort="100"/></joint>
+</robot>"""
+
+
+def test_a_urdfs_joint_limits_bound_the_channels_of_the_same_name(tmp_path):
+    urdf = tmp_path / "arm.urdf"
+    urdf.write_text(URDF)
+    limits = plausibility.urdf_joint_limits(str(urdf))
+    assert limits["shoulder"].position_rad == [-1.5, 1.5] and limits["shoulder"].speed_rad_s == 2.0
+    assert limits["wrist"].position_rad is None and "slide" not in limits  # no range; not an angle
+    ingest = IngestParams(streams=_ingest().streams, limits=LimitsParams(urdf=str(urdf)))
+    t, q = _circle()
+    names = ("shoulder", "wrist", "other")
+    plausibility.check(_stream(t, q.copy(), names=names), _spec(), ingest)
+    q[:, 0] += 1.4  # the shoulder beyond its 1.5 rad for most of the motion: a unit or an offset wrong
+    with pytest.raises(
+        IngestError,
+        match=r"channel shoulder: \d+% .*beyond \[-1\.5, 1\.5\] rad \(.*arm\.urdf: joint shoulder",
+    ):
+        plausibility.check(_stream(t, q, names=names), _spec(), ingest)

@@ -52,6 +52,11 @@ class LimitsParams(Strict):
     reach_m: Positive | None = Field(
         None, description="how far the tip gets from the shoulder: a tip travelling further is mis-scaled"
     )
+    urdf: str | None = Field(
+        None,
+        description="a URDF file: its revolute and continuous joints' <limit lower upper velocity> bound the "
+        "channels of the same name (an entry of `joints` takes precedence)",
+    )
 
 
 SourceFormat = Literal["ros", "mcap", "motive_csv", "csv", "mat", "video", "lerobot"]

@@ -21,6 +21,7 @@ Bounds (each finding names the one it broke):
 | quantity | range | speed (one step) |
 |---|---|---|
 | a joint named in `ingest.limits.joints` (default: `rig.joint_limits`) | its `position_rad` | its `speed_rad_s` |
+| else a revolute joint of the URDF `ingest.limits.urdf` names | its `<limit lower upper>` | its `velocity` |
 | another joint position (`action`, `observation.state`, `observation.link_angle` in rad) | | 50 rad/s |
 | any other angle (a motor-side encoder) | | 1,047 rad/s (10,000 rpm) |
 | the tip or a tracked body (m) | travel ≤ twice the arm's reach (`ingest.limits.reach_m`) | 20 m/s |
@@ -39,13 +40,17 @@ jump itself), so a quantised encoder at 1 kHz does not trip it.
 
 from __future__ import annotations
 
+import functools
 import itertools
+import xml.etree.ElementTree as ElementTree
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import IngestError
 from pipeline.params import IngestParams, StreamSpec
+from pipeline.params.rig import JointLimitParams
 from pipeline.sources import units
 from pipeline.sources.stream import Stream
 
@@ -96,6 +101,34 @@ class Finding:
         }
 
 
+@functools.lru_cache(maxsize=8)
+def urdf_joint_limits(path: str) -> dict[str, JointLimitParams]:
+    """The limits a URDF declares, by joint name: a revolute joint's <limit lower upper velocity> (rad,
+    rad/s), a continuous joint's velocity alone (it has no range); prismatic and fixed joints are not
+    angles and are left out. Read once per file."""
+    try:
+        root = ElementTree.parse(Path(path)).getroot()
+    except (OSError, ElementTree.ParseError) as error:
+        raise IngestError(f"{path}: not a readable URDF (ingest.limits.urdf): {error}") from None
+    limits = {}
+    for joint in root.iter("joint"):
+        kind, name, limit = joint.get("type"), joint.get("name"), joint.find("limit")
+        if kind not in ("revolute", "continuous") or name is None or limit is None:
+            continue
+        try:
+            lower, upper = (
+                float(limit.get(k)) if limit.get(k) is not None else None for k in ("lower", "upper")
+            )
+            velocity = float(limit.get("velocity")) if limit.get("velocity") is not None else None
+        except ValueError:
+            raise IngestError(f"{path}: joint {name!r}: a <limit> attribute is not a number") from None
+        position = [lower, upper] if kind == "revolute" and lower is not None and upper is not None else None
+        if position is not None and not lower < upper:
+            position = None  # URDF writes lower = upper = 0 for "not given"
+        limits[name] = JointLimitParams(position_rad=position, speed_rad_s=velocity if velocity else None)
+    return limits
+
+
 def bounds_for(stream: Stream, spec: StreamSpec, ingest: IngestParams) -> Bounds:
     """The bounds of each channel of `stream` (in SI units) from its unit, feature, name and the limits."""
     k = stream.values.shape[1]
@@ -117,17 +150,22 @@ def bounds_for(stream: Stream, spec: StreamSpec, ingest: IngestParams) -> Bounds
         joint_position = unit == "rad" and stream.feature in JOINT_FEATURES
         speed[:] = DEFAULT_JOINT_SPEED_RAD_S if joint_position else DEFAULT_SPEED[unit]
         speed_from = ["any manipulator's joint" if joint_position else f"the default bound of {unit}"] * k
+    urdf = urdf_joint_limits(limits.urdf) if limits is not None and limits.urdf is not None else {}
     if unit == "rad":
         for c, name in enumerate(stream.names[:k]):
             limit = joints.get(name)
+            where = (f"{key}.{name}.position_rad", f"{key}.{name}.speed_rad_s")
+            if limit is None and name in urdf:
+                limit = urdf[name]
+                where = (f"{limits.urdf}: joint {name} lower/upper", f"{limits.urdf}: joint {name} velocity")
             if limit is None:
                 continue
             if limit.position_rad is not None:
                 low[c], high[c] = limit.position_rad
-                range_from[c] = f"{key}.{name}.position_rad"
+                range_from[c] = where[0]
             if limit.speed_rad_s is not None:
                 speed[c] = limit.speed_rad_s
-                speed_from[c] = f"{key}.{name}.speed_rad_s"
+                speed_from[c] = where[1]
     reach = limits.reach_m if limits is not None else None
     max_travel = (
         2 * reach
