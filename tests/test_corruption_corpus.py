@@ -1202,6 +1202,18 @@ CASES_25 = [
         + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\]: (time goes backwards|clock jump) at sample 80\d",
     ),
     Case(
+        "bit flips: ros",
+        "nanosecond stamp bit 24 (16.8 ms at 50 Hz)",
+        _tiago(
+            lambda s, p, v: [
+                (s[800] + 4, struct.pack("<I", struct.unpack("<I", _clean_stamp(s[800] + 4))[0] ^ (1 << 24)))
+            ]
+        ),
+        F
+        + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 800 .*channel \(time\): "
+        r"stamp \d+\.\d+ s is implausible: its stamp lies [-+]0\.01\d+ s off the midpoint of its neighbours",
+    ),
+    Case(
         "bit flips: mcap",
         "mantissa bit 51 in the last message",
         _mcap_last("/joint_states", _flip_position(1, 51)),
@@ -1370,7 +1382,7 @@ def test_issue25_counts_per_class():
     assert counts == {
         "implausible": {"refused": 18, "warned": 0},
         "units": {"refused": 4, "warned": 2},
-        "bit flips": {"refused": 6, "warned": 0},
+        "bit flips": {"refused": 7, "warned": 0},
         "time": {"refused": 6, "warned": 0},
         "truncation": {"refused": 2, "warned": 0},
     }

@@ -159,3 +159,14 @@ def test_a_urdfs_joint_limits_bound_the_channels_of_the_same_name(tmp_path):
         match=r"channel shoulder: \d+% .*beyond \[-1\.5, 1\.5\] rad \(.*arm\.urdf: joint shoulder",
     ):
         plausibility.check(_stream(t, q, names=names), _spec(), ingest)
+
+
+def test_a_stamp_off_a_regular_clock_is_found_a_missing_sample_is_not():
+    t, q = _circle()
+    gappy = np.delete(np.arange(len(t)), [200, 201, 300])  # messages lost: their neighbours move apart
+    _, mask = plausibility.check(_stream(t[gappy], q[gappy]), _spec(), _ingest("mask"))
+    assert mask == []
+    t = t.copy()
+    t[150] += 0.8 / RATE_HZ  # 0.8 periods late, its neighbours where they were
+    with pytest.raises(IngestError, match=r"sample 150 .*channel \(time\): stamp 1\.508000 s is implausible"):
+        plausibility.check(_stream(t, q), _spec(), _ingest())

@@ -65,6 +65,12 @@ SPEED_PERCENTILE = 90  # a wrong unit or time scale moves every step; corrupt sa
 # SO-101 14 rad/s²)
 DEFAULT_JOINT_ACCELERATION_RAD_S2 = 1000.0
 WHOLE_STREAM_RATE_HZ = 100.0  # whole-stream speeds and accelerations from samples at most this often
+# a stamp of a regularly sampled stream (its stamps within REGULAR_FRACTION of a period of the line through
+# their neighbours, typically) off that line by more than STAMP_OFF_PERIODS, while its neighbours are two
+# periods apart: a corrupt stamp (a flipped bit of a ROS 1 `nsec`), not a late or a missing message (those
+# move a neighbour, or leave three periods between them)
+REGULAR_FRACTION = 0.01
+STAMP_OFF_PERIODS = 0.75
 MIN_PRISMATIC_TRAVEL_M = 1e-3  # a prismatic command that never travels a millimetre: m declared as mm?
 
 
@@ -312,11 +318,39 @@ def sample_findings(stream: Stream, bounds: Bounds) -> list[Finding]:
     return [findings[key] for key in sorted(findings)]
 
 
+def stamp_findings(stream: Stream) -> list[Finding]:
+    """Single stamps off a regular stream's clock (the values are not looked at: any unit)."""
+    t = stream.time_s
+    if len(t) < 5:
+        return []
+    period = float(np.median(np.diff(t)))
+    off = t[1:-1] - (t[:-2] + t[2:]) / 2
+    if float(np.median(np.abs(off))) > REGULAR_FRACTION * period:
+        return []  # irregular sampling (events, network probes): no clock to compare a stamp with
+    regular_neighbours = np.abs((t[2:] - t[:-2]) - 2 * period) < 0.1 * period
+    bad = np.flatnonzero((np.abs(off) > STAMP_OFF_PERIODS * period) & regular_neighbours) + 1
+    return [
+        Finding(
+            int(i),
+            float(t[i]),
+            "(time)",
+            float(t[i]),
+            f"its stamp lies {off[i - 1]:+.4g} s off the midpoint of its neighbours, which are two periods "
+            f"({period:.4g} s) apart: a corrupt stamp (a flipped bit?)",
+        )
+        for i in bad
+    ]
+
+
+def _value(finding: Finding, unit: str) -> str:
+    return f"stamp {finding.value:.6f} s" if finding.channel == "(time)" else f"{finding.value:.6g} {unit}"
+
+
 def _refusal(stream: Stream, found: list[Finding]) -> IngestError:
     first = found[0]
     return IngestError(
         f"{_where(stream)}: sample {first.sample} (t = {first.time_s:.6f} s), channel {first.channel}: "
-        f"{first.value:.6g} {stream.unit} is implausible: {first.reason}; {len(found)} such sample(s) "
+        f"{_value(first, stream.unit)} is implausible: {first.reason}; {len(found)} such sample(s) "
         "(a corrupt sample? ingest.implausible: mask keeps the stream and marks them invalid)"
     )
 
@@ -343,18 +377,21 @@ def check(stream: Stream, spec: StreamSpec, ingest: IngestParams) -> tuple[Strea
     """Refuse a stream whose unit or time scale the evidence contradicts; refuse or mask its implausible
     samples (`ingest.implausible`). Returns the stream (its warnings updated, masked samples removed) and
     the mask: one record per removed sample, for the dataset's metadata."""
-    if stream.values.size == 0 or stream.unit == "1":
+    if stream.values.size == 0:
         return stream, []
     bounds = bounds_for(stream, spec, ingest)
-    stream.warnings.extend(check_whole_stream(stream, spec, bounds))
-    found = sample_findings(stream, bounds)
+    if stream.unit != "1":  # a stream without a unit has no physical bounds; its stamps are still checked
+        stream.warnings.extend(check_whole_stream(stream, spec, bounds))
+    found = sorted(
+        sample_findings(stream, bounds) + stamp_findings(stream), key=lambda f: (f.sample, f.channel)
+    )
     if not found:
         return stream, []
     if ingest.implausible == "refuse":
         raise _refusal(stream, found)
     for f in found:
         stream.warnings.append(
-            f"sample {f.sample} (t = {f.time_s:.6f} s), channel {f.channel}: {f.value:.6g} {stream.unit} "
+            f"sample {f.sample} (t = {f.time_s:.6f} s), channel {f.channel}: {_value(f, stream.unit)} "
             f"masked as implausible: {f.reason}"
         )
     return _masked(stream, found), [f.record() for f in found]
