@@ -27,9 +27,17 @@ Bounds (each finding names the one it broke):
 | the tip or a tracked body (m) | travel ≤ twice the arm's reach (`ingest.limits.reach_m`) | 20 m/s |
 | force (N), torque (N·m) | `plausible_range`, default ±1e5 (10 t; a 300 kg payload's wrist torque is 3e3) | |
 
-and, for the whole stream only, a joint position's acceleration at its 90th percentile beyond 1,000 rad/s²
-(real arms stay below 15): a time axis compressed by a wrong `time_scale` moves the acceleration by its
-square, where a slow heavy arm's speed (KUKA KR300: 0.4 rad/s, ×100 = 43 rad/s) can stay under a speed bound.
+and, whatever the unit, a single stamp of a regularly sampled stream off the midpoint of its neighbours by
+more than 3/4 of a period while they are two periods apart (a flipped bit of a stamp; a lost message moves
+its neighbours apart instead). For the whole stream only, a joint position's acceleration at its 90th
+percentile beyond 1,000 rad/s² (real arms stay below 15): a time axis compressed by a wrong `time_scale`
+moves the acceleration by its square, where a slow heavy arm's speed (KUKA KR300: 0.4 rad/s, ×100 =
+43 rad/s) can stay under a speed bound.
+
+A spike is measured as the sample's distance from the line through its two neighbours (the motion cancels:
++0.04 rad on a joint moving at 0.94 rad/s is found), an end by its distance from the line through the next
+two. The whole-stream speeds and accelerations use samples at most 100 Hz apart, so that a fast logger's
+noise over its short step does not read as speed.
 
 50 rad/s is above every manipulator joint we know of (fast SCARA axes reach 45 rad/s, hobby servos 6 rad/s);
 a command (`action`) may step, so for it a jump counts only where it goes and comes back (a spike) or
