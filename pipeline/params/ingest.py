@@ -342,13 +342,14 @@ class IngestParams(Strict):
     )
     implausible: Literal["refuse", "mask"] = Field(
         "refuse",
-        description="a sample beyond its channel's physical bounds (range, or a step beyond its speed): "
-        "`refuse` the stream, or `mask` it (removed, its frames marked invalid, listed in meta/flexid.json)",
+        description="a sample beyond its channel's physical bounds (range, a step beyond its speed, a stamp "
+        "off a regular clock): `refuse` the stream, or `mask` the sample (removed, its frames marked invalid, "
+        "listed in meta/flexid.json as implausible_samples)",
     )
     limits: LimitsParams | None = Field(
         None,
-        description="joint ranges and speeds by channel name, and the arm's reach; null: from the rig "
-        "section (rig.joint_limits, the links' lengths)",
+        description="joint ranges and speeds by channel name (`joints`, or a URDF: `urdf`) and the arm's "
+        "reach (`reach_m`); null: from the rig section (rig.joint_limits, the links' lengths)",
     )
     # the rig section's limits, put here by Params (schema.py) when `limits` is left out: not a key of the
     # file, so it is neither dumped nor reported as differing from the defaults
