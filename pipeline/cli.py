@@ -12,14 +12,17 @@ command line into that call.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import importlib
 import logging
 import os
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from pipeline import __version__, config
+from pipeline import __version__, config, fsutil
 from pipeline.commands import STAGES, Arg, Command, Group, path
 from pipeline.errors import FlexidError
 
@@ -62,21 +65,55 @@ def _invoke(command: Command, args: argparse.Namespace) -> None:
             print(result if isinstance(result, str) else "\n".join(result))
             return
     kwargs = {arg.target: getattr(args, arg.dest) for arg in command.args if arg.instead is None}
+    folders, files, inputs, file_folders = _declared_paths(command, args)
+    fsutil.check_stage_paths(
+        folders, files, inputs, file_folders
+    )  # before anything is read (params included)
     if command.params is not None:
         from pipeline.params import load_params
 
         kwargs["params"] = load_params(args.params)
     if command.metrics is not None:
         kwargs["metrics_path"] = args.metrics
-    if command.workers is not None:
-        from pipeline import parallel
+    if command.outputs or command.inputs:  # the stage's own: fit's models/<name>, ingest's episodes_dir
+        more = {k: v for k, v in kwargs.items() if k != "params"}
+        folders.update(_function(command.outputs)(kwargs["params"], **more) if command.outputs else {})
+        inputs.update(_function(command.inputs)(kwargs["params"], **more) if command.inputs else {})
+        fsutil.check_stage_paths(folders, files, inputs, file_folders)
+    # the lock before any work (a second run on the same outputs is refused at once, not after its reading);
+    # the stage's own atomic_dirs finds it held; a swap an earlier run left committed is finished here
+    with fsutil.output_lock(list(folders.values())):
+        for final in folders.values():
+            for action in fsutil.recover(final):
+                logging.getLogger("flexid").warning("%s: %s", final, action)
+        if command.workers is not None:
+            from pipeline import parallel
 
-        kwargs["workers"] = parallel.resolve(args.workers, args.ray_address)
-    if command.runs_stages:
-        kwargs["run_stage"] = run_stage
-    result = _function(command.call)(**kwargs)
+            kwargs["workers"] = parallel.resolve(args.workers, args.ray_address)
+        if command.runs_stages:
+            kwargs["run_stage"] = run_stage
+        result = _function(command.call)(**kwargs)
     if command.prints:
         print("\n".join(result))
+
+
+def _declared_paths(command: Command, args: argparse.Namespace) -> tuple[dict[str, Path], ...]:
+    """The output folders, output files, inputs and folders receiving files (--plots) the command line names
+    (Arg.role), by option."""
+    folders, files, inputs, file_folders = {}, {}, {}, {}
+    for arg in command.args:
+        value = getattr(args, arg.dest, None)
+        if arg.role is None or value is None:
+            continue
+        for index, item in enumerate(value if isinstance(value, list) else [value]):
+            key = arg.flag if not isinstance(value, list) else f"{arg.flag}[{index}]"
+            roles = {"in": inputs, "out": folders, "out-file": files, "out-files": file_folders}
+            roles[arg.role][key] = Path(item)
+    if command.metrics is not None:
+        files["--metrics"] = Path(args.metrics)
+    if command.params is not None:
+        inputs["--params"] = Path(args.params)
+    return folders, files, inputs, file_folders
 
 
 def _add_command(sub: argparse._SubParsersAction, command: Command) -> None:
@@ -148,18 +185,33 @@ def _pin_hash_seed() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # first of all: a SIGTERM from here on unwinds like Ctrl-C (temporary outputs are removed), also during
+    # start-up, which would otherwise end the process at once (exit -15) with nothing cleaned up
+    if threading.current_thread() is threading.main_thread():
+        fsutil.interrupt_on_sigterm()
     if argv is None:  # the console script; calls from Python (tests) pass their arguments and are not re-run
         _pin_hash_seed()
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    from pipeline import logs
-    from pipeline.fsutil import interrupt_on_sigterm
-    from pipeline.lerobot_io.writer import offline_environment
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        from pipeline import logs
+        from pipeline.lerobot_io.writer import offline_environment
 
-    logs.setup(args.verbose)
-    interrupt_on_sigterm()  # SIGTERM unwinds like Ctrl-C: temporary outputs are removed
-    if args.command != "publish":
-        offline_environment()  # no stage but publish reaches the network, whatever the environment says
+        logs.setup(args.verbose)
+        if args.command != "publish":
+            offline_environment()  # no stage but publish reaches the network, whatever the environment says
+    except KeyboardInterrupt:
+        print("flexid: interrupted during start-up; nothing was written", file=sys.stderr)
+        return 130
+    try:
+        return _run(args)
+    finally:
+        _shut_down_workers()
+        for left in fsutil.remove_own_temporaries():  # one a destructor wrote into after the error
+            logging.getLogger("flexid").debug("removed %s at exit", left)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         args.func(args)
     except FlexidError as error:
@@ -168,13 +220,33 @@ def main(argv: list[str] | None = None) -> int:
         return error.exit_code
     except KeyboardInterrupt as interrupt:
         what = str(interrupt) or "SIGINT"
+        interrupt.__traceback__ = None  # its frames hold the writers whose destructors still write files
+        fsutil.remove_own_temporaries()
         print(
             f"flexid {args.command}: interrupted ({what}); every output is the previous one or the new one "
             "complete, and temporary folders were removed",
             file=sys.stderr,
         )
         return 130
+    except OSError as error:
+        if error.errno != errno.ENAMETOOLONG:
+            raise
+        print(
+            f"flexid {args.command}: error: {error.filename}: a name in this path is longer than the "
+            f"filesystem allows ({fsutil.NAME_MAX} bytes per component); shorten it",
+            file=sys.stderr,
+        )
+        return 2
     return 0
+
+
+def _shut_down_workers() -> None:
+    """Stop the Ray instance this process started (its raylet, GCS and agents) with the driver, also after an
+    error or an interrupt, instead of leaving it to an exit hook that a second signal can cut short."""
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        with contextlib.suppress(Exception):
+            ray.shutdown()
 
 
 if __name__ == "__main__":

@@ -32,6 +32,9 @@ class Arg:
     # "module:function": when this argument is given, the command prints what the function returns (called with
     # the argument's value, or with nothing for a flag) instead of running
     instead: str | None = None
+    # for a path: "in" (read), "out" (a folder the command replaces), "out-file" (a file it writes), or None;
+    # the CLI checks every output against every input, and takes the outputs' locks, before any work
+    role: str | None = None
 
     @property
     def dest(self) -> str:
@@ -43,9 +46,11 @@ class Arg:
         return self.keyword or self.dest
 
 
-def path(flag: str, default: Path | None, help: str, keyword: str | None = None) -> Arg:
-    """A path argument with its default (shown by --help)."""
-    return Arg(flag, help, keyword, {"type": Path, "default": default})
+def path(
+    flag: str, default: Path | None, help: str, keyword: str | None = None, role: str | None = None
+) -> Arg:
+    """A path argument with its default (shown by --help); `role`: see Arg.role."""
+    return Arg(flag, help, keyword, {"type": Path, "default": default}, role=role)
 
 
 def value(
@@ -82,6 +87,10 @@ class Command:
     prints: bool = False  # print the lines the function returns
     runs_stages: bool = False  # the function runs stages itself (a sweep's trials): it gets `run_stage`
     raw_description: bool = False  # the description is laid out by hand (kept as written by --help)
+    # "module:function" called as function(params, **arguments) -> {key: path} of the output folders (inputs) the
+    # arguments alone do not name (fit's models/<name>, ingest's episodes_dir): checked and locked with them
+    outputs: str | None = None
+    inputs: str | None = None
 
 
 @dataclass(frozen=True)
@@ -109,12 +118,27 @@ def _stage(
     metrics: str,
     workers: str | None = None,
     params: str = "parameter file",
+    outputs: bool = False,
+    inputs: bool = False,
 ) -> Command:
-    """A pipeline stage's command: `pipeline.stages.<name>.run(params, ..., metrics_path[, workers])`."""
-    return Command(name, help, description, _call(name.replace("-", "_")), args, params, metrics, workers)
+    """A pipeline stage's command: `pipeline.stages.<name>.run(params, ..., metrics_path[, workers])`;
+    `outputs`/`inputs`: the stage module's own `outputs`/`inputs` functions name more of them."""
+    module = name.replace("-", "_")
+    return Command(
+        name,
+        help,
+        description,
+        _call(module),
+        args,
+        params,
+        metrics,
+        workers,
+        outputs=_call(module, "outputs") if outputs else None,
+        inputs=_call(module, "inputs") if inputs else None,
+    )
 
 
-PLOTS = path("--plots", config.PLOTS_DIR, "folder for plots", "plots_dir")
+PLOTS = path("--plots", config.PLOTS_DIR, "folder for plots", "plots_dir", "out-files")
 
 STAGES: tuple[Command, ...] = (
     _stage(
@@ -125,7 +149,7 @@ STAGES: tuple[Command, ...] = (
         "excitations. Writes one folder per episode under --out with rig.mcap (ROS 2 JointState, strain, "
         "PoseStamped), tracker.csv (Motive export) and the ground truth (true delays and parameters) that "
         "only tests and reports read. Parameters: the `simulate` section of params.yaml.",
-        (path("--out", config.RAW_DIR, "folder for the raw logs (replaced)", "out_dir"), PLOTS),
+        (path("--out", config.RAW_DIR, "folder for the raw logs (replaced)", "out_dir", "out"), PLOTS),
         metrics="simulate.json",
         workers="episodes",
     ),
@@ -141,7 +165,7 @@ STAGES: tuple[Command, ...] = (
         "ingest.streams[], by format: README.md, section 'Stream keys' (the same table: --keys). A first "
         "real rig, step by step: README.md, 'Your own rig in ten minutes'.",
         (
-            path("--out", config.DATASET_DIR, "dataset folder (replaced)", "out_dir"),
+            path("--out", config.DATASET_DIR, "dataset folder (replaced)", "out_dir", "out"),
             Arg(
                 "--inspect",
                 "list topics/columns/fields of FILE and exit",
@@ -157,6 +181,7 @@ STAGES: tuple[Command, ...] = (
         ),
         params="parameter file (its ingest section)",
         metrics="ingest.json",
+        inputs=True,
         workers="episodes",
     ),
     _stage(
@@ -168,8 +193,8 @@ STAGES: tuple[Command, ...] = (
         "the encoders; the seed's lead sweep; and write the aligned dataset (each response advanced by its "
         "delay). Parameters: the align section (and rig for the geometry).",
         (
-            path("--dataset", config.DATASET_DIR, "the ingested dataset", "dataset_dir"),
-            path("--out", config.ALIGNED_DIR, "aligned dataset folder (replaced)", "out_dir"),
+            path("--dataset", config.DATASET_DIR, "the ingested dataset", "dataset_dir", "in"),
+            path("--out", config.ALIGNED_DIR, "aligned dataset folder (replaced)", "out_dir", "out"),
             PLOTS,
         ),
         metrics="align.json",
@@ -194,12 +219,16 @@ STAGES: tuple[Command, ...] = (
                 "aligned_dir",
                 {"type": Path, "default": config.ALIGNED_DIR, "dest": "aligned_dir"},
                 short="--dataset",
+                role="in",
             ),
-            path("--unaligned", config.DATASET_DIR, "the unaligned dataset (comparison)", "unaligned_dir"),
+            path(
+                "--unaligned", config.DATASET_DIR, "the unaligned dataset (comparison)", "unaligned_dir", "in"
+            ),
             path("--models", config.MODELS_DIR, "folder for models/forward, models/inverse", "models_dir"),
             PLOTS,
         ),
         metrics="fit.json",
+        outputs=True,
         workers="leave-one-episode-out folds",
     ),
     Command(
@@ -219,8 +248,9 @@ STAGES: tuple[Command, ...] = (
                 "model folder(s), scored on the same dataset in one call (default: evaluate.model)",
                 "model_dirs",
                 {"type": Path, "default": None, "nargs": "+"},
+                role="in",
             ),
-            path("--dataset", None, "dataset folder (default: evaluate.dataset)", "dataset_dir"),
+            path("--dataset", None, "dataset folder (default: evaluate.dataset)", "dataset_dir", "in"),
         ),
         metrics="evaluate.json",
     ),
@@ -241,7 +271,7 @@ STAGES: tuple[Command, ...] = (
         "compliant block, ±10 % randomised) behind a network channel each way (constant 50 ms, variable "
         "20–200 ms, burst 10/300 ms; packet loss and reordering), operated by a scripted operator for the "
         "seed's tasks, and write the logs at 100 Hz as datasets/teleop. Parameters: the teleop section.",
-        (path("--out", config.TELEOP_DIR, "dataset folder (replaced)", "out_dir"),),
+        (path("--out", config.TELEOP_DIR, "dataset folder (replaced)", "out_dir", "out"),),
         metrics="teleop.json",
         workers="episodes",
     ),
@@ -259,6 +289,7 @@ STAGES: tuple[Command, ...] = (
         "teleop.",
         (path("--models", config.MODELS_DIR, "folder for models/delay_rnn", "models_dir"),),
         metrics="delay_rnn.json",
+        outputs=True,
     ),
     _stage(
         "export",
@@ -275,11 +306,16 @@ STAGES: tuple[Command, ...] = (
         (
             path("--models", config.MODELS_DIR, "folder holding the model folders", "models_dir"),
             path(
-                "--aligned", config.ALIGNED_DIR, "the dataset forward/inverse were fitted on", "aligned_dir"
+                "--aligned",
+                config.ALIGNED_DIR,
+                "the dataset forward/inverse were fitted on",
+                "aligned_dir",
+                "in",
             ),
-            path("--out", config.MODELS_DIR / "export", "artifact folder (replaced)", "out_dir"),
+            path("--out", config.MODELS_DIR / "export", "artifact folder (replaced)", "out_dir", "out"),
         ),
         metrics="export.json",
+        inputs=True,
     ),
     _stage(
         "finetune",
@@ -295,10 +331,16 @@ STAGES: tuple[Command, ...] = (
         "Wilcoxon tests with bootstrap intervals, Holm-corrected. Parameters: finetune.",
         (
             path("--models", config.MODELS_DIR, "folder for models/dqn", "models_dir"),
-            path("--plots", config.PLOTS_DIR, "folder for the plots", "plots_dir"),
-            path("--delay-model", config.MODELS_DIR / "delay_rnn", "the fit-delay GRU (models/delay_rnn)"),
+            path("--plots", config.PLOTS_DIR, "folder for the plots", "plots_dir", "out-files"),
+            path(
+                "--delay-model",
+                config.MODELS_DIR / "delay_rnn",
+                "the fit-delay GRU (models/delay_rnn)",
+                role="in",
+            ),
         ),
         metrics="finetune.json",
+        outputs=True,
         workers="evaluation trials",
     ),
     Command(
@@ -324,9 +366,9 @@ STAGES: tuple[Command, ...] = (
             ),
             path("--bench", Path("reports/bench"), "folder of benchmark files", "bench_dir"),
             path("--lock", Path("dvc.lock"), "dvc.lock of the run", "lock_path"),
-            path("--cards", Path("reports/cards"), "folder for the cards (replaced)", "cards_dir"),
-            path("--out", Path("reports/report.md"), "the Markdown report", "report_md"),
-            path("--html", Path("reports/report.html"), "the HTML report", "report_html"),
+            path("--cards", Path("reports/cards"), "folder for the cards (replaced)", "cards_dir", "out"),
+            path("--out", Path("reports/report.md"), "the Markdown report", "report_md", "out-file"),
+            path("--html", Path("reports/report.html"), "the HTML report", "report_html", "out-file"),
         ),
     ),
     Command(

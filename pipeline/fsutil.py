@@ -2,15 +2,23 @@
 
 Every stage writes into a temporary sibling of its output and swaps it in at the end:
 
-- the swap renames the old output aside, renames the new one in, then deletes the old one; a journal written
-  before the first rename lets the next run finish or undo a swap that a SIGKILL cut short, so the output is
-  always the previous one intact or the new one complete (several outputs, e.g. fit's two models, are swapped
-  as one: `atomic_dirs`);
-- SIGINT and SIGTERM are held back during the swap (delivered right after it), and `interrupt_on_sigterm`
-  turns SIGTERM into the same clean unwinding as Ctrl-C, so a temporary folder is removed on either;
+- the swap exchanges the two directory entries in one system call (Linux renameat2 RENAME_EXCHANGE), so a
+  reader opening the output at any instant finds the previous folder or the new one, never nothing; where the
+  filesystem cannot exchange, the old folder is renamed aside first. A journal (`.<name>.commit`) written
+  when every new folder is complete is the commit point: from then on the swap only goes forward, and the next
+  run, or a reader (`settled`), finishes a swap a SIGKILL cut short before it reads (several outputs, e.g.
+  fit's two models, are one swap: `atomic_dirs`; a reader of one of them finds the journal and waits for, or
+  finishes, the whole swap);
+- SIGINT and SIGTERM are deferred during the swap on every thread (the process's Python handlers are replaced
+  by one that records the signal, which is raised again right after the swap; a handler runs in the main
+  thread whichever thread the kernel picked), and `interrupt_on_sigterm` turns SIGTERM into the same clean
+  unwinding as Ctrl-C, so a temporary folder is removed on either;
 - a lock beside the output (`.<name>.lock`, flock: released by the kernel however the process ends, the file
   removed on release) makes a second concurrent run fail with a clear message instead of racing the first;
-- temporary and set-aside folders a killed run left behind are removed by the next run, under the lock;
+- temporary, set-aside and scratch folders (`.<name>.tmp-*`, `.old-*`, `.spill-*`) a killed run left behind
+  are removed by the next run, under the lock, and every one this process made is removed again at its exit
+  (`remove_own_temporaries`: a destructor that wrote into one after the error is undone too);
+- each output folder carries a sha256 manifest of its files (`pipeline.manifest`), written before the swap;
 - every output folder carries a marker file (`.flexid-output`) naming the stage that wrote it, and a folder
   without it (or with another stage's) is never replaced: `--out .` or `--out datasets` are refused, as are
   the working directory, the repository root and their parents;
@@ -32,6 +40,9 @@ import logging
 import os
 import shutil
 import signal
+import sys
+import threading
+import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -41,8 +52,14 @@ from pipeline.errors import FlexidError
 MARKER = ".flexid-output"
 ANY_STAGE = None  # atomic_dir(final) without a stage: any flexid output may be replaced, nothing else
 REPO_ROOT = Path(__file__).resolve().parents[1]
-_HELD_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+_HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+NAME_MAX = 255  # bytes in one path component (Linux, macOS)
+# the longest sibling flexid makes of an output: ".<name>.spill-<pid>-<8 hex>" (pids up to 7 digits)
+_SIBLING_EXTRA = len("..spill--") + 7 + 8
+PAUSE_ENV = "FLEXID_PAUSE_AT"  # tests: stop the process (SIGSTOP) at a named point of the swap
 log = logging.getLogger("flexid.fsutil")
+_held_locks: dict[Path, int] = {}  # outputs this process holds the lock of (output_lock is re-entrant)
+_own_temporaries: set[Path] = set()  # temporary folders this process made, removed again at exit
 
 
 class OutputError(FlexidError):
@@ -51,6 +68,36 @@ class OutputError(FlexidError):
 
 def _tmp_name(final: Path, kind: str) -> Path:
     return final.parent / f".{final.name}.{kind}-{os.getpid()}-{os.urandom(4).hex()}"
+
+
+def pause_point(name: str) -> None:
+    """Stop this process (SIGSTOP) when $FLEXID_PAUSE_AT names `name`: the interrupt tests look at what a reader
+    sees there, then kill or continue it. SIGSTOP cannot be held back, so it works inside the swap too."""
+    if os.environ.get(PAUSE_ENV) == name:
+        print(f"flexid: paused at {name}", file=sys.stderr, flush=True)
+        os.kill(os.getpid(), signal.SIGSTOP)
+
+
+def check_name_lengths(path: Path, what: str, output: bool = False) -> None:
+    """Refuse a path with a component longer than the filesystem allows (255 bytes), naming `what` (the option
+    or the params key) before anything is read or written; an output's own name must leave room for the
+    siblings flexid makes beside it (its lock, its temporary folder)."""
+    parts = Path(path).parts
+    for index, part in enumerate(parts):
+        limit = NAME_MAX - (_SIBLING_EXTRA if output and index == len(parts) - 1 else 0)
+        size = len(os.fsencode(part))
+        if size > limit:
+            raise OutputError(
+                f"{what}: {str(path)[:60]}...: a path component ({part[:30]}...) is {size} bytes long; a "
+                f"filesystem allows {NAME_MAX}"
+                + (
+                    f", an output's name {limit} (its lock and temporary "
+                    "folder sit beside it with longer names)"
+                    if output
+                    else ""
+                )
+                + ": choose a shorter name"
+            )
 
 
 def _journal(final: Path) -> Path:
@@ -113,15 +160,71 @@ def check_output(final: Path, stage: str | None = ANY_STAGE) -> None:
             )
 
 
+def _inside(path: Path, folder: Path) -> bool:
+    path, folder = Path(path).resolve(), Path(folder).resolve()
+    return path == folder or folder in path.parents
+
+
+def check_stage_paths(
+    folders: dict[str, Path],
+    files: dict[str, Path],
+    inputs: dict[str, Path],
+    file_folders: dict[str, Path] | None = None,
+) -> None:
+    """Before a stage reads or writes anything: every output (folders it replaces, files it writes; each
+    keyed by the option or params key that named it) has names a filesystem takes, is not inside one of the
+    stage's inputs (`align --out` inside its own dataset would change that input), holds no input (replacing
+    it would delete the input), and is not an existing folder where a file goes (`--metrics datasets/x`).
+    `file_folders` (--plots) receive files and are not replaced: only their names and place are checked."""
+    file_folders = file_folders or {}
+    for what, path in file_folders.items():
+        check_name_lengths(path, what)
+        if Path(path).exists() and not Path(path).is_dir():
+            raise OutputError(f"{what} {path}: is a file; it names the folder this stage writes files into")
+        for source, input_path in inputs.items():
+            if _inside(path, input_path):
+                raise OutputError(f"{what} {path}: is inside {source} {input_path}, which this stage reads")
+    for what, path in {**inputs, **folders, **files}.items():
+        check_name_lengths(path, what, output=what in folders or what in files)
+    for path in folders.values():
+        check_output(path)  # first: `--out .` is refused as the working directory, whatever it holds
+    for what, path in {**folders, **files}.items():
+        for source, input_path in inputs.items():
+            if _inside(path, input_path):
+                raise OutputError(
+                    f"{what} {path}: is inside {source} {input_path}, which this stage reads; writing there "
+                    "would change its own input: choose an output folder outside it"
+                )
+            if what in folders and _inside(input_path, path):
+                raise OutputError(
+                    f"{what} {path}: holds {source} {input_path}, which this stage reads; replacing it would "
+                    "delete that input: choose another output folder"
+                )
+    for what, path in folders.items():
+        for other, file_path in files.items():
+            if _inside(file_path, path):
+                raise OutputError(f"{other} {file_path}: is inside {what} {path}, which this stage replaces")
+    for what, path in files.items():
+        path = Path(path)
+        if path.is_dir():
+            raise OutputError(f"{what} {path}: is a folder; it names the file this stage writes")
+        if path.resolve() in protected_paths():
+            raise OutputError(f"{what} {path}: is the working directory or one of its parents")
+        existing = next((p for p in [path.parent, *path.parent.parents] if p.exists()), None)
+        if existing is not None and not existing.is_dir():
+            raise OutputError(f"{what} {path}: {existing} is a file, not a folder")
+
+
 def umask() -> int:
     current = os.umask(0o022)
     os.umask(current)
     return current
 
 
-def _acquire(final: Path):
-    """Open and flock `.<name>.lock`; the file is removed on release, so the path is re-checked after the lock
-    is taken (a file unlinked by the previous holder in the meantime is not the lock any more)."""
+def _acquire(final: Path) -> tuple[Path | None, Any]:
+    """Open and flock `.<name>.lock`: (its path, the open file), or (None, who holds it) when another process
+    does. The file is removed on release, so the path is re-checked after the lock is taken (a file unlinked
+    by the previous holder in the meantime is not the lock any more)."""
     path = _lock_path(final)
     while True:
         handle = open(path, "a+")  # noqa: SIM115 (held open for the lock's lifetime)
@@ -134,10 +237,7 @@ def _acquire(final: Path):
             handle.seek(0)
             owner = handle.read().strip() or "another process"
             handle.close()
-            raise OutputError(
-                f"{final}: another flexid run ({owner}) is writing this output (lock {path}); wait for it "
-                "to finish or stop it, then run again"
-            ) from None
+            return None, owner
         try:
             same = os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino
         except FileNotFoundError:
@@ -151,86 +251,190 @@ def _acquire(final: Path):
         handle.close()
 
 
+def _release(path: Path, handle) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()  # while still holding it: a waiting opener re-checks the path
+    handle.close()
+
+
 @contextlib.contextmanager
 def output_lock(finals: Sequence[Path]) -> Iterator[None]:
     """Hold `.<name>.lock` beside each output (in name order, so two runs cannot deadlock); flock is released
-    by the kernel however the process ends, and the file is removed on a normal release."""
+    by the kernel however the process ends, and the file is removed on a normal release. Re-entrant: the CLI
+    takes the stage's locks before any work, and the stage's own atomic_dirs finds them held."""
     held = []
     try:
         for final in sorted({Path(f).resolve() for f in finals}):
+            if final in _held_locks:
+                _held_locks[final] += 1
+                held.append((final, None, None))
+                continue
             final.parent.mkdir(parents=True, exist_ok=True)
-            held.append(_acquire(final))
+            path, handle = _acquire(final)
+            if path is None:
+                raise OutputError(
+                    f"{final}: another flexid run ({handle}) is writing this output (lock "
+                    f"{_lock_path(final)}); wait for it to finish or stop it, then run again"
+                )
+            _held_locks[final] = 1
+            held.append((final, path, handle))
         yield
     finally:
-        for path, handle in reversed(held):
-            with contextlib.suppress(FileNotFoundError):
-                path.unlink()  # while still holding it: a waiting opener re-checks the path
-            handle.close()
+        for final, path, handle in reversed(held):
+            _held_locks[final] -= 1
+            if _held_locks[final] == 0:
+                del _held_locks[final]
+                _release(path, handle)
 
 
-def _recover(final: Path) -> list[str]:
-    """Finish or undo a swap a killed run left half-done, then remove its temporary folders. Under the lock."""
-    actions = []
-    journal = _journal(final)
-    if journal.is_file():
-        try:
-            entries = [tuple(map(Path, e)) for e in json.loads(journal.read_text())["entries"]]
-        except (ValueError, KeyError, TypeError):
-            entries = []
-        if entries and all(not tmp.exists() for _, tmp, _ in entries):
-            actions.append(f"finished an interrupted swap of {[str(f) for f, _, _ in entries]}")
-        elif entries:  # not every new output was moved in: put every previous one back
-            for target, tmp, old in entries:
-                if not tmp.exists() and target.exists():
-                    os.rename(target, tmp)
-                if old.exists() and not target.exists():
-                    os.rename(old, target)
-            actions.append(f"undid an interrupted swap of {[str(f) for f, _, _ in entries]}")
-        for target, tmp, old in entries:
+def _inode(path: Path) -> int | None:
+    try:
+        return os.lstat(path).st_ino
+    except FileNotFoundError:
+        return None
+
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(first: Path, second: Path) -> bool:
+    """Swap two directory entries in one step (renameat2 RENAME_EXCHANGE); False where the system or the
+    filesystem cannot (the caller renames instead)."""
+    import ctypes
+
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        return False
+    if renameat2(_AT_FDCWD, os.fsencode(first), _AT_FDCWD, os.fsencode(second), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EXDEV):
+        return False
+    raise OSError(code, os.strerror(code), str(first), None, str(second))
+
+
+def _move_in(final: Path, tmp: Path, old: Path) -> None:
+    """`tmp` becomes `final`: exchanged with the previous output (which ends up at `tmp`), or, where the
+    filesystem cannot exchange, the previous output renamed to `old` first."""
+    if final.exists() and _exchange(tmp, final):
+        return
+    if final.exists():
+        os.rename(final, old)
+    os.rename(tmp, final)
+
+
+def _read_journal(final: Path) -> list[tuple[Path, Path, Path, int]]:
+    try:
+        entries = json.loads(_journal(final).read_text())["entries"]
+        return [(Path(f), Path(t), Path(o), int(i)) for f, t, o, i in entries]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def _roll_forward(entries: list[tuple[Path, Path, Path, int]]) -> None:
+    """Finish a committed swap: every new folder (known by its inode) moved in, the previous ones removed,
+    the journals last. Idempotent, so a swap cut short while finishing is finished again."""
+    for final, tmp, old, inode in entries:
+        if _inode(final) != inode and _inode(tmp) == inode:
+            _move_in(final, tmp, old)
+    for final, _, _, _ in entries:
+        _remove(_journal(final))
+    for _, tmp, old, inode in entries:
+        if _inode(tmp) != inode:
             _remove(tmp)
-            _remove(old)
-            _remove(_journal(target))
-        _remove(journal)
-    for stale in sorted(final.parent.glob(f".{final.name}.tmp-*")) + sorted(
-        final.parent.glob(f".{final.name}.old-*")
-    ):
-        _remove(stale)
-        actions.append(f"removed {stale.name} left by an interrupted run")
+        _remove(old)
+
+
+def _stale_siblings(final: Path) -> list[Path]:
+    return sorted(p for kind in ("tmp", "old", "spill") for p in final.parent.glob(f".{final.name}.{kind}-*"))
+
+
+def recover(final: Path) -> list[str]:
+    """Finish a swap a killed run committed, then remove the temporary folders it left. Under the lock."""
+    actions = []
+    if _journal(final).is_file():
+        entries = _read_journal(final)
+        _roll_forward(entries)
+        _remove(_journal(final))
+        actions.append(f"finished an interrupted swap of {[str(e[0]) for e in entries]}")
+    for stale in _stale_siblings(final):
+        if stale not in _own_temporaries:
+            _remove(stale)
+            actions.append(f"removed {stale.name} left by an interrupted run")
     return actions
+
+
+def settled(final: Path, wait_s: float = 30.0) -> None:
+    """Before reading `final`: if a swap is committed but not finished (its journal is there), wait for the
+    writer to finish it, or, when the writer is gone (its lock is free), finish it here, so that a reader never
+    sees one output of a swap new and another old. A swap takes milliseconds with signals held; `wait_s` only
+    bounds a writer stopped mid-swap."""
+    final = Path(final).resolve()
+    deadline = time.monotonic() + wait_s
+    while _journal(final).is_file():
+        if final in _held_locks:
+            return  # this process is the writer
+        path, handle = _acquire(final)
+        if path is not None:
+            try:
+                for action in recover(final):
+                    log.warning("%s: %s", final, action)
+            finally:
+                _release(path, handle)
+            return
+        if time.monotonic() > deadline:
+            raise OutputError(
+                f"{final}: is being replaced by another flexid run ({handle}) whose swap has not finished in "
+                f"{wait_s:.0f} s; run again when it has"
+            )
+        time.sleep(0.05)
 
 
 @contextlib.contextmanager
 def _signals_held() -> Iterator[None]:
-    """SIGINT and SIGTERM wait until the block ends (then they are delivered as usual)."""
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)
+    """SIGINT and SIGTERM wait until the block ends (then they are delivered as usual), whichever thread the
+    kernel hands them to: the Python handlers (which always run in the main thread) are replaced by one that
+    records the signal, and this thread also blocks them. SIGKILL cannot be held: the journal covers it."""
+    pending: list[int] = []
+    previous_handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for signum in _HELD_SIGNALS:
+            previous_handlers[signum] = signal.getsignal(signum)
+            signal.signal(signum, lambda number, frame: pending.append(number))
+    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
+        for signum, handler in previous_handlers.items():
+            signal.signal(signum, handler)
+        for signum in dict.fromkeys(pending):
+            signal.raise_signal(signum)
 
 
 def _swap(pairs: list[tuple[Path, Path]]) -> None:
-    """Move each new output in: old ones aside, new ones in, journal removed, old ones deleted."""
-    entries = [(final, tmp, _tmp_name(final, "old")) for final, tmp in pairs]
-    text = json.dumps({"entries": [[str(p) for p in e] for e in entries]}) + "\n"
+    """Move each complete new output in: the journals (the commit point), each entry exchanged, the journals
+    removed, the previous outputs deleted. Named pause points let the tests stop it between any two steps."""
+    # absolute paths: a reader or the next run may recover the journal from another working directory
+    pairs = [(Path(os.path.abspath(final)), Path(os.path.abspath(tmp))) for final, tmp in pairs]
+    entries = [(final, tmp, _tmp_name(final, "old"), os.lstat(tmp).st_ino) for final, tmp in pairs]
+    text = json.dumps({"entries": [[str(f), str(t), str(o), i] for f, t, o, i in entries]}) + "\n"
     with _signals_held():
-        for final, _, _ in entries:
-            journal = _journal(final)
-            staging = _tmp_name(journal, "tmp")
+        for final, _, _, _ in entries:
+            staging = _tmp_name(_journal(final), "tmp")
             staging.write_text(text)
-            os.replace(staging, journal)
-        try:
-            for final, _, old in entries:
-                if final.exists():
-                    os.rename(final, old)
-            for final, tmp, _ in entries:
-                os.rename(tmp, final)
-        except BaseException:
-            _recover(entries[0][0])  # put the previous outputs back
-            raise
-        for final, _, _ in entries:
+            os.replace(staging, _journal(final))
+        pause_point("swap:committed")
+        for index, (final, tmp, old, _) in enumerate(entries):
+            _move_in(final, tmp, old)
+            pause_point(f"swap:moved-{index}")
+        for final, _, _, _ in entries:
             _journal(final).unlink()
-        for _, _, old in entries:
+        pause_point("swap:journal-removed")
+        for _, tmp, old, _ in entries:
+            _remove(tmp)
             _remove(old)
 
 
@@ -239,17 +443,21 @@ def atomic_dirs(
     finals: Sequence[Path], stage: str | None = ANY_STAGE, create: bool = True
 ) -> Iterator[list[Path]]:
     """Yield one temporary folder per output (created, or only named when `create` is False, for writers
-    that insist on creating it); on success they replace the outputs together, each with its marker; on
-    error or interrupt they are removed and the previous outputs stay as they were."""
+    that insist on creating it); on success they replace the outputs together, each with its marker and its
+    manifest; on error or interrupt they are removed and the previous outputs stay as they were."""
+    from pipeline import manifest
+
     finals = [Path(f) for f in finals]
     for final in finals:
+        check_name_lengths(final, str(final), output=True)
         check_output(final, stage)
     with output_lock(finals):
         for final in finals:
-            for action in _recover(final):
+            for action in recover(final):
                 log.warning("%s: %s", final, action)
             check_output(final, stage)  # again: a recovered swap may have put something back
         tmps = [_tmp_name(final, "tmp") for final in finals]
+        _own_temporaries.update(tmps)
         try:
             if create:
                 for tmp in tmps:
@@ -259,11 +467,45 @@ def atomic_dirs(
                 if not tmp.is_dir():
                     raise RuntimeError(f"{tmp} was not created")
                 (tmp / MARKER).write_text(marker_text(stage))
+                manifest.write(tmp)
+            pause_point("outputs:complete")
             _swap(list(zip(finals, tmps, strict=True)))
         except BaseException:
-            for tmp in tmps:
-                _remove(tmp)
+            if not any(_journal(final).is_file() for final in finals):  # committed: the next run finishes it
+                for tmp in tmps:
+                    _remove(tmp)
             raise
+        finally:
+            _own_temporaries.difference_update(tmps)
+
+
+@contextlib.contextmanager
+def scratch_dir(final: Path) -> Iterator[Path]:
+    """A scratch folder beside `final` (`.<name>.spill-<pid>-*`, on the disk that will hold the output),
+    removed on exit and, if a SIGKILL prevented that, by the next run writing `final`."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    scratch = _tmp_name(final, "spill")
+    os.mkdir(scratch)
+    _own_temporaries.add(scratch)
+    try:
+        yield scratch
+    finally:
+        _remove(scratch)
+        _own_temporaries.discard(scratch)
+
+
+def remove_own_temporaries() -> list[Path]:
+    """Remove every temporary folder this process made that is still there (the CLI calls it at exit, after
+    the garbage collector ran destructors that may have written into one after an error)."""
+    import gc
+
+    gc.collect()
+    left = sorted(p for p in list(_own_temporaries) if p.exists())
+    for path in left:
+        _remove(path)
+    _own_temporaries.clear()
+    return left
 
 
 @contextlib.contextmanager

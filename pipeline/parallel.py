@@ -27,6 +27,7 @@ import logging
 import os
 import socket
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -163,6 +164,12 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     except Exception as error:  # ConnectionError, a version mismatch, a head that is not there
         where = address or "this machine"
         raise WorkerError(f"Ray could not start on {where}: {type(error).__name__}: {error}") from None
+    if threading.current_thread() is threading.main_thread():
+        # ray.init installs its own SIGTERM handler (it exits -6 mid-write): flexid's unwinds like Ctrl-C, so
+        # the temporary outputs are removed and the CLI shuts Ray down with the driver
+        from pipeline.fsutil import interrupt_on_sigterm
+
+        interrupt_on_sigterm()
     if not ray.cluster_resources().get("CPU"):
         raise WorkerError(f"the Ray cluster at {address} has no CPUs to run tasks on")
     log.info("Ray started in %.1f s: %s", time.perf_counter() - started, ray.cluster_resources().get("CPU"))

@@ -1,7 +1,8 @@
 """Outputs survive interrupts and concurrent runs, and an output path that is not ours is never replaced.
 
 The interrupts are delivered by the writing process itself at a chosen point (inside the body of the write,
-or right after the old output was renamed aside in the swap), so every case is deterministic: no timing.
+or at one of the swap's named points, `fsutil.pause_point`), so every case is deterministic: no timing.
+tests/test_integrity.py kills a real `flexid ingest` the same way and at random times.
 """
 
 from __future__ import annotations
@@ -28,19 +29,12 @@ SCRIPT = textwrap.dedent(
     fsutil.interrupt_on_sigterm()  # as the CLI does
     finals = [Path(p) for p in sys.argv[3:]]
     sig, when = getattr(signal, sys.argv[1]), sys.argv[2]
-    real_rename = os.rename
-    renamed_in = []
 
-    def rename(a, b):
-        real_rename(a, b)
-        if when == "swap" and ".old-" in str(b):  # the previous output has just been moved aside
+    def pause_point(name):  # the swap's named points (fsutil.pause_point): the signal arrives exactly there
+        if name == when:
             os.kill(os.getpid(), sig)
-        if when == "between" and Path(b) in finals:  # one new output is in, the other not yet
-            renamed_in.append(b)
-            if len(renamed_in) == 1:
-                os.kill(os.getpid(), sig)
 
-    os.rename = rename
+    fsutil.pause_point = pause_point
     try:
         with fsutil.atomic_dirs(finals, stage="test") as tmps:
             for tmp in tmps:
@@ -108,19 +102,24 @@ def test_interrupt_during_the_write_keeps_the_previous_output(tmp_path, signal_n
     assert _state(final) == "old"
 
 
+@pytest.mark.parametrize("point", ["swap:committed", "swap:moved-0", "swap:journal-removed"])
 @pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM", "SIGKILL"])
-def test_interrupt_during_the_swap(tmp_path, signal_name):
+def test_interrupt_during_the_swap(tmp_path, signal_name, point):
     final = tmp_path / "out"
     _previous(final)
-    code = _run(tmp_path, signal_name, "swap", [final]).returncode
+    code = _run(tmp_path, signal_name, point, [final]).returncode
     if signal_name == "SIGKILL":
         assert code == -9
-        assert _state(final) == "missing" and _leftovers(tmp_path)  # killed between the two renames
+        # the output is never missing: the exchange is one system call; once the journal is written the swap
+        # is committed, and a reader (fsutil.settled, which the readers call) finishes it before reading
+        assert _state(final) == ("old" if point == "swap:committed" else "new")
+        assert _leftovers(tmp_path)
+        fsutil.settled(final)
+        assert _state(final) == "new"
         _next_run_fails([final])
-        assert _state(final) == "old"  # the next run put the previous output back before anything else
     else:  # held back until the swap was done, then delivered
         assert code == 130
-        assert _state(final) == "new"
+    assert _state(final) == "new"
     assert _leftovers(tmp_path) == []
     assert not list(tmp_path.glob(".*.commit"))
 
@@ -130,21 +129,22 @@ def test_two_outputs_are_replaced_together(tmp_path, signal_name):
     finals = [tmp_path / "models" / "forward", tmp_path / "models" / "inverse"]
     for final in finals:
         _previous(final)
-    code = _run(tmp_path, signal_name, "between", finals).returncode
+    code = _run(tmp_path, signal_name, "swap:moved-0", finals).returncode
     if signal_name == "SIGKILL":
         assert code == -9
-        assert [_state(f) for f in finals] == ["new", "missing"]  # cut between the two models
-        _next_run_fails(finals[::-1])  # whichever output the next run names first
-        assert [_state(f) for f in finals] == ["old", "old"]
+        assert [_state(f) for f in finals] == ["new", "old"]  # cut between the two models, on disk
+        fsutil.settled(finals[1])  # a reader of the old one finds the journal and finishes the swap first
+        assert [_state(f) for f in finals] == ["new", "new"]
+        assert _leftovers(tmp_path / "models") == []
     else:
         assert code == 130
-        assert [_state(f) for f in finals] == ["new", "new"]
+    assert [_state(f) for f in finals] == ["new", "new"]
     assert _leftovers(tmp_path / "models") == []
-    # and a failure in Python while writing the second model keeps the first one old as well
+    # and a failure in Python while writing the second model keeps the first one as it was
     with pytest.raises(RuntimeError), atomic_dirs(finals, stage="test") as tmps:
         (tmps[0] / "data.txt").write_text("newer\n")
         raise RuntimeError("the inverse model failed")
-    assert {_state(f) for f in finals} == ({"new"} if signal_name == "SIGINT" else {"old"})
+    assert {_state(f) for f in finals} == {"new"}
 
 
 def test_a_second_concurrent_run_fails_clearly(tmp_path):

@@ -410,14 +410,11 @@ def dqn_policy(folder: Path, name: str) -> Exportable:
 
     Reads from config.json: architecture.obs_dim/branches/levels_nm/hidden, gate_nm,
     decision_every_control_periods and control_hz (the policy's period: one decision every so many ticks)."""
-    import json
-
-    from safetensors.torch import load_file
-
+    from pipeline.nn.export import read_model_files
     from pipeline.rl.dqn import BranchingDuelingQNet
 
     folder = Path(folder)
-    config = json.loads((folder / "config.json").read_text())
+    config, state = read_model_files(folder)
     try:
         a = config["architecture"]
         net = BranchingDuelingQNet(a["obs_dim"], a["branches"], len(a["levels_nm"]), tuple(a["hidden"]))
@@ -426,8 +423,8 @@ def dqn_policy(folder: Path, name: str) -> Exportable:
     except KeyError as error:
         raise FlexidError(f"{folder}/config.json: {error.args[0]} missing; re-run finetune") from None
     try:
-        net.load_state_dict(load_file(str(folder / "model.safetensors")))
-    except (OSError, RuntimeError) as error:
+        net.load_state_dict(state)
+    except RuntimeError as error:
         raise FlexidError(f"{folder}/model.safetensors: {error}") from None
     return q_policy(
         net.eval(),

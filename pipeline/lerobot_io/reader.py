@@ -8,11 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import manifest
 from pipeline.errors import FlexidError
 from pipeline.lerobot_io.writer import PROVENANCE_FILE, offline_environment
 
 
 def provenance(root: Path) -> dict:
+    manifest.verify(Path(root), "dataset")
     path = Path(root) / "meta" / PROVENANCE_FILE
     if not path.is_file():
         raise FlexidError(f"{root}: not a flexid dataset (meta/{PROVENANCE_FILE} missing)")
@@ -25,6 +27,7 @@ def open_dataset(root: Path, repo_id: str | None = None, video_backend: str = "p
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)
+    manifest.verify(root, "dataset")  # an edited parquet or info.json is refused before lerobot parses it
     if repo_id is None:
         repo_id = provenance(root).get("repo_id", f"local/{root.name}")
     try:

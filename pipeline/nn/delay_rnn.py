@@ -285,14 +285,11 @@ def base_period(metrics: dict) -> float:
 
 def load(model_dir) -> tuple[DelayGRU, dict]:
     """The trained GRU and its config (which names its base baseline) from models/delay_rnn."""
-    import json
-    from pathlib import Path
+    from pipeline.nn.export import read_model_files
 
-    from safetensors.torch import load_file
-
-    config = json.loads((Path(model_dir) / "config.json").read_text())
+    config, state = read_model_files(model_dir)  # verified against its manifest, a damaged file one line
     model = DelayGRU(config["architecture"]["hidden"]).double()
-    model.load_state_dict(load_file(str(Path(model_dir) / "model.safetensors")))
+    model.load_state_dict(state)
     return model.eval(), config
 
 

@@ -14,6 +14,7 @@ import logging
 import shutil
 from pathlib import Path
 
+from pipeline import manifest
 from pipeline.artifacts import gate, modules, writer
 from pipeline.artifacts import metadata as meta
 from pipeline.artifacts.delay_gate import gate_delay
@@ -31,6 +32,11 @@ RUNTIME_FILE = "flexid_artifact.py"
 SCHEMA_FILE = "metadata.schema.json"
 
 
+def inputs(params: Params, models_dir: Path, **_) -> dict[str, Path]:
+    """The model folders export reads (the CLI refuses an --out inside one of them)."""
+    return {f"export.models[{i}]": Path(models_dir) / name for i, name in enumerate(params.export.models)}
+
+
 def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metrics_path: Path) -> dict:
     if params.export is None:
         raise ParamsError("params: the export section is missing")
@@ -39,6 +45,7 @@ def run(params: Params, models_dir: Path, aligned_dir: Path, out_dir: Path, metr
     gated = {}
     for name in cfg.models:
         folder = models_dir / name
+        manifest.verify(folder, "model")  # an edited weights file is refused, not exported with a fresh hash
         if not (folder / "config.json").is_file():
             raise FlexidError(
                 f"{folder}: no model folder (config.json missing); run the stage that writes it"

@@ -33,6 +33,11 @@ from pipeline.sim import teleop
 log = logging.getLogger("flexid.finetune")
 
 
+def outputs(params: Params, models_dir: Path, **_) -> dict[str, Path]:
+    """models/dqn, the folder this stage replaces (the CLI locks it before any work)."""
+    return {"--models": Path(models_dir) / "dqn"}
+
+
 def run(
     params: Params,
     models_dir: Path,

@@ -109,6 +109,11 @@ def _unaligned(unaligned_dir: Path, wanted: list[str], aligned: Dataset) -> Data
     return unaligned
 
 
+def outputs(params: Params, models_dir: Path, **_) -> dict[str, Path]:
+    """The model folders this run replaces, by the key naming each (the CLI locks them before any work)."""
+    return {f"fit.models[{i}].name": Path(models_dir) / m.name for i, m in enumerate(params.fit.models)}
+
+
 def run(
     params: Params,
     aligned_dir: Path,

@@ -69,6 +69,11 @@ def _marginal(
     return [x[0] for x in q], [x[1] for x in q]
 
 
+def outputs(params: Params, models_dir: Path, **_) -> dict[str, Path]:
+    """models/delay_rnn, the folder this stage replaces (the CLI locks it before any work)."""
+    return {"--models": Path(models_dir) / "delay_rnn"}
+
+
 def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
     if params.fit_delay is None:
         raise ParamsError("params: the fit_delay section is missing")

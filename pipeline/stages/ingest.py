@@ -20,7 +20,6 @@ own files, and the results are written in the items' order.
 from __future__ import annotations
 
 import logging
-import tempfile
 import time
 from pathlib import Path
 
@@ -37,6 +36,11 @@ from pipeline.params import Params
 log = logging.getLogger("flexid.ingest")
 
 
+def inputs(params: Params, **_) -> dict[str, Path]:
+    """The raw episodes ingest reads (the CLI refuses an --out inside them before any work)."""
+    return {"ingest.episodes_dir": Path(params.ingest.episodes_dir)} if params.ingest is not None else {}
+
+
 def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SERIAL) -> dict:
     if params.ingest is None:
         raise ParamsError("params: the ingest section is missing")
@@ -49,7 +53,7 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
     loop_started = time.perf_counter()
     Path(out_dir).parent.mkdir(parents=True, exist_ok=True)
     # beside the output: the disk that must hold the dataset holds its spilled arrays (about its size)
-    with tempfile.TemporaryDirectory(prefix=".ingest-spill-", dir=Path(out_dir).parent) as scratch:
+    with fsutil.scratch_dir(out_dir) as scratch:  # .<out>.spill-<pid>-*: a killed run's is reclaimed
         summaries: list[spill.Summary] = []
         for index, episode in enumerate(items.prepared_episodes(ingest, workers, notes, phase_s)):
             for phase, seconds in episode.phase_s.items():
