@@ -50,6 +50,7 @@ from typing import Any
 from pipeline.errors import FlexidError
 
 MARKER = ".flexid-output"
+MANIFEST = ".flexid-sha256.json"  # every file of an output with its sha256 (pipeline.manifest verifies it)
 ANY_STAGE = None  # atomic_dir(final) without a stage: any flexid output may be replaced, nothing else
 REPO_ROOT = Path(__file__).resolve().parents[1]
 _HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -348,7 +349,10 @@ def _roll_forward(entries: list[tuple[Path, Path, Path, int]]) -> None:
 
 
 def _stale_siblings(final: Path) -> list[Path]:
-    return sorted(p for kind in ("tmp", "old", "spill") for p in final.parent.glob(f".{final.name}.{kind}-*"))
+    """What killed runs writing `final` left beside it, and the spill folders earlier versions of ingest named
+    `.ingest-spill-*` (no owner in the name; nothing makes them any more, and no later run removed them)."""
+    mine = [p for kind in ("tmp", "old", "spill") for p in final.parent.glob(f".{final.name}.{kind}-*")]
+    return sorted(mine + list(final.parent.glob(".ingest-spill-*")))
 
 
 def recover(final: Path) -> list[str]:
@@ -445,8 +449,6 @@ def atomic_dirs(
     """Yield one temporary folder per output (created, or only named when `create` is False, for writers
     that insist on creating it); on success they replace the outputs together, each with its marker and its
     manifest; on error or interrupt they are removed and the previous outputs stay as they were."""
-    from pipeline import manifest
-
     finals = [Path(f) for f in finals]
     for final in finals:
         check_name_lengths(final, str(final), output=True)
@@ -467,7 +469,7 @@ def atomic_dirs(
                 if not tmp.is_dir():
                     raise RuntimeError(f"{tmp} was not created")
                 (tmp / MARKER).write_text(marker_text(stage))
-                manifest.write(tmp)
+                write_manifest(tmp)
             pause_point("outputs:complete")
             _swap(list(zip(finals, tmps, strict=True)))
         except BaseException:
@@ -475,8 +477,8 @@ def atomic_dirs(
                 for tmp in tmps:
                     _remove(tmp)
             raise
-        finally:
-            _own_temporaries.difference_update(tmps)
+        # the temporary names stay registered: a destructor (lerobot's metadata writer) may recreate one after
+        # an error has removed it, and remove_own_temporaries removes it again at the process's exit
 
 
 @contextlib.contextmanager
@@ -596,6 +598,31 @@ def sha256_file(path: Path, chunk_bytes: int = 1 << 20) -> str:
         while block := handle.read(chunk_bytes):
             digest.update(block)
     return digest.hexdigest()
+
+
+def manifest_files(folder: Path) -> list[Path]:
+    """Every file under `folder` but the manifest itself, in path order (lerobot's `.cache` left out: the
+    library may write there while reading)."""
+    folder = Path(folder)
+    return sorted(
+        p
+        for p in folder.rglob("*")
+        if (p.is_file() or p.is_symlink())
+        and p.name != MANIFEST
+        and ".cache" not in p.relative_to(folder).parts
+    )
+
+
+def write_manifest(folder: Path) -> None:
+    """Write `folder`'s manifest (an output's temporary folder, complete): each file's path, size and sha256 in
+    path order, so the same output gives the same bytes (DVC's hashes stay put)."""
+    folder = Path(folder)
+    files = {
+        p.relative_to(folder).as_posix(): {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
+        for p in manifest_files(folder)
+    }
+    text = json.dumps({"written_by": "flexid", "files": files}, indent=1, sort_keys=True) + "\n"
+    (folder / MANIFEST).write_text(text)
 
 
 def interrupt_on_sigterm() -> None:

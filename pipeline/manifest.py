@@ -22,41 +22,17 @@ import os
 from pathlib import Path
 
 from pipeline.errors import FlexidError
-from pipeline.fsutil import MARKER, settled, sha256_file
+from pipeline.fsutil import MANIFEST, MARKER, settled, sha256_file
+from pipeline.fsutil import manifest_files as _files
+from pipeline.fsutil import write_manifest as write
 
-MANIFEST = ".flexid-sha256.json"
+__all__ = ["MANIFEST", "IntegrityError", "verify", "write"]
 log = logging.getLogger("flexid.manifest")
 _verified: dict[Path, tuple] = {}  # folder -> the (path, size, mtime) of its files when it was last verified
 
 
 class IntegrityError(FlexidError):
     """A file of a flexid output changed, removed or added after flexid wrote it."""
-
-
-def _files(folder: Path) -> list[Path]:
-    """Every file under `folder` but the manifest itself, in path order (lerobot's `.cache` excluded: the
-    library may write there while reading)."""
-    return sorted(
-        p
-        for p in folder.rglob("*")
-        if (p.is_file() or p.is_symlink())
-        and p.name != MANIFEST
-        and ".cache" not in p.relative_to(folder).parts
-    )
-
-
-def entries(folder: Path) -> dict[str, dict]:
-    folder = Path(folder)
-    return {
-        p.relative_to(folder).as_posix(): {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
-        for p in _files(folder)
-    }
-
-
-def write(folder: Path) -> None:
-    """Write the manifest of everything in `folder` (an output's temporary folder, complete)."""
-    text = json.dumps({"written_by": "flexid", "files": entries(folder)}, indent=1, sort_keys=True) + "\n"
-    (Path(folder) / MANIFEST).write_text(text)
 
 
 def _signature(folder: Path) -> tuple:

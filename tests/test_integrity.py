@@ -166,6 +166,58 @@ def test_the_next_run_reclaims_a_killed_runs_spill_and_temporary_folders(work):
     assert _leftovers(work) == [] and _first_action(work / "ds") == pytest.approx(NEW)
 
 
+@pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
+def test_an_interrupt_inside_lerobots_write_pass_leaves_nothing(work, signal_name):
+    """Stopped inside the write pass (lerobot's dataset object alive, whose destructor writes meta files into
+    the temporary folder after the error), interrupted, continued: exit 130, the previous dataset, nothing left;
+    a legacy `.ingest-spill-*` of an earlier version is reclaimed too."""
+    (work / ".ingest-spill-abc123").mkdir()
+    proc = subprocess.Popen(
+        _command(work, "ds"),
+        cwd=work,
+        env={**ENV, fsutil.PAUSE_ENV: "ingest:write"},
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    _wait_stopped(proc)
+    proc.send_signal(getattr(signal, signal_name))
+    proc.send_signal(signal.SIGCONT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "temporary folders were removed" in stderr and "Traceback" not in stderr
+    assert _leftovers(work) == [] and not (work / ".ingest-spill-abc123").exists()
+    assert _first_action(work / "ds") == pytest.approx(OLD)
+
+
+def test_a_second_fit_on_the_same_models_is_refused_before_reading(work):
+    """fit's outputs (models/<name> for each fit.models) are locked by the CLI before the dataset is read."""
+    with fsutil.output_lock([work / "models" / "forward"]):
+        proc = subprocess.run(
+            [
+                *FLEXID,
+                "fit",
+                "--params",
+                str(REPO / "params.yaml"),
+                "--aligned",
+                "missing",
+                "--models",
+                "models",
+                "--metrics",
+                "m/fit.json",
+                "--plots",
+                "plots",
+            ],
+            cwd=work,
+            env=ENV,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert proc.returncode == 2, proc.stderr
+    # refused for the lock (before the missing dataset is even looked at), naming the model folder
+    assert "models/forward: another flexid run" in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_ingest_interrupted_at_random_times(work):
     """SIGINT, SIGTERM and SIGKILL each at a random instant of a run (start-up included): the dataset is the
     old or the new one, whole and verified; SIGINT/SIGTERM leave nothing behind; after SIGKILL the next

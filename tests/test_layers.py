@@ -3,7 +3,7 @@
 The layers, lowest first (a module may import its own layer's rooms where the table below allows it, and any
 room of a lower layer; never one above):
 
-0. base: the package itself, errors, fsutil, config, logs, parallel, child_process, assets, commands (the
+0. base: the package itself, errors, fsutil, manifest, config, logs, parallel, child_process, assets, commands (the
    command declarations are data: they name the functions they call as strings, and import only config);
    a base module may import any other (the circle check keeps them apart);
 1. params: the schema of params.yaml;
@@ -26,7 +26,18 @@ PIPELINE = Path(__file__).resolve().parents[1] / "pipeline"
 
 LAYERS: dict[str, int] = {
     **dict.fromkeys(
-        ("pipeline", "errors", "fsutil", "config", "logs", "parallel", "child_process", "commands", "assets"),
+        (
+            "pipeline",
+            "errors",
+            "fsutil",
+            "manifest",  # the outputs' sha256 manifests: written by fsutil's swap, read by every reader
+            "config",
+            "logs",
+            "parallel",
+            "child_process",
+            "commands",
+            "assets",
+        ),
         0,
     ),
     "params": 1,

@@ -27,8 +27,12 @@ SCRIPT = textwrap.dedent(
     from pipeline import fsutil
 
     fsutil.interrupt_on_sigterm()  # as the CLI does
+    import threading
     finals = [Path(p) for p in sys.argv[3:]]
-    sig, when = getattr(signal, sys.argv[1]), sys.argv[2]
+    sig, when = getattr(signal, sys.argv[1]), sys.argv[2].removesuffix("+threads")
+    if sys.argv[2].endswith("+threads"):  # other threads, which the kernel may hand a signal to
+        for _ in range(3):
+            threading.Thread(target=time.sleep, args=(30,), daemon=True).start()
 
     def pause_point(name):  # the swap's named points (fsutil.pause_point): the signal arrives exactly there
         if name == when:
@@ -145,6 +149,19 @@ def test_two_outputs_are_replaced_together(tmp_path, signal_name):
         (tmps[0] / "data.txt").write_text("newer\n")
         raise RuntimeError("the inverse model failed")
     assert {_state(f) for f in finals} == {"new"}
+
+
+@pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
+def test_signals_are_held_on_every_thread_during_the_swap(tmp_path, signal_name):
+    """With other threads alive the kernel hands the signal to one that does not block it, and Python runs
+    the handler in the main thread mid-swap; the swap defers the handler itself, so both models are new."""
+    finals = [tmp_path / "models" / "forward", tmp_path / "models" / "inverse"]
+    for final in finals:
+        _previous(final)
+    proc = _run(tmp_path, signal_name, "swap:moved-0+threads", finals)
+    assert proc.returncode == 130, proc.stderr
+    assert [_state(f) for f in finals] == ["new", "new"]
+    assert _leftovers(tmp_path / "models") == [] and not list((tmp_path / "models").glob(".*.commit"))
 
 
 def test_a_second_concurrent_run_fails_clearly(tmp_path):

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline import __version__
+from pipeline import __version__, manifest
 from pipeline.artifacts import metadata as meta
 from pipeline.artifacts.modules import BATCH, Exportable
 from pipeline.artifacts.standalone import METADATA, SUMS, sha256_file
@@ -169,7 +169,12 @@ def training_record(model_folder: Path, config: dict) -> meta.Training:
     dataset = config.get("dataset", {})
     return meta.Training(
         model_folder=str(model_folder),
-        model_files_sha256={p.name: sha256_file(p) for p in sorted(model_folder.iterdir()) if p.is_file()},
+        # the model's own files; its manifest only restates their hashes (left out: metadata as before manifests)
+        model_files_sha256={
+            p.name: sha256_file(p)
+            for p in sorted(model_folder.iterdir())
+            if p.is_file() and p.name != manifest.MANIFEST
+        },
         dataset_path=dataset.get("path"),
         dataset_sha256=dataset.get("sha256"),
         trainer=config.get("trainer", {}),

@@ -84,7 +84,7 @@ def run(params: Params, out_dir: Path, metrics_path: Path, workers: Workers = SE
                 ingest.task,
                 ingest.robot_type,
                 provenance,
-                progress=lambda name, n: bar.update(n),
+                progress=lambda name, n: (bar.update(n), fsutil.pause_point("ingest:write")),
             )
         phase_s["write"] = time.perf_counter() - started  # lerobot's import and set-up included
     log.info(

@@ -11,9 +11,10 @@ from pathlib import Path
 
 from pipeline.errors import FlexidError
 from pipeline.fsutil import MARKER
+from pipeline.manifest import MANIFEST
 
 IGNORED = ("images/",)  # lerobot's push leaves temporary PNG frames out
-LOCAL_ONLY = (MARKER,)  # flexid's own bookkeeping, not part of the dataset
+LOCAL_ONLY = (MARKER, MANIFEST)  # flexid's own bookkeeping, not part of the dataset
 
 
 def _card(dataset, license_id: str, tags: list[str]):
