@@ -59,7 +59,8 @@ NAME_MAX = 255  # bytes in one path component (Linux, macOS)
 _SIBLING_EXTRA = len("..spill--") + 7 + 8
 PAUSE_ENV = "FLEXID_PAUSE_AT"  # tests: stop the process (SIGSTOP) at a named point of the swap
 log = logging.getLogger("flexid.fsutil")
-_held_locks: dict[Path, int] = {}  # outputs this process holds the lock of (output_lock is re-entrant)
+# outputs this process holds the lock of: the holding thread and how many times (re-entrant in that thread)
+_held_locks: dict[Path, list[int]] = {}
 _own_temporaries: set[Path] = set()  # temporary folders this process made, removed again at exit
 
 
@@ -266,10 +267,12 @@ def output_lock(finals: Sequence[Path]) -> Iterator[None]:
     held = []
     try:
         for final in sorted({Path(f).resolve() for f in finals}):
-            if final in _held_locks:
-                _held_locks[final] += 1
+            if final in _held_locks and _held_locks[final][0] == threading.get_ident():
+                _held_locks[final][1] += 1
                 held.append((final, None, None))
                 continue
+            if final in _held_locks:  # another thread of this process: as refused as another process
+                raise OutputError(f"{final}: another flexid run in this process is writing this output")
             final.parent.mkdir(parents=True, exist_ok=True)
             path, handle = _acquire(final)
             if path is None:
@@ -277,13 +280,13 @@ def output_lock(finals: Sequence[Path]) -> Iterator[None]:
                     f"{final}: another flexid run ({handle}) is writing this output (lock "
                     f"{_lock_path(final)}); wait for it to finish or stop it, then run again"
                 )
-            _held_locks[final] = 1
+            _held_locks[final] = [threading.get_ident(), 1]
             held.append((final, path, handle))
         yield
     finally:
         for final, path, handle in reversed(held):
-            _held_locks[final] -= 1
-            if _held_locks[final] == 0:
+            _held_locks[final][1] -= 1
+            if _held_locks[final][1] == 0:
                 del _held_locks[final]
                 _release(path, handle)
 

@@ -16,6 +16,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
+from pipeline import manifest
 from pipeline.artifacts import closed_loop, gate, modules, writer
 from pipeline.artifacts import metadata as meta
 from pipeline.artifacts.held_back import held_back_rows
@@ -305,6 +306,9 @@ def test_perturbed_inverse_model_is_refused_by_the_closed_loop(exported, tmp_pat
     # 80 mrad on the base yaw swings the circle sideways by about 80 mrad × 0.45 m ≈ 36 mm: over the smoke
     # params' 20 mm centre threshold, which the unperturbed model meets (about 6 mm)
     _perturb_output_offset(models / "ik_net", 0, 0.08)
+    manifest.write(
+        models / "ik_net"
+    )  # as if fit had written this model: the closed loop, not the manifest, refuses
     only_inverse = params.model_copy(
         update={"export": params.export.model_copy(update={"models": ["ik_net"]})}
     )

@@ -38,6 +38,7 @@ def test_model_folders_carry_units_delays_and_the_dataset(fitted):
             "config.json",
             "metrics.json",
             ".flexid-output",  # fsutil's marker: this folder is fit's output
+            ".flexid-sha256.json",  # its manifest: evaluate and export refuse an edited file
         }
         config = json.loads((folder / "config.json").read_text())
         assert config["name"] == model.name and config["architecture"]["taps"] == model.input_taps

@@ -164,6 +164,27 @@ def test_signals_are_held_on_every_thread_during_the_swap(tmp_path, signal_name)
     assert _leftovers(tmp_path / "models") == [] and not list((tmp_path / "models").glob(".*.commit"))
 
 
+def test_the_output_is_never_missing_during_a_swap(tmp_path, monkeypatch):
+    """A reader looking at any instant of the swap (after every rename and at every named point) finds the
+    output: the previous folder and the new one are exchanged in one system call, not renamed one by one."""
+    final = tmp_path / "out"
+    _previous(final)
+    seen: list[bool] = []
+    real_rename = os.rename
+
+    def rename(source, target):
+        real_rename(source, target)
+        seen.append(final.is_dir())
+
+    monkeypatch.setattr(os, "rename", rename)
+    monkeypatch.setattr(fsutil, "pause_point", lambda name: seen.append(final.is_dir()))
+    with atomic_dir(final, stage="test") as tmp:
+        (tmp / "data.txt").write_text("new\n")
+        (tmp / "complete.txt").write_text("yes\n")
+    assert len(seen) >= 3 and all(seen), seen
+    assert _state(final) == "new"
+
+
 def test_a_second_concurrent_run_fails_clearly(tmp_path):
     final = tmp_path / "out"
     _previous(final)

@@ -43,8 +43,9 @@ def _read_mcap(path: Path) -> dict[str, list]:
 def test_episodes_and_files(smoke_run, smoke_params):
     root, metrics = smoke_run
     names = sorted(p.name for p in (root / "raw").iterdir())
-    assert names == [".flexid-output", "circle_00", "random_00"]  # fsutil's marker: simulate's output
-    for name in names[1:]:
+    # fsutil's marker (simulate's output) and the output's sha256 manifest
+    assert names == [".flexid-output", ".flexid-sha256.json", "circle_00", "random_00"]
+    for name in names[2:]:
         assert {p.name for p in (root / "raw" / name).iterdir()} == {
             "rig.mcap",
             "tracker.csv",
