@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import shutil
 import signal
 import subprocess
@@ -428,3 +429,24 @@ def test_manifest_is_deterministic_and_excluded_from_the_dataset_hash(dataset, t
     hash_with = export.dataset_hash(ds)
     (ds / manifest.MANIFEST).unlink()
     assert export.dataset_hash(ds) == hash_with  # models trained before manifests keep matching
+
+
+@pytest.mark.parametrize(
+    ("section", "key"),
+    [
+        ({"ingest": {"episodes_dir": "raw", "episodes": ["a", "e" * 256]}}, "ingest.episodes[1]"),
+        (
+            {"ingest": {"episodes_dir": "raw", "streams": [{"file": "x/" + "f" * 300}]}},
+            "ingest.streams[0].file",
+        ),
+        ({"fit": {"models": [{"name": "m" * 260}]}}, "fit.models[0].name"),
+    ],
+)
+def test_params_with_a_path_component_over_255_bytes_name_the_key(section, key):
+    from pipeline.errors import ParamsError
+    from pipeline.params.load import parse_params
+
+    with pytest.raises(
+        ParamsError, match=rf"params: {re.escape(key)}: the path component .* is \d+ bytes long"
+    ):
+        parse_params(section)

@@ -58,7 +58,34 @@ def _format_errors(source: str, error: ValidationError) -> str:
     return "\n".join(lines)
 
 
+# keys whose values name files or folders (or become folder names: a model's name): each path component
+# must fit a filesystem's 255 bytes, refused here with the key path instead of an OSError at the first open
+PATH_KEYS = {"file", "files", "episodes", "episodes_dir", "root", "dir", "path", "model", "dataset", "name"}
+PATH_SUFFIXES = ("_dir", "_file", "_path", "_root", "_files")
+NAME_MAX_BYTES = 255
+
+
+def check_path_lengths(raw: object, source: str = "params", key: str = "", under_path: bool = False) -> None:
+    """Refuse a path-valued key (PATH_KEYS, or a name ending in _dir, _file, ...) with a component longer
+    than NAME_MAX_BYTES, naming the key path (`ingest.episodes[3]`)."""
+    if isinstance(raw, dict):
+        for name, value in raw.items():
+            is_path = str(name) in PATH_KEYS or str(name).endswith(PATH_SUFFIXES)
+            check_path_lengths(value, source, f"{key}.{name}" if key else str(name), is_path)
+    elif isinstance(raw, list):
+        for index, value in enumerate(raw):
+            check_path_lengths(value, source, f"{key}[{index}]", under_path)
+    elif under_path and isinstance(raw, str):
+        longest = max(raw.split("/"), key=lambda part: len(part.encode()))
+        if len(longest.encode()) > NAME_MAX_BYTES:
+            raise ParamsError(
+                f"{source}: {key}: the path component {longest[:40]}... is {len(longest.encode())} bytes long; "
+                f"a filesystem allows {NAME_MAX_BYTES}: choose a shorter name"
+            )
+
+
 def parse_params(raw: dict, source: str = "params") -> Params:
+    check_path_lengths(raw, source)
     try:
         return Params.model_validate(raw)
     except ValidationError as error:
