@@ -15,10 +15,16 @@ Every stage writes into a temporary sibling of its output and swaps it in at the
   unwinding as Ctrl-C, so a temporary folder is removed on either;
 - a lock beside the output (`.<name>.lock`, flock: released by the kernel however the process ends, the file
   removed on release) makes a second concurrent run fail with a clear message instead of racing the first;
+  the CLI takes every output's lock before any work (re-entrant, so the stage's own swap finds it held), after
+  `check_stage_paths` refused an output inside one of the stage's inputs, a file output naming a folder and any
+  name too long for the filesystem, each named by its option or params key;
 - temporary, set-aside and scratch folders (`.<name>.tmp-*`, `.old-*`, `.spill-*`) a killed run left behind
   are removed by the next run, under the lock, and every one this process made is removed again at its exit
   (`remove_own_temporaries`: a destructor that wrote into one after the error is undone too);
-- each output folder carries a sha256 manifest of its files (`pipeline.manifest`), written before the swap;
+- each output folder carries a sha256 manifest of its files (`.flexid-sha256.json`), written before the swap
+  and verified by every reader (`pipeline.manifest`);
+- `pause_point` stops the process at a named point of the swap when $FLEXID_PAUSE_AT names it (the interrupt
+  tests kill a real stage there);
 - every output folder carries a marker file (`.flexid-output`) naming the stage that wrote it, and a folder
   without it (or with another stage's) is never replaced: `--out .` or `--out datasets` are refused, as are
   the working directory, the repository root and their parents;

@@ -164,6 +164,8 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     except Exception as error:  # ConnectionError, a version mismatch, a head that is not there
         where = address or "this machine"
         raise WorkerError(f"Ray could not start on {where}: {type(error).__name__}: {error}") from None
+    if not address:
+        _reap_with_driver()
     if threading.current_thread() is threading.main_thread():
         # ray.init installs its own SIGTERM handler (it exits -6 mid-write): flexid's unwinds like Ctrl-C, so
         # the temporary outputs are removed and the CLI shuts Ray down with the driver
@@ -173,6 +175,53 @@ def _init(address: str | None, num_cpus: int | None = None) -> None:
     if not ray.cluster_resources().get("CPU"):
         raise WorkerError(f"the Ray cluster at {address} has no CPUs to run tasks on")
     log.info("Ray started in %.1f s: %s", time.perf_counter() - started, ray.cluster_resources().get("CPU"))
+
+
+# Run by a small process beside the local Ray instance: it blocks on a pipe that only the driver holds open,
+# so EOF means the driver has gone, however it went (SIGKILL included). Ray fate-shares the processes it starts
+# itself with the driver, but not those raylet starts (ray::DashboardAgent, ray::RuntimeEnvAgent, whose command
+# lines are rewritten), which SIGKILL leaves orphaned (measured here: both, every time); so the reaper notes the
+# driver's descendants every half second while it lives, and kills those that are still there when it dies.
+_REAPER = """
+import os, select, sys, psutil
+driver = psutil.Process(int(sys.argv[1]))
+seen = {}
+while True:
+    try:
+        for child in driver.children(recursive=True):
+            if child.pid != os.getpid():
+                seen[child.pid] = child
+    except psutil.NoSuchProcess:
+        pass
+    ready, _, _ = select.select([sys.stdin], [], [], 0.5)
+    if ready and not sys.stdin.buffer.read1(1):
+        break
+for child in seen.values():
+    try:
+        if child.is_running():  # the same process (psutil compares its start time), not a reused pid
+            child.kill()
+    except psutil.Error:
+        pass
+"""
+_reaper_pipe: int | None = None
+
+
+def _reap_with_driver() -> None:
+    """Start the reaper of this process's local Ray session (see _REAPER); the pipe's write end stays open in
+    this process (not inherited by its children) until it exits."""
+    global _reaper_pipe
+    import subprocess
+
+    read_end, write_end = os.pipe()
+    subprocess.Popen(
+        [sys.executable, "-c", _REAPER, str(os.getpid())],
+        stdin=read_end,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # not in the driver's process group: a Ctrl-C there does not reach it
+    )
+    os.close(read_end)
+    _reaper_pipe = write_end
 
 
 def _pythonpath() -> str:

@@ -16,6 +16,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -450,3 +451,25 @@ def test_params_with_a_path_component_over_255_bytes_name_the_key(section, key):
         ParamsError, match=rf"params: {re.escape(key)}: the path component .* is \d+ bytes long"
     ):
         parse_params(section)
+
+
+def test_a_killed_driver_takes_its_ray_processes_with_it():
+    """SIGKILL of a driver that started local Ray: raylet's agents (ray::DashboardAgent, RuntimeEnvAgent) used
+    to stay orphaned every time; the reaper beside the driver (parallel._REAPER) kills them."""
+    import psutil
+
+    script = "import time\nfrom pipeline import parallel\nparallel.start_local(1)\nprint('up', flush=True)\ntime.sleep(120)\n"
+    driver = subprocess.Popen([sys.executable, "-c", script], env=ENV, stdout=subprocess.PIPE, text=True)
+    try:
+        assert driver.stdout.readline().strip() == "up"
+        time.sleep(2)  # raylet starts its agents after ray.init returns
+        family = psutil.Process(driver.pid).children(recursive=True)
+        assert any("DashboardAgent" in " ".join(p.cmdline()) for p in family), [p.cmdline() for p in family]
+    finally:
+        driver.kill()
+        driver.wait()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and any(p.is_running() and p.status() != "zombie" for p in family):
+        time.sleep(0.2)
+    left = [" ".join(p.cmdline())[:60] for p in family if p.is_running() and p.status() != "zombie"]
+    assert left == []
