@@ -345,6 +345,30 @@ def test_a_flipped_bit_in_weights_and_a_corrupt_header_are_refused_in_one_line(t
         export.load(folder)
 
 
+def test_report_refuses_to_describe_a_tampered_model(tmp_path):
+    from pipeline.stages import report
+
+    models_dir = tmp_path / "models"
+    _model(models_dir / "forward")
+    config = models_dir / "forward" / "config.json"
+    edited = json.loads(config.read_text())
+    edited["architecture"]["hidden"] = [4]  # a card would state 4 units
+    config.write_text(json.dumps(edited))
+    cards_dir = tmp_path / "cards"
+    with pytest.raises(manifest.IntegrityError, match=r"config.json: edited"):
+        report.run(
+            tmp_path / "metrics",
+            models_dir,
+            [],
+            tmp_path / "bench",
+            tmp_path / "dvc.lock",
+            cards_dir,
+            tmp_path / "report.md",
+            tmp_path / "report.html",
+        )
+    assert not cards_dir.exists() and not (tmp_path / "report.md").exists()
+
+
 def test_evaluate_refuses_tampered_weights_naming_the_file(dataset, tmp_path):
     folder = tmp_path / "forward"
     _model(folder)

@@ -11,6 +11,7 @@ import json
 import logging
 from pathlib import Path
 
+from pipeline import manifest
 from pipeline.fsutil import atomic_dir, atomic_file
 from pipeline.report import card_texts, cards, document, run_report
 from pipeline.report.values import Metrics
@@ -34,6 +35,7 @@ def run(
     written = []
     with atomic_dir(cards_dir) as tmp:
         for model_dir in sorted(p for p in Path(models_dir).iterdir() if (p / "config.json").is_file()):
+            manifest.verify(model_dir, "model")  # a card describes what the stage wrote, not an edited copy
             config = json.loads((model_dir / "config.json").read_text())
             name = model_dir.name
             text = card_texts.card_text(config.get("kind", ""), name)
@@ -46,6 +48,7 @@ def run(
             log.info("model card: %s", name)
         for dataset in datasets:
             if (Path(dataset) / "meta" / "info.json").is_file():
+                manifest.verify(Path(dataset), "dataset")
                 (tmp / f"dataset-{Path(dataset).name}.md").write_text(cards.dataset_card(Path(dataset)))
                 written.append(f"{cards_dir}/dataset-{Path(dataset).name}.md")
                 log.info("dataset card: %s", dataset)
