@@ -6,11 +6,16 @@ notion of a validation set, so none stops early on validation failures and retur
 weights, and none follows trainlm's μ schedule and stopping rules, which the seed's results depend on.
 
 What it does, per epoch:
-- the Jacobian J of the residuals e = f(x) − y with respect to every parameter, by torch.func (vmap over
-  samples of jacrev), accumulated as JᵀJ and Jᵀe over chunks of rows, so memory is O(chunk × outputs ×
-  parameters + parameters²) float64 values, not samples × parameters: at its peak a chunk's Jacobian blocks
-  and their concatenation are alive together, beside JᵀJ and one chunk's product, so about twice that sum
-  (measured against `chunk_rows` by pipeline/nn/lm_memory.py and `flexid bench scale-episodes`);
+- the Jacobian J of the residuals e = f(x) − y with respect to every parameter, accumulated as JᵀJ and Jᵀe
+  over chunks of rows, so memory is
+  O(chunk × outputs × parameters + parameters²) float64 values, not samples × parameters. Where the model
+  has a closed form (`models.StructuredCore` with no or one hidden layer: what `flexid fit` trains) J is
+  written into one chunk-sized buffer kept for the whole fit, whose constant entries (zeros, identities) are
+  written once (`jacobian_into`); otherwise by torch.func (vmap over samples of jacrev), whose per-parameter
+  blocks and their concatenation are alive together, so about twice the chunk term at the peak (measured
+  against `chunk_rows` by pipeline/nn/lm_memory.py and `flexid bench scale-episodes`). Both give the same
+  J to rounding; the closed form the same bits as the concatenating form it replaced, so an epoch costs
+  less and the trajectory is unchanged (`flexid bench lm` times the three side by side);
 - the step (JᵀJ + μI)·Δ = −Jᵀe, solved by Cholesky, falling back to a least-squares solve when the damped
   matrix is not numerically positive definite;
 - μ divided by `mu_dec` (× 0.1) after a step that lowers the training MSE, multiplied by `mu_inc` (× 10)
@@ -56,6 +61,7 @@ class LMConfig:
     # a benchmark at equal wall-clock time (flexid bench fit) stops on the clock on purpose; a fit never does
     time_stops: bool = False
     chunk_rows: int = 4096  # samples per Jacobian chunk
+    jacobian: str = "auto"  # or "torch_func": vmap(jacrev) even where the model has a closed form
 
 
 @dataclass
@@ -87,11 +93,27 @@ def _load(model: torch.nn.Module, vector: torch.Tensor) -> None:
         torch.nn.utils.vector_to_parameters(vector, model.parameters())
 
 
-class _Problem:
-    """Residuals and their Jacobian products for one data set, in chunks."""
+JACOBIANS = ("auto", "torch_func")  # auto: the model's closed form where it has one, else torch.func
 
-    def __init__(self, model: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, chunk_rows: int):
+
+class _Problem:
+    """Residuals and their Jacobian products for one data set, in chunks. `jacobian="torch_func"` forces
+    vmap(jacrev) even where the model has a closed form (the reference `flexid bench lm` times against)."""
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        chunk_rows: int,
+        jacobian: str = "auto",
+    ):
+        if jacobian not in JACOBIANS:
+            raise ValueError(f"jacobian must be one of {JACOBIANS}, got {jacobian!r}")
         self.model, self.x, self.y, self.chunk = model, x, y, max(1, chunk_rows)
+        has_closed_form = getattr(model, "has_closed_form_jacobian", None)
+        self.closed_form = jacobian == "auto" and has_closed_form is not None and has_closed_form()
+        self._buffer: torch.Tensor | None = None  # the closed form's chunk, allocated at the first use
 
         def single(params, xi):
             return functional_call(model, params, (xi.unsqueeze(0),)).squeeze(0)
@@ -109,6 +131,19 @@ class _Problem:
                 total += float(torch.sum(e * e))
         return total
 
+    def _chunk_jacobian(self, params: dict[str, torch.Tensor], xs: torch.Tensor) -> torch.Tensor:
+        """J of one chunk, (rows × outputs, parameters), rows major: the closed form written into the
+        kept buffer (a prefix of it for the last, shorter chunk), or torch.func's blocks concatenated."""
+        rows, n_out = len(xs), self.y.shape[1]
+        if self.closed_form:
+            if self._buffer is None:
+                self._buffer = self.model.jacobian_buffer(min(self.chunk, len(self.x)), self.x.dtype)
+            block = self._buffer[:rows]
+            self.model.jacobian_into(params, xs, block)
+            return block.view(rows * n_out, -1)
+        jac = self._jac(params, xs)  # name -> (rows, outputs, *shape)
+        return torch.cat([jac[name].reshape(rows * n_out, -1) for name in params], dim=1)
+
     def normal_equations(self, params: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, float]:
         n_params = sum(p.numel() for p in params.values())
         jtj = torch.zeros(n_params, n_params, dtype=self.x.dtype)
@@ -118,15 +153,11 @@ class _Problem:
             xs, ys = self.x[start : start + self.chunk], self.y[start : start + self.chunk]
             with torch.no_grad():
                 e = (functional_call(self.model, params, (xs,)) - ys).reshape(-1)
-            closed = self.model.jacobian(params, xs) if hasattr(self.model, "jacobian") else None
-            if closed is not None:  # the model's closed form (models.StructuredCore), same layout
-                jac, j = None, closed.reshape(len(xs) * ys.shape[1], -1)
-            else:
-                jac = self._jac(params, xs)  # name -> (rows, outputs, *shape)
-                j = torch.cat([jac[name].reshape(len(xs) * ys.shape[1], -1) for name in params], dim=1)
-            # the blocks are copied into j: free them before the products, and j before the next chunk's
-            # Jacobian is built (else three chunks' worth are alive at once; the arithmetic is unchanged)
-            del jac
+            j = self._chunk_jacobian(params, xs)
+            # the chunk's products, then added: BLAS's in-place form (addmm_, beta = 1) adds the sum into
+            # JᵀJ in another order and changes the last bits of every fit, for a P × P temporary it saves
+            # (measured: 1e-17 relative; nothing of the epoch's time). torch.func's J is freed before the
+            # next chunk's is built
             jtj += j.T @ j
             jte += j.T @ e
             sse += float(e @ e)
@@ -161,7 +192,7 @@ def train(
     MSE (Tikhonov regularisation; Sjöberg and Ljung 1995, "Overtraining, regularization and searching for
     a minimum", Int. J. Control 62). The damped system gains N·diag(λ) and the gradient N·λ⊙w (N residuals);
     the recorded training history stays the MSE, the steps and `goal` use the penalised objective."""
-    problem = _Problem(model, *train_xy, config.chunk_rows)
+    problem = _Problem(model, *train_xy, config.chunk_rows, config.jacobian)
     val = _Problem(model, *val_xy, config.chunk_rows) if val_xy is not None and len(val_xy[0]) else None
     test = _Problem(model, *test_xy, config.chunk_rows) if test_xy is not None and len(test_xy[0]) else None
     like = _params(model)

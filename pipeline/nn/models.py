@@ -84,36 +84,75 @@ class StructuredCore(nn.Module):
             return self.network(z)
         return self.linear(z) + self.network(z)
 
+    def has_closed_form_jacobian(self) -> bool:
+        """Whether `jacobian_into` applies: no hidden layer (linear), or one (deeper: torch.func)."""
+        return self.network is None or len(self.network) == 3
+
+    def _offsets(self) -> dict[str, int]:
+        """Each parameter's first column in the flat `named_parameters` order (the trainer's layout)."""
+        offsets, offset = {}, 0
+        for name, p in self.named_parameters():
+            offsets[name] = offset
+            offset += p.numel()
+        offsets["end"] = offset
+        return offsets
+
+    def jacobian_buffer(self, rows: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+        """A (rows, outputs, parameters) buffer for `jacobian_into`: zero, but for the entries that are the
+        same for every row and every weight, the derivatives by the offset y₀ and the output layer's bias
+        (the identity), written here once. A prefix `buffer[:n]` serves a shorter chunk."""
+        n_out, offsets = self.out_features, self._offsets()
+        buffer = torch.zeros(rows, n_out, offsets["end"], dtype=dtype)
+        for name in ("linear.bias", "network.2.bias"):
+            if name in offsets:
+                for k in range(n_out):
+                    buffer[:, k, offsets[name] + k] = 1.0
+        return buffer
+
+    def jacobian_into(self, params: dict[str, torch.Tensor], z: torch.Tensor, out: torch.Tensor) -> None:
+        """d outputs / d parameters per row, written into `out` (rows, outputs, parameters; from
+        `jacobian_buffer`, whose zeros and identities stay as they are): only the entries that depend on
+        the rows or the weights are written, with no temporaries of the Jacobian's size and no
+        concatenation. Per row i and output j, with a = W₁z + b₁, s = σ(a), σ' its slope:
+        ∂y_j/∂L_jm = z_m, ∂y_j/∂b₁h = W₂[j,h]·σ'_h, ∂y_j/∂W₁[h,m] = W₂[j,h]·σ'_h·z_m, ∂y_j/∂W₂[j,h] = s_h.
+        Levenberg–Marquardt spends most of an epoch building this Jacobian and its Gram matrix; the values
+        are those `jacobian` always gave (the same products in the same order), equal to vmap(jacrev) to
+        rounding (tests/test_structure.py)."""
+        n_in, n_out, offsets = z.shape[1], self.out_features, self._offsets()
+        if self.linear is not None:
+            first = offsets["linear.weight"]
+            for k in range(n_out):  # L: row k of the weight sees only output k
+                out[:, k, first + k * n_in : first + (k + 1) * n_in].copy_(z)
+        if self.network is None:
+            return
+        w1, b1, w2 = params["network.0.weight"], params["network.0.bias"], params["network.2.weight"]
+        hidden = len(b1)
+        a = z @ w1.T + b1
+        if isinstance(self.network[1], nn.Sigmoid):
+            s = torch.sigmoid(a)
+            slope = s * (1 - s)
+        else:
+            s = torch.tanh(a)
+            slope = 1 - s * s
+        first_b1 = offsets["network.0.bias"]
+        scaled = out[:, :, first_b1 : first_b1 + hidden]  # b1: W₂[j,h]·σ'_h, (rows, outputs, hidden)
+        torch.mul(w2.unsqueeze(0), slope.unsqueeze(1), out=scaled)
+        first_w1 = offsets["network.0.weight"]
+        w1_block = out[:, :, first_w1 : first_w1 + hidden * n_in].unflatten(2, (hidden, n_in))
+        torch.mul(scaled.unsqueeze(3), z.unsqueeze(1).unsqueeze(2), out=w1_block)
+        first_w2 = offsets["network.2.weight"]
+        for k in range(n_out):  # W₂: row k of the weight sees only output k
+            out[:, k, first_w2 + k * hidden : first_w2 + (k + 1) * hidden].copy_(s)
+
     def jacobian(self, params: dict[str, torch.Tensor], z: torch.Tensor) -> torch.Tensor | None:
         """d outputs / d parameters per row, (rows, outputs, parameters) in `named_parameters` order, in
         closed form for no or one hidden layer (None for deeper networks: the trainer falls back to
-        torch.func). Levenberg–Marquardt spends most of an epoch building this Jacobian; the closed form
-        is several times faster than vmap(jacrev) and equal to it to rounding (tests/test_structure.py)."""
-        n, n_out = len(z), self.out_features
-        if self.network is not None and len(self.network) != 3:
+        torch.func). A fresh buffer each call; the trainer keeps one per chunk (`jacobian_into`)."""
+        if not self.has_closed_form_jacobian():
             return None
-        eye = torch.eye(n_out, dtype=z.dtype)
-        blocks = []
-        if self.linear is not None:
-            blocks.append(torch.einsum("jk,im->ijkm", eye, z).reshape(n, n_out, -1))  # L
-            blocks.append(eye.expand(n, n_out, n_out))  # y0
-        if self.network is not None:
-            w1, b1 = params["network.0.weight"], params["network.0.bias"]
-            w2 = params["network.2.weight"]
-            a = z @ w1.T + b1
-            if isinstance(self.network[1], nn.Sigmoid):
-                s = torch.sigmoid(a)
-                slope = s * (1 - s)
-            else:
-                s = torch.tanh(a)
-                slope = 1 - s * s
-            scaled = w2.unsqueeze(0) * slope.unsqueeze(1)  # (rows, outputs, hidden)
-            blocks.append((scaled.unsqueeze(3) * z.unsqueeze(1).unsqueeze(2)).reshape(n, n_out, -1))  # W1
-            blocks.append(scaled)  # b1
-            blocks.append(torch.einsum("jk,ih->ijkh", eye, s).reshape(n, n_out, -1))  # W2
-            if "network.2.bias" in params:
-                blocks.append(eye.expand(n, n_out, n_out))
-        return torch.cat(blocks, dim=2)
+        out = self.jacobian_buffer(len(z), z.dtype)
+        self.jacobian_into(params, z, out)
+        return out
 
     @property
     def out_features(self) -> int:
