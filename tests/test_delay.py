@@ -210,6 +210,30 @@ def test_gru_correction_is_zero_on_a_constant_delay_and_online_equals_batch():
     assert np.nanmax(np.abs(batch - base)) > 1e-4
 
 
+def test_the_in_loop_update_is_the_vectorised_features_and_numpy_step_bit_for_bit():
+    """GRUDelayEstimator.update (the loop's per-tick path: Python-float features, non-finite ones zeroed
+    before the compression) against the documented computation, `features` over the whole session then
+    `NumpyGRU.step` every STEP_TICKS ticks: equal bit for bit, NaN ticks before the first reply included.
+    Teleop's and finetune's metrics depend on these estimates, so a faster update may not move a bit; a
+    feature left uncompressed, a NaN not zeroed, or the running minimum reset, shows at 1e-3 or more."""
+    model = _trained_looking_gru(16)
+    ep = episodes.synthetic("burst", SPEC, np.random.default_rng(3), "burst")
+    obs = ep.log.observed()
+    base = baselines.age_aware(obs, DT)
+    x = delay_rnn.features(obs, base, DT)
+    step, h, g = delay_rnn.NumpyGRU(model), np.zeros(16), 0.0
+    expected = np.empty(len(ep.log))
+    for k in range(len(ep.log)):
+        if k % delay_rnn.STEP_TICKS == 0:
+            g, h = step.step(x[k], h)
+        expected[k] = base[k] * (1.0 + g)
+    online = delay_rnn.GRUDelayEstimator(model, baselines.AgeAware(DT), DT)
+    values = np.array([online.update(baselines.StationTick.from_log(obs, k)) for k in range(len(ep.log))])
+    assert np.isnan(values[0]) and np.isfinite(values[-1])  # the session starts before the first reply
+    np.testing.assert_array_equal(values, expected)
+    assert np.nanmax(np.abs(values - base)) > 1e-4  # the correction moves: not a trivially equal comparison
+
+
 def test_real_traces_load_describe_and_replay_without_reordering():
     described = {name: rtt_traces.describe(rtt_traces.load(TRACES, name)) for name in ("003", "023", "036")}
     # the README's description: 003 uncorrelated, 023 correlated, 036 heavy-tailed around 4.9 ms

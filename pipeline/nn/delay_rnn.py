@@ -29,6 +29,7 @@ without a torch call per tick.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -206,7 +207,14 @@ class NumpyGRU:
 
 class GRUDelayEstimator(OnlineEstimator):
     """The GRU online: reset() at a session's start, then update(tick) once per control tick returns the
-    estimated round trip (s) of the command sent at that tick. `base` is the base estimator's online form."""
+    estimated round trip (s) of the command sent at that tick. `base` is the base estimator's online form.
+
+    `update` is the loop's per-tick cost (`Teleop` calls it through `pipeline.rl.estimator`), so on a GRU
+    tick it adds as little as it can to the bare `NumpyGRU.step` (`flexid bench delay-step` measures the
+    ratio): the four features in Python float arithmetic (IEEE, the same bits as numpy's), a non-finite
+    feature set to zero before the compression (where `_compress` would have mapped its NaN/inf to zero),
+    and the compression by the same numpy ufuncs `features` uses, so the estimates are bit for bit those of
+    the vectorised features (tests/test_delay.py)."""
 
     def __init__(self, model: DelayGRU, base: OnlineEstimator, period_s: float):
         self.model, self.base, self.period_s = model, base, period_s
@@ -216,28 +224,44 @@ class GRUDelayEstimator(OnlineEstimator):
     def reset(self) -> None:
         self.base.reset()
         self.h = np.zeros(self.step.hidden)
-        self.fwd_min = self.bwd_min = np.inf
+        self.fwd_min = self.bwd_min = math.inf
         self.g = 0.0
         self.k = 0
 
+    def _inputs(self, tick: StationTick, b: float) -> np.ndarray:
+        """The compressed features of this tick (what `_compress(features(...))` gives for it)."""
+        if b == 0.0:  # numpy's division by zero (inf/nan, then zero) where Python's would raise
+            with np.errstate(invalid="ignore", divide="ignore"):
+                raw = np.array(
+                    [
+                        (tick.rtt_s - b) / np.float64(b),
+                        max(0.0, tick.age_s - tick.rtt_s - 2 * self.period_s) / np.float64(b),
+                        (tick.fwd_apparent_s - self.fwd_min) / np.float64(b),
+                        (tick.bwd_apparent_s - self.bwd_min) / np.float64(b),
+                    ]
+                )
+            return _compress(raw)
+        raw = [
+            (tick.rtt_s - b) / b,
+            max(0.0, tick.age_s - tick.rtt_s - 2 * self.period_s) / b,
+            (tick.fwd_apparent_s - self.fwd_min) / b,
+            (tick.bwd_apparent_s - self.bwd_min) / b,
+        ]
+        f = np.array([v if math.isfinite(v) else 0.0 for v in raw])
+        magnitude = np.abs(f)
+        np.log1p(magnitude, out=magnitude)
+        magnitude *= np.sign(f)
+        return magnitude
+
     def update(self, tick: StationTick) -> float:
-        b = self.base.update(tick)
-        if not np.isnan(tick.fwd_apparent_s):
+        b = float(self.base.update(tick))
+        if tick.fwd_apparent_s == tick.fwd_apparent_s:  # not NaN (a reply has arrived)
             self.fwd_min = min(self.fwd_min, tick.fwd_apparent_s)
             self.bwd_min = min(self.bwd_min, tick.bwd_apparent_s)
         if self.k % STEP_TICKS == 0:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                f = np.array(
-                    [
-                        (tick.rtt_s - b) / b,
-                        max(0.0, tick.age_s - tick.rtt_s - 2 * self.period_s) / b,
-                        (tick.fwd_apparent_s - self.fwd_min) / b,
-                        (tick.bwd_apparent_s - self.bwd_min) / b,
-                    ]
-                )
-            self.g, self.h = self.step.step(_compress(f), self.h)
+            self.g, self.h = self.step.step(self._inputs(tick, b), self.h)
         self.k += 1
-        return float(b * (1.0 + self.g))
+        return b * (1.0 + self.g)
 
 
 def save(folder, model: DelayGRU, base, cfg, seed: int, metrics: dict) -> None:
