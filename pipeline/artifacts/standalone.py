@@ -87,6 +87,17 @@ class Artifact:
         self.backend = backend
         self.input_names = [spec["name"] for spec in self.metadata["inputs"]]
         self.output_names = [spec["name"] for spec in self.metadata["outputs"]]
+        # what every call checks, parsed once: name, dtype, shape, and the axes of fixed size
+        self._input_set = set(self.input_names)
+        self._input_specs = [
+            (
+                spec["name"],
+                np.dtype(spec["dtype"]),
+                spec["shape"],
+                tuple((i, d) for i, d in enumerate(spec["shape"]) if isinstance(d, int)),
+            )
+            for spec in self.metadata["inputs"]
+        ]
         formats = self.metadata["formats"]
         if backend == "onnxruntime":
             import onnxruntime as ort
@@ -106,24 +117,27 @@ class Artifact:
             raise ArtifactError(f"backend {backend!r}: use onnxruntime or torch")
 
     def _check(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        missing = [n for n in self.input_names if n not in inputs]
-        extra = [n for n in inputs if n not in self.input_names]
-        if missing or extra:
+        """The feed: every input by name, as a C-contiguous array of its metadata dtype and shape. An array
+        already so is passed as it is (no copy): a control loop that keeps its buffers pays only the checks."""
+        if inputs.keys() != self._input_set:
+            missing = [n for n in self.input_names if n not in inputs]
+            extra = [n for n in inputs if n not in self.input_names]
             raise ArtifactError(
                 f"{self.folder}: inputs {self.input_names} expected; missing {missing}, unknown {extra}"
             )
         out = {}
-        for spec in self.metadata["inputs"]:
-            value = np.ascontiguousarray(inputs[spec["name"]], dtype=spec["dtype"])
-            fixed = [(i, d) for i, d in enumerate(spec["shape"]) if isinstance(d, int)]
-            if value.ndim != len(spec["shape"]) or any(value.shape[i] != d for i, d in fixed):
-                raise ArtifactError(
-                    f"{self.folder}: input {spec['name']} has shape {value.shape}, expected {spec['shape']}"
-                )
-            out[spec["name"]] = value
+        for name, dtype, shape, fixed in self._input_specs:
+            value = inputs[name]
+            if type(value) is not np.ndarray or value.dtype != dtype or not value.flags.c_contiguous:
+                value = np.ascontiguousarray(value, dtype=dtype)
+            if value.ndim != len(shape) or any(value.shape[i] != d for i, d in fixed):
+                raise ArtifactError(f"{self.folder}: input {name} has shape {value.shape}, expected {shape}")
+            out[name] = value
         return out
 
     def run(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
+        """The outputs by name for one feed. The onnxruntime session (or the torch program) is the one
+        opened with the artifact, reused by every call: opening one costs milliseconds, a call microseconds."""
         feed = self._check(inputs)
         if self.backend == "onnxruntime":
             values = self._session.run(self.output_names, feed)

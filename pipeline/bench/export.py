@@ -1,7 +1,12 @@
 """Benchmark `export`: per-call latency of each exported artifact, one sample per call, in onnxruntime and in
 torch (the `torch.export` program, and the eager in-memory module beside it), against the control period
 the artifact must fit (metadata.json's control_period_s: 2 ms for the teleoperation models, the encoder
-period for the arm). One thread each, as in a control loop. Writes reports/bench/export.json."""
+period for the arm). One thread each, as in a control loop. `Artifact.run` (its onnxruntime session opened
+once with the artifact and reused by every call) is timed beside the bare `InferenceSession.run` on the
+same feed, their ratio being what flexid's input checks cost. The runtimes of one artifact are timed in
+interleaved blocks of calls (the order rotated per block), so the shared machine's load falls on all
+alike; their outputs are checked equal (the two onnxruntime calls bit for bit). Writes
+reports/bench/export.json."""
 
 from __future__ import annotations
 
@@ -14,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.artifacts.standalone import Artifact, verify
-from pipeline.bench.record import write_bench
+from pipeline.bench.record import BENCH_DIR, write_bench
 
 log = logging.getLogger("flexid.bench")
 
@@ -30,28 +35,42 @@ def _single_sample(artifact: Artifact) -> dict[str, np.ndarray]:
     return feed
 
 
-def time_calls(
-    call: Callable[[], object], calls: int, period_us: float | None = None, warmup: int = 50
-) -> dict[str, float]:
-    for _ in range(warmup):
-        call()
-    times = np.empty(calls)
-    for i in range(calls):
-        start = time.perf_counter_ns()
-        call()
-        times[i] = time.perf_counter_ns() - start
-    times_us = times / 1e3
+BLOCK_CALLS = 100  # calls per runtime per turn of the interleaving
+WARMUP_CALLS = 50
+
+
+def _stats(times_us: np.ndarray, period_us: float | None) -> dict[str, float]:
     return {
         "median_us": round(float(np.median(times_us)), 2),
         "p99_us": round(float(np.percentile(times_us, 99)), 2),
         "max_us": round(float(np.max(times_us)), 2),
-        "calls": calls,
+        "calls": len(times_us),
         **(
             {"fraction_over_period": round(float(np.mean(times_us > period_us)), 5)}
             if period_us is not None
             else {}
         ),
     }
+
+
+def time_interleaved(
+    calls: dict[str, Callable[[], object]], count: int, period_us: float | None = None
+) -> dict[str, dict[str, float]]:
+    """`count` timed calls of each, in blocks of BLOCK_CALLS taken in turn (the order rotated per block),
+    after WARMUP_CALLS untimed ones each; per call: median, p99, max (µs) and the share over the period."""
+    names = list(calls)
+    for name in names:
+        for _ in range(WARMUP_CALLS):
+            calls[name]()
+    times = {name: np.empty(count) for name in names}
+    for n, first in enumerate(range(0, count, BLOCK_CALLS)):
+        for name in names[n % len(names) :] + names[: n % len(names)]:
+            call, out = calls[name], times[name]
+            for i in range(first, min(first + BLOCK_CALLS, count)):
+                start = time.perf_counter_ns()
+                call()
+                out[i] = time.perf_counter_ns() - start
+    return {name: _stats(t / 1e3, period_us) for name, t in times.items()}
 
 
 def _eager(folder: Path, name: str, models_dir: Path, metadata: dict):
@@ -70,7 +89,7 @@ def _eager(folder: Path, name: str, models_dir: Path, metadata: dict):
     return None
 
 
-def run(artifacts_dir: Path, models_dir: Path, calls: int) -> dict:
+def run(artifacts_dir: Path, models_dir: Path, count: int) -> dict:
     import onnxruntime
     import torch
 
@@ -79,11 +98,13 @@ def run(artifacts_dir: Path, models_dir: Path, calls: int) -> dict:
         "load_average_1min_before": round(os.getloadavg()[0], 2),
         "note": (
             "onnxruntime and torch_export: a call of the verified artifact through flexid_artifact.py's "
-            "Artifact.run (input checks included); onnxruntime_session: the bare InferenceSession.run; "
-            "torch_eager: the in-memory module the artifact was exported from. The machine is shared: the p99 "
-            "and max include other processes' preemptions (see the load average)"
+            "Artifact.run (input checks included, the session opened once); onnxruntime_session: the bare "
+            "InferenceSession.run on the same feed; torch_eager: the in-memory module the artifact was "
+            "exported from; interleaved blocks of calls. The machine is shared: the p99 and max include other "
+            "processes' preemptions (see the load average)"
         ),
-        "calls_per_measurement": calls,
+        "calls_per_measurement": count,
+        "block_calls": BLOCK_CALLS,
         "threads": 1,
         "onnxruntime": onnxruntime.__version__,
         "torch": torch.__version__,
@@ -94,20 +115,17 @@ def run(artifacts_dir: Path, models_dir: Path, calls: int) -> dict:
         raise FileNotFoundError(f"{artifacts_dir}: no artifact folders (run `dvc repro export` first)")
     for folder in folders:
         name = folder.name
-        entry: dict = {}
         period_us = verify(folder)["control_period_s"] * 1e6
-        for backend in ("onnxruntime", "torch"):
-            artifact = Artifact(folder, backend)
-            feed = _single_sample(artifact)
-            entry[backend if backend == "onnxruntime" else "torch_export"] = time_calls(
-                lambda a=artifact, f=feed: a.run(**f), calls, period_us
-            )
-            if backend == "onnxruntime":
-                typed = artifact._check(feed)
-                session = artifact._session
-                entry["onnxruntime_session"] = time_calls(
-                    lambda s=session, f=typed: s.run(None, f), calls, period_us
-                )
+        artifact = Artifact(folder, "onnxruntime")
+        program = Artifact(folder, "torch")
+        feed = _single_sample(artifact)
+        typed = artifact._check(feed)
+        session = artifact._session
+        calls = {
+            "onnxruntime": lambda a=artifact, f=feed: a.run(**f),
+            "onnxruntime_session": lambda s=session, f=typed: s.run(None, f),
+            "torch_export": lambda a=program, f=feed: a.run(**f),
+        }
         metadata = artifact.metadata
         eager = _eager(folder, name, Path(models_dir), metadata)
         if eager is not None:
@@ -117,7 +135,15 @@ def run(artifacts_dir: Path, models_dir: Path, calls: int) -> dict:
                 with torch.no_grad():
                     return m(*t)
 
-            entry["torch_eager"] = time_calls(call, calls, period_us)
+            calls["torch_eager"] = call
+        entry: dict = time_interleaved(calls, count, period_us)
+        through, bare = artifact.run(**feed), session.run(None, typed)
+        entry["onnxruntime_outputs_bit_equal_to_session"] = all(
+            np.array_equal(through[n], v) for n, v in zip(artifact.output_names, bare, strict=True)
+        )
+        entry["artifact_run_over_session_median"] = round(
+            entry["onnxruntime"]["median_us"] / entry["onnxruntime_session"]["median_us"], 3
+        )
         entry["control_period_us"] = period_us
         for key in ("onnxruntime", "onnxruntime_session", "torch_export", "torch_eager"):
             if key in entry:
@@ -137,15 +163,19 @@ def run(artifacts_dir: Path, models_dir: Path, calls: int) -> dict:
     return results
 
 
-def main(artifacts_dir: Path, models_dir: Path, calls: int) -> dict:
+def main(artifacts_dir: Path, models_dir: Path, calls: int, out_dir: Path = BENCH_DIR) -> dict:
     results = run(artifacts_dir, models_dir, calls)
-    path = write_bench("export", results)
+    path = write_bench("export", results, out_dir)
     for name, entry in results["artifacts"].items():
         line = ", ".join(
             f"{k} {entry[k]['median_us']:.1f} µs (p99 {entry[k]['p99_us']:.1f})"
-            for k in ("onnxruntime", "torch_export", "torch_eager")
+            for k in ("onnxruntime", "onnxruntime_session", "torch_export", "torch_eager")
             if k in entry
         )
-        print(f"{name}: {line}; control period {entry['control_period_us']:.0f} µs")
+        print(
+            f"{name}: {line}; Artifact.run x{entry['artifact_run_over_session_median']:.2f} the bare session "
+            f"(outputs {'bit-equal' if entry['onnxruntime_outputs_bit_equal_to_session'] else 'DIFFERENT'}); "
+            f"control period {entry['control_period_us']:.0f} µs"
+        )
     print(f"wrote {path}")
     return results
