@@ -77,6 +77,20 @@ BENCH = Group(
             ),
         ),
         Command(
+            "lm",
+            "one Levenberg–Marquardt epoch: flexid's Jacobian buffer against vmap(jacrev) and the naive form",
+            "Times one LM epoch (normal equations over every row, damped solve, the candidate's SSE) on the "
+            "default forward model of the aligned dataset, with flexid's closed-form Jacobian written into a "
+            "kept chunk buffer, with torch.func's vmap(jacrev), and with the closed form concatenated per "
+            "chunk, interleaved; checks JᵀJ, Jᵀe and the step agree (bit for bit with the naive form) and "
+            "writes reports/bench/lm.json.",
+            "pipeline.bench.lm:main",
+            (
+                path("--dataset", config.ALIGNED_DIR, "aligned dataset"),
+                value("--repeat", int, 15, "interleaved repeats (medians)"),
+            ),
+        ),
+        Command(
             "teleop",
             "environment steps/s beside bare pinocchio aba calls/s, and delay GRU inference time per step",
             "Times bare pinocchio aba, the teleoperation environment, and the delay GRU, side by side.",
@@ -99,11 +113,12 @@ BENCH = Group(
         ),
         Command(
             "delay-step",
-            "one delay-GRU step as the loop's numpy step, eager torch and the ONNX artifact in onnxruntime",
-            "Steps the delay GRU over the same burst-session inputs as the numpy float64 step the station's "
-            "loop runs, as the eager torch module and as the exported artifact in onnxruntime (session held "
-            "open), one thread each; prints the median and p99 per call and the ratio to the numpy step, "
-            "checks the estimates agree, and writes reports/bench/delay_step.json.",
+            "one delay-GRU step: bare numpy, the loop's estimator update, eager torch, ONNX in onnxruntime",
+            "Steps the delay GRU over the same burst-session inputs as the bare numpy float64 step, as the "
+            "loop's estimator update (features and base included, through pipeline.rl.estimator), as the "
+            "eager torch module and as the exported artifact in onnxruntime (session held open), one thread "
+            "each, interleaved; prints the median and p99 per call and the ratio to the numpy step, checks "
+            "the estimates agree, and writes reports/bench/delay_step.json.",
             "pipeline.bench.delay_step:main",
             (
                 path(

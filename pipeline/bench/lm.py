@@ -1,0 +1,249 @@
+"""`flexid bench lm`: one Levenberg–Marquardt epoch on the default forward model, three ways side by side in
+one run on the same rows and weights: flexid's path (`lm._Problem`: the closed-form Jacobian written into a
+chunk buffer kept across epochs), the torch.func path (vmap(jacrev) per chunk, its blocks concatenated:
+what every model without a closed form gets, and what the forward model got before it had one), and the
+naive analytic form (the same closed form built from einsum blocks and concatenated per chunk, a fresh
+Jacobian each time: what `models.StructuredCore.jacobian` did before the buffer).
+
+An epoch here is what `lm.train` does per epoch whose first try is accepted: the normal equations JᵀJ, Jᵀe
+over every training row in chunks of `chunk_rows`, the damped solve, and the candidate's SSE. Timed as CPU
+seconds of this process (one torch thread, as `fitting.seeded` pins), the three interleaved in each repeat
+(the order rotated) so that the shared machine's load falls on all three alike; medians.
+
+Outputs checked equal: flexid's JᵀJ, Jᵀe and step against the torch.func path to rounding (relative to the
+largest entry), and against the naive form bit for bit (the same products in the same order, so a fit's
+trajectory and its metrics do not move); then a short `lm.train` run both ways, whose weights must agree to
+rounding. Writes reports/bench/lm.json with the machine and its load average.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.bench.fit import _data
+from pipeline.bench.record import BENCH_DIR, write_bench
+from pipeline.nn import fitting, lm, models
+
+DEFAULT_TAPS = [0, 5, 10, 20, 40]  # params.yaml fit.models forward's input_taps
+TARGET_RATIO = 1.3  # issue 26: an LM epoch at least 1.3x faster than the torch.func path
+ROUNDING_RELATIVE = 1e-12  # float64 sums over ~3e4 residuals: measured ~1e-17 of the largest entry
+# the step solves (JᵀJ + μI)Δ = −Jᵀe: a relative change ε in JᵀJ moves Δ by up to cond·ε (Higham 2002, §7.1),
+# so the step is checked against that bound (×10 margin); a wrong Jacobian moves it by O(1)
+STEP_MARGIN = 10.0
+# a few epochs compound the step's rounding (measured 1e-11 to 1e-9 of the weights); a wrong Jacobian, or
+# one from other weights, sends the trajectory elsewhere by more than 1e-3
+TRAJECTORY_RELATIVE = 1e-6
+TRAJECTORY_EPOCHS = 8
+MU = 1e-3  # params.yaml fit.lm.mu: the first epoch's damping
+
+
+class NaiveAnalytic(lm._Problem):
+    """The closed form as it was built before the kept buffer: einsum blocks per parameter (the identities
+    and zeros included), concatenated into a fresh J per chunk."""
+
+    def _chunk_jacobian(self, params: dict[str, torch.Tensor], xs: torch.Tensor) -> torch.Tensor:
+        core, z = self.model, xs
+        n, n_out = len(z), core.out_features
+        eye = torch.eye(n_out, dtype=z.dtype)
+        blocks = []
+        if core.linear is not None:
+            blocks.append(torch.einsum("jk,im->ijkm", eye, z).reshape(n, n_out, -1))
+            blocks.append(eye.expand(n, n_out, n_out))
+        w1, b1, w2 = params["network.0.weight"], params["network.0.bias"], params["network.2.weight"]
+        a = z @ w1.T + b1
+        if isinstance(core.network[1], torch.nn.Sigmoid):
+            s = torch.sigmoid(a)
+            slope = s * (1 - s)
+        else:
+            s = torch.tanh(a)
+            slope = 1 - s * s
+        scaled = w2.unsqueeze(0) * slope.unsqueeze(1)
+        blocks.append((scaled.unsqueeze(3) * z.unsqueeze(1).unsqueeze(2)).reshape(n, n_out, -1))
+        blocks.append(scaled)
+        blocks.append(torch.einsum("jk,ih->ijkh", eye, s).reshape(n, n_out, -1))
+        if "network.2.bias" in params:
+            blocks.append(eye.expand(n, n_out, n_out))
+        return torch.cat(blocks, dim=2).reshape(n * n_out, -1)
+
+
+def _epoch(problem: lm._Problem, params: dict[str, torch.Tensor], like: dict[str, torch.Tensor]):
+    """One epoch's work with its first try accepted: normal equations, damped solve, the candidate's SSE."""
+    jtj, jte, sse = problem.normal_equations(params)
+    step = lm._solve(jtj, jte, MU)
+    candidate_sse = problem.sse(lm._unflat(lm._flat(params) + step, like))
+    return jtj, jte, sse, step, candidate_sse
+
+
+def _condition(jtj: torch.Tensor) -> float:
+    return float(torch.linalg.cond(jtj + MU * torch.eye(len(jtj), dtype=jtj.dtype)))
+
+
+def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(torch.max(torch.abs(a - b)) / torch.max(torch.abs(b)))
+
+
+def _core(structure: str, n_in: int, n_out: int, hidden: list[int], seed: int) -> models.StructuredCore:
+    """A core at a random start with every weight non-zero (fitting.fit zeroes the output layer of a
+    linear+network start, which would leave W₁ and b₁'s columns zero in the first epoch)."""
+    fitting.seeded(seed)
+    core = models.StructuredCore(n_in, n_out, structure, hidden, "logsig")
+    with torch.no_grad():
+        for p in core.parameters():
+            p.copy_(0.5 * torch.randn_like(p))
+    return core
+
+
+def measure(
+    X: torch.Tensor,
+    Y: torch.Tensor,
+    structure: str,
+    hidden: list[int],
+    repeat: int,
+    chunk_rows: int,
+    seed: int,
+) -> dict:
+    core = _core(structure, X.shape[1], Y.shape[1], hidden, seed)
+    like = lm._params(core)
+    paths = {
+        "flexid": lm._Problem(core, X, Y, chunk_rows),
+        "torch_func": lm._Problem(core, X, Y, chunk_rows, jacobian="torch_func"),
+        "naive_analytic": NaiveAnalytic(core, X, Y, chunk_rows, jacobian="torch_func"),
+    }
+    assert paths["flexid"].closed_form, "the forward model's core must take the closed form"
+    results = {name: _epoch(problem, like, like) for name, problem in paths.items()}  # warm-up, and checked
+    cpu: dict[str, list[float]] = {name: [] for name in paths}
+    wall: dict[str, list[float]] = {name: [] for name in paths}
+    names = list(paths)
+    for r in range(repeat):
+        for name in names[r % 3 :] + names[: r % 3]:
+            start_cpu, start_wall = time.process_time(), time.perf_counter()
+            _epoch(paths[name], like, like)
+            cpu[name].append(time.process_time() - start_cpu)
+            wall[name].append(time.perf_counter() - start_wall)
+    ours = results["flexid"]
+    condition = _condition(ours[0])
+    agreement = {}
+    for name in ("torch_func", "naive_analytic"):
+        other = results[name]
+        agreement[name] = {
+            "jtj_max_rel": _relative(ours[0], other[0]),
+            "jte_max_rel": _relative(ours[1], other[1]),
+            "step_max_rel": _relative(ours[3], other[3]),
+            "sse_rel": abs(ours[2] - other[2]) / other[2],
+            "step_bound_rel": STEP_MARGIN * condition * max(_relative(ours[0], other[0]), 1e-16),
+            "bit_equal": bool(
+                torch.equal(ours[0], other[0])
+                and torch.equal(ours[1], other[1])
+                and torch.equal(ours[3], other[3])
+            ),
+        }
+    trajectory = _trajectory(X, Y, structure, hidden, chunk_rows, seed)
+    median_cpu = {name: float(np.median(v)) for name, v in cpu.items()}
+    return {
+        "structure": structure,
+        "hidden": hidden,
+        "weights": sum(p.numel() for p in like.values()),
+        "rows": len(X),
+        "residuals": Y.numel(),
+        "chunk_rows": chunk_rows,
+        "damped_condition_number": condition,
+        "repeats": repeat,
+        "epoch_cpu_ms_median": {k: round(v * 1e3, 2) for k, v in median_cpu.items()},
+        "epoch_wall_ms_median": {k: round(float(np.median(v)) * 1e3, 2) for k, v in wall.items()},
+        "speedup_over_torch_func": round(median_cpu["torch_func"] / median_cpu["flexid"], 3),
+        "speedup_over_naive_analytic": round(median_cpu["naive_analytic"] / median_cpu["flexid"], 3),
+        "agreement": agreement,
+        "trajectory": trajectory,
+    }
+
+
+def _trajectory(X, Y, structure, hidden, chunk_rows, seed) -> dict:
+    """`lm.train` for a few epochs with flexid's Jacobian and with torch.func's from the same start."""
+    weights = {}
+    for jacobian in lm.JACOBIANS:
+        core = _core(structure, X.shape[1], Y.shape[1], hidden, seed)
+        config = lm.LMConfig(epochs=TRAJECTORY_EPOCHS, min_grad=0.0, chunk_rows=chunk_rows, jacobian=jacobian)
+        result = lm.train(core, (X, Y), None, config)
+        weights[jacobian] = (lm._flat(lm._params(core)), result.history["train"])
+    (w_ours, mse_ours), (w_ref, mse_ref) = weights["auto"], weights["torch_func"]
+    return {
+        "epochs": TRAJECTORY_EPOCHS,
+        "weights_max_rel": _relative(w_ours, w_ref),
+        "train_mse_max_rel": float(np.max(np.abs(np.subtract(mse_ours, mse_ref)) / np.asarray(mse_ref))),
+    }
+
+
+def main(
+    dataset: Path | None = Path("datasets/flexarm-aligned"),
+    repeat: int = 15,
+    hidden: list[int] | None = None,
+    structures: list[str] | None = None,
+    out_dir: Path = BENCH_DIR,
+    seed: int = 0,
+) -> dict:
+    hidden = [10] if hidden is None else hidden  # params.yaml fit.network.hidden
+    structures = ["network", "linear+network"] if structures is None else structures
+    fitting.seeded(seed)
+    x, y, what = _data(dataset, DEFAULT_TAPS)
+    X = torch.from_numpy(np.asarray(x, dtype=np.float64))
+    Y = torch.from_numpy(np.asarray(y, dtype=np.float64))
+    # the trainer's units: regressors and outputs standardised, as fitting.fit does
+    X = models.Standardiser(X.mean(0), X.std(0))(X)
+    Y = models.Standardiser(Y.mean(0), Y.std(0))(Y)
+    chunk_rows = lm.LMConfig().chunk_rows  # params.yaml fit.lm.chunk_rows
+    load_before = os.getloadavg()
+    rows = [measure(X, Y, s, hidden, repeat, chunk_rows, seed) for s in structures]
+    load_after = os.getloadavg()
+    equal = all(
+        row["agreement"]["torch_func"]["jtj_max_rel"] <= ROUNDING_RELATIVE
+        and row["agreement"]["torch_func"]["jte_max_rel"] <= ROUNDING_RELATIVE
+        and row["agreement"]["torch_func"]["step_max_rel"] <= row["agreement"]["torch_func"]["step_bound_rel"]
+        and row["agreement"]["naive_analytic"]["bit_equal"]
+        and row["trajectory"]["weights_max_rel"] <= TRAJECTORY_RELATIVE
+        for row in rows
+    )
+    report = {
+        "data": what,
+        "threads": torch.get_num_threads(),
+        "load_average_before": [round(v, 2) for v in load_before],
+        "load_average_after": [round(v, 2) for v in load_after],
+        "target_speedup_over_torch_func": TARGET_RATIO,
+        "tolerances": {
+            "jtj_jte_relative": ROUNDING_RELATIVE,
+            "step": f"{STEP_MARGIN:g} x condition number x JtJ's relative difference",
+            "trajectory_weights_relative": TRAJECTORY_RELATIVE,
+        },
+        "equal": equal,
+        "models": rows,
+        "note": (
+            "epoch = normal equations over every row + damped solve + the candidate's SSE; CPU ms of one "
+            "torch thread, medians of interleaved repeats. flexid: closed-form Jacobian into a kept chunk "
+            "buffer; torch_func: vmap(jacrev) blocks concatenated; naive_analytic: einsum blocks concatenated"
+        ),
+    }
+    path = write_bench("lm", report, out_dir)
+    print(
+        f"flexid bench lm: {what}; {len(X)} rows, chunks of {chunk_rows}, one thread, load {load_before[0]:.2f}"
+    )
+    for row in rows:
+        ms = row["epoch_cpu_ms_median"]
+        print(
+            f"  {row['structure']:<15} {row['weights']:>4} weights: flexid {ms['flexid']:.1f} ms, torch.func "
+            f"{ms['torch_func']:.1f} ms (x{row['speedup_over_torch_func']:.2f}), naive analytic "
+            f"{ms['naive_analytic']:.1f} ms (x{row['speedup_over_naive_analytic']:.2f}) per epoch"
+        )
+        a = row["agreement"]
+        print(
+            f"    vs torch.func: JᵀJ {a['torch_func']['jtj_max_rel']:.1e}, step {a['torch_func']['step_max_rel']:.1e}"
+            f" (bound {a['torch_func']['step_bound_rel']:.1e}), {TRAJECTORY_EPOCHS} epochs' weights {row['trajectory']['weights_max_rel']:.1e} (relative); vs naive "
+            f"analytic: {'bit-equal' if a['naive_analytic']['bit_equal'] else 'NOT bit-equal'}"
+        )
+    print(f"  written to {path}")
+    if not equal:
+        raise SystemExit("bench lm: the paths disagree beyond rounding")
+    return report
