@@ -128,10 +128,15 @@ class Artifact:
         out = {}
         for name, dtype, shape, fixed in self._input_specs:
             value = inputs[name]
-            if type(value) is not np.ndarray or value.dtype != dtype or not value.flags.c_contiguous:
+            # `is`: numpy's built-in dtypes are singletons; any other (a byte-swapped float32) converts
+            if value.__class__ is not np.ndarray or value.dtype is not dtype or not value.flags.c_contiguous:
                 value = np.ascontiguousarray(value, dtype=dtype)
-            if value.ndim != len(shape) or any(value.shape[i] != d for i, d in fixed):
-                raise ArtifactError(f"{self.folder}: input {name} has shape {value.shape}, expected {shape}")
+            got = value.shape
+            if len(got) != len(shape):
+                raise ArtifactError(f"{self.folder}: input {name} has shape {got}, expected {shape}")
+            for axis, size in fixed:
+                if got[axis] != size:
+                    raise ArtifactError(f"{self.folder}: input {name} has shape {got}, expected {shape}")
             out[name] = value
         return out
 
