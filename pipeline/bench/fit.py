@@ -1,5 +1,9 @@
 """`flexid bench fit`: Levenberg–Marquardt against Adam on the same network and data, side by side:
-the training MSE each reaches at equal wall-clock times, and the time each needs to reach a given MSE."""
+the training MSE each reaches at equal wall-clock times, and the time each needs to reach a given MSE.
+
+The network is `flexid fit`'s `network` structure (`models.StructuredCore`: the seed's sigmoid MLP, the
+same initial weights as `models.mlp` for a seed), so LM runs as the fit stage runs it, with the closed-form
+Jacobian for one hidden layer (torch.func for deeper ones); `flexid bench lm` times that epoch alone."""
 
 from __future__ import annotations
 
@@ -46,7 +50,7 @@ def _scaled(x, y):
 
 def run_lm(X, Y, hidden, seconds, seed):
     fitting.seeded(seed)
-    core = models.mlp(X.shape[1], hidden, Y.shape[1])
+    core = models.StructuredCore(X.shape[1], Y.shape[1], "network", hidden, "logsig")
     trace, start = [], time.perf_counter()
 
     def progress(epoch, perf, val):
@@ -66,7 +70,7 @@ def run_lm(X, Y, hidden, seconds, seed):
 
 def run_adam(X, Y, hidden, seconds, seed, lr=1e-2):
     fitting.seeded(seed)
-    core = models.mlp(X.shape[1], hidden, Y.shape[1])
+    core = models.StructuredCore(X.shape[1], Y.shape[1], "network", hidden, "logsig")
     optimiser = torch.optim.Adam(core.parameters(), lr=lr)
     with torch.no_grad():
         trace, start = [(0.0, float(torch.mean((core(X) - Y) ** 2)))], time.perf_counter()
