@@ -71,6 +71,81 @@ class NaiveAnalytic(lm._Problem):
         return torch.cat(blocks, dim=2).reshape(n * n_out, -1)
 
 
+class StructuredGram(lm._Problem):
+    """The limit beside flexid's path, not flexid's path: JᵀJ and Jᵀe from the Jacobian's structure without
+    forming J. Per row, with z̃ = [z, 1], s̃ = [s, 1] (the 1 where the term has its bias), u = σ' ⊗ z̃: the
+    weights that enter one output linearly (L, y₀, W₂, b₂) have derivatives δ_jk·φ with φ = [z̃, s̃], and
+    those of the hidden layer (W₁, b₁) have W₂[j,h]·u[h,·]; so JᵀJ = I ⊗ ΦᵀΦ, (W₂ᵀW₂ ⊗ 1)⊙UᵀU and
+    W₂ ⊙ ΦᵀU off the diagonal, a Gram matrix of rows × H(I+1) instead of rows·outputs × P (about 4x fewer
+    products at the default model). Equal to the others to rounding, but summed in another order: it would
+    change the last bits of every fit's trajectory, which is why `flexid fit` does not use it (yet)."""
+
+    def normal_equations(self, params: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, float]:
+        core, n_in, n_out = self.model, self.x.shape[1], self.y.shape[1]
+        assert isinstance(core.network[1], torch.nn.Sigmoid), "written for the default (logsig) network"
+        offsets = core._offsets()
+        w1, b1, w2 = params["network.0.weight"], params["network.0.bias"], params["network.2.weight"]
+        hidden = len(b1)
+        has_b2 = "network.2.bias" in params
+        # where each structured entry sits in the flat parameter vector
+        a_index = []  # per output k: its linear-in-φ weights, in φ's order
+        for k in range(n_out):
+            row = []
+            if core.linear is not None:
+                row += [offsets["linear.weight"] + k * n_in + m for m in range(n_in)] + [
+                    offsets["linear.bias"] + k
+                ]
+            row += [offsets["network.2.weight"] + k * hidden + h for h in range(hidden)]
+            row += [offsets["network.2.bias"] + k] if has_b2 else []
+            a_index.append(row)
+        a_index = torch.tensor(a_index).reshape(-1)
+        b_index = torch.tensor(
+            [
+                [offsets["network.0.weight"] + h * n_in + m for m in range(n_in)]
+                + [offsets["network.0.bias"] + h]
+                for h in range(hidden)
+            ]
+        ).reshape(-1)
+        features = len(a_index) // n_out
+        phi_phi = torch.zeros(features, features, dtype=self.x.dtype)
+        phi_u = torch.zeros(features, hidden * (n_in + 1), dtype=self.x.dtype)
+        u_u = torch.zeros(hidden * (n_in + 1), hidden * (n_in + 1), dtype=self.x.dtype)
+        e_phi = torch.zeros(n_out, features, dtype=self.x.dtype)
+        v_u = torch.zeros(hidden * (n_in + 1), dtype=self.x.dtype)
+        sse = 0.0
+        for start in range(0, len(self.x), self.chunk):
+            z, ys = self.x[start : start + self.chunk], self.y[start : start + self.chunk]
+            ones = torch.ones(len(z), 1, dtype=z.dtype)
+            with torch.no_grad():
+                e = torch.func.functional_call(core, params, (z,)) - ys
+            s = torch.sigmoid(z @ w1.T + b1)
+            slope = s * (1 - s)
+            z1 = torch.cat([z, ones], dim=1)
+            parts = ([z1] if core.linear is not None else []) + [s] + ([ones] if has_b2 else [])
+            phi = torch.cat(parts, dim=1)
+            u = (slope.unsqueeze(2) * z1.unsqueeze(1)).reshape(len(z), -1)
+            phi_phi += phi.T @ phi
+            phi_u += phi.T @ u
+            u_u += u.T @ u
+            e_phi += e.T @ phi
+            v_u += ((e @ w2).repeat_interleave(n_in + 1, dim=1) * u).sum(0)
+            sse += float(torch.sum(e * e))
+        n_params = offsets["end"]
+        jtj = torch.zeros(n_params, n_params, dtype=self.x.dtype)
+        jte = torch.zeros(n_params, dtype=self.x.dtype)
+        jtj[a_index[:, None], a_index[None, :]] = torch.block_diag(*([phi_phi] * n_out))
+        gram = (w2.T @ w2).repeat_interleave(n_in + 1, 0).repeat_interleave(n_in + 1, 1)
+        jtj[b_index[:, None], b_index[None, :]] = gram * u_u
+        cross = (w2.repeat_interleave(n_in + 1, dim=1).unsqueeze(1) * phi_u.unsqueeze(0)).reshape(
+            -1, len(b_index)
+        )
+        jtj[a_index[:, None], b_index[None, :]] = cross
+        jtj[b_index[:, None], a_index[None, :]] = cross.T
+        jte[a_index] = e_phi.reshape(-1)
+        jte[b_index] = v_u
+        return jtj, jte, sse
+
+
 def _epoch(problem: lm._Problem, params: dict[str, torch.Tensor], like: dict[str, torch.Tensor]):
     """One epoch's work with its first try accepted: normal equations, damped solve, the candidate's SSE."""
     jtj, jte, sse = problem.normal_equations(params)
@@ -113,6 +188,7 @@ def measure(
         "flexid": lm._Problem(core, X, Y, chunk_rows),
         "torch_func": lm._Problem(core, X, Y, chunk_rows, jacobian="torch_func"),
         "naive_analytic": NaiveAnalytic(core, X, Y, chunk_rows, jacobian="torch_func"),
+        "structured_gram": StructuredGram(core, X, Y, chunk_rows, jacobian="torch_func"),
     }
     assert paths["flexid"].closed_form, "the forward model's core must take the closed form"
     results = {name: _epoch(problem, like, like) for name, problem in paths.items()}  # warm-up, and checked
@@ -120,7 +196,7 @@ def measure(
     wall: dict[str, list[float]] = {name: [] for name in paths}
     names = list(paths)
     for r in range(repeat):
-        for name in names[r % 3 :] + names[: r % 3]:
+        for name in names[r % len(names) :] + names[: r % len(names)]:
             start_cpu, start_wall = time.process_time(), time.perf_counter()
             _epoch(paths[name], like, like)
             cpu[name].append(time.process_time() - start_cpu)
@@ -128,7 +204,7 @@ def measure(
     ours = results["flexid"]
     condition = _condition(ours[0])
     agreement = {}
-    for name in ("torch_func", "naive_analytic"):
+    for name in ("torch_func", "naive_analytic", "structured_gram"):
         other = results[name]
         agreement[name] = {
             "jtj_max_rel": _relative(ours[0], other[0]),
@@ -157,6 +233,7 @@ def measure(
         "epoch_wall_ms_median": {k: round(float(np.median(v)) * 1e3, 2) for k, v in wall.items()},
         "speedup_over_torch_func": round(median_cpu["torch_func"] / median_cpu["flexid"], 3),
         "speedup_over_naive_analytic": round(median_cpu["naive_analytic"] / median_cpu["flexid"], 3),
+        "structured_gram_speedup_over_flexid": round(median_cpu["flexid"] / median_cpu["structured_gram"], 3),
         "agreement": agreement,
         "trajectory": trajectory,
     }
@@ -203,6 +280,10 @@ def main(
         row["agreement"]["torch_func"]["jtj_max_rel"] <= ROUNDING_RELATIVE
         and row["agreement"]["torch_func"]["jte_max_rel"] <= ROUNDING_RELATIVE
         and row["agreement"]["torch_func"]["step_max_rel"] <= row["agreement"]["torch_func"]["step_bound_rel"]
+        and row["agreement"]["structured_gram"]["jtj_max_rel"] <= ROUNDING_RELATIVE
+        and row["agreement"]["structured_gram"]["jte_max_rel"] <= ROUNDING_RELATIVE
+        and row["agreement"]["structured_gram"]["step_max_rel"]
+        <= row["agreement"]["structured_gram"]["step_bound_rel"]
         and row["agreement"]["naive_analytic"]["bit_equal"]
         and row["trajectory"]["weights_max_rel"] <= TRAJECTORY_RELATIVE
         for row in rows
@@ -223,7 +304,10 @@ def main(
         "note": (
             "epoch = normal equations over every row + damped solve + the candidate's SSE; CPU ms of one "
             "torch thread, medians of interleaved repeats. flexid: closed-form Jacobian into a kept chunk "
-            "buffer; torch_func: vmap(jacrev) blocks concatenated; naive_analytic: einsum blocks concatenated"
+            "buffer; torch_func: vmap(jacrev) blocks concatenated; naive_analytic: einsum blocks concatenated; "
+            "structured_gram: JtJ from the Jacobian's Kronecker structure without forming J (the limit beside: "
+            "equal to rounding but summed in another order, so not used by flexid fit, whose metrics would move "
+            "in the last bits)"
         ),
     }
     path = write_bench("lm", report, out_dir)
@@ -242,6 +326,11 @@ def main(
             f"    vs torch.func: JᵀJ {a['torch_func']['jtj_max_rel']:.1e}, step {a['torch_func']['step_max_rel']:.1e}"
             f" (bound {a['torch_func']['step_bound_rel']:.1e}), {TRAJECTORY_EPOCHS} epochs' weights {row['trajectory']['weights_max_rel']:.1e} (relative); vs naive "
             f"analytic: {'bit-equal' if a['naive_analytic']['bit_equal'] else 'NOT bit-equal'}"
+        )
+        print(
+            f"    the limit beside (structured Gram, no J formed; other bits): {ms['structured_gram']:.1f} ms, "
+            f"x{row['structured_gram_speedup_over_flexid']:.2f} faster than flexid's; JᵀJ "
+            f"{a['structured_gram']['jtj_max_rel']:.1e} of torch.func's"
         )
     print(f"  written to {path}")
     if not equal:
