@@ -1,5 +1,6 @@
 """`flexid bench lm` on the synthetic fallback (no dataset): its three epoch paths agree as the bench claims
-(flexid's against torch.func to rounding, against the naive analytic form bit for bit), and a Jacobian that
+(flexid's against torch.func to rounding, against the naive analytic form bit for bit, the structured Gram
+limit to rounding), and a Jacobian that
 is wrong is caught by the bench's own check (the bench refuses to report ratios of unequal outputs)."""
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ def test_bench_lm_writes_ratios_of_paths_that_agree(tmp_path, capsys):
             "flexid",
             "torch_func",
             "naive_analytic",
+            "structured_gram",
         }
+        assert row["agreement"]["structured_gram"]["jtj_max_rel"] < 1e-12
     assert "x" in capsys.readouterr().out
 
 
