@@ -7,15 +7,15 @@ weights, and none follows trainlm's μ schedule and stopping rules, which the se
 
 What it does, per epoch:
 - the Jacobian J of the residuals e = f(x) − y with respect to every parameter, accumulated as JᵀJ and Jᵀe
-  over chunks of rows, so memory is
-  O(chunk × outputs × parameters + parameters²) float64 values, not samples × parameters. Where the model
-  has a closed form (`models.StructuredCore` with no or one hidden layer: what `flexid fit` trains) J is
-  written into one chunk-sized buffer kept for the whole fit, whose constant entries (zeros, identities) are
-  written once (`jacobian_into`); otherwise by torch.func (vmap over samples of jacrev), whose per-parameter
-  blocks and their concatenation are alive together, so about twice the chunk term at the peak (measured
-  against `chunk_rows` by pipeline/nn/lm_memory.py and `flexid bench scale-episodes`). Both give the same
-  J to rounding; the closed form the same bits as the concatenating form it replaced, so an epoch costs
-  less and the trajectory is unchanged (`flexid bench lm` times the three side by side);
+  over chunks of rows, so memory is O(chunk × outputs × parameters + parameters²) float64 values, not
+  samples × parameters. Where the model has a closed form (`models.StructuredCore` with no or one hidden
+  layer: what `flexid fit` trains) J is written into one chunk-sized buffer kept for the whole fit, whose
+  constant entries (zeros, identities) are written once (`jacobian_into`); otherwise by torch.func (vmap
+  over samples of jacrev), whose per-parameter blocks and their concatenation are alive together, so about
+  twice the chunk term at the peak (measured against `chunk_rows` by pipeline/nn/lm_memory.py and `flexid
+  bench scale-episodes`). Both give J to rounding, and the closed form the same bits as the concatenating
+  form it replaced, so an epoch costs less and a fit's trajectory is unchanged (`flexid bench lm` times
+  them side by side, with a structure-exploiting Gram matrix beside as the limit);
 - the step (JᵀJ + μI)·Δ = −Jᵀe, solved by Cholesky, falling back to a least-squares solve when the damped
   matrix is not numerically positive definite;
 - μ divided by `mu_dec` (× 0.1) after a step that lowers the training MSE, multiplied by `mu_inc` (× 10)
