@@ -153,12 +153,13 @@ def test_chunked_normal_equations_equal_the_whole_jacobian():
 
 @pytest.mark.parametrize("structure", ["network", "linear+network"])
 @pytest.mark.parametrize("activation", ["logsig", "tansig"])
-def test_the_kept_jacobian_buffer_gives_torch_funcs_normal_equations(structure, activation):
-    """The closed form written into one chunk buffer kept across calls (lm._Problem's path for
-    models.StructuredCore) against vmap(jacrev): JᵀJ and Jᵀe over 3 chunks, the last one shorter (a prefix
-    of the buffer), at two weight vectors in turn (the second call must overwrite every entry the weights
-    move). Rounding of a 193-weight Gram matrix over 300 rows is ~1e-15 of its largest entry; a block left
-    stale, misplaced or missing moves entries by O(1)."""
+def test_the_closed_forms_give_torch_funcs_normal_equations(structure, activation):
+    """The closed form written into one chunk buffer kept across calls (lm._Problem's default path for
+    models.StructuredCore) and the structured Gram (`jacobian="gram"`, pipeline.nn.lm_gram) against
+    vmap(jacrev): JᵀJ and Jᵀe over 3 chunks, the last one shorter (a prefix of the buffer), at two weight
+    vectors in turn (the second call must overwrite every entry the weights move). Rounding of a Gram
+    matrix over 300 rows is ~1e-15 of its largest entry; a block left stale, misplaced or missing, or a
+    Kronecker factor transposed, moves entries by O(1)."""
     x, y = _nonlinear(300)
     x = np.column_stack([x, x[:, :1] * x[:, 1:]])
     seeded(0)
@@ -168,17 +169,18 @@ def test_the_kept_jacobian_buffer_gives_torch_funcs_normal_equations(structure, 
             p.normal_()  # the output layer too (fitting.fit starts it at zero, which would hide W₁ and b₁)
     X, Y = torch.from_numpy(x), torch.from_numpy(y)
     closed = lm._Problem(core, X, Y, 128)
+    gram = lm._Problem(core, X, Y, 128, jacobian="gram")
     reference = lm._Problem(core, X, Y, 128, jacobian="torch_func")
-    assert closed.closed_form and not reference.closed_form
+    assert closed.closed_form and not closed.gram and gram.gram and not reference.closed_form
     first = lm._params(core)
     second = {name: p + 0.5 * torch.randn_like(p) for name, p in first.items()}
     for params in (first, second, first):
-        jtj, jte, sse = closed.normal_equations(params)
         ref_jtj, ref_jte, ref_sse = reference.normal_equations(params)
-        scale = float(ref_jtj.abs().max())
-        torch.testing.assert_close(jtj, ref_jtj, rtol=0, atol=1e-13 * scale)
-        torch.testing.assert_close(jte, ref_jte, rtol=0, atol=1e-13 * float(ref_jte.abs().max()))
-        assert sse == ref_sse
+        for problem in (closed, gram):
+            jtj, jte, sse = problem.normal_equations(params)
+            torch.testing.assert_close(jtj, ref_jtj, rtol=0, atol=1e-13 * float(ref_jtj.abs().max()))
+            torch.testing.assert_close(jte, ref_jte, rtol=0, atol=1e-13 * float(ref_jte.abs().max()))
+            assert sse == pytest.approx(ref_sse, rel=1e-13)
     assert closed._buffer is not None and closed._buffer.shape[0] == 128  # one chunk's rows, not 300
 
 

@@ -3,7 +3,9 @@ one run on the same rows and weights: flexid's path (`lm._Problem`: the closed-f
 chunk buffer kept across epochs), the torch.func path (vmap(jacrev) per chunk, its blocks concatenated:
 what every model without a closed form gets, and what the forward model got before it had one), and the
 naive analytic form (the same closed form built from einsum blocks and concatenated per chunk, a fresh
-Jacobian each time: what `models.StructuredCore.jacobian` did before the buffer).
+Jacobian each time: what `models.StructuredCore.jacobian` did before the buffer); beside them the limit,
+`jacobian="gram"` (`pipeline.nn.lm_gram`: JᵀJ from the Jacobian's structure, J never formed), with what it
+would do to a fit (the test MSE's change, the epochs) since it sums in another order.
 
 An epoch here is what `lm.train` does per epoch whose first try is accepted: the normal equations JᵀJ, Jᵀe
 over every training row in chunks of `chunk_rows`, the damped solve, and the candidate's SSE. Timed as CPU
@@ -71,81 +73,6 @@ class NaiveAnalytic(lm._Problem):
         return torch.cat(blocks, dim=2).reshape(n * n_out, -1)
 
 
-class StructuredGram(lm._Problem):
-    """The limit beside flexid's path, not flexid's path: JᵀJ and Jᵀe from the Jacobian's structure without
-    forming J. Per row, with z̃ = [z, 1], s̃ = [s, 1] (the 1 where the term has its bias), u = σ' ⊗ z̃: the
-    weights that enter one output linearly (L, y₀, W₂, b₂) have derivatives δ_jk·φ with φ = [z̃, s̃], and
-    those of the hidden layer (W₁, b₁) have W₂[j,h]·u[h,·]; so JᵀJ = I ⊗ ΦᵀΦ, (W₂ᵀW₂ ⊗ 1)⊙UᵀU and
-    W₂ ⊙ ΦᵀU off the diagonal, a Gram matrix of rows × H(I+1) instead of rows·outputs × P (about 4x fewer
-    products at the default model). Equal to the others to rounding, but summed in another order: it would
-    change the last bits of every fit's trajectory, which is why `flexid fit` does not use it (yet)."""
-
-    def normal_equations(self, params: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, float]:
-        core, n_in, n_out = self.model, self.x.shape[1], self.y.shape[1]
-        assert isinstance(core.network[1], torch.nn.Sigmoid), "written for the default (logsig) network"
-        offsets = core._offsets()
-        w1, b1, w2 = params["network.0.weight"], params["network.0.bias"], params["network.2.weight"]
-        hidden = len(b1)
-        has_b2 = "network.2.bias" in params
-        # where each structured entry sits in the flat parameter vector
-        a_index = []  # per output k: its linear-in-φ weights, in φ's order
-        for k in range(n_out):
-            row = []
-            if core.linear is not None:
-                row += [offsets["linear.weight"] + k * n_in + m for m in range(n_in)] + [
-                    offsets["linear.bias"] + k
-                ]
-            row += [offsets["network.2.weight"] + k * hidden + h for h in range(hidden)]
-            row += [offsets["network.2.bias"] + k] if has_b2 else []
-            a_index.append(row)
-        a_index = torch.tensor(a_index).reshape(-1)
-        b_index = torch.tensor(
-            [
-                [offsets["network.0.weight"] + h * n_in + m for m in range(n_in)]
-                + [offsets["network.0.bias"] + h]
-                for h in range(hidden)
-            ]
-        ).reshape(-1)
-        features = len(a_index) // n_out
-        phi_phi = torch.zeros(features, features, dtype=self.x.dtype)
-        phi_u = torch.zeros(features, hidden * (n_in + 1), dtype=self.x.dtype)
-        u_u = torch.zeros(hidden * (n_in + 1), hidden * (n_in + 1), dtype=self.x.dtype)
-        e_phi = torch.zeros(n_out, features, dtype=self.x.dtype)
-        v_u = torch.zeros(hidden * (n_in + 1), dtype=self.x.dtype)
-        sse = 0.0
-        for start in range(0, len(self.x), self.chunk):
-            z, ys = self.x[start : start + self.chunk], self.y[start : start + self.chunk]
-            ones = torch.ones(len(z), 1, dtype=z.dtype)
-            with torch.no_grad():
-                e = torch.func.functional_call(core, params, (z,)) - ys
-            s = torch.sigmoid(z @ w1.T + b1)
-            slope = s * (1 - s)
-            z1 = torch.cat([z, ones], dim=1)
-            parts = ([z1] if core.linear is not None else []) + [s] + ([ones] if has_b2 else [])
-            phi = torch.cat(parts, dim=1)
-            u = (slope.unsqueeze(2) * z1.unsqueeze(1)).reshape(len(z), -1)
-            phi_phi += phi.T @ phi
-            phi_u += phi.T @ u
-            u_u += u.T @ u
-            e_phi += e.T @ phi
-            v_u += ((e @ w2).repeat_interleave(n_in + 1, dim=1) * u).sum(0)
-            sse += float(torch.sum(e * e))
-        n_params = offsets["end"]
-        jtj = torch.zeros(n_params, n_params, dtype=self.x.dtype)
-        jte = torch.zeros(n_params, dtype=self.x.dtype)
-        jtj[a_index[:, None], a_index[None, :]] = torch.block_diag(*([phi_phi] * n_out))
-        gram = (w2.T @ w2).repeat_interleave(n_in + 1, 0).repeat_interleave(n_in + 1, 1)
-        jtj[b_index[:, None], b_index[None, :]] = gram * u_u
-        cross = (w2.repeat_interleave(n_in + 1, dim=1).unsqueeze(1) * phi_u.unsqueeze(0)).reshape(
-            -1, len(b_index)
-        )
-        jtj[a_index[:, None], b_index[None, :]] = cross
-        jtj[b_index[:, None], a_index[None, :]] = cross.T
-        jte[a_index] = e_phi.reshape(-1)
-        jte[b_index] = v_u
-        return jtj, jte, sse
-
-
 def _epoch(problem: lm._Problem, params: dict[str, torch.Tensor], like: dict[str, torch.Tensor]):
     """One epoch's work with its first try accepted: normal equations, damped solve, the candidate's SSE."""
     jtj, jte, sse = problem.normal_equations(params)
@@ -188,9 +115,11 @@ def measure(
         "flexid": lm._Problem(core, X, Y, chunk_rows),
         "torch_func": lm._Problem(core, X, Y, chunk_rows, jacobian="torch_func"),
         "naive_analytic": NaiveAnalytic(core, X, Y, chunk_rows, jacobian="torch_func"),
-        "structured_gram": StructuredGram(core, X, Y, chunk_rows, jacobian="torch_func"),
+        "structured_gram": lm._Problem(core, X, Y, chunk_rows, jacobian="gram"),
     }
-    assert paths["flexid"].closed_form, "the forward model's core must take the closed form"
+    assert paths["flexid"].closed_form and paths["structured_gram"].gram, (
+        "the core must take the closed forms"
+    )
     results = {name: _epoch(problem, like, like) for name, problem in paths.items()}  # warm-up, and checked
     cpu: dict[str, list[float]] = {name: [] for name in paths}
     wall: dict[str, list[float]] = {name: [] for name in paths}
@@ -239,6 +168,39 @@ def measure(
     }
 
 
+def _fit_sensitivity(x, y, hidden: list[int], seed: int) -> dict:
+    """What `jacobian="gram"` would do to a fit: `fitting.fit` of the default linear+network (λ 1e-6, the
+    params' LM settings) on contiguous 70/15/15 % blocks of the rows, both ways from the same seed; the
+    test MSE's relative change, the epochs, and each fit's CPU seconds."""
+    n = len(x)
+    parts = [np.arange(0, int(0.7 * n)), np.arange(int(0.7 * n), int(0.85 * n)), np.arange(int(0.85 * n), n)]
+    fits = {}
+    for jacobian in ("auto", "gram"):
+        start = time.process_time()
+        fitted = fitting.fit(
+            x,
+            y,
+            parts,
+            hidden,
+            "logsig",
+            lm.LMConfig(jacobian=jacobian),
+            seed,
+            structure="linear+network",
+            regularisation=1e-6,
+        )
+        fits[jacobian] = (fitted, time.process_time() - start)
+    (ours, ours_s), (gram, gram_s) = fits["auto"], fits["gram"]
+    test_ours, test_gram = np.asarray(ours.mse["test"]), np.asarray(gram.mse["test"])
+    return {
+        "structure": "linear+network",
+        "test_mse_max_rel_change": float(np.max(np.abs(test_gram - test_ours) / test_ours)),
+        "epochs": [ours.result.epochs, gram.result.epochs],
+        "best_epochs": [ours.result.best_epoch, gram.result.best_epoch],
+        "fit_cpu_s": [round(ours_s, 3), round(gram_s, 3)],
+        "fit_speedup": round(ours_s / gram_s, 3),
+    }
+
+
 def _trajectory(X, Y, structure, hidden, chunk_rows, seed) -> dict:
     """`lm.train` for a few epochs with flexid's Jacobian and with torch.func's from the same start."""
     weights = {}
@@ -275,6 +237,7 @@ def main(
     chunk_rows = lm.LMConfig().chunk_rows  # params.yaml fit.lm.chunk_rows
     load_before = os.getloadavg()
     rows = [measure(X, Y, s, hidden, repeat, chunk_rows, seed) for s in structures]
+    sensitivity = _fit_sensitivity(x, y, hidden, seed)
     load_after = os.getloadavg()
     equal = all(
         row["agreement"]["torch_func"]["jtj_max_rel"] <= ROUNDING_RELATIVE
@@ -301,13 +264,14 @@ def main(
         },
         "equal": equal,
         "models": rows,
+        "gram_fit_sensitivity": sensitivity,
         "note": (
             "epoch = normal equations over every row + damped solve + the candidate's SSE; CPU ms of one "
             "torch thread, medians of interleaved repeats. flexid: closed-form Jacobian into a kept chunk "
             "buffer; torch_func: vmap(jacrev) blocks concatenated; naive_analytic: einsum blocks concatenated; "
-            "structured_gram: JtJ from the Jacobian's Kronecker structure without forming J (the limit beside: "
-            "equal to rounding but summed in another order, so not used by flexid fit, whose metrics would move "
-            "in the last bits)"
+            "structured_gram: lm jacobian='gram', JtJ from the Jacobian's Kronecker structure without forming J "
+            "(the limit beside: equal to rounding but summed in another order, so not flexid fit's default, "
+            "whose metrics would move in the last bits; gram_fit_sensitivity says how far)"
         ),
     }
     path = write_bench("lm", report, out_dir)
@@ -332,6 +296,11 @@ def main(
             f"x{row['structured_gram_speedup_over_flexid']:.2f} faster than flexid's; JᵀJ "
             f"{a['structured_gram']['jtj_max_rel']:.1e} of torch.func's"
         )
+    print(
+        f"  a fit with the structured Gram (linear+network, contiguous split): test MSE moves by "
+        f"{sensitivity['test_mse_max_rel_change']:.1e} (relative), epochs {sensitivity['epochs']}, "
+        f"x{sensitivity['fit_speedup']:.2f} the fit's CPU"
+    )
     print(f"  written to {path}")
     if not equal:
         raise SystemExit("bench lm: the paths disagree beyond rounding")

@@ -41,6 +41,7 @@ import torch
 from torch.func import functional_call, jacrev, vmap
 
 from pipeline.errors import FlexidError
+from pipeline.nn import lm_gram
 
 
 class FitTimeLimitError(FlexidError):
@@ -61,7 +62,7 @@ class LMConfig:
     # a benchmark at equal wall-clock time (flexid bench fit) stops on the clock on purpose; a fit never does
     time_stops: bool = False
     chunk_rows: int = 4096  # samples per Jacobian chunk
-    jacobian: str = "auto"  # or "torch_func": vmap(jacrev) even where the model has a closed form
+    jacobian: str = "auto"  # see JACOBIANS ("torch_func": vmap(jacrev) even where there is a closed form)
 
 
 @dataclass
@@ -93,12 +94,15 @@ def _load(model: torch.nn.Module, vector: torch.Tensor) -> None:
         torch.nn.utils.vector_to_parameters(vector, model.parameters())
 
 
-JACOBIANS = ("auto", "torch_func")  # auto: the model's closed form where it has one, else torch.func
+# auto: the model's closed-form Jacobian where it has one, else torch.func; torch_func: always torch.func;
+# gram: JᵀJ from the Jacobian's structure without forming J (`lm_gram`; faster, other last bits), else auto
+JACOBIANS = ("auto", "torch_func", "gram")
 
 
 class _Problem:
     """Residuals and their Jacobian products for one data set, in chunks. `jacobian="torch_func"` forces
-    vmap(jacrev) even where the model has a closed form (the reference `flexid bench lm` times against)."""
+    vmap(jacrev) even where the model has a closed form (the reference `flexid bench lm` times against);
+    `"gram"` takes `lm_gram` where it applies."""
 
     def __init__(
         self,
@@ -112,7 +116,8 @@ class _Problem:
             raise ValueError(f"jacobian must be one of {JACOBIANS}, got {jacobian!r}")
         self.model, self.x, self.y, self.chunk = model, x, y, max(1, chunk_rows)
         has_closed_form = getattr(model, "has_closed_form_jacobian", None)
-        self.closed_form = jacobian == "auto" and has_closed_form is not None and has_closed_form()
+        self.closed_form = jacobian != "torch_func" and has_closed_form is not None and has_closed_form()
+        self.gram = jacobian == "gram" and lm_gram.applies(model)
         self._buffer: torch.Tensor | None = None  # the closed form's chunk, allocated at the first use
 
         def single(params, xi):
@@ -145,6 +150,8 @@ class _Problem:
         return torch.cat([jac[name].reshape(rows * n_out, -1) for name in params], dim=1)
 
     def normal_equations(self, params: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, float]:
+        if self.gram:
+            return lm_gram.normal_equations(self.model, params, self.x, self.y, self.chunk)
         n_params = sum(p.numel() for p in params.values())
         jtj = torch.zeros(n_params, n_params, dtype=self.x.dtype)
         jte = torch.zeros(n_params, dtype=self.x.dtype)
