@@ -154,8 +154,8 @@ def test_chunked_normal_equations_equal_the_whole_jacobian():
 @pytest.mark.parametrize("structure", ["network", "linear+network"])
 @pytest.mark.parametrize("activation", ["logsig", "tansig"])
 def test_the_closed_forms_give_torch_funcs_normal_equations(structure, activation):
-    """The closed form written into one chunk buffer kept across calls (lm._Problem's default path for
-    models.StructuredCore) and the structured Gram (`jacobian="gram"`, pipeline.nn.lm_gram) against
+    """The structured Gram (lm._Problem's default for models.StructuredCore, pipeline.nn.lm_gram) and the
+    closed form written into one chunk buffer kept across calls (`jacobian="closed_form"`) against
     vmap(jacrev): JᵀJ and Jᵀe over 3 chunks, the last one shorter (a prefix of the buffer), at two weight
     vectors in turn (the second call must overwrite every entry the weights move). Rounding of a Gram
     matrix over 300 rows is ~1e-15 of its largest entry; a block left stale, misplaced or missing, or a
@@ -168,8 +168,8 @@ def test_the_closed_forms_give_torch_funcs_normal_equations(structure, activatio
         for p in core.parameters():
             p.normal_()  # the output layer too (fitting.fit starts it at zero, which would hide W₁ and b₁)
     X, Y = torch.from_numpy(x), torch.from_numpy(y)
-    closed = lm._Problem(core, X, Y, 128)
-    gram = lm._Problem(core, X, Y, 128, jacobian="gram")
+    closed = lm._Problem(core, X, Y, 128, jacobian="closed_form")
+    gram = lm._Problem(core, X, Y, 128)  # the default
     reference = lm._Problem(core, X, Y, 128, jacobian="torch_func")
     assert closed.closed_form and not closed.gram and gram.gram and not reference.closed_form
     first = lm._params(core)

@@ -1,21 +1,21 @@
-"""`flexid bench lm`: one Levenberg–Marquardt epoch on the default forward model, three ways side by side in
-one run on the same rows and weights: flexid's path (`lm._Problem`: the closed-form Jacobian written into a
-chunk buffer kept across epochs), the torch.func path (vmap(jacrev) per chunk, its blocks concatenated:
-what every model without a closed form gets, and what the forward model got before it had one), and the
-naive analytic form (the same closed form built from einsum blocks and concatenated per chunk, a fresh
-Jacobian each time: what `models.StructuredCore.jacobian` did before the buffer); beside them the limit,
-`jacobian="gram"` (`pipeline.nn.lm_gram`: JᵀJ from the Jacobian's structure, J never formed), with what it
-would do to a fit (the test MSE's change, the epochs) since it sums in another order.
+"""`flexid bench lm`: one Levenberg–Marquardt epoch on the default forward model, four ways side by side in
+one run on the same rows and weights: flexid's path (`lm`'s default `jacobian="gram"`: JᵀJ and Jᵀe from the
+Jacobian's Kronecker structure, J never formed, `pipeline.nn.lm_gram`), the closed-form Jacobian written
+into a chunk buffer kept across epochs (`jacobian="closed_form"`, bit for bit the fits before `gram`), the
+torch.func path (vmap(jacrev) per chunk, its blocks concatenated: what every model without a closed form
+gets, and what the forward model got before it had one; issue 26's "today"), and the naive analytic form
+(the closed form built from einsum blocks and concatenated per chunk, a fresh Jacobian each time).
 
 An epoch here is what `lm.train` does per epoch whose first try is accepted: the normal equations JᵀJ, Jᵀe
 over every training row in chunks of `chunk_rows`, the damped solve, and the candidate's SSE. Timed as CPU
-seconds of this process (one torch thread, as `fitting.seeded` pins), the three interleaved in each repeat
-(the order rotated) so that the shared machine's load falls on all three alike; medians.
+seconds of this process (one torch thread, as `fitting.seeded` pins), the four interleaved in each repeat
+(the order rotated) so that the shared machine's load falls on all alike; medians.
 
-Outputs checked equal: flexid's JᵀJ, Jᵀe and step against the torch.func path to rounding (relative to the
-largest entry), and against the naive form bit for bit (the same products in the same order, so a fit's
-trajectory and its metrics do not move); then a short `lm.train` run both ways, whose weights must agree to
-rounding. Writes reports/bench/lm.json with the machine and its load average.
+Outputs checked equal: flexid's and the closed form's JᵀJ, Jᵀe and step against the torch.func path to
+rounding (relative to the largest entry; the step within the damped system's condition number times that),
+the closed form against the naive form bit for bit; then a short `lm.train` run each way, whose weights
+must agree to rounding; and what `gram` does to a whole fit against the closed form (it sums in another
+order): the test MSE's change and the epochs. Writes reports/bench/lm.json with the machine and its load.
 """
 
 from __future__ import annotations
@@ -112,14 +112,12 @@ def measure(
     core = _core(structure, X.shape[1], Y.shape[1], hidden, seed)
     like = lm._params(core)
     paths = {
-        "flexid": lm._Problem(core, X, Y, chunk_rows),
+        "flexid": lm._Problem(core, X, Y, chunk_rows),  # the default: jacobian="gram"
+        "closed_form": lm._Problem(core, X, Y, chunk_rows, jacobian="closed_form"),
         "torch_func": lm._Problem(core, X, Y, chunk_rows, jacobian="torch_func"),
         "naive_analytic": NaiveAnalytic(core, X, Y, chunk_rows, jacobian="torch_func"),
-        "structured_gram": lm._Problem(core, X, Y, chunk_rows, jacobian="gram"),
     }
-    assert paths["flexid"].closed_form and paths["structured_gram"].gram, (
-        "the core must take the closed forms"
-    )
+    assert paths["flexid"].gram and paths["closed_form"].closed_form, "the core must take the closed forms"
     results = {name: _epoch(problem, like, like) for name, problem in paths.items()}  # warm-up, and checked
     cpu: dict[str, list[float]] = {name: [] for name in paths}
     wall: dict[str, list[float]] = {name: [] for name in paths}
@@ -130,12 +128,10 @@ def measure(
             _epoch(paths[name], like, like)
             cpu[name].append(time.process_time() - start_cpu)
             wall[name].append(time.perf_counter() - start_wall)
-    ours = results["flexid"]
-    condition = _condition(ours[0])
-    agreement = {}
-    for name in ("torch_func", "naive_analytic", "structured_gram"):
-        other = results[name]
-        agreement[name] = {
+    condition = _condition(results["torch_func"][0])
+
+    def compare(ours, other) -> dict:
+        return {
             "jtj_max_rel": _relative(ours[0], other[0]),
             "jte_max_rel": _relative(ours[1], other[1]),
             "step_max_rel": _relative(ours[3], other[3]),
@@ -147,6 +143,12 @@ def measure(
                 and torch.equal(ours[3], other[3])
             ),
         }
+
+    agreement = {
+        "flexid_vs_torch_func": compare(results["flexid"], results["torch_func"]),
+        "closed_form_vs_torch_func": compare(results["closed_form"], results["torch_func"]),
+        "closed_form_vs_naive_analytic": compare(results["closed_form"], results["naive_analytic"]),
+    }
     trajectory = _trajectory(X, Y, structure, hidden, chunk_rows, seed)
     median_cpu = {name: float(np.median(v)) for name, v in cpu.items()}
     return {
@@ -162,20 +164,20 @@ def measure(
         "epoch_wall_ms_median": {k: round(float(np.median(v)) * 1e3, 2) for k, v in wall.items()},
         "speedup_over_torch_func": round(median_cpu["torch_func"] / median_cpu["flexid"], 3),
         "speedup_over_naive_analytic": round(median_cpu["naive_analytic"] / median_cpu["flexid"], 3),
-        "structured_gram_speedup_over_flexid": round(median_cpu["flexid"] / median_cpu["structured_gram"], 3),
+        "closed_form_speedup_over_torch_func": round(median_cpu["torch_func"] / median_cpu["closed_form"], 3),
         "agreement": agreement,
         "trajectory": trajectory,
     }
 
 
 def _fit_sensitivity(x, y, hidden: list[int], seed: int) -> dict:
-    """What `jacobian="gram"` would do to a fit: `fitting.fit` of the default linear+network (λ 1e-6, the
+    """What `jacobian="gram"` does to a fit against "closed_form": `fitting.fit` of the default linear+network (λ 1e-6, the
     params' LM settings) on contiguous 70/15/15 % blocks of the rows, both ways from the same seed; the
     test MSE's relative change, the epochs, and each fit's CPU seconds."""
     n = len(x)
     parts = [np.arange(0, int(0.7 * n)), np.arange(int(0.7 * n), int(0.85 * n)), np.arange(int(0.85 * n), n)]
     fits = {}
-    for jacobian in ("auto", "gram"):
+    for jacobian in ("closed_form", "gram"):
         start = time.process_time()
         fitted = fitting.fit(
             x,
@@ -189,7 +191,7 @@ def _fit_sensitivity(x, y, hidden: list[int], seed: int) -> dict:
             regularisation=1e-6,
         )
         fits[jacobian] = (fitted, time.process_time() - start)
-    (ours, ours_s), (gram, gram_s) = fits["auto"], fits["gram"]
+    (ours, ours_s), (gram, gram_s) = fits["closed_form"], fits["gram"]
     test_ours, test_gram = np.asarray(ours.mse["test"]), np.asarray(gram.mse["test"])
     return {
         "structure": "linear+network",
@@ -202,16 +204,17 @@ def _fit_sensitivity(x, y, hidden: list[int], seed: int) -> dict:
 
 
 def _trajectory(X, Y, structure, hidden, chunk_rows, seed) -> dict:
-    """`lm.train` for a few epochs with flexid's Jacobian and with torch.func's from the same start."""
+    """`lm.train` for a few epochs with each `jacobian` from the same start (the weights against torch.func's)."""
     weights = {}
     for jacobian in lm.JACOBIANS:
         core = _core(structure, X.shape[1], Y.shape[1], hidden, seed)
         config = lm.LMConfig(epochs=TRAJECTORY_EPOCHS, min_grad=0.0, chunk_rows=chunk_rows, jacobian=jacobian)
         result = lm.train(core, (X, Y), None, config)
         weights[jacobian] = (lm._flat(lm._params(core)), result.history["train"])
-    (w_ours, mse_ours), (w_ref, mse_ref) = weights["auto"], weights["torch_func"]
+    (w_ours, mse_ours), (w_ref, mse_ref) = weights["gram"], weights["torch_func"]
     return {
         "epochs": TRAJECTORY_EPOCHS,
+        "closed_form_weights_max_rel": _relative(weights["closed_form"][0], w_ref),
         "weights_max_rel": _relative(w_ours, w_ref),
         "train_mse_max_rel": float(np.max(np.abs(np.subtract(mse_ours, mse_ref)) / np.asarray(mse_ref))),
     }
@@ -239,16 +242,20 @@ def main(
     rows = [measure(X, Y, s, hidden, repeat, chunk_rows, seed) for s in structures]
     sensitivity = _fit_sensitivity(x, y, hidden, seed)
     load_after = os.getloadavg()
+
+    def within(check: dict) -> bool:
+        return (
+            check["jtj_max_rel"] <= ROUNDING_RELATIVE
+            and check["jte_max_rel"] <= ROUNDING_RELATIVE
+            and check["step_max_rel"] <= check["step_bound_rel"]
+        )
+
     equal = all(
-        row["agreement"]["torch_func"]["jtj_max_rel"] <= ROUNDING_RELATIVE
-        and row["agreement"]["torch_func"]["jte_max_rel"] <= ROUNDING_RELATIVE
-        and row["agreement"]["torch_func"]["step_max_rel"] <= row["agreement"]["torch_func"]["step_bound_rel"]
-        and row["agreement"]["structured_gram"]["jtj_max_rel"] <= ROUNDING_RELATIVE
-        and row["agreement"]["structured_gram"]["jte_max_rel"] <= ROUNDING_RELATIVE
-        and row["agreement"]["structured_gram"]["step_max_rel"]
-        <= row["agreement"]["structured_gram"]["step_bound_rel"]
-        and row["agreement"]["naive_analytic"]["bit_equal"]
+        within(row["agreement"]["flexid_vs_torch_func"])
+        and within(row["agreement"]["closed_form_vs_torch_func"])
+        and row["agreement"]["closed_form_vs_naive_analytic"]["bit_equal"]
         and row["trajectory"]["weights_max_rel"] <= TRAJECTORY_RELATIVE
+        and row["trajectory"]["closed_form_weights_max_rel"] <= TRAJECTORY_RELATIVE
         for row in rows
     )
     report = {
@@ -267,11 +274,11 @@ def main(
         "gram_fit_sensitivity": sensitivity,
         "note": (
             "epoch = normal equations over every row + damped solve + the candidate's SSE; CPU ms of one "
-            "torch thread, medians of interleaved repeats. flexid: closed-form Jacobian into a kept chunk "
-            "buffer; torch_func: vmap(jacrev) blocks concatenated; naive_analytic: einsum blocks concatenated; "
-            "structured_gram: lm jacobian='gram', JtJ from the Jacobian's Kronecker structure without forming J "
-            "(the limit beside: equal to rounding but summed in another order, so not flexid fit's default, "
-            "whose metrics would move in the last bits; gram_fit_sensitivity says how far)"
+            "torch thread, medians of interleaved repeats. flexid: lm's default jacobian='gram', JtJ from the "
+            "Jacobian's Kronecker structure without forming J; closed_form: the closed-form Jacobian in a kept "
+            "chunk buffer (bit for bit the fits before 'gram'); torch_func: vmap(jacrev) blocks concatenated; "
+            "naive_analytic: einsum blocks concatenated. gram sums in another order than closed_form: "
+            "gram_fit_sensitivity says how far a fit moves"
         ),
     }
     path = write_bench("lm", report, out_dir)
@@ -279,25 +286,22 @@ def main(
         f"flexid bench lm: {what}; {len(X)} rows, chunks of {chunk_rows}, one thread, load {load_before[0]:.2f}"
     )
     for row in rows:
-        ms = row["epoch_cpu_ms_median"]
+        ms, a = row["epoch_cpu_ms_median"], row["agreement"]
         print(
-            f"  {row['structure']:<15} {row['weights']:>4} weights: flexid {ms['flexid']:.1f} ms, torch.func "
-            f"{ms['torch_func']:.1f} ms (x{row['speedup_over_torch_func']:.2f}), naive analytic "
-            f"{ms['naive_analytic']:.1f} ms (x{row['speedup_over_naive_analytic']:.2f}) per epoch"
-        )
-        a = row["agreement"]
-        print(
-            f"    vs torch.func: JᵀJ {a['torch_func']['jtj_max_rel']:.1e}, step {a['torch_func']['step_max_rel']:.1e}"
-            f" (bound {a['torch_func']['step_bound_rel']:.1e}), {TRAJECTORY_EPOCHS} epochs' weights {row['trajectory']['weights_max_rel']:.1e} (relative); vs naive "
-            f"analytic: {'bit-equal' if a['naive_analytic']['bit_equal'] else 'NOT bit-equal'}"
+            f"  {row['structure']:<15} {row['weights']:>4} weights, per epoch: flexid (gram) {ms['flexid']:.1f} ms,"
+            f" closed form {ms['closed_form']:.1f} ms, torch.func {ms['torch_func']:.1f} ms, naive analytic "
+            f"{ms['naive_analytic']:.1f} ms: flexid x{row['speedup_over_torch_func']:.2f} torch.func "
+            f"(closed form x{row['closed_form_speedup_over_torch_func']:.2f})"
         )
         print(
-            f"    the limit beside (structured Gram, no J formed; other bits): {ms['structured_gram']:.1f} ms, "
-            f"x{row['structured_gram_speedup_over_flexid']:.2f} faster than flexid's; JᵀJ "
-            f"{a['structured_gram']['jtj_max_rel']:.1e} of torch.func's"
+            f"    vs torch.func: JᵀJ {a['flexid_vs_torch_func']['jtj_max_rel']:.1e}, step "
+            f"{a['flexid_vs_torch_func']['step_max_rel']:.1e} (bound {a['flexid_vs_torch_func']['step_bound_rel']:.1e}),"
+            f" {TRAJECTORY_EPOCHS} epochs' weights {row['trajectory']['weights_max_rel']:.1e} (relative); closed "
+            f"form vs naive analytic: "
+            f"{'bit-equal' if a['closed_form_vs_naive_analytic']['bit_equal'] else 'NOT bit-equal'}"
         )
     print(
-        f"  a fit with the structured Gram (linear+network, contiguous split): test MSE moves by "
+        f"  a fit with gram instead of the closed form (linear+network, contiguous split): test MSE moves by "
         f"{sensitivity['test_mse_max_rel_change']:.1e} (relative), epochs {sensitivity['epochs']}, "
         f"x{sensitivity['fit_speedup']:.2f} the fit's CPU"
     )

@@ -6,16 +6,17 @@ notion of a validation set, so none stops early on validation failures and retur
 weights, and none follows trainlm's μ schedule and stopping rules, which the seed's results depend on.
 
 What it does, per epoch:
-- the Jacobian J of the residuals e = f(x) − y with respect to every parameter, accumulated as JᵀJ and Jᵀe
-  over chunks of rows, so memory is O(chunk × outputs × parameters + parameters²) float64 values, not
-  samples × parameters. Where the model has a closed form (`models.StructuredCore` with no or one hidden
-  layer: what `flexid fit` trains) J is written into one chunk-sized buffer kept for the whole fit, whose
-  constant entries (zeros, identities) are written once (`jacobian_into`); otherwise by torch.func (vmap
-  over samples of jacrev), whose per-parameter blocks and their concatenation are alive together, so about
-  twice the chunk term at the peak (measured against `chunk_rows` by pipeline/nn/lm_memory.py and `flexid
-  bench scale-episodes`). Both give J to rounding, and the closed form the same bits as the concatenating
-  form it replaced, so an epoch costs less and a fit's trajectory is unchanged (`flexid bench lm` times
-  them side by side, with a structure-exploiting Gram matrix beside as the limit);
+- JᵀJ and Jᵀe of the residuals e = f(x) − y with respect to every parameter, accumulated over chunks of
+  rows, so memory is O(chunk × outputs × parameters + parameters²) float64 values, not samples × parameters.
+  For `models.StructuredCore` with one hidden layer (what `flexid fit` trains) by default from the
+  Jacobian's Kronecker structure, J never formed (`lm_gram`, `jacobian="gram"`: a Gram matrix of rows ×
+  H(I+1) instead of rows·outputs × P). `jacobian="closed_form"` writes the closed-form J into one chunk
+  buffer kept for the fit (`models.StructuredCore.jacobian_into`), bit for bit the fits before `gram`;
+  models without a closed form get torch.func (vmap over samples of jacrev), whose per-parameter blocks and
+  their concatenation are alive together, about twice the chunk term at the peak (measured against
+  `chunk_rows` by pipeline/nn/lm_memory.py and `flexid bench scale-episodes`). All equal to rounding
+  (1e-16 of JᵀJ); `gram` sums in another order, so a fit's trajectory differs from `closed_form`'s in its
+  last bits (`flexid bench lm` times the paths side by side and measures that difference);
 - the step (JᵀJ + μI)·Δ = −Jᵀe, solved by Cholesky, falling back to a least-squares solve when the damped
   matrix is not numerically positive definite;
 - μ divided by `mu_dec` (× 0.1) after a step that lowers the training MSE, multiplied by `mu_inc` (× 10)
@@ -62,7 +63,7 @@ class LMConfig:
     # a benchmark at equal wall-clock time (flexid bench fit) stops on the clock on purpose; a fit never does
     time_stops: bool = False
     chunk_rows: int = 4096  # samples per Jacobian chunk
-    jacobian: str = "auto"  # see JACOBIANS ("torch_func": vmap(jacrev) even where there is a closed form)
+    jacobian: str = "gram"  # see JACOBIANS
 
 
 @dataclass
@@ -94,15 +95,16 @@ def _load(model: torch.nn.Module, vector: torch.Tensor) -> None:
         torch.nn.utils.vector_to_parameters(vector, model.parameters())
 
 
-# auto: the model's closed-form Jacobian where it has one, else torch.func; torch_func: always torch.func;
-# gram: JᵀJ from the Jacobian's structure without forming J (`lm_gram`; faster, other last bits), else auto
-JACOBIANS = ("auto", "torch_func", "gram")
+# gram (the default): JᵀJ from the Jacobian's structure without forming J (`lm_gram`) where it applies, else
+# closed_form; closed_form: the model's closed-form Jacobian in a kept buffer where it has one (bit for bit the
+# fits before `gram`), else torch_func; torch_func: vmap(jacrev) always
+JACOBIANS = ("gram", "closed_form", "torch_func")
 
 
 class _Problem:
-    """Residuals and their Jacobian products for one data set, in chunks. `jacobian="torch_func"` forces
-    vmap(jacrev) even where the model has a closed form (the reference `flexid bench lm` times against);
-    `"gram"` takes `lm_gram` where it applies."""
+    """Residuals and their Jacobian products for one data set, in chunks, by `jacobian` (see JACOBIANS):
+    `"torch_func"` forces vmap(jacrev) even where the model has a closed form (the reference `flexid bench
+    lm` times against)."""
 
     def __init__(
         self,
@@ -110,7 +112,7 @@ class _Problem:
         x: torch.Tensor,
         y: torch.Tensor,
         chunk_rows: int,
-        jacobian: str = "auto",
+        jacobian: str = "gram",
     ):
         if jacobian not in JACOBIANS:
             raise ValueError(f"jacobian must be one of {JACOBIANS}, got {jacobian!r}")

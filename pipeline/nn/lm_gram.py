@@ -1,5 +1,6 @@
-"""The normal equations JᵀJ, Jᵀe of `models.StructuredCore` (no or one hidden layer over a linear term) from
-the Jacobian's structure, without forming J: Levenberg–Marquardt's `jacobian="gram"` (`pipeline.nn.lm`).
+"""The normal equations JᵀJ, Jᵀe of `models.StructuredCore` (one hidden layer, with or without a linear term)
+from the Jacobian's structure, without forming J: Levenberg–Marquardt's default, `jacobian="gram"`
+(`pipeline.nn.lm`).
 
 Per row, with z̃ = [z, 1], s̃ = [s, 1] (the 1 where the output layer has its bias) and u = σ' ⊗ z̃: the
 weights that enter output k linearly (L, y₀, W₂, b₂) have derivatives δ_jk·φ with φ = [z̃, s̃], and those of
@@ -11,10 +12,11 @@ the hidden layer (W₁, b₁) have W₂[j,h]·u[h,·]. Summed over the outputs j
 Gram matrices of rows × H(I+1) and rows × (I+H+2) instead of one of (rows·outputs) × P: at the default
 forward model (15 regressors, 10 hidden, 3 outputs) about a quarter of the products, and no J in memory.
 
-Why it is not the default: it equals the Jacobian's products to rounding (1e-16 of JᵀJ's largest entry) but
-sums in another order, so every fit's trajectory moves in its last bits (measured by `flexid bench lm`:
-1e-11 to 1e-10 of the test MSE, the same epochs) and the committed metrics would be rewritten; the
-closed-form Jacobian (`models.StructuredCore.jacobian_into`) keeps them bit for bit.
+What it changes: it equals the Jacobian's products to rounding (1e-16 of JᵀJ's largest entry) but sums in
+another order than `jacobian="closed_form"` (the Jacobian in a buffer, then one BLAS product per chunk), so
+a fit's trajectory moves in its last bits: measured by `flexid bench lm`, 5e-11 of a test MSE with the same
+epochs; `flexid fit` rewrote reports/metrics/fit.json byte for byte (its numbers are rounded to six
+digits), and `flexid real` moved the RLC verdict's unrounded R² by 1e-14.
 """
 
 from __future__ import annotations
