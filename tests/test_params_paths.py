@@ -110,14 +110,14 @@ def test_scale_zero_is_refused():
     "where,ingest,stream",
     [
         ("episodes_dir", {"episodes_dir": "raw/" + "d" * 256}, None),
-        ("episodes", {"episodes": ["e" * 300]}, None),
-        (r"streams\.0\.file", {}, {**MCAP, "file": "f" * 252 + ".mcap"}),
-        (r"streams\.0\.files", {}, {**MCAP, "files": {"circle_00": "g" * 256}}),
+        (r"episodes\[0\]", {"episodes": ["e" * 300]}, None),
+        (r"streams\[0\]\.file", {}, {**MCAP, "file": "f" * 252 + ".mcap"}),
+        (r"streams\[0\]\.files\.circle_00", {}, {**MCAP, "files": {"circle_00": "g" * 256}}),
     ],
 )
 def test_a_path_component_longer_than_a_file_name_is_refused_with_its_key(where, ingest, stream):
     with pytest.raises(
-        ParamsError, match=rf"ingest\.{where}.*a path component of 25\d|ingest\.{where}.*of 300 bytes"
+        ParamsError, match=rf"ingest\.{where}: the path component .* is 2\d\d|ingest\.{where}.* is 300 bytes"
     ):
         _parse(stream, **ingest)
 

@@ -29,20 +29,6 @@ class EncoderParams(Strict):
     quadrature: Literal[1, 2, 4] = Field(1, description="counts per line (4 for x4 quadrature decoding)")
 
 
-NAME_MAX_BYTES = 255  # a path component's longest name on Linux, macOS and Windows filesystems
-
-
-def check_name_lengths(path: str) -> str:
-    """Every component of a path fits a filesystem's name (else the OS refuses it mid-run, a traceback)."""
-    for part in PurePosixPath(path.replace("\\", "/")).parts:
-        if len(part.encode()) > NAME_MAX_BYTES:
-            raise ValueError(
-                f"{part[:40]}…: a path component of {len(part.encode())} bytes; a file name holds at most "
-                f"{NAME_MAX_BYTES}"
-            )
-    return path
-
-
 class LimitsParams(Strict):
     """Physical bounds of the recorded channels, for the plausibility checks (pipeline.sources.plausibility)."""
 
@@ -196,16 +182,12 @@ class StreamSpec(Strict):
             )
         return value
 
-    @field_validator("file", "files", "plausible_range")
+    @field_validator("plausible_range")
     @classmethod
-    def _paths_and_range(cls, value, info):
-        if info.field_name == "plausible_range":
-            if value is not None and not value[0] < value[1]:
-                raise ValueError(f"{value}: [lowest, highest] with lowest < highest")
-            return value
-        for name in [value] if isinstance(value, str) else list((value or {}).items()):
-            for part in name if isinstance(name, tuple) else (name,):
-                check_name_lengths(part)
+    def _ordered_range(cls, value):
+        # (path lengths: params.load.check_path_lengths, for every path-valued key of every section)
+        if value is not None and not value[0] < value[1]:
+            raise ValueError(f"{value}: [lowest, highest] with lowest < highest")
         return value
 
     @model_validator(mode="after")
@@ -360,11 +342,6 @@ class IngestParams(Strict):
         """The bounds the plausibility checks use: `limits` as written, else the rig's."""
         return self.limits if self.limits is not None else self._rig_limits
 
-    @field_validator("episodes_dir")
-    @classmethod
-    def _dir_names(cls, value: str) -> str:
-        return check_name_lengths(value)
-
     @field_validator("episodes")
     @classmethod
     def _episode_names(cls, value: list[str] | None) -> list[str] | None:
@@ -373,7 +350,6 @@ class IngestParams(Strict):
         if value is None:
             return value
         for name in value:
-            check_name_lengths(name)
             path = PurePosixPath(name.replace("\\", "/"))
             if path.is_absolute() or ".." in path.parts or name == "":
                 raise ValueError(

@@ -12,6 +12,7 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from pipeline.errors import ParamsError
+from pipeline.fsutil import NAME_MAX
 from pipeline.params.schema import Params
 
 
@@ -62,7 +63,7 @@ def _format_errors(source: str, error: ValidationError) -> str:
 # must fit a filesystem's 255 bytes, refused here with the key path instead of an OSError at the first open
 PATH_KEYS = {"file", "files", "episodes", "episodes_dir", "root", "dir", "path", "model", "dataset", "name"}
 PATH_SUFFIXES = ("_dir", "_file", "_path", "_root", "_files")
-NAME_MAX_BYTES = 255
+NAME_MAX_BYTES = NAME_MAX  # one limit, fsutil's (the outputs' checks use it too)
 
 
 def check_path_lengths(raw: object, source: str = "params", key: str = "", under_path: bool = False) -> None:
@@ -70,7 +71,8 @@ def check_path_lengths(raw: object, source: str = "params", key: str = "", under
     than NAME_MAX_BYTES, naming the key path (`ingest.episodes[3]`)."""
     if isinstance(raw, dict):
         for name, value in raw.items():
-            is_path = str(name) in PATH_KEYS or str(name).endswith(PATH_SUFFIXES)
+            # under a path key, a mapping's values are paths too (`files: {circle_00: ...}`)
+            is_path = under_path or str(name) in PATH_KEYS or str(name).endswith(PATH_SUFFIXES)
             check_path_lengths(value, source, f"{key}.{name}" if key else str(name), is_path)
     elif isinstance(raw, list):
         for index, value in enumerate(raw):
