@@ -326,6 +326,66 @@ def sample_findings(stream: Stream, bounds: Bounds) -> list[Finding]:
     return [findings[key] for key in sorted(findings)]
 
 
+# a lone sample off the value its neighbours hold bit for bit by more than HELD_QUANTA of the channel's
+# smallest non-zero step. Set from the clean recordings flexid reads (the rig's 12 episodes, KUKA KR300,
+# TIAGo arm and wrist, Motive, SO-101): their largest such departure is 6 steps (TIAGo's measured joint
+# positions), so twice that trips none of them
+HELD_QUANTA = 12.0
+LOCAL_MIN_SAMPLES = 8
+
+
+def _quantum(v: np.ndarray) -> np.ndarray:
+    """Per channel, the smallest non-zero step between consecutive samples: an encoder's count (a toggle
+    of a count or two is a legitimate lone sample), or a float's resolution for a smooth signal."""
+    step = np.abs(np.diff(v, axis=0))
+    smallest = np.where(step > 0, step, np.inf).min(axis=0)
+    return np.where(np.isfinite(smallest), smallest, 0.0)
+
+
+def held_spike_findings(stream: Stream) -> list[Finding]:
+    """Single samples off a held value, however small against the physical bounds (a flipped low mantissa
+    bit: 2^-12 relative, 2.4e-4 rad on a 1 rad joint): the four neighbours (two on each side; at an end the
+    next or previous three) bit-identical, the sample off them by more than HELD_QUANTA of the channel's
+    smallest non-zero step. A held value (a stationary arm's controller repeating its position) has no
+    noise: such a departure is corrupt.
+
+    Why only held stretches: a local test on a moving signal (the sample's distance from the cubic
+    through its neighbours, x_i − (−x_{i−2} + 4x_{i−1} + 4x_{i+1} − x_{i+2})/6, against a robust scale
+    (1.4826·MAD) of the same statistic over the stream) was measured on the same clean recordings: their
+    own lone departures reach 45 (TIAGo arm), 970 (the rig's torques), 1,040 (its set-points) and 1.9e12
+    (TIAGo's measured positions, whose moving residuals are mostly float rounding) times that scale, and in
+    absolute terms the TIAGo arm's reach 9.2e-4 rad, beyond a bit-40 flip's 2.4e-4 to 4.9e-4 rad. No
+    threshold passes every clean recording and still finds that flip while the arm moves.
+    """
+    v, t = stream.values, stream.time_s
+    n = len(v)
+    if n < LOCAL_MIN_SAMPLES:
+        return []
+    floor = HELD_QUANTA * _quantum(v)
+    held = np.zeros_like(v, dtype=bool)
+    reference = np.zeros_like(v)
+    held[2:-2] = (v[:-4] == v[1:-3]) & (v[1:-3] == v[3:-1]) & (v[3:-1] == v[4:])
+    reference[2:-2] = v[1:-3]
+    held[0] = (v[1] == v[2]) & (v[2] == v[3])
+    held[-1] = (v[-2] == v[-3]) & (v[-3] == v[-4])
+    reference[0], reference[-1] = v[1], v[-2]
+    off = v - reference
+    odd = held & (np.abs(off) > floor) & (floor > 0)
+    return [
+        Finding(
+            int(i),
+            float(t[i]),
+            _channel(stream, int(c)),
+            float(v[i, c]),
+            f"{off[i, c]:+.4g} {stream.unit} off the value {reference[i, c]:.17g} its neighbours hold bit for "
+            f"bit, {abs(off[i, c]) / (floor[c] / HELD_QUANTA):.3g} times the channel's smallest step "
+            f"({floor[c] / HELD_QUANTA:.3g} {stream.unit}; beyond {HELD_QUANTA:g}): a lone corrupt sample "
+            "(a flipped bit?)",
+        )
+        for i, c in np.argwhere(odd)
+    ]
+
+
 def stamp_findings(stream: Stream) -> list[Finding]:
     """Single stamps off a regular stream's clock (the values are not looked at: any unit)."""
     t = stream.time_s
@@ -348,6 +408,12 @@ def stamp_findings(stream: Stream) -> list[Finding]:
         )
         for i in bad
     ]
+
+
+def _merged(first: list[Finding], second: list[Finding]) -> list[Finding]:
+    """The findings of both checks, one per sample and channel (the first check's where both found it)."""
+    seen = {(f.sample, f.channel) for f in first}
+    return first + [f for f in second if (f.sample, f.channel) not in seen]
 
 
 def _value(finding: Finding, unit: str) -> str:
@@ -391,7 +457,9 @@ def check(stream: Stream, spec: StreamSpec, ingest: IngestParams) -> tuple[Strea
     if stream.unit != "1":  # a stream without a unit has no physical bounds; its stamps are still checked
         stream.warnings.extend(check_whole_stream(stream, spec, bounds))
     found = sorted(
-        sample_findings(stream, bounds) + stamp_findings(stream), key=lambda f: (f.sample, f.channel)
+        _merged(sample_findings(stream, bounds), held_spike_findings(stream) if stream.unit != "1" else [])
+        + stamp_findings(stream),
+        key=lambda f: (f.sample, f.channel),
     )
     if not found:
         return stream, []
