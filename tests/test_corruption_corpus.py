@@ -980,6 +980,10 @@ TORQUE_MCAP = {**MCAP, "feature": "observation.torque", "field": "effort", "unit
 ONE_RAD_DEG = float(np.degrees(1.0))  # +1 rad in a log written in degrees
 IMPLAUSIBLE = r"is implausible: "
 STEP = IMPLAUSIBLE + r"a step of "
+HELD = (
+    IMPLAUSIBLE
+    + r".* off the value .* its neighbours hold bit for bit, 1[56]\.\d+ times the channel's smallest step"
+)
 
 CASES_25 = [
     # implausible values: beyond a range, or a single sample beyond a speed at any position
@@ -1183,6 +1187,28 @@ CASES_25 = [
         _tiago(lambda s, p, v: [(p[-1] + 8 * 3, _flip_bit(v[-1][3], 63))]),
         F + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 2205 .*" + STEP,
     ),
+    # mantissa bit 40: 2^-12 of the value (2.4e-4 rad on these joints, 16 of the encoder's 1.53e-5 rad
+    # counts), far inside every physical bound; found where the arm holds still (its first, middle and last
+    # samples here). While it moves the same flip is below the recording's own lone departures
+    # (test_bit_40_while_the_arm_moves_is_below_the_recordings_own_departures)
+    Case(
+        "bit flips: ros",
+        "mantissa bit 40 of the first sample (arm holding still)",
+        _tiago(lambda s, p, v: [(p[0] + 8 * 1, _flip_bit(v[0][1], 40))]),
+        F + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 0 .*" + HELD,
+    ),
+    Case(
+        "bit flips: ros",
+        "mantissa bit 40 at message 800 (arm holding still)",
+        _tiago(lambda s, p, v: [(p[800] + 8 * 1, _flip_bit(v[800][1], 40))]),
+        F + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 800 .*" + HELD,
+    ),
+    Case(
+        "bit flips: ros",
+        "mantissa bit 40 of the last sample (arm holding still)",
+        _tiago(lambda s, p, v: [(p[-1] + 8 * 3, _flip_bit(v[-1][3], 40))]),
+        F + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 2205 .*" + HELD,
+    ),
     Case(
         "bit flips: ros",
         "exponent bit 62 in the last message",
@@ -1382,10 +1408,29 @@ def test_issue25_counts_per_class():
     assert counts == {
         "implausible": {"refused": 18, "warned": 0},
         "units": {"refused": 4, "warned": 2},
-        "bit flips": {"refused": 7, "warned": 0},
+        "bit flips": {"refused": 10, "warned": 0},
         "time": {"refused": 6, "warned": 0},
         "truncation": {"refused": 2, "warned": 0},
     }
+
+
+def test_bit_40_while_the_arm_moves_is_below_the_recordings_own_departures():
+    """What stays undetectable, with its numbers: mantissa bit 40 of TIAGo's measured positions where the
+    arm moves. The clean recording's own samples depart from the cubic through their neighbours
+    (x_i − (−x_{i−2} + 4x_{i−1} + 4x_{i+1} − x_{i+2})/6) by more than that flip moves one sample, on every
+    joint (their maxima 3.9e-4 to 1.5e-3 rad; the flip moves sample 1500 by 3.1e-5 to 2.4e-4 rad): no
+    threshold that passes the clean recording finds it. The seventh joint (below 5e-4 rad) holds so small a
+    value that bit 40 moves it by less than one of its encoder's 1.85e-6 rad counts."""
+    _, _, _, values = _tiago_offsets()
+    v = np.stack(values)
+    inner = v[2:-2] - (-v[:-4] + 4 * v[1:-3] + 4 * v[3:-1] - v[4:]) / 6
+    held = (v[:-4] == v[1:-3]) & (v[1:-3] == v[3:-1]) & (v[3:-1] == v[4:])
+    clean_departure = np.where(held, 0.0, np.abs(inner)).max(axis=0)
+    flip = np.abs([struct.unpack("<d", _flip_bit(x, 40))[0] - x for x in v[1500]])
+    assert np.all(flip < clean_departure), (flip, clean_departure)
+    assert flip[:6].max() <= 4.9e-4  # 2^-13..2^-12 of each joint's value there
+    assert flip[6] < 1.85e-6  # the seventh joint: under one encoder count
+    assert clean_departure[:6].max() > 9e-4
 
 
 @pytest.mark.parametrize("name,build,plain", VALID, ids=[v[0] for v in VALID])
