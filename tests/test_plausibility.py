@@ -170,3 +170,58 @@ def test_a_stamp_off_a_regular_clock_is_found_a_missing_sample_is_not():
     t[150] += 0.8 / RATE_HZ  # 0.8 periods late, its neighbours where they were
     with pytest.raises(IngestError, match=r"sample 150 .*channel \(time\): stamp 1\.508000 s is implausible"):
         plausibility.check(_stream(t, q), _spec(), _ingest())
+
+
+def _held_encoder(n: int = 400, count_rad: float = 1.534e-5) -> tuple[np.ndarray, np.ndarray]:
+    """A quantised encoder (TIAGo's count, 1.534e-5 rad) at 50 Hz: a joint holds 1.1 rad, moves for 100
+    samples, holds again; the others hold still, one toggling a count now and then (a legitimate lone
+    sample: one count off its held neighbours)."""
+    t = np.arange(n) / 50.0
+    q = np.empty((n, 3))
+    ramp = np.clip((np.arange(n) - 150) / 100.0, 0, 1)
+    q[:, 0] = np.round((1.1 + 0.2 * (3 * ramp**2 - 2 * ramp**3)) / count_rad) * count_rad
+    q[:, 1] = np.round(1.4679 / count_rad) * count_rad
+    q[::37, 1] += count_rad  # toggles: one count, alone
+    q[:, 2] = np.round(-1.57 / count_rad) * count_rad
+    return t, q
+
+
+def _flip_bit_40(value: float) -> float:
+    word = np.frombuffer(np.float64(value).tobytes(), "<u8")[0] ^ np.uint64(1 << 40)
+    return float(np.frombuffer(word.tobytes(), "<f8")[0])
+
+
+def test_an_encoders_clean_toggles_and_motion_have_no_held_finding():
+    t, q = _held_encoder()
+    assert plausibility.held_spike_findings(_stream(t, q)) == []
+    stream, mask = plausibility.check(_stream(t, q), _spec(), _ingest())
+    assert mask == [] and stream.warnings == []
+
+
+@pytest.mark.parametrize("sample", [0, 1, 60, 398, 399])
+def test_mantissa_bit_40_off_a_held_value_is_refused_at_any_position(sample):
+    """Bit 40 moves -1.57 rad by 2.4e-4 rad (16 counts): far inside the rig's bounds, found because its
+    neighbours hold their value bit for bit (the first and last samples: the next or previous three)."""
+    t, q = _held_encoder()
+    q[sample, 2] = _flip_bit_40(q[sample, 2])
+    (finding,) = plausibility.held_spike_findings(_stream(t, q))
+    assert (finding.sample, finding.channel) == (sample, "joint3")
+    assert 15 < abs(q[sample, 2] - q[sample - 1 if sample else 1, 2]) / 1.534e-5 < 17
+    with pytest.raises(IngestError, match=rf"sample {sample} .*channel joint3: .* hold bit for bit"):
+        plausibility.check(_stream(t, q), _spec(), _ingest())
+
+
+def test_a_held_flip_is_masked_like_the_other_findings():
+    t, q = _held_encoder()
+    q[60, 2] = _flip_bit_40(q[60, 2])
+    stream, mask = plausibility.check(_stream(t, q), _spec(), _ingest("mask"))
+    assert [(m["sample"], m["channel"]) for m in mask] == [(60, "joint3")]
+    assert len(stream.time_s) == len(t) - 1 and 60 not in np.round(stream.time_s * 50).astype(int)
+
+
+def test_a_command_that_steps_from_a_held_value_is_not_a_held_finding():
+    """A set-point that steps and holds (its neighbours on one side differ) is no lone sample."""
+    t, q = _held_encoder()
+    q[200:, 1] += 0.01
+    q[300:, 2] -= 0.01  # a channel that holds, steps once and holds again
+    assert plausibility.held_spike_findings(_stream(t, q)) == []

@@ -334,42 +334,57 @@ HELD_QUANTA = 12.0
 LOCAL_MIN_SAMPLES = 8
 
 
-def _quantum(v: np.ndarray) -> np.ndarray:
+def _quantum(v: np.ndarray, off: np.ndarray, departing: np.ndarray) -> np.ndarray:
     """Per channel, the smallest non-zero step between consecutive samples: an encoder's count (a toggle
-    of a count or two is a legitimate lone sample), or a float's resolution for a smooth signal."""
+    of a count or two is a legitimate lone sample), a float's resolution for a smooth signal. The steps
+    into and out of the `departing` samples (off their held neighbours by `off`) count only where a
+    departure of the same size recurs (an encoder toggling a count); a lone one could be the corrupt
+    sample itself, in a channel that is otherwise constant. No step at all: the float resolution of the
+    channel's values."""
     step = np.abs(np.diff(v, axis=0))
+    step[departing[1:] | departing[:-1]] = 0
     smallest = np.where(step > 0, step, np.inf).min(axis=0)
-    return np.where(np.isfinite(smallest), smallest, 0.0)
+    for c in range(v.shape[1]):
+        sizes, counts = np.unique(np.abs(off[departing[:, c], c]), return_counts=True)
+        if np.any(counts > 1):
+            smallest[c] = min(smallest[c], float(sizes[counts > 1].min()))
+    resolution = np.spacing(np.max(np.abs(v), axis=0))
+    return np.where(np.isfinite(smallest), smallest, resolution)
 
 
 def held_spike_findings(stream: Stream) -> list[Finding]:
     """Single samples off a held value, however small against the physical bounds (a flipped low mantissa
-    bit: 2^-12 relative, 2.4e-4 rad on a 1 rad joint): the four neighbours (two on each side; at an end the
-    next or previous three) bit-identical, the sample off them by more than HELD_QUANTA of the channel's
-    smallest non-zero step. A held value (a stationary arm's controller repeating its position) has no
-    noise: such a departure is corrupt.
+    bit: 2^-13 to 2^-12 of the value, 2.4e-4 rad on a 1.5 rad joint): its four neighbours bit-identical (two
+    on each side; at an end the next or previous three; next to an end the one there and the two on the
+    other side), the sample off them by more than HELD_QUANTA of the channel's smallest non-zero step. A
+    held value (a stationary arm's controller repeating its position) has no noise: such a departure is
+    corrupt. Two departures of the very same size in one channel read as an encoder's count, not as two
+    flips (the quantum then is that size).
 
     Why only held stretches: a local test on a moving signal (the sample's distance from the cubic
     through its neighbours, x_i − (−x_{i−2} + 4x_{i−1} + 4x_{i+1} − x_{i+2})/6, against a robust scale
     (1.4826·MAD) of the same statistic over the stream) was measured on the same clean recordings: their
-    own lone departures reach 45 (TIAGo arm), 970 (the rig's torques), 1,040 (its set-points) and 1.9e12
-    (TIAGo's measured positions, whose moving residuals are mostly float rounding) times that scale, and in
-    absolute terms the TIAGo arm's reach 9.2e-4 rad, beyond a bit-40 flip's 2.4e-4 to 4.9e-4 rad. No
-    threshold passes every clean recording and still finds that flip while the arm moves.
+    own lone departures reach 45 (TIAGo's desired positions), 970 (the rig's torques), 1,040 (its
+    set-points) and 1.9e12 (TIAGo's measured positions, whose moving residuals are mostly float rounding)
+    times that scale. In absolute terms TIAGo's measured positions depart from that cubic by up to 3.9e-4
+    to 1.5e-3 rad per joint while the arm moves (desired: 9.2e-4 rad), at or beyond what bit 40 moves a
+    sample (3e-5 to 4.9e-4 rad): no threshold passes the clean recording and finds that flip there.
     """
     v, t = stream.values, stream.time_s
     n = len(v)
     if n < LOCAL_MIN_SAMPLES:
         return []
-    floor = HELD_QUANTA * _quantum(v)
     held = np.zeros_like(v, dtype=bool)
     reference = np.zeros_like(v)
     held[2:-2] = (v[:-4] == v[1:-3]) & (v[1:-3] == v[3:-1]) & (v[3:-1] == v[4:])
     reference[2:-2] = v[1:-3]
     held[0] = (v[1] == v[2]) & (v[2] == v[3])
     held[-1] = (v[-2] == v[-3]) & (v[-3] == v[-4])
-    reference[0], reference[-1] = v[1], v[-2]
+    held[1] = (v[0] == v[2]) & (v[2] == v[3])  # one neighbour before: it and the next two
+    held[-2] = (v[-1] == v[-3]) & (v[-3] == v[-4])
+    reference[0], reference[-1], reference[1], reference[-2] = v[1], v[-2], v[2], v[-3]
     off = v - reference
+    floor = HELD_QUANTA * _quantum(v, off, held & (off != 0))
     odd = held & (np.abs(off) > floor) & (floor > 0)
     return [
         Finding(
