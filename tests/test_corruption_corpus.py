@@ -1414,6 +1414,28 @@ def test_issue25_counts_per_class():
     }
 
 
+def test_held_threshold_is_twice_the_clean_recordings_largest_held_departure():
+    """The threshold's evidence: TIAGo's measured positions (the clean recording with the largest lone
+    departure from a held value among those flexid reads) leave a held value by at most 6 encoder counts;
+    HELD_QUANTA is twice that, and bit 40 moves these joints by 16 counts or more where they hold."""
+    from pipeline.sources import plausibility
+
+    _, _, _, values = _tiago_offsets()
+    v = np.stack(values)
+    held = (v[:-4] == v[1:-3]) & (v[1:-3] == v[3:-1]) & (v[3:-1] == v[4:])
+    departure = np.where(held, np.abs(v[2:-2] - v[1:-3]), 0.0)
+    count = plausibility._quantum(v, np.zeros_like(v), np.zeros_like(v, dtype=bool))
+    assert np.isclose(departure.max(axis=0)[:6] / count[:6], 6).any()
+    assert np.all(departure.max(axis=0)[:6] / count[:6] <= plausibility.HELD_QUANTA / 2 + 1e-9)
+    assert plausibility.held_spike_findings(_tiago_stream(v)) == []
+
+
+def _tiago_stream(v: np.ndarray):
+    from pipeline.sources.stream import Stream
+
+    return Stream("action", "arm.bag", "actual.positions", np.arange(len(v)) * 0.02, v, [], "rad")
+
+
 def test_bit_40_while_the_arm_moves_is_below_the_recordings_own_departures():
     """What stays undetectable, with its numbers: mantissa bit 40 of TIAGo's measured positions where the
     arm moves. The clean recording's own samples depart from the cubic through their neighbours
