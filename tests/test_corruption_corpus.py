@@ -1436,6 +1436,22 @@ def _tiago_stream(v: np.ndarray):
     return Stream("action", "arm.bag", "actual.positions", np.arange(len(v)) * 0.02, v, [], "rad")
 
 
+def test_nsec_bit_23_is_below_the_tiago_clocks_own_lone_departures():
+    """Which `nsec` bits of a stamp can be found at all: a flipped bit b moves one stamp by 2^b ns. The clean
+    TIAGo arm bag (50 Hz) has a stamp 10.2 ms off the midpoint of its neighbours while they are two periods
+    apart (a message stamped early), so bit 23 (8.4 ms) is inside the clock's own departures and bit 24
+    (16.8 ms, beyond the 15 ms = 3/4 period the check allows) is the lowest found (the corpus's bit 24 case)."""
+    data, stamps, _, _ = _tiago_offsets()
+    sec_nsec = np.array([struct.unpack_from("<II", data, at) for at in stamps], dtype=np.int64)
+    t = (sec_nsec[:, 0] - sec_nsec[0, 0]) + sec_nsec[:, 1] * 1e-9
+    period = np.median(np.diff(t))
+    off = t[1:-1] - (t[:-2] + t[2:]) / 2
+    regular = np.abs((t[2:] - t[:-2]) - 2 * period) < 0.1 * period
+    lone = np.abs(off[regular]).max()
+    assert 2**23 * 1e-9 < lone < 0.75 * period < 2**24 * 1e-9
+    assert abs(lone - 0.0102) < 0.0005
+
+
 def test_bit_40_while_the_arm_moves_is_below_the_recordings_own_departures():
     """What stays undetectable, with its numbers: mantissa bit 40 of TIAGo's measured positions where the
     arm moves. The clean recording's own samples depart from the cubic through their neighbours
