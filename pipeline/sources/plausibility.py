@@ -31,9 +31,8 @@ and, whatever the bounds, a single sample off a value its four neighbours hold b
 twelve of the channel's smallest steps (`held_spike_findings`: a low mantissa bit flipped where the arm
 stands still, 2.4e-4 rad, far inside every bound; while it moves such a flip is below the recordings' own
 lone departures, measured there), and, whatever the unit, a single stamp of a regularly sampled stream off
-the midpoint of its neighbours by
-more than 3/4 of a period while they are two periods apart (a flipped bit of a stamp; a lost message moves
-its neighbours apart instead). For the whole stream only, a joint position's acceleration at its 90th
+the midpoint of its neighbours by more than 3/4 of a period while they are two periods apart (a flipped bit
+of a stamp; a lost message moves its neighbours apart instead). For the whole stream only, a joint position's acceleration at its 90th
 percentile beyond 1,000 rad/s² (real arms stay below 15): a time axis compressed by a wrong `time_scale`
 moves the acceleration by its square, where a slow heavy arm's speed (KUKA KR300: 0.4 rad/s, ×100 =
 43 rad/s) can stay under a speed bound.
