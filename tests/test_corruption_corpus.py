@@ -980,6 +980,10 @@ TORQUE_MCAP = {**MCAP, "feature": "observation.torque", "field": "effort", "unit
 ONE_RAD_DEG = float(np.degrees(1.0))  # +1 rad in a log written in degrees
 IMPLAUSIBLE = r"is implausible: "
 STEP = IMPLAUSIBLE + r"a step of "
+HELD = (
+    IMPLAUSIBLE
+    + r".* off the value .* its neighbours hold bit for bit, 1[56]\.\d+ times the channel's smallest step"
+)
 
 CASES_25 = [
     # implausible values: beyond a range, or a single sample beyond a speed at any position
@@ -1183,6 +1187,28 @@ CASES_25 = [
         _tiago(lambda s, p, v: [(p[-1] + 8 * 3, _flip_bit(v[-1][3], 63))]),
         F + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 2205 .*" + STEP,
     ),
+    # mantissa bit 40: 2^-12 of the value (2.4e-4 rad on these joints, 16 of the encoder's 1.53e-5 rad
+    # counts), far inside every physical bound; found where the arm holds still (its first, middle and last
+    # samples here). While it moves the same flip is below the recording's own lone departures
+    # (test_bit_40_while_the_arm_moves_is_below_the_recordings_own_departures)
+    Case(
+        "bit flips: ros",
+        "mantissa bit 40 of the first sample (arm holding still)",
+        _tiago(lambda s, p, v: [(p[0] + 8 * 1, _flip_bit(v[0][1], 40))]),
+        F + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 0 .*" + HELD,
+    ),
+    Case(
+        "bit flips: ros",
+        "mantissa bit 40 at message 800 (arm holding still)",
+        _tiago(lambda s, p, v: [(p[800] + 8 * 1, _flip_bit(v[800][1], 40))]),
+        F + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 800 .*" + HELD,
+    ),
+    Case(
+        "bit flips: ros",
+        "mantissa bit 40 of the last sample (arm holding still)",
+        _tiago(lambda s, p, v: [(p[-1] + 8 * 3, _flip_bit(v[-1][3], 40))]),
+        F + r"arm\.bag \[/arm_right_controller/state\.actual\.positions\] \(action\): sample 2205 .*" + HELD,
+    ),
     Case(
         "bit flips: ros",
         "exponent bit 62 in the last message",
@@ -1382,10 +1408,67 @@ def test_issue25_counts_per_class():
     assert counts == {
         "implausible": {"refused": 18, "warned": 0},
         "units": {"refused": 4, "warned": 2},
-        "bit flips": {"refused": 7, "warned": 0},
+        "bit flips": {"refused": 10, "warned": 0},
         "time": {"refused": 6, "warned": 0},
         "truncation": {"refused": 2, "warned": 0},
     }
+
+
+def test_held_threshold_is_twice_the_clean_recordings_largest_held_departure():
+    """The threshold's evidence: TIAGo's measured positions (the clean recording with the largest lone
+    departure from a held value among those flexid reads) leave a held value by at most 6 encoder counts;
+    HELD_QUANTA is twice that, and bit 40 moves these joints by 16 counts or more where they hold."""
+    from pipeline.sources import plausibility
+
+    _, _, _, values = _tiago_offsets()
+    v = np.stack(values)
+    held = (v[:-4] == v[1:-3]) & (v[1:-3] == v[3:-1]) & (v[3:-1] == v[4:])
+    departure = np.where(held, np.abs(v[2:-2] - v[1:-3]), 0.0)
+    count = plausibility._quantum(v, np.zeros_like(v), np.zeros_like(v, dtype=bool))
+    assert np.isclose(departure.max(axis=0)[:6] / count[:6], 6).any()
+    assert np.all(departure.max(axis=0)[:6] / count[:6] <= plausibility.HELD_QUANTA / 2 + 1e-9)
+    assert plausibility.held_spike_findings(_tiago_stream(v)) == []
+
+
+def _tiago_stream(v: np.ndarray):
+    from pipeline.sources.stream import Stream
+
+    return Stream("action", "arm.bag", "actual.positions", np.arange(len(v)) * 0.02, v, [], "rad")
+
+
+def test_nsec_bit_23_is_below_the_tiago_clocks_own_lone_departures():
+    """Which `nsec` bits of a stamp can be found at all: a flipped bit b moves one stamp by 2^b ns. The clean
+    TIAGo arm bag (50 Hz) has a stamp 10.2 ms off the midpoint of its neighbours while they are two periods
+    apart (a message stamped early), so bit 23 (8.4 ms) is inside the clock's own departures and bit 24
+    (16.8 ms, beyond the 15 ms = 3/4 period the check allows) is the lowest found (the corpus's bit 24 case)."""
+    data, stamps, _, _ = _tiago_offsets()
+    sec_nsec = np.array([struct.unpack_from("<II", data, at) for at in stamps], dtype=np.int64)
+    t = (sec_nsec[:, 0] - sec_nsec[0, 0]) + sec_nsec[:, 1] * 1e-9
+    period = np.median(np.diff(t))
+    off = t[1:-1] - (t[:-2] + t[2:]) / 2
+    regular = np.abs((t[2:] - t[:-2]) - 2 * period) < 0.1 * period
+    lone = np.abs(off[regular]).max()
+    assert 2**23 * 1e-9 < lone < 0.75 * period < 2**24 * 1e-9
+    assert abs(lone - 0.0102) < 0.0005
+
+
+def test_bit_40_while_the_arm_moves_is_below_the_recordings_own_departures():
+    """What stays undetectable, with its numbers: mantissa bit 40 of TIAGo's measured positions where the
+    arm moves. The clean recording's own samples depart from the cubic through their neighbours
+    (x_i − (−x_{i−2} + 4x_{i−1} + 4x_{i+1} − x_{i+2})/6) by more than that flip moves one sample, on every
+    joint (their maxima 3.9e-4 to 1.5e-3 rad; the flip moves sample 1500 by 3.1e-5 to 2.4e-4 rad): no
+    threshold that passes the clean recording finds it. The seventh joint (below 5e-4 rad) holds so small a
+    value that bit 40 moves it by less than one of its encoder's 1.85e-6 rad counts."""
+    _, _, _, values = _tiago_offsets()
+    v = np.stack(values)
+    inner = v[2:-2] - (-v[:-4] + 4 * v[1:-3] + 4 * v[3:-1] - v[4:]) / 6
+    held = (v[:-4] == v[1:-3]) & (v[1:-3] == v[3:-1]) & (v[3:-1] == v[4:])
+    clean_departure = np.where(held, 0.0, np.abs(inner)).max(axis=0)
+    flip = np.abs([struct.unpack("<d", _flip_bit(x, 40))[0] - x for x in v[1500]])
+    assert np.all(flip < clean_departure), (flip, clean_departure)
+    assert flip[:6].max() <= 4.9e-4  # 2^-13..2^-12 of each joint's value there
+    assert flip[6] < 1.85e-6  # the seventh joint: under one encoder count
+    assert clean_departure[:6].max() > 9e-4
 
 
 @pytest.mark.parametrize("name,build,plain", VALID, ids=[v[0] for v in VALID])

@@ -27,9 +27,12 @@ Bounds (each finding names the one it broke):
 | the tip or a tracked body (m) | travel ≤ twice the arm's reach (`ingest.limits.reach_m`) | 20 m/s |
 | force (N), torque (N·m) | `plausible_range`, default ±1e5 (10 t; a 300 kg payload's wrist torque is 3e3) | |
 
-and, whatever the unit, a single stamp of a regularly sampled stream off the midpoint of its neighbours by
-more than 3/4 of a period while they are two periods apart (a flipped bit of a stamp; a lost message moves
-its neighbours apart instead). For the whole stream only, a joint position's acceleration at its 90th
+and, whatever the bounds, a single sample off a value its four neighbours hold bit for bit by more than
+twelve of the channel's smallest steps (`held_spike_findings`: a low mantissa bit flipped where the arm
+stands still, 2.4e-4 rad, far inside every bound; while it moves such a flip is below the recordings' own
+lone departures, measured there), and, whatever the unit, a single stamp of a regularly sampled stream off
+the midpoint of its neighbours by more than 3/4 of a period while they are two periods apart (a flipped bit
+of a stamp; a lost message moves its neighbours apart instead). For the whole stream only, a joint position's acceleration at its 90th
 percentile beyond 1,000 rad/s² (real arms stay below 15): a time axis compressed by a wrong `time_scale`
 moves the acceleration by its square, where a slow heavy arm's speed (KUKA KR300: 0.4 rad/s, ×100 =
 43 rad/s) can stay under a speed bound.
@@ -326,6 +329,81 @@ def sample_findings(stream: Stream, bounds: Bounds) -> list[Finding]:
     return [findings[key] for key in sorted(findings)]
 
 
+# a lone sample off the value its neighbours hold bit for bit by more than HELD_QUANTA of the channel's
+# smallest non-zero step. Set from the clean recordings flexid reads (the rig's 12 episodes, KUKA KR300,
+# TIAGo arm and wrist, Motive, SO-101): their largest such departure is 6 steps (TIAGo's measured joint
+# positions), so twice that trips none of them
+HELD_QUANTA = 12.0
+LOCAL_MIN_SAMPLES = 8
+
+
+def _quantum(v: np.ndarray, off: np.ndarray, departing: np.ndarray) -> np.ndarray:
+    """Per channel, the smallest non-zero step between consecutive samples: an encoder's count (a toggle
+    of a count or two is a legitimate lone sample), a float's resolution for a smooth signal. The steps
+    into and out of the `departing` samples (off their held neighbours by `off`) count only where a
+    departure of the same size recurs (an encoder toggling a count); a lone one could be the corrupt
+    sample itself, in a channel that is otherwise constant. No step at all: the float resolution of the
+    channel's values."""
+    step = np.abs(np.diff(v, axis=0))
+    step[departing[1:] | departing[:-1]] = 0
+    smallest = np.where(step > 0, step, np.inf).min(axis=0)
+    for c in range(v.shape[1]):
+        sizes, counts = np.unique(np.abs(off[departing[:, c], c]), return_counts=True)
+        if np.any(counts > 1):
+            smallest[c] = min(smallest[c], float(sizes[counts > 1].min()))
+    resolution = np.spacing(np.max(np.abs(v), axis=0))
+    return np.where(np.isfinite(smallest), smallest, resolution)
+
+
+def held_spike_findings(stream: Stream) -> list[Finding]:
+    """Single samples off a held value, however small against the physical bounds (a flipped low mantissa
+    bit: 2^-13 to 2^-12 of the value, 2.4e-4 rad on a 1.5 rad joint): its four neighbours bit-identical (two
+    on each side; at an end the next or previous three; next to an end the one there and the two on the
+    other side), the sample off them by more than HELD_QUANTA of the channel's smallest non-zero step. A
+    held value (a stationary arm's controller repeating its position) has no noise: such a departure is
+    corrupt. Two departures of the very same size in one channel read as an encoder's count, not as two
+    flips (the quantum then is that size).
+
+    Why only held stretches: a local test on a moving signal (the sample's distance from the cubic
+    through its neighbours, x_i − (−x_{i−2} + 4x_{i−1} + 4x_{i+1} − x_{i+2})/6, against a robust scale
+    (1.4826·MAD) of the same statistic over the stream) was measured on the same clean recordings: their
+    own lone departures reach 45 (TIAGo's desired positions), 970 (the rig's torques), 1,040 (its
+    set-points) and 1.9e12 (TIAGo's measured positions, whose moving residuals are mostly float rounding)
+    times that scale. In absolute terms TIAGo's measured positions depart from that cubic by up to 3.9e-4
+    to 1.5e-3 rad per joint while the arm moves (desired: 9.2e-4 rad), at or beyond what bit 40 moves a
+    sample (3e-5 to 4.9e-4 rad): no threshold passes the clean recording and finds that flip there.
+    """
+    v, t = stream.values, stream.time_s
+    n = len(v)
+    if n < LOCAL_MIN_SAMPLES:
+        return []
+    held = np.zeros_like(v, dtype=bool)
+    reference = np.zeros_like(v)
+    held[2:-2] = (v[:-4] == v[1:-3]) & (v[1:-3] == v[3:-1]) & (v[3:-1] == v[4:])
+    reference[2:-2] = v[1:-3]
+    held[0] = (v[1] == v[2]) & (v[2] == v[3])
+    held[-1] = (v[-2] == v[-3]) & (v[-3] == v[-4])
+    held[1] = (v[0] == v[2]) & (v[2] == v[3])  # one neighbour before: it and the next two
+    held[-2] = (v[-1] == v[-3]) & (v[-3] == v[-4])
+    reference[0], reference[-1], reference[1], reference[-2] = v[1], v[-2], v[2], v[-3]
+    off = v - reference
+    floor = HELD_QUANTA * _quantum(v, off, held & (off != 0))
+    odd = held & (np.abs(off) > floor) & (floor > 0)
+    return [
+        Finding(
+            int(i),
+            float(t[i]),
+            _channel(stream, int(c)),
+            float(v[i, c]),
+            f"{off[i, c]:+.4g} {stream.unit} off the value {reference[i, c]:.17g} its neighbours hold bit for "
+            f"bit, {abs(off[i, c]) / (floor[c] / HELD_QUANTA):.3g} times the channel's smallest step "
+            f"({floor[c] / HELD_QUANTA:.3g} {stream.unit}; beyond {HELD_QUANTA:g}): a lone corrupt sample "
+            "(a flipped bit?)",
+        )
+        for i, c in np.argwhere(odd)
+    ]
+
+
 def stamp_findings(stream: Stream) -> list[Finding]:
     """Single stamps off a regular stream's clock (the values are not looked at: any unit)."""
     t = stream.time_s
@@ -348,6 +426,12 @@ def stamp_findings(stream: Stream) -> list[Finding]:
         )
         for i in bad
     ]
+
+
+def _merged(first: list[Finding], second: list[Finding]) -> list[Finding]:
+    """The findings of both checks, one per sample and channel (the first check's where both found it)."""
+    seen = {(f.sample, f.channel) for f in first}
+    return first + [f for f in second if (f.sample, f.channel) not in seen]
 
 
 def _value(finding: Finding, unit: str) -> str:
@@ -391,7 +475,9 @@ def check(stream: Stream, spec: StreamSpec, ingest: IngestParams) -> tuple[Strea
     if stream.unit != "1":  # a stream without a unit has no physical bounds; its stamps are still checked
         stream.warnings.extend(check_whole_stream(stream, spec, bounds))
     found = sorted(
-        sample_findings(stream, bounds) + stamp_findings(stream), key=lambda f: (f.sample, f.channel)
+        _merged(sample_findings(stream, bounds), held_spike_findings(stream) if stream.unit != "1" else [])
+        + stamp_findings(stream),
+        key=lambda f: (f.sample, f.channel),
     )
     if not found:
         return stream, []
