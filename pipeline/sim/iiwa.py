@@ -100,6 +100,10 @@ class Iiwa:
         self.tau_max = np.asarray(self.model.effortLimit, dtype=float)
         self.dt = dt_s
         self.tau_min = -self.tau_max
+        # the step's scalar factors as 7-vectors of the same value: an array operand skips numpy's per-call
+        # conversion of a Python float (a third of a small multiply), and x·s is the same product either way
+        self._dt_joints = np.full(N_JOINTS, dt_s)
+        self._coulomb_width = np.full(N_JOINTS, 1e-2)
         self.contact = contact
         self._world_aligned = pin.LOCAL_WORLD_ALIGNED
         # the flange's placement in data.oMf, held: pinocchio returns a reference into the vector it updates,
@@ -123,6 +127,8 @@ class Iiwa:
         self._contact = contact
         self._normal = None if contact is None else np.asarray(contact.normal, dtype=float)
         self._point_m = None if contact is None else np.asarray(contact.point_m, dtype=float)
+        # the normal's components as floats, for the wrench's per-component arithmetic
+        self._normal_xyz = None if contact is None else tuple(float(n) for n in self._normal)
 
     # --------------------------------------------------------------------------------------- kinematics
     def flange_pose(self, q: np.ndarray | None = None):
@@ -166,7 +172,8 @@ class Iiwa:
         return self.pin.rnea(self.model, self.data, q, qd, qdd)
 
     def friction(self, qd: np.ndarray) -> np.ndarray:
-        return self.viscous * qd + self.coulomb * np.tanh(qd / 1e-2)  # a smooth Coulomb term
+        # a smooth Coulomb term; qd / 1e-2 as the division by a vector of 1e-2 (the same quotients)
+        return self.viscous * qd + self.coulomb * np.tanh(qd / self._coulomb_width)
 
     def contact_wrench(self) -> tuple[np.ndarray, np.ndarray]:
         """(force on the flange in the world, torque about the normal), both zero off the surface."""
@@ -189,8 +196,19 @@ class Iiwa:
         velocity = jac[:3] @ self.qd
         normal_speed = -float(velocity.dot(normal))
         magnitude = max(0.0, contact.stiffness_n_per_m * depth + contact.damping_ns_per_m * normal_speed)
-        tangential = velocity + normal_speed * normal
-        force = magnitude * normal - contact.friction_ns_per_m * tangential
+        # tangential = v + (n·... )n and force = m·n − c·tangential, component by component in floats: the
+        # same IEEE products and sums numpy's elementwise ufuncs make (no reduction, no reordering), without
+        # four ufunc calls on 3-vectors
+        friction = contact.friction_ns_per_m
+        vx, vy, vz = velocity.tolist()
+        nx, ny, nz = self._normal_xyz
+        force = np.array(
+            [
+                magnitude * nx - friction * (vx + normal_speed * nx),
+                magnitude * ny - friction * (vy + normal_speed * ny),
+                magnitude * nz - friction * (vz + normal_speed * nz),
+            ]
+        )
         torque = np.zeros(3)
         if contact.torsion_nm_per_rad > 0:
             angle = float(self.q[6])
@@ -207,10 +225,12 @@ class Iiwa:
         is left out rather than added as Jᵀ·0: x + ±0 is x (a zero's sign aside, which aba's sums absorb),
         so the trajectory is the same to the bit (tests/test_iiwa_fast_path.py)."""
         pin = self.pin
+        q, qd = self.q, self.qd
         applied = np.minimum(np.maximum(tau, self.tau_min), self.tau_max)  # np.clip's definition
-        position, jac = self.pose_and_jacobian(self.q)
-        wrench = self._contact_wrench(position, jac)
-        generalized = applied - self.friction(self.qd)
+        # `pose_and_jacobian` inline (the same call)
+        jac = pin.computeFrameJacobian(self.model, self.data, q, self.flange, self._world_aligned)
+        wrench = self._contact_wrench(self._flange_placement.translation, jac)
+        generalized = applied - self.friction(qd)
         if wrench is None:
             self.force_world = np.zeros(3)
         else:
@@ -220,12 +240,12 @@ class Iiwa:
             if self._contact.torsion_nm_per_rad > 0:  # else the torque is 0 and Jᵀ·0 adds nothing
                 external = external + jac[3:].T @ torque
             generalized = generalized + external
-        qdd = pin.aba(self.model, self.data, self.q, self.qd, generalized)
-        self.qd = self.qd + self.dt * qdd
-        step_rad = self.qd * self.dt
-        self.q = (
-            self.q + step_rad if self._vector_configuration else pin.integrate(self.model, self.q, step_rad)
-        )
+        qdd = pin.aba(self.model, self.data, q, qd, generalized)
+        dt = self._dt_joints  # dt as a vector: the same products as the float's
+        qd = qd + dt * qdd
+        self.qd = qd
+        step_rad = qd * dt
+        self.q = q + step_rad if self._vector_configuration else pin.integrate(self.model, q, step_rad)
         return applied
 
     def mass_matrix(self, q: np.ndarray | None = None) -> np.ndarray:

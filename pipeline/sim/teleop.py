@@ -308,6 +308,15 @@ def shift_command(command: np.ndarray, shift_s: float) -> tuple[np.ndarray, np.n
     return q + qd * shift_s + 0.5 * qdd * shift_s**2, qd + qdd * shift_s, qdd
 
 
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
+
+
+def _any_beyond(vector: np.ndarray, limit: float) -> bool:
+    """any(|x| > limit) over the vector's entries (NaN entries compare False, as in numpy)."""
+    return any(abs(x) > limit for x in vector.tolist())
+
+
 class Teleop:
     """One episode of the world, advanced one control period (2 ms) at a time."""
 
@@ -467,13 +476,14 @@ class Teleop:
         limit; shift_s: move the newest command forward by this much (a delay estimate), 0 for none;
         robot_torque_nm: a robot-side controller's torque (a force loop), also within the gate's limit."""
         correction = np.asarray(correction_nm, dtype=float)
-        # the reductions below are the ufuncs' own, without ndarray.any/max's Python wrappers (a control period
-        # makes a dozen such calls on 3- and 7-vectors); fmax skips NaN, so `fmax.reduce(|x|) > a` is
-        # `any(|x| > a)` exactly, NaN entries included
-        if np.fmax.reduce(np.abs(correction)) > SAFETY_GATE_NM + 1e-12:
+        # the checks below test `any(|x| > a)` on the vectors' Python floats (a NaN entry fails its own
+        # comparison and hides nothing), without a ufunc reduction's call on 3- and 7-vectors
+        limit = SAFETY_GATE_NM + 1e-12
+        if _any_beyond(correction, limit):
             raise ValueError(f"correction {correction} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate")
         if robot_torque_nm is not None:
-            if np.fmax.reduce(np.abs(robot_torque_nm)) > SAFETY_GATE_NM + 1e-12:
+            robot_torque_nm = np.asarray(robot_torque_nm, dtype=float)
+            if _any_beyond(robot_torque_nm, limit):
                 raise ValueError(
                     f"robot-side torque {robot_torque_nm} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate"
                 )
@@ -495,11 +505,15 @@ class Teleop:
         robot = self.robot
         dt_physics = 1.0 / PHYSICS_HZ
         feedforward = self.feedforward(q_cmd, qd_cmd, qdd_cmd)  # the command's: the same every physics step
+        kp, kd = self.kp, self.kd
         for _ in range(PHYSICS_HZ // CONTROL_HZ):
-            tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd, feedforward) + added
-            self.applied = robot.step(tau)
-            self.energy_nm2s += dt_physics * float(self.applied @ self.applied)
-            self.saturated = self.saturated or bool(np.logical_or.reduce(self.applied != tau))
+            # `control_torque` inline: the same sums in the same order
+            tau = feedforward + kp * (q_cmd - robot.q) + kd * (qd_cmd - robot.qd) + added
+            applied = robot.step(tau)
+            self.applied = applied
+            self.energy_nm2s += dt_physics * float(applied.dot(applied))  # `@` of two vectors is this dot
+            # a limit cut a torque: the lists differ where the arrays do (NaN != NaN in both)
+            self.saturated = self.saturated or applied.tolist() != tau.tolist()
         self.to_operator.send(t, robot.force_world.copy())
         back = self.to_operator.receive(t)
         if back is not None:
@@ -516,14 +530,18 @@ class Teleop:
         self.k += 1
         q_des = self.nominal_q[min(self.k, len(self.nominal_q) - 1)]
         force = robot.force_world
-        force_error = force - self.desired_force()
+        # desired_force() with the time read once
+        force_error = force - (
+            DESIRED_FORCE_N * self.operator.normal if self.k / CONTROL_HZ > 0.6 else _ZERO3
+        )
         render_error = self.perceived_force - force  # f̂ − f: the seed's E_f
         joint_error = robot.q - q_des
         c = self.config
+        # `x @ x` of two vectors is x.dot(x), the same product, without matmul's gufunc dispatch
         cost = (
-            c.force_weight * float(render_error @ render_error)
+            c.force_weight * float(render_error.dot(render_error))
             + c.joint_weight * float(np.add.reduce(joint_error**2))  # np.sum's reduction
-            + c.torque_weight * float(correction @ correction)
+            + c.torque_weight * float(correction.dot(correction))
         )
         # the norms as np.linalg.norm computes a real vector's (sqrt of x·x), without its dispatch
         return {
@@ -533,8 +551,8 @@ class Teleop:
             "joint_error_rad": math.sqrt(joint_error.dot(joint_error)),
             "true_delay_s": self.to_robot.delay_at(t),
             "unstable": bool(
-                not np.logical_and.reduce(np.isfinite(robot.q))
-                or np.fmax.reduce(np.abs(robot.qd)) > 10.0
+                not all(map(math.isfinite, robot.q.tolist()))
+                or _any_beyond(robot.qd, 10.0)
                 or math.sqrt(force.dot(force)) > 500.0
             ),
         }
