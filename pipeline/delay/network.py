@@ -142,28 +142,37 @@ class Channel:
     ):
         self.delay_s, self.dt_s, self.loss, self.rng = delay_s, dt_s, loss, rng
         self.lost_mask = lost
-        self.in_flight: list[Packet] = []
+        # the per-send delays and losses as Python lists once (the same values, float64 → float, bool_ →
+        # bool): a send reads a list, not a numpy scalar
+        self._delays = np.asarray(delay_s, dtype=float).tolist()
+        self._lost = None if lost is None else np.asarray(lost, dtype=bool).tolist()
+        # the packets in flight as (arrival_s, packet), a heap: tuples compare their arrivals in C, and two
+        # equal arrivals then compare their packets, which `Packet`'s ordering (arrival alone) finds equal, so
+        # neither is less: every comparison has the outcome the packets' own gave, the heap pops equal
+        # arrivals in the same order and `reordered` counts the same
+        self.in_flight: list[tuple[float, Packet]] = []
         self.latest: Packet | None = None
         self.sent = self.lost = self.reordered = 0
 
     def delay_at(self, t_s: float) -> float:
-        return float(self.delay_s[min(int(t_s / self.dt_s + 1e-9), len(self.delay_s) - 1)])
+        delays = self._delays
+        return delays[min(int(t_s / self.dt_s + 1e-9), len(delays) - 1)]
 
     def send(self, t_s: float, payload: object) -> None:
         index = self.sent
         self.sent += 1
-        if self.lost_mask is not None:
-            dropped = bool(self.lost_mask[min(index, len(self.lost_mask) - 1)])
-        else:
-            dropped = self.rng.random() < self.loss
+        lost = self._lost
+        dropped = lost[min(index, len(lost) - 1)] if lost is not None else self.rng.random() < self.loss
         if dropped:
             self.lost += 1
             return
-        heapq.heappush(self.in_flight, Packet(t_s + self.delay_at(t_s), t_s, payload))
+        arrival_s = t_s + self.delay_at(t_s)
+        heapq.heappush(self.in_flight, (arrival_s, Packet(arrival_s, t_s, payload)))
 
     def receive(self, t_s: float) -> Packet | None:
-        while self.in_flight and self.in_flight[0].arrival_s <= t_s + 1e-12:
-            packet = heapq.heappop(self.in_flight)
+        in_flight = self.in_flight
+        while in_flight and in_flight[0][0] <= t_s + 1e-12:
+            packet = heapq.heappop(in_flight)[1]
             if self.latest is None or packet.send_s > self.latest.send_s:
                 self.latest = packet
             else:

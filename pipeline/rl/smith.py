@@ -28,6 +28,7 @@ import numpy as np
 from pipeline.sim import iiwa, teleop
 
 ALIGNMENTS = ("estimate", "oracle", "echo")
+PHYSICS_STEPS = teleop.PHYSICS_HZ // teleop.CONTROL_HZ  # the model's physics steps a control period
 
 
 class SmithPredictor:
@@ -56,12 +57,18 @@ class SmithPredictor:
         return round(self.round_trip_s * teleop.CONTROL_HZ)
 
     def perceive(self, sent: np.ndarray, feedback_force: np.ndarray) -> np.ndarray:
+        world, model = self.world, self.model
         q_cmd, qd_cmd, qdd_cmd = teleop.shift_command(sent, 0.0)  # the command's three parts
-        feedforward = self.world.feedforward(q_cmd, qd_cmd, qdd_cmd)  # shared by the period's physics steps
-        for _ in range(teleop.PHYSICS_HZ // teleop.CONTROL_HZ):
-            self.model.step(self.world.control_torque(self.model, q_cmd, qd_cmd, qdd_cmd, feedforward))
-        self.forces.append(self.model.force_world.copy())
-        now = len(self.forces) - 1
+        feedforward = world.feedforward(q_cmd, qd_cmd, qdd_cmd)  # shared by the period's physics steps
+        kp, kd = world.kp, world.kd
+        for _ in range(PHYSICS_STEPS):
+            # the world's `control_torque` inline: the same sums in the same order
+            model.step(feedforward + kp * (q_cmd - model.q) + kd * (qd_cmd - model.qd))
+        # the model's force, held as is: `Iiwa.step` assigns a new array each step, never writes into one
+        forces = self.forces
+        force = model.force_world
+        forces.append(force)
+        now = len(forces) - 1
         lag = self._lag_ticks(now)
-        delayed = self.forces[now - lag] if 0 <= lag <= now else self.rest_force
-        return np.asarray(feedback_force) + self.forces[now] - delayed
+        delayed = forces[now - lag] if 0 <= lag <= now else self.rest_force
+        return np.asarray(feedback_force) + force - delayed

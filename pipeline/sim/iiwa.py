@@ -157,14 +157,18 @@ class Iiwa:
         """Damped least squares on the flange position (orientation free), from q0: q += Jᵀ(JJᵀ + λI)⁻¹e
         with λ = 1e-4 m², until |e| < 1 µm or `iterations` steps."""
         q = np.array(q0, dtype=float)
+        frame_jacobian, model, data = self.pin.computeFrameJacobian, self.model, self.data
+        flange, world_aligned, placement = self.flange, self._world_aligned, self._flange_placement
+        sqrt, solve, damping = math.sqrt, _solve3, IK_DAMPING
         for _ in range(iterations):
-            position, jac = self.pose_and_jacobian(q)
-            error = target_m - position
+            # `pose_and_jacobian` inline (the same call; the position is the held placement's)
+            jac = frame_jacobian(model, data, q, flange, world_aligned)
+            error = target_m - placement.translation
             # |e| as np.linalg.norm computes it for a real vector (sqrt of e·e), without its dispatch
-            if math.sqrt(error.dot(error)) < IK_TOLERANCE_M:
+            if sqrt(error.dot(error)) < IK_TOLERANCE_M:
                 break
             jac = jac[:3]
-            q = q + jac.T @ _solve3(jac @ jac.T + IK_DAMPING, error)
+            q = q + jac.T @ solve(jac @ jac.T + damping, error)
         return q
 
     # ----------------------------------------------------------------------------------------- dynamics

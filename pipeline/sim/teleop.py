@@ -206,8 +206,16 @@ class Operator:
     ):
         self.robot, self.contact = robot, contact
         self.normal = np.asarray(contact.normal, dtype=float)
+        self._normal_xyz = tuple(self.normal.tolist())
         self.path, self.turn = task_path(task, duration_s, CONTROL_HZ, start_position(task))
         self._turn_rad = self.turn.tolist()  # Python floats: the same values, cheaper scalar arithmetic
+        self._path_xyz = self.path.tolist()  # the path's rows as floats, for the target's arithmetic
+        # the command's scalar divisors and clip bounds as 7-vectors of the same values (an array operand
+        # skips numpy's conversion of a Python float; the quotients and the clip are the same)
+        dt = 1.0 / CONTROL_HZ
+        self._dt_joints = np.full(iiwa.N_JOINTS, dt)
+        self._dt2_joints = np.full(iiwa.N_JOINTS, dt**2)
+        self._qdd_low, self._qdd_high = np.full(iiwa.N_JOINTS, -50.0), np.full(iiwa.N_JOINTS, 50.0)
         self.q = robot.inverse_kinematics(self.path[0], Q_HOME, iterations=300)
         self.history = [self.q.copy(), self.q.copy(), self.q.copy()]
         self.integral_m = 0.0  # the integral of the perceived force error, times the gain
@@ -234,19 +242,25 @@ class Operator:
                 self.depth_m = self.integral_m
             else:
                 self.depth_m += self.smoothing * (self.integral_m - self.depth_m)
-        target = self.path[k] - self.depth_m * normal
-        q = self.robot.inverse_kinematics(target, self.history[-1], iterations=4)
-        turn = self._turn_rad
-        q_cmd = q.copy()
-        q_cmd[6] += turn[k]
-        self.history = [*self.history[1:], q]
-        dt = 1.0 / CONTROL_HZ
+        # path[k] − depth·n, component by component in floats (the same products and differences)
+        depth = self.depth_m
+        px, py, pz = self._path_xyz[k]
+        nx, ny, nz = self._normal_xyz
+        target = np.array([px - depth * nx, py - depth * ny, pz - depth * nz])
         h = self.history
-        qd = (h[2] - h[1]) / dt
-        qdd = (h[2] - 2 * h[1] + h[0]) / dt**2
+        q = self.robot.inverse_kinematics(target, h[2], iterations=4)
+        turn = self._turn_rad
+        h = self.history = [h[1], h[2], q]
+        dt = 1.0 / CONTROL_HZ
+        qd = (q - h[1]) / self._dt_joints
+        # 2·h₁ as h₁ + h₁ (doubling is exact either way), the divisions by vectors of dt and dt²
+        qdd = (q - (h[1] + h[1]) + h[0]) / self._dt2_joints
         if k > 0:
             qd[6] += (turn[k] - turn[k - 1]) / dt
-        return np.concatenate([q_cmd, qd, np.minimum(np.maximum(qdd, -50.0), 50.0)])  # np.clip's definition
+        # np.clip's definition; the wrist's turn added to the command's copy of q (q itself stays the IK's)
+        command = np.concatenate([q, qd, np.minimum(np.maximum(qdd, self._qdd_low), self._qdd_high)])
+        command[6] += turn[k]
+        return command
 
     def plan(self) -> np.ndarray:
         """Joint targets of the path without force feedback (the nominal trajectory for the joint error)."""
@@ -514,7 +528,8 @@ class Teleop:
             self.energy_nm2s += dt_physics * float(applied.dot(applied))  # `@` of two vectors is this dot
             # a limit cut a torque: the lists differ where the arrays do (NaN != NaN in both)
             self.saturated = self.saturated or applied.tolist() != tau.tolist()
-        self.to_operator.send(t, robot.force_world.copy())
+        # the force as is: `Iiwa.step` assigns a new array each step, never writes into the one sent
+        self.to_operator.send(t, robot.force_world)
         back = self.to_operator.receive(t)
         if back is not None:
             self.feedback_force = back.payload
