@@ -59,7 +59,8 @@ class SmithPredictor:
     def perceive(self, sent: np.ndarray, feedback_force: np.ndarray) -> np.ndarray:
         world, model = self.world, self.model
         q_cmd, qd_cmd, qdd_cmd = teleop.shift_command(sent, 0.0)  # the command's three parts
-        feedforward = world.feedforward(q_cmd, qd_cmd, qdd_cmd)  # shared by the period's physics steps
+        # shared by the period's physics steps, and kept for the robot's controller when the command arrives
+        feedforward = world.sent_feedforward(q_cmd, qd_cmd, qdd_cmd)
         kp, kd = world.kp, world.kd
         for _ in range(PHYSICS_STEPS):
             # the world's `control_torque` inline: the same sums in the same order

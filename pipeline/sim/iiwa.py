@@ -183,11 +183,17 @@ class Iiwa:
         """(force on the flange in the world, torque about the normal), both zero off the surface."""
         position, jac = self.pose_and_jacobian(self.q)
         wrench = self._contact_wrench(position, jac)
-        return (np.zeros(3), np.zeros(3)) if wrench is None else wrench
+        if wrench is None:
+            return np.zeros(3), np.zeros(3)
+        force, torque = wrench
+        return force, np.zeros(3) if torque is None else torque
 
-    def _contact_wrench(self, position: np.ndarray, jac: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def _contact_wrench(
+        self, position: np.ndarray, jac: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None] | None:
         """The wrench at the flange placed at `position` with Jacobian `jac` (at self.q); None off the
-        surface (and with no contact), so that a step adds nothing rather than Jᵀ·0."""
+        surface (and with no contact), so that a step adds nothing rather than Jᵀ·0; the torque None on a
+        surface without torsion."""
         contact = self.contact
         if contact is None:
             return None
@@ -213,7 +219,7 @@ class Iiwa:
                 magnitude * nz - friction * (vz + normal_speed * nz),
             ]
         )
-        torque = np.zeros(3)
+        torque = None  # no torsion: `step` adds no torque term, `contact_wrench` reports zeros
         if contact.torsion_nm_per_rad > 0:
             angle = float(self.q[6])
             if self.contact_angle0 is None:

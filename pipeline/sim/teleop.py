@@ -404,6 +404,12 @@ class Teleop:
             self.operator.set_loop(gain, bandwidth)
         self.k = 0
         self.command = np.concatenate([self.operator.q, np.zeros(14)])
+        # the feedforward of commands as they were sent, by send tick, when an operator-side model computed it
+        # already (`sent_feedforward`): the robot reuses it when that command arrives unshifted (rnea is a
+        # function of the command alone, and pinocchio returns a fresh array); ticks before the robot's
+        # command are dropped, since the robot only ever moves to newer commands
+        self._sent_feedforward: dict[int, np.ndarray] = {}
+        self._oldest_sent_feedforward = 0
         self.last_correction = np.zeros(iiwa.N_JOINTS)
         self.applied = np.zeros(iiwa.N_JOINTS)
         self.station_tick: baselines.StationTick | None = None
@@ -483,6 +489,13 @@ class Teleop:
         """The nominal model's inverse dynamics (rnea) on the target: the controller's feedforward torque."""
         return self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
 
+    def sent_feedforward(self, q_cmd: np.ndarray, qd_cmd: np.ndarray, qdd_cmd: np.ndarray) -> np.ndarray:
+        """`feedforward` of the command sent this period (its three parts, unshifted), kept by its send tick
+        so that the robot's controller reads it when the command arrives instead of computing it again."""
+        feedforward = self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
+        self._sent_feedforward[self.k] = feedforward
+        return feedforward
+
     def step(
         self, correction_nm: np.ndarray, shift_s: float = 0.0, robot_torque_nm: np.ndarray | None = None
     ) -> dict:
@@ -518,7 +531,19 @@ class Teleop:
         self.target = q_cmd
         robot = self.robot
         dt_physics = 1.0 / PHYSICS_HZ
-        feedforward = self.feedforward(q_cmd, qd_cmd, qdd_cmd)  # the command's: the same every physics step
+        # the command's feedforward, the same every physics step: the one an operator-side model computed for
+        # this command when it was sent (the same rnea of the same three parts), else computed here
+        feedforward = None
+        kept = self._sent_feedforward
+        if kept:
+            command_tick = self.command_tick
+            while self._oldest_sent_feedforward < command_tick:
+                kept.pop(self._oldest_sent_feedforward, None)
+                self._oldest_sent_feedforward += 1
+            if shift_s == 0.0 and self.passivity is None:
+                feedforward = kept.get(command_tick)
+        if feedforward is None:
+            feedforward = self.feedforward(q_cmd, qd_cmd, qdd_cmd)
         kp, kd = self.kp, self.kd
         for _ in range(PHYSICS_HZ // CONTROL_HZ):
             # `control_torque` inline: the same sums in the same order
