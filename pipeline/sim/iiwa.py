@@ -38,6 +38,10 @@ COULOMB_NM = np.array([1.0, 1.0, 0.6, 0.6, 0.4, 0.2, 0.2])
 ARMATURE_KG_M2 = np.array([0.4, 0.4, 0.3, 0.3, 0.2, 0.1, 0.1])
 IK_DAMPING = 1e-4 * np.eye(3)  # damped least squares' λ·I, built once (the same matrix every call)
 IK_TOLERANCE_M = 1e-6
+# MATMUL_DOT: for a float64 matrix with a unit stride times a vector or its own transpose, `a @ b` and
+# a.dot(b) make the same BLAS call (dgemv; dsyrk for A·Aᵀ) on the same operands, so the bits are the same
+# (tests/test_teleop_step_speed.py checks them on random Jacobians); ndarray.dot skips matmul's gufunc
+# dispatch, about 0.4 µs of a 3×7 product's 0.8–1 µs
 
 
 def urdf_path() -> str:
@@ -168,7 +172,9 @@ class Iiwa:
             if sqrt(error.dot(error)) < IK_TOLERANCE_M:
                 break
             jac = jac[:3]
-            q = q + jac.T @ solve(jac @ jac.T + damping, error)
+            # ndarray.dot for `@` (MATMUL_DOT): the same BLAS call (dsyrk for J·Jᵀ, dgemv for Jᵀ·x)
+            transposed = jac.T
+            q = q + transposed.dot(solve(jac.dot(transposed) + damping, error))
         return q
 
     # ----------------------------------------------------------------------------------------- dynamics
@@ -203,7 +209,7 @@ class Iiwa:
         if depth <= 0:
             self.contact_angle0 = None
             return None
-        velocity = jac[:3] @ self.qd
+        velocity = jac[:3].dot(self.qd)  # `@` as ndarray.dot (MATMUL_DOT)
         normal_speed = -float(velocity.dot(normal))
         magnitude = max(0.0, contact.stiffness_n_per_m * depth + contact.damping_ns_per_m * normal_speed)
         # tangential = v + (n·... )n and force = m·n − c·tangential, component by component in floats: the
@@ -246,9 +252,9 @@ class Iiwa:
         else:
             force, torque = wrench
             self.force_world = force
-            external = jac[:3].T @ force
+            external = jac[:3].T.dot(force)  # `@` as ndarray.dot (MATMUL_DOT)
             if self._contact.torsion_nm_per_rad > 0:  # else the torque is 0 and Jᵀ·0 adds nothing
-                external = external + jac[3:].T @ torque
+                external = external + jac[3:].T.dot(torque)
             generalized = generalized + external
         qdd = pin.aba(self.model, self.data, q, qd, generalized)
         dt = self._dt_joints  # dt as a vector: the same products as the float's
