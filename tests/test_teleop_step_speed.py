@@ -130,3 +130,24 @@ def test_the_robot_reuses_the_predictors_feedforward_only_for_the_command_it_hol
     q_cmd, qd_cmd, qdd_cmd = teleop.shift_command(world.command, 0.0)
     np.testing.assert_array_equal(kept[world.command_tick], world.feedforward(q_cmd, qd_cmd, qdd_cmd))
     assert len(kept) < 200  # bounded by the commands in flight, not the episode
+
+
+def test_the_sliding_delay_bound_is_the_windows_maximum_every_tick():
+    from pipeline.delay.baselines import LastObserved
+    from pipeline.rl import env as env_module
+
+    config = teleop.TeleopConfig(
+        task="hold", regime="burst", duration_s=2.0, operator=teleop.OperatorSettings()
+    )
+    trial = env_module.FinetuneEnv(config, LastObserved(), controller="no_comp", action_every=1)
+    trial.reset(seed=5)
+    hold = np.full(iiwa.N_JOINTS, trial.zero_action)
+    window = env_module.BOUND_WINDOW_TICKS
+    bounds = set()
+    done = False
+    while not done:
+        *_, terminated, truncated, _ = trial.step(hold)
+        done = terminated or truncated
+        assert trial._bound_s() == max(trial.round_trips_s[-window:], default=0.0)
+        bounds.add(trial._bound_s())
+    assert len(trial.round_trips_s) > 2 * window and len(bounds) > 3  # the window slid past spells

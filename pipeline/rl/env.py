@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
@@ -72,6 +73,7 @@ DEPLOYABLE = ("no_comp", "smith", "smith_echo", "shifted_ff", "force_loop", "smi
 CONTROLLERS = (*CLASSICAL, "flexid")
 OBS_DIM = 7 + 7 + 7 + 3 + 1 + 7 + 3
 BOUND_WINDOW_S = 0.5  # the delay bound in the observation: the largest round trip seen in this window
+BOUND_WINDOW_TICKS = round(BOUND_WINDOW_S * teleop.CONTROL_HZ)
 REWARD_FLOOR = (
     -100.0
 )  # a diverging step costs 1e6 and more; clipped so one blow-up does not swamp the TD loss
@@ -203,6 +205,9 @@ class FinetuneEnv(gym.Env):
         self.gate = teleop.SafetyGate(self.gate_nm)
         self.estimate_s = 0.0
         self.round_trips_s: list[float] = []  # the station's newest round-trip sample, per tick
+        # the window's maximum kept as it slides (a deque of (tick, sample), samples decreasing): the same
+        # value as max() over the window's last samples, without rescanning 250 of them every decision
+        self._bound_window: deque[tuple[int, float]] = deque()
         self.rendered_n: list[float] = []  # the pressing force rendered to the operator, per tick
         self.first_event_s: float | None = None
         self.trace: dict[str, list[float]] = {
@@ -252,7 +257,7 @@ class FinetuneEnv(gym.Env):
             w.smith.round_trip_s = self.estimate_s
         k = w.k
         info = w.step(correction, shift_s, robot_torque)
-        self.round_trips_s.append(w.observed_delay)
+        self._slide_bound(w.observed_delay)
         normal = w.operator.normal  # the surface's normal as an array (the robot's contact)
         self.rendered_n.append(float(np.asarray(w.perceived_force).dot(normal)))  # np.dot's product
         if w.estimator is not None:
@@ -287,9 +292,22 @@ class FinetuneEnv(gym.Env):
         tick = self.world.station_tick
         return 0.0 if tick is None or not math.isfinite(tick.age_s) else float(tick.age_s)
 
+    def _slide_bound(self, sample_s: float) -> None:
+        """Record a tick's round-trip sample (never NaN: the station keeps its last sample) and slide the
+        bound's window over it."""
+        tick = len(self.round_trips_s)
+        self.round_trips_s.append(sample_s)
+        window = self._bound_window
+        while window and window[-1][1] <= sample_s:
+            window.pop()
+        window.append((tick, sample_s))
+        while window[0][0] <= tick - BOUND_WINDOW_TICKS:
+            window.popleft()
+
     def _bound_s(self) -> float:
-        window = round(BOUND_WINDOW_S * teleop.CONTROL_HZ)
-        return max(self.round_trips_s[-window:], default=0.0)
+        """The largest round-trip sample of the last BOUND_WINDOW_S: max(round_trips_s[-window:])."""
+        window = self._bound_window
+        return window[0][1] if window else 0.0
 
     def _known_render_error_n(self) -> float:
         w = self.world

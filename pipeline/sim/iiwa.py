@@ -246,7 +246,8 @@ class Iiwa:
         # `pose_and_jacobian` inline (the same call)
         jac = pin.computeFrameJacobian(self.model, self.data, q, self.flange, self._world_aligned)
         wrench = self._contact_wrench(self._flange_placement.translation, jac)
-        generalized = applied - self.friction(qd)
+        # `friction` inline (the same expression)
+        generalized = applied - (self.viscous * qd + self.coulomb * np.tanh(qd / self._coulomb_width))
         if wrench is None:
             self.force_world = np.zeros(3)
         else:
