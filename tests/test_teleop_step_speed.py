@@ -151,3 +151,16 @@ def test_the_sliding_delay_bound_is_the_windows_maximum_every_tick():
         assert trial._bound_s() == max(trial.round_trips_s[-window:], default=0.0)
         bounds.add(trial._bound_s())
     assert len(trial.round_trips_s) > 2 * window and len(bounds) > 3  # the window slid past spells
+
+
+def test_the_world_flags_saturation_exactly_when_a_limit_cuts_a_torque():
+    world = teleop.Teleop(teleop.TeleopConfig(duration_s=0.2), np.random.default_rng(0))
+    zero = np.zeros(iiwa.N_JOINTS)
+    for _ in range(20):
+        world.step(zero)
+    assert not world.saturated  # the recording operator's approach stays well inside the iiwa's limits
+    world.robot.tau_max = np.full(iiwa.N_JOINTS, 1e-3)
+    world.robot.tau_min = -world.robot.tau_max
+    world.step(zero)
+    assert world.saturated
+    assert np.all(np.abs(world.applied) <= 1e-3)

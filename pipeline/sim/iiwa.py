@@ -6,8 +6,11 @@ The URDF (`pipeline/assets/iiwa7_r800.urdf`) carries the published parameters an
 
 Speed (issue 26): a physics step and an IK iteration make one kinematic pass (the frame Jacobian places the
 flange on its way), the IK's 3×3 solve goes to LAPACK without np.linalg's wrapper, and constants are built
-once; every one of these computes the same floating-point operations as the textbook calls it replaced, so
-trajectories are the same to the bit (tests/test_iiwa_fast_path.py; `flexid bench teleop` measures the step).
+once; the contact force's 3-vector arithmetic runs on Python floats (the same IEEE products and sums as
+numpy's elementwise ufuncs), scalar factors are held as vectors, and the Jacobian products call ndarray.dot
+(the BLAS call `@` makes, `MATMUL_DOT`); every one of these computes the same floating-point operations as
+the textbook calls it replaced, so trajectories are the same to the bit (tests/test_iiwa_fast_path.py,
+tests/test_teleop_step_speed.py; `flexid bench teleop` measures the step).
 """
 
 from __future__ import annotations
