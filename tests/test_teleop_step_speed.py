@@ -164,3 +164,14 @@ def test_the_world_flags_saturation_exactly_when_a_limit_cuts_a_torque():
     world.step(zero)
     assert world.saturated
     assert np.all(np.abs(world.applied) <= 1e-3)
+
+
+def test_the_held_flange_translation_follows_every_kinematic_call():
+    robot = iiwa.Iiwa()
+    held = robot.pose_and_jacobian(np.zeros(iiwa.N_JOINTS))[0]
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        q = rng.uniform(-2.5, 2.5, iiwa.N_JOINTS)
+        robot.jacobian(q)  # any kinematic pass on the robot's data rewrites the held view in place
+        np.testing.assert_array_equal(held, robot.flange_pose(q).translation)
+        assert robot.pose_and_jacobian(q)[0] is held

@@ -116,6 +116,9 @@ class Iiwa:
         # the flange's placement in data.oMf, held: pinocchio returns a reference into the vector it updates,
         # so reading it costs a third of indexing oMf again
         self._flange_placement = self.data.oMf[self.flange]
+        # and its translation, held too: eigenpy's view of the placement's own memory, which every kinematic
+        # call rewrites in place (reading `.translation` builds a new view each time, 0.36 µs)
+        self._flange_translation = self._flange_placement.translation
         # every joint revolute (as many coordinates as velocities): pinocchio's integrate is then q + v, the
         # same sum (checked bit for bit in tests/test_iiwa_fast_path.py), without the call
         self._vector_configuration = self.model.nq == self.model.nv
@@ -158,19 +161,19 @@ class Iiwa:
         position is pinocchio's own vector (as `flange_pose` returns its placement): valid until the next
         kinematic call on this robot's data."""
         jac = self.pin.computeFrameJacobian(self.model, self.data, q, self.flange, self._world_aligned)
-        return self._flange_placement.translation, jac
+        return self._flange_translation, jac
 
     def inverse_kinematics(self, target_m: np.ndarray, q0: np.ndarray, iterations: int = 100) -> np.ndarray:
         """Damped least squares on the flange position (orientation free), from q0: q += Jᵀ(JJᵀ + λI)⁻¹e
         with λ = 1e-4 m², until |e| < 1 µm or `iterations` steps."""
         q = np.array(q0, dtype=float)
         frame_jacobian, model, data = self.pin.computeFrameJacobian, self.model, self.data
-        flange, world_aligned, placement = self.flange, self._world_aligned, self._flange_placement
+        flange, world_aligned, position = self.flange, self._world_aligned, self._flange_translation
         sqrt, solve, damping = math.sqrt, _solve3, IK_DAMPING
         for _ in range(iterations):
-            # `pose_and_jacobian` inline (the same call; the position is the held placement's)
+            # `pose_and_jacobian` inline (the same call; the position is the held translation's view)
             jac = frame_jacobian(model, data, q, flange, world_aligned)
-            error = target_m - placement.translation
+            error = target_m - position
             # |e| as np.linalg.norm computes it for a real vector (sqrt of e·e), without its dispatch
             if sqrt(error.dot(error)) < IK_TOLERANCE_M:
                 break
@@ -248,7 +251,7 @@ class Iiwa:
         applied = np.minimum(np.maximum(tau, self.tau_min), self.tau_max)  # np.clip's definition
         # `pose_and_jacobian` inline (the same call)
         jac = pin.computeFrameJacobian(self.model, self.data, q, self.flange, self._world_aligned)
-        wrench = self._contact_wrench(self._flange_placement.translation, jac)
+        wrench = self._contact_wrench(self._flange_translation, jac)
         # `friction` inline (the same expression)
         generalized = applied - (self.viscous * qd + self.coulomb * np.tanh(qd / self._coulomb_width))
         if wrench is None:
