@@ -206,8 +206,16 @@ class Operator:
     ):
         self.robot, self.contact = robot, contact
         self.normal = np.asarray(contact.normal, dtype=float)
+        self._normal_xyz = tuple(self.normal.tolist())
         self.path, self.turn = task_path(task, duration_s, CONTROL_HZ, start_position(task))
         self._turn_rad = self.turn.tolist()  # Python floats: the same values, cheaper scalar arithmetic
+        self._path_xyz = self.path.tolist()  # the path's rows as floats, for the target's arithmetic
+        # the command's scalar divisors and clip bounds as 7-vectors of the same values (an array operand
+        # skips numpy's conversion of a Python float; the quotients and the clip are the same)
+        dt = 1.0 / CONTROL_HZ
+        self._dt_joints = np.full(iiwa.N_JOINTS, dt)
+        self._dt2_joints = np.full(iiwa.N_JOINTS, dt**2)
+        self._qdd_low, self._qdd_high = np.full(iiwa.N_JOINTS, -50.0), np.full(iiwa.N_JOINTS, 50.0)
         self.q = robot.inverse_kinematics(self.path[0], Q_HOME, iterations=300)
         self.history = [self.q.copy(), self.q.copy(), self.q.copy()]
         self.integral_m = 0.0  # the integral of the perceived force error, times the gain
@@ -234,19 +242,25 @@ class Operator:
                 self.depth_m = self.integral_m
             else:
                 self.depth_m += self.smoothing * (self.integral_m - self.depth_m)
-        target = self.path[k] - self.depth_m * normal
-        q = self.robot.inverse_kinematics(target, self.history[-1], iterations=4)
-        turn = self._turn_rad
-        q_cmd = q.copy()
-        q_cmd[6] += turn[k]
-        self.history = [*self.history[1:], q]
-        dt = 1.0 / CONTROL_HZ
+        # path[k] − depth·n, component by component in floats (the same products and differences)
+        depth = self.depth_m
+        px, py, pz = self._path_xyz[k]
+        nx, ny, nz = self._normal_xyz
+        target = np.array([px - depth * nx, py - depth * ny, pz - depth * nz])
         h = self.history
-        qd = (h[2] - h[1]) / dt
-        qdd = (h[2] - 2 * h[1] + h[0]) / dt**2
+        q = self.robot.inverse_kinematics(target, h[2], iterations=4)
+        turn = self._turn_rad
+        h = self.history = [h[1], h[2], q]
+        dt = 1.0 / CONTROL_HZ
+        qd = (q - h[1]) / self._dt_joints
+        # 2·h₁ as h₁ + h₁ (doubling is exact either way), the divisions by vectors of dt and dt²
+        qdd = (q - (h[1] + h[1]) + h[0]) / self._dt2_joints
         if k > 0:
             qd[6] += (turn[k] - turn[k - 1]) / dt
-        return np.concatenate([q_cmd, qd, np.minimum(np.maximum(qdd, -50.0), 50.0)])  # np.clip's definition
+        # np.clip's definition; the wrist's turn added to the command's copy of q (q itself stays the IK's)
+        command = np.concatenate([q, qd, np.minimum(np.maximum(qdd, self._qdd_low), self._qdd_high)])
+        command[6] += turn[k]
+        return command
 
     def plan(self) -> np.ndarray:
         """Joint targets of the path without force feedback (the nominal trajectory for the joint error)."""
@@ -306,6 +320,15 @@ def shift_command(command: np.ndarray, shift_s: float) -> tuple[np.ndarray, np.n
     if shift_s == 0.0:
         return q, qd, qdd
     return q + qd * shift_s + 0.5 * qdd * shift_s**2, qd + qdd * shift_s, qdd
+
+
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
+
+
+def _any_beyond(vector: np.ndarray, limit: float) -> bool:
+    """any(|x| > limit) over the vector's entries (NaN entries compare False, as in numpy)."""
+    return any(abs(x) > limit for x in vector.tolist())
 
 
 class Teleop:
@@ -381,6 +404,12 @@ class Teleop:
             self.operator.set_loop(gain, bandwidth)
         self.k = 0
         self.command = np.concatenate([self.operator.q, np.zeros(14)])
+        # the feedforward of commands as they were sent, by send tick, when an operator-side model computed it
+        # already (`sent_feedforward`): the robot reuses it when that command arrives unshifted (rnea is a
+        # function of the command alone, and pinocchio returns a fresh array); ticks before the robot's
+        # command are dropped, since the robot only ever moves to newer commands
+        self._sent_feedforward: dict[int, np.ndarray] = {}
+        self._oldest_sent_feedforward = 0
         self.last_correction = np.zeros(iiwa.N_JOINTS)
         self.applied = np.zeros(iiwa.N_JOINTS)
         self.station_tick: baselines.StationTick | None = None
@@ -460,6 +489,13 @@ class Teleop:
         """The nominal model's inverse dynamics (rnea) on the target: the controller's feedforward torque."""
         return self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
 
+    def sent_feedforward(self, q_cmd: np.ndarray, qd_cmd: np.ndarray, qdd_cmd: np.ndarray) -> np.ndarray:
+        """`feedforward` of the command sent this period (its three parts, unshifted), kept by its send tick
+        so that the robot's controller reads it when the command arrives instead of computing it again."""
+        feedforward = self.nominal.inverse_dynamics(q_cmd, qd_cmd, qdd_cmd)
+        self._sent_feedforward[self.k] = feedforward
+        return feedforward
+
     def step(
         self, correction_nm: np.ndarray, shift_s: float = 0.0, robot_torque_nm: np.ndarray | None = None
     ) -> dict:
@@ -467,13 +503,14 @@ class Teleop:
         limit; shift_s: move the newest command forward by this much (a delay estimate), 0 for none;
         robot_torque_nm: a robot-side controller's torque (a force loop), also within the gate's limit."""
         correction = np.asarray(correction_nm, dtype=float)
-        # the reductions below are the ufuncs' own, without ndarray.any/max's Python wrappers (a control period
-        # makes a dozen such calls on 3- and 7-vectors); fmax skips NaN, so `fmax.reduce(|x|) > a` is
-        # `any(|x| > a)` exactly, NaN entries included
-        if np.fmax.reduce(np.abs(correction)) > SAFETY_GATE_NM + 1e-12:
+        # the checks below test `any(|x| > a)` on the vectors' Python floats (a NaN entry fails its own
+        # comparison and hides nothing), without a ufunc reduction's call on 3- and 7-vectors
+        limit = SAFETY_GATE_NM + 1e-12
+        if _any_beyond(correction, limit):
             raise ValueError(f"correction {correction} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate")
         if robot_torque_nm is not None:
-            if np.fmax.reduce(np.abs(robot_torque_nm)) > SAFETY_GATE_NM + 1e-12:
+            robot_torque_nm = np.asarray(robot_torque_nm, dtype=float)
+            if _any_beyond(robot_torque_nm, limit):
                 raise ValueError(
                     f"robot-side torque {robot_torque_nm} N·m is beyond the ±{SAFETY_GATE_NM} N·m gate"
                 )
@@ -494,13 +531,30 @@ class Teleop:
         self.target = q_cmd
         robot = self.robot
         dt_physics = 1.0 / PHYSICS_HZ
-        feedforward = self.feedforward(q_cmd, qd_cmd, qdd_cmd)  # the command's: the same every physics step
+        # the command's feedforward, the same every physics step: the one an operator-side model computed for
+        # this command when it was sent (the same rnea of the same three parts), else computed here
+        feedforward = None
+        kept = self._sent_feedforward
+        if kept:
+            command_tick = self.command_tick
+            while self._oldest_sent_feedforward < command_tick:
+                kept.pop(self._oldest_sent_feedforward, None)
+                self._oldest_sent_feedforward += 1
+            if shift_s == 0.0 and self.passivity is None:
+                feedforward = kept.get(command_tick)
+        if feedforward is None:
+            feedforward = self.feedforward(q_cmd, qd_cmd, qdd_cmd)
+        kp, kd = self.kp, self.kd
         for _ in range(PHYSICS_HZ // CONTROL_HZ):
-            tau = self.control_torque(robot, q_cmd, qd_cmd, qdd_cmd, feedforward) + added
-            self.applied = robot.step(tau)
-            self.energy_nm2s += dt_physics * float(self.applied @ self.applied)
-            self.saturated = self.saturated or bool(np.logical_or.reduce(self.applied != tau))
-        self.to_operator.send(t, robot.force_world.copy())
+            # `control_torque` inline: the same sums in the same order
+            tau = feedforward + kp * (q_cmd - robot.q) + kd * (qd_cmd - robot.qd) + added
+            applied = robot.step(tau)
+            self.applied = applied
+            self.energy_nm2s += dt_physics * float(applied.dot(applied))  # `@` of two vectors is this dot
+            # a limit cut a torque: the lists differ where the arrays do (NaN != NaN in both)
+            self.saturated = self.saturated or applied.tolist() != tau.tolist()
+        # the force as is: `Iiwa.step` assigns a new array each step, never writes into the one sent
+        self.to_operator.send(t, robot.force_world)
         back = self.to_operator.receive(t)
         if back is not None:
             self.feedback_force = back.payload
@@ -516,14 +570,18 @@ class Teleop:
         self.k += 1
         q_des = self.nominal_q[min(self.k, len(self.nominal_q) - 1)]
         force = robot.force_world
-        force_error = force - self.desired_force()
+        # desired_force() with the time read once
+        force_error = force - (
+            DESIRED_FORCE_N * self.operator.normal if self.k / CONTROL_HZ > 0.6 else _ZERO3
+        )
         render_error = self.perceived_force - force  # f̂ − f: the seed's E_f
         joint_error = robot.q - q_des
         c = self.config
+        # `x @ x` of two vectors is x.dot(x), the same product, without matmul's gufunc dispatch
         cost = (
-            c.force_weight * float(render_error @ render_error)
+            c.force_weight * float(render_error.dot(render_error))
             + c.joint_weight * float(np.add.reduce(joint_error**2))  # np.sum's reduction
-            + c.torque_weight * float(correction @ correction)
+            + c.torque_weight * float(correction.dot(correction))
         )
         # the norms as np.linalg.norm computes a real vector's (sqrt of x·x), without its dispatch
         return {
@@ -533,8 +591,8 @@ class Teleop:
             "joint_error_rad": math.sqrt(joint_error.dot(joint_error)),
             "true_delay_s": self.to_robot.delay_at(t),
             "unstable": bool(
-                not np.logical_and.reduce(np.isfinite(robot.q))
-                or np.fmax.reduce(np.abs(robot.qd)) > 10.0
+                not all(map(math.isfinite, robot.q.tolist()))
+                or _any_beyond(robot.qd, 10.0)
                 or math.sqrt(force.dot(force)) > 500.0
             ),
         }
