@@ -325,8 +325,9 @@ class IngestParams(Strict):
     implausible: Literal["refuse", "mask"] = Field(
         "refuse",
         description="a sample beyond its channel's physical bounds (range, a step beyond its speed, a stamp "
-        "off a regular clock): `refuse` the stream, or `mask` the sample (removed, its frames marked invalid, "
-        "listed in meta/flexid.json as implausible_samples)",
+        "off a regular clock) or a lone sample off a value its neighbours hold (a flipped bit): `refuse` the "
+        "stream, or `mask` the sample (removed, its frames marked invalid, listed in meta/flexid.json as "
+        "implausible_samples)",
     )
     limits: LimitsParams | None = Field(
         None,
