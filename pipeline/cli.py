@@ -80,9 +80,10 @@ def _invoke(command: Command, args: argparse.Namespace) -> None:
         folders.update(_function(command.outputs)(kwargs["params"], **more) if command.outputs else {})
         inputs.update(_function(command.inputs)(kwargs["params"], **more) if command.inputs else {})
         fsutil.check_stage_paths(folders, files, inputs, file_folders)
-    # the lock before any work (a second run on the same outputs is refused at once, not after its reading);
-    # the stage's own atomic_dirs finds it held; a swap an earlier run left committed is finished here
-    with fsutil.output_lock(list(folders.values())):
+    # the lock before any work (a second run on the same outputs is refused at once, not after its reading),
+    # output files included (evaluate and real write only a metrics file); the stage's own atomic_dirs finds
+    # it held; a swap an earlier run left committed is finished here
+    with fsutil.output_lock([*folders.values(), *files.values()]):
         for final in folders.values():
             for action in fsutil.recover(final):
                 logging.getLogger("flexid").warning("%s: %s", final, action)

@@ -271,6 +271,7 @@ def output_lock(finals: Sequence[Path]) -> Iterator[None]:
     by the kernel however the process ends, and the file is removed on a normal release. Re-entrant: the CLI
     takes the stage's locks before any work, and the stage's own atomic_dirs finds them held."""
     held = []
+    made: list[Path] = []  # parent folders created for a lock file: removed again if still empty
     try:
         for final in sorted({Path(f).resolve() for f in finals}):
             if final in _held_locks and _held_locks[final][0] == threading.get_ident():
@@ -279,6 +280,7 @@ def output_lock(finals: Sequence[Path]) -> Iterator[None]:
                 continue
             if final in _held_locks:  # another thread of this process: as refused as another process
                 raise OutputError(f"{final}: another flexid run in this process is writing this output")
+            made += [p for p in (final.parent, *final.parent.parents) if not p.exists()]
             final.parent.mkdir(parents=True, exist_ok=True)
             path, handle = _acquire(final)
             if path is None:
@@ -295,6 +297,9 @@ def output_lock(finals: Sequence[Path]) -> Iterator[None]:
             if _held_locks[final][1] == 0:
                 del _held_locks[final]
                 _release(path, handle)
+        for folder in made:  # deepest first; a refused or failed run leaves no empty metrics folder
+            with contextlib.suppress(OSError):
+                folder.rmdir()
 
 
 def _inode(path: Path) -> int | None:

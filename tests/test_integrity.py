@@ -398,6 +398,21 @@ def test_evaluate_refuses_tampered_weights_naming_the_file(dataset, tmp_path):
     assert not (tmp_path / "evaluate.json").exists()
 
 
+def test_a_second_run_on_the_same_metrics_file_is_refused_before_reading(dataset, tmp_path):
+    """evaluate (like real) writes only a metrics file: that file is locked before any work too."""
+    folder = tmp_path / "forward"
+    _model(folder)
+    metrics = tmp_path / "evaluate.json"
+    argv = [*FLEXID, "evaluate", "--model", str(folder), "--dataset", str(dataset), "--metrics", str(metrics)]
+    with fsutil.output_lock([metrics]):  # another run holds it
+        started = time.monotonic()
+        proc = subprocess.run(argv, cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2, proc.stderr
+        assert "another flexid run" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+        assert time.monotonic() - started < 60
+    assert not metrics.exists()
+
+
 def test_outputs_are_checked_before_any_work(dataset, work):
     before = {p: p.stat().st_mtime_ns for p in (work / "ds").rglob("*")}
     stage = [*FLEXID, "ingest", "--params", "params.yaml"]
