@@ -36,7 +36,17 @@ class IntegrityError(FlexidError):
 
 
 def _signature(folder: Path) -> tuple:
-    return tuple((p.as_posix(), p.stat().st_size, p.stat().st_mtime_ns) for p in _files(folder))
+    signature = []
+    for path in _files(folder):
+        try:
+            status = path.stat()
+        except OSError as error:  # a dangling or looping link put in a flexid output
+            raise IntegrityError(
+                f"{path}: unreadable ({error.strerror}): not a file flexid wrote; rerun the stage that wrote "
+                f"{folder}"
+            ) from None
+        signature.append((path.as_posix(), status.st_size, status.st_mtime_ns))
+    return tuple(signature)
 
 
 def verify(folder: Path, what: str = "output") -> None:
@@ -46,8 +56,8 @@ def verify(folder: Path, what: str = "output") -> None:
     if not folder.is_dir():
         return  # the reader names the missing folder itself
     settled(folder)
-    if not (folder / MARKER).is_file():
-        return  # not written by flexid: nothing recorded to check against
+    if not (folder / MARKER).is_file() and not (folder / MANIFEST).is_file():
+        return  # not written by flexid: nothing recorded to check against (a removed marker is a removed file)
     key = folder.resolve()
     signature = _signature(folder)
     if _verified.get(key) == signature:

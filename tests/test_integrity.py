@@ -278,6 +278,22 @@ def test_edited_dataset_files_are_refused_naming_them(dataset, tmp_path):
     assert "file-001.parquet: added (not written by flexid)" in str(refused.value)
 
 
+def test_removing_the_marker_or_planting_a_link_does_not_get_past_the_manifest(dataset, tmp_path):
+    from pipeline.lerobot_io import reader
+
+    ds = _copy(dataset, tmp_path)
+    (ds / MARKER).unlink()  # the manifest still lists it: an edit after this must not read as someone else's
+    info = ds / "meta" / "info.json"
+    info.write_text(info.read_text() + "\n")
+    with pytest.raises(manifest.IntegrityError, match=r"\.flexid-output: removed"):
+        reader.open_dataset(ds)
+    ds = _copy(dataset, tmp_path / "again")
+    (ds / "meta" / "dangling").symlink_to(tmp_path / "nowhere")
+    with pytest.raises(manifest.IntegrityError, match=r"meta/dangling: unreadable") as refused:
+        reader.open_dataset(ds)
+    assert "\n" not in str(refused.value)
+
+
 def test_a_stage_refuses_a_tampered_dataset_in_one_line_before_writing(dataset, tmp_path):
     ds = _copy(dataset, tmp_path)
     (ds / "meta" / "info.json").write_text((ds / "meta" / "info.json").read_text().replace("100", "50", 1))
@@ -350,6 +366,23 @@ def test_report_refuses_to_describe_a_tampered_model(tmp_path):
 
     models_dir = tmp_path / "models"
     _model(models_dir / "forward")
+    export = models_dir / "export"
+    export.mkdir()
+    (export / "model.onnx").write_bytes(b"onnx")
+    fsutil.write_manifest(export)
+    (export / MARKER).write_text("export\n")  # not in the manifest: an added file
+    with pytest.raises(manifest.IntegrityError, match=r"export.*\.flexid-output: added"):
+        report.run(
+            tmp_path / "metrics",
+            models_dir,
+            [],
+            tmp_path / "bench",
+            tmp_path / "dvc.lock",
+            tmp_path / "cards",
+            tmp_path / "report.md",
+            tmp_path / "report.html",
+        )
+    shutil.rmtree(export)
     config = models_dir / "forward" / "config.json"
     edited = json.loads(config.read_text())
     edited["architecture"]["hidden"] = [4]  # a card would state 4 units

@@ -4,6 +4,8 @@ read, each naming its key path."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from pipeline.errors import ParamsError
@@ -66,9 +68,10 @@ def test_the_keys_of_the_format_are_accepted():
     )
 
 
-def test_a_recording_named_twice_is_refused():
+@pytest.mark.parametrize("again", ["circle_00", "./circle_00", "circle_00/"])
+def test_a_recording_named_twice_is_refused(again):
     with pytest.raises(ParamsError, match=r"ingest\.episodes.*\['circle_00'\] named more than once"):
-        _parse(episodes=["circle_00", "random_00", "circle_00"])
+        _parse(episodes=["circle_00", "random_00", again])
 
 
 @pytest.mark.parametrize("name", ["../circle_00", "/data/circle_00", "a/../../b"])
@@ -125,3 +128,28 @@ def test_a_path_component_longer_than_a_file_name_is_refused_with_its_key(where,
 def test_a_reversed_plausible_range_is_refused():
     with pytest.raises(ParamsError, match=r"plausible_range.*lowest < highest"):
         _parse({**MCAP, "plausible_range": [5.0, -5.0]})
+
+
+def test_one_recording_under_two_folder_names_is_refused(tmp_path):
+    from pipeline.errors import IngestError
+    from pipeline.ingestion import items
+
+    (tmp_path / "circle_00").mkdir()
+    (tmp_path / "circle_01").symlink_to(tmp_path / "circle_00", target_is_directory=True)
+    ingest = _parse(episodes_dir=str(tmp_path)).ingest
+    with pytest.raises(IngestError, match=r"circle_01: the same recording as .*circle_00"):
+        items._episode_folders(ingest)
+
+
+def test_a_log_linked_from_another_episode_folder_is_stated(tmp_path, caplog):
+    from pipeline.ingestion import items
+
+    for name in ("circle_00", "random_00"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "circle_00" / MCAP["file"]).write_bytes(b"x")
+    (tmp_path / "random_00" / MCAP["file"]).symlink_to(Path("..") / "circle_00" / MCAP["file"])
+    ingest = _parse(episodes_dir=str(tmp_path)).ingest
+    with caplog.at_level("WARNING", logger="flexid.ingest"):
+        items.preflight_files(ingest)
+    stated = [r.getMessage() for r in caplog.records if "outside its episode folder" in r.getMessage()]
+    assert len(stated) == 1 and "random_00" in stated[0], stated

@@ -66,6 +66,14 @@ def _episode_folders(ingest: IngestParams) -> list[Path]:
     for folder in folders:
         if not folder.is_dir():
             raise IngestError(f"{folder}: episode folder not found (ingest.episodes)")
+    seen: dict[Path, Path] = {}
+    for folder in folders:  # one recording under two names (a symlinked folder) would leak across LOEO folds
+        first = seen.setdefault(folder.resolve(), folder)
+        if first != folder:
+            raise IngestError(
+                f"{folder}: the same recording as {first} (both are {folder.resolve()}); each recording is one "
+                "episode (ingest.episodes_dir, ingest.episodes)"
+            )
     return folders
 
 
@@ -102,6 +110,13 @@ def preflight_files(ingest: IngestParams) -> None:
             checks.check_declaration(spec, str(path))
             if not path.exists():
                 raise IngestError(f"{path}: file not found ({spec.feature}: ingest.streams[].file)")
+            if spec.format != "lerobot" and not path.resolve().is_relative_to(folder.resolve()):
+                log.warning(
+                    "%s: %s reads %s, outside its episode folder (a link): another episode's log?",
+                    path,
+                    spec.feature,
+                    path.resolve(),
+                )
             if spec.format == "csv" and path.is_file() and path.stat().st_size:
                 tabular.check_columns(spec, path)  # the header line alone
 

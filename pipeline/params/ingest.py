@@ -356,7 +356,9 @@ class IngestParams(Strict):
                 raise ValueError(
                     f"{name!r}: an episode is a sub-folder of episodes_dir (no '..', not absolute)"
                 )
-        twice = sorted({name for name in value if value.count(name) > 1})
+        # one recording however it is spelled (`./circle_00`, `circle_00/`)
+        spelled = [PurePosixPath(name.replace("\\", "/")).as_posix() for name in value]
+        twice = sorted({name for name in spelled if spelled.count(name) > 1})
         if twice:
             raise ValueError(f"{twice} named more than once: each recording is one episode")
         return value

@@ -33,6 +33,8 @@ def run(
 ) -> dict:
     metrics = Metrics(metrics_dir)
     written = []
+    if (Path(models_dir) / "export").is_dir():  # the artifacts a card tells a runtime to load
+        manifest.verify(Path(models_dir) / "export", "export")
     with atomic_dir(cards_dir) as tmp:
         for model_dir in sorted(p for p in Path(models_dir).iterdir() if (p / "config.json").is_file()):
             manifest.verify(model_dir, "model")  # a card describes what the stage wrote, not an edited copy
