@@ -6,24 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.bench import simulate as bench_simulate
 from pipeline.params import ExcitationParams, effective_rig
 from pipeline.sim import flexarm, raw_episode, trajectories
 
 pytestmark = pytest.mark.slow
 
-# every array of a SimResult that the solve produces (wall and CPU times aside)
-SOLVED = (
-    "time_s",
-    "command_rad",
-    "command_applied_rad",
-    "motor_angle_rad",
-    "link_angle_rad",
-    "motor_torque_nm",
-    "tip_position_m",
-    "tip_rotation",
-    "curvature_per_m",
-    "static_tip_displacement_m",
-)
+# every array of a SimResult that the solve produces (wall and CPU times aside): the bench's list, and the
+# command as given
+SOLVED = ("command_rad", *bench_simulate.SOLVED_ARRAYS)
 # delays that fall between two 2 ms solver steps and between two 10 ms command samples, so every set-point
 # is an interpolation with a weight other than 0 or 1
 DELAYS_S = np.array([0.003, 0.0105, 0.047])

@@ -25,7 +25,7 @@ import pytest
 from pipeline import fsutil, manifest
 from pipeline.errors import FlexidError
 from pipeline.fsutil import MARKER, OutputError
-from tests.cli_helpers import FLEXID
+from tests.cli_helpers import FLEXID, run_stage
 from tests.conftest import REPO
 
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
@@ -194,26 +194,16 @@ def test_an_interrupt_inside_lerobots_write_pass_leaves_nothing(work, signal_nam
 def test_a_second_fit_on_the_same_models_is_refused_before_reading(work):
     """fit's outputs (models/<name> for each fit.models) are locked by the CLI before the dataset is read."""
     with fsutil.output_lock([work / "models" / "forward"]):
-        proc = subprocess.run(
-            [
-                *FLEXID,
-                "fit",
-                "--params",
-                str(REPO / "params.yaml"),
-                "--aligned",
-                "missing",
-                "--models",
-                "models",
-                "--metrics",
-                "m/fit.json",
-                "--plots",
-                "plots",
-            ],
+        proc = run_stage(
+            "fit",
+            REPO / "params.yaml",
             cwd=work,
             env=ENV,
-            capture_output=True,
-            text=True,
             timeout=60,
+            aligned="missing",
+            models="models",
+            metrics="m/fit.json",
+            plots="plots",
         )
     assert proc.returncode == 2, proc.stderr
     # refused for the lock (before the missing dataset is even looked at), naming the model folder
@@ -297,26 +287,16 @@ def test_removing_the_marker_or_planting_a_link_does_not_get_past_the_manifest(d
 def test_a_stage_refuses_a_tampered_dataset_in_one_line_before_writing(dataset, tmp_path):
     ds = _copy(dataset, tmp_path)
     (ds / "meta" / "info.json").write_text((ds / "meta" / "info.json").read_text().replace("100", "50", 1))
-    proc = subprocess.run(
-        [
-            *FLEXID,
-            "align",
-            "--params",
-            str(REPO / "params.yaml"),
-            "--dataset",
-            str(ds),
-            "--out",
-            str(tmp_path / "aligned"),
-            "--metrics",
-            str(tmp_path / "m" / "align.json"),
-            "--plots",
-            str(tmp_path / "plots"),
-        ],
+    proc = run_stage(
+        "align",
+        REPO / "params.yaml",
         cwd=tmp_path,
         env=ENV,
-        capture_output=True,
-        text=True,
         timeout=120,
+        dataset=ds,
+        out=tmp_path / "aligned",
+        metrics=tmp_path / "m" / "align.json",
+        plots=tmp_path / "plots",
     )
     assert proc.returncode == 2, proc.stderr
     assert "meta/info.json: edited" in proc.stderr and "Traceback" not in proc.stderr
@@ -361,34 +341,16 @@ def test_a_flipped_bit_in_weights_and_a_corrupt_header_are_refused_in_one_line(t
         export.load(folder)
 
 
+def _evaluate_argv(model: Path, dataset: Path, metrics: Path) -> list[str]:
+    return [*FLEXID, "evaluate", "--model", str(model), "--dataset", str(dataset), "--metrics", str(metrics)]
+
+
 def test_report_refuses_to_describe_a_tampered_model(tmp_path):
     from pipeline.stages import report
 
-    models_dir = tmp_path / "models"
-    _model(models_dir / "forward")
-    export = models_dir / "export"
-    export.mkdir()
-    (export / "model.onnx").write_bytes(b"onnx")
-    fsutil.write_manifest(export)
-    (export / MARKER).write_text("export\n")  # not in the manifest: an added file
-    with pytest.raises(manifest.IntegrityError, match=r"export.*\.flexid-output: added"):
-        report.run(
-            tmp_path / "metrics",
-            models_dir,
-            [],
-            tmp_path / "bench",
-            tmp_path / "dvc.lock",
-            tmp_path / "cards",
-            tmp_path / "report.md",
-            tmp_path / "report.html",
-        )
-    shutil.rmtree(export)
-    config = models_dir / "forward" / "config.json"
-    edited = json.loads(config.read_text())
-    edited["architecture"]["hidden"] = [4]  # a card would state 4 units
-    config.write_text(json.dumps(edited))
-    cards_dir = tmp_path / "cards"
-    with pytest.raises(manifest.IntegrityError, match=r"config.json: edited"):
+    models_dir, cards_dir = tmp_path / "models", tmp_path / "cards"
+
+    def write_report() -> None:
         report.run(
             tmp_path / "metrics",
             models_dir,
@@ -399,6 +361,22 @@ def test_report_refuses_to_describe_a_tampered_model(tmp_path):
             tmp_path / "report.md",
             tmp_path / "report.html",
         )
+
+    _model(models_dir / "forward")
+    export = models_dir / "export"
+    export.mkdir()
+    (export / "model.onnx").write_bytes(b"onnx")
+    fsutil.write_manifest(export)
+    (export / MARKER).write_text("export\n")  # not in the manifest: an added file
+    with pytest.raises(manifest.IntegrityError, match=r"export.*\.flexid-output: added"):
+        write_report()
+    shutil.rmtree(export)
+    config = models_dir / "forward" / "config.json"
+    edited = json.loads(config.read_text())
+    edited["architecture"]["hidden"] = [4]  # a card would state 4 units
+    config.write_text(json.dumps(edited))
+    with pytest.raises(manifest.IntegrityError, match=r"config.json: edited"):
+        write_report()
     assert not cards_dir.exists() and not (tmp_path / "report.md").exists()
 
 
@@ -410,16 +388,7 @@ def test_evaluate_refuses_tampered_weights_naming_the_file(dataset, tmp_path):
     raw[-3] ^= 0x40
     weights.write_bytes(bytes(raw))
     proc = subprocess.run(
-        [
-            *FLEXID,
-            "evaluate",
-            "--model",
-            str(folder),
-            "--dataset",
-            str(dataset),
-            "--metrics",
-            str(tmp_path / "evaluate.json"),
-        ],
+        _evaluate_argv(folder, dataset, tmp_path / "evaluate.json"),
         cwd=tmp_path,
         env=ENV,
         capture_output=True,
@@ -436,7 +405,7 @@ def test_a_second_run_on_the_same_metrics_file_is_refused_before_reading(dataset
     folder = tmp_path / "forward"
     _model(folder)
     metrics = tmp_path / "evaluate.json"
-    argv = [*FLEXID, "evaluate", "--model", str(folder), "--dataset", str(dataset), "--metrics", str(metrics)]
+    argv = _evaluate_argv(folder, dataset, metrics)
     with fsutil.output_lock([metrics]):  # another run holds it
         started = time.monotonic()
         proc = subprocess.run(argv, cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=120)
@@ -478,14 +447,7 @@ def test_a_params_path_component_over_255_bytes_is_named_by_its_key(work):
         (work / "params.yaml").read_text().replace("episodes_dir: episodes", f"episodes_dir: {'e' * 300}")
     )
     (work / "long.yaml").write_text(params)
-    proc = subprocess.run(
-        [*FLEXID, "ingest", "--params", "long.yaml", "--out", "ds2", "--metrics", "m2/i.json"],
-        cwd=work,
-        env=ENV,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    proc = run_stage("ingest", "long.yaml", cwd=work, env=ENV, timeout=60, out="ds2", metrics="m2/i.json")
     assert proc.returncode == 2, proc.stderr
     assert "ingest.episodes_dir: " in proc.stderr and "255" in proc.stderr and "Traceback" not in proc.stderr
 
