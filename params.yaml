@@ -272,7 +272,7 @@ fit_delay:
   batch_chunks: 128            # 1 s chunks per gradient step
   seeds: [0, 1, 2]             # the GRU is trained once per seed; the seed best on validation is the model
   srtt_alphas: [0.03125, 0.0625, 0.125, 0.25, 0.5, 1.0]
-  median_windows_s: [0.1, 2.0, 30.0]   # seconds, not replies
+  median_windows_s: [0.1, 2.0, 30.0, 120.0]   # seconds, not replies (120: a whole trace session)
   rls_orders: [1, 3]
   rls_forgettings: [0.99, 0.999]
   marginal_window_s: 30.0      # the log-normal mixture of the marginal: replies of the last 30 s

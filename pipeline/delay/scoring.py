@@ -86,6 +86,53 @@ def errors_of(estimate: np.ndarray, session: Session) -> np.ndarray:
     return np.where(np.isfinite(err), err, session.log.target_rtt_s)
 
 
+HINDSIGHT_CONSTANT = "hindsight_constant"
+GAP_REFERENCE = "gap_reference"
+# the gap bins of `gap_reference`, in units of the base estimate: the time since the newest reply arrived
+# runs from a tick (a path that delivers every tick) to thousands of medians (036's stalls)
+GAP_EDGES = np.concatenate([[-np.inf, 0.5], np.geomspace(1.0, 4096.0, 25)])
+
+
+def hindsight_constant(session: Session) -> np.ndarray:
+    """The best constant in hindsight: the session's own median target over its scored ticks, at every tick
+    (the MAE-optimal constant for that session, chosen after seeing it). On a stationary stretch whose round
+    trips are independent, the MAE-optimal causal predictor is the marginal's median, and the session's own
+    sample median scores at least as well on the session as the true median does, so no causal estimator
+    is expected to beat it by more than its sampling error (a 1/n effect); an estimator that does beats it
+    by following what a constant cannot (a level shift, a stall: dependence between ticks)."""
+    target = session.log.target_rtt_s
+    return np.full(len(target), float(np.median(target[session.scored])))
+
+
+def gap_reference(sessions: list[Session], base: list[np.ndarray]) -> list[np.ndarray]:
+    """A reference, not a bound: the base estimate plus, per bin of the time since the newest reply arrived
+    (age − round trip of the newest echo, in units of the base), the median of target − base in that bin
+    over the group's OTHER sessions (cross-fitted, leave one session out; with one session, its own). It
+    is what a station that had learnt this network's gap function on other stretches of it could do with
+    the one thing it learns during a stall: how long it has heard nothing. No causal estimator here has
+    that function (no training network stalls), so a gap between it and the chosen estimator is the
+    worth of stall data the validation networks do not have, not a shortfall of the fitting."""
+    gap_bins, residual, scored = [], [], []
+    for s, b in zip(sessions, base, strict=True):
+        obs = s.log.observed()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gap = (obs["age_s"] - obs["rtt_s"]) / b
+        gap_bins.append(np.digitize(np.nan_to_num(gap, nan=-1.0), GAP_EDGES))
+        residual.append(s.log.target_rtt_s - b)
+        scored.append(s.scored & np.isfinite(b))
+    out = []
+    for i, b in enumerate(base):
+        fit_on = [j for j in range(len(sessions)) if j != i] or [i]
+        bins = np.concatenate([gap_bins[j] for j in fit_on])
+        res = np.concatenate([residual[j] for j in fit_on])
+        ok = np.concatenate([scored[j] for j in fit_on])
+        correction = np.zeros(len(GAP_EDGES) + 1)
+        for k in np.unique(bins[ok]):
+            correction[k] = np.median(res[ok & (bins == k)])
+        out.append(b + correction[gap_bins[i]])
+    return out
+
+
 def verdict(ci: list[float]) -> str:
     return "win" if ci[1] < 0 else "loss" if ci[0] > 0 else "tie"
 
@@ -179,13 +226,16 @@ def score_test(
     loss: float,
     rng: np.random.Generator,
     marginal: tuple[list[np.ndarray], list[np.ndarray]] | None = None,
+    gap_points: list[np.ndarray | None] | None = None,
 ) -> dict[str, dict]:
     """Every test group (regime or test trace) scored with the choices made on validation: the domain's tuned
     baselines, each GRU seed (`gru_points`: name → estimates per test session), the bound or reference
     predictor of a synthetic regime, and the conformal upper bound over the chosen estimator (`bounds`: its
     score scale and step size per domain; `marginal`: the marginal model's median and (1 − α) quantile
     per test session, the first scored as the estimator "marginal", the second what a bound over the
-    marginal's quantile is built on)."""
+    marginal's quantile is built on; `gap_points`: the reply-gap posterior per test session, None where
+    its domain has none). A test trace also gets its hindsight references (`hindsight_constant`,
+    `gap_reference`), scored beside the estimators but chosen by nothing."""
     from pipeline.delay import oracle
     from pipeline.delay.network import SYNTHETIC_REGIMES
 
@@ -199,9 +249,14 @@ def score_test(
         estimates = {n: [c.run(s.log.observed(), period) for s in sessions] for n, c in tuned[dom].items()}
         if marginal is not None:
             estimates["marginal"] = [marginal[0][i] for i in idx]
+        if gap_points is not None and gap_points[idx[0]] is not None:
+            estimates["gap_posterior"] = [gap_points[i] for i in idx]
         for name, points in gru_points.items():
             estimates[name] = [points[i] for i in idx]
         reference = None
+        if sessions[0].regime == "trace":  # the bounds a real trace has: hindsight references, not causal
+            estimates[HINDSIGHT_CONSTANT] = [hindsight_constant(s) for s in sessions]
+            estimates[GAP_REFERENCE] = gap_reference(sessions, estimates[best_baseline[dom]])
         if sessions[0].regime in SYNTHETIC_REGIMES:
             reference = oracle.NAME[sessions[0].regime]
             estimates[reference] = [
@@ -240,6 +295,15 @@ def score_test(
             entry[f"{reference}_mae_ms"] = ref_mae
             for row in entry["estimators"].values():
                 row[f"ratio_to_{reference}"] = round(row["mae_ms"] / ref_mae, 4) if ref_mae > 0 else None
+        if HINDSIGHT_CONSTANT in estimates:
+            hind = entry["estimators"][HINDSIGHT_CONSTANT]["mae_ms"]
+            entry["hindsight_constant_mae_ms"] = hind
+            entry["gap_reference_mae_ms"] = entry["estimators"][GAP_REFERENCE]["mae_ms"]
+            for row in entry["estimators"].values():
+                row["ratio_to_hindsight_constant"] = round(row["mae_ms"] / hind, 4) if hind > 0 else None
+            entry["chosen_ratio_to_hindsight_constant"] = entry["estimators"][chosen[dom]][
+                "ratio_to_hindsight_constant"
+            ]
         gru_mae = np.array([entry["estimators"][n]["mae_ms"] for n in gru_points])
         entry["gru_over_seeds"] = {
             "mae_ms_mean": round(float(gru_mae.mean()), 4),

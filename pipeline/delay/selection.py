@@ -7,8 +7,9 @@ know which network it is on):
   choices), the kind of level (a constant, or the sliding median over which window) on validation;
 - the best baseline is the station-only family (last, SRTT, age-aware, median, RLS: what a network engineer
   runs) best on validation: the bar the chosen estimator is measured against;
-- the chosen estimator: the best baseline, replaced in turn by the fitted OU line, the marginal model
-  (`pipeline.delay.marginal`) and the GRU correction where each wins clearly on validation and, on the
+- the chosen estimator: the best baseline, replaced in turn by the fitted OU line, on the traces the
+  reply-gap posterior (`pipeline.delay.gap`), the marginal model (`pipeline.delay.marginal`) and the GRU
+  correction where each wins clearly on validation and, on the
   traces, loses clearly on no held-out network (a deviation from the classical solution only where the
   validation networks pay for it);
 - the bound: ACI over the chosen point or over the marginal model's quantile, its score scale and step
@@ -179,6 +180,7 @@ def select(
 
 SCALES = ("absolute", "age")  # the conformal scores' scale (`pipeline.delay.conformal.aci_upper`)
 MARGINAL_BOUND = conformal.MARGINAL_BOUND
+GAP_POSTERIOR = "gap_posterior"
 
 
 def choose_bound(
@@ -245,10 +247,12 @@ def choose_models(
     period_s: float,
     rng: np.random.Generator,
     marginal: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] | None = None,
+    gap_points: dict[str, list[np.ndarray]] | None = None,
 ) -> tuple[dict[str, tuple[str, float]], dict[str, dict], dict[str, float]]:
     """Per domain, on the sessions its choices are made on (`selection.sessions`): the best baseline,
     replaced by the fitted line, the marginal model (`marginal[domain]`: its median and (1 − α) quantile
-    per session) and then the GRU (`gru_points[domain]`, its estimates on those sessions, out of fold where
+    per session), the reply-gap posterior (`gap_points[domain]`, where given: `pipeline.delay.gap`) and
+    then the GRU (`gru_points[domain]`, its estimates on those sessions, out of fold where
     the domain is validated leave-one-network-out) where each wins clearly, into `selection.chosen`; then
     the bound (over the chosen point, or over the marginal's quantile) and its ACI step size. Returns the
     bound's (scale, step size), their validation tables and the GRU's validation scores, per domain."""
@@ -266,8 +270,10 @@ def choose_models(
         # clearly on none of them: on a network never seen a tie in validation is not a win
         pick, pick_points, trail = best, base, {}
         marginal_median, marginal_upper = marginal[dom] if marginal is not None else (None, None)
+        gap = (gap_points or {}).get(dom)
         steps = (
             [("line", line)]
+            + ([(GAP_POSTERIOR, gap)] if gap else [])
             + ([("marginal", marginal_median)] if marginal_median else [])
             + [(gru_name, gru)]
         )

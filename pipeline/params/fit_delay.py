@@ -53,6 +53,7 @@ class FitDelayParams(Strict):
         0.1,
         2.0,
         30.0,
+        120.0,
     ]
     rls_orders: Annotated[list[Annotated[int, Field(ge=1, le=20)]], Field(min_length=1)] = [1, 3]
     rls_forgettings: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [0.99, 0.999]

@@ -14,14 +14,16 @@ network engineer would use, with every choice made on validation and the test se
    training trace, trained without it); then per domain the best baseline, the line or the GRU, a more
    complex one only where it wins clearly on validation (and, on the traces, loses clearly on no held-out
    network), is the chosen estimator; `pipeline.delay.marginal`, a log-normal mixture of the marginal with
-   change detection, conditioned on the stall the station sees, competes beside the line and the GRU.
+   change detection, conditioned on the stall the station sees, and on the traces `pipeline.delay.gap`,
+   the sliding median raised by the remaining reply gap, compete beside the line and the GRU.
 4. `pipeline.delay.conformal`: the upper bound, adaptive conformal inference over the chosen estimator or
    over the marginal model's 95 % quantile, the readings' 1 ms resolution accounted for, its scale and
    step size chosen on validation.
 5. `pipeline.delay.scoring`: on the test sessions, per regime and per test trace, MAE, p95, the chosen
    estimator against the best baseline with paired block-bootstrap intervals, the bound's coverage and
    width, and on the synthetic regimes the ratio to the bound (OU, constant) or to the reference predictor
-   (burst: not a bound; see `pipeline.delay.oracle`).
+   (burst: not a bound; see `pipeline.delay.oracle`); on a test trace the ratio to the best constant in
+   hindsight (its sessions' own medians) and the cross-fitted gap reference (`scoring.gap_reference`).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.delay import baselines, episodes, marginal, scoring, selection
+from pipeline.delay import baselines, episodes, gap, marginal, scoring, selection
 from pipeline.errors import ParamsError
 from pipeline.fsutil import write_json
 from pipeline.nn import delay_correction, delay_rnn
@@ -132,6 +134,11 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         PERIOD_S,
         np.random.default_rng([params.seed, 13, 998]),
         marginal_choice,
+        {
+            d: gap.on_sessions(sessions, chosen.tuned, PERIOD_S)
+            for d, sessions in chosen.sessions.items()
+            if d == "trace"
+        },
     )
     # only now, every choice made, the test sessions
     test_inputs = delay_correction.gru_inputs(data.test, chosen.base)
@@ -152,6 +159,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         params.teleop.loss,
         rng,
         _marginal(data.test, cfg),
+        gap.on_sessions(data.test, chosen.tuned, PERIOD_S),
     )
     for group, entry in results.items():
         log.info(
