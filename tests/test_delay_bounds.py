@@ -82,6 +82,13 @@ def test_the_best_constant_in_hindsight_is_the_sessions_own_median(tmp_path):
         others = [np.abs(c - truth)[ok].mean() for c in constants]
         assert best <= min(others) + 1e-15
         assert best < np.abs(truth[ok].mean() - truth)[ok].mean()  # skewed: the mean is not it
+    # the network's constant: one value for all its sessions, the best one for them pooled, so no better
+    # than each session's own on that session
+    network = scoring.network_constant(data.test)
+    assert len({float(n[0]) for n in network}) == 1
+    for s, n in zip(data.test, network, strict=True):
+        own = np.abs(scoring.hindsight_constant(s) - s.log.target_rtt_s)[s.scored].mean()
+        assert np.abs(n - s.log.target_rtt_s)[s.scored].mean() >= own
 
 
 def test_the_gap_reference_is_fitted_on_the_other_sessions_only(tmp_path):
@@ -134,3 +141,20 @@ def test_fit_delay_makes_every_choice_without_the_test_sessions_truth(tmp_path, 
     for key in ("best_baseline", "chosen", "best_baseline_setting"):
         assert first["groups"]["trace_036"][key] == second["groups"]["trace_036"][key]
     assert first["mae_ms"]["trace_036"] != second["mae_ms"]["trace_036"]
+
+
+def test_reply_gaps_find_a_stall_and_its_share_of_the_error(tmp_path):
+    # a 20 ms path with one 2 s round trip (a 1 s one-way stall each way) in each session: the station
+    # hears nothing for about a second, ~1/3 of a 3 s session, and those ticks carry most of the error
+    rng = np.random.default_rng(43)
+    rtt = 20.0 * rng.lognormal(0.0, 0.1, size=1200)
+    rtt[[100, 500, 900]] = 2000.0
+    trace = _trace_file(tmp_path, rtt, "036")
+    spec = episodes.LinkSpec(DT, 3.0, 0.5, 0.0, 0.03, 50.0, network.RegimeShape())
+    calm = _sessions(tmp_path, {"010": ("test", 20.0)}).test
+    sessions = episodes.build([], {}, 3.0, {"036": ("test", trace)}, {"test": 1}, 5.0, spec, 0).test + calm
+    base = [baselines.median(s.log.observed(), 2.0, DT) for s in sessions]
+    gaps = scoring.reply_gaps(sessions, base)
+    assert gaps["trace_010"] == {"tick_share": 0.0, "error_share": 0.0}
+    stalled = gaps["trace_036"]
+    assert 0.1 < stalled["tick_share"] < 0.5 and stalled["error_share"] > 0.8, stalled

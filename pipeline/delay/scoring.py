@@ -87,6 +87,7 @@ def errors_of(estimate: np.ndarray, session: Session) -> np.ndarray:
 
 
 HINDSIGHT_CONSTANT = "hindsight_constant"
+NETWORK_CONSTANT = "hindsight_network_constant"
 GAP_REFERENCE = "gap_reference"
 # the gap bins of `gap_reference`, in units of the base estimate: the time since the newest reply arrived
 # runs from a tick (a path that delivers every tick) to thousands of medians (036's stalls)
@@ -102,6 +103,40 @@ def hindsight_constant(session: Session) -> np.ndarray:
     by following what a constant cannot (a level shift, a stall: dependence between ticks)."""
     target = session.log.target_rtt_s
     return np.full(len(target), float(np.median(target[session.scored])))
+
+
+STALL_GAP_MEDIANS = 2.0  # a reply gap this many times the base estimate: the network has stalled
+
+
+def reply_gaps(sessions: list[Session], base: list[np.ndarray]) -> dict[str, dict[str, float]]:
+    """Per group, the share of scored ticks at which no reply has come for over STALL_GAP_MEDIANS times the
+    base estimate (a stall: the one thing the gap posterior and the gap reference can use), and that share
+    of the base's absolute error: where a network's error lies, and whether a validation network shows any
+    of it."""
+    ticks: dict[str, list[np.ndarray]] = {}
+    errors: dict[str, list[np.ndarray]] = {}
+    for s, b in zip(sessions, base, strict=True):
+        obs = s.log.observed()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            stalled = ((obs["age_s"] - obs["rtt_s"]) > STALL_GAP_MEDIANS * b)[s.scored]
+        ticks.setdefault(s.group, []).append(stalled)
+        errors.setdefault(s.group, []).append(errors_of(b, s)[s.scored])
+    out = {}
+    for g in sorted(ticks):
+        stalled, err = np.concatenate(ticks[g]), np.concatenate(errors[g])
+        out[g] = {
+            "tick_share": round(float(stalled.mean()), 4),
+            "error_share": round(float(err[stalled].sum() / max(err.sum(), 1e-300)), 4),
+        }
+    return out
+
+
+def network_constant(sessions: list[Session]) -> list[np.ndarray]:
+    """The median target over all of a network's test sessions, at every tick: a station that knew the
+    network's marginal before its first reply (what a longer window, or one carried across sessions, can
+    at best approach). It is above the sessions' own medians by what the sessions differ."""
+    pooled = np.concatenate([s.log.target_rtt_s[s.scored] for s in sessions])
+    return [np.full(len(s.log), float(np.median(pooled))) for s in sessions]
 
 
 def gap_reference(sessions: list[Session], base: list[np.ndarray]) -> list[np.ndarray]:
@@ -235,7 +270,7 @@ def score_test(
     per test session, the first scored as the estimator "marginal", the second what a bound over the
     marginal's quantile is built on; `gap_points`: the reply-gap posterior per test session, None where
     its domain has none). A test trace also gets its hindsight references (`hindsight_constant`,
-    `gap_reference`), scored beside the estimators but chosen by nothing."""
+    `hindsight_network_constant`, `gap_reference`), scored beside the estimators but chosen by nothing."""
     from pipeline.delay import oracle
     from pipeline.delay.network import SYNTHETIC_REGIMES
 
@@ -256,6 +291,7 @@ def score_test(
         reference = None
         if sessions[0].regime == "trace":  # the bounds a real trace has: hindsight references, not causal
             estimates[HINDSIGHT_CONSTANT] = [hindsight_constant(s) for s in sessions]
+            estimates[NETWORK_CONSTANT] = network_constant(sessions)
             estimates[GAP_REFERENCE] = gap_reference(sessions, estimates[best_baseline[dom]])
         if sessions[0].regime in SYNTHETIC_REGIMES:
             reference = oracle.NAME[sessions[0].regime]
@@ -298,7 +334,9 @@ def score_test(
         if HINDSIGHT_CONSTANT in estimates:
             hind = entry["estimators"][HINDSIGHT_CONSTANT]["mae_ms"]
             entry["hindsight_constant_mae_ms"] = hind
+            entry["network_constant_mae_ms"] = entry["estimators"][NETWORK_CONSTANT]["mae_ms"]
             entry["gap_reference_mae_ms"] = entry["estimators"][GAP_REFERENCE]["mae_ms"]
+            entry["reply_gaps_over_2_medians"] = reply_gaps(sessions, estimates[best_baseline[dom]])[group]
             for row in entry["estimators"].values():
                 row["ratio_to_hindsight_constant"] = round(row["mae_ms"] / hind, 4) if hind > 0 else None
             entry["chosen_ratio_to_hindsight_constant"] = entry["estimators"][chosen[dom]][

@@ -40,7 +40,7 @@ import numpy as np
 
 from pipeline.delay import baselines, conformal
 from pipeline.delay.episodes import Session
-from pipeline.delay.scoring import domain, relative_mae
+from pipeline.delay.scoring import domain, relative_mae, reply_gaps
 from pipeline.params import FitDelayParams
 
 
@@ -351,3 +351,15 @@ def paired_difference(
     sums, counts = blocks(values, sessions, block_s)
     draws = block_bootstrap(sums[None], counts, rng, resamples)[0]
     return float(sums.sum() / counts.sum()), [float(np.percentile(draws, q)) for q in (2.5, 97.5)]
+
+
+def validation_reply_gaps(selection: Selection, period_s: float) -> dict[str, dict[str, dict[str, float]]]:
+    """Per held-out trace network, how often it stalls (`pipeline.delay.scoring.reply_gaps` over the trace
+    domain's best baseline): what a stall-aware part could be validated on."""
+    return {
+        d: reply_gaps(
+            on, [selection.tuned[d][selection.best_baseline[d]].run(s.log.observed(), period_s) for s in on]
+        )
+        for d, on in selection.sessions.items()
+        if d == "trace"
+    }

@@ -190,6 +190,8 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
             "gru_validation_relative_mae": {d: round(v, 6) for d, v in gru_validation.items()},
             "upper_bound": {d: {"score_scale": b[0], "aci_gamma": b[1]} for d, b in bounds.items()},
             "upper_bound_validation": bound_tables,
+            # the stalls a validation network shows (issue 23: none does; 036's are most of its error)
+            "reply_gaps_over_2_medians": selection.validation_reply_gaps(chosen, PERIOD_S),
         },
         "gru": {
             "base": chosen.base.label(),
