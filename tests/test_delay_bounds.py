@@ -158,3 +158,22 @@ def test_reply_gaps_find_a_stall_and_its_share_of_the_error(tmp_path):
     assert gaps["trace_010"] == {"tick_share": 0.0, "error_share": 0.0}
     stalled = gaps["trace_036"]
     assert 0.1 < stalled["tick_share"] < 0.5 and stalled["error_share"] > 0.8, stalled
+
+
+def test_every_estimator_is_paired_with_the_best_baseline_on_the_same_blocks(tmp_path):
+    sessions = _sessions(tmp_path, {"010": ("test", 20.0)}).test
+    estimates = {
+        "median": [baselines.median(s.log.observed(), 2.0, DT) for s in sessions],
+        "last": [s.log.rtt_s.copy() for s in sessions],
+        "far": [baselines.median(s.log.observed(), 2.0, DT) * 1.5 for s in sessions],
+    }
+    upper = [e * 2 for e in estimates["median"]]
+    entry = scoring.score_group(
+        sessions, estimates, "median", "last", upper, 1.0, np.random.default_rng(0), 200
+    )
+    rows = entry["estimators"]
+    assert "minus_best_baseline" not in rows["median"]
+    assert rows["last"]["minus_best_baseline"]["ci95_ms"] == entry["chosen_minus_best_baseline"]["ci95_ms"]
+    far = rows["far"]["minus_best_baseline"]
+    assert far["mae_ms"] == pytest.approx(rows["far"]["mae_ms"] - rows["median"]["mae_ms"], abs=1e-4)
+    assert far["ci95_ms"][0] > 0  # 50 % above the median everywhere: a clear loss

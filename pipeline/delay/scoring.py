@@ -184,7 +184,8 @@ def score_group(
     resolution_s: float = 0.0,
 ) -> dict:
     """One test group's table: MAE with block-bootstrap intervals and p95 per estimator, the chosen
-    estimator against the best baseline with a paired interval (both chosen on validation), and the upper
+    estimator against the best baseline with a paired interval (both chosen on validation; every other
+    estimator's paired difference too, `minus_best_baseline`, on the same resampled blocks), and the upper
     bound's coverage and width (`upper`: the bound over the chosen estimator per session). Coverage is the
     probability the round trip lies under the bound given its reading to `resolution_s`
     (`conformal.covered_fraction`); `coverage_of_the_reading` is the plain share of readings at or under it."""
@@ -198,7 +199,9 @@ def score_group(
         (s.log.target_rtt_s <= u + COVER_TOLERANCE_S)[s.scored] for s, u in zip(sessions, upper, strict=True)
     ]
     width = [np.where(np.isfinite(u), u - e, np.nan) for u, e in zip(upper, estimates[chosen], strict=True)]
-    quantities = [errors[n] for n in names] + [diff, covered]
+    # every estimator paired with the best baseline on the same blocks (the chosen one's is `diff`)
+    paired = [[a - b for a, b in zip(errors[n], errors[best], strict=True)] for n in names]
+    quantities = [errors[n] for n in names] + [diff, covered] + paired
     sums, counts = zip(*(blocks(q, sessions, block_s) for q in quantities), strict=True)
     draws = block_bootstrap(np.stack(sums), counts[0], rng, resamples)
     ms = 1e3
@@ -210,10 +213,16 @@ def score_group(
             "mae_ci95_ms": interval(draws[i], ms),
             "p95_ms": round(float(np.percentile(pooled, 95)) * ms, 4),
         }
-    for row in table.values():
+    for i, (n, row) in enumerate(table.items()):
         row["ratio_to_best_baseline"] = (
             round(row["mae_ms"] / table[best]["mae_ms"], 4) if table[best]["mae_ms"] > 0 else None
         )
+        if n != best:
+            ci = interval(draws[len(names) + 2 + i], ms)
+            row["minus_best_baseline"] = {
+                "mae_ms": round(row["mae_ms"] - table[best]["mae_ms"], 4),
+                "ci95_ms": ci,
+            }
     diff_ci = interval(draws[len(names)], ms)
     mean_diff = float(np.concatenate([d[s.scored] for d, s in zip(diff, sessions, strict=True)]).mean())
     scored_cover = np.concatenate([c[s.scored] for c, s in zip(covered, sessions, strict=True)])
