@@ -192,6 +192,13 @@ fit:
     hidden: []                 # hidden-layer lists to try, e.g. [[5], [10], [20]]; []: network.hidden alone
     initialisations: 3         # seeds per network structure (the spread is reported); linear is fitted once
     regularisation: [1.0e-6]   # lambda of MSE + lambda |w_N|^2 on the network term: keeps the linear trend in L
+    # the regressors first, by least squares alone (stepwise, as arxstruc picks ARX orders): each feature set
+    # x input-tap list x output-tap list solved on the training rows, scored on the validation rows; the
+    # structures above are then searched on the winner. raw: the declared inputs; kinematic: the rig's rigid
+    # FK (joint angles) / IK (tip) of them. Each set's winner is also its baseline (linear, kinematic_fir)
+    feature_sets: [raw, kinematic]
+    input_taps: [[0, 5, 10], [0, 5, 10, 20], [0, 5, 10, 20, 40], [0, 5, 10, 20, 40, 60], [0, 10, 20, 40, 60, 80]]
+    output_taps: []            # output-tap lists to try (NARX), e.g. [[1], [1, 2]]; []: each model's own
   # auto: by episode (train/val/test episodes disjoint) with >= 3 episodes, else contiguous blocks
   # separated by the model's memory. The frame-random split leaks neighbouring frames: comparison only.
   split: auto

@@ -266,3 +266,21 @@ def test_a_trial_writes_under_its_folder_and_chains_its_stages(default_raw, tmp_
         tmp_path / "params.yaml",
     )
     assert chained[1].overrides == (f"ingest.episodes_dir='{tmp_path / 'datasets' / 'raw'}'",)
+
+
+def test_the_sweep_chooses_on_the_validation_score_not_the_test_column():
+    """Two experiments where validation and test disagree: gusty-tams has the lower validation score
+    (loeo.validation.mean), larky-pour the lower test error; `chosen_on_validation` names gusty-tams.
+    One that ranked by loeo.summary (the test folds) would name larky-pour; the experiments without the key
+    are named as not comparable."""
+    entries = json.loads(DVC_SAMPLE.read_text())
+    for rev in entries[1]["experiments"]:
+        for state in rev["revs"]:
+            models = state["data"]["metrics"]["reports/metrics/fit.json"]["data"]["models"]
+            score = {"larky-pour": 2.0, "gusty-tams": 1.5}.get(state["name"])
+            if score is not None:
+                models["forward"]["loeo"]["validation"] = {"mean": score}
+    lines = sweep_records.chosen_on_validation(sweep_records.load("sample", json.dumps(entries)))
+    forward = next(line for line in lines if line.startswith("forward:"))
+    assert "lowest validation error 1.5" in forward and "in gusty-tams" in forward
+    assert "not comparable" in forward and "larky-pour" not in forward.split(";")[0].split(" in ")[-1]

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.errors import FlexidError
+from pipeline.nn import spec as specs
 from pipeline.params import Params, effective_rig
 from pipeline.sim import raw_episode, trajectories
 
@@ -79,11 +80,9 @@ def feedforward_commands(
             f"closed loop: the inverse model reads {inputs}; the feedforward run supports a model of the desired "
             f"tip ({TIP!r}) only (a model that reads measured signals needs the simulator stepped in the loop)"
         )
-    if any(d.get("regressor", True) for d in arch.get("derived", [])) or not arch.get("raw_inputs", True):
-        raise FlexidError(
-            "closed loop: the inverse model reads derived regressors (architecture.derived); the feedforward "
-            "run builds rows of raw desired-tip taps only"
-        )
+    # derived regressors (the rig's rigid IK of the desired tip, say): built per tap from the desired tip
+    # as the training rows were (pipeline.nn.spec.input_columns; filtered derivatives are refused there)
+    spec = specs.from_config(config) if arch.get("derived") or not arch.get("raw_inputs", True) else None
     if arch.get("output_taps"):
         raise FlexidError(
             "closed loop: the inverse model reads its own past outputs (output taps "
@@ -95,7 +94,8 @@ def feedforward_commands(
     columns = []
     for k in arch["taps"]:
         at = desired(time_s[:, None] + lead[None, :] - k / fps)  # (n, 3, 3): time per column, then xyz
-        columns.append(np.stack([at[:, c, c] for c in range(3)], axis=1))
+        tip = np.stack([at[:, c, c] for c in range(3)], axis=1)
+        columns.append(tip if spec is None else specs.input_columns(spec, tip, "closed loop"))
     x = np.concatenate(columns, axis=1)
     return np.asarray(model(x), dtype=float)
 

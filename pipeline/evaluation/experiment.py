@@ -18,33 +18,37 @@ import dataclasses
 import logging
 import time
 
-import numpy as np
-
 from pipeline.errors import ParamsError
-from pipeline.evaluation import folds, scoring, splits
-from pipeline.evaluation.protocol import Variant, fit_on_split, input_range, network_summary, train
+from pipeline.evaluation import folds, intervals, regressor_search, scoring, splits, verdicts
+from pipeline.evaluation.protocol import (
+    MODES,
+    Variant,
+    fit_on_split,
+    input_range,
+    network_summary,
+    scored_variant,
+    train,
+)
 from pipeline.lerobot_io.dataset import Dataset
 from pipeline.nn import fitting
 from pipeline.nn import spec as specs
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import MAX_LM_WEIGHTS, FitParams, ModelSpecParams
+from pipeline.params import MAX_LM_WEIGHTS, FitParams, ModelSpecParams, RigKinematicsParams
 
 log = logging.getLogger("flexid.fit")
 
 
-def _restrict(rows: specs.Rows, keys: set[tuple[int, int]]) -> specs.Rows:
-    keep = np.array([(int(e), int(t)) in keys for e, t in zip(rows.episode, rows.t, strict=True)], bool)
-    return specs.Rows(rows.x[keep], rows.y[keep], rows.episode[keep], rows.t[keep])
-
-
-def _keys(rows: specs.Rows) -> set[tuple[int, int]]:
-    return set(zip(rows.episode.tolist(), rows.t.tolist(), strict=True))
-
-
 def comparison_variants(
-    model: ModelSpecParams, spec: specs.Spec, aligned: Dataset, unaligned: Dataset | None, fit: FitParams
+    model: ModelSpecParams,
+    spec: specs.Spec,
+    aligned: Dataset,
+    unaligned: Dataset | None,
+    fit: FitParams,
+    candidates: list[Variant] = (),
+    notes: dict | None = None,
 ) -> list[Variant]:
-    """The network and the comparisons `fit` switches on, on shared rows (the network's first)."""
+    """The network and the comparisons `fit` switches on, on shared rows (the network's first; the
+    regressor search's `candidates` on the same rows travel with it)."""
     network, lm_params = fit.effective()
     variants = [
         Variant(
@@ -89,11 +93,15 @@ def comparison_variants(
                 "seed_network", static, variants[0].episodes, None, seed_network, capped, "network", False
             )
         )
-    start = max(v.spec.memory for v in variants)
-    all_rows = [specs.rows(v.spec, v.episodes, start) for v in variants]
-    keys = set.intersection(*(_keys(r) for r in all_rows))
-    for v, r in zip(variants, all_rows, strict=True):
-        v.rows = _restrict(r, keys)
+    start = max(v.spec.memory for v in [*variants, *candidates])
+    shared = regressor_search.shared_rows([*variants, *candidates], start)
+    variants, candidates = shared[: len(variants)], shared[len(variants) :]
+    variants[0] = dataclasses.replace(
+        variants[0],
+        regressor_label=f"raw taps {spec.input_taps}",
+        regressor_sets=candidates,
+        regressor_notes=dict(notes or {}),
+    )
     return variants
 
 
@@ -104,8 +112,10 @@ def run_model(
     fit: FitParams,
     seed: int,
     workers: Workers = SERIAL,
+    rig: RigKinematicsParams | None = None,
 ) -> tuple[dict, tuple[fitting.Fitted, Variant, splits.Split]]:
-    """fit.json's entry for one model, and the exported network with its variant and split."""
+    """fit.json's entry for one model, and the exported network with the variant whose regressors it reads
+    (the regressor search's choice) and its split. `rig`: the geometry of the kinematic feature set."""
     network, lm_params = fit.effective()
     spec = specs.resolve(model, aligned.features, aligned.provenance, aligned.root)
     for candidate in fit.candidate_networks():
@@ -116,32 +126,39 @@ def run_model(
                 f"{len(spec.outputs)} outputs are {weights:,d} weights; Levenberg–Marquardt allows "
                 f"{MAX_LM_WEIGHTS:,d}"
             )
-    variants = comparison_variants(model, spec, aligned, unaligned, fit)
-    main = Variant(
-        "network",
-        spec,
-        variants[0].episodes,
-        specs.rows(spec, variants[0].episodes),
-        network,
-        lm_params,
-        model.structure,
+    own = Variant(
+        "network", spec, specs.episodes_for(spec, aligned.episodes), None, network, lm_params, model.structure
     )
+    own = dataclasses.replace(own, regressor_label=f"raw taps {spec.input_taps}")
+    candidates, notes = regressor_search.candidate_variants(model, spec, aligned, fit.search, rig, own)
+    variants = comparison_variants(model, spec, aligned, unaligned, fit, candidates, notes)
+    # the exported model's rows: from the grid's longest memory, on the keys every candidate has
+    start = max(v.spec.memory for v in [own, *candidates])
+    shared = regressor_search.shared_rows(regressor_search.with_row_rule([own, *candidates]), start)
+    main = dataclasses.replace(shared[0], regressor_sets=shared[1:], regressor_notes=notes)
     lengths = [len(e.y) for e in main.episodes]
     split = splits.make(fit.split, main.rows, lengths, tuple(fit.fractions), spec.memory, seed)
     log.info(
-        "%s (%s, %d regressors): %s split, rows %s",
+        "%s (%s, declared %d regressors; %d regressor candidates): %s split, rows %s",
         spec.name,
         spec.structure,
         spec.n_regressors,
+        len(main.regressor_sets),
         split.scheme,
         split.describe()["rows"],
     )
     started = time.perf_counter()
     fitted, entry = fit_on_split(main, split, fit, seed, f"fit {spec.name} ({split.scheme})", True)
-    entry["range"] = {"test": input_range(fitted, main.rows.x[split.parts[2]])}
+    chosen = scored_variant(main, fitted)  # the regressors the search chose (the declared ones, or not)
+    entry["range"] = {"test": input_range(fitted, chosen.rows.x[split.parts[2]])}
     # the wall time goes to the log, not to fit.json: a metrics file holds what the same params reproduce
     # (a time would change the file's bytes, and DVC's hash, from run to run and machine to machine)
-    log.info("%s: fitted in %.3f s", spec.name, time.perf_counter() - started)
+    log.info(
+        "%s: fitted in %.3f s (regressors: %s)",
+        spec.name,
+        time.perf_counter() - started,
+        chosen.regressor_label or "declared",
+    )
     if not entry["network"]["validation_stop_before_limit"]:
         entry["network"]["why_no_validation_stop"] = (
             f"stopped by '{fitted.result.stop_reason}' before the validation error rose {lm_params.max_fail} "
@@ -150,6 +167,8 @@ def run_model(
     _log_test(spec.name, entry, spec)
     if fit.loeo and len(lengths) >= 3:
         entry["loeo"] = folds.loeo(variants, lengths, fit, seed, workers)
+        entry["loeo"]["against_kinematic_fir"] = against_kinematic_fir(entry["loeo"], spec)
+        entry["loeo"]["validation"] = validation_summary(entry["loeo"])
     elif fit.loeo:
         entry["loeo"] = {"refused": f"{len(lengths)} episode(s): leave-one-episode-out needs at least 3"}
         start = max(v.spec.memory for v in variants)
@@ -157,7 +176,40 @@ def run_model(
         entry["paired"] = folds.paired_single(variants, shared, fit, seed)
     if fit.compare_random_split:
         entry["random_split"] = random_split(main, fit, seed)
-    return entry, (fitted, main, split)
+    return entry, (fitted, chosen, split)
+
+
+def validation_summary(loeo: dict) -> dict:
+    """The folds' validation scores of their chosen models (each fold's search winner on its own validation
+    episode): the number a sweep compares settings on, since picking the best of several runs by their test
+    error would be a choice made on test data."""
+    values = [f["network"].get("validation") for f in loeo["per_fold"]]
+    return {
+        "metric": "per fold, the chosen model's free-run headline on the fold's validation episode (the score "
+        "its search chose it on); compare settings on this, never on the test columns",
+        "per_fold": values,
+        **intervals.interval(values),
+    }
+
+
+def against_kinematic_fir(loeo: dict, spec: specs.Spec) -> dict:
+    """The chosen model against the least-squares FIR on the rig's rigid kinematics of its tapped inputs,
+    per mode: the paired interval of their per-fold differences (the same folds and test rows) and the
+    sentence; or why there is none (no rig, inputs that are not joint angles or a tip)."""
+    paired = loeo["paired_differences"]
+    if "network_minus_kinematic_fir" not in paired[MODES[0]]:
+        return {
+            "refused": "no kinematic FIR: the regressor search had no kinematic feature set for this model"
+        }
+    unit = "mm" if spec.position_groups() else "/".join(dict.fromkeys(c.unit for c in spec.outputs))
+    out = {}
+    for mode in MODES:
+        pair = paired[mode]["network_minus_kinematic_fir"]
+        out[mode] = {
+            "paired_difference": pair,
+            "verdict": verdicts.paired_verdict("chosen model", "kinematic FIR", pair, unit),
+        }
+    return out
 
 
 def _log_test(name: str, entry: dict, spec: specs.Spec) -> None:

@@ -10,7 +10,15 @@ import functools
 
 from pipeline import parallel
 from pipeline.evaluation import baselines, intervals, scoring, splits, verdicts
-from pipeline.evaluation.protocol import MODES, Variant, assess, input_range, train
+from pipeline.evaluation.protocol import (
+    MODES,
+    Variant,
+    assess,
+    input_range,
+    score_linear_baselines,
+    scored_variant,
+    train,
+)
 from pipeline.parallel import SERIAL, Workers
 from pipeline.params import FitParams
 
@@ -35,9 +43,11 @@ def fold_scores(
     for v in variants:
         split = splits.by_episode(v.rows, lengths, val, test)
         fitted = train(v, split, fit, seed, f"fold {k} {v.label}")
-        scored = {"network": assess(v, split, scoring.network_predictor(fitted.net))}
+        chosen = scored_variant(v, fitted)  # the regressors its search chose on this fold's val
+        scored = {"network": assess(chosen, split, scoring.network_predictor(fitted.net))}
         if v.label == "network":
-            scored["linear"] = assess(v, split, baselines.linear(v.rows, split))
+            # linear (raw taps) and kinematic FIR, their taps chosen on this fold's val, on its test rows
+            scored.update(score_linear_baselines(v, split, fitted))
             scored["trivial"] = assess(v, split, baselines.trivial(v.spec, v.rows, split)[1])
         row[v.label] = {
             name: {mode: scoring.headline(s[mode]) for mode in MODES} for name, s in scored.items()
@@ -45,9 +55,11 @@ def fold_scores(
         row[v.label]["chosen"] = (fitted.selection or {}).get(
             "chosen", fitted.structure
         )  # on this fold's val
+        row[v.label]["regressors"] = chosen.regressor_label or "declared"
+        row[v.label]["validation"] = (fitted.selection or {}).get("validation")  # what it was chosen on
         row[v.label]["stop_reason"] = fitted.result.stop_reason
         row[v.label]["epochs"] = fitted.result.epochs
-        row[v.label]["test_rows_outside_range"] = input_range(fitted, v.rows.x[split.parts[2]])[
+        row[v.label]["test_rows_outside_range"] = input_range(fitted, chosen.rows.x[split.parts[2]])[
             "rows_outside"
         ]
     return row
@@ -60,7 +72,8 @@ def summarise(per_fold: list[dict], labels: list[str]) -> tuple[dict, dict]:
     paired: dict = {}
     for mode in MODES:
         mine = [f["network"]["network"][mode] for f in per_fold]
-        others = {n: [f["network"][n][mode] for f in per_fold] for n in ("linear", "trivial")}
+        names = [n for n in ("linear", "kinematic_fir", "trivial") if n in per_fold[0]["network"]]
+        others = {n: [f["network"][n][mode] for f in per_fold] for n in names}
         others.update({label: [f[label]["network"][mode] for f in per_fold] for label in labels[1:]})
         summary[mode] = {"network": intervals.interval(mine)}
         summary[mode].update({name: intervals.interval(values) for name, values in others.items()})
@@ -69,7 +82,7 @@ def summarise(per_fold: list[dict], labels: list[str]) -> tuple[dict, dict]:
             for name, values in others.items()
         }
         summary[mode]["against_best_baseline"] = verdicts.against_best_baseline(
-            summary[mode], paired[mode], ["linear", "trivial"]
+            summary[mode], paired[mode], names
         )
     stops = [f["network"]["stop_reason"] for f in per_fold]
     summary["validation_stops"] = (

@@ -20,6 +20,8 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
+from pipeline.fsutil import METRIC_SIGNIFICANT_DIGITS, round_significant
+
 
 def _t_interval(v: np.ndarray) -> dict:
     from scipy import stats
@@ -59,13 +61,22 @@ def paired_interval(mine: Sequence[float | None], other: Sequence[float | None])
     and is counted as diverged (the mean difference is then None)."""
     if len(mine) != len(other):
         raise ValueError(f"paired folds differ in number: {len(mine)} and {len(other)}")
-    diffs = [None if a is None or b is None else a - b for a, b in zip(mine, other, strict=True)]
+    diffs = [difference(a, b) for a, b in zip(mine, other, strict=True)]
     return interval(diffs)
 
 
 def difference(a: float | None, b: float | None) -> float | None:
-    """a − b, or None where either diverged (a single split's paired difference: one draw, no interval)."""
-    return None if a is None or b is None else a - b
+    """a − b, or None where either diverged (a single split's paired difference: one draw, no interval).
+
+    Both are taken at the precision the metrics files record (`fsutil.METRIC_SIGNIFICANT_DIGITS`) before
+    the subtraction: two models that are the same model (the search chose the least squares the baseline
+    also is) differ by the last bits of a summation order, which a BLAS build or a thread count changes;
+    such a difference is 0, not a number that differs between machines."""
+    if a is None or b is None:
+        return None
+    return float(round_significant(float(a), METRIC_SIGNIFICANT_DIGITS)) - float(
+        round_significant(float(b), METRIC_SIGNIFICANT_DIGITS)
+    )
 
 
 def bootstrap_groups(

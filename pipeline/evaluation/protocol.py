@@ -9,12 +9,12 @@ mean from the training rows, the anchors from the split's training stretches."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.evaluation import baselines, scoring, selection, verdicts
+from pipeline.evaluation import baselines, regressor_search, scoring, selection, verdicts
 from pipeline.evaluation.splits import Split
 from pipeline.nn import fitting, lm
 from pipeline.nn import spec as specs
@@ -53,12 +53,23 @@ class Variant:
     lm: LMParams | None
     structure: str = "linear+network"
     searched: bool = True
+    # the regressor search (`regressor_search`): this variant's feature set and taps label, and the
+    # candidates (feature sets x taps, on this variant's rows) its training chooses among
+    feature_set: str = "raw"
+    regressor_label: str = ""
+    regressor_sets: list[Variant] = field(default_factory=list)
+    regressor_notes: dict = field(default_factory=dict)
 
 
 def train(variant: Variant, split: Split, fit: FitParams, seed: int, desc: str) -> fitting.Fitted:
     """The variant's model on the split's training rows: the structure search's validation winner
     (`selection.select`: every candidate trained on the training rows, stopped and scored on the
-    validation rows), or, for a variant outside the search, its own network."""
+    validation rows), or, for a variant outside the search, its own network. Where the variant carries
+    regressor candidates (`regressor_search`), the regressors are chosen first, by least squares on the
+    same validation rows, and the structures searched on the winner's rows (`Fitted.regressors`)."""
+    choice = regressor_search.choose(variant, split) if variant.searched else None
+    if choice is not None:
+        variant = choice.chosen
     if variant.searched:
         structures = list(fit.search.structures) or [variant.structure]
         hidden = [n.hidden for n in fit.candidate_networks()]
@@ -88,7 +99,7 @@ def train(variant: Variant, split: Split, fit: FitParams, seed: int, desc: str) 
 
         return progress
 
-    return selection.select(
+    fitted = selection.select(
         variant,
         split,
         structures,
@@ -101,6 +112,47 @@ def train(variant: Variant, split: Split, fit: FitParams, seed: int, desc: str) 
         progress_factory,
         regularisation,
     )
+    if choice is not None:
+        fitted.regressors = choice
+        fitted.selection["regressors"] = choice.record
+    return fitted
+
+
+def scored_variant(variant: Variant, fitted: fitting.Fitted) -> Variant:
+    """The variant whose rows `fitted` reads: the regressor search's winner where one ran, else `variant`."""
+    return variant if fitted.regressors is None else fitted.regressors.chosen
+
+
+def linear_baselines(variant: Variant, fitted: fitting.Fitted) -> dict[str, tuple[Variant, str]]:
+    """The least-squares baselines and what they are: `linear` on the raw inputs (the taps validation
+    chose where the regressor search ran, else the model's own regressors) and, where the search had the
+    rig's kinematics, `kinematic_fir` on them (taps chosen on the same validation rows)."""
+    choice = fitted.regressors
+    if choice is None:
+        return {"linear": (variant, "least squares on the same regressors (ARX/FIR)")}
+    raw = choice.best.get("raw", variant)
+    out = {
+        "linear": (
+            raw,
+            f"least squares on the raw inputs (ARX/FIR), {raw.regressor_label} chosen on validation",
+        )
+    }
+    if "kinematic" in choice.best:
+        kin = choice.best["kinematic"]
+        what = kin.spec.derived[0].columns[0].unit_source
+        out["kinematic_fir"] = (
+            kin,
+            f"least squares on the {what} (FIR), {kin.regressor_label} chosen on validation",
+        )
+    return out
+
+
+def score_linear_baselines(variant: Variant, split: Split, fitted: fitting.Fitted) -> dict[str, dict]:
+    """Each of `linear_baselines` fitted on the split's training rows and scored at its test rows."""
+    out = {}
+    for name, (base, method) in linear_baselines(variant, fitted).items():
+        out[name] = {"method": method, **assess(base, split, baselines.linear(base.rows, split))}
+    return out
 
 
 def assess(variant: Variant, split: Split, predict: scoring.Predictor) -> dict:
@@ -154,9 +206,8 @@ def score_all(
     with_anchors: bool,
 ) -> dict:
     """The network and every baseline on the split's test rows, and where the network loses."""
-    entry = {"network": assess(variant, split, scoring.network_predictor(fitted.net))}
-    entry["linear"] = {"method": "least squares on the same regressors (ARX/FIR)"}
-    entry["linear"].update(assess(variant, split, baselines.linear(variant.rows, split)))
+    entry = {"network": assess(scored_variant(variant, fitted), split, scoring.network_predictor(fitted.net))}
+    entry.update(score_linear_baselines(variant, split, fitted))
     rule, trivial = baselines.trivial(variant.spec, variant.rows, split)
     entry["trivial"] = {"rule": rule, **assess(variant, split, trivial)}
     if with_anchors:
@@ -172,7 +223,7 @@ def fit_on_split(
     specification, split, training summary and test scores."""
     fitted = train(variant, split, fit, seed, desc)
     return fitted, {
-        "spec": variant.spec.describe(),
+        "spec": scored_variant(variant, fitted).spec.describe(),
         "split": split.describe(),
         "network": network_summary(fitted, variant.lm.epochs),
         "test": score_all(variant, split, fitted, fit.anchors, with_anchors),

@@ -243,6 +243,8 @@ def select(
         "metric": f"{mode} headline: Euclidean RMS (mm) for position outputs, else the mean RMSE "
         "(outputs' units), divergence rule applied; lower is better",
         "chosen": row["candidate"],
+        # the score it was chosen on: what a sweep over settings the search does not cover compares
+        "validation": row["validation"][mode],
         "structure": row["structure"],
         "hidden": row["hidden"],
         "regularisation": row["regularisation"],

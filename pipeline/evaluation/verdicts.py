@@ -18,7 +18,7 @@ def losses(entry: dict) -> list[str]:
     network that diverged where a baseline did not is a loss too."""
     notes = []
     net = entry["network"]
-    others = {"linear": entry["linear"], "trivial": entry["trivial"]}
+    others = {k: entry[k] for k in ("linear", "kinematic_fir", "trivial") if k in entry}
     others.update({k: v for k, v in entry.get("anchors", {}).items() if "one_step" in v})
     for mode in MODES:
         mine = headline(net[mode])

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -41,6 +42,9 @@ class Fitted:
     structure: str = "linear+network"
     seed: int = 0
     selection: dict | None = field(default=None)  # the validation search that chose it, where one ran
+    # the regressor search's choice (pipeline.evaluation.regressor_search.Choice), where one ran: which
+    # feature set and taps the model reads, and the validation winner per feature set
+    regressors: Any = field(default=None)
 
 
 def seeded(seed: int) -> None:

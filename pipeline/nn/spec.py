@@ -140,6 +140,11 @@ class Spec:
     derived: list[Derived] = field(default_factory=list)
     raw_inputs: bool = True
     fps: float | None = None
+    # which frames give rows, where a search compared several regressor sets on the same rows (empty: every
+    # frame with a full history): first_frame (the longest memory of the set) and the input/output taps
+    # whose frames must all be valid (the union of the set's taps), so the saved model's rows are rebuilt
+    # from its config alone (`rows`)
+    row_rule: dict = field(default_factory=dict)
 
     @property
     def reach(self) -> derive.Reach:
@@ -186,12 +191,14 @@ class Spec:
 
     def architecture(self) -> dict:
         """What config.json needs beyond the columns and taps for `from_config` to rebuild the same rows."""
+        rule = {"row_rule": dict(self.row_rule)} if self.row_rule else {}
         if not self.derived and self.raw_inputs:
-            return {}  # raw taps only: config.json as before derived features existed
+            return rule  # raw taps only: config.json as before derived features existed
         return {
             "raw_inputs": self.raw_inputs,
             "derived": [d.params.model_dump() for d in self.derived],
             "fps": self.fps,
+            **rule,
         }
 
     def describe(self) -> dict:
@@ -515,6 +522,7 @@ def from_config(config: dict) -> Spec:
         resolve_derived(items, inputs, fps, f"model {name!r} (config.json)"),
         bool(arch.get("raw_inputs", True)),
         fps,
+        dict(arch.get("row_rule", {})),
     )
 
 
@@ -567,6 +575,21 @@ def _u(spec: Spec, raw: np.ndarray, raw_valid: np.ndarray, where: str) -> tuple[
     return np.column_stack(parts), valid
 
 
+def input_columns(spec: Spec, raw: np.ndarray, where: str) -> np.ndarray:
+    """u at frames of raw inputs (T, len(spec.inputs)) that are all valid: the raw inputs (when
+    `raw_inputs`) and the derived regressors, as the rows were built. Only for derived features that read
+    no neighbouring frame (kinematics, sign, abs, products): a filtered derivative needs the whole series,
+    so a caller with single frames is refused."""
+    reach = spec.reach
+    if reach.back or reach.forward:
+        raise FlexidError(
+            f"{where}: the derived regressors read {reach.back} frame(s) before and {reach.forward} after "
+            "each frame (filtered derivatives): their columns need the whole series, not single frames"
+        )
+    u, _ = _u(spec, np.asarray(raw, dtype=np.float64), np.ones(len(raw), bool), where)
+    return u
+
+
 def episodes_for(spec: Spec, episodes: list[dict[str, np.ndarray]]) -> list[Episode]:
     out = []
     for index, e in enumerate(episodes):
@@ -599,17 +622,22 @@ def rows(spec: Spec, episodes: list[Episode], start: int | None = None) -> Rows:
     """Every row with a full history whose target frame, tapped input frames and tapped output frames are
     all valid: an inverse model never reads a tapped input from a frame the tracker lost.
 
-    `start` (at least the model's memory) lets models of different memory share the same rows."""
+    `start` (at least the model's memory) lets models of different memory share the same rows; a
+    specification's `row_rule` (a regressor search's shared rows) starts later and checks more taps."""
     first = spec.memory if start is None else max(start, spec.memory)
+    rule = spec.row_rule
+    first = max(first, int(rule.get("first_frame", 0)))
+    valid_input_taps = sorted(set(spec.input_taps) | set(rule.get("valid_input_taps", [])))
+    valid_output_taps = sorted(set(spec.output_taps) | set(rule.get("valid_output_taps", [])))
     xs, ys, which, times = [], [], [], []
     for index, e in enumerate(episodes):
         t = np.arange(first, len(e.y))
         if len(t) == 0:
             continue
         keep = e.y_valid[t].copy()
-        for k in spec.input_taps:
+        for k in valid_input_taps:
             keep &= e.u_valid[t - k]
-        for k in spec.output_taps:
+        for k in valid_output_taps:
             keep &= e.y_valid[t - k]
         t = t[keep]
         xs.append(regressors(spec, e.u, e.y, t))

@@ -146,6 +146,8 @@ class FreeRunParams(Strict):
 
 
 Structure = Literal["linear", "network", "linear+network"]
+FeatureSet = Literal["raw", "kinematic"]
+Taps = Annotated[list[Annotated[int, Field(ge=0, le=10000)]], Field(max_length=50)]
 
 
 class SearchParams(Strict):
@@ -166,6 +168,20 @@ class SearchParams(Strict):
     # λ of MSE + λ‖w_N‖² on the network term's weights (trainer units): without a price on N it absorbs
     # the linear trend that L should carry (and extrapolate); each value is a candidate
     regularisation: Annotated[list[NonNegative], Field(min_length=1, max_length=10)] = [1.0e-6]
+    # the regressors, chosen first and by least squares alone (a stepwise search, as MATLAB's arxstruc picks
+    # ARX orders): every feature set x input-tap list x output-tap list is solved on the training rows and
+    # scored on the validation rows; the network structures above are then searched on the winner's
+    # regressors. []: the model's own taps. raw: the model's declared inputs; kinematic: the rig's rigid
+    # FK (3 joint angles in rad) or IK (a tip position in m) of them, where a `rig` section exists
+    input_taps: Annotated[list[Taps], Field(max_length=20)] = [
+        [0, 5, 10],
+        [0, 5, 10, 20],
+        [0, 5, 10, 20, 40],
+        [0, 5, 10, 20, 40, 60],
+        [0, 10, 20, 40, 60, 80],
+    ]
+    output_taps: Annotated[list[Taps], Field(max_length=20)] = []
+    feature_sets: Annotated[list[FeatureSet], Field(min_length=1, max_length=2)] = ["raw", "kinematic"]
 
     @field_validator("structures")
     @classmethod
@@ -173,6 +189,18 @@ class SearchParams(Strict):
         if len(set(structures)) != len(structures):
             raise ValueError(f"structures must be distinct, got {structures}")
         return structures
+
+    @field_validator("input_taps", "output_taps")
+    @classmethod
+    def _tap_lists(cls, lists: list[list[int]], info) -> list[list[int]]:
+        for taps in lists:
+            if len(set(taps)) != len(taps) or taps != sorted(taps):
+                raise ValueError(f"{info.field_name}: each list ascending without repeats, got {taps}")
+            if info.field_name == "input_taps" and not taps:
+                raise ValueError("input_taps: an empty tap list reads no input")
+            if info.field_name == "output_taps" and 0 in taps:
+                raise ValueError(f"output_taps: frames >= 1 (y(t) is the target), got {taps}")
+        return lists
 
 
 class ModelSpecParams(Strict):

@@ -28,7 +28,7 @@ from pipeline.lerobot_io.dataset import Dataset, load_dataset
 from pipeline.nn import export, fitting
 from pipeline.nn import spec as specs
 from pipeline.parallel import SERIAL, Workers
-from pipeline.params import FitParams, Params
+from pipeline.params import FitParams, Params, RigKinematicsParams
 
 log = logging.getLogger("flexid.fit")
 
@@ -109,6 +109,17 @@ def _unaligned(unaligned_dir: Path, wanted: list[str], aligned: Dataset) -> Data
     return unaligned
 
 
+def rig_geometry(params: Params) -> RigKinematicsParams | None:
+    """The rigid geometry of the regressor search's kinematic feature set: the `rig` section's, the one
+    align and export use (None without a rig: the kinematic set is then not searched)."""
+    if params.rig is None:
+        return None
+    return RigKinematicsParams(
+        link_lengths_m=[link.length_m for link in params.rig.links],
+        shoulder_height_m=params.rig.shoulder_height_m,
+    )
+
+
 def outputs(params: Params, models_dir: Path, **_) -> dict[str, Path]:
     """The model folders this run replaces, by the key naming each (the CLI locks them before any work)."""
     return {f"fit.models[{i}].name": Path(models_dir) / m.name for i, m in enumerate(params.fit.models)}
@@ -143,7 +154,7 @@ def run(
     # per_output separate/axis: one model per output channel (pipeline.nn.spec.expand), each fitted alone
     for model in [m for declared in fit.models for m in specs.expand(declared, aligned.features)]:
         entry, (fitted, main, split) = experiment.run_model(
-            model, aligned, unaligned, fit, params.seed, workers
+            model, aligned, unaligned, fit, params.seed, workers, rig_geometry(params)
         )
         metrics["models"][model.name] = entry
         exported[model.name] = (fitted, main, split)

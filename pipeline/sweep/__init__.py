@@ -16,10 +16,12 @@ from pathlib import Path
 from pipeline import config
 from pipeline.commands import Arg, Command, Group, flag, path, value
 
-# each fitted model's headline: the leave-one-episode-out mean of the free-run error (Euclidean RMS in mm for
+# each fitted model's validation score (the folds' chosen models on their validation episodes: what a sweep
+# chooses on) and headline: the leave-one-episode-out mean of the free-run error (Euclidean RMS in mm for
 # a position, else the mean RMSE over channels) and the test split's mean fit %; other stages' files: --metrics
 DEFAULT_METRICS = (
-    r"models\.[^.]+\.(loeo\.summary\.free_run\.network\.mean|test\.network\.free_run\.mean_fit_percent)$"
+    r"models\.[^.]+\.(loeo\.validation\.mean|loeo\.summary\.free_run\.network\.mean"
+    r"|test\.network\.free_run\.mean_fit_percent)$"
 )
 
 SWEEP = Group(

@@ -226,3 +226,50 @@ def render(
     ui.enable()  # dvc's console prints nothing until its CLI enables it
     td, headers = table(states, metrics, all_params, precision=None if fmt == "csv" else 5)
     show_experiments(td, headers, pager=False, csv=fmt == "csv", markdown=fmt == "md")
+
+
+# the validation score fit.json records per model (pipeline.evaluation.experiment.validation_summary)
+VALIDATION_KEY = ("loeo", "validation", "mean")
+
+
+def _flat_states(states: list):
+    """Every experiment state (baselines and their experiments' revisions), in table order."""
+    for state in states:
+        yield state
+        for exp_range in state.experiments or []:
+            yield from exp_range.revs
+
+
+def chosen_on_validation(states: list) -> list[str]:
+    """Per fitted model, the experiment with the lowest validation score (`loeo.validation.mean` in
+    fit.json: each fold's chosen model on its own validation episode), as a sentence: the choice a sweep
+    may make. Picking on the test columns would be a choice made on test data; experiments without the key
+    (fit.json before it existed, or loeo off) are named as not comparable."""
+    scores: dict[str, dict[str, float]] = {}
+    missing: dict[str, list[str]] = {}
+    for state in _flat_states(states):
+        name = state.name or state.rev
+        if state.data is None:
+            continue
+        for result in state.data.metrics.values():
+            for model, entry in ((result.get("data") or {}).get("models") or {}).items():
+                value = entry
+                for key in VALIDATION_KEY:
+                    value = value.get(key) if isinstance(value, dict) else None
+                if isinstance(value, int | float):
+                    scores.setdefault(model, {})[name] = float(value)
+                else:
+                    missing.setdefault(model, []).append(name)
+    lines = []
+    for model in sorted(set(scores) | set(missing)):
+        found = scores.get(model, {})
+        key = f"models.{model}.{'.'.join(VALIDATION_KEY)}"
+        if found:
+            best = min(found, key=lambda k: found[k])
+            line = f"{model}: lowest validation error {found[best]:.5g} ({key}) in {best}"
+        else:
+            line = f"{model}: no experiment records {key}"
+        if missing.get(model):
+            line += f"; without it (not comparable): {', '.join(dict.fromkeys(missing[model]))}"
+        lines.append(line)
+    return lines

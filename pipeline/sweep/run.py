@@ -320,3 +320,6 @@ def show(paths: list[str], metrics: str, all_params: bool, fmt: str) -> None:
     for path in paths:
         states += sweep_records.load(path, sys.stdin.read() if path == "-" else None)
     sweep_records.render(states, metrics, all_params, fmt)
+    if fmt == "table":  # the choice on validation under the table (csv/md stay DVC's table alone)
+        for line in sweep_records.chosen_on_validation(states):
+            print(line)
