@@ -153,23 +153,26 @@ N4SID_SCRIPT = """
 import json, numpy as np
 from pipeline.evaluation import baselines
 from pipeline.fsutil import round_significant
-rng = np.random.default_rng(0)
-n = 3000
-u = np.repeat(rng.normal(size=(n // 10 + 1, 2)), 10, axis=0)[:n]
-x = np.zeros(4); y = np.zeros((n, 2))
-a = np.array([[0.95, 0.1, 0, 0], [-0.1, 0.95, 0, 0], [0, 0, 0.8, 0.3], [0, 0, -0.3, 0.8]])
-b = rng.normal(size=(4, 2)) * 0.1; c = rng.normal(size=(2, 4))
-for t in range(n):
-    y[t] = c @ x + 1e-3 * rng.normal(size=2)
-    x = a @ x + b @ u[t]
-identified = baselines._identify(u[:2000], y[:2000], 10)
-model = baselines._state_space(identified, 4)
-uu, yy = u[2000:] - model.u_mean, y[2000:] - model.y_mean
-x0 = baselines.initial_state(model, uu[:20], yy[:20])
-pred = baselines.one_step(model, x0, uu, yy) + model.y_mean
-print(json.dumps({"finite": bool(np.all(np.isfinite(pred))),
-                  "rmse": round_significant(float(np.sqrt(np.mean((pred - y[2000:]) ** 2))), 6),
-                  "first": round_significant(pred[:50].tolist(), 6)}))
+
+
+def prediction():
+    rng = np.random.default_rng(0)
+    n = 3000
+    u = np.repeat(rng.normal(size=(n // 10 + 1, 2)), 10, axis=0)[:n]
+    x = np.zeros(4); y = np.zeros((n, 2))
+    a = np.array([[0.95, 0.1, 0, 0], [-0.1, 0.95, 0, 0], [0, 0, 0.8, 0.3], [0, 0, -0.3, 0.8]])
+    b = rng.normal(size=(4, 2)) * 0.1; c = rng.normal(size=(2, 4))
+    for t in range(n):
+        y[t] = c @ x + 1e-3 * rng.normal(size=2)
+        x = a @ x + b @ u[t]
+    identified = baselines._identify(u[:2000], y[:2000], 10)
+    model = baselines._state_space(identified, 4)
+    uu, yy = u[2000:] - model.u_mean, y[2000:] - model.y_mean
+    x0 = baselines.initial_state(model, uu[:20], yy[:20])
+    pred = baselines.one_step(model, x0, uu, yy) + model.y_mean
+    return {"finite": bool(np.all(np.isfinite(pred))),
+            "rmse": round_significant(float(np.sqrt(np.mean((pred - y[2000:]) ** 2))), 6),
+            "first": round_significant(pred[:50].tolist(), 6)}
 """
 
 
@@ -178,16 +181,17 @@ def test_n4sid_one_step_is_finite_and_the_same_under_two_blas_settings():
     the precision fit.json records, is the same in this process (OpenBLAS's kernel for this CPU) as in one
     on two threads with the Prescott kernel (another CPU's code path: OPENBLAS_CORETYPE; measured: the
     unrounded predictions differ there in the 14th digit), and finite at the noise level. nfoursid's time-varying recursion (the anchor before issue 22) is what diverged."""
-    here = {}
-    exec(compile(N4SID_SCRIPT.replace("print(", "here['out'] = ("), "n4sid", "exec"), here)
+    here: dict = {}
+    exec(compile(N4SID_SCRIPT, "n4sid", "exec"), here)
     other = {"OPENBLAS_NUM_THREADS": "2", "OPENBLAS_CORETYPE": "Prescott", "OMP_NUM_THREADS": "2"}
+    script = N4SID_SCRIPT + "\nprint(json.dumps(prediction()))\n"
     done = subprocess.run(
-        [sys.executable, "-c", N4SID_SCRIPT],
+        [sys.executable, "-c", script],
         env={**os.environ, **other},
         capture_output=True,
         text=True,
         check=True,
     )
-    outputs = [json.loads(here["out"]), json.loads(done.stdout)]
+    outputs = [here["prediction"](), json.loads(done.stdout)]
     assert outputs[0]["finite"] and outputs[0]["rmse"] < 3e-3  # noise 1e-3 per channel
     assert outputs[0] == outputs[1]

@@ -28,6 +28,9 @@ the simulated rig (forward and inverse, five folds, two Ray workers): 721 s wall
 machine at a load average of 10 (the main process's own CPU: 94 s; the folds ran in the workers);
 `search.initialisations` and `loeo_max_folds` are the levers.
 
+Before the structures, the regressors (`regressor_search`, in `protocol.train`): feature set and taps by
+least squares on the same validation rows; the candidates here are then fitted on the winner's rows.
+
 The same validation rows also stop Levenberg–Marquardt (as trainlm does); the test rows are read by no step
 here.
 """

@@ -1,6 +1,8 @@
 """Stage `fit`: the models `fit.models` names (by default the seed-001 forward model, commanded joint angles
 → tip position, and inverse model, desired tip → commands), each a specification by feature name: static
-map, time-delay network or NARX, each y = y₀ + Lᵀφ + N(φ) with the terms the structure search chose on
+map, time-delay network or NARX, each y = y₀ + Lᵀφ + N(φ) on the regressors the regressor search chose
+by least squares on validation rows (`pipeline.evaluation.regressor_search`: the declared inputs or the
+rig's rigid kinematics of them, at the taps of `fit.search`), with the terms the structure search chose on
 validation rows (`pipeline.evaluation.selection`: linear by least squares, the network alone, or both by
 Levenberg–Marquardt from the linear solution; for a NARX with `training: free_run` also refined on its
 simulation error). The exported model is the validation winner, a linear one included.
@@ -8,7 +10,8 @@ simulation error). The exported model is the validation winner, a linear one inc
 Every number is measured on rows the model never saw: by default a split by episode (or, for one or two
 episodes, contiguous blocks separated by the model's memory), with a leave-one-episode-out headline (mean
 and 95 % interval over folds). Beside every network, on the same rows: the trivial predictor, a linear
-ARX/FIR with the same taps, and the anchors (SysIdentPy, N4SID). Comparisons (aligned vs unaligned, taps vs
+ARX/FIR on the raw inputs and one on the rig's kinematics (each at the taps validation chose), and the
+anchors (SysIdentPy, N4SID). Comparisons (aligned vs unaligned, taps vs
 static map, the seed's ten-layer network, the frame-random split) are paired on the same rows when asked.
 The protocol is `pipeline.evaluation` (`experiment.run_model`); this module reads the params, calls it,
 and writes the models, fit.json and the plots."""
