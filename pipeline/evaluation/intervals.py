@@ -68,15 +68,16 @@ def paired_interval(mine: Sequence[float | None], other: Sequence[float | None])
 def difference(a: float | None, b: float | None) -> float | None:
     """a − b, or None where either diverged (a single split's paired difference: one draw, no interval).
 
-    Both are taken at the precision the metrics files record (`fsutil.METRIC_SIGNIFICANT_DIGITS`) before
-    the subtraction: two models that are the same model (the search chose the least squares the baseline
-    also is) differ by the last bits of a summation order, which a BLAS build or a thread count changes;
-    such a difference is 0, not a number that differs between machines."""
+    Two scores equal at the precision the metrics files record (`fsutil.METRIC_SIGNIFICANT_DIGITS`) differ
+    by 0: two models that are the same model (the search chose the least squares the baseline also is)
+    differ only in the last bits of a summation order, which a BLAS build or a thread count changes; such a
+    difference is 0, not a number that differs between machines. Any other difference is exact."""
     if a is None or b is None:
         return None
-    return float(round_significant(float(a), METRIC_SIGNIFICANT_DIGITS)) - float(
-        round_significant(float(b), METRIC_SIGNIFICANT_DIGITS)
-    )
+    a, b = float(a), float(b)
+    if round_significant(a, METRIC_SIGNIFICANT_DIGITS) == round_significant(b, METRIC_SIGNIFICANT_DIGITS):
+        return 0.0
+    return a - b
 
 
 def bootstrap_groups(
