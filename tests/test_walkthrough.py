@@ -8,6 +8,8 @@ import re
 import shlex
 from pathlib import Path
 
+import pytest
+
 from pipeline.bench import walkthrough as bench_walkthrough
 from tests.conftest import REPO, SHARED
 
@@ -72,7 +74,13 @@ def test_walkthrough_runs_as_written(tmp_path):
             for k in test
             if k in ("network", "linear", "trivial")
         }
-        assert rmse["network"] < rmse["trivial"] and rmse["network"] < rmse["linear"], (axis, rmse)
+        assert rmse["network"] < rmse["trivial"], (axis, rmse)
+        # the linear baseline is the FIR at the taps validation chose: where the search chose that FIR
+        # (structure linear on raw regressors) the two are one model, equal to the solvers' precision
+        if model["network"]["structure"] == "linear":
+            assert rmse["network"] == pytest.approx(rmse["linear"], rel=1e-3), (axis, rmse)
+        else:
+            assert rmse["network"] < rmse["linear"], (axis, rmse)
         outside[axis] = model["range"]["test"]["rows_outside"]
         scored = evaluation["models"][f"my_rig/models/reference_to_link.{axis}"]
         assert scored["range_warning"] is bool(outside[axis])

@@ -9,7 +9,7 @@ hidden-layer list × each λ of the network term's weight penalty × `initialisa
 Every candidate is scored on the validation rows by the stage's headline (Euclidean RMS in mm for a
 position, else the mean RMSE), in free run (for a model without output taps that is the one-step
 prediction), with the divergence rule (`scoring.DIVERGENCE_MULTIPLE`): a candidate that runs away scores as
-diverged and is never chosen. The lowest validation score wins; ties go to the earlier candidate, and the
+diverged and is never chosen. The lowest validation score wins; ties (within `TIE_RELATIVE`) go to the earlier candidate, and the
 linear structure comes first, so a network is kept only where the validation rows pay for it (Ljung,
 *System Identification*, 1999, §16.4: structures compared on validation data; MATLAB's `arxstruc`/`selstruc`
 do the same for orders). The table of every candidate and the spread over initialisations per structure are
@@ -45,6 +45,12 @@ import numpy as np
 from pipeline.evaluation import scoring
 from pipeline.evaluation.splits import Split
 from pipeline.nn import fitting, lm
+
+# a later candidate must beat the best so far by more than this fraction of its validation error to replace
+# it: closer is a tie, which the earlier (simpler) candidate wins. A linear+network whose network term did
+# not move from zero scores the linear model's error to the 6th digit; no validation set resolves that (the
+# standard error of an RMSE over n rows is about RMSE/sqrt(2n): 0.01 % needs n of 50 million)
+TIE_RELATIVE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -235,7 +241,7 @@ def select(
             variant, split, val_split, candidate, config, free_run, seed, progress
         )
         table.append(row)
-        if best is None or _key(scores[mode]) < best[0]:
+        if best is None or _key(scores[mode]) < best[0] * (1 - TIE_RELATIVE):
             best = (_key(scores[mode]), fitted, row)
     assert best is not None  # the pool is never empty
     _, chosen, row = best
