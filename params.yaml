@@ -144,6 +144,7 @@ align:
   block_s: 1.0
   clock_offset_max_s: 0.1
   consistency_windows: 4       # estimate on 4 equal parts too; parts that disagree flag the joint non-stationary
+  held_out_delays: true        # per episode, the delays without it (fit's LOEO fold testing it applies those)
   lead_sweep:                  # the seed's Table 3, with a quick least-squares forward model
     range_s: [0.0, 0.6]        # a grid that does not presuppose the answer ...
     step_s: 0.01

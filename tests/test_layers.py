@@ -82,7 +82,9 @@ SAME_LAYER: dict[str, set[str]] = {
     # the delay GRU builds on the baselines it corrects; the rig's rigid kinematics (sim.kinematics) are a
     # feature transform of nn.features, the model align and export use
     "nn": {"delay", "sim"},
-    "evaluation": {"nn", "lerobot_io"},  # the evaluation protocol of fitted models
+    # the evaluation protocol of fitted models; a leave-one-episode-out fold re-aligns its episodes with the
+    # delays align estimated without its test episode (align.shift, the frames align itself writes)
+    "evaluation": {"nn", "lerobot_io", "align"},
     "rl": {"sim", "delay", "nn"},  # the DQN in the simulated teleop loop with the delay estimator
     "artifacts": {
         "nn",

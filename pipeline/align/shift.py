@@ -79,6 +79,40 @@ def _aligned_episode(
     return writer.Episode(f"episode_{index:03d}", frames)
 
 
+def _checked_cut(delays: dict[str, list[float | None]], fps: float, lengths: list[int]) -> int:
+    """The frames every episode loses: those the largest advance runs past (no frame is extrapolated)."""
+    largest = max((float(np.nanmax(np.asarray(d, dtype=float))) for d in delays.values()), default=0.0)
+    largest = 0.0 if not np.isfinite(largest) else largest
+    cut = int(np.ceil(max(largest, 0.0) * fps + 1e-9))
+    for index, length in enumerate(lengths):
+        if length - cut < 2:
+            raise FlexidError(f"episode {index}: {length} frames cannot be advanced by {largest:.3f} s")
+    return cut
+
+
+def realigned_episodes(
+    episodes: list[dict[str, np.ndarray]],
+    dtypes: dict[str, str],
+    delays: dict[str, list[float | None]],
+    fps: float,
+) -> list[dict[str, np.ndarray]]:
+    """Unaligned episodes (feature -> columns, as `lerobot_io.dataset.load_dataset` reads them) advanced by
+    `delays` exactly as `aligned_episodes` writes the aligned dataset: the same interpolation, the same cut
+    (from the largest advance of every feature in `delays`, present or not) and the same float32/bool
+    values, so that the aligned dataset's frames come back bit for bit from the delays it applied.
+    `dtypes`: each feature's dtype (the dataset's `features[name]["dtype"]`). In-process: a fold's handful
+    of episodes (fit's leave-one-episode-out folds apply the delays align estimated without their test
+    episode)."""
+    cut = _checked_cut(delays, fps, [len(next(iter(e.values()))) for e in episodes])
+    features = {name: {"dtype": dtypes[name]} for name in episodes[0] if dtypes[name] in ("float32", "bool")}
+    out = []
+    for index, columns in enumerate(episodes):
+        shifted = _aligned_episode(features, delays, fps, cut, (index, {k: columns[k] for k in features}))
+        # the shape load_dataset reads back (a bool flag may be one-dimensional)
+        out.append({k: v.reshape((len(v), *columns[k].shape[1:])) for k, v in shifted.frames.items()})
+    return out
+
+
 def aligned_episodes(
     dataset_cols: dict[str, np.ndarray],
     parts: list[slice],
@@ -89,14 +123,7 @@ def aligned_episodes(
 ) -> list[writer.Episode]:
     """Responses advanced by their delays; every episode loses the frames its largest advance runs past.
     Episode by episode on `workers` (each episode's shift reads that episode only)."""
-    largest = max((float(np.nanmax(np.asarray(d, dtype=float))) for d in delays.values()), default=0.0)
-    largest = 0.0 if not np.isfinite(largest) else largest
-    cut = int(np.ceil(max(largest, 0.0) * fps + 1e-9))
-    for index, part in enumerate(parts):
-        if part.stop - part.start - cut < 2:
-            raise FlexidError(
-                f"episode {index}: {part.stop - part.start} frames cannot be advanced by {largest:.3f} s"
-            )
+    cut = _checked_cut(delays, fps, [part.stop - part.start for part in parts])
     shifted = {k: v for k, v in features.items() if v["dtype"] in ("float32", "bool")}
     return parallel.map_items(
         functools.partial(_aligned_episode, shifted, delays, fps, cut),

@@ -104,8 +104,10 @@ def run_model(
     fit: FitParams,
     seed: int,
     workers: Workers = SERIAL,
+    held: folds.HeldOutDelays | None = None,
 ) -> tuple[dict, tuple[fitting.Fitted, Variant, splits.Split]]:
-    """fit.json's entry for one model, and the exported network with its variant and split."""
+    """fit.json's entry for one model, and the exported network with its variant and split; `held`: the
+    delays each fold's rows are aligned with, estimated without its test episode (`folds.fold_variants`)."""
     network, lm_params = fit.effective()
     spec = specs.resolve(model, aligned.features, aligned.provenance, aligned.root)
     for candidate in fit.candidate_networks():
@@ -149,7 +151,7 @@ def run_model(
         )
     _log_test(spec.name, entry, spec)
     if fit.loeo and len(lengths) >= 3:
-        entry["loeo"] = folds.loeo(variants, lengths, fit, seed, workers)
+        entry["loeo"] = folds.loeo(variants, lengths, fit, seed, workers, held)
     elif fit.loeo:
         entry["loeo"] = {"refused": f"{len(lengths)} episode(s): leave-one-episode-out needs at least 3"}
         start = max(v.spec.memory for v in variants)

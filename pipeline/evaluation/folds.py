@@ -2,17 +2,117 @@
 
 Fold k tests episode k and stops on the next one (`splits.loeo_folds`); every variant (aligned, unaligned,
 static map, the seed's network) trains on the remaining episodes of the same shared rows, so a per-fold
-difference between two variants is a paired comparison on the same test rows (`intervals`)."""
+difference between two variants is a paired comparison on the same test rows (`intervals`).
+
+A fold's aligned rows come from delays estimated without its test episode (`HeldOutDelays`: align writes
+them into the aligned dataset's metadata, `pipeline.align.held_out`): where they equal the delays the
+aligned dataset applied, the fold reuses its rows; where they differ, the fold re-aligns the unaligned
+episodes with them (`align.shift.realigned_episodes`, the frames align itself would have written)."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
+import numpy as np
+
 from pipeline import parallel
+from pipeline.align import shift
+from pipeline.errors import FlexidError
 from pipeline.evaluation import baselines, intervals, scoring, splits, verdicts
 from pipeline.evaluation.protocol import MODES, Variant, assess, input_range, train
+from pipeline.lerobot_io.dataset import Dataset
+from pipeline.nn import spec as specs
 from pipeline.parallel import SERIAL, Workers
 from pipeline.params import FitParams
+
+
+@dataclasses.dataclass
+class HeldOutDelays:
+    """The aligned dataset's delays per left-out episode (`held_out_delays` in its metadata) and the
+    unaligned episodes to re-align with them."""
+
+    all_episodes_s: dict[str, list[float | None]]
+    without_episode_s: list[dict[str, list[float | None]]]
+    source: list[dict[str, np.ndarray]]
+    dtypes: dict[str, str]
+    fps: float
+
+    @classmethod
+    def of(cls, aligned: Dataset, source: Dataset | None) -> HeldOutDelays | None:
+        """None where the aligned dataset carries no held-out delays; refused where `source` (the dataset
+        align read) does not give back the aligned frames with the delays align applied: then it is not
+        the dataset the aligned one was made from, and no fold could be re-aligned from it."""
+        held = aligned.provenance.get("held_out_delays")
+        if held is None:
+            return None
+        if source is None:
+            raise FlexidError(
+                f"{aligned.root}: its folds' delays were estimated without each test episode "
+                "(held_out_delays); re-aligning a fold needs the unaligned dataset (fit --unaligned)"
+            )
+        out = cls(
+            held["all_episodes_s"],
+            held["without_episode_s"],
+            source.episodes,
+            {name: feature["dtype"] for name, feature in source.features.items()},
+            float(aligned.provenance.get("fps", source.provenance.get("fps"))),
+        )
+        again = out.realigned(out.all_episodes_s)
+        same = len(again) == len(aligned.episodes) and all(
+            a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in b)
+            for a, b in zip(again, aligned.episodes, strict=False)
+        )
+        if not same or len(out.without_episode_s) != len(aligned.episodes):
+            raise FlexidError(
+                f"{source.root}: advanced by the delays {aligned.root} applied, its episodes do not give back "
+                "the aligned frames: not the dataset align read (point fit --unaligned at it)"
+            )
+        return out
+
+    def realigned(self, delays: dict[str, list[float | None]]) -> list[dict[str, np.ndarray]]:
+        return shift.realigned_episodes(self.source, self.dtypes, delays, self.fps)
+
+
+def _largest_change_ms(a: dict, b: dict) -> float:
+    pairs = [(x, y) for f in a for x, y in zip(a[f], b.get(f, []), strict=False)]
+    return round(max((abs(x - y) * 1e3 for x, y in pairs if x is not None and y is not None), default=0.0), 3)
+
+
+def fold_variants(
+    variants: list[Variant], lengths: list[int], held: HeldOutDelays | None, test: list[int]
+) -> tuple[list[Variant], list[int], dict]:
+    """The fold's variants, episode lengths and delays' account: the variants on the aligned data (those
+    sharing the first variant's episodes) re-aligned with the delays estimated without the test episode
+    where those differ from the aligned dataset's, every variant then restricted to the rows all share."""
+    if held is None:
+        return variants, lengths, {"rows": "the aligned dataset's (it carries no held-out delays)"}
+    if len(test) != 1:
+        raise FlexidError(f"held-out delays are per left-out episode; this fold tests {test}")
+    delays = held.without_episode_s[test[0]]
+    entry = {
+        "estimated_without_episode": test[0],
+        "largest_change_ms": _largest_change_ms(held.all_episodes_s, delays),
+    }
+    if delays == held.all_episodes_s:
+        return variants, lengths, {**entry, "rows": "the aligned dataset's (its delays came out equal)"}
+    raw = held.realigned(delays)
+    start = max(v.spec.memory for v in variants)
+    out = []
+    for v in variants:
+        if v.episodes is variants[0].episodes:  # the aligned data (network, static map, the seed's network)
+            episodes = specs.episodes_for(v.spec, raw)
+            out.append(dataclasses.replace(v, episodes=episodes, rows=specs.rows(v.spec, episodes, start)))
+        else:
+            out.append(v)
+    keys = set.intersection(*(set(zip(v.rows.episode.tolist(), v.rows.t.tolist(), strict=True)) for v in out))
+    for v in out:
+        keep = np.array(
+            [(int(e), int(t)) in keys for e, t in zip(v.rows.episode, v.rows.t, strict=True)], bool
+        )
+        v.rows = specs.Rows(v.rows.x[keep], v.rows.y[keep], v.rows.episode[keep], v.rows.t[keep])
+    entry["rows"] = "re-aligned from the unaligned dataset with the delays estimated without the test episode"
+    return out, [len(e.y) for e in out[0].episodes], entry
 
 
 def fold_scores(
@@ -78,15 +178,30 @@ def summarise(per_fold: list[dict], labels: list[str]) -> tuple[dict, dict]:
     return summary, paired
 
 
+def _fold_task(fit: FitParams, seed: int, item: tuple) -> dict:
+    variants, lengths, fold, delays = item
+    return {**fold_scores(variants, lengths, fit, seed, fold), "delays": delays}
+
+
 def loeo(
-    variants: list[Variant], lengths: list[int], fit: FitParams, seed: int, workers: Workers = SERIAL
+    variants: list[Variant],
+    lengths: list[int],
+    fit: FitParams,
+    seed: int,
+    workers: Workers = SERIAL,
+    held: HeldOutDelays | None = None,
 ) -> dict:
     """The leave-one-episode-out headline: one fold per task on `workers` (each fold's variants, rows and
-    episodes travel with it as arrays), summarised in fold order."""
+    episodes travel with it as arrays), summarised in fold order; each fold's aligned rows from the delays
+    estimated without its test episode where `held` has them (`fold_variants`)."""
     folds = splits.loeo_folds(len(lengths), fit.loeo_max_folds)
+    items = []
+    for k, (val, test) in enumerate(folds):
+        fold_vs, fold_lengths, delays = fold_variants(variants, lengths, held, test)
+        items.append((fold_vs, fold_lengths, (k, val, test), delays))
     per_fold = parallel.map_items(
-        functools.partial(fold_scores, variants, lengths, fit, seed),
-        [(k, val, test) for k, (val, test) in enumerate(folds)],
+        functools.partial(_fold_task, fit, seed),
+        items,
         workers,
         desc=f"{variants[0].spec.name}: leave-one-episode-out",
         names=[
@@ -99,6 +214,10 @@ def loeo(
         "metric": "free-run and one-step test error per fold: Euclidean RMS (mm) for position outputs, else "
         "the mean RMSE over channels (outputs' units); lower is better",
         "folds": len(folds),
+        "delays": "each fold's aligned rows from delays estimated without its test episode (per_fold.delays)"
+        if held is not None
+        else "no held-out delays in the dataset's metadata: delays align applied (if it made the dataset) "
+        "were estimated on every episode",
         "summary": summary,
         "paired_differences": {
             "note": "per fold, network minus the other on the same test rows; an interval below zero: the "

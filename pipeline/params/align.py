@@ -66,6 +66,10 @@ class AlignParams(Strict):
     # hold under five bootstrap blocks, never fewer than the halves) and flag a joint whose parts disagree
     # with the whole beyond the bootstrap interval as non-stationary, widening its interval; 0 turns it off
     consistency_windows: Annotated[int, Field(ge=0, le=20)] = 4
+    # per episode, the delays estimated again without it, written into the aligned dataset's metadata: what
+    # fit's leave-one-episode-out fold that tests the episode applies (its test episode then never informs
+    # the delays it is aligned with); one more estimate per episode (about a second each on the rig)
+    held_out_delays: bool = True
     lead_sweep: LeadSweepParams = LeadSweepParams()
 
     @field_validator("consistency_windows")

@@ -8,7 +8,7 @@ import logging
 from pathlib import Path
 
 from pipeline import __version__
-from pipeline.align import wave
+from pipeline.align import held_out, wave
 from pipeline.align.joints import describe_method, joint_delays, wave_priors
 from pipeline.align.shift import aligned_episodes, applied_advances
 from pipeline.align.tip_clock import tip_and_clock, tip_lead_sweep
@@ -122,6 +122,21 @@ def run(
         "null: no reliable estimate, not advanced; the tip's advance is the tracker clock estimate plus the "
         "tip's delay; episodes lose the frames the largest advance runs past",
     }
+    held_out_entry = None
+    if align.held_out_delays and len(parts) >= 3:  # leave-one-episode-out needs three episodes
+        without = held_out.without_each_episode(
+            cols, parts, names, params, fps, tip_entry is not None, workers
+        )
+        aligned_provenance["held_out_delays"] = {
+            "note": held_out.NOTE,
+            "all_episodes_s": applied,
+            "without_episode_s": without,
+        }
+        held_out_entry = held_out.summary(applied, without)
+        log.info(
+            "delays without each episode: up to %.3f ms from all episodes'",
+            held_out_entry["largest_change_ms"],
+        )
     episodes_out = aligned_episodes(cols, parts, features, applied, fps, workers)
     written = writer.write(
         out_dir,
@@ -154,6 +169,8 @@ def run(
         "frames": written["frames"],
         "advanced_by_s": aligned_provenance["advanced_by_s"],
     }
+    if held_out_entry is not None:
+        metrics["held_out_delays"] = held_out_entry
     write_json(metrics_path, metrics)
     from pipeline.report import plots
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from pipeline import __version__
 from pipeline.errors import FlexidError, ParamsError
-from pipeline.evaluation import baselines, experiment
+from pipeline.evaluation import baselines, experiment, folds
 from pipeline.evaluation.protocol import Variant
 from pipeline.evaluation.splits import Split
 from pipeline.fsutil import atomic_dirs, write_json
@@ -128,7 +128,12 @@ def run(
     fit = params.fit
     wanted = list(dict.fromkeys(s.feature for m in fit.models for s in m.inputs + m.outputs))
     aligned = load_dataset(aligned_dir, wanted)
-    unaligned = _unaligned(unaligned_dir, wanted, aligned) if fit.compare_unaligned else None
+    # the dataset align read: the unaligned comparison, and the frames a fold re-aligns with the delays
+    # align estimated without its test episode (held_out_delays in the aligned dataset's metadata)
+    needs_source = fit.compare_unaligned or (fit.loeo and "held_out_delays" in aligned.provenance)
+    source = _unaligned(unaligned_dir, wanted, aligned) if needs_source else None
+    unaligned = source if fit.compare_unaligned else None
+    held = folds.HeldOutDelays.of(aligned, source) if fit.loeo else None
     network, lm_params = fit.effective()
     metrics: dict = {
         "preset": fit.preset,
@@ -143,7 +148,7 @@ def run(
     # per_output separate/axis: one model per output channel (pipeline.nn.spec.expand), each fitted alone
     for model in [m for declared in fit.models for m in specs.expand(declared, aligned.features)]:
         entry, (fitted, main, split) = experiment.run_model(
-            model, aligned, unaligned, fit, params.seed, workers
+            model, aligned, unaligned, fit, params.seed, workers, held
         )
         metrics["models"][model.name] = entry
         exported[model.name] = (fitted, main, split)
