@@ -163,10 +163,23 @@ def test_real_stage_kuka_delays_per_axis_refusals_and_the_reference_baseline(tmp
     for axis, entry in models["axes"].items():
         assert entry["split"]["scheme"] == "blocks"
         assert entry["spec"]["inputs"][0]["name"] == axis  # one model per axis, of its own reference
-        # the range coverage is stated; the choice is the validation block's lowest RMSE
+        # the range coverage is stated; the choice starts at "link = reference" and keeps a deviation only
+        # where the validation block's paired interval lies below zero (the plain lowest is recorded beside)
         assert "rows_outside" in entry["range_coverage"]
         validation = entry["validation_rmse"]
-        assert entry["chosen"] == min(validation, key=validation.get)
+        assert entry["lowest_validation"] == min(validation, key=validation.get)
+        steps = entry["selection_steps"]
+        assert steps[0]["from"] == [] and all(s["kept"] == (s["ci95"][1] < 0) for s in steps)
+        *linear, network = steps  # flexid's model is the last deviation tried
+        assert network["to"] == "flexid model"
+        kept = [s["kept"] for s in linear]
+        assert kept == sorted(kept, reverse=True)  # terms are added until the first refusal ...
+        terms = next((s["from"] for s in linear if not s["kept"]), linear[-1]["to"] if linear else [])
+        assert network["from"] == terms
+        expected = {3: "FIR", 0: "link = reference"}.get(len(terms), "reference + " + " + ".join(terms))
+        if network["kept"]:
+            expected = next(name for name in validation if name.startswith("flexid model"))
+        assert entry["chosen"] == expected  # ... and the chosen model is where it stopped
         # "link = reference" (u(t) itself, no parameter) is scored beside the models
         assert entry["test_rmse"]["link = reference"] > 0
         assert entry["verdict"].startswith(f"the chosen model ({entry['chosen']})")

@@ -7,9 +7,11 @@ absurd values must leave every choice and every validation number unchanged, whi
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
-from pipeline.evaluation import daisy, rlc
+from pipeline.evaluation import daisy, kuka, rlc
 from pipeline.params import FitParams, RealParams
 
 REAL_DATA = "../shared/data/real"
@@ -74,3 +76,38 @@ def test_rlc_adds_the_papers_noise_to_the_identification_record_only():
     u, y = rlc.read_record(__import__("pathlib").Path(f"{REAL_DATA}/rlc_circuit/RLC_data_test.csv"))
     assert u.shape == (10000,) and y.shape == (10000, 2)
     assert rlc.NOISE_STD == {"V_C": 10.0, "I_L": 1.0}
+
+
+def _validation_predictions(rng: np.random.Generator, n: int = 500):
+    """Validation rows y and candidate predictions by term set: the gain removes a large error; the offset
+    swaps what is left for another draw 3 % smaller (block by block, better or worse by more than that), the
+    lags add error."""
+    y = np.cumsum(rng.standard_normal((n, 1)), axis=0) * 1e-3
+    left = 2e-4 * rng.standard_normal((n, 1))
+    other = 0.97 * 2e-4 * rng.standard_normal((n, 1))
+    predicted = {(): y + 5e-3 + left}
+    for r in range(1, 4):
+        for terms in itertools.combinations(kuka.DEVIATION_TERMS, r):
+            error = left if "gain" in terms else 5e-3 + left
+            if "offset" in terms:
+                error = error - left + other
+            if "lag taps" in terms:
+                error = error + 5e-4 * rng.standard_normal((n, 1))
+            predicted[terms] = y + error
+    return y, predicted
+
+
+def test_kuka_keeps_a_deviation_only_where_the_validation_block_pays_for_it():
+    y, predicted = _validation_predictions(np.random.default_rng(1))  # offset: 3.6 % lower RMSE
+    # the offset's 3 % is a lower validation RMSE (the plain lowest would take it) but no paid deviation
+    rmse = {terms: float(np.sqrt(np.mean((y - p) ** 2))) for terms, p in predicted.items()}
+    assert min(rmse, key=rmse.get) == ("gain", "offset")
+    chosen, steps = kuka.stepwise(y, predicted, None, seed=0)
+    assert chosen == ("gain",)
+    assert [s["kept"] for s in steps] == [True, False]
+    assert steps[1]["to"] == ["gain", "offset"] and steps[1]["ci95"][0] < 0 < steps[1]["ci95"][1]
+    # flexid's model is the last deviation: kept where it beats the stepwise choice on validation ...
+    better = y + 0.5 * (predicted[("gain",)] - y)
+    assert kuka.stepwise(y, predicted, better, seed=0)[0] == "network"
+    # ... and not where it does not
+    assert kuka.stepwise(y, predicted, predicted[("gain", "offset")], seed=0)[0] == ("gain",)
