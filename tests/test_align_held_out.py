@@ -6,6 +6,8 @@ every episode is aligned with, and must not move the delays of the fold that tes
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy import signal
@@ -125,10 +127,13 @@ def test_a_fold_is_aligned_with_the_delays_estimated_without_its_test_episode():
     variants = [_variant(aligned)]
     lengths = [len(e.y) for e in variants[0].episodes]
 
-    same, same_lengths, entry = folds.fold_variants(variants, lengths, held, [1])
+    def rebuild(episodes):  # the stage's own builder: every variant made again from the fold's episodes
+        return [_variant(dataclasses.replace(aligned, episodes=episodes))]
+
+    same, same_lengths, entry = folds.fold_variants(variants, lengths, held, [1], rebuild)
     assert same is variants and same_lengths == lengths and "came out equal" in entry["rows"]
 
-    moved, moved_lengths, entry = folds.fold_variants(variants, lengths, held, [0])
+    moved, moved_lengths, entry = folds.fold_variants(variants, lengths, held, [0], rebuild)
     assert entry["largest_change_ms"] == pytest.approx(4.3)
     expected = specs.rows(variants[0].spec, specs.episodes_for(variants[0].spec, held.realigned(without[0])))
     np.testing.assert_array_equal(moved[0].rows.x, expected.x)

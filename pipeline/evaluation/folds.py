@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 
 import numpy as np
 
@@ -20,9 +21,16 @@ from pipeline import parallel
 from pipeline.align import shift
 from pipeline.errors import FlexidError
 from pipeline.evaluation import baselines, intervals, scoring, splits, verdicts
-from pipeline.evaluation.protocol import MODES, Variant, assess, input_range, train
+from pipeline.evaluation.protocol import (
+    MODES,
+    Variant,
+    assess,
+    input_range,
+    score_linear_baselines,
+    scored_variant,
+    train,
+)
 from pipeline.lerobot_io.dataset import Dataset
-from pipeline.nn import spec as specs
 from pipeline.parallel import SERIAL, Workers
 from pipeline.params import FitParams
 
@@ -80,15 +88,20 @@ def _largest_change_ms(a: dict, b: dict) -> float:
 
 
 def fold_variants(
-    variants: list[Variant], lengths: list[int], held: HeldOutDelays | None, test: list[int]
+    variants: list[Variant],
+    lengths: list[int],
+    held: HeldOutDelays | None,
+    test: list[int],
+    rebuild: Callable[[list[dict[str, np.ndarray]]], list[Variant]] | None,
 ) -> tuple[list[Variant], list[int], dict]:
-    """The fold's variants, episode lengths and delays' account: the variants on the aligned data (those
-    sharing the first variant's episodes) re-aligned with the delays estimated without the test episode
-    where those differ from the aligned dataset's, every variant then restricted to the rows all share."""
+    """The fold's variants, episode lengths and delays' account: where the delays estimated without the
+    test episode differ from those the aligned dataset applied, `rebuild` makes every variant again (as the
+    stage made `variants`, on shared rows) from the unaligned episodes re-aligned with them; else the
+    aligned dataset's variants as they are."""
     if held is None:
         return variants, lengths, {"rows": "the aligned dataset's (it carries no held-out delays)"}
-    if len(test) != 1:
-        raise FlexidError(f"held-out delays are per left-out episode; this fold tests {test}")
+    if len(test) != 1 or rebuild is None:
+        raise FlexidError(f"held-out delays are per left-out episode and need a rebuild; fold tests {test}")
     delays = held.without_episode_s[test[0]]
     entry = {
         "estimated_without_episode": test[0],
@@ -96,23 +109,9 @@ def fold_variants(
     }
     if delays == held.all_episodes_s:
         return variants, lengths, {**entry, "rows": "the aligned dataset's (its delays came out equal)"}
-    raw = held.realigned(delays)
-    start = max(v.spec.memory for v in variants)
-    out = []
-    for v in variants:
-        if v.episodes is variants[0].episodes:  # the aligned data (network, static map, the seed's network)
-            episodes = specs.episodes_for(v.spec, raw)
-            out.append(dataclasses.replace(v, episodes=episodes, rows=specs.rows(v.spec, episodes, start)))
-        else:
-            out.append(v)
-    keys = set.intersection(*(set(zip(v.rows.episode.tolist(), v.rows.t.tolist(), strict=True)) for v in out))
-    for v in out:
-        keep = np.array(
-            [(int(e), int(t)) in keys for e, t in zip(v.rows.episode, v.rows.t, strict=True)], bool
-        )
-        v.rows = specs.Rows(v.rows.x[keep], v.rows.y[keep], v.rows.episode[keep], v.rows.t[keep])
+    fold = rebuild(held.realigned(delays))
     entry["rows"] = "re-aligned from the unaligned dataset with the delays estimated without the test episode"
-    return out, [len(e.y) for e in out[0].episodes], entry
+    return fold, [len(e.y) for e in fold[0].episodes], entry
 
 
 def fold_scores(
@@ -135,9 +134,11 @@ def fold_scores(
     for v in variants:
         split = splits.by_episode(v.rows, lengths, val, test)
         fitted = train(v, split, fit, seed, f"fold {k} {v.label}")
-        scored = {"network": assess(v, split, scoring.network_predictor(fitted.net))}
+        chosen = scored_variant(v, fitted)  # the regressors its search chose on this fold's val
+        scored = {"network": assess(chosen, split, scoring.network_predictor(fitted.net))}
         if v.label == "network":
-            scored["linear"] = assess(v, split, baselines.linear(v.rows, split))
+            # linear (raw taps) and kinematic FIR, their taps chosen on this fold's val, on its test rows
+            scored.update(score_linear_baselines(v, split, fitted))
             scored["trivial"] = assess(v, split, baselines.trivial(v.spec, v.rows, split)[1])
         row[v.label] = {
             name: {mode: scoring.headline(s[mode]) for mode in MODES} for name, s in scored.items()
@@ -145,9 +146,11 @@ def fold_scores(
         row[v.label]["chosen"] = (fitted.selection or {}).get(
             "chosen", fitted.structure
         )  # on this fold's val
+        row[v.label]["regressors"] = chosen.regressor_label or "declared"
+        row[v.label]["validation"] = (fitted.selection or {}).get("validation")  # what it was chosen on
         row[v.label]["stop_reason"] = fitted.result.stop_reason
         row[v.label]["epochs"] = fitted.result.epochs
-        row[v.label]["test_rows_outside_range"] = input_range(fitted, v.rows.x[split.parts[2]])[
+        row[v.label]["test_rows_outside_range"] = input_range(fitted, chosen.rows.x[split.parts[2]])[
             "rows_outside"
         ]
     return row
@@ -160,7 +163,8 @@ def summarise(per_fold: list[dict], labels: list[str]) -> tuple[dict, dict]:
     paired: dict = {}
     for mode in MODES:
         mine = [f["network"]["network"][mode] for f in per_fold]
-        others = {n: [f["network"][n][mode] for f in per_fold] for n in ("linear", "trivial")}
+        names = [n for n in ("linear", "kinematic_fir", "trivial") if n in per_fold[0]["network"]]
+        others = {n: [f["network"][n][mode] for f in per_fold] for n in names}
         others.update({label: [f[label]["network"][mode] for f in per_fold] for label in labels[1:]})
         summary[mode] = {"network": intervals.interval(mine)}
         summary[mode].update({name: intervals.interval(values) for name, values in others.items()})
@@ -169,7 +173,7 @@ def summarise(per_fold: list[dict], labels: list[str]) -> tuple[dict, dict]:
             for name, values in others.items()
         }
         summary[mode]["against_best_baseline"] = verdicts.against_best_baseline(
-            summary[mode], paired[mode], ["linear", "trivial"]
+            summary[mode], paired[mode], names
         )
     stops = [f["network"]["stop_reason"] for f in per_fold]
     summary["validation_stops"] = (
@@ -190,14 +194,16 @@ def loeo(
     seed: int,
     workers: Workers = SERIAL,
     held: HeldOutDelays | None = None,
+    rebuild: Callable[[list[dict[str, np.ndarray]]], list[Variant]] | None = None,
 ) -> dict:
     """The leave-one-episode-out headline: one fold per task on `workers` (each fold's variants, rows and
     episodes travel with it as arrays), summarised in fold order; each fold's aligned rows from the delays
-    estimated without its test episode where `held` has them (`fold_variants`)."""
+    estimated without its test episode where `held` has them (`fold_variants`, `rebuild`: the variants
+    made again from a fold's re-aligned episodes)."""
     folds = splits.loeo_folds(len(lengths), fit.loeo_max_folds)
     items = []
     for k, (val, test) in enumerate(folds):
-        fold_vs, fold_lengths, delays = fold_variants(variants, lengths, held, test)
+        fold_vs, fold_lengths, delays = fold_variants(variants, lengths, held, test, rebuild)
         items.append((fold_vs, fold_lengths, (k, val, test), delays))
     per_fold = parallel.map_items(
         functools.partial(_fold_task, fit, seed),
