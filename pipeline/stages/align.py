@@ -1,6 +1,7 @@
 """Stage `align`: per-joint delays (wave-propagation prior beside the cross-correlation measurement), the
 tip's delay, the tracker's clock offset, the seed's lead sweep, and the aligned dataset the fit stage
-trains on (each response advanced by its own delay)."""
+trains on (each response advanced by its own delay), whose metadata also holds every delay estimated again
+without each episode (`pipeline.align.held_out`: what fit's leave-one-episode-out fold testing it applies)."""
 
 from __future__ import annotations
 
