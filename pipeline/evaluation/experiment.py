@@ -105,6 +105,23 @@ def comparison_variants(
     return variants
 
 
+def _regressor_candidates(
+    model: ModelSpecParams,
+    spec: specs.Spec,
+    aligned: Dataset,
+    fit: FitParams,
+    rig: RigKinematicsParams | None,
+) -> tuple[Variant, list[Variant], dict]:
+    """The declared regressors' variant on `aligned` and the regressor search's candidates beside it."""
+    network, lm_params = fit.effective()
+    own = Variant(
+        "network", spec, specs.episodes_for(spec, aligned.episodes), None, network, lm_params, model.structure
+    )
+    own = dataclasses.replace(own, regressor_label=f"raw taps {spec.input_taps}")
+    candidates, notes = regressor_search.candidate_variants(model, spec, aligned, fit.search, rig, own)
+    return own, candidates, notes
+
+
 def run_model(
     model: ModelSpecParams,
     aligned: Dataset,
@@ -113,10 +130,13 @@ def run_model(
     seed: int,
     workers: Workers = SERIAL,
     rig: RigKinematicsParams | None = None,
+    held: folds.HeldOutDelays | None = None,
 ) -> tuple[dict, tuple[fitting.Fitted, Variant, splits.Split]]:
     """fit.json's entry for one model, and the exported network with the variant whose regressors it reads
-    (the regressor search's choice) and its split. `rig`: the geometry of the kinematic feature set."""
-    network, lm_params = fit.effective()
+    (the regressor search's choice) and its split. `rig`: the geometry of the kinematic feature set; `held`:
+    the delays each fold's rows are aligned with, estimated without its test episode (`folds.fold_variants`
+    rebuilds a fold's variants from them, as these are built)."""
+    _, lm_params = fit.effective()
     spec = specs.resolve(model, aligned.features, aligned.provenance, aligned.root)
     for candidate in fit.candidate_networks():
         weights = candidate.weights(spec.n_regressors, len(spec.outputs))
@@ -126,12 +146,15 @@ def run_model(
                 f"{len(spec.outputs)} outputs are {weights:,d} weights; Levenberg–Marquardt allows "
                 f"{MAX_LM_WEIGHTS:,d}"
             )
-    own = Variant(
-        "network", spec, specs.episodes_for(spec, aligned.episodes), None, network, lm_params, model.structure
-    )
-    own = dataclasses.replace(own, regressor_label=f"raw taps {spec.input_taps}")
-    candidates, notes = regressor_search.candidate_variants(model, spec, aligned, fit.search, rig, own)
+    own, candidates, notes = _regressor_candidates(model, spec, aligned, fit, rig)
     variants = comparison_variants(model, spec, aligned, unaligned, fit, candidates, notes)
+
+    def fold_variants_of(episodes: list[dict]) -> list[Variant]:
+        """The same variants on a fold's re-aligned episodes (its delays estimated without its test one)."""
+        fold_data = dataclasses.replace(aligned, episodes=episodes)
+        _, fold_candidates, fold_notes = _regressor_candidates(model, spec, fold_data, fit, rig)
+        return comparison_variants(model, spec, fold_data, unaligned, fit, fold_candidates, fold_notes)
+
     # the exported model's rows: from the grid's longest memory, on the keys every candidate has
     start = max(v.spec.memory for v in [own, *candidates])
     shared = regressor_search.shared_rows(regressor_search.with_row_rule([own, *candidates]), start)
@@ -166,7 +189,7 @@ def run_model(
         )
     _log_test(spec.name, entry, spec)
     if fit.loeo and len(lengths) >= 3:
-        entry["loeo"] = folds.loeo(variants, lengths, fit, seed, workers)
+        entry["loeo"] = folds.loeo(variants, lengths, fit, seed, workers, held, fold_variants_of)
         entry["loeo"]["against_kinematic_fir"] = against_kinematic_fir(entry["loeo"], spec)
         entry["loeo"]["validation"] = validation_summary(entry["loeo"])
     elif fit.loeo:

@@ -1,6 +1,7 @@
 """Stage `align`: per-joint delays (wave-propagation prior beside the cross-correlation measurement), the
 tip's delay, the tracker's clock offset, the seed's lead sweep, and the aligned dataset the fit stage
-trains on (each response advanced by its own delay)."""
+trains on (each response advanced by its own delay), whose metadata also holds every delay estimated again
+without each episode (`pipeline.align.held_out`: what fit's leave-one-episode-out fold testing it applies)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import logging
 from pathlib import Path
 
 from pipeline import __version__
-from pipeline.align import wave
+from pipeline.align import held_out, wave
 from pipeline.align.joints import describe_method, joint_delays, wave_priors
 from pipeline.align.shift import aligned_episodes, applied_advances
 from pipeline.align.tip_clock import tip_and_clock, tip_lead_sweep
@@ -122,6 +123,21 @@ def run(
         "null: no reliable estimate, not advanced; the tip's advance is the tracker clock estimate plus the "
         "tip's delay; episodes lose the frames the largest advance runs past",
     }
+    held_out_entry = None
+    if align.held_out_delays and len(parts) >= 3:  # leave-one-episode-out needs three episodes
+        without = held_out.without_each_episode(
+            cols, parts, names, params, fps, tip_entry is not None, workers
+        )
+        aligned_provenance["held_out_delays"] = {
+            "note": held_out.NOTE,
+            "all_episodes_s": applied,
+            "without_episode_s": without,
+        }
+        held_out_entry = held_out.summary(applied, without)
+        log.info(
+            "delays without each episode: up to %.3f ms from all episodes'",
+            held_out_entry["largest_change_ms"],
+        )
     episodes_out = aligned_episodes(cols, parts, features, applied, fps, workers)
     written = writer.write(
         out_dir,
@@ -154,6 +170,8 @@ def run(
         "frames": written["frames"],
         "advanced_by_s": aligned_provenance["advanced_by_s"],
     }
+    if held_out_entry is not None:
+        metrics["held_out_delays"] = held_out_entry
     write_json(metrics_path, metrics)
     from pipeline.report import plots
 
