@@ -195,3 +195,51 @@ def test_n4sid_one_step_is_finite_and_the_same_under_two_blas_settings():
     outputs = [here["prediction"](), json.loads(done.stdout)]
     assert outputs[0]["finite"] and outputs[0]["rmse"] < 3e-3  # noise 1e-3 per channel
     assert outputs[0] == outputs[1]
+
+
+def _identity_variant(gain: float, seed: int = 0) -> protocol.Variant:
+    """A reference → link axis (both rad): link = gain · reference(t) + noise (σ = 1 mrad)."""
+    from pipeline.params import NetworkParams
+
+    features = {
+        "action": {"shape": [1], "names": ["a1"]},
+        "observation.state": {"shape": [1], "names": ["a1"]},
+    }
+    provenance = {"units": {"action": "rad", "observation.state": "rad"}}
+    model = ModelSpecParams(
+        name="axis",
+        inputs=[SignalParams(feature="action")],
+        outputs=[SignalParams(feature="observation.state")],
+        input_taps=[0, 1],
+    )
+    spec = specs.resolve(model, features, provenance, "test")
+    rng = np.random.default_rng(seed)
+    raw = []
+    for _ in range(4):
+        u = np.cumsum(rng.normal(0, 0.01, 400))
+        raw.append(
+            {"action": u[:, None], "observation.state": (gain * u + 1e-3 * rng.standard_normal(400))[:, None]}
+        )
+    episodes = specs.episodes_for(spec, raw)
+    return protocol.Variant(
+        "network", spec, episodes, specs.rows(spec, episodes), NetworkParams(hidden=[3]), LMParams(epochs=5)
+    )
+
+
+@pytest.mark.parametrize("gain, identity", [(1.0, True), (1.5, False)])
+def test_where_output_equals_input_applies_the_search_starts_from_the_identity(gain, identity):
+    """link = reference + noise: no deviation pays on validation, so the identity is the model (its weights
+    fixed, predicting the input exactly); link = 1.5 reference: least squares pays and is kept. Without the
+    identity gate the first case chooses least squares (it fits the noise), and fails."""
+    variant = _identity_variant(gain)
+    split = splits.by_episode(variant.rows, [400] * 4, [2], [3])
+    fit = FitParams(search=SearchParams(structures=["linear"], input_taps=[], feature_sets=["raw"]))
+    fitted = protocol.train(variant, split, fit, 0, "identity")
+    gate = fitted.selection["identity_gate"]
+    assert gate["kept"] is not identity
+    x = variant.rows.x[split.parts[2]]
+    predicted = scoring.network_predictor(fitted.net)(x)
+    if identity:
+        assert fitted.selection["chosen"].startswith("identity") and np.allclose(predicted[:, 0], x[:, 0])
+    else:
+        assert fitted.selection["chosen"] == "linear" and gate["paired_rmse_difference"]["ci95"][1] < 0

@@ -16,6 +16,7 @@ of the folds that gave a number is reported beside it, labelled as such, never i
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
@@ -102,3 +103,23 @@ def bootstrap_groups(
     return {
         name: [float(np.percentile(values, q)) for q in (tail, 100 - tail)] for name, values in draws.items()
     }
+
+
+def paired_block_rmse(
+    y: np.ndarray, mine: np.ndarray, theirs: np.ndarray, seed: int, blocks: int = 10, resamples: int = 2000
+) -> dict:
+    """RMSE(mine) − RMSE(theirs) on the rows `y` and its 95 % percentile interval from resampling `blocks`
+    contiguous blocks of rows (a moving-block bootstrap with fixed blocks: rows within a block are
+    correlated in time; Künsch 1989), both predictions on the same draws (paired)."""
+    edges = np.linspace(0, len(y), blocks + 1).astype(int)
+    sq_mine = np.asarray([np.sum((y[a:b] - mine[a:b]) ** 2) for a, b in itertools.pairwise(edges)])
+    sq_theirs = np.asarray([np.sum((y[a:b] - theirs[a:b]) ** 2) for a, b in itertools.pairwise(edges)])
+    counts = np.diff(edges) * y.shape[1]
+
+    def difference(pick: np.ndarray) -> float:
+        n = counts[pick].sum()
+        return float(np.sqrt(sq_mine[pick].sum() / n) - np.sqrt(sq_theirs[pick].sum() / n))
+
+    point = difference(np.arange(blocks))
+    ci = bootstrap_groups(blocks, {"d": difference}, np.random.default_rng(seed), resamples)["d"]
+    return {"difference": point, "ci95": ci, "blocks": blocks, "resamples": resamples}

@@ -174,7 +174,9 @@ def network_summary(fitted: fitting.Fitted, epochs: int) -> dict:
         "hidden": fitted.hidden,
         "activation": fitted.activation,
         "parameters": sum(p.numel() for p in fitted.net.core.parameters()),
-        "trainer": "least squares (closed form)"
+        "trainer": "none: the identity 'output = input', weights fixed (kept on validation)"
+        if fitted.result.stop_reason.startswith("identity")
+        else "least squares (closed form)"
         if fitted.structure == "linear"
         else "Levenberg–Marquardt (series-parallel: measured past outputs as inputs), from the linear solution"
         if fitted.structure == "linear+network"

@@ -245,6 +245,10 @@ def select(
             best = (_key(scores[mode]), fitted, row)
     assert best is not None  # the pool is never empty
     _, chosen, row = best
+    gate = None
+    if len(split.parts[1]) and identity_applies(variant.spec):
+        chosen, row, gate = _identity_gate(variant, split, val_split, chosen, row, seed)
+        table.insert(0, gate.pop("row"))
     chosen.selection = {
         "scored_on": "validation rows of the split (never its test rows)"
         if len(split.parts[1])
@@ -259,6 +263,72 @@ def select(
         "regularisation": row["regularisation"],
         "seed": row["seed"],
         "table": table,
-        "spread_over_initialisations": _spread(table, mode),
+        "spread_over_initialisations": _spread([r for r in table if r["structure"] != "identity"], mode),
     }
+    if gate is not None:
+        chosen.selection["identity_gate"] = gate
     return chosen
+
+
+def identity_applies(spec) -> bool:
+    """Whether "output = input" (or a derived block such as rigid FK) is a model of these outputs: same
+    count and known, equal units (`Spec.identity_columns`), and no first output tap (there the trivial
+    model is the last output, and a NARX's own structure holds it)."""
+    return spec.identity_columns() is not None and 1 not in spec.output_taps
+
+
+def _identity_gate(variant, split: Split, val_split: Split, winner, row: dict, seed: int):
+    """The search starts from the identity where it applies: the structure search's winner is kept only
+    where its validation rows pay for the deviation, i.e. the paired block-bootstrap interval of (winner's
+    validation RMSE − the identity's) lies below zero (`intervals.paired_block_rmse`); otherwise the
+    identity is the model. The same rule foldalign's KUKA protocol applies (`kuka.stepwise`), here inside
+    every training, so each fold decides on its own validation episode."""
+    from pipeline.evaluation import intervals
+
+    label, columns = variant.spec.identity_columns()
+    k = variant.spec.input_taps.index(min(variant.spec.input_taps))
+    width = len(variant.spec.regressor_columns)
+    identity = fitting.identity(
+        variant.rows.x, variant.rows.y, split.parts, [k * width + j for j in columns], seed
+    )
+    scores = validation_scores(variant, val_split, identity)
+    val = val_split.parts[2]
+    y = variant.rows.y[val]
+
+    def predictions(fitted: fitting.Fitted) -> np.ndarray:
+        predict = scoring.network_predictor(fitted.net)
+        if variant.spec.output_taps:
+            return scoring.free_run(variant.spec, predict, variant.episodes, val_split, variant.rows)
+        return predict(variant.rows.x[val])
+
+    what = "input u" if label == "input" else f"derived {label}"
+    identity_row = {
+        "candidate": f"identity (output = {what}(t-{min(variant.spec.input_taps)}))",
+        "group": "identity",
+        "structure": "identity",
+        "hidden": [],
+        "regularisation": 0.0,
+        "seed": seed,
+        "stop_reason": identity.result.stop_reason,
+        "epochs": 0,
+        "validation": scores,
+    }
+    winner_y = predictions(winner)
+    if not np.all(np.isfinite(winner_y)):
+        pair = {"difference": None, "ci95": [np.inf, np.inf], "note": "the winner diverged on validation"}
+    else:
+        pair = intervals.paired_block_rmse(y, winner_y, predictions(identity), seed)
+    kept = pair["ci95"][1] < 0
+    gate = {
+        "rule": "the search's winner is kept only where the paired block-bootstrap interval of its validation "
+        "RMSE minus the identity's lies below zero; otherwise the identity is the model",
+        "identity": identity_row["candidate"],
+        "winner": row["candidate"],
+        "paired_rmse_difference": pair,
+        "kept": bool(kept),
+        "row": identity_row,
+    }
+    if kept:
+        return winner, row, gate
+    identity.structure = "linear"  # saved as the linear map it is (weights fixed, not fitted)
+    return identity, identity_row, gate

@@ -146,6 +146,39 @@ def fit(
     )
 
 
+def identity(x: np.ndarray, y: np.ndarray, parts: list[np.ndarray], columns: list[int], seed: int) -> Fitted:
+    """The model y = x[:, columns] ("output = input", or a derived block such as rigid FK) as a linear
+    structure whose weights are fixed, not fitted: saved, exported and evaluated like any linear model.
+    With the training rows' scalers, W[j, c] = σx[c] / σy[j] and b[j] = (μx[c] − μy[j]) / σy[j] give
+    μy + σy (W (x − μx) / σx + b) = x[:, c] (a constant column's σ is 1 in both scalers' convention)."""
+    X = torch.from_numpy(np.require(x, np.float64, ["C", "W"]))
+    Y = torch.from_numpy(np.require(y, np.float64, ["C", "W"]))
+    train = torch.from_numpy(parts[0])
+    x_scaler = models.Standardiser(X[train].mean(0), X[train].std(0))
+    y_scaler = models.Standardiser(Y[train].mean(0), Y[train].std(0))
+    core = models.StructuredCore(X.shape[1], Y.shape[1], "linear", [], "logsig")
+    with torch.no_grad():
+        core.linear.weight.zero_()
+        for j, c in enumerate(columns):
+            core.linear.weight[j, c] = x_scaler.std[c] / y_scaler.std[j]
+            core.linear.bias[j] = (x_scaler.mean[c] - y_scaler.mean[j]) / y_scaler.std[j]
+    net = models.StructuredNet(
+        core, x_scaler, y_scaler, X[train].min(0).values, X[train].max(0).values
+    ).eval()
+    with torch.no_grad():
+        error = (net(X) - Y).numpy()
+    mse = {
+        name: (error[p] ** 2).mean(axis=0).tolist() if len(p) else []
+        for name, p in zip(("train", "val", "test"), parts, strict=True)
+    }
+    scaled = {
+        name: (x_scaler(X[torch.from_numpy(p)]), y_scaler(Y[torch.from_numpy(p)]))
+        for name, p in zip(("train", "val", "test"), parts, strict=True)
+    }
+    result = lm.LMResult("identity (no fit: output = input)", 0, 0, _mse_history(core, scaled))
+    return Fitted(net, result, mse, [], "logsig", None, "linear", seed)
+
+
 def windows(spec, episodes, segments, horizon: int) -> torch.Tensor | None:
     """Non-overlapping windows of memory + horizon frames from the segments (episode, lo, hi): a tensor
     (W, memory + horizon, n_inputs + n_outputs), inputs first. Only windows whose frames are all valid."""
