@@ -144,6 +144,7 @@ align:
   block_s: 1.0
   clock_offset_max_s: 0.1
   consistency_windows: 4       # estimate on 4 equal parts too; parts that disagree flag the joint non-stationary
+  held_out_delays: true        # per episode, the delays without it (fit's LOEO fold testing it applies those)
   lead_sweep:                  # the seed's Table 3, with a quick least-squares forward model
     range_s: [0.0, 0.6]        # a grid that does not presuppose the answer ...
     step_s: 0.01
@@ -192,6 +193,13 @@ fit:
     hidden: []                 # hidden-layer lists to try, e.g. [[5], [10], [20]]; []: network.hidden alone
     initialisations: 3         # seeds per network structure (the spread is reported); linear is fitted once
     regularisation: [1.0e-6]   # lambda of MSE + lambda |w_N|^2 on the network term: keeps the linear trend in L
+    # the regressors first, by least squares alone (stepwise, as arxstruc picks ARX orders): each feature set
+    # x input-tap list x output-tap list solved on the training rows, scored on the validation rows; the
+    # structures above are then searched on the winner. raw: the declared inputs; kinematic: the rig's rigid
+    # FK (joint angles) / IK (tip) of them. Each set's winner is also its baseline (linear, kinematic_fir)
+    feature_sets: [raw, kinematic]
+    input_taps: [[0, 5, 10], [0, 5, 10, 20], [0, 5, 10, 20, 40], [0, 5, 10, 20, 40, 60], [0, 10, 20, 40, 60, 80]]
+    output_taps: []            # output-tap lists to try (NARX), e.g. [[1], [1, 2]]; []: each model's own
   # auto: by episode (train/val/test episodes disjoint) with >= 3 episodes, else contiguous blocks
   # separated by the model's memory. The frame-random split leaks neighbouring frames: comparison only.
   split: auto

@@ -16,9 +16,12 @@ of the folds that gave a number is reported beside it, labelled as such, never i
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
+
+from pipeline.fsutil import METRIC_SIGNIFICANT_DIGITS, round_significant
 
 
 def _t_interval(v: np.ndarray) -> dict:
@@ -59,13 +62,23 @@ def paired_interval(mine: Sequence[float | None], other: Sequence[float | None])
     and is counted as diverged (the mean difference is then None)."""
     if len(mine) != len(other):
         raise ValueError(f"paired folds differ in number: {len(mine)} and {len(other)}")
-    diffs = [None if a is None or b is None else a - b for a, b in zip(mine, other, strict=True)]
+    diffs = [difference(a, b) for a, b in zip(mine, other, strict=True)]
     return interval(diffs)
 
 
 def difference(a: float | None, b: float | None) -> float | None:
-    """a − b, or None where either diverged (a single split's paired difference: one draw, no interval)."""
-    return None if a is None or b is None else a - b
+    """a − b, or None where either diverged (a single split's paired difference: one draw, no interval).
+
+    Two scores equal at the precision the metrics files record (`fsutil.METRIC_SIGNIFICANT_DIGITS`) differ
+    by 0: two models that are the same model (the search chose the least squares the baseline also is)
+    differ only in the last bits of a summation order, which a BLAS build or a thread count changes; such a
+    difference is 0, not a number that differs between machines. Any other difference is exact."""
+    if a is None or b is None:
+        return None
+    a, b = float(a), float(b)
+    if round_significant(a, METRIC_SIGNIFICANT_DIGITS) == round_significant(b, METRIC_SIGNIFICANT_DIGITS):
+        return 0.0
+    return a - b
 
 
 def bootstrap_groups(
@@ -90,3 +103,23 @@ def bootstrap_groups(
     return {
         name: [float(np.percentile(values, q)) for q in (tail, 100 - tail)] for name, values in draws.items()
     }
+
+
+def paired_block_rmse(
+    y: np.ndarray, mine: np.ndarray, theirs: np.ndarray, seed: int, blocks: int = 10, resamples: int = 2000
+) -> dict:
+    """RMSE(mine) − RMSE(theirs) on the rows `y` and its 95 % percentile interval from resampling `blocks`
+    contiguous blocks of rows (a moving-block bootstrap with fixed blocks: rows within a block are
+    correlated in time; Künsch 1989), both predictions on the same draws (paired)."""
+    edges = np.linspace(0, len(y), blocks + 1).astype(int)
+    sq_mine = np.asarray([np.sum((y[a:b] - mine[a:b]) ** 2) for a, b in itertools.pairwise(edges)])
+    sq_theirs = np.asarray([np.sum((y[a:b] - theirs[a:b]) ** 2) for a, b in itertools.pairwise(edges)])
+    counts = np.diff(edges) * y.shape[1]
+
+    def difference(pick: np.ndarray) -> float:
+        n = counts[pick].sum()
+        return float(np.sqrt(sq_mine[pick].sum() / n) - np.sqrt(sq_theirs[pick].sum() / n))
+
+    point = difference(np.arange(blocks))
+    ci = bootstrap_groups(blocks, {"d": difference}, np.random.default_rng(seed), resamples)["d"]
+    return {"difference": point, "ci95": ci, "blocks": blocks, "resamples": resamples}

@@ -9,7 +9,7 @@ hidden-layer list × each λ of the network term's weight penalty × `initialisa
 Every candidate is scored on the validation rows by the stage's headline (Euclidean RMS in mm for a
 position, else the mean RMSE), in free run (for a model without output taps that is the one-step
 prediction), with the divergence rule (`scoring.DIVERGENCE_MULTIPLE`): a candidate that runs away scores as
-diverged and is never chosen. The lowest validation score wins; ties go to the earlier candidate, and the
+diverged and is never chosen. The lowest validation score wins; ties (within `TIE_RELATIVE`) go to the earlier candidate, and the
 linear structure comes first, so a network is kept only where the validation rows pay for it (Ljung,
 *System Identification*, 1999, §16.4: structures compared on validation data; MATLAB's `arxstruc`/`selstruc`
 do the same for orders). The table of every candidate and the spread over initialisations per structure are
@@ -28,6 +28,9 @@ the simulated rig (forward and inverse, five folds, two Ray workers): 721 s wall
 machine at a load average of 10 (the main process's own CPU: 94 s; the folds ran in the workers);
 `search.initialisations` and `loeo_max_folds` are the levers.
 
+Before the structures, the regressors (`regressor_search`, in `protocol.train`): feature set and taps by
+least squares on the same validation rows; the candidates here are then fitted on the winner's rows.
+
 The same validation rows also stop Levenberg–Marquardt (as trainlm does); the test rows are read by no step
 here.
 """
@@ -42,6 +45,12 @@ import numpy as np
 from pipeline.evaluation import scoring
 from pipeline.evaluation.splits import Split
 from pipeline.nn import fitting, lm
+
+# a later candidate must beat the best so far by more than this fraction of its validation error to replace
+# it: closer is a tie, which the earlier (simpler) candidate wins. A linear+network whose network term did
+# not move from zero scores the linear model's error to the 6th digit; no validation set resolves that (the
+# standard error of an RMSE over n rows is about RMSE/sqrt(2n): 0.01 % needs n of 50 million)
+TIE_RELATIVE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -232,10 +241,14 @@ def select(
             variant, split, val_split, candidate, config, free_run, seed, progress
         )
         table.append(row)
-        if best is None or _key(scores[mode]) < best[0]:
+        if best is None or _key(scores[mode]) < best[0] * (1 - TIE_RELATIVE):
             best = (_key(scores[mode]), fitted, row)
     assert best is not None  # the pool is never empty
     _, chosen, row = best
+    gate = None
+    if len(split.parts[1]) and identity_applies(variant.spec):
+        chosen, row, gate = _identity_gate(variant, split, val_split, chosen, row, seed)
+        table.insert(0, gate.pop("row"))
     chosen.selection = {
         "scored_on": "validation rows of the split (never its test rows)"
         if len(split.parts[1])
@@ -243,11 +256,79 @@ def select(
         "metric": f"{mode} headline: Euclidean RMS (mm) for position outputs, else the mean RMSE "
         "(outputs' units), divergence rule applied; lower is better",
         "chosen": row["candidate"],
+        # the score it was chosen on: what a sweep over settings the search does not cover compares
+        "validation": row["validation"][mode],
         "structure": row["structure"],
         "hidden": row["hidden"],
         "regularisation": row["regularisation"],
         "seed": row["seed"],
         "table": table,
-        "spread_over_initialisations": _spread(table, mode),
+        "spread_over_initialisations": _spread([r for r in table if r["structure"] != "identity"], mode),
     }
+    if gate is not None:
+        chosen.selection["identity_gate"] = gate
     return chosen
+
+
+def identity_applies(spec) -> bool:
+    """Whether "output = input" (or a derived block such as rigid FK) is a model of these outputs: same
+    count and known, equal units (`Spec.identity_columns`), and no first output tap (there the trivial
+    model is the last output, and a NARX's own structure holds it)."""
+    return spec.identity_columns() is not None and 1 not in spec.output_taps
+
+
+def _identity_gate(variant, split: Split, val_split: Split, winner, row: dict, seed: int):
+    """The search starts from the identity where it applies: the structure search's winner is kept only
+    where its validation rows pay for the deviation, i.e. the paired block-bootstrap interval of (winner's
+    validation RMSE − the identity's) lies below zero (`intervals.paired_block_rmse`); otherwise the
+    identity is the model. The same rule foldalign's KUKA protocol applies (`kuka.stepwise`), here inside
+    every training, so each fold decides on its own validation episode."""
+    from pipeline.evaluation import intervals
+
+    label, columns = variant.spec.identity_columns()
+    k = variant.spec.input_taps.index(min(variant.spec.input_taps))
+    width = len(variant.spec.regressor_columns)
+    identity = fitting.identity(
+        variant.rows.x, variant.rows.y, split.parts, [k * width + j for j in columns], seed
+    )
+    scores = validation_scores(variant, val_split, identity)
+    val = val_split.parts[2]
+    y = variant.rows.y[val]
+
+    def predictions(fitted: fitting.Fitted) -> np.ndarray:
+        predict = scoring.network_predictor(fitted.net)
+        if variant.spec.output_taps:
+            return scoring.free_run(variant.spec, predict, variant.episodes, val_split, variant.rows)
+        return predict(variant.rows.x[val])
+
+    what = "input u" if label == "input" else f"derived {label}"
+    identity_row = {
+        "candidate": f"identity (output = {what}(t-{min(variant.spec.input_taps)}))",
+        "group": "identity",
+        "structure": "identity",
+        "hidden": [],
+        "regularisation": 0.0,
+        "seed": seed,
+        "stop_reason": identity.result.stop_reason,
+        "epochs": 0,
+        "validation": scores,
+    }
+    winner_y = predictions(winner)
+    if not np.all(np.isfinite(winner_y)):
+        pair = {"difference": None, "ci95": [np.inf, np.inf], "note": "the winner diverged on validation"}
+    else:
+        pair = intervals.paired_block_rmse(y, winner_y, predictions(identity), seed)
+    kept = pair["ci95"][1] < 0
+    gate = {
+        "rule": "the search's winner is kept only where the paired block-bootstrap interval of its validation "
+        "RMSE minus the identity's lies below zero; otherwise the identity is the model",
+        "identity": identity_row["candidate"],
+        "winner": row["candidate"],
+        "paired_rmse_difference": pair,
+        "kept": bool(kept),
+        "row": identity_row,
+    }
+    if kept:
+        return winner, row, gate
+    identity.structure = "linear"  # saved as the linear map it is (weights fixed, not fitted)
+    return identity, identity_row, gate
