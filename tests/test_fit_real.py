@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from pipeline.evaluation import kuka
 from pipeline.params import FitParams, ModelSpecParams, SignalParams, load_params
 from pipeline.stages import fit, real
 from tests.fit_helpers import assert_anchors_sane, write_dataset
@@ -180,6 +181,18 @@ def test_real_stage_kuka_delays_per_axis_refusals_and_the_reference_baseline(tmp
         if network["kept"]:
             expected = next(name for name in validation if name.startswith("flexid model"))
         assert entry["chosen"] == expected  # ... and the chosen model is where it stopped
+        # the FIR (the baseline at full strength) is a move of every step, and each step took the lowest
+        # validation RMSE among its paid options (or refused where none was paid)
+        fir = list(kuka.DEVIATION_TERMS)
+        for step in linear:
+            assert fir in [o["to"] for o in step["options"]]
+            paid = [o for o in step["options"] if o["paid"]]
+            assert step["kept"] == bool(paid)
+            if paid:
+                assert step["to"] == min(paid, key=lambda o: o["validation_rmse"])["to"]
+        table = entry["validation_table"]
+        assert set(table) == set(validation)
+        assert table["FIR"]["minus_fir"]["validation_rmse_difference"] == 0
         # "link = reference" (u(t) itself, no parameter) is scored beside the models
         assert entry["test_rmse"]["link = reference"] > 0
         assert entry["verdict"].startswith(f"the chosen model ({entry['chosen']})")

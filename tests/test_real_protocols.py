@@ -111,3 +111,50 @@ def test_kuka_keeps_a_deviation_only_where_the_validation_block_pays_for_it():
     assert kuka.stepwise(y, predicted, better, seed=0)[0] == "network"
     # ... and not where it does not
     assert kuka.stepwise(y, predicted, predicted[("gain", "offset")], seed=0)[0] == ("gain",)
+
+
+def _blockwise(errors_by_block: list[float], rows_per_block: int = 50) -> np.ndarray:
+    """A validation error that is constant within each of `kuka.BOOTSTRAP_BLOCKS` blocks of rows."""
+    assert len(errors_by_block) == kuka.BOOTSTRAP_BLOCKS
+    return np.repeat(np.asarray(errors_by_block, dtype=float), rows_per_block)[:, None]
+
+
+def test_kuka_stepwise_moves_to_the_fir_at_once_where_validation_pays_for_it_as_a_whole():
+    # no single term pays (each is "link = reference" plus a little), the three together do: the FIR is
+    # the baseline at full strength and a move of its own, and flexid's model then deviates over it
+    rng = np.random.default_rng(2)
+    y = np.cumsum(rng.standard_normal((500, 1)), axis=0) * 1e-3
+    reference_error = 5e-3 + 2e-4 * rng.standard_normal((500, 1))
+    predicted = {(): y + reference_error}
+    for r in range(1, 3):
+        for terms in itertools.combinations(kuka.DEVIATION_TERMS, r):
+            predicted[terms] = y + reference_error + 1e-4 * (1 + rng.standard_normal((500, 1)))
+    fir = tuple(kuka.DEVIATION_TERMS)
+    predicted[fir] = y + 2e-4 * rng.standard_normal((500, 1))
+    chosen, steps = kuka.stepwise(y, predicted, None, seed=0)
+    assert chosen == fir
+    assert [s["kept"] for s in steps] == [True] and steps[0]["to"] == list(fir)
+    # the step's validation table lists every move it weighed, the FIR's the only paid one
+    assert [o["to"] for o in steps[0]["options"]] == [["gain"], ["lag taps"], ["offset"], list(fir)]
+    assert [o["paid"] for o in steps[0]["options"]] == [False, False, False, True]
+    # flexid's model is weighed against the FIR: kept where it beats it, not where it beats only the start
+    assert kuka.stepwise(y, predicted, y + 0.5 * (predicted[fir] - y), seed=0)[0] == "network"
+    halfway = y + 0.5 * (predicted[()] - y)  # far better than "link = reference", far worse than the FIR
+    assert kuka.stepwise(y, predicted, halfway, seed=0)[0] == fir
+
+
+def test_kuka_stepwise_takes_a_paid_move_past_a_lower_one_whose_interval_straddles_zero():
+    # the FIR is exact on nine blocks and far off on one: the lowest validation RMSE (0.79 against the
+    # gain's 0.9), but a resample that draws its bad block twice is worse than "link = reference"
+    y = np.zeros((500, 1))
+    fir = tuple(kuka.DEVIATION_TERMS)
+    predicted = {(): y + 1.0, fir: y + _blockwise([0.0] * 9 + [2.5])}
+    for r in range(1, 3):
+        for terms in itertools.combinations(kuka.DEVIATION_TERMS, r):
+            predicted[terms] = y + (0.9 if terms == ("gain",) else 1.05)
+    chosen, steps = kuka.stepwise(y, predicted, None, seed=0)
+    first = {tuple(o["to"]): o for o in steps[0]["options"]}
+    assert first[fir]["validation_rmse"] < first[("gain",)]["validation_rmse"]
+    assert first[fir]["ci95"][0] < 0 < first[fir]["ci95"][1] and first[("gain",)]["paid"]
+    assert chosen == ("gain",)
+    assert [s["kept"] for s in steps] == [True, False]

@@ -16,9 +16,13 @@ without unit gain drifts. Per axis, the candidates:
 
 The choice starts from "link = reference" and keeps a deviation only where the validation block pays for it
 (`stepwise`): a forward stepwise order search (as `arxstruc`/`selstruc` compare orders on validation data;
-Ljung, *System Identification*, 1999, §16.4) that adds the term whose model has the lowest validation RMSE
-while the paired block-bootstrap interval of that model's RMSE minus the current one's, on the validation
-block, lies below zero; flexid's searched model is the last deviation, kept on the same condition. The plain
+Ljung, *System Identification*, 1999, §16.4) whose moves are one more term or the FIR itself (the
+baseline at full strength is a candidate: a winner it is, the choice is "at" it), taking the lowest
+validation RMSE among the moves whose paired block-bootstrap interval of that model's RMSE minus the
+current one's, on the validation block, lies below zero; flexid's searched model is the last deviation,
+over the current choice (the FIR included), kept on the same condition. Each step's options and every
+candidate's paired validation difference against "link = reference" and the FIR (`validation_table`)
+are recorded. The plain
 lowest-validation choice is recorded beside it (`lowest_validation`). Why not the lowest validation RMSE
 alone: with one trajectory, the blocks see different motion (the test block is the arm settling at its home
 pose), and a term that improves the validation block by less than its own uncertainty is a fit to that
@@ -81,26 +85,38 @@ def deviation_candidates(n_taps: int) -> list[tuple[str, ...]]:
 def stepwise(
     y: np.ndarray, predicted: dict[tuple[str, ...], np.ndarray], network: np.ndarray | None, seed: int
 ) -> tuple[tuple[str, ...] | str, list[dict]]:
-    """The forward stepwise choice on the validation rows `y`: from no term ("link = reference"), add the
-    term whose model (`predicted`: the validation predictions by term set, every subset present) has the
-    lowest RMSE while the paired block-bootstrap interval of (its RMSE − the current one's) lies below zero;
-    then flexid's model (`network`), kept on the same condition. Returns the chosen term set (or "network")
-    and every step taken or refused."""
+    """The forward stepwise choice on the validation rows `y`: from no term ("link = reference"), move to
+    one of the options (the current term set plus one more term, or the FIR: every term at once, the
+    baseline at full strength, a move of its own so that a FIR paid for as a whole is not refused for want
+    of a paid first term) whose paired block-bootstrap interval of (its RMSE − the current one's) lies below
+    zero, the lowest validation RMSE among them (a lower option whose interval straddles zero blocks no
+    paid one); stop where none is paid. Then flexid's model (`network`), a deviation over the current
+    choice (the FIR included), kept on the same condition. `predicted`: the validation predictions by term
+    set, every subset present. Returns the chosen term set (or "network") and every step taken or refused,
+    each with the options it weighed (the validation table of that step)."""
 
     def rmse(p: np.ndarray) -> float:
         return float(np.sqrt(np.mean((y - p) ** 2)))
 
+    fir = tuple(DEVIATION_TERMS)
     current: tuple[str, ...] = ()
     steps = []
     while True:
         grown = [tuple(t for t in DEVIATION_TERMS if t in {*current, extra}) for extra in DEVIATION_TERMS]
-        options = [terms for terms in grown if terms != current and terms in predicted]
+        options = list(dict.fromkeys(t for t in [*grown, fir] if t != current and t in predicted))
         if not options:
             break
-        best = min(options, key=lambda terms: rmse(predicted[terms]))
-        pair = paired_test_interval(y, predicted[best], predicted[current], seed)
-        steps.append({"from": list(current), "to": list(best), **_step(pair)})
-        if pair["ci95"][1] >= 0:
+        pairs = {
+            terms: paired_test_interval(y, predicted[terms], predicted[current], seed) for terms in options
+        }
+        table = [
+            {"to": list(terms), "validation_rmse": rmse(predicted[terms]), **_interval(pairs[terms])}
+            for terms in options
+        ]
+        paid = [terms for terms in options if pairs[terms]["ci95"][1] < 0]
+        best = min(paid or options, key=lambda terms: rmse(predicted[terms]))
+        steps.append({"from": list(current), "to": list(best), **_step(pairs[best]), "options": table})
+        if not paid:
             break
         current = best
     if network is None:
@@ -110,12 +126,18 @@ def stepwise(
     return ("network" if pair["ci95"][1] < 0 else current), steps
 
 
-def _step(pair: dict) -> dict:
+def _interval(pair: dict) -> dict:
+    """A paired validation difference as the metrics state it; `paid`: its interval lies below zero."""
     return {
         "validation_rmse_difference": pair["difference"],
         "ci95": pair["ci95"],
-        "kept": pair["ci95"][1] < 0,
+        "paid": pair["ci95"][1] < 0,
     }
+
+
+def _step(pair: dict) -> dict:
+    interval = _interval(pair)
+    return {**interval, "kept": interval.pop("paid")}
 
 
 def _name(terms: tuple[str, ...]) -> str:
@@ -219,12 +241,25 @@ def axis_model(
         name: _rmse(scoring.scores(spec, rows.y[val], predict(rows.x[val])))
         for name, predict in predictors.items()
     }
+    on_validation = {name: predict(rows.x[val]) for name, predict in predictors.items()}
     terms, steps = stepwise(
         rows.y[val],
         {t: predict(rows.x[val]) for t, predict in by_terms.items()},
-        predictors[flexid](rows.x[val]),
+        on_validation[flexid],
         seed,
     )
+    # every candidate on the validation block against "link = reference" and the FIR, paired (what the
+    # choice saw; the steps hold the intervals each move was decided on)
+    validation_table = {
+        name: {
+            "validation_rmse": validation[name],
+            **{
+                f"minus_{key}": _interval(paired_test_interval(rows.y[val], p, on_validation[ref], seed))
+                for key, ref in (("link_equals_reference", "link = reference"), ("fir", "FIR"))
+            },
+        }
+        for name, p in on_validation.items()
+    }
     chosen = flexid if terms == "network" else _name(terms)
     tested = {
         name: protocol.assess(variant, split, predict)["one_step"] for name, predict in predictors.items()
@@ -248,6 +283,7 @@ def axis_model(
         "model) is kept only where the paired block-bootstrap interval of the validation RMSE difference lies "
         "below zero (the test block is read by no choice)",
         "selection_steps": steps,
+        "validation_table": validation_table,
         "lowest_validation": verdicts.lowest(validation),
         "test": tested,
         "test_rmse": {name: _rmse(s) for name, s in tested.items()},
