@@ -351,5 +351,12 @@ finetune:                      # seed 000's DQN (stage finetune)
                                # 5-decision (50 ms) horizon and less exploration noise in the replay
       levels_nm: [-0.1, -0.05, 0.0, 0.05, 0.1]
       gamma: 0.8
+      epsilon_pretrain: [0.2, 0.02]   # less exploration (the increments random-walk the correction to the gate)
       epsilon_finetune: [0.1, 0.02]
+      lr: 3.0e-4               # a slower step ...
+      n_step: 3                # ... over 30 ms returns
   reward_scale: 1.0
+  reward: improvement          # flexid's reward minus its base's on the same seed and decision (zero earns 0)
+  n_step: 5                    # decisions per return (50 ms)
+  holdout_every: 4             # every 4th transition goes to the fixed held-out batch ...
+  holdout_size: 512            # ... until it holds 512: its TD loss at each check says whether the fit converges

@@ -126,6 +126,65 @@ def test_an_update_moves_each_branch_toward_its_own_target():
     assert (taken() - 3.0).abs().sum().item() < 0.1 * before
 
 
+def test_n_step_returns_sum_the_discounted_rewards_and_bootstrap_only_when_not_terminated():
+    acc = dqn.NStepAccumulator(3, 0.5)
+    out = []
+    for t, r in enumerate([1.0, 2.0, 4.0, 8.0]):
+        out += acc.add(t, t, r, t + 1, terminated=False, truncated=t == 3)
+    # t=0 completes after three steps; at the truncation the last three flush with 3, 2 and 1 steps
+    assert [(o[0], o[2], o[3], o[4], o[5]) for o in out] == [
+        (0, 1 + 0.5 * 2 + 0.25 * 4, 3, False, 0.125),
+        (1, 2 + 0.5 * 4 + 0.25 * 8, 4, False, 0.125),
+        (2, 4 + 0.5 * 8, 4, False, 0.25),
+        (3, 8.0, 4, False, 0.5),
+    ]
+    acc = dqn.NStepAccumulator(3, 0.5)
+    ended = acc.add(0, 0, 1.0, 1, terminated=False, truncated=False) + acc.add(1, 1, 2.0, 2, True, False)
+    assert [(o[2], o[4]) for o in ended] == [(2.0, True), (2.0, True)] or [o[2] for o in ended] == [2.0, 2.0]
+    assert [o[0] for o in ended] == [0, 1] and all(o[4] for o in ended)
+    assert ended[0][2] == 1 + 0.5 * 2
+
+
+def test_the_dqn_update_finds_the_optimum_of_a_tiny_mdp_and_its_held_out_td_loss_falls():
+    """Two states alternating whatever the action, two branches of three levels, rewards additive per branch:
+    branch 0 earns +1 for level 2 in state 0 and for level 0 in state 1, branch 1 earns −1 away from level 1.
+    With the rest independent of a branch's action, Q_d(s, a) − Q_d(s, a') is exactly r_d(s, a) − r_d(s, a'):
+    learned from uniformly random actions (off-policy, 3-step returns, γ 0.5, episodes of 6 decisions), the
+    greedy policy must be the optimum in both states and the differences within 0.2 of the truth (a fifth of the effect)."""
+    rng = np.random.default_rng(0)
+    gamma, n = 0.5, 3
+    r0 = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # branch 0: r0[state, level]
+    r1 = np.array([-1.0, 0.0, -1.0])  # branch 1, any state
+    obs = np.eye(2)
+    buffer = dqn.ReplayBuffer(4000, 2, 2, np.random.default_rng(1))
+    held = dqn.ReplayBuffer(400, 2, 2, np.random.default_rng(2))
+    for episode in range(500):
+        acc, state = dqn.NStepAccumulator(n, gamma), episode % 2
+        for t in range(6):
+            action = rng.integers(0, 3, 2)
+            reward = r0[state, action[0]] + r1[action[1]]
+            for item in acc.add(obs[state], action, reward, obs[1 - state], False, t == 5):
+                (held if episode % 5 == 0 else buffer).add(*item[:5], discount=item[5])
+            state = 1 - state
+    agent = dqn.BranchingDQN(2, 2, 3, (16,), lr=3e-3, gamma=gamma, target_every=50, seed=0, zero_action=1)
+    fixed = held.take(np.arange(held.size))
+    losses = [agent.td_loss(fixed)]
+    for _ in range(5):
+        for _ in range(200):
+            agent.update(buffer.sample(32))
+        losses.append(agent.td_loss(fixed))
+    # the held-out TD loss falls by half, then plateaus (what is left is the other branch's and the later
+    # decisions' random rewards in the target, which no Q can predict)
+    assert losses[-1] < 0.6 * losses[0]
+    assert max(losses[-3:]) - min(losses[-3:]) < 0.05 * min(losses[-3:])
+    with torch.no_grad():
+        q = agent.online(torch.from_numpy(obs)).numpy()  # (state, branch, level)
+    np.testing.assert_array_equal(q.argmax(-1), [[2, 1], [0, 1]])  # the optimum in both states
+    for state in (0, 1):
+        np.testing.assert_allclose(q[state, 0] - q[state, 0, 1], r0[state] - r0[state, 1], atol=0.2)
+        np.testing.assert_allclose(q[state, 1] - q[state, 1, 1], r1 - r1[1], atol=0.2)
+
+
 # ----------------------------------------------------------------------------------- the Smith predictor
 def _perceived(config: teleop.TeleopConfig, alignment: str | None, round_trip_s: float = 0.0) -> np.ndarray:
     world = teleop.Teleop(config, np.random.default_rng(1))
@@ -347,7 +406,7 @@ def test_the_residual_starts_as_no_correction_and_then_equals_its_base_bit_for_b
     greedy = dqn.PolicySpec.of(agent.online).build()
     for obs in np.random.default_rng(0).normal(scale=5.0, size=(50, OBS_DIM)):
         np.testing.assert_array_equal(greedy(obs), np.full(7, 2))  # the zero increment in every state
-    for base in ("smith_echo", "force_loop", "passivity"):
+    for base in env_module.DEPLOYABLE:
         tuned = evaluate.Tuned(force_gains=evaluate.ForceGains(1.0, 10.0), base=base)
         rows, traces = {}, {}
         for controller in ("flexid", base):
@@ -540,7 +599,9 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
 
     _write_gru(tmp_path / "delay_rnn")
     tiny = TINY.model_copy(update={"regimes": ["constant", "trace"]})
-    fit_delay = smoke_params.fit_delay.model_copy(update={"test_traces": ["003", "036"]})
+    fit_delay = smoke_params.fit_delay.model_copy(
+        update={"test_traces": ["003", "036"], "train_traces": ["005", "023"]}
+    )
     params = smoke_params.model_copy(update={"finetune": tiny, "fit_delay": fit_delay})
     metrics = finetune.run(
         params, tmp_path / "models", tmp_path / "finetune.json", tmp_path / "plots", tmp_path / "delay_rnn"
@@ -587,7 +648,12 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
             min(winners, key=lambda n: table[n]["mean_render_rms_n"]) if winners else selection["incumbent"]
         )
         assert block["base"] == expected, regime
-    assert on_disk["tuning"]["flexid_base"]["trace"] == selection["per_regime"]["all"]["base"]
+    # the trace regime's base is chosen on its own validation table, on traces the test never replays
+    assert on_disk["tuning"]["flexid_base"]["trace"] == selection["per_regime"]["trace"]["base"]
+    assert selection["per_regime"]["trace"]["trials"] == TINY.validation_trials * len(TINY.tasks)
+    validation_traces = selection["trace_validation_traces"]
+    assert validation_traces and not set(validation_traces) & set(fit_delay.test_traces)
+    assert on_disk["tuning"]["flexid_base"]["jump"] == selection["per_regime"]["all"]["base"]
     assert (
         on_disk["tuning"]["passivity_ports"]
         == min(on_disk["tuning"]["passivity_grid"], key=lambda g: g["render_rms_n"])["ports"]

@@ -41,6 +41,8 @@ class ResidualVariantParams(Strict):
     epsilon_finetune: (
         Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=2, max_length=2)] | None
     ) = None
+    lr: Positive | None = None
+    n_step: Annotated[int, Field(ge=1, le=50)] | None = None
 
     def overrides(self) -> dict:
         return {k: v for k, v in self.model_dump().items() if k != "name" and v is not None}
@@ -125,10 +127,19 @@ class FinetuneParams(Strict):
             name="fine_short",
             levels_nm=[-0.1, -0.05, 0.0, 0.05, 0.1],
             gamma=0.8,
+            epsilon_pretrain=[0.2, 0.02],
             epsilon_finetune=[0.1, 0.02],
+            lr=3e-4,
+            n_step=3,
         ),
     ]
     reward_scale: Positive = 1.0
+    # improvement: the reward is flexid's minus its base's on the same seed and decision (the zero correction
+    # earns 0, Q learns differences); cost: the seed's −cost as it is
+    reward: Literal["improvement", "cost"] = "improvement"
+    n_step: Annotated[int, Field(ge=1, le=50)] = 5  # decisions per return (pipeline.rl.dqn.NStepAccumulator)
+    holdout_every: Annotated[int, Field(ge=2)] = 4  # every n-th transition goes to the held-out batch ...
+    holdout_size: Annotated[int, Field(ge=0)] = 512  # ... until it holds this many (its TD loss: convergence)
 
     @property
     def train_regimes(self) -> list[str]:

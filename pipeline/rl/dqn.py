@@ -51,15 +51,48 @@ def dueling(value: torch.Tensor, advantage: torch.Tensor) -> torch.Tensor:
 def td_targets(
     reward: torch.Tensor,
     done: torch.Tensor,
-    gamma: float,
+    gamma: float | torch.Tensor,
     next_q_online: torch.Tensor,
     next_q_target: torch.Tensor,
 ) -> torch.Tensor:
     """Per-branch double-Q targets y_d = r + γ (1 − done) Q_d^target(s', argmax_a Q_d^online(s', a)).
-    reward, done: (batch,); next_q_*: (batch, D, A) → (batch, D)."""
+    reward, done: (batch,); gamma: a float or per transition (batch,), γ^n for an n-step return;
+    next_q_*: (batch, D, A) → (batch, D)."""
     choice = next_q_online.argmax(dim=-1, keepdim=True)
     next_value = next_q_target.gather(-1, choice).squeeze(-1)
-    return reward.unsqueeze(-1) + gamma * (1.0 - done.unsqueeze(-1)) * next_value
+    discount = gamma.unsqueeze(-1) if isinstance(gamma, torch.Tensor) else gamma
+    return reward.unsqueeze(-1) + discount * (1.0 - done.unsqueeze(-1)) * next_value
+
+
+class NStepAccumulator:
+    """n-step returns (Sutton & Barto 2018, §7.1) for the replay: transition t is stored as (s_t, a_t,
+    Σ_{i<m} γ^i r_{t+i}, s_{t+m}, done, γ^m) once m = n later steps are known, or at the episode's end with
+    the m < n steps it has (truncation bootstraps from the last state; termination does not). With one step
+    reward it is the ordinary one-step transition. The return reaches n decisions back at once, so a
+    correction whose effect on the rendered force shows one round trip later (20-30 decisions of 10 ms at
+    200-300 ms) is credited in a few updates instead of n times as many."""
+
+    def __init__(self, n: int, gamma: float):
+        if n < 1:
+            raise ValueError(f"n-step returns need n >= 1, got {n}")
+        self.n, self.gamma = n, gamma
+        self.pending: list[tuple] = []
+
+    def add(self, obs, action, reward: float, next_obs, terminated: bool, truncated: bool) -> list[tuple]:
+        """The transitions complete after this step: (obs, action, return, next_obs, done, discount)."""
+        self.pending.append((obs, action, reward))
+        out = []
+        if len(self.pending) == self.n or terminated or truncated:
+            while self.pending and (len(self.pending) == self.n or terminated or truncated):
+                ret = sum(self.gamma**i * r for i, (_, _, r) in enumerate(self.pending))
+                first_obs, first_action, _ = self.pending[0]
+                out.append(
+                    (first_obs, first_action, ret, next_obs, terminated, self.gamma ** len(self.pending))
+                )
+                self.pending.pop(0)
+                if not (terminated or truncated):
+                    break
+        return out
 
 
 class ReplayBuffer:
@@ -73,9 +106,11 @@ class ReplayBuffer:
         self.action = np.zeros((capacity, branches), dtype=np.int64)
         self.reward = np.zeros(capacity)
         self.done = np.zeros(capacity)
+        self.discount = np.zeros(capacity)  # γ^m of the stored m-step return (NaN-free: 0 never bootstraps)
         self.size = self.cursor = 0
 
-    def add(self, obs, action, reward: float, next_obs, done: bool) -> None:
+    def add(self, obs, action, reward: float, next_obs, done: bool, discount: float | None = None) -> None:
+        """discount: the bootstrap's γ^m (None: the learner's own γ, a one-step transition)."""
         i = self.cursor
         self.obs[i], self.action[i], self.reward[i], self.next_obs[i], self.done[i] = (
             obs,
@@ -84,17 +119,22 @@ class ReplayBuffer:
             next_obs,
             float(done),
         )
+        self.discount[i] = np.nan if discount is None else discount
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def sample(self, batch: int) -> dict[str, torch.Tensor]:
-        index = self.rng.integers(0, self.size, batch)
+        return self.take(self.rng.integers(0, self.size, batch))
+
+    def take(self, index: np.ndarray) -> dict[str, torch.Tensor]:
+        """The transitions at `index` as tensors (a fixed held-out batch uses it directly)."""
         return {
             "obs": torch.from_numpy(self.obs[index]),
             "action": torch.from_numpy(self.action[index]),
             "reward": torch.from_numpy(self.reward[index]),
             "next_obs": torch.from_numpy(self.next_obs[index]),
             "done": torch.from_numpy(self.done[index]),
+            "discount": torch.from_numpy(self.discount[index]),
         }
 
 
@@ -167,8 +207,12 @@ ZERO_START_MARGIN = 1e-3
 
 def start_at_zero(net: BranchingDuelingQNet, zero_action: int) -> None:
     """Zero the advantage head's weights and bias every branch towards `zero_action`: argmax is the zero
-    increment whatever the state, until training moves the head."""
+    increment whatever the state, until training moves the head. The value head starts at zero too: with
+    rewards measured as the improvement over the base (`pipeline.rl.train`), the zero correction's value is
+    0 in every state, so the network starts at the right answer for the policy it starts as."""
     with torch.no_grad():
+        net.value.weight.zero_()
+        net.value.bias.zero_()
         net.advantage.weight.zero_()
         bias = torch.zeros(net.branches, net.levels, dtype=DTYPE)
         bias[:, zero_action] = ZERO_START_MARGIN
@@ -213,17 +257,32 @@ class BranchingDQN:
         random = rng.integers(0, self.levels, self.branches)
         return np.where(explore, random, action)
 
-    def update(self, batch: dict[str, torch.Tensor]) -> float:
+    def _loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The Huber TD loss (Mnih et al. 2015's clipped error) of the double-Q targets, over branches."""
+        discount = batch.get("discount")
+        gamma = (
+            torch.where(torch.isnan(discount), torch.full_like(discount, self.gamma), discount)
+            if discount is not None
+            else self.gamma
+        )
         with torch.no_grad():
             targets = td_targets(
                 batch["reward"],
                 batch["done"],
-                self.gamma,
+                gamma,
                 self.online(batch["next_obs"]),
                 self.target(batch["next_obs"]),
             )
         q = self.online(batch["obs"]).gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
-        loss = nn.functional.smooth_l1_loss(q, targets)
+        return nn.functional.smooth_l1_loss(q, targets)
+
+    def td_loss(self, batch: dict[str, torch.Tensor]) -> float:
+        """The TD loss on `batch` without an update (the held-out batch's convergence curve)."""
+        with torch.no_grad():
+            return float(self._loss(batch))
+
+    def update(self, batch: dict[str, torch.Tensor]) -> float:
+        loss = self._loss(batch)
         self.optimiser.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(self.online.parameters(), 10.0)

@@ -3,10 +3,17 @@ simulation-to-hardware step), the gate always on, every random choice from the p
 
 The policy is a residual over a base controller and starts as no correction at all (`BranchingDQN` with
 `zero_action`: the greedy action is the zero increment in every state until an update says otherwise), so
-training's first checkpoint is the base controller itself. Every `validate_every` episodes the greedy
+training's first checkpoint is the base controller itself. The reward (`finetune.reward: improvement`) is
+flexid's minus its base's on the same seed at the same decision (the base's episode is run first on a copy
+of the episode's generator): the zero correction earns exactly 0 (flexid at zero is its base bit for bit), so
+the network, whose value head starts at zero too, starts at the right Q for the policy it starts as, and
+learns only what a correction changes (the task's own error, common to both, is gone from the targets).
+Transitions enter the replay as n-step returns (`finetune.n_step`); every `holdout_every`-th goes instead to
+a fixed held-out batch (`holdout_size`) whose TD loss at each check is the fit's learning curve. Every `validate_every` episodes the greedy
 policy is scored on validation seeds (E_f, `validate`); the checkpoint kept is the best of these, so the
 policy kept is never worse on validation than the base it started as, and the validation curve is the
-evidence of convergence (its last checks within `converged_tolerance` of each other).
+evidence of convergence: converged where its last checks are within `converged_tolerance` of each other and
+the held-out batch's TD loss at the last check is at most its value at the first check that saw it full.
 
 Torch runs one thread per process with its CPU kernels pinned (`pipeline.rl.numerics`): the same weights
 on every x86-64 machine, and 124 updates/s instead of 3 with two threads (issue 24).
@@ -27,7 +34,7 @@ import numpy as np
 from pipeline.fsutil import atomic_dir
 from pipeline.params import FinetuneParams
 from pipeline.rl import numerics
-from pipeline.rl.dqn import BranchingDQN, EpsilonSchedule, PolicySpec, ReplayBuffer
+from pipeline.rl.dqn import BranchingDQN, EpsilonSchedule, NStepAccumulator, PolicySpec, ReplayBuffer
 from pipeline.rl.env import NO_FORCE_GAINS, OBS_DIM, FinetuneEnv, ForceGains
 from pipeline.rl.estimator import OnlineEstimator
 from pipeline.sim import iiwa, teleop
@@ -118,9 +125,16 @@ def train(
         zero_action=cfg.levels_nm.index(0.0),
     )
     buffer = ReplayBuffer(cfg.replay, OBS_DIM, iiwa.N_JOINTS, np.random.default_rng([seed, STREAM, 3]))
+    # the fixed held-out batch: every `holdout_every`-th transition until `holdout_size` are held, never
+    # trained on; its TD loss at each check is the learning curve that says whether the fit converges
+    held_out = ReplayBuffer(max(cfg.holdout_size, 1), OBS_DIM, iiwa.N_JOINTS, np.random.default_rng(0))
     explore = np.random.default_rng([seed, STREAM, 4])
-    env = make_env(
-        cfg, estimator, cfg.train_duration_s, base=base or cfg.residual_base, force_gains=force_gains
+    base = base or cfg.residual_base
+    env = make_env(cfg, estimator, cfg.train_duration_s, base=base, force_gains=force_gains)
+    base_env = (
+        make_env(cfg, estimator, cfg.train_duration_s, controller=base, base=base, force_gains=force_gains)
+        if cfg.reward == "improvement"
+        else None
     )
     decisions = int(np.ceil(cfg.train_duration_s * teleop.CONTROL_HZ / cfg.action_every))
     curves: list[dict] = []
@@ -134,13 +148,22 @@ def train(
         if validate is None:
             return
         score = float(validate(PolicySpec.of(agent.online)))
-        checks.append({"episode": episodes_done, "render_rms_n": score, "updates": agent.updates})
+        held = agent.td_loss(held_out.take(np.arange(held_out.size))) if held_out.size else None
+        checks.append(
+            {
+                "episode": episodes_done,
+                "render_rms_n": score,
+                "updates": agent.updates,
+                "held_out_td_loss": held,
+                "held_out_transitions": held_out.size,
+            }
+        )
         log.info("validation after %d episodes: E_f %.4f N", episodes_done, score)
         if best is None or score < best[0]:
             best = (score, episodes_done, {k: v.clone() for k, v in agent.online.state_dict().items()})
 
     check(0)
-    done_episodes = 0
+    done_episodes = seen = 0
     for phase, episodes, randomise, (eps_start, eps_end) in (
         ("pretrain", cfg.pretrain_episodes, 0.0, cfg.epsilon_pretrain),
         ("finetune", cfg.finetune_episodes, cfg.randomise, cfg.epsilon_finetune),
@@ -149,14 +172,30 @@ def train(
         step = 0
         for index in range(episodes):
             task, regime = episode_case(cfg, index)
-            rng = np.random.default_rng([seed, STREAM, PHASES[phase], index])
-            obs, _ = env.reset(options={"task": task, "regime": regime, "randomise": randomise, "rng": rng})
-            total, losses, done, render = 0.0, [], False, []
+            options = {"task": task, "regime": regime, "randomise": randomise}
+            reference = (
+                base_rewards(base_env, {**options, "rng": episode_rng(seed, phase, index)})
+                if base_env is not None
+                else None
+            )
+            obs, _ = env.reset(options={**options, "rng": episode_rng(seed, phase, index)})
+            total, losses, done, render, returns = 0.0, [], False, [], NStepAccumulator(cfg.n_step, cfg.gamma)
+            decision = 0
             while not done:
                 epsilon = schedule(step)
                 action = agent.act(obs, epsilon, explore)
                 next_obs, reward, terminated, truncated, info = env.step(action)
-                buffer.add(obs, action, reward, next_obs, terminated)
+                if reference is not None:
+                    # the improvement over the base on the same seed at the same decision: the zero
+                    # correction earns 0 (bit for bit: flexid at zero is its base), so Q learns differences
+                    reward -= reference[min(decision, len(reference) - 1)]
+                decision += 1
+                for item in returns.add(obs, action, reward, next_obs, terminated, truncated):
+                    if held_out.size < cfg.holdout_size and seen % cfg.holdout_every == 0:
+                        held_out.add(*item[:5], discount=item[5])
+                    else:
+                        buffer.add(*item[:5], discount=item[5])
+                    seen += 1
                 render.append(info["render_error_n"])
                 if buffer.size >= cfg.learning_starts and step % cfg.train_every == 0:
                     losses.append(agent.update(buffer.sample(cfg.batch)))
@@ -190,10 +229,37 @@ def train(
         agent.online.load_state_dict(best[2])
         kept = best[1]
         tail = [c["render_rms_n"] for c in checks[-cfg.converged_checks :]]
-        converged = len(tail) == cfg.converged_checks and (
+        plateau = len(tail) == cfg.converged_checks and (
             max(tail) - min(tail)
         ) <= cfg.converged_tolerance * max(min(tail), 1e-12)
+        converged = plateau and held_out_falling(checks, cfg.holdout_size)
     return TrainResult(agent, curves, checks, kept, converged, final)
+
+
+def held_out_falling(checks: list[dict], holdout_size: int) -> bool:
+    """The fixed held-out batch's TD loss at the last check at most its value at the first check that saw the
+    batch full (True without a held-out batch: nothing to say)."""
+    if holdout_size == 0:
+        return True
+    full = [c["held_out_td_loss"] for c in checks if c["held_out_transitions"] == holdout_size]
+    return len(full) >= 2 and full[-1] <= full[0]
+
+
+def episode_rng(seed: int, phase: str, index: int) -> np.random.Generator:
+    """Training episode `index` of `phase`'s generator: the same world for flexid and its base's reference."""
+    return np.random.default_rng([seed, STREAM, PHASES[phase], index])
+
+
+def base_rewards(env: FinetuneEnv, options: dict) -> list[float]:
+    """The base controller's reward per decision on one episode (the reference of the improvement reward)."""
+    env.reset(options=options)
+    out, done = [], False
+    hold = np.full(iiwa.N_JOINTS, env.zero_action)
+    while not done:
+        _, reward, terminated, truncated, _ = env.step(hold)
+        out.append(reward)
+        done = terminated or truncated
+    return out
 
 
 def write_model(

@@ -7,7 +7,8 @@
 - The passivity scheme's ends (`tune_passivity`): each of `finetune.passivity_ports` on the same tuning
   seeds, the lowest mean E_f wins (TDPA has no gain: its controllers remove exactly the observed excess).
 - flexid's base per regime (`select_bases`): every deployable controller on the validation seeds (phase 4,
-  `validation_trials` per task and training regime), paired trial by trial against the incumbent
+  `validation_trials` per task and training regime, and per task in the trace regime on fit-delay's
+  training traces, `trace_plan`: never the test's networks), paired trial by trial against the incumbent
   (`finetune.residual_base`, the seed's Smith predictor). A challenger replaces it only where its paired
   mean difference is below −`selection_margin_n` and its bootstrap 95 % interval lies below zero; among
   several, the lowest mean. The margin keeps a base that the validation seeds cannot tell apart from the
@@ -33,7 +34,7 @@ import itertools
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -42,6 +43,7 @@ from pipeline.rl import evaluate, stats, train
 from pipeline.rl.dqn import PolicySpec
 from pipeline.rl.env import ForceGains
 from pipeline.rl.estimator import OnlineEstimator
+from pipeline.sim import teleop
 
 Policy = Callable[[np.ndarray], np.ndarray]
 log = logging.getLogger("flexid.finetune")
@@ -58,13 +60,18 @@ def episode_rows(
     trials: int,
     policy: PolicySpec | None = None,
     randomise: bool = True,
+    traces: TracePlan | None = None,
 ) -> dict[str, list[dict]]:
-    """Per regime, the metrics of `controller` on phase `phase`'s seeds (tasks × trials), in seed order."""
+    """Per regime, the metrics of `controller` on phase `phase`'s seeds (tasks × trials), in seed order.
+    The trace regime needs `traces` (`trace_plan`): which real trace each (task, trial) replays and from where."""
     greedy = policy.build() if policy is not None else None
     out: dict[str, list[dict]] = {}
     for ri, regime in enumerate(regimes):
+        trace_dir = traces.trace_dir if traces is not None else teleop.TeleopConfig.trace_dir
+        if regime == "trace" and traces is None:
+            raise ValueError("the trace regime's validation needs a trace plan (tune.trace_plan)")
         env = evaluate.controller_env(
-            cfg, estimator, controller, tuned, cfg.eval_duration_s, regime, record=True
+            cfg, estimator, controller, tuned, cfg.eval_duration_s, regime, trace_dir, record=True
         )
         act = (
             greedy
@@ -75,9 +82,35 @@ def episode_rows(
         for ti, task in enumerate(cfg.tasks):
             for k in range(trials):
                 rng = np.random.default_rng([seed, train.STREAM, train.PHASES[phase], ri, ti, k])
-                rows.append(evaluate.run_trial(env, act, rng, task, regime)[0])
+                name, start_s = traces.starts[(ti, k)] if regime == "trace" else (None, 0.0)
+                rows.append(evaluate.run_trial(env, act, rng, task, regime, name, start_s)[0])
         out[regime] = rows
     return out
+
+
+@dataclass(frozen=True)
+class TracePlan:
+    """The trace regime's validation trials: per (task index, trial), the real trace replayed and its start (s)."""
+
+    trace_dir: str
+    starts: dict[tuple[int, int], tuple[str, float]]
+
+
+def trace_plan(cfg: FinetuneParams, seed: int, traces: dict, trace_dir: str) -> TracePlan:
+    """The validation trials of the trace regime, drawn as `evaluate.test_cases` draws the test's but on the
+    validation phase's seeds and over `traces`: fit-delay's training traces, disjoint from its test traces
+    (the networks the test replays are never seen by a choice). The delay estimator was fitted on these
+    traces, so the estimate-based incumbent (smith) is at an advantage here: a challenger that wins anyway
+    wins despite it."""
+    names = list(traces)
+    starts = {}
+    for ti in range(len(cfg.tasks)):
+        for k in range(cfg.validation_trials):
+            name = names[(ti * cfg.validation_trials + k) % len(names)]
+            pick = np.random.default_rng([seed, train.STREAM, train.PHASES["validate"], 1000, ti, k])
+            room = traces[name].send_s[-1] - cfg.eval_duration_s - float(traces[name].rtt_s.max()) - 2.0
+            starts[(ti, k)] = (name, float(pick.uniform(0, max(room, 0.0))))
+    return TracePlan(str(trace_dir), starts)
 
 
 def mean_render(rows: dict[str, list[dict]]) -> float:
@@ -131,15 +164,18 @@ def validation_render(
     estimator: OnlineEstimator,
     tuned: evaluate.Tuned,
     controllers: tuple[str, ...],
+    traces: TracePlan | None = None,
 ) -> dict[str, dict[str, list[float]]]:
-    """Per controller and training regime, and pooled ('all'), the validation trials' E_f in seed order."""
+    """Per controller and training regime, and pooled over those ('all'), the validation trials' E_f in seed
+    order; with `traces`, the trace regime's too (not pooled: the residual trains on the synthetic regimes)."""
+    regimes = [*cfg.train_regimes, *(["trace"] if traces is not None else [])]
     out: dict[str, dict[str, list[float]]] = {}
     for name in controllers:
         rows = episode_rows(
-            cfg, seed, estimator, name, tuned, "validate", cfg.train_regimes, cfg.validation_trials
+            cfg, seed, estimator, name, tuned, "validate", regimes, cfg.validation_trials, traces=traces
         )
         out[name] = {r: [t["render_rms_n"] for t in rows[r]] for r in rows}
-        out[name]["all"] = [x for r in rows for x in out[name][r]]
+        out[name]["all"] = [x for r in cfg.train_regimes for x in out[name][r]]
     return out
 
 

@@ -62,10 +62,20 @@ def run(
     ports, passivity_grid = tune.tune_passivity(cfg, seed, estimator, tuned)
     log.info("passivity: %s controlled on the tuning seeds", ports)
     tuned = replace(tuned, passivity_ports=ports)
-    render = tune.validation_render(cfg, seed, estimator, tuned, DEPLOYABLE)
+    trace_dir = params.teleop.trace_dir if params.teleop is not None else teleop.TeleopConfig.trace_dir
+    # the trace regime's base is chosen on fit-delay's training traces (disjoint from the test's networks)
+    validation_traces = params.fit_delay.train_traces if "trace" in cfg.regimes and params.fit_delay else []
+    plan = (
+        tune.trace_plan(
+            cfg, seed, {n: rtt_traces.load(Path(trace_dir), n) for n in validation_traces}, trace_dir
+        )
+        if validation_traces
+        else None
+    )
+    render = tune.validation_render(cfg, seed, estimator, tuned, DEPLOYABLE, plan)
     selection = tune.select_bases(render, cfg.residual_base, cfg.selection_margin_n, seed)
-    bases = {r: selection[r]["base"] for r in selection}  # per training regime, and pooled ('all')
-    # the residual trains over the pooled choice; the evaluation-only regimes (trace, jump) take it too
+    bases = {r: selection[r]["base"] for r in selection}  # per regime (trace included), and pooled ('all')
+    # the residual trains over the pooled choice of the synthetic regimes; the jump trials take it too
     tuned = replace(
         tuned,
         base=bases["all"],
@@ -87,7 +97,6 @@ def run(
     in_force = {r: tuned.residual_for(r, cfg.residual_base) for r in keep}
     log.info("trained %d updates in %.0f s; residual in force: %s", result.agent.updates, trained_s, in_force)
 
-    trace_dir = params.teleop.trace_dir if params.teleop is not None else teleop.TeleopConfig.trace_dir
     # the trace regime replays fit-delay's held-out test traces (never seen by the estimator's training)
     test_traces = params.fit_delay.test_traces if "trace" in cfg.regimes and params.fit_delay else []
     traces = {name: rtt_traces.load(Path(trace_dir), name) for name in test_traces}
@@ -131,6 +140,7 @@ def run(
                 "rule": "a challenger replaces the incumbent where its paired validation mean difference is "
                 f"below -{cfg.selection_margin_n} N and its bootstrap 95 % interval below zero; the lowest "
                 "mean among such",
+                "trace_validation_traces": list(validation_traces),
                 "per_regime": selection,
             },
             "flexid_base": tuned.bases,
@@ -149,7 +159,8 @@ def run(
             "validation_checks": tune.with_td_loss(result),
             "kept_checkpoint_episode": result.kept_episode,
             "converged": result.converged,
-            "converged_rule": f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of their best",
+            "converged_rule": f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of "
+            "their best, and the fixed held-out batch's TD loss at the last check at most at the first full one",
             "gate_clip_fraction": float(np.mean([r["gate_clip_fraction"] for r in result.curves])),
             "numerics": numerics_in_force,
         },
