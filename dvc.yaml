@@ -209,6 +209,7 @@ stages:
       - seed
       - finetune
       - fit_delay.test_traces   # the trace regime replays these (from teleop.trace_dir, outside the repository)
+      - fit_delay.train_traces  # ... and its base is chosen on these (validation, disjoint from the test's)
       - teleop.trace_dir
     outs:
       - models/dqn

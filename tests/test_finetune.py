@@ -147,14 +147,17 @@ def test_n_step_returns_sum_the_discounted_rewards_and_bootstrap_only_when_not_t
 
 def test_the_dqn_update_finds_the_optimum_of_a_tiny_mdp_and_its_held_out_td_loss_falls():
     """Two states alternating whatever the action, two branches of three levels, rewards additive per branch:
-    branch 0 earns +1 for level 2 in state 0 and for level 0 in state 1, branch 1 earns −1 away from level 1.
+    branch 0 earns +1 for level 2 in state 0 and for level 0 in state 1, branch 1 earns +1 at level 1.
     With the rest independent of a branch's action, Q_d(s, a) − Q_d(s, a') is exactly r_d(s, a) − r_d(s, a'):
-    learned from uniformly random actions (off-policy, 3-step returns, γ 0.5, episodes of 6 decisions), the
-    greedy policy must be the optimum in both states and the differences within 0.2 of the truth (a fifth of the effect)."""
+    learned from uniformly random actions (off-policy, 3-step returns, γ 0.5, episodes of 6 decisions,
+    truncated: they bootstrap), the greedy policy must be the optimum in both states and the differences
+    within 0.2 of the truth (a fifth of the effect). The greedy level's value is the fixed point of the
+    uncorrected 3-step target: x = 1 + 1/3 (the other branch's mean) + (γ + γ²)·2/3 (two random decisions)
+    + γ³·x, i.e. x = 44/21 in both branches and states (with γ instead of γ³ it would be 11/3)."""
     rng = np.random.default_rng(0)
     gamma, n = 0.5, 3
     r0 = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # branch 0: r0[state, level]
-    r1 = np.array([-1.0, 0.0, -1.0])  # branch 1, any state
+    r1 = np.array([0.0, 1.0, 0.0])  # branch 1, any state
     obs = np.eye(2)
     buffer = dqn.ReplayBuffer(4000, 2, 2, np.random.default_rng(1))
     held = dqn.ReplayBuffer(400, 2, 2, np.random.default_rng(2))
@@ -183,6 +186,7 @@ def test_the_dqn_update_finds_the_optimum_of_a_tiny_mdp_and_its_held_out_td_loss
     for state in (0, 1):
         np.testing.assert_allclose(q[state, 0] - q[state, 0, 1], r0[state] - r0[state, 1], atol=0.2)
         np.testing.assert_allclose(q[state, 1] - q[state, 1, 1], r1 - r1[1], atol=0.2)
+    np.testing.assert_allclose(q.max(-1), 44 / 21, atol=0.2)
 
 
 # ----------------------------------------------------------------------------------- the Smith predictor
@@ -399,6 +403,23 @@ def test_same_seed_gives_the_same_policy_bit_for_bit():
     assert all(torch.equal(first[k], again[k]) for k in first)
     assert not all(torch.equal(first[k], other[k]) for k in first)
     assert torch.get_num_threads() == 1  # training pins torch to one thread
+
+
+def test_the_improvement_reward_of_the_zero_correction_is_exactly_zero_and_exploring_is_not():
+    quiet = TINY.model_copy(
+        update={"epsilon_pretrain": [0.0, 0.0], "epsilon_finetune": [0.0, 0.0], "learning_starts": 10_000}
+    )
+    for base in ("smith", "passivity"):
+        result = train.train(quiet, 0, LastObserved(), base=base)
+        assert [row["return"] for row in result.curves] == [0.0] * 3, base  # flexid at zero is its base
+    cost = train.train(quiet.model_copy(update={"reward": "cost"}), 0, LastObserved())
+    assert all(row["return"] < 0 for row in cost.curves)  # the seed's −cost: the task's own error
+    exploring = train.train(
+        quiet.model_copy(update={"epsilon_pretrain": [1.0, 1.0], "epsilon_finetune": [1.0, 1.0]}),
+        0,
+        LastObserved(),
+    )
+    assert all(row["return"] != 0.0 for row in exploring.curves)
 
 
 def test_the_residual_starts_as_no_correction_and_then_equals_its_base_bit_for_bit():

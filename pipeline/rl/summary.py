@@ -176,6 +176,38 @@ def residual_note(metrics: dict) -> str:
             f"{best['threshold']:g}) had pooled E_f {best['render_rms_n']:.3f} N against the zero correction's "
             f"{zero['render_rms_n']:.3f} N ({best['render_rms_n'] - zero['render_rms_n']:+.3f} N)."
         )
+    checks = metrics["training"].get("validation_checks") or []
+    held = [c for c in checks if c.get("held_out_td_loss") is not None]
+    if len(checks) >= 2:
+        note += (
+            " Training's validation E_f by check: "
+            + ", ".join(f"{c['render_rms_n']:.3f}" for c in checks)
+            + " N"
+            + (
+                f"; the held-out batch's TD loss {held[0]['held_out_td_loss']:.3g} → {held[-1]['held_out_td_loss']:.3g}"
+                if held
+                else ""
+            )
+            + f" ({'converged' if metrics['training'].get('converged') else 'not converged'} by the rule)."
+        )
+    selection = (metrics.get("tuning") or {}).get("base_selection") or {}
+    robot_side = {
+        r: b["controllers"]["smith_echo_force"]
+        for r, b in (selection.get("per_regime") or {}).items()
+        if r != "all" and "difference_n" in b["controllers"].get("smith_echo_force", {})
+    }
+    if robot_side and selection.get("incumbent") == "smith":
+        note += (
+            " What a robot-side torque over the predictor has shown on the validation seeds (smith_echo_force"
+            " − smith, the tuned force loop through the same gate): "
+            + ", ".join(
+                f"{v['difference_n']:+.3f} N [{v['ci95_bootstrap'][0]:+.3f}, {v['ci95_bootstrap'][1]:+.3f}]"
+                f" ({r})"
+                for r, v in robot_side.items()
+                if v.get("ci95_bootstrap")
+            )
+            + "."
+        )
     shares = {
         r: b["model_mismatch_share"]["mean_difference"]
         for r, b in metrics["per_regime"].items()
