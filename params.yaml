@@ -360,3 +360,12 @@ finetune:                      # seed 000's DQN (stage finetune)
   n_step: 5                    # decisions per return (50 ms)
   holdout_every: 4             # every 4th transition goes to the fixed held-out batch ...
   holdout_size: 512            # ... until it holds 512: its TD loss at each check says whether the fit converges
+  trainer: fqi                 # offline fitted-Q iteration (Ernst et al. 2005) on a fixed dataset; dqn: online
+  fqi_perturb: 0.05            # behaviour: per joint and decision a random increment with this probability ...
+  fqi_revert: 0.2              # ... or the increment back towards zero correction; else hold
+  fqi_target: behaviour        # r + γ Q(s', a' the data took), then one greedy step; greedy: Ernst's max
+  fqi_iterations: 40           # regressions to the fixed point
+  fqi_steps: 200               # minibatch updates per regression
+  fqi_check_every: 10          # iterations between the greedy policy's validation checks
+  fqi_plateau_iterations: 5    # converged: the last 5 held-out Bellman residuals ...
+  fqi_plateau_tolerance: 0.05  # ... within 5 % of their lowest

@@ -140,6 +140,21 @@ class FinetuneParams(Strict):
     n_step: Annotated[int, Field(ge=1, le=50)] = 5  # decisions per return (pipeline.rl.dqn.NStepAccumulator)
     holdout_every: Annotated[int, Field(ge=2)] = 4  # every n-th transition goes to the held-out batch ...
     holdout_size: Annotated[int, Field(ge=0)] = 512  # ... until it holds this many (its TD loss: convergence)
+    # fqi: offline fitted-Q iteration on a fixed dataset from the base with small perturbations
+    # (pipeline.rl.fqi); dqn: the online branching DQN (pipeline.rl.train)
+    trainer: Literal["fqi", "dqn"] = "fqi"
+    fqi_perturb: Annotated[float, Field(ge=0, le=1)] = 0.05  # per joint and decision: a random increment ...
+    fqi_revert: Annotated[float, Field(ge=0, le=1)] = 0.2  # ... or the increment back towards zero correction
+    # the regression's target: behaviour, r + γ Q(s', a' the data took) (fitted Q evaluation, then the greedy
+    # step over it: Brandfonbrener et al. 2021's one-step); greedy, Ernst et al.'s r + γ max_a' Q(s', a')
+    fqi_target: Literal["behaviour", "greedy"] = "behaviour"
+    fqi_iterations: Annotated[int, Field(ge=1, le=1000)] = 40  # regressions to the fixed point
+    fqi_steps: Annotated[int, Field(ge=1)] = 200  # minibatch updates per regression
+    fqi_check_every: Annotated[int, Field(ge=0)] = 10  # iterations between validation checks (0: first, last)
+    fqi_plateau_iterations: Annotated[int, Field(ge=2)] = (
+        5  # the last residuals whose spread says "converged"
+    )
+    fqi_plateau_tolerance: Annotated[float, Field(gt=0, lt=1)] = 0.05  # ... relative to their lowest
 
     @property
     def train_regimes(self) -> list[str]:
@@ -160,6 +175,15 @@ class FinetuneParams(Strict):
             raise ValueError(
                 f"finetune.check_trials ({self.check_trials}) must not exceed finetune.validation_trials "
                 f"({self.validation_trials}): the training's checks use the first validation seeds"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _behaviour_is_a_distribution(self) -> FinetuneParams:
+        if self.fqi_perturb + self.fqi_revert > 1.0:
+            raise ValueError(
+                f"finetune.fqi_perturb + finetune.fqi_revert ({self.fqi_perturb} + {self.fqi_revert}) must not "
+                "exceed 1: they are the probabilities of one draw per joint and decision"
             )
         return self
 

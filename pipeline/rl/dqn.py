@@ -104,14 +104,27 @@ class ReplayBuffer:
         self.obs = np.zeros((capacity, obs_dim))
         self.next_obs = np.zeros((capacity, obs_dim))
         self.action = np.zeros((capacity, branches), dtype=np.int64)
+        # the action the data took next (offline evaluation of the behaviour policy, pipeline.rl.fqi)
+        self.next_action = np.zeros((capacity, branches), dtype=np.int64)
         self.reward = np.zeros(capacity)
         self.done = np.zeros(capacity)
         self.discount = np.zeros(capacity)  # γ^m of the stored m-step return (NaN-free: 0 never bootstraps)
         self.size = self.cursor = 0
 
-    def add(self, obs, action, reward: float, next_obs, done: bool, discount: float | None = None) -> None:
-        """discount: the bootstrap's γ^m (None: the learner's own γ, a one-step transition)."""
+    def add(
+        self,
+        obs,
+        action,
+        reward: float,
+        next_obs,
+        done: bool,
+        discount: float | None = None,
+        next_action=None,
+    ) -> None:
+        """discount: the bootstrap's γ^m (None: the learner's own γ, a one-step transition); next_action: the
+        action taken at next_obs (None: level 0, unused by the online learner)."""
         i = self.cursor
+        self.next_action[i] = 0 if next_action is None else next_action
         self.obs[i], self.action[i], self.reward[i], self.next_obs[i], self.done[i] = (
             obs,
             action,
@@ -131,6 +144,7 @@ class ReplayBuffer:
         return {
             "obs": torch.from_numpy(self.obs[index]),
             "action": torch.from_numpy(self.action[index]),
+            "next_action": torch.from_numpy(self.next_action[index]),
             "reward": torch.from_numpy(self.reward[index]),
             "next_obs": torch.from_numpy(self.next_obs[index]),
             "done": torch.from_numpy(self.done[index]),

@@ -190,6 +190,13 @@ def residual_note(metrics: dict) -> str:
             )
             + f" ({'converged' if metrics['training'].get('converged') else 'not converged'} by the rule)."
         )
+    curve = [r for r in metrics["training"].get("residual_curve") or [] if "held_out_bellman_rms" in r]
+    if curve:
+        note += (
+            f" Fitted-Q iteration ({len(curve)} regressions): the held-out Bellman residual (RMS, reward units) "
+            f"{curve[0]['held_out_bellman_rms']:.3g} → {curve[-1]['held_out_bellman_rms']:.3g}, the step between "
+            f"iterates {curve[0]['held_out_step_rms']:.3g} → {curve[-1]['held_out_step_rms']:.3g}."
+        )
     selection = (metrics.get("tuning") or {}).get("base_selection") or {}
     robot_side = {
         r: b["controllers"]["smith_echo_force"]

@@ -92,9 +92,12 @@ class TrainResult:
     agent: BranchingDQN
     curves: list[dict]  # one row per training episode
     checks: list[dict]  # one row per validation check: episode, E_f
-    kept_episode: int  # the episode count of the checkpoint kept (0: the zero correction)
+    kept_episode: int  # the episode count (FQI: the iteration) of the checkpoint kept (0: zero correction)
     converged: bool
     final: PolicySpec | None = None  # the last weights (before the best checkpoint was restored)
+    residual_curve: list[dict] | None = (
+        None  # FQI: per iteration, the held-out Bellman residual (pipeline.rl.fqi)
+    )
 
     @property
     def policy(self) -> PolicySpec:

@@ -15,7 +15,8 @@
   incumbent from being picked on noise (issue 24: one validation trial per cell picked a controller that
   lost on test).
 - The DQN's exploration, levels and horizon (`train_variants`): each of `finetune.residual_variants`
-  trained with the same budget and seed, its checkpoint the best of its validation checks (the first check
+  trained with the same budget and seed (`finetune.trainer`: offline fitted-Q iteration, `pipeline.rl.fqi`,
+  on one dataset per set of levels; or the online DQN), its checkpoint the best of its validation checks (the first check
   is the zero correction); the variant with the lowest such check wins, ties to the first listed (so a
   variant that never beats the zero correction cannot displace the section's own choices).
 - The policy flexid runs (`choose_threshold`): the best checkpoint, or the last weights under the
@@ -39,7 +40,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from pipeline.params import FinetuneParams
-from pipeline.rl import evaluate, stats, train
+from pipeline.rl import evaluate, fqi, stats, train
 from pipeline.rl.dqn import PolicySpec
 from pipeline.rl.env import ForceGains
 from pipeline.rl.estimator import OnlineEstimator
@@ -225,11 +226,20 @@ def train_variants(
     """Train every residual variant over `tuned.base`; returns the winner's section, its training result
     and one row per variant (its choices, its validation checks with the TD loss between them)."""
     rows, best = [], None
+    datasets: dict[tuple[float, ...], fqi.Dataset] = {}  # FQI: variants with the same levels share one
     for variant in cfg.residual_variants:
         chosen = cfg.with_variant(variant)
         validate = validation_score(chosen, seed, estimator, tuned)
         started = time.perf_counter()
-        result = train.train(chosen, seed, estimator, None, validate, tuned.base, force_gains)
+        if chosen.trainer == "fqi":
+            levels = tuple(chosen.levels_nm)
+            if levels not in datasets:
+                datasets[levels] = fqi.collect(chosen, seed, estimator, tuned.base, force_gains)
+            result = fqi.train_fqi(
+                chosen, seed, estimator, validate, tuned.base, force_gains, datasets[levels]
+            )
+        else:
+            result = train.train(chosen, seed, estimator, None, validate, tuned.base, force_gains)
         score = min((c["render_rms_n"] for c in result.checks), default=float("inf"))
         log.info(
             "residual variant %s: best check E_f %.4f N (episode %d), %d updates in %.0f s",
@@ -249,6 +259,7 @@ def train_variants(
                 "updates": result.agent.updates,
                 "replay_fill": result.curves[-1]["replay_fill"] if result.curves else 0.0,
                 "checks": with_td_loss(result),
+                **({"residual_curve": result.residual_curve} if result.residual_curve is not None else {}),
             }
         )
         if best is None or score < best[0]:

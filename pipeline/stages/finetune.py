@@ -156,11 +156,18 @@ def run(
             "variants": variants,
             "advantage_threshold_grid": threshold_grid,
             "advantage_threshold": policy.threshold,
+            "trainer": cfg.trainer,
             "validation_checks": tune.with_td_loss(result),
+            "residual_curve": result.residual_curve,  # FQI: held-out Bellman residual per iteration
             "kept_checkpoint_episode": result.kept_episode,
             "converged": result.converged,
-            "converged_rule": f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of "
-            "their best, and the fixed held-out batch's TD loss at the last check at most at the first full one",
+            "converged_rule": (
+                f"the last {cfg.fqi_plateau_iterations} held-out Bellman residuals (RMS) within "
+                f"{cfg.fqi_plateau_tolerance:.0%} of their lowest"
+                if cfg.trainer == "fqi"
+                else f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of "
+                "their best, and the fixed held-out batch's TD loss at the last check at most at the first full one"
+            ),
             "gate_clip_fraction": float(np.mean([r["gate_clip_fraction"] for r in result.curves])),
             "numerics": numerics_in_force,
         },
