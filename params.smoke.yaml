@@ -93,5 +93,8 @@ finetune:                      # only what differs from the schema's defaults
   passivity_ports: [slave]
   validation_trials: 1
   validate_every: 0            # no validation checks: the last weights are kept (export's gate needs a policy that acts)
+  fqi_iterations: 2            # the smoke's regression: a few small steps (the last weights are kept)
+  fqi_steps: 20
+  fqi_batch: 32
   jump_trials: 1
   jump_duration_s: 2.5

@@ -336,7 +336,7 @@ finetune:                      # seed 000's DQN (stage finetune)
   gate_nm: 2.0                 # the seed's safety gate on the accumulated correction
   hidden: [64, 64]
   lr: 1.0e-3
-  gamma: 0.95                  # 20 decisions (0.2 s) of horizon
+  gamma: 0.8                   # 5 decisions (50 ms) of horizon; 40 regressions leave 0.8^40 of the start
   replay: 12000                # filled: 60 episodes × 200 decisions (the seed's 1e5 would take 500)
   batch: 64
   learning_starts: 500
@@ -365,7 +365,8 @@ finetune:                      # seed 000's DQN (stage finetune)
   fqi_revert: 0.2              # ... or the increment back towards zero correction; else hold
   fqi_target: behaviour        # r + γ Q(s', a' the data took), then one greedy step; greedy: Ernst's max
   fqi_iterations: 40           # regressions to the fixed point
-  fqi_steps: 200               # minibatch updates per regression
+  fqi_steps: 200               # minibatch updates per regression ...
+  fqi_batch: 256               # ... of 256 transitions
   fqi_check_every: 10          # iterations between the greedy policy's validation checks
-  fqi_plateau_iterations: 5    # converged: the last 5 held-out Bellman residuals ...
+  fqi_plateau_iterations: 10   # converged: the last 10 held-out Bellman residuals ...
   fqi_plateau_tolerance: 0.05  # ... within 5 % of their lowest

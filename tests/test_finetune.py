@@ -45,6 +45,10 @@ TINY = FinetuneParams(
     jump_trials=1,
     jump_duration_s=2.2,
     residual_variants=[{"name": "section"}],  # one variant (the default tries params.yaml's two)
+    fqi_iterations=3,
+    fqi_steps=10,
+    fqi_batch=16,
+    fqi_check_every=1,
 )
 
 
@@ -680,10 +684,18 @@ def test_stage_writes_the_policy_the_table_and_the_plots(tmp_path, smoke_params)
         == min(on_disk["tuning"]["passivity_grid"], key=lambda g: g["render_rms_n"])["ports"]
     )
     # the kept checkpoint is the best validation check, and the first check is the zero correction
+    # (FQI, the default trainer: checks by regression, one residual-curve row per regression)
     checks = on_disk["training"]["validation_checks"]
-    assert checks[0]["episode"] == 0 and checks[0]["updates"] == 0
-    kept = min(checks, key=lambda c: c["render_rms_n"])["episode"]
+    assert on_disk["training"]["trainer"] == "fqi"
+    assert checks[0]["iteration"] == 0 and checks[0]["updates"] == 0
+    kept = min(checks, key=lambda c: c["render_rms_n"])["iteration"]
     assert on_disk["training"]["kept_checkpoint_episode"] == kept
+    curve = on_disk["training"]["residual_curve"]
+    assert [r["iteration"] for r in curve] == list(range(1, TINY.fqi_iterations + 1))
+    assert (
+        all(r["held_out_bellman_rms"] > 0 for r in curve)
+        and "Bellman" in on_disk["training"]["converged_rule"]
+    )
     # the policy run: the checkpoint or the last weights under the conservative rule, the lowest on validation
     grid = on_disk["training"]["advantage_threshold_grid"]
     assert [g["weights"] for g in grid] == ["checkpoint", "last"]

@@ -93,7 +93,7 @@ class FinetuneParams(Strict):
     gate_nm: Annotated[float, Field(gt=0, le=2.0)] = 2.0  # the seed's ±2 N·m, at most
     hidden: Annotated[list[Annotated[int, Field(ge=1, le=4096)]], Field(min_length=1)] = [64, 64]
     lr: Positive = 1e-3
-    gamma: Annotated[float, Field(ge=0, lt=1)] = 0.95
+    gamma: Annotated[float, Field(ge=0, lt=1)] = 0.8
     replay: Annotated[int, Field(ge=64)] = 12_000  # the 60 default episodes' 12 000 decisions fill it
     batch: Annotated[int, Field(ge=1)] = 64
     learning_starts: Annotated[int, Field(ge=1)] = 500  # decisions before the first update
@@ -149,11 +149,11 @@ class FinetuneParams(Strict):
     # step over it: Brandfonbrener et al. 2021's one-step); greedy, Ernst et al.'s r + γ max_a' Q(s', a')
     fqi_target: Literal["behaviour", "greedy"] = "behaviour"
     fqi_iterations: Annotated[int, Field(ge=1, le=1000)] = 40  # regressions to the fixed point
-    fqi_steps: Annotated[int, Field(ge=1)] = 200  # minibatch updates per regression
+    fqi_steps: Annotated[int, Field(ge=1)] = 200  # minibatch updates per regression ...
+    fqi_batch: Annotated[int, Field(ge=1)] = 256  # ... of this many transitions (the noisy targets need many)
     fqi_check_every: Annotated[int, Field(ge=0)] = 10  # iterations between validation checks (0: first, last)
-    fqi_plateau_iterations: Annotated[int, Field(ge=2)] = (
-        5  # the last residuals whose spread says "converged"
-    )
+    # the last residuals whose spread says "converged"
+    fqi_plateau_iterations: Annotated[int, Field(ge=2)] = 10
     fqi_plateau_tolerance: Annotated[float, Field(gt=0, lt=1)] = 0.05  # ... relative to their lowest
 
     @property

@@ -301,7 +301,7 @@ def train_fqi(
         data.held_out,
         cfg.fqi_iterations,
         cfg.fqi_steps,
-        cfg.batch,
+        cfg.fqi_batch,
         zero,
         check_every,
         cfg.fqi_target,
