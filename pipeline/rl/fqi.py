@@ -17,7 +17,11 @@ Evaluation", NeurIPS 2021). The default is ``behaviour``: with 5 levels per join
 (the base's reference and the world's randomisation) exceeds the advantages, the maximum in the greedy
 target climbs on its own noise into actions the data barely tried (measured here: Q of the zero increment
 drifting from 0 to +0.7 over 40 regressions, the step between iterates growing), whereas the evaluation is
-a contraction on data it has seen.
+a contraction on data it has seen. Measured on the default params (one full `flexid finetune`): not
+converged by the rule all the same: the held-out residual rises 0.387 → 0.631 over 40 regressions with the
+held-out fit loss 0.051 → 0.080 (the network, warm-started, fits the targets' noise ever closer; 20 updates
+a regression instead of 200 slows the rise, 0.387 → 0.432, without removing it), and no greedy policy
+beat the zero correction on validation, so the gate keeps the base everywhere.
 
 How we know it converged: after each iteration, the Bellman residual of the new Q against its own backup,
 RMS over a held-out part of the dataset (every `holdout_every`-th transition, never fitted), and the step

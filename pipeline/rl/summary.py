@@ -177,7 +177,8 @@ def residual_note(metrics: dict) -> str:
             f"{zero['render_rms_n']:.3f} N ({best['render_rms_n'] - zero['render_rms_n']:+.3f} N)."
         )
     checks = metrics["training"].get("validation_checks") or []
-    held = [c for c in checks if c.get("held_out_td_loss") is not None]
+    # (FQI's checks carry the Bellman residual, stated below with the curve; the DQN's the TD loss)
+    held = [c for c in checks if c.get("held_out_td_loss") is not None and "iteration" not in c]
     if len(checks) >= 2:
         note += (
             " Training's validation E_f by check: "

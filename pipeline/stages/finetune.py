@@ -1,13 +1,14 @@
 """Stage `finetune`: seed 000's teleoperation benchmark. Tune the classical controllers on training seeds,
-train the residual DQN over the base controller (starting as no correction), keep it per regime where
+train the residual's branching Q-network over the base controller (starting as no correction; offline
+fitted-Q iteration on a fixed dataset by default, `pipeline.rl.fqi`), keep it per regime where
 training-side and validation seeds show a lower E_f, then run every controller on seeded test trials with
 robots never trained on, and the stability trials after a 10 → 300 ms delay jump. Writes models/dqn
 (safetensors, config, learning curves), reports/metrics/finetune.json and two plots.
 
-The algorithms live in pipeline/rl (tune, train, evaluate, summary, stats); this module orchestrates.
+The algorithms live in pipeline/rl (tune, fqi, train, evaluate, summary, stats); this module orchestrates.
 Workers (`--workers`): the test trials are independent and run as Ray tasks (`evaluate.evaluate_cases`);
-finetune.json is byte-identical whatever their number. Tuning, training and validation run here, serially:
-each training episode acts with the network the updates before it left."""
+finetune.json is byte-identical whatever their number. Tuning, training and validation run here, serially
+(the online DQN's episodes act with the network the updates before them left)."""
 
 from __future__ import annotations
 
