@@ -344,7 +344,7 @@ finetune:                      # seed 000's DQN (stage finetune)
   gate_nm: 2.0                 # the seed's safety gate on the accumulated correction
   hidden: [64, 64]
   lr: 1.0e-3
-  gamma: 0.95                  # 20 decisions (0.2 s) of horizon
+  gamma: 0.8                   # 5 decisions (50 ms) of horizon; 40 regressions leave 0.8^40 of the start
   replay: 12000                # filled: 60 episodes × 200 decisions (the seed's 1e5 would take 500)
   batch: 64
   learning_starts: 500
@@ -359,5 +359,22 @@ finetune:                      # seed 000's DQN (stage finetune)
                                # 5-decision (50 ms) horizon and less exploration noise in the replay
       levels_nm: [-0.1, -0.05, 0.0, 0.05, 0.1]
       gamma: 0.8
+      epsilon_pretrain: [0.2, 0.02]   # less exploration (the increments random-walk the correction to the gate)
       epsilon_finetune: [0.1, 0.02]
+      lr: 3.0e-4               # a slower step ...
+      n_step: 3                # ... over 30 ms returns
   reward_scale: 1.0
+  reward: improvement          # flexid's reward minus its base's on the same seed and decision (zero earns 0)
+  n_step: 5                    # decisions per return (50 ms)
+  holdout_every: 4             # every 4th transition goes to the fixed held-out batch ...
+  holdout_size: 512            # ... until it holds 512: its TD loss at each check says whether the fit converges
+  trainer: fqi                 # offline fitted-Q iteration (Ernst et al. 2005) on a fixed dataset; dqn: online
+  fqi_perturb: 0.05            # behaviour: per joint and decision a random increment with this probability ...
+  fqi_revert: 0.2              # ... or the increment back towards zero correction; else hold
+  fqi_target: behaviour        # r + γ Q(s', a' the data took), then one greedy step; greedy: Ernst's max
+  fqi_iterations: 40           # regressions to the fixed point
+  fqi_steps: 200               # minibatch updates per regression ...
+  fqi_batch: 256               # ... of 256 transitions
+  fqi_check_every: 10          # iterations between the greedy policy's validation checks
+  fqi_plateau_iterations: 10   # converged: the last 10 held-out Bellman residuals ...
+  fqi_plateau_tolerance: 0.05  # ... within 5 % of their lowest

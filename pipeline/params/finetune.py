@@ -41,6 +41,8 @@ class ResidualVariantParams(Strict):
     epsilon_finetune: (
         Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=2, max_length=2)] | None
     ) = None
+    lr: Positive | None = None
+    n_step: Annotated[int, Field(ge=1, le=50)] | None = None
 
     def overrides(self) -> dict:
         return {k: v for k, v in self.model_dump().items() if k != "name" and v is not None}
@@ -91,7 +93,7 @@ class FinetuneParams(Strict):
     gate_nm: Annotated[float, Field(gt=0, le=2.0)] = 2.0  # the seed's ±2 N·m, at most
     hidden: Annotated[list[Annotated[int, Field(ge=1, le=4096)]], Field(min_length=1)] = [64, 64]
     lr: Positive = 1e-3
-    gamma: Annotated[float, Field(ge=0, lt=1)] = 0.95
+    gamma: Annotated[float, Field(ge=0, lt=1)] = 0.8
     replay: Annotated[int, Field(ge=64)] = 12_000  # the 60 default episodes' 12 000 decisions fill it
     batch: Annotated[int, Field(ge=1)] = 64
     learning_starts: Annotated[int, Field(ge=1)] = 500  # decisions before the first update
@@ -125,10 +127,34 @@ class FinetuneParams(Strict):
             name="fine_short",
             levels_nm=[-0.1, -0.05, 0.0, 0.05, 0.1],
             gamma=0.8,
+            epsilon_pretrain=[0.2, 0.02],
             epsilon_finetune=[0.1, 0.02],
+            lr=3e-4,
+            n_step=3,
         ),
     ]
     reward_scale: Positive = 1.0
+    # improvement: the reward is flexid's minus its base's on the same seed and decision (the zero correction
+    # earns 0, Q learns differences); cost: the seed's −cost as it is
+    reward: Literal["improvement", "cost"] = "improvement"
+    n_step: Annotated[int, Field(ge=1, le=50)] = 5  # decisions per return (pipeline.rl.dqn.NStepAccumulator)
+    holdout_every: Annotated[int, Field(ge=2)] = 4  # every n-th transition goes to the held-out batch ...
+    holdout_size: Annotated[int, Field(ge=0)] = 512  # ... until it holds this many (its TD loss: convergence)
+    # fqi: offline fitted-Q iteration on a fixed dataset from the base with small perturbations
+    # (pipeline.rl.fqi); dqn: the online branching DQN (pipeline.rl.train)
+    trainer: Literal["fqi", "dqn"] = "fqi"
+    fqi_perturb: Annotated[float, Field(ge=0, le=1)] = 0.05  # per joint and decision: a random increment ...
+    fqi_revert: Annotated[float, Field(ge=0, le=1)] = 0.2  # ... or the increment back towards zero correction
+    # the regression's target: behaviour, r + γ Q(s', a' the data took) (fitted Q evaluation, then the greedy
+    # step over it: Brandfonbrener et al. 2021's one-step); greedy, Ernst et al.'s r + γ max_a' Q(s', a')
+    fqi_target: Literal["behaviour", "greedy"] = "behaviour"
+    fqi_iterations: Annotated[int, Field(ge=1, le=1000)] = 40  # regressions to the fixed point
+    fqi_steps: Annotated[int, Field(ge=1)] = 200  # minibatch updates per regression ...
+    fqi_batch: Annotated[int, Field(ge=1)] = 256  # ... of this many transitions (the noisy targets need many)
+    fqi_check_every: Annotated[int, Field(ge=0)] = 10  # iterations between validation checks (0: first, last)
+    # the last residuals whose spread says "converged"
+    fqi_plateau_iterations: Annotated[int, Field(ge=2)] = 10
+    fqi_plateau_tolerance: Annotated[float, Field(gt=0, lt=1)] = 0.05  # ... relative to their lowest
 
     @property
     def train_regimes(self) -> list[str]:
@@ -149,6 +175,15 @@ class FinetuneParams(Strict):
             raise ValueError(
                 f"finetune.check_trials ({self.check_trials}) must not exceed finetune.validation_trials "
                 f"({self.validation_trials}): the training's checks use the first validation seeds"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _behaviour_is_a_distribution(self) -> FinetuneParams:
+        if self.fqi_perturb + self.fqi_revert > 1.0:
+            raise ValueError(
+                f"finetune.fqi_perturb + finetune.fqi_revert ({self.fqi_perturb} + {self.fqi_revert}) must not "
+                "exceed 1: they are the probabilities of one draw per joint and decision"
             )
         return self
 

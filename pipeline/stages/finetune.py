@@ -1,13 +1,14 @@
 """Stage `finetune`: seed 000's teleoperation benchmark. Tune the classical controllers on training seeds,
-train the residual DQN over the base controller (starting as no correction), keep it per regime where
+train the residual's branching Q-network over the base controller (starting as no correction; offline
+fitted-Q iteration on a fixed dataset by default, `pipeline.rl.fqi`), keep it per regime where
 training-side and validation seeds show a lower E_f, then run every controller on seeded test trials with
 robots never trained on, and the stability trials after a 10 → 300 ms delay jump. Writes models/dqn
 (safetensors, config, learning curves), reports/metrics/finetune.json and two plots.
 
-The algorithms live in pipeline/rl (tune, train, evaluate, summary, stats); this module orchestrates.
+The algorithms live in pipeline/rl (tune, fqi, train, evaluate, summary, stats); this module orchestrates.
 Workers (`--workers`): the test trials are independent and run as Ray tasks (`evaluate.evaluate_cases`);
-finetune.json is byte-identical whatever their number. Tuning, training and validation run here, serially:
-each training episode acts with the network the updates before it left."""
+finetune.json is byte-identical whatever their number. Tuning, training and validation run here, serially
+(the online DQN's episodes act with the network the updates before them left)."""
 
 from __future__ import annotations
 
@@ -62,10 +63,20 @@ def run(
     ports, passivity_grid = tune.tune_passivity(cfg, seed, estimator, tuned)
     log.info("passivity: %s controlled on the tuning seeds", ports)
     tuned = replace(tuned, passivity_ports=ports)
-    render = tune.validation_render(cfg, seed, estimator, tuned, DEPLOYABLE)
+    trace_dir = params.teleop.trace_dir if params.teleop is not None else teleop.TeleopConfig.trace_dir
+    # the trace regime's base is chosen on fit-delay's training traces (disjoint from the test's networks)
+    validation_traces = params.fit_delay.train_traces if "trace" in cfg.regimes and params.fit_delay else []
+    plan = (
+        tune.trace_plan(
+            cfg, seed, {n: rtt_traces.load(Path(trace_dir), n) for n in validation_traces}, trace_dir
+        )
+        if validation_traces
+        else None
+    )
+    render = tune.validation_render(cfg, seed, estimator, tuned, DEPLOYABLE, plan)
     selection = tune.select_bases(render, cfg.residual_base, cfg.selection_margin_n, seed)
-    bases = {r: selection[r]["base"] for r in selection}  # per training regime, and pooled ('all')
-    # the residual trains over the pooled choice; the evaluation-only regimes (trace, jump) take it too
+    bases = {r: selection[r]["base"] for r in selection}  # per regime (trace included), and pooled ('all')
+    # the residual trains over the pooled choice of the synthetic regimes; the jump trials take it too
     tuned = replace(
         tuned,
         base=bases["all"],
@@ -87,7 +98,6 @@ def run(
     in_force = {r: tuned.residual_for(r, cfg.residual_base) for r in keep}
     log.info("trained %d updates in %.0f s; residual in force: %s", result.agent.updates, trained_s, in_force)
 
-    trace_dir = params.teleop.trace_dir if params.teleop is not None else teleop.TeleopConfig.trace_dir
     # the trace regime replays fit-delay's held-out test traces (never seen by the estimator's training)
     test_traces = params.fit_delay.test_traces if "trace" in cfg.regimes and params.fit_delay else []
     traces = {name: rtt_traces.load(Path(trace_dir), name) for name in test_traces}
@@ -131,6 +141,7 @@ def run(
                 "rule": "a challenger replaces the incumbent where its paired validation mean difference is "
                 f"below -{cfg.selection_margin_n} N and its bootstrap 95 % interval below zero; the lowest "
                 "mean among such",
+                "trace_validation_traces": list(validation_traces),
                 "per_regime": selection,
             },
             "flexid_base": tuned.bases,
@@ -146,10 +157,18 @@ def run(
             "variants": variants,
             "advantage_threshold_grid": threshold_grid,
             "advantage_threshold": policy.threshold,
+            "trainer": cfg.trainer,
             "validation_checks": tune.with_td_loss(result),
+            "residual_curve": result.residual_curve,  # FQI: held-out Bellman residual per iteration
             "kept_checkpoint_episode": result.kept_episode,
             "converged": result.converged,
-            "converged_rule": f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of their best",
+            "converged_rule": (
+                f"the last {cfg.fqi_plateau_iterations} held-out Bellman residuals (RMS) within "
+                f"{cfg.fqi_plateau_tolerance:.0%} of their lowest"
+                if cfg.trainer == "fqi"
+                else f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of "
+                "their best, and the fixed held-out batch's TD loss at the last check at most at the first full one"
+            ),
             "gate_clip_fraction": float(np.mean([r["gate_clip_fraction"] for r in result.curves])),
             "numerics": numerics_in_force,
         },
