@@ -13,6 +13,7 @@ import re
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -213,6 +214,102 @@ def test_a_wrong_unit_and_a_missing_file_are_refused_before_any_file_is_read(
         IngestError, match=r"run_2/log\.csv: column\(s\) \['level_mm'\] not found; the header has"
     ):
         ingest.run(ingest_params(default_raw, streams, **episodes), tmp_path / "ds", tmp_path / "i.json")
+
+
+def _no_read(monkeypatch) -> None:
+    """Any read of samples fails the test: a refusal must come from a file's header, directory or index."""
+    import scipy.io
+
+    from pipeline.sources import registry
+
+    def no_read(*args, **kwargs):
+        raise AssertionError("samples were read before the names were checked")
+
+    monkeypatch.setattr(registry, "read_streams", no_read)
+    monkeypatch.setattr(scipy.io, "loadmat", no_read)
+
+
+def test_a_wrong_mat_field_or_bag_topic_is_refused_before_any_file_is_read(
+    default_raw, tmp_path, monkeypatch
+):
+    """issue 27 item 4: a `.mat` variable or a ROS/MCAP topic that is not in the last folder's file is
+    refused from the file's directory or index (no samples read), naming the file, the key and what is there."""
+    import time
+
+    import scipy.io
+
+    _no_read(monkeypatch)
+    t = np.arange(0, 5, 0.01)
+    for name, field in (("run_1", "u_V"), ("run_2", "u_volts")):
+        (tmp_path / "mats" / name).mkdir(parents=True)
+        scipy.io.savemat(tmp_path / "mats" / name / "axis.mat", {"t": t, field: np.sin(t), "y": np.cos(t)})
+    mat = {"file": "axis.mat", "format": "mat", "time": "t"}
+    streams = [
+        {"feature": "action", **mat, "field": "u_V", "unit": "V"},
+        {"feature": "observation.level", **mat, "field": "y", "unit": "mm"},
+    ]
+    started = time.perf_counter()
+    with pytest.raises(
+        IngestError,
+        match=r"run_2/axis\.mat: field 'u_V': variable 'u_V' not found; the file has t \(double\), "
+        r"u_volts \(double\), y \(double\)",
+    ):
+        ingest.run(
+            ingest_params(default_raw, streams, episodes_dir=str(tmp_path / "mats")),
+            tmp_path / "ds",
+            tmp_path / "i.json",
+        )
+    # a struct's variable is checked by its name before the dot; the time variable too
+    streams[1] = {"feature": "observation.level", **mat, "time": "rec.t", "field": "y", "unit": "mm"}
+    streams[0]["field"] = "y"
+    with pytest.raises(IngestError, match=r"run_1/axis\.mat: time 'rec\.t': variable 'rec' not found"):
+        ingest.run(
+            ingest_params(default_raw, streams, episodes_dir=str(tmp_path / "mats")),
+            tmp_path / "ds",
+            tmp_path / "i.json",
+        )
+    # a ROS 1 bag's topic, from its connections; an MCAP file's, from its summary
+    for name, source in (
+        ("bag", "ros1_tiago/arm_jointstate.bag"),
+        ("mcap", "ros2_fixtures/talker_mcap/talker.mcap"),
+    ):
+        (tmp_path / "logs" / name).mkdir(parents=True)
+        (tmp_path / "logs" / name / Path(source).name).symlink_to(REAL / source)
+    bag = {"file": "arm_jointstate.bag", "format": "ros", "topic": "/arm_right_controller/stat"}
+    streams = [{"feature": "observation.state", **bag, "field": "actual.positions", "unit": "rad"}]
+    with pytest.raises(
+        IngestError,
+        match=r"bag/arm_jointstate\.bag: topic '/arm_right_controller/stat' not found; the bag has "
+        r"\['/arm_right_controller/state \(control_msgs/msg/JointTrajectoryControllerState\)'\]",
+    ):
+        ingest.run(
+            ingest_params(
+                default_raw,
+                streams,
+                episodes_dir=str(tmp_path / "logs"),
+                episodes=["bag"],
+                reference="observation.state",
+            ),
+            tmp_path / "ds",
+            tmp_path / "i.json",
+        )
+    mcap = {"file": "talker.mcap", "format": "mcap", "topic": "/chatter", "field": "data", "time": "log"}
+    with pytest.raises(
+        IngestError,
+        match=r"mcap/talker\.mcap: topic '/chatter' not found; the file has \['/parameter_events', '/rosout', '/topic'\]",
+    ):
+        ingest.run(
+            ingest_params(
+                default_raw,
+                [{"feature": "observation.level", **mcap}],
+                episodes_dir=str(tmp_path / "logs"),
+                episodes=["mcap"],
+                reference="observation.level",
+            ),
+            tmp_path / "ds",
+            tmp_path / "i.json",
+        )
+    assert time.perf_counter() - started < 5  # four refusals, none reading a log (a second each at most)
 
 
 def test_inspect_of_a_mat_shows_its_scalar_fields(tmp_path):

@@ -25,7 +25,7 @@ from pipeline import parallel
 from pipeline.errors import IngestError
 from pipeline.parallel import Workers
 from pipeline.params import IngestParams
-from pipeline.sources import checks, lerobot_input, registry, tabular
+from pipeline.sources import checks, lerobot_input, registry
 from pipeline.sources.episode import Prepared, prepare_episode
 
 log = logging.getLogger("flexid.ingest")
@@ -100,10 +100,11 @@ def _segments(ingest: IngestParams, folder: Path) -> list[Item]:
 
 
 def preflight_files(ingest: IngestParams) -> None:
-    """Every stream's declaration (its unit against its feature), its file in every episode folder and a
-    text table's columns (from its header line), checked before any file is read whole: a missing file or
-    column in the last folder, or a wrong unit, is an error in milliseconds, not after the other folders'
-    logs were read."""
+    """Every stream's declaration (its unit against its feature), its file in every episode folder and what
+    it names inside that file (a text table's columns from its header line, a `.mat`'s variables from its
+    directory, a bag's or MCAP file's topics from its index or summary), checked before any file is read
+    whole: a missing file, column, field or topic in the last folder, or a wrong unit, is an error within a
+    second, not after the other folders' logs were read."""
     for folder in _episode_folders(ingest):
         for spec in ingest.streams:
             path = registry.episode_file(spec, folder)
@@ -117,8 +118,10 @@ def preflight_files(ingest: IngestParams) -> None:
                     spec.feature,
                     path.resolve(),
                 )
-            if spec.format == "csv" and path.is_file() and path.stat().st_size:
-                tabular.check_columns(spec, path)  # the header line alone
+            # a ROS 2 bag is a folder; an empty file is refused by its reader with its own message
+            readable = (spec.format == "ros" and path.is_dir()) or (path.is_file() and path.stat().st_size)
+            if spec.format in ("csv", "mat", "ros", "mcap") and readable:
+                registry.check_names(spec, path)  # header line, variable directory, topic index: no samples
 
 
 def plan(ingest: IngestParams) -> list[Item]:

@@ -46,6 +46,20 @@ def _check_topics(summary, specs: list[StreamSpec], path: Path) -> None:
             raise IngestError(f"{path}: topic {spec.topic!r} not found; the file has {sorted(topics)}")
 
 
+def check_topics(specs: list[StreamSpec], path: Path) -> None:
+    """The topics `specs` name are in the file, from its summary section alone (channels and schemas, read
+    from the file's end): no chunk is read, so a missing topic is refused before any log is read whole."""
+    require_file(path)
+    with open(path, "rb") as handle:
+        try:
+            summary = _summary(_reader(handle), path)
+        except IngestError:
+            raise
+        except Exception as error:
+            raise _not_readable(path, error) from None
+    _check_topics(summary, specs, path)
+
+
 def _not_readable(path: Path, error: Exception) -> IngestError:
     # mcap raises InvalidMagic, CRC and record errors; the decoder its own
     return IngestError(

@@ -28,6 +28,19 @@ INDEXED = {"ros": ros, "mcap": mcap_file}
 NANOSECONDS = 1_000_000_000
 
 
+def check_names(spec: StreamSpec, path: Path) -> None:
+    """What a stream names inside its file exists there, from the file's header, directory or index alone
+    (no samples read): a text table's columns (its header line), a `.mat`'s variables (`whosmat`), a ROS bag's
+    or MCAP file's topics (its connections, its summary). Each refusal names the file, the key and what the
+    file has instead."""
+    if spec.format == "csv":
+        tabular.check_columns(spec, path)
+    elif spec.format == "mat":
+        tabular.check_fields(spec, path)
+    elif spec.format in INDEXED:
+        INDEXED[spec.format].check_topics([spec], path)
+
+
 def read_stream(spec: StreamSpec, path: Path) -> Stream:
     streams = READERS[spec.format](spec, path)
     return streams[0]

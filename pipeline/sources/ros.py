@@ -82,6 +82,16 @@ def _connections(reader, specs: list[StreamSpec], path: Path) -> list:
     return wanted
 
 
+def check_topics(specs: list[StreamSpec], path: Path) -> None:
+    """The topics `specs` name are in the bag, from its connections alone (a ROS 1 bag's index records, a
+    ROS 2 bag's metadata): no message is read, so a missing topic is refused before any log is read whole."""
+    reader = _open(path, specs[0].typestore)
+    try:
+        _connections(reader, specs, path)
+    finally:
+        reader.close()
+
+
 def _raw_messages(
     reader, connections: list, where: str, start_ns: int | None = None, stop_ns: int | None = None
 ):

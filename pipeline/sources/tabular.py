@@ -184,6 +184,32 @@ def _field(mat: dict, dotted: str, path: Path) -> np.ndarray:
     return array.astype(float)
 
 
+def check_fields(spec: StreamSpec, path: Path) -> None:
+    """The variables a `.mat` stream names (its `field`, and its `time` without `rate_hz`) are in the file,
+    from the file's directory of variables alone (`scipy.io.whosmat`: names, shapes and classes, no data
+    read), so that a wrong field in the last episode's file is refused before any file is read whole. A
+    struct's inner fields (`rec.q`) need the struct's data: they are checked when it is read."""
+    import scipy.io
+
+    try:
+        variables = {name: kind for name, _, kind in scipy.io.whosmat(str(path))}
+    except NotImplementedError:
+        raise IngestError(f"{path}: MATLAB v7.3 (HDF5) files are not supported; save with -v7") from None
+    except Exception as error:  # damaged files: the same message as the read's
+        raise IngestError(
+            f"{path}: not a readable MATLAB file (truncated or corrupt?): {type(error).__name__}: {error}"
+        ) from None
+    keys = {"field": spec.field, **({"time": spec.time} if spec.rate_hz is None else {})}
+    for key, dotted in keys.items():
+        top = dotted.split(".", 1)[0]
+        if top not in variables:
+            have = ", ".join(f"{name} ({kind})" for name, kind in sorted(variables.items()))
+            raise IngestError(
+                f"{path}: {key} {dotted!r}: variable {top!r} not found; the file has {have or 'no variables'}"
+                f" (`flexid ingest --inspect {path}` lists the fields inside each struct)"
+            )
+
+
 def read_mat(spec: StreamSpec, path: Path) -> list[Stream]:
     mat = _load_mat(path)
     values = _field(mat, spec.field, path)
