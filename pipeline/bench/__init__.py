@@ -177,6 +177,20 @@ BENCH = Group(
                 path("--out", Path("reports/bench"), "folder for walkthrough.json", "out_dir"),
             ),
         ),
+        Command(
+            "startup",
+            "each command's start-up, this tree against a git revision's, and each stage's import floor",
+            "Times flexid commands that need no data (--help, params --defaults, ingest --inspect, fit --help) "
+            "in fresh processes, this tree's code and --before's alternating (median of --repeats), then the "
+            "import of each stage's module and of the libraries behind it (torch, lerobot), into "
+            "reports/bench/startup.json.",
+            "pipeline.bench.startup:main",
+            (
+                value("--before", str, "HEAD", "the git revision to compare with (its pipeline package)"),
+                value("--repeats", int, 5, "interleaved repeats per command (the median is kept)"),
+                path("--out", Path("reports/bench"), "folder for startup.json", "out_dir"),
+            ),
+        ),
     ),
     # reports/bench/scale.json, one section each
     add_cli=("pipeline.bench.scale_ingest", "pipeline.bench.scale_episodes", "pipeline.bench.scale_workers"),

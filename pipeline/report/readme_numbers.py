@@ -15,11 +15,19 @@ way and compares the text (a minus sign may be written `-` or `−`). After a re
 decimals each is written with, and the README's table of parameter defaults (`defaults_block`, from
 `flexid params --defaults`); without `--write` it lists each citation that disagrees with its file and
 exits non-zero (tests/test_readme_numbers.py runs the same checks).
+
+A cited file is JSON (the metrics and bench files), YAML (`params.yaml`: a task's definition, a default) or a
+Python module of the package whose top-level constant holds the number as a literal (`pipeline/report/seeds.py`
+for a seed paper's own numbers, `pipeline/sources/resample.py` for a fixed ratio); a key part may itself hold
+`/` (dvc's `reports/metrics/fit.json` keys), and spaces. A decimal in the README's prose (outside code, the
+generated tables and comments) that carries no citation is refused (`uncited_decimals`), but for the few on
+`ALLOWED`, each with its reason: a version, a section number, an example value that is no measurement.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import math
 import re
@@ -27,9 +35,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-# the number right before the comment: an optional sign (ASCII or Unicode minus), digits, decimals
+# the number right before the comment: an optional sign (ASCII or Unicode minus), digits, decimals, exponent;
+# the key runs to the factor or the comment's end (it may hold spaces: a real.json model's name)
+NUMBER = r"[-−]?\d+(?:\.\d+)?(?:e[-+]?\d+)?"
 CITATION = re.compile(
-    r"(?P<number>[-−]?\d+(?:\.\d+)?)<!-- cite (?P<file>\S+) (?P<key>\S+)(?: ×(?P<factor>[0-9.e+-]+))? -->"
+    rf"(?P<number>{NUMBER})<!-- cite (?P<file>\S+) (?P<key>.+?)(?: ×(?P<factor>[0-9.e+-]+))? -->"
 )
 
 
@@ -46,8 +56,16 @@ class Citation:
     line: int
 
     @property
+    def mantissa(self) -> str:
+        return self.shown.split("e", 1)[0]
+
+    @property
     def decimals(self) -> int:
-        return len(self.shown.split(".", 1)[1]) if "." in self.shown else 0
+        return len(self.mantissa.split(".", 1)[1]) if "." in self.mantissa else 0
+
+    @property
+    def scientific(self) -> bool:
+        return "e" in self.shown
 
     @property
     def unicode_minus(self) -> bool:
@@ -72,25 +90,81 @@ def citations(text: str) -> list[Citation]:
 
 
 def value_at(document, key: str):
-    """The value at a `/`-separated key path (list items by index); KeyError naming the first missing part."""
-    node = document
-    for depth, part in enumerate(key.split("/")):
-        if isinstance(node, dict) and part in node:
-            node = node[part]
-        elif isinstance(node, list) and part.lstrip("-").isdigit() and -len(node) <= int(part) < len(node):
-            node = node[int(part)]
-        else:
-            where = "/".join(key.split("/")[:depth]) or "(the top)"
-            have = sorted(node)[:12] if isinstance(node, dict) else type(node).__name__
-            raise KeyError(f"{part!r} not under {where}; it has {have}")
+    """The value at a `/`-separated key path (list items by index; a dict key holding `/` is matched whole,
+    the longest first); KeyError naming the first missing part."""
+    parts = key.split("/")
+    node, depth = document, 0
+    while depth < len(parts):
+        if isinstance(node, dict):
+            joined = next(
+                (
+                    "/".join(parts[depth:end])
+                    for end in range(len(parts), depth, -1)
+                    if "/".join(parts[depth:end]) in node
+                ),
+                None,
+            )
+            if joined is not None:
+                node, depth = node[joined], depth + joined.count("/") + 1
+                continue
+        part = parts[depth]
+        if isinstance(node, list) and part.lstrip("-").isdigit() and -len(node) <= int(part) < len(node):
+            node, depth = node[int(part)], depth + 1
+            continue
+        where = "/".join(parts[:depth]) or "(the top)"
+        have = sorted(node)[:12] if isinstance(node, dict) else type(node).__name__
+        raise KeyError(f"{part!r} not under {where}; it has {have}")
     return node
 
 
+def module_constants(body: list[ast.stmt], name: str = "") -> dict:
+    """A Python module's top-level constants whose values are literals (`NAME = 0.5`, `SEED_001 = {...}`),
+    and a class's literal defaults under the class's name (a dataclass field `jump_at_s: float = 1.5` is
+    `TeleopConfig/jump_at_s`), read from its syntax tree (`ast.literal_eval`: nothing is imported or run)."""
+    constants: dict = {}
+    for statement in body:
+        if isinstance(statement, ast.ClassDef):
+            constants[statement.name] = module_constants(statement.body)
+            continue
+        target = (
+            statement.targets[0]
+            if isinstance(statement, ast.Assign) and len(statement.targets) == 1
+            else None
+        )
+        if isinstance(statement, ast.AnnAssign) and statement.value is not None:
+            target = statement.target
+        if not isinstance(target, ast.Name):
+            continue
+        try:
+            constants[target.id] = ast.literal_eval(statement.value)
+        except ValueError:  # a computed value (np.array(...)): not citable
+            continue
+    return constants
+
+
+def load_document(root: Path, file: str):
+    """A cited file's content: JSON, YAML, or a Python module's literal constants."""
+    path = root / file
+    text = path.read_text()
+    if path.suffix in (".yaml", ".yml"):
+        import yaml
+
+        return yaml.safe_load(text)
+    if path.suffix == ".py":
+        return module_constants(ast.parse(text, file).body)
+    return json.loads(text)
+
+
 def formatted(citation: Citation, value) -> str:
-    """The file's value as the README writes this number: its decimals, its kind of minus sign."""
+    """The file's value as the README writes this number: its decimals (of the mantissa, written as `1.6e-4`
+    where it is in scientific notation), its kind of minus sign."""
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(f"the value is {value!r}, not a finite number")
-    text = f"{value * citation.factor:.{citation.decimals}f}"
+    if citation.scientific:
+        mantissa, exponent = f"{value * citation.factor:.{citation.decimals}e}".split("e")
+        text = f"{mantissa}e{int(exponent)}"
+    else:
+        text = f"{value * citation.factor:.{citation.decimals}f}"
     if text.startswith("-") and float(text) == 0:
         text = text[1:]  # -0.0 reads as 0.0
     if citation.unicode_minus and text.startswith("-"):
@@ -108,14 +182,50 @@ def check(readme: Path, root: Path) -> tuple[list[Citation], list[str]]:
         where = f"{readme.name}:{citation.line}: {citation.shown} ({citation.file} {citation.key})"
         try:
             if citation.file not in documents:
-                documents[citation.file] = json.loads((root / citation.file).read_text())
+                documents[citation.file] = load_document(root, citation.file)
             expected = formatted(citation, value_at(documents[citation.file], citation.key))
-        except (OSError, ValueError, KeyError) as error:
+        except (OSError, ValueError, KeyError, SyntaxError) as error:
             problems.append(f"{where}: {error}")
             continue
         if expected.replace("−", "-") != citation.shown.replace("−", "-"):
             problems.append(f"{where}: the file says {expected}")
     return found, problems
+
+
+# decimals the README writes without a citation, each for its reason: none is a measurement, a setting the code
+# reads, or a number from a seed (those are cited: params.yaml, pipeline/report/seeds.py)
+ALLOWED = (
+    (r"Python 3\.11", "the Python version the environment is built for, not a quantity"),
+    (r"format 1\.23", "the version of Motive's CSV export format, not a quantity"),
+    (r"Section 5\.3", "a section number of seed 000"),
+)
+# a decimal: not part of a longer number, a version (0.4.4) or a name (h5py, v7.3 is written `-v7`)
+DECIMAL = re.compile(r"(?<![\w.])\d+\.\d+(?:e[-+]?\d+)?(?!\d)(?!\.\d)")
+# blocks generated from the code (`flexid params --defaults`, `flexid ingest --keys`) and checked by their tests
+GENERATED = re.compile(r"<!-- (?P<name>[\w-]+): generated by .*?-->.*?<!-- /(?P=name) -->", re.DOTALL)
+
+
+def _blanked(text: str, pattern: re.Pattern | str, flags: int = 0) -> str:
+    """`text` with each match of `pattern` replaced by spaces (newlines kept: line numbers stay right)."""
+    return re.sub(pattern, lambda m: re.sub(r"[^\n]", " ", m.group(0)), text, flags=flags)
+
+
+def uncited_decimals(text: str) -> list[tuple[int, str, str]]:
+    """(line, number, the line) for each decimal in the README's prose and tables that carries no citation:
+    code (fenced or inline), comments and the generated blocks are not prose; `ALLOWED` lists the rest."""
+    lines = text.splitlines()
+    prose = _blanked(text, r"```.*?```", re.DOTALL)
+    prose = _blanked(prose, GENERATED)
+    prose = _blanked(prose, CITATION)
+    prose = _blanked(prose, r"<!--.*?-->", re.DOTALL)
+    prose = _blanked(prose, r"`[^`\n]*`")
+    for pattern, _reason in ALLOWED:
+        prose = _blanked(prose, pattern)
+    found = []
+    for match in DECIMAL.finditer(prose):
+        line = prose.count("\n", 0, match.start()) + 1
+        found.append((line, match.group(0), lines[line - 1].strip()))
+    return found
 
 
 def rewrite(readme: Path, root: Path) -> int:
@@ -127,9 +237,9 @@ def rewrite(readme: Path, root: Path) -> int:
     for citation in reversed(citations(text)):
         try:
             if citation.file not in documents:
-                documents[citation.file] = json.loads((root / citation.file).read_text())
+                documents[citation.file] = load_document(root, citation.file)
             new = formatted(citation, value_at(documents[citation.file], citation.key))
-        except (OSError, ValueError, KeyError):
+        except (OSError, ValueError, KeyError, SyntaxError):
             continue
         if new != citation.shown:
             text = text[: citation.start] + new + text[citation.end :]
@@ -178,8 +288,14 @@ def main(argv: list[str] | None = None) -> int:
     found, problems = check(args.readme, root)
     for problem in problems:
         print(problem, file=sys.stderr)
-    print(f"{len(found)} cited numbers, {len(problems)} disagreeing with their files")
-    return 1 if problems else 0
+    uncited = uncited_decimals(args.readme.read_text())
+    for line, number, context in uncited:
+        print(f"{args.readme.name}:{line}: {number} has no citation: {context[:120]}", file=sys.stderr)
+    print(
+        f"{len(found)} cited numbers, {len(problems)} disagreeing with their files, "
+        f"{len(uncited)} uncited decimal(s) in the prose"
+    )
+    return 1 if problems or uncited else 0
 
 
 if __name__ == "__main__":

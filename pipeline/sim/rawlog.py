@@ -21,11 +21,12 @@ import io
 import json
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.sim.sensors import RigStreams, TrackerStream
+if TYPE_CHECKING:  # annotations only: `flexid --help` builds bench's parsers, which name these topics
+    from pipeline.sim.sensors import RigStreams, TrackerStream
 
 TOPIC_COMMANDS = "/joint_commands"
 TOPIC_JOINT_STATES = "/joint_states"

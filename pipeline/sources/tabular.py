@@ -4,6 +4,7 @@ rigs log this way), both with an explicit column/field mapping."""
 from __future__ import annotations
 
 import csv
+import os
 from pathlib import Path
 
 import numpy as np
@@ -184,15 +185,45 @@ def _field(mat: dict, dotted: str, path: Path) -> np.ndarray:
     return array.astype(float)
 
 
+def _variables(path: Path) -> dict[str, str]:
+    """A `.mat` file's variable names and MATLAB classes, from each variable's header alone (the data is
+    skipped, not read). `scipy.io.whosmat` would also work out each shape, which fails on some files that
+    `loadmat` reads (the KUKA recordings: a `TypeError` in `shape_from_header`), so the v5 headers are walked
+    here the way whosmat walks them, without the shapes."""
+    import scipy.io
+    from scipy.io.matlab import _mio5, matfile_version
+
+    with open(path, "rb") as handle:
+        major, _ = matfile_version(handle)
+        if major == 2:
+            raise NotImplementedError("HDF5")
+        if major == 0:  # MATLAB v4: whosmat handles it
+            return {name: kind for name, _, kind in scipy.io.whosmat(str(path))}
+        size = os.fstat(handle.fileno()).st_size
+        handle.seek(0)
+        reader = _mio5.MatFile5Reader(handle)
+        reader.initialize_read()
+        reader.read_file_header()
+        variables = {}
+        while not reader.end_of_stream():
+            header, next_position = reader.read_var_header()
+            name = (header.name or b"").decode("latin1") or "__function_workspace__"
+            variables[name] = (
+                "logical" if header.is_logical else _mio5.mclass_info.get(header.mclass, "unknown")
+            )
+            if next_position > size:  # the last variable cut short: loadmat would fail on it
+                raise ValueError(f"variable {name!r} ends at byte {next_position}, past the file's {size}")
+            handle.seek(next_position)
+    return variables
+
+
 def check_fields(spec: StreamSpec, path: Path) -> None:
     """The variables a `.mat` stream names (its `field`, and its `time` without `rate_hz`) are in the file,
-    from the file's directory of variables alone (`scipy.io.whosmat`: names, shapes and classes, no data
-    read), so that a wrong field in the last episode's file is refused before any file is read whole. A
-    struct's inner fields (`rec.q`) need the struct's data: they are checked when it is read."""
-    import scipy.io
-
+    from the file's variable headers alone (no data read), so that a wrong field in the last episode's file is
+    refused before any file is read whole. A struct's inner fields (`rec.q`) need the struct's data: they are
+    checked when it is read."""
     try:
-        variables = {name: kind for name, _, kind in scipy.io.whosmat(str(path))}
+        variables = _variables(path)
     except NotImplementedError:
         raise IngestError(f"{path}: MATLAB v7.3 (HDF5) files are not supported; save with -v7") from None
     except Exception as error:  # damaged files: the same message as the read's
@@ -203,7 +234,9 @@ def check_fields(spec: StreamSpec, path: Path) -> None:
     for key, dotted in keys.items():
         top = dotted.split(".", 1)[0]
         if top not in variables:
-            have = ", ".join(f"{name} ({kind})" for name, kind in sorted(variables.items()))
+            have = ", ".join(
+                f"{n} ({kind})" for n, kind in sorted(variables.items()) if not n.startswith("__")
+            )
             raise IngestError(
                 f"{path}: {key} {dotted!r}: variable {top!r} not found; the file has {have or 'no variables'}"
                 f" (`flexid ingest --inspect {path}` lists the fields inside each struct)"
