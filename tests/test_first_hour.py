@@ -580,3 +580,64 @@ def test_fit_on_a_dataset_nothing_aligned_names_the_unaligned_comparison(tmp_pat
         with pytest.raises(FlexidError, match=rf"{why}.*fit\.compare_unaligned: false"):
             fit.run(params, mine, unaligned, out / "models", out / "fit.json", out / "plots")
         assert not (out / "fit.json").exists() and not (out / "models").exists()
+
+
+# -- item 5: training: free_run on a single recording (contiguous blocks) -----------------------------------
+
+
+def _free_run_fit(root, horizon_frames: int) -> dict:
+    """A NARX with `training: free_run` fitted on one recording (split auto → contiguous blocks)."""
+    dataset = nonlinear_dataset(root / "one", episodes=1, frames=600, seed=3)
+    narx = ModelSpecParams(
+        name="narx",
+        input_taps=[1, 2],
+        output_taps=[1, 2],
+        training="free_run",
+        inputs=[SignalParams(feature="observation.force")],
+        outputs=[SignalParams(feature="observation.position")],
+    )
+    params = load_params("params.smoke.yaml").model_copy(
+        update={
+            "fit": FitParams(
+                models=[narx],
+                network={"hidden": [4]},
+                lm={"epochs": 8},
+                free_run={"horizon_frames": horizon_frames, "epochs": 4},
+                search={"initialisations": 1},
+                fractions=[0.6, 0.2, 0.2],
+                loeo=False,
+                compare_unaligned=False,
+                compare_random_split=False,
+                anchors={"sysidentpy": False, "n4sid": False},
+            )
+        }
+    )
+    return fit.run(params, dataset, dataset, root / "models", root / "fit.json", root / "plots")
+
+
+def _simulation_error_records(metrics: dict) -> list[dict]:
+    rows = metrics["models"]["narx"]["network"]["selection"]["table"]
+    return [row["simulation_error"] for row in rows if "simulation_error" in row]
+
+
+def test_free_run_on_a_single_recording_is_refined_or_says_why_in_the_log(tmp_path, caplog):
+    """issue 27 item 5: one recording is cut into contiguous blocks; its NARX is refined on windows of the
+    training block (and stopped on the validation block's), and a horizon no block holds is a logged skip."""
+    with caplog.at_level(logging.WARNING, logger="flexid.fit"):
+        refined = _free_run_fit(tmp_path / "short", horizon_frames=40)
+    assert refined["models"]["narx"]["split"]["scheme"] == "blocks"
+    records = _simulation_error_records(refined)
+    assert records and all(r["windows"]["train"] >= 5 and r["windows"]["val"] >= 1 for r in records)
+    assert all(r["epochs"] >= 1 and isinstance(r["kept"], bool) for r in records)
+    assert "refinement skipped" not in caplog.text
+    # the validation block is 120 frames: no window of 2 + 400 fits, which the log says, naming the model
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="flexid.fit"):
+        skipped = _free_run_fit(tmp_path / "long", horizon_frames=400)
+    assert all("skipped" in r for r in _simulation_error_records(skipped))
+    assert re.search(
+        r"narx: training: free_run refinement skipped \(no valid window of 402 frames in the training or "
+        r"validation part\); the series-parallel fit is kept",
+        caplog.text,
+    ), caplog.text
+    assert caplog.text.count("refinement skipped") == 1  # once, not once per candidate

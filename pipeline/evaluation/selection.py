@@ -34,6 +34,7 @@ here.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,6 +43,23 @@ import numpy as np
 from pipeline.evaluation import scoring
 from pipeline.evaluation.splits import Split
 from pipeline.nn import fitting, lm
+
+log = logging.getLogger("flexid.fit")
+# (model, reason) already logged in this process: a skip repeats for every candidate of every fold
+_SKIPS_LOGGED: set[tuple[str, str]] = set()
+
+
+def _log_skip(model: str, why: str) -> None:
+    """Say once per model and reason that `training: free_run` was not done, and why (else only fit.json's
+    `simulation_error` says it, and a user reads the fit as refined on its free-run error)."""
+    if (model, why) not in _SKIPS_LOGGED:
+        _SKIPS_LOGGED.add((model, why))
+        log.warning(
+            "%s: training: free_run refinement skipped (%s); the series-parallel fit is kept "
+            "(fit.json: simulation_error)",
+            model,
+            why,
+        )
 
 
 @dataclass(frozen=True)
@@ -173,7 +191,9 @@ def _fit_candidate(
             free_run.horizon_frames,
             sim_config,
         )
-        if refined is not None:
+        if refined is None:
+            _log_skip(variant.spec.name, record["skipped"])
+        else:
             refined_scores = validation_scores(variant, val_split, refined)
             record["validation"] = refined_scores
             record["kept"] = _key(refined_scores["free_run"]) < _key(scores["free_run"])
