@@ -496,6 +496,35 @@ def test_evaluate_scores_several_models_and_refuses_their_training_dataset(two_m
     assert set(labelled["range"]) == {"seen"}
 
 
+def test_evaluate_reads_the_dataset_once_for_several_models(two_models, tmp_path, monkeypatch):
+    """issue 27 item 7: `flexid evaluate --model A B C` reads the dataset once, with every model's features,
+    and each model's scores are the ones it gets alone."""
+    from pipeline.lerobot_io import dataset as datasets
+
+    root, _ = two_models
+    folders = [root / "models" / "narx", root / "models" / "fir", root / "models" / "narx_again"]
+    if not folders[2].exists():
+        import shutil
+
+        shutil.copytree(folders[0], folders[2])
+    unseen = nonlinear_dataset(tmp_path / "unseen", episodes=2, frames=300, seed=7)
+    alone = [
+        evaluate.run(None, folder, unseen, tmp_path / f"alone_{k}.json") for k, folder in enumerate(folders)
+    ]
+    reads = []
+
+    def counted(root, wanted):
+        reads.append(list(wanted))
+        return datasets.load_dataset(root, wanted)
+
+    monkeypatch.setattr(evaluate, "load_dataset", counted)
+    together = evaluate.run(None, folders, unseen, tmp_path / "together.json")
+    assert reads == [["observation.force", "observation.position"]]
+    for folder, single in zip(folders, alone, strict=True):
+        entry = together["models"][str(folder)]
+        assert entry["test"] == single["test"] and entry["dataset"] == single["dataset"]
+
+
 # -- item 9: a process sampled every 4 s --------------------------------------------------------------------
 
 

@@ -32,11 +32,11 @@ from pipeline.bench.record import write_bench
 from pipeline.errors import FlexidError
 
 REPO = Path(__file__).resolve().parents[2]
-INSPECTED = Path("../shared/data/real/kuka_kr300/recorded_FF_A_08ms.mat")
+INSPECTED = REPO.parent / "shared/data/real/kuka_kr300/recorded_FF_A_08ms.mat"
 COMMANDS = (
     ("--help",),
     ("params", "--defaults"),
-    ("ingest", "--inspect", str(INSPECTED)),
+    ("ingest", "--inspect", str(INSPECTED)),  # absolute: the two trees run in their own folders
     ("fit", "--help"),
 )
 STAGE_MODULES = (
@@ -68,13 +68,14 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def timed(argv: list[str], code_root: Path, cwd: Path) -> tuple[float, float]:
-    """(wall s, CPU s) of one fresh process running `argv` with `code_root` first on the path; an error
-    when it fails (a start-up that fails measures nothing)."""
+def timed(argv: list[str], code_root: Path) -> tuple[float, float]:
+    """(wall s, CPU s) of one fresh process running `argv` in `code_root` (the working directory is first
+    on `python -m`'s path, before PYTHONPATH: run elsewhere, the other tree's code would be timed); an
+    error when it fails (a start-up that fails measures nothing)."""
     env = {**os.environ, "PYTHONPATH": str(code_root), "HF_HUB_OFFLINE": "1", "MPLBACKEND": "Agg"}
     env.pop("PYTHONHASHSEED", None)  # as a user's shell has it: the re-exec is part of the start-up
     before_cpu, started = _children_cpu_s(), time.perf_counter()
-    done = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True)
+    done = subprocess.run(argv, cwd=code_root, env=env, capture_output=True, text=True)
     wall_s, cpu_s = time.perf_counter() - started, _children_cpu_s() - before_cpu
     if done.returncode != 0:
         raise FlexidError(f"bench startup: {' '.join(argv)} failed:\n{done.stderr[-1500:]}")
@@ -105,19 +106,21 @@ def _median_row(samples: list[tuple[float, float]]) -> dict:
 def main(before: str, repeats: int, out_dir: Path) -> dict:
     if repeats < 1:
         raise FlexidError(f"--repeats {repeats}: at least 1")
-    if not (REPO / INSPECTED).exists():
-        raise FlexidError(f"{REPO / INSPECTED}: the inspected recording is missing (../shared/data/real)")
+    if not INSPECTED.exists():
+        raise FlexidError(f"{INSPECTED}: the inspected recording is missing (../shared/data/real)")
     load_before = os.getloadavg()
     flexid = [sys.executable, "-m", "pipeline.cli"]
     with tempfile.TemporaryDirectory(prefix="flexid-startup-") as work:
         old = export_revision(before, Path(work))
         commands = []
         for command in COMMANDS:
+            timed([*flexid, *command], old)  # untimed warm-up: each tree's bytecode compiled once
+            timed([*flexid, *command], REPO)
             samples: dict[str, list] = {"before": [], "after": []}
             for _ in range(repeats):  # alternating: both see the same load
-                samples["before"].append(timed([*flexid, *command], old, REPO))
-                samples["after"].append(timed([*flexid, *command], REPO, REPO))
-            row = {"command": "flexid " + " ".join(command)}
+                samples["before"].append(timed([*flexid, *command], old))
+                samples["after"].append(timed([*flexid, *command], REPO))
+            row = {"command": "flexid " + " ".join(command).replace(str(REPO.parent), "..")}
             row["before"], row["after"] = _median_row(samples["before"]), _median_row(samples["after"])
             row["wall_ratio"] = round(row["before"]["wall_s"] / row["after"]["wall_s"], 2)
             row["cpu_ratio"] = round(row["before"]["cpu_s"] / row["after"]["cpu_s"], 2)
@@ -127,7 +130,7 @@ def main(before: str, repeats: int, out_dir: Path) -> dict:
             "stage": stage,
             **_median_row(
                 [
-                    timed([sys.executable, "-c", f"import pipeline.stages.{stage}"], REPO, REPO)
+                    timed([sys.executable, "-c", f"import pipeline.stages.{stage}"], REPO)
                     for _ in range(IMPORT_REPEATS)
                 ]
             ),
@@ -137,7 +140,7 @@ def main(before: str, repeats: int, out_dir: Path) -> dict:
     libraries = [
         {
             "library": name,
-            **_median_row([timed([sys.executable, "-c", code], REPO, REPO) for _ in range(IMPORT_REPEATS)]),
+            **_median_row([timed([sys.executable, "-c", code], REPO) for _ in range(IMPORT_REPEATS)]),
         }
         for name, code in LIBRARIES
     ]

@@ -19,7 +19,7 @@ from pipeline.errors import FlexidError, ParamsError
 from pipeline.evaluation import overlap as seen_rows
 from pipeline.evaluation import protocol, scoring, splits
 from pipeline.fsutil import write_json
-from pipeline.lerobot_io.dataset import load_dataset
+from pipeline.lerobot_io.dataset import Dataset, load_dataset
 from pipeline.nn import export
 from pipeline.nn import spec as specs
 from pipeline.params import Params, load_params
@@ -53,12 +53,28 @@ def check_features(model_spec: specs.Spec, dataset, where: Path) -> None:
             )
 
 
+def view(dataset: Dataset, features: list[str]) -> Dataset:
+    """The columns of `features` (and their `_valid` flags) of a dataset read once for several models."""
+    keep = set(features) | {f"{f}_valid" for f in features}
+    episodes = [{k: v for k, v in episode.items() if k in keep} for episode in dataset.episodes]
+    return Dataset(dataset.root, episodes, dataset.features, dataset.provenance)
+
+
 def evaluate(
-    model_dir: Path, dataset_dir: Path, episodes: str | list[int] = "all", seen: str = "refuse"
+    model_dir: Path,
+    dataset_dir: Path,
+    episodes: str | list[int] = "all",
+    seen: str = "refuse",
+    loaded: tuple | None = None,
+    dataset: Dataset | None = None,
 ) -> dict:
-    net, config = export.load(model_dir)
+    """One model's scores on `dataset_dir`; `loaded` (export.load's net and config) and `dataset` (the
+    dataset read with at least the model's features) where the caller has them already."""
+    net, config = loaded if loaded is not None else export.load(model_dir)
     model_spec = specs.from_config(config)
-    dataset = load_dataset(dataset_dir, model_spec.features)
+    if dataset is None:
+        dataset = load_dataset(dataset_dir, model_spec.features)
+    dataset = view(dataset, model_spec.features)
     check_features(model_spec, dataset, dataset_dir)
     all_episodes = specs.episodes_for(model_spec, dataset.episodes)
     chosen = list(range(len(all_episodes))) if episodes == "all" else list(episodes)
@@ -123,9 +139,16 @@ def run(
     seen: str = "refuse",
 ) -> dict:
     """One model: its scores, in fit.json's test-entry shape. Several: `models`, one such entry per
-    folder, all on the same dataset, read once per model in one process (one start-up)."""
+    folder, all on the same dataset, in one process (one start-up); the dataset is read once, with the
+    features every model names, and each model scores its own features' view of it."""
     folders = [Path(model_dirs)] if isinstance(model_dirs, str | Path) else [Path(m) for m in model_dirs]
-    scored = [evaluate(folder, dataset_dir, episodes, seen) for folder in folders]
+    loaded = [export.load(folder) for folder in folders]
+    wanted = list(dict.fromkeys(f for _, config in loaded for f in specs.from_config(config).features))
+    dataset = load_dataset(dataset_dir, wanted)
+    scored = [
+        evaluate(folder, dataset_dir, episodes, seen, model, dataset)
+        for folder, model in zip(folders, loaded, strict=True)
+    ]
     created = {"created_by": f"flexid {__version__} evaluate"}
     if len(scored) == 1:
         metrics = {**created, **scored[0]}
