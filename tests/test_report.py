@@ -221,3 +221,25 @@ def test_the_committed_metrics_render_without_a_value_missing(tmp_path):
             body = md[md.index(section) :]
             body = body[: body.index("\n## ", 1)] if "\n## " in body[1:] else body
             assert NOT_MEASURED not in body, (section, body[:3000])
+
+
+def test_the_dqn_card_shows_its_held_out_evaluation_and_training_from_finetune_json(tmp_path):
+    """issue 27 item 10: the DQN's held-out evaluation is in finetune.json, not in its folder: its card shows
+    it (and its training), instead of 'not measured', and is the policy's card, not a fitted model's."""
+    repo = Path(__file__).resolve().parents[1]
+    finetune = json.loads((repo / "reports" / "metrics" / "finetune.json").read_text())
+    (tmp_path / "models" / "dqn").mkdir(parents=True)
+    (tmp_path / "models" / "dqn" / "config.json").write_text(
+        json.dumps({"kind": "branching_dueling_double_dqn", "created_by": "flexid finetune"})
+    )
+    _run(tmp_path, {"finetune": finetune}, plots=False)
+    card = (tmp_path / "cards" / "dqn.md").read_text()
+    assert "residual-torque policy (branching DQN)" in card and "Levenberg" not in card
+    evaluation = card[card.index("## Evaluation (held-out data)") :].split("\n## ", 1)[0]
+    training = card[card.index("## Training procedure") :].split("\n## ", 1)[0]
+    assert NOT_MEASURED not in evaluation and NOT_MEASURED not in training, card
+    variable = finetune["per_regime"]["variable"]
+    row = next(line for line in evaluation.splitlines() if line.startswith("| variable"))
+    assert show(variable["controllers"]["flexid"]["render_rms_n"]["mean"]) in row
+    assert f"`{variable['best_classical']}`" in row
+    assert f"{finetune['training']['updates']} updates" in training

@@ -191,6 +191,22 @@ BENCH = Group(
                 path("--out", Path("reports/bench"), "folder for startup.json", "out_dir"),
             ),
         ),
+        Command(
+            "evaluate",
+            "flexid evaluate of three models: one call each, one call before and after the single read",
+            "Times `flexid evaluate` of models/forward, models/inverse and a copy of models/forward on "
+            "datasets/flexarm-aligned (evaluate.seen: label), each call a fresh process: three calls of one "
+            "model, one call of three with --before's code (the dataset read per model) and with this tree's "
+            "(read once), interleaved, into reports/bench/evaluate.json.",
+            "pipeline.bench.evaluate_models:main",
+            (
+                path("--models", Path("models"), "folder holding forward/ and inverse/", "models_dir"),
+                path("--dataset", Path("datasets/flexarm-aligned"), "the dataset scored", "dataset_dir"),
+                value("--before", str, "HEAD", "the git revision to compare with (its pipeline package)"),
+                value("--repeats", int, 2, "interleaved repeats (the median is kept)"),
+                path("--out", Path("reports/bench"), "folder for evaluate.json", "out_dir"),
+            ),
+        ),
     ),
     # reports/bench/scale.json, one section each
     add_cli=("pipeline.bench.scale_ingest", "pipeline.bench.scale_episodes", "pipeline.bench.scale_workers"),

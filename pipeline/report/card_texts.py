@@ -9,6 +9,10 @@ import json
 from pathlib import Path
 
 from pipeline.report import cards
+from pipeline.report.values import Metrics
+
+# config.json `kind` of the finetune stage's policy (pipeline/artifacts/dqn_gate.py's DQN_KIND); "dqn" too
+DQN_KINDS = ("dqn", "branching_dueling_double_dqn")
 
 
 def card_text(kind: str, name: str) -> cards.CardText:
@@ -28,7 +32,7 @@ def card_text(kind: str, name: str) -> cards.CardText:
             ],
             tags=["teleoperation", "network-delay", "gru"],
         )
-    if kind == "dqn":
+    if kind in DQN_KINDS:
         return cards.CardText(
             title=f"{name}: residual-torque policy (branching DQN)",
             summary="Adds small per-joint torque corrections to an inverse-dynamics feedforward under network "
@@ -57,8 +61,67 @@ def card_text(kind: str, name: str) -> cards.CardText:
     )
 
 
-def held_out_tables(model_dir: Path) -> list[tuple[str, list[str], list[list[str]]]]:
-    """Held-out numbers from the model folder's own metrics (the stage writes test-set results there)."""
+def _interval(cell: dict | None) -> str:
+    """`mean [low, high] (n)` of a finetune.json summary cell, or not measured."""
+    if not isinstance(cell, dict) or cell.get("mean") is None:
+        return cards.NOT_MEASURED
+    low, high = cell.get("ci95") or (None, None)
+    interval = f" [{cards.show(low)}, {cards.show(high)}]" if low is not None and high is not None else ""
+    return f"{cards.show(cell['mean'])}{interval} (n = {cell.get('n', '?')})"
+
+
+def dqn_held_out_tables(metrics: Metrics) -> list[tuple[str, list[str], list[list[str]]]]:
+    """The DQN's held-out evaluation, which `flexid finetune` writes to finetune.json (not to the model
+    folder): per delay regime, E_f of `flexid` (the DQN's residual over its base) against the best classical
+    controller on the same seeded test trials, with their 95 % intervals."""
+    regimes = metrics.get("finetune.per_regime")
+    if not isinstance(regimes, dict):
+        return []
+    rows = []
+    for regime, entry in regimes.items():
+        controllers = entry.get("controllers", {})
+        best = entry.get("best_classical")
+        rows.append(
+            [
+                regime,
+                _interval(controllers.get("flexid", {}).get("render_rms_n")),
+                f"`{best}`" if best else cards.NOT_MEASURED,
+                _interval(controllers.get(best, {}).get("render_rms_n")) if best else cards.NOT_MEASURED,
+            ]
+        )
+    caption = (
+        "E_f (N) on the test trials of reports/metrics/finetune.json (`per_regime`): flexid (this policy's "
+        "residual over its base) against the best classical controller, mean [95 % interval]"
+    )
+    return [(caption, ["regime", "flexid E_f", "best classical", "its E_f"], rows)]
+
+
+def dqn_training(metrics: Metrics) -> list[str]:
+    """How the DQN was trained, from finetune.json's `training` (its config holds no trainer section)."""
+    training = metrics.get("finetune.training")
+    if not isinstance(training, dict):
+        return []
+    episodes = training.get("episodes", {})
+    lines = [
+        f"episodes: {episodes.get('pretrain', '?')} pretraining + {episodes.get('finetune', '?')} fine-tuning "
+        f"(simulated), {training.get('updates', '?')} updates",
+    ]
+    for variant in training.get("variants", []):
+        lines.append(
+            f"variant `{variant.get('name')}`: best validation E_f {cards.show(variant.get('best_check_render_rms_n'))}"
+            f" N at episode {variant.get('kept_checkpoint_episode')} (the kept checkpoint), converged: "
+            f"{variant.get('converged')}{', chosen' if variant.get('chosen') else ''}"
+        )
+    return lines
+
+
+def held_out_tables(
+    model_dir: Path, metrics: Metrics | None = None, kind: str = ""
+) -> list[tuple[str, list[str], list[list[str]]]]:
+    """Held-out numbers from the model folder's own metrics (the stage writes test-set results there); for
+    the DQN, from finetune.json, where its stage writes them."""
+    if kind in DQN_KINDS and metrics is not None:
+        return dqn_held_out_tables(metrics)
     path = model_dir / "metrics.json"
     if not path.is_file():
         return []

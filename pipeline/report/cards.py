@@ -74,6 +74,7 @@ def model_card(
     metrics: Metrics,
     evaluation: list[tuple[str, list[str], list[list[str]]]],
     export_dir: Path | None = None,
+    training: list[str] | None = None,
 ) -> str:
     """The card of one model folder. `evaluation` holds the held-out tables (caption, header, rows) already
     formatted from the metrics files; the folder's own config and metrics are shown beside them."""
@@ -125,7 +126,9 @@ def model_card(
             lines.append(f"- {key}: `{json.dumps(config[key])}`")
     lines += ["", "## Training procedure", ""]
     trainer = config.get("trainer", {})
-    lines += [f"- {k}: {v}" for k, v in trainer.items()] or [f"- {NOT_MEASURED}"]
+    # a stage that records its training outside the model's config (finetune.json for the DQN) passes it
+    procedure = [f"- {k}: {v}" for k, v in trainer.items()] + [f"- {line}" for line in training or []]
+    lines += procedure or [f"- {NOT_MEASURED}"]
     lines += ["", "## Evaluation (held-out data)", ""]
     if not evaluation:
         lines += [f"{NOT_MEASURED}: no held-out evaluation was found in the metrics files.", ""]

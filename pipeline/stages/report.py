@@ -42,9 +42,10 @@ def run(
             name = model_dir.name
             text = card_texts.card_text(config.get("kind", ""), name)
             export_dir = Path(models_dir) / "export" / name
-            card = cards.model_card(
-                name, model_dir, text, metrics, card_texts.held_out_tables(model_dir), export_dir
-            )
+            kind = config.get("kind", "")
+            held_out = card_texts.held_out_tables(model_dir, metrics, kind)
+            training = card_texts.dqn_training(metrics) if kind in card_texts.DQN_KINDS else None
+            card = cards.model_card(name, model_dir, text, metrics, held_out, export_dir, training)
             (tmp / f"{name}.md").write_text(card)
             written.append(f"{cards_dir}/{name}.md")
             log.info("model card: %s", name)
