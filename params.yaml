@@ -26,12 +26,12 @@ rig:                           # the arm as built: simulate builds its model fro
       elements: 4
 
 simulate:
-  step_s: 0.002                # solver step; the tip moves < 1 mm between 0.5 and 5 ms steps (flexid bench simulate)
-  newton_tolerance: 1.0e-6     # dynamic solve; 1e-4 runs ~25 % faster, tip within ~1e-7 m (flexid bench simulate)
+  step_s: 0.002                # solver step; the tip's change against the step: flexid bench simulate (reports/bench/simulate.json)
+  newton_tolerance: 1.0e-6     # dynamic solve; looser tolerances' speed and tip error: flexid bench simulate (newton_tolerance)
   static_newton_tolerance: 1.0e-6   # the gravity equilibrium at each episode's start (one solve)
   joint_delay_s: [0.0, 0.0, 0.0]   # pure transport delay on each joint's command, inside the rig
   # "sane" uses `rig` and the rig below. "seed_table1" puts the seed's Table 1 over them (link 1 radius 0.0005 m,
-  # drive springs 23, 1.6e-4, 0.71e-4 N·m/rad): not physical, the arm collapses, and the stage says so.
+  # the seed's drive springs 23, 1.6e-4, 0.71e-4 N·m/rad): not physical, the arm collapses, and the stage says so.
   rig_preset: sane
   rig:
     gravity_m_s2: 9.81
@@ -42,7 +42,7 @@ simulate:
       motor_inertia_kg_m2: [0.60e-3, 0.037e-3, 0.0084e-3]    # seed Table 1 (V850, T511, V404 servo motors)
       drive_input_inertia_kg_m2: [4.50e-4, 0.079e-4, 0.033e-4]  # seed Table 1
       # seed Table 1: 23, 1.6e-4 and 0.71e-4 N·m/rad. The last two cannot hold the arm against gravity;
-      # catalogue harmonic drives of these sizes are 1e3-2e4 N·m/rad (and the lag comes from the servo)
+      # catalogue harmonic drives of these sizes are stiffer by orders of magnitude (the lag comes from the servo)
       drive_stiffness_nm_per_rad: [2.0e4, 8.0e3, 4.0e3]
       drive_damping_nms_per_rad: [10.0, 2.0, 0.5]
       position_gain_per_s: [3.45, 3.45, 3.45]                # P loop: tip lag ≈ 1/Kv = 0.29 s, the seed's lead
@@ -154,7 +154,7 @@ align:
 
 fit:
   # "default": the network and trainlm settings below. "seed": the seed's ten hidden layers and its
-  # trainlm settings (5000 epochs, min gradient 1e-15, 1000 validation failures, mu max 1e60)
+  # the seed's trainlm settings (5000 epochs, min gradient 1e-15, 1000 validation failures, mu max 1e60)
   preset: default
   # Models by feature name (and channel: names from meta/info.json, or indices): any number of inputs and
   # outputs, units from meta/flexid.json. input_taps [0] and no output_taps: the static map; more input
@@ -164,7 +164,7 @@ fit:
     - name: forward            # commanded joint angles -> tracked tip (m)
       inputs: [{feature: action}]
       outputs: [{feature: observation.tip_position}]
-      input_taps: [0, 5, 10, 20, 40]   # 0.4 s of command history: a servo lag is a filter, not a delay
+      input_taps: [0, 5, 10, 20, 40]   # 40 frames of command history: a servo lag is a filter, not a delay
     - name: inverse            # desired tip -> joint commands (rad)
       inputs: [{feature: observation.tip_position}]
       outputs: [{feature: action}]
@@ -209,7 +209,7 @@ fit:
     sysidentpy_terms: 10       # lags: the network's taps (sysidentpy_xlag / _ylag: n fixes lags 1..n)
     n4sid: true
     n4sid_orders: [2, 4, 6, 8, 10]   # chosen on the validation rows (lowest free-run error)
-    n4sid_block_rows: 20       # 10 gives an unstable A on DaISy (|eigenvalue| 1.05 at order 6); 20 a stable one
+    n4sid_block_rows: 20       # 10 gives an unstable A on DaISy (an eigenvalue outside the unit circle at order 6); 20 a stable one
 
 evaluate:                      # `flexid evaluate`: a saved model on any dataset with the same features
   model: models/forward
@@ -240,7 +240,7 @@ teleop:                        # seed 000: the iiwa 7 R800 behind a network chan
   tasks: [hold, contour, press_turn]
   regimes: [constant, variable, burst, trace]   # 50 ms; 110 ± 10 ms OU; 10/300 ms spells; real traces
   episodes_per_case: 3
-  duration_s: 6.6               # the contour: 0.5 s approach, a 0.2 s ramp, then 3 m at 0.5 m/s
+  duration_s: 6.6               # the contour: an approach, a ramp, then 3 m at constant speed (pipeline/sim/teleop.py)
   loss: 0.01                   # packet loss, each way (the seed's future work)
   randomise: 0.1               # mass, inertia and friction ±10 %
   clock_offset_s: 0.03         # each end's clock: offset within ±30 ms, drift within ±50 ppm
@@ -260,7 +260,7 @@ fit_delay:
   train_traces: ["005", "006", "023"]   # Wi-Fi+fibre, 4G 64 KB, Spain–Argentina
   test_traces: ["003", "010", "036"]    # 4G 1 KB, Wi-Fi repeater, moving robot on Wi-Fi: unseen networks
   trace_session_s: 120.0       # at most (036's 245 s is shared out between its sessions)
-  trace_time_scales: [1.0, 0.1, 0.01]  # training traces also replayed 10x and 100x faster (5 ms - 1.2 s networks)
+  trace_time_scales: [1.0, 0.1, 0.01]  # training traces also replayed 10x and 100x faster (networks down to 5 ms)
   train_sessions_per_trace: 4  # training and validation sessions interleave over each training trace
   validation_sessions_per_trace: 2
   test_sessions_per_trace: 4
@@ -294,8 +294,8 @@ export:                        # validated artifacts (ONNX + torch.export) in mo
     hidden: 1.0e-4             # the GRU's state and relative correction (dimensionless; a float32 graph)
   closed_loop:                 # seed Table 4: the inverse model drives the simulated arm along the circle
     enabled: true
-    radius_error_max_mm: 1.0   # the seed's network: 1.0 mm (rigid IK 6.7 mm)
-    centre_error_max_mm: 6.9   # the seed's network: 6.9 mm in Z alone, 7.08 mm in (Y, Z) (rigid IK 24.7 / 25.47 mm; export.json closed_loop.seed_table4)
+    radius_error_max_mm: 1.0   # the seed's network: 1.0 mm (rigid IK 6.7 mm; export.json closed_loop.seed_table4)
+    centre_error_max_mm: 6.9   # the seed's network: 6.9 mm in Z alone, 7.08 mm in (Y, Z) (rigid IK 25.47 mm; export.json closed_loop.seed_table4)
     rms_path_error_max_mm: 3.0
     beat_rigid_ik: true        # and a smaller RMS path error than rigid IK on the same arm
   dqn:                         # the DQN policy in its environment (one regime): exported return = in-memory
@@ -322,7 +322,7 @@ finetune:                      # seed 000's DQN (stage finetune)
   validate_every: 15           # training episodes between validation checks (the kept checkpoint is the best)
   converged_checks: 3
   converged_tolerance: 0.02
-  jump_trials: 2               # per task: 10 -> 300 ms one-way delay at 1.5 s (the stability column)
+  jump_trials: 2               # per task: a 10 -> 300 ms one-way delay jump (the stability column)
   jump_duration_s: 6.0
   trials: 4                    # per controller, task and regime, on randomised robots never trained on
   eval_duration_s: 2.0
@@ -336,8 +336,8 @@ finetune:                      # seed 000's DQN (stage finetune)
   gate_nm: 2.0                 # the seed's safety gate on the accumulated correction
   hidden: [64, 64]
   lr: 1.0e-3
-  gamma: 0.95                  # 20 decisions (0.2 s) of horizon
-  replay: 12000                # filled: 60 episodes × 200 decisions (the seed's 1e5 would take 500)
+  gamma: 0.95                  # a horizon of about 1 / (1 − gamma) = 20 decisions
+  replay: 12000                # filled: 60 episodes × 200 decisions (the seed's replay would take 500)
   batch: 64
   learning_starts: 500
   train_every: 2               # decisions per gradient update

@@ -153,3 +153,35 @@ def test_yaml_python_and_slash_keys_are_citable_and_checked(tmp_path):
     assert len(found) == 8 and len(problems) == 2, problems
     assert problems[0].startswith("README.md:4: 0.30") and problems[0].endswith("the file says 0.29")
     assert "'LEVELS' not under (the top)" in problems[1]
+
+
+def test_params_yaml_comments_state_no_number_they_do_not_cite():
+    problems = readme_numbers.comment_decimal_problems(REPO / "params.yaml", REPO)
+    assert not problems, "\n".join(problems)
+
+
+def test_a_comment_number_is_its_key_s_a_seed_s_or_a_named_metric_s(tmp_path):
+    (tmp_path / "reports" / "metrics").mkdir(parents=True)
+    (tmp_path / "reports" / "metrics" / "export.json").write_text(json.dumps({"gate": {"rigid_mm": 25.47}}))
+    for source, _ in readme_numbers.SEED_SOURCES:
+        (tmp_path / source).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / source).write_text((REPO / source).read_text())
+    params = tmp_path / "params.yaml"
+    params.write_text(
+        "a:\n"
+        "  gain: 3.45                 # P loop: 3.45 1/s, lag ≈ 1/Kv = 0.29 s, the seed's lead\n"
+        "  stiff: [2.0e4, 8.0e3]      # 8e3 on the elbow; the tip moves 0.5 mm\n"
+        "  # a section comment about the keys below: 0.15 m\n"
+        "  circle: {radius_m: 0.15}\n"
+        "  limit_mm: 6.9              # rigid IK 25.47 mm (export.json gate), 24.7 in Z\n"
+        "  items:\n"
+        "    - name: fine             # levels of 0.05 N·m, `dvc exp run -S a.x=0.7`\n"
+        "      levels: [0.05]\n"
+        "  lag_s: 0.3                 # 0.29 s, without the word that makes it a quote\n"
+    )
+    problems = readme_numbers.comment_decimal_problems(params, tmp_path)
+    assert [p.split(" is in")[0] for p in problems] == [
+        "params.yaml:3: 0.5",
+        "params.yaml:6: 24.7",
+        "params.yaml:10: 0.29",
+    ], problems
