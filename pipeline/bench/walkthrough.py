@@ -89,6 +89,7 @@ def run_walkthrough(repo: Path, shared: Path, work: Path, timeout_s: float = 600
 
 def main(shared: Path, out_dir: Path) -> dict:
     repo = Path(__file__).resolve().parents[2]
+    load_before = os.getloadavg()  # the wall times are the machine's as much as flexid's: say how busy it was
     with tempfile.TemporaryDirectory(prefix="flexid-walkthrough-") as work:
         # the bench file keeps the times, not the logs
         rows = [
@@ -98,6 +99,10 @@ def main(shared: Path, out_dir: Path) -> dict:
     results = {
         "what": "the README's walkthrough (Your own rig in ten minutes), each command a fresh process from a "
         "folder beside ../shared like a clone's; cpu_s is user + system time of the command's process tree",
+        "load_average_1_5_15_min": {
+            "before": [round(x, 2) for x in load_before],
+            "after": [round(x, 2) for x in os.getloadavg()],
+        },
         "commands": rows,
         "total": {
             "wall_s": round(sum(r["wall_s"] for r in rows), 2),
