@@ -206,3 +206,18 @@ def test_each_command_explains_itself(name, command, capsys, monkeypatch):
     assert " ".join(command.description.split()) in out
     for arg in command.args:
         assert arg.flag in out and " ".join(arg.help.split()) in out
+
+
+def test_bench_startup_times_the_tree_it_is_given_not_the_working_one(tmp_path):
+    """`python -m` puts the working directory first on the path, before PYTHONPATH: a bench that ran an
+    exported revision from this checkout's folder would time this checkout twice (the first try did)."""
+    from pipeline.bench import startup
+    from pipeline.errors import FlexidError
+
+    (tmp_path / "pipeline").mkdir()
+    (tmp_path / "pipeline" / "__init__.py").write_text("")
+    (tmp_path / "pipeline" / "cli.py").write_text("import sys\nsys.exit('the exported tree ran')\n")
+    with pytest.raises(FlexidError, match="the exported tree ran"):
+        startup.timed([sys.executable, "-m", "pipeline.cli", "--help"], tmp_path)
+    wall_s, cpu_s = startup.timed([sys.executable, "-m", "pipeline.cli", "--help"], startup.REPO)
+    assert wall_s > 0 and cpu_s > 0
