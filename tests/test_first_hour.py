@@ -312,6 +312,44 @@ def test_a_wrong_mat_field_or_bag_topic_is_refused_before_any_file_is_read(
     assert time.perf_counter() - started < 5  # four refusals, none reading a log (a second each at most)
 
 
+@pytest.mark.parametrize("compressed", [True, False])
+def test_a_wrong_struct_field_is_refused_before_any_file_is_read(
+    default_raw, tmp_path, monkeypatch, compressed
+):
+    """review27: a struct's field (`rec.ref_pos_dg` for `rec.ref_pos_deg`, the commonest typo in a logger's
+    `.mat`) is refused from the struct's header in the last folder's file, before the first folder's file
+    is read whole; the KUKA log's struct field names are read the same way, without its data."""
+    import scipy.io
+
+    from pipeline.sources.tabular import _variables
+
+    _no_read(monkeypatch)
+    t = np.arange(0, 5, 0.01)
+    for name, field in (("run_1", "u_V"), ("run_2", "u_volts")):
+        (tmp_path / "mats" / name).mkdir(parents=True)
+        rec = {"t": t, field: np.sin(t), "y": np.cos(t)}
+        scipy.io.savemat(
+            tmp_path / "mats" / name / "axis.mat", {"rec": rec, "gain": 2.5}, do_compression=compressed
+        )
+    mat = {"file": "axis.mat", "format": "mat", "time": "rec.t"}
+    streams = [
+        {"feature": "action", **mat, "field": "rec.u_V", "unit": "V"},
+        {"feature": "observation.level", **mat, "field": "rec.y", "unit": "mm"},
+    ]
+    with pytest.raises(
+        IngestError,
+        match=r"run_2/axis\.mat: field 'rec\.u_V': field 'rec\.u_V' not found; rec has \['t', 'u_volts', 'y'\]",
+    ):
+        ingest.run(
+            ingest_params(default_raw, streams, episodes_dir=str(tmp_path / "mats")),
+            tmp_path / "ds",
+            tmp_path / "i.json",
+        )
+    kuka = _variables(REAL / "kuka_kr300" / "recorded_FF_A_08ms.mat")
+    assert kuka["rec"][1][:3] == ["time_cont", "time_disc", "act_pos_se_deg"]
+    assert "ref_pos_deg" in kuka["rec"][1] and kuka["traj_name"] == ("char", None)
+
+
 def test_inspect_of_a_mat_shows_its_scalar_fields(tmp_path):
     import scipy.io
 

@@ -185,11 +185,12 @@ def _field(mat: dict, dotted: str, path: Path) -> np.ndarray:
     return array.astype(float)
 
 
-def _variables(path: Path) -> dict[str, str]:
-    """A `.mat` file's variable names and MATLAB classes, from each variable's header alone (the data is
-    skipped, not read). `scipy.io.whosmat` would also work out each shape, which fails on some files that
-    `loadmat` reads (the KUKA recordings: a `TypeError` in `shape_from_header`), so the v5 headers are walked
-    here the way whosmat walks them, without the shapes."""
+def _variables(path: Path) -> dict[str, tuple[str, list[str] | None]]:
+    """A `.mat` file's variables: name → (MATLAB class, a struct's field names or None), from each variable's
+    header alone (the data is skipped, not read; a compressed struct's first bytes are inflated for its field
+    names). `scipy.io.whosmat` would also work out each shape, which fails on some files that `loadmat`
+    reads (the KUKA recordings: a `TypeError` in `shape_from_header`), so the v5 headers are walked here the
+    way whosmat walks them, without the shapes."""
     import scipy.io
     from scipy.io.matlab import _mio5, matfile_version
 
@@ -197,31 +198,112 @@ def _variables(path: Path) -> dict[str, str]:
         major, _ = matfile_version(handle)
         if major == 2:
             raise NotImplementedError("HDF5")
-        if major == 0:  # MATLAB v4: whosmat handles it
-            return {name: kind for name, _, kind in scipy.io.whosmat(str(path))}
+        if major == 0:  # MATLAB v4: whosmat handles it (v4 has no structs)
+            return {name: (kind, None) for name, _, kind in scipy.io.whosmat(str(path))}
         size = os.fstat(handle.fileno()).st_size
+        handle.seek(126)
+        byte_order = "<" if handle.read(2) == b"IM" else ">"
         handle.seek(0)
         reader = _mio5.MatFile5Reader(handle)
         reader.initialize_read()
         reader.read_file_header()
         variables = {}
         while not reader.end_of_stream():
+            start = handle.tell()
             header, next_position = reader.read_var_header()
             name = (header.name or b"").decode("latin1") or "__function_workspace__"
-            variables[name] = (
-                "logical" if header.is_logical else _mio5.mclass_info.get(header.mclass, "unknown")
-            )
+            kind = "logical" if header.is_logical else _mio5.mclass_info.get(header.mclass, "unknown")
             if next_position > size:  # the last variable cut short: loadmat would fail on it
                 raise ValueError(f"variable {name!r} ends at byte {next_position}, past the file's {size}")
+            fields = None
+            if kind == "struct" and not name.startswith("__"):
+                handle.seek(start)
+                fields = _struct_field_names(handle, byte_order, next_position - start)
+            variables[name] = (kind, fields)
             handle.seek(next_position)
     return variables
 
 
+MI_INT8, MI_INT32, MI_MATRIX, MI_COMPRESSED = (
+    1,
+    5,
+    14,
+    15,
+)  # MATLAB v5 data types (MAT-File Format, table 1-1)
+
+
+def _struct_field_names(handle, byte_order: str, element_bytes: int) -> list[str] | None:
+    """The field names of the v5 struct whose data element starts at the handle's position, read from the
+    element's header (MAT-File Format, "Structure MAT-File Data Element": array flags, dimensions, name,
+    field name length, field names), inflating only the first bytes of a compressed element. None when the
+    layout is not the documented one (the read then checks the fields)."""
+    import struct
+    import zlib
+
+    raw = handle.read(8)
+    mdtype, nbytes = struct.unpack(byte_order + "II", raw)
+    if mdtype == MI_COMPRESSED:
+        inflate = zlib.decompressobj()
+        left = min(nbytes, element_bytes - 8)
+        data = bytearray()
+
+        def need(count: int) -> bool:
+            nonlocal left
+            while len(data) < count and (left > 0 or inflate.unconsumed_tail):
+                chunk = inflate.unconsumed_tail or handle.read(min(left, 65536))
+                if not inflate.unconsumed_tail:
+                    left -= len(chunk)
+                data.extend(inflate.decompress(chunk, max(count - len(data), 4096)))
+            return len(data) >= count
+    else:
+        data = bytearray(raw)
+        handle_start = handle.tell()
+
+        def need(count: int) -> bool:
+            if len(data) < count:
+                handle.seek(handle_start + len(data) - 8)
+                data.extend(handle.read(count - len(data)))
+            return len(data) >= count
+
+    def element(offset: int) -> tuple[int, bytes, int] | None:
+        """(data type, data, the next element's offset) of the element at `offset`."""
+        if not need(offset + 8):
+            return None
+        first, second = struct.unpack(byte_order + "II", bytes(data[offset : offset + 8]))
+        if first >> 16:  # small data element: type and size in one word, the data in the next 4 bytes
+            kind, count = first & 0xFFFF, first >> 16
+            return kind, bytes(data[offset + 4 : offset + 4 + count]), offset + 8
+        end = offset + 8 + second
+        if not need(end):
+            return None
+        return first, bytes(data[offset + 8 : end]), offset + 8 + (second + 7) // 8 * 8
+
+    try:
+        if not need(8) or struct.unpack(byte_order + "I", bytes(data[:4]))[0] != MI_MATRIX:
+            return None  # (the matrix's own tag: its data is the whole variable, never read here)
+        offset = 8  # the matrix's sub-elements: flags, dimensions, name, field name length, field names
+        parts = []
+        for _ in range(5):
+            found = element(offset)
+            if found is None:
+                return None
+            parts.append(found)
+            offset = found[2]
+        (_, length_bytes, _), (names_type, names, _) = parts[3], parts[4]
+        (length,) = struct.unpack(byte_order + "i", length_bytes[:4])
+        if names_type != MI_INT8 or length <= 0:
+            return None
+        cells = [names[i : i + length] for i in range(0, len(names), length)]
+        return [cell.split(b"\0", 1)[0].decode("latin1") for cell in cells]
+    except (struct.error, zlib.error):
+        return None
+
+
 def check_fields(spec: StreamSpec, path: Path) -> None:
     """The variables a `.mat` stream names (its `field`, and its `time` without `rate_hz`) are in the file,
-    from the file's variable headers alone (no data read), so that a wrong field in the last episode's file is
-    refused before any file is read whole. A struct's inner fields (`rec.q`) need the struct's data: they are
-    checked when it is read."""
+    and a struct's field under them (`rec.q`'s `q`), from the file's variable headers alone (no data read),
+    so that a wrong name in the last episode's file is refused before any file is read whole. Deeper fields
+    (`rec.a.q`'s `q`) need the struct's data: they are checked when it is read."""
     try:
         variables = _variables(path)
     except NotImplementedError:
@@ -232,14 +314,19 @@ def check_fields(spec: StreamSpec, path: Path) -> None:
         ) from None
     keys = {"field": spec.field, **({"time": spec.time} if spec.rate_hz is None else {})}
     for key, dotted in keys.items():
-        top = dotted.split(".", 1)[0]
+        top, *inner = dotted.split(".")
         if top not in variables:
             have = ", ".join(
-                f"{n} ({kind})" for n, kind in sorted(variables.items()) if not n.startswith("__")
+                f"{n} ({kind})" for n, (kind, _) in sorted(variables.items()) if not n.startswith("__")
             )
             raise IngestError(
                 f"{path}: {key} {dotted!r}: variable {top!r} not found; the file has {have or 'no variables'}"
                 f" (`flexid ingest --inspect {path}` lists the fields inside each struct)"
+            )
+        fields = variables[top][1]
+        if inner and fields is not None and inner[0] not in fields:
+            raise IngestError(
+                f"{path}: {key} {dotted!r}: field {top + '.' + inner[0]!r} not found; {top} has {fields}"
             )
 
 
