@@ -141,6 +141,16 @@ def test_lerobot_file_is_relative_to_the_episode_folder(default_raw, tmp_path):
         default_raw, here, fps=FPS, episodes_dir=str(tmp_path / "recordings"), episodes=[root.name]
     )
     assert ingest.run(params, tmp_path / "ds2", tmp_path / "i2.json")["frames"] == 70
+    # review27: the folder and a file in it are one dataset (the key table: "the dataset folder (or any file
+    # in it)"); two datasets are refused
+    spelt = [streams[0], {**streams[1], "file": "so101_v21/meta/info.json"}]
+    params = ingest_params(default_raw, spelt, fps=FPS, episodes_dir=str(tmp_path / "recordings"))
+    assert ingest.run(params, tmp_path / "ds4", tmp_path / "i4.json")["frames"] == 70
+    write_v21(tmp_path / "recordings" / "other", [10], names={"motors": JOINTS})
+    two = [streams[0], {**streams[1], "file": "other"}]
+    params = ingest_params(default_raw, two, fps=FPS, episodes_dir=str(tmp_path / "recordings"))
+    with pytest.raises(IngestError, match=r"a lerobot source is one dataset, the streams name 'other' \("):
+        ingest.run(params, tmp_path / "ds5", tmp_path / "i5.json")
     missing = [{**s, "file": "nowhere"} for s in streams]
     params = ingest_params(default_raw, missing, fps=FPS, episodes_dir=str(tmp_path / "recordings"))
     with pytest.raises(IngestError, match=r"recordings/nowhere: not found .*relative to the episode folder"):

@@ -170,8 +170,6 @@ def lerobot_root(ingest: IngestParams) -> Path:
     every format (`episodes_dir`, or `episodes_dir/<the one folder of episodes>`); an absolute path as it is.
     Every stream of a lerobot source reads one dataset (it brings its own episodes)."""
     files = sorted({s.file for s in ingest.streams})
-    if len(files) != 1:
-        raise IngestError(f"ingest.streams: a lerobot source is one dataset, the streams name {files}")
     if ingest.episodes is not None and len(ingest.episodes) != 1:
         raise IngestError(
             f"ingest.episodes {ingest.episodes}: a lerobot source brings its own episodes; name at most one "
@@ -180,12 +178,19 @@ def lerobot_root(ingest: IngestParams) -> Path:
     folder = Path(ingest.episodes_dir)
     if ingest.episodes is not None:
         folder = folder / ingest.episodes[0]
-    root = folder / files[0]  # an absolute `file` stays itself
-    if not root.exists():
-        raise IngestError(
-            f"{root}: not found (ingest.streams[].file {files[0]!r}, relative to the episode folder {folder})"
-        )
-    return root
+    roots = {}
+    for file in files:
+        path = folder / file  # an absolute `file` stays itself
+        if not path.exists():
+            raise IngestError(
+                f"{path}: not found (ingest.streams[].file {file!r}, relative to the episode folder {folder})"
+            )
+        # the folder or any file in it (the key table's promise): `so101` and `so101/meta/info.json` are one
+        roots[file] = lerobot_input.dataset_root(path).resolve()
+    if len(set(roots.values())) != 1:
+        named = ", ".join(f"{file!r} ({root})" for file, root in roots.items())
+        raise IngestError(f"ingest.streams: a lerobot source is one dataset, the streams name {named}")
+    return folder / files[0]
 
 
 def _lerobot_episodes(ingest: IngestParams, notes: list[str]) -> Iterator[Prepared]:
