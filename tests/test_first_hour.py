@@ -322,6 +322,46 @@ def test_a_wrong_mat_field_or_bag_topic_is_refused_before_any_file_is_read(
     assert time.perf_counter() - started < 5  # four refusals, none reading a log (a second each at most)
 
 
+def test_a_wrong_message_field_is_refused_before_any_log_is_read(default_raw, tmp_path, monkeypatch):
+    """review27: a misspelt message field (`actual.position` for `actual.positions`) is refused from the
+    topic's first message, found through the index: the reader gathers every message of a topic before it
+    decodes one, so without this the refusal waited for the whole bag."""
+    _no_read(monkeypatch)
+    for name, source in (
+        ("bag", "ros1_tiago/arm_jointstate.bag"),
+        ("mcap", "ros2_fixtures/talker_mcap/talker.mcap"),
+    ):
+        (tmp_path / "logs" / name).mkdir(parents=True)
+        (tmp_path / "logs" / name / Path(source).name).symlink_to(REAL / source)
+    bag = {"file": "arm_jointstate.bag", "format": "ros", "topic": "/arm_right_controller/state"}
+    mcap = {"file": "talker.mcap", "format": "mcap", "topic": "/rosout", "time": "log"}
+    for episode, stream, refusal in (
+        (
+            "bag",
+            {**bag, "field": "actual.position", "unit": "rad"},
+            r"bag/arm_jointstate\.bag /arm_right_controller/state: field 'actual\.position' not found: "
+            r"trajectory_msgs__msg__JointTrajectoryPoint has \['positions', ",
+        ),
+        (
+            "mcap",
+            {**mcap, "field": "levl"},
+            r"mcap/talker\.mcap /rosout: field 'levl' not found: Log has \['stamp', 'level', ",
+        ),
+    ):
+        with pytest.raises(IngestError, match=refusal):
+            ingest.run(
+                ingest_params(
+                    default_raw,
+                    [{"feature": "observation.state", **stream}],
+                    episodes_dir=str(tmp_path / "logs"),
+                    episodes=[episode],
+                    reference="observation.state",
+                ),
+                tmp_path / "ds",
+                tmp_path / "i.json",
+            )
+
+
 @pytest.mark.parametrize("compressed", [True, False])
 def test_a_wrong_struct_field_is_refused_before_any_file_is_read(
     default_raw, tmp_path, monkeypatch, compressed

@@ -30,15 +30,18 @@ NANOSECONDS = 1_000_000_000
 
 def check_names(spec: StreamSpec, path: Path) -> None:
     """What a stream names inside its file exists there, from the file's header, directory or index alone
-    (no samples read): a text table's columns (its header line), a `.mat`'s variables (`whosmat`), a ROS bag's
-    or MCAP file's topics (its connections, its summary). Each refusal names the file, the key and what the
-    file has instead."""
+    (no samples read): a text table's columns (its header line), a `.mat`'s variables and a struct's fields
+    (their v5 headers), a ROS bag's or MCAP file's topics (its connections, its summary) and the message field
+    (the topic's first message, decoded through the index: a bag reads every message of a topic before it
+    decodes one, so a misspelt field would otherwise wait for the whole bag). Each refusal names the file,
+    the key and what the file has instead."""
     if spec.format == "csv":
         tabular.check_columns(spec, path)
     elif spec.format == "mat":
         tabular.check_fields(spec, path)
     elif spec.format in INDEXED:
         INDEXED[spec.format].check_topics([spec], path)
+        INDEXED[spec.format].first_sample(spec, path)  # the field, its numbers and the stamps `time` asks for
 
 
 def read_stream(spec: StreamSpec, path: Path) -> Stream:
