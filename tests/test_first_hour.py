@@ -186,6 +186,39 @@ def test_a_voltage_or_force_command_is_declared_as_such(default_raw, tmp_path, c
     assert entry["unit"] == unit and entry["warnings"] == [] and metrics["warnings"] == []
 
 
+def test_output_equals_input_is_no_baseline_for_streams_declared_without_a_unit(default_raw, tmp_path):
+    """review27: a pump → level model whose streams declare no unit: ingest records both as '1' (and warns),
+    which says nothing about their being the same quantity, so the trivial baseline is the training mean,
+    not "output = input" (that scored 3.6 against the mean's 0.05 on a pump/level log)."""
+    from pipeline.nn import spec as specs
+
+    _pump_log(tmp_path / "episodes" / "tank")
+    log = {"file": "log.csv", "format": "csv", "time": "t"}
+    streams = [
+        {"feature": "action", **log, "columns": ["pump_V"]},
+        {"feature": "observation.level", **log, "columns": ["level_mm"]},
+    ]
+    ingest.run(
+        ingest_params(default_raw, streams, episodes_dir=str(tmp_path / "episodes")),
+        tmp_path / "ds",
+        tmp_path / "ingest.json",
+    )
+    features_ = reader.open_dataset(tmp_path / "ds").features
+    provenance = reader.provenance(tmp_path / "ds")
+    assert specs.feature_units(provenance) == {"action": "1", "observation.level": "1"}
+    model = ModelSpecParams.model_validate(
+        {
+            "name": "pump_to_level",
+            "inputs": [{"feature": "action"}],
+            "outputs": [{"feature": "observation.level"}],
+            "input_taps": [1],
+        }
+    )
+    assert not specs.resolve(model, features_, provenance, "tank").identity_baseline()
+    both_mm = {"units": {"action": "mm", "observation.level": "mm"}}
+    assert specs.resolve(model, features_, both_mm, "tank").identity_baseline()
+
+
 def test_a_wrong_unit_and_a_missing_file_are_refused_before_any_file_is_read(
     default_raw, tmp_path, monkeypatch
 ):
@@ -605,9 +638,20 @@ def test_evaluate_reads_the_dataset_once_for_several_models(two_models, tmp_path
         reads.append(list(wanted))
         return datasets.load_dataset(root, wanted)
 
+    from pipeline.nn import export
+
+    hashed = []
+
+    def hashing(root):  # the overlap check's sha256 reads every file of the dataset: once, not per model
+        hashed.append(root)
+        return dataset_hash(root)
+
+    dataset_hash = export.dataset_hash
     monkeypatch.setattr(evaluate, "load_dataset", counted)
+    monkeypatch.setattr(export, "dataset_hash", hashing)
     together = evaluate.run(None, folders, unseen, tmp_path / "together.json")
     assert reads == [["observation.force", "observation.position"]]
+    assert hashed == [unseen]
     for folder, single in zip(folders, alone, strict=True):
         entry = together["models"][str(folder)]
         assert entry["test"] == single["test"] and entry["dataset"] == single["dataset"]

@@ -11,6 +11,7 @@ training dataset where it still is at its recorded path.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 from pipeline.errors import FlexidError
@@ -33,12 +34,20 @@ def recorded_episodes(provenance: dict) -> list[tuple[str, tuple[str, ...]] | No
     return identities
 
 
-def seen_episodes(config: dict, dataset_dir: Path, provenance: dict, chosen: list[int]) -> dict | None:
+def seen_episodes(
+    config: dict,
+    dataset_dir: Path,
+    provenance: dict,
+    chosen: list[int],
+    dataset_sha256: Callable[[], str] | None = None,
+) -> dict | None:
     """Which of the `chosen` episodes the model trained or validated on: the dataset its config names (the
     same sha256 over its files), or, where that dataset is still at its recorded path, any dataset made from
     the same recorded runs (the same episode names and source files: the unaligned ingest of an aligned
     training set). By episode, the training and validation episodes count; a blocks or frame-random split
-    trained on part of every episode, so all of them do. None where nothing overlaps."""
+    trained on part of every episode, so all of them do. None where nothing overlaps. `dataset_sha256`: the
+    dataset's hash where the caller has it (hashing reads every file: several models on one dataset hash it
+    once)."""
     trained = config.get("dataset") or {}
     split = config.get("split") or {}
     if split.get("scheme") == "episode":
@@ -47,7 +56,8 @@ def seen_episodes(config: dict, dataset_dir: Path, provenance: dict, chosen: lis
     else:
         fitted = None  # every episode
         why = f"a {split.get('scheme', 'unknown')} split trains on part of every episode"
-    if trained.get("sha256") and export.dataset_hash(dataset_dir) == trained["sha256"]:
+    sha256 = dataset_sha256 or (lambda: export.dataset_hash(dataset_dir))
+    if trained.get("sha256") and sha256() == trained["sha256"]:
         mapped = {e: e for e in chosen}
         how = "the dataset it was trained on (the same sha256 as its config.json's dataset)"
     else:

@@ -122,6 +122,10 @@ class Derived:
         return out
 
 
+# units under which equal units do not make output = input a meaningful predictor (baselines.trivial)
+UNITS_SAYING_NOTHING = frozenset({"unknown", "1"})
+
+
 @dataclass
 class Spec:
     """A model specification resolved against one dataset's features.
@@ -229,9 +233,11 @@ class Spec:
         blocks += [(d.name, d.columns) for d in self.derived if d.params.regressor]
         offset = 0
         for label, cols in blocks:
-            # a unit nobody recorded ("unknown" on both sides) says nothing: volts are not metres
+            # a unit nobody recorded ("unknown" on both sides) says nothing: volts are not metres; nor does
+            # "1", which ingest records for a stream declared without a unit (and a dimensionless pump duty is
+            # no tank level either)
             if len(cols) == len(self.outputs) and all(
-                a.unit == b.unit != "unknown" for a, b in zip(cols, self.outputs, strict=True)
+                a.unit == b.unit not in UNITS_SAYING_NOTHING for a, b in zip(cols, self.outputs, strict=True)
             ):
                 return label, list(range(offset, offset + len(cols)))
             offset += len(cols)

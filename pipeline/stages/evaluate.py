@@ -9,7 +9,9 @@ dataset, or one made from the same recordings: `pipeline.evaluation.overlap`) ar
 
 from __future__ import annotations
 
+import functools
 import logging
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +69,7 @@ def evaluate(
     seen: str = "refuse",
     loaded: tuple | None = None,
     dataset: Dataset | None = None,
+    dataset_sha256: Callable[[], str] | None = None,
 ) -> dict:
     """One model's scores on `dataset_dir`; `loaded` (export.load's net and config) and `dataset` (the
     dataset read with at least the model's features) where the caller has them already."""
@@ -81,7 +84,7 @@ def evaluate(
     bad = [e for e in chosen if not 0 <= e < len(all_episodes)]
     if bad:
         raise FlexidError(f"{dataset_dir}: no episode {bad}; the dataset has {len(all_episodes)}")
-    overlap = seen_rows.seen_episodes(config, dataset_dir, dataset.provenance, chosen)
+    overlap = seen_rows.seen_episodes(config, dataset_dir, dataset.provenance, chosen, dataset_sha256)
     if overlap is not None and seen == "refuse":
         raise FlexidError(
             f"{dataset_dir}: for {model_dir} this is {overlap['dataset']}, and episodes {overlap['episodes']} "
@@ -145,8 +148,9 @@ def run(
     loaded = [export.load(folder) for folder in folders]
     wanted = list(dict.fromkeys(f for _, config in loaded for f in specs.from_config(config).features))
     dataset = load_dataset(dataset_dir, wanted)
+    sha256 = functools.cache(functools.partial(export.dataset_hash, dataset_dir))  # hashed once, if at all
     scored = [
-        evaluate(folder, dataset_dir, episodes, seen, model, dataset)
+        evaluate(folder, dataset_dir, episodes, seen, model, dataset, sha256)
         for folder, model in zip(folders, loaded, strict=True)
     ]
     created = {"created_by": f"flexid {__version__} evaluate"}
