@@ -12,6 +12,7 @@ import pytest
 
 from pipeline import __version__
 from pipeline.cli import build_parser, main
+from pipeline.commands import STAGES
 from tests.cli_helpers import run_stage
 
 
@@ -221,3 +222,20 @@ def test_bench_startup_times_the_tree_it_is_given_not_the_working_one(tmp_path):
         startup.timed([sys.executable, "-m", "pipeline.cli", "--help"], tmp_path)
     wall_s, cpu_s = startup.timed([sys.executable, "-m", "pipeline.cli", "--help"], startup.REPO)
     assert wall_s > 0 and cpu_s > 0
+
+
+@pytest.mark.parametrize("stage", [c.name for c in STAGES if c.params is not None and c.name != "publish"])
+def test_a_params_file_without_the_stage_s_section_is_refused_by_name(stage, tmp_path, monkeypatch, capsys):
+    """review27: a params file of one's own with an ingest section only (the README's DaISy mapping), given
+    to another stage: a one-line refusal naming the missing section, not a traceback (fit and export
+    raised AttributeError in the CLI's output check, before the stage's own refusal)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "own.yaml").write_text(
+        "ingest:\n  fps: 10\n  episodes_dir: nowhere\n  streams:\n"
+        "    - {feature: action, file: a.csv, format: csv, columns: [u], rate_hz: 10}\n"
+    )
+    assert main([stage, "--params", "own.yaml"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"flexid {stage}: error: ") and "Traceback" not in error
+    if stage != "ingest":
+        assert "section is missing" in error

@@ -34,6 +34,8 @@ SCHEMA_FILE = "metadata.schema.json"
 
 def inputs(params: Params, models_dir: Path, **_) -> dict[str, Path]:
     """The model folders export reads (the CLI refuses an --out inside one of them)."""
+    if params.export is None:  # run() refuses it, with the section's name
+        return {}
     return {f"export.models[{i}]": Path(models_dir) / name for i, name in enumerate(params.export.models)}
 
 

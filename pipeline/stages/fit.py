@@ -111,6 +111,8 @@ def _unaligned(unaligned_dir: Path, wanted: list[str], aligned: Dataset) -> Data
 
 def outputs(params: Params, models_dir: Path, **_) -> dict[str, Path]:
     """The model folders this run replaces, by the key naming each (the CLI locks them before any work)."""
+    if params.fit is None:  # run() refuses it, with the section's name
+        return {}
     return {f"fit.models[{i}].name": Path(models_dir) / m.name for i, m in enumerate(params.fit.models)}
 
 
