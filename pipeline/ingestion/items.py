@@ -101,8 +101,9 @@ def _segments(ingest: IngestParams, folder: Path) -> list[Item]:
 
 def preflight_files(ingest: IngestParams) -> None:
     """Every stream's declaration (its unit against its feature), its file in every episode folder and what
-    it names inside that file (a text table's columns from its header line, a `.mat`'s variables from its
-    directory, a bag's or MCAP file's topics from its index or summary), checked before any file is read
+    it names inside that file (a text table's columns from its header line, a `.mat`'s variables and struct
+    fields from their headers, a bag's or MCAP file's topics from its index or summary and the message field
+    from the topic's first message), checked before any file is read
     whole: a missing file, column, field or topic in the last folder, or a wrong unit, is an error within a
     second, not after the other folders' logs were read."""
     for folder in _episode_folders(ingest):
@@ -121,7 +122,7 @@ def preflight_files(ingest: IngestParams) -> None:
             # a ROS 2 bag is a folder; an empty file is refused by its reader with its own message
             readable = (spec.format == "ros" and path.is_dir()) or (path.is_file() and path.stat().st_size)
             if spec.format in ("csv", "mat", "ros", "mcap") and readable:
-                registry.check_names(spec, path)  # header line, variable directory, topic index: no samples
+                registry.check_names(spec, path)  # header line, variable headers, topic index: no long read
 
 
 def plan(ingest: IngestParams) -> list[Item]:
