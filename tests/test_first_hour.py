@@ -172,7 +172,7 @@ def _pump_log(folder, name: str = "log.csv") -> None:
     (folder / name).write_text("t,pump_V,force_N,level_mm\n" + "\n".join(lines) + "\n")
 
 
-@pytest.mark.parametrize(("column", "unit"), [("pump_V", "V"), ("force_N", "N")])
+@pytest.mark.parametrize(("column", "unit"), [("pump_V", "V"), ("force_N", "N"), ("pump_V", "%")])
 def test_a_voltage_or_force_command_is_declared_as_such(default_raw, tmp_path, column, unit):
     _pump_log(tmp_path / "episodes" / "tank")
     log = {"file": "log.csv", "format": "csv", "time": "t"}
@@ -183,7 +183,13 @@ def test_a_voltage_or_force_command_is_declared_as_such(default_raw, tmp_path, c
     params = ingest_params(default_raw, streams, episodes_dir=str(tmp_path / "episodes"))
     metrics = ingest.run(params, tmp_path / "ds", tmp_path / "ingest.json")
     entry = metrics["per_episode"]["tank"]["streams"]["action"]
-    assert entry["unit"] == unit and entry["warnings"] == [] and metrics["warnings"] == []
+    stored_unit = "1" if unit == "%" else unit  # percent: stored as a fraction, dimensionless
+    assert entry["unit"] == stored_unit and entry["warnings"] == [] and metrics["warnings"] == []
+    if unit == "%":  # review27: a duty cycle's percent, stored as a fraction (the pump's 4-8 read as %)
+        stored = reader.columns(reader.open_dataset(tmp_path / "ds"), ["action"])["action"]
+        assert np.min(stored) == pytest.approx(0.04, abs=1e-6) and np.max(stored) == pytest.approx(
+            0.08, abs=1e-6
+        )
 
 
 def test_output_equals_input_is_no_baseline_for_streams_declared_without_a_unit(default_raw, tmp_path):

@@ -202,6 +202,8 @@ def check_declared_unit(stream: Stream, declared_unit: str) -> list[str]:
     expected = FEATURE_UNITS.get(stream.feature)
     if expected is None or stream.unit in expected:
         return []
+    if stream.feature == "action" and stream.unit == "1" and declared_unit != "1":
+        return []  # a command declared dimensionless (a duty cycle, a valve's opening in %): no forgotten unit
     if stream.unit == "1" and declared_unit == "1":
         return [
             f"no unit declared (unit '1'): stored as read, not converted to {' or '.join(expected)} and not "

@@ -27,6 +27,8 @@ SCALE = {
     "rad/s": ("rad/s", 1.0),
     "deg/s": ("rad/s", math.pi / 180.0),
     "1": ("1", 1.0),
+    # a duty cycle or a valve's opening, the commonest command of a process: stored as a fraction
+    "%": ("1", 1e-2),
     # plain electrical quantities (a motor's voltage and current, a DAQ channel); a strain-gauge bridge's
     # volts become strain only with the stream's `bridge` settings
     "V": ("V", 1.0),
