@@ -12,6 +12,7 @@ import pytest
 
 from pipeline import __version__
 from pipeline.cli import build_parser, main
+from pipeline.commands import STAGES
 from tests.cli_helpers import run_stage
 
 
@@ -206,3 +207,35 @@ def test_each_command_explains_itself(name, command, capsys, monkeypatch):
     assert " ".join(command.description.split()) in out
     for arg in command.args:
         assert arg.flag in out and " ".join(arg.help.split()) in out
+
+
+def test_bench_startup_times_the_tree_it_is_given_not_the_working_one(tmp_path):
+    """`python -m` puts the working directory first on the path, before PYTHONPATH: a bench that ran an
+    exported revision from this checkout's folder would time this checkout twice (the first try did)."""
+    from pipeline.bench import startup
+    from pipeline.errors import FlexidError
+
+    (tmp_path / "pipeline").mkdir()
+    (tmp_path / "pipeline" / "__init__.py").write_text("")
+    (tmp_path / "pipeline" / "cli.py").write_text("import sys\nsys.exit('the exported tree ran')\n")
+    with pytest.raises(FlexidError, match="the exported tree ran"):
+        startup.timed([sys.executable, "-m", "pipeline.cli", "--help"], tmp_path)
+    wall_s, cpu_s = startup.timed([sys.executable, "-m", "pipeline.cli", "--help"], startup.REPO)
+    assert wall_s > 0 and cpu_s > 0
+
+
+@pytest.mark.parametrize("stage", [c.name for c in STAGES if c.params is not None and c.name != "publish"])
+def test_a_params_file_without_the_stage_s_section_is_refused_by_name(stage, tmp_path, monkeypatch, capsys):
+    """review27: a params file of one's own with an ingest section only (the README's DaISy mapping), given
+    to another stage: a one-line refusal naming the missing section, not a traceback (fit and export
+    raised AttributeError in the CLI's output check, before the stage's own refusal)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "own.yaml").write_text(
+        "ingest:\n  fps: 10\n  episodes_dir: nowhere\n  streams:\n"
+        "    - {feature: action, file: a.csv, format: csv, columns: [u], rate_hz: 10}\n"
+    )
+    assert main([stage, "--params", "own.yaml"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"flexid {stage}: error: ") and "Traceback" not in error
+    if stage != "ingest":
+        assert "section is missing" in error

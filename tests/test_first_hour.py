@@ -13,6 +13,7 @@ import re
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -140,6 +141,16 @@ def test_lerobot_file_is_relative_to_the_episode_folder(default_raw, tmp_path):
         default_raw, here, fps=FPS, episodes_dir=str(tmp_path / "recordings"), episodes=[root.name]
     )
     assert ingest.run(params, tmp_path / "ds2", tmp_path / "i2.json")["frames"] == 70
+    # review27: the folder and a file in it are one dataset (the key table: "the dataset folder (or any file
+    # in it)"); two datasets are refused
+    spelt = [streams[0], {**streams[1], "file": "so101_v21/meta/info.json"}]
+    params = ingest_params(default_raw, spelt, fps=FPS, episodes_dir=str(tmp_path / "recordings"))
+    assert ingest.run(params, tmp_path / "ds4", tmp_path / "i4.json")["frames"] == 70
+    write_v21(tmp_path / "recordings" / "other", [10], names={"motors": JOINTS})
+    two = [streams[0], {**streams[1], "file": "other"}]
+    params = ingest_params(default_raw, two, fps=FPS, episodes_dir=str(tmp_path / "recordings"))
+    with pytest.raises(IngestError, match=r"a lerobot source is one dataset, the streams name 'other' \("):
+        ingest.run(params, tmp_path / "ds5", tmp_path / "i5.json")
     missing = [{**s, "file": "nowhere"} for s in streams]
     params = ingest_params(default_raw, missing, fps=FPS, episodes_dir=str(tmp_path / "recordings"))
     with pytest.raises(IngestError, match=r"recordings/nowhere: not found .*relative to the episode folder"):
@@ -161,7 +172,7 @@ def _pump_log(folder, name: str = "log.csv") -> None:
     (folder / name).write_text("t,pump_V,force_N,level_mm\n" + "\n".join(lines) + "\n")
 
 
-@pytest.mark.parametrize(("column", "unit"), [("pump_V", "V"), ("force_N", "N")])
+@pytest.mark.parametrize(("column", "unit"), [("pump_V", "V"), ("force_N", "N"), ("pump_V", "%")])
 def test_a_voltage_or_force_command_is_declared_as_such(default_raw, tmp_path, column, unit):
     _pump_log(tmp_path / "episodes" / "tank")
     log = {"file": "log.csv", "format": "csv", "time": "t"}
@@ -172,7 +183,46 @@ def test_a_voltage_or_force_command_is_declared_as_such(default_raw, tmp_path, c
     params = ingest_params(default_raw, streams, episodes_dir=str(tmp_path / "episodes"))
     metrics = ingest.run(params, tmp_path / "ds", tmp_path / "ingest.json")
     entry = metrics["per_episode"]["tank"]["streams"]["action"]
-    assert entry["unit"] == unit and entry["warnings"] == [] and metrics["warnings"] == []
+    stored_unit = "1" if unit == "%" else unit  # percent: stored as a fraction, dimensionless
+    assert entry["unit"] == stored_unit and entry["warnings"] == [] and metrics["warnings"] == []
+    if unit == "%":  # review27: a duty cycle's percent, stored as a fraction (the pump's 4-8 read as %)
+        stored = reader.columns(reader.open_dataset(tmp_path / "ds"), ["action"])["action"]
+        assert np.min(stored) == pytest.approx(0.04, abs=1e-6) and np.max(stored) == pytest.approx(
+            0.08, abs=1e-6
+        )
+
+
+def test_output_equals_input_is_no_baseline_for_streams_declared_without_a_unit(default_raw, tmp_path):
+    """review27: a pump → level model whose streams declare no unit: ingest records both as '1' (and warns),
+    which says nothing about their being the same quantity, so the trivial baseline is the training mean,
+    not "output = input" (that scored 3.6 against the mean's 0.05 on a pump/level log)."""
+    from pipeline.nn import spec as specs
+
+    _pump_log(tmp_path / "episodes" / "tank")
+    log = {"file": "log.csv", "format": "csv", "time": "t"}
+    streams = [
+        {"feature": "action", **log, "columns": ["pump_V"]},
+        {"feature": "observation.level", **log, "columns": ["level_mm"]},
+    ]
+    ingest.run(
+        ingest_params(default_raw, streams, episodes_dir=str(tmp_path / "episodes")),
+        tmp_path / "ds",
+        tmp_path / "ingest.json",
+    )
+    features_ = reader.open_dataset(tmp_path / "ds").features
+    provenance = reader.provenance(tmp_path / "ds")
+    assert specs.feature_units(provenance) == {"action": "1", "observation.level": "1"}
+    model = ModelSpecParams.model_validate(
+        {
+            "name": "pump_to_level",
+            "inputs": [{"feature": "action"}],
+            "outputs": [{"feature": "observation.level"}],
+            "input_taps": [1],
+        }
+    )
+    assert not specs.resolve(model, features_, provenance, "tank").identity_baseline()
+    both_mm = {"units": {"action": "mm", "observation.level": "mm"}}
+    assert specs.resolve(model, features_, both_mm, "tank").identity_baseline()
 
 
 def test_a_wrong_unit_and_a_missing_file_are_refused_before_any_file_is_read(
@@ -213,6 +263,180 @@ def test_a_wrong_unit_and_a_missing_file_are_refused_before_any_file_is_read(
         IngestError, match=r"run_2/log\.csv: column\(s\) \['level_mm'\] not found; the header has"
     ):
         ingest.run(ingest_params(default_raw, streams, **episodes), tmp_path / "ds", tmp_path / "i.json")
+
+
+def _no_read(monkeypatch) -> None:
+    """Any read of samples fails the test: a refusal must come from a file's header, directory or index."""
+    import scipy.io
+
+    from pipeline.sources import registry
+
+    def no_read(*args, **kwargs):
+        raise AssertionError("samples were read before the names were checked")
+
+    monkeypatch.setattr(registry, "read_streams", no_read)
+    monkeypatch.setattr(scipy.io, "loadmat", no_read)
+
+
+def test_a_wrong_mat_field_or_bag_topic_is_refused_before_any_file_is_read(
+    default_raw, tmp_path, monkeypatch
+):
+    """issue 27 item 4: a `.mat` variable or a ROS/MCAP topic that is not in the last folder's file is
+    refused from the file's directory or index (no samples read), naming the file, the key and what is there."""
+    import time
+
+    import scipy.io
+
+    _no_read(monkeypatch)
+    t = np.arange(0, 5, 0.01)
+    for name, field in (("run_1", "u_V"), ("run_2", "u_volts")):
+        (tmp_path / "mats" / name).mkdir(parents=True)
+        scipy.io.savemat(tmp_path / "mats" / name / "axis.mat", {"t": t, field: np.sin(t), "y": np.cos(t)})
+    mat = {"file": "axis.mat", "format": "mat", "time": "t"}
+    streams = [
+        {"feature": "action", **mat, "field": "u_V", "unit": "V"},
+        {"feature": "observation.level", **mat, "field": "y", "unit": "mm"},
+    ]
+    started = time.perf_counter()
+    with pytest.raises(
+        IngestError,
+        match=r"run_2/axis\.mat: field 'u_V': variable 'u_V' not found; the file has t \(double\), "
+        r"u_volts \(double\), y \(double\)",
+    ):
+        ingest.run(
+            ingest_params(default_raw, streams, episodes_dir=str(tmp_path / "mats")),
+            tmp_path / "ds",
+            tmp_path / "i.json",
+        )
+    # a struct's variable is checked by its name before the dot; the time variable too
+    streams[1] = {"feature": "observation.level", **mat, "time": "rec.t", "field": "y", "unit": "mm"}
+    streams[0]["field"] = "y"
+    with pytest.raises(IngestError, match=r"run_1/axis\.mat: time 'rec\.t': variable 'rec' not found"):
+        ingest.run(
+            ingest_params(default_raw, streams, episodes_dir=str(tmp_path / "mats")),
+            tmp_path / "ds",
+            tmp_path / "i.json",
+        )
+    # a ROS 1 bag's topic, from its connections; an MCAP file's, from its summary
+    for name, source in (
+        ("bag", "ros1_tiago/arm_jointstate.bag"),
+        ("mcap", "ros2_fixtures/talker_mcap/talker.mcap"),
+    ):
+        (tmp_path / "logs" / name).mkdir(parents=True)
+        (tmp_path / "logs" / name / Path(source).name).symlink_to(REAL / source)
+    bag = {"file": "arm_jointstate.bag", "format": "ros", "topic": "/arm_right_controller/stat"}
+    streams = [{"feature": "observation.state", **bag, "field": "actual.positions", "unit": "rad"}]
+    with pytest.raises(
+        IngestError,
+        match=r"bag/arm_jointstate\.bag: topic '/arm_right_controller/stat' not found; the bag has "
+        r"\['/arm_right_controller/state \(control_msgs/msg/JointTrajectoryControllerState\)'\]",
+    ):
+        ingest.run(
+            ingest_params(
+                default_raw,
+                streams,
+                episodes_dir=str(tmp_path / "logs"),
+                episodes=["bag"],
+                reference="observation.state",
+            ),
+            tmp_path / "ds",
+            tmp_path / "i.json",
+        )
+    mcap = {"file": "talker.mcap", "format": "mcap", "topic": "/chatter", "field": "data", "time": "log"}
+    with pytest.raises(
+        IngestError,
+        match=r"mcap/talker\.mcap: topic '/chatter' not found; the file has \['/parameter_events', '/rosout', '/topic'\]",
+    ):
+        ingest.run(
+            ingest_params(
+                default_raw,
+                [{"feature": "observation.level", **mcap}],
+                episodes_dir=str(tmp_path / "logs"),
+                episodes=["mcap"],
+                reference="observation.level",
+            ),
+            tmp_path / "ds",
+            tmp_path / "i.json",
+        )
+    assert time.perf_counter() - started < 5  # four refusals, none reading a log (a second each at most)
+
+
+def test_a_wrong_message_field_is_refused_before_any_log_is_read(default_raw, tmp_path, monkeypatch):
+    """review27: a misspelt message field (`actual.position` for `actual.positions`) is refused from the
+    topic's first message, found through the index: the reader gathers every message of a topic before it
+    decodes one, so without this the refusal waited for the whole bag."""
+    _no_read(monkeypatch)
+    for name, source in (
+        ("bag", "ros1_tiago/arm_jointstate.bag"),
+        ("mcap", "ros2_fixtures/talker_mcap/talker.mcap"),
+    ):
+        (tmp_path / "logs" / name).mkdir(parents=True)
+        (tmp_path / "logs" / name / Path(source).name).symlink_to(REAL / source)
+    bag = {"file": "arm_jointstate.bag", "format": "ros", "topic": "/arm_right_controller/state"}
+    mcap = {"file": "talker.mcap", "format": "mcap", "topic": "/rosout", "time": "log"}
+    for episode, stream, refusal in (
+        (
+            "bag",
+            {**bag, "field": "actual.position", "unit": "rad"},
+            r"bag/arm_jointstate\.bag /arm_right_controller/state: field 'actual\.position' not found: "
+            r"trajectory_msgs__msg__JointTrajectoryPoint has \['positions', ",
+        ),
+        (
+            "mcap",
+            {**mcap, "field": "levl"},
+            r"mcap/talker\.mcap /rosout: field 'levl' not found: Log has \['stamp', 'level', ",
+        ),
+    ):
+        with pytest.raises(IngestError, match=refusal):
+            ingest.run(
+                ingest_params(
+                    default_raw,
+                    [{"feature": "observation.state", **stream}],
+                    episodes_dir=str(tmp_path / "logs"),
+                    episodes=[episode],
+                    reference="observation.state",
+                ),
+                tmp_path / "ds",
+                tmp_path / "i.json",
+            )
+
+
+@pytest.mark.parametrize("compressed", [True, False])
+def test_a_wrong_struct_field_is_refused_before_any_file_is_read(
+    default_raw, tmp_path, monkeypatch, compressed
+):
+    """review27: a struct's field (`rec.ref_pos_dg` for `rec.ref_pos_deg`, the commonest typo in a logger's
+    `.mat`) is refused from the struct's header in the last folder's file, before the first folder's file
+    is read whole; the KUKA log's struct field names are read the same way, without its data."""
+    import scipy.io
+
+    from pipeline.sources.tabular import _variables
+
+    _no_read(monkeypatch)
+    t = np.arange(0, 5, 0.01)
+    for name, field in (("run_1", "u_V"), ("run_2", "u_volts")):
+        (tmp_path / "mats" / name).mkdir(parents=True)
+        rec = {"t": t, field: np.sin(t), "y": np.cos(t)}
+        scipy.io.savemat(
+            tmp_path / "mats" / name / "axis.mat", {"rec": rec, "gain": 2.5}, do_compression=compressed
+        )
+    mat = {"file": "axis.mat", "format": "mat", "time": "rec.t"}
+    streams = [
+        {"feature": "action", **mat, "field": "rec.u_V", "unit": "V"},
+        {"feature": "observation.level", **mat, "field": "rec.y", "unit": "mm"},
+    ]
+    with pytest.raises(
+        IngestError,
+        match=r"run_2/axis\.mat: field 'rec\.u_V': field 'rec\.u_V' not found; rec has \['t', 'u_volts', 'y'\]",
+    ):
+        ingest.run(
+            ingest_params(default_raw, streams, episodes_dir=str(tmp_path / "mats")),
+            tmp_path / "ds",
+            tmp_path / "i.json",
+        )
+    kuka = _variables(REAL / "kuka_kr300" / "recorded_FF_A_08ms.mat")
+    assert kuka["rec"][1][:3] == ["time_cont", "time_disc", "act_pos_se_deg"]
+    assert "ref_pos_deg" in kuka["rec"][1] and kuka["traj_name"] == ("char", None)
 
 
 def test_inspect_of_a_mat_shows_its_scalar_fields(tmp_path):
@@ -399,6 +623,46 @@ def test_evaluate_scores_several_models_and_refuses_their_training_dataset(two_m
     assert set(labelled["range"]) == {"seen"}
 
 
+def test_evaluate_reads_the_dataset_once_for_several_models(two_models, tmp_path, monkeypatch):
+    """issue 27 item 7: `flexid evaluate --model A B C` reads the dataset once, with every model's features,
+    and each model's scores are the ones it gets alone."""
+    from pipeline.lerobot_io import dataset as datasets
+
+    root, _ = two_models
+    folders = [root / "models" / "narx", root / "models" / "fir", root / "models" / "narx_again"]
+    if not folders[2].exists():
+        import shutil
+
+        shutil.copytree(folders[0], folders[2])
+    unseen = nonlinear_dataset(tmp_path / "unseen", episodes=2, frames=300, seed=7)
+    alone = [
+        evaluate.run(None, folder, unseen, tmp_path / f"alone_{k}.json") for k, folder in enumerate(folders)
+    ]
+    reads = []
+
+    def counted(root, wanted):
+        reads.append(list(wanted))
+        return datasets.load_dataset(root, wanted)
+
+    from pipeline.nn import export
+
+    hashed = []
+
+    def hashing(root):  # the overlap check's sha256 reads every file of the dataset: once, not per model
+        hashed.append(root)
+        return dataset_hash(root)
+
+    dataset_hash = export.dataset_hash
+    monkeypatch.setattr(evaluate, "load_dataset", counted)
+    monkeypatch.setattr(export, "dataset_hash", hashing)
+    together = evaluate.run(None, folders, unseen, tmp_path / "together.json")
+    assert reads == [["observation.force", "observation.position"]]
+    assert hashed == [unseen]
+    for folder, single in zip(folders, alone, strict=True):
+        entry = together["models"][str(folder)]
+        assert entry["test"] == single["test"] and entry["dataset"] == single["dataset"]
+
+
 # -- item 9: a process sampled every 4 s --------------------------------------------------------------------
 
 
@@ -483,3 +747,64 @@ def test_fit_on_a_dataset_nothing_aligned_names_the_unaligned_comparison(tmp_pat
         with pytest.raises(FlexidError, match=rf"{why}.*fit\.compare_unaligned: false"):
             fit.run(params, mine, unaligned, out / "models", out / "fit.json", out / "plots")
         assert not (out / "fit.json").exists() and not (out / "models").exists()
+
+
+# -- item 5: training: free_run on a single recording (contiguous blocks) -----------------------------------
+
+
+def _free_run_fit(root, horizon_frames: int) -> dict:
+    """A NARX with `training: free_run` fitted on one recording (split auto → contiguous blocks)."""
+    dataset = nonlinear_dataset(root / "one", episodes=1, frames=600, seed=3)
+    narx = ModelSpecParams(
+        name="narx",
+        input_taps=[1, 2],
+        output_taps=[1, 2],
+        training="free_run",
+        inputs=[SignalParams(feature="observation.force")],
+        outputs=[SignalParams(feature="observation.position")],
+    )
+    params = load_params("params.smoke.yaml").model_copy(
+        update={
+            "fit": FitParams(
+                models=[narx],
+                network={"hidden": [4]},
+                lm={"epochs": 8},
+                free_run={"horizon_frames": horizon_frames, "epochs": 4},
+                search={"initialisations": 1},
+                fractions=[0.6, 0.2, 0.2],
+                loeo=False,
+                compare_unaligned=False,
+                compare_random_split=False,
+                anchors={"sysidentpy": False, "n4sid": False},
+            )
+        }
+    )
+    return fit.run(params, dataset, dataset, root / "models", root / "fit.json", root / "plots")
+
+
+def _simulation_error_records(metrics: dict) -> list[dict]:
+    rows = metrics["models"]["narx"]["network"]["selection"]["table"]
+    return [row["simulation_error"] for row in rows if "simulation_error" in row]
+
+
+def test_free_run_on_a_single_recording_is_refined_or_says_why_in_the_log(tmp_path, caplog):
+    """issue 27 item 5: one recording is cut into contiguous blocks; its NARX is refined on windows of the
+    training block (and stopped on the validation block's), and a horizon no block holds is a logged skip."""
+    with caplog.at_level(logging.WARNING, logger="flexid.fit"):
+        refined = _free_run_fit(tmp_path / "short", horizon_frames=40)
+    assert refined["models"]["narx"]["split"]["scheme"] == "blocks"
+    records = _simulation_error_records(refined)
+    assert records and all(r["windows"]["train"] >= 5 and r["windows"]["val"] >= 1 for r in records)
+    assert all(r["epochs"] >= 1 and isinstance(r["kept"], bool) for r in records)
+    assert "refinement skipped" not in caplog.text
+    # the validation block is 120 frames: no window of 2 + 400 fits, which the log says, naming the model
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="flexid.fit"):
+        skipped = _free_run_fit(tmp_path / "long", horizon_frames=400)
+    assert all("skipped" in r for r in _simulation_error_records(skipped))
+    assert re.search(
+        r"narx: training: free_run refinement skipped \(no valid window of 402 frames in the training or "
+        r"validation part\); the series-parallel fit is kept",
+        caplog.text,
+    ), caplog.text
+    assert caplog.text.count("refinement skipped") == 1  # once, not once per candidate

@@ -37,6 +37,7 @@ here.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +52,23 @@ from pipeline.nn import fitting, lm
 # not move from zero scores the linear model's error to the 6th digit; no validation set resolves that (the
 # standard error of an RMSE over n rows is about RMSE/sqrt(2n): 0.01 % needs n of 50 million)
 TIE_RELATIVE = 1e-4
+
+log = logging.getLogger("flexid.fit")
+# (model, reason) already logged in this process: a skip repeats for every candidate of every fold
+_SKIPS_LOGGED: set[tuple[str, str]] = set()
+
+
+def _log_skip(model: str, why: str) -> None:
+    """Say once per model and reason that `training: free_run` was not done, and why (else only fit.json's
+    `simulation_error` says it, and a user reads the fit as refined on its free-run error)."""
+    if (model, why) not in _SKIPS_LOGGED:
+        _SKIPS_LOGGED.add((model, why))
+        log.warning(
+            "%s: training: free_run refinement skipped (%s); the series-parallel fit is kept "
+            "(fit.json: simulation_error)",
+            model,
+            why,
+        )
 
 
 @dataclass(frozen=True)
@@ -182,7 +200,9 @@ def _fit_candidate(
             free_run.horizon_frames,
             sim_config,
         )
-        if refined is not None:
+        if refined is None:
+            _log_skip(variant.spec.name, record["skipped"])
+        else:
             refined_scores = validation_scores(variant, val_split, refined)
             record["validation"] = refined_scores
             record["kept"] = _key(refined_scores["free_run"]) < _key(scores["free_run"])

@@ -25,7 +25,7 @@ from pipeline import parallel
 from pipeline.errors import IngestError
 from pipeline.parallel import Workers
 from pipeline.params import IngestParams
-from pipeline.sources import checks, lerobot_input, registry, tabular
+from pipeline.sources import checks, lerobot_input, registry
 from pipeline.sources.episode import Prepared, prepare_episode
 
 log = logging.getLogger("flexid.ingest")
@@ -100,10 +100,12 @@ def _segments(ingest: IngestParams, folder: Path) -> list[Item]:
 
 
 def preflight_files(ingest: IngestParams) -> None:
-    """Every stream's declaration (its unit against its feature), its file in every episode folder and a
-    text table's columns (from its header line), checked before any file is read whole: a missing file or
-    column in the last folder, or a wrong unit, is an error in milliseconds, not after the other folders'
-    logs were read."""
+    """Every stream's declaration (its unit against its feature), its file in every episode folder and what
+    it names inside that file (a text table's columns from its header line, a `.mat`'s variables and struct
+    fields from their headers, a bag's or MCAP file's topics from its index or summary and the message field
+    from the topic's first message), checked before any file is read
+    whole: a missing file, column, field or topic in the last folder, or a wrong unit, is an error within a
+    second, not after the other folders' logs were read."""
     for folder in _episode_folders(ingest):
         for spec in ingest.streams:
             path = registry.episode_file(spec, folder)
@@ -117,8 +119,10 @@ def preflight_files(ingest: IngestParams) -> None:
                     spec.feature,
                     path.resolve(),
                 )
-            if spec.format == "csv" and path.is_file() and path.stat().st_size:
-                tabular.check_columns(spec, path)  # the header line alone
+            # a ROS 2 bag is a folder; an empty file is refused by its reader with its own message
+            readable = (spec.format == "ros" and path.is_dir()) or (path.is_file() and path.stat().st_size)
+            if spec.format in ("csv", "mat", "ros", "mcap") and readable:
+                registry.check_names(spec, path)  # header line, variable headers, topic index: no long read
 
 
 def plan(ingest: IngestParams) -> list[Item]:
@@ -167,8 +171,6 @@ def lerobot_root(ingest: IngestParams) -> Path:
     every format (`episodes_dir`, or `episodes_dir/<the one folder of episodes>`); an absolute path as it is.
     Every stream of a lerobot source reads one dataset (it brings its own episodes)."""
     files = sorted({s.file for s in ingest.streams})
-    if len(files) != 1:
-        raise IngestError(f"ingest.streams: a lerobot source is one dataset, the streams name {files}")
     if ingest.episodes is not None and len(ingest.episodes) != 1:
         raise IngestError(
             f"ingest.episodes {ingest.episodes}: a lerobot source brings its own episodes; name at most one "
@@ -177,12 +179,19 @@ def lerobot_root(ingest: IngestParams) -> Path:
     folder = Path(ingest.episodes_dir)
     if ingest.episodes is not None:
         folder = folder / ingest.episodes[0]
-    root = folder / files[0]  # an absolute `file` stays itself
-    if not root.exists():
-        raise IngestError(
-            f"{root}: not found (ingest.streams[].file {files[0]!r}, relative to the episode folder {folder})"
-        )
-    return root
+    roots = {}
+    for file in files:
+        path = folder / file  # an absolute `file` stays itself
+        if not path.exists():
+            raise IngestError(
+                f"{path}: not found (ingest.streams[].file {file!r}, relative to the episode folder {folder})"
+            )
+        # the folder or any file in it (the key table's promise): `so101` and `so101/meta/info.json` are one
+        roots[file] = lerobot_input.dataset_root(path).resolve()
+    if len(set(roots.values())) != 1:
+        named = ", ".join(f"{file!r} ({root})" for file, root in roots.items())
+        raise IngestError(f"ingest.streams: a lerobot source is one dataset, the streams name {named}")
+    return folder / files[0]
 
 
 def _lerobot_episodes(ingest: IngestParams, notes: list[str]) -> Iterator[Prepared]:
