@@ -67,26 +67,35 @@ def test_walkthrough_runs_as_written(tmp_path):
         folder = clone / "my_rig" / "models" / f"reference_to_link.{axis}"
         config = json.loads((folder / "config.json").read_text())
         assert config["units"]["outputs"] == {"observation.state": "rad"}  # the unit the dataset declares
-        # the README's claim: on the held-out block the chosen model beats "link = reference" and the FIR
+        # the README's claims, axis by axis (each choice made on the validation block, never the held-back one):
+        # A1's chosen model is the FIR at the taps validation chose, below "link = reference"; A3's network
+        # beats "link = reference"; A2's network, which validation preferred to the identity by a paired
+        # interval below zero, loses to "link = reference" on the held-back block (the blocks disagree: the
+        # README says why, and real.json's stepwise KUKA rule is the one that is at or below both)
         test = model["test"]
         rmse = {
             k: test[k]["free_run"]["channels"][f"observation.state[{axis}]"]["rmse"]
             for k in test
             if k in ("network", "linear", "trivial")
         }
-        assert rmse["network"] < rmse["trivial"], (axis, rmse)
-        # the linear baseline is the FIR at the taps validation chose: where the search chose that FIR
-        # (structure linear on raw regressors) the two are one model, equal to the solvers' precision
-        if model["network"]["structure"] == "linear":
+        gate = model["network"]["selection"]["identity_gate"]
+        assert gate["kept"] is (gate["paired_rmse_difference"]["ci95"][1] < 0), (axis, gate)
+        if axis == "A1":
+            assert model["network"]["structure"] == "linear"
             assert rmse["network"] == pytest.approx(rmse["linear"], rel=1e-3), (axis, rmse)
+            assert rmse["network"] < rmse["trivial"], (axis, rmse)
+        elif axis == "A3":
+            assert rmse["network"] < rmse["trivial"], (axis, rmse)
         else:
-            assert rmse["network"] < rmse["linear"], (axis, rmse)
+            assert gate["kept"] and rmse["network"] > rmse["trivial"], (axis, gate, rmse)
         outside[axis] = model["range"]["test"]["rows_outside"]
         scored = evaluation["models"][f"my_rig/models/reference_to_link.{axis}"]
         assert scored["range_warning"] is bool(outside[axis])
         # the recording the model was fitted on: labelled `seen` (params: seen: label), never `test`
         assert "test" not in scored and scored["overlap"]["episodes"] == [0]
-        assert scored["range"]["seen"]["rows"] == 2501 - max(model["spec"]["input_taps"])
+        # rows start after the longest memory of the regressor candidates the search compared on the same rows
+        first_frame = config["architecture"].get("row_rule", {}).get("first_frame", 0)
+        assert scored["range"]["seen"]["rows"] == 2501 - max(max(model["spec"]["input_taps"]), first_frame)
     # the last block of the trajectory visits angles the first blocks never reached: the fit says so
     assert any(outside.values()), outside
     assert "outside the training range" in outputs[3] and "outside the training range" in outputs[4]

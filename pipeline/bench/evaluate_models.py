@@ -25,10 +25,12 @@ from pipeline.bench.startup import REPO, export_revision, timed
 from pipeline.errors import FlexidError
 
 
-def _params_with_seen_label(into: Path) -> Path:
-    raw = yaml.safe_load((REPO / "params.yaml").read_text())
+def _params_with_seen_label(code_root: Path, into: Path) -> Path:
+    """`code_root`'s own params.yaml with `evaluate.seen: label` (a revision's code refuses keys it predates,
+    so each side reads the params file of its own tree)."""
+    raw = yaml.safe_load((code_root / "params.yaml").read_text())
     raw["evaluate"]["seen"] = "label"
-    path = into / "params.yaml"
+    path = into / f"params-{code_root.name}.yaml"
     path.write_text(yaml.safe_dump(raw, sort_keys=False))
     return path
 
@@ -46,10 +48,18 @@ def main(models_dir: Path, dataset_dir: Path, before: str, repeats: int, out_dir
         old = export_revision(before, work)
         shutil.copytree(models_dir / "forward", work / "forward_again")
         models = [str(models_dir / "forward"), str(models_dir / "inverse"), str(work / "forward_again")]
-        params = _params_with_seen_label(work)
+        params = {root: _params_with_seen_label(root, work) for root in (REPO, old)}
 
         def evaluate(code_root: Path, chosen: list[str], tag: str) -> tuple[float, float]:
-            argv = [sys.executable, "-m", "pipeline.cli", "evaluate", "--params", str(params), "--model"]
+            argv = [
+                sys.executable,
+                "-m",
+                "pipeline.cli",
+                "evaluate",
+                "--params",
+                str(params[code_root]),
+                "--model",
+            ]
             argv += [*chosen, "--dataset", str(dataset_dir), "--metrics", str(work / f"{tag}.json")]
             return timed(argv, code_root)
 

@@ -83,11 +83,14 @@ def timed(argv: list[str], code_root: Path) -> tuple[float, float]:
 
 
 def export_revision(revision: str, into: Path) -> Path:
-    """The `pipeline` package of a git revision, exported under `into` (what `--before` times)."""
+    """The `pipeline` package and params.yaml of a git revision, exported under `into` (what `--before`
+    times; its own params.yaml, since a revision's code refuses keys it predates)."""
     archive = into / "before.tar"
     with open(archive, "wb") as handle:
         done = subprocess.run(
-            ["git", "-C", str(REPO), "archive", revision, "pipeline"], stdout=handle, stderr=subprocess.PIPE
+            ["git", "-C", str(REPO), "archive", revision, "pipeline", "params.yaml"],
+            stdout=handle,
+            stderr=subprocess.PIPE,
         )
     if done.returncode != 0:
         raise FlexidError(f"bench startup: git archive {revision}: {done.stderr.decode()[-500:]}")
