@@ -106,6 +106,25 @@ def test_n4sids_order_is_chosen_on_validation_and_never_reads_the_test_episode()
     assert table["2"]["free_run"] > 1.3 * table[str(clean.settings["order"])]["free_run"]
 
 
+def test_n4sids_one_step_comes_from_the_order_chosen_on_validation_one_step_error():
+    """A Kalman predictor's one-step error and a simulation's free-run error choose different orders (on the
+    flexarm 10 and 2: one order for both reported the one-step baseline at 12.4 mm where its validation
+    winner predicts at 0.25 mm). Here free run prefers 4 and one-step 6; each mode is scored at its own."""
+    spec, episodes, rows, split = _dataset()
+    both = baselines.n4sid(spec, episodes, rows, split, AnchorParams(sysidentpy=False, n4sid_orders=[4, 6]))
+    table = both.settings["validation"]
+    assert table["6"]["one_step"] < table["4"]["one_step"] and table["4"]["free_run"] < table["6"]["free_run"]
+    alone = {
+        n: baselines.n4sid(spec, episodes, rows, split, AnchorParams(sysidentpy=False, n4sid_orders=[n]))
+        for n in (4, 6)
+    }
+    for e, (lo, one, free) in both.series.items():
+        assert lo == alone[6].series[e][0] == alone[4].series[e][0]
+        np.testing.assert_array_equal(one, alone[6].series[e][1])  # one-step: order 6
+        np.testing.assert_array_equal(free, alone[4].series[e][2])  # free run: order 4
+    assert (both.settings["order"], both.settings["one_step_order"]) == (4, 6)
+
+
 def test_an_anchor_that_cannot_run_is_refused_with_its_reason():
     spec, episodes, rows, split = _dataset()
     episodes[2].u[50] = np.nan  # a training episode with a hole: N4SID cannot take it

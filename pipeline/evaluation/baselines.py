@@ -426,16 +426,17 @@ def _n4sid_series(
     return series
 
 
-def _rank_key(scores: dict) -> tuple[float, float]:
-    """Validation order: free-run error first (what a simulation model is for), one-step to break a tie
-    of two diverged free runs; a diverged score (None) ranks last."""
-    return tuple(np.inf if scores.get(m) is None else scores[m] for m in ("free_run", "one_step"))
+def _rank_key(scores: dict, mode: str = "free_run") -> tuple[float, float]:
+    """Validation order for the predictions of `mode`: that mode's error first, the other to break a tie of
+    two diverged runs; a diverged score (None) ranks last."""
+    other = "one_step" if mode == "free_run" else "free_run"
+    return tuple(np.inf if scores.get(m) is None else scores[m] for m in (mode, other))
 
 
 def n4sid(spec: Spec, episodes: list[Episode], rows: Rows, split: Split, anchors: AnchorParams) -> Anchor:
     """N4SID (nfoursid's subspace step) with a steady-state Kalman predictor from scipy's DARE, its order
-    chosen among `n4sid_orders` on the split's validation rows (models estimated on the training rows'
-    stretches), then re-estimated at that order on the split's training series and scored from the
+    chosen among `n4sid_orders` on the split's validation rows per mode (one-step and free run, each on its
+    own validation error; models estimated on the training rows' stretches), then re-estimated at that order on the split's training series and scored from the
     network's first row (`memory` frames into each test segment), its state initialised from those frames."""
     memory = spec.memory
     view = validation_view(rows, split, memory)
@@ -443,7 +444,7 @@ def n4sid(spec: Spec, episodes: list[Episode], rows: Rows, split: Split, anchors
     table: dict[str, dict] = {}
     identified = None  # the subspace step on the selection's training stretches, reused where they agree
     if view is None or len(orders) == 1:
-        chosen = orders[0]
+        chosen = chosen_one_step = orders[0]
         criterion = (
             "the only order listed" if len(orders) == 1 else "no validation rows: the first order listed"
         )
@@ -466,24 +467,39 @@ def n4sid(spec: Spec, episodes: list[Episode], rows: Rows, split: Split, anchors
         fitted = {k: v for k, v in table.items() if "refused" not in v}
         if not fitted:
             raise AnchorRefusedError(f"N4SID: no order of {orders} could be estimated ({table})")
-        chosen = int(min(fitted, key=lambda k: _rank_key(fitted[k])))
-        criterion = "lowest validation free-run error (one-step breaks a tie of diverged runs)"
+        chosen = int(min(fitted, key=lambda k: _rank_key(fitted[k], "free_run")))
+        chosen_one_step = int(min(fitted, key=lambda k: _rank_key(fitted[k], "one_step")))
+        criterion = (
+            "per mode: the free-run predictions from the order with the lowest validation free-run error, "
+            "the one-step predictions from the order with the lowest validation one-step error (the other "
+            "mode breaks a tie of diverged runs)"
+        )
     if identified is None or view.train_segments != split.train_segments:
         identified = _identify(*_series_of(episodes, split.train_segments), anchors.n4sid_block_rows)
+    # one order per mode, as the network's own search scores each mode: a Kalman predictor's one-step
+    # error keeps falling with the order where a simulation's free run does not (the flexarm's forward
+    # model: order 2 free-runs best, 39 mm against order 10's 41 mm, but predicts one step at 10 mm against
+    # 0.25 mm), so one order for both would report a one-step baseline far below its strength
     model = _state_space(identified, chosen)
+    one_step_model = model if chosen_one_step == chosen else _state_space(identified, chosen_one_step)
+    free = _n4sid_series(model, episodes, split.segments, memory)
+    one = free if one_step_model is model else _n4sid_series(one_step_model, episodes, split.segments, memory)
+    series = {e: (lo, one[e][1], free_run) for e, (lo, _, free_run) in free.items()}
     return Anchor(
-        _n4sid_series(model, episodes, split.segments, memory),
+        series,
         memory,
         "nfoursid 1.0.2 N4SID, steady-state Kalman predictor (scipy DARE)",
         {
             "order": chosen,
+            "one_step_order": chosen_one_step,
             "orders": orders,
             "order_criterion": criterion,
             "validation": table,
             "validation_metric": "headline error on the validation rows (Euclidean RMS mm, else mean RMSE)",
             "block_rows": anchors.n4sid_block_rows,
+            # the one-step model's predictor, the free-run model's system
             "predictor_spectral_radius": float(
-                np.max(np.abs(np.linalg.eigvals(model.a - model.gain @ model.c)))
+                np.max(np.abs(np.linalg.eigvals(one_step_model.a - one_step_model.gain @ one_step_model.c)))
             ),
             "system_spectral_radius": float(np.max(np.abs(np.linalg.eigvals(model.a)))),
             "note": "signals centred by the training means; one-step through the steady-state Kalman "
