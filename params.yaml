@@ -216,7 +216,7 @@ fit:
     sysidentpy_degree: 2
     sysidentpy_terms: 10       # lags: the network's taps (sysidentpy_xlag / _ylag: n fixes lags 1..n)
     n4sid: true
-    n4sid_orders: [2, 4, 6, 8, 10]   # chosen on the validation rows (lowest free-run error)
+    n4sid_orders: [2, 4, 6, 8, 10]   # chosen on the validation rows per mode (free run, one-step: each its lowest error)
     n4sid_block_rows: 20       # 10 gives an unstable A on DaISy (an eigenvalue outside the unit circle at order 6); 20 a stable one
 
 evaluate:                      # `flexid evaluate`: a saved model on any dataset with the same features

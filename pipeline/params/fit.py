@@ -301,7 +301,7 @@ class AnchorParams(Strict):
     """The field's reference tools on the same rows: SysIdentPy's polynomial NARX (FROLS) and N4SID.
 
     SysIdentPy's lags are the network's taps unless `sysidentpy_xlag` / `sysidentpy_ylag` fix them (lags
-    1..n); N4SID's order is chosen among `n4sid_orders` on the validation rows."""
+    1..n); N4SID's order is chosen among `n4sid_orders` on the validation rows, per mode."""
 
     sysidentpy: bool = True
     sysidentpy_degree: Annotated[int, Field(ge=1, le=3)] = 2
