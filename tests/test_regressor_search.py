@@ -243,3 +243,19 @@ def test_where_output_equals_input_applies_the_search_starts_from_the_identity(g
         assert fitted.selection["chosen"].startswith("identity") and np.allclose(predicted[:, 0], x[:, 0])
     else:
         assert fitted.selection["chosen"] == "linear" and gate["paired_rmse_difference"]["ci95"][1] < 0
+
+
+@pytest.mark.parametrize("gain", [1.0, 1.5])
+def test_the_identity_gate_never_reads_a_test_row(gain):
+    """The gate's paired interval and its decision are made on the validation episode: NaN in every test
+    row's output changes neither the gate's record nor the search's table. A gate scored on the split's
+    test rows (parts[2] where the validation view belongs) turns NaN or moves."""
+    clean = _identity_variant(gain)
+    split = splits.by_episode(clean.rows, [400] * 4, [2], [3])
+    y = clean.rows.y.copy()
+    y[split.parts[2]] = np.nan
+    poisoned = dataclasses.replace(clean, rows=specs.Rows(clean.rows.x, y, clean.rows.episode, clean.rows.t))
+    fit = FitParams(search=SearchParams(structures=["linear"], input_taps=[], feature_sets=["raw"]))
+    records = [protocol.train(v, split, fit, 0, "identity").selection for v in (clean, poisoned)]
+    assert records[0]["identity_gate"] == records[1]["identity_gate"]
+    assert records[0] == records[1]
