@@ -125,6 +125,27 @@ def test_n4sids_one_step_comes_from_the_order_chosen_on_validation_one_step_erro
     assert (both.settings["order"], both.settings["one_step_order"]) == (4, 6)
 
 
+def test_an_order_is_chosen_on_the_series_the_reported_model_is_estimated_on():
+    """By episode, the order is chosen on models estimated on the whole training episodes, the series the
+    reported model is then estimated on (a series 20 frames shorter per episode turned the flexarm's
+    chosen order-2 model unstable when re-estimated: a 16 m free run on test). Where the split's series run
+    through the validation block (`series_through_validation`), the choice keeps to the training rows'
+    stretch and never reads a validation frame."""
+    spec, episodes, _, _ = _dataset()
+    # rows from a later frame than the model's memory (a regressor grid's longest memory, as on the rig)
+    rows = specs.rows(spec, episodes, spec.memory + 20)
+    lengths = [len(e.y) for e in episodes]
+    split = splits.by_episode(rows, lengths, [1], [0])
+    view = baselines.validation_view(rows, split, spec.memory)
+    assert view.train_segments == split.train_segments == [(e, 0, 700) for e in (2, 3)]
+    through = splits.contiguous(
+        rows, lengths, [(400, 550)] * 4, spec.memory, "blocks", "test", series_through_validation=True
+    )
+    view = baselines.validation_view(rows, through, spec.memory)
+    assert through.train_segments[0] == (0, 0, 550)
+    assert all(hi <= 400 for _, _, hi in view.train_segments)
+
+
 def test_an_anchor_that_cannot_run_is_refused_with_its_reason():
     spec, episodes, rows, split = _dataset()
     episodes[2].u[50] = np.nan  # a training episode with a hole: N4SID cannot take it

@@ -115,13 +115,27 @@ def validation_view(rows: Rows, split: Split, memory: int) -> Split | None:
     train, val = split.parts[0], split.parts[1]
     if len(val) == 0 or len(train) == 0:
         return None
+    # the split's own training series where they hold no validation frame (by episode: whole training
+    # episodes), so that the model an order is chosen on is the model then reported at that order; else
+    # (`series_through_validation`) the stretches the training rows cover. The two differ by the frames
+    # before the first row: on the flexarm 20 per episode, which turned the chosen order-2 forward model
+    # (spectral radius 0.986) into an unstable reported one (1.007, free run 16 m on test)
+    v_episode, v_t = rows.episode[val], rows.t[val]
+    reads_validation = any(
+        np.any((v_episode == e) & (v_t >= lo) & (v_t < hi)) for e, lo, hi in split.train_segments
+    )
+    train_series = (
+        _covered(rows, train, memory)
+        if reads_validation or not split.train_segments
+        else list(split.train_segments)
+    )
     return Split(
         split.scheme,
         [train, np.zeros(0, dtype=int), val],
         _covered(rows, val, memory),
         split.episodes,
         "validation rows in the test role (an anchor's order is chosen here)",
-        _covered(rows, train, memory),
+        train_series,
     )
 
 
