@@ -141,8 +141,12 @@ def test_one_recording_under_two_folder_names_is_refused(tmp_path):
         items._episode_folders(ingest)
 
 
-def test_a_log_linked_from_another_episode_folder_is_stated(tmp_path, caplog):
+def test_a_log_linked_from_another_episode_folder_is_stated(tmp_path, caplog, monkeypatch):
     from pipeline.ingestion import items
+
+    # the one-byte log holds no topic index: the name check before the read (tested in test_first_hour.py)
+    # would refuse it, and this test is about the statement of the link alone
+    monkeypatch.setattr(items.registry, "check_names", lambda spec, path: None)
 
     for name in ("circle_00", "random_00"):
         (tmp_path / name).mkdir()
