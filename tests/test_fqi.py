@@ -84,3 +84,53 @@ def test_without_perturbation_the_improvement_is_zero_and_the_zero_start_is_kept
         np.testing.assert_array_equal(greedy(obs), np.full(7, TINY.levels_nm.index(0.0)))
     moved = result.final.build()
     assert any(not np.array_equal(moved(o), np.full(7, 2)) for o in noisy.fitted.obs[:200])
+
+
+def _overfitting_regression(seed: int = 0) -> tuple[dqn.BranchingDQN, dqn.ReplayBuffer, dict]:
+    """A one-step regression that overfits: reward = obs[0] + unit noise, 48 fitted transitions in 4
+    dimensions, a wide network at a high step size; the stopping part (400 transitions) is drawn alike."""
+    rng = np.random.default_rng(seed)
+
+    def buffer(n: int, stream: int) -> dqn.ReplayBuffer:
+        out = dqn.ReplayBuffer(n, 4, 1, np.random.default_rng(stream))
+        for _ in range(n):
+            obs = rng.normal(size=4)
+            out.add(obs, [int(rng.integers(0, 2))], obs[0] + rng.normal(), obs, True, next_action=[0])
+        return out
+
+    fitted, stop = buffer(48, 1), buffer(400, 2)
+    agent = dqn.BranchingDQN(4, 1, 2, (64, 64), lr=1e-2, gamma=0.5, target_every=fqi.NEVER, seed=seed)
+    return agent, fitted, stop.take(np.arange(stop.size))
+
+
+def test_each_regression_stops_at_the_lowest_held_out_fit_loss():
+    """The early-stopped regression (`fit_early_stopped`) against the same fit run to the end by hand: it
+    ends after `patience` evaluations without a new lowest held-out loss, and its weights are those at that
+    lowest, bit for bit. The case overfits (the held-out loss falls, then rises before the budget), so a
+    regression that ignored the held-out part, or stopped but kept its last weights, fails here."""
+    every, patience, budget = 10, 3, 200
+    agent, fitted, stop = _overfitting_regression()
+    agent.target.load_state_dict(agent.online.state_dict())
+    losses = [fqi.fit_loss(agent, stop, "behaviour")]
+    weights = [{k: v.clone() for k, v in agent.online.state_dict().items()}]
+    for step in range(1, budget + 1):
+        fqi.fit_step(agent, fitted.sample(32), "behaviour")
+        if step % every == 0:
+            losses.append(fqi.fit_loss(agent, stop, "behaviour"))
+            weights.append({k: v.clone() for k, v in agent.online.state_dict().items()})
+    best, since, ended = 0, 0, len(losses) - 1
+    for i in range(1, len(losses)):
+        best, since = (i, 0) if losses[i] < losses[best] else (best, since + 1)
+        if since >= patience:
+            ended = i
+            break
+    assert best > 0 and ended < len(losses) - 1  # it learns first and overfits before the budget
+    assert min(losses[ended:]) > losses[best] and losses[-1] > 1.05 * losses[best]
+
+    agent, fitted, stop = _overfitting_regression()
+    agent.target.load_state_dict(agent.online.state_dict())
+    _, kept = fqi.fit_early_stopped(agent, fitted, stop, budget, 32, "behaviour", every, patience)
+    assert kept == best * every and agent.updates == ended * every
+    for name, value in agent.online.state_dict().items():
+        torch.testing.assert_close(value, weights[best][name], rtol=0, atol=0)
+    assert fqi.fit_loss(agent, stop, "behaviour") == pytest.approx(losses[best], rel=1e-12)

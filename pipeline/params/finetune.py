@@ -138,8 +138,11 @@ class FinetuneParams(Strict):
     # earns 0, Q learns differences); cost: the seed's −cost as it is
     reward: Literal["improvement", "cost"] = "improvement"
     n_step: Annotated[int, Field(ge=1, le=50)] = 5  # decisions per return (pipeline.rl.dqn.NStepAccumulator)
-    holdout_every: Annotated[int, Field(ge=2)] = 4  # every n-th transition goes to the held-out batch ...
-    holdout_size: Annotated[int, Field(ge=0)] = 512  # ... until it holds this many (its TD loss: convergence)
+    # every n-th transition goes to the held-out batch until it holds holdout_size (its TD loss: convergence);
+    # 11 × 1024 spans the 60 training episodes of 200 decisions (every 4th until 512 held only the first
+    # ten, nominal pre-training robots: a held-out part the fine-tuning data were not drawn like)
+    holdout_every: Annotated[int, Field(ge=2)] = 11
+    holdout_size: Annotated[int, Field(ge=0)] = 1024
     # fqi: offline fitted-Q iteration on a fixed dataset from the base with small perturbations
     # (pipeline.rl.fqi); dqn: the online branching DQN (pipeline.rl.train)
     trainer: Literal["fqi", "dqn"] = "fqi"
@@ -149,8 +152,12 @@ class FinetuneParams(Strict):
     # step over it: Brandfonbrener et al. 2021's one-step); greedy, Ernst et al.'s r + γ max_a' Q(s', a')
     fqi_target: Literal["behaviour", "greedy"] = "behaviour"
     fqi_iterations: Annotated[int, Field(ge=1, le=1000)] = 40  # regressions to the fixed point
-    fqi_steps: Annotated[int, Field(ge=1)] = 200  # minibatch updates per regression ...
+    fqi_steps: Annotated[int, Field(ge=1)] = 200  # minibatch updates per regression (at most, if stopped) ...
     fqi_batch: Annotated[int, Field(ge=1)] = 256  # ... of this many transitions (the noisy targets need many)
+    # each regression stops on the held-out fit loss: evaluated every fqi_stop_every updates (0: no stopping,
+    # fqi_steps updates), ended after fqi_stop_patience evaluations without a new lowest, the lowest kept
+    fqi_stop_every: Annotated[int, Field(ge=0)] = 20
+    fqi_stop_patience: Annotated[int, Field(ge=1)] = 2
     fqi_check_every: Annotated[int, Field(ge=0)] = 10  # iterations between validation checks (0: first, last)
     # the last residuals whose spread says "converged"
     fqi_plateau_iterations: Annotated[int, Field(ge=2)] = 10

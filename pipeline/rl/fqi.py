@@ -9,7 +9,7 @@ perturbations of its correction (`behaviour_action`: per joint, with probability
 increment, with probability `fqi_revert` the increment back towards zero, else hold), so the dataset is the
 base's own state distribution plus short, bounded excursions whose effect on the rendered force is what
 Q must learn. Then Q is regressed to a fixed point: iteration k freezes Q_k as the target network and fits
-Q_{k+1}(s, a) ≈ r + γ Q_k(s', a') with `fqi_steps` minibatch updates, one-step transitions, a' per
+Q_{k+1}(s, a) ≈ r + γ Q_k(s', a') with at most `fqi_steps` minibatch updates, one-step transitions, a' per
 `finetune.fqi_target`: ``greedy``, argmax_a' Q_{k+1}(s', a') (Ernst's FQI, double-Q), or ``behaviour``, the
 action the data took next (fitted Q evaluation of the behaviour policy), the greedy policy over it being
 one step of policy improvement (Brandfonbrener, Whitney, Ranganath & Bruna, "Offline RL Without Off-Policy
@@ -17,16 +17,23 @@ Evaluation", NeurIPS 2021). The default is ``behaviour``: with 5 levels per join
 (the base's reference and the world's randomisation) exceeds the advantages, the maximum in the greedy
 target climbs on its own noise into actions the data barely tried (measured here: Q of the zero increment
 drifting from 0 to +0.7 over 40 regressions, the step between iterates growing), whereas the evaluation is
-a contraction on data it has seen. Measured on the default params (one full `flexid finetune`): not
-converged by the rule all the same: the held-out residual rises 0.387 → 0.631 over 40 regressions with the
-held-out fit loss 0.051 → 0.080 (the network, warm-started, fits the targets' noise ever closer; 20 updates
-a regression instead of 200 slows the rise, 0.387 → 0.432, without removing it), and no greedy policy
-beat the zero correction on validation, so the gate keeps the base everywhere.
+a contraction on data it has seen.
+
+Each regression stops on the held-out fit loss (`fit_early_stopped`, `finetune.fqi_stop_every`,
+`fqi_stop_patience`; `fqi_steps` the most updates): the loss of Q against Q_k's targets on half of the
+held-out part, the lowest kept, the warm start Q_k itself a candidate. Why: with a fixed budget of 200
+warm-started updates per regression the network fitted the targets' noise a little closer every iteration,
+and the held-out residual rose without end (committed run: 0.387 → 0.631 over 40 regressions; on a held-out
+part spread over all episodes, 0.694 → 0.592 at iteration 7, then → 1.49); stopped where the held-out
+loss stops falling, each regression keeps only what data it was not fitted on confirm, so Q moves while
+that lowers the held-out error and stays where nothing more is confirmed: a fixed point of the
+early-stopped regression, where the step ‖Q_{k+1} − Q_k‖ is exactly 0.
 
 How we know it converged: after each iteration, the Bellman residual of the new Q against its own backup,
 RMS over a held-out part of the dataset (every `holdout_every`-th transition, never fitted), and the step
 ‖Q_{k+1} − Q_k‖ on it. Under the contraction the step falls geometrically towards the SGD noise floor and
-the residual falls to a plateau (the stochastic targets' irreducible spread); converged where the last
+the residual falls to a plateau (the stochastic targets' irreducible spread), measured on the held-out
+part's other half (not the one that chose where to stop); converged where the last
 `fqi_plateau_iterations` residuals lie within `fqi_plateau_tolerance` of their lowest. The greedy policy is
 scored on validation seeds every `fqi_check_every` iterations; the checkpoint kept is the best check, and
 the first check (iteration 0, the network at its zero start) is the zero correction, so the policy kept is
@@ -210,6 +217,49 @@ def plateau(values: list[float], window: int, tolerance: float) -> bool:
     return len(tail) == window and max(tail) - min(tail) <= tolerance * max(min(tail), 1e-12)
 
 
+def fit_loss(agent: BranchingDQN, batch: dict[str, torch.Tensor], rule: str) -> float:
+    """The Huber loss of the online Q against the frozen target network's targets on `batch` (no step)."""
+    with torch.no_grad():
+        y = targets(agent, batch, rule, agent.target)
+        q = agent.online(batch["obs"]).gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
+        return float(torch.nn.functional.smooth_l1_loss(q, y))
+
+
+def fit_early_stopped(
+    agent: BranchingDQN,
+    fitted: ReplayBuffer,
+    stop: dict[str, torch.Tensor],
+    max_steps: int,
+    batch: int,
+    rule: str,
+    every: int,
+    patience: int,
+) -> tuple[list[float], int]:
+    """One regression, stopped on the held-out fit loss (early stopping as regularisation: Prechelt,
+    "Early Stopping — But When?", 1998; for the regression inside fitted-Q iteration, Riedmiller 2005).
+    Every `every` updates the Huber loss against Q_k's targets on the stopping part `stop`; after `patience`
+    evaluations without a new lowest the regression ends and the weights at the lowest come back. The warm
+    start Q_k itself (zero updates) is the first candidate, so an iteration whose targets hold nothing the
+    held-out part confirms leaves Q unchanged. Returns the minibatch losses and the updates kept."""
+    best_loss = fit_loss(agent, stop, rule)
+    best_weights = {k: v.clone() for k, v in agent.online.state_dict().items()}
+    kept, since, losses = 0, 0, []
+    for step in range(1, max_steps + 1):
+        losses.append(fit_step(agent, fitted.sample(batch), rule))
+        if step % every and step != max_steps:
+            continue
+        loss = fit_loss(agent, stop, rule)
+        if loss < best_loss:
+            best_loss, kept, since = loss, step, 0
+            best_weights = {k: v.clone() for k, v in agent.online.state_dict().items()}
+        else:
+            since += 1
+            if since >= patience:
+                break
+    agent.online.load_state_dict(best_weights)
+    return losses, kept
+
+
 def regress(
     agent: BranchingDQN,
     fitted: ReplayBuffer,
@@ -220,24 +270,41 @@ def regress(
     zero_action: int,
     after: Callable[[int, dict], None] | None = None,
     rule: str = "greedy",
+    stop_every: int = 0,
+    stop_patience: int = 1,
 ) -> list[dict]:
-    """Fitted-Q iteration on fixed data: `iterations` times, freeze Q_k as the target and fit Q_{k+1} with
-    `steps` minibatch updates (Huber, double-Q targets, `BranchingDQN.update`; warm-started from Q_k, as NFQ).
-    One row per iteration: the fit loss, and on the held-out part the loss against Q_k's targets, the
-    Bellman residual of Q_{k+1} (`bellman_rms`), the step ‖Q_{k+1} − Q_k‖ and Q's mean for the zero increment.
-    after(iteration, row), if given, runs after each iteration."""
+    """Fitted-Q iteration on fixed data: `iterations` times, freeze Q_k as the target and fit Q_{k+1}
+    (Huber, `fit_step`; warm-started from Q_k, as NFQ). `stop_every` 0: `steps` minibatch updates per
+    regression; else at most `steps`, stopped on the held-out fit loss (`fit_early_stopped`) of the held-out
+    part's even transitions, the odd ones measuring the residual curve (so the curve is not scored on the
+    data that chose where to stop). One row per iteration: the fit loss, the updates kept, and on the
+    residual part the loss against Q_k's targets, the Bellman residual of Q_{k+1} (`bellman_rms`), the step
+    ‖Q_{k+1} − Q_k‖ and Q's mean for the zero increment. after(iteration, row), if given, runs after each."""
     held = held_out.take(np.arange(held_out.size)) if held_out.size else None
+    stop = None
+    if stop_every and held_out.size >= 2:
+        stop = held_out.take(np.arange(0, held_out.size, 2))
+        held = held_out.take(np.arange(1, held_out.size, 2))
     curve = []
     for iteration in range(1, iterations + 1):
         previous = taken_q(agent, held) if held is not None else None
         agent.target.load_state_dict(agent.online.state_dict())  # Q_k, frozen for this regression
-        losses = [fit_step(agent, fitted.sample(batch), rule) for _ in range(steps)]
-        row = {"iteration": iteration, "fit_loss": float(np.mean(losses)), "updates": agent.updates}
+        if stop is not None:
+            losses, kept = fit_early_stopped(
+                agent, fitted, stop, steps, batch, rule, stop_every, stop_patience
+            )
+        else:
+            losses, kept = [fit_step(agent, fitted.sample(batch), rule) for _ in range(steps)], steps
+        row = {
+            "iteration": iteration,
+            "fit_loss": float(np.mean(losses)),
+            "updates": agent.updates,
+            "updates_kept": kept,
+        }
+        if stop is not None:
+            row["stop_fit_loss"] = fit_loss(agent, stop, rule)
         if held is not None:
-            with torch.no_grad():  # against Q_k's targets: generalisation
-                y = targets(agent, held, rule, agent.target)
-                q = agent.online(held["obs"]).gather(-1, held["action"].unsqueeze(-1)).squeeze(-1)
-                row["held_out_fit_loss"] = float(torch.nn.functional.smooth_l1_loss(q, y))
+            row["held_out_fit_loss"] = fit_loss(agent, held, rule)  # against Q_k's targets: generalisation
             row["held_out_bellman_rms"] = bellman_rms(agent, held, rule)
             row["held_out_step_rms"] = float(torch.sqrt(torch.mean((taken_q(agent, held) - previous) ** 2)))
             with torch.no_grad():  # what Q says of no correction
@@ -309,6 +376,8 @@ def train_fqi(
         zero,
         check_every,
         cfg.fqi_target,
+        cfg.fqi_stop_every,
+        cfg.fqi_stop_patience,
     )
     if validate is not None and checks[-1]["iteration"] != cfg.fqi_iterations:
         check(cfg.fqi_iterations)

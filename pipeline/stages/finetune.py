@@ -164,7 +164,8 @@ def run(
             "converged": result.converged,
             "converged_rule": (
                 f"the last {cfg.fqi_plateau_iterations} held-out Bellman residuals (RMS) within "
-                f"{cfg.fqi_plateau_tolerance:.0%} of their lowest"
+                f"{cfg.fqi_plateau_tolerance:.0%} of their lowest (each regression stopped on the held-out "
+                "fit loss, the residual measured on the held-out part's other half)"
                 if cfg.trainer == "fqi"
                 else f"the last {cfg.converged_checks} validation E_f within {cfg.converged_tolerance:.0%} of "
                 "their best, and the fixed held-out batch's TD loss at the last check at most at the first full one"
