@@ -85,7 +85,7 @@ def test_walkthrough_runs_as_written(tmp_path):
             assert rmse["network"] == pytest.approx(rmse["linear"], rel=1e-3), (axis, rmse)
             assert rmse["network"] < rmse["trivial"], (axis, rmse)
         elif axis == "A3":
-            assert rmse["network"] < rmse["trivial"], (axis, rmse)
+            assert rmse["trivial"] > rmse["network"] > rmse["linear"], (axis, rmse)
         else:
             assert gate["kept"] and rmse["network"] > rmse["trivial"], (axis, gate, rmse)
         outside[axis] = model["range"]["test"]["rows_outside"]
