@@ -278,6 +278,16 @@ def _no_read(monkeypatch) -> None:
     monkeypatch.setattr(scipy.io, "loadmat", no_read)
 
 
+def _link_logs(folder: Path) -> None:
+    """Episode folders `bag` (a real ROS 1 bag) and `mcap` (a real ROS 2 MCAP file) under `folder`, linked."""
+    for name, source in (
+        ("bag", "ros1_tiago/arm_jointstate.bag"),
+        ("mcap", "ros2_fixtures/talker_mcap/talker.mcap"),
+    ):
+        (folder / name).mkdir(parents=True)
+        (folder / name / Path(source).name).symlink_to(REAL / source)
+
+
 def test_a_wrong_mat_field_or_bag_topic_is_refused_before_any_file_is_read(
     default_raw, tmp_path, monkeypatch
 ):
@@ -318,12 +328,7 @@ def test_a_wrong_mat_field_or_bag_topic_is_refused_before_any_file_is_read(
             tmp_path / "i.json",
         )
     # a ROS 1 bag's topic, from its connections; an MCAP file's, from its summary
-    for name, source in (
-        ("bag", "ros1_tiago/arm_jointstate.bag"),
-        ("mcap", "ros2_fixtures/talker_mcap/talker.mcap"),
-    ):
-        (tmp_path / "logs" / name).mkdir(parents=True)
-        (tmp_path / "logs" / name / Path(source).name).symlink_to(REAL / source)
+    _link_logs(tmp_path / "logs")
     bag = {"file": "arm_jointstate.bag", "format": "ros", "topic": "/arm_right_controller/stat"}
     streams = [{"feature": "observation.state", **bag, "field": "actual.positions", "unit": "rad"}]
     with pytest.raises(
@@ -366,12 +371,7 @@ def test_a_wrong_message_field_is_refused_before_any_log_is_read(default_raw, tm
     topic's first message, found through the index: the reader gathers every message of a topic before it
     decodes one, so without this the refusal waited for the whole bag."""
     _no_read(monkeypatch)
-    for name, source in (
-        ("bag", "ros1_tiago/arm_jointstate.bag"),
-        ("mcap", "ros2_fixtures/talker_mcap/talker.mcap"),
-    ):
-        (tmp_path / "logs" / name).mkdir(parents=True)
-        (tmp_path / "logs" / name / Path(source).name).symlink_to(REAL / source)
+    _link_logs(tmp_path / "logs")
     bag = {"file": "arm_jointstate.bag", "format": "ros", "topic": "/arm_right_controller/state"}
     mcap = {"file": "talker.mcap", "format": "mcap", "topic": "/rosout", "time": "log"}
     for episode, stream, refusal in (

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.rl import dqn, fqi
+from pipeline.rl import dqn, fqi, train
 from pipeline.rl.estimator import LastObserved
 from tests.test_finetune import TINY
 
@@ -45,7 +45,7 @@ def test_fqi_reaches_the_fixed_point_of_a_tiny_mdp_and_its_held_out_residual_pla
     # the step between iterates contracts (γ 0.5: halves each iteration, to the SGD noise) ...
     assert steps[-1] < 0.1 * steps[0]
     # ... and the residual settles on the targets' irreducible spread, which it cannot go below
-    assert fqi.plateau(residual, 4, 0.05)
+    assert train.plateau(residual, 4, 0.05)
     with torch.no_grad():
         q = agent.online(torch.from_numpy(obs)).numpy()
     np.testing.assert_array_equal(q.argmax(-1), [[2, 1], [0, 1]])

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -21,7 +20,7 @@ from pathlib import Path
 import yaml
 
 from pipeline.bench.record import write_bench
-from pipeline.bench.startup import REPO, export_revision, timed
+from pipeline.bench.startup import REPO, export_revision, median_row, timed
 from pipeline.errors import FlexidError
 
 
@@ -69,13 +68,7 @@ def main(models_dir: Path, dataset_dir: Path, before: str, repeats: int, out_dir
             samples["one_call_per_model"].append((sum(s[0] for s in per_model), sum(s[1] for s in per_model)))
             samples["before"].append(evaluate(old, models, "before"))
             samples["after"].append(evaluate(REPO, models, "after"))
-    rows = {
-        name: {
-            "wall_s": round(statistics.median(s[0] for s in runs), 2),
-            "cpu_s": round(statistics.median(s[1] for s in runs), 2),
-        }
-        for name, runs in samples.items()
-    }
+    rows = {name: median_row(runs, digits=2) for name, runs in samples.items()}
     results = {
         "what": "flexid evaluate of 3 models (forward, inverse, a copy of forward) on datasets/flexarm-aligned, "
         "each call a fresh process; one_call_per_model: the sum of three calls (this tree); before: one call "

@@ -99,10 +99,11 @@ def export_revision(revision: str, into: Path) -> Path:
     return into / "before"
 
 
-def _median_row(samples: list[tuple[float, float]]) -> dict:
+def median_row(samples: list[tuple[float, float]], digits: int = 3) -> dict:
+    """Median wall and CPU seconds of (wall_s, cpu_s) samples, as every start-up-style bench row reports."""
     return {
-        "wall_s": round(statistics.median(s[0] for s in samples), 3),
-        "cpu_s": round(statistics.median(s[1] for s in samples), 3),
+        "wall_s": round(statistics.median(s[0] for s in samples), digits),
+        "cpu_s": round(statistics.median(s[1] for s in samples), digits),
     }
 
 
@@ -124,14 +125,14 @@ def main(before: str, repeats: int, out_dir: Path) -> dict:
                 samples["before"].append(timed([*flexid, *command], old))
                 samples["after"].append(timed([*flexid, *command], REPO))
             row = {"command": "flexid " + " ".join(command).replace(str(REPO.parent), "..")}
-            row["before"], row["after"] = _median_row(samples["before"]), _median_row(samples["after"])
+            row["before"], row["after"] = median_row(samples["before"]), median_row(samples["after"])
             row["wall_ratio"] = round(row["before"]["wall_s"] / row["after"]["wall_s"], 2)
             row["cpu_ratio"] = round(row["before"]["cpu_s"] / row["after"]["cpu_s"], 2)
             commands.append(row)
     stage_imports = [
         {
             "stage": stage,
-            **_median_row(
+            **median_row(
                 [
                     timed([sys.executable, "-c", f"import pipeline.stages.{stage}"], REPO)
                     for _ in range(IMPORT_REPEATS)
@@ -143,7 +144,7 @@ def main(before: str, repeats: int, out_dir: Path) -> dict:
     libraries = [
         {
             "library": name,
-            **_median_row([timed([sys.executable, "-c", code], REPO) for _ in range(IMPORT_REPEATS)]),
+            **median_row([timed([sys.executable, "-c", code], REPO) for _ in range(IMPORT_REPEATS)]),
         }
         for name, code in LIBRARIES
     ]

@@ -132,6 +132,23 @@ def fit(
             progress,
             penalty,
         )
+    net, mse = _net_and_mse(core, x_scaler, y_scaler, X, Y, train, parts)
+    return Fitted(
+        net, result, mse, list(hidden) if core.network is not None else [], activation, None, structure, seed
+    )
+
+
+def _net_and_mse(
+    core: models.StructuredCore,
+    x_scaler: models.Standardiser,
+    y_scaler: models.Standardiser,
+    X: torch.Tensor,
+    Y: torch.Tensor,
+    train: torch.Tensor,
+    parts: list[np.ndarray],
+) -> tuple[models.StructuredNet, dict[str, list[float]]]:
+    """The raw-unit model around `core` (its training range from the training rows) and its per-output MSE on
+    each part: what a fitted and an identity model both report."""
     net = models.StructuredNet(
         core, x_scaler, y_scaler, X[train].min(0).values, X[train].max(0).values
     ).eval()
@@ -141,9 +158,7 @@ def fit(
         name: (error[p] ** 2).mean(axis=0).tolist() if len(p) else []
         for name, p in zip(("train", "val", "test"), parts, strict=True)
     }
-    return Fitted(
-        net, result, mse, list(hidden) if core.network is not None else [], activation, None, structure, seed
-    )
+    return net, mse
 
 
 def identity(x: np.ndarray, y: np.ndarray, parts: list[np.ndarray], columns: list[int], seed: int) -> Fitted:
@@ -162,15 +177,7 @@ def identity(x: np.ndarray, y: np.ndarray, parts: list[np.ndarray], columns: lis
         for j, c in enumerate(columns):
             core.linear.weight[j, c] = x_scaler.std[c] / y_scaler.std[j]
             core.linear.bias[j] = (x_scaler.mean[c] - y_scaler.mean[j]) / y_scaler.std[j]
-    net = models.StructuredNet(
-        core, x_scaler, y_scaler, X[train].min(0).values, X[train].max(0).values
-    ).eval()
-    with torch.no_grad():
-        error = (net(X) - Y).numpy()
-    mse = {
-        name: (error[p] ** 2).mean(axis=0).tolist() if len(p) else []
-        for name, p in zip(("train", "val", "test"), parts, strict=True)
-    }
+    net, mse = _net_and_mse(core, x_scaler, y_scaler, X, Y, train, parts)
     scaled = {
         name: (x_scaler(X[torch.from_numpy(p)]), y_scaler(Y[torch.from_numpy(p)]))
         for name, p in zip(("train", "val", "test"), parts, strict=True)

@@ -201,9 +201,7 @@ def bellman_rms(agent: BranchingDQN, batch: dict[str, torch.Tensor], rule: str =
     """RMS over transitions and branches of Q(s, a) − (its backup under `rule`), the same network on both
     sides: zero exactly at the fixed point of the (sampled) Bellman operator."""
     y = targets(agent, batch, rule, agent.online)
-    with torch.no_grad():
-        q = agent.online(batch["obs"]).gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
-        return float(torch.sqrt(torch.mean((q - y) ** 2)))
+    return float(torch.sqrt(torch.mean((taken_q(agent, batch) - y) ** 2)))
 
 
 def taken_q(agent: BranchingDQN, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -211,18 +209,11 @@ def taken_q(agent: BranchingDQN, batch: dict[str, torch.Tensor]) -> torch.Tensor
         return agent.online(batch["obs"]).gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
 
 
-def plateau(values: list[float], window: int, tolerance: float) -> bool:
-    """The last `window` values within `tolerance` (relative) of their lowest."""
-    tail = values[-window:]
-    return len(tail) == window and max(tail) - min(tail) <= tolerance * max(min(tail), 1e-12)
-
-
 def fit_loss(agent: BranchingDQN, batch: dict[str, torch.Tensor], rule: str) -> float:
     """The Huber loss of the online Q against the frozen target network's targets on `batch` (no step)."""
     with torch.no_grad():
         y = targets(agent, batch, rule, agent.target)
-        q = agent.online(batch["obs"]).gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
-        return float(torch.nn.functional.smooth_l1_loss(q, y))
+    return float(torch.nn.functional.smooth_l1_loss(taken_q(agent, batch), y))
 
 
 def fit_early_stopped(
@@ -384,7 +375,7 @@ def train_fqi(
     final = PolicySpec.of(agent.online)
     kept = cfg.fqi_iterations
     residuals = [r["held_out_bellman_rms"] for r in curve if "held_out_bellman_rms" in r]
-    converged = all(math.isfinite(r) for r in residuals) and plateau(
+    converged = all(math.isfinite(r) for r in residuals) and train.plateau(
         residuals, cfg.fqi_plateau_iterations, cfg.fqi_plateau_tolerance
     )
     if best is not None:

@@ -231,12 +231,18 @@ def train(
     if best is not None:
         agent.online.load_state_dict(best[2])
         kept = best[1]
-        tail = [c["render_rms_n"] for c in checks[-cfg.converged_checks :]]
-        plateau = len(tail) == cfg.converged_checks and (
-            max(tail) - min(tail)
-        ) <= cfg.converged_tolerance * max(min(tail), 1e-12)
-        converged = plateau and held_out_falling(checks, cfg.holdout_size)
+        checked = [c["render_rms_n"] for c in checks]
+        converged = plateau(checked, cfg.converged_checks, cfg.converged_tolerance) and held_out_falling(
+            checks, cfg.holdout_size
+        )
     return TrainResult(agent, curves, checks, kept, converged, final)
+
+
+def plateau(values: list[float], window: int, tolerance: float) -> bool:
+    """The last `window` values within `tolerance` (relative) of their lowest (the convergence rule of both
+    trainers: the DQN's validation checks, fitted-Q's held-out Bellman residuals)."""
+    tail = values[-window:]
+    return len(tail) == window and max(tail) - min(tail) <= tolerance * max(min(tail), 1e-12)
 
 
 def held_out_falling(checks: list[dict], holdout_size: int) -> bool:
