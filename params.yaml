@@ -271,7 +271,8 @@ fit_delay:
   trace_time_scales: [1.0, 0.1, 0.01]  # training traces also replayed 10x and 100x faster (networks down to 5 ms)
   train_sessions_per_trace: 4  # training and validation sessions interleave over each training trace
   validation_sessions_per_trace: 2
-  test_sessions_per_trace: 4
+  test_sessions_per_trace: 16  # 1920 s of each long test trace (4 sessions could not tell a 3 % MAE difference from zero)
+  short_test_trace_sessions: 4  # a test trace too short for that gets as many as fit, at least 4 equal shares (036: 245 s)
   warmup_s: 1.0                # link time before scoring starts
   block_s: 5.0                 # bootstrap blocks: contiguous seconds of a session
   hidden: 16
@@ -283,6 +284,9 @@ fit_delay:
   median_windows_s: [0.1, 2.0, 30.0, 120.0]   # seconds, not replies (120: a whole trace session)
   rls_orders: [1, 3]
   rls_forgettings: [0.99, 0.999]
+  tracked_slopes: [0.1, 0.2, 0.3, 0.5]   # the tracked estimator's lines over the median (pipeline.delay.tracking)
+  lag_fractions: [0.0, 0.25, 0.5, 0.75, 1.0, 1.5]   # its lagged line: samples seen these fractions of a round trip ago
+  lag_rows_per_network: 6000   # rows per training network of the lagged line's least-absolute-deviation fit
   marginal_window_s: 30.0      # the log-normal mixture of the marginal: replies of the last 30 s
   bound_miss_rate: 0.05        # the upper bound: 95 % coverage, adaptive conformal (Gibbs & Candès 2021)
   aci_gammas: [0.005, 0.02]    # its step size, chosen on validation with the score scale (absolute or age)

@@ -123,14 +123,18 @@ def scaled_group(name: str, scale: float) -> str:
     return f"trace_{name}" if scale == 1.0 else f"trace_{name}_x{scale:g}"
 
 
+def usable_s(trace: rtt_traces.Trace) -> float:
+    """The seconds of a trace sessions may start in: room is left at the end for the last round trips."""
+    return float(trace.send_s[-1]) - (float(trace.rtt_s.max()) + 1.0 + LOOKAHEAD_S)
+
+
 def trace_session_starts(
     trace: rtt_traces.Trace, session_s: float, count: int, warmup_s: float = 0.0
 ) -> tuple[np.ndarray, float]:
     """Up to `count` non-overlapping sessions spread over the trace, each `session_s` long or, on a trace
     too short for that, an equal share of it; room is left at the end for the last round trips. Returns the
     starts and the sessions' length (s)."""
-    room = float(trace.rtt_s.max()) + 1.0 + LOOKAHEAD_S
-    usable = float(trace.send_s[-1]) - room
+    usable = usable_s(trace)
     length = min(session_s, usable / count)
     if length - warmup_s < 2 * float(np.median(trace.rtt_s)) or length <= warmup_s:
         raise ValueError(
@@ -189,7 +193,7 @@ def build(
         if split == "train":
             plan = _interleave(trace_counts["train"], trace_counts["validation"])
         else:
-            plan = ["test"] * trace_counts["test"]
+            plan = ["test"] * test_sessions_on(trace, trace_session_s, trace_counts)
         described[name] = {"split": split, **rtt_traces.describe(trace)}
         # a test trace is replayed as recorded; a training trace also at the other time scales
         for j, scale in enumerate(
@@ -222,6 +226,15 @@ def build(
                     "sessions": counts_of,
                 }
     return Sessions(out["train"], out["validation"], out["test"], described)
+
+
+def test_sessions_on(trace: rtt_traces.Trace, session_s: float, trace_counts: dict[str, int]) -> int:
+    """A test trace's session count: `trace_counts["test"]` where that many sessions of session_s fit, else
+    as many as fit, and where fewer than `trace_counts["short_test"]` fit, that many equal shares of it (a
+    short trace is shared out, not cut into slivers no window fills)."""
+    fit = int(usable_s(trace) // session_s)
+    wanted = trace_counts["test"]
+    return wanted if fit >= wanted else min(wanted, max(fit, trace_counts.get("short_test", wanted)))
 
 
 def _interleave(train: int, validation: int) -> list[str]:
@@ -264,6 +277,7 @@ def from_params(params: Params, period_s: float) -> Sessions:
         "train": cfg.train_sessions_per_trace,
         "validation": cfg.validation_sessions_per_trace,
         "test": cfg.test_sessions_per_trace,
+        "short_test": cfg.short_test_trace_sessions,
     }
     built = build(
         cfg.regimes,

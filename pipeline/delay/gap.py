@@ -35,6 +35,7 @@ import numpy as np
 
 from pipeline.delay.baselines import median
 
+NAME = "gap_posterior"
 MIN_GAP_TICKS = 2  # a reply every tick is a gap of one tick: no evidence of anything
 BACKWARD_SHARE = 0.5  # the backward leg after the link returns: half a round trip (symmetric path)
 

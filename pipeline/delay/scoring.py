@@ -270,15 +270,15 @@ def score_test(
     loss: float,
     rng: np.random.Generator,
     marginal: tuple[list[np.ndarray], list[np.ndarray]] | None = None,
-    gap_points: list[np.ndarray | None] | None = None,
+    station_points: dict[str, list[np.ndarray | None]] | None = None,
 ) -> dict[str, dict]:
     """Every test group (regime or test trace) scored with the choices made on validation: the domain's tuned
     baselines, each GRU seed (`gru_points`: name → estimates per test session), the bound or reference
     predictor of a synthetic regime, and the conformal upper bound over the chosen estimator (`bounds`: its
     score scale and step size per domain; `marginal`: the marginal model's median and (1 − α) quantile
     per test session, the first scored as the estimator "marginal", the second what a bound over the
-    marginal's quantile is built on; `gap_points`: the reply-gap posterior per test session, None where
-    its domain has none). A test trace also gets its hindsight references (`hindsight_constant`,
+    marginal's quantile is built on; `station_points`: name → estimates per test session of the
+    station-side estimators, None where its domain has none: the reply-gap posterior, the tracked one). A test trace also gets its hindsight references (`hindsight_constant`,
     `hindsight_network_constant`, `gap_reference`), scored beside the estimators but chosen by nothing."""
     from pipeline.delay import oracle
     from pipeline.delay.network import SYNTHETIC_REGIMES
@@ -293,8 +293,9 @@ def score_test(
         estimates = {n: [c.run(s.log.observed(), period) for s in sessions] for n, c in tuned[dom].items()}
         if marginal is not None:
             estimates["marginal"] = [marginal[0][i] for i in idx]
-        if gap_points is not None and gap_points[idx[0]] is not None:
-            estimates["gap_posterior"] = [gap_points[i] for i in idx]
+        for name, points in (station_points or {}).items():
+            if points[idx[0]] is not None:
+                estimates[name] = [points[i] for i in idx]
         for name, points in gru_points.items():
             estimates[name] = [points[i] for i in idx]
         reference = None

@@ -180,7 +180,33 @@ def select(
 
 SCALES = ("absolute", "age")  # the conformal scores' scale (`pipeline.delay.conformal.aci_upper`)
 MARGINAL_BOUND = conformal.MARGINAL_BOUND
-GAP_POSTERIOR = "gap_posterior"
+
+
+CALIBRATION_TOLERANCE = 0.01  # coverage within this of the target is calibrated; shortfalls are read to it
+
+
+def pick_bound(table: dict[str, dict], settings: list[tuple[str, float]], target: float) -> tuple[str, float]:
+    """The setting `choose_bound` takes from its validation table (setting label → per-group coverage and
+    median relative width): among those within CALIBRATION_TOLERANCE of the target on every group, the
+    narrowest; if none is, the least under-coverage of the worst group, read to CALIBRATION_TOLERANCE (two
+    settings whose worst groups differ by 0.0007 are not told apart by a few validation sessions; reading
+    them to four decimals let that noise pick the score scale), then the narrowest."""
+
+    def row(setting: tuple[str, float]) -> dict:
+        return table[f"{setting[0]} {setting[1]:g}"]
+
+    def worst(setting: tuple[str, float]) -> float:
+        return max(abs(c - target) for c in row(setting)["coverage"].values())
+
+    def short_of(setting: tuple[str, float]) -> int:  # how far its worst group falls below, in tolerances
+        return round(max(0.0, target - min(row(setting)["coverage"].values())) / CALIBRATION_TOLERANCE)
+
+    inside = [x for x in settings if worst(x) <= CALIBRATION_TOLERANCE]
+    if inside:
+        return min(inside, key=lambda x: row(x)["median_relative_width"])
+    # none calibrated everywhere: a bound that misses more than it says is what a robust scheme cannot
+    # take, one that covers more only costs width, so the least under-coverage first, then the narrowest
+    return min(settings, key=lambda x: (short_of(x), row(x)["median_relative_width"]))
 
 
 def choose_bound(
@@ -196,7 +222,7 @@ def choose_bound(
     """The conformal bound's score scale and step size for a domain, on its validation sessions: among the
     settings whose coverage is within ±0.01 of the target on every validation group, the narrowest (median
     width over the target, averaged over groups); if none is, the one whose worst group falls least below
-    the target (then the narrowest). With `marginal_upper` (the marginal model's quantile per session) the bound over it competes
+    the target, read to 0.01, then the narrowest (`pick_bound`). With `marginal_upper` (the marginal model's quantile per session) the bound over it competes
     too."""
     table: dict[str, dict] = {}
     scales = SCALES + ((MARGINAL_BOUND,) if marginal_upper is not None else ())
@@ -220,23 +246,7 @@ def choose_bound(
                 float(np.mean([np.nanmedian(np.concatenate(v)) for v in width.values()])), 6
             ),
         }
-    target = 1 - miss_rate
-
-    def worst(setting: tuple[str, float]) -> float:
-        return max(abs(c - target) for c in table[f"{setting[0]} {setting[1]:g}"]["coverage"].values())
-
-    def width_of(setting: tuple[str, float]) -> float:
-        return table[f"{setting[0]} {setting[1]:g}"]["median_relative_width"]
-
-    def short_of(setting: tuple[str, float]) -> float:  # how far its worst group falls below the target
-        return max(0.0, target - min(table[f"{setting[0]} {setting[1]:g}"]["coverage"].values()))
-
-    inside = [x for x in settings if worst(x) <= 0.01]
-    if inside:
-        return min(inside, key=width_of), table
-    # none calibrated everywhere: a bound that misses more than it says is what a robust scheme cannot
-    # take, one that covers more only costs width, so the least under-coverage first, then the narrowest
-    return min(settings, key=lambda x: (round(short_of(x), 4), width_of(x))), table
+    return pick_bound(table, settings, 1 - miss_rate), table
 
 
 def choose_models(
@@ -247,12 +257,13 @@ def choose_models(
     period_s: float,
     rng: np.random.Generator,
     marginal: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] | None = None,
-    gap_points: dict[str, list[np.ndarray]] | None = None,
+    station_points: dict[str, dict[str, list[np.ndarray]]] | None = None,
 ) -> tuple[dict[str, tuple[str, float]], dict[str, dict], dict[str, float]]:
     """Per domain, on the sessions its choices are made on (`selection.sessions`): the best baseline,
     replaced by the fitted line, the marginal model (`marginal[domain]`: its median and (1 − α) quantile
-    per session), the reply-gap posterior (`gap_points[domain]`, where given: `pipeline.delay.gap`) and
-    then the GRU (`gru_points[domain]`, its estimates on those sessions, out of fold where
+    per session), the station-side estimators of `station_points` (name → domain → estimates per session,
+    in order, where given: the reply-gap posterior, `pipeline.delay.gap`; the tracked estimator,
+    `pipeline.delay.tracking`) and then the GRU (`gru_points[domain]`, its estimates on those sessions, out of fold where
     the domain is validated leave-one-network-out) where each wins clearly, into `selection.chosen`; then
     the bound (over the chosen point, or over the marginal's quantile) and its ACI step size. Returns the
     bound's (scale, step size), their validation tables and the GRU's validation scores, per domain."""
@@ -270,10 +281,12 @@ def choose_models(
         # clearly on none of them: on a network never seen a tie in validation is not a win
         pick, pick_points, trail = best, base, {}
         marginal_median, marginal_upper = marginal[dom] if marginal is not None else (None, None)
-        gap = (gap_points or {}).get(dom)
+        station = [
+            (n, by_domain[dom]) for n, by_domain in (station_points or {}).items() if by_domain.get(dom)
+        ]
         steps = (
             [("line", line)]
-            + ([(GAP_POSTERIOR, gap)] if gap else [])
+            + station
             + ([("marginal", marginal_median)] if marginal_median else [])
             + [(gru_name, gru)]
         )

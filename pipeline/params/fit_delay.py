@@ -31,7 +31,10 @@ class FitDelayParams(Strict):
     ]
     train_sessions_per_trace: Annotated[int, Field(ge=1, le=1000)] = 4
     validation_sessions_per_trace: Annotated[int, Field(ge=1, le=1000)] = 2  # interleaved with training ones
-    test_sessions_per_trace: Annotated[int, Field(ge=1, le=1000)] = 4
+    test_sessions_per_trace: Annotated[int, Field(ge=1, le=1000)] = 16
+    # a test trace too short for test_sessions_per_trace sessions of trace_session_s gets as many as fit,
+    # and at least this many equal shares (036's 245 s: four of 57 s, not sixteen of 14 s)
+    short_test_trace_sessions: Annotated[int, Field(ge=1, le=1000)] = 4
     warmup_s: NonNegative = 1.0  # link time before scoring starts (every estimator has seen samples)
     block_s: Annotated[float, Field(gt=0, le=3600)] = (
         5.0  # bootstrap blocks (contiguous seconds of a session)
@@ -57,6 +60,23 @@ class FitDelayParams(Strict):
     ]
     rls_orders: Annotated[list[Annotated[int, Field(ge=1, le=20)]], Field(min_length=1)] = [1, 3]
     rls_forgettings: Annotated[list[Annotated[float, Field(gt=0, le=1)]], Field(min_length=1)] = [0.99, 0.999]
+    # the tracked estimator's experts (`pipeline.delay.tracking`): lines over the sliding median with these
+    # slopes, and the lagged line over samples seen these fractions of a round trip ago
+    tracked_slopes: Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=1)] = [
+        0.1,
+        0.2,
+        0.3,
+        0.5,
+    ]
+    lag_fractions: Annotated[list[Annotated[float, Field(ge=0, le=10)]], Field(min_length=1)] = [
+        0.0,
+        0.25,
+        0.5,
+        0.75,
+        1.0,
+        1.5,
+    ]
+    lag_rows_per_network: Annotated[int, Field(ge=10, le=1000000)] = 6000  # rows of its L1 fit per network
     # the marginal model's window: the replies of the last this many seconds (`pipeline.delay.marginal`)
     marginal_window_s: Annotated[float, Field(gt=0, le=3600)] = 30.0
     bound_miss_rate: Annotated[float, Field(gt=0, lt=0.5)] = 0.05  # the upper bound's target: 95 % coverage

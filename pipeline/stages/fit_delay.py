@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.delay import baselines, episodes, gap, marginal, scoring, selection
+from pipeline.delay import baselines, episodes, gap, marginal, scoring, selection, tracking
 from pipeline.errors import ParamsError
 from pipeline.fsutil import write_json
 from pipeline.nn import delay_correction, delay_rnn
@@ -126,6 +126,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
     # the marginal model has no fitted parts (the station fits it as it goes): on every domain's choice
     # sessions as they are
     marginal_choice = {d: _marginal(sessions, cfg) for d, sessions in chosen.sessions.items()}
+    tracked_choice, tracked_test, tracked_fit = tracking.on_sessions(data, chosen, cfg, PERIOD_S, params.seed)
     bounds, bound_tables, gru_validation = selection.choose_models(
         chosen,
         gru_choice_points,
@@ -135,9 +136,10 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         np.random.default_rng([params.seed, 13, 998]),
         marginal_choice,
         {
-            d: gap.on_sessions(sessions, chosen.tuned, PERIOD_S)
-            for d, sessions in chosen.sessions.items()
-            if d == "trace"
+            gap.NAME: {"trace": gap.on_sessions(chosen.sessions["trace"], chosen.tuned, PERIOD_S)}
+            if "trace" in chosen.sessions
+            else {},
+            tracking.NAME: tracked_choice,
         },
     )
     # only now, every choice made, the test sessions
@@ -159,7 +161,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         params.teleop.loss,
         rng,
         _marginal(data.test, cfg),
-        gap.on_sessions(data.test, chosen.tuned, PERIOD_S),
+        {gap.NAME: gap.on_sessions(data.test, chosen.tuned, PERIOD_S), tracking.NAME: tracked_test},
     )
     for group, entry in results.items():
         log.info(
@@ -190,6 +192,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
             "gru_validation_relative_mae": {d: round(v, 6) for d, v in gru_validation.items()},
             "upper_bound": {d: {"score_scale": b[0], "aci_gamma": b[1]} for d, b in bounds.items()},
             "upper_bound_validation": bound_tables,
+            "tracked": tracked_fit,
             # the stalls a validation network shows (issue 23: none does; 036's are most of its error)
             "reply_gaps_over_2_medians": selection.validation_reply_gaps(chosen, PERIOD_S),
         },

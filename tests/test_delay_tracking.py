@@ -1,0 +1,128 @@
+"""The tracked estimator (issue 23): the station follows the expert whose returned round trips say it is best,
+keeps the median until one is, reads no reply after its tick; the lagged line's least-absolute-deviation
+fit finds the weights that made the target; a long test trace gets its sessions, a short one is shared out."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipeline.delay import baselines, episodes, network, rtt_traces, tracking
+
+DT = 0.002
+
+
+def _link(ticks: int = 4000, rtt_ticks: int = 50, seed: int = 0) -> dict:
+    """A station whose replies arrive every tick and echo the command sent rtt_ticks earlier, round trips
+    i.i.d. around 0.1 s."""
+    rng = np.random.default_rng(seed)
+    rtt = 0.1 * rng.lognormal(0.0, 0.2, size=ticks)
+    echo = np.arange(ticks) - rtt_ticks
+    new = echo >= 0
+    return {
+        "rtt_s": np.where(new, rtt, np.nan),
+        "new": new,
+        "echo_seq": np.where(new, echo, -1),
+        "age_s": np.full(ticks, rtt_ticks * DT),
+    }
+
+
+def test_the_leader_is_the_expert_whose_returned_round_trips_it_predicted_best():
+    obs = _link()
+    truth = np.roll(obs["rtt_s"], -50)  # what each command's reply will carry
+    exact = np.where(np.isfinite(truth), truth, 0.1)
+    off = exact + 0.02
+    points = np.vstack([off, exact, exact + 0.05])
+    estimate, leader = tracking.follow_the_leader(obs, points)
+    # before the first reply is scored (tick 50) the first expert, the incumbent; then the exact one
+    assert np.all(leader[:50] == 0) and np.all(leader[50:] == 1)
+    np.testing.assert_array_equal(estimate[50:], exact[50:])
+
+
+def test_ties_keep_the_incumbent_and_one_expert_is_itself():
+    obs = _link()
+    level = baselines.median(obs, 30.0, DT)
+    _, leader = tracking.follow_the_leader(obs, np.vstack([level, level, level]))
+    assert np.all(leader == 0)
+    estimate, _ = tracking.follow_the_leader(obs, level[None, :])
+    np.testing.assert_array_equal(estimate, level)
+
+
+def test_the_tracked_estimate_reads_no_reply_after_its_tick():
+    obs = _link()
+    lagged = tracking.LaggedLine((0.0, 0.5), (0.3, 0.1))
+    before = tracking.tracked(obs, 30.0, [0.2, 0.5], lagged, DT)
+    later = {k: v.copy() for k, v in obs.items()}
+    later["rtt_s"][2500:] = later["rtt_s"][2500:] * 3.0
+    after = tracking.tracked(later, 30.0, [0.2, 0.5], lagged, DT)
+    assert np.array_equal(before[:2500], after[:2500], equal_nan=True)
+    assert not np.array_equal(before, after, equal_nan=True)
+
+
+def _session(obs: dict, target: np.ndarray, group: str):
+    scored = np.zeros(len(target), dtype=bool)
+    scored[400:] = True
+    log = SimpleNamespace(observed=lambda: obs, target_rtt_s=target)
+    return SimpleNamespace(log=log, scored=scored, group=group, regime="trace", fold=group)
+
+
+def test_the_lagged_lines_fit_recovers_the_weights_that_made_the_target():
+    weights = (0.3, 0.0, 0.2)
+    truth = tracking.LaggedLine((0.0, 0.25, 0.5), weights)
+    sessions = []
+    for k, scale in enumerate((1.0, 0.3)):
+        obs = _link(seed=k)
+        obs["rtt_s"] = obs["rtt_s"] * scale
+        target = truth.run(obs, 30.0, DT)
+        sessions.append(_session(obs, target, f"trace_00{k}"))
+    fitted = tracking.fit_lagged(sessions, [0.0, 0.25, 0.5], 30.0, DT, 2000, np.random.default_rng(0))
+    np.testing.assert_allclose(fitted.weights, weights, atol=1e-4)
+    names, points = tracking.experts(sessions[0].log.observed(), 30.0, [0.2], fitted, DT)
+    assert names == ["median", "line slope=0.2", "lagged line"]
+    np.testing.assert_allclose(points[-1], truth.run(sessions[0].log.observed(), 30.0, DT), atol=1e-6)
+
+
+def _trace(tmp_path, seconds: float, name: str) -> rtt_traces.Trace:
+    rtt_ms = np.full(int(seconds / 0.02), 20.0)
+    (tmp_path / f"{rtt_traces.TRACE_FILES[name]}.csv").write_text("\n".join(f"{v:.1f}" for v in rtt_ms))
+    return rtt_traces.load(tmp_path, name)
+
+
+@pytest.mark.parametrize(("seconds", "expected"), [(400.0, 16), (150.0, 7), (40.0, 4)])
+def test_a_long_test_trace_gets_its_sessions_and_a_short_one_is_shared_out(tmp_path, seconds, expected):
+    trace = _trace(tmp_path, seconds, "010")
+    counts = {"test": 16, "short_test": 4}
+    assert episodes.test_sessions_on(trace, 20.0, counts) == expected
+    spec = episodes.LinkSpec(DT, 3.0, 0.5, 0.0, 0.03, 50.0, network.RegimeShape())
+    built = episodes.build([], {}, 3.0, {"010": ("test", trace)}, counts, 20.0, spec, 0)
+    assert len(built.test) == expected
+    lengths = {round(len(s.log) * DT, 3) for s in built.test}
+    assert len(lengths) == 1 and max(lengths) <= 20.0 + 1e-9  # equal shares, never longer than asked
+
+
+def test_the_bound_reads_under_coverage_to_the_calibration_tolerance_then_takes_the_narrowest():
+    from pipeline.delay import selection
+
+    def row(low: float, width: float) -> dict:
+        return {"coverage": {"a": low, "b": 0.98}, "median_relative_width": width}
+
+    settings = [("absolute", 0.005), ("age", 0.005), ("marginal_quantile", 0.005)]
+    # no setting is calibrated on every group (b over-covers); the worst groups fall 0.0124 and 0.0131
+    # short, one tolerance each: a tie, so the narrower; 0.027 short is three tolerances, out however narrow
+    table = {
+        "absolute 0.005": row(0.9376, 0.338),
+        "age 0.005": row(0.9369, 0.326),
+        "marginal_quantile 0.005": row(0.923, 0.1),
+    }
+    assert selection.pick_bound(table, settings, 0.95) == ("age", 0.005)
+    # a clearly smaller shortfall wins over width
+    table["absolute 0.005"] = row(0.9465, 0.9)
+    assert selection.pick_bound(table, settings, 0.95) == ("absolute", 0.005)
+    # calibrated everywhere: the narrowest of those
+    calibrated = {
+        k: {"coverage": {"a": 0.95}, "median_relative_width": w}
+        for k, w in zip(table, (0.5, 0.4, 0.45), strict=True)
+    }
+    assert selection.pick_bound(calibrated, settings, 0.95) == ("age", 0.005)
