@@ -126,3 +126,104 @@ def test_the_bound_reads_under_coverage_to_the_calibration_tolerance_then_takes_
         for k, w in zip(table, (0.5, 0.4, 0.45), strict=True)
     }
     assert selection.pick_bound(calibrated, settings, 0.95) == ("age", 0.005)
+
+
+def test_a_lag_of_a_fraction_of_the_median_reads_the_sample_seen_that_long_ago():
+    # round trips coded by their tick (0.1 s + 10 ns per tick, the median staying within 20 µs of 0.1 s): the sample a lag reads names its tick
+    ticks = 2000
+    obs = _link(ticks)
+    obs["rtt_s"] = np.where(obs["new"], 0.1 + 1e-8 * np.arange(ticks), np.nan)
+    lagged = tracking.LaggedLine((0.0, 0.5, 1.0), (0.0, 0.0, 0.0))
+    level = baselines.median(obs, 30.0, DT)
+    x = lagged.features(obs, level, DT)
+    k = np.arange(ticks)
+    for j, f in enumerate(lagged.fractions):
+        lag = np.round(f * np.nan_to_num(level) / DT).astype(int)
+        assert np.all(lag[50:] == round(f * 0.1 / DT))  # 0, 25 and 50 ticks at a 0.1 s median
+        source = k - lag
+        seen = (source >= 0) & np.isfinite(level)
+        expected = np.where(seen, obs["rtt_s"][np.maximum(source, 0)], np.nan) - level
+        np.testing.assert_array_equal(x[:, j], expected)
+        # never a sample from after the tick: the sample read is the one seen `lag` ticks before it
+        tick_read = np.round((x[:, j] + level - 0.1) / 1e-8)
+        fine = np.isfinite(tick_read)
+        assert np.all(tick_read[fine] == k[fine] - lag[fine]) and np.all(tick_read[fine] <= k[fine])
+    # before the first reply there is no level and every lag is NaN; the run is then the median's NaN
+    assert np.all(np.isnan(x[:50])) and np.all(np.isnan(lagged.run(obs, 30.0, DT)[:50]))
+
+
+def _ar_network(phi: float, seed: int, ticks: int = 4000, rtt_ticks: int = 50) -> tuple[dict, np.ndarray]:
+    """A link whose round trips follow a log-AR(1) of coefficient phi per tick (the recent samples say
+    something of the next round trip, more the larger phi), and its target: the round trip that the reply
+    echoing each tick's command will carry."""
+    rng = np.random.default_rng(seed)
+    z = np.zeros(ticks + rtt_ticks)
+    for k in range(1, len(z)):
+        z[k] = phi * z[k - 1] + 0.1 * rng.standard_normal()
+    r = 0.1 * np.exp(z)
+    obs = _link(ticks, rtt_ticks, seed)
+    obs["rtt_s"] = np.where(obs["new"], r[:ticks], np.nan)
+    return obs, r[rtt_ticks:]
+
+
+def _networks() -> tuple[list, list, list]:
+    """Three training networks of different dependence, two training and one validation session each, and
+    one test session (fold = network)."""
+    train, validation = [], []
+    for n, phi in enumerate((0.999, 0.99, 0.95)):
+        for k in range(3):
+            obs, target = _ar_network(phi, seed=10 * n + k)
+            s = _session(obs, target, f"trace_00{n}")
+            (train if k < 2 else validation).append(s)
+    obs, target = _ar_network(0.99, seed=99)
+    return train, validation, [_session(obs, target, "trace_099")]
+
+
+def _tracked_everywhere(train: list, validation: list, test: list):
+    cfg = SimpleNamespace(tracked_slopes=[0.3], lag_fractions=[0.0, 0.5, 1.0], lag_rows_per_network=1500)
+    median = baselines.Choice("median", (("window_s", 30.0),))
+    selection = SimpleNamespace(tuned={"trace": {"median": median}}, sessions={"trace": train + validation})
+    data = SimpleNamespace(train=train, test=test)
+    return tracking.on_sessions(data, selection, cfg, DT, 0)
+
+
+def _spoil(sessions: list) -> None:
+    for s in sessions:
+        s.log.target_rtt_s = s.log.target_rtt_s * np.random.default_rng(7).uniform(0.5, 3.0, len(s.scored))
+
+
+def test_the_lagged_line_of_a_held_out_network_never_reads_its_round_trips_nor_validation_or_test_ones():
+    train, validation, test = _networks()
+    choice, _, record = _tracked_everywhere(train, validation, test)
+    held = record["lagged_line_weights_held_out"]
+    assert set(held) == {"trace_000", "trace_001", "trace_002"}
+    # the networks differ: a line fitted with the held-out one would differ from the one fitted without it
+    assert (
+        max(abs(a - b) for a, b in zip(held["trace_000"], record["lagged_line_weights"], strict=True)) > 0.02
+    )
+    # the validation and test sessions' truth, and the held-out network's training truth, spoiled
+    _spoil(validation + test + [s for s in train if s.fold == "trace_000"])
+    choice_2, _, record_2 = _tracked_everywhere(train, validation, test)
+    assert record_2["lagged_line_weights_held_out"]["trace_000"] == held["trace_000"]
+    assert record_2["lagged_line_weights"] != record["lagged_line_weights"]  # the test line: training only
+    for s, a, b in zip(train + validation, choice["trace"], choice_2["trace"], strict=True):
+        if s.fold == "trace_000":
+            np.testing.assert_array_equal(a, b)
+    # each held-out network's sessions are estimated with the line fitted without it, and differ from what
+    # the line fitted on every network gives them
+    final = tracking.LaggedLine((0.0, 0.5, 1.0), tuple(record["lagged_line_weights"]))
+    for s, a in zip(train + validation, choice["trace"], strict=True):
+        line = tracking.LaggedLine((0.0, 0.5, 1.0), tuple(held[s.fold]))
+        np.testing.assert_array_equal(a, tracking.tracked(s.log.observed(), 30.0, [0.3], line, DT))
+    s = validation[0]
+    assert not np.array_equal(choice["trace"][6], tracking.tracked(s.log.observed(), 30.0, [0.3], final, DT))
+
+
+def test_validation_and_test_truth_changes_nothing():
+    train, validation, test = _networks()
+    before = _tracked_everywhere(train, validation, test)
+    _spoil(validation + test)
+    after = _tracked_everywhere(train, validation, test)
+    assert before[2] == after[2]
+    for a, b in zip(before[0]["trace"] + before[1], after[0]["trace"] + after[1], strict=True):
+        np.testing.assert_array_equal(a, b)
