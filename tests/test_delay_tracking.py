@@ -34,11 +34,32 @@ def test_the_leader_is_the_expert_whose_returned_round_trips_it_predicted_best()
     truth = np.roll(obs["rtt_s"], -50)  # what each command's reply will carry
     exact = np.where(np.isfinite(truth), truth, 0.1)
     off = exact + 0.02
-    points = np.vstack([off, exact, exact + 0.05])
+    # the newest sample: what a reply scored against the estimate of its arrival tick, not of its echoed
+    # command's send tick, would call exact (its own round trip)
+    newest = np.where(np.isfinite(obs["rtt_s"]), obs["rtt_s"], 0.1)
+    points = np.vstack([off, exact, newest, exact + 0.05])
     estimate, leader = tracking.follow_the_leader(obs, points)
     # before the first reply is scored (tick 50) the first expert, the incumbent; then the exact one
     assert np.all(leader[:50] == 0) and np.all(leader[50:] == 1)
     np.testing.assert_array_equal(estimate[50:], exact[50:])
+
+
+def test_a_reply_counts_once_however_long_the_next_one_takes():
+    # replies at ticks 10 (echoing 0) and 100 (echoing 5), none between: the station holds the first one's
+    # round trip for 90 ticks, and scoring it again at each would weigh it by the wait
+    ticks = 200
+    new = np.zeros(ticks, dtype=bool)
+    new[[10, 100]] = True
+    echo = np.full(ticks, -1)
+    echo[10:100], echo[100:] = 0, 5
+    rtt = np.full(ticks, np.nan)
+    rtt[10:100], rtt[100:] = 0.10, 0.20
+    obs = {"rtt_s": rtt, "new": new, "echo_seq": echo}
+    a = np.full(ticks, 0.11)  # 0.01 off the first reply, 0.09 off the second
+    b = np.full(ticks, 0.12)
+    b[5] = 0.20  # 0.02 off the first, exact on the second
+    _, leader = tracking.follow_the_leader(obs, np.vstack([a, b]))
+    assert np.all(leader[:100] == 0) and np.all(leader[100:] == 1)
 
 
 def test_ties_keep_the_incumbent_and_one_expert_is_itself():
@@ -126,26 +147,29 @@ def test_the_bound_reads_under_coverage_to_the_calibration_tolerance_then_takes_
         for k, w in zip(table, (0.5, 0.4, 0.45), strict=True)
     }
     assert selection.pick_bound(calibrated, settings, 0.95) == ("age", 0.005)
+    # over-covering a group by more than the tolerance is not calibrated, however narrow
+    calibrated["marginal_quantile 0.005"] = {"coverage": {"a": 0.95, "b": 0.99}, "median_relative_width": 0.1}
+    assert selection.pick_bound(calibrated, settings, 0.95) == ("age", 0.005)
 
 
 def test_a_lag_of_a_fraction_of_the_median_reads_the_sample_seen_that_long_ago():
-    # round trips coded by their tick (0.1 s + 10 ns per tick, the median staying within 20 µs of 0.1 s): the sample a lag reads names its tick
+    # round trips coded by their tick (0.2 s + 10 ns per tick, the median staying within 20 µs of 0.2 s): the sample a lag reads names its tick
     ticks = 2000
     obs = _link(ticks)
-    obs["rtt_s"] = np.where(obs["new"], 0.1 + 1e-8 * np.arange(ticks), np.nan)
+    obs["rtt_s"] = np.where(obs["new"], 0.2 + 1e-8 * np.arange(ticks), np.nan)
     lagged = tracking.LaggedLine((0.0, 0.5, 1.0), (0.0, 0.0, 0.0))
     level = baselines.median(obs, 30.0, DT)
     x = lagged.features(obs, level, DT)
     k = np.arange(ticks)
     for j, f in enumerate(lagged.fractions):
         lag = np.round(f * np.nan_to_num(level) / DT).astype(int)
-        assert np.all(lag[50:] == round(f * 0.1 / DT))  # 0, 25 and 50 ticks at a 0.1 s median
+        assert np.all(lag[50:] == round(f * 0.2 / DT))  # 0, 50 and 100 ticks at a 0.2 s median
         source = k - lag
         seen = (source >= 0) & np.isfinite(level)
         expected = np.where(seen, obs["rtt_s"][np.maximum(source, 0)], np.nan) - level
         np.testing.assert_array_equal(x[:, j], expected)
         # never a sample from after the tick: the sample read is the one seen `lag` ticks before it
-        tick_read = np.round((x[:, j] + level - 0.1) / 1e-8)
+        tick_read = np.round((x[:, j] + level - 0.2) / 1e-8)
         fine = np.isfinite(tick_read)
         assert np.all(tick_read[fine] == k[fine] - lag[fine]) and np.all(tick_read[fine] <= k[fine])
     # before the first reply there is no level and every lag is NaN; the run is then the median's NaN
@@ -227,3 +251,17 @@ def test_validation_and_test_truth_changes_nothing():
     assert before[2] == after[2]
     for a, b in zip(before[0]["trace"] + before[1], after[0]["trace"] + after[1], strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_every_network_weighs_alike_in_the_lagged_lines_fit_whatever_its_speed():
+    # one network at 0.1 s wants weight 0.3 on the newest sample, two at 1 ms want 0.6: in units of each
+    # one's median round trip two networks of three outvote one (0.6); in seconds the slow one's residuals,
+    # a hundred times larger, would decide alone (0.3)
+    sessions = []
+    for k, (scale, weight) in enumerate(((1.0, 0.3), (0.01, 0.6), (0.01, 0.6))):
+        obs = _link(seed=k)
+        obs["rtt_s"] = obs["rtt_s"] * scale
+        target = tracking.LaggedLine((0.0,), (weight,)).run(obs, 30.0, DT)
+        sessions.append(_session(obs, target, f"trace_00{k}"))
+    fitted = tracking.fit_lagged(sessions, [0.0], 30.0, DT, 2000, np.random.default_rng(0))
+    np.testing.assert_allclose(fitted.weights, (0.6,), atol=1e-4)
