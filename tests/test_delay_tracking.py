@@ -265,3 +265,47 @@ def test_every_network_weighs_alike_in_the_lagged_lines_fit_whatever_its_speed()
         sessions.append(_session(obs, target, f"trace_00{k}"))
     fitted = tracking.fit_lagged(sessions, [0.0], 30.0, DT, 2000, np.random.default_rng(0))
     np.testing.assert_allclose(fitted.weights, (0.6,), atol=1e-4)
+
+
+def test_on_a_real_test_trace_the_tracked_estimate_reads_neither_the_future_nor_the_truth():
+    # the real sessions params.yaml builds: every reply echoes a command already sent; and on a 010 test
+    # session (where the lagged line leads most of the time) the estimates before a tick are untouched by
+    # anything the station observes from that tick on, and by the simulator's truth everywhere
+    from pipeline.params.load import load_params
+    from pipeline.stages.fit_delay import PERIOD_S, build_sessions
+
+    params = load_params("params.yaml")
+    cfg = params.fit_delay
+    built = build_sessions(params)
+    trace = [s for s in built.train + built.validation + built.test if s.regime == "trace"]
+    assert trace
+    for s in trace:
+        echo = s.log.echo_seq
+        assert np.all(echo <= np.arange(len(echo))) and np.all(np.diff(echo) >= 0), s.name
+        assert not np.any(s.log.new & (echo < 0)), s.name
+    session = next(s for s in built.test if s.group == "trace_010")
+    # the committed fit's weights (reports/metrics/delay_rnn.json, selection.tracked), rounded
+    lagged = tracking.LaggedLine(tuple(cfg.lag_fractions), (0.77, -0.15, -0.37, 0.08, 0.17, 0.01))
+    window = 120.0
+    obs = session.log.observed()
+    before = tracking.tracked(obs, window, cfg.tracked_slopes, lagged, PERIOD_S)
+    _, leader = tracking.follow_the_leader(
+        obs, tracking.experts(obs, window, cfg.tracked_slopes, lagged, PERIOD_S)[1]
+    )
+    assert np.mean(leader == len(cfg.tracked_slopes) + 1) > 0.5  # the lagged line leads: its lags are read
+    cut = len(before) // 2
+    rng = np.random.default_rng(3)
+    later = {k: v.copy() for k, v in obs.items()}
+    later["rtt_s"][cut:] *= rng.uniform(0.3, 3.0, len(before) - cut)
+    later["new"][cut:] = rng.random(len(before) - cut) < 0.5
+    later["echo_seq"][cut:] = np.maximum(later["echo_seq"][cut:] - rng.integers(0, 50, len(before) - cut), 0)
+    after = tracking.tracked(later, window, cfg.tracked_slopes, lagged, PERIOD_S)
+    assert np.array_equal(before[:cut], after[:cut], equal_nan=True)
+    assert not np.array_equal(before[cut:], after[cut:], equal_nan=True)
+    for field in ("target_rtt_s", "true_forward_s", "true_backward_s"):
+        setattr(session.log, field, getattr(session.log, field) * 5.0)
+    assert np.array_equal(
+        before,
+        tracking.tracked(session.log.observed(), window, cfg.tracked_slopes, lagged, PERIOD_S),
+        equal_nan=True,
+    )
