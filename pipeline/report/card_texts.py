@@ -20,8 +20,10 @@ def card_text(kind: str, name: str) -> cards.CardText:
     if kind == "delay_rnn":
         return cards.CardText(
             title=f"{name}: network-delay estimator (GRU)",
-            summary="Predicts the one-way network delay a teleoperation command will see, from what the "
-            "operator station observes (packet timing, stamps, round trips).",
+            summary="Predicts the network round trip the teleoperation command sent now will have (its "
+            "forward delay plus the backward delay of the reply that echoes it), from what the operator "
+            "station observes (packet timing, stamps, round trips). The GRU is one of the estimators "
+            "fit-delay chooses among: the metrics say per regime and real network which one was chosen.",
             intended_use="Feeding a delay compensator (Smith predictor, trajectory shift, the DQN policy) in "
             "simulation and in teleoperation over networks like those it was trained on.",
             out_of_scope="Networks whose delay statistics differ from the training traces; safety-critical "

@@ -1,0 +1,97 @@
+"""The tracked delay estimator on test stretches nobody had scored before it was designed.
+
+The tracked estimator (`pipeline.delay.tracking`) was designed in a session whose exploration read the test
+traces' scores of the time: four 120 s stretches each of 003 and 010. Those four are still among the sixteen
+the test now reads (`fit_delay.test_sessions_per_trace`: the slots are spread the same way), so the headline
+interval mixes stretches that informed the design with fresh ones. This check scores the tracked estimator
+against the 120 s sliding median on the twelve fresh stretches of each long test trace alone, with the same
+paired block bootstrap as `delay_rnn.json`, the lagged line fitted on the training sessions as fit-delay fits
+it. Not a speed benchmark: it lives here because it is a one-off audit with its machine, not a stage output.
+
+    python -m pipeline.bench.delay_fresh --write
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from pipeline.delay import baselines, episodes, rtt_traces, scoring, tracking
+from pipeline.delay.selection import paired_difference
+
+EXPLORED_SESSIONS = 4  # the test sessions per trace the design's exploration read (the old default)
+MEDIAN_WINDOW_S = 120.0  # the trace domain's tuned median (delay_rnn.json selection.tuned.trace.median)
+
+
+def mae_ms(points: list[np.ndarray], sessions: list) -> float:
+    """The MAE (ms) over the sessions' scored ticks, pooled (a missing estimate as bad as zero)."""
+    errors = [scoring.errors_of(p, s)[s.scored] for p, s in zip(points, sessions, strict=True)]
+    return round(float(np.mean(np.concatenate(errors))) * 1e3, 4)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from pathlib import Path
+
+    from pipeline.bench.record import write_bench
+    from pipeline.params.load import load_params
+    from pipeline.stages import fit_delay
+
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--params", default="params.yaml")
+    parser.add_argument("--write", action="store_true", help="write reports/bench/delay_fresh.json")
+    args = parser.parse_args(argv)
+    params = load_params(args.params)
+    cfg = params.fit_delay
+    period = fit_delay.PERIOD_S
+    data = fit_delay.build_sessions(params)
+    lagged, _ = tracking.fitted_for(data.train, [], cfg, MEDIAN_WINDOW_S, period, params.seed)
+    rng = np.random.default_rng([params.seed, 13, 1001])
+    out = {}
+    for name in cfg.test_traces:
+        trace = rtt_traces.load(Path(params.teleop.trace_dir), name)
+        count = episodes.test_sessions_on(
+            trace,
+            cfg.trace_session_s,
+            {"test": cfg.test_sessions_per_trace, "short_test": cfg.short_test_trace_sessions},
+        )
+        if count <= EXPLORED_SESSIONS:
+            out[f"trace_{name}"] = {"fresh_sessions": 0, "why": "every stretch was read by the exploration"}
+            continue
+        starts, _ = episodes.trace_session_starts(trace, cfg.trace_session_s, count, cfg.warmup_s)
+        explored, _ = episodes.trace_session_starts(
+            trace, cfg.trace_session_s, EXPLORED_SESSIONS, cfg.warmup_s
+        )
+        sessions = [s for s in data.test if s.group == f"trace_{name}"]
+        fresh = [
+            s for s, start in zip(sessions, starts, strict=True) if not np.isclose(explored, start).any()
+        ]
+        obs = [s.log.observed() for s in fresh]
+        median = [baselines.median(o, MEDIAN_WINDOW_S, period) for o in obs]
+        tracked = [tracking.tracked(o, MEDIAN_WINDOW_S, cfg.tracked_slopes, lagged, period) for o in obs]
+        scale = scoring.scale_of(fresh)[f"trace_{name}"]
+        diff, ci = paired_difference(tracked, median, fresh, cfg.block_s, rng, cfg.bootstrap)
+
+        out[f"trace_{name}"] = {
+            "fresh_sessions": len(fresh),
+            "explored_sessions": len(sessions) - len(fresh),
+            "median_mae_ms": mae_ms(median, fresh),
+            "tracked_mae_ms": mae_ms(tracked, fresh),
+            "tracked_minus_median_ms": round(diff * scale * 1e3, 4),
+            "ci95_ms": [round(c * scale * 1e3, 4) for c in ci],
+            "verdict": scoring.verdict(ci),
+        }
+        row = out[f"trace_{name}"]
+        print(
+            f"trace {name}: {len(fresh)} fresh stretches, median {row['median_mae_ms']} ms, tracked "
+            f"{row['tracked_mae_ms']} ms, paired {row['tracked_minus_median_ms']} {row['ci95_ms']} ({row['verdict']})"
+        )
+    if args.write:
+        print(write_bench("delay_fresh", {"median_window_s": MEDIAN_WINDOW_S, "traces": out}))
+    return out
+
+
+if __name__ == "__main__":
+    main()
