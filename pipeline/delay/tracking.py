@@ -2,17 +2,19 @@
 own round trips it has already seen come back say is best on this network.
 
 Why. No single fixed predictor is best on every network: on the traces' replay the command sent now
-shares probe samples with the newest echoed one, so a line over the sliding median gains on some networks
-(010: a slope near 0.3) and loses on others (003 wants 0.1–0.2; a 4G path whose consecutive samples are
-anti-correlated in rank), and a slope fitted once over the training networks is pulled by the one with the
-strongest dependence (023's 0.6). What the station does know on any network is how each predictor has
-done there: every reply carries the round trip of the command it echoes, so the prediction each expert
-made when that command was sent can be scored the moment the reply arrives, with no simulator truth and
-no look-ahead. Choosing by the cumulative absolute error so far is "follow the leader" over a finite
-expert set (Cesa-Bianchi & Lugosi, *Prediction, Learning, and Games*, 2006, ch. 2; the loss is the one
-the estimator is scored by). The first expert is the sliding median, the incumbent: before any reply has
-been scored, and wherever experts tie, the station keeps it, so a deviation is kept only where the
-network's own returned round trips pay for it.
+shares probe samples with the newest echoed one, so a line over the sliding median gains even on networks
+whose samples are independent, by a slope that differs from network to network, and a slope fitted once
+over the training networks is pulled by the one with the strongest dependence (023; the line's fitted
+slope is in `delay_rnn.json`, `selection.tuned.trace.line`). What the station does know on any network is
+how each predictor has done there: every reply carries the round trip of the command it echoes, so the
+prediction each expert made when that command was sent can be scored the moment the reply arrives, with no
+simulator truth and no look-ahead. Choosing by the cumulative absolute error so far is "follow the leader"
+over a finite expert set (Cesa-Bianchi & Lugosi, *Prediction, Learning, and Games*, 2006, ch. 2; the loss
+is the one the estimator is scored by). The first expert is the sliding median, the incumbent: before any
+reply has been scored, and wherever experts tie, the station keeps it, so a deviation is kept only where
+the network's own returned round trips pay for it. The slope set (`fit_delay.tracked_slopes`) was drawn up
+in a session that had looked at the test traces of the time; `reports/bench/delay_fresh.json` scores the
+estimator on the test stretches that look never read.
 
 The experts:
 - the sliding median over W seconds (the trace domain's tuned window);
@@ -137,8 +139,9 @@ def follow_the_leader(obs: dict[str, np.ndarray], points: np.ndarray) -> tuple[n
     loss = np.zeros_like(points)
     loss[:, ticks[scored]] = np.abs(made[:, scored] - rtt[ticks[scored]][None, :])
     cumulative = np.cumsum(loss, axis=1)
-    # ties go to the earlier expert: a later one must be strictly better by more than rounding
-    leader = np.argmin(cumulative + 1e-15 * np.arange(len(points))[:, None], axis=0)
+    # argmin takes the first of equal minima: on a tie the earlier expert (the median first) stays leader,
+    # and a later one leads only once its cumulative loss is strictly lower
+    leader = np.argmin(cumulative, axis=0)
     return points[leader, np.arange(n)], leader
 
 
