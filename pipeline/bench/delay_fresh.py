@@ -5,8 +5,8 @@ traces' scores of the time: four 120 s stretches each of 003 and 010. Those four
 the test now reads (`fit_delay.test_sessions_per_trace`: the slots are spread the same way), so the headline
 interval mixes stretches that informed the design with fresh ones. This check scores the tracked estimator
 against the 120 s sliding median on the twelve fresh stretches of each long test trace alone, with the same
-paired block bootstrap as `delay_rnn.json`, the lagged line fitted on the training sessions as fit-delay fits
-it. Not a speed benchmark: it lives here because it is a one-off audit with its machine, not a stage output.
+paired block bootstrap as `delay_rnn.json`, the median window and lagged line fit-delay recorded there
+(`selection.tracked`). Not a speed benchmark: it lives here because it is a one-off audit with its machine, not a stage output.
 
     python -m pipeline.bench.delay_fresh --write
 """
@@ -14,6 +14,7 @@ it. Not a speed benchmark: it lives here because it is a one-off audit with its 
 from __future__ import annotations
 
 import argparse
+import json
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from pipeline.delay import baselines, episodes, rtt_traces, scoring, tracking
 from pipeline.delay.selection import paired_difference
 
 EXPLORED_SESSIONS = 4  # the test sessions per trace the design's exploration read (the old default)
-MEDIAN_WINDOW_S = 120.0  # the trace domain's tuned median (delay_rnn.json selection.tuned.trace.median)
+METRICS = "reports/metrics/delay_rnn.json"  # fit-delay's record: the tracked estimator's window and line
 
 
 def mae_ms(points: list[np.ndarray], sessions: list) -> float:
@@ -41,39 +42,41 @@ def main(argv: list[str] | None = None) -> dict:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--params", default="params.yaml")
+    parser.add_argument(
+        "--metrics", default=METRICS, help="fit-delay's metrics (the tracked estimator's fit)"
+    )
     parser.add_argument("--write", action="store_true", help="write reports/bench/delay_fresh.json")
     args = parser.parse_args(argv)
     params = load_params(args.params)
     cfg = params.fit_delay
     period = fit_delay.PERIOD_S
     data = fit_delay.build_sessions(params)
-    lagged, _ = tracking.fitted_for(data.train, [], cfg, MEDIAN_WINDOW_S, period, params.seed)
+    fitted = json.loads(Path(args.metrics).read_text())["selection"]["tracked"]
+    window_s = fitted["median_window_s"]
+    lagged = tracking.LaggedLine(
+        tuple(fitted["lag_fractions_of_median"]), tuple(fitted["lagged_line_weights"])
+    )
     rng = np.random.default_rng([params.seed, 13, 1001])
     out = {}
     for name in cfg.test_traces:
-        trace = rtt_traces.load(Path(params.teleop.trace_dir), name)
-        count = episodes.test_sessions_on(
-            trace,
-            cfg.trace_session_s,
-            {"test": cfg.test_sessions_per_trace, "short_test": cfg.short_test_trace_sessions},
-        )
+        sessions = [s for s in data.test if s.group == f"trace_{name}"]
+        count = len(sessions)  # as `episodes.test_sessions_on` planned them
         if count <= EXPLORED_SESSIONS:
             out[f"trace_{name}"] = {"fresh_sessions": 0, "why": "every stretch was read by the exploration"}
             continue
+        trace = rtt_traces.load(Path(params.teleop.trace_dir), name)
         starts, _ = episodes.trace_session_starts(trace, cfg.trace_session_s, count, cfg.warmup_s)
         explored, _ = episodes.trace_session_starts(
             trace, cfg.trace_session_s, EXPLORED_SESSIONS, cfg.warmup_s
         )
-        sessions = [s for s in data.test if s.group == f"trace_{name}"]
         fresh = [
             s for s, start in zip(sessions, starts, strict=True) if not np.isclose(explored, start).any()
         ]
         obs = [s.log.observed() for s in fresh]
-        median = [baselines.median(o, MEDIAN_WINDOW_S, period) for o in obs]
-        tracked = [tracking.tracked(o, MEDIAN_WINDOW_S, cfg.tracked_slopes, lagged, period) for o in obs]
+        median = [baselines.median(o, window_s, period) for o in obs]
+        tracked = [tracking.tracked(o, window_s, cfg.tracked_slopes, lagged, period) for o in obs]
         scale = scoring.scale_of(fresh)[f"trace_{name}"]
         diff, ci = paired_difference(tracked, median, fresh, cfg.block_s, rng, cfg.bootstrap)
-
         out[f"trace_{name}"] = {
             "fresh_sessions": len(fresh),
             "explored_sessions": len(sessions) - len(fresh),
@@ -89,7 +92,7 @@ def main(argv: list[str] | None = None) -> dict:
             f"{row['tracked_mae_ms']} ms, paired {row['tracked_minus_median_ms']} {row['ci95_ms']} ({row['verdict']})"
         )
     if args.write:
-        print(write_bench("delay_fresh", {"median_window_s": MEDIAN_WINDOW_S, "traces": out}))
+        print(write_bench("delay_fresh", {"median_window_s": window_s, "traces": out}))
     return out
 
 

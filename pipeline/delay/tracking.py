@@ -37,6 +37,20 @@ from pipeline.delay.baselines import median
 NAME = "tracked"
 
 
+def lagged_features(
+    obs: dict[str, np.ndarray], level: np.ndarray, fractions: tuple[float, ...] | list[float], period_s: float
+) -> np.ndarray:
+    """Per tick, the samples seen fractions·level ago, less the level (ticks × lags; NaN without history)."""
+    x = np.asarray(obs["rtt_s"], dtype=float)
+    index = np.arange(len(x))
+    columns = []
+    for f in fractions:
+        lag = np.round(np.nan_to_num(f * level) / period_s).astype(np.int64)
+        source = index - lag
+        columns.append(np.where(source >= 0, x[np.maximum(source, 0)], np.nan) - level)
+    return np.column_stack(columns)
+
+
 @dataclass(frozen=True)
 class LaggedLine:
     """median + Σ_j weights_j·(x(t − fractions_j·median) − median)."""
@@ -45,22 +59,15 @@ class LaggedLine:
     weights: tuple[float, ...]
 
     def features(self, obs: dict[str, np.ndarray], level: np.ndarray, period_s: float) -> np.ndarray:
-        """Per tick, the samples seen fractions·level ago, less the level (ticks × lags; NaN without
-        history)."""
-        x = np.asarray(obs["rtt_s"], dtype=float)
-        index = np.arange(len(x))
-        columns = []
-        for f in self.fractions:
-            lag = np.round(np.nan_to_num(f * level) / period_s).astype(np.int64)
-            source = index - lag
-            columns.append(np.where(source >= 0, x[np.maximum(source, 0)], np.nan) - level)
-        return np.column_stack(columns)
+        return lagged_features(obs, level, self.fractions, period_s)
+
+    def over(self, obs: dict[str, np.ndarray], level: np.ndarray, period_s: float) -> np.ndarray:
+        """The estimate over a sliding median already computed (`level`)."""
+        # a lag reaching before the first sample contributes nothing (the median alone, not a NaN)
+        return level + np.nan_to_num(self.features(obs, level, period_s)) @ np.asarray(self.weights)
 
     def run(self, obs: dict[str, np.ndarray], window_s: float, period_s: float) -> np.ndarray:
-        level = median(obs, window_s, period_s)
-        x = self.features(obs, level, period_s)
-        # a lag reaching before the first sample contributes nothing (the median alone, not a NaN)
-        return level + np.nan_to_num(x) @ np.asarray(self.weights)
+        return self.over(obs, median(obs, window_s, period_s), period_s)
 
 
 def fit_lagged(
@@ -77,14 +84,13 @@ def fit_lagged(
     import scipy.sparse as sp
     from scipy.optimize import linprog
 
-    probe = LaggedLine(tuple(fractions), tuple(0.0 for _ in fractions))
     rows, labels = [], []
     for group in sorted({s.group for s in sessions}):
         features, residual, targets = [], [], []
         for s in (s for s in sessions if s.group == group):
             obs = s.log.observed()
             level = median(obs, window_s, period_s)
-            x = probe.features(obs, level, period_s)
+            x = lagged_features(obs, level, fractions, period_s)
             keep = s.scored & np.isfinite(level) & np.isfinite(x).all(axis=1)
             features.append(x[keep])
             residual.append((s.log.target_rtt_s - level)[keep])
@@ -120,7 +126,7 @@ def experts(
     level = median(obs, window_s, period_s)
     x = np.asarray(obs["rtt_s"], dtype=float)
     names = expert_names(slopes)
-    points = [level] + [level + a * (x - level) for a in slopes] + [lagged.run(obs, window_s, period_s)]
+    points = [level] + [level + a * (x - level) for a in slopes] + [lagged.over(obs, level, period_s)]
     return names, np.vstack(points)
 
 
@@ -164,11 +170,12 @@ def fitted_for(
         rng = np.random.default_rng([seed, 23])
         return fit_lagged(sessions, cfg.lag_fractions, window_s, period_s, cfg.lag_rows_per_network, rng)
 
+    final = fit(trace_train)
     held = {}
     for fold in sorted({s.fold for s in validation_sessions if s.regime == "trace"}):
         others = [s for s in trace_train if s.fold != fold]
-        held[fold] = fit(others) if others else fit(trace_train)
-    return fit(trace_train), held
+        held[fold] = fit(others) if others else final
+    return final, held
 
 
 def on_sessions(
