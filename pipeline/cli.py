@@ -210,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
         _shut_down_workers()
         for left in fsutil.remove_own_temporaries():  # one a destructor wrote into after the error
             logging.getLogger("flexid").debug("removed %s at exit", left)
+        if argv is None and threading.current_thread() is threading.main_thread():
+            fsutil.ignore_late_signals()
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -639,6 +639,15 @@ def write_manifest(folder: Path) -> None:
     (folder / MANIFEST).write_text(text)
 
 
+def ignore_late_signals() -> None:
+    """Ignore SIGINT and SIGTERM from here to the process's exit: the run is over and its outputs are in place
+    or removed, so a signal can undo nothing. Without this a SIGTERM during the interpreter's teardown, which
+    restores the default handlers of the signals Python handles, ends a finished run with exit -15 (and a
+    SIGINT with -2) instead of its own status; an ignored signal keeps SIG_IGN through the teardown."""
+    for signum in _HELD_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
+
+
 def interrupt_on_sigterm() -> None:
     """Make SIGTERM unwind like Ctrl-C (KeyboardInterrupt), so temporary outputs are removed on either."""
 

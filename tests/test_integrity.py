@@ -507,3 +507,21 @@ def test_a_killed_driver_takes_its_ray_processes_with_it():
         time.sleep(0.2)
     left = [" ".join(p.cmdline())[:60] for p in family if p.is_running() and p.status() != "zombie"]
     assert left == []
+
+
+def test_a_signal_after_the_run_is_over_does_not_change_its_exit_status():
+    """A SIGTERM that lands after a run's work is done (its cleanup over, the interpreter tearing down) can undo
+    nothing: the process ends with its own status, without a traceback, not -15 or a KeyboardInterrupt."""
+    teardown = "import atexit, time\natexit.register(lambda: time.sleep(1.5))\n"
+    late = "from pipeline import fsutil\nfsutil.interrupt_on_sigterm()\n"
+    for ignored, code in ((False, late), (True, late + "fsutil.ignore_late_signals()\n")):
+        proc = subprocess.Popen(
+            [sys.executable, "-c", code + teardown], env=ENV, stderr=subprocess.PIPE, text=True
+        )
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=30)
+        if ignored:
+            assert proc.returncode == 0 and "Traceback" not in stderr, (proc.returncode, stderr)
+        else:  # the state the CLI ended in before: the late signal interrupts the teardown
+            assert "KeyboardInterrupt" in stderr or proc.returncode == -15, (proc.returncode, stderr)
