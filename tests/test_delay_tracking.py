@@ -218,7 +218,7 @@ def _spoil(sessions: list) -> None:
 
 def test_the_lagged_line_of_a_held_out_network_never_reads_its_round_trips_nor_validation_or_test_ones():
     train, validation, test = _networks()
-    choice, _, record = _tracked_everywhere(train, validation, test)
+    choice, _, record, _ = _tracked_everywhere(train, validation, test)
     held = record["lagged_line_weights_held_out"]
     assert set(held) == {"trace_000", "trace_001", "trace_002"}
     # the networks differ: a line fitted with the held-out one would differ from the one fitted without it
@@ -227,7 +227,7 @@ def test_the_lagged_line_of_a_held_out_network_never_reads_its_round_trips_nor_v
     )
     # the validation and test sessions' truth, and the held-out network's training truth, spoiled
     _spoil(validation + test + [s for s in train if s.fold == "trace_000"])
-    choice_2, _, record_2 = _tracked_everywhere(train, validation, test)
+    choice_2, _, record_2, _ = _tracked_everywhere(train, validation, test)
     assert record_2["lagged_line_weights_held_out"]["trace_000"] == held["trace_000"]
     assert record_2["lagged_line_weights"] != record["lagged_line_weights"]  # the test line: training only
     for s, a, b in zip(train + validation, choice["trace"], choice_2["trace"], strict=True):

@@ -6,7 +6,8 @@ the test now reads (`fit_delay.test_sessions_per_trace`: the slots are spread th
 interval mixes stretches that informed the design with fresh ones. This check scores the tracked estimator
 against the 120 s sliding median on the twelve fresh stretches of each long test trace alone, with the same
 paired block bootstrap as `delay_rnn.json`, the median window and lagged line fit-delay recorded there
-(`selection.tracked`). Not a speed benchmark: it lives here because it is a one-off audit with its machine, not a stage output.
+(`selection.tracked`), and, where fit-delay chose the tracked estimator with the overdue floor
+(`pipeline.delay.gap.overdue`, `selection.chosen.trace`), that one too. Not a speed benchmark: it lives here because it is a one-off audit with its machine, not a stage output.
 
     python -m pipeline.bench.delay_fresh --write
 """
@@ -18,7 +19,7 @@ import json
 
 import numpy as np
 
-from pipeline.delay import baselines, episodes, rtt_traces, scoring, tracking
+from pipeline.delay import baselines, episodes, gap, rtt_traces, scoring, tracking
 from pipeline.delay.selection import paired_difference
 
 EXPLORED_SESSIONS = 4  # the test sessions per trace the design's exploration read (the old default)
@@ -51,7 +52,8 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = params.fit_delay
     period = fit_delay.PERIOD_S
     data = fit_delay.build_sessions(params)
-    fitted = json.loads(Path(args.metrics).read_text())["selection"]["tracked"]
+    record = json.loads(Path(args.metrics).read_text())["selection"]
+    fitted, chosen = record["tracked"], record["chosen"].get("trace", tracking.NAME)
     window_s = fitted["median_window_s"]
     lagged = tracking.LaggedLine(
         tuple(fitted["lag_fractions_of_median"]), tuple(fitted["lagged_line_weights"])
@@ -76,21 +78,27 @@ def main(argv: list[str] | None = None) -> dict:
         median = [baselines.median(o, window_s, period) for o in obs]
         tracked = [tracking.tracked(o, window_s, cfg.tracked_slopes, lagged, period) for o in obs]
         scale = scoring.scale_of(fresh)[f"trace_{name}"]
-        diff, ci = paired_difference(tracked, median, fresh, cfg.block_s, rng, cfg.bootstrap)
-        out[f"trace_{name}"] = {
+        scored = {tracking.NAME: tracked}
+        if chosen == f"{tracking.NAME}+{gap.OVERDUE}":
+            scored[chosen] = [gap.overdue(o, p, window_s, period) for o, p in zip(obs, tracked, strict=True)]
+        row = out[f"trace_{name}"] = {
             "fresh_sessions": len(fresh),
             "explored_sessions": len(sessions) - len(fresh),
             "median_mae_ms": mae_ms(median, fresh),
-            "tracked_mae_ms": mae_ms(tracked, fresh),
-            "tracked_minus_median_ms": round(diff * scale * 1e3, 4),
-            "ci95_ms": [round(c * scale * 1e3, 4) for c in ci],
-            "verdict": scoring.verdict(ci),
         }
-        row = out[f"trace_{name}"]
-        print(
-            f"trace {name}: {len(fresh)} fresh stretches, median {row['median_mae_ms']} ms, tracked "
-            f"{row['tracked_mae_ms']} ms, paired {row['tracked_minus_median_ms']} {row['ci95_ms']} ({row['verdict']})"
-        )
+        for label, points in scored.items():
+            diff, ci = paired_difference(points, median, fresh, cfg.block_s, rng, cfg.bootstrap)
+            row[label] = {
+                "mae_ms": mae_ms(points, fresh),
+                "minus_median_ms": round(diff * scale * 1e3, 4),
+                "ci95_ms": [round(c * scale * 1e3, 4) for c in ci],
+                "verdict": scoring.verdict(ci),
+            }
+            print(
+                f"trace {name}: {len(fresh)} fresh stretches, median {row['median_mae_ms']} ms, {label} "
+                f"{row[label]['mae_ms']} ms, paired {row[label]['minus_median_ms']} {row[label]['ci95_ms']} "
+                f"({row[label]['verdict']})"
+            )
     if args.write:
         print(write_bench("delay_fresh", {"median_window_s": window_s, "traces": out}))
     return out

@@ -237,6 +237,67 @@ def test_sessions_on(trace: rtt_traces.Trace, session_s: float, trace_counts: di
     return wanted if fit >= wanted else min(wanted, max(fit, trace_counts.get("short_test", wanted)))
 
 
+STALL_WINDOW_MEDIANS = 2.0  # a sample this many times its trace's median round trip opens a stall window
+
+
+def stall_windows(
+    trace: rtt_traces.Trace, scale: float, history_s: float, margin_s: float, spec: LinkSpec, seed: int
+) -> list[Session]:
+    """Windows of a training trace, replayed at `scale`, around every sample whose round trip exceeds
+    STALL_WINDOW_MEDIANS times the trace's median: the one place a rule that acts only while replies are
+    overdue (`pipeline.delay.gap.overdue`) can differ from the point under it, so scoring both here is
+    scoring their difference over the whole trace, not over the few minutes of its validation stretches
+    (which hold no such gap: `selection.reply_gaps_over_2_medians`). Each window carries `history_s` of the
+    link before its first slow sample (a sliding median's full window, clipped at the trace's start) and
+    is scored from `margin_s` before its first slow sample to `margin_s` after the round trip of its last;
+    windows that would overlap are merged, and one that would run past the room `usable_s` leaves is cut
+    there (left out if nothing of it is left after its first slow sample)."""
+    at = rtt_traces.scaled(trace, scale)
+    slow = np.flatnonzero(at.rtt_s > STALL_WINDOW_MEDIANS * float(np.median(at.rtt_s)))
+    spans: list[list[float]] = []  # [window start, first slow sample's send, window end]
+    for k in slow:
+        start = max(0.0, float(at.send_s[k]) - history_s - spec.warmup_s)
+        end = float(at.send_s[k] + at.rtt_s[k]) + margin_s
+        if spans and start < spans[-1][2]:
+            spans[-1][2] = max(spans[-1][2], end)
+        else:
+            spans.append([start, float(at.send_s[k]), end])
+    group = f"{scaled_group(trace.name, scale)}_stalls"
+    out = []
+    for k, (start, first_s, end) in enumerate(spans):
+        end = min(end, usable_s(at))  # the last round trips need room after the window
+        if end <= first_s:
+            continue
+        window = LinkSpec(**{**spec.__dict__, "duration_s": end - start - spec.warmup_s})
+        rng = np.random.default_rng([seed, 13, 300 + int(trace.name), round(1 / scale), k])
+        session = from_trace(at, start, window, rng, f"{group}_{k:03d}")
+        scored_from = max(first_s - margin_s - start, spec.warmup_s)
+        session.warmup_ticks = round(scored_from / spec.period_s)
+        session.group, session.split, session.network = group, "validation", f"trace_{trace.name}"
+        out.append(session)
+    return out
+
+
+def stall_windows_from_params(params: Params, period_s: float) -> list[Session]:
+    """The stall windows of every training trace at every time scale it is replayed at (fit-delay's)."""
+    section, cfg = params.teleop, params.fit_delay
+    spec = LinkSpec(
+        period_s,
+        cfg.session_s,
+        cfg.warmup_s,
+        section.loss,
+        section.clock_offset_s,
+        section.clock_drift_ppm,
+        shape_of(section),
+    )
+    out = []
+    for name in cfg.train_traces:
+        trace = rtt_traces.load(Path(section.trace_dir), name)
+        for scale in dict.fromkeys([1.0, *cfg.trace_time_scales]):
+            out += stall_windows(trace, scale, max(cfg.median_windows_s), cfg.block_s, spec, params.seed)
+    return out
+
+
 def _interleave(train: int, validation: int) -> list[str]:
     """train and validation labels spread evenly over the slots (validation every k-th slot)."""
     total = train + validation

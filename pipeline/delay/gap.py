@@ -29,6 +29,7 @@ held-out networks pay for it. Gaps of one tick are the reply grid itself and are
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -36,6 +37,9 @@ import numpy as np
 from pipeline.delay.baselines import median
 
 NAME = "gap_posterior"
+OVERDUE = "overdue"  # the floor's suffix: "tracked+overdue" is the tracked estimate with the overdue floor
+# the scale-free rule's slope (`overdue`): derived, no network's stall lengths in it
+OVERDUE_SLOPE = math.sqrt(2.0) - 1.0
 MIN_GAP_TICKS = 2  # a reply every tick is a gap of one tick: no evidence of anything
 BACKWARD_SHARE = 0.5  # the backward leg after the link returns: half a round trip (symmetric path)
 
@@ -99,3 +103,27 @@ def on_sessions(sessions: list, tuned: dict, period_s: float) -> list[np.ndarray
         gap_posterior(s.log.observed(), window, period_s) if s.regime == "trace" and window else None
         for s in sessions
     ]
+
+
+def overdue(obs: dict[str, np.ndarray], point: np.ndarray, window_s: float, period_s: float) -> np.ndarray:
+    """`point` with the overdue floor: max(point, (√2 − 1)·g + median_W / 2), g the time since the newest
+    reply arrived (s), median_W the sliding median over `window_s`. Causal: it reads the replies up to each
+    tick.
+
+    Why this rule. In a stall of length D on a FIFO path (`pipeline.delay.rtt_traces`), the command sent at
+    gap age g comes back after the remaining D − g plus the backward leg (half a round trip). A station that
+    knows nothing of the network's stall lengths must answer alike at every scale: its estimate of the
+    remaining gap is scale-equivariant, and a function of g alone that is has the form c·g. Over one stall
+    the absolute error it accumulates is ∫₀ᴰ |D − (1 + c)·g| dg = D²·(1/(1 + c) + (c − 1)/2), which for every
+    D at once is least at (1 + c)² = 2: c = √2 − 1 leaves 0.414·D² of the 0.5·D² the sliding median
+    accumulates (about 17 % less error in every stall, whatever its length), where the Lindy rule (c = 1,
+    the median remaining gap of a Pareto tail of index 1) leaves 0.5·D² too. So the slope is derived, not
+    fitted: no validation network stalls for seconds, and the training ones' rare slow samples
+    (`pipeline.delay.episodes.stall_windows`) judge whether the floor is kept, not what it is.
+
+    The max is its own change detector: the floor passes a point near the median only once the gap exceeds
+    median_W / (2c), about 1.2 round trips without a reply, so on a path that answers in time it never acts."""
+    level = median(obs, window_s, period_s)
+    gap_s = gap_ticks(np.asarray(obs["new"], dtype=bool)) * period_s
+    floor = OVERDUE_SLOPE * gap_s + BACKWARD_SHARE * level
+    return np.where(np.isfinite(floor) & (floor > point), floor, point)

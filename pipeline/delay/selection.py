@@ -12,6 +12,11 @@ know which network it is on):
   correction where each wins clearly on validation and, on the
   traces, loses clearly on no held-out network (a deviation from the classical solution only where the
   validation networks pay for it);
+- the overdue floor (`pipeline.delay.gap.overdue`) over the chosen point, on the traces where it is the
+  tracked estimator: it acts only while replies are overdue, which no validation stretch shows, so it is
+  judged on the stall windows of the training traces (`pipeline.delay.episodes.stall_windows`, every slow
+  sample of those networks, the point under it out of fold) and kept only with a clear pooled win there
+  and a clear loss on no window group and no held-out network (`overdue_step`);
 - the bound: ACI over the chosen point or over the marginal model's quantile, its score scale and step
   size, the narrowest calibrated one on validation;
 - the GRU's base is one station-only setting for every domain (the GRU, like the station, is not told the
@@ -38,7 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.delay import baselines, conformal
+from pipeline.delay import baselines, conformal, gap
 from pipeline.delay.episodes import Session
 from pipeline.delay.scoring import domain, relative_mae, reply_gaps
 from pipeline.params import FitDelayParams
@@ -258,14 +263,16 @@ def choose_models(
     rng: np.random.Generator,
     marginal: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] | None = None,
     station_points: dict[str, dict[str, list[np.ndarray]]] | None = None,
+    stalls: dict[str, tuple[list[Session], dict[str, list[np.ndarray]]]] | None = None,
 ) -> tuple[dict[str, tuple[str, float]], dict[str, dict], dict[str, float]]:
     """Per domain, on the sessions its choices are made on (`selection.sessions`): the best baseline,
     replaced by the fitted line, the marginal model (`marginal[domain]`: its median and (1 − α) quantile
     per session), the station-side estimators of `station_points` (name → domain → estimates per session,
     in order, where given: the reply-gap posterior, `pipeline.delay.gap`; the tracked estimator,
     `pipeline.delay.tracking`) and then the GRU (`gru_points[domain]`, its estimates on those sessions, out of fold where
-    the domain is validated leave-one-network-out) where each wins clearly, into `selection.chosen`; then
-    the bound (over the chosen point, or over the marginal's quantile) and its ACI step size. Returns the
+    the domain is validated leave-one-network-out) where each wins clearly, into `selection.chosen`; then,
+    where `stalls[domain]` gives stall windows and the pick's estimates on them, the overdue floor over the
+    pick (`overdue_step`); then the bound (over the chosen point, or over the marginal's quantile) and its ACI step size. Returns the
     bound's (scale, step size), their validation tables and the GRU's validation scores, per domain."""
     gammas, tables, gru_scores = {}, {}, {}
     for dom in selection.best_baseline:
@@ -314,6 +321,14 @@ def choose_models(
             trail[f"{name} - {pick}"]["clear_loss_on"] = losing
             if ci[1] < 0 and not losing:
                 pick, pick_points = name, points
+        if stalls and dom in stalls and pick in stalls[dom][1]:
+            window_s = dict(selection.tuned[dom]["median"].params)["window_s"]
+            windows, under = stalls[dom]
+            floored, trail[f"{pick}+{gap.OVERDUE} - {pick}"] = overdue_step(
+                sessions, pick_points, windows, under[pick], window_s, cfg, period_s, rng
+            )
+            if floored is not None:
+                pick, pick_points = f"{pick}+{gap.OVERDUE}", floored
         selection.chosen[dom] = pick
         selection.chosen_by[dom] = trail
         gammas[dom], tables[dom] = choose_bound(
@@ -327,6 +342,51 @@ def choose_models(
             marginal_upper,
         )
     return gammas, tables, gru_scores
+
+
+def overdue_step(
+    sessions: list[Session],
+    points: list[np.ndarray],
+    windows: list[Session],
+    window_points: list[np.ndarray],
+    window_s: float,
+    cfg: FitDelayParams,
+    period_s: float,
+    rng: np.random.Generator,
+) -> tuple[list[np.ndarray] | None, dict]:
+    """The overdue floor over the pick (`pipeline.delay.gap.overdue`), judged where it acts: on the stall
+    windows of the held-out networks (`pipeline.delay.episodes.stall_windows`, the pick's estimates there
+    out of fold like everywhere else) a clear pooled win and a clear loss on no window group, and on the
+    choice sessions a clear loss on no network. Returns the floored choice points if kept (None if not)
+    and the comparison's record."""
+    if not windows:
+        return None, {"judged_on": "no stall window: nothing pays for the floor"}
+    floored = [
+        gap.overdue(s.log.observed(), p, window_s, period_s) for s, p in zip(sessions, points, strict=True)
+    ]
+    on_windows = [
+        gap.overdue(s.log.observed(), p, window_s, period_s)
+        for s, p in zip(windows, window_points, strict=True)
+    ]
+    record: dict = {
+        "judged_on": f"{len(windows)} stall windows of the held-out networks, then the choice sessions"
+    }
+    losing = []
+    for name, (a, b, on) in {
+        "stall_windows": (on_windows, window_points, windows),
+        "choice_sessions": (floored, points, sessions),
+    }.items():
+        diff, ci = paired_difference(a, b, on, cfg.block_s, rng, cfg.bootstrap)
+        side = np.random.Generator(rng.bit_generator.jumped())
+        per = {
+            g: _rounded(*paired_difference(*_of_group(g, a, b, on), cfg.block_s, side, cfg.bootstrap))
+            for g in sorted({s.group for s in on})
+        }
+        record[name] = {**_rounded(diff, ci), "per_group": per}
+        losing += [g for g, d in per.items() if d["ci95"][0] > 0]
+    record["clear_loss_on"] = losing
+    kept = record["stall_windows"]["ci95"][1] < 0 and not losing
+    return (floored if kept else None), record
 
 
 def _of_group(

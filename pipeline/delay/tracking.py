@@ -179,18 +179,22 @@ def fitted_for(
 
 
 def on_sessions(
-    data, selection, cfg, period_s: float, seed: int
-) -> tuple[dict[str, list[np.ndarray]], list[np.ndarray | None], dict]:
-    """The tracked estimator on the trace domain's choice sessions (each held-out network's by the lagged
-    line fitted without it), on every test session (None on a synthetic one: its regime's bound or
-    reference is known), and what was fitted (for the metrics)."""
+    data, selection, cfg, period_s: float, seed: int, stall_windows: list | tuple = ()
+) -> tuple[dict[str, list[np.ndarray]], list[np.ndarray | None], dict, list[np.ndarray]]:
+    """The tracked estimator on the trace domain's choice sessions and on `stall_windows` (each held-out
+    network's by the lagged line fitted without it), on every test session (None on a synthetic one: its
+    regime's bound or reference is known), and what was fitted (for the metrics)."""
     if "trace" not in selection.tuned:
-        return {}, [None] * len(data.test), {}
+        return {}, [None] * len(data.test), {}, []
     window = dict(selection.tuned["trace"]["median"].params)["window_s"]
     final, held = fitted_for(data.train, selection.sessions["trace"], cfg, window, period_s, seed)
     choice = [
         tracked(s.log.observed(), window, cfg.tracked_slopes, held.get(s.fold, final), period_s)
         for s in selection.sessions["trace"]
+    ]
+    windows = [
+        tracked(s.log.observed(), window, cfg.tracked_slopes, held.get(s.fold, final), period_s)
+        for s in stall_windows
     ]
     test = [
         tracked(s.log.observed(), window, cfg.tracked_slopes, final, period_s)
@@ -205,4 +209,45 @@ def on_sessions(
         "lagged_line_weights": list(final.weights),
         "lagged_line_weights_held_out": {f: list(m.weights) for f, m in held.items()},
     }
-    return {"trace": choice}, test, record
+    return {"trace": choice}, test, record, windows
+
+
+@dataclass
+class StationCandidates:
+    """The station-side estimators fit-delay weighs: per name, their estimates on the choice sessions
+    (name → domain → per session) and on the test sessions (name → per session, None off the traces), and
+    the stall windows the overdue floor is judged on (domain → (windows, pick name → its estimates there))."""
+
+    choice: dict[str, dict[str, list[np.ndarray]]]
+    test: dict[str, list[np.ndarray | None]]
+    stalls: dict[str, tuple[list, dict[str, list[np.ndarray]]]]
+    record: dict
+
+
+def station_candidates(data, selection, cfg, period_s: float, seed: int, windows: list) -> StationCandidates:
+    """The reply-gap posterior (`pipeline.delay.gap`), the tracked estimator, and the tracked estimator with
+    the overdue floor (`gap.overdue`; scored on the test traces beside the others, chosen only by
+    `selection.overdue_step`), on the sessions every choice is made on and on the test sessions."""
+    from pipeline.delay import gap
+
+    choice, test, record, on_windows = on_sessions(data, selection, cfg, period_s, seed, windows)
+    if "trace" not in selection.tuned:
+        return StationCandidates({gap.NAME: {}, NAME: {}}, {gap.NAME: test, NAME: test}, {}, record)
+    window_s = dict(selection.tuned["trace"]["median"].params)["window_s"]
+    floored = [
+        None if p is None else gap.overdue(s.log.observed(), p, window_s, period_s)
+        for s, p in zip(data.test, test, strict=True)
+    ]
+    return StationCandidates(
+        {
+            gap.NAME: {"trace": gap.on_sessions(selection.sessions["trace"], selection.tuned, period_s)},
+            NAME: choice,
+        },
+        {
+            gap.NAME: gap.on_sessions(data.test, selection.tuned, period_s),
+            NAME: test,
+            f"{NAME}+{gap.OVERDUE}": floored,
+        },
+        {"trace": (windows, {NAME: on_windows})},
+        {**record, "stall_windows": len(windows)},
+    )

@@ -15,7 +15,8 @@ network engineer would use, with every choice made on validation and the test se
    complex one only where it wins clearly on validation (and, on the traces, loses clearly on no held-out
    network), is the chosen estimator; `pipeline.delay.marginal`, a log-normal mixture of the marginal with
    change detection, conditioned on the stall the station sees, and on the traces `pipeline.delay.gap`,
-   the sliding median raised by the remaining reply gap, compete beside the line and the GRU.
+   the sliding median raised by the remaining reply gap, and the tracked estimator compete beside the
+   line and the GRU; the overdue floor over the pick is judged on the training traces' stall windows.
 4. `pipeline.delay.conformal`: the upper bound, adaptive conformal inference over the chosen estimator or
    over the marginal model's 95 % quantile, the readings' 1 ms resolution accounted for, its scale and
    step size chosen on validation.
@@ -34,7 +35,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.delay import baselines, episodes, gap, marginal, scoring, selection, tracking
+from pipeline.delay import baselines, episodes, marginal, scoring, selection, tracking
 from pipeline.errors import ParamsError
 from pipeline.fsutil import write_json
 from pipeline.nn import delay_correction, delay_rnn
@@ -126,7 +127,9 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
     # the marginal model has no fitted parts (the station fits it as it goes): on every domain's choice
     # sessions as they are
     marginal_choice = {d: _marginal(sessions, cfg) for d, sessions in chosen.sessions.items()}
-    tracked_choice, tracked_test, tracked_fit = tracking.on_sessions(data, chosen, cfg, PERIOD_S, params.seed)
+    station = tracking.station_candidates(
+        data, chosen, cfg, PERIOD_S, params.seed, episodes.stall_windows_from_params(params, PERIOD_S)
+    )
     bounds, bound_tables, gru_validation = selection.choose_models(
         chosen,
         gru_choice_points,
@@ -135,12 +138,8 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         PERIOD_S,
         np.random.default_rng([params.seed, 13, 998]),
         marginal_choice,
-        {
-            gap.NAME: {"trace": gap.on_sessions(chosen.sessions["trace"], chosen.tuned, PERIOD_S)}
-            if "trace" in chosen.sessions
-            else {},
-            tracking.NAME: tracked_choice,
-        },
+        station.choice,
+        station.stalls,
     )
     # only now, every choice made, the test sessions
     test_inputs = delay_correction.gru_inputs(data.test, chosen.base)
@@ -161,7 +160,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
         params.teleop.loss,
         rng,
         _marginal(data.test, cfg),
-        {gap.NAME: gap.on_sessions(data.test, chosen.tuned, PERIOD_S), tracking.NAME: tracked_test},
+        station.test,
     )
     for group, entry in results.items():
         log.info(
@@ -192,7 +191,7 @@ def run(params: Params, models_dir: Path, metrics_path: Path) -> dict:
             "gru_validation_relative_mae": {d: round(v, 6) for d, v in gru_validation.items()},
             "upper_bound": {d: {"score_scale": b[0], "aci_gamma": b[1]} for d, b in bounds.items()},
             "upper_bound_validation": bound_tables,
-            "tracked": tracked_fit,
+            "tracked": station.record,
             # the stalls a validation network shows (issue 23: none does; 036's are most of its error)
             "reply_gaps_over_2_medians": selection.validation_reply_gaps(chosen, PERIOD_S),
         },
