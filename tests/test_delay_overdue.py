@@ -5,6 +5,8 @@ the floor is kept only where those windows pay for it."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -144,3 +146,226 @@ def test_the_floor_is_kept_where_the_stall_windows_pay_and_refused_where_they_do
         selection.overdue_step(calm, calm_points, [], [], WINDOW_S, _cfg(), DT, np.random.default_rng(0))[0]
         is None
     )
+
+
+def test_in_a_replayed_stall_the_target_is_the_remaining_gap_plus_about_a_round_trip_and_a_half(tmp_path):
+    # the derivation's premise, read off the replay (`rtt_traces.one_way_delay`, `link.simulate`): the
+    # command sent at gap age g comes back after the remaining gap D − g plus a constant, the round trips
+    # the queue's last commands still need once the link is back (about 1.5 of them here, not the 0.5 of a
+    # lone backward leg). Against D = 100 round trips the constant is a per-cent, which is why the share
+    # above is the long-stall limit; the replay also halves a lone slow sample: a 4 s probe, 2 s of gap
+    session = _stalled_session(tmp_path)
+    gap_s = gap.gap_ticks(session.log.new) * DT
+    in_stall = np.flatnonzero(session.scored & (gap_s > 0.1))
+    start = in_stall[0] - round(gap_s[in_stall[0]] / DT)
+    length_s = gap_s[in_stall[-1]] + DT
+    assert length_s == pytest.approx(2.0, abs=0.05)
+    g = (np.arange(start, in_stall[-1]) - start) * DT
+    offset = session.log.target_rtt_s[start : in_stall[-1]] - (length_s - g)
+    median_s = 0.020
+    assert 0.9 * median_s < np.median(offset) < 2.0 * median_s
+    assert np.ptp(offset[g > 2 * median_s]) < median_s  # a constant, not a share of the gap
+
+
+def test_the_17_percent_is_the_long_stall_limit_a_stall_of_a_few_round_trips_gains_less(tmp_path):
+    # the floor acts only after median / (2c) of gap and the target keeps its constant of about a round trip
+    # and a half: on a stall twelve round trips long the share is far from 17 %, on one of two nearly zero
+    shares = {}
+    for stall_ms in (100.0, 500.0, 4000.0):
+        (tmp_path / str(stall_ms)).mkdir()
+        session = _stalled_session(tmp_path / str(stall_ms), stall_ms)
+        obs = session.log.observed()
+        level = baselines.median(obs, WINDOW_S, DT)
+        scored = session.scored.copy()
+        scored[: len(scored) - round(10.0 / DT)] = False  # the stall and what follows it, not the calm before
+        err = {k: np.abs(v - session.log.target_rtt_s)[scored].sum() for k, v in (("median", level),)}
+        floored = np.abs(gap.overdue(obs, level, WINDOW_S, DT) - session.log.target_rtt_s)[scored].sum()
+        shares[stall_ms] = 1 - floored / err["median"]
+    assert shares[4000.0] > 0.15 and shares[500.0] < 0.15 and shares[100.0] < 0.03, shares
+
+
+def test_without_a_clear_win_on_the_stall_windows_the_floor_is_refused_though_it_loses_nowhere(tmp_path):
+    # windows where no reply is ever overdue: the floor changes nothing (an interval of exactly zero), and
+    # no loss is not a win
+    rng = np.random.default_rng(4)
+    calm_trace = _trace(tmp_path, 20.0 * rng.lognormal(0.0, 0.3, size=4000), "006")
+    windows = [
+        episodes.from_trace(calm_trace, start, _spec(20.0), np.random.default_rng(k), f"w{k}")
+        for k, start in enumerate((1.0, 25.0, 50.0))
+    ]
+    for w in windows:
+        w.group = "trace_006_stalls"
+    points = [baselines.median(w.log.observed(), WINDOW_S, DT) for w in windows]
+    floored, record = selection.overdue_step(
+        windows, points, windows, points, WINDOW_S, _cfg(), DT, np.random.default_rng(0)
+    )
+    assert record["stall_windows"]["ci95"] == [0.0, 0.0] and not record["clear_loss_on"]
+    assert floored is None
+
+
+def _paying_windows(tmp_path, count: int = 4) -> tuple[list, list]:
+    windows = []
+    for k in range(count):
+        (tmp_path / f"pay{k}").mkdir()
+        windows.append(_stalled_session(tmp_path / f"pay{k}", seed=k))
+        windows[-1].group = "trace_005_stalls"
+    return windows, [baselines.median(w.log.observed(), WINDOW_S, DT) for w in windows]
+
+
+def test_a_clear_loss_on_one_window_group_or_one_held_out_network_refuses_a_pooled_win(tmp_path):
+    # the floor over a point that already knows the stall adds error there: in a window group of its own
+    # that is a clear loss (the pooled windows still win), and so it is on a held-out network's choice
+    # sessions (the windows win)
+    windows, under = _paying_windows(tmp_path, 6)
+    knowing = []
+    for k in range(6):  # a loss is one block per window: six of them make it clear
+        (tmp_path / f"lose{k}").mkdir()
+        knowing.append(_stalled_session(tmp_path / f"lose{k}", 2000.0, seed=10 + k))
+        knowing[-1].group = "trace_006_stalls"
+    exact = [w.log.target_rtt_s.copy() for w in knowing]
+    rng = np.random.default_rng(1)
+    calm_trace = _trace(tmp_path, 20.0 * rng.lognormal(0.0, 0.3, size=4000), "006")
+    calm = episodes.from_trace(calm_trace, 5.0, _spec(40.0), np.random.default_rng(3), "calm")
+    calm_point = baselines.median(calm.log.observed(), WINDOW_S, DT)
+    floored, record = selection.overdue_step(
+        [calm], [calm_point], windows + knowing, under + exact, WINDOW_S, _cfg(), DT, np.random.default_rng(0)
+    )
+    assert record["stall_windows"]["ci95"][1] < 0, record["stall_windows"]
+    assert record["clear_loss_on"] == ["trace_006_stalls"] and floored is None
+    # the same stall as a held-out network's choice session, the windows paying alone
+    for w in knowing:
+        w.group = "trace_006"
+    floored, record = selection.overdue_step(
+        [calm, *knowing], [calm_point, *exact], windows, under, WINDOW_S, _cfg(), DT, np.random.default_rng(0)
+    )
+    assert record["stall_windows"]["ci95"][1] < 0 and record["clear_loss_on"] == ["trace_006"]
+    assert floored is None
+
+
+def test_the_stall_windows_are_the_training_traces_at_every_speed_and_never_a_test_one():
+    # params.yaml's traces, the split moved: every window belongs to a training trace, at each time scale
+    # fit-delay replays it at, and none to a test trace (whose stalls are what the floor is scored on)
+    from pipeline.params.load import load_params
+    from pipeline.stages.fit_delay import PERIOD_S
+
+    params = load_params("params.yaml")
+    cfg = params.fit_delay
+    default = episodes.stall_windows_from_params(params, PERIOD_S)
+    assert {w.network for w in default} == {f"trace_{n}" for n in cfg.train_traces}
+    moved = cfg.model_copy(update={"train_traces": ["005"], "test_traces": ["006", "023", *cfg.test_traces]})
+    windows = episodes.stall_windows_from_params(params.model_copy(update={"fit_delay": moved}), PERIOD_S)
+    assert {w.network for w in windows} == {"trace_005"}
+    assert {w.group for w in windows} == {
+        f"{episodes.scaled_group('005', scale)}_stalls" for scale in cfg.trace_time_scales
+    }
+    assert {w.split for w in windows} == {"validation"}
+
+
+def _three_networks(tmp_path) -> episodes.Sessions:
+    """Three training networks (8, 40 and 90 ms, 10 % spread, no loss: no reply is ever overdue) as
+    `episodes.build` deals them out."""
+    rng = np.random.default_rng(31)
+    traces = {
+        name: ("train", _trace(tmp_path, scale * rng.lognormal(0.0, 0.1, size=4000), name))
+        for name, scale in (("005", 8.0), ("006", 40.0), ("023", 90.0))
+    }
+    spec = episodes.LinkSpec(DT, 3.0, 0.5, 0.0, 0.03, 50.0, network.RegimeShape())
+    return episodes.build([], {}, 3.0, traces, {"train": 2, "validation": 1}, 4.0, spec, 0)
+
+
+def test_the_floor_is_weighed_over_the_tracked_pick_only(tmp_path):
+    # choose_models: where the tracked estimator is the pick, the floor over it is kept (the windows pay,
+    # the choice sessions have no stall to lose on); where validation keeps the median or the line, the
+    # windows' estimates of the tracked estimator say nothing of the floor over another pick: no floor
+    from pipeline.delay import tracking
+
+    (tmp_path / "networks").mkdir()
+    data = _three_networks(tmp_path / "networks")
+    cfg = FitDelayParams(bootstrap=200, aci_gammas=[0.01], aci_window_s=2.0)
+    candidates = {"median": [baselines.Choice("median", (("window_s", 2.0),))]}
+    windows, under = _paying_windows(tmp_path, 3)
+
+    def chosen_with(tracked_of) -> tuple[str, dict]:
+        picked = selection.select(data.train, data.validation, candidates, [2.0], DT)
+        sessions = picked.sessions["trace"]
+        worse = {"trace": [s.log.target_rtt_s * 1.5 for s in sessions]}
+        station = {tracking.NAME: {"trace": [tracked_of(s) for s in sessions]}}
+        stalls = {"trace": (windows, {tracking.NAME: under})}
+        selection.choose_models(
+            picked, worse, "gru", cfg, DT, np.random.default_rng(0), None, station, stalls
+        )
+        return picked.chosen["trace"], picked.chosen_by["trace"]
+
+    pick, trail = chosen_with(lambda s: s.log.target_rtt_s.copy())
+    assert pick == f"{tracking.NAME}+{gap.OVERDUE}", trail
+    assert trail[f"{tracking.NAME}+{gap.OVERDUE} - {tracking.NAME}"]["stall_windows"]["ci95"][1] < 0
+    pick, trail = chosen_with(lambda s: s.log.target_rtt_s * 1.5)
+    assert pick in ("median", "line") and not any(gap.OVERDUE in k for k in trail), trail
+
+
+def _ar_trace(folder, name: str, phi: float, scale_ms: float, seed: int) -> rtt_traces.Trace:
+    """A trace whose log round trips follow an AR(1) of coefficient phi per sample (networks that differ in
+    what their recent samples say, so lagged lines fitted with and without one of them differ)."""
+    rng = np.random.default_rng(seed)
+    z = np.zeros(6000)
+    for k in range(1, len(z)):
+        z[k] = phi * z[k - 1] + 0.15 * rng.standard_normal()
+    return _trace(folder, scale_ms * np.exp(z), name)
+
+
+def test_the_stall_windows_are_estimated_out_of_fold_and_no_test_or_window_truth_is_read(tmp_path):
+    # station_candidates: a window of a training network is estimated by the lagged line fitted without
+    # that network (not the one fitted on all of them); the test traces' floored estimate is the floor
+    # over their tracked one at the tuned window; spoiling the test sessions' and the windows' truth
+    # changes nothing any choice reads
+    from pipeline.delay import tracking
+
+    traces = {}
+    for name, phi, seed in (("005", 0.999, 1), ("006", 0.9, 2), ("023", 0.3, 3)):
+        (tmp_path / name).mkdir()
+        traces[name] = ("train", _ar_trace(tmp_path / name, name, phi, 20.0, seed))
+    spec = episodes.LinkSpec(DT, 8.0, 0.5, 0.01, 0.03, 50.0, network.RegimeShape())
+    built = episodes.build([], {}, 8.0, traces, {"train": 2, "validation": 1}, 10.0, spec, 0)
+    windows, _ = _paying_windows(tmp_path, 2)
+    for w in windows:
+        w.network, w.split = "trace_005", "validation"
+    (tmp_path / "test").mkdir()
+    test = [_stalled_session(tmp_path / "test", seed=7)]
+    test[0].group, test[0].network = "trace_036", "trace_036"
+    window_s = 2.0
+    cfg = FitDelayParams(tracked_slopes=[0.3], lag_fractions=[0.0, 0.5, 1.0], lag_rows_per_network=1500)
+    median = baselines.Choice("median", (("window_s", window_s),))
+    chosen = SimpleNamespace(
+        tuned={"trace": {"median": median}}, sessions={"trace": built.train + built.validation}
+    )
+    data = SimpleNamespace(train=built.train, test=test)
+
+    def candidates():
+        return tracking.station_candidates(data, chosen, cfg, DT, 0, windows)
+
+    before = candidates()
+    held = before.record["lagged_line_weights_held_out"]["trace_005"]
+    lags = tuple(cfg.lag_fractions)
+    on_windows = before.stalls["trace"][1][tracking.NAME]
+    for w, points in zip(windows, on_windows, strict=True):
+        out_of_fold = tracking.tracked(
+            w.log.observed(), window_s, [0.3], tracking.LaggedLine(lags, tuple(held)), DT
+        )
+        np.testing.assert_array_equal(points, out_of_fold)
+    final = tracking.LaggedLine(lags, tuple(before.record["lagged_line_weights"]))
+    assert not np.array_equal(
+        on_windows[0], tracking.tracked(windows[0].log.observed(), window_s, [0.3], final, DT)
+    )
+    floored = before.test[f"{tracking.NAME}+{gap.OVERDUE}"][0]
+    tracked_test = before.test[tracking.NAME][0]
+    np.testing.assert_array_equal(floored, gap.overdue(test[0].log.observed(), tracked_test, window_s, DT))
+    assert np.count_nonzero(floored > tracked_test) > 100  # the test session's stall: the floor acts
+    for s in test + windows:
+        s.log.target_rtt_s = s.log.target_rtt_s * 3.0
+        s.log.true_forward_s = s.log.true_forward_s * 3.0
+    after = candidates()
+    assert after.record == before.record
+    for a, b in zip(on_windows, after.stalls["trace"][1][tracking.NAME], strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(before.choice[tracking.NAME]["trace"], after.choice[tracking.NAME]["trace"], strict=True):
+        np.testing.assert_array_equal(a, b)
