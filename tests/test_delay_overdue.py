@@ -160,6 +160,8 @@ def test_in_a_replayed_stall_the_target_is_the_remaining_gap_plus_about_a_round_
     start = in_stall[0] - round(gap_s[in_stall[0]] / DT)
     length_s = gap_s[in_stall[-1]] + DT
     assert length_s == pytest.approx(2.0, abs=0.05)
+    # the probe's own replayed round trip: half of its 4 s and half of the next sample's 20 ms
+    assert session.log.target_rtt_s.max() == pytest.approx(2.01, abs=0.01)
     g = (np.arange(start, in_stall[-1]) - start) * DT
     offset = session.log.target_rtt_s[start : in_stall[-1]] - (length_s - g)
     median_s = 0.020
@@ -169,19 +171,32 @@ def test_in_a_replayed_stall_the_target_is_the_remaining_gap_plus_about_a_round_
 
 def test_the_17_percent_is_the_long_stall_limit_a_stall_of_a_few_round_trips_gains_less(tmp_path):
     # the floor acts only after median / (2c) of gap and the target keeps its constant of about a round trip
-    # and a half: on a stall twelve round trips long the share is far from 17 %, on one of two nearly zero
-    shares = {}
-    for stall_ms in (100.0, 500.0, 4000.0):
+    # and a half: over a stall of two round trips (a 100 ms probe on a 20 ms path) the floor gains a few per
+    # cent and a slope of 1 gains more; over one of four and a half a slope of 0.7 still beats √2 − 1
+    def shares(stall_ms: float) -> dict[float, float]:
         (tmp_path / str(stall_ms)).mkdir()
         session = _stalled_session(tmp_path / str(stall_ms), stall_ms)
         obs = session.log.observed()
         level = baselines.median(obs, WINDOW_S, DT)
-        scored = session.scored.copy()
-        scored[: len(scored) - round(10.0 / DT)] = False  # the stall and what follows it, not the calm before
-        err = {k: np.abs(v - session.log.target_rtt_s)[scored].sum() for k, v in (("median", level),)}
-        floored = np.abs(gap.overdue(obs, level, WINDOW_S, DT) - session.log.target_rtt_s)[scored].sum()
-        shares[stall_ms] = 1 - floored / err["median"]
-    assert shares[4000.0] > 0.15 and shares[500.0] < 0.15 and shares[100.0] < 0.03, shares
+        ticks = gap.gap_ticks(session.log.new)
+        end = int(np.argmax(ticks))
+        stall = slice(
+            end - int(ticks[end]), end + round(0.04 / DT)
+        )  # the gap and the two round trips after it
+        error = np.abs(level - session.log.target_rtt_s)[stall].sum()
+        out = {}
+        for slope in (np.sqrt(2) - 1, 0.7, 1.0):
+            with pytest.MonkeyPatch.context() as patch:
+                patch.setattr(gap, "OVERDUE_SLOPE", slope)
+                floored = gap.overdue(obs, level, WINDOW_S, DT)
+            out[round(slope, 3)] = 1 - np.abs(floored - session.log.target_rtt_s)[stall].sum() / error
+        return out
+
+    two = shares(100.0)
+    assert two[0.414] < 0.08 and two[1.0] > two[0.414] + 0.1, two
+    four = shares(200.0)
+    assert 0.08 < four[0.414] < 0.16 and four[0.7] > four[0.414] + 0.02, four
+    assert shares(4000.0)[0.414] == pytest.approx(1 - 2 * (np.sqrt(2) - 1), abs=0.01)
 
 
 def test_without_a_clear_win_on_the_stall_windows_the_floor_is_refused_though_it_loses_nowhere(tmp_path):
@@ -360,12 +375,86 @@ def test_the_stall_windows_are_estimated_out_of_fold_and_no_test_or_window_truth
     tracked_test = before.test[tracking.NAME][0]
     np.testing.assert_array_equal(floored, gap.overdue(test[0].log.observed(), tracked_test, window_s, DT))
     assert np.count_nonzero(floored > tracked_test) > 100  # the test session's stall: the floor acts
-    for s in test + windows:
-        s.log.target_rtt_s = s.log.target_rtt_s * 3.0
+    spoil = np.random.default_rng(8)
+    for s in test + windows:  # each tick's truth anywhere from a twentieth to three times what it was
+        s.log.target_rtt_s = s.log.target_rtt_s * spoil.uniform(0.05, 3.0, len(s.log.target_rtt_s))
         s.log.true_forward_s = s.log.true_forward_s * 3.0
     after = candidates()
     assert after.record == before.record
+    for name, per_session in before.test.items():
+        for a, b in zip(per_session, after.test[name], strict=True):
+            np.testing.assert_array_equal(a, b)
     for a, b in zip(on_windows, after.stalls["trace"][1][tracking.NAME], strict=True):
         np.testing.assert_array_equal(a, b)
     for a, b in zip(before.choice[tracking.NAME]["trace"], after.choice[tracking.NAME]["trace"], strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_floor_passes_the_median_after_half_a_round_trip_over_its_slope(tmp_path):
+    # max(point, c·g + median/2) leaves a point at the median until c·g = median/2: a gap of
+    # 1/(2√2 − 2) ≈ 1.21 round trips, and from there it climbs at c per second of gap
+    session = _stalled_session(tmp_path)
+    obs = session.log.observed()
+    level = baselines.median(obs, WINDOW_S, DT)
+    floored = gap.overdue(obs, level, WINDOW_S, DT)
+    raised = np.flatnonzero(floored > level)
+    first = raised[0]
+    gap_s = gap.gap_ticks(session.log.new) * DT
+    assert gap_s[first] / level[first] == pytest.approx(
+        1 / (2 * np.sqrt(2) - 2), abs=DT / level[first] + 1e-9
+    )
+    later = raised[raised - first < 100]
+    slope = np.polyfit(gap_s[later], floored[later], 1)[0]
+    assert slope == pytest.approx(np.sqrt(2) - 1, rel=1e-3)  # the median drifts as its window slides
+
+
+def test_a_pooled_gain_whose_interval_reaches_zero_is_not_a_clear_win(tmp_path):
+    # one stall in one window: the floor gains there (a negative pooled difference), but the gain sits in
+    # one block of the window's nine, and an interval over blocks reaches zero: not kept
+    windows, under = _paying_windows(tmp_path, 1)
+    floored, record = selection.overdue_step(
+        windows, under, windows, under, WINDOW_S, _cfg(), DT, np.random.default_rng(0)
+    )
+    assert record["stall_windows"]["relative_mae"] < 0 and record["stall_windows"]["ci95"][1] >= 0, record
+    assert floored is None
+
+
+def test_on_a_real_test_trace_the_tracked_and_floored_estimate_reads_neither_the_future_nor_the_truth():
+    # 036's test sessions as params.yaml builds them: cut where the floor is raising the estimate, at its
+    # onset and in calm stretches, perturb every column the station observes from the cut on: the
+    # estimates before the cut are the same bits; the simulator's truth changes none of them
+    from pipeline.delay import tracking
+    from pipeline.params.load import load_params
+    from pipeline.stages.fit_delay import PERIOD_S, build_sessions
+
+    params = load_params("params.yaml")
+    cfg = params.fit_delay
+    lagged = tracking.LaggedLine(tuple(cfg.lag_fractions), (0.77, -0.15, -0.37, 0.08, 0.17, 0.01))
+    window = 120.0
+    session = next(s for s in build_sessions(params).test if s.group == "trace_036")
+
+    def estimate(obs: dict) -> np.ndarray:
+        return gap.overdue(
+            obs, tracking.tracked(obs, window, cfg.tracked_slopes, lagged, PERIOD_S), window, PERIOD_S
+        )
+
+    obs = session.log.observed()
+    before = estimate(obs)
+    point = tracking.tracked(obs, window, cfg.tracked_slopes, lagged, PERIOD_S)
+    acting = np.flatnonzero(before > point)
+    assert len(acting) > 0.1 * len(before)  # 036 stalls: the floor acts on a good share of its ticks
+    onsets = acting[np.flatnonzero(np.diff(acting, prepend=-2) > 1)]
+    n = len(before)
+    rng = np.random.default_rng(11)
+    for cut in [int(acting[len(acting) // 2]), int(onsets[1]), int(onsets[1]) + 1, n // 7, n - 500]:
+        later = {k: v.copy() for k, v in obs.items()}
+        later["rtt_s"][cut:] *= rng.uniform(0.3, 3.0, n - cut)
+        later["new"][cut:] = rng.random(n - cut) < 0.3
+        later["age_s"][cut:] *= 2.0
+        later["echo_seq"][cut:] = np.maximum(later["echo_seq"][cut:] - rng.integers(0, 50, n - cut), 0)
+        after = estimate(later)
+        assert np.array_equal(before[:cut], after[:cut], equal_nan=True), cut
+        assert not np.array_equal(before[cut:], after[cut:], equal_nan=True), cut
+    for field in ("target_rtt_s", "true_forward_s", "true_backward_s"):
+        setattr(session.log, field, getattr(session.log, field) * 5.0)
+    assert np.array_equal(before, estimate(session.log.observed()), equal_nan=True)

@@ -111,15 +111,20 @@ def overdue(obs: dict[str, np.ndarray], point: np.ndarray, window_s: float, peri
     tick.
 
     Why this rule. In a stall of length D on a FIFO path (`pipeline.delay.rtt_traces`), the command sent at
-    gap age g comes back after the remaining D − g plus the backward leg (half a round trip). A station that
+    gap age g comes back after the remaining D − g plus a constant of the order of a round trip (about one and
+    a half in the replay: tests/test_delay_overdue.py), which against a long stall is nothing. A station that
     knows nothing of the network's stall lengths must answer alike at every scale: its estimate of the
     remaining gap is scale-equivariant, and a function of g alone that is has the form c·g. Over one stall
     the absolute error it accumulates is ∫₀ᴰ |D − (1 + c)·g| dg = D²·(1/(1 + c) + (c − 1)/2), which for every
     D at once is least at (1 + c)² = 2: c = √2 − 1 leaves 0.414·D² of the 0.5·D² the sliding median
-    accumulates (about 17 % less error in every stall, whatever its length), where the Lindy rule (c = 1,
-    the median remaining gap of a Pareto tail of index 1) leaves 0.5·D² too. So the slope is derived, not
-    fitted: no validation network stalls for seconds, and the training ones' rare slow samples
-    (`pipeline.delay.episodes.stall_windows`) judge whether the floor is kept, not what it is.
+    accumulates (about 17 % less error in a stall many round trips long), where the Lindy rule (c = 1,
+    the median remaining gap of a Pareto tail of index 1) leaves 0.5·D² too and c = 2 leaves 0.83·D², more
+    than the median. That is the long-stall limit: the floor's onset (below) and the constant above are
+    what a stall of a few round trips is made of, and there the share is smaller and a steeper slope
+    does better. So the slope is derived, not fitted: no validation network stalls for seconds, and the
+    training ones' rare slow samples (`pipeline.delay.episodes.stall_windows`), a few round trips long,
+    judge whether the floor is kept, not what it is (a slope fitted there would be steeper, the wrong one
+    for a long stall).
 
     The max is its own change detector: the floor passes a point near the median only once the gap exceeds
     median_W / (2c), about 1.2 round trips without a reply, so on a path that answers in time it never acts."""
