@@ -87,7 +87,7 @@ def test_delay_metrics_cover_every_group_with_intervals_the_bound_and_the_refere
             low, high = row["mae_ci95_ms"]
             assert low <= row["mae_ms"] <= high or np.isclose(low, high)
         assert "marginal" in names  # the distributional model beside the recurrent one
-        station = {"gap_posterior", "tracked"}  # a real trace's station-side candidates
+        station = {"gap_posterior", "tracked", "tracked+overdue"}  # a real trace's station-side candidates
         assert (station <= names) == group.startswith("trace")
         candidates = expected | gru | {"marginal"} | station
         assert entry["best_baseline"] in expected and entry["chosen"] in candidates
