@@ -281,15 +281,7 @@ def stall_windows(
 def stall_windows_from_params(params: Params, period_s: float) -> list[Session]:
     """The stall windows of every training trace at every time scale it is replayed at (fit-delay's)."""
     section, cfg = params.teleop, params.fit_delay
-    spec = LinkSpec(
-        period_s,
-        cfg.session_s,
-        cfg.warmup_s,
-        section.loss,
-        section.clock_offset_s,
-        section.clock_drift_ppm,
-        shape_of(section),
-    )
+    spec = link_spec(params, period_s)
     out = []
     for name in cfg.train_traces:
         trace = rtt_traces.load(Path(section.trace_dir), name)
@@ -316,13 +308,10 @@ def shape_of(section: TeleopParams) -> network.RegimeShape:
     )
 
 
-def from_params(params: Params, period_s: float) -> Sessions:
-    """The fit-delay stage's sessions from params (teleop: the channel; fit_delay: the splits), each trace
-    described with its file's sha256."""
-    from pipeline.fsutil import sha256_file
-
+def link_spec(params: Params, period_s: float) -> LinkSpec:
+    """fit-delay's link from params: the teleop section's channel, fit_delay's session length and warm-up."""
     section, cfg = params.teleop, params.fit_delay
-    spec = LinkSpec(
+    return LinkSpec(
         period_s,
         cfg.session_s,
         cfg.warmup_s,
@@ -331,6 +320,15 @@ def from_params(params: Params, period_s: float) -> Sessions:
         section.clock_drift_ppm,
         shape_of(section),
     )
+
+
+def from_params(params: Params, period_s: float) -> Sessions:
+    """The fit-delay stage's sessions from params (teleop: the channel; fit_delay: the splits), each trace
+    described with its file's sha256."""
+    from pipeline.fsutil import sha256_file
+
+    section, cfg = params.teleop, params.fit_delay
+    spec = link_spec(params, period_s)
     splits = [("train", n) for n in cfg.train_traces] + [("test", n) for n in cfg.test_traces]
     traces = {name: (split, rtt_traces.load(Path(section.trace_dir), name)) for split, name in splits}
     counts = {"train": cfg.train_sessions, "validation": cfg.validation_sessions, "test": cfg.test_sessions}

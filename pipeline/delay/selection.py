@@ -301,18 +301,8 @@ def choose_models(
             diff, ci = paired_difference(points, pick_points, sessions, cfg.block_s, rng, cfg.bootstrap)
             trail[f"{name} - {pick}"] = {"relative_mae": round(diff, 6), "ci95": [round(c, 6) for c in ci]}
             networks = sorted({s.group for s in sessions})
-            if (
-                len(networks) > 1
-            ):  # per held-out network, on a jumped copy (the pooled draws stay as they were)
-                side = np.random.Generator(rng.bit_generator.jumped())
-                trail[f"{name} - {pick}"]["per_network"] = {
-                    g: _rounded(
-                        *paired_difference(
-                            *_of_group(g, points, pick_points, sessions), cfg.block_s, side, cfg.bootstrap
-                        )
-                    )
-                    for g in networks
-                }
+            if len(networks) > 1:
+                trail[f"{name} - {pick}"]["per_network"] = _per_group(points, pick_points, sessions, cfg, rng)
             # and never a clear loss on one held-out network for a pooled win elsewhere: a test trace is one
             # network, and the bar it is held to is a paired interval against the best baseline on it
             losing = [
@@ -377,16 +367,28 @@ def overdue_step(
         "choice_sessions": (floored, points, sessions),
     }.items():
         diff, ci = paired_difference(a, b, on, cfg.block_s, rng, cfg.bootstrap)
-        side = np.random.Generator(rng.bit_generator.jumped())
-        per = {
-            g: _rounded(*paired_difference(*_of_group(g, a, b, on), cfg.block_s, side, cfg.bootstrap))
-            for g in sorted({s.group for s in on})
-        }
+        per = _per_group(a, b, on, cfg, rng)
         record[name] = {**_rounded(diff, ci), "per_group": per}
         losing += [g for g, d in per.items() if d["ci95"][0] > 0]
     record["clear_loss_on"] = losing
     kept = record["stall_windows"]["ci95"][1] < 0 and not losing
     return (floored if kept else None), record
+
+
+def _per_group(
+    a: list[np.ndarray],
+    b: list[np.ndarray],
+    sessions: list[Session],
+    cfg: FitDelayParams,
+    rng: np.random.Generator,
+) -> dict[str, dict]:
+    """Per group of `sessions`, the paired difference of a and b and its interval, drawn on a jumped copy of
+    `rng` (the pooled draws made with `rng` stay as they were)."""
+    side = np.random.Generator(rng.bit_generator.jumped())
+    return {
+        g: _rounded(*paired_difference(*_of_group(g, a, b, sessions), cfg.block_s, side, cfg.bootstrap))
+        for g in sorted({s.group for s in sessions})
+    }
 
 
 def _of_group(
